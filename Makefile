@@ -1,0 +1,44 @@
+# AUS online resilient recovery: one entry point for set-up, tests, benchmarks and runs.
+PYTHON ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+PACKAGES := ros2_ws/src/aus_sim ros2_ws/src/aus_policy ros2_ws/src/aus_msgs_py
+OUT ?= runs
+
+.PHONY: setup test test-fast bench run eval clean help
+
+help:
+	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
+	@echo "make test    set up if needed, then run the whole test suite (the CI gate)"
+	@echo "make bench   environment-step benchmarks (median and p99) -> $(OUT)/bench"
+	@echo "make eval    every baseline over 12 scenarios x 10 seeds -> $(OUT)/eval"
+	@echo "make run     the main job: one demo episode under MA at 50 % damage"
+
+$(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py)
+	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (Python 3.11 is required)"; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -r requirements.txt
+	$(BIN)/pip install --quiet $(foreach p,$(PACKAGES),-e $(p))
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q tests
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow" tests
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_env.py --out $(OUT)/bench
+
+eval: $(STAMP)
+	$(BIN)/aus-eval --policies sr,rn,mdn,greedy,kcom,ga --scenarios SA,DA,IA,MA --damage 0.25,0.5,0.75 --seeds 10 --out $(OUT)/eval
+
+run: $(STAMP)
+	$(BIN)/aus-eval --policies greedy,sr --scenarios MA --damage 0.5 --seeds 1 --out $(OUT)/demo
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache

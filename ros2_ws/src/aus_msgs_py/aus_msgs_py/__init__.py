@@ -1,0 +1,1 @@
+"""AUS message contract (see issue 3)."""

@@ -1,0 +1,1 @@
+"""Recovery policies behind one interface, and their evaluation (no rclpy)."""

@@ -1,0 +1,24 @@
+from setuptools import find_packages, setup
+
+package_name = "aus_policy"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+    ],
+    python_requires=">=3.11",
+    # aus_sim is a sibling package of this workspace (installed by `make setup` or colcon).
+    install_requires=["numpy", "matplotlib", "tqdm"],
+    zip_safe=True,
+    description="Recovery policies for autonomous unmanned swarms and the evaluation command",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "aus-eval = aus_policy.evaluate:main",
+        ],
+    },
+)

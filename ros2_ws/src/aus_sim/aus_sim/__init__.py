@@ -1,0 +1,1 @@
+"""Swarm model and simulator core (no rclpy)."""

@@ -1,0 +1,64 @@
+"""Meta-paths (SPEC 2.2) as data, and their induced neighbour sets E_k.
+
+E_k = {(v, u): some path from v to u has the type sequence of P_k}, computed by sparse
+boolean products of the typed adjacency blocks of the current graph. A meta-path may
+have several type sequences (the kill chain and its rotations, so every type has it);
+E_k is the union over them. Self pairs (v, v) are left out: an encoder adds its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .model import NodeType, edge_type_of
+
+S, D, I, T = NodeType.S, NodeType.D, NodeType.I, NodeType.T  # noqa: E741
+
+
+@dataclass(frozen=True)
+class MetaPath:
+    name: str
+    description: str
+    sequences: tuple[tuple[NodeType, ...], ...]
+
+    def __post_init__(self) -> None:
+        for seq in self.sequences:
+            for a, b in zip(seq, seq[1:]):
+                if edge_type_of(a, b) is None:
+                    raise ValueError(f"meta-path {self.name}: no edge type {a.name}->{b.name} in SPEC 2.1")
+
+
+# [R] SPEC 2.2. The list is the single source of truth: encoders build one channel each.
+METAPATHS: tuple[MetaPath, ...] = (
+    MetaPath("P1", "kill chain S-D-I-T-S and rotations", ((S, D, I, T, S), (D, I, T, S, D), (I, T, S, D, I), (T, S, D, I, T))),
+    MetaPath("P2", "sensor consensus S-S", ((S, S),)),
+    MetaPath("P3", "hierarchical decision coordination D-D", ((D, D),)),
+    MetaPath("P4", "decision feedback S-D-S", ((S, D, S),)),
+)
+METAPATH_NAMES = tuple(p.name for p in METAPATHS)
+
+
+def induced_pairs(blocks: dict[tuple[int, int], sp.csr_array], members: list[np.ndarray], metapaths=METAPATHS):
+    """E_k for every meta-path, as (2, M_k) int64 arrays of global node ids [v; u], sorted.
+
+    `blocks[(a, b)]` is the live adjacency from type a to type b, indexed by position
+    within each type; `members[t]` maps positions of type t back to global ids.
+    """
+    out = []
+    for path in metapaths:
+        parts = []
+        for seq in path.sequences:
+            product = blocks[(seq[0], seq[1])]
+            for a, b in zip(seq[1:], seq[2:]):
+                product = product @ blocks[(a, b)]
+            coo = product.tocoo()
+            v, u = members[seq[0]][coo.row], members[seq[-1]][coo.col]
+            keep = (v != u) & (coo.data != 0)
+            parts.append(np.stack([v[keep], u[keep]]))
+        pairs = np.concatenate(parts, axis=1) if parts else np.empty((2, 0), np.int64)
+        order = np.lexsort((pairs[1], pairs[0]))
+        out.append(pairs[:, order].astype(np.int64))
+    return out

@@ -1,0 +1,442 @@
+"""The swarm during an episode: failures, recovery actions, feasibility and meta-path masks.
+
+Action semantics (SPEC 2.6), owned here and nowhere else:
+
+- An action is (v, u): v a failed node, u an active or standby node of the same type.
+- v's **orphaned links** are its links whose other end (the peer) is active. Links are
+  records (src, dst, type); taking one over rewrites its v end to u, so a link is
+  restored at most once and v leaves the action pool when none is left.
+- u standby: a **replacement** (u activates); u active: a **cooperation** (rerouting).
+- [R] A link is taken only if u has spare capacity on that (type, direction) slot, the
+  peer has spare capacity on its slot (a link to a failed node frees its slot), u is not
+  the peer and u does not already hold the same link. Links are considered in the
+  documented order: edge type as in `model.EDGE_TYPES` (loop edges first), then v's side
+  (v as source first), then peer id. Feasible means at least one link is taken.
+- A target u taking over a target v's links takes over v's share of f: share[u] +=
+  share[v], share[v] = 0 (SPEC 2.3; the mission load moves with the links).
+- Meta-path mask [R]: the action completes at least one P_k instance through a restored
+  link: new operation loops through u (P1), a restored S->S (P2) or D->D (P3) link, or a
+  restored S->D / D->S link that closes an S->D->S chain (P4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import metrics
+from .metapaths import METAPATHS, induced_pairs
+from .model import DD, DI, DS, EDGE_TYPES, IN, IT, OUT, SD, SS, TS, NodeState, NodeType
+from .topology import Topology, slot_degrees
+
+ACTIVE, FAILED, STANDBY = NodeState.ACTIVE, NodeState.FAILED, NodeState.STANDBY
+
+# For each node type, the loop edge types of its predecessors and successors on the
+# operation loop T->S->D->I->T, with the node's side of each: (edge type, side).
+_LOOP_NEIGHBOURS = {
+    NodeType.S: ((TS, IN), (SD, OUT)),
+    NodeType.D: ((SD, IN), (DI, OUT)),
+    NodeType.I: ((DI, IN), (IT, OUT)),
+    NodeType.T: ((IT, IN), (TS, OUT)),
+}
+
+
+class Rejected(NamedTuple):
+    """Why an action was not applied."""
+
+    reason: str
+
+
+class Transfer(NamedTuple):
+    """The links an action (v, u) would take over: record ids, u's side, peer ids."""
+
+    records: np.ndarray
+    sides: np.ndarray
+    peers: np.ndarray
+    edge_types: np.ndarray
+
+
+@dataclass(frozen=True)
+class Preview:
+    """What an action would do, without doing it."""
+
+    links: int  # links restored
+    loop_links: int  # of which on the operation loop (T->S, S->D, D->I, I->T)
+    gain: int  # change in the capped performance f
+    new_loops: int  # change in the raw loop count (uncapped)
+    metapath: bool  # completes at least one meta-path instance
+    replacement: bool
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """The result of sending an action to the simulator."""
+
+    applied: bool
+    reason: str | None = None
+    links: int = 0
+    replacement: bool = False
+
+
+class SwarmState:
+    """Mutable state of one swarm: node states, link records, target shares, time.
+
+    Derived quantities (live links, degrees, loops, meta-path pairs, feasible actions)
+    are computed on demand and cached until the next change.
+    """
+
+    def __init__(self, topology: Topology):
+        self.topology = topology
+        self.node_type = topology.node_type
+        self.capacity = topology.capacity
+        self.edge_type = topology.edge_type
+        self.state = topology.node_state.copy()
+        self.src = topology.src.copy()
+        self.dst = topology.dst.copy()
+        self.failed_at = np.where(self.state == FAILED, 0, -1).astype(np.int64)
+        self.t = 0
+        self.members = [np.flatnonzero(self.node_type == t) for t in NodeType]
+        self.position = np.empty(topology.n_nodes, np.int64)
+        for ids in self.members:
+            self.position[ids] = np.arange(len(ids))
+        self._keys = set(zip(self.src.tolist(), self.dst.tolist(), self.edge_type.tolist()))
+        self._cache: dict[str, object] = {}
+        self.share = np.zeros(topology.n_nodes, np.int64)
+        self.share[self.members[NodeType.T]] = self.loops()
+        self._cache.clear()
+
+    @classmethod
+    def restore(cls, topology: Topology, state, src, dst, share, failed_at, t: int) -> "SwarmState":
+        """Rebuild a state from its arrays (a graph snapshot): the inverse of `arrays()`."""
+        swarm = cls(topology)
+        n, e = topology.n_nodes, topology.n_edges
+        for name, value, size in (("state", state, n), ("src", src, e), ("dst", dst, e), ("share", share, n), ("failed_at", failed_at, n)):
+            value = np.asarray(value, dtype=getattr(swarm, name).dtype)
+            if value.shape != (size,):
+                raise ValueError(f"{name} has shape {value.shape}, expected ({size},)")
+            setattr(swarm, name, value.copy())
+        swarm.t = int(t)
+        swarm._keys = set(zip(swarm.src.tolist(), swarm.dst.tolist(), swarm.edge_type.tolist()))
+        return swarm
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"state": self.state, "src": self.src, "dst": self.dst, "share": self.share, "failed_at": self.failed_at}
+
+    def copy(self) -> "SwarmState":
+        return SwarmState.restore(self.topology, self.state, self.src, self.dst, self.share, self.failed_at, self.t)
+
+    @property
+    def n_nodes(self) -> int:
+        return self.topology.n_nodes
+
+    def _cached(self, key: str, compute):
+        if key not in self._cache:
+            self._cache[key] = compute()
+        return self._cache[key]
+
+    def _changed(self) -> None:
+        self._cache.clear()
+
+    # ----- structure --------------------------------------------------------------
+    def live(self) -> np.ndarray:
+        """Mask of link records whose both ends are active."""
+        return self._cached("live", lambda: (self.state[self.src] == ACTIVE) & (self.state[self.dst] == ACTIVE))
+
+    def degree(self) -> np.ndarray:
+        """Live degree per (edge type, direction) slot, (N, N_SLOTS)."""
+
+        def compute():
+            live = self.live()
+            return slot_degrees(self.n_nodes, self.src[live], self.dst[live], self.edge_type[live])
+
+        return self._cached("degree", compute)
+
+    def spare(self) -> np.ndarray:
+        return self._cached("spare", lambda: np.maximum(self.capacity - self.degree(), 0))
+
+    def blocks(self) -> dict[tuple[int, int], sp.csr_array]:
+        """Live adjacency per edge type, indexed by position within each node type."""
+
+        def compute():
+            live = self.live()
+            out = {}
+            for e, (a, b) in enumerate(EDGE_TYPES):
+                sel = live & (self.edge_type == e)
+                rows, cols = self.position[self.src[sel]], self.position[self.dst[sel]]
+                shape = (len(self.members[a]), len(self.members[b]))
+                out[(int(a), int(b))] = sp.csr_array((np.ones(len(rows), np.int64), (rows, cols)), shape=shape)
+            return out
+
+        return self._cached("blocks", compute)
+
+    def dense_blocks(self) -> dict[tuple[int, int], np.ndarray]:
+        """Boolean dense copies of `blocks()`, for neighbour look-ups in previews."""
+        return self._cached("dense", lambda: {k: v.astype(bool).toarray() for k, v in self.blocks().items()})
+
+    def loop_blocks(self) -> metrics.LoopBlocks:
+        def compute():
+            b = self.blocks()
+            S, D, I, T = (int(t) for t in NodeType)  # noqa: E741
+            return metrics.LoopBlocks.from_blocks(b[(T, S)], b[(S, D)], b[(D, I)], b[(I, T)])
+
+        return self._cached("loop_blocks", compute)
+
+    def metapath_pairs(self) -> list[np.ndarray]:
+        """E_k of every meta-path in `METAPATHS`, (2, M_k) arrays of global ids [v; u]."""
+        return self._cached("metapaths", lambda: induced_pairs(self.blocks(), self.members, METAPATHS))
+
+    # ----- performance ------------------------------------------------------------
+    def loops(self) -> np.ndarray:
+        """L(j) for every target, in target position order."""
+
+        def compute():
+            b = self.blocks()
+            S, D, I, T = (int(t) for t in NodeType)  # noqa: E741
+            return metrics.loop_counts(b[(T, S)], b[(S, D)], b[(D, I)], b[(I, T)])
+
+        return self._cached("loops", compute)
+
+    def performance(self) -> int:
+        """The capped loop count f (SPEC 2.3)."""
+        return metrics.capped_performance(self.loops(), self.share[self.members[NodeType.T]])
+
+    def raw_performance(self) -> int:
+        return int(self.loops().sum())
+
+    # ----- failures and the action pool -------------------------------------------
+    def fail(self, nodes) -> None:
+        nodes = np.asarray(nodes, np.int64)
+        if len(nodes) == 0:
+            return
+        hit = nodes[self.state[nodes] != FAILED]
+        self.state[hit] = FAILED
+        self.failed_at[hit] = self.t
+        self._changed()
+
+    def orphans(self):
+        """All orphaned links: (record, failed end v, active peer p, v's side, edge type)."""
+
+        def compute():
+            s_state, d_state = self.state[self.src], self.state[self.dst]
+            src_failed = np.flatnonzero((s_state == FAILED) & (d_state == ACTIVE))
+            dst_failed = np.flatnonzero((d_state == FAILED) & (s_state == ACTIVE))
+            records = np.concatenate([src_failed, dst_failed])
+            v = np.concatenate([self.src[src_failed], self.dst[dst_failed]])
+            p = np.concatenate([self.dst[src_failed], self.src[dst_failed]])
+            side = np.concatenate([np.full(len(src_failed), OUT), np.full(len(dst_failed), IN)])
+            return records, v, p, side, self.edge_type[records].astype(np.int64)
+
+        return self._cached("orphans", compute)
+
+    def pool(self) -> np.ndarray:
+        """Failed nodes with at least one orphaned link left."""
+        return np.unique(self.orphans()[1])
+
+    def in_pool(self, v: int) -> bool:
+        return bool(np.any(self.orphans()[1] == v))
+
+    # ----- one action -------------------------------------------------------------
+    def check(self, v, u) -> Rejected | None:
+        """Why (v, u) is not a valid action for its types and states, or None."""
+        n = self.n_nodes
+        for name, x in (("v", v), ("u", u)):
+            if not isinstance(x, (int, np.integer)) or isinstance(x, bool):
+                return Rejected(f"{name} must be a node index, got {x!r}")
+            if not 0 <= x < n:
+                return Rejected(f"{name}={x} is not a node index (0..{n - 1})")
+        names = self.topology.names
+        if self.state[v] != FAILED:
+            return Rejected(f"v={v} ({names[v]}) is {NodeState(self.state[v]).name.lower()}, not failed")
+        if self.state[u] == FAILED:
+            return Rejected(f"u={u} ({names[u]}) is failed")
+        if self.node_type[u] != self.node_type[v]:
+            tu, tv = NodeType(self.node_type[u]).name, NodeType(self.node_type[v]).name
+            return Rejected(f"u={u} ({names[u]}) has type {tu}, v={v} ({names[v]}) has type {tv}")
+        return None
+
+    def plan_transfer(self, v: int, u: int) -> Transfer:
+        """The links u would take over from v, in the documented order, within capacity."""
+        records, rv, peers, sides, etypes = self.orphans()
+        mine = np.flatnonzero(rv == v)
+        mine = mine[np.lexsort((peers[mine], sides[mine], etypes[mine]))]
+        spare = self.spare()
+        u_spare = spare[u].copy()
+        taken = []
+        for k in mine:
+            p, side, e = int(peers[k]), int(sides[k]), int(etypes[k])
+            u_slot, p_slot = 2 * e + side, 2 * e + (1 - side)
+            key = (u, p, e) if side == OUT else (p, u, e)
+            if p == u or key in self._keys or u_spare[u_slot] <= 0 or spare[p, p_slot] <= 0:
+                continue
+            u_spare[u_slot] -= 1
+            taken.append(k)
+        taken = np.asarray(taken, np.int64)
+        return Transfer(records[taken], sides[taken], peers[taken], etypes[taken])
+
+    def apply(self, v, u) -> Outcome:
+        """Apply (v, u) if it is feasible; otherwise reject it with a reason. Never raises."""
+        rejected = self.check(v, u)
+        if rejected is None:
+            v, u = int(v), int(u)
+            transfer = self.plan_transfer(v, u)
+            if len(transfer.records) == 0:
+                name = self.topology.names
+                why = "has no orphaned link left" if not self.in_pool(v) else f"has no link that {name[u]} can take over (capacity, duplicates)"
+                rejected = Rejected(f"infeasible: v={v} ({name[v]}) {why}")
+        if rejected is not None:
+            return Outcome(applied=False, reason=rejected.reason)
+        replacement = self.state[u] == STANDBY
+        for r, side in zip(transfer.records.tolist(), transfer.sides.tolist()):
+            self._keys.discard((int(self.src[r]), int(self.dst[r]), int(self.edge_type[r])))
+            if side == OUT:
+                self.src[r] = u
+            else:
+                self.dst[r] = u
+            self._keys.add((int(self.src[r]), int(self.dst[r]), int(self.edge_type[r])))
+        self.state[u] = ACTIVE
+        if self.node_type[v] == NodeType.T:
+            self.share[u] += self.share[v]
+            self.share[v] = 0
+        self._changed()
+        return Outcome(applied=True, links=len(transfer.records), replacement=bool(replacement))
+
+    def _loop_neighbours(self, node: int, extra: Transfer | None = None):
+        """Positions of node's loop predecessors and successors, plus links from `extra`."""
+        t = NodeType(self.node_type[node])
+        dense = self.dense_blocks()
+        pos = self.position[node]
+        out = []
+        for e, side in _LOOP_NEIGHBOURS[t]:
+            a, b = EDGE_TYPES[e]
+            block = dense[(int(a), int(b))]
+            nbrs = np.flatnonzero(block[:, pos] if side == IN else block[pos])
+            if extra is not None:
+                gained = self.position[extra.peers[(extra.edge_types == e) & (extra.sides == side)]]
+                nbrs = np.union1d(nbrs, gained)
+            out.append(nbrs)
+        return out
+
+    def preview(self, v: int, u: int, transfer: Transfer | None = None) -> Preview:
+        """Links restored, change in f, and meta-path completion of (v, u), without applying it."""
+        if transfer is None:
+            transfer = self.plan_transfer(v, u)
+        t = int(self.node_type[u])
+        blocks = self.loop_blocks()
+        u_pos = int(self.position[u])
+        old_targets, old_counts = metrics.loops_through(t, u_pos, *self._loop_neighbours(u), blocks)
+        new_targets, new_counts = metrics.loops_through(t, u_pos, *self._loop_neighbours(u, transfer), blocks)
+        loops = self.loops()
+        target_ids = self.members[NodeType.T]
+        share = self.share[target_ids].copy()
+        if t == NodeType.T:
+            share[u_pos] += share[self.position[v]]
+            share[self.position[v]] = 0
+        changed = np.union1d(old_targets, new_targets)
+        if t == NodeType.T:
+            changed = np.union1d(changed, [u_pos, self.position[v]])
+        delta = np.zeros(len(loops), np.int64)
+        np.add.at(delta, new_targets, new_counts)
+        np.subtract.at(delta, old_targets, old_counts)
+        old_share = self.share[target_ids[changed]]
+        gain = int(np.minimum(loops[changed] + delta[changed], share[changed]).sum() - np.minimum(loops[changed], old_share).sum())
+        new_loops = int(new_counts.sum() - old_counts.sum())
+        loop_links = int(np.isin(transfer.edge_types, (TS, SD, DI, IT)).sum())
+        return Preview(
+            links=len(transfer.records),
+            loop_links=loop_links,
+            gain=gain,
+            new_loops=new_loops,
+            metapath=new_loops > 0 or self._completes_other_metapath(u, transfer),
+            replacement=bool(self.state[u] == STANDBY),
+        )
+
+    def _completes_other_metapath(self, u: int, transfer: Transfer) -> bool:
+        """P2, P3 and P4 instances through a restored link (P1 is `new_loops > 0`)."""
+        etypes, sides = transfer.edge_types, transfer.sides
+        if np.isin(etypes, (SS, DD)).any():
+            return True
+        dense = self.dense_blocks()
+        S, D = int(NodeType.S), int(NodeType.D)
+        sd, ds = dense[(S, D)], dense[(D, S)]
+        if self.node_type[u] == NodeType.D:  # s -> u -> s' with a restored end
+            has_in = (etypes == SD).any() or sd[:, self.position[u]].any()
+            has_out = (etypes == DS).any() or ds[self.position[u]].any()
+            return bool(((etypes == SD).any() and has_out) or ((etypes == DS).any() and has_in))
+        if self.node_type[u] == NodeType.S:  # u -> d -> s' or s' -> d -> u via a restored link
+            to_d = self.position[transfer.peers[(etypes == SD) & (sides == OUT)]]
+            from_d = self.position[transfer.peers[(etypes == DS) & (sides == IN)]]
+            return bool(ds[to_d].any() or sd[:, from_d].any())
+        return False
+
+    # ----- all feasible actions ---------------------------------------------------
+    def feasible_pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every feasible action (v, u), as two int64 arrays sorted by (v, u)."""
+        return self._cached("feasible", self._feasible_pairs)
+
+    def _feasible_pairs(self):
+        records, v, p, side, e = self.orphans()
+        spare = self.spare()
+        v_slot, p_slot = 2 * e + side, 2 * e + (1 - side)
+        ok = spare[p, p_slot] > 0
+        v, p, side, e, v_slot = v[ok], p[ok], side[ok], e[ok], v_slot[ok]
+        available = self.state != FAILED
+        pairs_v, pairs_u = [], []
+        position = np.full(self.n_nodes, -1, np.int64)
+        for t in NodeType:
+            sel = np.flatnonzero(self.node_type[v] == t)
+            if len(sel) == 0:
+                continue
+            cand = self.members[t][available[self.members[t]]]
+            position[:] = -1
+            position[cand] = np.arange(len(cand))
+            ok_slot = spare[cand][:, v_slot[sel]].T > 0  # (links of type t, candidates)
+            rows, us = self._excluded(p[sel], side[sel], e[sel])
+            cols = position[us]
+            keep = cols >= 0
+            ok_slot[rows[keep], cols[keep]] = False
+            vs = v[sel]
+            order = np.argsort(vs, kind="stable")
+            vs, ok_slot = vs[order], ok_slot[order]
+            starts = np.flatnonzero(np.r_[True, vs[1:] != vs[:-1]])
+            any_link = np.logical_or.reduceat(ok_slot, starts, axis=0)
+            vi, ui = np.nonzero(any_link)
+            pairs_v.append(vs[starts][vi])
+            pairs_u.append(cand[ui])
+        if not pairs_v:
+            return np.empty(0, np.int64), np.empty(0, np.int64)
+        pv, pu = np.concatenate(pairs_v), np.concatenate(pairs_u)
+        order = np.lexsort((pu, pv))
+        return pv[order], pu[order]
+
+    def _excluded(self, peers, sides, etypes):
+        """For orphaned links (peer, v's side, type): the nodes that may not take them.
+
+        Returns (link index, node) pairs: the peer itself, and every node that already
+        holds the same link to that peer (a duplicate).
+        """
+        n = len(peers)
+        key_by_dst = self.dst.astype(np.int64) * len(EDGE_TYPES) + self.edge_type
+        key_by_src = self.src.astype(np.int64) * len(EDGE_TYPES) + self.edge_type
+        rows, nodes = [np.arange(n)], [peers]
+        for side, keys, holders in ((OUT, key_by_dst, self.src), (IN, key_by_src, self.dst)):
+            links = np.flatnonzero(sides == side)
+            order = np.argsort(keys, kind="stable")
+            sorted_keys = keys[order]
+            query = peers[links] * len(EDGE_TYPES) + etypes[links]
+            lo = np.searchsorted(sorted_keys, query, "left")
+            hi = np.searchsorted(sorted_keys, query, "right")
+            counts = hi - lo
+            total = int(counts.sum())
+            if total == 0:
+                continue
+            offsets = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+            rows.append(np.repeat(links, counts))
+            nodes.append(holders[order[np.repeat(lo, counts) + offsets]])
+        return np.concatenate(rows), np.concatenate(nodes).astype(np.int64)
+
+    def metapath_mask(self, pv: np.ndarray, pu: np.ndarray) -> np.ndarray:
+        """For feasible pairs: does the action complete at least one meta-path instance?"""
+        return np.array([self.preview(int(a), int(b)).metapath for a, b in zip(pv, pu)], bool)

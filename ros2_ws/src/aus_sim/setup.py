@@ -1,0 +1,23 @@
+from setuptools import find_packages, setup
+
+package_name = "aus_sim"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+    ],
+    python_requires=">=3.11",
+    install_requires=["numpy", "scipy", "networkx", "gymnasium"],
+    zip_safe=True,
+    description="Swarm model and simulator for online resilient recovery (MPGPD-RC)",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "aus-topology = aus_sim.cli:topology_main",
+        ],
+    },
+)
