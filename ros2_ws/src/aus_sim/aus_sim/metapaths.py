@@ -44,8 +44,8 @@ METAPATH_NAMES = tuple(p.name for p in METAPATHS)
 def induced_pairs(blocks: dict[tuple[int, int], sp.csr_array], members: list[np.ndarray], metapaths=METAPATHS):
     """E_k for every meta-path, as (2, M_k) int64 arrays of global node ids [v; u], sorted.
 
-    `blocks[(a, b)]` is the live adjacency from type a to type b, indexed by position
-    within each type; `members[t]` maps positions of type t back to global ids.
+    `blocks[(a, b)]` is the live adjacency from type a to type b (dense or scipy sparse),
+    indexed by position within each type; `members[t]` maps positions of type t back to global ids.
     """
     out = []
     for path in metapaths:
@@ -54,9 +54,9 @@ def induced_pairs(blocks: dict[tuple[int, int], sp.csr_array], members: list[np.
             product = blocks[(seq[0], seq[1])]
             for a, b in zip(seq[1:], seq[2:]):
                 product = product @ blocks[(a, b)]
-            coo = product.tocoo()
-            v, u = members[seq[0]][coo.row], members[seq[-1]][coo.col]
-            keep = (v != u) & (coo.data != 0)
+            rows, cols = product.nonzero()
+            v, u = members[seq[0]][rows], members[seq[-1]][cols]
+            keep = v != u
             parts.append(np.stack([v[keep], u[keep]]))
         pairs = np.concatenate(parts, axis=1) if parts else np.empty((2, 0), np.int64)
         order = np.lexsort((pairs[1], pairs[0]))

@@ -26,15 +26,21 @@ def loop_counts(ts: sp.csr_array, sd: sp.csr_array, di: sp.csr_array, it: sp.csr
     """[R] L(j) = diag(A_TS A_SD A_DI A_IT)_j for every target j.
 
     Arguments are the typed adjacency blocks over live edges (both ends active), indexed
-    by position within each node type: ts is |T| x |S|, sd |S| x |D|, and so on.
+    by position within each node type: ts is |T| x |S|, sd |S| x |D|, and so on; dense
+    numpy arrays or scipy sparse arrays.
     """
     chain = (ts @ sd) @ di
-    return np.asarray(chain.multiply(it.T).sum(axis=1)).ravel().astype(np.int64)
+    return np.asarray((chain * it.T).sum(axis=1)).ravel().astype(np.int64)
 
 
 def capped_performance(loops: np.ndarray, share: np.ndarray) -> int:
     """[R] f = sum_j min(L(j), share_j): each target counts up to its pre-attack redundancy."""
     return int(np.minimum(loops, share).sum())
+
+
+def to_dense(matrix, dtype) -> np.ndarray:
+    """A dense array of `matrix` (numpy or scipy sparse) with the given dtype."""
+    return matrix.astype(dtype).toarray() if sp.issparse(matrix) else np.asarray(matrix, dtype)
 
 
 @dataclass(frozen=True)
@@ -53,10 +59,7 @@ class LoopBlocks:
 
     @classmethod
     def from_blocks(cls, ts, sd, di, it) -> "LoopBlocks":
-        def dense(m):
-            return m.astype(np.int32).toarray()
-
-        return cls(ts=dense(ts), it=dense(it), dt=dense(di @ it), td=dense(ts @ sd), si=dense(sd @ di))
+        return cls(*(to_dense(m, np.int32) for m in (ts, it, di @ it, ts @ sd, sd @ di)))
 
 
 def loops_through(node_type: int, node: int, before: np.ndarray, after: np.ndarray, blocks: LoopBlocks):

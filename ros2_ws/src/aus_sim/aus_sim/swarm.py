@@ -29,10 +29,11 @@ import scipy.sparse as sp
 
 from . import metrics
 from .metapaths import METAPATHS, induced_pairs
-from .model import DD, DI, DS, EDGE_TYPES, IN, IT, OUT, SD, SS, TS, NodeState, NodeType
+from .model import DD, DI, DS, EDGE_TYPES, IN, IT, N_SLOTS, OUT, SD, SS, TS, NodeState, NodeType
 from .topology import Topology, slot_degrees
 
 ACTIVE, FAILED, STANDBY = NodeState.ACTIVE, NodeState.FAILED, NodeState.STANDBY
+DENSE_MAX_NODES = 500  # typed adjacency blocks are dense below this size: faster than scipy there
 
 # For each node type, the loop edge types of its predecessors and successors on the
 # operation loop T->S->D->I->T, with the node's side of each: (edge type, side).
@@ -157,8 +158,12 @@ class SwarmState:
     def spare(self) -> np.ndarray:
         return self._cached("spare", lambda: np.maximum(self.capacity - self.degree(), 0))
 
-    def blocks(self) -> dict[tuple[int, int], sp.csr_array]:
-        """Live adjacency per edge type, indexed by position within each node type."""
+    def blocks(self) -> dict[tuple[int, int], np.ndarray | sp.csr_array]:
+        """Live adjacency per (src type, dst type), indexed by position within each type.
+
+        Dense float64 arrays up to DENSE_MAX_NODES nodes, scipy CSR arrays above; both
+        support `@`, `*` (elementwise), `.T`, `.sum(axis=...)` and `.nonzero()`.
+        """
 
         def compute():
             live = self.live()
@@ -167,14 +172,19 @@ class SwarmState:
                 sel = live & (self.edge_type == e)
                 rows, cols = self.position[self.src[sel]], self.position[self.dst[sel]]
                 shape = (len(self.members[a]), len(self.members[b]))
-                out[(int(a), int(b))] = sp.csr_array((np.ones(len(rows), np.int64), (rows, cols)), shape=shape)
+                if self.n_nodes <= DENSE_MAX_NODES:
+                    block = np.zeros(shape)  # float64: BLAS products, exact for these counts
+                    block[rows, cols] = 1
+                else:
+                    block = sp.csr_array((np.ones(len(rows), np.int64), (rows, cols)), shape=shape)
+                out[(int(a), int(b))] = block
             return out
 
         return self._cached("blocks", compute)
 
     def dense_blocks(self) -> dict[tuple[int, int], np.ndarray]:
         """Boolean dense copies of `blocks()`, for neighbour look-ups in previews."""
-        return self._cached("dense", lambda: {k: v.astype(bool).toarray() for k, v in self.blocks().items()})
+        return self._cached("dense", lambda: {k: metrics.to_dense(v, bool) for k, v in self.blocks().items()})
 
     def loop_blocks(self) -> metrics.LoopBlocks:
         def compute():
@@ -372,44 +382,35 @@ class SwarmState:
         return False
 
     # ----- all feasible actions ---------------------------------------------------
+    def feasible(self) -> "FeasibleSet":
+        """Every feasible action, in factored form (cheap at any size)."""
+        return self._cached("feasible", self._feasible_set)
+
     def feasible_pairs(self) -> tuple[np.ndarray, np.ndarray]:
         """Every feasible action (v, u), as two int64 arrays sorted by (v, u)."""
-        return self._cached("feasible", self._feasible_pairs)
+        return self._cached("feasible_pairs", lambda: self.feasible().pairs())
 
-    def _feasible_pairs(self):
-        records, v, p, side, e = self.orphans()
+    def _feasible_set(self) -> "FeasibleSet":
+        _, v, p, side, e = self.orphans()
         spare = self.spare()
-        v_slot, p_slot = 2 * e + side, 2 * e + (1 - side)
-        ok = spare[p, p_slot] > 0
-        v, p, side, e, v_slot = v[ok], p[ok], side[ok], e[ok], v_slot[ok]
-        available = self.state != FAILED
-        pairs_v, pairs_u = [], []
-        position = np.full(self.n_nodes, -1, np.int64)
-        for t in NodeType:
-            sel = np.flatnonzero(self.node_type[v] == t)
-            if len(sel) == 0:
-                continue
-            cand = self.members[t][available[self.members[t]]]
-            position[:] = -1
-            position[cand] = np.arange(len(cand))
-            ok_slot = spare[cand][:, v_slot[sel]].T > 0  # (links of type t, candidates)
-            rows, us = self._excluded(p[sel], side[sel], e[sel])
-            cols = position[us]
-            keep = cols >= 0
-            ok_slot[rows[keep], cols[keep]] = False
-            vs = v[sel]
-            order = np.argsort(vs, kind="stable")
-            vs, ok_slot = vs[order], ok_slot[order]
-            starts = np.flatnonzero(np.r_[True, vs[1:] != vs[:-1]])
-            any_link = np.logical_or.reduceat(ok_slot, starts, axis=0)
-            vi, ui = np.nonzero(any_link)
-            pairs_v.append(vs[starts][vi])
-            pairs_u.append(cand[ui])
-        if not pairs_v:
-            return np.empty(0, np.int64), np.empty(0, np.int64)
-        pv, pu = np.concatenate(pairs_v), np.concatenate(pairs_u)
-        order = np.lexsort((pu, pv))
-        return pv[order], pu[order]
+        ok = spare[p, 2 * e + (1 - side)] > 0  # the peer can take the link back
+        v, p, side, e = v[ok], p[ok], side[ok], e[ok]
+        v_slot = 2 * e + side
+        offer = np.where(self.state[:, None] != FAILED, spare > 0, False)
+        offer_bits = (offer.astype(np.uint16) << np.arange(N_SLOTS, dtype=np.uint16)).sum(axis=1).astype(np.uint16)
+        nodes, link_node = np.unique(v, return_inverse=True)
+        need = np.zeros(len(nodes), np.uint16)
+        np.bitwise_or.at(need, link_node, (1 << v_slot).astype(np.uint16))
+        # Pairs the bits admit but every matching link excludes (u is the peer or holds the link already).
+        links, xs = self._excluded(p, side, e)
+        valid = (self.node_type[xs] == self.node_type[v[links]]) & offer[xs, v_slot[links]]
+        links, xs = links[valid], xs[valid]
+        n = self.n_nodes
+        keys, excluded = np.unique(v[links] * n + xs, return_counts=True)
+        slot_counts = np.zeros((len(nodes), N_SLOTS), np.int64)
+        np.add.at(slot_counts, (link_node, v_slot), 1)
+        matching = (slot_counts[np.searchsorted(nodes, keys // n)] * offer[keys % n]).sum(axis=1)
+        return FeasibleSet(self.node_type, self.members, nodes, need, offer_bits, keys[matching == excluded])
 
     def _excluded(self, peers, sides, etypes):
         """For orphaned links (peer, v's side, type): the nodes that may not take them.
@@ -440,3 +441,59 @@ class SwarmState:
     def metapath_mask(self, pv: np.ndarray, pu: np.ndarray) -> np.ndarray:
         """For feasible pairs: does the action complete at least one meta-path instance?"""
         return np.array([self.preview(int(a), int(b)).metapath for a, b in zip(pv, pu)], bool)
+
+
+@dataclass(frozen=True, eq=False)
+class FeasibleSet:
+    """All feasible actions in factored form.
+
+    (v, u) is feasible iff v is in `nodes`, u has v's type, need[v] & offer[u] != 0 (u has
+    spare capacity on a slot where v has a restorable link) and v * N + u is not in
+    `blocked` (every such link is excluded for u: u is its peer or already holds it).
+    Its size is O(links), so it can be rebuilt every step at any swarm size; `pairs()`
+    materialises the (possibly millions of) pairs on demand.
+    """
+
+    node_type: np.ndarray
+    members: list[np.ndarray]
+    nodes: np.ndarray  # failed nodes with at least one restorable link, sorted
+    need: np.ndarray  # uint16 slot bits per entry of `nodes`
+    offer: np.ndarray  # uint16 slot bits per node (0 for failed nodes)
+    blocked: np.ndarray  # sorted int64 keys v * N + u
+
+    def candidates(self, v: int) -> np.ndarray:
+        """The nodes u for which (v, u) is feasible, sorted."""
+        k = np.searchsorted(self.nodes, v)
+        if k == len(self.nodes) or self.nodes[k] != v:
+            return np.empty(0, np.int64)
+        group = self.members[self.node_type[v]]
+        cand = group[(self.offer[group] & self.need[k]) != 0]
+        return cand[~self._is_blocked(np.full(len(cand), v), cand)]
+
+    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        pv, pu = [], []
+        for t, group in enumerate(self.members):
+            of_type = self.node_type[self.nodes] == t
+            vs, need = self.nodes[of_type], self.need[of_type]
+            vi, ui = np.nonzero(need[:, None] & self.offer[group][None, :])
+            pv.append(vs[vi])
+            pu.append(group[ui])
+        pv, pu = np.concatenate(pv).astype(np.int64), np.concatenate(pu).astype(np.int64)
+        keep = ~self._is_blocked(pv, pu)
+        pv, pu = pv[keep], pu[keep]
+        order = np.lexsort((pu, pv))
+        return pv[order], pu[order]
+
+    def __contains__(self, action) -> bool:
+        v, u = action
+        k = np.searchsorted(self.nodes, v)
+        if k == len(self.nodes) or self.nodes[k] != v or self.node_type[u] != self.node_type[v]:
+            return False
+        return bool(self.offer[u] & self.need[k]) and not self._is_blocked(np.array([v]), np.array([u]))[0]
+
+    def _is_blocked(self, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        if len(self.blocked) == 0:
+            return np.zeros(len(v), bool)
+        keys = v.astype(np.int64) * len(self.node_type) + u
+        k = np.searchsorted(self.blocked, keys)
+        return (k < len(self.blocked)) & (self.blocked[np.minimum(k, len(self.blocked) - 1)] == keys)
