@@ -42,7 +42,7 @@ class Attack:
 def validate_scenario(scenario: str, damage: float) -> None:
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}: choose one of {', '.join(SCENARIOS)}")
-    if not 0.0 <= damage <= 1.0:
+    if isinstance(damage, bool) or not isinstance(damage, (int, float)) or not 0.0 <= damage <= 1.0:
         raise ValueError(f"damage ratio must be in [0, 1], got {damage}")
 
 

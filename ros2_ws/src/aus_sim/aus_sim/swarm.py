@@ -89,7 +89,8 @@ class SwarmState:
     are computed on demand and cached until the next change.
     """
 
-    def __init__(self, topology: Topology):
+    def __init__(self, topology: Topology, share: np.ndarray | None = None):
+        """A swarm at t = 0; `share` defaults to each target's initial loop count L_0."""
         self.topology = topology
         self.node_type = topology.node_type
         self.capacity = topology.capacity
@@ -105,15 +106,17 @@ class SwarmState:
             self.position[ids] = np.arange(len(ids))
         self._keys = set(zip(self.src.tolist(), self.dst.tolist(), self.edge_type.tolist()))
         self._cache: dict[str, object] = {}
-        self.share = np.zeros(topology.n_nodes, np.int64)
-        self.share[self.members[NodeType.T]] = self.loops()
-        self._cache.clear()
+        if share is None:
+            share = np.zeros(topology.n_nodes, np.int64)
+            share[self.members[NodeType.T]] = self.loops()
+            self._cache.clear()
+        self.share = np.asarray(share, np.int64).copy()
 
     @classmethod
     def restore(cls, topology: Topology, state, src, dst, share, failed_at, t: int) -> "SwarmState":
         """Rebuild a state from its arrays (a graph snapshot): the inverse of `arrays()`."""
-        swarm = cls(topology)
         n, e = topology.n_nodes, topology.n_edges
+        swarm = cls(topology, share=np.zeros(n, np.int64))
         for name, value, size in (("state", state, n), ("src", src, e), ("dst", dst, e), ("share", share, n), ("failed_at", failed_at, n)):
             value = np.asarray(value, dtype=getattr(swarm, name).dtype)
             if value.shape != (size,):
