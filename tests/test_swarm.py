@@ -265,3 +265,14 @@ def test_episode_step_order_and_horizon():
     while not replay.done:
         replay.step(None)
     assert replay.trace == episode.trace  # seeded: the same episode again
+
+
+def test_batched_previews_equal_single_previews(attacked_states):
+    for state in attacked_states[::9]:
+        for v in state.feasible().nodes[:3].tolist():
+            batch = state.previews(v)
+            assert np.array_equal(batch.u, state.feasible().candidates(v)) and np.all(batch.links > 0)
+            for k, u in enumerate(batch.u.tolist()):
+                one = state.preview(v, u)
+                assert (one.links, one.gain, one.new_loops, one.metapath) == (batch.links[k], batch.gain[k], batch.new_loops[k], batch.metapath[k])
+                assert one.links == len(state.plan_transfer(v, u).records)

@@ -327,7 +327,7 @@ def test_cli_save_then_load(capsys, tmp_path, suffix):
     "argv, expected",
     [
         (["--nodes", "7"], "at least 8"),
-        (["--nodes", "many"], "not an integer"),
+        (["--nodes", "many"], "expected an integer"),
         (["--demo", "--nodes", "200"], "not allowed with argument --demo"),
         (["--file", "a.json", "--seed", "1"], "--seed goes with the generator"),
         (["--demo", "--seed", "1"], "--seed goes with the generator"),

@@ -26,21 +26,23 @@ def topology_summary(topology: Topology) -> dict:
     return summary
 
 
-def _node_count(text: str) -> int:
-    value = _non_negative(text)
-    if value < MIN_NODES:
-        raise argparse.ArgumentTypeError(f"must be at least {MIN_NODES} (one active and one standby node per type), got {value}")
-    return value
+def int_at_least(minimum: int, why: str = ""):
+    """An argparse type: an integer >= minimum (shared by the project's commands)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be at least {minimum}{why}, got {value}")
+        return value
+
+    return parse
 
 
-def _non_negative(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be non-negative, got {value}")
-    return value
+_node_count = int_at_least(MIN_NODES, " (one active and one standby node per type)")
+_non_negative = int_at_least(0)
 
 
 def _topology_path(text: str) -> str:

@@ -59,34 +59,28 @@ class LoopBlocks:
 
     @classmethod
     def from_blocks(cls, ts, sd, di, it) -> "LoopBlocks":
-        return cls(*(to_dense(m, np.int32) for m in (ts, it, di @ it, ts @ sd, sd @ di)))
+        return cls(*(to_dense(m, np.float64) for m in (ts, it, di @ it, ts @ sd, sd @ di)))
 
 
-def loops_through(node_type: int, node: int, before: np.ndarray, after: np.ndarray, blocks: LoopBlocks):
-    """Loops through one node, per target: (target positions, loop counts).
+def loops_through(node_type: int, nodes: np.ndarray, before: np.ndarray, after: np.ndarray, blocks: LoopBlocks) -> np.ndarray:
+    """Loops through each of several nodes of one type, per target: (len(nodes), |T|).
 
-    `node` is the node's position within its type; `before`/`after` are the positions of
-    its loop predecessors and successors (an S node: T in-neighbours and D out-neighbours;
-    a D node: S and I; an I node: D and T; a T node: I in-neighbours and S out-neighbours).
+    `nodes` are positions within the type; `before`/`after` are boolean rows of each
+    node's loop predecessors and successors (an S node: T in-neighbours and D
+    out-neighbours; a D node: S and I; an I node: D and T; a T node: I in-neighbours and
+    S out-neighbours), as they are or as they would be after a recovery action.
     """
-    empty = (np.empty(0, np.int64), np.empty(0, np.int64))
-    if len(before) == 0 or len(after) == 0:
-        return empty
-    if node_type == NodeType.S:  # T_j -> node -> d -> i -> T_j, j among `before`
-        counts = blocks.dt[after][:, before].sum(axis=0)
-        targets = before
+    before, after = before.astype(np.float64), after.astype(np.float64)
+    if node_type == NodeType.S:  # T_j -> node -> d -> i -> T_j
+        loops = before * (after @ blocks.dt)
     elif node_type == NodeType.D:  # T_j -> s -> node -> i -> T_j
-        per_target = blocks.ts[:, before].sum(axis=1) * blocks.it[after].sum(axis=0)
-        targets = np.flatnonzero(per_target)
-        counts = per_target[targets]
-    elif node_type == NodeType.I:  # T_j -> s -> d -> node -> T_j, j among `after`
-        counts = blocks.td[after][:, before].sum(axis=1)
-        targets = after
+        loops = (before @ blocks.ts.T) * (after @ blocks.it)
+    elif node_type == NodeType.I:  # T_j -> s -> d -> node -> T_j
+        loops = after * (before @ blocks.td.T)
     else:  # node -> s -> d -> i -> node
-        targets = np.array([node])
-        counts = np.array([blocks.si[after][:, before].sum()])
-    keep = counts > 0
-    return np.asarray(targets)[keep].astype(np.int64), np.asarray(counts)[keep].astype(np.int64)
+        loops = np.zeros((len(nodes), blocks.ts.shape[0]))
+        loops[np.arange(len(nodes)), nodes] = ((after @ blocks.si) * before).sum(axis=1)
+    return np.rint(loops).astype(np.int64)
 
 
 @dataclass(frozen=True)

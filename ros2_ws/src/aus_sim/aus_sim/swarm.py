@@ -73,6 +73,25 @@ class Preview:
 
 
 @dataclass(frozen=True)
+class Previews:
+    """`Preview` fields as arrays over candidates `u` of one failed node."""
+
+    u: np.ndarray
+    links: np.ndarray
+    loop_links: np.ndarray
+    gain: np.ndarray
+    new_loops: np.ndarray
+    metapath: np.ndarray
+    replacement: np.ndarray
+
+
+def _runs(sorted_keys: np.ndarray):
+    """(start, stop) of each run of equal values in a sorted array."""
+    starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]) if len(sorted_keys) else np.empty(0, int)
+    return zip(starts.tolist(), np.r_[starts[1:], len(sorted_keys)].tolist())
+
+
+@dataclass(frozen=True)
 class Outcome:
     """The result of sending an action to the simulator."""
 
@@ -316,73 +335,96 @@ class SwarmState:
         self._changed()
         return Outcome(applied=True, links=len(transfer.records), replacement=bool(replacement))
 
-    def _loop_neighbours(self, node: int, extra: Transfer | None = None):
-        """Positions of node's loop predecessors and successors, plus links from `extra`."""
-        t = NodeType(self.node_type[node])
-        dense = self.dense_blocks()
-        pos = self.position[node]
-        out = []
-        for e, side in _LOOP_NEIGHBOURS[t]:
-            a, b = EDGE_TYPES[e]
-            block = dense[(int(a), int(b))]
-            nbrs = np.flatnonzero(block[:, pos] if side == IN else block[pos])
-            if extra is not None:
-                gained = self.position[extra.peers[(extra.edge_types == e) & (extra.sides == side)]]
-                nbrs = np.union1d(nbrs, gained)
-            out.append(nbrs)
-        return out
-
-    def preview(self, v: int, u: int, transfer: Transfer | None = None) -> Preview:
-        """Links restored, change in f, and meta-path completion of (v, u), without applying it."""
-        if transfer is None:
-            transfer = self.plan_transfer(v, u)
-        t = int(self.node_type[u])
-        blocks = self.loop_blocks()
-        u_pos = int(self.position[u])
-        old_targets, old_counts = metrics.loops_through(t, u_pos, *self._loop_neighbours(u), blocks)
-        new_targets, new_counts = metrics.loops_through(t, u_pos, *self._loop_neighbours(u, transfer), blocks)
-        loops = self.loops()
-        target_ids = self.members[NodeType.T]
-        share = self.share[target_ids].copy()
-        if t == NodeType.T:
-            share[u_pos] += share[self.position[v]]
-            share[self.position[v]] = 0
-        changed = np.union1d(old_targets, new_targets)
-        if t == NodeType.T:
-            changed = np.union1d(changed, [u_pos, self.position[v]])
-        delta = np.zeros(len(loops), np.int64)
-        np.add.at(delta, new_targets, new_counts)
-        np.subtract.at(delta, old_targets, old_counts)
-        old_share = self.share[target_ids[changed]]
-        gain = int(np.minimum(loops[changed] + delta[changed], share[changed]).sum() - np.minimum(loops[changed], old_share).sum())
-        new_loops = int(new_counts.sum() - old_counts.sum())
-        loop_links = int(np.isin(transfer.edge_types, (TS, SD, DI, IT)).sum())
+    def preview(self, v: int, u: int) -> Preview:
+        """Links restored, change in f and meta-path completion of (v, u), without applying it."""
+        p = self.previews(v, np.array([u]))
         return Preview(
-            links=len(transfer.records),
-            loop_links=loop_links,
-            gain=gain,
-            new_loops=new_loops,
-            metapath=new_loops > 0 or self._completes_other_metapath(u, transfer),
-            replacement=bool(self.state[u] == STANDBY),
+            links=int(p.links[0]),
+            loop_links=int(p.loop_links[0]),
+            gain=int(p.gain[0]),
+            new_loops=int(p.new_loops[0]),
+            metapath=bool(p.metapath[0]),
+            replacement=bool(p.replacement[0]),
         )
 
-    def _completes_other_metapath(self, u: int, transfer: Transfer) -> bool:
-        """P2, P3 and P4 instances through a restored link (P1 is `new_loops > 0`)."""
-        etypes, sides = transfer.edge_types, transfer.sides
-        if np.isin(etypes, (SS, DD)).any():
-            return True
+    def previews(self, v: int, candidates: np.ndarray | None = None) -> "Previews":
+        """`preview` of (v, u) for many u at once (default: v's feasible candidates).
+
+        Vectorised over candidates: the transfer of `plan_transfer` (links in the
+        documented order, u's capacity consumed per slot), the loops through u before
+        and after (`metrics.loops_through`), and the capped change in f.
+        """
+        us = self.feasible().candidates(v) if candidates is None else np.asarray(candidates, np.int64)
+        _, rv, peers, sides, etypes = self.orphans()
+        mine = np.flatnonzero(rv == v)
+        mine = mine[np.lexsort((peers[mine], sides[mine], etypes[mine]))]
+        p, side, e = peers[mine], sides[mine], etypes[mine]
+        spare = self.spare()
+        u_slot = 2 * e + side
+        eligible = (spare[p, 2 * e + (1 - side)] > 0)[:, None] & (p[:, None] != us[None, :])
+        column = np.full(self.n_nodes, -1, np.int64)
+        column[us] = np.arange(len(us))
+        links, holders = self._excluded(p, side, e)
+        cols = column[holders]
+        eligible[links[cols >= 0], cols[cols >= 0]] = False
+        # Links of one slot are contiguous (sorted by type, then side): rank them per candidate.
+        rank = np.cumsum(eligible, axis=0)
+        starts = np.flatnonzero(np.r_[True, u_slot[1:] != u_slot[:-1]])
+        offset = np.vstack([np.zeros((1, len(us)), np.int64), rank[starts[1:] - 1]])
+        rank -= np.repeat(offset, np.diff(np.r_[starts, len(u_slot)]), axis=0)
+        taken = eligible & (rank <= spare[us][:, u_slot].T)
+
+        node_type = NodeType(self.node_type[v])
+        dense = self.dense_blocks()
+        u_pos = self.position[us]
+        old, new = [], []
+        for et, et_side in _LOOP_NEIGHBOURS[node_type]:
+            a, b = EDGE_TYPES[et]
+            block = dense[(int(a), int(b))]
+            before = block[:, u_pos].T if et_side == IN else block[u_pos]
+            rows = np.flatnonzero((e == et) & (side == et_side))
+            after = before.copy()
+            after[:, self.position[p[rows]]] |= taken[rows].T
+            old.append(before)
+            new.append(after)
+        blocks = self.loop_blocks()
+        delta = metrics.loops_through(node_type, u_pos, *new, blocks) - metrics.loops_through(node_type, u_pos, *old, blocks)
+
+        loops, share = self.loops(), self.share[self.members[NodeType.T]]
+        new_share = np.broadcast_to(share, delta.shape).copy()
+        if node_type == NodeType.T:  # the mission load moves with the links
+            new_share[np.arange(len(us)), u_pos] += share[self.position[v]]
+            new_share[:, self.position[v]] = 0
+        gain = np.minimum(loops + delta, new_share).sum(axis=1) - np.minimum(loops, share).sum()
+        new_loops = delta.sum(axis=1)
+        return Previews(
+            u=us,
+            links=taken.sum(axis=0),
+            loop_links=taken[np.isin(e, (TS, SD, DI, IT))].sum(axis=0),
+            gain=gain.astype(np.int64),
+            new_loops=new_loops,
+            metapath=(new_loops > 0) | self._completes_other_metapath(node_type, u_pos, p, e, side, taken),
+            replacement=self.state[us] == STANDBY,
+        )
+
+    def _completes_other_metapath(self, node_type, u_pos, p, e, side, taken) -> np.ndarray:
+        """Per candidate: a P2, P3 or P4 instance through a restored link (P1 is new loops)."""
+        out = taken[np.isin(e, (SS, DD))].any(axis=0)
         dense = self.dense_blocks()
         S, D = int(NodeType.S), int(NodeType.D)
         sd, ds = dense[(S, D)], dense[(D, S)]
-        if self.node_type[u] == NodeType.D:  # s -> u -> s' with a restored end
-            has_in = (etypes == SD).any() or sd[:, self.position[u]].any()
-            has_out = (etypes == DS).any() or ds[self.position[u]].any()
-            return bool(((etypes == SD).any() and has_out) or ((etypes == DS).any() and has_in))
-        if self.node_type[u] == NodeType.S:  # u -> d -> s' or s' -> d -> u via a restored link
-            to_d = self.position[transfer.peers[(etypes == SD) & (sides == OUT)]]
-            from_d = self.position[transfer.peers[(etypes == DS) & (sides == IN)]]
-            return bool(ds[to_d].any() or sd[:, from_d].any())
-        return False
+        gets_report, gets_feedback = taken[e == SD].any(axis=0), taken[e == DS].any(axis=0)
+        if node_type == NodeType.D:  # s -> u -> s' with a restored end
+            has_in = gets_report | sd[:, u_pos].any(axis=0)
+            has_out = gets_feedback | ds[u_pos].any(axis=1)
+            out |= (gets_report & has_out) | (gets_feedback & has_in)
+        elif node_type == NodeType.S:  # u -> d -> s' or s' -> d -> u through a restored link
+            closes = np.zeros(len(p), bool)
+            report, feedback = e == SD, e == DS
+            closes[report] = ds[self.position[p[report]]].any(axis=1)
+            closes[feedback] = sd[:, self.position[p[feedback]]].any(axis=0)
+            out |= (taken & closes[:, None]).any(axis=0)
+        return out
 
     # ----- all feasible actions ---------------------------------------------------
     def feasible(self) -> "FeasibleSet":
@@ -442,8 +484,11 @@ class SwarmState:
         return np.concatenate(rows), np.concatenate(nodes).astype(np.int64)
 
     def metapath_mask(self, pv: np.ndarray, pu: np.ndarray) -> np.ndarray:
-        """For feasible pairs: does the action complete at least one meta-path instance?"""
-        return np.array([self.preview(int(a), int(b)).metapath for a, b in zip(pv, pu)], bool)
+        """For pairs sorted by v: does the action complete at least one meta-path instance?"""
+        out = np.zeros(len(pv), bool)
+        for start, stop in _runs(pv):
+            out[start:stop] = self.previews(int(pv[start]), pu[start:stop]).metapath
+        return out
 
 
 @dataclass(frozen=True, eq=False)
