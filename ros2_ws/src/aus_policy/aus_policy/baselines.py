@@ -1,0 +1,203 @@
+"""The heuristic baselines of SPEC 3: SR, RN, MDN, Greedy and KCOM (pure Python, no rclpy).
+
+Every policy decides from the `SwarmState` it is given and only reads it: the core's
+query methods (`feasible_pairs`, `preview`, `degree`, ...) fill the state's per-step
+caches, which the simulator would compute anyway, but no array of the state changes.
+Actions are chosen among `state.feasible_pairs()`, so a policy never sends an infeasible
+action. "The best pair by a key" is one helper, `best_pair`, with one tie rule: the lowest
+(v, u), which is the order `feasible_pairs()` returns.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from aus_sim import metrics
+from aus_sim.episode import Action, EpisodeSpec
+from aus_sim.model import DI, EDGE_TYPES, IT, SD, TS, NodeType
+from aus_sim.swarm import SwarmState
+
+from .policy import OnlinePolicy
+
+# The kill chain's phases, in the order KCOM works through them (SPEC 3), and each type's phase.
+KILL_CHAIN = (NodeType.S, NodeType.D, NodeType.I, NodeType.T)
+_PHASE = np.array([KILL_CHAIN.index(t) for t in sorted(NodeType)])
+# The typed blocks of the operation loop T->S->D->I->T, in loop order.
+_LOOP = tuple((int(a), int(b)) for a, b in (EDGE_TYPES[k] for k in (TS, SD, DI, IT)))
+
+
+def best_pair(pv: np.ndarray, pu: np.ndarray, *keys: np.ndarray) -> Action:
+    """The pair (v, u) with the lexicographically largest keys (first key first).
+
+    Ties go to the lowest (v, u). Returns None when there is no pair.
+    """
+    if len(pv) == 0:
+        return None
+    k = np.lexsort((pu, pv, *(-np.asarray(key, np.int64) for key in reversed(keys))))[0]
+    return int(pv[k]), int(pu[k])
+
+
+def lookahead(state: SwarmState) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every feasible action with Greedy's key: (pv, pu, gain in f, links restored).
+
+    One batched `state.previews` per failed node, so one transfer simulation per action.
+    """
+    parts = [state.previews(v) for v in state.feasible().nodes.tolist()]
+    if not parts:
+        empty = np.empty(0, np.int64)
+        return empty, empty, empty, empty
+    pv = np.concatenate([np.full(len(p.u), v) for v, p in zip(state.feasible().nodes.tolist(), parts)])
+    return pv, *(np.concatenate([getattr(p, name) for p in parts]) for name in ("u", "gain", "links"))
+
+
+def episode_rng(seed: int, spec: EpisodeSpec, stream: str) -> np.random.Generator:
+    """A generator that depends only on (policy seed, episode seed, scenario, damage, stream).
+
+    Policies reseed from it in `reset`, so an episode replays identically whatever ran before.
+    """
+    key = f"{stream}/{spec.scenario}/{round(spec.damage * 1000)}"
+    return np.random.default_rng([int(seed), int(spec.seed), zlib.crc32(key.encode())])
+
+
+def loops_per_node(state: SwarmState) -> np.ndarray:
+    """Operation loops through every node (0 for nodes on none), shape (N,).
+
+    A loop T->S->D->I->T has one node of each type, so the loops through the nodes of a type
+    are the diagonal of the loop product rotated to start at that type: `metrics.loop_counts`
+    applied to the rotated typed blocks. Each type's entries sum to the raw loop count.
+    """
+    b = state.blocks()
+    out = np.zeros(state.n_nodes, np.int64)
+    for k in range(len(_LOOP)):
+        rotated = _LOOP[k:] + _LOOP[:k]  # the loop read from the type rotated[0][0]
+        out[state.members[rotated[0][0]]] = metrics.loop_counts(*(b[pair] for pair in rotated))
+    return out
+
+
+class SelfResistance(OnlinePolicy):
+    """SR: no recovery at all; the swarm only resists (always a no-op)."""
+
+    name = "sr"
+
+    def __init__(self, seed: int = 0):
+        self.seed = seed
+
+    def act(self, state: SwarmState) -> Action:
+        return None
+
+
+class RandomReconnection:
+    """RN: a uniformly random feasible action; a no-op only when nothing is feasible.
+
+    The generator is reseeded in `reset` from (seed, episode seed, scenario, damage).
+    """
+
+    name = "rn"
+
+    def __init__(self, seed: int = 0):
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, spec: EpisodeSpec) -> None:
+        self.rng = episode_rng(self.seed, spec, self.name)
+
+    def act(self, state: SwarmState) -> Action:
+        pv, pu = state.feasible_pairs()
+        if len(pv) == 0:
+            return None
+        k = int(self.rng.integers(len(pv)))
+        return int(pv[k]), int(pu[k])
+
+
+class MaxDegreeNode(OnlinePolicy):
+    """MDN: the feasible action whose acting node u has the highest current live degree.
+
+    Degree = sum of u's live degree over all (edge type, direction) slots; standby nodes
+    have degree 0. Ties go to the lowest (v, u).
+    """
+
+    name = "mdn"
+
+    def __init__(self, seed: int = 0):
+        self.seed = seed
+
+    def act(self, state: SwarmState) -> Action:
+        pv, pu = state.feasible_pairs()
+        return best_pair(pv, pu, state.degree().sum(axis=1)[pu])
+
+
+class Greedy(OnlinePolicy):
+    """Greedy: one-step lookahead on the capped performance f (the CARCI of CGPPO).
+
+    Every feasible action is previewed once (`lookahead`: batched previews per failed
+    node) and the largest gain in f wins; ties go to the most links restored, then to the
+    lowest (v, u). No-op when no action gains (gain <= 0). Its cost grows with the number
+    of feasible actions: about 15 ms a decision under MA-50 at 185 nodes.
+    """
+
+    name = "greedy"
+
+    def __init__(self, seed: int = 0):
+        self.seed = seed
+
+    def act(self, state: SwarmState) -> Action:
+        pv, pu, gain, links = lookahead(state)
+        gains = gain > 0
+        return best_pair(pv[gains], pu[gains], gain[gains], links[gains])
+
+
+class KillChainOptimisation:
+    """KCOM: restore the most broken S-D-I-T operation loops first, phase by phase.
+
+    - Priority of a node = the operation loops T->S->D->I->T it lay on before the attack
+      (`loops_per_node` of the episode's initial topology, computed in `reset`).
+    - Phases follow the kill chain S -> D -> I -> T: the policy works on the earliest phase
+      whose type still has a failed node with a feasible action.
+    - In that phase it takes the failed node v of highest priority (ties: lowest id).
+    - For v it previews only v's feasible candidates u (never every action: that is
+      Greedy) and picks, in this order: the most loop links restored (T->S, S->D, D->I,
+      I->T); then an action completing a meta-path instance; then, if v was a hub (its
+      priority is at least the mean priority of its type), a replacement by a standby
+      spare, otherwise a cooperation by an active node (spares are kept for the hubs);
+      then the most links restored; then the lowest u.
+    - No-op only when nothing is feasible.
+    """
+
+    name = "kcom"
+
+    def __init__(self, seed: int = 0):
+        self.seed = seed
+        self.topology = None  # the topology whose priorities are computed
+        self.priority = np.empty(0, np.int64)
+        self.hub = np.empty(0, bool)
+
+    def reset(self, spec: EpisodeSpec) -> None:
+        self._prepare(spec.topology)
+
+    def _prepare(self, topology) -> None:
+        initial = SwarmState(topology)
+        self.topology = topology
+        self.priority = loops_per_node(initial)
+        self.hub = np.zeros(initial.n_nodes, bool)
+        for ids in initial.members:
+            on_loops = ids[self.priority[ids] > 0]
+            if len(on_loops):
+                self.hub[ids] = self.priority[ids] >= self.priority[on_loops].mean()
+
+    def act(self, state: SwarmState) -> Action:
+        if self.topology is not state.topology:  # used without reset: the state's pre-attack topology
+            self._prepare(state.topology)
+        pv, pu = state.feasible_pairs()
+        if len(pv) == 0:
+            return None
+        phase = _PHASE[state.node_type[pv]]
+        in_phase = phase == phase.min()
+        failed = np.unique(pv[in_phase])
+        v = int(failed[np.lexsort((failed, -self.priority[failed]))[0]])
+        p = state.previews(v)
+        kind = p.replacement == bool(self.hub[v])
+        return best_pair(np.full(len(p.u), v), p.u, p.loop_links, p.metapath, kind, p.links)

@@ -1,0 +1,470 @@
+"""`aus-eval`: run recovery policies over scenarios x damage ratios x seeds, without ROS.
+
+One episode (`run_episode`) is one topology (`generate(nodes, seed)` or a `--topology`
+file), one seeded attack, and one policy deciding every step; episodes run in parallel
+processes. Outputs in `--out`:
+
+- results.csv: one row per episode (R, R_auc, restoration, action counts, timing, error),
+  in grid order (policy as given, then scenario, damage, seed) whatever the worker count;
+- traces.csv: f_t and f_t / f_0 for every step of every episode (long format);
+- summary.md: mean +- std tables per policy and scenario-damage cell, timing, and paired
+  per-seed differences against the best policy (R is bimodal, SPEC 2.5);
+- curves.png: mean f_t / f_0 over time per policy for the first cell.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import shlex
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from itertools import product
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from aus_sim import metrics
+from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP, SCENARIOS, validate_scenario
+from aus_sim.episode import DEFAULT_HORIZON, Episode, EpisodeSpec
+from aus_sim.seeds import EVAL_SEED_START, TRAIN_SEEDS, eval_seeds
+from aus_sim.topology import DEMO_NODES, Topology, generate
+from aus_sim.topology_io import TopologyError, load
+from aus_sim.cli import int_at_least
+
+from .registry import POLICY_NAMES, make_policy
+
+PROG = "aus-eval"
+KEY_COLUMNS = ("policy", "scenario", "damage", "seed")
+COLUMNS = (
+    *KEY_COLUMNS,
+    "R", "R_auc", "f0", "fmin", "restored", "t_restored",
+    "steps", "applied", "rejected", "noops",
+    "act_ms", "plan_s",
+    "error",
+)  # fmt: skip
+TIMING_COLUMNS = ("act_ms", "plan_s")  # the only columns that differ between identical runs
+_TIE = 1e-12  # R differences below this count as ties in the paired comparison
+
+
+@dataclass(frozen=True)
+class Job:
+    """One episode to run; picklable, so it can go to a worker process."""
+
+    policy: str  # a make_policy name
+    scenario: str
+    damage: float
+    seed: int
+    horizon: int
+    nodes: int
+    topology: Topology | None = None  # a user swarm (--topology); None: generate(nodes, seed)
+    options: dict = field(default_factory=dict)  # make_policy options
+
+
+# ----- one episode ----------------------------------------------------------------------
+def run_episode(job: Job) -> dict:
+    """Play one episode and return its results.csv row plus "trace" (f_0..f_t).
+
+    Never raises: an exception from the policy (or anything else) is recorded in the
+    row's "error" column, with the counts and trace up to the failing step.
+    """
+    row = {"policy": job.policy, "scenario": job.scenario, "damage": job.damage, "seed": job.seed, "error": "", "trace": []}
+    try:
+        _play(job, row)
+    except Exception as exc:  # one failing episode must not lose the others
+        row["error"] = f"{type(exc).__name__}: {exc}"
+    return row
+
+
+def _play(job: Job, row: dict) -> None:
+    policy = make_policy(job.policy, seed=job.seed, **job.options)
+    topology = job.topology if job.topology is not None else generate(job.nodes, job.seed)
+    spec = EpisodeSpec(topology, job.scenario, job.damage, job.seed, job.horizon)
+    episode = Episode(spec)
+    policy.reset(spec)
+    row["plan_s"] = round(float(getattr(policy, "planning_seconds", 0.0)), 4)
+    decision_ms = []
+    try:
+        while not episode.done:
+            start = time.perf_counter()
+            action = policy.act(episode.state)
+            decision_ms.append(1000.0 * (time.perf_counter() - start))
+            episode.step(action)
+    finally:
+        counts = episode.counts
+        row.update(steps=episode.t, applied=counts.applied, rejected=counts.rejected, noops=counts.noops)
+        row["act_ms"] = round(float(np.median(decision_ms)), 4) if decision_ms else ""
+        row["trace"] = list(episode.trace)
+    result = episode.result()
+    row.update(R=result.R, R_auc=result.R_auc, f0=result.f0, fmin=result.fmin, restored=result.restored)
+    row["t_restored"] = "" if result.t_restored is None else result.t_restored
+
+
+def run_jobs(jobs: Sequence[Job], workers: int) -> list[dict]:
+    """Rows in job order, with a progress bar on stderr."""
+    rows: list[dict] = [{}] * len(jobs)
+    with tqdm(total=len(jobs), desc=PROG, unit="episode", file=sys.stderr) as bar:
+        for index, row in _completed(jobs, workers):
+            rows[index] = row
+            bar.update()
+    return rows
+
+
+def _completed(jobs: Sequence[Job], workers: int) -> Iterator[tuple[int, dict]]:
+    """(job index, row) as episodes finish; in-process when workers == 1."""
+    if workers == 1:
+        yield from enumerate(map(run_episode, jobs))
+        return
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)))
+    try:
+        futures = {pool.submit(run_episode, job): index for index, job in enumerate(jobs)}
+        for future in as_completed(futures):
+            yield futures[future], future.result()
+    finally:
+        pool.shutdown(cancel_futures=True)  # on Ctrl-C, do not start the queued episodes
+
+
+# ----- outputs --------------------------------------------------------------------------
+def cell_label(scenario: str, damage: float) -> str:
+    """SA-25 for (SA, 0.25)."""
+    return f"{scenario}-{100 * damage:g}"
+
+
+def write_results(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, COLUMNS, restval="", extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def write_traces(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow([*KEY_COLUMNS, "t", "f", "f_over_f0"])
+        for row in rows:
+            trace = row["trace"]
+            for t, value in enumerate(trace):
+                ratio = value / trace[0] if trace[0] > 0 else ""
+                writer.writerow([*(row[k] for k in KEY_COLUMNS), t, value, ratio])
+
+
+def _ok(rows: list[dict]) -> list[dict]:
+    return [row for row in rows if not row["error"]]
+
+
+def _grid(rows: list[dict]) -> tuple[list[str], list[tuple[str, float]]]:
+    """Policies and (scenario, damage) cells, in the order of the rows."""
+    policies = list(dict.fromkeys(row["policy"] for row in rows))
+    cells = list(dict.fromkeys((row["scenario"], row["damage"]) for row in rows))
+    return policies, cells
+
+
+def _select(rows: list[dict], policy: str, cell: tuple[str, float] | None) -> list[dict]:
+    """The successful episodes of `policy` in `cell` (None: in every cell)."""
+    return [r for r in _ok(rows) if r["policy"] == policy and cell in (None, (r["scenario"], r["damage"]))]
+
+
+def _table(rows: list[dict], column: str, show) -> str:
+    """Markdown table of `column` per policy (rows) and cell (columns) plus "all".
+
+    `show(mean, std)` formats a cell; the best mean of each column is in bold (ties too,
+    unless every policy ties).
+    """
+    policies, cells = _grid(rows)
+    columns = [*cells, None]
+    stats = {}  # (policy, column index) -> (mean, std) over seeds
+    for p, (c, cell) in product(policies, enumerate(columns)):
+        values = [float(r[column]) for r in _select(rows, p, cell)]
+        if values:
+            stats[p, c] = (float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else 0.0)
+    bold = {}  # column index -> the best mean, or None when every policy ties
+    for c in range(len(columns)):
+        means = {stats[q, c][0] for q in policies if (q, c) in stats}
+        bold[c] = max(means) if len(means) > 1 else None
+    lines = ["| policy | " + " | ".join([cell_label(*cell) for cell in cells] + ["all"]) + " |", "|---" * (len(columns) + 1) + "|"]
+    for p in policies:
+        entries = []
+        for c in range(len(columns)):
+            if (p, c) not in stats:
+                entries.append("—")
+            elif stats[p, c][0] == bold[c]:
+                entries.append(f"**{show(*stats[p, c])}**")
+            else:
+                entries.append(show(*stats[p, c]))
+        lines.append(f"| {p} | " + " | ".join(entries) + " |")
+    return "\n".join(lines)
+
+
+def _mean_std(mean: float, std: float) -> str:
+    return f"{mean:.3f} ± {std:.3f}"
+
+
+def _percent(mean: float, std: float) -> str:
+    return f"{100 * mean:.0f}%"
+
+
+def _timing_table(rows: list[dict]) -> str:
+    policies, _ = _grid(rows)
+    lines = ["| policy | median act_ms | median plan_s | episodes | failed |", "|---|---|---|---|---|"]
+    for p in policies:
+        mine = [r for r in rows if r["policy"] == p]
+        act = [r["act_ms"] for r in mine if r.get("act_ms", "") != ""]
+        plan = [r["plan_s"] for r in mine if "plan_s" in r]
+        act_text = f"{np.median(act):.3f}" if act else "—"
+        plan_text = f"{np.median(plan):.3f}" if plan else "—"
+        failed = sum(1 for r in mine if r["error"])
+        lines.append(f"| {p} | {act_text} | {plan_text} | {len(mine)} | {failed} |")
+    return "\n".join(lines)
+
+
+def _paired_table(rows: list[dict]) -> str:
+    """Per-seed R differences of every policy against the policy with the best mean R."""
+    policies, cells = _grid(rows)
+    r_of = {(r["policy"], r["scenario"], r["damage"], r["seed"]): float(r["R"]) for r in _ok(rows)}
+    means = {p: np.mean([v for k, v in r_of.items() if k[0] == p]) for p in policies if any(k[0] == p for k in r_of)}
+    if not means:
+        return "No successful episodes."
+    best = max(means, key=means.get)
+    lines = [
+        f"Reference: **{best}** (best mean R). ΔR = R(policy) − R({best}) on the same topology, attack and seed.",
+        "",
+        "| policy | mean ΔR ± std | episodes better / tied / worse | cells won |",
+        "|---|---|---|---|",
+    ]
+    for p in policies:
+        if p == best:
+            continue
+        pairs = {k[1:]: v - r_of[(best, *k[1:])] for k, v in r_of.items() if k[0] == p and (best, *k[1:]) in r_of}
+        if not pairs:
+            lines.append(f"| {p} | — | — | — |")
+            continue
+        diffs = np.array(list(pairs.values()))
+        spread = float(np.std(diffs, ddof=1)) if len(diffs) > 1 else 0.0
+        better, worse = int(np.sum(diffs > _TIE)), int(np.sum(diffs < -_TIE))
+        cell_means = [np.mean([d for k, d in pairs.items() if k[:2] == cell]) for cell in cells if any(k[:2] == cell for k in pairs)]
+        won = sum(1 for m in cell_means if m > _TIE)
+        lines.append(
+            f"| {p} | {np.mean(diffs):+.3f} ± {spread:.3f} | {better} / {len(diffs) - better - worse} / {worse} "
+            f"| {won} / {len(cell_means)} |"
+        )
+    return "\n".join(lines)
+
+
+def write_summary(path: Path, rows: list[dict], context: list[str]) -> str:
+    """Write summary.md (with `context` lines on top); return its R table, for the terminal."""
+    r_table = _table(rows, "R", _mean_std)
+    sections = [
+        "# aus-eval summary",
+        "\n".join(f"- {line}" for line in context),
+        "## Resilience R (mean ± std over seeds; best mean per column in bold)",
+        r_table,
+        "## Area resilience R_auc (mean ± std)",
+        _table(rows, "R_auc", _mean_std),
+        "## Restoration rate (share of episodes reaching f_b)",
+        _table(rows, "restored", _percent),
+        "## Paired per-seed differences in R",
+        _paired_table(rows),
+        "R is bimodal (its factors switch at f_b), so compare the paired counts, not only the means.",
+        "## Decision time (median wall time of one `act` call, ms) and planning time (s)",
+        _timing_table(rows),
+    ]
+    path.write_text("\n\n".join(sections) + "\n")
+    return r_table
+
+
+def plot_curves(path: Path, rows: list[dict], horizon: int) -> None:
+    """Mean f_t / f_0 over time per policy, for the first scenario-damage cell."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    policies, cells = _grid(rows)
+    cell = cells[0]
+    fig, ax = plt.subplots(figsize=(9, 4.5), dpi=120)
+    n_seeds = 0
+    for p in policies:
+        traces = np.array([r["trace"] for r in _select(rows, p, cell)], dtype=float)
+        if len(traces):
+            n_seeds = len(traces)
+            ax.plot((traces / traces[:, :1]).mean(axis=0), linewidth=2, label=p)
+    baseline = metrics.BASELINE_RATIO
+    ax.axhline(baseline, color="0.3", linestyle="--", linewidth=1.2, label=f"$f_b = {baseline:g}\\, f_0$")
+    ax.axvspan(FIRST_ATTACK_STEP, LAST_ATTACK_STEP, color="0.9", zorder=0, label="attack steps")
+    ax.set(xlim=(0, horizon), ylim=(0, 1.05), xlabel="step $t$", ylabel="mean $f_t / f_0$")
+    ax.set_title(f"{cell_label(*cell)}: mean performance over {n_seeds} seeds")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+# ----- command line ---------------------------------------------------------------------
+class UsageError(Exception):
+    """A bad argument, found before any episode runs."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, no usage dump: each message names its option
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+_positive_int = int_at_least(1)
+
+
+def _names(text: str) -> list[str]:
+    items = [item.strip() for item in text.split(",") if item.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError("expected a comma-separated list")
+    if len(set(items)) < len(items):
+        raise argparse.ArgumentTypeError(f"repeated entries in {text!r}")
+    return items
+
+
+def _ratios(text: str) -> list[float]:
+    try:
+        return [float(item) for item in _names(text)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers in [0, 1], got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog=PROG,
+        description="Evaluate recovery policies over scenarios x damage ratios x seeds (no ROS needed).",
+        epilog=(
+            "Writes results.csv (one row per episode), traces.csv (f_t / f_0 per step), "
+            "summary.md (tables of R, R_auc, restoration rate, timing, paired differences) "
+            "and curves.png to --out. Exit codes: 0 success, 1 some episodes failed "
+            "(see the error column), 2 bad arguments."
+        ),
+    )
+    add = parser.add_argument
+    add("--policies", type=_names, default=list(POLICY_NAMES), metavar="LIST",
+        help=f"comma-separated policies, any name make_policy understands: {', '.join(POLICY_NAMES)} "
+        "or a learned one such as student:PATH (default: all of those)")
+    add("--scenarios", type=_names, default=list(SCENARIOS), metavar="LIST",
+        help=f"comma-separated attacks: {', '.join(SCENARIOS)} (sensors, decision, influencers, all types; default: all)")
+    add("--damage", type=_ratios, default=[0.25, 0.5, 0.75], metavar="LIST",
+        help="comma-separated damage ratios in [0, 1]: the share of each attacked type's active nodes removed "
+        "(default: 0.25,0.5,0.75)")
+    add("--seeds", type=_positive_int, default=10, metavar="N",
+        help="number of seeds per scenario-damage cell: topology realizations (and attacks) (default: 10)")
+    add("--seed-start", type=int, default=EVAL_SEED_START, metavar="K",
+        help=f"first seed (default: {EVAL_SEED_START}); evaluation seeds are EVAL_SEED_START+k, disjoint from the "
+        f"training seeds {TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1}")
+    add("--nodes", type=_positive_int, default=DEMO_NODES, metavar="N",
+        help=f"swarm size for the topology generator (default: {DEMO_NODES}, the paper's demo network; "
+        "ignored with --topology)")
+    add("--topology", metavar="FILE",
+        help="evaluate on this swarm instead of generated ones; the seeds then only vary the attack")
+    add("--horizon", type=_positive_int, default=DEFAULT_HORIZON, metavar="T",
+        help=f"episode length in steps, one recovery action per step (default: {DEFAULT_HORIZON})")
+    add("--ga-population", type=int, metavar="N", help="GA population size (default: the GA's own)")
+    add("--ga-generations", type=int, metavar="N", help="GA generations (default: the GA's own)")
+    add("--workers", type=_positive_int, default=os.cpu_count() or 1, metavar="N",
+        help=f"parallel worker processes; 1 runs in this process (default: {os.cpu_count() or 1}, the number of CPUs)")
+    add("--out", type=Path, default=Path("runs/eval"), metavar="DIR",
+        help="output directory, created if needed (default: runs/eval)")
+    return parser
+
+
+def policy_options(name: str, args: argparse.Namespace) -> dict:
+    """make_policy options from the command line: only the GA takes any."""
+    if name != "ga":
+        return {}
+    given = {"population": args.ga_population, "generations": args.ga_generations}
+    return {key: value for key, value in given.items() if value is not None}
+
+
+def plan_jobs(args: argparse.Namespace) -> list[Job]:
+    """Validate every argument (raising UsageError) and list the episodes, in row order."""
+    for scenario, damage in product(args.scenarios, args.damage):
+        try:
+            validate_scenario(scenario, damage)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    try:
+        seeds = list(eval_seeds(args.seeds, start=args.seed_start))
+    except ValueError as exc:
+        raise UsageError(f"--seed-start: {exc}") from None
+    topology = None
+    if args.topology:
+        try:
+            topology = load(args.topology)
+        except TopologyError as exc:
+            raise UsageError(f"--topology: {exc}") from None
+        except OSError as exc:
+            raise UsageError(f"--topology: cannot read {args.topology}: {exc.strerror or exc}") from None
+    else:
+        try:
+            generate(args.nodes, seeds[0])
+        except ValueError as exc:
+            raise UsageError(f"--nodes: {exc}") from None
+    for name in args.policies:
+        try:
+            make_policy(name, seed=0, **policy_options(name, args))
+        except Exception as exc:  # whatever the registry raises for a name or file it cannot use
+            raise UsageError(f"policy {name!r}: {exc}") from None
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"cannot create --out {args.out}: {exc}") from None
+    return [
+        Job(policy, scenario, damage, seed, args.horizon, args.nodes, topology, policy_options(policy, args))
+        for policy, scenario, damage, seed in product(args.policies, args.scenarios, args.damage, seeds)
+    ]
+
+
+def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict]) -> list[str]:
+    """The context lines on top of summary.md."""
+    first, last = args.seed_start, args.seed_start + args.seeds - 1
+    swarm = (
+        f"topology file {args.topology} (seeds vary the attack only)"
+        if args.topology
+        else f"generated, {args.nodes} nodes, one realization per seed"
+    )
+    failed = sum(1 for row in rows if row["error"])
+    return [
+        f"command: `{shlex.join([PROG, *argv])}`",
+        f"seeds: {first}..{last} ({args.seeds} per cell; disjoint from the training seeds "
+        f"{TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1})",
+        f"swarm: {swarm}; horizon {args.horizon} steps; f_b = {metrics.BASELINE_RATIO:g} f_0",
+        f"episodes: {len(rows)}" + (f", {failed} failed (see the error column of results.csv)" if failed else ""),
+    ]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        jobs = plan_jobs(args)
+    except UsageError as exc:
+        parser.error(str(exc))
+    try:
+        rows = run_jobs(jobs, args.workers)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    out = args.out
+    write_results(out / "results.csv", rows)
+    write_traces(out / "traces.csv", rows)
+    r_table = write_summary(out / "summary.md", rows, describe_run(args, argv, rows))
+    plot_curves(out / "curves.png", rows, args.horizon)
+    print(f"wrote {out}/results.csv ({len(rows)} episodes), traces.csv, summary.md, curves.png")
+    print(r_table)
+    failed = [row for row in rows if row["error"]]
+    for row in failed:
+        print(f"{PROG}: {row['policy']} {cell_label(row['scenario'], row['damage'])} seed {row['seed']} failed: {row['error']}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,194 @@
+"""`aus-eval` (aus_policy.evaluate): outputs, determinism across workers, errors, --help."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from aus_policy import evaluate
+from aus_sim.topology import generate
+from aus_sim.topology_io import save
+
+AUS_EVAL = Path(sys.executable).with_name("aus-eval")
+TINY = ["--policies", "sr,rn", "--scenarios", "MA", "--damage", "0.5", "--seeds", "2", "--nodes", "60"]
+REQUIRED_COLUMNS = (
+    "policy,scenario,damage,seed,R,R_auc,f0,fmin,restored,t_restored,steps,applied,rejected,noops,act_ms,plan_s,error"
+).split(",")
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def without_timing(rows: list[dict]) -> list[dict]:
+    return [{k: v for k, v in row.items() if k not in evaluate.TIMING_COLUMNS} for row in rows]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """One in-process run on the tiny grid: (output dir, exit code, stdout)."""
+    out = tmp_path_factory.mktemp("eval")
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        code = evaluate.main([*TINY, "--workers", "1", "--out", str(out)])
+    return out, code, stdout.getvalue()
+
+
+def test_results_csv_has_one_row_per_episode_in_grid_order(tiny_run):
+    out, code, _ = tiny_run
+    assert code == 0
+    rows = read_csv(out / "results.csv")
+    assert list(rows[0]) == REQUIRED_COLUMNS
+    assert [(r["policy"], r["scenario"], r["damage"], r["seed"]) for r in rows] == [
+        ("sr", "MA", "0.5", "1000000"),
+        ("sr", "MA", "0.5", "1000001"),
+        ("rn", "MA", "0.5", "1000000"),
+        ("rn", "MA", "0.5", "1000001"),
+    ]
+    for r in rows:
+        assert r["error"] == ""
+        assert r["steps"] == "50"
+        assert int(r["applied"]) + int(r["rejected"]) + int(r["noops"]) == 50
+        assert 0.0 <= float(r["R"]) <= 1.0 and 0.0 <= float(r["R_auc"]) <= 1.0
+        assert float(r["act_ms"]) >= 0.0 and float(r["plan_s"]) == 0.0
+    assert all(r["applied"] == "0" for r in rows[:2])  # SR never acts
+
+
+def test_traces_csv_has_every_step_of_every_episode(tiny_run):
+    out, _, _ = tiny_run
+    traces = read_csv(out / "traces.csv")
+    assert len(traces) == 4 * 51
+    assert list(traces[0]) == ["policy", "scenario", "damage", "seed", "t", "f", "f_over_f0"]
+    assert all(float(r["f_over_f0"]) == 1.0 for r in traces if r["t"] == "0")
+
+
+def test_two_workers_give_the_same_rows(tiny_run, tmp_path):
+    out, _, _ = tiny_run
+    assert evaluate.main([*TINY, "--workers", "2", "--out", str(tmp_path)]) == 0
+    assert without_timing(read_csv(tmp_path / "results.csv")) == without_timing(read_csv(out / "results.csv"))
+    assert (tmp_path / "traces.csv").read_text() == (out / "traces.csv").read_text()
+
+
+def test_summary_bolds_the_best_mean_and_records_the_run(tiny_run):
+    out, _, stdout = tiny_run
+    rows = read_csv(out / "results.csv")
+    mean = {p: sum(float(r["R"]) for r in rows if r["policy"] == p) / 2 for p in ("sr", "rn")}
+    best = max(mean, key=mean.get)
+    summary = (out / "summary.md").read_text()
+    section = summary.split("## Resilience R")[1].split("##")[0]
+    r_table = "\n".join(line for line in section.splitlines() if line.startswith("|"))
+    assert "| policy | MA-50 | all |" in r_table
+    best_row = next(line for line in r_table.splitlines() if line.startswith(f"| {best} |"))
+    assert f"**{mean[best]:.3f} ± " in best_row
+    assert "aus-eval --policies sr,rn --scenarios MA" in summary
+    assert "1000000..1000001" in summary
+    assert "Paired per-seed differences" in summary and "cells won" in summary
+    assert "median act_ms" in summary
+    assert "results.csv" in stdout and r_table in stdout
+
+
+def test_curves_png_is_written(tiny_run):
+    out, _, _ = tiny_run
+    assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_topology_file_replaces_the_generator(tmp_path):
+    path = tmp_path / "swarm.json"
+    save(generate(60, seed=7), path)
+    args = ["--policies", "sr", "--scenarios", "SA", "--damage", "0.5", "--seeds", "2", "--workers", "1"]
+    assert evaluate.main([*args, "--topology", str(path), "--out", str(tmp_path / "out")]) == 0
+    rows = read_csv(tmp_path / "out" / "results.csv")
+    assert len(rows) == 2 and {r["f0"] for r in rows} == {rows[0]["f0"]}  # one swarm, two attacks
+    assert "swarm.json" in (tmp_path / "out" / "summary.md").read_text()
+
+
+class _Scripted:
+    """A stand-in policy: no-ops, raises from step `fail_at` on, reports planning time."""
+
+    def __init__(self, name, fail_at=None):
+        self.name, self.fail_at = name, fail_at
+
+    def reset(self, spec):
+        self.planning_seconds = 0.5
+
+    def act(self, state):
+        if self.fail_at is not None and state.t >= self.fail_at:
+            raise RuntimeError(f"boom at t={state.t}")
+        return None
+
+
+def test_a_failing_policy_keeps_the_other_episodes(monkeypatch, tmp_path, capsys):
+    real = evaluate.make_policy
+    monkeypatch.setattr(evaluate, "make_policy", lambda name, **kw: _Scripted(name, 2) if name == "boom" else real(name, **kw))
+    code = evaluate.main(["--policies", "sr,boom", *TINY[2:], "--workers", "1", "--out", str(tmp_path)])
+    assert code == 1
+    rows = read_csv(tmp_path / "results.csv")
+    assert [r["policy"] for r in rows] == ["sr", "sr", "boom", "boom"]
+    assert all(r["error"] == "" and r["R"] != "" for r in rows[:2])
+    for r in rows[2:]:
+        assert r["error"] == "RuntimeError: boom at t=2"
+        assert r["R"] == "" and r["steps"] == "2" and r["noops"] == "2"
+    assert "boom MA-50 seed 1000000 failed: RuntimeError: boom at t=2" in capsys.readouterr().err
+    assert "2 failed" in (tmp_path / "summary.md").read_text()
+
+
+def test_ga_options_reach_make_policy(monkeypatch, tmp_path):
+    calls = []
+
+    def fake(name, seed=0, **options):
+        calls.append((name, options))
+        return _Scripted(name)
+
+    monkeypatch.setattr(evaluate, "make_policy", fake)
+    args = ["--policies", "ga,sr", "--scenarios", "SA", "--damage", "0.25", "--seeds", "1", "--nodes", "60"]
+    assert evaluate.main([*args, "--ga-population", "4", "--ga-generations", "3", "--workers", "1", "--out", str(tmp_path)]) == 0
+    assert ("ga", {"population": 4, "generations": 3}) in calls and ("sr", {}) in calls
+    assert [r["plan_s"] for r in read_csv(tmp_path / "results.csv")] == ["0.5", "0.5"]
+
+
+def _bad_json(tmp_path: Path) -> str:
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({"format": "aus-topology", "version": 1, "nodes": "nope", "edges": []}))
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--policies", "sr,nosuch"], "nosuch"),
+        (["--policies", "ga", "--ga-population", "0"], "population"),
+        (["--scenarios", "SA,XA"], "XA"),
+        (["--damage", "0.5,1.5"], "[0, 1]"),
+        (["--damage", "half"], "--damage"),
+        (["--seeds", "0"], "--seeds"),
+        (["--seed-start", "5"], "--seed-start"),
+        (["--topology", "/nonexistent/swarm.json"], "--topology"),
+        (["--topology", "BAD_JSON"], "nodes must be a list"),
+    ],
+)
+def test_bad_arguments_exit_2_with_one_line(args, message, tmp_path, capsys):
+    args = [_bad_json(tmp_path) if a == "BAD_JSON" else a for a in args]
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate.main([*args, "--workers", "1", "--out", str(out)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("aus-eval: error: ") and err.count("\n") == 1 and message in err
+    assert not (out / "results.csv").exists()
+
+
+def test_help_runs_as_a_command():
+    done = subprocess.run([str(AUS_EVAL), "--help"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    for option in ("--policies", "--scenarios", "--damage", "--seeds", "--seed-start", "--nodes", "--topology",
+                   "--horizon", "--ga-population", "--ga-generations", "--workers", "--out"):  # fmt: skip
+        assert option in done.stdout
+    assert "EVAL_SEED_START+k" in done.stdout and "0..999999" in done.stdout
