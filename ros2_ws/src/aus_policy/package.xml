@@ -7,6 +7,8 @@
   <maintainer email="dev@aus.local">AUS developers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>aus_sim</exec_depend>
+  <exec_depend>aus_msgs_py</exec_depend>
+  <exec_depend>rclpy</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>

@@ -19,6 +19,8 @@ setup(
     entry_points={
         "console_scripts": [
             "aus-eval = aus_policy.evaluate:main",
+            "aus-policy = aus_policy.policy_node:main",
+            "aus-run = aus_policy.runner:main",
         ],
     },
 )

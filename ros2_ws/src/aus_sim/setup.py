@@ -11,6 +11,7 @@ setup(
         ("share/" + package_name, ["package.xml"]),
     ],
     python_requires=">=3.11",
+    # aus_msgs_py is a sibling package of this workspace; rclpy comes from ROS 2 or the ros-jazzy-* wheels.
     install_requires=["numpy", "scipy", "networkx", "gymnasium"],
     zip_safe=True,
     description="Swarm model and simulator for online resilient recovery (MPGPD-RC)",
@@ -18,6 +19,7 @@ setup(
     entry_points={
         "console_scripts": [
             "aus-topology = aus_sim.cli:topology_main",
+            "aus-sim = aus_sim.sim_node:main",
         ],
     },
 )

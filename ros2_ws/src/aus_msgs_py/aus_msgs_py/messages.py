@@ -1,0 +1,109 @@
+"""The project's messages as plain dataclasses (no ROS import): what nodes, bags and training share.
+
+Every message carries the episode id, the step and a stamp in nanoseconds; the codecs in
+`aus_msgs_py.codecs` add the schema version. `aus_sim.snapshot` converts a graph snapshot
+to and from the simulator's `SwarmState` (this package depends on nothing of the project),
+so a policy node rebuilds exactly the state the simulator has.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+NO_NODE = -1  # v and u of a no-op action
+
+
+@dataclass(frozen=True, eq=False)
+class GraphSnapshot:
+    """The swarm graph at one step: nodes (type, state, capacity, share, failure step), typed links."""
+
+    episode: int
+    step: int
+    stamp_ns: int
+    names: tuple[str, ...]
+    node_type: np.ndarray  # int8 (N,)
+    node_state: np.ndarray  # int8 (N,)
+    capacity: np.ndarray  # int32 (N, N_SLOTS)
+    share: np.ndarray  # int64 (N,)
+    failed_at: np.ndarray  # int64 (N,), -1 if not failed
+    src: np.ndarray  # int32 (E,)
+    dst: np.ndarray  # int32 (E,)
+    edge_type: np.ndarray  # int8 (E,)
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, GraphSnapshot):
+            return NotImplemented
+        arrays = ("node_type", "node_state", "capacity", "share", "failed_at", "src", "dst", "edge_type")
+        same_header = (self.episode, self.step, self.stamp_ns, self.names) == (other.episode, other.step, other.stamp_ns, other.names)
+        return same_header and all(np.array_equal(getattr(self, a), getattr(other, a)) for a in arrays)
+
+
+@dataclass(frozen=True)
+class Failure:
+    node: int
+    name: str
+    cause: str  # e.g. "attack MA"
+
+
+@dataclass(frozen=True)
+class FailureBatch:
+    """The nodes that failed in one step (possibly many at once)."""
+
+    episode: int
+    step: int
+    stamp_ns: int
+    failures: tuple[Failure, ...] = ()
+
+
+@dataclass(frozen=True)
+class RecoveryAction:
+    """One policy decision for one step: (v, u) or a no-op (v = u = NO_NODE)."""
+
+    episode: int
+    step: int
+    stamp_ns: int
+    v: int
+    u: int
+    policy: str
+    latency_ns: int  # wall time of the decision
+
+    @property
+    def is_noop(self) -> bool:
+        return self.v == NO_NODE
+
+    def as_action(self):
+        return None if self.is_noop else (self.v, self.u)
+
+
+@dataclass(frozen=True)
+class StepMetrics:
+    episode: int
+    step: int
+    stamp_ns: int
+    f: float
+    f0: float
+    r_t: float
+
+    @property
+    def ratio(self) -> float:
+        return self.f / self.f0 if self.f0 else 0.0
+
+
+@dataclass(frozen=True)
+class EpisodeSummary:
+    """One finished episode: what `aus-sim` prints as a JSON line, and publishes."""
+
+    episode: int
+    scenario: str
+    damage: float
+    seed: int
+    R: float
+    R_auc: float
+    steps: int
+    actions_applied: int
+    actions_rejected: int
+    actions_missed: int
+    messages_malformed: int
+    extra: dict = field(default_factory=dict)

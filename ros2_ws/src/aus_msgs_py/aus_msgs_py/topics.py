@@ -1,0 +1,71 @@
+"""Topic names, message types and QoS profiles: the one table every node, recorder and bag reader uses.
+
+- /aus/graph: reliable + transient local, depth 1, so a policy that joins late gets the
+  current graph at once.
+- /aus/failures and /aus/action: reliable with deep queues (1,000), so a burst of a
+  hundred failures in one step, or a backlog of actions, is never dropped.
+- /aus/metrics: reliable, depth 100.
+- /aus/episode: reliable + transient local, depth 10: late listeners see recent summaries.
+
+The step protocol (lockstep and real time alike):
+1. At the start of episode e the simulator publishes the graph at step 0.
+2. A policy answers every graph snapshot of step s with one action for step s + 1
+   (a no-op is an action too), stamped with its decision latency.
+3. The simulator applies the action for step t (lockstep: it waits for it up to a
+   timeout, then applies a no-op and counts it as missed; real time: whatever arrived
+   by the tick), then that step's removals, and publishes, in this order, the failure
+   batch of step t (only when nodes failed), the metrics of step t and the graph at
+   step t, which asks for the action of step t + 1.
+4. After the horizon it publishes the episode summary; the next episode has id e + 1.
+Actions for another episode or step are stale: counted and dropped. Messages that do
+not decode (`codecs.DecodeError`) are logged, counted as malformed and dropped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String, UInt8MultiArray
+
+from . import codecs
+
+NAMESPACE = "/aus"
+GRAPH = f"{NAMESPACE}/graph"
+FAILURES = f"{NAMESPACE}/failures"
+ACTION = f"{NAMESPACE}/action"
+METRICS = f"{NAMESPACE}/metrics"
+EPISODE = f"{NAMESPACE}/episode"
+
+
+def _qos(depth: int, latched: bool = False) -> QoSProfile:
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    msg_type: type
+    type_name: str  # the ROS type name, as bags record it
+    qos: QoSProfile
+    encode: Callable
+    decode: Callable
+
+
+TOPICS: dict[str, Topic] = {
+    t.name: t
+    for t in (
+        Topic(GRAPH, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(1, latched=True), codecs.encode_graph, codecs.decode_graph),
+        Topic(FAILURES, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), codecs.encode_failures, codecs.decode_failures),
+        Topic(ACTION, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), codecs.encode_action, codecs.decode_action),
+        Topic(METRICS, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(100), codecs.encode_metrics, codecs.decode_metrics),
+        Topic(EPISODE, String, "std_msgs/msg/String", _qos(10, latched=True), codecs.encode_summary, codecs.decode_summary),
+    )
+}
