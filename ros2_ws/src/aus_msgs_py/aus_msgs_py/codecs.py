@@ -145,6 +145,8 @@ def decode_graph(msg) -> GraphSnapshot:
     if fields["schema"] != SCHEMA_VERSION:
         raise DecodeError(f"{what}: schema version {fields['schema']}, this build reads {SCHEMA_VERSION}")
     n, e = fields["n_nodes"], fields["n_edges"]
+    if n < 1 or e < 0:
+        raise DecodeError(f"{what}: header says {n} nodes and {e} links")
     arrays = {}
     for name, dtype, length in _GRAPH_SECTIONS:
         if name not in table:
@@ -152,7 +154,7 @@ def decode_graph(msg) -> GraphSnapshot:
         array = np.frombuffer(table[name][1], table[name][0]).astype(np.dtype(dtype).newbyteorder("="))
         expected = length(n, e)
         if name == "capacity":
-            if n == 0 or len(array) % max(n, 1):
+            if len(array) % n:
                 raise DecodeError(f"{what}: capacity has {len(array)} entries, not a multiple of {n} nodes")
             array = array.reshape(n, -1)
         elif len(array) != expected:

@@ -1,0 +1,70 @@
+"""Message-contract benchmark: encode + CDR serialise + deserialise + decode per topic.
+
+Measured at several swarm sizes on a state six steps into an MA-50 attack (the graph
+message grows with the swarm; the others do not). Median and p99 over many repetitions.
+
+    python benchmarks/bench_codecs.py --sizes 185,10000 --out runs/bench
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from rclpy.serialization import deserialize_message, serialize_message
+
+from aus_msgs_py import codecs, topics
+from aus_msgs_py.messages import Failure, FailureBatch, RecoveryAction, StepMetrics
+from aus_sim.episode import Episode, EpisodeSpec
+from aus_sim.snapshot import snapshot_of
+from aus_sim.topology import generate
+
+
+def round_trip_ms(topic: topics.Topic, sample, repeats: int) -> tuple[list[float], int]:
+    times, size = [], 0
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        payload = serialize_message(topic.encode(sample))
+        topic.decode(deserialize_message(payload, topic.msg_type))
+        times.append((time.perf_counter() - t0) * 1e3)
+        size = len(payload)
+    return times, size
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", default="185,10000")
+    parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--out", type=Path, default=Path("runs/bench"))
+    args = parser.parse_args(argv)
+    rows = []
+    for n in (int(s) for s in args.sizes.split(",")):
+        episode = Episode(EpisodeSpec(generate(n, 1), "MA", 0.5, 1))
+        for _ in range(6):
+            episode.step(None)
+        failed = np.flatnonzero(episode.state.failed_at >= 0)[:100]
+        samples = {
+            topics.GRAPH: snapshot_of(episode.state, 0, time.time_ns()),
+            topics.FAILURES: FailureBatch(0, 6, 0, tuple(Failure(int(k), episode.state.topology.names[k], "attack MA") for k in failed)),
+            topics.ACTION: RecoveryAction(0, 7, 0, 3, 4, "greedy", 12345),
+            topics.METRICS: StepMetrics(0, 6, 0, 40.0, 90.0, 0.5),
+        }
+        repeats = max(20, args.repeats * 185 // n) if n > 185 else args.repeats
+        for name, sample in samples.items():
+            times, size = round_trip_ms(topics.TOPICS[name], sample, repeats)
+            rows.append({"nodes": n, "topic": name, "bytes": size, "repeats": repeats, "median_ms": float(np.median(times)), "p99_ms": float(np.percentile(times, 99))})
+    lines = ["| nodes | topic | carrier | bytes | encode+decode median / p99 ms |", "|---:|---|---|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['nodes']} | {r['topic']} | {topics.TOPICS[r['topic']].type_name} | {r['bytes']} | {r['median_ms']:.3f} / {r['p99_ms']:.3f} |")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "bench_codecs.json").write_text(json.dumps(rows, indent=2))
+    (args.out / "bench_codecs.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"\nwrote {args.out / 'bench_codecs.md'}")
+
+
+if __name__ == "__main__":
+    main()
