@@ -192,3 +192,17 @@ def test_help_runs_as_a_command():
                    "--horizon", "--ga-population", "--ga-generations", "--workers", "--out"):  # fmt: skip
         assert option in done.stdout
     assert "EVAL_SEED_START+k" in done.stdout and "0..999999" in done.stdout
+
+
+def test_topology_without_loops_is_refused_up_front(tmp_path, capsys):
+    from conftest import hand_topology
+
+    from aus_policy.evaluate import main
+    from aus_sim.topology_io import save
+
+    path = tmp_path / "no_loops.json"
+    save(hand_topology([("T0", "T", "active"), ("S0", "S", "active"), ("D0", "D", "active"), ("I0", "I", "active")], [("T0", "S0"), ("S0", "D0")]), path)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--policies", "sr", "--topology", str(path), "--seeds", "1", "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    assert "no operation loop" in capsys.readouterr().err

@@ -32,6 +32,7 @@ from tqdm import tqdm
 from aus_sim import metrics
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP, SCENARIOS, validate_scenario
 from aus_sim.episode import DEFAULT_HORIZON, Episode, EpisodeSpec
+from aus_sim.swarm import SwarmState
 from aus_sim.seeds import EVAL_SEED_START, TRAIN_SEEDS, eval_seeds
 from aus_sim.topology import DEMO_NODES, Topology, generate
 from aus_sim.topology_io import TopologyError, load
@@ -402,6 +403,8 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
             raise UsageError(f"--topology: {exc}") from None
         except OSError as exc:
             raise UsageError(f"--topology: cannot read {args.topology}: {exc.strerror or exc}") from None
+        if SwarmState(topology).performance() == 0:
+            raise UsageError(f"--topology: {args.topology} has no operation loop T->S->D->I->T (f_0 = 0): resilience is undefined")
     else:
         try:
             generate(args.nodes, seeds[0])

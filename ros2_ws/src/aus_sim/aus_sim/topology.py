@@ -85,13 +85,17 @@ def _apportion(weights: list[float], total: int) -> list[int]:
 
 
 def capacities_from_degrees(degree: np.ndarray, node_type: np.ndarray, node_state: np.ndarray) -> np.ndarray:
-    """[R] SPEC 2.1: ceil(1.5 x initial degree) per slot; standby nodes get their type's median."""
+    """[R] SPEC 2.1: ceil(1.5 x initial degree) per slot; standby nodes get their type's median.
+
+    The median is over the type's non-standby nodes (active, or already failed in a
+    user's file), so spares get a capacity even when every deployed node has failed.
+    """
     capacity = np.ceil(CAPACITY_FACTOR * degree).astype(np.int32)
     for t in NodeType:
-        active = (node_type == t) & (node_state == NodeState.ACTIVE)
+        deployed = (node_type == t) & (node_state != NodeState.STANDBY)
         standby = (node_type == t) & (node_state == NodeState.STANDBY)
-        if active.any() and standby.any():
-            capacity[standby] = np.ceil(np.median(capacity[active], axis=0)).astype(np.int32)
+        if deployed.any() and standby.any():
+            capacity[standby] = np.ceil(np.median(capacity[deployed], axis=0)).astype(np.int32)
     return capacity
 
 
