@@ -13,7 +13,7 @@ help:
 	@echo "make test    set up if needed, then run the whole test suite (the CI gate)"
 	@echo "make bench   environment-step and message-codec benchmarks (median, p99) -> $(OUT)/bench"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds -> $(OUT)/eval"
-	@echo "make run     the main job: one demo episode under MA at 50 % damage"
+	@echo "make run     the main job: one live episode (aus-run, Greedy, MA at 50 %), recorded -> $(OUT)/demo-*"
 
 $(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py)
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (Python 3.11 is required)"; exit 1; }
@@ -38,8 +38,13 @@ bench: $(STAMP)
 eval: $(STAMP)
 	$(BIN)/aus-eval --policies sr,rn,mdn,greedy,kcom,ga --scenarios SA,DA,IA,MA --damage 0.25,0.5,0.75 --seeds 10 --out $(OUT)/eval
 
+# The live system in one process (aus-run): simulator, Greedy policy and recorder nodes on
+# one executor, lockstep, on the first evaluation topology (185 nodes, seed 1000000: the
+# demo proportions, the same episode as `aus-eval --seeds 1`) under MA at 50 % damage.
+RUN_DIR ?= $(OUT)/demo-$(shell date +%Y%m%d-%H%M%S)
 run: $(STAMP)
-	$(BIN)/aus-eval --policies greedy,sr --scenarios MA --damage 0.5 --seeds 1 --out $(OUT)/demo
+	$(BIN)/aus-run --mode lockstep --nodes 185 --seed 1000000 --scenario MA --damage 0.5 \
+		--policy greedy --record $(RUN_DIR) --progress
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

@@ -1,0 +1,276 @@
+"""`aus-policy`: a recovery policy as a ROS 2 node (a thin shell around `Policy.act`).
+
+Per the step protocol of `aus_msgs_py.topics`: every graph snapshot of step s on
+/aus/graph is answered with one RecoveryAction for step s + 1 on /aus/action (a no-op is
+an action too), stamped with the decision latency (`time.perf_counter_ns` around
+`policy.act`) and the policy's name.
+
+- /aus/graph is transient local, so a policy that joins late gets the current graph at
+  once and answers it; a snapshot of a step already answered (a duplicate) is ignored.
+- A new episode id (or the step going back, i.e. a restarted simulator) calls
+  `policy.reset(spec)`. Online policies ignore the spec's attack: a standalone node gives
+  them `EpisodeSpec(topology of the first snapshot, scenario "?", damage 0, seed = --seed +
+  episode)`; an in-process runner passes the simulator's real spec (`spec_for`). KCOM
+  uses the spec's pre-attack topology, so snapshots are rebuilt against that topology
+  (`SwarmState.restore`, as `aus_sim.snapshot.state_of` does) to keep its priorities.
+- GA plans offline from the attack, which a live node does not know: refused.
+- /aus/failures batches are logged and counted.
+- Malformed messages are logged (rate-limited), counted and dropped; an exception from
+  the policy is logged and answered with a no-op. The node keeps serving.
+- An action is published once the simulator's subscription is matched (the action topic
+  is volatile: a message published before discovery completes would be lost).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+from rclpy.task import Future
+
+from aus_msgs_py import codecs, topics
+from aus_msgs_py.messages import NO_NODE, GraphSnapshot, RecoveryAction
+from aus_sim.episode import DEFAULT_HORIZON, EpisodeSpec
+from aus_sim.ros_runtime import add_executor_argument, make_executor, spin_until, split_argv
+from aus_sim.snapshot import state_of
+from aus_sim.swarm import SwarmState
+from aus_sim.topology import Topology
+
+from .registry import POLICY_NAMES, make_policy
+
+PROG = "aus-policy"
+OFFLINE_POLICIES = {"ga": "GA plans the whole episode offline from the attack plan, which a live node does not know; "
+                          "evaluate it with `aus-eval --policies ga`"}  # fmt: skip
+LIVE_POLICIES = tuple(name for name in POLICY_NAMES if name not in OFFLINE_POLICIES)
+PUBLISH_WAIT_S = 5.0  # how long an action waits for the simulator's subscription before it is sent anyway
+
+
+class PolicyError(ValueError):
+    """A policy that cannot run live (unknown name, offline planner, bad option)."""
+
+
+def check_live_policy(name: str, seed: int = 0) -> None:
+    key = name.strip().lower()
+    if key in OFFLINE_POLICIES:
+        raise PolicyError(f"policy {key!r} is not supported live: {OFFLINE_POLICIES[key]}")
+    try:
+        make_policy(name, seed=seed)
+    except ValueError as exc:
+        raise PolicyError(str(exc)) from None
+
+
+def _same_topology(topology: Topology, s: GraphSnapshot) -> bool:
+    """Can `s` be rebuilt against `topology` (same nodes, capacities and link records)?"""
+    return (
+        topology.n_nodes == len(s.names)
+        and topology.n_edges == len(s.src)
+        and topology.capacity.shape == s.capacity.shape
+        and np.array_equal(topology.node_type, s.node_type)
+        and np.array_equal(topology.edge_type, s.edge_type)
+        and np.array_equal(topology.capacity, s.capacity)
+        and topology.names == s.names
+    )
+
+
+class PolicyNode(Node):
+    """Answers /aus/graph snapshots with /aus/action decisions (see the module docstring).
+
+    seed: the policy's seed; None makes a fresh policy per episode with the episode's seed
+    (aus-eval's rule, for a runner that knows the real spec). spec_for(episode) returns the
+    real EpisodeSpec of an episode, or None when it is not known.
+    """
+
+    def __init__(
+        self,
+        policy: str = "greedy",
+        seed: int | None = 0,
+        *,
+        spec_for: Callable[[int], EpisodeSpec | None] | None = None,
+        node_name: str = "aus_policy",
+        **kwargs,
+    ):
+        super().__init__(node_name, **kwargs)
+        descriptor = ParameterDescriptor(read_only=True, dynamic_typing=True)
+        policy = self.declare_parameter("policy", policy, descriptor).value
+        if seed is not None:
+            seed = self.declare_parameter("seed", seed, descriptor).value
+            if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+                raise PolicyError(f"seed must be a non-negative integer, got {seed!r}")
+        if not isinstance(policy, str):
+            raise PolicyError(f"policy must be a name, got {policy!r}")
+        check_live_policy(policy, seed or 0)
+        self.policy_key = policy.strip().lower()
+        self.seed = seed
+        self.spec_for = spec_for
+        self.policy = make_policy(policy, seed=seed or 0)
+        self.name = self.policy.name
+
+        graph, failures, action = (topics.TOPICS[t] for t in (topics.GRAPH, topics.FAILURES, topics.ACTION))
+        self.action_pub = self.create_publisher(action.msg_type, action.name, action.qos)
+        self.graph_sub = self.create_subscription(graph.msg_type, graph.name, self._on_graph, graph.qos)
+        self.failures_sub = self.create_subscription(failures.msg_type, failures.name, self._on_failures, failures.qos)
+        self._retry = self.create_timer(0.01, self._publish_pending, autostart=False)
+        self._pending = None  # (message, since): an action waiting for the simulator's subscription
+
+        self.episode: int | None = None
+        self.last_step: int | None = None
+        self.topology: Topology | None = None
+        self.answered = self.duplicates = self.malformed = self.errors = 0
+        self.failure_batches = self.failures_seen = 0
+        self.get_logger().info(f"policy {self.name!r} ready on {graph.name} -> {action.name}")
+
+    # ----- episodes and states ----------------------------------------------------------
+    def _new_episode(self, s: GraphSnapshot) -> None:
+        spec = self.spec_for(s.episode) if self.spec_for is not None else None
+        if spec is not None and not _same_topology(spec.topology, s):
+            spec = None
+        if spec is None:
+            topology = state_of(s).topology  # the first snapshot seen: pre-attack when it is step 0
+            seed = (self.seed or 0) + max(s.episode, 0)
+            spec = EpisodeSpec(topology, "?", 0.0, seed, DEFAULT_HORIZON)
+        if self.seed is None:
+            self.policy = make_policy(self.policy_key, seed=spec.seed)
+        self.topology = spec.topology
+        self.episode, self.last_step = s.episode, None
+        try:
+            self.policy.reset(spec)
+        except Exception as exc:  # a policy bug must not stop the node
+            self.errors += 1
+            self.get_logger().error(f"{self.name}.reset failed: {type(exc).__name__}: {exc}")
+        self.get_logger().info(f"episode {s.episode}: first snapshot at step {s.step}, {len(s.names)} nodes")
+
+    def _state(self, s: GraphSnapshot) -> SwarmState:
+        if self.topology is not None and _same_topology(self.topology, s):
+            return SwarmState.restore(self.topology, s.node_state, s.src, s.dst, s.share, s.failed_at, s.step)
+        return state_of(s)
+
+    # ----- callbacks --------------------------------------------------------------------
+    def _on_graph(self, msg) -> None:
+        try:
+            s = codecs.decode_graph(msg)
+        except codecs.DecodeError as exc:
+            self._drop(f"malformed graph snapshot dropped: {exc}")
+            return
+        if s.episode != self.episode or (self.last_step is not None and s.step < self.last_step):
+            try:
+                self._new_episode(s)
+            except (ValueError, IndexError) as exc:
+                self._drop(f"graph snapshot of episode {s.episode} step {s.step} dropped: {exc}")
+                return
+        elif s.step == self.last_step:
+            self.duplicates += 1
+            return
+        try:
+            state = self._state(s)
+        except (ValueError, IndexError) as exc:
+            self._drop(f"graph snapshot of episode {s.episode} step {s.step} dropped: {exc}")
+            return
+        start = time.perf_counter_ns()
+        try:
+            action = self.policy.act(state)
+        except Exception as exc:
+            action = None
+            self.errors += 1
+            self.get_logger().error(f"{self.name}.act failed at step {s.step}: {type(exc).__name__}: {exc}; no-op",
+                                    throttle_duration_sec=1.0)  # fmt: skip
+        latency = time.perf_counter_ns() - start
+        v, u = (NO_NODE, NO_NODE) if action is None else (int(action[0]), int(action[1]))
+        stamp = self.get_clock().now().nanoseconds
+        self.last_step = s.step
+        self.answered += 1
+        self._publish(codecs.encode_action(RecoveryAction(s.episode, s.step + 1, stamp, v, u, self.name, latency)))
+
+    def _on_failures(self, msg) -> None:
+        try:
+            batch = codecs.decode_failures(msg)
+        except codecs.DecodeError as exc:
+            self._drop(f"malformed failure batch dropped: {exc}")
+            return
+        self.failure_batches += 1
+        self.failures_seen += len(batch.failures)
+        causes = sorted({f.cause for f in batch.failures})
+        self.get_logger().info(
+            f"episode {batch.episode} step {batch.step}: {len(batch.failures)} node(s) failed ({', '.join(causes)})",
+            throttle_duration_sec=0.5,
+        )
+
+    def _drop(self, text: str) -> None:
+        self.malformed += 1
+        self.get_logger().warning(text, throttle_duration_sec=1.0)
+
+    # ----- publishing -------------------------------------------------------------------
+    def _publish(self, msg) -> None:
+        if self.action_pub.get_subscription_count() > 0:
+            self.action_pub.publish(msg)
+            return
+        self._pending = (msg, time.monotonic())  # a newer action replaces an older one
+        self._retry.reset()
+
+    def _publish_pending(self) -> None:
+        if self._pending is None:
+            self._retry.cancel()
+            return
+        msg, since = self._pending
+        if self.action_pub.get_subscription_count() > 0 or time.monotonic() - since > PUBLISH_WAIT_S:
+            self.action_pub.publish(msg)
+            self._pending = None
+            self._retry.cancel()
+
+    def stats(self) -> str:
+        return (
+            f"answered {self.answered} snapshot(s), {self.duplicates} duplicate(s) ignored, {self.malformed} malformed "
+            f"message(s) dropped, {self.failures_seen} failure(s) in {self.failure_batches} batch(es), "
+            f"{self.errors} policy error(s)"
+        )
+
+
+# ----- command line -----------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="A recovery policy as a ROS 2 node: answers every /aus/graph snapshot with one /aus/action.",
+        epilog="--policy and --seed are also read-only ROS parameters (policy, seed). Runs until Ctrl-C/SIGTERM. "
+        "Exit status: 0 stopped, 2 bad settings.",
+    )
+    parser.add_argument("--policy", default="greedy", metavar="NAME",
+                        help=f"policy name for make_policy: {', '.join(LIVE_POLICIES)} (ga is offline only; default: greedy)")
+    parser.add_argument("--seed", type=int, default=0, metavar="S",
+                        help="policy seed; episode e's spec gets seed S + e (RN reseeds from it; default: 0)")  # fmt: skip
+    add_executor_argument(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    own, full = split_argv(PROG, sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(own)
+    try:
+        rclpy.init(args=full)
+    except Exception as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    node = None
+    try:
+        try:
+            node = PolicyNode(args.policy, args.seed)
+        except PolicyError as exc:
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return 2
+        executor = make_executor(args.executor)
+        executor.add_node(node)
+        spin_until(executor, Future())  # until Ctrl-C or SIGTERM
+        return 0
+    finally:
+        if node is not None:
+            print(f"{PROG}: {node.stats()}", file=sys.stderr)
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,231 @@
+"""`aus-run`: simulator, policy and (with --record) recorder nodes in one process, one executor.
+
+The nodes talk over the same ROS topics as separate processes do (`aus-sim` + `aus-policy`
++ `aus-record`); the in-process policy is given the simulator's real episode spec, and a
+fresh policy per episode seeded with the episode's seed, as `aus-eval` does, so the same
+seed gives the same R in lockstep as aus-eval and as two processes.
+
+Output: the JSON line of every episode on stdout (the same as aus-sim); live progress on
+stderr (step, f_t / f_0, the action taken) unless --quiet; at the end R, R_auc, the bag
+path and a PNG of f_t / f_0 over time (in --out, else next to the bag, else runs/aus-run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from rclpy.logging import LoggingSeverity
+
+from aus_msgs_py import topics
+from aus_msgs_py.messages import EpisodeSummary
+from aus_sim import metrics
+from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP
+from aus_sim.episode import Episode
+from aus_sim.ros_runtime import add_executor_argument, drain, make_executor, spin_until, split_argv
+from aus_sim.sim_node import ConfigError, SimulatorNode, StepEvent, add_sim_arguments, emit_summary, settings_of
+
+from .policy_node import LIVE_POLICIES, PolicyError, PolicyNode, check_live_policy
+
+PROG = "aus-run"
+DEFAULT_OUT = Path("runs/aus-run")
+PLOT_NAME = "performance.png"
+SIM_NODE, POLICY_NODE, RECORDER_NODE = "aus_sim", "aus_policy", "aus_recorder"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="Run the simulator, a policy and optionally the recorder as ROS 2 nodes in one process.",
+        epilog="Simulator options are also ROS parameters of the aus_sim node (--ros-args -p scenario:=SA). "
+        "Exit status: 0 done, 1 the policy never matched, 2 bad settings, 130 interrupted.",
+    )
+    add_sim_arguments(parser)
+    group = parser.add_argument_group("policy and outputs")
+    group.add_argument("--policy", default="greedy", metavar="NAME",
+                       help=f"recovery policy: {', '.join(LIVE_POLICIES)} (default: greedy)")
+    group.add_argument("--record", type=Path, metavar="DIR",
+                       help="record every /aus topic to an MCAP bag in DIR (aus_msgs_py.recorder)")
+    group.add_argument("--out", type=Path, metavar="DIR",
+                       help=f"where the PNG of f_t / f_0 goes (default: the --record DIR, else {DEFAULT_OUT})")
+    shown = group.add_mutually_exclusive_group()
+    shown.add_argument("--progress", dest="progress", action="store_true", default=True,
+                       help="live progress on stderr: step, f_t / f_0, the action taken (the default)")
+    shown.add_argument("--quiet", dest="progress", action="store_false", help="no live progress")  # fmt: skip
+    add_executor_argument(parser)
+    return parser
+
+
+class Progress:
+    """One line per step on stderr (rewritten in place on a terminal)."""
+
+    def __init__(self, enabled: bool, stream=sys.stderr):
+        self.enabled = enabled
+        self.stream = stream
+        self.tty = stream.isatty()
+
+    def step(self, event: StepEvent) -> None:
+        if not self.enabled:
+            return
+        r, names = event.report, event.names
+        ratio = r.f / event.f0 if event.f0 else 0.0
+        bar = "#" * round(20 * min(ratio, 1.0))
+        if event.action is None:
+            what = "missed: no-op"
+        elif event.action.is_noop:
+            what = "no-op"
+        else:
+            pair = f"{self._name(names, event.action.v)}->{self._name(names, event.action.u)}"
+            o = r.outcome
+            if o.applied:
+                what = f"{pair} ({'replacement' if o.replacement else 'cooperation'}, {o.links} link{'s' * (o.links != 1)})"
+            else:
+                what = f"{pair} rejected: {o.reason}"
+        failed = f"  {len(r.removed)} failed" if len(r.removed) else ""
+        line = f"ep {event.episode} step {r.t:>3}/{event.horizon}  f/f0 {ratio:5.3f} |{bar:<20}|  {what}{failed}"
+        if self.tty:
+            self.stream.write("\r\033[K" + line)
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    @staticmethod
+    def _name(names, index: int) -> str:
+        return names[index] if 0 <= index < len(names) else str(index)
+
+    def end_episode(self, summary: EpisodeSummary) -> None:
+        if self.enabled and self.tty:
+            self.stream.write("\n")
+        if self.enabled:
+            restored = "restored" if summary.extra.get("restored") else "not restored"
+            self.stream.write(f"episode {summary.episode}: R {summary.R:.4f}, R_auc {summary.R_auc:.4f} ({restored})\n")
+            self.stream.flush()
+
+
+def plot_performance(path: Path, results: list[tuple[EpisodeSummary, list[int]]], policy: str) -> None:
+    """f_t / f_0 over time, one line per episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    fig, ax = plt.subplots(figsize=(9, 4.5), dpi=120)
+    horizon = 1
+    for summary, trace in results:
+        f = np.asarray(trace, float)
+        horizon = max(horizon, len(f) - 1)
+        label = f"episode {summary.episode} (seed {summary.seed}): R {summary.R:.3f}"
+        ax.plot(np.arange(len(f)), f / f[0] if f[0] else f, linewidth=2, label=label)
+    ax.axhline(metrics.BASELINE_RATIO, color="0.3", linestyle="--", linewidth=1.2, label=f"$f_b = {metrics.BASELINE_RATIO:g}\\, f_0$")
+    ax.axvspan(FIRST_ATTACK_STEP, LAST_ATTACK_STEP, color="0.9", zorder=0, label="attack steps")
+    first = results[0][0]
+    ax.set(xlim=(0, horizon), ylim=(0, 1.05), xlabel="step $t$", ylabel="$f_t / f_0$")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_title(f"{first.scenario} at {100 * first.damage:g} % damage, {policy}")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _bag_paths(recorder, record_dir: Path) -> str:
+    """The bags the recorder wrote (one per episode), or its directory."""
+    bags = [str(p) for p in getattr(recorder, "bags", []) if Path(p).name != "stragglers"]
+    if not bags:
+        return str(record_dir)
+    return bags[0] if len(bags) == 1 else f"{record_dir} ({len(bags)} bags: {Path(bags[0]).name} .. {Path(bags[-1]).name})"
+
+
+def main(argv: list[str] | None = None) -> int:
+    own, full = split_argv(PROG, sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(own)
+    try:
+        check_live_policy(args.policy)
+    except PolicyError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        rclpy.init(args=full)
+    except Exception as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    progress = Progress(args.progress)
+    results: list[tuple[EpisodeSummary, list[int]]] = []
+    nodes, recorder, completed = [], None, False
+
+    def on_episode(summary: EpisodeSummary, episode: Episode) -> None:
+        emit_summary(summary)
+        results.append((summary, list(episode.trace)))
+        progress.end_episode(summary)
+
+    def ready() -> str | None:
+        """Also the in-process policy's actions (and, with a recorder, every topic) matched, before an episode."""
+        wanted = 1 + (recorder is not None)
+        if policy.action_pub.get_subscription_count() < wanted:
+            return f"{topics.ACTION} not matched to {'the simulator and the recorder' if recorder else 'the simulator'}"
+        if recorder is not None:
+            for name, pub in sim.pubs.items():
+                if pub.get_subscription_count() < (2 if name == topics.GRAPH else 1):
+                    return f"{name} not matched to the recorder"
+        return None
+
+    if "--log-level" not in full:  # progress and the final lines say it all; keep warnings and errors
+        for name in (SIM_NODE, POLICY_NODE, RECORDER_NODE):
+            rclpy.logging.set_logger_level(name, LoggingSeverity.WARN)
+    try:
+        try:
+            sim = SimulatorNode(settings_of(args), node_name=SIM_NODE, ready=ready, on_step=progress.step, on_episode=on_episode)
+        except ConfigError as exc:
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return 2
+        nodes.append(sim)
+        policy = PolicyNode(args.policy, seed=None, spec_for=sim.spec_for, node_name=POLICY_NODE)
+        nodes.append(policy)
+        if args.record is not None:
+            from aus_msgs_py.recorder import RecorderNode  # only when asked: it needs the bag writer
+
+            args.record.mkdir(parents=True, exist_ok=True)
+            recorder = RecorderNode(args.record, node_name=RECORDER_NODE)
+            nodes.append(recorder)
+
+        executor = make_executor(args.executor)
+        for node in nodes:
+            executor.add_node(node)
+        completed = spin_until(executor, sim.done)
+        if completed and recorder is not None:  # let the recorder take the last messages
+            recorder.drain(executor) if hasattr(recorder, "drain") else drain(executor)
+        if not completed:
+            print(f"\n{PROG}: interrupted {sim.describe_position()}", file=sys.stderr)
+    finally:
+        if recorder is not None:
+            recorder.close()
+        for node in reversed(nodes):
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+    if results:
+        out = args.out or args.record or DEFAULT_OUT
+        plot = out / PLOT_NAME
+        plot_performance(plot, results, args.policy)
+        mean_r = float(np.mean([s.R for s, _ in results]))
+        mean_auc = float(np.mean([s.R_auc for s, _ in results]))
+        first = results[0][0]
+        which = f"mean of {len(results)} episodes" if len(results) > 1 else f"seed {first.seed}"
+        print(f"{PROG}: R {mean_r:.4f}  R_auc {mean_auc:.4f}  ({args.policy}, {first.scenario} at "
+              f"{100 * first.damage:g} % damage, {which})", file=sys.stderr)  # fmt: skip
+        if recorder is not None:
+            print(f"{PROG}: bag  {_bag_paths(recorder, args.record)}", file=sys.stderr)
+        print(f"{PROG}: plot {plot}", file=sys.stderr)
+    if not completed:
+        return 130
+    return sim.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

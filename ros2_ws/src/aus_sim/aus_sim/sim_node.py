@@ -1,0 +1,509 @@
+"""`aus-sim`: the simulator as a ROS 2 node (a thin shell around `aus_sim.episode.Episode`).
+
+The node follows the step protocol of `aus_msgs_py.topics` exactly:
+
+1. Before each episode it waits until a policy is there: a subscriber matched on
+   /aus/graph and a publisher matched on /aus/action (``--wait-policy`` seconds at most,
+   then it exits with status 1; 0 starts at once).
+2. Episode k (id k, 0-based) uses seed ``seed + k`` and the topology
+   ``generate(nodes, seed + k)`` unless ``--topology FILE`` is given: the same episodes as
+   ``aus-eval --seed-start SEED``, so R matches aus-eval for a deterministic policy.
+   It publishes the graph at step 0 (alone: every metrics message carries f_0).
+3. Step t applies the action for step t: lockstep waits for it up to
+   ``--action-timeout`` s (then a no-op counted as missed); real time applies what
+   arrived by the tick of a ``--rate`` Hz timer (else a no-op counted as missed). Then
+   the core removes that step's attacked nodes, and the node publishes the failure batch
+   (when nodes failed; cause "attack <scenario>"), the metrics and the graph of step t.
+   The graph at the horizon is published too (the protocol's "graph at step t"); the
+   policy's answer to it, an action for step horizon + 1, is expected and ignored.
+4. After the horizon: the episode summary on /aus/episode and one JSON line on stdout
+   (`codecs.summary_dict`). With ``--episodes N`` the node exits after N episodes.
+   Besides the counts, the line gives the end-to-end step latency (graph of step s
+   published to the action for s + 1 received, p50/p99 ms) and the policy's own decision
+   time (the actions' latency_ns, p50/p99 ms).
+
+Actions for another episode or step, and second actions for a step, are stale: counted
+and dropped. Messages that do not decode are logged (rate-limited), counted as malformed
+and dropped. Infeasible actions are rejected by the core with a reason, logged, counted.
+Logs go to stderr, JSON lines to stdout.
+
+Settings are command-line options and read-only ROS parameters of the same names
+(underscores): an option sets the parameter's default, ``--ros-args -p name:=value``
+overrides it. Everything is validated before the first episode (exit status 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.task import Future
+
+from aus_msgs_py import codecs, topics
+from aus_msgs_py.messages import EpisodeSummary, Failure, FailureBatch, RecoveryAction, StepMetrics
+
+from . import topology_io
+from .attacks import SCENARIOS, validate_scenario
+from .cli import MIN_NODES
+from .episode import DEFAULT_HORIZON, Episode, EpisodeSpec, StepReport
+from .ros_runtime import add_executor_argument, make_executor, spin_until, split_argv
+from .seeds import EVAL_SEED_START
+from .snapshot import snapshot_of
+from .topology import DEMO_NODES, Topology, generate
+
+PROG = "aus-sim"
+MODES = ("lockstep", "realtime")
+
+# The simulator's settings: name -> (default, type, help). One table for the command-line
+# options (--name-with-dashes), the ROS parameters (name_with_underscores) and validation.
+SETTINGS: dict[str, tuple[object, type, str]] = {
+    "scenario": ("MA", str, f"attack: {', '.join(SCENARIOS)} (sensors, decision, influencers, all types)"),
+    "damage": (0.5, float, "damage ratio in [0, 1]: the share of each attacked type's active nodes removed"),
+    "seed": (EVAL_SEED_START, int, "seed of episode 0; episode k uses seed + k for its topology and attack"),
+    "horizon": (DEFAULT_HORIZON, int, "episode length in steps, one recovery action per step"),
+    "nodes": (DEMO_NODES, int, f"swarm size of the generated topology (>= {MIN_NODES}; ignored with --topology)"),
+    "topology": ("", str, "a .json or .graphml swarm to use for every episode instead of generated ones"),
+    "episodes": (1, int, "number of episodes before exiting; 0 runs until interrupted"),
+    "mode": ("lockstep", str, "lockstep: each step waits for its action; realtime: a fixed-rate timer"),
+    "rate": (10.0, float, "steps per second in realtime mode"),
+    "action_timeout": (2.0, float, "lockstep: seconds to wait for the action of a step before a no-op (missed)"),
+    "wait_policy": (30.0, float, "seconds to wait for a policy before an episode, then exit with status 1; 0: do not wait"),
+}
+
+
+METAVARS = {"scenario": "NAME", "damage": "RATIO", "seed": "S", "horizon": "T", "nodes": "N", "topology": "FILE",
+            "episodes": "N", "rate": "HZ", "action_timeout": "SECONDS", "wait_policy": "SECONDS"}  # fmt: skip
+
+
+class ConfigError(ValueError):
+    """A setting that cannot be used; the message names it."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    scenario: str
+    damage: float
+    seed: int
+    horizon: int
+    nodes: int
+    topology: str
+    episodes: int
+    mode: str
+    rate: float
+    action_timeout: float
+    wait_policy: float
+    topology_file: Topology | None = None  # loaded from `topology`
+
+    @classmethod
+    def from_values(cls, values: dict) -> "SimConfig":
+        """Coerce and check every setting (from options or parameters); ConfigError if one is bad."""
+        v = {name: _coerce(name, values.get(name, SETTINGS[name][0])) for name in SETTINGS}
+        v["scenario"] = v["scenario"].strip().upper()
+        v["mode"] = v["mode"].strip().lower()
+        try:
+            validate_scenario(v["scenario"], v["damage"])
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        for name, minimum in (("seed", 0), ("horizon", 1), ("nodes", MIN_NODES), ("episodes", 0)):
+            if v[name] < minimum:
+                raise ConfigError(f"{name} must be at least {minimum}, got {v[name]}")
+        if v["mode"] not in MODES:
+            raise ConfigError(f"unknown mode {v['mode']!r}: choose {' or '.join(MODES)}")
+        for name in ("rate", "action_timeout"):
+            if not v[name] > 0:
+                raise ConfigError(f"{name} must be positive, got {v[name]}")
+        if v["wait_policy"] < 0:
+            raise ConfigError(f"wait_policy must be 0 (do not wait) or positive, got {v['wait_policy']}")
+        loaded = None
+        if v["topology"]:
+            try:
+                loaded = topology_io.load(v["topology"])
+            except topology_io.TopologyError as exc:
+                raise ConfigError(f"topology: {exc}") from None
+            except OSError as exc:
+                raise ConfigError(f"topology: cannot read {v['topology']}: {exc.strerror or exc}") from None
+        return cls(**v, topology_file=loaded)
+
+    def spec(self, k: int) -> EpisodeSpec:
+        """Episode k: seed + k, and the topology file or generate(nodes, seed + k) (as aus-eval)."""
+        seed = self.seed + k
+        topology = self.topology_file if self.topology_file is not None else generate(self.nodes, seed)
+        return EpisodeSpec(topology, self.scenario, self.damage, seed, self.horizon)
+
+
+def _coerce(name: str, value):
+    kind = SETTINGS[name][1]
+    if value is None:
+        value = SETTINGS[name][0]
+    if kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{name} must be a string, got {value!r}")
+        return value
+    if isinstance(value, bool):
+        raise ConfigError(f"{name} must be a number, got {value!r}")
+    if isinstance(value, str):
+        try:
+            value = float(value) if kind is float else int(value)
+        except ValueError:
+            raise ConfigError(f"{name} must be {'a number' if kind is float else 'an integer'}, got {value!r}") from None
+    if kind is int:
+        if isinstance(value, float) and not value.is_integer():
+            raise ConfigError(f"{name} must be an integer, got {value!r}")
+        return int(value)
+    value = float(value)
+    if not math.isfinite(value):
+        raise ConfigError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+def _percentiles(values_ms: list[float]) -> tuple[float | None, float | None]:
+    """(p50, p99) in ms, rounded to microseconds; None when there are no samples."""
+    if not values_ms:
+        return None, None
+    p50, p99 = np.percentile(values_ms, [50, 99]).tolist()
+    return round(p50, 3), round(p99, 3)
+
+
+def option_name(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
+    """The simulator's options (shared by aus-sim and aus-run); dests are the setting names."""
+    group = parser.add_argument_group("simulator")
+    for name, (default, kind, text) in SETTINGS.items():
+        shown = "none" if default == "" else default
+        extra = {"choices": MODES} if name == "mode" else {}
+        metavar = None if extra else METAVARS[name]
+        group.add_argument(option_name(name), dest=name, type=kind, default=default, metavar=metavar,
+                           help=f"{text} (default: {shown})", **extra)  # fmt: skip
+
+
+def settings_of(args: argparse.Namespace) -> dict:
+    return {name: getattr(args, name) for name in SETTINGS}
+
+
+def emit_summary(summary: EpisodeSummary) -> None:
+    """The JSON line of one episode, on stdout."""
+    print(json.dumps(codecs.summary_dict(summary)), flush=True)
+
+
+@dataclass(frozen=True)
+class StepEvent:
+    """What happened in one step (for progress displays)."""
+
+    episode: int
+    report: StepReport
+    action: RecoveryAction | None  # None: missed
+    f0: int
+    horizon: int
+    names: tuple[str, ...]
+
+
+class SimulatorNode(Node):
+    """Runs episodes of `Episode` over ROS topics (see the module docstring).
+
+    `ready` (optional) returns None when extra subscribers (e.g. an in-process recorder)
+    are there, or a text saying what is still missing; `on_step` and `on_episode` are
+    called after each step and each finished episode (summary, episode).
+    """
+
+    def __init__(
+        self,
+        settings: dict | None = None,
+        *,
+        ready: Callable[[], str | None] | None = None,
+        on_step: Callable[[StepEvent], None] | None = None,
+        on_episode: Callable[[EpisodeSummary, Episode], None] | None = None,
+        node_name: str = "aus_sim",
+        **kwargs,
+    ):
+        super().__init__(node_name, **kwargs)
+        settings = {**{k: d for k, (d, _, _) in SETTINGS.items()}, **(settings or {})}
+        values = {}
+        for name, (_, _, text) in SETTINGS.items():
+            descriptor = ParameterDescriptor(description=text, read_only=True, dynamic_typing=True)
+            values[name] = self.declare_parameter(name, settings[name], descriptor).value
+        self.config = SimConfig.from_values(values)  # ConfigError: the caller exits with 2
+        self._ready, self._on_step, self._on_episode = ready, on_step, on_episode
+
+        self.pubs = {
+            name: self.create_publisher(topics.TOPICS[name].msg_type, name, topics.TOPICS[name].qos)
+            for name in (topics.GRAPH, topics.FAILURES, topics.METRICS, topics.EPISODE)
+        }
+        action = topics.TOPICS[topics.ACTION]
+        self.action_sub = self.create_subscription(action.msg_type, action.name, self._on_action, action.qos)
+
+        c = self.config
+        self.lockstep = c.mode == "lockstep"
+        self.done = Future()
+        self.exit_code: int | None = None
+        self.k = 0  # index and id of the current (or next) episode
+        self.episode: Episode | None = None
+        self.spec: EpisodeSpec | None = None
+        self.running = False
+        self._last_final: tuple[int, int] | None = None  # (episode, horizon + 1): the answer to a final graph
+        self._pending: RecoveryAction | None = None  # realtime: the action for the next tick
+        self._graph_sent_ns = 0
+        self._reset_counters()
+        self._wait_timer = self.create_timer(0.1, self._check_ready, autostart=False)
+        period = c.action_timeout if self.lockstep else 1.0 / c.rate
+        self._step_timer = self.create_timer(period, self._on_step_timer, autostart=False)
+        self._begin_waiting(check_now=False)  # the first check runs in the executor
+
+    # ----- episodes -------------------------------------------------------------------
+    def spec_for(self, episode: int) -> EpisodeSpec | None:
+        """The spec of episode `episode` if it is the current one (for an in-process policy)."""
+        return self.spec if self.spec is not None and episode == self.k else None
+
+    def _reset_counters(self) -> None:
+        self.missed = self.stale = self.malformed = 0
+        self.latencies_ms: list[float] = []  # graph published -> action received, per accepted action
+        self.decisions_ms: list[float] = []  # the policy's own decision time (the action's latency_ns)
+        self.policy_name = ""
+
+    def _begin_waiting(self, check_now: bool = True) -> None:
+        self._wait_since = time.monotonic()
+        self._wait_reported = None
+        self._wait_timer.reset()
+        if check_now:
+            self._check_ready()
+
+    def _not_ready(self) -> str | None:
+        if self.config.wait_policy == 0:
+            return None
+        if self.pubs[topics.GRAPH].get_subscription_count() < 1:
+            return f"no subscriber matched on {topics.GRAPH}"
+        if self.action_sub.get_publisher_count() < 1:
+            return f"no publisher matched on {topics.ACTION}"
+        return self._ready() if self._ready is not None else None
+
+    def _check_ready(self) -> None:
+        if self.done.done() or self.running:
+            self._wait_timer.cancel()
+            return
+        reason = self._not_ready()
+        if reason is None:
+            self._wait_timer.cancel()
+            self._start_episode()
+            return
+        waited = time.monotonic() - self._wait_since
+        if self._wait_reported is None or waited - self._wait_reported >= 5.0:
+            limit = self.config.wait_policy
+            self.get_logger().info(f"waiting for a policy before episode {self.k}: {reason} ({waited:.0f} of {limit:g} s)")
+            self._wait_reported = waited
+        if waited > self.config.wait_policy:
+            self.get_logger().error(
+                f"no policy within {self.config.wait_policy:g} s ({reason}); start one, e.g. `aus-policy --policy greedy` "
+                "with the same ROS_DOMAIN_ID, or raise --wait-policy"
+            )
+            self._complete(1)
+
+    def _start_episode(self) -> None:
+        c = self.config
+        self.spec = c.spec(self.k)
+        self.episode = Episode(self.spec)
+        self._pending = None
+        self.running = True
+        self._started = time.monotonic()
+        self.get_logger().info(
+            f"episode {self.k}: {c.scenario} at {100 * c.damage:g} % damage, seed {self.spec.seed}, "
+            f"{self.spec.topology.n_nodes} nodes, horizon {c.horizon}, {c.mode}"
+            + (f" at {c.rate:g} Hz" if not self.lockstep else f", action timeout {c.action_timeout:g} s")
+        )
+        self._publish_step(None)
+        self._step_timer.reset()
+
+    def _publish_step(self, report: StepReport | None) -> None:
+        """Failures (if any), metrics and graph of the current step, in the protocol's order (step 0: the graph)."""
+        ep, k = self.episode, self.k
+        stamp = self.get_clock().now().nanoseconds
+        if report is not None and len(report.removed):
+            names, cause = self.spec.topology.names, f"attack {self.spec.scenario}"
+            failures = tuple(Failure(int(v), names[v], cause) for v in report.removed.tolist())
+            self.pubs[topics.FAILURES].publish(codecs.encode_failures(FailureBatch(k, ep.t, stamp, failures)))
+        if report is not None:  # step 0 is the graph alone (protocol item 1); f_0 rides on every metrics message
+            metrics = StepMetrics(k, ep.t, stamp, float(ep.trace[-1]), float(ep.f0), float(ep.resilience_so_far()))
+            self.pubs[topics.METRICS].publish(codecs.encode_metrics(metrics))
+        graph = codecs.encode_graph(snapshot_of(ep.state, k, stamp))
+        self._graph_sent_ns = time.perf_counter_ns()
+        self.pubs[topics.GRAPH].publish(graph)
+
+    def _on_action(self, msg) -> None:
+        try:
+            action = codecs.decode_action(msg)
+        except codecs.DecodeError as exc:
+            self.malformed += 1
+            self.get_logger().warning(f"malformed action dropped: {exc}", throttle_duration_sec=1.0)
+            return
+        if not self.running or action.episode != self.k or action.step != self.episode.t + 1 or self._pending is not None:
+            if (action.episode, action.step) == self._last_final:
+                return  # the answer to the graph at the horizon: expected, nothing to do
+            self.stale += 1
+            now = f"episode {self.k} step {self.episode.t + 1}" if self.running else "no running episode"
+            self.get_logger().info(
+                f"stale action dropped: episode {action.episode} step {action.step} ({now})", throttle_duration_sec=1.0
+            )
+            return
+        self.latencies_ms.append((time.perf_counter_ns() - self._graph_sent_ns) / 1e6)
+        self.decisions_ms.append(action.latency_ns / 1e6)
+        if self.lockstep:
+            self._advance(action)
+        else:
+            self._pending = action
+
+    def _on_step_timer(self) -> None:
+        if not self.running:
+            self._step_timer.cancel()
+            return
+        action, self._pending = self._pending, None
+        if action is None:
+            self.missed += 1
+            why = f"within {self.config.action_timeout:g} s" if self.lockstep else "by the tick"
+            self.get_logger().warning(
+                f"episode {self.k}: no action for step {self.episode.t + 1} {why}: no-op (missed)", throttle_duration_sec=1.0
+            )
+        self._advance(action)
+
+    def _advance(self, action: RecoveryAction | None) -> None:
+        ep = self.episode
+        if action is not None:
+            self.policy_name = action.policy
+        report = ep.step(None if action is None else action.as_action())
+        if report.outcome is not None and not report.outcome.applied:
+            self.get_logger().warning(
+                f"episode {self.k} step {report.t}: action ({action.v}, {action.u}) from {action.policy!r} rejected: "
+                f"{report.outcome.reason}",
+                throttle_duration_sec=1.0,
+            )
+        self._publish_step(report)
+        if self._on_step is not None:
+            self._on_step(StepEvent(self.k, report, action, ep.f0, self.spec.horizon, self.spec.topology.names))
+        if report.done:
+            self._finish_episode()
+        elif self.lockstep:
+            self._step_timer.reset()
+
+    def _finish_episode(self) -> None:
+        self._step_timer.cancel()
+        self.running = False
+        ep, spec = self.episode, self.spec
+        result = ep.result()
+        latency, decision = _percentiles(self.latencies_ms), _percentiles(self.decisions_ms)
+        extra = {
+            "actions_stale": self.stale,
+            "restored": bool(result.restored),
+            "latency_p50_ms": latency[0],
+            "latency_p99_ms": latency[1],
+            "decision_p50_ms": decision[0],
+            "decision_p99_ms": decision[1],
+            "policy": self.policy_name,
+            "noops": ep.counts.noops,
+            "f0": result.f0,
+            "fmin": result.fmin,
+            "t_restored": result.t_restored,
+            "nodes": spec.topology.n_nodes,
+            "horizon": spec.horizon,
+            "mode": self.config.mode,
+            "wall_s": round(time.monotonic() - self._started, 3),
+            "first_rejection": ep.counts.rejections[0] if ep.counts.rejections else None,
+        }
+        summary = EpisodeSummary(
+            episode=self.k, scenario=spec.scenario, damage=spec.damage, seed=spec.seed, R=result.R, R_auc=result.R_auc,
+            steps=ep.t, actions_applied=ep.counts.applied, actions_rejected=ep.counts.rejected,
+            actions_missed=self.missed, messages_malformed=self.malformed, extra=extra,
+        )  # fmt: skip
+        self.pubs[topics.EPISODE].publish(codecs.encode_summary(summary))
+        if self._on_episode is not None:
+            self._on_episode(summary, ep)
+        self.get_logger().info(
+            f"episode {self.k} done: R {result.R:.4f}, R_auc {result.R_auc:.4f}, applied {ep.counts.applied}, "
+            f"rejected {ep.counts.rejected}, missed {self.missed}, stale {self.stale}, malformed {self.malformed}"
+        )
+        self._last_final = (self.k, spec.horizon + 1)
+        self._reset_counters()  # what arrives between episodes counts for the next one
+        self.k += 1
+        if self.config.episodes and self.k >= self.config.episodes:
+            self._complete(0)
+        else:
+            self._begin_waiting()
+
+    def _complete(self, code: int) -> None:
+        self._wait_timer.cancel()
+        self._step_timer.cancel()
+        self.running = False
+        self.exit_code = code
+        if not self.done.done():
+            self.done.set_result(code)
+
+    def describe_position(self) -> str:
+        if self.running:
+            return f"episode {self.k} at step {self.episode.t} of {self.spec.horizon}"
+        return f"before episode {self.k}"
+
+    def close(self, ack_timeout: float = 1.0) -> None:
+        """Stop the timers and give remote subscribers a moment to acknowledge the last messages."""
+        self._wait_timer.cancel()
+        self._step_timer.cancel()
+        if rclpy.ok(context=self.context):
+            for pub in self.pubs.values():
+                if pub.get_subscription_count():
+                    pub.wait_for_all_acked(Duration(seconds=ack_timeout))
+
+
+# ----- command line -----------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="The AUS swarm simulator as a ROS 2 node: publishes /aus/graph, /aus/failures, /aus/metrics and "
+        "/aus/episode, applies the recovery actions of /aus/action.",
+        epilog="Every simulator option is also a read-only ROS parameter (underscores), e.g. "
+        "`aus-sim --ros-args -p scenario:=SA -p action_timeout:=1.0`; a -p value wins over the option. "
+        "One JSON line per episode goes to stdout, logs to stderr. Exit status: 0 done, 1 no policy "
+        "within --wait-policy, 2 bad settings, 130 interrupted.",
+    )
+    add_sim_arguments(parser)
+    add_executor_argument(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    own, full = split_argv(PROG, sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(own)
+    try:
+        rclpy.init(args=full)
+    except Exception as exc:  # a malformed --ros-args section
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    node = None
+    try:
+        try:
+            node = SimulatorNode(settings_of(args), on_episode=lambda summary, _: emit_summary(summary))
+        except ConfigError as exc:
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return 2
+        executor = make_executor(args.executor)
+        executor.add_node(node)
+        if not spin_until(executor, node.done):
+            print(f"{PROG}: interrupted {node.describe_position()}", file=sys.stderr)
+            return 130
+        return node.exit_code
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

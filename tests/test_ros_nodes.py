@@ -1,0 +1,340 @@
+"""The ROS shell: aus-sim, aus-policy and aus-run over real topics (Fast DDS), each on a private domain.
+
+Multi-process tests start the entry points of this venv with a private ROS_DOMAIN_ID and
+wait for what they need (matched endpoints, a log line, a process exit) with timeouts;
+subprocesses are killed in `finally`. In-process test nodes use their own rclpy Context.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rclpy.context import Context  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from std_msgs.msg import UInt8MultiArray  # noqa: E402
+
+from aus_msgs_py import codecs, topics  # noqa: E402
+from aus_msgs_py.messages import NO_NODE, RecoveryAction  # noqa: E402
+from aus_policy.policy_node import PolicyNode  # noqa: E402
+from aus_policy.registry import make_policy  # noqa: E402
+from aus_sim.attacks import plan_attack  # noqa: E402
+from aus_sim.episode import Episode, EpisodeSpec  # noqa: E402
+from aus_sim.model import NodeState  # noqa: E402
+from aus_sim.snapshot import snapshot_of  # noqa: E402
+from aus_sim.swarm import SwarmState  # noqa: E402
+from aus_sim.topology import generate  # noqa: E402
+
+BIN = Path(sys.executable).parent
+NODES, HORIZON, SEED = 60, 15, 1_000_000
+SMALL = ["--nodes", str(NODES), "--horizon", str(HORIZON), "--seed", str(SEED), "--scenario", "MA", "--damage", "0.5"]
+TIMEOUT = 60.0
+
+
+# ----- helpers ------------------------------------------------------------------------------
+def private_domain() -> int:
+    return random.SystemRandom().randint(100, 200)
+
+
+def ros_env(domain: int, tmp_path: Path) -> dict:
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_LOG_DIR=str(tmp_path / "ros_log"), PYTHONUNBUFFERED="1")
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    return env
+
+
+class Proc:
+    """A subprocess with stdout and stderr in files; `text()` reads them back."""
+
+    def __init__(self, name: str, argv: list[str], env: dict, tmp_path: Path):
+        self.name = name
+        self.out_path, self.err_path = tmp_path / f"{name}.out", tmp_path / f"{name}.err"
+        with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
+            self.popen = subprocess.Popen([str(BIN / argv[0]), *argv[1:]], stdout=out, stderr=err, env=env)
+
+    def stdout(self) -> str:
+        return self.out_path.read_text()
+
+    def stderr(self) -> str:
+        return self.err_path.read_text()
+
+    def wait(self, timeout: float = TIMEOUT) -> int:
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{self.name} did not finish within {timeout:g} s; stderr:\n{self.stderr()[-3000:]}")
+
+    def stop(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGINT)
+            try:
+                self.popen.wait(5)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(5)
+
+    def summaries(self) -> list[dict]:
+        return [json.loads(line) for line in self.stdout().splitlines() if line.startswith("{")]
+
+
+@contextmanager
+def processes():
+    started: list[Proc] = []
+    try:
+        yield started
+    finally:
+        for proc in started:
+            proc.stop()
+
+
+def wait_until(predicate, timeout: float, what: str, spin=None) -> None:
+    """Poll `predicate` (spinning `spin` if given) until it holds, or fail saying `what`."""
+    end = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > end:
+            pytest.fail(f"timed out after {timeout:g} s waiting for {what}")
+        if spin is not None:
+            spin.spin_once(timeout_sec=0.05)
+        else:
+            time.sleep(0.05)
+
+
+@contextmanager
+def ros_node(domain: int, name: str):
+    """An in-process node (and executor) on its own context and domain."""
+    context = Context()
+    rclpy.init(context=context, domain_id=domain)
+    node = Node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        yield node, executor
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def core_R(policy: str = "greedy", nodes: int = NODES, horizon: int = HORIZON, seed: int = SEED, scenario="MA", damage=0.5):
+    """The pure-core episode: Episode + make_policy, no ROS."""
+    spec = EpisodeSpec(generate(nodes, seed), scenario, damage, seed, horizon)
+    agent = make_policy(policy, seed=seed)
+    agent.reset(spec)
+    episode = Episode(spec)
+    while not episode.done:
+        episode.step(agent.act(episode.state))
+    return episode.result().R
+
+
+def action_msg(episode: int, step: int, v: int = NO_NODE, u: int = NO_NODE, **changes) -> DiagnosticArray:
+    msg = codecs.encode_action(RecoveryAction(episode, step, 0, v, u, "test", 0))
+    for kv in msg.status[0].values:
+        if kv.key in changes:
+            kv.value = str(changes[kv.key])
+    return msg
+
+
+# ----- (a) two processes == in-process runner == pure core -----------------------------------
+def test_two_processes_match_runner_and_core(tmp_path):
+    expected = core_R()
+    two, one = private_domain(), private_domain()
+    with processes() as procs:
+        procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], ros_env(two, tmp_path), tmp_path))
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", *SMALL], ros_env(two, tmp_path), tmp_path))
+        argv = ["aus-run", "--quiet", *SMALL, "--record", str(tmp_path / "bags"), "--out", str(tmp_path)]
+        procs.append(run := Proc("run", argv, ros_env(one, tmp_path), tmp_path))
+        assert sim.wait() == 0, sim.stderr()
+        assert run.wait() == 0, run.stderr()
+    [two_proc], [in_proc] = sim.summaries(), run.summaries()
+    for row in (two_proc, in_proc):
+        assert row["steps"] == HORIZON and row["actions_missed"] == 0 and row["messages_malformed"] == 0, row
+        assert row["policy"] == "greedy" and row["actions_rejected"] == 0 and row["actions_stale"] == 0, row
+        assert row["latency_p50_ms"] is not None and row["latency_p99_ms"] >= row["latency_p50_ms"], row
+    assert two_proc["R"] == in_proc["R"] == expected
+    assert two_proc["R_auc"] == in_proc["R_auc"]
+    assert (tmp_path / "performance.png").stat().st_size > 0
+    bag = tmp_path / "bags" / "episode_0000"
+    assert (bag / "metadata.yaml").exists() and f"bag  {bag}" in run.stderr(), run.stderr()
+    assert f"R {expected:.4f}" in run.stderr() and "plot" in run.stderr()
+
+
+# ----- (b) a policy that joins late ------------------------------------------------------------
+def test_simulator_waits_for_a_late_policy(tmp_path):
+    env = ros_env(private_domain(), tmp_path)
+    with processes() as procs:
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--wait-policy", "40", *SMALL], env, tmp_path))
+        wait_until(lambda: "waiting for a policy" in sim.stderr(), 20, "the simulator's 'waiting for a policy' log line")
+        assert sim.popen.poll() is None, "the simulator must wait for a policy, not finish"
+        procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], env, tmp_path))
+        assert sim.wait() == 0, sim.stderr()
+    [row] = sim.summaries()
+    assert row["actions_missed"] == 0 and row["R"] == core_R()
+
+
+def test_no_policy_bad_settings_and_offline_policy_exit_with_an_error(tmp_path):
+    env = ros_env(private_domain(), tmp_path)
+    cases = {
+        "nopolicy": (["aus-sim", "--wait-policy", "0.5", *SMALL], 1, "no policy within"),
+        "damage": (["aus-sim", "--damage", "1.5"], 2, "damage ratio must be in [0, 1]"),
+        "param": (["aus-sim", "--ros-args", "-p", "scenario:=XX"], 2, "unknown scenario 'XX'"),
+        "ga": (["aus-policy", "--policy", "ga"], 2, "not supported live"),
+        "topology": (["aus-run", "--topology", str(tmp_path / "missing.json")], 2, "cannot read"),
+    }
+    with processes() as procs:
+        started = {name: Proc(name, argv, env, tmp_path) for name, (argv, _, _) in cases.items()}
+        procs.extend(started.values())
+        for name, (_, status, text) in cases.items():
+            assert started[name].wait() == status, started[name].stderr()
+            assert text in started[name].stderr(), started[name].stderr()
+
+
+# ----- (c) garbage on /aus/action ---------------------------------------------------------------
+def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
+    """The test node is the (bad) policy: 3 malformed messages, then one action per step.
+
+    At step 3 it sends an infeasible action (v is active, not failed) and a stale one
+    (another episode); otherwise no-ops. Counts are exact: one publisher, reliable, in order.
+    """
+    domain = private_domain()
+    infeasible_step = 3
+    with processes() as procs, ros_node(domain, "bad_policy") as (node, executor):
+        graph, action = topics.TOPICS[topics.GRAPH], topics.TOPICS[topics.ACTION]
+        pub = node.create_publisher(action.msg_type, action.name, action.qos)
+        snapshots = []
+        node.create_subscription(graph.msg_type, graph.name, lambda m: snapshots.append(codecs.decode_graph(m)), graph.qos)
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--action-timeout", "30", *SMALL], ros_env(domain, tmp_path), tmp_path))
+        wait_until(lambda: pub.get_subscription_count() >= 1, 20, "the simulator's /aus/action subscription", executor)
+        answered = 0
+        while sim.popen.poll() is None and answered < HORIZON:
+            wait_until(lambda: snapshots or sim.popen.poll() is not None, 20, f"graph snapshot {answered}", executor)
+            if not snapshots:
+                break
+            s = snapshots.pop(0)
+            pub.publish(DiagnosticArray())  # default-constructed: no status at all
+            pub.publish(action_msg(s.episode, s.step + 1, schema=99))  # another schema version
+            pub.publish(action_msg(s.episode, s.step + 1, v="abc"))  # not an integer
+            if s.step + 1 == infeasible_step:
+                active = int(np.flatnonzero(s.node_state == NodeState.ACTIVE)[0])
+                pub.publish(action_msg(s.episode + 7, s.step + 1))  # stale: another episode
+                pub.publish(action_msg(s.episode, s.step + 1, v=active, u=active))  # infeasible
+            else:
+                pub.publish(action_msg(s.episode, s.step + 1))  # a no-op
+            answered += 1
+        assert sim.wait() == 0, sim.stderr()
+    [row] = sim.summaries()
+    assert row["steps"] == HORIZON and row["actions_missed"] == 0, row
+    assert row["messages_malformed"] == 3 * HORIZON, row
+    assert row["actions_rejected"] == 1 and row["actions_applied"] == 0 and row["actions_stale"] == 1, row
+    assert "not failed" in row["first_rejection"], row
+    assert "malformed action dropped" in sim.stderr() and "rejected" in sim.stderr()
+
+
+# ----- (d) malformed graph messages do not stop the policy --------------------------------------
+def test_policy_keeps_serving_after_a_malformed_graph(tmp_path):
+    domain = private_domain()
+    env = ros_env(domain, tmp_path)
+    with processes() as procs:
+        procs.append(policy := Proc("policy", ["aus-policy", "--policy", "greedy"], env, tmp_path))
+        with ros_node(domain, "garbage_graph") as (node, executor):
+            graph = topics.TOPICS[topics.GRAPH]
+            pub = node.create_publisher(graph.msg_type, graph.name, graph.qos)
+            pub.publish(UInt8MultiArray())  # latched: the policy gets it when it matches
+            wait_until(lambda: "malformed graph snapshot dropped" in policy.stderr(), 30,
+                       "the policy's 'malformed graph snapshot dropped' warning", executor)  # fmt: skip
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", *SMALL], env, tmp_path))
+        assert sim.wait() == 0, sim.stderr()
+        assert policy.popen.poll() is None, f"the policy died: {policy.stderr()[-2000:]}"
+        policy.stop()
+        assert "1 malformed message(s) dropped" in policy.stderr(), policy.stderr()
+    [row] = sim.summaries()
+    assert row["actions_missed"] == 0 and row["R"] == core_R()
+
+
+# ----- (e) a burst of failures in one step --------------------------------------------------------
+def test_every_failure_of_a_burst_is_received(tmp_path):
+    """MA at 75 % damage on 1,000 nodes: about 60 failures per step, all in one batch each."""
+    domain, nodes, damage, horizon, seed = private_domain(), 1000, 0.75, 12, SEED + 7
+    plan = plan_attack(generate(nodes, seed), "MA", damage, seed)
+    expected = {int(s): sorted(plan.removed_at(int(s)).tolist()) for s in np.unique(plan.steps)}
+    with processes() as procs, ros_node(domain, "listener") as (node, executor):
+        graph, failures, action = (topics.TOPICS[t] for t in (topics.GRAPH, topics.FAILURES, topics.ACTION))
+        batches, snapshots = [], []
+        node.create_subscription(failures.msg_type, failures.name, lambda m: batches.append(codecs.decode_failures(m)), failures.qos)
+        node.create_subscription(graph.msg_type, graph.name, lambda m: snapshots.append(codecs.decode_graph(m)), graph.qos)
+        pub = node.create_publisher(action.msg_type, action.name, action.qos)
+        argv = ["aus-sim", "--episodes", "1", "--nodes", str(nodes), "--scenario", "MA", "--damage", str(damage),
+                "--horizon", str(horizon), "--seed", str(seed), "--action-timeout", "30"]  # fmt: skip
+        procs.append(sim := Proc("sim", argv, ros_env(domain, tmp_path), tmp_path))
+        wait_until(lambda: pub.get_subscription_count() >= 1 and node.count_publishers(failures.name) >= 1, 20,
+                   "the simulator's /aus/action subscription and /aus/failures publisher", executor)  # fmt: skip
+        answered = 0
+        while answered < horizon:  # a no-op policy: answer every snapshot
+            wait_until(lambda: snapshots or sim.popen.poll() is not None, 20, f"graph snapshot {answered}", executor)
+            if not snapshots:
+                break
+            s = snapshots.pop(0)
+            pub.publish(action_msg(s.episode, s.step + 1))
+            answered += 1
+        assert sim.wait() == 0, sim.stderr()
+        wait_until(lambda: len(batches) >= len(expected), 10, f"{len(expected)} failure batches", executor)
+    received = {b.step: sorted(f.node for f in b.failures) for b in batches}
+    assert received == expected
+    assert max(len(v) for v in expected.values()) >= 50
+    assert {f.cause for b in batches for f in b.failures} == {"attack MA"}
+    [row] = sim.summaries()
+    assert row["actions_missed"] == 0 and row["steps"] == horizon
+
+
+# ----- in process: late join through transient local, duplicates, garbage ------------------------
+def test_policy_node_answers_a_latched_graph_once_and_survives_garbage(tmp_path):
+    domain = private_domain()
+    topology = generate(NODES, SEED)
+    state = SwarmState(topology)
+    with ros_node(domain, "fake_sim") as (node, executor):
+        graph, action = topics.TOPICS[topics.GRAPH], topics.TOPICS[topics.ACTION]
+        answers = []
+        node.create_subscription(action.msg_type, action.name, lambda m: answers.append(codecs.decode_action(m)), action.qos)
+        pub = node.create_publisher(graph.msg_type, graph.name, graph.qos)
+        pub.publish(codecs.encode_graph(snapshot_of(state, 4, 1)))  # before the policy exists
+        policy = PolicyNode("mdn", 0, context=node.context)
+        executor.add_node(policy)
+        wait_until(lambda: len(answers) == 1, 20, "the late policy's answer to the latched graph", executor)
+        assert (answers[0].episode, answers[0].step, answers[0].policy) == (4, 1, "mdn") and answers[0].is_noop
+        pub.publish(codecs.encode_graph(snapshot_of(state, 4, 2)))  # the same step again: a duplicate
+        wait_until(lambda: policy.duplicates == 1, 20, "the duplicate to be seen and ignored", executor)
+        pub.publish(UInt8MultiArray())  # garbage (the graph topic keeps one sample: one at a time)
+        wait_until(lambda: policy.malformed == 1, 20, "the garbage to be counted", executor)
+        state.t = 1
+        state.fail([int(np.flatnonzero(topology.node_state == NodeState.ACTIVE)[0])])
+        pub.publish(codecs.encode_graph(snapshot_of(state, 4, 3)))
+        wait_until(lambda: len(answers) == 2, 20, "the answer to step 1", executor)
+        assert len(answers) == 2 and answers[1].step == 2
+        expected = make_policy("mdn").act(state)
+        assert answers[1].as_action() == expected and answers[1].latency_ns > 0
+        executor.remove_node(policy)
+        policy.destroy_node()
+
+
+def test_realtime_mode_completes(tmp_path):
+    env = ros_env(private_domain(), tmp_path)
+    with processes() as procs:
+        argv = ["aus-run", "--quiet", "--mode", "realtime", "--rate", "20", "--policy", "mdn", *SMALL, "--out", str(tmp_path)]
+        procs.append(run := Proc("run", argv, env, tmp_path))
+        assert run.wait() == 0, run.stderr()
+    [row] = run.summaries()
+    assert row["mode"] == "realtime" and row["steps"] == HORIZON
+    assert row["actions_applied"] + row["actions_rejected"] + row["noops"] == HORIZON
+    assert row["wall_s"] >= (HORIZON - 1) / 20
