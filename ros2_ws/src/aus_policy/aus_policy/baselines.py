@@ -44,14 +44,10 @@ def best_pair(pv: np.ndarray, pu: np.ndarray, *keys: np.ndarray) -> Action:
 def lookahead(state: SwarmState) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Every feasible action with Greedy's key: (pv, pu, gain in f, links restored).
 
-    One batched `state.previews` per failed node, so one transfer simulation per action.
+    One vectorised `state.previews_of` over all feasible pairs.
     """
-    parts = [state.previews(v) for v in state.feasible().nodes.tolist()]
-    if not parts:
-        empty = np.empty(0, np.int64)
-        return empty, empty, empty, empty
-    pv = np.concatenate([np.full(len(p.u), v) for v, p in zip(state.feasible().nodes.tolist(), parts)])
-    return pv, *(np.concatenate([getattr(p, name) for p in parts]) for name in ("u", "gain", "links"))
+    p = state.previews_of(*state.feasible_pairs())
+    return p.v, p.u, p.gain, p.links
 
 
 def episode_rng(seed: int, spec: EpisodeSpec, stream: str) -> np.random.Generator:
@@ -133,10 +129,10 @@ class MaxDegreeNode(OnlinePolicy):
 class Greedy(OnlinePolicy):
     """Greedy: one-step lookahead on the capped performance f (the CARCI of CGPPO).
 
-    Every feasible action is previewed once (`lookahead`: batched previews per failed
-    node) and the largest gain in f wins; ties go to the most links restored, then to the
+    Every feasible action is previewed once (`lookahead`: one vectorised preview of all
+    feasible pairs) and the largest gain in f wins; ties go to the most links restored, then to the
     lowest (v, u). No-op when no action gains (gain <= 0). Its cost grows with the number
-    of feasible actions: about 15 ms a decision under MA-50 at 185 nodes.
+    of feasible actions: about 4 ms a decision under MA-50 at 185 nodes.
     """
 
     name = "greedy"

@@ -34,6 +34,7 @@ from .topology import Topology, slot_degrees
 
 ACTIVE, FAILED, STANDBY = NodeState.ACTIVE, NodeState.FAILED, NodeState.STANDBY
 DENSE_MAX_NODES = 500  # typed adjacency blocks are dense below this size: faster than scipy there
+PREVIEW_CHUNK = 4096  # pairs previewed per vectorised batch (bounds memory at large sizes)
 
 # For each node type, the loop edge types of its predecessors and successors on the
 # operation loop T->S->D->I->T, with the node's side of each: (edge type, side).
@@ -74,8 +75,9 @@ class Preview:
 
 @dataclass(frozen=True)
 class Previews:
-    """`Preview` fields as arrays over candidates `u` of one failed node."""
+    """`Preview` fields as arrays over pairs (v, u)."""
 
+    v: np.ndarray
     u: np.ndarray
     links: np.ndarray
     loop_links: np.ndarray
@@ -83,12 +85,6 @@ class Previews:
     new_loops: np.ndarray
     metapath: np.ndarray
     replacement: np.ndarray
-
-
-def _runs(sorted_keys: np.ndarray):
-    """(start, stop) of each run of equal values in a sorted array."""
-    starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]) if len(sorted_keys) else np.empty(0, int)
-    return zip(starts.tolist(), np.r_[starts[1:], len(sorted_keys)].tolist())
 
 
 @dataclass(frozen=True)
@@ -337,7 +333,7 @@ class SwarmState:
 
     def preview(self, v: int, u: int) -> Preview:
         """Links restored, change in f and meta-path completion of (v, u), without applying it."""
-        p = self.previews(v, np.array([u]))
+        p = self.previews_of(np.array([v]), np.array([u]))
         return Preview(
             links=int(p.links[0]),
             loop_links=int(p.loop_links[0]),
@@ -348,83 +344,120 @@ class SwarmState:
         )
 
     def previews(self, v: int, candidates: np.ndarray | None = None) -> "Previews":
-        """`preview` of (v, u) for many u at once (default: v's feasible candidates).
-
-        Vectorised over candidates: the transfer of `plan_transfer` (links in the
-        documented order, u's capacity consumed per slot), the loops through u before
-        and after (`metrics.loops_through`), and the capped change in f.
-        """
+        """`preview` of (v, u) for many u (default: v's feasible candidates)."""
         us = self.feasible().candidates(v) if candidates is None else np.asarray(candidates, np.int64)
-        _, rv, peers, sides, etypes = self.orphans()
-        mine = np.flatnonzero(rv == v)
-        mine = mine[np.lexsort((peers[mine], sides[mine], etypes[mine]))]
-        p, side, e = peers[mine], sides[mine], etypes[mine]
-        spare = self.spare()
-        u_slot = 2 * e + side
-        eligible = (spare[p, 2 * e + (1 - side)] > 0)[:, None] & (p[:, None] != us[None, :])
-        column = np.full(self.n_nodes, -1, np.int64)
-        column[us] = np.arange(len(us))
-        links, holders = self._excluded(p, side, e)
-        cols = column[holders]
-        eligible[links[cols >= 0], cols[cols >= 0]] = False
-        # Links of one slot are contiguous (sorted by type, then side): rank them per candidate.
-        rank = np.cumsum(eligible, axis=0)
-        starts = np.flatnonzero(np.r_[True, u_slot[1:] != u_slot[:-1]])
-        offset = np.vstack([np.zeros((1, len(us)), np.int64), rank[starts[1:] - 1]])
-        rank -= np.repeat(offset, np.diff(np.r_[starts, len(u_slot)]), axis=0)
-        taken = eligible & (rank <= spare[us][:, u_slot].T)
+        return self.previews_of(np.full(len(us), v, np.int64), us)
 
-        node_type = NodeType(self.node_type[v])
-        dense = self.dense_blocks()
-        u_pos = self.position[us]
-        old, new = [], []
-        for et, et_side in _LOOP_NEIGHBOURS[node_type]:
-            a, b = EDGE_TYPES[et]
-            block = dense[(int(a), int(b))]
-            before = block[:, u_pos].T if et_side == IN else block[u_pos]
-            rows = np.flatnonzero((e == et) & (side == et_side))
-            after = before.copy()
-            after[:, self.position[p[rows]]] |= taken[rows].T
-            old.append(before)
-            new.append(after)
-        blocks = self.loop_blocks()
-        delta = metrics.loops_through(node_type, u_pos, *new, blocks) - metrics.loops_through(node_type, u_pos, *old, blocks)
+    def previews_of(self, pv: np.ndarray, pu: np.ndarray) -> "Previews":
+        """`preview` of many pairs (v, u) at once, vectorised (in chunks of PREVIEW_CHUNK pairs).
 
-        loops, share = self.loops(), self.share[self.members[NodeType.T]]
-        new_share = np.broadcast_to(share, delta.shape).copy()
-        if node_type == NodeType.T:  # the mission load moves with the links
-            new_share[np.arange(len(us)), u_pos] += share[self.position[v]]
-            new_share[:, self.position[v]] = 0
-        gain = np.minimum(loops + delta, new_share).sum(axis=1) - np.minimum(loops, share).sum()
-        new_loops = delta.sum(axis=1)
-        return Previews(
-            u=us,
-            links=taken.sum(axis=0),
-            loop_links=taken[np.isin(e, (TS, SD, DI, IT))].sum(axis=0),
-            gain=gain.astype(np.int64),
-            new_loops=new_loops,
-            metapath=(new_loops > 0) | self._completes_other_metapath(node_type, u_pos, p, e, side, taken),
-            replacement=self.state[us] == STANDBY,
-        )
+        The same transfer as `plan_transfer` (links in the documented order, u's capacity
+        consumed per slot), the loops through u before and after (`metrics.loops_through`)
+        and the capped change in f.
+        """
+        pv, pu = np.asarray(pv, np.int64), np.asarray(pu, np.int64)
+        chunks = [self._previews_chunk(pv[k : k + PREVIEW_CHUNK], pu[k : k + PREVIEW_CHUNK]) for k in range(0, len(pv), PREVIEW_CHUNK)]
+        if not chunks:
+            chunks = [self._previews_chunk(pv, pu)]
+        return Previews(*(np.concatenate([getattr(c, f) for c in chunks]) for f in Previews.__dataclass_fields__))
 
-    def _completes_other_metapath(self, node_type, u_pos, p, e, side, taken) -> np.ndarray:
-        """Per candidate: a P2, P3 or P4 instance through a restored link (P1 is new loops)."""
-        out = taken[np.isin(e, (SS, DD))].any(axis=0)
+    def _orphan_links(self):
+        """Orphaned links sorted by (v, edge type, v's side, peer), with per-link facts."""
+
+        def compute():
+            _, v, p, side, e = self.orphans()
+            order = np.lexsort((p, side, e, v))
+            v, p, side, e = v[order], p[order], side[order], e[order]
+            peer_ok = self.spare()[p, 2 * e + (1 - side)] > 0
+            links, holders = self._excluded(p, side, e)
+            excluded = np.unique(links * self.n_nodes + holders)
+            return v, p, side, e, peer_ok, excluded
+
+        return self._cached("orphan_links", compute)
+
+    def _previews_chunk(self, pv: np.ndarray, pu: np.ndarray) -> "Previews":
+        n = self.n_nodes
+        v, p, side, e, peer_ok, excluded = self._orphan_links()
+        # One entry per (pair, orphaned link of the pair's v), grouped by pair in link order.
+        lo, hi = np.searchsorted(v, pv, "left"), np.searchsorted(v, pv, "right")
+        counts = hi - lo
+        pair = np.repeat(np.arange(len(pv)), counts)
+        link = np.repeat(lo, counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
+        u = pu[pair]
+        key = link * n + u
+        at = np.searchsorted(excluded, key)
+        is_excluded = (at < len(excluded)) & (excluded[np.minimum(at, len(excluded) - 1)] == key) if len(excluded) else np.zeros(len(key), bool)
+        eligible = peer_ok[link] & (p[link] != u) & ~is_excluded
+        # u takes the eligible links of each slot in order, up to its spare capacity there.
+        slot = 2 * e[link] + side[link]
+        rank = np.cumsum(eligible)
+        new_group = np.r_[True, (pair[1:] != pair[:-1]) | (slot[1:] != slot[:-1])]
+        group = np.cumsum(new_group) - 1
+        rank -= np.r_[0, rank][np.flatnonzero(new_group)][group]
+        taken = eligible & (rank <= self.spare()[u, slot])
+
+        def per_pair(mask):
+            return np.bincount(pair[mask], minlength=len(pv))
+
+        links = per_pair(taken)
+        loop_links = per_pair(taken & np.isin(e[link], (TS, SD, DI, IT)))
+        gain = np.zeros(len(pv), np.int64)
+        new_loops = np.zeros(len(pv), np.int64)
+        metapath = per_pair(taken & np.isin(e[link], (SS, DD))) > 0
+        t_ids = self.members[NodeType.T]
+        loops, share = self.loops(), self.share[t_ids]
+        blocks, dense = self.loop_blocks(), self.dense_blocks()
+        for node_type in NodeType:
+            rows = np.flatnonzero(self.node_type[pv] == node_type)
+            if len(rows) == 0:
+                continue
+            row_of = np.full(len(pv), -1)
+            row_of[rows] = np.arange(len(rows))
+            u_pos = self.position[pu[rows]]
+            old, new = [], []
+            for et, et_side in _LOOP_NEIGHBOURS[node_type]:
+                a, b = EDGE_TYPES[et]
+                block = dense[(int(a), int(b))]
+                before = block[:, u_pos].T if et_side == IN else block[u_pos]
+                after = before.copy()
+                gained = taken & (e[link] == et) & (side[link] == et_side)
+                after[row_of[pair[gained]], self.position[p[link[gained]]]] = True
+                old.append(before)
+                new.append(after)
+            delta = metrics.loops_through(node_type, u_pos, *new, blocks) - metrics.loops_through(node_type, u_pos, *old, blocks)
+            new_share = np.broadcast_to(share, delta.shape).copy()
+            if node_type == NodeType.T:  # the mission load moves with the links
+                v_pos = self.position[pv[rows]]
+                k = np.arange(len(rows))
+                new_share[k, u_pos] += share[v_pos]
+                new_share[k, v_pos] = 0
+            gain[rows] = np.minimum(loops + delta, new_share).sum(axis=1) - np.minimum(loops, share).sum()
+            new_loops[rows] = delta.sum(axis=1)
+            metapath[rows] |= delta.sum(axis=1) > 0
+            metapath[rows] |= self._closes_feedback_chain(node_type, u_pos, pair, link, taken, row_of, len(rows))
+        return Previews(pv, pu, links, loop_links, gain, new_loops, metapath, self.state[pu] == STANDBY)
+
+    def _closes_feedback_chain(self, node_type, u_pos, pair, link, taken, row_of, n_rows) -> np.ndarray:
+        """Per pair of one type: a restored S->D or D->S link closes an S->D->S chain (P4)."""
+        _, p, _, e, _, _ = self._orphan_links()
         dense = self.dense_blocks()
         S, D = int(NodeType.S), int(NodeType.D)
         sd, ds = dense[(S, D)], dense[(D, S)]
-        gets_report, gets_feedback = taken[e == SD].any(axis=0), taken[e == DS].any(axis=0)
+        mine = taken & (row_of[pair] >= 0)
+        report, feedback = mine & (e[link] == SD), mine & (e[link] == DS)
+        gets_report = np.bincount(row_of[pair[report]], minlength=n_rows) > 0
+        gets_feedback = np.bincount(row_of[pair[feedback]], minlength=n_rows) > 0
         if node_type == NodeType.D:  # s -> u -> s' with a restored end
             has_in = gets_report | sd[:, u_pos].any(axis=0)
             has_out = gets_feedback | ds[u_pos].any(axis=1)
-            out |= (gets_report & has_out) | (gets_feedback & has_in)
-        elif node_type == NodeType.S:  # u -> d -> s' or s' -> d -> u through a restored link
-            closes = np.zeros(len(p), bool)
-            report, feedback = e == SD, e == DS
-            closes[report] = ds[self.position[p[report]]].any(axis=1)
-            closes[feedback] = sd[:, self.position[p[feedback]]].any(axis=0)
-            out |= (taken & closes[:, None]).any(axis=0)
-        return out
+            return (gets_report & has_out) | (gets_feedback & has_in)
+        if node_type == NodeType.S:  # u -> d -> s' or s' -> d -> u through a restored link
+            closes_report = report.copy()
+            closes_report[report] = ds[self.position[p[link[report]]]].any(axis=1)
+            closes_feedback = feedback.copy()
+            closes_feedback[feedback] = sd[:, self.position[p[link[feedback]]]].any(axis=0)
+            return np.bincount(row_of[pair[closes_report | closes_feedback]], minlength=n_rows) > 0
+        return np.zeros(n_rows, bool)
 
     # ----- all feasible actions ---------------------------------------------------
     def feasible(self) -> "FeasibleSet":
@@ -484,11 +517,8 @@ class SwarmState:
         return np.concatenate(rows), np.concatenate(nodes).astype(np.int64)
 
     def metapath_mask(self, pv: np.ndarray, pu: np.ndarray) -> np.ndarray:
-        """For pairs sorted by v: does the action complete at least one meta-path instance?"""
-        out = np.zeros(len(pv), bool)
-        for start, stop in _runs(pv):
-            out[start:stop] = self.previews(int(pv[start]), pu[start:stop]).metapath
-        return out
+        """For pairs (v, u): does the action complete at least one meta-path instance?"""
+        return self.previews_of(pv, pu).metapath
 
 
 @dataclass(frozen=True, eq=False)
