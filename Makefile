@@ -11,7 +11,7 @@ OUT ?= runs
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
 	@echo "make test    set up if needed, then run the whole test suite (the CI gate)"
-	@echo "make bench   environment-step and message-codec benchmarks (median, p99) -> $(OUT)/bench"
+	@echo "make bench   env step, message codecs and two-process step latency (median, p99) -> $(OUT)/bench"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds -> $(OUT)/eval"
 	@echo "make run     the main job: one live episode (aus-run, Greedy, MA at 50 %), recorded -> $(OUT)/demo-*"
 
@@ -34,6 +34,7 @@ test-fast: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_env.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_codecs.py --out $(OUT)/bench
+	$(BIN)/python benchmarks/bench_latency.py --out $(OUT)/bench
 
 eval: $(STAMP)
 	$(BIN)/aus-eval --policies sr,rn,mdn,greedy,kcom,ga --scenarios SA,DA,IA,MA --damage 0.25,0.5,0.75 --seeds 10 --out $(OUT)/eval

@@ -153,7 +153,8 @@ def test_two_processes_match_runner_and_core(tmp_path):
     two, one = private_domain(), private_domain()
     with processes() as procs:
         procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], ros_env(two, tmp_path), tmp_path))
-        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", *SMALL], ros_env(two, tmp_path), tmp_path))
+        latency_log = tmp_path / "latency.csv"
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--latency-log", str(latency_log), *SMALL], ros_env(two, tmp_path), tmp_path))
         argv = ["aus-run", "--quiet", *SMALL, "--record", str(tmp_path / "bags"), "--out", str(tmp_path)]
         procs.append(run := Proc("run", argv, ros_env(one, tmp_path), tmp_path))
         assert sim.wait() == 0, sim.stderr()
@@ -165,6 +166,8 @@ def test_two_processes_match_runner_and_core(tmp_path):
         assert row["latency_p50_ms"] is not None and row["latency_p99_ms"] >= row["latency_p50_ms"], row
     assert two_proc["R"] == in_proc["R"] == expected
     assert two_proc["R_auc"] == in_proc["R_auc"]
+    latencies = latency_log.read_text().splitlines()
+    assert latencies[0] == "episode,policy,nodes,latency_ms,decision_ms" and len(latencies) == 1 + HORIZON
     assert (tmp_path / "performance.png").stat().st_size > 0
     bag = tmp_path / "bags" / "episode_0000"
     assert (bag / "metadata.yaml").exists() and f"bag  {bag}" in run.stderr(), run.stderr()

@@ -41,6 +41,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import rclpy
@@ -78,11 +79,13 @@ SETTINGS: dict[str, tuple[object, type, str]] = {
     "rate": (10.0, float, "steps per second in realtime mode"),
     "action_timeout": (2.0, float, "lockstep: seconds to wait for the action of a step before a no-op (missed)"),
     "wait_policy": (30.0, float, "seconds to wait for a policy before an episode, then exit with status 1; 0: do not wait"),
+    "latency_log": ("", str, "append every step's end-to-end latency and decision time (ms) to this CSV file"),
 }
 
 
 METAVARS = {"scenario": "NAME", "damage": "RATIO", "seed": "S", "horizon": "T", "nodes": "N", "topology": "FILE",
-            "episodes": "N", "rate": "HZ", "action_timeout": "SECONDS", "wait_policy": "SECONDS"}  # fmt: skip
+            "episodes": "N", "rate": "HZ", "action_timeout": "SECONDS", "wait_policy": "SECONDS",
+            "latency_log": "FILE"}  # fmt: skip
 
 
 class ConfigError(ValueError):
@@ -102,6 +105,7 @@ class SimConfig:
     rate: float
     action_timeout: float
     wait_policy: float
+    latency_log: str
     topology_file: Topology | None = None  # loaded from `topology`
 
     @classmethod
@@ -394,6 +398,15 @@ class SimulatorNode(Node):
         elif self.lockstep:
             self._step_timer.reset()
 
+    def _append_latencies(self, path: str) -> None:
+        """One CSV row per accepted action of this episode: episode, latency_ms, decision_ms."""
+        new = not Path(path).exists()
+        with open(path, "a") as out:
+            if new:
+                out.write("episode,policy,nodes,latency_ms,decision_ms\n")
+            n = self.spec.topology.n_nodes
+            out.writelines(f"{self.k},{self.policy_name},{n},{a:.4f},{d:.4f}\n" for a, d in zip(self.latencies_ms, self.decisions_ms))
+
     def _finish_episode(self) -> None:
         self._step_timer.cancel()
         self.running = False
@@ -424,6 +437,8 @@ class SimulatorNode(Node):
             actions_missed=self.missed, messages_malformed=self.malformed, extra=extra,
         )  # fmt: skip
         self.pubs[topics.EPISODE].publish(codecs.encode_summary(summary))
+        if self.config.latency_log:
+            self._append_latencies(self.config.latency_log)
         if self._on_episode is not None:
             self._on_episode(summary, ep)
         self.get_logger().info(

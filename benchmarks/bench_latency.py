@@ -1,0 +1,82 @@
+"""End-to-end step latency over DDS: simulator and policy in two processes.
+
+For each swarm size and policy, `aus-policy` and `aus-sim --mode lockstep` run as separate
+processes on a private ROS_DOMAIN_ID; the simulator logs, per step, the time from
+publishing the graph of step s to receiving the action for step s + 1
+(`--latency-log`), and the policy's own decision time carried in the action. The
+report gives p50 and p99 of both and of their difference (our transport and message
+overhead: encode, DDS both ways, decode, state rebuild), over at least `--steps` steps.
+
+    python benchmarks/bench_latency.py --sizes 185,1000 --policies greedy,mdn --out runs/bench
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import random
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+BIN = Path(sys.executable).parent
+
+
+def run_pair(nodes: int, policy: str, episodes: int, log: Path, domain: int) -> None:
+    env = {**os.environ, "ROS_DOMAIN_ID": str(domain)}
+    policy_proc = subprocess.Popen([str(BIN / "aus-policy"), "--policy", policy], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        sim = [str(BIN / "aus-sim"), "--mode", "lockstep", "--nodes", str(nodes), "--scenario", "MA", "--damage", "0.5",
+               "--episodes", str(episodes), "--latency-log", str(log), "--action-timeout", "30"]  # fmt: skip
+        subprocess.run(sim, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=3600)
+    finally:
+        policy_proc.terminate()
+        policy_proc.wait(timeout=10)
+
+
+def percentiles(values) -> tuple[float, float]:
+    return float(np.percentile(values, 50)), float(np.percentile(values, 99))
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", default="185,1000")
+    parser.add_argument("--policies", default="greedy,mdn")
+    parser.add_argument("--steps", type=int, default=1000, help="at least this many steps per (size, policy)")
+    parser.add_argument("--out", type=Path, default=Path("runs/bench"))
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    episodes = -(-args.steps // 50)  # the default horizon is 50 steps
+    rows = []
+    for nodes in (int(s) for s in args.sizes.split(",")):
+        for policy in args.policies.split(","):
+            log = args.out / f"latency-{nodes}-{policy}.csv"
+            log.unlink(missing_ok=True)
+            print(f"{nodes} nodes, {policy}: {episodes} episodes ...", flush=True)
+            run_pair(nodes, policy, episodes, log, domain=random.randint(120, 220))
+            samples = list(csv.DictReader(log.open()))
+            total = np.array([float(r["latency_ms"]) for r in samples])
+            decision = np.array([float(r["decision_ms"]) for r in samples])
+            row = {"nodes": nodes, "policy": policy, "steps": len(samples)}
+            for name, values in (("e2e", total), ("decision", decision), ("overhead", total - decision)):
+                row[f"{name}_p50_ms"], row[f"{name}_p99_ms"] = percentiles(values)
+            rows.append(row)
+    lines = [
+        "| nodes | policy | steps | end-to-end p50 / p99 ms | decision p50 / p99 ms | overhead (e2e - decision) p50 / p99 ms |",
+        "|---:|---|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        cells = [f"{r[f'{k}_p50_ms']:.2f} / {r[f'{k}_p99_ms']:.2f}" for k in ("e2e", "decision", "overhead")]
+        lines.append(f"| {r['nodes']} | {r['policy']} | {r['steps']} | " + " | ".join(cells) + " |")
+    (args.out / "bench_latency.json").write_text(json.dumps(rows, indent=2))
+    (args.out / "bench_latency.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"\nwrote {args.out / 'bench_latency.md'}")
+
+
+if __name__ == "__main__":
+    main()
