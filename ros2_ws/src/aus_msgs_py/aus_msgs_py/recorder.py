@@ -1,0 +1,199 @@
+"""`aus-record --out DIR`: record every AUS topic, raw, into one rosbag2 (MCAP) bag per episode.
+
+Layout: DIR/episode_0003/{episode_0003.mcap, metadata.yaml}, one bag per episode (a name
+already taken gets a suffix: episode_0003_1). Why one bag per episode rather than one bag
+with boundaries: the episode is the unit of training (the student samples episodes and
+Algorithm 1 replaces a quarter of the episode buffer), so a bag is a training sample to
+copy, delete or replace as a file; each bag is closed, and so readable by any rosbag2 tool,
+about a second after its episode ends, so a trainer can consume finished episodes while
+recording goes on; and a crash costs at most the episodes in flight.
+
+Routing. The episode id is read from each message (the diagnostic and string messages are
+tiny; the graph decodes in about 1 ms at 10,000 nodes). DDS does not order messages across
+topics (the last graph of an episode can arrive after its summary), so:
+- a message goes to the open bag of its episode; the bags of the two latest episodes stay open;
+- a graph of step 0 for an episode whose bag already holds a graph starts a new bag (a
+  restarted simulator reuses episode ids);
+- a bag is closed GRACE_S after its summary, or when a third episode starts;
+- a message of no open episode (a summary of an unseen episode, as the latched
+  /aus/episode delivers at start; a straggler of a closed one; a message that does not
+  decode) goes to DIR/stragglers, so nothing received is lost.
+The log time of a message is its receive time. Subscriptions take each topic's reliability
+and durability (transient local: the current graph and recent summaries arrive at start)
+with a history of at least MIN_DEPTH, so a busy recorder does not lose messages to keep-last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from rclpy.signals import SignalHandlerOptions
+
+from . import bag
+from .codecs import DecodeError
+from .messages import EpisodeSummary, GraphSnapshot
+from .shell import spin_until, split_ros_args, stop_on_signals
+from .topics import TOPICS
+
+PROG = "aus-record"
+MIN_DEPTH = 100
+
+
+def record_qos(qos: QoSProfile) -> QoSProfile:
+    """The topic's QoS with a history deep enough for a recorder."""
+    return QoSProfile(history=qos.history, depth=max(qos.depth, MIN_DEPTH), reliability=qos.reliability, durability=qos.durability)
+
+
+@dataclass
+class _OpenBag:
+    writer: bag.BagWriter
+    has_graph: bool = False
+    summary_at: float | None = None  # monotonic time its summary was written
+
+
+class RecorderNode(Node):
+    """Subscribes (raw) to every topic of `topics.TOPICS` and writes one bag per episode under out_dir.
+
+    Embedded in another process (aus-run): call `drain(executor)` once the work is done
+    to take messages already delivered, and `close()` in `finally`. A KeyboardInterrupt
+    raised inside a write can cut that one record (the reader then recovers the bag up to
+    it); `shell.stop_on_signals` avoids that, as `main` does.
+    """
+
+    GRACE_S = 1.0
+    MAX_OPEN = 2
+
+    def __init__(self, out_dir: Path, node_name: str = "aus_recorder", **node_options):
+        super().__init__(node_name, **node_options)
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.received = 0
+        self.bags: list[Path] = []  # every bag started, in order
+        self._open: dict[int, _OpenBag] = {}
+        self._done: set[int] = set()
+        self._stragglers: bag.BagWriter | None = None
+        self._closed = False
+        for topic in TOPICS.values():
+            self.create_subscription(topic.msg_type, topic.name, partial(self._on_message, topic.name), record_qos(topic.qos), raw=True)
+        self._timer = self.create_timer(0.25, self._close_finished)
+
+    def _on_message(self, topic: str, data: bytes) -> None:
+        if self._closed:
+            return
+        self._writer_for(topic, data).write(topic, data, self.get_clock().now().nanoseconds)
+        self.received += 1
+
+    def _writer_for(self, topic: str, data: bytes) -> bag.BagWriter:
+        try:
+            obj = bag.decode(topic, data)
+        except DecodeError as error:
+            self.get_logger().warning(f"recording a message that does not decode in stragglers: {error}", throttle_duration_sec=1.0)
+            return self._straggler_bag()
+        episode, entry = obj.episode, self._open.get(obj.episode)
+        graph = isinstance(obj, GraphSnapshot)
+        first_graph = graph and obj.step == 0
+        if entry is not None and not (first_graph and entry.has_graph):
+            pass  # the open bag of its episode
+        elif first_graph or not (isinstance(obj, EpisodeSummary) or episode in self._done):
+            entry = self._start(episode)  # a new episode, or a restarted one
+        else:
+            return self._straggler_bag()
+        entry.has_graph |= graph
+        if isinstance(obj, EpisodeSummary):
+            entry.summary_at = time.monotonic()
+        return entry.writer
+
+    def _new_bag(self, name: str) -> bag.BagWriter:
+        path, k = self.out_dir / name, 0
+        while path.exists():
+            k += 1
+            path = self.out_dir / f"{name}_{k}"
+        self.bags.append(path)
+        self.get_logger().info(f"recording into {path}")
+        return bag.BagWriter(path).open()
+
+    def _start(self, episode: int) -> _OpenBag:
+        if episode in self._open:
+            self._close(episode)
+        while len(self._open) >= self.MAX_OPEN:
+            self._close(next(iter(self._open)))
+        entry = self._open[episode] = _OpenBag(self._new_bag(f"episode_{episode:04d}"))
+        return entry
+
+    def _straggler_bag(self) -> bag.BagWriter:
+        if self._stragglers is None:
+            self._stragglers = self._new_bag("stragglers")
+        return self._stragglers
+
+    def _close(self, episode: int) -> None:
+        entry = self._open.pop(episode)
+        entry.writer.close()
+        self._done.add(episode)
+        self.get_logger().info(f"closed {entry.writer.path} ({entry.writer.count} messages)")
+
+    def _close_finished(self) -> None:
+        now = time.monotonic()
+        for episode, entry in list(self._open.items()):
+            if entry.summary_at is not None and now - entry.summary_at >= self.GRACE_S:
+                self._close(episode)
+
+    def drain(self, executor, quiet_s: float = 0.1, limit_s: float = 2.0) -> None:
+        """Spin until no message arrived for quiet_s (at most limit_s): take what is already delivered."""
+        self._timer.cancel()
+        deadline = time.monotonic() + limit_s
+        while time.monotonic() < deadline and executor.context.ok():
+            before, started = self.received, time.monotonic()
+            executor.spin_once(timeout_sec=quiet_s)
+            if self.received == before and time.monotonic() - started >= 0.9 * quiet_s:
+                break
+
+    def close(self) -> None:
+        """Close every bag (idempotent); messages arriving afterwards are ignored."""
+        self._closed = True
+        self._timer.cancel()
+        for episode in list(self._open):
+            self._close(episode)
+        if self._stragglers is not None:
+            self._stragglers.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ros_argv, args = split_ros_args(argv, PROG)
+    parser = argparse.ArgumentParser(prog=PROG, description="Record every AUS topic into one rosbag2 (MCAP) bag per episode: DIR/episode_NNNN.")
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory for the bags (created if missing)")
+    options = parser.parse_args(args)
+    stop = stop_on_signals()
+    rclpy.init(args=ros_argv, signal_handler_options=SignalHandlerOptions.NO)
+    recorder = None
+    try:
+        recorder = RecorderNode(options.out)
+        executor = SingleThreadedExecutor()
+        executor.add_node(recorder)
+        print(f"{PROG}: recording {', '.join(TOPICS)} into {options.out.resolve()}/episode_NNNN (Ctrl-C to stop)", flush=True)
+        spin_until(executor, stop)
+        recorder.drain(executor)
+    except OSError as error:
+        print(f"{PROG}: error: {error}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if recorder is not None:
+            recorder.close()
+            print(f"{PROG}: {recorder.received} messages in {len(recorder.bags)} bag(s) under {options.out}", flush=True)
+            recorder.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

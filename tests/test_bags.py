@@ -1,0 +1,220 @@
+"""Episode bags: write/read round trip, damaged bags, the recorder under signals, record -> replay -> same actions."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.duration import Duration
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from rosbags.highlevel import AnyReader
+from rosbags.interfaces import QosDurability
+from rosbags.typesys import Stores, get_typestore
+
+from aus_msgs_py import codecs
+from aus_msgs_py.bag import BagError, BagWarning, read_episodes, write_episode
+from aus_msgs_py.recorder import record_qos
+from aus_msgs_py.messages import NO_NODE, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, RecoveryAction, StepMetrics
+from aus_msgs_py.topics import ACTION, GRAPH, METRICS, TOPICS
+from aus_policy.registry import make_policy
+from aus_sim.episode import Episode, EpisodeSpec
+from aus_sim.snapshot import snapshot_of
+from aus_sim.topology import generate
+
+BIN = Path(sys.executable).parent
+_DOMAINS = iter(range(100 + os.getpid() % 60 * 2, 232))  # private ROS_DOMAIN_IDs for this test process
+
+
+def core_episode(nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_700_000_000_000_000_000, dt=100_000_000):
+    """A Greedy episode from the core, as the step protocol publishes it (graph 0; action, failures, metrics, graph; summary)."""
+    topology = generate(nodes, seed)
+    spec = EpisodeSpec(topology, scenario, damage, seed)
+    run, policy = Episode(spec), make_policy("greedy")
+    policy.reset(spec)
+    out = [snapshot_of(run.state, episode, t0)]
+    while not run.done:
+        t, action = run.t + 1, policy.act(run.state)
+        v, u = action if action is not None else (NO_NODE, NO_NODE)
+        out.append(RecoveryAction(episode, t, t0 + t * dt, int(v), int(u), policy.name, 1000))
+        report = run.step(action)
+        if len(report.removed):
+            failures = tuple(Failure(int(n), topology.names[n], f"attack {scenario}") for n in report.removed)
+            out.append(FailureBatch(episode, t, t0 + t * dt + 1, failures))
+        out.append(StepMetrics(episode, t, t0 + t * dt + 2, float(report.f), float(run.f0), float(run.resilience_so_far())))
+        out.append(snapshot_of(run.state, episode, t0 + t * dt + 3))
+    r, c = run.result(), run.counts
+    out.append(EpisodeSummary(episode, scenario, damage, seed, r.R, r.R_auc, run.t, c.applied, c.rejected, 0, 0, {"policy": policy.name}))
+    return out
+
+
+@pytest.fixture(scope="module")
+def episode_messages():
+    return core_episode()
+
+
+@pytest.fixture(scope="module")
+def episode_bag(tmp_path_factory, episode_messages):
+    return write_episode(tmp_path_factory.mktemp("bags") / "episode_0000", episode_messages)
+
+
+def of_type(messages, kind):
+    return [m for m in messages if isinstance(m, kind)]
+
+
+# ----- writer and reader --------------------------------------------------------------------
+def test_round_trip_of_a_core_episode(episode_bag, episode_messages):
+    [record] = read_episodes(episode_bag)
+    assert record.complete and record.episode == 0
+    assert record.graphs == of_type(episode_messages, GraphSnapshot) and len(record.graphs) == 51
+    assert record.actions == of_type(episode_messages, RecoveryAction) and len(record.actions) == 50
+    assert record.failures == of_type(episode_messages, FailureBatch) and record.failures
+    assert record.metrics == of_type(episode_messages, StepMetrics)
+    assert record.summary == episode_messages[-1]
+    assert record.messages() == episode_messages  # protocol order restored
+
+    typestore = get_typestore(Stores.ROS2_JAZZY)  # any rosbag2 reader: rosbags' AnyReader, standard types
+    with AnyReader([episode_bag], default_typestore=typestore) as reader:
+        qos = {c.topic: c.ext.offered_qos_profiles[0] for c in reader.connections}
+        decoded = [TOPICS[c.topic].decode(reader.deserialize(raw, c.msgtype)) for c, _, raw in reader.messages()]
+    assert qos[GRAPH].durability == QosDurability.TRANSIENT_LOCAL and qos[GRAPH].depth == 1
+    assert decoded == episode_messages
+
+
+def test_cut_bag_is_recovered_or_refused(episode_bag, episode_messages, tmp_path):
+    bag = shutil.copytree(episode_bag, tmp_path / "cut")
+    mcap = bag / "episode_0000.mcap"
+    os.truncate(mcap, mcap.stat().st_size // 2)
+    with pytest.raises(BagError, match=r"episode_0000\.mcap: MCAP file truncated after (\d+) messages.*recovered \1 messages of 1 episode\(s\) \(last one incomplete\)"):
+        read_episodes(bag, strict=True)
+    with pytest.warns(BagWarning, match="truncated"):
+        episodes = read_episodes(bag)
+    [record] = episodes
+    assert episodes.damaged and record.damaged and not record.complete
+    graphs = of_type(episode_messages, GraphSnapshot)
+    assert 10 < len(record.graphs) < len(graphs) and record.graphs == graphs[: len(record.graphs)]
+
+
+def test_garbage_and_missing_metadata(episode_bag, tmp_path):
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(os.urandom(4096))
+    with pytest.raises(BagError, match=r"garbage\.mcap: not an MCAP file.*recovered 0 messages"):
+        read_episodes(garbage)
+    bag = shutil.copytree(episode_bag, tmp_path / "unclosed")
+    (bag / "metadata.yaml").unlink()
+    with pytest.raises(BagError, match="missing metadata.yaml"):
+        read_episodes(bag, strict=True)
+    with pytest.warns(BagWarning, match="missing metadata.yaml"):
+        [record] = read_episodes(bag)
+    assert record.damaged and record.complete_data
+
+
+# ----- live: recorder and replay ------------------------------------------------------------
+@contextmanager
+def ros_node(domain: int):
+    """An rclpy node of the test process on a private domain."""
+    context = Context()
+    rclpy.init(context=context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
+    node = Node("aus_test", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        yield node, executor
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def spin_until(executor, condition, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"timed out after {timeout_s} s waiting for {what}"
+        executor.spin_once(timeout_sec=0.05)
+
+
+class Command:
+    """An entry point of this venv as a subprocess on a private domain; its output goes to files."""
+
+    def __init__(self, argv, domain, tmp_path):
+        self.out, self.err = tmp_path / f"{argv[0]}.out", tmp_path / f"{argv[0]}.err"
+        env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_LOG_DIR": str(tmp_path / "ros_log"), "PYTHONUNBUFFERED": "1"}
+        with self.out.open("w") as out, self.err.open("w") as err:
+            self.process = subprocess.Popen([str(BIN / argv[0]), *argv[1:]], env=env, stdout=out, stderr=err)
+
+    def running(self) -> bool:
+        return self.process.poll() is None
+
+    def stop(self, sig=signal.SIGINT, timeout_s=20.0) -> int:
+        """Signal it (None: just wait), wait for it (killed after timeout_s) and return its exit code."""
+        if sig is not None and self.running():
+            self.process.send_signal(sig)
+        try:
+            return self.process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            return self.process.wait()
+
+    def output(self) -> str:
+        return f"{self.out.read_text()}\n{self.err.read_text()}"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_recorder_keeps_every_acknowledged_message(sig, episode_messages, tmp_path):
+    domain, out = next(_DOMAINS), tmp_path / "rec"
+    recorder = Command(["aus-record", "--out", str(out)], domain, tmp_path)
+    try:
+        with ros_node(domain) as (node, executor):
+            # the topics' QoS, with a writer history that keeps every message until it is acknowledged
+            pubs = {t: node.create_publisher(TOPICS[t].msg_type, t, record_qos(TOPICS[t].qos)) for t in (GRAPH, ACTION, METRICS)}
+            spin_until(executor, lambda: all(p.get_subscription_count() for p in pubs.values()), 20, "the recorder's subscriptions")
+            stream = [m for m in episode_messages if type(m) in (GraphSnapshot, RecoveryAction, StepMetrics)]
+            topic = {GraphSnapshot: GRAPH, RecoveryAction: ACTION, StepMetrics: METRICS}
+            for m in stream[:60]:
+                pubs[topic[type(m)]].publish(TOPICS[topic[type(m)]].encode(m))
+            assert all(p.wait_for_all_acked(Duration(seconds=20)) for p in pubs.values())
+            acked = [(topic[type(m)], m.step) for m in stream[:60]]
+            recorder.process.send_signal(sig)
+            for m in stream[60:]:  # mid-stream: the recorder may or may not get these
+                pubs[topic[type(m)]].publish(TOPICS[topic[type(m)]].encode(m))
+    finally:
+        rc = recorder.stop(sig)  # (the recorder takes a repeated signal like the first)
+    assert rc == 0, recorder.output()
+    assert "episode_NNNN" in recorder.out.read_text() and "1 bag(s)" in recorder.out.read_text()
+    with AnyReader([out / "episode_0000"], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        recorded = [(c.topic, TOPICS[c.topic].decode(reader.deserialize(raw, c.msgtype)).step) for c, _, raw in reader.messages()]
+    assert set(acked) <= set(recorded), f"lost: {sorted(set(acked) - set(recorded))}"
+    assert len(recorded) == len(set(recorded))
+
+
+def test_replay_lockstep_to_a_live_policy_gives_the_same_actions(episode_bag, tmp_path):
+    domain = next(_DOMAINS)
+    [record] = read_episodes(episode_bag)
+    policy = Command(["aus-policy", "--policy", "greedy"], domain, tmp_path)
+    replay = None
+    try:
+        with ros_node(domain) as (node, executor):
+            actions = []
+            sub = node.create_subscription(TOPICS[ACTION].msg_type, ACTION, lambda m: actions.append(codecs.decode_action(m)), TOPICS[ACTION].qos)
+            spin_until(executor, lambda: sub.get_publisher_count() > 0, 30, "the policy's /aus/action publisher")
+            replay = Command(["aus-replay", str(episode_bag), "--lockstep"], domain, tmp_path)
+            spin_until(executor, lambda: not replay.running(), 120, "aus-replay to finish")
+            spin_until(executor, lambda: len(actions) > len(record.actions), 10, "the policy's last action")
+        assert replay.stop(None) == 0, replay.output()
+        assert "0 step timeout(s)" in replay.out.read_text(), replay.output()
+    finally:
+        if replay is not None:
+            replay.stop(signal.SIGKILL, 5)
+        policy.stop()
+    expected = [(a.episode, a.step, a.v, a.u) for a in record.actions]
+    got = [(a.episode, a.step, a.v, a.u) for a in actions]
+    assert got[: len(expected)] == expected
+    assert got[len(expected) :] == [(0, 51, got[-1][2], got[-1][3])]  # the answer to the final graph
