@@ -41,7 +41,7 @@ from rclpy.signals import SignalHandlerOptions
 from . import bag
 from .codecs import DecodeError
 from .messages import EpisodeSummary, GraphSnapshot
-from .shell import spin_until, split_ros_args, stop_on_signals
+from .runtime import spin_until_stopped, split_argv, stop_on_signals
 from .topics import TOPICS
 
 PROG = "aus-record"
@@ -167,7 +167,7 @@ class RecorderNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ros_argv, args = split_ros_args(argv, PROG)
+    args, ros_argv = split_argv(PROG, sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog=PROG, description="Record every AUS topic into one rosbag2 (MCAP) bag per episode: DIR/episode_NNNN.")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory for the bags (created if missing)")
     options = parser.parse_args(args)
@@ -179,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
         executor = SingleThreadedExecutor()
         executor.add_node(recorder)
         print(f"{PROG}: recording {', '.join(TOPICS)} into {options.out.resolve()}/episode_NNNN (Ctrl-C to stop)", flush=True)
-        spin_until(executor, stop)
+        spin_until_stopped(executor, stop)
         recorder.drain(executor)
     except OSError as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)

@@ -34,7 +34,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProf
 from rclpy.signals import SignalHandlerOptions
 
 from . import bag, codecs
-from .shell import split_ros_args, stop_on_signals
+from .runtime import split_argv, stop_on_signals
 from .topics import ACTION, GRAPH, TOPICS
 
 PROG = "aus-replay"
@@ -193,7 +193,7 @@ def _load(path: str, strict: bool) -> bag.RawBag:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ros_argv, args = split_ros_args(argv, PROG)
+    args, ros_argv = split_argv(PROG, sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     options = parser.parse_args(args)
     if options.rate <= 0:

@@ -37,7 +37,7 @@ from rclpy.task import Future
 from aus_msgs_py import codecs, topics
 from aus_msgs_py.messages import NO_NODE, GraphSnapshot, RecoveryAction
 from aus_sim.episode import DEFAULT_HORIZON, EpisodeSpec
-from aus_sim.ros_runtime import add_executor_argument, make_executor, spin_until, split_argv
+from aus_msgs_py.runtime import add_executor_argument, make_executor, spin_until, split_argv
 from aus_sim.snapshot import state_of
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import Topology

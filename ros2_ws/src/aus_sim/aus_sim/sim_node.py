@@ -57,7 +57,7 @@ from . import topology_io
 from .attacks import SCENARIOS, validate_scenario
 from .cli import MIN_NODES
 from .episode import DEFAULT_HORIZON, Episode, EpisodeSpec, StepReport
-from .ros_runtime import add_executor_argument, make_executor, spin_until, split_argv
+from aus_msgs_py.runtime import add_executor_argument, make_executor, spin_until, split_argv
 from .seeds import EVAL_SEED_START
 from .snapshot import snapshot_of
 from .topology import DEMO_NODES, Topology, generate

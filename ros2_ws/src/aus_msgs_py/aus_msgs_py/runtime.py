@@ -1,4 +1,4 @@
-"""What every AUS node's `main` shares: ROS arguments, the executor, and how spinning ends.
+"""What every AUS command's `main` shares: ROS arguments, the executor, and how spinning ends.
 
 - `split_argv`: the command's own options (argparse) apart from `--ros-args ...`, which
   go to `rclpy.init` (so `--ros-args -p scenario:=SA` works with every command).
@@ -8,11 +8,15 @@
   Ctrl-C/SIGTERM (KeyboardInterrupt or ExternalShutdownException), never raises those.
 - `drain`: run pending callbacks for a short while (after the work is done, so that
   in-process subscribers such as a recorder receive the last messages).
+- `stop_on_signals` / `spin_until_stopped`: for the bag commands, which must never be
+  cut mid-write: SIGINT and SIGTERM only set a flag that the spin loop checks.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
+import threading
 import time
 from collections.abc import Sequence
 
@@ -70,3 +74,27 @@ def drain(executor, seconds: float = 0.3) -> None:
             executor.spin_once(timeout_sec=0.02)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+
+
+def stop_on_signals() -> threading.Event:
+    """An event that SIGINT and SIGTERM set (instead of KeyboardInterrupt, or death by SIGTERM).
+
+    The handler never raises, so a signal cannot cut a write in half: the command checks
+    the event between callbacks and closes its files in `finally`. Call from the main
+    thread, and pass `signal_handler_options=SignalHandlerOptions.NO` to `rclpy.init` so
+    rclpy does not shut the context down before the command has drained and closed.
+    """
+    stop = threading.Event()
+
+    def handler(signum, frame):
+        stop.set()
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, handler)
+    return stop
+
+
+def spin_until_stopped(executor, stop: threading.Event, period_s: float = 0.1) -> None:
+    """Spin until `stop` is set or the context shuts down (a signal is noticed within period_s)."""
+    while not stop.is_set() and executor.context.ok():
+        executor.spin_once(timeout_sec=period_s)
