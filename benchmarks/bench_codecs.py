@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from rclpy.serialization import deserialize_message, serialize_message
 
-from aus_msgs_py import codecs, topics
+from aus_msgs_py import topics
 from aus_msgs_py.messages import Failure, FailureBatch, RecoveryAction, StepMetrics
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of

@@ -5,17 +5,10 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-import rclpy
-from rclpy.context import Context
 from rclpy.duration import Duration
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from rosbags.highlevel import AnyReader
 from rosbags.interfaces import QosDurability
 from rosbags.typesys import Stores, get_typestore
@@ -29,9 +22,9 @@ from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
 from aus_sim.topology import generate
+from ros_helpers import private_domain, ros_env, ros_node, wait_until
 
 BIN = Path(sys.executable).parent
-_DOMAINS = iter(range(100 + os.getpid() % 60 * 2, 232))  # private ROS_DOMAIN_IDs for this test process
 
 
 def core_episode(nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_700_000_000_000_000_000, dt=100_000_000):
@@ -40,7 +33,7 @@ def core_episode(nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_70
     spec = EpisodeSpec(topology, scenario, damage, seed)
     run, policy = Episode(spec), make_policy("greedy")
     policy.reset(spec)
-    out = [snapshot_of(run.state, episode, t0)]
+    out = [snapshot_of(run.state, episode, t0, spec.horizon)]
     while not run.done:
         t, action = run.t + 1, policy.act(run.state)
         v, u = action if action is not None else (NO_NODE, NO_NODE)
@@ -50,7 +43,7 @@ def core_episode(nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_70
             failures = tuple(Failure(int(n), topology.names[n], f"attack {scenario}") for n in report.removed)
             out.append(FailureBatch(episode, t, t0 + t * dt + 1, failures))
         out.append(StepMetrics(episode, t, t0 + t * dt + 2, float(report.f), float(run.f0), float(run.resilience_so_far())))
-        out.append(snapshot_of(run.state, episode, t0 + t * dt + 3))
+        out.append(snapshot_of(run.state, episode, t0 + t * dt + 3, spec.horizon))
     r, c = run.result(), run.counts
     out.append(EpisodeSummary(episode, scenario, damage, seed, r.R, r.R_auc, run.t, c.applied, c.rejected, 0, 0, {"policy": policy.name}))
     return out
@@ -118,35 +111,12 @@ def test_garbage_and_missing_metadata(episode_bag, tmp_path):
 
 
 # ----- live: recorder and replay ------------------------------------------------------------
-@contextmanager
-def ros_node(domain: int):
-    """An rclpy node of the test process on a private domain."""
-    context = Context()
-    rclpy.init(context=context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
-    node = Node("aus_test", context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    try:
-        yield node, executor
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
-
-
-def spin_until(executor, condition, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline, f"timed out after {timeout_s} s waiting for {what}"
-        executor.spin_once(timeout_sec=0.05)
-
-
 class Command:
     """An entry point of this venv as a subprocess on a private domain; its output goes to files."""
 
     def __init__(self, argv, domain, tmp_path):
         self.out, self.err = tmp_path / f"{argv[0]}.out", tmp_path / f"{argv[0]}.err"
-        env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_LOG_DIR": str(tmp_path / "ros_log"), "PYTHONUNBUFFERED": "1"}
+        env = ros_env(domain, tmp_path)
         with self.out.open("w") as out, self.err.open("w") as err:
             self.process = subprocess.Popen([str(BIN / argv[0]), *argv[1:]], env=env, stdout=out, stderr=err)
 
@@ -169,13 +139,13 @@ class Command:
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_recorder_keeps_every_acknowledged_message(sig, episode_messages, tmp_path):
-    domain, out = next(_DOMAINS), tmp_path / "rec"
+    domain, out = private_domain(), tmp_path / "rec"
     recorder = Command(["aus-record", "--out", str(out)], domain, tmp_path)
     try:
         with ros_node(domain) as (node, executor):
             # the topics' QoS, with a writer history that keeps every message until it is acknowledged
             pubs = {t: node.create_publisher(TOPICS[t].msg_type, t, record_qos(TOPICS[t].qos)) for t in (GRAPH, ACTION, METRICS)}
-            spin_until(executor, lambda: all(p.get_subscription_count() for p in pubs.values()), 20, "the recorder's subscriptions")
+            wait_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 20, "the recorder's subscriptions", executor)
             stream = [m for m in episode_messages if type(m) in (GraphSnapshot, RecoveryAction, StepMetrics)]
             topic = {GraphSnapshot: GRAPH, RecoveryAction: ACTION, StepMetrics: METRICS}
             for m in stream[:60]:
@@ -196,7 +166,7 @@ def test_recorder_keeps_every_acknowledged_message(sig, episode_messages, tmp_pa
 
 
 def test_replay_lockstep_to_a_live_policy_gives_the_same_actions(episode_bag, tmp_path):
-    domain = next(_DOMAINS)
+    domain = private_domain()
     [record] = read_episodes(episode_bag)
     policy = Command(["aus-policy", "--policy", "greedy"], domain, tmp_path)
     replay = None
@@ -204,10 +174,10 @@ def test_replay_lockstep_to_a_live_policy_gives_the_same_actions(episode_bag, tm
         with ros_node(domain) as (node, executor):
             actions = []
             sub = node.create_subscription(TOPICS[ACTION].msg_type, ACTION, lambda m: actions.append(codecs.decode_action(m)), TOPICS[ACTION].qos)
-            spin_until(executor, lambda: sub.get_publisher_count() > 0, 30, "the policy's /aus/action publisher")
+            wait_until(lambda: sub.get_publisher_count() > 0, 30, "the policy's /aus/action publisher", executor)
             replay = Command(["aus-replay", str(episode_bag), "--lockstep"], domain, tmp_path)
-            spin_until(executor, lambda: not replay.running(), 120, "aus-replay to finish")
-            spin_until(executor, lambda: len(actions) > len(record.actions), 10, "the policy's last action")
+            wait_until(lambda: not replay.running(), 120, "aus-replay to finish", executor)
+            wait_until(lambda: len(actions) >= len(record.actions), 10, "the policy's last action", executor)
         assert replay.stop(None) == 0, replay.output()
         assert "0 step timeout(s)" in replay.out.read_text(), replay.output()
     finally:
@@ -216,5 +186,4 @@ def test_replay_lockstep_to_a_live_policy_gives_the_same_actions(episode_bag, tm
         policy.stop()
     expected = [(a.episode, a.step, a.v, a.u) for a in record.actions]
     got = [(a.episode, a.step, a.v, a.u) for a in actions]
-    assert got[: len(expected)] == expected
-    assert got[len(expected) :] == [(0, 51, got[-1][2], got[-1][3])]  # the answer to the final graph
+    assert got == expected  # and no answer to the final graph, at the horizon

@@ -8,12 +8,9 @@ subprocesses are killed in `finally`. In-process test nodes use their own rclpy 
 from __future__ import annotations
 
 import json
-import os
-import random
 import signal
 import subprocess
 import sys
-import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -23,9 +20,6 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.node import Node  # noqa: E402
 from std_msgs.msg import UInt8MultiArray  # noqa: E402
 
 from aus_msgs_py import codecs, topics  # noqa: E402
@@ -38,6 +32,7 @@ from aus_sim.model import NodeState  # noqa: E402
 from aus_sim.snapshot import snapshot_of  # noqa: E402
 from aus_sim.swarm import SwarmState  # noqa: E402
 from aus_sim.topology import generate  # noqa: E402
+from ros_helpers import private_domain, ros_env, ros_node, wait_until  # noqa: E402
 
 BIN = Path(sys.executable).parent
 NODES, HORIZON, SEED = 60, 15, 1_000_000
@@ -46,16 +41,6 @@ TIMEOUT = 60.0
 
 
 # ----- helpers ------------------------------------------------------------------------------
-def private_domain() -> int:
-    return random.SystemRandom().randint(100, 200)
-
-
-def ros_env(domain: int, tmp_path: Path) -> dict:
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_LOG_DIR=str(tmp_path / "ros_log"), PYTHONUNBUFFERED="1")
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    return env
-
-
 class Proc:
     """A subprocess with stdout and stderr in files; `text()` reads them back."""
 
@@ -98,34 +83,6 @@ def processes():
     finally:
         for proc in started:
             proc.stop()
-
-
-def wait_until(predicate, timeout: float, what: str, spin=None) -> None:
-    """Poll `predicate` (spinning `spin` if given) until it holds, or fail saying `what`."""
-    end = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > end:
-            pytest.fail(f"timed out after {timeout:g} s waiting for {what}")
-        if spin is not None:
-            spin.spin_once(timeout_sec=0.05)
-        else:
-            time.sleep(0.05)
-
-
-@contextmanager
-def ros_node(domain: int, name: str):
-    """An in-process node (and executor) on its own context and domain."""
-    context = Context()
-    rclpy.init(context=context, domain_id=domain)
-    node = Node(name, context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    try:
-        yield node, executor
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
 
 
 def core_R(policy: str = "greedy", nodes: int = NODES, horizon: int = HORIZON, seed: int = SEED, scenario="MA", damage=0.5):

@@ -88,7 +88,7 @@ def _statuses(msg, what: str, name: str) -> list:
 
 
 # ----- graph ----------------------------------------------------------------------------------
-_HEADER_FIELDS = ("schema", "episode", "step", "stamp_ns", "n_nodes", "n_edges")
+_HEADER_FIELDS = ("schema", "episode", "step", "stamp_ns", "n_nodes", "n_edges", "horizon")
 # (field, dtype, length as a function of (n_nodes, n_edges))
 _GRAPH_SECTIONS = (
     ("node_type", "i1", lambda n, e: n),
@@ -104,7 +104,7 @@ _GRAPH_SECTIONS = (
 
 def encode_graph(snapshot: GraphSnapshot) -> UInt8MultiArray:
     n, e = len(snapshot.names), len(snapshot.src)
-    header = np.array([SCHEMA_VERSION, snapshot.episode, snapshot.step, snapshot.stamp_ns, n, e], "<i8")
+    header = np.array([SCHEMA_VERSION, snapshot.episode, snapshot.step, snapshot.stamp_ns, n, e, snapshot.horizon], "<i8")
     names = "\n".join(snapshot.names).encode()
     sections = [("header", "<i8", header.tobytes())]
     sections += [(name, dtype, np.ascontiguousarray(getattr(snapshot, name), dtype).tobytes()) for name, dtype, _ in _GRAPH_SECTIONS]
@@ -170,7 +170,7 @@ def decode_graph(msg) -> GraphSnapshot:
         raise DecodeError(f"{what}: {len(names)} node names for {n} nodes")
     if e and (min(arrays["src"].min(), arrays["dst"].min()) < 0 or max(arrays["src"].max(), arrays["dst"].max()) >= n):
         raise DecodeError(f"{what}: a link refers to a node outside 0..{n - 1}")
-    return GraphSnapshot(fields["episode"], fields["step"], fields["stamp_ns"], names, **arrays)
+    return GraphSnapshot(fields["episode"], fields["step"], fields["stamp_ns"], names, **arrays, horizon=fields["horizon"])
 
 
 # ----- failures -------------------------------------------------------------------------------

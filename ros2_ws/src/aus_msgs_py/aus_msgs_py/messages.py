@@ -31,12 +31,14 @@ class GraphSnapshot:
     src: np.ndarray  # int32 (E,)
     dst: np.ndarray  # int32 (E,)
     edge_type: np.ndarray  # int8 (E,)
+    horizon: int = 0  # the episode's last step (0: unknown); the graph at the horizon asks for no action
 
     def __eq__(self, other) -> bool:
         if not isinstance(other, GraphSnapshot):
             return NotImplemented
         arrays = ("node_type", "node_state", "capacity", "share", "failed_at", "src", "dst", "edge_type")
-        same_header = (self.episode, self.step, self.stamp_ns, self.names) == (other.episode, other.step, other.stamp_ns, other.names)
+        header = ("episode", "step", "stamp_ns", "names", "horizon")
+        same_header = all(getattr(self, h) == getattr(other, h) for h in header)
         return same_header and all(np.array_equal(getattr(self, a), getattr(other, a)) for a in arrays)
 
 

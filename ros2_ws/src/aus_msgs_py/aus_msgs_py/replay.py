@@ -152,6 +152,8 @@ class Replay:
             graph = bag.decode(GRAPH, m.data, m.msgtype)
         except codecs.DecodeError:
             return
+        if graph.horizon and graph.step >= graph.horizon:  # the final state asks for no action
+            return
         want = (graph.episode, graph.step + 1)
         if not self.spin_for(self.step_timeout_s, lambda: want in self.node.seen) and not self.stop.is_set():
             self.timeouts += 1

@@ -9,8 +9,9 @@
 
 The step protocol (lockstep and real time alike):
 1. At the start of episode e the simulator publishes the graph at step 0.
-2. A policy answers every graph snapshot of step s with one action for step s + 1
-   (a no-op is an action too), stamped with its decision latency.
+2. A policy answers every graph snapshot of step s < horizon (the snapshot carries the
+   horizon) with one action for step s + 1 (a no-op is an action too), stamped with its
+   decision latency. The graph at the horizon is the final state: no action is asked.
 3. The simulator applies the action for step t (lockstep: it waits for it up to a
    timeout, then applies a no-op and counts it as missed; real time: whatever arrived
    by the tick), then that step's removals, and publishes, in this order, the failure

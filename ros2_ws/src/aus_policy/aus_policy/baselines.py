@@ -11,8 +11,6 @@ action. "The best pair by a key" is one helper, `best_pair`, with one tie rule: 
 from __future__ import annotations
 
 import zlib
-from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 

@@ -7,6 +7,8 @@ an action too), stamped with the decision latency (`time.perf_counter_ns` around
 
 - /aus/graph is transient local, so a policy that joins late gets the current graph at
   once and answers it; a snapshot of a step already answered (a duplicate) is ignored.
+- The graph at the horizon (the snapshot says which step that is) is the final state:
+  it is not answered.
 - A new episode id (or the step going back, i.e. a restarted simulator) calls
   `policy.reset(spec)`. Online policies ignore the spec's attack: a standalone node gives
   them `EpisodeSpec(topology of the first snapshot, scenario "?", damage 0, seed = --seed +
@@ -165,6 +167,9 @@ class PolicyNode(Node):
                 return
         elif s.step == self.last_step:
             self.duplicates += 1
+            return
+        if s.horizon and s.step >= s.horizon:  # the final state: no action is asked for
+            self.last_step = s.step
             return
         try:
             state = self._state(s)

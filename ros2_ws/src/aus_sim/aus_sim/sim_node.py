@@ -14,8 +14,8 @@ The node follows the step protocol of `aus_msgs_py.topics` exactly:
    arrived by the tick of a ``--rate`` Hz timer (else a no-op counted as missed). Then
    the core removes that step's attacked nodes, and the node publishes the failure batch
    (when nodes failed; cause "attack <scenario>"), the metrics and the graph of step t.
-   The graph at the horizon is published too (the protocol's "graph at step t"); the
-   policy's answer to it, an action for step horizon + 1, is expected and ignored.
+   The graph at the horizon is published too (the final state; it carries the horizon,
+   so a policy knows that no action is asked for it).
 4. After the horizon: the episode summary on /aus/episode and one JSON line on stdout
    (`codecs.summary_dict`). With ``--episodes N`` the node exits after N episodes.
    Besides the counts, the line gives the end-to-end step latency (graph of step s
@@ -256,7 +256,6 @@ class SimulatorNode(Node):
         self.episode: Episode | None = None
         self.spec: EpisodeSpec | None = None
         self.running = False
-        self._last_final: tuple[int, int] | None = None  # (episode, horizon + 1): the answer to a final graph
         self._pending: RecoveryAction | None = None  # realtime: the action for the next tick
         self._graph_sent_ns = 0
         self._reset_counters()
@@ -339,7 +338,7 @@ class SimulatorNode(Node):
         if report is not None:  # step 0 is the graph alone (protocol item 1); f_0 rides on every metrics message
             metrics = StepMetrics(k, ep.t, stamp, float(ep.trace[-1]), float(ep.f0), float(ep.resilience_so_far()))
             self.pubs[topics.METRICS].publish(codecs.encode_metrics(metrics))
-        graph = codecs.encode_graph(snapshot_of(ep.state, k, stamp))
+        graph = codecs.encode_graph(snapshot_of(ep.state, k, stamp, self.spec.horizon))
         self._graph_sent_ns = time.perf_counter_ns()
         self.pubs[topics.GRAPH].publish(graph)
 
@@ -351,8 +350,6 @@ class SimulatorNode(Node):
             self.get_logger().warning(f"malformed action dropped: {exc}", throttle_duration_sec=1.0)
             return
         if not self.running or action.episode != self.k or action.step != self.episode.t + 1 or self._pending is not None:
-            if (action.episode, action.step) == self._last_final:
-                return  # the answer to the graph at the horizon: expected, nothing to do
             self.stale += 1
             now = f"episode {self.k} step {self.episode.t + 1}" if self.running else "no running episode"
             self.get_logger().info(
@@ -445,7 +442,6 @@ class SimulatorNode(Node):
             f"episode {self.k} done: R {result.R:.4f}, R_auc {result.R_auc:.4f}, applied {ep.counts.applied}, "
             f"rejected {ep.counts.rejected}, missed {self.missed}, stale {self.stale}, malformed {self.malformed}"
         )
-        self._last_final = (self.k, spec.horizon + 1)
         self._reset_counters()  # what arrives between episodes counts for the next one
         self.k += 1
         if self.config.episodes and self.k >= self.config.episodes:

@@ -8,7 +8,8 @@ from .swarm import SwarmState
 from .topology import Topology
 
 
-def snapshot_of(state: SwarmState, episode: int, stamp_ns: int) -> GraphSnapshot:
+def snapshot_of(state: SwarmState, episode: int, stamp_ns: int, horizon: int = 0) -> GraphSnapshot:
+    """The graph message of a state; `horizon` tells a policy when no action is wanted."""
     topology = state.topology
     return GraphSnapshot(
         episode=episode,
@@ -23,6 +24,7 @@ def snapshot_of(state: SwarmState, episode: int, stamp_ns: int) -> GraphSnapshot
         src=state.src.copy(),
         dst=state.dst.copy(),
         edge_type=topology.edge_type,
+        horizon=horizon,
     )
 
 
