@@ -225,8 +225,8 @@ def test_policy_keeps_serving_after_a_malformed_graph(tmp_path):
 
 # ----- (e) a burst of failures in one step --------------------------------------------------------
 def test_every_failure_of_a_burst_is_received(tmp_path):
-    """MA at 75 % damage on 1,000 nodes: about 60 failures per step, all in one batch each."""
-    domain, nodes, damage, horizon, seed = private_domain(), 1000, 0.75, 12, SEED + 7
+    """MA at 75 % damage on 1,600 nodes: over 100 failures in one step, every batch received."""
+    domain, nodes, damage, horizon, seed = private_domain(), 1600, 0.75, 12, SEED + 7
     plan = plan_attack(generate(nodes, seed), "MA", damage, seed)
     expected = {int(s): sorted(plan.removed_at(int(s)).tolist()) for s in np.unique(plan.steps)}
     with processes() as procs, ros_node(domain, "listener") as (node, executor):
@@ -252,7 +252,7 @@ def test_every_failure_of_a_burst_is_received(tmp_path):
         wait_until(lambda: len(batches) >= len(expected), 10, f"{len(expected)} failure batches", executor)
     received = {b.step: sorted(f.node for f in b.failures) for b in batches}
     assert received == expected
-    assert max(len(v) for v in expected.values()) >= 50
+    assert max(len(v) for v in expected.values()) >= 100
     assert {f.cause for b in batches for f in b.failures} == {"attack MA"}
     [row] = sim.summaries()
     assert row["actions_missed"] == 0 and row["steps"] == horizon
