@@ -298,3 +298,11 @@ def test_realtime_mode_completes(tmp_path):
     assert row["mode"] == "realtime" and row["steps"] == HORIZON
     assert row["actions_applied"] + row["actions_rejected"] + row["noops"] == HORIZON
     assert row["wall_s"] >= (HORIZON - 1) / 20
+
+
+@pytest.mark.parametrize("command", ["aus-sim", "aus-policy", "aus-run", "aus-record", "aus-replay"])
+def test_malformed_ros_arguments_are_an_error(command, tmp_path):
+    extra = {"aus-record": ["--out", str(tmp_path)], "aus-replay": [str(tmp_path)]}.get(command, [])
+    done = subprocess.run([str(Path(sys.executable).parent / command), *extra, "--ros-args", "--bogus"],
+                          capture_output=True, text=True, timeout=60, env=ros_env(private_domain(), tmp_path))  # fmt: skip
+    assert done.returncode == 2 and "bad ROS arguments" in done.stderr, done.stderr

@@ -41,7 +41,7 @@ from rclpy.signals import SignalHandlerOptions
 from . import bag
 from .codecs import DecodeError
 from .messages import EpisodeSummary, GraphSnapshot
-from .runtime import spin_until_stopped, split_argv, stop_on_signals
+from .runtime import init_ros, spin_until_stopped, split_argv, stop_on_signals
 from .topics import TOPICS
 
 PROG = "aus-record"
@@ -172,7 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory for the bags (created if missing)")
     options = parser.parse_args(args)
     stop = stop_on_signals()
-    rclpy.init(args=ros_argv, signal_handler_options=SignalHandlerOptions.NO)
+    if not init_ros(PROG, ros_argv, signal_handler_options=SignalHandlerOptions.NO):
+        return 2
     recorder = None
     try:
         recorder = RecorderNode(options.out)

@@ -34,7 +34,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProf
 from rclpy.signals import SignalHandlerOptions
 
 from . import bag, codecs
-from .runtime import split_argv, stop_on_signals
+from .runtime import init_ros, split_argv, stop_on_signals
 from .topics import ACTION, GRAPH, TOPICS
 
 PROG = "aus-replay"
@@ -215,7 +215,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _replay(ros_argv, messages, kind: str, options) -> int:
     stop = stop_on_signals()
-    rclpy.init(args=ros_argv, signal_handler_options=SignalHandlerOptions.NO)
+    if not init_ros(PROG, ros_argv, signal_handler_options=SignalHandlerOptions.NO):
+        return 2
     node = None
     try:
         first = {}

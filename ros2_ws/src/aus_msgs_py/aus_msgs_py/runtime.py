@@ -1,7 +1,8 @@
 """What every AUS command's `main` shares: ROS arguments, the executor, and how spinning ends.
 
 - `split_argv`: the command's own options (argparse) apart from `--ros-args ...`, which
-  go to `rclpy.init` (so `--ros-args -p scenario:=SA` works with every command).
+  go to `rclpy.init` (so `--ros-args -p scenario:=SA` works with every command);
+  `init_ros` initialises rclpy with them, reporting a malformed section as an error.
 - `make_executor`: "events" (`rclpy.experimental.EventsExecutor`, the default: measured
   fastest, see README), "single" or "multi" (the stock rclpy executors).
 - `spin_until`: spin until a future is done; returns whether it ended by itself or by
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -30,9 +32,26 @@ DEFAULT_EXECUTOR = "events"
 
 
 def split_argv(prog: str, argv: Sequence[str]) -> tuple[list[str], list[str]]:
-    """(the command's own arguments, the full argument list for rclpy.init)."""
+    """(the command's own arguments, the full argument list for rclpy.init).
+
+    A malformed --ros-args section ends the command with one error line and status 2.
+    """
     full = [prog, *argv]
-    return list(remove_ros_args(full))[1:], full
+    try:
+        return list(remove_ros_args(full))[1:], full
+    except Exception as exc:  # rclpy raises its own types (UnknownROSArgsError, ...)
+        print(f"{prog}: error: bad ROS arguments: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def init_ros(prog: str, args: list[str], **options) -> bool:
+    """`rclpy.init` with the command's ROS arguments; False, after one error line, if they are malformed."""
+    try:
+        rclpy.init(args=args, **options)
+    except Exception as exc:  # rclpy raises its own types for a bad --ros-args section
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return False
+    return True
 
 
 def add_executor_argument(parser: argparse.ArgumentParser) -> None:

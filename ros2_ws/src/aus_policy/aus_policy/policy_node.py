@@ -39,7 +39,7 @@ from rclpy.task import Future
 from aus_msgs_py import codecs, topics
 from aus_msgs_py.messages import NO_NODE, GraphSnapshot, RecoveryAction
 from aus_sim.episode import DEFAULT_HORIZON, EpisodeSpec
-from aus_msgs_py.runtime import add_executor_argument, make_executor, spin_until, split_argv
+from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
 from aus_sim.snapshot import state_of
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import Topology
@@ -254,10 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     own, full = split_argv(PROG, sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)
-    try:
-        rclpy.init(args=full)
-    except Exception as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+    if not init_ros(PROG, full):
         return 2
     node = None
     try:

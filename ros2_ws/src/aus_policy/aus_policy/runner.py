@@ -25,7 +25,7 @@ from aus_msgs_py.messages import EpisodeSummary
 from aus_sim import metrics
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP
 from aus_sim.episode import Episode
-from aus_msgs_py.runtime import add_executor_argument, drain, make_executor, spin_until, split_argv
+from aus_msgs_py.runtime import add_executor_argument, drain, init_ros, make_executor, spin_until, split_argv
 from aus_sim.sim_node import ConfigError, SimulatorNode, StepEvent, add_sim_arguments, emit_summary, settings_of
 
 from .policy_node import LIVE_POLICIES, PolicyError, PolicyNode, check_live_policy
@@ -150,10 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     except PolicyError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
-    try:
-        rclpy.init(args=full)
-    except Exception as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+    if not init_ros(PROG, full):
         return 2
     progress = Progress(args.progress)
     results: list[tuple[EpisodeSummary, list[int]]] = []

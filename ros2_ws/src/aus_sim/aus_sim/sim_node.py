@@ -57,7 +57,7 @@ from . import topology_io
 from .attacks import SCENARIOS, validate_scenario
 from .cli import MIN_NODES
 from .episode import DEFAULT_HORIZON, Episode, EpisodeSpec, StepReport
-from aus_msgs_py.runtime import add_executor_argument, make_executor, spin_until, split_argv
+from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
 from .seeds import EVAL_SEED_START
 from .snapshot import snapshot_of
 from .topology import DEMO_NODES, Topology, generate
@@ -491,10 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     own, full = split_argv(PROG, sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)
-    try:
-        rclpy.init(args=full)
-    except Exception as exc:  # a malformed --ros-args section
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+    if not init_ros(PROG, full):
         return 2
     node = None
     try:
