@@ -11,8 +11,8 @@ OUT ?= runs
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
 	@echo "make test    set up if needed, then run the whole test suite (the CI gate)"
-	@echo "make bench   env step, message codecs and two-process step latency (median, p99) -> $(OUT)/bench"
-	@echo "make eval    every baseline over 12 scenarios x 10 seeds -> $(OUT)/eval"
+	@echo "make bench   env step, message codecs and two-process step latency (median, p99; ~15 min) -> $(OUT)/bench"
+	@echo "make eval    every baseline over 12 scenarios x 10 seeds (~9 min) -> $(OUT)/eval"
 	@echo "make run     the main job: one live episode (aus-run, Greedy, MA at 50 %), recorded -> $(OUT)/demo-*"
 
 $(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py)
