@@ -1,7 +1,11 @@
 """Helpers for tests that use ROS 2: private domains, subprocess environments, in-process nodes."""
 
+import json
 import os
 import random
+import signal
+import subprocess
+import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -12,6 +16,9 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+
+BIN = Path(sys.executable).parent  # this venv's entry points
+TIMEOUT = 60.0
 
 
 def private_domain() -> int:
@@ -52,3 +59,46 @@ def wait_until(predicate, timeout: float, what: str, spin=None) -> None:
             spin.spin_once(timeout_sec=0.05)
         else:
             time.sleep(0.05)
+
+
+class Proc:
+    """An entry point of this venv as a subprocess, its stdout and stderr in files."""
+
+    def __init__(self, name: str, argv: list[str], env: dict, tmp_path: Path):
+        self.name = name
+        self.out_path, self.err_path = tmp_path / f"{name}.out", tmp_path / f"{name}.err"
+        with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
+            self.popen = subprocess.Popen([str(BIN / argv[0]), *argv[1:]], stdout=out, stderr=err, env=env)
+
+    def stdout(self) -> str:
+        return self.out_path.read_text()
+
+    def stderr(self) -> str:
+        return self.err_path.read_text()
+
+    def output(self) -> str:
+        return f"{self.stdout()}\n{self.stderr()}"
+
+    def running(self) -> bool:
+        return self.popen.poll() is None
+
+    def wait(self, timeout: float = TIMEOUT) -> int:
+        """Its exit code; the test fails (showing stderr) if it does not end within `timeout`."""
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{self.name} did not finish within {timeout:g} s; stderr:\n{self.stderr()[-3000:]}")
+
+    def stop(self, sig=signal.SIGINT, timeout: float = 5.0) -> int:
+        """Signal it if it still runs, wait (kill after `timeout`) and return its exit code."""
+        if self.running():
+            self.popen.send_signal(sig)
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            return self.popen.wait(5)
+
+    def summaries(self) -> list[dict]:
+        """The JSON lines it printed (one per episode for aus-sim and aus-run)."""
+        return [json.loads(line) for line in self.stdout().splitlines() if line.startswith("{")]

@@ -3,9 +3,6 @@
 import os
 import shutil
 import signal
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 from rclpy.duration import Duration
@@ -22,9 +19,8 @@ from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
 from aus_sim.topology import generate
-from ros_helpers import private_domain, ros_env, ros_node, wait_until
+from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until
 
-BIN = Path(sys.executable).parent
 
 
 def core_episode(nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_700_000_000_000_000_000, dt=100_000_000):
@@ -111,36 +107,10 @@ def test_garbage_and_missing_metadata(episode_bag, tmp_path):
 
 
 # ----- live: recorder and replay ------------------------------------------------------------
-class Command:
-    """An entry point of this venv as a subprocess on a private domain; its output goes to files."""
-
-    def __init__(self, argv, domain, tmp_path):
-        self.out, self.err = tmp_path / f"{argv[0]}.out", tmp_path / f"{argv[0]}.err"
-        env = ros_env(domain, tmp_path)
-        with self.out.open("w") as out, self.err.open("w") as err:
-            self.process = subprocess.Popen([str(BIN / argv[0]), *argv[1:]], env=env, stdout=out, stderr=err)
-
-    def running(self) -> bool:
-        return self.process.poll() is None
-
-    def stop(self, sig=signal.SIGINT, timeout_s=20.0) -> int:
-        """Signal it (None: just wait), wait for it (killed after timeout_s) and return its exit code."""
-        if sig is not None and self.running():
-            self.process.send_signal(sig)
-        try:
-            return self.process.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            return self.process.wait()
-
-    def output(self) -> str:
-        return f"{self.out.read_text()}\n{self.err.read_text()}"
-
-
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_recorder_keeps_every_acknowledged_message(sig, episode_messages, tmp_path):
     domain, out = private_domain(), tmp_path / "rec"
-    recorder = Command(["aus-record", "--out", str(out)], domain, tmp_path)
+    recorder = Proc("aus-record", ["aus-record", "--out", str(out)], ros_env(domain, tmp_path), tmp_path)
     try:
         with ros_node(domain) as (node, executor):
             # the topics' QoS, with a writer history that keeps every message until it is acknowledged
@@ -152,13 +122,13 @@ def test_recorder_keeps_every_acknowledged_message(sig, episode_messages, tmp_pa
                 pubs[topic[type(m)]].publish(TOPICS[topic[type(m)]].encode(m))
             assert all(p.wait_for_all_acked(Duration(seconds=20)) for p in pubs.values())
             acked = [(topic[type(m)], m.step) for m in stream[:60]]
-            recorder.process.send_signal(sig)
+            recorder.popen.send_signal(sig)
             for m in stream[60:]:  # mid-stream: the recorder may or may not get these
                 pubs[topic[type(m)]].publish(TOPICS[topic[type(m)]].encode(m))
     finally:
-        rc = recorder.stop(sig)  # (the recorder takes a repeated signal like the first)
+        rc = recorder.stop(sig, 20)  # (the recorder takes a repeated signal like the first)
     assert rc == 0, recorder.output()
-    assert "episode_NNNN" in recorder.out.read_text() and "1 bag(s)" in recorder.out.read_text()
+    assert "episode_NNNN" in recorder.stdout() and "1 bag(s)" in recorder.stdout()
     with AnyReader([out / "episode_0000"], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         recorded = [(c.topic, TOPICS[c.topic].decode(reader.deserialize(raw, c.msgtype)).step) for c, _, raw in reader.messages()]
     assert set(acked) <= set(recorded), f"lost: {sorted(set(acked) - set(recorded))}"
@@ -168,18 +138,18 @@ def test_recorder_keeps_every_acknowledged_message(sig, episode_messages, tmp_pa
 def test_replay_lockstep_to_a_live_policy_gives_the_same_actions(episode_bag, tmp_path):
     domain = private_domain()
     [record] = read_episodes(episode_bag)
-    policy = Command(["aus-policy", "--policy", "greedy"], domain, tmp_path)
+    policy = Proc("aus-policy", ["aus-policy", "--policy", "greedy"], ros_env(domain, tmp_path), tmp_path)
     replay = None
     try:
         with ros_node(domain) as (node, executor):
             actions = []
             sub = node.create_subscription(TOPICS[ACTION].msg_type, ACTION, lambda m: actions.append(codecs.decode_action(m)), TOPICS[ACTION].qos)
             wait_until(lambda: sub.get_publisher_count() > 0, 30, "the policy's /aus/action publisher", executor)
-            replay = Command(["aus-replay", str(episode_bag), "--lockstep"], domain, tmp_path)
+            replay = Proc("aus-replay", ["aus-replay", str(episode_bag), "--lockstep"], ros_env(domain, tmp_path), tmp_path)
             wait_until(lambda: not replay.running(), 120, "aus-replay to finish", executor)
             wait_until(lambda: len(actions) >= len(record.actions), 10, "the policy's last action", executor)
-        assert replay.stop(None) == 0, replay.output()
-        assert "0 step timeout(s)" in replay.out.read_text(), replay.output()
+        assert replay.wait() == 0, replay.output()
+        assert "0 step timeout(s)" in replay.stdout(), replay.output()
     finally:
         if replay is not None:
             replay.stop(signal.SIGKILL, 5)

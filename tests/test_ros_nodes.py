@@ -7,8 +7,6 @@ subprocesses are killed in `finally`. In-process test nodes use their own rclpy 
 
 from __future__ import annotations
 
-import json
-import signal
 import subprocess
 import sys
 from contextlib import contextmanager
@@ -32,49 +30,13 @@ from aus_sim.model import NodeState  # noqa: E402
 from aus_sim.snapshot import snapshot_of  # noqa: E402
 from aus_sim.swarm import SwarmState  # noqa: E402
 from aus_sim.topology import generate  # noqa: E402
-from ros_helpers import private_domain, ros_env, ros_node, wait_until  # noqa: E402
+from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until  # noqa: E402
 
-BIN = Path(sys.executable).parent
 NODES, HORIZON, SEED = 60, 15, 1_000_000
 SMALL = ["--nodes", str(NODES), "--horizon", str(HORIZON), "--seed", str(SEED), "--scenario", "MA", "--damage", "0.5"]
-TIMEOUT = 60.0
 
 
 # ----- helpers ------------------------------------------------------------------------------
-class Proc:
-    """A subprocess with stdout and stderr in files; `text()` reads them back."""
-
-    def __init__(self, name: str, argv: list[str], env: dict, tmp_path: Path):
-        self.name = name
-        self.out_path, self.err_path = tmp_path / f"{name}.out", tmp_path / f"{name}.err"
-        with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
-            self.popen = subprocess.Popen([str(BIN / argv[0]), *argv[1:]], stdout=out, stderr=err, env=env)
-
-    def stdout(self) -> str:
-        return self.out_path.read_text()
-
-    def stderr(self) -> str:
-        return self.err_path.read_text()
-
-    def wait(self, timeout: float = TIMEOUT) -> int:
-        try:
-            return self.popen.wait(timeout)
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"{self.name} did not finish within {timeout:g} s; stderr:\n{self.stderr()[-3000:]}")
-
-    def stop(self) -> None:
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGINT)
-            try:
-                self.popen.wait(5)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait(5)
-
-    def summaries(self) -> list[dict]:
-        return [json.loads(line) for line in self.stdout().splitlines() if line.startswith("{")]
-
-
 @contextmanager
 def processes():
     started: list[Proc] = []
