@@ -129,7 +129,7 @@ def save_checkpoint(path, *, kind: str, config: Mapping, state_dict: Mapping, ex
         "metapaths": metapath_signature(),
         "metric_version": METRIC_VERSION,
         "torch_version": torch.__version__,
-        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "extra": dict(extra or {}),
         "weights": {
             "sha256": hashlib.sha256(payload).hexdigest(),
@@ -139,7 +139,7 @@ def save_checkpoint(path, *, kind: str, config: Mapping, state_dict: Mapping, ex
         },
     }
     try:
-        header_bytes = json.dumps(header, indent=1, allow_nan=False).encode()
+        header_bytes = json.dumps(header, allow_nan=False).encode()
     except (TypeError, ValueError) as error:
         raise ValueError(f"config and extra must be JSON-serialisable: {error}") from None
     _write_atomically(path, header_bytes, payload)
@@ -154,7 +154,7 @@ def load_checkpoint(path, expected_kind: str | None = None) -> Checkpoint:
     metric version other than this build's, and a kind other than `expected_kind` (if given).
     """
     header, payload = _read(path)
-    fail = lambda reason: CheckpointError(path, reason)  # noqa: E731
+    fail = lambda reason: CheckpointError(path, reason)
 
     kind = header.get("kind")
     if not isinstance(kind, str) or not isinstance(header.get("config"), dict):
@@ -202,7 +202,7 @@ def _write_atomically(path: Path, header_bytes: bytes, payload: bytes) -> None:
 
 def _read(path) -> tuple[dict, bytes]:
     """Header and payload of a file after the structural checks: magic, lengths, both checksums, version."""
-    fail = lambda reason: CheckpointError(path, reason)  # noqa: E731
+    fail = lambda reason: CheckpointError(path, reason)
     try:
         with open(path, "rb") as f:
             data = f.read()
@@ -223,7 +223,8 @@ def _read(path) -> tuple[dict, bytes]:
     _, header_length, header_sha = _PREFIX.unpack_from(data)
     header_end = _PREFIX.size + header_length
     if header_end > len(data):
-        raise fail(f"truncated: the header needs {header_length} bytes, the file has {len(data) - _PREFIX.size} after the prefix")
+        have = len(data) - _PREFIX.size
+        raise fail(f"truncated: the header needs {header_length} bytes, the file has {have} after the prefix")
     header_bytes = data[_PREFIX.size : header_end]
     if hashlib.sha256(header_bytes).digest() != header_sha:
         raise fail("corrupt: header checksum mismatch (the header bytes were changed or damaged)")
@@ -232,7 +233,8 @@ def _read(path) -> tuple[dict, bytes]:
     except ValueError as error:
         raise fail(f"corrupt: the header is not valid JSON ({error})") from None
     if not isinstance(header, dict) or header.get("format") != CHECKPOINT_FORMAT:
-        raise fail(f"not an {CHECKPOINT_FORMAT} file: header format is {header.get('format') if isinstance(header, dict) else header!r}")
+        found = header.get("format") if isinstance(header, dict) else header
+        raise fail(f"not an {CHECKPOINT_FORMAT} file: header format is {found!r}")
     if header.get("version") != CHECKPOINT_VERSION:
         raise fail(
             f"format version {header.get('version')!r}; this build reads {CHECKPOINT_FORMAT} "
@@ -240,7 +242,8 @@ def _read(path) -> tuple[dict, bytes]:
         )
 
     weights = header.get("weights")
-    if not isinstance(weights, dict) or not isinstance(weights.get("nbytes"), int) or not isinstance(weights.get("tensors"), dict):
+    valid = isinstance(weights, dict) and isinstance(weights.get("nbytes"), int)
+    if not (valid and isinstance(weights.get("tensors"), dict)):
         raise fail("malformed header: no valid 'weights' entry")
     payload = data[header_end:]
     if len(payload) < weights["nbytes"]:
@@ -305,7 +308,7 @@ def _metapath_difference(saved, build: list[dict]) -> str:
         parts.append(f"missing from the file: {', '.join(missing)}")
     if added:
         parts.append(f"not in this build: {', '.join(added)}")
-    fmt = lambda seqs: " | ".join("-".join(s) for s in seqs)  # noqa: E731
+    fmt = lambda seqs: " | ".join("-".join(s) for s in seqs)
     for n in build_names:
         if n in saved_map and saved_map[n] != build_map[n]:
             parts.append(f"{n} is {fmt(saved_map[n])} in the file, {fmt(build_map[n])} here")
