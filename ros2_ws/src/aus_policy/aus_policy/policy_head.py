@@ -1,0 +1,157 @@
+"""The policy head over the (failed node v, acting node u) action space (SPEC 2.6, 3), pure torch.
+
+The action set of a state is [no-op] + its feasible pairs, given as index tensors (pv, pu)
+(`candidates(state)`), never as a dense N x N matrix. `PairPolicyHead` scores them from
+the MGE node embeddings z (N, dim) and the global state s (dim,); `RelaxedMask` is the
+teacher's exploration mask; `PairDistribution` is the resulting masked categorical with
+`sample`, `mode`, `log_prob` and `entropy` in terms of actions (v, u) or None.
+
+[R] choices:
+- Pair logit = MLP([z_v, z_u, z_v * z_u, s]) with one hidden layer (ReLU). Its first
+  layer is split by input block: W_v z_v + W_s s + b and W_u z_u are computed once per
+  node, only W_p (z_v * z_u) runs per pair. This is the full (unfactorised) MLP, exactly;
+  the split only saves work (per pair: dim x hidden multiply-adds).
+- No-op logit = MLP(s), same hidden width: a learned function of the global state only.
+- Pairs are scored in chunks of `chunk_size` (default 65,536) so the activations stay
+  bounded; with gradients on, each chunk is checkpointed (recomputed in backward), so
+  training memory is O(pairs) for the logits only, not O(pairs x hidden).
+- RelaxedMask: log p'(a) = log p(a) + log w(a) - logsumexp over a of the same, with
+  w = m + eps (1 - m) on pairs (m = `state.metapath_mask`) and w = 1 on the no-op (it
+  completes no meta-path but is never masked: doing nothing must stay possible).
+  eps default 0.1; eps = 1 is the unmasked head, eps = 0 the hard meta-path mask.
+  Feasibility stays hard: only feasible pairs are ever candidates.
+- Candidate index 0 is the no-op, index i >= 1 the pair (pv[i-1], pu[i-1]).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+from aus_sim.episode import Action
+
+DEFAULT_EPS = 0.1
+DEFAULT_CHUNK = 65_536
+
+
+def candidates(state) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A `SwarmState`'s feasible pairs (pv, pu) (int64, sorted by (v, u)) and their
+    meta-path mask (bool): does the action complete at least one meta-path instance?"""
+    pv, pu = state.feasible_pairs()
+    mask = state.metapath_mask(pv, pu) if len(pv) else np.zeros(0, bool)
+    return torch.from_numpy(pv), torch.from_numpy(pu), torch.from_numpy(np.asarray(mask, bool))
+
+
+class RelaxedMask:
+    """The teacher's relaxed meta-path mask: weight m + eps (1 - m) per pair, 1 for the no-op."""
+
+    def __init__(self, eps: float = DEFAULT_EPS):
+        if not 0.0 <= eps <= 1.0:
+            raise ValueError(f"eps must be in [0, 1], got {eps}")
+        self.eps = eps
+
+    def log_weights(self, metapath_mask: torch.Tensor) -> torch.Tensor:
+        """(M,) bool -> (M + 1,) log w, no-op first (-inf for masked pairs when eps = 0)."""
+        pair = torch.full(metapath_mask.shape, float(np.log(self.eps)) if self.eps > 0 else float("-inf"))
+        pair[metapath_mask] = 0.0
+        return torch.cat([torch.zeros(1), pair])
+
+    def apply(self, logits: torch.Tensor, metapath_mask: torch.Tensor) -> torch.Tensor:
+        """Normalised log p' = log p + log w - logsumexp(log p + log w), for (M + 1,) logits."""
+        weighted = logits + self.log_weights(metapath_mask).to(logits)
+        return weighted - weighted.logsumexp(0)
+
+
+@dataclass
+class PairDistribution:
+    """A categorical over [no-op] + the candidate pairs (pv, pu) of one state."""
+
+    categorical: torch.distributions.Categorical
+    pv: torch.Tensor
+    pu: torch.Tensor
+
+    def action(self, index: int) -> Action:
+        """Candidate index -> (v, u), or None for the no-op (index 0)."""
+        return None if index == 0 else (int(self.pv[index - 1]), int(self.pu[index - 1]))
+
+    def index(self, action: Action) -> int:
+        """(v, u) or None -> its candidate index; KeyError if not a candidate."""
+        if action is None:
+            return 0
+        v, u = action
+        hits = torch.nonzero((self.pv == v) & (self.pu == u))
+        if len(hits) == 0:
+            raise KeyError(f"{action} is not a candidate")
+        return int(hits[0, 0]) + 1
+
+    def sample(self, generator: torch.Generator | None = None) -> Action:
+        probs = self.categorical.probs.detach()
+        return self.action(int(torch.multinomial(probs, 1, generator=generator)))
+
+    def mode(self) -> Action:
+        return self.action(int(self.categorical.logits.argmax()))
+
+    def log_prob(self, action: Action) -> torch.Tensor:
+        return self.categorical.logits[self.index(action)]
+
+    def entropy(self) -> torch.Tensor:
+        return self.categorical.entropy()
+
+
+class PairPolicyHead(nn.Module):
+    """logit(v, u) = MLP([z_v, z_u, z_v * z_u, s]) on candidate pairs, logit(no-op) = MLP(s)."""
+
+    def __init__(self, dim: int = 128, hidden: int = 128, chunk_size: int = DEFAULT_CHUNK):
+        super().__init__()
+        self.chunk_size = chunk_size
+        self.from_v = nn.Linear(dim, hidden)  # carries the first layer's bias
+        self.from_u = nn.Linear(dim, hidden, bias=False)
+        self.from_product = nn.Linear(dim, hidden, bias=False)
+        self.from_state = nn.Linear(dim, hidden, bias=False)
+        self.out = nn.Linear(hidden, 1)
+        self.noop = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def pair_logits(self, z: torch.Tensor, s: torch.Tensor, pv: torch.Tensor, pu: torch.Tensor) -> torch.Tensor:
+        """(M,) logits of the pairs (pv, pu), computed chunk by chunk."""
+        pv, pu = pv.to(z.device), pu.to(z.device)
+        node_v = self.from_v(z) + self.from_state(s)  # (N, hidden)
+        node_u = self.from_u(z)
+        use_checkpoint = torch.is_grad_enabled() and len(pv) > self.chunk_size
+        chunks = []
+        for start in range(0, len(pv), self.chunk_size):
+            args = (z, node_v, node_u, pv[start : start + self.chunk_size], pu[start : start + self.chunk_size])
+            if use_checkpoint:
+                chunks.append(checkpoint(self._chunk, *args, use_reentrant=False))
+            else:
+                chunks.append(self._chunk(*args))
+        return torch.cat(chunks) if chunks else z.new_zeros(0)
+
+    def _chunk(self, z, node_v, node_u, pv, pu) -> torch.Tensor:
+        hidden = torch.relu(node_v[pv] + node_u[pu] + self.from_product(z[pv] * z[pu]))
+        return self.out(hidden).squeeze(-1)
+
+    def forward(self, z: torch.Tensor, s: torch.Tensor, pv: torch.Tensor, pu: torch.Tensor) -> torch.Tensor:
+        """(M + 1,) unnormalised logits: the no-op first, then the pairs."""
+        return torch.cat([self.noop(s), self.pair_logits(z, s, pv, pu)])
+
+    def distribution(
+        self,
+        z: torch.Tensor,
+        s: torch.Tensor,
+        pv: torch.Tensor,
+        pu: torch.Tensor,
+        metapath_mask: torch.Tensor | None = None,
+        relaxed: RelaxedMask | None = None,
+    ) -> PairDistribution:
+        """The categorical over [no-op] + (pv, pu); with `relaxed` (and the pairs' meta-path
+        mask) it is the teacher's relaxed-mask distribution."""
+        logits = self(z, s, pv, pu)
+        if relaxed is not None:
+            if metapath_mask is None:
+                raise ValueError("a relaxed mask needs the pairs' meta-path mask")
+            logits = relaxed.apply(logits, metapath_mask.to(logits.device))
+        return PairDistribution(torch.distributions.Categorical(logits=logits), pv, pu)
