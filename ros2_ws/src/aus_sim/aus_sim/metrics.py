@@ -2,8 +2,8 @@
 
 - `loop_counts`: L_t(j), operation loops T->S->D->I->T through each target j.
 - `capped_performance`: f_t = sum_j min(L_t(j), share_j).
-- `loops_through`: the loops through one node, from its neighbour sets. A recovery
-  action only adds links at the acting node, so this gives its exact change in L.
+- `loop_changes`: the change in L that new links at one acting node make. A recovery
+  action only adds links at its acting node, so this is its exact change in L.
 - `resilience`: R, its factors, and R_auc of a performance trace; `instantaneous_resilience`
   is r_t, the same expression with the horizon cut at t.
 """
@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -43,44 +44,102 @@ def to_dense(matrix, dtype) -> np.ndarray:
     return matrix.astype(dtype).toarray() if sp.issparse(matrix) else np.asarray(matrix, dtype)
 
 
+def _lines(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The nonzeros of each row of a dense matrix: (indptr, columns, values)."""
+    rows, cols = np.nonzero(matrix)
+    return np.searchsorted(rows, np.arange(matrix.shape[0] + 1)), cols, matrix[rows, cols]
+
+
 @dataclass(frozen=True)
 class LoopBlocks:
-    """Dense typed blocks from which the loops through any single node follow.
+    """Typed path counts from which the change in loops through any single node follows.
 
-    A loop T->S->D->I->T visits one node of each type, so the loops through a node depend
-    only on its own loop-edge neighbours and on two-hop counts among the other types.
+    A loop T->S->D->I->T visits one node of each type, so the loops a recovery action adds
+    at its acting node u depend only on u's new loop neighbours and on path counts among
+    the other types (u itself is on none of those paths).
     """
 
-    ts: np.ndarray  # |T| x |S|
-    it: np.ndarray  # |I| x |T|
+    ts: np.ndarray  # |T| x |S| links T->S
+    it: np.ndarray  # |I| x |T| links I->T
     dt: np.ndarray  # |D| x |T| paths D->I->T
     td: np.ndarray  # |T| x |D| paths T->S->D
     si: np.ndarray  # |S| x |I| paths S->D->I
+    st: np.ndarray  # |S| x |T| paths S->D->I->T
+    ti: np.ndarray  # |T| x |I| paths T->S->D->I
 
     @classmethod
     def from_blocks(cls, ts, sd, di, it) -> "LoopBlocks":
-        return cls(*(to_dense(m, np.float64) for m in (ts, it, di @ it, ts @ sd, sd @ di)))
+        products = (ts, it, di @ it, ts @ sd, sd @ di, sd @ di @ it, ts @ sd @ di)
+        return cls(*(to_dense(m, np.float64) for m in products))
+
+    @cached_property
+    def targets_of(self) -> dict[NodeType, tuple]:
+        """Per predecessor/successor type, the targets it reaches on a loop, as row lines."""
+        return {NodeType.S: _lines(self.ts.T), NodeType.I: _lines(self.it), "D->T": _lines(self.dt), "T->D": _lines(self.td.T)}
 
 
-def loops_through(node_type: int, nodes: np.ndarray, before: np.ndarray, after: np.ndarray, blocks: LoopBlocks) -> np.ndarray:
-    """Loops through each of several nodes of one type, per target: (len(nodes), |T|).
+def _expand(pairs: np.ndarray, nodes: np.ndarray, lines) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(pair, target, count) for every target on the lines of `nodes`."""
+    indptr, cols, values = lines
+    lo, counts = indptr[nodes], indptr[nodes + 1] - indptr[nodes]
+    rep = np.repeat(np.arange(len(nodes)), counts)
+    at = np.repeat(lo, counts) + np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    return pairs[rep], cols[at], values[at]
 
-    `nodes` are positions within the type; `before`/`after` are boolean rows of each
-    node's loop predecessors and successors (an S node: T in-neighbours and D
-    out-neighbours; a D node: S and I; an I node: D and T; a T node: I in-neighbours and
-    S out-neighbours), as they are or as they would be after a recovery action.
+
+def _same_pair(a: np.ndarray, b: np.ndarray, n_pairs: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every (index into a, index into b) with a[i] == b[k]: the cross product within each pair."""
+    a_order, b_order = np.argsort(a, kind="stable"), np.argsort(b, kind="stable")
+    b_count = np.bincount(b, minlength=n_pairs)
+    reps = b_count[a[a_order]]
+    offsets = np.arange(reps.sum()) - np.repeat(np.cumsum(reps) - reps, reps)
+    b_start = np.cumsum(b_count) - b_count
+    return np.repeat(a_order, reps), b_order[np.repeat(b_start[a[a_order]], reps) + offsets]
+
+
+def loop_changes(node_type: int, u: np.ndarray, gained: tuple[np.ndarray, np.ndarray, np.ndarray], blocks: LoopBlocks):
+    """The change in loops through acting nodes that gain loop neighbours: (pair, target, delta).
+
+    `u[p]` is the acting node of pair p (position within its type); `gained` lists the new
+    loop links as (pair, neighbour position, kind), kind 0 for a predecessor on the loop
+    (an S node's T in-neighbour; D: S; I: D; T: I) and 1 for a successor (S: D; D: I;
+    I: T; T: S). The loops through u are a product F_j G_j per target j of a predecessor
+    and a successor factor (a T node's own loops: a sum over its S x I neighbour pairs),
+    so the change is dF G + F dG + dF dG on the few targets the new links reach.
     """
-    before, after = before.astype(np.float64), after.astype(np.float64)
+    pair, node, kind = gained
+    before, after = kind == 0, kind == 1
+    n_targets = blocks.ts.shape[0]
+    if node_type == NodeType.T:  # node -> s -> d -> i -> node, target: the node itself
+        delta = np.zeros(len(u))
+        np.add.at(delta, pair[after], blocks.st[node[after], u[pair[after]]])
+        np.add.at(delta, pair[before], blocks.ti[u[pair[before]], node[before]])
+        k_s, k_i = _same_pair(pair[after], pair[before], len(u))  # a new S and a new I together
+        np.add.at(delta, pair[after][k_s], blocks.si[node[after][k_s], node[before][k_i]])
+        keep = np.flatnonzero(delta)
+        return keep, u[keep], delta[keep]
+    identity = lambda p, n: (p, n, np.ones(len(p)))  # noqa: E731 - a neighbour that is the target
     if node_type == NodeType.S:  # T_j -> node -> d -> i -> T_j
-        loops = before * (after @ blocks.dt)
+        d_first = identity(pair[before], node[before])
+        d_second = _expand(pair[after], node[after], blocks.targets_of["D->T"])
+        first_old, second_old = lambda j, p: blocks.ts[j, u[p]], lambda j, p: blocks.st[u[p], j]
     elif node_type == NodeType.D:  # T_j -> s -> node -> i -> T_j
-        loops = (before @ blocks.ts.T) * (after @ blocks.it)
-    elif node_type == NodeType.I:  # T_j -> s -> d -> node -> T_j
-        loops = after * (before @ blocks.td.T)
-    else:  # node -> s -> d -> i -> node
-        loops = np.zeros((len(nodes), blocks.ts.shape[0]))
-        loops[np.arange(len(nodes)), nodes] = ((after @ blocks.si) * before).sum(axis=1)
-    return np.rint(loops).astype(np.int64)
+        d_first = _expand(pair[before], node[before], blocks.targets_of[NodeType.S])
+        d_second = _expand(pair[after], node[after], blocks.targets_of[NodeType.I])
+        first_old, second_old = lambda j, p: blocks.td[j, u[p]], lambda j, p: blocks.dt[u[p], j]
+    else:  # I: T_j -> s -> d -> node -> T_j
+        d_first = _expand(pair[before], node[before], blocks.targets_of["T->D"])
+        d_second = identity(pair[after], node[after])
+        first_old, second_old = lambda j, p: blocks.ti[j, u[p]], lambda j, p: blocks.it[u[p], j]
+    keys = np.concatenate([d_first[0] * n_targets + d_first[1], d_second[0] * n_targets + d_second[1]])
+    keys, inverse = np.unique(keys, return_inverse=True)
+    split = len(d_first[0])
+    df = np.bincount(inverse[:split], d_first[2], minlength=len(keys))
+    dg = np.bincount(inverse[split:], d_second[2], minlength=len(keys))
+    p, j = keys // n_targets, keys % n_targets
+    delta = df * second_old(j, p) + first_old(j, p) * dg + df * dg
+    keep = delta != 0
+    return p[keep], j[keep], delta[keep]
 
 
 @dataclass(frozen=True)

@@ -352,7 +352,7 @@ class SwarmState:
         """`preview` of many pairs (v, u) at once, vectorised (in chunks of PREVIEW_CHUNK pairs).
 
         The same transfer as `plan_transfer` (links in the documented order, u's capacity
-        consumed per slot), the loops through u before and after (`metrics.loops_through`)
+        consumed per slot), the loops the new links add through u (`metrics.loop_changes`)
         and the capped change in f.
         """
         pv, pu = np.asarray(pv, np.int64), np.asarray(pu, np.int64)
@@ -404,9 +404,8 @@ class SwarmState:
         gain = np.zeros(len(pv), np.int64)
         new_loops = np.zeros(len(pv), np.int64)
         metapath = per_pair(taken & np.isin(e[link], (SS, DD))) > 0
-        t_ids = self.members[NodeType.T]
-        loops, share = self.loops(), self.share[t_ids]
-        blocks, dense = self.loop_blocks(), self.dense_blocks()
+        loops, share = self.loops(), self.share[self.members[NodeType.T]]
+        blocks = self.loop_blocks()
         for node_type in NodeType:
             rows = np.flatnonzero(self.node_type[pv] == node_type)
             if len(rows) == 0:
@@ -414,26 +413,24 @@ class SwarmState:
             row_of = np.full(len(pv), -1)
             row_of[rows] = np.arange(len(rows))
             u_pos = self.position[pu[rows]]
-            old, new = [], []
-            for et, et_side in _LOOP_NEIGHBOURS[node_type]:
-                a, b = EDGE_TYPES[et]
-                block = dense[(int(a), int(b))]
-                before = block[:, u_pos].T if et_side == IN else block[u_pos]
-                after = before.copy()
-                gained = taken & (e[link] == et) & (side[link] == et_side)
-                after[row_of[pair[gained]], self.position[p[link[gained]]]] = True
-                old.append(before)
-                new.append(after)
-            delta = metrics.loops_through(node_type, u_pos, *new, blocks) - metrics.loops_through(node_type, u_pos, *old, blocks)
-            new_share = np.broadcast_to(share, delta.shape).copy()
-            if node_type == NodeType.T:  # the mission load moves with the links
-                v_pos = self.position[pv[rows]]
-                k = np.arange(len(rows))
-                new_share[k, u_pos] += share[v_pos]
-                new_share[k, v_pos] = 0
-            gain[rows] = np.minimum(loops + delta, new_share).sum(axis=1) - np.minimum(loops, share).sum()
-            new_loops[rows] = delta.sum(axis=1)
-            metapath[rows] |= delta.sum(axis=1) > 0
+            gained = [], [], []
+            for kind, (et, et_side) in enumerate(_LOOP_NEIGHBOURS[node_type]):
+                mask = taken & (e[link] == et) & (side[link] == et_side)
+                gained[0].append(row_of[pair[mask]])
+                gained[1].append(self.position[p[link[mask]]])
+                gained[2].append(np.full(int(mask.sum()), kind))
+            k, j, delta = metrics.loop_changes(node_type, u_pos, tuple(np.concatenate(g) for g in gained), blocks)
+            if node_type == NodeType.T:  # the mission load moves with the links: share[u] += share[v]
+                full = np.zeros(len(rows))
+                full[k] = delta
+                cap = share[u_pos] + share[self.position[pv[rows]]]
+                gain[rows] = np.minimum(loops[u_pos] + full, cap) - np.minimum(loops[u_pos], share[u_pos])
+            else:
+                change = np.minimum(loops[j] + delta, share[j]) - np.minimum(loops[j], share[j])
+                gain[rows] = np.bincount(k, change, minlength=len(rows))
+            added = np.bincount(k, delta, minlength=len(rows))
+            new_loops[rows] = added
+            metapath[rows] |= added > 0
             metapath[rows] |= self._closes_feedback_chain(node_type, u_pos, pair, link, taken, row_of, len(rows))
         return Previews(pv, pu, links, loop_links, gain, new_loops, metapath, self.state[pu] == STANDBY)
 
