@@ -9,11 +9,11 @@ message grows with the swarm; the others do not). Median and p99 over many repet
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
+from report import write_report
 from rclpy.serialization import deserialize_message, serialize_message
 
 from aus_msgs_py import topics
@@ -59,11 +59,7 @@ def main(argv=None) -> None:
     lines = ["| nodes | topic | carrier | bytes | encode+decode median / p99 ms |", "|---:|---|---|---:|---:|"]
     for r in rows:
         lines.append(f"| {r['nodes']} | {r['topic']} | {topics.TOPICS[r['topic']].type_name} | {r['bytes']} | {r['median_ms']:.3f} / {r['p99_ms']:.3f} |")
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench_codecs.json").write_text(json.dumps(rows, indent=2))
-    (args.out / "bench_codecs.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    print(f"\nwrote {args.out / 'bench_codecs.md'}")
+    write_report(args.out, "bench_codecs", rows, lines)
 
 
 if __name__ == "__main__":

@@ -11,11 +11,11 @@ reported against the smallest size measured in the same run, per step and per li
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
+from report import write_report
 
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.topology import generate
@@ -90,11 +90,7 @@ def main(argv=None) -> None:
         row["total_ratio"], row["per_link_ratio"] = ratio, per_link
         cells = [f"{row[f'{p}_median_ms']:.3f} / {row[f'{p}_p99_ms']:.3f}" for p in PHASES]
         lines.append(f"| {row['nodes']} | {row['edges']} | {row['steps']} | " + " | ".join(cells) + f" | {ratio:.1f}x | {per_link:.2f}x |")
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench_env.json").write_text(json.dumps(rows, indent=2))
-    (args.out / "bench_env.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    print(f"\nwrote {args.out / 'bench_env.md'} and {args.out / 'bench_env.json'}")
+    write_report(args.out, "bench_env", rows, lines)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import os
 import random
 import subprocess
@@ -22,6 +21,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from report import write_report
 
 BIN = Path(sys.executable).parent
 
@@ -72,10 +72,7 @@ def main(argv=None) -> None:
     for r in rows:
         cells = [f"{r[f'{k}_p50_ms']:.2f} / {r[f'{k}_p99_ms']:.2f}" for k in ("e2e", "decision", "overhead")]
         lines.append(f"| {r['nodes']} | {r['policy']} | {r['steps']} | " + " | ".join(cells) + " |")
-    (args.out / "bench_latency.json").write_text(json.dumps(rows, indent=2))
-    (args.out / "bench_latency.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    print(f"\nwrote {args.out / 'bench_latency.md'}")
+    write_report(args.out, "bench_latency", rows, lines)
 
 
 if __name__ == "__main__":

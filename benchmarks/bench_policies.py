@@ -9,11 +9,11 @@ from the evaluation range); every decision is timed with perf_counter.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
+from report import write_report
 
 from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
@@ -51,11 +51,7 @@ def main(argv=None) -> None:
                          "p99_ms": float(np.percentile(times, 99)), "mean_R": mean_R})  # fmt: skip
     lines = ["| nodes | policy | decisions | median ms | p99 ms | mean R (MA-50) |", "|---:|---|---:|---:|---:|---:|"]
     lines += [f"| {r['nodes']} | {r['policy']} | {r['decisions']} | {r['median_ms']:.2f} | {r['p99_ms']:.2f} | {r['mean_R']:.3f} |" for r in rows]
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench_policies.json").write_text(json.dumps(rows, indent=2))
-    (args.out / "bench_policies.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    print(f"\nwrote {args.out / 'bench_policies.md'}")
+    write_report(args.out, "bench_policies", rows, lines)
 
 
 if __name__ == "__main__":
