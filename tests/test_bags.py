@@ -4,17 +4,19 @@ import os
 import shutil
 import signal
 
+import numpy as np
 import pytest
 from rclpy.duration import Duration
+from rclpy.serialization import serialize_message
 from rosbags.highlevel import AnyReader
 from rosbags.interfaces import QosDurability
 from rosbags.typesys import Stores, get_typestore
 
 from aus_msgs_py import codecs
-from aus_msgs_py.bag import BagError, BagWarning, read_episodes, write_episode
+from aus_msgs_py.bag import BagError, BagWarning, bag_qos, read_episodes, write_episode
 from aus_msgs_py.recorder import record_qos
-from aus_msgs_py.messages import NO_NODE, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, RecoveryAction, StepMetrics
-from aus_msgs_py.topics import ACTION, GRAPH, METRICS, TOPICS
+from aus_msgs_py.messages import NO_NODE, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, RecoveryAction, StepMetrics, TeacherStep
+from aus_msgs_py.topics import ACTION, GRAPH, METRICS, TEACHER, TOPICS
 from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
@@ -23,8 +25,8 @@ from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until
 
 
 
-def core_episode(nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_700_000_000_000_000_000, dt=100_000_000):
-    """A Greedy episode from the core, as the step protocol publishes it (graph 0; action, failures, metrics, graph; summary)."""
+def core_episode(nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_700_000_000_000_000_000, dt=100_000_000, teacher=False):
+    """A Greedy episode from the core, as the step protocol publishes it (graph 0; [teacher step,] action, failures, metrics, graph; summary)."""
     topology = generate(nodes, seed)
     spec = EpisodeSpec(topology, scenario, damage, seed)
     run, policy = Episode(spec), make_policy("greedy")
@@ -33,6 +35,8 @@ def core_episode(nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_70
     while not run.done:
         t, action = run.t + 1, policy.act(run.state)
         v, u = action if action is not None else (NO_NODE, NO_NODE)
+        if teacher:
+            out.append(teacher_step(run, episode, t, t0 + t * dt - 1, action))
         out.append(RecoveryAction(episode, t, t0 + t * dt, int(v), int(u), policy.name, 1000))
         report = run.step(action)
         if len(report.removed):
@@ -43,6 +47,16 @@ def core_episode(nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_70
     r, c = run.result(), run.counts
     out.append(EpisodeSummary(episode, scenario, damage, seed, r.R, r.R_auc, run.t, c.applied, c.rejected, 0, 0, {"policy": policy.name}))
     return out
+
+
+def teacher_step(run, episode, t, stamp_ns, action, k=3, d=16):
+    """A teacher's output over the feasible pairs of run.state: half its mass on the action it sends."""
+    pv, pu = (np.asarray(a, np.int32) for a in run.state.feasible_pairs())
+    chosen = 0 if action is None else 1 + int(np.flatnonzero((pv == action[0]) & (pu == action[1]))[0])
+    probs = np.ones(len(pv) + 1, np.float32)
+    probs[chosen] = len(probs)
+    embeddings = np.random.default_rng(t).normal(size=(k, d)).astype(np.float32)
+    return TeacherStep(episode, t, stamp_ns, pv, pu, probs / probs.sum(), embeddings, t % k, float(np.float32(run.resilience_so_far())), "teacher")
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +82,7 @@ def test_round_trip_of_a_core_episode(episode_bag, episode_messages):
     assert record.failures == of_type(episode_messages, FailureBatch) and record.failures
     assert record.metrics == of_type(episode_messages, StepMetrics)
     assert record.summary == episode_messages[-1]
+    assert record.teacher == []  # no teacher: a bag for pre-training and behaviour cloning
     assert record.messages() == episode_messages  # protocol order restored
 
     typestore = get_typestore(Stores.ROS2_JAZZY)  # any rosbag2 reader: rosbags' AnyReader, standard types
@@ -76,6 +91,39 @@ def test_round_trip_of_a_core_episode(episode_bag, episode_messages):
         decoded = [TOPICS[c.topic].decode(reader.deserialize(raw, c.msgtype)) for c, _, raw in reader.messages()]
     assert qos[GRAPH].durability == QosDurability.TRANSIENT_LOCAL and qos[GRAPH].depth == 1
     assert decoded == episode_messages
+
+
+def test_round_trip_with_teacher_steps(tmp_path):
+    messages = core_episode(nodes=40, seed=5, teacher=True)
+    bag = write_episode(tmp_path / "teacher", messages)
+    episodes = read_episodes(bag)
+    [record] = episodes
+    assert record.complete and episodes.malformed == 0
+    assert record.teacher == of_type(messages, TeacherStep) and len(record.teacher) == len(record.actions) == 50
+    assert [s.step for s in record.teacher] == [a.step for a in record.actions]
+    assert any(len(s.pv) for s in record.teacher) and record.graphs == of_type(messages, GraphSnapshot)
+    assert record.messages() == messages  # each teacher step right before its action
+    write_episode(tmp_path / "again", record)  # an EpisodeRecord writes back in the same order
+    assert read_episodes(tmp_path / "again")[0].messages() == messages
+
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        qos = {c.topic: c.ext.offered_qos_profiles[0] for c in reader.connections}
+        decoded = [TOPICS[c.topic].decode(reader.deserialize(raw, c.msgtype)) for c, _, raw in reader.messages()]
+    assert qos[TEACHER].depth == 100 and qos[TEACHER].durability == QosDurability.VOLATILE
+    assert decoded == messages
+
+
+def test_bag_recorded_before_the_teacher_topic(episode_messages, tmp_path):
+    """A bag with no /aus/teacher connection at all (as recorded before the topic existed) reads with teacher == []."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    typestore, kinds = get_typestore(Stores.ROS2_JAZZY), {GraphSnapshot: GRAPH, RecoveryAction: ACTION, StepMetrics: METRICS}
+    with Writer(tmp_path / "old", version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connections = {t: writer.add_connection(t, TOPICS[t].type_name, typestore=typestore, offered_qos_profiles=[bag_qos(TOPICS[t].qos)]) for t in kinds.values()}
+        for m in of_type(episode_messages, (GraphSnapshot, RecoveryAction, StepMetrics)):
+            writer.write(connections[kinds[type(m)]], m.stamp_ns, serialize_message(TOPICS[kinds[type(m)]].encode(m)))
+    [record] = read_episodes(tmp_path / "old")
+    assert record.teacher == [] and record.actions == of_type(episode_messages, RecoveryAction) and record.graphs == of_type(episode_messages, GraphSnapshot)
 
 
 def test_cut_bag_is_recovered_or_refused(episode_bag, episode_messages, tmp_path):

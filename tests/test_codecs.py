@@ -1,5 +1,6 @@
 """The message contract: lossless round trips through CDR, and one error type for bad input."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -8,10 +9,10 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rclpy.serialization import deserialize_message, serialize_message
-from std_msgs.msg import MultiArrayDimension, String, UInt8MultiArray
+from std_msgs.msg import MultiArrayDimension, MultiArrayLayout, String, UInt8MultiArray
 
 from aus_msgs_py import codecs
-from aus_msgs_py.messages import EpisodeSummary, Failure, FailureBatch, RecoveryAction, StepMetrics
+from aus_msgs_py.messages import EpisodeSummary, Failure, FailureBatch, RecoveryAction, StepMetrics, TeacherStep
 from aus_msgs_py.topics import TOPICS
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of, state_of
@@ -20,6 +21,16 @@ from aus_sim.topology import generate
 
 def through_cdr(msg):
     return deserialize_message(serialize_message(msg), type(msg))
+
+
+def teacher_step(m=6, k=3, d=8, seed=0, **changes):
+    """A teacher step over m candidate pairs and k meta-paths of dimension d (float32 exact, probs sum to 1)."""
+    rng = np.random.default_rng(seed)
+    probs = rng.random(m + 1).astype(np.float32)
+    pv, pu = rng.integers(0, 185, (2, m)).astype(np.int32)
+    embeddings = rng.normal(size=(k, d)).astype(np.float32)
+    step = TeacherStep(3, 12, 1_700_000_000_000_000_007, pv, pu, probs / probs.sum(), embeddings, k - 1, float(np.float32(rng.normal())), "teacher")
+    return dataclasses.replace(step, **changes)
 
 
 @pytest.fixture(scope="module")
@@ -60,6 +71,7 @@ def test_every_topic_has_a_codec_pair():
     samples = {
         "/aus/failures": FailureBatch(0, 1, 2),
         "/aus/action": RecoveryAction(0, 1, 2, 3, 4, "rn", 5),
+        "/aus/teacher": teacher_step(),
         "/aus/metrics": StepMetrics(0, 1, 2, 3.0, 4.0, 0.5),
         "/aus/episode": EpisodeSummary(0, "SA", 0.25, 1, 0.5, 0.5, 50, 1, 0, 0, 0),
     }
@@ -74,6 +86,7 @@ def test_every_topic_has_a_codec_pair():
     "decode, msg, reason",
     [
         (codecs.decode_graph, UInt8MultiArray(), "no header"),
+        (codecs.decode_teacher, UInt8MultiArray(), "no header"),
         (codecs.decode_failures, DiagnosticArray(), "first status"),
         (codecs.decode_action, DiagnosticArray(), "first status"),
         (codecs.decode_metrics, DiagnosticArray(), "first status"),
@@ -167,3 +180,129 @@ def test_graph_header_with_impossible_sizes_is_refused(attacked_episode):
         bad = UInt8MultiArray(layout=graph.layout, data=header.tobytes() + bytes(graph.data)[48:])
         with pytest.raises(codecs.DecodeError, match="header says"):
             codecs.decode_graph(bad)
+
+
+@pytest.mark.parametrize("old, new", [("src:<i4", "src:U1"), ("src:<i4", "src:<f4"), ("share:<i8", "share:O"), ("dst:<i4", "dst:S2,i2"), ("names:utf8", "names:i1")])
+def test_graph_section_of_another_type_is_refused(attacked_episode, old, new):
+    graph = codecs.encode_graph(snapshot_of(attacked_episode.state, 0, 0))
+    graph.layout.dim = [MultiArrayDimension(label=new if d.label == old else d.label, size=d.size, stride=d.stride) for d in graph.layout.dim]
+    with pytest.raises(codecs.DecodeError, match=f"section '{old.split(':')[0]}' is {new.split(':')[1]}, expected"):
+        codecs.decode_graph(graph)
+
+
+# ----- teacher steps --------------------------------------------------------------------------
+TEACHER_HEADER = ("schema", "episode", "step", "stamp_ns", "n_pairs", "n_paths", "dim", "active_path")
+
+
+def test_teacher_round_trip():
+    rounded = teacher_step(probs=np.array([0.5, 0.5005, 0, 0, 0, 0, 0], np.float32))  # within the decoder's 1e-3
+    for step in (teacher_step(), teacher_step(m=0, k=1, d=1, active_path=0), teacher_step(m=500, k=4, d=64, seed=1), rounded):
+        back = codecs.decode_teacher(through_cdr(codecs.encode_teacher(step)))
+        assert back == step
+        assert back.path_embeddings.shape == step.path_embeddings.shape and back.probs.dtype == np.float32 and back.pv.dtype == np.int32
+    assert teacher_step() != teacher_step(probs=np.array([1, 0, 0, 0, 0, 0, 0], np.float32))
+
+
+@settings(max_examples=100, deadline=None)
+@given(m=st.integers(0, 40), k=st.integers(1, 6), d=st.integers(1, 32), seed=st.integers(0, 2**32 - 1), policy=st.text(max_size=20))
+def test_fuzzed_teacher_steps_round_trip(m, k, d, seed, policy):
+    step = teacher_step(m, k, d, seed, active_path=seed % k, policy=policy)
+    assert codecs.decode_teacher(through_cdr(codecs.encode_teacher(step))) == step
+
+
+def with_header(msg, **values):
+    header = np.frombuffer(bytes(msg.data)[:64], "<i8").copy()
+    for name, value in values.items():
+        header[TEACHER_HEADER.index(name)] = value
+    return UInt8MultiArray(layout=msg.layout, data=header.tobytes() + bytes(msg.data)[64:])
+
+
+def relabelled(msg, old, new):
+    dims = [MultiArrayDimension(label=new if d.label == old else d.label, size=d.size, stride=d.stride) for d in msg.layout.dim if new or d.label != old]
+    return UInt8MultiArray(layout=MultiArrayLayout(dim=dims), data=msg.data)
+
+
+def encoded(**changes):
+    return codecs.encode_teacher(teacher_step(**changes))
+
+
+@pytest.mark.parametrize(
+    "make, reason",
+    [
+        (lambda: with_header(encoded(), schema=2), "schema version 2, this build reads 1"),
+        (lambda: UInt8MultiArray(layout=encoded().layout, data=bytes(encoded().data)[:-3]), "section 'policy' .* overruns"),
+        (lambda: UInt8MultiArray(layout=encoded().layout, data=bytes(encoded().data)[:100]), "overruns the 100-byte payload"),
+        (lambda: encoded(probs=np.full(7, 0.1, np.float32)), "probs sum to 0.7, not 1"),
+        (lambda: encoded(probs=np.array([0.5, 0.502, 0, 0, 0, 0, 0], np.float32)), "probs sum to 1.002, not 1"),
+        (lambda: encoded(probs=np.array([np.nan, 1, 0, 0, 0, 0, 0], np.float32)), "probs has non-finite entries"),
+        (lambda: encoded(probs=np.array([1.5, -0.5, 0, 0, 0, 0, 0], np.float32)), "probs has negative entries"),
+        (lambda: encoded(active_path=3), r"active meta-path 3 outside 0\.\.2"),
+        (lambda: encoded(active_path=-1), r"active meta-path -1 outside 0\.\.2"),
+        (lambda: encoded(pu=np.arange(5, dtype=np.int32)), "pu has 5 entries, expected 6"),
+        (lambda: encoded(probs=np.full(6, 1 / 6, np.float32)), "probs has 6 entries, expected 7"),
+        (lambda: with_header(encoded(), n_pairs=7), "pv has 6 entries, expected 7"),
+        (lambda: with_header(encoded(), dim=9), "path_embeddings has 24 entries, expected 27"),
+        (lambda: with_header(encoded(), n_paths=0), "header says 6 pairs and 0 meta-paths of dimension 8"),
+        (lambda: with_header(encoded(), n_pairs=-1), "header says -1 pairs"),
+        (lambda: encoded(pv=np.array([0, 1, -2, 3, 4, 5], np.int32)), "negative node index"),
+        (lambda: encoded(path_embeddings=np.full((3, 8), np.inf, np.float32)), "path_embeddings has non-finite entries"),
+        (lambda: encoded(value=float("nan")), "value nan is not finite"),
+        (lambda: relabelled(encoded(), "probs:<f4", "probs:<i4"), "section 'probs' is <i4, expected <f4"),
+        (lambda: relabelled(encoded(), "policy:utf8", None), "missing section 'policy'"),
+        (lambda: UInt8MultiArray(layout=encoded(policy="ab").layout, data=bytes(encoded(policy="ab").data)[:-2] + b"\xff\xfe"), "'policy' is not UTF-8"),
+        (lambda: codecs.encode_graph(snapshot_of(Episode(EpisodeSpec(generate(20, 1), "MA", 0.5, 1)).state, 0, 0)), "header has 7 fields, expected 8"),
+    ],
+    ids=[
+        "schema", "truncated-policy", "truncated-mid", "probs-sum", "probs-sum-just-off", "probs-nan", "probs-negative", "active-high",
+        "active-negative", "pu-length", "probs-length", "header-pairs", "header-dim", "no-paths", "negative-pairs", "pv-negative",
+        "embeddings-inf", "value-nan", "probs-dtype", "missing-policy", "policy-not-utf8", "graph-message",
+    ],
+)  # fmt: skip
+def test_bad_teacher_steps_are_refused_with_a_reason(make, reason):
+    with pytest.raises(codecs.DecodeError, match=reason):
+        codecs.decode_teacher(make())
+
+
+teacher_labels = st.sampled_from(["header:<i8", "pv:<i4", "pu:<i4", "probs:<f4", "path_embeddings:<f4", "value:<f4", "policy:utf8", "probs:>f4", "pv:O", "x:bad"])
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    dims=st.lists(st.tuples(teacher_labels, st.integers(-5, 80), st.integers(-5, 200)), max_size=10),
+    data=st.binary(max_size=400),
+)
+def test_fuzzed_teacher_messages_raise_only_decode_error(dims, data):
+    msg = UInt8MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=label, size=max(size, 0), stride=max(stride, 0)) for label, size, stride in dims]
+    msg.data = data
+    try:
+        codecs.decode_teacher(msg)
+    except codecs.DecodeError:
+        pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    shape=st.tuples(st.integers(0, 8), st.integers(1, 3), st.integers(1, 4)),
+    patches=st.lists(st.tuples(st.integers(0, 400), st.binary(min_size=1, max_size=8)), max_size=4),
+    resize=st.one_of(st.none(), st.tuples(st.integers(0, 6), st.integers(0, 40), st.integers(0, 300))),
+)
+def test_corrupted_teacher_messages_decode_valid_or_raise_decode_error(shape, patches, resize):
+    """Bytes overwritten (header included) and a section moved: a DecodeError, or a step that keeps every invariant."""
+    m, k, d = shape
+    msg = encoded(m=m, k=k, d=d, active_path=0)
+    data = bytearray(msg.data)
+    for at, patch in patches:
+        at = at % len(data) if at > 63 else at  # the header too, but mostly the sections
+        data[at : at + len(patch)] = patch[: len(data) - at]
+    dims = list(msg.layout.dim)
+    if resize is not None:
+        index, size, stride = resize
+        dims[index] = MultiArrayDimension(label=dims[index].label, size=size, stride=stride)
+    try:
+        step = codecs.decode_teacher(UInt8MultiArray(layout=MultiArrayLayout(dim=dims), data=bytes(data)))
+    except codecs.DecodeError:
+        return
+    assert len(step.pv) == len(step.pu) == len(step.probs) - 1 and step.pv.dtype == np.int32
+    assert np.isfinite(step.probs).all() and step.probs.min() >= 0 and abs(float(step.probs.sum()) - 1) <= 1e-3
+    assert 0 <= step.active_path < len(step.path_embeddings) and np.isfinite(step.path_embeddings).all() and np.isfinite(step.value)

@@ -4,10 +4,11 @@
 
     live system --aus-record--> runs/x/episode_0003/        (one rosbag2 bag per episode)
     teacher rollouts --write_episode--> the same layout      (same codecs, same CDR bytes)
-    read_episodes("runs/x") -> [EpisodeRecord(graphs, failures, actions, metrics, summary), ...]
+    read_episodes("runs/x") -> [EpisodeRecord(graphs, failures, actions, teacher, metrics, summary), ...]
 
-A bag holds the five topics of `topics.TOPICS` with their ROS type names and offered QoS
-(so `aus-replay` restores reliability and transient-local durability). Payloads are the CDR
+A bag holds the six topics of `topics.TOPICS` with their ROS type names and offered QoS
+(so `aus-replay` restores reliability and transient-local durability); /aus/teacher is
+optional, and a bag without it reads with `teacher == []`. Payloads are the CDR
 of the standard carrier types (`codecs`), so any rosbag2 tool, or rosbags' `AnyReader` with
 the Jazzy typestore, reads them too. Reading needs no ROS context: CDR is deserialised with
 rosbags' Jazzy typestore and decoded with the project's codecs (which accept those objects).
@@ -34,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import codecs
-from .messages import EpisodeSummary, FailureBatch, GraphSnapshot, RecoveryAction, StepMetrics
+from .messages import EpisodeSummary, FailureBatch, GraphSnapshot, RecoveryAction, StepMetrics, TeacherStep
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
@@ -71,7 +72,10 @@ def _topics():
 def _topic_of(obj) -> str:
     from . import topics
 
-    kinds = {GraphSnapshot: topics.GRAPH, FailureBatch: topics.FAILURES, RecoveryAction: topics.ACTION, StepMetrics: topics.METRICS, EpisodeSummary: topics.EPISODE}
+    kinds = {
+        GraphSnapshot: topics.GRAPH, FailureBatch: topics.FAILURES, RecoveryAction: topics.ACTION,
+        TeacherStep: topics.TEACHER, StepMetrics: topics.METRICS, EpisodeSummary: topics.EPISODE,
+    }  # fmt: skip
     try:
         return kinds[type(obj)]
     except KeyError:
@@ -156,7 +160,7 @@ class BagWriter:
         self.count += 1
 
     def write_message(self, obj, stamp_ns: int | None = None) -> None:
-        """Write one dataclass (GraphSnapshot, FailureBatch, ...) on its topic, encoded by its codec."""
+        """Write one dataclass (GraphSnapshot, FailureBatch, TeacherStep, ...) on its topic, encoded by its codec."""
         topic = _topic_of(obj)
         stamp = getattr(obj, "stamp_ns", None) if stamp_ns is None else stamp_ns
         if stamp is None:
@@ -179,7 +183,7 @@ def write_episode(path: Path | str, messages: EpisodeRecord | Iterable) -> Path:
     """Write one episode as a bag at `path`, in exactly the live encoding.
 
     `messages`: an EpisodeRecord, or dataclasses in the order of the step protocol
-    (graph 0, then per step: action, failures, metrics, graph; the summary last). A
+    (graph 0, then per step: teacher step if any, action, failures, metrics, graph; the summary last). A
     message's log time is its stamp; the summary, which has none, gets the latest stamp.
     """
     items = messages.messages() if isinstance(messages, EpisodeRecord) else messages
@@ -421,6 +425,7 @@ class EpisodeRecord:
     graphs: list[GraphSnapshot] = field(default_factory=list)
     failures: list[FailureBatch] = field(default_factory=list)
     actions: list[RecoveryAction] = field(default_factory=list)
+    teacher: list[TeacherStep] = field(default_factory=list)  # empty if the bag has no /aus/teacher
     metrics: list[StepMetrics] = field(default_factory=list)
     summary: EpisodeSummary | None = None
     source: Path | None = None  # the MCAP file it was read from
@@ -436,8 +441,8 @@ class EpisodeRecord:
         return self.complete_data and not self.damaged
 
     def messages(self) -> list:
-        """All messages in step-protocol order: graph 0, then per step action, failures, metrics, graph; summary."""
-        ranked = [(m.step, rank, k, m) for rank, items in enumerate((self.actions, self.failures, self.metrics, self.graphs)) for k, m in enumerate(items)]
+        """All messages in step-protocol order: graph 0, then per step teacher step, action, failures, metrics, graph; summary."""
+        ranked = [(m.step, rank, k, m) for rank, items in enumerate(self._per_step()) for k, m in enumerate(items)]
         ordered = [m for *_, m in sorted(ranked, key=lambda r: r[:3])]
         return ordered + ([self.summary] if self.summary is not None else [])
 
@@ -445,10 +450,14 @@ class EpisodeRecord:
         if isinstance(obj, EpisodeSummary):
             self.summary = obj
         else:
-            {GraphSnapshot: self.graphs, FailureBatch: self.failures, RecoveryAction: self.actions, StepMetrics: self.metrics}[type(obj)].append(obj)
+            {GraphSnapshot: self.graphs, FailureBatch: self.failures, TeacherStep: self.teacher, RecoveryAction: self.actions, StepMetrics: self.metrics}[type(obj)].append(obj)
+
+    def _per_step(self) -> tuple[list, ...]:
+        """The per-step lists, in the order of one step of the protocol."""
+        return self.teacher, self.actions, self.failures, self.metrics, self.graphs
 
     def _sort(self) -> None:
-        for items in (self.graphs, self.failures, self.actions, self.metrics):
+        for items in self._per_step():
             items.sort(key=lambda m: m.step)  # stable: ties keep the recorded order
 
 

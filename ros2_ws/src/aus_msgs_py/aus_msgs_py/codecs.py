@@ -7,6 +7,7 @@ Carriers (standard types only, so any ROS 2 tool and rosbags' Jazzy typestore re
 | /aus/graph | std_msgs/UInt8MultiArray | numeric tables as raw little-endian sections: one copy each way; `layout.dim` is the section table (label "name:dtype", size = element count, stride = byte offset), so the payload is self-describing. Int32MultiArray would be the obvious choice but rclpy serialises its data element by element (50 ms for 10,000 nodes against 1 ms). |
 | /aus/failures | diagnostic_msgs/DiagnosticArray | the idiomatic carrier of "which component failed, when, why": one ERROR status per failed node (name aus/node/ID, message = cause) after an OK status with the batch's episode, step and count |
 | /aus/action | diagnostic_msgs/DiagnosticArray | header stamp + one status: message = policy, values episode, step, v, u, latency_ns |
+| /aus/teacher | std_msgs/UInt8MultiArray | the graph's section table: header (schema, episode, step, stamp_ns, n_pairs M, n_paths K, dim D, active_path), pv and pu (M), probs (M + 1, the no-op first), path_embeddings (K x D, row-major), value, policy. Added under schema version 1: the topic is additive and the other messages are unchanged, so older bags (without it) still read. |
 | /aus/metrics | diagnostic_msgs/DiagnosticArray | header stamp + key-values f, f0, r_t |
 | /aus/episode | std_msgs/String | the episode summary as JSON (the same line `aus-sim` prints) |
 
@@ -25,7 +26,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import MultiArrayDimension, String, UInt8MultiArray
 
-from .messages import EpisodeSummary, Failure, FailureBatch, GraphSnapshot, RecoveryAction, StepMetrics
+from .messages import EpisodeSummary, Failure, FailureBatch, GraphSnapshot, RecoveryAction, StepMetrics, TeacherStep
 
 SCHEMA_VERSION = 1
 OK, ERROR = b"\x00", b"\x02"
@@ -87,8 +88,77 @@ def _statuses(msg, what: str, name: str) -> list:
     return statuses
 
 
+# ----- section tables (graph and teacher) -----------------------------------------------------
+def _pack(sections) -> UInt8MultiArray:
+    """Sections (name, dtype, array, or text for dtype utf8) as raw bytes, `layout.dim` their table."""
+    payloads = [(name, dtype, value.encode() if dtype == "utf8" else np.ascontiguousarray(value, dtype).tobytes()) for name, dtype, value in sections]
+    msg = UInt8MultiArray()
+    offset = 0
+    for name, dtype, payload in payloads:
+        size = len(payload) // np.dtype(dtype).itemsize if dtype != "utf8" else len(payload)
+        msg.layout.dim.append(MultiArrayDimension(label=f"{name}:{dtype}", size=size, stride=offset))
+        offset += len(payload)
+    msg.data = b"".join(payload for _, _, payload in payloads)
+    return msg
+
+
+def _unpack(msg, what: str) -> dict[str, tuple[str, bytes]]:
+    """name -> (dtype, bytes) of a section table, each section checked to lie inside the payload."""
+    try:
+        dims = [(str(d.label), int(d.size), int(d.stride)) for d in msg.layout.dim]
+        data = memoryview(bytes(msg.data)) if not isinstance(msg.data, np.ndarray) else memoryview(msg.data.tobytes())
+    except (AttributeError, TypeError, ValueError) as error:
+        raise DecodeError(f"{what}: not a UInt8MultiArray with a section table ({error})") from None
+    table = {}
+    for label, size, offset in dims:
+        name, _, dtype = label.partition(":")
+        try:
+            itemsize = 1 if dtype == "utf8" else np.dtype(dtype).itemsize
+        except (TypeError, ValueError, SyntaxError):  # what numpy raises for a string that is no dtype
+            raise DecodeError(f"{what}: section {name!r} has unknown dtype {dtype!r}") from None
+        if offset < 0 or size < 0 or offset + size * itemsize > len(data):
+            raise DecodeError(f"{what}: section {name!r} ({size} x {itemsize} bytes at {offset}) overruns the {len(data)}-byte payload")
+        table[name] = (dtype, bytes(data[offset : offset + size * itemsize]))
+    return table
+
+
+def _section(table: dict, name: str, dtype: str, what: str, length: int | None = None):
+    """Section `name` as a native-order array of `dtype` (any byte order recorded), or text for utf8;
+    DecodeError if it is missing, of another type, or (given `length`) not of that many entries."""
+    if name not in table:
+        raise DecodeError(f"{what}: missing section {name!r}")
+    recorded, payload = table[name]
+    if dtype == "utf8" or recorded == "utf8":
+        if recorded != dtype:
+            raise DecodeError(f"{what}: section {name!r} is {recorded}, expected {dtype}")
+        try:
+            return payload.decode()
+        except UnicodeDecodeError:
+            raise DecodeError(f"{what}: section {name!r} is not UTF-8") from None
+    native = np.dtype(dtype).newbyteorder("=")
+    if np.dtype(recorded).newbyteorder("=") != native:
+        raise DecodeError(f"{what}: section {name!r} is {recorded}, expected {dtype}")
+    array = np.frombuffer(payload, recorded).astype(native)
+    if length is not None and len(array) != length:
+        raise DecodeError(f"{what}: {name} has {len(array)} entries, expected {length}")
+    return array
+
+
+def _header(table: dict, fields: tuple[str, ...], what: str) -> dict[str, int]:
+    """The int64 header section as {field: value}, of this schema version."""
+    if "header" not in table:
+        raise DecodeError(f"{what}: no header section (is this an AUS {what}?)")
+    header = _section(table, "header", "<i8", what)
+    if len(header) != len(fields):
+        raise DecodeError(f"{what}: header has {len(header)} fields, expected {len(fields)}")
+    values = dict(zip(fields, header.tolist()))
+    if values["schema"] != SCHEMA_VERSION:
+        raise DecodeError(f"{what}: schema version {values['schema']}, this build reads {SCHEMA_VERSION}")
+    return values
+
+
 # ----- graph ----------------------------------------------------------------------------------
-_HEADER_FIELDS = ("schema", "episode", "step", "stamp_ns", "n_nodes", "n_edges", "horizon")
+_GRAPH_HEADER = ("schema", "episode", "step", "stamp_ns", "n_nodes", "n_edges", "horizon")
 # (field, dtype, length as a function of (n_nodes, n_edges))
 _GRAPH_SECTIONS = (
     ("node_type", "i1", lambda n, e: n),
@@ -104,73 +174,70 @@ _GRAPH_SECTIONS = (
 
 def encode_graph(snapshot: GraphSnapshot) -> UInt8MultiArray:
     n, e = len(snapshot.names), len(snapshot.src)
-    header = np.array([SCHEMA_VERSION, snapshot.episode, snapshot.step, snapshot.stamp_ns, n, e, snapshot.horizon], "<i8")
-    names = "\n".join(snapshot.names).encode()
-    sections = [("header", "<i8", header.tobytes())]
-    sections += [(name, dtype, np.ascontiguousarray(getattr(snapshot, name), dtype).tobytes()) for name, dtype, _ in _GRAPH_SECTIONS]
-    sections.append(("names", "utf8", names))
-    msg = UInt8MultiArray()
-    offset = 0
-    for name, dtype, payload in sections:
-        size = len(payload) // np.dtype(dtype).itemsize if dtype != "utf8" else len(payload)
-        msg.layout.dim.append(MultiArrayDimension(label=f"{name}:{dtype}", size=size, stride=offset))
-        offset += len(payload)
-    msg.data = b"".join(payload for _, _, payload in sections)
-    return msg
+    header = [SCHEMA_VERSION, snapshot.episode, snapshot.step, snapshot.stamp_ns, n, e, snapshot.horizon]
+    sections = [("header", "<i8", header)] + [(name, dtype, getattr(snapshot, name)) for name, dtype, _ in _GRAPH_SECTIONS]
+    return _pack(sections + [("names", "utf8", "\n".join(snapshot.names))])
 
 
 def decode_graph(msg) -> GraphSnapshot:
     what = "graph snapshot"
-    try:
-        dims = [(str(d.label), int(d.size), int(d.stride)) for d in msg.layout.dim]
-        data = memoryview(bytes(msg.data)) if not isinstance(msg.data, np.ndarray) else memoryview(msg.data.tobytes())
-    except (AttributeError, TypeError, ValueError) as error:
-        raise DecodeError(f"{what}: not a UInt8MultiArray with a section table ({error})") from None
-    table = {}
-    for label, size, offset in dims:
-        name, _, dtype = label.partition(":")
-        try:
-            itemsize = 1 if dtype == "utf8" else np.dtype(dtype).itemsize
-        except TypeError:
-            raise DecodeError(f"{what}: section {name!r} has unknown dtype {dtype!r}") from None
-        if offset < 0 or size < 0 or offset + size * itemsize > len(data):
-            raise DecodeError(f"{what}: section {name!r} ({size} x {itemsize} bytes at {offset}) overruns the {len(data)}-byte payload")
-        table[name] = (dtype, bytes(data[offset : offset + size * itemsize]))
-    if "header" not in table:
-        raise DecodeError(f"{what}: no header section (is this an AUS graph message?)")
-    header = np.frombuffer(table["header"][1], "<i8")
-    if len(header) != len(_HEADER_FIELDS):
-        raise DecodeError(f"{what}: header has {len(header)} fields, expected {len(_HEADER_FIELDS)}")
-    fields = dict(zip(_HEADER_FIELDS, header.tolist()))
-    if fields["schema"] != SCHEMA_VERSION:
-        raise DecodeError(f"{what}: schema version {fields['schema']}, this build reads {SCHEMA_VERSION}")
+    table = _unpack(msg, what)
+    fields = _header(table, _GRAPH_HEADER, what)
     n, e = fields["n_nodes"], fields["n_edges"]
     if n < 1 or e < 0:
         raise DecodeError(f"{what}: header says {n} nodes and {e} links")
-    arrays = {}
-    for name, dtype, length in _GRAPH_SECTIONS:
-        if name not in table:
-            raise DecodeError(f"{what}: missing section {name!r}")
-        array = np.frombuffer(table[name][1], table[name][0]).astype(np.dtype(dtype).newbyteorder("="))
-        expected = length(n, e)
-        if name == "capacity":
-            if len(array) % n:
-                raise DecodeError(f"{what}: capacity has {len(array)} entries, not a multiple of {n} nodes")
-            array = array.reshape(n, -1)
-        elif len(array) != expected:
-            raise DecodeError(f"{what}: {name} has {len(array)} entries, expected {expected}")
-        arrays[name] = array
-    if "names" not in table:
-        raise DecodeError(f"{what}: missing section 'names'")
-    try:
-        names = tuple(table["names"][1].decode().split("\n")) if n else ()
-    except UnicodeDecodeError:
-        raise DecodeError(f"{what}: node names are not UTF-8") from None
+    arrays = {name: _section(table, name, dtype, what, length(n, e)) for name, dtype, length in _GRAPH_SECTIONS}
+    if len(arrays["capacity"]) % n:
+        raise DecodeError(f"{what}: capacity has {len(arrays['capacity'])} entries, not a multiple of {n} nodes")
+    arrays["capacity"] = arrays["capacity"].reshape(n, -1)
+    names = tuple(_section(table, "names", "utf8", what).split("\n"))
     if len(names) != n:
         raise DecodeError(f"{what}: {len(names)} node names for {n} nodes")
     if e and (min(arrays["src"].min(), arrays["dst"].min()) < 0 or max(arrays["src"].max(), arrays["dst"].max()) >= n):
         raise DecodeError(f"{what}: a link refers to a node outside 0..{n - 1}")
     return GraphSnapshot(fields["episode"], fields["step"], fields["stamp_ns"], names, **arrays, horizon=fields["horizon"])
+
+
+# ----- teacher --------------------------------------------------------------------------------
+_TEACHER_HEADER = ("schema", "episode", "step", "stamp_ns", "n_pairs", "n_paths", "dim", "active_path")
+_PROBS_TOLERANCE = 1e-3  # how far from 1 a decoded distribution may sum (float32 rounding)
+
+
+def encode_teacher(step: TeacherStep) -> UInt8MultiArray:
+    k, d = np.shape(step.path_embeddings)
+    header = [SCHEMA_VERSION, step.episode, step.step, step.stamp_ns, len(step.pv), k, d, step.active_path]
+    sections = [("header", "<i8", header), ("pv", "<i4", step.pv), ("pu", "<i4", step.pu), ("probs", "<f4", step.probs)]
+    return _pack(sections + [("path_embeddings", "<f4", step.path_embeddings), ("value", "<f4", [step.value]), ("policy", "utf8", step.policy)])
+
+
+def decode_teacher(msg) -> TeacherStep:
+    what = "teacher step"
+    table = _unpack(msg, what)
+    fields = _header(table, _TEACHER_HEADER, what)
+    m, k, d, active = fields["n_pairs"], fields["n_paths"], fields["dim"], fields["active_path"]
+    if m < 0 or k < 1 or d < 1:
+        raise DecodeError(f"{what}: header says {m} pairs and {k} meta-paths of dimension {d}")
+    if not 0 <= active < k:
+        raise DecodeError(f"{what}: active meta-path {active} outside 0..{k - 1}")
+    pv, pu = (_section(table, name, "<i4", what, m) for name in ("pv", "pu"))
+    if m and min(pv.min(), pu.min()) < 0:
+        raise DecodeError(f"{what}: a candidate pair refers to a negative node index")
+    probs = _section(table, "probs", "<f4", what, m + 1)
+    if not np.isfinite(probs).all():
+        raise DecodeError(f"{what}: probs has non-finite entries")
+    if probs.min() < 0:
+        raise DecodeError(f"{what}: probs has negative entries (min {probs.min():.6g})")
+    total = float(probs.sum(dtype=np.float64))
+    if abs(total - 1) > _PROBS_TOLERANCE:
+        raise DecodeError(f"{what}: probs sum to {total:.6g}, not 1")
+    embeddings = _section(table, "path_embeddings", "<f4", what, k * d)
+    if not np.isfinite(embeddings).all():
+        raise DecodeError(f"{what}: path_embeddings has non-finite entries")
+    [value] = _section(table, "value", "<f4", what, 1).tolist()
+    if not math.isfinite(value):
+        raise DecodeError(f"{what}: value {value} is not finite")
+    policy = _section(table, "policy", "utf8", what)
+    return TeacherStep(fields["episode"], fields["step"], fields["stamp_ns"], pv, pu, probs, embeddings.reshape(k, d), active, value, policy)
 
 
 # ----- failures -------------------------------------------------------------------------------

@@ -15,6 +15,11 @@ import numpy as np
 NO_NODE = -1  # v and u of a no-op action
 
 
+def _same_fields(a, b, arrays: tuple[str, ...]) -> bool:
+    """Field-by-field equality of two dataclasses, the numpy fields `arrays` compared by value."""
+    return all(np.array_equal(getattr(a, f), getattr(b, f)) if f in arrays else getattr(a, f) == getattr(b, f) for f in a.__dataclass_fields__)
+
+
 @dataclass(frozen=True, eq=False)
 class GraphSnapshot:
     """The swarm graph at one step: nodes (type, state, capacity, share, failure step), typed links."""
@@ -34,12 +39,8 @@ class GraphSnapshot:
     horizon: int = 0  # the episode's last step (0: unknown); the graph at the horizon asks for no action
 
     def __eq__(self, other) -> bool:
-        if not isinstance(other, GraphSnapshot):
-            return NotImplemented
         arrays = ("node_type", "node_state", "capacity", "share", "failed_at", "src", "dst", "edge_type")
-        header = ("episode", "step", "stamp_ns", "names", "horizon")
-        same_header = all(getattr(self, h) == getattr(other, h) for h in header)
-        return same_header and all(np.array_equal(getattr(self, a), getattr(other, a)) for a in arrays)
+        return _same_fields(self, other, arrays) if isinstance(other, GraphSnapshot) else NotImplemented
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,30 @@ class RecoveryAction:
 
     def as_action(self):
         return None if self.is_noop else (self.v, self.u)
+
+
+@dataclass(frozen=True, eq=False)
+class TeacherStep:
+    """The teacher's output behind its action for `step` (as RecoveryAction: the graph of step s asks for s + 1).
+
+    probs[0] is the no-op, probs[1 + i] the pair (pv[i], pu[i]); they sum to 1 within 1e-4.
+    value is carried as float32.
+    """
+
+    episode: int
+    step: int
+    stamp_ns: int
+    pv: np.ndarray  # int32 (M,): the feasible pairs the teacher chose among
+    pu: np.ndarray  # int32 (M,)
+    probs: np.ndarray  # float32 (M + 1,): the action distribution
+    path_embeddings: np.ndarray  # float32 (K, D): the pooled embedding e_k of each meta-path
+    active_path: int  # the active meta-path, 0..K-1
+    value: float  # the critic's estimate
+    policy: str
+
+    def __eq__(self, other) -> bool:
+        arrays = ("pv", "pu", "probs", "path_embeddings")
+        return _same_fields(self, other, arrays) if isinstance(other, TeacherStep) else NotImplemented
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,9 @@
   current graph at once.
 - /aus/failures and /aus/action: reliable with deep queues (1,000), so a burst of a
   hundred failures in one step, or a backlog of actions, is never dropped.
+- /aus/teacher: reliable, depth 100: published by a teacher policy for each action it sends
+  (the `TeacherStep` behind it, same episode and step), for offline distillation. Optional:
+  bags without it serve pre-training and behaviour cloning.
 - /aus/metrics: reliable, depth 100.
 - /aus/episode: reliable + transient local, depth 10: late listeners see recent summaries.
 
@@ -37,6 +40,7 @@ NAMESPACE = "/aus"
 GRAPH = f"{NAMESPACE}/graph"
 FAILURES = f"{NAMESPACE}/failures"
 ACTION = f"{NAMESPACE}/action"
+TEACHER = f"{NAMESPACE}/teacher"
 METRICS = f"{NAMESPACE}/metrics"
 EPISODE = f"{NAMESPACE}/episode"
 
@@ -66,6 +70,7 @@ TOPICS: dict[str, Topic] = {
         Topic(GRAPH, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(1, latched=True), codecs.encode_graph, codecs.decode_graph),
         Topic(FAILURES, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), codecs.encode_failures, codecs.decode_failures),
         Topic(ACTION, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), codecs.encode_action, codecs.decode_action),
+        Topic(TEACHER, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(100), codecs.encode_teacher, codecs.decode_teacher),
         Topic(METRICS, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(100), codecs.encode_metrics, codecs.decode_metrics),
         Topic(EPISODE, String, "std_msgs/msg/String", _qos(10, latched=True), codecs.encode_summary, codecs.decode_summary),
     )
