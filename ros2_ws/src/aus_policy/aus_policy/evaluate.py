@@ -20,6 +20,7 @@ import os
 import shlex
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -65,6 +66,7 @@ class Job:
     nodes: int
     topology: Topology | None = None  # a user swarm (--topology); None: generate(nodes, seed)
     options: dict = field(default_factory=dict)  # make_policy options
+    label: str = ""  # the name in the outputs (default: policy)
 
 
 # ----- one episode ----------------------------------------------------------------------
@@ -74,7 +76,7 @@ def run_episode(job: Job) -> dict:
     Never raises: an exception from the policy (or anything else) is recorded in the
     row's "error" column, with the counts and trace up to the failing step.
     """
-    row = {"policy": job.policy, "scenario": job.scenario, "damage": job.damage, "seed": job.seed, "error": "", "trace": []}
+    row = {"policy": job.label or job.policy, "scenario": job.scenario, "damage": job.damage, "seed": job.seed, "error": "", "trace": []}
     try:
         _play(job, row)
     except Exception as exc:  # one failing episode must not lose the others
@@ -121,13 +123,26 @@ def _completed(jobs: Sequence[Job], workers: int) -> Iterator[tuple[int, dict]]:
     if workers == 1:
         yield from enumerate(map(run_episode, jobs))
         return
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)))
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), initializer=_one_torch_thread)
     try:
         futures = {pool.submit(run_episode, job): index for index, job in enumerate(jobs)}
         for future in as_completed(futures):
             yield futures[future], future.result()
     finally:
         pool.shutdown(cancel_futures=True)  # on Ctrl-C, do not start the queued episodes
+
+
+def _one_torch_thread() -> None:
+    """Worker processes already run in parallel: one torch thread each (when torch is in use)."""
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
+def policy_labels(names: Sequence[str]) -> dict[str, str]:
+    """Output names: a learned "kind:PATH" is shown as its kind, unless two share a kind."""
+    short = {name: name.partition(":")[0].strip().lower() if ":" in name else name for name in names}
+    counts = Counter(short.values())
+    return {name: label if counts[label] == 1 else name for name, label in short.items()}
 
 
 # ----- outputs --------------------------------------------------------------------------
@@ -419,8 +434,9 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"cannot create --out {args.out}: {exc}") from None
+    labels = policy_labels(args.policies)
     return [
-        Job(policy, scenario, damage, seed, args.horizon, args.nodes, topology, policy_options(policy, args))
+        Job(policy, scenario, damage, seed, args.horizon, args.nodes, topology, policy_options(policy, args), labels[policy])
         for policy, scenario, damage, seed in product(args.policies, args.scenarios, args.damage, seeds)
     ]
 

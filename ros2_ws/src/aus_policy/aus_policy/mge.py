@@ -39,10 +39,14 @@ from aus_sim.metapaths import METAPATHS
 
 
 class MGEOutput(NamedTuple):
+    """One graph: no batch dimension. A batch of B graphs (`graph` given): beta (B, K),
+    state (B, dim), path_states (B, K, dim)."""
+
     per_path: torch.Tensor  # (K, N, dim) z^k
     fused: torch.Tensor  # (N, dim) z = sum_k beta_k z^k
     beta: torch.Tensor  # (K,) semantic weights, sum to 1
     state: torch.Tensor  # (dim,) pooled global state s
+    path_states: torch.Tensor  # (K, dim) e_k: each z^k pooled with s's attention weights
 
 
 def segment_softmax(logits: torch.Tensor, index: torch.Tensor, n_segments: int) -> torch.Tensor:
@@ -54,13 +58,12 @@ def segment_softmax(logits: torch.Tensor, index: torch.Tensor, n_segments: int) 
     return exp / total[index]
 
 
-def masked_softmax(logits: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-    """Softmax over the masked entries of a 1-d tensor, 0 elsewhere (all 0 if none is masked)."""
-    if mask is None:
-        return logits.softmax(0)
-    if not bool(mask.any()):
-        return torch.zeros_like(logits)
-    return logits.masked_fill(~mask, float("-inf")).softmax(0)
+def segment_mean(values: torch.Tensor, index: torch.Tensor, n_segments: int, weights: torch.Tensor) -> torch.Tensor:
+    """Weighted mean of `values` (..., N) per group of `index` -> (..., n_segments); 0 for empty groups."""
+    shape = (*values.shape[:-1], n_segments)
+    total = values.new_zeros(shape).index_add_(-1, index, values * weights)
+    count = weights.new_zeros(n_segments).index_add_(0, index, weights)
+    return total / count.clamp(min=1)
 
 
 class MetaPathAttention(nn.Module):
@@ -89,15 +92,41 @@ class MetaPathAttention(nn.Module):
         return F.elu(aggregated + self.self_loop(h))
 
 
-class MGE(nn.Module):
-    """Per-meta-path attention stacks, semantic fusion and attention pooling; any N."""
+class GCNLayer(nn.Module):
+    """A GCN layer over [v; u] pairs: h_v' = ReLU(W_self h_v + sum_u W h_u / sqrt((d_v + 1)(d_u + 1)))."""
 
-    def __init__(self, in_dim: int = N_FEATURES, dim: int = 128, n_metapaths: int = len(METAPATHS), layers: int = 1):
+    def __init__(self, in_dim: int, out_dim: int):
+        super().__init__()
+        self.message = nn.Linear(in_dim, out_dim)
+        self.self_loop = nn.Linear(in_dim, out_dim, bias=False)
+
+    def forward(self, h: torch.Tensor, edge_index: torch.Tensor) -> torch.Tensor:
+        v, u = edge_index
+        n = h.shape[0]
+        degree = torch.ones(n, dtype=h.dtype, device=h.device).index_add_(0, v, torch.ones_like(v, dtype=h.dtype))
+        norm = (degree[v] * degree[u]).rsqrt().unsqueeze(-1)
+        aggregated = torch.zeros(n, self.message.out_features, dtype=h.dtype, device=h.device)
+        aggregated.index_add_(0, v, self.message(h)[u] * norm)
+        return torch.relu(aggregated + self.self_loop(h) / degree.unsqueeze(-1))
+
+
+LAYERS = {"attention": MetaPathAttention, "gcn": GCNLayer}
+
+
+class MGE(nn.Module):
+    """Per-meta-path attention stacks, semantic fusion and attention pooling; any N.
+
+    `layer="gcn"` swaps the attention layers for GCN layers (the w/o-MGE ablation and CGPPO
+    run it over one channel, the live links)."""
+
+    def __init__(
+        self, in_dim: int = N_FEATURES, dim: int = 128, n_metapaths: int = len(METAPATHS), layers: int = 1, layer: str = "attention"
+    ):
         super().__init__()
         self.dim = dim
+        make = LAYERS[layer]
         self.paths = nn.ModuleList(
-            nn.ModuleList(MetaPathAttention(in_dim if i == 0 else dim, dim) for i in range(layers))
-            for _ in range(n_metapaths)
+            nn.ModuleList(make(in_dim if i == 0 else dim, dim) for i in range(layers)) for _ in range(n_metapaths)
         )
         self.semantic = nn.Linear(dim, dim)  # W_s, b_s
         self.semantic_query = nn.Linear(dim, 1, bias=False)  # q
@@ -105,10 +134,16 @@ class MGE(nn.Module):
         self.pool_query = nn.Linear(dim, 1, bias=False)  # w
 
     def forward(
-        self, x: torch.Tensor, edge_sets: list[torch.Tensor], node_mask: torch.Tensor | None = None
+        self,
+        x: torch.Tensor,
+        edge_sets: list[torch.Tensor],
+        node_mask: torch.Tensor | None = None,
+        graph: torch.Tensor | None = None,
+        n_graphs: int = 1,
     ) -> MGEOutput:
         """x (N, in_dim) node features, edge_sets: one (2, M_k) [v; u] per meta-path,
-        node_mask (N,) bool: the nodes the semantic mean and the pooling run over."""
+        node_mask (N,) bool: the nodes the semantic mean and the pooling run over.
+        A batch of disjoint graphs: `graph` (N,) is each node's graph index in 0..n_graphs-1."""
         if len(edge_sets) != len(self.paths):
             raise ValueError(f"expected {len(self.paths)} edge sets, got {len(edge_sets)}")
         per_path = []
@@ -119,16 +154,24 @@ class MGE(nn.Module):
             per_path.append(h)
         z = torch.stack(per_path)  # (K, N, dim)
 
+        single = graph is None
+        if single:
+            graph = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+        weight = x.new_ones(x.shape[0]) if node_mask is None else node_mask.to(x.dtype)
         scores = self.semantic_query(torch.tanh(self.semantic(z))).squeeze(-1)  # (K, N)
-        if node_mask is not None:
-            scores = scores * node_mask / node_mask.sum().clamp(min=1)
-            beta = scores.sum(1).softmax(0)
-        else:
-            beta = scores.mean(1).softmax(0)
-        fused = torch.einsum("k,knd->nd", beta, z)
+        beta = segment_mean(scores, graph, n_graphs, weight).softmax(0).T  # (B, K)
+        fused = torch.einsum("nk,knd->nd", beta[graph], z)
 
-        weights = masked_softmax(self.pool_query(torch.tanh(self.pool(fused))).squeeze(-1), node_mask)
-        return MGEOutput(z, fused, beta, weights @ fused)
+        pool_logits = self.pool_query(torch.tanh(self.pool(fused))).squeeze(-1)
+        if node_mask is not None:  # a finite fill keeps gradients finite; an empty mask pools to 0
+            pool_logits = pool_logits.masked_fill(~node_mask, -1e9)
+        weights = segment_softmax(pool_logits, graph, n_graphs) * weight
+        pooled = z.new_zeros(len(self.paths) + 1, n_graphs, self.dim)
+        pooled.index_add_(1, graph, torch.cat([fused.unsqueeze(0), z]) * weights[:, None])
+        state, path_states = pooled[0], pooled[1:].transpose(0, 1)  # (B, dim), (B, K, dim)
+        if single:
+            return MGEOutput(z, fused, beta[0], state[0], path_states[0])
+        return MGEOutput(z, fused, beta, state, path_states)
 
 
 def contrastive_reconstruction_loss(

@@ -7,7 +7,9 @@ teacher's exploration mask; `PairDistribution` is the resulting masked categoric
 `sample`, `mode`, `log_prob` and `entropy` in terms of actions (v, u) or None.
 
 [R] choices:
-- Pair logit = MLP([z_v, z_u, z_v * z_u, s]) with one hidden layer (ReLU). Its first
+- Pair logit = MLP([z_v, z_u, z_v * z_u, s, f_vu]) with one hidden layer (ReLU), f_vu optional
+  per-pair features (`n_features`, e.g. the action's preview), which also reach the logit
+  through a linear skip (w^T f_vu: an informative feature is usable from the first step). Its first
   layer is split by input block: W_v z_v + W_s s + b and W_u z_u are computed once per
   node, only W_p (z_v * z_u) runs per pair. This is the full (unfactorised) MLP, exactly;
   the split only saves work (per pair: dim x hidden multiply-adds).
@@ -103,11 +105,13 @@ class PairDistribution:
 
 
 class PairPolicyHead(nn.Module):
-    """logit(v, u) = MLP([z_v, z_u, z_v * z_u, s]) on candidate pairs, logit(no-op) = MLP(s)."""
+    """logit(v, u) = MLP([z_v, z_u, z_v * z_u, s, f_vu]) on candidate pairs, logit(no-op) = MLP(s)."""
 
-    def __init__(self, dim: int = 128, hidden: int = 128, chunk_size: int = DEFAULT_CHUNK):
+    def __init__(self, dim: int = 128, hidden: int = 128, chunk_size: int = DEFAULT_CHUNK, n_features: int = 0):
         super().__init__()
         self.chunk_size = chunk_size
+        self.from_features = nn.Linear(n_features, hidden, bias=False) if n_features else None
+        self.feature_skip = nn.Linear(n_features, 1, bias=False) if n_features else None  # a linear path to the logit
         self.from_v = nn.Linear(dim, hidden)  # carries the first layer's bias
         self.from_u = nn.Linear(dim, hidden, bias=False)
         self.from_product = nn.Linear(dim, hidden, bias=False)
@@ -115,23 +119,33 @@ class PairPolicyHead(nn.Module):
         self.out = nn.Linear(hidden, 1)
         self.noop = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, 1))
 
-    def pair_logits(self, z: torch.Tensor, s: torch.Tensor, pv: torch.Tensor, pu: torch.Tensor) -> torch.Tensor:
-        """(M,) logits of the pairs (pv, pu), computed chunk by chunk."""
+    def pair_logits(
+        self, z: torch.Tensor, s: torch.Tensor, pv: torch.Tensor, pu: torch.Tensor, features: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(M,) logits of the pairs (pv, pu), computed chunk by chunk. `s` is (dim,) or one
+        row per node (N, dim) (a batch of graphs); `features` (M, n_features) per-pair inputs."""
         pv, pu = pv.to(z.device), pu.to(z.device)
         node_v = self.from_v(z) + self.from_state(s)  # (N, hidden)
         node_u = self.from_u(z)
+        pair_part = skip = None
+        if self.from_features is not None:
+            features = features.to(z)
+            pair_part, skip = self.from_features(features), self.feature_skip(features).squeeze(-1)
         use_checkpoint = torch.is_grad_enabled() and len(pv) > self.chunk_size
         chunks = []
         for start in range(0, len(pv), self.chunk_size):
-            args = (z, node_v, node_u, pv[start : start + self.chunk_size], pu[start : start + self.chunk_size])
+            part = slice(start, start + self.chunk_size)
+            args = (z, node_v, node_u, pv[part], pu[part], None if pair_part is None else pair_part[part])
             if use_checkpoint:
                 chunks.append(checkpoint(self._chunk, *args, use_reentrant=False))
             else:
                 chunks.append(self._chunk(*args))
-        return torch.cat(chunks) if chunks else z.new_zeros(0)
+        logits = torch.cat(chunks) if chunks else z.new_zeros(0)
+        return logits if skip is None else logits + skip
 
-    def _chunk(self, z, node_v, node_u, pv, pu) -> torch.Tensor:
-        hidden = torch.relu(node_v[pv] + node_u[pu] + self.from_product(z[pv] * z[pu]))
+    def _chunk(self, z, node_v, node_u, pv, pu, pair_part) -> torch.Tensor:
+        pre = node_v[pv] + node_u[pu] + self.from_product(z[pv] * z[pu])
+        hidden = torch.relu(pre if pair_part is None else pre + pair_part)
         return self.out(hidden).squeeze(-1)
 
     def forward(self, z: torch.Tensor, s: torch.Tensor, pv: torch.Tensor, pu: torch.Tensor) -> torch.Tensor:

@@ -59,7 +59,7 @@ class PolicyError(ValueError):
 
 def check_live_policy(name: str, seed: int = 0) -> None:
     key = name.strip().lower()
-    if key in OFFLINE_POLICIES:
+    if key in OFFLINE_POLICIES:  # learned "kind:PATH" policies are all online
         raise PolicyError(f"policy {key!r} is not supported live: {OFFLINE_POLICIES[key]}")
     try:
         make_policy(name, seed=seed)
@@ -107,7 +107,7 @@ class PolicyNode(Node):
         if not isinstance(policy, str):
             raise PolicyError(f"policy must be a name, got {policy!r}")
         check_live_policy(policy, seed or 0)
-        self.policy_key = policy.strip().lower()
+        self.policy_key = policy.strip()  # case kept: a learned policy's name holds a path
         self.seed = seed
         self.spec_for = spec_for
         self.policy = make_policy(policy, seed=seed or 0)
@@ -135,7 +135,7 @@ class PolicyNode(Node):
         if spec is None:
             topology = state_of(s).topology  # the first snapshot seen: pre-attack when it is step 0
             seed = (self.seed or 0) + max(s.episode, 0)
-            spec = EpisodeSpec(topology, "?", 0.0, seed, DEFAULT_HORIZON)
+            spec = EpisodeSpec(topology, "?", 0.0, seed, s.horizon or DEFAULT_HORIZON)
         if self.seed is None:
             self.policy = make_policy(self.policy_key, seed=spec.seed)
         self.topology = spec.topology
@@ -244,7 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
         "Exit status: 0 stopped, 2 bad settings.",
     )
     parser.add_argument("--policy", default="greedy", metavar="NAME",
-                        help=f"policy name for make_policy: {', '.join(LIVE_POLICIES)} (ga is offline only; default: greedy)")
+                        help=f"policy name for make_policy: {', '.join(LIVE_POLICIES)}, or a checkpoint as student:PATH, teacher:PATH, "
+                        "cgppo:PATH, ... (ga is offline only; default: greedy)")
     parser.add_argument("--seed", type=int, default=0, metavar="S",
                         help="policy seed; episode e's spec gets seed S + e (RN reseeds from it; default: 0)")  # fmt: skip
     add_executor_argument(parser)

@@ -1,4 +1,8 @@
-"""Policies by name: the one table that command lines and nodes build policies from."""
+"""Policies by name: the one table that command lines and nodes build policies from.
+
+Built-in policies are plain names ("greedy"); learned ones are "kind:PATH", a checkpoint
+of that kind (`LEARNED_KINDS`; "learned:PATH" takes a checkpoint of any kind).
+"""
 
 from __future__ import annotations
 
@@ -18,6 +22,11 @@ _FACTORIES = {
     "ga": GeneticPlanner,
 }
 POLICY_NAMES = tuple(_FACTORIES)  # ("sr", "rn", "mdn", "greedy", "kcom", "ga")
+LEARNED_KINDS = ("student", "teacher", "cgppo", "egcn", "wo-mge", "wo-mpa", "kd-only", "pac-only", "learned")
+
+
+def is_learned(name: str) -> bool:
+    return name.partition(":")[0].strip().lower() in LEARNED_KINDS and ":" in name
 
 
 def make_policy(name: str, seed: int = 0, **options) -> Policy:
@@ -27,7 +36,8 @@ def make_policy(name: str, seed: int = 0, **options) -> Policy:
     does not take.
     """
     text = name.strip()
-    # Learned policies will be named "kind:argument" (a checkpoint path, case kept): split them off here.
+    if ":" in text:
+        return _learned(text, seed, **options)
     key = text.lower()
     factory = _FACTORIES.get(key)
     if factory is None:
@@ -37,3 +47,17 @@ def make_policy(name: str, seed: int = 0, **options) -> Policy:
     except TypeError as error:
         raise ValueError(f"policy {key!r} does not take these options {sorted(options)}: {error}") from None
     return factory(seed=seed, **options)
+
+
+def _learned(text: str, seed: int, sample: bool = False) -> Policy:
+    """"kind:PATH" -> the checkpoint's agent as a policy (CheckpointError, a ValueError, if unusable)."""
+    from .agent import LearnedPolicy, load_agent  # torch is imported only when a learned policy is asked for
+
+    kind, _, path = text.partition(":")
+    kind = kind.strip().lower()
+    if kind not in LEARNED_KINDS:
+        raise ValueError(f"unknown learned policy kind {kind!r} in {text!r}: valid kinds are {', '.join(LEARNED_KINDS)}")
+    if not path:
+        raise ValueError(f"{text!r}: give a checkpoint path after '{kind}:'")
+    agent, checkpoint = load_agent(path, None if kind == "learned" else kind)
+    return LearnedPolicy(agent, name=checkpoint.kind, sample=sample, seed=seed)

@@ -121,6 +121,11 @@ def node_features(state: SwarmState, horizon: int) -> np.ndarray:
     return features
 
 
+def step_reward(episode: Episode, shaping_weight: float = DEFAULT_SHAPING_WEIGHT) -> float:
+    """The reward of the step just taken: (f_t - f_{t-1}) / f_0 + shaping_weight * r_t."""
+    return (episode.trace[-1] - episode.trace[-2]) / episode.f0 + shaping_weight * episode.resilience_so_far()
+
+
 def observe(state: SwarmState, horizon: int) -> dict[str, np.ndarray]:
     """The observation of a swarm state (fresh arrays, safe to keep)."""
     return {
@@ -284,7 +289,7 @@ class SwarmRecoveryEnv(gym.Env):
         report = self.episode.step(self.decode_action(action))
         ep = self.episode
         r_t = ep.resilience_so_far()
-        reward = (ep.trace[-1] - ep.trace[-2]) / ep.f0 + self.shaping_weight * r_t
+        reward = step_reward(ep, self.shaping_weight)
         outcome = report.outcome
         info = self._info(r_t)
         info["applied"] = outcome is not None and outcome.applied

@@ -1,0 +1,164 @@
+"""Distilling the student from the teacher's MCAP episodes (SPEC 3, Algorithm 1), pure torch.
+
+`load_episode` turns one bag episode (graphs + the teacher's `TeacherStep`s) into a
+`StudentEpisode`: the student's observations of every state (rebuilt from the graph
+snapshots), the teacher's distribution over the same candidates and the teacher's z_t.
+`EpisodeBuffer` holds them and replaces a fraction with fresh episodes. `distillation_loss`
+is lambda_KD KL(pi_T || pi_S) + lambda_PaC InfoNCE(c_S, c_T) on a batch of episodes.
+
+[R] choices:
+- The trajectory codes are the GRUs' last hidden states. c_S comes from the student's own
+  GRU (the one it acts with); c_T from a GRU of the same size over the teacher's z_t,
+  trained with the student (`TeacherCode`): the teacher itself has no recurrent part.
+- InfoNCE is one-directional, student to teacher: cross-entropy of the cosine
+  similarities / tau, the same trajectory's c_T the positive, the batch's others negatives.
+- KL is averaged over the states of the batch.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from aus_msgs_py.bag import EpisodeRecord, read_episodes
+from aus_sim.snapshot import state_of
+
+from .agent import Agent, Observation, collate, observe
+
+
+class EpisodeError(ValueError):
+    """A bag episode that cannot be distilled from (the message says why)."""
+
+
+@dataclass
+class StudentEpisode:
+    observations: list[Observation]
+    teacher_probs: list[np.ndarray]  # per step (M + 1,), the no-op first
+    teacher_codes: np.ndarray  # (T, K * D) z_t of the teacher: e_k masked by the active meta-path
+    R: float
+    source: str
+
+
+def load_episode(record: EpisodeRecord, student: Agent) -> StudentEpisode:
+    """A bag episode as the student trains on it; EpisodeError if it lacks what KL needs."""
+    where = f"{record.source or 'bag'} episode {record.episode}"
+    if not record.complete:
+        raise EpisodeError(f"{where}: incomplete (no summary, no graph at step 0, or a damaged file)")
+    teacher = {step.step: step for step in record.teacher}
+    graphs = {g.step: g for g in record.graphs}
+    horizon = record.graphs[0].horizon
+    if not teacher:
+        raise EpisodeError(f"{where}: no teacher distributions (/aus/teacher); usable for behaviour cloning only")
+    observations, probs, codes = [], [], []
+    for step in range(horizon):
+        if step not in graphs or step + 1 not in teacher:
+            raise EpisodeError(f"{where}: step {step} has no graph or no teacher output")
+        t = teacher[step + 1]
+        obs = observe(state_of(graphs[step]), horizon, student.config)
+        if not (np.array_equal(obs.pv, t.pv) and np.array_equal(obs.pu, t.pu)):
+            raise EpisodeError(f"{where}: step {step}: the teacher's candidates are not this state's feasible pairs")
+        observations.append(obs)
+        probs.append(np.asarray(t.probs, np.float32))
+        active = np.zeros((len(t.path_embeddings), 1), np.float32)
+        active[t.active_path] = 1.0
+        codes.append((t.path_embeddings * active).ravel())
+    R = record.summary.R if record.summary is not None else float("nan")
+    return StudentEpisode(observations, probs, np.stack(codes), R, where)
+
+
+class EpisodeBuffer:
+    """The distillation buffer: a fixed capacity of episodes, oldest out first."""
+
+    def __init__(self, capacity: int):
+        if capacity < 1:
+            raise ValueError(f"buffer capacity must be at least 1, got {capacity}")
+        self.capacity = capacity
+        self.episodes: deque[StudentEpisode] = deque(maxlen=capacity)
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def add(self, episodes: list[StudentEpisode]) -> None:
+        self.episodes.extend(episodes)
+
+    def replacement_count(self, fraction: float = 0.25) -> int:
+        """How many fresh episodes replace `fraction` of a full buffer."""
+        return max(1, round(self.capacity * fraction))
+
+    def batches(self, size: int, rng: np.random.Generator) -> list[list[StudentEpisode]]:
+        order = rng.permutation(len(self.episodes))
+        return [[self.episodes[i] for i in order[k : k + size]] for k in range(0, len(order), size)]
+
+
+class TeacherCode(nn.Module):
+    """c_T: a GRU over the teacher's z_t sequence (trained during distillation only)."""
+
+    def __init__(self, input_dim: int, hidden: int = 128):
+        super().__init__()
+        self.gru = nn.GRU(input_dim, hidden, batch_first=True)
+
+    def forward(self, codes: torch.Tensor) -> torch.Tensor:
+        """(B, T, input_dim) -> (B, hidden)."""
+        return self.gru(codes)[1][0]
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    lambda_kd: float = 1.0
+    lambda_pac: float = 0.5  # lambda_KD = 2 lambda_PaC, the paper's best
+    temperature: float = 0.1
+
+
+def student_rollout(student: Agent, episodes: list[StudentEpisode]):
+    """The student's log-probabilities on every state of `episodes` (equal lengths) and its
+    trajectory codes c_S (B, gru_hidden): one encoder pass, then the GRU step by step."""
+    steps = len(episodes[0].observations)
+    if any(len(e.observations) != steps for e in episodes):
+        raise ValueError("a batch's episodes must have the same number of steps")
+    batch = collate([obs for t in range(steps) for obs in (e.observations[t] for e in episodes)])  # step-major
+    z, out = student.encode(batch)
+    inputs = student.path_code_input(out).view(steps, len(episodes), -1)
+    code = inputs.new_zeros(len(episodes), student.config.gru_hidden)
+    codes = []
+    for t in range(steps):
+        code = student.gru(inputs[t], code)
+        codes.append(code)
+    context = student.contexts(batch, out.state, torch.cat(codes))
+    return student.log_probs(batch, z, context), code
+
+
+def distillation_loss(student: Agent, teacher_code: TeacherCode, episodes: list[StudentEpisode], config: DistillConfig) -> tuple[torch.Tensor, dict]:
+    log_probs, c_student = student_rollout(student, episodes)
+    steps = len(episodes[0].observations)
+    probs = [e.teacher_probs[t] for t in range(steps) for e in episodes]  # the same step-major order
+    p_noop = torch.tensor([p[0] for p in probs])
+    p_pairs = torch.from_numpy(np.concatenate([p[1:] for p in probs]))
+    kl_terms = p_noop * (p_noop.clamp(min=1e-12).log() - log_probs.noop)
+    pair_terms = p_pairs * (p_pairs.clamp(min=1e-12).log() - log_probs.pairs)
+    kl = (kl_terms.sum() + pair_terms.sum()) / len(probs)
+
+    c_teacher = teacher_code(torch.from_numpy(np.stack([e.teacher_codes for e in episodes])))
+    similarity = F.normalize(c_student, dim=1) @ F.normalize(c_teacher, dim=1).T / config.temperature
+    info_nce = F.cross_entropy(similarity, torch.arange(len(episodes)))
+    loss = config.lambda_kd * kl + config.lambda_pac * info_nce
+    agreement = float((log_probs.mode() == torch.from_numpy(np.array([int(np.argmax(p)) for p in probs]))).float().mean())
+    return loss, {"loss": loss.item(), "kl": kl.item(), "info_nce": info_nce.item(), "agreement": agreement}
+
+
+def bag_episodes(path: Path | str, student: Agent) -> tuple[list[StudentEpisode], list[str]]:
+    """Every distillable episode under `path` (a bag, an .mcap file or a folder of bags) and
+    one line per episode or file that was skipped, saying why."""
+    records = read_episodes(path)
+    episodes, skipped = [], list(records.warnings)
+    for record in records:
+        try:
+            episodes.append(load_episode(record, student))
+        except EpisodeError as error:
+            skipped.append(str(error))
+    return episodes, skipped

@@ -1,0 +1,56 @@
+"""An episode run from the core, as the live system would publish it (for offline bags).
+
+`EpisodeLog` collects the messages of the step protocol (aus_msgs_py.topics) while a
+training loop drives an `Episode`: graph 0, then per step the teacher's output (if any),
+the action, the failures, the metrics and the graph; the summary at the end. `write`
+turns them into an MCAP bag with the live encoding, so a training bag and a bag recorded
+from the live graph read the same way (`aus_msgs_py.bag.read_episodes`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from aus_msgs_py.bag import write_episode
+from aus_msgs_py.messages import NO_NODE, EpisodeSummary, Failure, FailureBatch, RecoveryAction, StepMetrics, TeacherStep
+from aus_sim.episode import Action, Episode, StepReport
+from aus_sim.snapshot import snapshot_of
+
+STEP_NS = 100_000_000  # offline episodes are stamped as if stepped at 10 Hz
+
+
+class EpisodeLog:
+    def __init__(self, episode_id: int, run: Episode, policy: str, t0_ns: int = 0):
+        self.episode_id, self.run, self.policy, self.t0_ns = episode_id, run, policy, t0_ns
+        self.messages: list = [snapshot_of(run.state, episode_id, t0_ns, run.spec.horizon)]
+
+    def _stamp(self, step: int, order: int) -> int:
+        return self.t0_ns + step * STEP_NS + order
+
+    def teacher(self, step: TeacherStep) -> None:
+        self.messages.append(step)
+
+    def step(self, action: Action, report: StepReport, latency_ns: int = 0) -> None:
+        """Log one step the caller has just applied: `report = run.step(action)`."""
+        k, run, t = self.episode_id, self.run, report.t
+        v, u = action if action is not None else (NO_NODE, NO_NODE)
+        self.messages.append(RecoveryAction(k, t, self._stamp(t, 0), int(v), int(u), self.policy, int(latency_ns)))
+        if len(report.removed):
+            names, cause = run.spec.topology.names, f"attack {run.spec.scenario}"
+            failures = tuple(Failure(int(n), names[n], cause) for n in report.removed)
+            self.messages.append(FailureBatch(k, t, self._stamp(t, 1), failures))
+        self.messages.append(StepMetrics(k, t, self._stamp(t, 2), float(report.f), float(run.f0), float(run.resilience_so_far())))
+        self.messages.append(snapshot_of(run.state, k, self._stamp(t, 3), run.spec.horizon))
+
+    def summary(self, **extra) -> EpisodeSummary:
+        run, result = self.run, self.run.result()
+        return EpisodeSummary(
+            episode=self.episode_id, scenario=run.spec.scenario, damage=run.spec.damage, seed=run.spec.seed,
+            R=result.R, R_auc=result.R_auc, steps=run.t, actions_applied=run.counts.applied,
+            actions_rejected=run.counts.rejected, actions_missed=0, messages_malformed=0,
+            extra={"policy": self.policy, "nodes": run.spec.topology.n_nodes, "horizon": run.spec.horizon, **extra},
+        )  # fmt: skip
+
+    def write(self, path: Path | str, **extra) -> Path:
+        """The finished episode as one MCAP bag at `path` (a bag directory)."""
+        return write_episode(path, [*self.messages, self.summary(**extra)])

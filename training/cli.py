@@ -1,0 +1,52 @@
+"""Command lines from hyper-parameter dataclasses (CleanRL's `tyro.cli`, in 40 lines of argparse).
+
+Every field becomes `--field-name` with its type, default and the comment-free help from
+the dataclass's `help` metadata; values are validated by the dataclass's `__post_init__`
+before any work starts, and a bad value exits with a clear message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import typing
+
+
+def _parser_type(kind):
+    if kind is bool:
+        return _boolean
+    origin = typing.get_origin(kind)
+    if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
+        inner = next(a for a in typing.get_args(kind) if a is not type(None))
+        return lambda text: None if text.lower() == "none" else inner(text)
+    return kind
+
+
+def _boolean(text: str) -> bool:
+    if text.lower() in ("1", "true", "yes"):
+        return True
+    if text.lower() in ("0", "false", "no"):
+        return False
+    raise ValueError(f"not a boolean: {text!r}")
+
+
+def parse_args(cls, description: str, argv=None):
+    """An instance of the dataclass `cls` from the command line."""
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        parser.add_argument(
+            f"--{f.name.replace('_', '-')}", dest=f.name, type=_parser_type(hints[f.name]), default=f.default,
+            help=f.metadata.get("help", " "), metavar=hints[f.name].__name__.upper() if isinstance(hints[f.name], type) else "VALUE",
+        )  # fmt: skip
+    namespace = parser.parse_args(argv)
+    try:
+        return cls(**vars(namespace))
+    except ValueError as error:
+        parser.exit(2, f"{parser.prog}: error: {error}\n")
+
+
+def die(message: str) -> typing.NoReturn:
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)

@@ -1,0 +1,183 @@
+"""Distil the MPGPD-RC student from a teacher's MCAP episodes (SPEC 3, Algorithm 1).
+
+    python training/train_student.py --teacher runs/train/teacher/best.ckpt --out runs/train/student
+
+Algorithm 1: the teacher fills an episode buffer with its rollouts, written as MCAP bags
+(live encoding plus /aus/teacher: its distribution over the feasible pairs and its
+meta-path embeddings) and read back from them; the student trains offline on the buffer
+with lambda_KD KL(pi_T || pi_S) + lambda_PaC InfoNCE(c_S, c_T), AdamW with cosine
+annealing; every --replace-every epochs the teacher plays fresh episodes (and, with
+--teacher-updates, takes a PPO step on them) that replace 25 % of the buffer.
+With --bags DIR the student distils from existing bags only (no teacher needed).
+
+--method student (lambda_KD = 2 lambda_PaC), kd-only (lambda_PaC = 0) or pac-only
+(lambda_KD = 0) sets the loss weights unless --lambda-kd / --lambda-pac are given.
+
+Writes to --out: best.ckpt, last.ckpt, progress.csv (per epoch: loss, KL, InfoNCE, the
+student's agreement with the teacher's most likely action, validation R, wall time),
+tb/ (TensorBoard) and bags/ (the teacher episodes it trained on).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+
+from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, parameter_count, save_agent
+from aus_policy.checkpoint import CheckpointError
+from aus_policy.distill import DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
+from aus_policy.ppo import PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
+from cli import die, parse_args
+
+LOSS_WEIGHTS = {"student": (1.0, 0.5), "kd-only": (1.0, 0.0), "pac-only": (0.0, 0.5)}
+
+
+@dataclass
+class Args:
+    teacher: str = field(default="runs/train/teacher/best.ckpt", metadata={"help": "the teacher's checkpoint"})
+    bags: str = field(default="", metadata={"help": "distil from these bags only (a bag, .mcap or folder); no teacher rollouts"})
+    method: str = field(default="student", metadata={"help": f"loss weights: {', '.join(LOSS_WEIGHTS)}"})
+    lambda_kd: float | None = field(default=None, metadata={"help": "KL weight (default: from --method)"})
+    lambda_pac: float | None = field(default=None, metadata={"help": "InfoNCE weight (default: from --method)"})
+    seed: int = field(default=1, metadata={"help": "seeds torch, the episode draws and the batches"})
+    nodes: int = field(default=185, metadata={"help": "swarm size of the teacher's episodes"})
+    buffer_episodes: int = field(default=64, metadata={"help": "episodes in the buffer"})
+    epochs: int = field(default=30, metadata={"help": "passes over the buffer"})
+    replace_every: int = field(default=3, metadata={"help": "K: epochs between replacing 25 %% of the buffer (0: never)"})
+    teacher_updates: bool = field(default=True, metadata={"help": "PPO-update the teacher on its fresh rollouts (Algorithm 1)"})
+    batch_episodes: int = field(default=8, metadata={"help": "episodes per gradient step (InfoNCE negatives: this minus 1)"})
+    learning_rate: float = field(default=1e-3, metadata={"help": "AdamW step size, cosine-annealed to 0"})
+    validate_every: int = field(default=3, metadata={"help": "epochs between validations (0: only at the end)"})
+    validation_seeds: int = field(default=1, metadata={"help": "held-out topologies per scenario x damage cell"})
+    threads: int = field(default=2, metadata={"help": "torch CPU threads"})
+    out: str = field(default="runs/train/student", metadata={"help": "output directory"})
+
+    def __post_init__(self):
+        if self.method not in LOSS_WEIGHTS:
+            raise ValueError(f"--method must be one of {', '.join(LOSS_WEIGHTS)}, got {self.method!r}")
+        for name in ("nodes", "buffer_episodes", "epochs", "batch_episodes", "threads", "validation_seeds"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        if self.batch_episodes < 2 and self.method != "kd-only":
+            raise ValueError("--batch-episodes must be at least 2: InfoNCE needs negatives")
+        if self.learning_rate <= 0 or self.replace_every < 0 or self.validate_every < 0:
+            raise ValueError("--learning-rate must be positive, --replace-every and --validate-every non-negative")
+        if not self.bags and not Path(self.teacher).is_file():
+            raise ValueError(f"--teacher {self.teacher}: no such file (train one with training/train_teacher.py, or give --bags)")
+
+
+def main(argv=None) -> None:
+    args = parse_args(Args, __doc__.split("\n\n")[0], argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(args.seed)
+    generator = torch.Generator().manual_seed(args.seed)
+    default_kd, default_pac = LOSS_WEIGHTS[args.method]
+    loss_config = DistillConfig(args.lambda_kd if args.lambda_kd is not None else default_kd,
+                                args.lambda_pac if args.lambda_pac is not None else default_pac)  # fmt: skip
+
+    student = Agent(METHODS["student"])
+    teacher = None
+    if not args.bags:
+        try:
+            teacher, teacher_checkpoint = load_agent(args.teacher)
+        except CheckpointError as error:
+            die(str(error))
+        teacher_optimizer = torch.optim.Adam(teacher.parameters(), lr=teacher_checkpoint.extra.get("learning_rate", 1e-4), eps=1e-5)
+    buffer = EpisodeBuffer(args.buffer_episodes)
+    bags_dir, played = out / "bags", 0
+
+    def teacher_episodes(count: int, update: bool) -> list:
+        """Fresh teacher rollouts -> MCAP bags -> the student's episodes (read back from the bags)."""
+        nonlocal played
+        episodes = []
+        for start in range(0, count, 8):
+            trajectories = collect(teacher, sample_specs(rng, min(8, count - start), args.nodes), generator, record=True,
+                                   first_episode_id=played, policy_name=teacher_checkpoint.kind)  # fmt: skip
+            if update:
+                ppo_update(teacher, teacher_optimizer, trajectories, PPOConfig(), rng)
+            for traj in trajectories:
+                path = traj.log.write(bags_dir / f"episode_{played:05d}")
+                loaded, skipped = bag_episodes(path, student)
+                if skipped:
+                    die("; ".join(skipped))
+                episodes += loaded
+                played += 1
+        return episodes
+
+    started = time.monotonic()
+    if args.bags:
+        episodes, skipped = bag_episodes(args.bags, student)
+        for line in skipped:
+            print(f"skipped: {line}")
+        if len(episodes) < 2:
+            die(f"{args.bags}: {len(episodes)} distillable episodes (need at least 2)")
+        buffer = EpisodeBuffer(len(episodes))
+        buffer.add(episodes)
+    else:
+        print(f"filling the buffer with {args.buffer_episodes} teacher episodes ({args.teacher}) -> {bags_dir}")
+        buffer.add(teacher_episodes(args.buffer_episodes, update=False))
+    print(f"student: {parameter_count(student).total:,} parameters; buffer {len(buffer)} episodes "
+          f"(teacher mean R {np.mean([e.R for e in buffer.episodes]):.4f}); {time.monotonic() - started:.0f} s")  # fmt: skip
+
+    teacher_code = TeacherCode(buffer.episodes[0].teacher_codes.shape[1], student.config.gru_hidden)
+    parameters = [*student.parameters(), *teacher_code.parameters()]
+    optimizer = torch.optim.AdamW(parameters, lr=args.learning_rate)
+    steps_per_epoch = -(-len(buffer) // args.batch_episodes)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.epochs * steps_per_epoch)
+    validation = validation_specs(args.nodes, args.validation_seeds)
+    (out / "config.json").write_text(json.dumps({"args": asdict(args), "agent": student.config.as_dict(), "loss": asdict(loss_config)}, indent=2))
+    writer = SummaryWriter(str(out / "tb"))
+    progress = csv.writer(open(out / "progress.csv", "w", newline=""))
+    progress.writerow(["epoch", "wall_s", "loss", "kl", "info_nce", "agreement", "buffer_teacher_R", "validation_R"])
+
+    best_R = -1.0
+    for epoch in range(1, args.epochs + 1):
+        student.train()
+        stats = []
+        for episodes in buffer.batches(args.batch_episodes, rng):
+            loss, info = distillation_loss(student, teacher_code, episodes, loss_config)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(parameters, 1.0)
+            optimizer.step()
+            schedule.step()
+            stats.append(info)
+        mean = {key: float(np.mean([s[key] for s in stats])) for key in stats[0]}
+        validation_R = ""
+        if epoch == args.epochs or (args.validate_every and epoch % args.validate_every == 0):
+            validation_R = mean_resilience(LearnedPolicy(student, args.method), validation)
+            if validation_R > best_R:
+                best_R = validation_R
+                save_agent(out / "best.ckpt", student, args.method, {"epoch": epoch, "validation_R": validation_R, "seed": args.seed})
+        teacher_R = float(np.mean([e.R for e in buffer.episodes]))
+        for key, value in {**mean, "buffer_teacher_R": teacher_R}.items():
+            writer.add_scalar(f"distill/{key}", value, epoch)
+        if validation_R != "":
+            writer.add_scalar("validation/R", validation_R, epoch)
+        wall = time.monotonic() - started
+        progress.writerow([epoch, f"{wall:.1f}"] + [f"{mean[k]:.5f}" for k in ("loss", "kl", "info_nce", "agreement")]
+                          + [f"{teacher_R:.4f}", validation_R if validation_R == "" else f"{validation_R:.4f}"])  # fmt: skip
+        print(f"epoch {epoch}/{args.epochs}  loss {mean['loss']:.4f}  kl {mean['kl']:.4f}  infonce {mean['info_nce']:.4f}  "
+              f"agree {mean['agreement']:.2f}  {wall:.0f} s" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
+        if teacher is not None and args.replace_every and epoch % args.replace_every == 0 and epoch < args.epochs:
+            buffer.add(teacher_episodes(buffer.replacement_count(0.25), update=args.teacher_updates))
+    save_agent(out / "last.ckpt", student, args.method, {"epoch": args.epochs, "seed": args.seed})
+    if teacher is not None and args.teacher_updates:
+        save_agent(out / "teacher.ckpt", teacher, teacher_checkpoint.kind, {"note": "the teacher after Algorithm 1's PPO steps"})
+    writer.close()
+    print(f"done in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} (validation R {best_R:.4f}), {out / 'last.ckpt'}, "
+          f"{out / 'progress.csv'}, {out / 'tb'}" + ("" if args.bags else f", {bags_dir}"))
+
+
+if __name__ == "__main__":
+    main()

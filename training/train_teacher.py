@@ -1,0 +1,150 @@
+"""Train a PPO recovery agent: the MPGPD-RC teacher, or a PPO baseline / ablation (SPEC 3).
+
+    python training/train_teacher.py --method teacher --episodes 400 --out runs/train/teacher
+
+--method picks the agent (aus_policy.agent.METHODS): teacher (MGE + relaxed meta-path
+mask), wo-mpa (no meta-path mask), wo-mge (GCN encoder), cgppo (GCN + CARCI-guided mask),
+egcn (attention GCN, no mask). Every iteration plays --envs training episodes in lockstep
+(topologies from the training seeds, scenario and damage uniform), then one PPO update.
+With --warm-start-episodes N the agent first imitates --warm-start-policy (Greedy by
+default) on N training episodes (behaviour cloning of the actions, the critic fitted to
+their returns), then PPO takes over. Every --validate-every iterations the agent's most likely actions are scored on fixed
+held-out training-range topologies (one per scenario x damage cell): the best is kept.
+
+Writes to --out: best.ckpt and last.ckpt (aus-eval --policies learned:PATH), progress.csv
+(one row per iteration: losses, approx KL, clip fraction, explained variance, mean R,
+steps/s, validation R), episodes.csv (R of every training episode: the learning curve),
+tb/ (TensorBoard), and with --bags the rollouts as MCAP bags under bags/.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+
+from aus_policy.agent import METHODS, Agent, LearnedPolicy, parameter_count, save_agent
+from aus_policy.ppo import PPOConfig, behaviour_cloning, collect, demonstrations, mean_resilience, ppo_update, sample_specs, validation_specs
+from aus_policy.registry import POLICY_NAMES, make_policy
+from cli import parse_args
+
+PPO_METHODS = ("teacher", "wo-mpa", "wo-mge", "cgppo", "egcn")
+
+
+@dataclass
+class Args:
+    method: str = field(default="teacher", metadata={"help": f"agent to train: {', '.join(PPO_METHODS)}"})
+    seed: int = field(default=1, metadata={"help": "seeds torch, the episode draws and the action samples"})
+    nodes: int = field(default=185, metadata={"help": "swarm size of the training topologies"})
+    episodes: int = field(default=400, metadata={"help": "training episodes in total"})
+    envs: int = field(default=8, metadata={"help": "episodes per iteration, played in lockstep"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "Adam step size, linearly annealed to 0"})
+    dim: int = field(default=64, metadata={"help": "embedding dimension"})
+    update_epochs: int = field(default=4, metadata={"help": "PPO epochs per iteration"})
+    minibatch_states: int = field(default=50, metadata={"help": "states per gradient step"})
+    entropy_coef: float = field(default=0.01, metadata={"help": "entropy bonus weight"})
+    warm_start_episodes: int = field(default=0, metadata={"help": "behaviour-cloning episodes before PPO (0: PPO from scratch)"})
+    warm_start_epochs: int = field(default=8, metadata={"help": "behaviour-cloning passes over those episodes"})
+    warm_start_lr: float = field(default=3e-3, metadata={"help": "Adam step size of the behaviour cloning"})
+    warm_start_policy: str = field(default="greedy", metadata={"help": "the policy imitated (an aus-eval policy name)"})
+    validate_every: int = field(default=5, metadata={"help": "iterations between validations (0: only at the end)"})
+    validation_seeds: int = field(default=1, metadata={"help": "held-out topologies per scenario x damage cell"})
+    bags: bool = field(default=False, metadata={"help": "write every rollout as an MCAP bag with the teacher's distribution"})
+    threads: int = field(default=2, metadata={"help": "torch CPU threads"})
+    out: str = field(default="runs/train/teacher", metadata={"help": "output directory"})
+
+    def __post_init__(self):
+        if self.method not in PPO_METHODS:
+            raise ValueError(f"--method must be one of {', '.join(PPO_METHODS)}, got {self.method!r}")
+        for name in ("nodes", "episodes", "envs", "dim", "update_epochs", "minibatch_states", "threads", "validation_seeds"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        if self.nodes < 20:
+            raise ValueError(f"--nodes must be at least 20 (the generator needs every type), got {self.nodes}")
+        if min(self.learning_rate, self.warm_start_lr) <= 0 or min(self.validate_every, self.warm_start_episodes, self.warm_start_epochs) < 0:
+            raise ValueError("--learning-rate and --warm-start-lr must be positive; --validate-every and the --warm-start counts non-negative")
+        if self.warm_start_policy not in POLICY_NAMES or self.warm_start_policy == "ga":
+            raise ValueError(f"--warm-start-policy must be an online policy of {', '.join(POLICY_NAMES)}, got {self.warm_start_policy!r}")
+
+
+def main(argv=None) -> None:
+    args = parse_args(Args, __doc__.split("\n\n")[0], argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(args.seed)
+    generator = torch.Generator().manual_seed(args.seed)
+
+    config = replace(METHODS[args.method], dim=args.dim)
+    agent = Agent(config)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    ppo = PPOConfig(update_epochs=args.update_epochs, minibatch_states=args.minibatch_states, entropy_coef=args.entropy_coef)
+    validation = validation_specs(args.nodes, args.validation_seeds)
+    iterations = -(-args.episodes // args.envs)
+    (out / "config.json").write_text(json.dumps({"args": asdict(args), "agent": config.as_dict(), "ppo": asdict(ppo)}, indent=2))
+    writer = SummaryWriter(str(out / "tb"))
+    progress = csv.writer(open(out / "progress.csv", "w", newline=""))
+    progress.writerow(["iteration", "episodes", "env_steps", "wall_s", "steps_per_s", "mean_R", "mean_R_auc", "policy_loss",
+                       "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance", "validation_R"])  # fmt: skip
+    episodes_csv = csv.writer(open(out / "episodes.csv", "w", newline=""))
+    episodes_csv.writerow(["episode", "scenario", "damage", "seed", "R", "R_auc"])
+    print(f"{args.method}: {parameter_count(agent).total:,} parameters, {iterations} iterations x {args.envs} episodes -> {out}")
+
+    best_R, episodes, env_steps, started = -1.0, 0, 0, time.monotonic()
+    if args.warm_start_episodes:
+        demos = demonstrations(make_policy(args.warm_start_policy, seed=args.seed), sample_specs(rng, args.warm_start_episodes, args.nodes), agent)
+        cloning = torch.optim.Adam(agent.parameters(), lr=args.warm_start_lr)
+        stats = behaviour_cloning(agent, cloning, demos, args.warm_start_epochs, ppo, rng)
+        best_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
+        save_agent(out / "best.ckpt", agent, args.method, {"episodes": 0, "validation_R": best_R, "seed": args.seed})
+        print(f"warm start: imitated {args.warm_start_policy} on {len(demos)} episodes (mean R {np.mean([d.R for d in demos]):.4f}), "
+              f"accuracy {stats['accuracy']:.2f}, validation R {best_R:.4f}, {time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
+    for iteration in range(1, iterations + 1):
+        for group in optimizer.param_groups:  # linear annealing, as CleanRL
+            group["lr"] = args.learning_rate * (1 - (iteration - 1) / iterations)
+        specs = sample_specs(rng, min(args.envs, args.episodes - episodes), args.nodes)
+        collect_start = time.monotonic()
+        trajectories = collect(agent, specs, generator, record=args.bags, first_episode_id=episodes, policy_name=args.method)
+        collect_s = time.monotonic() - collect_start
+        stats = ppo_update(agent, optimizer, trajectories, ppo, rng)
+        for k, traj in enumerate(trajectories):
+            episodes_csv.writerow([episodes + k, traj.spec.scenario, traj.spec.damage, traj.spec.seed, f"{traj.R:.5f}", f"{traj.R_auc:.5f}"])
+            if traj.log is not None:
+                traj.log.write(out / "bags" / f"episode_{episodes + k:05d}")
+        episodes += len(trajectories)
+        steps = sum(len(t.actions) for t in trajectories)
+        env_steps += steps
+        validation_R = ""
+        if iteration == iterations or (args.validate_every and iteration % args.validate_every == 0):
+            validation_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
+            if validation_R > best_R:
+                best_R = validation_R
+                save_agent(out / "best.ckpt", agent, args.method, {"episodes": episodes, "validation_R": validation_R, "seed": args.seed})
+        mean_R = float(np.mean([t.R for t in trajectories]))
+        row = {"mean_R": mean_R, "mean_R_auc": float(np.mean([t.R_auc for t in trajectories])), **stats, "steps_per_s": steps / collect_s}
+        for key, value in row.items():
+            writer.add_scalar(f"train/{key}", value, episodes)
+        if validation_R != "":
+            writer.add_scalar("validation/R", validation_R, episodes)
+        wall = time.monotonic() - started
+        progress.writerow([iteration, episodes, env_steps, f"{wall:.1f}", f"{row['steps_per_s']:.1f}", f"{mean_R:.4f}", f"{row['mean_R_auc']:.4f}"]
+                          + [f"{stats[k]:.5f}" for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance")]
+                          + [validation_R if validation_R == "" else f"{validation_R:.4f}"])  # fmt: skip
+        print(f"iter {iteration}/{iterations}  episodes {episodes}  R {mean_R:.3f}  kl {stats['approx_kl']:.4f}  "
+              f"clip {stats['clip_fraction']:.2f}  ev {stats['explained_variance']:.2f}  {row['steps_per_s']:.0f} steps/s  "
+              f"{wall:.0f} s" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
+    save_agent(out / "last.ckpt", agent, args.method, {"episodes": episodes, "seed": args.seed})
+    writer.close()
+    print(f"done in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} (validation R {best_R:.4f}), {out / 'last.ckpt'}, "
+          f"{out / 'progress.csv'}, {out / 'episodes.csv'}, {out / 'tb'}" + (f", {out / 'bags'}" if args.bags else ""))
+
+
+if __name__ == "__main__":
+    main()
