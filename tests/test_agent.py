@@ -1,0 +1,480 @@
+"""Learned agents: observations and batching, the action distributions (joint, relaxed mask,
+factored), LearnedPolicy over whole episodes, sampling, checkpoints and the registry."""
+
+import dataclasses
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from aus_policy.agent import (
+    METHODS,
+    N_PAIR_FEATURES,
+    ActionLogProbs,
+    Agent,
+    LearnedPolicy,
+    collate,
+    load_agent,
+    normalise,
+    observe,
+    save_agent,
+)
+from aus_policy.checkpoint import CheckpointError, save_checkpoint
+from aus_policy.evaluate import policy_labels
+from aus_policy.registry import make_policy
+from aus_sim.env import N_FEATURES
+from aus_sim.episode import Episode, EpisodeSpec
+from aus_sim.metapaths import METAPATHS
+from aus_sim.topology import generate
+
+torch.set_num_threads(1)  # the machine's cores are shared: one thread is also the fastest here
+
+HORIZON = 50
+SMALL = {"dim": 16, "hidden": 16, "gru_hidden": 16}
+K = len(METAPATHS)
+
+
+def small(method: str, **changes):
+    return dataclasses.replace(METHODS[method], **SMALL, **changes)
+
+
+def make_agent(config, seed=0) -> Agent:
+    torch.manual_seed(seed)
+    return Agent(config).eval()
+
+
+def spec_of(seed=3, scenario="MA", damage=0.5) -> EpisodeSpec:
+    return EpisodeSpec(generate(60, seed), scenario, damage, seed)
+
+
+def state_at(seed, scenario, steps):
+    """The state of a no-op episode after `steps` steps."""
+    run = Episode(spec_of(seed, scenario))
+    for _ in range(steps):
+        run.step(None)
+    return run.state
+
+
+@pytest.fixture(scope="module")
+def states():
+    """Three different attacked states (different topologies, attacks and times), each with feasible pairs."""
+    out = [state_at(3, "MA", 3), state_at(4, "DA", 6), state_at(5, "SA", 10)]
+    assert all(len(s.feasible_pairs()[0]) > 0 for s in out)
+    return out
+
+
+def forward(agent, observations, code=None):
+    with torch.no_grad():
+        return agent(collate(observations), code)
+
+
+def per_graph(log_probs: ActionLogProbs, b: int) -> torch.Tensor:
+    """Log-probabilities of graph b, the no-op first."""
+    start, count = int(log_probs.pair_start[b]), int((log_probs.pair_graph == b).sum())
+    return torch.cat([log_probs.noop[b : b + 1], log_probs.pairs[start : start + count]])
+
+
+# ----- observations and batches --------------------------------------------------------------
+@pytest.mark.parametrize("method", ["teacher", "wo-mge"])
+def test_observation_shapes(states, method):
+    config = small(method)
+    state = states[0]
+    obs = observe(state, HORIZON, config)
+    n = state.n_nodes
+    pv, pu = state.feasible_pairs()
+    assert obs.x.shape == (n, N_FEATURES)
+    assert len(obs.edge_sets) == config.channels == (K if method == "teacher" else 1)
+    assert all(e.ndim == 2 and e.shape[0] == 2 and e.dtype == np.int64 for e in obs.edge_sets)
+    assert np.array_equal(obs.pv, pv) and np.array_equal(obs.pu, pu)
+    assert obs.features.shape == (obs.n_pairs, N_PAIR_FEATURES) and np.isfinite(obs.features).all()
+    assert obs.guide.shape == (obs.n_pairs,) and obs.guide.dtype == bool
+    assert obs.node_mask.shape == (n,) and not obs.node_mask.all()  # some nodes have failed
+    assert obs.time == pytest.approx(state.t / HORIZON)
+    assert obs.orphan_edges.shape[0] == 2 and (~obs.node_mask[obs.orphan_edges[0]]).all()
+    without = observe(state, HORIZON, config, previews=False)
+    assert without.features is None and without.guide is None and np.array_equal(without.pv, pv)
+
+
+def test_collate_offsets_graphs(states):
+    observations = [observe(s, HORIZON, small("teacher")) for s in states]
+    batch = collate(observations)
+    sizes = [len(o.x) for o in observations]
+    pairs = [o.n_pairs for o in observations]
+    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    assert batch.n_graphs == 3
+    assert batch.x.shape == (sum(sizes), N_FEATURES)
+    assert batch.graph.tolist() == [b for b, n in enumerate(sizes) for _ in range(n)]
+    assert batch.pair_graph.tolist() == [b for b, m in enumerate(pairs) for _ in range(m)]
+    assert batch.pair_start.tolist() == [0, pairs[0], pairs[0] + pairs[1]]
+    assert batch.features.shape == (sum(pairs), N_PAIR_FEATURES) and batch.guide.shape == (sum(pairs),)
+    assert len(batch.edge_sets) == K
+    for b, (o, off) in enumerate(zip(observations, offsets)):
+        part = slice(int(batch.pair_start[b]), int(batch.pair_start[b]) + pairs[b])
+        assert np.array_equal(batch.pv[part].numpy(), o.pv + off) and np.array_equal(batch.pu[part].numpy(), o.pu + off)
+        assert (batch.graph[batch.pv[part]] == b).all()
+        for k in range(K):
+            start = sum(obs.edge_sets[k].shape[1] for obs in observations[:b])
+            got = batch.edge_sets[k][:, start : start + o.edge_sets[k].shape[1]].numpy()
+            assert np.array_equal(got, o.edge_sets[k] + off)
+
+
+BATCHED_CONFIGS = {
+    "joint-mge": small("teacher"),
+    "factored-recurrent": small("student"),
+    "gcn": small("wo-mge"),
+    "egcn": small("egcn"),
+}
+
+
+@pytest.mark.parametrize("name", list(BATCHED_CONFIGS))
+def test_a_batch_equals_each_graph_alone(states, name):
+    config = BATCHED_CONFIGS[name]
+    agent = make_agent(config)
+    observations = [observe(s, HORIZON, config) for s in states]
+    code = torch.randn(3, config.gru_hidden, generator=torch.Generator().manual_seed(1)) if config.recurrent else None
+    together, values, out = forward(agent, observations, code)
+    assert out.beta.shape == (3, config.channels) and out.state.shape == (3, config.dim)
+    for b, obs in enumerate(observations):
+        alone, value, _ = forward(agent, [obs], None if code is None else code[b : b + 1])
+        mine = per_graph(together, b)
+        assert mine.shape == (obs.n_pairs + 1,)
+        torch.testing.assert_close(mine, per_graph(alone, 0), atol=1e-5, rtol=0)
+        torch.testing.assert_close(values[b], value[0], atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("method", ["teacher", "student"])
+def test_a_graph_without_pairs_in_a_batch_has_only_the_noop(states, method):
+    config = small(method)
+    agent = make_agent(config)
+    empty = observe(state_at(3, "MA", 0), HORIZON, config)  # before the attack: nothing to repair
+    assert empty.n_pairs == 0
+    observations = [observe(states[0], HORIZON, config), empty, observe(states[1], HORIZON, config)]
+    code = torch.randn(3, config.gru_hidden, generator=torch.Generator().manual_seed(1)) if config.recurrent else None
+    log_probs, _, _ = forward(agent, observations, code)
+    assert log_probs.noop[1].item() == pytest.approx(0.0, abs=1e-6)
+    assert log_probs.probs_of(1).shape == (1,)
+    assert log_probs.mode()[1].item() == 0
+    assert log_probs.sample(torch.Generator().manual_seed(0))[1].item() == 0
+    for b in (0, 2):
+        alone, _, _ = forward(agent, [observations[b]], None if code is None else code[b : b + 1])
+        torch.testing.assert_close(per_graph(log_probs, b), per_graph(alone, 0), atol=1e-5, rtol=0)
+
+
+# ----- distributions ---------------------------------------------------------------------------
+@pytest.mark.parametrize("method", ["teacher", "student", "cgppo"])
+def test_probabilities_sum_to_one_and_entropy_is_by_hand(states, method):
+    config = small(method)
+    agent = make_agent(config)
+    code = torch.zeros(3, config.gru_hidden) if config.recurrent else None
+    log_probs, _, _ = forward(agent, [observe(s, HORIZON, config) for s in states], code)
+    entropy = log_probs.entropy()
+    assert entropy.shape == (3,)
+    for b in range(3):
+        p = log_probs.probs_of(b).double()
+        assert p.sum().item() == pytest.approx(1.0, abs=1e-5)
+        assert (p >= 0).all()
+        by_hand = -(p * p.clamp(min=1e-300).log()).sum().item()
+        assert entropy[b].item() >= 0
+        assert entropy[b].item() == pytest.approx(by_hand, abs=1e-4)
+    assert (entropy > 0).all()  # an untrained agent is not deterministic
+
+
+def test_entropy_of_a_one_hot_distribution_is_zero():
+    log_probs = normalise(torch.tensor([0.0]), torch.tensor([-1e4, -1e4]), torch.zeros(2, dtype=torch.long), torch.zeros(1, dtype=torch.long))
+    assert log_probs.entropy()[0].item() == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("guide", ["metapath", "carci"])
+def test_relaxed_mask_scales_unguided_pairs_by_eps(states, guide):
+    guided_config = small("teacher", guide=guide, eps=0.1)
+    guided = make_agent(guided_config)
+    unguided = Agent(dataclasses.replace(guided_config, guide="none")).eval()
+    unguided.load_state_dict(guided.state_dict())
+    checked = 0
+    for state in states:
+        obs = observe(state, HORIZON, guided_config)  # the guide is the mask m of `guide`
+        mask = torch.from_numpy(obs.guide)
+        if mask.all() or not mask.any():
+            continue
+        with_mask, _, _ = forward(guided, [obs])
+        without, _, _ = forward(unguided, [obs])
+        difference = (per_graph(with_mask, 0) - per_graph(without, 0)).double()
+        noop, pairs = difference[0], difference[1:]
+        on, off = pairs[mask], pairs[~mask]
+        assert on.max() - on.min() < 1e-4 and off.max() - off.min() < 1e-4  # constant on each side
+        assert (on.mean() - off.mean()).item() == pytest.approx(-np.log(0.1), abs=1e-4)
+        assert noop.item() == pytest.approx(on.mean().item(), abs=1e-4)  # the no-op is never masked
+        checked += 1
+    assert checked > 0, "no state had both guided and unguided pairs"
+
+
+def test_factored_head_is_node_then_pair(states):
+    config = small("student")
+    agent = make_agent(config)
+    observations = [observe(s, HORIZON, config) for s in states]
+    code = torch.randn(3, config.gru_hidden, generator=torch.Generator().manual_seed(2))
+    batch = collate(observations)
+    with torch.no_grad():
+        log_probs, _, _ = agent(batch, code)
+        z, out = agent.encode(batch)
+        context = agent.contexts(batch, out.state, code)
+        noop = agent.pairs.noop(context).squeeze(-1)
+    for b, obs in enumerate(observations):
+        p = log_probs.probs_of(b).double()
+        assert p.sum().item() == pytest.approx(1.0, abs=1e-5)
+        nodes = np.unique(obs.pv)
+        marginal = np.array([p[1:][torch.from_numpy(obs.pv == v)].sum().item() for v in nodes])
+        # stage one by hand: softmax over [no-op] + the node logits of the nodes with a feasible pair
+        global_nodes = torch.from_numpy(nodes + int((batch.graph < b).sum()))
+        with torch.no_grad():
+            stage_one = torch.cat([noop[b : b + 1], agent.node_logits(z, context, batch.graph, global_nodes)]).double().softmax(0)
+        assert p[0].item() == pytest.approx(stage_one[0].item(), abs=1e-5)
+        np.testing.assert_allclose(marginal, stage_one[1:].numpy(), atol=1e-5)
+        # stage two: within each v, a softmax over v's pairs' logits
+        with torch.no_grad():
+            logits = agent.pairs.pair_logits(z, context[batch.graph], batch.pv, batch.pu, batch.features)
+        start = int(batch.pair_start[b])
+        own = logits[start : start + obs.n_pairs].double()
+        for i, v in enumerate(nodes[:5]):
+            sel = torch.from_numpy(obs.pv == v)
+            np.testing.assert_allclose((p[1:][sel] / marginal[i]).numpy(), own[sel].softmax(0).numpy(), atol=1e-5)
+
+
+def expected_factored_action(agent, state, code):
+    """The mode of the factored policy from the full distribution: argmax over v of the
+    marginal (vs the no-op), then argmax over u within v."""
+    obs = observe(state, HORIZON, agent.config)
+    if obs.n_pairs == 0:
+        return None
+    log_probs, _, _ = forward(agent, [obs], code)
+    p = log_probs.probs_of(0).double()
+    nodes = np.unique(obs.pv)
+    marginal = torch.stack([p[1:][torch.from_numpy(obs.pv == v)].sum() for v in nodes])
+    if p[0] >= marginal.max():
+        return None
+    v = int(nodes[int(marginal.argmax())])
+    candidates = np.flatnonzero(obs.pv == v)
+    best = candidates[int(p[1:][torch.from_numpy(candidates)].argmax())]
+    return int(obs.pv[best]), int(obs.pu[best])
+
+
+@pytest.mark.parametrize("noop_shift", [0.0, -0.1, -6.0])  # all no-ops, a mix, (nearly) all pairs
+def test_learned_policy_factored_mode_matches_the_full_distribution(noop_shift):
+    agent = make_agent(small("student"), seed=1)
+    with torch.no_grad():
+        agent.pairs.noop[-1].bias += noop_shift
+    spec = spec_of(3)
+    policy = LearnedPolicy(agent)
+    policy.reset(spec)
+    run, code, pairs_chosen = Episode(spec), torch.zeros(1, agent.config.gru_hidden), 0
+    while not run.done:
+        state = run.state
+        with torch.no_grad():
+            obs = observe(state, HORIZON, agent.config)
+            _, out = agent.encode(collate([obs]))
+            code = agent.gru(agent.path_code_input(out), code)
+        expected = expected_factored_action(agent, state, code)
+        action = policy.act(state)
+        assert action == expected, f"step {run.t}"
+        torch.testing.assert_close(policy.code, code, atol=1e-6, rtol=0)
+        pairs_chosen += action is not None
+        run.step(action)
+    if noop_shift < 0:
+        assert pairs_chosen > 10
+
+
+# ----- LearnedPolicy ---------------------------------------------------------------------------
+def run_episode(policy, spec):
+    run = Episode(spec)
+    policy.reset(spec)
+    actions = []
+    while not run.done:
+        state = run.state
+        action = policy.act(state)
+        assert action is None or action in state.feasible(), f"{policy.name} step {run.t}: infeasible {action}"
+        assert action is None or state.check(*action) is None
+        actions.append(action)
+        run.step(action)
+    return actions, run.result().R
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+@pytest.mark.parametrize("sample", [False, True])
+def test_learned_policy_only_takes_feasible_actions(method, sample):
+    agent = make_agent(small(method))
+    with torch.no_grad():
+        agent.pairs.noop[-1].bias -= 3.0  # make it act, so that there are actions to check
+    actions, R = run_episode(LearnedPolicy(agent, name=method, sample=sample, seed=4), spec_of(3))
+    assert len(actions) == HORIZON and np.isfinite(R)
+    assert sum(a is not None for a in actions) > 0
+
+
+def test_recurrent_code_changes_and_reset_zeroes_it():
+    agent = make_agent(small("student"))
+    policy = LearnedPolicy(agent)
+    spec = spec_of(3)
+    policy.reset(spec)
+    assert policy.code.shape == (1, agent.config.gru_hidden) and (policy.code == 0).all()
+    run, codes = Episode(spec), []
+    for _ in range(6):
+        run.step(policy.act(run.state))
+        codes.append(policy.code.clone())
+    assert all(not torch.equal(a, b) for a, b in itertools.pairwise(codes))
+    assert not (codes[-1] == 0).all()
+    policy.reset(spec)
+    assert (policy.code == 0).all()
+    # the code is part of the policy's state: after reset, the first step repeats itself
+    policy.act(Episode(spec).state)
+    torch.testing.assert_close(policy.code, codes[0], atol=0, rtol=0)
+
+
+def test_non_recurrent_policy_has_no_code():
+    policy = LearnedPolicy(make_agent(small("teacher")))
+    policy.reset(spec_of(3))
+    assert policy.code is None
+
+
+@pytest.mark.parametrize("method", ["teacher", "student"])
+def test_sampling_is_reproducible_by_seed(method):
+    agent = make_agent(small(method))
+    with torch.no_grad():
+        agent.pairs.noop[-1].bias -= 2.0
+    spec = spec_of(3)
+    first, _ = run_episode(LearnedPolicy(agent, sample=True, seed=7), spec)
+    again, _ = run_episode(LearnedPolicy(agent, sample=True, seed=7), spec)
+    same_policy_again, _ = run_episode(policy := LearnedPolicy(agent, sample=True, seed=7), spec)
+    assert first == again == same_policy_again
+    assert run_episode(policy, spec)[0] == first  # reset reseeds from (seed, spec)
+    others = [run_episode(LearnedPolicy(agent, sample=True, seed=s), spec)[0] for s in (8, 9)]
+    assert any(o != first for o in others)
+
+
+# ----- ActionLogProbs.sample -------------------------------------------------------------------
+def small_distribution(copies: int) -> tuple[ActionLogProbs, list[np.ndarray]]:
+    """`copies` copies of two graphs: [no-op] + 3 pairs and [no-op] + 1 pair."""
+    noop = torch.tensor([0.5, -1.0]).repeat(copies)
+    one = torch.tensor([1.0, -0.5, 0.0])
+    two = torch.tensor([0.3])
+    pairs = torch.cat([torch.cat([one, two])] * copies)
+    pair_graph = torch.tensor([0, 0, 0, 1]).repeat(copies) + 2 * torch.arange(copies).repeat_interleave(4)
+    pair_start = torch.tensor([0, 3]).repeat(copies) + 4 * torch.arange(copies).repeat_interleave(2)
+    expected = [torch.cat([noop[:1], one]).softmax(0).numpy(), torch.cat([noop[1:2], two]).softmax(0).numpy()]
+    return normalise(noop, pairs, pair_graph, pair_start), expected
+
+
+def test_sample_is_reproducible_with_a_generator():
+    dist, _ = small_distribution(50)
+    a = dist.sample(torch.Generator().manual_seed(3))
+    b = dist.sample(torch.Generator().manual_seed(3))
+    c = dist.sample(torch.Generator().manual_seed(4))
+    assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+def test_sample_frequencies_match_the_probabilities():
+    copies = 4000
+    dist, expected = small_distribution(copies)
+    for b in range(2):
+        np.testing.assert_allclose(dist.probs_of(b).numpy(), expected[b], atol=1e-6)
+    draws = dist.sample(torch.Generator().manual_seed(0)).numpy()
+    assert dist.mode()[:2].tolist() == [int(np.argmax(expected[0])), int(np.argmax(expected[1]))]
+    for graph, probs in enumerate(expected):
+        counts = np.bincount(draws[graph::2], minlength=len(probs))
+        assert len(counts) == len(probs)  # never an index past the graph's candidates
+        chi2 = float(((counts - copies * probs) ** 2 / (copies * probs)).sum())
+        assert chi2 < 20.0, (counts, copies * probs)  # df <= 3: p < 0.001
+    # log_prob of the drawn indices is the log of their probability
+    lp = dist.log_prob(torch.from_numpy(draws)).exp().numpy()
+    np.testing.assert_allclose(lp[0::2], expected[0][draws[0::2]], atol=1e-6)
+    np.testing.assert_allclose(lp[1::2], expected[1][draws[1::2]], atol=1e-6)
+
+
+# ----- checkpoints and the registry -----------------------------------------------------------
+@pytest.fixture(scope="module")
+def student_checkpoint(tmp_path_factory):
+    agent = make_agent(small("student"), seed=5)
+    with torch.no_grad():
+        agent.pairs.noop[-1].bias -= 3.0
+    path = tmp_path_factory.mktemp("ckpt") / "student.ckpt"
+    save_agent(path, agent, "student", extra={"note": "test"})
+    return path, agent
+
+
+def test_save_load_round_trip_gives_the_same_actions(student_checkpoint):
+    path, agent = student_checkpoint
+    loaded, checkpoint = load_agent(path, "student")
+    assert checkpoint.kind == "student" and checkpoint.extra == {"note": "test"}
+    assert loaded.config == agent.config and not loaded.training
+    for key, value in agent.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+    spec = spec_of(4, "DA")
+    original, _ = run_episode(LearnedPolicy(agent), spec)
+    assert run_episode(LearnedPolicy(loaded), spec)[0] == original
+    assert sum(a is not None for a in original) > 0
+
+
+def test_load_agent_refuses_another_kind(student_checkpoint):
+    path, _ = student_checkpoint
+    with pytest.raises(CheckpointError, match="expected 'teacher'"):
+        load_agent(path, "teacher")
+
+
+def test_load_agent_refuses_a_config_that_is_not_an_agent(tmp_path):
+    path = tmp_path / "odd.ckpt"
+    save_checkpoint(path, kind="teacher", config={"encoder": "nope"}, state_dict={"w": torch.zeros(2)})
+    with pytest.raises(CheckpointError, match="not an agent") as error:
+        load_agent(path)
+    assert str(path) in str(error.value) and error.value.path == str(path)
+    unknown = tmp_path / "unknown.ckpt"
+    save_checkpoint(unknown, kind="teacher", config={"colour": "red"}, state_dict={"w": torch.zeros(2)})
+    with pytest.raises(CheckpointError, match="not an agent"):
+        load_agent(unknown)
+
+
+def test_load_agent_refuses_weights_of_another_shape(tmp_path):
+    path = tmp_path / "shape.ckpt"
+    agent = make_agent(small("teacher"))
+    save_checkpoint(path, kind="teacher", config=dataclasses.replace(agent.config, dim=8).as_dict(), state_dict=agent.state_dict())
+    with pytest.raises(CheckpointError, match="not an agent"):
+        load_agent(path, "teacher")
+
+
+def test_registry_builds_learned_policies(student_checkpoint, tmp_path):
+    path, agent = student_checkpoint
+    policy = make_policy(f"student:{path}")
+    assert isinstance(policy, LearnedPolicy) and policy.name == "student" and not policy.sample
+    assert policy.agent.config == agent.config
+    spec = spec_of(4, "DA")
+    assert run_episode(policy, spec)[0] == run_episode(LearnedPolicy(agent), spec)[0]
+    teacher_path = tmp_path / "teacher.ckpt"
+    save_agent(teacher_path, make_agent(small("teacher")), "teacher")
+    any_kind = make_policy(f"learned:{teacher_path}")
+    assert any_kind.name == "teacher" and any_kind.agent.config.head == "joint"
+    assert make_policy(f"learned:{path}").name == "student"
+    sampling = make_policy(f"student:{path}", seed=3, sample=True)
+    assert sampling.sample and sampling.seed == 3
+
+
+def test_registry_refuses_a_checkpoint_of_another_kind(student_checkpoint):
+    path, _ = student_checkpoint
+    with pytest.raises(CheckpointError, match="expected 'teacher'"):
+        make_policy(f"teacher:{path}")
+
+
+@pytest.mark.parametrize(
+    "name, message",
+    [
+        ("bogus:/some/file.ckpt", r"unknown learned policy kind 'bogus'.*valid kinds are .*student"),
+        ("student:", r"give a checkpoint path after 'student:'"),
+        ("student:/no/such/file.ckpt", r"/no/such/file.ckpt: no such file"),
+    ],
+)
+def test_registry_errors_are_value_errors_with_a_reason(name, message):
+    with pytest.raises(ValueError, match=message):
+        make_policy(name)
+
+
+def test_policy_labels_shorten_learned_names():
+    assert policy_labels(["greedy", "student:/a/b.ckpt"]) == {"greedy": "greedy", "student:/a/b.ckpt": "student"}
+    two = ["student:/a/b.ckpt", "student:/c/d.ckpt", "teacher:/e.ckpt"]
+    assert policy_labels(two) == {"student:/a/b.ckpt": "student:/a/b.ckpt", "student:/c/d.ckpt": "student:/c/d.ckpt", "teacher:/e.ckpt": "teacher"}

@@ -1,0 +1,373 @@
+"""Learning: GAE, candidate indices, collecting (and recording) episodes, the PPO update,
+behaviour cloning, and distillation from recorded bags (episodes, loss, buffer)."""
+
+import copy
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from aus_msgs_py.bag import read_episodes, write_episode
+from aus_msgs_py.messages import NO_NODE, TeacherStep
+from aus_policy.agent import METHODS, Agent, collate, observe
+from aus_policy.distill import (
+    DistillConfig,
+    EpisodeBuffer,
+    EpisodeError,
+    StudentEpisode,
+    TeacherCode,
+    bag_episodes,
+    distillation_loss,
+    load_episode,
+)
+from aus_policy.episode_log import EpisodeLog
+from aus_policy.ppo import PPOConfig, action_index, behaviour_cloning, collect, demonstrations, gae, ppo_update, sample_specs
+from aus_policy.registry import make_policy
+from aus_sim.env import DEFAULT_SHAPING_WEIGHT
+from aus_sim.episode import Episode
+from aus_sim.metapaths import METAPATHS
+
+torch.set_num_threads(1)  # the machine's cores are shared: one thread is also the fastest here
+
+SMALL = {"dim": 16, "hidden": 16, "gru_hidden": 16}
+K = len(METAPATHS)
+
+
+def small(method: str):
+    return dataclasses.replace(METHODS[method], **SMALL)
+
+
+def make_agent(method: str, seed: int = 0) -> Agent:
+    torch.manual_seed(seed)
+    return Agent(small(method))
+
+
+def parameters(agent) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in agent.state_dict().items()}
+
+
+@pytest.fixture(scope="module")
+def specs():
+    return sample_specs(np.random.default_rng(0), 2, nodes=60)
+
+
+@pytest.fixture(scope="module")
+def teacher():
+    return make_agent("teacher")
+
+
+@pytest.fixture(scope="module")
+def recorded(teacher, specs, tmp_path_factory):
+    """Two teacher episodes collected with record=True, each written as a bag under one folder."""
+    trajectories = collect(teacher, specs, torch.Generator().manual_seed(0), record=True)
+    folder = tmp_path_factory.mktemp("bags")
+    paths = [traj.log.write(folder / f"episode{k}") for k, traj in enumerate(trajectories)]
+    return trajectories, folder, paths
+
+
+@pytest.fixture(scope="module")
+def student():
+    return make_agent("student")
+
+
+# ----- GAE and candidate indices ---------------------------------------------------------------
+def test_gae_by_hand():
+    rewards, values = np.array([1.0, 0.0, 2.0]), np.array([0.5, 0.2, 0.1])
+    gamma, lam = 0.9, 0.8
+    delta = [1.0 + 0.9 * 0.2 - 0.5, 0.0 + 0.9 * 0.1 - 0.2, 2.0 - 0.1]  # the last step has no successor
+    a2 = delta[2]
+    a1 = delta[1] + gamma * lam * a2
+    a0 = delta[0] + gamma * lam * a1
+    advantages, returns = gae(rewards, values, gamma, lam)
+    np.testing.assert_allclose(advantages, [a0, a1, a2], rtol=1e-6)
+    np.testing.assert_allclose(advantages, [1.58576, 1.258, 1.9], rtol=1e-5)
+    np.testing.assert_allclose(returns, np.array([a0, a1, a2]) + values, rtol=1e-6)
+    # lambda = 1 and zero values: the discounted returns
+    _, discounted = gae(rewards, np.zeros(3), gamma, 1.0)
+    np.testing.assert_allclose(discounted, [1.0 + 0.81 * 2.0, 0.9 * 2.0, 2.0], rtol=1e-6)
+
+
+def test_action_index(specs):
+    run = Episode(specs[0])
+    while len(run.state.feasible_pairs()[0]) < 3:
+        run.step(None)
+    obs = observe(run.state, specs[0].horizon, small("teacher"))
+    assert action_index(obs, None) == 0
+    for i in (0, 1, obs.n_pairs - 1):
+        assert action_index(obs, (int(obs.pv[i]), int(obs.pu[i]))) == i + 1
+    feasible = set(zip(obs.pv.tolist(), obs.pu.tolist()))
+    v = int(obs.pv[0])
+    infeasible = next((v, u) for u in range(len(obs.x)) if (v, u) not in feasible)
+    with pytest.raises(KeyError, match="not a feasible pair"):
+        action_index(obs, infeasible)
+    with pytest.raises(KeyError):
+        action_index(obs, (len(obs.x) - 1, len(obs.x) - 1))  # past the last pair
+
+
+# ----- collect and the recorded bags ----------------------------------------------------------
+def test_collect_returns_whole_trajectories(recorded, specs):
+    trajectories, _, _ = recorded
+    assert len(trajectories) == 2
+    for traj, spec in zip(trajectories, specs):
+        horizon = spec.horizon
+        assert traj.spec is spec
+        for name in ("observations", "actions", "log_probs", "values", "rewards"):
+            assert len(getattr(traj, name)) == horizon, name
+        assert all(0 <= a <= obs.n_pairs for a, obs in zip(traj.actions, traj.observations))
+        assert np.isfinite(traj.rewards).all() and np.isfinite(traj.values).all()
+        assert all(lp <= 1e-6 for lp in traj.log_probs) and np.isfinite(traj.log_probs).all()
+        assert np.isfinite(traj.R) and np.isfinite(traj.R_auc) and 0 <= traj.R <= 1.0 + 1e-9
+        assert sum(a != 0 for a in traj.actions) > 0
+
+
+def test_recorded_bags_read_back_with_the_teacher_outputs(recorded):
+    trajectories, _, paths = recorded
+    for k, (traj, path) in enumerate(zip(trajectories, paths)):
+        horizon = traj.spec.horizon
+        (record,) = read_episodes(path)
+        assert record.complete and record.episode == k
+        assert [g.step for g in record.graphs] == list(range(horizon + 1))
+        assert [t.step for t in record.teacher] == list(range(1, horizon + 1))
+        assert [a.step for a in record.actions] == list(range(1, horizon + 1))
+        assert record.summary.R == pytest.approx(traj.R)
+        for t, (step, action, obs) in enumerate(zip(record.teacher, record.actions, traj.observations)):
+            assert step.probs.sum() == pytest.approx(1.0, abs=1e-5)
+            assert np.array_equal(step.pv, obs.pv) and np.array_equal(step.pu, obs.pu)
+            assert step.path_embeddings.shape == (K, 16) and 0 <= step.active_path < K
+            assert step.value == pytest.approx(traj.values[t], abs=1e-5)
+            if action.v == NO_NODE:
+                index = 0
+            else:
+                (hits,) = np.nonzero((step.pv == action.v) & (step.pu == action.u))
+                assert len(hits) == 1
+                index = int(hits[0]) + 1
+            assert index == traj.actions[t]
+            assert step.probs[index] > 0
+            assert step.probs[index] == pytest.approx(np.exp(traj.log_probs[t]), rel=1e-4, abs=1e-6)
+
+
+def test_rewards_telescope_to_the_change_in_f_plus_the_shaping(recorded):
+    trajectories, _, paths = recorded
+    for traj, path in zip(trajectories, paths):
+        (record,) = read_episodes(path)
+        f0, f_end = record.metrics[0].f0, record.metrics[-1].f
+        shaping = DEFAULT_SHAPING_WEIGHT * sum(m.r_t for m in record.metrics)
+        assert sum(traj.rewards) == pytest.approx((f_end - f0) / f0 + shaping, abs=1e-6)
+
+
+# ----- PPO ------------------------------------------------------------------------------------
+def updated(teacher, trajectories, seed=0):
+    agent = copy.deepcopy(teacher)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3)
+    stats = ppo_update(agent, optimizer, trajectories, PPOConfig(update_epochs=2, minibatch_states=50), np.random.default_rng(seed))
+    return agent, stats
+
+
+def test_ppo_update_changes_the_parameters_and_reports_finite_statistics(teacher, recorded):
+    trajectories, _, _ = recorded
+    before = parameters(teacher)
+    agent, stats = updated(teacher, trajectories)
+    assert set(stats) >= {"policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance", "epochs"}
+    for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction"):
+        assert np.isfinite(stats[key]), key
+    assert stats["entropy"] > 0 and stats["value_loss"] >= 0 and 0 <= stats["clip_fraction"] <= 1
+    returns = np.concatenate([gae(np.array(t.rewards), np.array(t.values), 0.99, 0.95)[1] for t in trajectories])
+    assert np.isfinite(stats["explained_variance"]) or np.var(returns) == 0
+    assert 1 <= stats["epochs"] <= 2
+    after = parameters(agent)
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    assert all(torch.isfinite(v).all() for v in after.values())
+    assert all(torch.equal(before[k], v) for k, v in parameters(teacher).items())  # the copy was updated, not the original
+
+
+def test_ppo_update_is_deterministic(teacher, recorded):
+    trajectories, _, _ = recorded
+    first, stats_first = updated(teacher, trajectories, seed=1)
+    second, stats_second = updated(teacher, trajectories, seed=1)
+    assert stats_first == stats_second
+    a, b = parameters(first), parameters(second)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_collect_is_deterministic_by_generator(teacher, specs, recorded):
+    trajectories, _, _ = recorded
+    again = collect(teacher, specs, torch.Generator().manual_seed(0))
+    assert [t.actions for t in again] == [t.actions for t in trajectories]
+    assert all(t.log is None for t in again)
+
+
+# ----- behaviour cloning ----------------------------------------------------------------------
+def accuracy(agent, trajectories) -> float:
+    observations = [obs for t in trajectories for obs in t.observations]
+    actions = torch.tensor([a for t in trajectories for a in t.actions])
+    with torch.no_grad():
+        dist, _, _ = agent(collate(observations))
+    return float((dist.mode() == actions).float().mean())
+
+
+def test_behaviour_cloning_fits_greedy(specs):
+    agent = make_agent("teacher", seed=2)
+    demos = demonstrations(make_policy("greedy"), specs, agent)
+    assert [len(t.observations) for t in demos] == [s.horizon for s in specs]
+    assert all(0 <= a <= obs.n_pairs for t in demos for a, obs in zip(t.actions, t.observations))
+    assert sum(a != 0 for t in demos for a in t.actions) > 0  # Greedy repairs something
+    before = accuracy(agent.eval(), demos)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=3e-3)
+    stats = behaviour_cloning(agent, optimizer, demos, 20, PPOConfig(minibatch_states=50), np.random.default_rng(0))
+    after = accuracy(agent.eval(), demos)
+    assert np.isfinite(stats["loss"]) and 0 <= stats["accuracy"] <= 1
+    print(f"behaviour cloning accuracy {before:.3f} -> {after:.3f}")
+    assert after > before, (before, after)
+
+
+# ----- distillation: episodes from bags -------------------------------------------------------
+def test_load_episode_rebuilds_the_students_view(recorded, student, teacher):
+    trajectories, _, paths = recorded
+    (record,) = read_episodes(paths[0])
+    episode = load_episode(record, student)
+    horizon = trajectories[0].spec.horizon
+    assert len(episode.observations) == horizon == len(episode.teacher_probs)
+    assert episode.R == pytest.approx(trajectories[0].R) and str(paths[0]) in episode.source
+    assert episode.teacher_codes.shape == (horizon, K * 16)
+    for t, (obs, probs, teacher_obs) in enumerate(zip(episode.observations, episode.teacher_probs, trajectories[0].observations)):
+        assert len(probs) == obs.n_pairs + 1
+        assert np.array_equal(obs.pv, teacher_obs.pv) and np.array_equal(obs.pu, teacher_obs.pu)
+        assert np.array_equal(obs.x, teacher_obs.x) and obs.time == teacher_obs.time  # the snapshot restores the state
+        blocks = episode.teacher_codes[t].reshape(K, 16)
+        nonzero = np.flatnonzero(np.abs(blocks).sum(1) > 0)
+        assert nonzero.tolist() == [record.teacher[t].active_path]
+        np.testing.assert_array_equal(blocks[nonzero[0]], record.teacher[t].path_embeddings[nonzero[0]])
+    # z_t is the teacher's own: e_k masked by its largest beta_k, recomputed from the teacher
+    with torch.no_grad():
+        out = teacher(collate(trajectories[0].observations))[2]
+    np.testing.assert_allclose(episode.teacher_codes, teacher.path_code_input(out).numpy(), atol=1e-5)
+
+
+def greedy_bag(spec, path):
+    """A Greedy episode logged by hand: graphs, actions and metrics, no teacher steps."""
+    run, policy = Episode(spec), make_policy("greedy")
+    policy.reset(spec)
+    log = EpisodeLog(7, run, "greedy")
+    while not run.done:
+        action = policy.act(run.state)
+        log.step(action, run.step(action))
+    return log.write(path)
+
+
+def test_a_bag_without_teacher_steps_is_for_behaviour_cloning_only(specs, student, tmp_path):
+    path = greedy_bag(specs[0], tmp_path / "greedy")
+    (record,) = read_episodes(path)
+    assert record.complete and not record.teacher
+    with pytest.raises(EpisodeError, match="behaviour cloning"):
+        load_episode(record, student)
+
+
+def test_tampered_teacher_candidates_are_refused(recorded, student, tmp_path):
+    trajectories, _, _ = recorded
+    messages = list(trajectories[0].log.messages)
+    at = next(i for i, m in enumerate(messages) if isinstance(m, TeacherStep) and len(m.pv) > 1)
+    step = messages[at]
+    pv = step.pv.copy()
+    pv[0] += 1  # the same count (the probs stay valid), another candidate
+    messages[at] = dataclasses.replace(step, pv=pv)
+    path = write_episode(tmp_path / "tampered", [*messages, trajectories[0].log.summary()])
+    (record,) = read_episodes(path)
+    assert np.array_equal(record.teacher[step.step - 1].pv, pv) and not np.array_equal(pv, step.pv)
+    with pytest.raises(EpisodeError, match=f"step {step.step - 1}: the teacher's candidates"):
+        load_episode(record, student)
+
+
+def test_bag_episodes_skips_with_reasons(recorded, specs, student, tmp_path):
+    _, folder, paths = recorded
+    mixed = tmp_path / "mixed"
+    for k, path in enumerate(paths):
+        (record,) = read_episodes(path)
+        write_episode(mixed / f"teacher{k}", record)
+    greedy_bag(specs[1], mixed / "greedy")
+    episodes, skipped = bag_episodes(mixed, student)
+    assert len(episodes) == 2 and all(len(e.observations) == specs[0].horizon for e in episodes)
+    assert len(skipped) == 1 and "episode 7" in skipped[0] and "behaviour cloning" in skipped[0]
+    only_good, none_skipped = bag_episodes(folder, student)
+    assert len(only_good) == 2 and none_skipped == []
+
+
+# ----- distillation: the loss -----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def student_episodes(recorded, student):
+    _, folder, _ = recorded
+    episodes, skipped = bag_episodes(folder, student)
+    assert not skipped
+    return episodes
+
+
+def test_distillation_loss_is_finite_with_finite_gradients(student_episodes):
+    student, code = make_agent("student", seed=3), TeacherCode(K * 16, hidden=16)
+    loss, stats = distillation_loss(student, code, student_episodes, DistillConfig())
+    assert torch.isfinite(loss) and loss.ndim == 0
+    assert stats["kl"] >= 0 and np.isfinite(stats["info_nce"]) and 0 <= stats["agreement"] <= 1
+    assert stats["loss"] == pytest.approx(stats["kl"] + 0.5 * stats["info_nce"], rel=1e-5)
+    loss.backward()
+    grads = [p.grad for p in [*student.parameters(), *code.parameters()] if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    assert any(p.grad.abs().sum() > 0 for p in code.parameters() if p.grad is not None)
+    assert all(p.grad is not None for p in code.gru.parameters())
+
+
+def test_distillation_reduces_the_kl(student_episodes):
+    student, code = make_agent("student", seed=3), TeacherCode(K * 16, hidden=16)
+    config = DistillConfig()
+    optimizer = torch.optim.AdamW([*student.parameters(), *code.parameters()], lr=3e-3)
+    student.train()
+    with torch.no_grad():
+        kl_before = distillation_loss(student, code, student_episodes, config)[1]["kl"]
+    for _ in range(15):
+        loss, _ = distillation_loss(student, code, student_episodes, config)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        kl_after = distillation_loss(student, code, student_episodes, config)[1]["kl"]
+    assert kl_after < kl_before, (kl_before, kl_after)
+
+
+def test_without_pac_the_teacher_code_gets_no_gradient(student_episodes):
+    student, code = make_agent("student", seed=3), TeacherCode(K * 16, hidden=16)
+    loss, stats = distillation_loss(student, code, student_episodes, DistillConfig(lambda_pac=0.0))
+    assert stats["loss"] == pytest.approx(stats["kl"], rel=1e-6)
+    loss.backward()
+    for p in code.parameters():
+        assert p.grad is None or not p.grad.any()
+    assert any(p.grad is not None and p.grad.any() for p in student.parameters())
+
+
+def test_distillation_needs_equal_episode_lengths(student_episodes):
+    student, code = make_agent("student", seed=3), TeacherCode(K * 16, hidden=16)
+    short = dataclasses.replace(student_episodes[1], observations=student_episodes[1].observations[:-1])
+    with pytest.raises(ValueError, match="same number of steps"):
+        distillation_loss(student, code, [student_episodes[0], short], DistillConfig())
+
+
+# ----- the buffer -----------------------------------------------------------------------------
+def dummy_episode(k: int) -> StudentEpisode:
+    return StudentEpisode([], [], np.zeros((0, K * 16), np.float32), float(k), f"episode {k}")
+
+
+def test_episode_buffer_replaces_the_oldest_first():
+    buffer = EpisodeBuffer(3)
+    buffer.add([dummy_episode(k) for k in range(2)])
+    assert len(buffer) == 2
+    buffer.add([dummy_episode(k) for k in range(2, 5)])
+    assert len(buffer) == 3
+    assert [e.source for e in buffer.episodes] == ["episode 2", "episode 3", "episode 4"]
+    batches = buffer.batches(2, np.random.default_rng(0))
+    assert [len(b) for b in batches] == [2, 1]
+    assert sorted(e.source for b in batches for e in b) == ["episode 2", "episode 3", "episode 4"]
+
+
+def test_episode_buffer_replacement_count_and_capacity():
+    assert EpisodeBuffer(8).replacement_count(0.25) == 2
+    assert EpisodeBuffer(8).replacement_count() == 2
+    assert EpisodeBuffer(2).replacement_count(0.25) == 1  # at least one fresh episode
+    with pytest.raises(ValueError, match="capacity"):
+        EpisodeBuffer(0)
