@@ -6,14 +6,16 @@ STAMP := $(VENV)/.installed
 PACKAGES := ros2_ws/src/aus_sim ros2_ws/src/aus_policy ros2_ws/src/aus_msgs_py
 OUT ?= runs
 
-.PHONY: setup test test-fast bench run eval clean help
+.PHONY: setup test test-fast bench run eval train train-smoke clean help
 
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
 	@echo "make test    set up if needed, then run the whole test suite (the CI gate)"
 	@echo "make bench   env step, policy decisions, message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds (~9 min) -> $(OUT)/eval"
-	@echo "make run     the main job: one live episode (aus-run, Greedy, MA at 50 %), recorded -> $(OUT)/demo-*"
+	@echo "make run     the main job: one live episode (aus-run, the shipped student, MA at 50 %), recorded -> $(OUT)/demo-*"
+	@echo "make train   the whole MPGPD-RC pipeline from scratch (teacher, student, learned baselines, ablations, evaluation) -> $(OUT)/train"
+	@echo "make train-smoke  the same pipeline on a tiny budget (~2 min) -> $(OUT)/train-smoke"
 
 $(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py)
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (Python 3.11 is required)"; exit 1; }
@@ -39,6 +41,12 @@ bench: $(STAMP)
 
 eval: $(STAMP)
 	$(BIN)/aus-eval --policies sr,rn,mdn,greedy,kcom,ga --scenarios SA,DA,IA,MA --damage 0.25,0.5,0.75 --seeds 10 --out $(OUT)/eval
+
+train: $(STAMP)
+	$(BIN)/python training/pipeline.py --budget full --seed 1 --out $(OUT)/train
+
+train-smoke: $(STAMP)
+	$(BIN)/python training/pipeline.py --budget smoke --seed 1 --out $(OUT)/train-smoke
 
 # The live system in one process (aus-run): simulator, Greedy policy and recorder nodes on
 # one executor, lockstep, on the first evaluation topology (185 nodes, seed 1000000: the

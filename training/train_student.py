@@ -52,22 +52,22 @@ class Args:
     epochs: int = field(default=30, metadata={"help": "passes over the buffer"})
     replace_every: int = field(default=3, metadata={"help": "K: epochs between replacing 25 %% of the buffer (0: never)"})
     teacher_updates: bool = field(default=True, metadata={"help": "PPO-update the teacher on its fresh rollouts (Algorithm 1)"})
-    batch_episodes: int = field(default=8, metadata={"help": "episodes per gradient step (InfoNCE negatives: this minus 1)"})
-    learning_rate: float = field(default=1e-3, metadata={"help": "AdamW step size, cosine-annealed to 0"})
+    batch_episodes: int = field(default=4, metadata={"help": "episodes per gradient step (InfoNCE negatives: this minus 1)"})
+    learning_rate: float = field(default=3e-3, metadata={"help": "AdamW step size, cosine-annealed to 0"})
     validate_every: int = field(default=3, metadata={"help": "epochs between validations (0: only at the end)"})
-    validation_seeds: int = field(default=1, metadata={"help": "held-out topologies per scenario x damage cell"})
+    validation_seeds: int = field(default=1, metadata={"help": "held-out topologies per scenario x damage cell (0: no validation, best = last)"})
     threads: int = field(default=2, metadata={"help": "torch CPU threads"})
     out: str = field(default="runs/train/student", metadata={"help": "output directory"})
 
     def __post_init__(self):
         if self.method not in LOSS_WEIGHTS:
             raise ValueError(f"--method must be one of {', '.join(LOSS_WEIGHTS)}, got {self.method!r}")
-        for name in ("nodes", "buffer_episodes", "epochs", "batch_episodes", "threads", "validation_seeds"):
+        for name in ("nodes", "buffer_episodes", "epochs", "batch_episodes", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
         if self.batch_episodes < 2 and self.method != "kd-only":
             raise ValueError("--batch-episodes must be at least 2: InfoNCE needs negatives")
-        if self.learning_rate <= 0 or self.replace_every < 0 or self.validate_every < 0:
+        if self.learning_rate <= 0 or min(self.replace_every, self.validate_every, self.validation_seeds) < 0:
             raise ValueError("--learning-rate must be positive, --replace-every and --validate-every non-negative")
         if not self.bags and not Path(self.teacher).is_file():
             raise ValueError(f"--teacher {self.teacher}: no such file (train one with training/train_teacher.py, or give --bags)")
@@ -154,7 +154,7 @@ def main(argv=None) -> None:
             stats.append(info)
         mean = {key: float(np.mean([s[key] for s in stats])) for key in stats[0]}
         validation_R = ""
-        if epoch == args.epochs or (args.validate_every and epoch % args.validate_every == 0):
+        if validation and (epoch == args.epochs or (args.validate_every and epoch % args.validate_every == 0)):
             validation_R = mean_resilience(LearnedPolicy(student, args.method), validation)
             if validation_R > best_R:
                 best_R = validation_R
@@ -171,7 +171,8 @@ def main(argv=None) -> None:
               f"agree {mean['agreement']:.2f}  {wall:.0f} s" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
         if teacher is not None and args.replace_every and epoch % args.replace_every == 0 and epoch < args.epochs:
             buffer.add(teacher_episodes(buffer.replacement_count(0.25), update=args.teacher_updates))
-    save_agent(out / "last.ckpt", student, args.method, {"epoch": args.epochs, "seed": args.seed})
+    for name in ("last.ckpt",) if validation else ("last.ckpt", "best.ckpt"):
+        save_agent(out / name, student, args.method, {"epoch": args.epochs, "seed": args.seed})
     if teacher is not None and args.teacher_updates:
         save_agent(out / "teacher.ckpt", teacher, teacher_checkpoint.kind, {"note": "the teacher after Algorithm 1's PPO steps"})
     writer.close()

@@ -54,7 +54,7 @@ class Args:
     warm_start_lr: float = field(default=3e-3, metadata={"help": "Adam step size of the behaviour cloning"})
     warm_start_policy: str = field(default="greedy", metadata={"help": "the policy imitated (an aus-eval policy name)"})
     validate_every: int = field(default=5, metadata={"help": "iterations between validations (0: only at the end)"})
-    validation_seeds: int = field(default=1, metadata={"help": "held-out topologies per scenario x damage cell"})
+    validation_seeds: int = field(default=1, metadata={"help": "held-out topologies per scenario x damage cell (0: no validation, best = last)"})
     bags: bool = field(default=False, metadata={"help": "write every rollout as an MCAP bag with the teacher's distribution"})
     threads: int = field(default=2, metadata={"help": "torch CPU threads"})
     out: str = field(default="runs/train/teacher", metadata={"help": "output directory"})
@@ -62,13 +62,13 @@ class Args:
     def __post_init__(self):
         if self.method not in PPO_METHODS:
             raise ValueError(f"--method must be one of {', '.join(PPO_METHODS)}, got {self.method!r}")
-        for name in ("nodes", "episodes", "envs", "dim", "update_epochs", "minibatch_states", "threads", "validation_seeds"):
+        for name in ("nodes", "episodes", "envs", "dim", "update_epochs", "minibatch_states", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
         if self.nodes < 20:
             raise ValueError(f"--nodes must be at least 20 (the generator needs every type), got {self.nodes}")
-        if min(self.learning_rate, self.warm_start_lr) <= 0 or min(self.validate_every, self.warm_start_episodes, self.warm_start_epochs) < 0:
-            raise ValueError("--learning-rate and --warm-start-lr must be positive; --validate-every and the --warm-start counts non-negative")
+        if min(self.learning_rate, self.warm_start_lr) <= 0 or min(self.validate_every, self.validation_seeds, self.warm_start_episodes, self.warm_start_epochs) < 0:
+            raise ValueError("--learning-rate and --warm-start-lr must be positive; --validate-every, --validation-seeds and the --warm-start counts non-negative")
         if self.warm_start_policy not in POLICY_NAMES or self.warm_start_policy == "ga":
             raise ValueError(f"--warm-start-policy must be an online policy of {', '.join(POLICY_NAMES)}, got {self.warm_start_policy!r}")
 
@@ -102,8 +102,9 @@ def main(argv=None) -> None:
         demos = demonstrations(make_policy(args.warm_start_policy, seed=args.seed), sample_specs(rng, args.warm_start_episodes, args.nodes), agent)
         cloning = torch.optim.Adam(agent.parameters(), lr=args.warm_start_lr)
         stats = behaviour_cloning(agent, cloning, demos, args.warm_start_epochs, ppo, rng)
-        best_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
-        save_agent(out / "best.ckpt", agent, args.method, {"episodes": 0, "validation_R": best_R, "seed": args.seed})
+        if validation:
+            best_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
+            save_agent(out / "best.ckpt", agent, args.method, {"episodes": 0, "validation_R": best_R, "seed": args.seed})
         print(f"warm start: imitated {args.warm_start_policy} on {len(demos)} episodes (mean R {np.mean([d.R for d in demos]):.4f}), "
               f"accuracy {stats['accuracy']:.2f}, validation R {best_R:.4f}, {time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
     for iteration in range(1, iterations + 1):
@@ -122,7 +123,7 @@ def main(argv=None) -> None:
         steps = sum(len(t.actions) for t in trajectories)
         env_steps += steps
         validation_R = ""
-        if iteration == iterations or (args.validate_every and iteration % args.validate_every == 0):
+        if validation and (iteration == iterations or (args.validate_every and iteration % args.validate_every == 0)):
             validation_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
             if validation_R > best_R:
                 best_R = validation_R
@@ -140,7 +141,8 @@ def main(argv=None) -> None:
         print(f"iter {iteration}/{iterations}  episodes {episodes}  R {mean_R:.3f}  kl {stats['approx_kl']:.4f}  "
               f"clip {stats['clip_fraction']:.2f}  ev {stats['explained_variance']:.2f}  {row['steps_per_s']:.0f} steps/s  "
               f"{wall:.0f} s" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
-    save_agent(out / "last.ckpt", agent, args.method, {"episodes": episodes, "seed": args.seed})
+    for name in ("last.ckpt",) if validation else ("last.ckpt", "best.ckpt"):
+        save_agent(out / name, agent, args.method, {"episodes": episodes, "seed": args.seed})
     writer.close()
     print(f"done in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} (validation R {best_R:.4f}), {out / 'last.ckpt'}, "
           f"{out / 'progress.csv'}, {out / 'episodes.csv'}, {out / 'tb'}" + (f", {out / 'bags'}" if args.bags else ""))

@@ -96,7 +96,8 @@ class AgentConfig:
 # The learned methods of the comparison (SPEC 3) as configs; checkpoints record theirs.
 METHODS: dict[str, AgentConfig] = {
     "teacher": AgentConfig(),
-    "student": AgentConfig(head="factored", guide="none", recurrent=True, dim=32, hidden=32),
+    "student": AgentConfig(guide="none", recurrent=True, dim=32, hidden=32),
+    "student-factored": AgentConfig(head="factored", guide="none", recurrent=True, dim=32, hidden=32),
     "wo-mpa": AgentConfig(guide="none"),
     "wo-mge": AgentConfig(encoder="gcn"),
     "cgppo": AgentConfig(encoder="gcn", guide="carci"),
@@ -141,10 +142,11 @@ def preview_features(state: SwarmState, pv: np.ndarray, pu: np.ndarray) -> tuple
     return features, np.asarray(p.metapath, bool), np.asarray(p.gain > 0, bool)
 
 
-def observe(state: SwarmState, horizon: int, config: AgentConfig, previews: bool = True) -> Observation:
-    """The agent's view of a state; `previews=False` leaves the pair features for later
-    (the factored head previews only the chosen node's candidates)."""
-    pv, pu = state.feasible_pairs()
+def observe(state: SwarmState, horizon: int, config: AgentConfig, previews: bool = True, pairs: bool = True) -> Observation:
+    """The agent's view of a state. `previews=False` leaves the pair features for later;
+    `pairs=False` does not list the feasible pairs at all (the factored head at decision
+    time finds its candidates node by node)."""
+    pv, pu = state.feasible_pairs() if pairs else (np.empty(0, np.int64), np.empty(0, np.int64))
     edge_sets = state.metapath_pairs() if config.encoder == "mge" else [live_link_pairs(state)]
     _, orphan_v, orphan_peer, _, _ = state.orphans()
     obs = Observation(
@@ -156,7 +158,7 @@ def observe(state: SwarmState, horizon: int, config: AgentConfig, previews: bool
         pv=pv,
         pu=pu,
     )
-    if previews:
+    if previews and pairs:
         add_previews(obs, state, config)
     return obs
 
@@ -380,37 +382,44 @@ class LearnedPolicy:
     @torch.no_grad()
     def act(self, state: SwarmState) -> Action:
         agent, config = self.agent, self.agent.config
-        obs = observe(state, self.horizon, config, previews=config.head == "joint")
+        joint = config.head == "joint"
+        obs = observe(state, self.horizon, config, pairs=joint)
         batch = collate([obs])
         z, out = agent.encode(batch)
         if config.recurrent:
             self.code = agent.gru(agent.path_code_input(out), self.code)
         context = agent.contexts(batch, out.state, self.code)
-        if obs.n_pairs == 0:
-            return None
-        if config.head == "joint":
+        if joint:
+            if obs.n_pairs == 0:
+                return None
             index = int(self._choose(agent.log_probs(batch, z, context))[0])
             return None if index == 0 else (int(obs.pv[index - 1]), int(obs.pu[index - 1]))
-        return self._act_factored(state, obs, batch, z, context)
+        return self._act_factored(state, z, context)
 
     def _choose(self, log_probs: ActionLogProbs) -> torch.Tensor:
         return log_probs.sample(self.generator) if self.sample else log_probs.mode()
 
-    def _act_factored(self, state, obs, batch, z, context) -> Action:
-        """Choose v among the nodes with a feasible pair (or the no-op), then preview and score only v's pairs."""
-        agent = self.agent
-        nodes = torch.from_numpy(np.unique(obs.pv))
+    def _act_factored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor) -> Action:
+        """Choose v among the nodes with a feasible pair (or the no-op), then list, preview
+        and score only v's candidates: the full pair list is never built."""
+        agent, feasible = self.agent, state.feasible()
+        as_v, _ = feasible.pair_counts()
+        nodes = torch.from_numpy(feasible.nodes[as_v > 0])
+        if len(nodes) == 0:
+            return None
+        one_graph = torch.zeros(len(z), dtype=torch.long)
+        start = torch.zeros(1, dtype=torch.long)
         noop = agent.pairs.noop(context).squeeze(-1)
-        stage_one = normalise(noop, agent.node_logits(z, context, batch.graph, nodes), torch.zeros(len(nodes), dtype=torch.long), torch.zeros(1, dtype=torch.long))
+        stage_one = normalise(noop, agent.node_logits(z, context, one_graph, nodes), one_graph[: len(nodes)], start)
         index = int(self._choose(stage_one)[0])
         if index == 0:
             return None
         v = int(nodes[index - 1])
-        lo, hi = np.searchsorted(obs.pv, [v, v + 1])
-        pv, pu = obs.pv[lo:hi], obs.pu[lo:hi]
+        pu = feasible.candidates(v)
+        pv = np.full(len(pu), v, np.int64)
         features, _, _ = preview_features(state, pv, pu)
-        logits = agent.pairs.pair_logits(z, context[batch.graph], torch.from_numpy(pv), torch.from_numpy(pu), torch.from_numpy(features))
-        within = normalise(logits.new_full((1,), float("-inf")), logits, torch.zeros(len(pv), dtype=torch.long), torch.zeros(1, dtype=torch.long))
+        logits = agent.pairs.pair_logits(z, context[one_graph], torch.from_numpy(pv), torch.from_numpy(pu), torch.from_numpy(features))
+        within = normalise(logits.new_full((1,), float("-inf")), logits, one_graph[: len(pu)], start)
         choice = int(self._choose(within)[0])
         return int(pv[choice - 1]), int(pu[choice - 1])
 

@@ -49,10 +49,14 @@ def make_policy(name: str, seed: int = 0, **options) -> Policy:
     return factory(seed=seed, **options)
 
 
-def _learned(text: str, seed: int, sample: bool = False) -> Policy:
-    """"kind:PATH" -> the checkpoint's agent as a policy (CheckpointError, a ValueError, if unusable)."""
+def _learned(text: str, seed: int, **options) -> Policy:
+    """"kind:PATH" -> the checkpoint's agent as a policy (CheckpointError, a ValueError, if unusable).
+    The one option is sample=True: sample actions instead of taking the most likely one."""
     from .agent import LearnedPolicy, load_agent  # torch is imported only when a learned policy is asked for
 
+    unknown = sorted(set(options) - {"sample"})
+    if unknown:
+        raise ValueError(f"learned policy {text!r} does not take these options {unknown}: only 'sample'")
     kind, _, path = text.partition(":")
     kind = kind.strip().lower()
     if kind not in LEARNED_KINDS:
@@ -60,4 +64,4 @@ def _learned(text: str, seed: int, sample: bool = False) -> Policy:
     if not path:
         raise ValueError(f"{text!r}: give a checkpoint path after '{kind}:'")
     agent, checkpoint = load_agent(path, None if kind == "learned" else kind)
-    return LearnedPolicy(agent, name=checkpoint.kind, sample=sample, seed=seed)
+    return LearnedPolicy(agent, name=checkpoint.kind, sample=bool(options.get("sample", False)), seed=seed)

@@ -116,8 +116,10 @@ def node_features(state: SwarmState, horizon: int) -> np.ndarray:
     failed = state.state == NodeState.FAILED
     features[failed, FAILED_TIME_COL] = (state.t - state.failed_at[failed]) / horizon
     features[state.pool(), POOL_COL] = 1.0
-    for nodes in state.feasible_pairs():
-        features[nodes, FEASIBLE_COL] = 1.0
+    feasible = state.feasible()
+    as_v, as_u = feasible.pair_counts()
+    features[feasible.nodes[as_v > 0], FEASIBLE_COL] = 1.0
+    features[as_u > 0, FEASIBLE_COL] = 1.0
     return features
 
 

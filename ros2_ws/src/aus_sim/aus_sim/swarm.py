@@ -559,6 +559,25 @@ class FeasibleSet:
         order = np.lexsort((pu, pv))
         return pv[order], pu[order]
 
+    def pair_counts(self) -> tuple[np.ndarray, np.ndarray]:
+        """Feasible pairs per entry of `nodes` (as v) and per node (as u, shape (N,)),
+        without listing the pairs: slot patterns are few, so counts go pattern by pattern."""
+        n = len(self.node_type)
+        as_v, as_u = np.zeros(len(self.nodes), np.int64), np.zeros(n, np.int64)
+        for t, group in enumerate(self.members):
+            of_type = self.node_type[self.nodes] == t
+            if not of_type.any():
+                continue
+            needs, need_of, need_counts = np.unique(self.need[of_type], return_inverse=True, return_counts=True)
+            offers, offer_of, offer_counts = np.unique(self.offer[group], return_inverse=True, return_counts=True)
+            match = (needs[:, None] & offers[None, :]) != 0
+            as_v[of_type] = (match @ offer_counts)[need_of]
+            as_u[group] = (match.T @ need_counts)[offer_of]
+        if len(self.blocked):  # blocked keys are pairs the slot bits admit: take them off
+            as_v -= np.bincount(np.searchsorted(self.nodes, self.blocked // n), minlength=len(self.nodes))
+            as_u -= np.bincount(self.blocked % n, minlength=n)
+        return as_v, as_u
+
     def __contains__(self, action) -> bool:
         v, u = action
         k = np.searchsorted(self.nodes, v)

@@ -1,0 +1,110 @@
+"""The whole MPGPD-RC pipeline, start to finish, with stated seeds (`make train`, `make train-smoke`).
+
+    python training/pipeline.py --budget full --out runs/train
+    python training/pipeline.py --budget smoke --out runs/train-smoke
+
+1. the teacher: behaviour-cloning warm start on Greedy, then PPO (train_teacher.py)
+2. the student: Algorithm 1, distilled offline from the teacher's MCAP episodes (train_student.py)
+3. the learned baselines and ablations with the same code: CGPPO, EGCN, w/o MGE, w/o MPA
+   (train_teacher.py --method ...), KD-only and PaC-only (train_student.py --bags: the
+   student's own teacher bags, so the three students see the same episodes)
+4. aus-eval of every learned checkpoint and every baseline on evaluation seeds, which no
+   training run ever sees (--eval-seeds per scenario x damage cell)
+
+--budget smoke runs every stage on a tiny budget (about two minutes on 2 cores) to check
+the plumbing, not the quality. --only picks stages (e.g. --only teacher,student).
+Everything goes under --out; the last lines say where.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import train_student
+import train_teacher
+from cli import parse_args
+
+from aus_policy import evaluate
+
+STAGES = ("teacher", "student", "baselines", "ablations", "eval")
+BASELINES = ("cgppo", "egcn", "wo-mge", "wo-mpa")
+ABLATIONS = ("kd-only", "pac-only")
+HEURISTICS = ("sr", "rn", "mdn", "greedy", "kcom", "ga")
+
+# Per budget: train_teacher.py and train_student.py arguments, and aus-eval's.
+BUDGETS = {
+    "full": {
+        "teacher": ["--episodes", "240", "--warm-start-episodes", "64", "--learning-rate", "1e-4", "--validate-every", "6",
+                    "--validation-seeds", "2"],
+        "student": ["--buffer-episodes", "64", "--epochs", "24", "--replace-every", "3", "--validation-seeds", "2"],
+        "ablation": ["--epochs", "24", "--validation-seeds", "2"],
+        "eval": ["--seeds", "10"],
+    },
+    "smoke": {
+        "teacher": ["--nodes", "40", "--episodes", "4", "--envs", "2", "--warm-start-episodes", "2", "--warm-start-epochs", "1",
+                    "--update-epochs", "1", "--validation-seeds", "0", "--dim", "16"],
+        "student": ["--nodes", "40", "--buffer-episodes", "4", "--epochs", "2", "--replace-every", "1", "--batch-episodes", "2",
+                    "--validation-seeds", "0"],
+        "ablation": ["--epochs", "1", "--batch-episodes", "2", "--validation-seeds", "0", "--nodes", "40"],
+        "eval": ["--seeds", "1", "--nodes", "40", "--scenarios", "SA,MA", "--damage", "0.5", "--ga-population", "2", "--ga-generations", "1"],
+    },
+}
+
+
+@dataclass
+class Args:
+    budget: str = field(default="full", metadata={"help": f"training budget: {', '.join(BUDGETS)}"})
+    seed: int = field(default=1, metadata={"help": "seed of every stage"})
+    only: str = field(default=",".join(STAGES), metadata={"help": f"comma-separated stages: {', '.join(STAGES)}"})
+    out: str = field(default="runs/train", metadata={"help": "output directory"})
+
+    def __post_init__(self):
+        if self.budget not in BUDGETS:
+            raise ValueError(f"--budget must be one of {', '.join(BUDGETS)}, got {self.budget!r}")
+        unknown = set(self.stages) - set(STAGES)
+        if unknown:
+            raise ValueError(f"--only: unknown stages {', '.join(sorted(unknown))} (valid: {', '.join(STAGES)})")
+
+    @property
+    def stages(self) -> list[str]:
+        return [s.strip() for s in self.only.split(",") if s.strip()]
+
+
+def main(argv=None) -> Path:
+    args = parse_args(Args, __doc__.split("\n\n")[0], argv)
+    out, budget, seed = Path(args.out), BUDGETS[args.budget], ["--seed", str(args.seed)]
+    started = time.monotonic()
+
+    def stage(name: str, run, argv: list[str]) -> None:
+        print(f"\n=== {name}: {' '.join(argv)}", flush=True)
+        begin = time.monotonic()
+        run(argv)
+        print(f"=== {name} done in {time.monotonic() - begin:.0f} s", flush=True)
+
+    teacher_ckpt, student_dir = out / "teacher" / "best.ckpt", out / "student"
+    if "teacher" in args.stages:
+        stage("teacher", train_teacher.main, [*budget["teacher"], *seed, "--method", "teacher", "--out", str(out / "teacher")])
+    if "student" in args.stages:
+        stage("student", train_student.main, [*budget["student"], *seed, "--teacher", str(teacher_ckpt), "--out", str(student_dir)])
+    if "baselines" in args.stages:
+        for method in BASELINES:
+            stage(method, train_teacher.main, [*budget["teacher"], *seed, "--method", method, "--out", str(out / method)])
+    if "ablations" in args.stages:
+        for method in ABLATIONS:
+            stage(method, train_student.main, [*budget["ablation"], *seed, "--method", method, "--bags", str(student_dir / "bags"),
+                                               "--out", str(out / method)])  # fmt: skip
+    if "eval" in args.stages:
+        learned = [f"{kind}:{out / kind / 'best.ckpt'}" for kind in ("student", "teacher", *BASELINES, *ABLATIONS)]
+        learned = [name for name in learned if Path(name.partition(":")[2]).is_file()]
+        policies = ",".join([*learned, *HEURISTICS])
+        stage("evaluation", evaluate.main, [*budget["eval"], "--policies", policies, "--out", str(out / "eval")])
+    print(f"\npipeline ({args.budget}) done in {time.monotonic() - started:.0f} s. Outputs under {out}:")
+    for path in sorted(out.glob("*/best.ckpt")) + sorted(out.glob("eval/summary.md")):
+        print(f"  {path}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
