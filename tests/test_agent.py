@@ -121,7 +121,8 @@ def test_collate_offsets_graphs(states):
 
 BATCHED_CONFIGS = {
     "joint-mge": small("teacher"),
-    "factored-recurrent": small("student"),
+    "factored-recurrent": small("student-factored"),
+    "joint-recurrent": small("student"),
     "gcn": small("wo-mge"),
     "egcn": small("egcn"),
 }
@@ -143,7 +144,7 @@ def test_a_batch_equals_each_graph_alone(states, name):
         torch.testing.assert_close(values[b], value[0], atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("method", ["teacher", "student"])
+@pytest.mark.parametrize("method", ["teacher", "student", "student-factored"])
 def test_a_graph_without_pairs_in_a_batch_has_only_the_noop(states, method):
     config = small(method)
     agent = make_agent(config)
@@ -162,7 +163,7 @@ def test_a_graph_without_pairs_in_a_batch_has_only_the_noop(states, method):
 
 
 # ----- distributions ---------------------------------------------------------------------------
-@pytest.mark.parametrize("method", ["teacher", "student", "cgppo"])
+@pytest.mark.parametrize("method", ["teacher", "student", "student-factored", "cgppo"])
 def test_probabilities_sum_to_one_and_entropy_is_by_hand(states, method):
     config = small(method)
     agent = make_agent(config)
@@ -210,7 +211,7 @@ def test_relaxed_mask_scales_unguided_pairs_by_eps(states, guide):
 
 
 def test_factored_head_is_node_then_pair(states):
-    config = small("student")
+    config = small("student-factored")
     agent = make_agent(config)
     observations = [observe(s, HORIZON, config) for s in states]
     code = torch.randn(3, config.gru_hidden, generator=torch.Generator().manual_seed(2))
@@ -261,7 +262,7 @@ def expected_factored_action(agent, state, code):
 
 @pytest.mark.parametrize("noop_shift", [0.0, -0.1, -6.0])  # all no-ops, a mix, (nearly) all pairs
 def test_learned_policy_factored_mode_matches_the_full_distribution(noop_shift):
-    agent = make_agent(small("student"), seed=1)
+    agent = make_agent(small("student-factored"), seed=1)
     with torch.no_grad():
         agent.pairs.noop[-1].bias += noop_shift
     spec = spec_of(3)
@@ -335,7 +336,7 @@ def test_non_recurrent_policy_has_no_code():
     assert policy.code is None
 
 
-@pytest.mark.parametrize("method", ["teacher", "student"])
+@pytest.mark.parametrize("method", ["teacher", "student", "student-factored"])
 def test_sampling_is_reproducible_by_seed(method):
     agent = make_agent(small(method))
     with torch.no_grad():

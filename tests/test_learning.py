@@ -22,7 +22,9 @@ from aus_policy.distill import (
     load_episode,
 )
 from aus_policy.episode_log import EpisodeLog
-from aus_policy.ppo import PPOConfig, action_index, behaviour_cloning, collect, demonstrations, gae, ppo_update, sample_specs
+from aus_policy.ppo import (
+    PPOConfig, action_index, bag_demonstrations, behaviour_cloning, collect, demonstrations, gae, ppo_update, sample_specs,
+)  # fmt: skip
 from aus_policy.registry import make_policy
 from aus_sim.env import DEFAULT_SHAPING_WEIGHT
 from aus_sim.episode import Episode
@@ -253,6 +255,24 @@ def greedy_bag(spec, path):
         action = policy.act(run.state)
         log.step(action, run.step(action))
     return log.write(path)
+
+
+def test_bag_demonstrations_match_playing_the_policy(specs, tmp_path):
+    """A Greedy bag (as recorded live) gives the same observations, actions and rewards as
+    playing Greedy in the core; a cut bag is skipped with its reason."""
+    agent = make_agent("teacher")
+    path = greedy_bag(specs[0], tmp_path / "greedy")
+    (from_bag,), skipped = bag_demonstrations(path, agent)
+    (played,) = demonstrations(make_policy("greedy"), [specs[0]], agent)
+    assert skipped == []
+    assert from_bag.actions == played.actions and any(from_bag.actions)
+    assert np.allclose(from_bag.rewards, played.rewards) and from_bag.R == pytest.approx(played.R)
+    for a, b in zip(from_bag.observations, played.observations):
+        assert np.array_equal(a.x, b.x) and np.array_equal(a.pv, b.pv) and np.array_equal(a.features, b.features)
+    (record,) = read_episodes(path)
+    write_episode(tmp_path / "cut", [m for m in record.messages() if getattr(m, "step", 0) < 10])
+    trajectories, skipped = bag_demonstrations(tmp_path / "cut", agent)
+    assert trajectories == [] and "no action answers the graph of step 9" in skipped[0]
 
 
 def test_a_bag_without_teacher_steps_is_for_behaviour_cloning_only(specs, student, tmp_path):

@@ -268,3 +268,38 @@ def test_malformed_ros_arguments_are_an_error(command, tmp_path):
     done = subprocess.run([str(Path(sys.executable).parent / command), *extra, "--ros-args", "--bogus"],
                           capture_output=True, text=True, timeout=60, env=ros_env(private_domain(), tmp_path))  # fmt: skip
     assert done.returncode == 2 and "bad ROS arguments" in done.stderr, done.stderr
+
+
+# ----- (h) a learned teacher live: its distribution recorded, a student distilled from the bag -----
+def test_live_teacher_bag_is_a_distillation_set(tmp_path):
+    """aus-policy --policy teacher:CKPT --publish-distribution with aus-sim and aus-record in
+    three processes: the bag carries the teacher's distribution for every step, it matches
+    what the same teacher computes offline, and the student's loader accepts it."""
+    import dataclasses
+
+    import torch
+
+    from aus_msgs_py.bag import read_episodes
+    from aus_policy.agent import METHODS, Agent, save_agent
+    from aus_policy.distill import load_episode
+
+    torch.manual_seed(0)
+    small = {"dim": 16, "hidden": 16, "gru_hidden": 16}
+    checkpoint = save_agent(tmp_path / "teacher.ckpt", Agent(dataclasses.replace(METHODS["teacher"], **small)), "teacher")
+    domain = private_domain()
+    env = ros_env(domain, tmp_path)
+    with processes() as procs:
+        procs.append(recorder := Proc("record", ["aus-record", "--out", str(tmp_path / "live")], env, tmp_path))
+        procs.append(Proc("policy", ["aus-policy", "--policy", f"teacher:{checkpoint}", "--publish-distribution"], env, tmp_path))
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--wait-policy", "60", *SMALL], env, tmp_path))
+        assert sim.wait() == 0, sim.stderr()
+        recorder.stop()
+    [row] = sim.summaries()
+    assert row["policy"] == "teacher" and row["actions_missed"] == 0 and row["actions_rejected"] == 0, row
+    [record] = read_episodes(tmp_path / "live")
+    assert [t.step for t in record.teacher] == list(range(1, HORIZON + 1))
+    for t, action in zip(record.teacher, record.actions):
+        chosen = 0 if action.is_noop else 1 + int(np.flatnonzero((t.pv == action.v) & (t.pu == action.u))[0])
+        assert t.probs[chosen] == t.probs.max()  # the live teacher sent its most likely action
+    episode = load_episode(record, Agent(dataclasses.replace(METHODS["student"], **small)))
+    assert len(episode.observations) == HORIZON and episode.R == pytest.approx(row["R"])

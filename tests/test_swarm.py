@@ -191,6 +191,20 @@ def test_feasible_set_matches_plan_transfer(attacked_states):
     assert seen_blocked > 0  # the exclusion path (u is the peer / holds the link) was exercised
 
 
+def test_pair_counts_match_the_listed_pairs(attacked_states):
+    """Counting feasible pairs per node from the factored set (blocked pairs included) equals
+    counting the listed pairs."""
+    seen_blocked = 0
+    for state in attacked_states[::2]:
+        feasible = state.feasible()
+        pv, pu = feasible.pairs()
+        as_v, as_u = feasible.pair_counts()
+        assert np.array_equal(as_v, np.bincount(np.searchsorted(feasible.nodes, pv), minlength=len(feasible.nodes)))
+        assert np.array_equal(as_u, np.bincount(pu, minlength=state.n_nodes))
+        seen_blocked += len(feasible.blocked)
+    assert seen_blocked > 0
+
+
 def test_preview_predicts_the_applied_change(attacked_states):
     checked = 0
     for state in attacked_states[::5]:

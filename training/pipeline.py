@@ -72,6 +72,39 @@ class Args:
         return [s.strip() for s in self.only.split(",") if s.strip()]
 
 
+def plot_learning_curves(out: Path, path: Path, window: int = 24) -> Path:
+    """R per training episode (moving average over `window`) and validation R, for the full
+    method's teacher and every PPO baseline that was trained."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, (ax_train, ax_val) = plt.subplots(1, 2, figsize=(12, 4.5))
+    for method in ("teacher", *BASELINES):
+        episodes, progress = out / method / "episodes.csv", out / method / "progress.csv"
+        if not episodes.is_file():
+            continue
+        label = "MPGPD-RC teacher" if method == "teacher" else method
+        R = np.array([float(r["R"]) for r in csv.DictReader(open(episodes))])
+        if len(R) >= window:
+            ax_train.plot(np.arange(window, len(R) + 1), np.convolve(R, np.ones(window) / window, "valid"), label=label)
+        rows = [r for r in csv.DictReader(open(progress)) if r["validation_R"]]
+        ax_val.plot([int(r["episodes"]) for r in rows], [float(r["validation_R"]) for r in rows], "o-", label=label)
+    ax_train.set(title=f"training episodes (sampled actions), moving mean of {window}", xlabel="PPO episode", ylabel="R")
+    ax_val.set(title="validation (most likely actions, held-out topologies)", xlabel="PPO episode", ylabel="mean R")
+    for ax in (ax_train, ax_val):
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None) -> Path:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
     out, budget, seed = Path(args.out), BUDGETS[args.budget], ["--seed", str(args.seed)]
@@ -100,6 +133,8 @@ def main(argv=None) -> Path:
         learned = [name for name in learned if Path(name.partition(":")[2]).is_file()]
         policies = ",".join([*learned, *HEURISTICS])
         stage("evaluation", evaluate.main, [*budget["eval"], "--policies", policies, "--out", str(out / "eval")])
+    if (out / "teacher" / "episodes.csv").is_file():
+        print(f"learning curves: {plot_learning_curves(out, out / 'learning-curves.png')}")
     print(f"\npipeline ({args.budget}) done in {time.monotonic() - started:.0f} s. Outputs under {out}:")
     for path in sorted(out.glob("*/best.ckpt")) + sorted(out.glob("eval/summary.md")):
         print(f"  {path}")

@@ -30,9 +30,11 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 
 from aus_policy.agent import METHODS, Agent, LearnedPolicy, parameter_count, save_agent
-from aus_policy.ppo import PPOConfig, behaviour_cloning, collect, demonstrations, mean_resilience, ppo_update, sample_specs, validation_specs
+from aus_policy.ppo import (
+    PPOConfig, bag_demonstrations, behaviour_cloning, collect, demonstrations, mean_resilience, ppo_update, sample_specs, validation_specs,
+)  # fmt: skip
 from aus_policy.registry import POLICY_NAMES, make_policy
-from cli import parse_args
+from cli import die, parse_args
 
 PPO_METHODS = ("teacher", "wo-mpa", "wo-mge", "cgppo", "egcn")
 
@@ -53,6 +55,7 @@ class Args:
     warm_start_epochs: int = field(default=8, metadata={"help": "behaviour-cloning passes over those episodes"})
     warm_start_lr: float = field(default=3e-3, metadata={"help": "Adam step size of the behaviour cloning"})
     warm_start_policy: str = field(default="greedy", metadata={"help": "the policy imitated (an aus-eval policy name)"})
+    warm_start_bags: str = field(default="", metadata={"help": "imitate the episodes of these bags instead (e.g. recorded live with aus-record)"})
     validate_every: int = field(default=5, metadata={"help": "iterations between validations (0: only at the end)"})
     validation_seeds: int = field(default=1, metadata={"help": "held-out topologies per scenario x damage cell (0: no validation, best = last)"})
     bags: bool = field(default=False, metadata={"help": "write every rollout as an MCAP bag with the teacher's distribution"})
@@ -98,14 +101,22 @@ def main(argv=None) -> None:
     print(f"{args.method}: {parameter_count(agent).total:,} parameters, {iterations} iterations x {args.envs} episodes -> {out}")
 
     best_R, episodes, env_steps, started = -1.0, 0, 0, time.monotonic()
-    if args.warm_start_episodes:
+    if args.warm_start_bags:
+        demos, skipped = bag_demonstrations(args.warm_start_bags, agent)
+        for line in skipped:
+            print(f"skipped: {line}")
+        if not demos:
+            die(f"--warm-start-bags {args.warm_start_bags}: no usable episode")
+    elif args.warm_start_episodes:
         demos = demonstrations(make_policy(args.warm_start_policy, seed=args.seed), sample_specs(rng, args.warm_start_episodes, args.nodes), agent)
+    if args.warm_start_bags or args.warm_start_episodes:
+        source = args.warm_start_bags or args.warm_start_policy
         cloning = torch.optim.Adam(agent.parameters(), lr=args.warm_start_lr)
         stats = behaviour_cloning(agent, cloning, demos, args.warm_start_epochs, ppo, rng)
         if validation:
             best_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
             save_agent(out / "best.ckpt", agent, args.method, {"episodes": 0, "validation_R": best_R, "seed": args.seed})
-        print(f"warm start: imitated {args.warm_start_policy} on {len(demos)} episodes (mean R {np.mean([d.R for d in demos]):.4f}), "
+        print(f"warm start: imitated {source} on {len(demos)} episodes (mean R {np.mean([d.R for d in demos]):.4f}), "
               f"accuracy {stats['accuracy']:.2f}, validation R {best_R:.4f}, {time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
     for iteration in range(1, iterations + 1):
         for group in optimizer.param_groups:  # linear annealing, as CleanRL

@@ -35,7 +35,9 @@ from rclpy.signals import SignalHandlerOptions
 
 from . import bag, codecs
 from .runtime import init_ros, split_argv, stop_on_signals
-from .topics import ACTION, GRAPH, TOPICS
+from .topics import ACTION, GRAPH, TEACHER, TOPICS
+
+POLICY_OUTPUTS = (ACTION, TEACHER)  # what a live policy answers with: not replayed by default
 
 PROG = "aus-replay"
 
@@ -161,7 +163,7 @@ class Replay:
 
 def _select(raw: bag.RawBag, topics: str | None, parser) -> list[bag.RawMessage]:
     recorded = raw.topics
-    chosen = [t for t in recorded if t != ACTION] if topics is None else [t.strip() for t in topics.split(",") if t.strip()]
+    chosen = [t for t in recorded if t not in POLICY_OUTPUTS] if topics is None else [t.strip() for t in topics.split(",") if t.strip()]
     unknown = [t for t in chosen if t not in recorded]
     if unknown:
         parser.error(f"not in the bag: {', '.join(unknown)} (it has {', '.join(recorded)})")
@@ -177,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--rate", type=float, default=1.0, help="recorded timing scaled by this factor (default 1)")
     mode.add_argument("--fast", action="store_true", help="as fast as subscribers acknowledge")
     mode.add_argument("--lockstep", action="store_true", help="after each graph, wait for the policy's action for the next step")
-    parser.add_argument("--topics", help=f"comma-separated topics to replay (default: all but {ACTION})")
+    parser.add_argument("--topics", help=f"comma-separated topics to replay (default: all but the policy's outputs {', '.join(POLICY_OUTPUTS)})")
     parser.add_argument("--wait", type=float, default=10.0, metavar="S", help="seconds to wait for subscribers to match (default 10)")
     parser.add_argument("--step-timeout", type=float, default=5.0, metavar="S", help="--lockstep/--fast: seconds to wait per action or acknowledgement (default 5)")
     parser.add_argument("--strict", action="store_true", help="refuse a damaged bag instead of replaying what reads")

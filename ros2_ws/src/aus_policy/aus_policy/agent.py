@@ -47,6 +47,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from aus_msgs_py.messages import TeacherStep
 from aus_sim.env import N_FEATURES, node_features
 from aus_sim.episode import Action, EpisodeSpec
 from aus_sim.metapaths import METAPATHS
@@ -342,6 +343,20 @@ class Agent(nn.Module):
         return self.log_probs(batch, z, context), self.value(context), out
 
 
+def teacher_step(
+    episode: int, step: int, stamp_ns: int, probs: torch.Tensor, obs: Observation, path_states: torch.Tensor, beta: torch.Tensor,
+    value: float, policy: str,
+) -> TeacherStep:
+    """The agent's output behind one action as /aus/teacher carries it: its distribution over
+    [no-op] + the observation's pairs, e_k per meta-path, the active one, the critic's value."""
+    probs = probs.detach().to(torch.float32)
+    return TeacherStep(
+        episode=episode, step=step, stamp_ns=stamp_ns, pv=obs.pv.astype(np.int32), pu=obs.pu.astype(np.int32),
+        probs=(probs / probs.sum()).numpy(), path_embeddings=path_states.detach().numpy().astype(np.float32),
+        active_path=int(beta.argmax()), value=float(value), policy=policy,
+    )  # fmt: skip
+
+
 # ----- checkpoints -----------------------------------------------------------------------------
 def save_agent(path, agent: Agent, kind: str, extra: dict | None = None):
     """An agent as a checkpoint of `kind` (a METHODS name), with its config."""
@@ -362,7 +377,9 @@ def load_agent(path, kind: str | None = None) -> tuple[Agent, Checkpoint]:
 # ----- the policy ------------------------------------------------------------------------------
 class LearnedPolicy:
     """A trained `Agent` behind the `Policy` interface: the most likely action of its
-    distribution (or a sample with `sample=True`), the GRU code carried through the episode."""
+    distribution (or a sample with `sample=True`), the GRU code carried through the episode.
+    With a joint head, `output(episode, step, stamp_ns)` is the last decision's TeacherStep
+    (what a live teacher publishes on /aus/teacher)."""
 
     def __init__(self, agent: Agent, name: str = "learned", sample: bool = False, seed: int = 0):
         self.agent = agent.eval()
@@ -372,6 +389,7 @@ class LearnedPolicy:
         self.horizon = 1
         self.code: torch.Tensor | None = None
         self.generator = torch.Generator().manual_seed(seed)
+        self._last = None  # (observation, log-probabilities, encoder output, context) of the last joint decision
 
     def reset(self, spec: EpisodeSpec) -> None:
         self.horizon = spec.horizon
@@ -389,12 +407,22 @@ class LearnedPolicy:
         if config.recurrent:
             self.code = agent.gru(agent.path_code_input(out), self.code)
         context = agent.contexts(batch, out.state, self.code)
-        if joint:
-            if obs.n_pairs == 0:
-                return None
-            index = int(self._choose(agent.log_probs(batch, z, context))[0])
-            return None if index == 0 else (int(obs.pv[index - 1]), int(obs.pu[index - 1]))
-        return self._act_factored(state, z, context)
+        self._last = None
+        if not joint:
+            return self._act_factored(state, z, context)
+        log_probs = agent.log_probs(batch, z, context)
+        self._last = (obs, log_probs, out, context)
+        index = int(self._choose(log_probs)[0])
+        return None if index == 0 else (int(obs.pv[index - 1]), int(obs.pu[index - 1]))
+
+    @torch.no_grad()
+    def output(self, episode: int, step: int, stamp_ns: int) -> TeacherStep | None:
+        """The last decision as a TeacherStep (None before any, or with a factored head)."""
+        if self._last is None:
+            return None
+        obs, log_probs, out, context = self._last
+        value = float(self.agent.value(context)[0])
+        return teacher_step(episode, step, stamp_ns, log_probs.probs_of(0), obs, out.path_states[0], out.beta[0], value, self.name)
 
     def _choose(self, log_probs: ActionLogProbs) -> torch.Tensor:
         return log_probs.sample(self.generator) if self.sample else log_probs.mode()

@@ -95,6 +95,7 @@ class PolicyNode(Node):
         *,
         spec_for: Callable[[int], EpisodeSpec | None] | None = None,
         node_name: str = "aus_policy",
+        publish_distribution: bool = False,
         **kwargs,
     ):
         super().__init__(node_name, **kwargs)
@@ -112,9 +113,14 @@ class PolicyNode(Node):
         self.spec_for = spec_for
         self.policy = make_policy(policy, seed=seed or 0)
         self.name = self.policy.name
+        publish_distribution = self.declare_parameter("publish_distribution", publish_distribution, descriptor).value
+        if publish_distribution and not hasattr(self.policy, "output"):
+            raise PolicyError(f"--publish-distribution needs a learned policy (kind:PATH); {self.name!r} has no action distribution")
 
         graph, failures, action = (topics.TOPICS[t] for t in (topics.GRAPH, topics.FAILURES, topics.ACTION))
         self.action_pub = self.create_publisher(action.msg_type, action.name, action.qos)
+        teacher = topics.TOPICS[topics.TEACHER]
+        self.teacher_pub = self.create_publisher(teacher.msg_type, teacher.name, teacher.qos) if publish_distribution else None
         self.graph_sub = self.create_subscription(graph.msg_type, graph.name, self._on_graph, graph.qos)
         self.failures_sub = self.create_subscription(failures.msg_type, failures.name, self._on_failures, failures.qos)
         self._retry = self.create_timer(0.01, self._publish_pending, autostart=False)
@@ -189,6 +195,9 @@ class PolicyNode(Node):
         stamp = self.get_clock().now().nanoseconds
         self.last_step = s.step
         self.answered += 1
+        output = self.policy.output(s.episode, s.step + 1, stamp) if self.teacher_pub is not None else None
+        if output is not None:  # before the action, as the step protocol orders them
+            self.teacher_pub.publish(codecs.encode_teacher(output))
         self._publish(codecs.encode_action(RecoveryAction(s.episode, s.step + 1, stamp, v, u, self.name, latency)))
 
     def _on_failures(self, msg) -> None:
@@ -248,6 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "cgppo:PATH, ... (ga is offline only; default: greedy)")
     parser.add_argument("--seed", type=int, default=0, metavar="S",
                         help="policy seed; episode e's spec gets seed S + e (RN reseeds from it; default: 0)")  # fmt: skip
+    parser.add_argument("--publish-distribution", action="store_true",
+                        help="with a learned policy: also publish its action distribution over the feasible pairs and its "
+                        "meta-path embeddings on /aus/teacher (record them with aus-record to distil a student from a live run)")
     add_executor_argument(parser)
     return parser
 
@@ -260,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     node = None
     try:
         try:
-            node = PolicyNode(args.policy, args.seed)
+            node = PolicyNode(args.policy, args.seed, publish_distribution=args.publish_distribution)
         except PolicyError as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)
             return 2

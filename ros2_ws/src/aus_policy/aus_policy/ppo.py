@@ -15,16 +15,17 @@ import numpy as np
 import torch
 from torch import nn
 
-from aus_msgs_py.messages import TeacherStep
+from aus_msgs_py.bag import read_episodes
 from aus_sim.attacks import SCENARIOS
 
 SCENARIO_NAMES = tuple(SCENARIOS)
-from aus_sim.env import step_reward
+from aus_sim.env import reward, step_reward
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.seeds import TRAIN_DRAW_SEEDS, VALIDATION_SEEDS
+from aus_sim.snapshot import state_of
 from aus_sim.topology import generate
 
-from .agent import Agent, Observation, collate, observe
+from .agent import Agent, Observation, collate, observe, teacher_step
 from .episode_log import EpisodeLog
 
 
@@ -70,7 +71,7 @@ def mean_resilience(policy, specs: list[EpisodeSpec]) -> float:
 
 @dataclass
 class Trajectory:
-    spec: EpisodeSpec
+    spec: EpisodeSpec | None  # None for an episode read from a bag
     observations: list[Observation] = field(default_factory=list)
     actions: list[int] = field(default_factory=list)  # candidate index: 0 no-op, i the i-th pair
     log_probs: list[float] = field(default_factory=list)
@@ -104,7 +105,8 @@ def collect(
             index = int(chosen[b])
             action = None if index == 0 else (int(obs.pv[index - 1]), int(obs.pu[index - 1]))
             if traj.log is not None:
-                traj.log.teacher(teacher_step(traj.log.episode_id, run.t + 1, dist.probs_of(b), obs, out, b, float(values[b]), policy_name))
+                traj.log.teacher(teacher_step(traj.log.episode_id, run.t + 1, 0, dist.probs_of(b), obs, out.path_states[b], out.beta[b],
+                                              float(values[b]), policy_name))  # fmt: skip
             report = run.step(action)
             traj.observations.append(obs)
             traj.actions.append(index)
@@ -117,16 +119,6 @@ def collect(
         result = run.result()
         traj.R, traj.R_auc = result.R, result.R_auc
     return trajectories
-
-
-def teacher_step(episode: int, step: int, probs: torch.Tensor, obs: Observation, out, b: int, value: float, policy: str) -> TeacherStep:
-    """The teacher's output behind one action, as the bag carries it."""
-    probs = probs.to(torch.float32)
-    return TeacherStep(
-        episode=episode, step=step, stamp_ns=0, pv=obs.pv.astype(np.int32), pu=obs.pu.astype(np.int32),
-        probs=(probs / probs.sum()).numpy(), path_embeddings=out.path_states[b].numpy().astype(np.float32),
-        active_path=int(out.beta[b].argmax()), value=value, policy=policy,
-    )  # fmt: skip
 
 
 def gae(rewards: np.ndarray, values: np.ndarray, gamma: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
@@ -170,6 +162,44 @@ def demonstrations(policy, specs: list[EpisodeSpec], agent: Agent) -> list[Traje
         traj.R, traj.R_auc = result.R, result.R_auc
         trajectories.append(traj)
     return trajectories
+
+
+def bag_demonstrations(path, agent: Agent) -> tuple[list[Trajectory], list[str]]:
+    """Demonstrations from recorded bags (e.g. a live Greedy run recorded with aus-record):
+    each complete episode's graphs and the actions answering them. Returns them and one line
+    per episode that was skipped, saying why."""
+    records = read_episodes(path)
+    trajectories, skipped = [], list(records.warnings)
+    for record in records:
+        where = f"{record.source or path} episode {record.episode}"
+        actions = {a.step: a.as_action() for a in record.actions}
+        if not record.complete:
+            skipped.append(f"{where}: incomplete")
+            continue
+        horizon = record.graphs[0].horizon
+        traj = Trajectory(spec=None)
+        try:
+            for graph in record.graphs:
+                if graph.step >= horizon:
+                    break
+                if graph.step + 1 not in actions:
+                    raise KeyError(f"no action answers the graph of step {graph.step}")
+                obs = observe(state_of(graph), horizon, agent.config)
+                traj.observations.append(obs)
+                traj.actions.append(action_index(obs, actions[graph.step + 1]))
+        except KeyError as error:
+            skipped.append(f"{where}: {error.args[0]}")
+            continue
+        metrics = {m.step: m for m in record.metrics}
+        if any(t not in metrics for t in range(1, len(traj.observations) + 1)):
+            skipped.append(f"{where}: metrics missing for some steps")
+            continue
+        steps = [metrics[t] for t in range(1, len(traj.observations) + 1)]
+        f_before = [steps[0].f0] + [m.f for m in steps[:-1]]
+        traj.rewards = [reward(before, m.f, m.f0, m.r_t) for before, m in zip(f_before, steps)]
+        traj.R = record.summary.R
+        trajectories.append(traj)
+    return trajectories, skipped
 
 
 def behaviour_cloning(

@@ -123,9 +123,14 @@ def node_features(state: SwarmState, horizon: int) -> np.ndarray:
     return features
 
 
+def reward(f_before: float, f_after: float, f0: float, r_t: float, shaping_weight: float = DEFAULT_SHAPING_WEIGHT) -> float:
+    """(f_t - f_{t-1}) / f_0 + shaping_weight * r_t."""
+    return (f_after - f_before) / f0 + shaping_weight * r_t
+
+
 def step_reward(episode: Episode, shaping_weight: float = DEFAULT_SHAPING_WEIGHT) -> float:
-    """The reward of the step just taken: (f_t - f_{t-1}) / f_0 + shaping_weight * r_t."""
-    return (episode.trace[-1] - episode.trace[-2]) / episode.f0 + shaping_weight * episode.resilience_so_far()
+    """The reward of the step just taken."""
+    return reward(episode.trace[-2], episode.trace[-1], episode.f0, episode.resilience_so_far(), shaping_weight)
 
 
 def observe(state: SwarmState, horizon: int) -> dict[str, np.ndarray]:

@@ -1,0 +1,63 @@
+"""`make train-smoke`: the whole learning pipeline on a tiny budget (training/pipeline.py --budget smoke).
+
+Checks the plumbing end to end, not the quality: every stage writes its checkpoint, the
+teacher's rollouts are MCAP bags with its distribution at every step, every checkpoint
+loads as a policy, and aus-eval scores them all next to the heuristics.
+"""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from aus_msgs_py.bag import read_episodes
+from aus_policy.registry import make_policy
+
+REPO = Path(__file__).resolve().parents[1]
+KINDS = ("teacher", "student", "cgppo", "egcn", "wo-mge", "wo-mpa", "kd-only", "pac-only")
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train-smoke")
+    done = subprocess.run(
+        [sys.executable, "training/pipeline.py", "--budget", "smoke", "--seed", "1", "--out", str(out)],
+        cwd=REPO, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return out, done.stdout
+
+
+def test_every_stage_writes_a_loadable_checkpoint(smoke):
+    out, stdout = smoke
+    for kind in KINDS:
+        path = out / kind / "best.ckpt"
+        assert path.is_file(), f"{kind}: no checkpoint"
+        assert str(path) in stdout  # the pipeline says where it wrote everything
+        assert make_policy(f"{kind}:{path}").name == kind
+        assert (out / kind / "progress.csv").stat().st_size > 0
+        assert list((out / kind / "tb").iterdir()), f"{kind}: no TensorBoard events"
+
+
+def test_teacher_bags_carry_the_distribution(smoke):
+    out, _ = smoke
+    episodes = read_episodes(out / "student" / "bags")
+    assert len(episodes) >= 4 and not episodes.warnings and episodes.malformed == 0
+    for episode in episodes:
+        horizon = episode.graphs[0].horizon
+        assert episode.complete and [t.step for t in episode.teacher] == list(range(1, horizon + 1))
+        assert [a.step for a in episode.actions] == list(range(1, horizon + 1))
+
+
+def test_evaluation_scores_learned_and_heuristic_policies(smoke):
+    out, _ = smoke
+    with open(out / "eval" / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["policy"] for r in rows} == {*KINDS, "sr", "rn", "mdn", "greedy", "kcom", "ga"}
+    assert not [r for r in rows if r["error"]]
+    summary = (out / "eval" / "summary.md").read_text()
+    assert "student" in summary and "greedy" in summary
