@@ -48,13 +48,15 @@ train: $(STAMP)
 train-smoke: $(STAMP)
 	$(BIN)/python training/pipeline.py --budget smoke --seed 1 --out $(OUT)/train-smoke
 
-# The live system in one process (aus-run): simulator, Greedy policy and recorder nodes on
-# one executor, lockstep, on the first evaluation topology (185 nodes, seed 1000000: the
-# demo proportions, the same episode as `aus-eval --seeds 1`) under MA at 50 % damage.
+# The live system in one process (aus-run): simulator, the shipped MPGPD-RC student
+# (models/student.ckpt, from `make train`) and recorder nodes on one executor, lockstep, on
+# the first evaluation topology (185 nodes, seed 1000000: the demo proportions, the same
+# episode as `aus-eval --seeds 1`) under MA at 50 % damage. POLICY=greedy runs a baseline.
+POLICY ?= student:models/student.ckpt
 RUN_DIR ?= $(OUT)/demo-$(shell date +%Y%m%d-%H%M%S)
 run: $(STAMP)
 	$(BIN)/aus-run --mode lockstep --nodes 185 --seed 1000000 --scenario MA --damage 0.5 \
-		--policy greedy --record $(RUN_DIR) --progress
+		--policy $(POLICY) --record $(RUN_DIR) --progress
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

@@ -39,7 +39,7 @@ BUDGETS = {
         "teacher": ["--episodes", "240", "--warm-start-episodes", "64", "--learning-rate", "1e-4", "--validate-every", "6",
                     "--validation-seeds", "2"],
         "student": ["--buffer-episodes", "64", "--epochs", "24", "--replace-every", "3", "--validation-seeds", "2"],
-        "ablation": ["--epochs", "24", "--validation-seeds", "2"],
+        "ablation": ["--epochs", "8", "--validation-seeds", "2"],  # all the student's bags (about 3x its buffer) per epoch
         "eval": ["--seeds", "10"],
     },
     "smoke": {

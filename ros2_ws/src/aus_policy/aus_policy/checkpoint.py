@@ -194,6 +194,9 @@ def _write_atomically(path: Path, header_bytes: bytes, payload: bytes) -> None:
             f.write(prefix + header_bytes + payload)
             f.flush()
             os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make shared checkpoints private
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -1,0 +1,33 @@
+"""The trained policies shipped in models/ (what `make run` deploys) load in this build and act.
+
+A change to the agent, the checkpoint format, the meta-path list or the metric that makes
+them unusable fails here: retrain with `make train` and copy the new checkpoints.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from aus_policy.registry import make_policy
+from aus_sim.episode import Episode, EpisodeSpec
+from aus_sim.seeds import EVAL_SEED_START
+from aus_sim.topology import generate
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+@pytest.mark.parametrize("kind", ["student", "teacher"])
+def test_shipped_model_plays_a_feasible_episode(kind):
+    policy = make_policy(f"{kind}:{MODELS / f'{kind}.ckpt'}")
+    assert policy.name == kind
+    spec = EpisodeSpec(generate(185, EVAL_SEED_START), "MA", 0.5, EVAL_SEED_START)
+    run = Episode(spec)
+    policy.reset(spec)
+    while not run.done:
+        action = policy.act(run.state)
+        assert action is None or action in run.state.feasible()
+        run.step(action)
+    assert run.counts.rejected == 0 and run.counts.applied > 0
+    assert run.result().R > 0.3  # on this episode SR gets 0.024, RN 0.060, MDN 0.038, Greedy 0.468
