@@ -17,6 +17,8 @@ import pytest
 from aus_msgs_py.bag import read_episodes
 from aus_policy.registry import make_policy
 
+pytestmark = pytest.mark.slow  # about 1.5 min: part of make test, skipped by make test-fast
+
 REPO = Path(__file__).resolve().parents[1]
 KINDS = ("teacher", "student", "cgppo", "egcn", "wo-mge", "wo-mpa", "kd-only", "pac-only")
 
