@@ -23,7 +23,7 @@ from aus_policy.distill import (
 )
 from aus_policy.episode_log import EpisodeLog
 from aus_policy.ppo import (
-    PPOConfig, action_index, bag_demonstrations, behaviour_cloning, collect, demonstrations, gae, ppo_update, sample_specs,
+    PPOConfig, action_index, bag_demonstrations, reconstruction_term, behaviour_cloning, collect, demonstrations, gae, ppo_update, sample_specs,
 )  # fmt: skip
 from aus_policy.registry import make_policy
 from aus_sim.env import DEFAULT_SHAPING_WEIGHT
@@ -159,10 +159,10 @@ def test_rewards_telescope_to_the_change_in_f_plus_the_shaping(recorded):
 
 
 # ----- PPO ------------------------------------------------------------------------------------
-def updated(teacher, trajectories, seed=0):
+def updated(teacher, trajectories, seed=0, config=PPOConfig(update_epochs=2, minibatch_states=50)):
     agent = copy.deepcopy(teacher)
     optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3)
-    stats = ppo_update(agent, optimizer, trajectories, PPOConfig(update_epochs=2, minibatch_states=50), np.random.default_rng(seed))
+    stats = ppo_update(agent, optimizer, trajectories, config, np.random.default_rng(seed))
     return agent, stats
 
 
@@ -181,6 +181,18 @@ def test_ppo_update_changes_the_parameters_and_reports_finite_statistics(teacher
     assert any(not torch.equal(before[k], after[k]) for k in before)
     assert all(torch.isfinite(v).all() for v in after.values())
     assert all(torch.equal(before[k], v) for k, v in parameters(teacher).items())  # the copy was updated, not the original
+
+
+def test_reconstruction_term_trains_the_encoder(teacher, recorded):
+    """With reconstruction_coef > 0 the update also minimises MGE's contrastive reconstruction
+    loss: the encoder moves differently than without it; a GCN encoder has no such term."""
+    trajectories = recorded[0]
+    without, with_term = (updated(teacher, trajectories, config=PPOConfig(update_epochs=1, reconstruction_coef=c))[0].state_dict() for c in (0.0, 1.0))
+    assert any(not torch.equal(without[k], with_term[k]) for k in without if k.startswith("encoder."))
+    agent = make_agent("wo-mge")
+    batch = collate([observe(Episode(t.spec).state, t.spec.horizon, agent.config) for t in trajectories])
+    term = reconstruction_term(agent, batch, agent(batch)[2], PPOConfig(reconstruction_coef=1.0), torch.Generator().manual_seed(0))
+    assert term.item() == 0.0
 
 
 def test_ppo_update_is_deterministic(teacher, recorded):

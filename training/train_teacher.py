@@ -51,6 +51,7 @@ class Args:
     update_epochs: int = field(default=4, metadata={"help": "PPO epochs per iteration"})
     minibatch_states: int = field(default=50, metadata={"help": "states per gradient step"})
     entropy_coef: float = field(default=0.01, metadata={"help": "entropy bonus weight"})
+    reconstruction_coef: float = field(default=0.0, metadata={"help": "weight of MGE's contrastive reconstruction loss, added to every update (0: off)"})
     warm_start_episodes: int = field(default=0, metadata={"help": "behaviour-cloning episodes before PPO (0: PPO from scratch)"})
     warm_start_epochs: int = field(default=8, metadata={"help": "behaviour-cloning passes over those episodes"})
     warm_start_lr: float = field(default=3e-3, metadata={"help": "Adam step size of the behaviour cloning"})
@@ -70,6 +71,8 @@ class Args:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
         if self.nodes < 20:
             raise ValueError(f"--nodes must be at least 20 (the generator needs every type), got {self.nodes}")
+        if self.reconstruction_coef < 0:
+            raise ValueError(f"--reconstruction-coef must be non-negative, got {self.reconstruction_coef}")
         if min(self.learning_rate, self.warm_start_lr) <= 0 or min(self.validate_every, self.validation_seeds, self.warm_start_episodes, self.warm_start_epochs) < 0:
             raise ValueError("--learning-rate and --warm-start-lr must be positive; --validate-every, --validation-seeds and the --warm-start counts non-negative")
         if self.warm_start_policy not in POLICY_NAMES or self.warm_start_policy == "ga":
@@ -88,7 +91,8 @@ def main(argv=None) -> None:
     config = replace(METHODS[args.method], dim=args.dim)
     agent = Agent(config)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
-    ppo = PPOConfig(update_epochs=args.update_epochs, minibatch_states=args.minibatch_states, entropy_coef=args.entropy_coef)
+    ppo = PPOConfig(update_epochs=args.update_epochs, minibatch_states=args.minibatch_states, entropy_coef=args.entropy_coef,
+                    reconstruction_coef=args.reconstruction_coef)  # fmt: skip
     validation = validation_specs(args.nodes, args.validation_seeds)
     iterations = -(-args.episodes // args.envs)
     (out / "config.json").write_text(json.dumps({"args": asdict(args), "agent": config.as_dict(), "ppo": asdict(ppo)}, indent=2))

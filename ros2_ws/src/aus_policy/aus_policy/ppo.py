@@ -27,6 +27,7 @@ from aus_sim.topology import generate
 
 from .agent import Agent, Observation, collate, observe, teacher_step
 from .episode_log import EpisodeLog
+from .mge import contrastive_reconstruction_loss
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,14 @@ class PPOConfig:
     update_epochs: int = 4
     minibatch_states: int = 50  # states per gradient step (one disjoint graph)
     target_kl: float | None = 0.05  # stop an update's epochs early above this approx KL
+    reconstruction_coef: float = 0.0  # weight of MGE's contrastive reconstruction loss (an auxiliary term; MGE encoders only)
+
+
+def reconstruction_term(agent: Agent, batch, out, config: PPOConfig, generator: torch.Generator) -> torch.Tensor:
+    """config.reconstruction_coef x MGE's contrastive reconstruction loss on a batch (0 when off)."""
+    if config.reconstruction_coef == 0 or agent.config.encoder != "mge":
+        return torch.zeros(())
+    return config.reconstruction_coef * contrastive_reconstruction_loss(out.per_path, batch.edge_sets, generator)
 
 
 def sample_specs(rng: np.random.Generator, count: int, nodes: int, scenarios=SCENARIO_NAMES, damages=(0.25, 0.5, 0.75)) -> list[EpisodeSpec]:
@@ -211,13 +220,16 @@ def behaviour_cloning(
     actions = torch.tensor([a for traj in trajectories for a in traj.actions])
     returns = torch.from_numpy(np.concatenate([gae(np.array(t.rewards), np.zeros(len(t.rewards)), config.gamma, 1.0)[1] for t in trajectories]))
     agent.train()
+    generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
     for _ in range(epochs):
         losses, hits = [], []
         order = rng.permutation(len(observations))
         for start in range(0, len(order), config.minibatch_states):
             idx = order[start : start + config.minibatch_states]
-            dist, values, _ = agent(collate([observations[i] for i in idx]))
+            batch = collate([observations[i] for i in idx])
+            dist, values, out = agent(batch)
             loss = -dist.log_prob(actions[idx]).mean() + config.value_coef * 0.5 * (values - returns[idx]).pow(2).mean()
+            loss = loss + reconstruction_term(agent, batch, out, config, generator)
             optimizer.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(agent.parameters(), config.max_grad_norm)
@@ -237,6 +249,7 @@ def ppo_update(agent: Agent, optimizer: torch.optim.Optimizer, trajectories: lis
     advantages, returns = torch.from_numpy(advantages), torch.from_numpy(returns)
 
     agent.train()
+    generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
     stats = {"policy_loss": [], "value_loss": [], "entropy": [], "approx_kl": [], "clip_fraction": []}
     epochs_run = 0
     for _ in range(config.update_epochs):
@@ -245,7 +258,8 @@ def ppo_update(agent: Agent, optimizer: torch.optim.Optimizer, trajectories: lis
         kls = []
         for start in range(0, len(order), config.minibatch_states):
             idx = order[start : start + config.minibatch_states]
-            dist, new_values, _ = agent(collate([observations[i] for i in idx]))
+            batch = collate([observations[i] for i in idx])
+            dist, new_values, out = agent(batch)
             log_ratio = dist.log_prob(actions[idx]) - old_log_probs[idx]
             ratio = log_ratio.exp()
             adv = advantages[idx]
@@ -254,6 +268,7 @@ def ppo_update(agent: Agent, optimizer: torch.optim.Optimizer, trajectories: lis
             value_loss = 0.5 * (new_values - returns[idx]).pow(2).mean()
             entropy = dist.entropy().mean()
             loss = policy_loss + config.value_coef * value_loss - config.entropy_coef * entropy
+            loss = loss + reconstruction_term(agent, batch, out, config, generator)
             optimizer.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(agent.parameters(), config.max_grad_norm)
