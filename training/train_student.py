@@ -44,6 +44,7 @@ class Args:
     teacher: str = field(default="runs/train/teacher/best.ckpt", metadata={"help": "the teacher's checkpoint"})
     bags: str = field(default="", metadata={"help": "distil from these bags only (a bag, .mcap or folder); no teacher rollouts"})
     method: str = field(default="student", metadata={"help": f"loss weights: {', '.join(LOSS_WEIGHTS)}"})
+    agent: str = field(default="student", metadata={"help": "student network: student (scores every feasible pair) or student-factored (failed node first, then its candidates: cheaper decisions)"})
     lambda_kd: float | None = field(default=None, metadata={"help": "KL weight (default: from --method)"})
     lambda_pac: float | None = field(default=None, metadata={"help": "InfoNCE weight (default: from --method)"})
     seed: int = field(default=1, metadata={"help": "seeds torch, the episode draws and the batches"})
@@ -60,6 +61,8 @@ class Args:
     out: str = field(default="runs/train/student", metadata={"help": "output directory"})
 
     def __post_init__(self):
+        if self.agent not in ("student", "student-factored"):
+            raise ValueError(f"--agent must be student or student-factored, got {self.agent!r}")
         if self.method not in LOSS_WEIGHTS:
             raise ValueError(f"--method must be one of {', '.join(LOSS_WEIGHTS)}, got {self.method!r}")
         for name in ("nodes", "buffer_episodes", "epochs", "batch_episodes", "threads"):
@@ -85,7 +88,7 @@ def main(argv=None) -> None:
     loss_config = DistillConfig(args.lambda_kd if args.lambda_kd is not None else default_kd,
                                 args.lambda_pac if args.lambda_pac is not None else default_pac)  # fmt: skip
 
-    student = Agent(METHODS["student"])
+    student = Agent(METHODS[args.agent])
     teacher = None
     if not args.bags:
         try:
