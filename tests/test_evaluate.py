@@ -95,6 +95,20 @@ def test_summary_bolds_the_best_mean_and_records_the_run(tiny_run):
     assert "results.csv" in stdout and r_table in stdout
 
 
+def test_paired_differences_against_a_chosen_reference(tmp_path):
+    """--reference sr: every other policy's paired ΔR is taken against SR (which never acts,
+    so RN's differences are all >= 0); a reference outside --policies is refused."""
+    assert evaluate.main([*TINY, "--workers", "1", "--reference", "sr", "--out", str(tmp_path)]) == 0
+    rows = read_csv(tmp_path / "results.csv")
+    delta = [float(a["R"]) - float(b["R"]) for a, b in zip([r for r in rows if r["policy"] == "rn"], [r for r in rows if r["policy"] == "sr"])]
+    section = (tmp_path / "summary.md").read_text().split("## Paired per-seed differences")[1].split("##")[0]
+    assert "Reference: **sr** (--reference)" in section
+    rn_row = next(line for line in section.splitlines() if line.startswith("| rn |"))
+    assert f"{sum(delta) / len(delta):+.3f} ± " in rn_row
+    with pytest.raises(SystemExit):
+        evaluate.main([*TINY, "--reference", "greedy", "--out", str(tmp_path)])
+
+
 def test_curves_png_is_written(tiny_run):
     out, _, _ = tiny_run
     assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

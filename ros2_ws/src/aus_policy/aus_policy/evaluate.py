@@ -238,16 +238,17 @@ def _timing_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _paired_table(rows: list[dict]) -> str:
-    """Per-seed R differences of every policy against the policy with the best mean R."""
+def _paired_table(rows: list[dict], reference: str | None = None) -> str:
+    """Per-seed R differences of every policy against `reference` (default: the best mean R)."""
     policies, cells = _grid(rows)
     r_of = {(r["policy"], r["scenario"], r["damage"], r["seed"]): float(r["R"]) for r in _ok(rows)}
     means = {p: np.mean([v for k, v in r_of.items() if k[0] == p]) for p in policies if any(k[0] == p for k in r_of)}
     if not means:
         return "No successful episodes."
-    best = max(means, key=means.get)
+    best = reference if reference in means else max(means, key=means.get)
+    why = "--reference" if best == reference else "best mean R"
     lines = [
-        f"Reference: **{best}** (best mean R). ΔR = R(policy) − R({best}) on the same topology, attack and seed.",
+        f"Reference: **{best}** ({why}). ΔR = R(policy) − R({best}) on the same topology, attack and seed.",
         "",
         "| policy | mean ΔR ± std | episodes better / tied / worse | cells won |",
         "|---|---|---|---|",
@@ -271,8 +272,9 @@ def _paired_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def write_summary(path: Path, rows: list[dict], context: list[str]) -> str:
-    """Write summary.md (with `context` lines on top); return its R table, for the terminal."""
+def write_summary(path: Path, rows: list[dict], context: list[str], reference: str | None = None) -> str:
+    """Write summary.md (with `context` lines on top; paired differences against `reference`,
+    default the best policy); return its R table, for the terminal."""
     r_table = _table(rows, "R", _mean_std)
     sections = [
         "# aus-eval summary",
@@ -284,7 +286,7 @@ def write_summary(path: Path, rows: list[dict], context: list[str]) -> str:
         "## Restoration rate (share of episodes reaching f_b)",
         _table(rows, "restored", _percent),
         "## Paired per-seed differences in R",
-        _paired_table(rows),
+        _paired_table(rows, reference),
         "R is bimodal (its factors switch at f_b), so compare the paired counts, not only the means.",
         "## Decision time (median wall time of one `act` call, ms) and planning time (s)",
         _timing_table(rows),
@@ -384,6 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"episode length in steps, one recovery action per step (default: {DEFAULT_HORIZON})")
     add("--ga-population", type=int, metavar="N", help="GA population size (default: the GA's own)")
     add("--ga-generations", type=int, metavar="N", help="GA generations (default: the GA's own)")
+    add("--reference", metavar="POLICY",
+        help="the policy the paired per-seed differences are taken against, one of --policies (default: the best mean R)")
     add("--workers", type=_positive_int, default=os.cpu_count() or 1, metavar="N",
         help=f"parallel worker processes; 1 runs in this process (default: {os.cpu_count() or 1}, the number of CPUs)")
     add("--out", type=Path, default=Path("runs/eval"), metavar="DIR",
@@ -434,6 +438,8 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"cannot create --out {args.out}: {exc}") from None
+    if args.reference is not None and args.reference not in args.policies:
+        raise UsageError(f"--reference {args.reference!r} is not one of --policies")
     labels = policy_labels(args.policies)
     return [
         Job(policy, scenario, damage, seed, args.horizon, args.nodes, topology, policy_options(policy, args), labels[policy])
@@ -475,7 +481,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = args.out
     write_results(out / "results.csv", rows)
     write_traces(out / "traces.csv", rows)
-    r_table = write_summary(out / "summary.md", rows, describe_run(args, argv, rows))
+    r_table = write_summary(out / "summary.md", rows, describe_run(args, argv, rows), policy_labels(args.policies).get(args.reference))
     plot_curves(out / "curves.png", rows, args.horizon)
     print(f"wrote {out}/results.csv ({len(rows)} episodes), traces.csv, summary.md, curves.png")
     print(r_table)
