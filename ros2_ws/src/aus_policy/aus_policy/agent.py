@@ -22,8 +22,9 @@ repairing.
 Heads. "joint" scores every feasible pair (the teacher: `PairPolicyHead` over the pairs,
 plus the no-op). "factored" chooses the failed node v first (no-op or one of the nodes
 with a feasible pair), then u among v's candidates: log p(v, u) = log p(v) + log p(u | v).
-At decision time it scores and previews only the chosen v's candidates, which is what
-makes the student cheap on a large swarm.
+The first stage reads z_v, the context and `repair_features` (candidate and orphaned-link
+counts, no previews). At decision time it scores and previews only the chosen v's
+candidates, which is what makes it cheap on a large swarm.
 
 [R] choices:
 - Pair features: the action's one-step preview (links restored, operation-loop links,
@@ -51,7 +52,7 @@ from aus_msgs_py.messages import TeacherStep
 from aus_sim.env import N_FEATURES, node_features
 from aus_sim.episode import Action, EpisodeSpec
 from aus_sim.metapaths import METAPATHS
-from aus_sim.model import NodeState
+from aus_sim.model import DI, IT, SD, TS, NodeState
 from aus_sim.swarm import SwarmState
 
 from .baselines import episode_rng
@@ -59,10 +60,12 @@ from .checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_check
 from .mge import MGE, MetaPathAttention, MGEOutput
 from .policy_head import DEFAULT_EPS, PairPolicyHead
 
+LOOP_EDGE_TYPES = np.array([TS, SD, DI, IT])
 ENCODERS = ("mge", "gcn", "egcn")
 HEADS = ("joint", "factored")
 GUIDES = ("metapath", "carci", "none")
 N_PAIR_FEATURES = 6
+N_REPAIR_FEATURES = 3  # per failed node, for the factored head's first stage
 
 
 @dataclass(frozen=True)
@@ -120,6 +123,7 @@ class Observation:
     pu: np.ndarray
     features: np.ndarray | None = None  # (M, N_PAIR_FEATURES), None until previewed
     guide: np.ndarray | None = None  # (M,) bool exploration mask m
+    repair: np.ndarray | None = None  # (N, N_REPAIR_FEATURES) what repairing each node offers (factored heads)
 
     @property
     def n_pairs(self) -> int:
@@ -161,7 +165,25 @@ def observe(state: SwarmState, horizon: int, config: AgentConfig, previews: bool
     )
     if previews and pairs:
         add_previews(obs, state, config)
+    if config.head == "factored":
+        obs.repair = repair_features(state)
     return obs
+
+
+def repair_features(state: SwarmState) -> np.ndarray:
+    """Per node, log1p of: its feasible candidates, its orphaned links, and those on the
+    operation loop (T->S, S->D, D->I, I->T). Counted from the factored feasible set and the
+    orphan list, without listing or previewing pairs: what the factored head's first stage
+    knows about a failed node besides its embedding."""
+    n = state.n_nodes
+    feasible = state.feasible()
+    as_v, _ = feasible.pair_counts()
+    _, v, _, _, etype = state.orphans()
+    out = np.zeros((n, N_REPAIR_FEATURES), np.float32)
+    out[feasible.nodes, 0] = as_v
+    out[:, 1] = np.bincount(v, minlength=n)
+    out[:, 2] = np.bincount(v[np.isin(etype, LOOP_EDGE_TYPES)], minlength=n)
+    return np.log1p(out)
 
 
 def add_previews(obs: Observation, state: SwarmState, config: AgentConfig) -> None:
@@ -185,6 +207,7 @@ class Batch(NamedTuple):
     pair_start: torch.Tensor  # (B,) index of each graph's first pair
     features: torch.Tensor
     guide: torch.Tensor
+    repair: torch.Tensor  # (N_total, N_REPAIR_FEATURES)
 
     @property
     def n_graphs(self) -> int:
@@ -218,6 +241,7 @@ def collate(observations: list[Observation]) -> Batch:
         pair_start=torch.from_numpy(np.concatenate([[0], np.cumsum(pairs)[:-1]])),
         features=torch.from_numpy(np.concatenate(features).reshape(-1, N_PAIR_FEATURES)),
         guide=cat(guide, bool),
+        repair=torch.from_numpy(np.concatenate([o.repair if o.repair is not None else np.zeros((len(o.x), N_REPAIR_FEATURES), np.float32) for o in observations])),
     )
 
 
@@ -300,7 +324,8 @@ class Agent(nn.Module):
         self.gru = nn.GRUCell(c.channels * c.dim, c.gru_hidden) if c.recurrent else None
         self.context = nn.Linear(c.dim + 1 + (c.gru_hidden if c.recurrent else 0), c.dim)
         self.pairs = PairPolicyHead(c.dim, c.hidden, n_features=N_PAIR_FEATURES)
-        self.nodes = nn.Sequential(nn.Linear(2 * c.dim, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 1)) if c.head == "factored" else None
+        factored = c.head == "factored"
+        self.nodes = nn.Sequential(nn.Linear(2 * c.dim + N_REPAIR_FEATURES, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 1)) if factored else None
         self.critic = nn.Sequential(nn.Linear(c.dim, c.hidden), nn.Tanh(), nn.Linear(c.hidden, 1))
 
     def encode(self, batch: Batch) -> Encoded:
@@ -328,12 +353,12 @@ class Agent(nn.Module):
                 logits = logits + torch.where(batch.guide, 0.0, float(np.log(self.config.eps)))
             return normalise(noop, logits, batch.pair_graph, batch.pair_start)
         nodes, node_of_pair = torch.unique(batch.pv, return_inverse=True)
-        stage_one = normalise(noop, self.node_logits(z, context, batch.graph, nodes), batch.graph[nodes], batch.pair_start)
+        stage_one = normalise(noop, self.node_logits(z, context, batch.graph, nodes, batch.repair), batch.graph[nodes], batch.pair_start)
         within = logits - segment_logsumexp(logits, node_of_pair, len(nodes))[node_of_pair]
         return ActionLogProbs(stage_one.noop, stage_one.pairs[node_of_pair] + within, batch.pair_graph, batch.pair_start)
 
-    def node_logits(self, z: torch.Tensor, context: torch.Tensor, graph: torch.Tensor, nodes: torch.Tensor) -> torch.Tensor:
-        return self.nodes(torch.cat([z[nodes], context[graph[nodes]]], dim=1)).squeeze(-1)
+    def node_logits(self, z: torch.Tensor, context: torch.Tensor, graph: torch.Tensor, nodes: torch.Tensor, repair: torch.Tensor) -> torch.Tensor:
+        return self.nodes(torch.cat([z[nodes], context[graph[nodes]], repair[nodes]], dim=1)).squeeze(-1)
 
     def forward(self, batch: Batch, code: torch.Tensor | None = None):
         """(ActionLogProbs, values (B,), encoder output) for a batch; `code` (B, gru_hidden)
@@ -409,7 +434,7 @@ class LearnedPolicy:
         context = agent.contexts(batch, out.state, self.code)
         self._last = None
         if not joint:
-            return self._act_factored(state, z, context)
+            return self._act_factored(state, z, context, batch.repair)
         log_probs = agent.log_probs(batch, z, context)
         self._last = (obs, log_probs, out, context)
         index = int(self._choose(log_probs)[0])
@@ -427,7 +452,7 @@ class LearnedPolicy:
     def _choose(self, log_probs: ActionLogProbs) -> torch.Tensor:
         return log_probs.sample(self.generator) if self.sample else log_probs.mode()
 
-    def _act_factored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor) -> Action:
+    def _act_factored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> Action:
         """Choose v among the nodes with a feasible pair (or the no-op), then list, preview
         and score only v's candidates: the full pair list is never built."""
         agent, feasible = self.agent, state.feasible()
@@ -438,7 +463,7 @@ class LearnedPolicy:
         one_graph = torch.zeros(len(z), dtype=torch.long)
         start = torch.zeros(1, dtype=torch.long)
         noop = agent.pairs.noop(context).squeeze(-1)
-        stage_one = normalise(noop, agent.node_logits(z, context, one_graph, nodes), one_graph[: len(nodes)], start)
+        stage_one = normalise(noop, agent.node_logits(z, context, one_graph, nodes, repair), one_graph[: len(nodes)], start)
         index = int(self._choose(stage_one)[0])
         if index == 0:
             return None
