@@ -125,20 +125,24 @@ def test_wrong_schema_and_content_are_refused_with_a_reason(attacked_episode):
         codecs.decode_graph(graph)
 
 
-labels = st.sampled_from(["header:<i8", "node_type:i1", "src:<i4", "names:utf8", "capacity:<i4", "x:bad", "share:<i8"])
+SECTION_LABELS = {  # real, mislabelled and unknown sections of each section-table message
+    "graph": ["header:<i8", "node_type:i1", "src:<i4", "names:utf8", "capacity:<i4", "x:bad", "share:<i8"],
+    "teacher": ["header:<i8", "pv:<i4", "pu:<i4", "probs:<f4", "path_embeddings:<f4", "value:<f4", "policy:utf8", "probs:>f4", "pv:O", "x:bad"],
+}
+SECTION_DECODERS = {"graph": codecs.decode_graph, "teacher": codecs.decode_teacher}
 
 
+@pytest.mark.parametrize("message", list(SECTION_DECODERS))
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(
-    dims=st.lists(st.tuples(labels, st.integers(-5, 80), st.integers(-5, 200)), max_size=10),
-    data=st.binary(max_size=400),
-)
-def test_fuzzed_graph_messages_raise_only_decode_error(dims, data):
+@given(choices=st.data(), data=st.binary(max_size=400))
+def test_fuzzed_section_tables_raise_only_decode_error(message, choices, data):
+    labels = st.sampled_from(SECTION_LABELS[message])
+    dims = choices.draw(st.lists(st.tuples(labels, st.integers(-5, 80), st.integers(-5, 200)), max_size=10))
     msg = UInt8MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=label, size=max(size, 0), stride=max(stride, 0)) for label, size, stride in dims]
     msg.data = data
     try:
-        codecs.decode_graph(msg)
+        SECTION_DECODERS[message](msg)
     except codecs.DecodeError:
         pass
 
@@ -263,22 +267,6 @@ def test_bad_teacher_steps_are_refused_with_a_reason(make, reason):
         codecs.decode_teacher(make())
 
 
-teacher_labels = st.sampled_from(["header:<i8", "pv:<i4", "pu:<i4", "probs:<f4", "path_embeddings:<f4", "value:<f4", "policy:utf8", "probs:>f4", "pv:O", "x:bad"])
-
-
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(
-    dims=st.lists(st.tuples(teacher_labels, st.integers(-5, 80), st.integers(-5, 200)), max_size=10),
-    data=st.binary(max_size=400),
-)
-def test_fuzzed_teacher_messages_raise_only_decode_error(dims, data):
-    msg = UInt8MultiArray()
-    msg.layout.dim = [MultiArrayDimension(label=label, size=max(size, 0), stride=max(stride, 0)) for label, size, stride in dims]
-    msg.data = data
-    try:
-        codecs.decode_teacher(msg)
-    except codecs.DecodeError:
-        pass
 
 
 @settings(max_examples=300, deadline=None)

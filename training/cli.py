@@ -1,4 +1,5 @@
-"""Command lines from hyper-parameter dataclasses (CleanRL's `tyro.cli`, in 40 lines of argparse).
+"""Command lines from hyper-parameter dataclasses (CleanRL's `tyro.cli`, in 40 lines of
+argparse), and the seeded set-up every training script starts with (`start_run`).
 
 Every field becomes `--field-name` with its type, default and the comment-free help from
 the dataclass's `help` metadata; values are validated by the dataclass's `__post_init__`
@@ -11,6 +12,10 @@ import argparse
 import dataclasses
 import sys
 import typing
+from pathlib import Path
+
+import numpy as np
+import torch
 
 
 def _parser_type(kind):
@@ -50,3 +55,12 @@ def parse_args(cls, description: str, argv=None):
 def die(message: str) -> typing.NoReturn:
     print(f"error: {message}", file=sys.stderr)
     raise SystemExit(2)
+
+
+def start_run(seed: int, threads: int, out: str) -> tuple[Path, np.random.Generator, torch.Generator]:
+    """Seed torch, set its threads, create the output folder; the run's numpy and torch generators."""
+    path = Path(out)
+    path.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    torch.set_num_threads(threads)
+    return path, np.random.default_rng(seed), torch.Generator().manual_seed(seed)

@@ -34,7 +34,7 @@ from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, paramete
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.distill import DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
 from aus_policy.ppo import PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
-from cli import die, parse_args
+from cli import die, parse_args, start_run
 
 LOSS_WEIGHTS = {"student": (1.0, 0.5), "kd-only": (1.0, 0.0), "pac-only": (0.0, 0.5)}
 
@@ -78,12 +78,7 @@ class Args:
 
 def main(argv=None) -> None:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(args.seed)
-    torch.set_num_threads(args.threads)
-    rng = np.random.default_rng(args.seed)
-    generator = torch.Generator().manual_seed(args.seed)
+    out, rng, generator = start_run(args.seed, args.threads, args.out)
     default_kd, default_pac = LOSS_WEIGHTS[args.method]
     loss_config = DistillConfig(args.lambda_kd if args.lambda_kd is not None else default_kd,
                                 args.lambda_pac if args.lambda_pac is not None else default_pac)  # fmt: skip

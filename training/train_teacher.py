@@ -23,7 +23,6 @@ import csv
 import json
 import time
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -34,7 +33,7 @@ from aus_policy.ppo import (
     PPOConfig, bag_demonstrations, behaviour_cloning, collect, demonstrations, mean_resilience, ppo_update, sample_specs, validation_specs,
 )  # fmt: skip
 from aus_policy.registry import POLICY_NAMES, make_policy
-from cli import die, parse_args
+from cli import die, parse_args, start_run
 
 PPO_METHODS = ("teacher", "wo-mpa", "wo-mge", "cgppo", "egcn")
 
@@ -81,12 +80,7 @@ class Args:
 
 def main(argv=None) -> None:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(args.seed)
-    torch.set_num_threads(args.threads)
-    rng = np.random.default_rng(args.seed)
-    generator = torch.Generator().manual_seed(args.seed)
+    out, rng, generator = start_run(args.seed, args.threads, args.out)
 
     config = replace(METHODS[args.method], dim=args.dim)
     agent = Agent(config)

@@ -49,7 +49,7 @@ import torch
 from torch import nn
 
 from aus_msgs_py.messages import TeacherStep
-from aus_sim.env import N_FEATURES, node_features
+from aus_sim.env import node_features
 from aus_sim.episode import Action, EpisodeSpec
 from aus_sim.metapaths import METAPATHS
 from aus_sim.model import DI, IT, SD, TS, NodeState

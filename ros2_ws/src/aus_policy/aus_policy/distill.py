@@ -26,14 +26,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from aus_msgs_py.bag import EpisodeRecord, read_episodes
+from aus_msgs_py.bag import EpisodeRecord
 from aus_sim.snapshot import state_of
 
 from .agent import Agent, Observation, collate, observe
-
-
-class EpisodeError(ValueError):
-    """A bag episode that cannot be distilled from (the message says why)."""
+from .episode_log import EpisodeError, episode_name, from_bags
 
 
 @dataclass
@@ -47,7 +44,7 @@ class StudentEpisode:
 
 def load_episode(record: EpisodeRecord, student: Agent) -> StudentEpisode:
     """A bag episode as the student trains on it; EpisodeError if it lacks what KL needs."""
-    where = f"{record.source or 'bag'} episode {record.episode}"
+    where = episode_name(record)
     if not record.complete:
         raise EpisodeError(f"{where}: incomplete (no summary, no graph at step 0, or a damaged file)")
     teacher = {step.step: step for step in record.teacher}
@@ -154,11 +151,4 @@ def distillation_loss(student: Agent, teacher_code: TeacherCode, episodes: list[
 def bag_episodes(path: Path | str, student: Agent) -> tuple[list[StudentEpisode], list[str]]:
     """Every distillable episode under `path` (a bag, an .mcap file or a folder of bags) and
     one line per episode or file that was skipped, saying why."""
-    records = read_episodes(path)
-    episodes, skipped = [], list(records.warnings)
-    for record in records:
-        try:
-            episodes.append(load_episode(record, student))
-        except EpisodeError as error:
-            skipped.append(str(error))
-    return episodes, skipped
+    return from_bags(path, lambda record: load_episode(record, student))

@@ -4,19 +4,43 @@
 training loop drives an `Episode`: graph 0, then per step the teacher's output (if any),
 the action, the failures, the metrics and the graph; the summary at the end. `write`
 turns them into an MCAP bag with the live encoding, so a training bag and a bag recorded
-from the live graph read the same way (`aus_msgs_py.bag.read_episodes`).
+from the live graph read the same way (`aus_msgs_py.bag.read_episodes`). `from_bags` is
+the way back: every episode of some bags converted to training data, with the reasons
+for those that could not be.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
-from aus_msgs_py.bag import write_episode
+from aus_msgs_py.bag import EpisodeRecord, read_episodes, write_episode
 from aus_msgs_py.messages import NO_NODE, EpisodeSummary, Failure, FailureBatch, RecoveryAction, StepMetrics, TeacherStep
 from aus_sim.episode import Action, Episode, StepReport
 from aus_sim.snapshot import snapshot_of
 
 STEP_NS = 100_000_000  # offline episodes are stamped as if stepped at 10 Hz
+
+
+class EpisodeError(ValueError):
+    """A bag episode that cannot be used for training (the message says which and why)."""
+
+
+def episode_name(record: EpisodeRecord) -> str:
+    return f"{record.source or 'bag'} episode {record.episode}"
+
+
+def from_bags(path: Path | str, convert: Callable[[EpisodeRecord], object]) -> tuple[list, list[str]]:
+    """`convert` applied to every episode under `path` (a bag, an .mcap file or a folder of
+    bags), and one line per damaged file or episode `convert` refused (EpisodeError)."""
+    records = read_episodes(path)
+    converted, skipped = [], list(records.warnings)
+    for record in records:
+        try:
+            converted.append(convert(record))
+        except EpisodeError as error:
+            skipped.append(str(error))
+    return converted, skipped
 
 
 class EpisodeLog:

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from aus_msgs_py.bag import read_episodes
+from aus_msgs_py.bag import EpisodeRecord
 from aus_sim.attacks import SCENARIOS
 
 SCENARIO_NAMES = tuple(SCENARIOS)
@@ -26,7 +26,7 @@ from aus_sim.snapshot import state_of
 from aus_sim.topology import generate
 
 from .agent import Agent, Observation, collate, observe, teacher_step
-from .episode_log import EpisodeLog
+from .episode_log import EpisodeError, EpisodeLog, episode_name, from_bags
 from .mge import contrastive_reconstruction_loss
 
 
@@ -94,9 +94,9 @@ class Trajectory:
 @torch.no_grad()
 def collect(
     agent: Agent, specs: list[EpisodeSpec], generator: torch.Generator, *, record: bool = False, first_episode_id: int = 0,
-    policy_name: str = "teacher", greedy: bool = False,
+    policy_name: str = "teacher",
 ) -> list[Trajectory]:
-    """Run one episode per spec with the agent sampling its actions (or its mode with `greedy`)."""
+    """Run one episode per spec with the agent sampling its actions."""
     agent.eval()
     runs = [Episode(spec) for spec in specs]
     trajectories = [Trajectory(spec) for spec in specs]
@@ -107,7 +107,7 @@ def collect(
         observations = [observe(run.state, run.spec.horizon, agent.config) for run in runs]
         batch = collate(observations)
         dist, values, out = agent(batch)
-        chosen = dist.sample(generator) if not greedy else dist.mode()
+        chosen = dist.sample(generator)
         log_probs = dist.log_prob(chosen)
         latency = (time.perf_counter_ns() - started) // len(runs)
         for b, (run, traj, obs) in enumerate(zip(runs, trajectories, observations)):
@@ -177,38 +177,36 @@ def bag_demonstrations(path, agent: Agent) -> tuple[list[Trajectory], list[str]]
     """Demonstrations from recorded bags (e.g. a live Greedy run recorded with aus-record):
     each complete episode's graphs and the actions answering them. Returns them and one line
     per episode that was skipped, saying why."""
-    records = read_episodes(path)
-    trajectories, skipped = [], list(records.warnings)
-    for record in records:
-        where = f"{record.source or path} episode {record.episode}"
-        actions = {a.step: a.as_action() for a in record.actions}
-        if not record.complete:
-            skipped.append(f"{where}: incomplete")
-            continue
-        horizon = record.graphs[0].horizon
-        traj = Trajectory(spec=None)
+    return from_bags(path, lambda record: demonstration_of(record, agent))
+
+
+def demonstration_of(record: EpisodeRecord, agent: Agent) -> Trajectory:
+    """One bag episode as a demonstration (EpisodeError if it is incomplete)."""
+    where = episode_name(record)
+    if not record.complete:
+        raise EpisodeError(f"{where}: incomplete")
+    actions = {a.step: a.as_action() for a in record.actions}
+    horizon = record.graphs[0].horizon
+    traj = Trajectory(spec=None)
+    for graph in record.graphs:
+        if graph.step >= horizon:
+            break
+        if graph.step + 1 not in actions:
+            raise EpisodeError(f"{where}: no action answers the graph of step {graph.step}")
+        obs = observe(state_of(graph), horizon, agent.config)
         try:
-            for graph in record.graphs:
-                if graph.step >= horizon:
-                    break
-                if graph.step + 1 not in actions:
-                    raise KeyError(f"no action answers the graph of step {graph.step}")
-                obs = observe(state_of(graph), horizon, agent.config)
-                traj.observations.append(obs)
-                traj.actions.append(action_index(obs, actions[graph.step + 1]))
+            traj.actions.append(action_index(obs, actions[graph.step + 1]))
         except KeyError as error:
-            skipped.append(f"{where}: {error.args[0]}")
-            continue
-        metrics = {m.step: m for m in record.metrics}
-        if any(t not in metrics for t in range(1, len(traj.observations) + 1)):
-            skipped.append(f"{where}: metrics missing for some steps")
-            continue
-        steps = [metrics[t] for t in range(1, len(traj.observations) + 1)]
-        f_before = [steps[0].f0] + [m.f for m in steps[:-1]]
-        traj.rewards = [reward(before, m.f, m.f0, m.r_t) for before, m in zip(f_before, steps)]
-        traj.R = record.summary.R
-        trajectories.append(traj)
-    return trajectories, skipped
+            raise EpisodeError(f"{where}: {error.args[0]}") from None
+        traj.observations.append(obs)
+    metrics = {m.step: m for m in record.metrics}
+    if any(t not in metrics for t in range(1, len(traj.observations) + 1)):
+        raise EpisodeError(f"{where}: metrics missing for some steps")
+    steps = [metrics[t] for t in range(1, len(traj.observations) + 1)]
+    f_before = [steps[0].f0] + [m.f for m in steps[:-1]]
+    traj.rewards = [reward(before, m.f, m.f0, m.r_t) for before, m in zip(f_before, steps)]
+    traj.R = record.summary.R
+    return traj
 
 
 def behaviour_cloning(
