@@ -186,6 +186,9 @@ def test_feasible_set_matches_plan_transfer(attacked_states):
         seen_blocked += len(feasible.blocked)
         for v in feasible.nodes[:4].tolist():
             assert {(v, u) for u in feasible.candidates(v).tolist()} == {p for p in expected if p[0] == v}
+        some = feasible.nodes[1::3]  # the pairs of a subset of nodes: sorted, and exactly theirs
+        sub_v, sub_u = feasible.pairs(some)
+        assert list(zip(sub_v.tolist(), sub_u.tolist())) == sorted(p for p in expected if p[0] in set(some.tolist()))
         for v, u in itertools.islice(expected, 5):
             assert (v, u) in feasible
     assert seen_blocked > 0  # the exclusion path (u is the peer / holds the link) was exercised

@@ -22,6 +22,7 @@ Action semantics (SPEC 2.6), owned here and nowhere else:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -545,11 +546,14 @@ class FeasibleSet:
         cand = group[(self.offer[group] & self.need[k]) != 0]
         return cand[~self._is_blocked(np.full(len(cand), v), cand)]
 
-    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
+    def pairs(self, nodes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The feasible pairs (v, u) sorted by (v, u); with `nodes`, only those whose v is
+        one of them (the candidates of a few nodes at once)."""
+        entries = slice(None) if nodes is None else np.flatnonzero(np.isin(self.nodes, nodes))
         pv, pu = [], []
         for t, group in enumerate(self.members):
-            of_type = self.node_type[self.nodes] == t
-            vs, need = self.nodes[of_type], self.need[of_type]
+            of_type = self.node_type[self.nodes[entries]] == t
+            vs, need = self.nodes[entries][of_type], self.need[entries][of_type]
             vi, ui = np.nonzero(need[:, None] & self.offer[group][None, :])
             pv.append(vs[vi])
             pu.append(group[ui])
@@ -561,7 +565,12 @@ class FeasibleSet:
 
     def pair_counts(self) -> tuple[np.ndarray, np.ndarray]:
         """Feasible pairs per entry of `nodes` (as v) and per node (as u, shape (N,)),
-        without listing the pairs: slot patterns are few, so counts go pattern by pattern."""
+        without listing the pairs: slot patterns are few, so counts go pattern by pattern.
+        Computed once per set (read-only arrays: the observation and the policy share them)."""
+        return self._pair_counts
+
+    @cached_property
+    def _pair_counts(self) -> tuple[np.ndarray, np.ndarray]:
         n = len(self.node_type)
         as_v, as_u = np.zeros(len(self.nodes), np.int64), np.zeros(n, np.int64)
         for t, group in enumerate(self.members):
@@ -576,6 +585,7 @@ class FeasibleSet:
         if len(self.blocked):  # blocked keys are pairs the slot bits admit: take them off
             as_v -= np.bincount(np.searchsorted(self.nodes, self.blocked // n), minlength=len(self.nodes))
             as_u -= np.bincount(self.blocked % n, minlength=n)
+        as_v.flags.writeable = as_u.flags.writeable = False
         return as_v, as_u
 
     def __contains__(self, action) -> bool:
