@@ -1,5 +1,5 @@
 """Learned agents: observations and batching, the action distributions (joint, relaxed mask,
-factored), LearnedPolicy over whole episodes, sampling, checkpoints and the registry."""
+factored, shortlist), LearnedPolicy over whole episodes, sampling, checkpoints and the registry."""
 
 import dataclasses
 import itertools
@@ -136,7 +136,8 @@ def test_collate_offsets_graphs(states):
 BATCHED_CONFIGS = {
     "joint-mge": small("teacher"),
     "factored-recurrent": small("student-factored"),
-    "joint-recurrent": small("student"),
+    "shortlist-recurrent": small("student"),
+    "joint-recurrent": small("student-joint"),
     "gcn": small("wo-mge"),
     "egcn": small("egcn"),
 }
@@ -275,6 +276,59 @@ def expected_factored_action(agent, state, code):
     return {(int(obs.pv[k]), int(obs.pu[k])) for k in best}
 
 
+def expected_shortlist_actions(agent, state, code):
+    """The shortlist head's decision from the full joint distribution: the pairs of the
+    `shortlist` nodes with the highest node scores (all nodes if fewer) and the no-op,
+    argmax of the joint probabilities among them. A set: float32 near-ties allow any."""
+    obs = observe(state, HORIZON, agent.config)
+    if obs.n_pairs == 0:
+        return {None}
+    batch = collate([obs])
+    with torch.no_grad():
+        z, out = agent.encode(batch)
+        context = agent.contexts(batch, out.state, code)
+        p = agent.log_probs(batch, z, context).probs_of(0).double()
+        node_log_probs, _ = agent.shortlist_log_probs(batch, z, context)
+    nodes = np.unique(obs.pv)
+    kept = nodes[np.argsort(-node_log_probs.numpy())[: agent.config.shortlist]]
+    listed = np.flatnonzero(np.isin(obs.pv, kept))
+    best = max(p[0].item(), p[1:][torch.from_numpy(listed)].max().item())
+    near = lambda q: q >= best * (1 - 1e-5)  # noqa: E731
+    noop = {None} if near(p[0].item()) else set()
+    return noop | {(int(obs.pv[k]), int(obs.pu[k])) for k in listed if near(p[1 + k].item())}
+
+
+@pytest.mark.parametrize("shortlist", [1, 3, 10_000])
+def test_learned_policy_shortlist_decides_as_the_joint_policy_among_its_nodes(shortlist):
+    agent = make_agent(small("student", shortlist=shortlist), seed=1)
+    with torch.no_grad():
+        agent.pairs.noop[-1].bias -= 0.5  # a mix of no-ops and pairs
+    spec = spec_of(3)
+    policy = LearnedPolicy(agent)
+    policy.reset(spec)
+    run, code, chosen, narrowed = Episode(spec), torch.zeros(1, agent.config.gru_hidden), [], 0
+    while not run.done:
+        state = run.state
+        with torch.no_grad():
+            _, out = agent.encode(collate([observe(state, HORIZON, agent.config)]))
+            code = agent.gru(agent.path_code_input(out), code)
+        action = policy.act(state)
+        assert action in expected_shortlist_actions(agent, state, code), f"step {run.t}"
+        narrowed += len(np.unique(state.feasible_pairs()[0])) > shortlist
+        chosen.append(action)
+        run.step(action)
+    assert any(a is None for a in chosen) and any(a is not None for a in chosen)
+    assert (narrowed > 0) == (shortlist < 10_000)
+
+
+def test_a_wide_shortlist_acts_as_the_joint_student():
+    shortlist = make_agent(small("student", shortlist=10_000), seed=1)
+    joint = Agent(small("student-joint")).eval()
+    joint.load_state_dict({k: v for k, v in shortlist.state_dict().items() if not k.startswith("nodes.")})
+    spec = spec_of(3)
+    assert run_episode(LearnedPolicy(shortlist), spec) == run_episode(LearnedPolicy(joint), spec)
+
+
 @pytest.mark.parametrize("noop_shift", [0.0, -0.1, -6.0])  # all no-ops, a mix, (nearly) all pairs
 def test_learned_policy_factored_mode_matches_the_full_distribution(noop_shift):
     agent = make_agent(small("student-factored"), seed=1)
@@ -351,7 +405,7 @@ def test_non_recurrent_policy_has_no_code():
     assert policy.code is None
 
 
-@pytest.mark.parametrize("method", ["teacher", "student", "student-factored"])
+@pytest.mark.parametrize("method", ["teacher", "student", "student-joint", "student-factored"])
 def test_sampling_is_reproducible_by_seed(method):
     agent = make_agent(small(method))
     with torch.no_grad():

@@ -10,7 +10,7 @@ import torch
 
 from aus_msgs_py.bag import read_episodes, write_episode
 from aus_msgs_py.messages import NO_NODE, TeacherStep
-from aus_policy.agent import METHODS, Agent, collate, observe
+from aus_policy.agent import METHODS, ActionLogProbs, Agent, collate, observe
 from aus_policy.distill import (
     DistillConfig,
     EpisodeBuffer,
@@ -20,8 +20,9 @@ from aus_policy.distill import (
     bag_episodes,
     distillation_loss,
     load_episode,
+    shortlist_recall,
 )
-from aus_policy.episode_log import EpisodeLog
+from aus_policy.episode_log import play_episode
 from aus_policy.ppo import (
     PPOConfig, action_index, bag_demonstrations, reconstruction_term, behaviour_cloning, collect, demonstrations, gae, ppo_update, sample_specs,
 )  # fmt: skip
@@ -259,14 +260,8 @@ def test_load_episode_rebuilds_the_students_view(recorded, student, teacher):
 
 
 def greedy_bag(spec, path):
-    """A Greedy episode logged by hand: graphs, actions and metrics, no teacher steps."""
-    run, policy = Episode(spec), make_policy("greedy")
-    policy.reset(spec)
-    log = EpisodeLog(7, run, "greedy")
-    while not run.done:
-        action = policy.act(run.state)
-        log.step(action, run.step(action))
-    return log.write(path)
+    """A Greedy episode as a bag: graphs, actions and metrics, no teacher steps."""
+    return play_episode(make_policy("greedy"), spec, 7).write(path)
 
 
 def test_bag_demonstrations_match_playing_the_policy(specs, tmp_path):
@@ -333,12 +328,17 @@ def student_episodes(recorded, student):
     return episodes
 
 
-def test_distillation_loss_is_finite_with_finite_gradients(student_episodes):
-    student, code = make_agent("student", seed=3), TeacherCode(K * 16, hidden=16)
+@pytest.mark.parametrize("method", ["student", "student-joint"])
+def test_distillation_loss_is_finite_with_finite_gradients(student_episodes, method):
+    student, code = make_agent(method, seed=3), TeacherCode(K * 16, hidden=16)
     loss, stats = distillation_loss(student, code, student_episodes, DistillConfig())
     assert torch.isfinite(loss) and loss.ndim == 0
     assert stats["kl"] >= 0 and np.isfinite(stats["info_nce"]) and 0 <= stats["agreement"] <= 1
-    assert stats["loss"] == pytest.approx(stats["kl"] + 0.5 * stats["info_nce"], rel=1e-5)
+    assert stats["loss"] == pytest.approx(stats["kl"] + stats["node_ce"] + 0.5 * stats["info_nce"], rel=1e-5)
+    if method == "student":  # the shortlist head's node scorer has its own term
+        assert stats["node_ce"] > 0 and 0 <= stats["shortlist_recall"] <= 1
+    else:
+        assert stats["node_ce"] == 0 and np.isnan(stats["shortlist_recall"])
     loss.backward()
     grads = [p.grad for p in [*student.parameters(), *code.parameters()] if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
@@ -363,10 +363,42 @@ def test_distillation_reduces_the_kl(student_episodes):
     assert kl_after < kl_before, (kl_before, kl_after)
 
 
+def test_distillation_teaches_the_shortlist_where_the_teacher_acts(student_episodes):
+    student, code = make_agent("student", seed=3), TeacherCode(K * 16, hidden=16)
+    optimizer = torch.optim.AdamW([*student.parameters(), *code.parameters()], lr=3e-3)
+    student.train()
+    with torch.no_grad():
+        before = distillation_loss(student, code, student_episodes, DistillConfig())[1]
+    for _ in range(15):
+        loss, _ = distillation_loss(student, code, student_episodes, DistillConfig())
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        after = distillation_loss(student, code, student_episodes, DistillConfig())[1]
+    assert after["node_ce"] < before["node_ce"], (before, after)
+
+
+def test_shortlist_recall_by_hand():
+    # two states: state 0 has nodes a (score -1), b (-2), c (-0.5); state 1 has nodes d (-3), e (-0.1)
+    node_log_probs = np.array([-1.0, -2.0, -0.5, -3.0, -0.1])
+    node_of_pair = np.array([0, 1, 1, 2, 3, 4])  # pairs: a, b, b, c | d, e
+    log_probs = ActionLogProbs(torch.zeros(2), torch.zeros(6), torch.tensor([0, 0, 0, 0, 1, 1]), torch.tensor([0, 4]))
+    teacher_on = lambda k, m: np.eye(m + 1)[k]  # noqa: E731  one-hot on candidate index k (0: the no-op)
+    # state 0: the teacher picks a pair of b (rank 3 of 3); state 1: a pair of d (rank 2 of 2)
+    probs = [teacher_on(2, 4), teacher_on(1, 2)]
+    assert shortlist_recall(node_log_probs, node_of_pair, log_probs, probs, k=1) == 0.0
+    assert shortlist_recall(node_log_probs, node_of_pair, log_probs, probs, k=2) == 0.5
+    assert shortlist_recall(node_log_probs, node_of_pair, log_probs, probs, k=3) == 1.0
+    # a teacher no-op does not count; node c is the best of state 0
+    assert shortlist_recall(node_log_probs, node_of_pair, log_probs, [teacher_on(4, 4), teacher_on(0, 2)], k=1) == 1.0
+    assert np.isnan(shortlist_recall(node_log_probs, node_of_pair, log_probs, [teacher_on(0, 4), teacher_on(0, 2)], k=1))
+
+
 def test_without_pac_the_teacher_code_gets_no_gradient(student_episodes):
     student, code = make_agent("student", seed=3), TeacherCode(K * 16, hidden=16)
     loss, stats = distillation_loss(student, code, student_episodes, DistillConfig(lambda_pac=0.0))
-    assert stats["loss"] == pytest.approx(stats["kl"], rel=1e-6)
+    assert stats["loss"] == pytest.approx(stats["kl"] + stats["node_ce"], rel=1e-6)
     loss.backward()
     for p in code.parameters():
         assert p.grad is None or not p.grad.any()

@@ -22,6 +22,7 @@ from std_msgs.msg import UInt8MultiArray  # noqa: E402
 
 from aus_msgs_py import codecs, topics  # noqa: E402
 from aus_msgs_py.messages import NO_NODE, RecoveryAction  # noqa: E402
+from aus_policy.agent import METHODS, Agent, save_agent  # noqa: E402
 from aus_policy.policy_node import PolicyNode  # noqa: E402
 from aus_policy.registry import make_policy  # noqa: E402
 from aus_sim.attacks import plan_attack  # noqa: E402
@@ -268,6 +269,15 @@ def test_malformed_ros_arguments_are_an_error(command, tmp_path):
     done = subprocess.run([str(Path(sys.executable).parent / command), *extra, "--ros-args", "--bogus"],
                           capture_output=True, text=True, timeout=60, env=ros_env(private_domain(), tmp_path))  # fmt: skip
     assert done.returncode == 2 and "bad ROS arguments" in done.stderr, done.stderr
+
+
+def test_publish_distribution_needs_a_joint_head(tmp_path):
+    save_agent(tmp_path / "student.ckpt", Agent(METHODS["student"]), "student")
+    env = ros_env(private_domain(), tmp_path)
+    for policy in ("mdn", f"student:{tmp_path / 'student.ckpt'}"):
+        done = subprocess.run([str(Path(sys.executable).parent / "aus-policy"), "--policy", policy, "--publish-distribution"],
+                              capture_output=True, text=True, timeout=60, env=env)  # fmt: skip
+        assert done.returncode == 2 and "joint head" in done.stderr, done.stderr
 
 
 # ----- (h) a learned teacher live: its distribution recorded, a student distilled from the bag -----

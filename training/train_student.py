@@ -34,9 +34,10 @@ from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, paramete
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.distill import DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
 from aus_policy.ppo import PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
-from cli import die, parse_args, start_run
+from cli import check_no_bags, die, parse_args, start_run
 
 LOSS_WEIGHTS = {"student": (1.0, 0.5), "kd-only": (1.0, 0.0), "pac-only": (0.0, 0.5)}
+STUDENT_AGENTS = ("student", "student-joint", "student-factored")
 
 
 @dataclass
@@ -44,7 +45,7 @@ class Args:
     teacher: str = field(default="runs/train/teacher/best.ckpt", metadata={"help": "the teacher's checkpoint"})
     bags: str = field(default="", metadata={"help": "distil from these bags only (a bag, .mcap or folder); no teacher rollouts"})
     method: str = field(default="student", metadata={"help": f"loss weights: {', '.join(LOSS_WEIGHTS)}"})
-    agent: str = field(default="student", metadata={"help": "student network: student (scores every feasible pair) or student-factored (failed node first, then its candidates: cheaper decisions)"})
+    agent: str = field(default="student", metadata={"help": "student network: student (a node scorer shortlists failed nodes, the pair head scores only their candidates), student-joint (scores every feasible pair) or student-factored (one failed node, then its candidates)"})
     lambda_kd: float | None = field(default=None, metadata={"help": "KL weight (default: from --method)"})
     lambda_pac: float | None = field(default=None, metadata={"help": "InfoNCE weight (default: from --method)"})
     seed: int = field(default=1, metadata={"help": "seeds torch, the episode draws and the batches"})
@@ -61,8 +62,8 @@ class Args:
     out: str = field(default="runs/train/student", metadata={"help": "output directory"})
 
     def __post_init__(self):
-        if self.agent not in ("student", "student-factored"):
-            raise ValueError(f"--agent must be student or student-factored, got {self.agent!r}")
+        if self.agent not in STUDENT_AGENTS:
+            raise ValueError(f"--agent must be one of {', '.join(STUDENT_AGENTS)}, got {self.agent!r}")
         if self.method not in LOSS_WEIGHTS:
             raise ValueError(f"--method must be one of {', '.join(LOSS_WEIGHTS)}, got {self.method!r}")
         for name in ("nodes", "buffer_episodes", "epochs", "batch_episodes", "threads"):
@@ -76,6 +77,12 @@ class Args:
             raise ValueError(f"--teacher {self.teacher}: no such file (train one with training/train_teacher.py, or give --bags)")
 
 
+def finite_mean(values: list[float]) -> float:
+    """The mean of the finite values (nan if none: e.g. the shortlist recall of other heads)."""
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.mean(finite)) if finite else float("nan")
+
+
 def main(argv=None) -> None:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
     out, rng, generator = start_run(args.seed, args.threads, args.out)
@@ -83,6 +90,8 @@ def main(argv=None) -> None:
     loss_config = DistillConfig(args.lambda_kd if args.lambda_kd is not None else default_kd,
                                 args.lambda_pac if args.lambda_pac is not None else default_pac)  # fmt: skip
 
+    if not args.bags:
+        check_no_bags(out / "bags")
     student = Agent(METHODS[args.agent])
     teacher = None
     if not args.bags:
@@ -136,7 +145,8 @@ def main(argv=None) -> None:
     (out / "config.json").write_text(json.dumps({"args": asdict(args), "agent": student.config.as_dict(), "loss": asdict(loss_config)}, indent=2))
     writer = SummaryWriter(str(out / "tb"))
     progress = csv.writer(open(out / "progress.csv", "w", newline=""))
-    progress.writerow(["epoch", "wall_s", "loss", "kl", "info_nce", "agreement", "buffer_teacher_R", "validation_R"])
+    columns = ("loss", "kl", "node_ce", "info_nce", "agreement", "shortlist_recall")
+    progress.writerow(["epoch", "wall_s", *columns, "buffer_teacher_R", "validation_R"])
 
     best_R = -1.0
     for epoch in range(1, args.epochs + 1):
@@ -150,7 +160,7 @@ def main(argv=None) -> None:
             optimizer.step()
             schedule.step()
             stats.append(info)
-        mean = {key: float(np.mean([s[key] for s in stats])) for key in stats[0]}
+        mean = {key: finite_mean([s[key] for s in stats]) for key in stats[0]}
         validation_R = ""
         if validation and (epoch == args.epochs or (args.validate_every and epoch % args.validate_every == 0)):
             validation_R = mean_resilience(LearnedPolicy(student, args.method), validation)
@@ -163,10 +173,10 @@ def main(argv=None) -> None:
         if validation_R != "":
             writer.add_scalar("validation/R", validation_R, epoch)
         wall = time.monotonic() - started
-        progress.writerow([epoch, f"{wall:.1f}"] + [f"{mean[k]:.5f}" for k in ("loss", "kl", "info_nce", "agreement")]
+        progress.writerow([epoch, f"{wall:.1f}"] + [f"{mean[k]:.5f}" for k in columns]
                           + [f"{teacher_R:.4f}", validation_R if validation_R == "" else f"{validation_R:.4f}"])  # fmt: skip
         print(f"epoch {epoch}/{args.epochs}  loss {mean['loss']:.4f}  kl {mean['kl']:.4f}  infonce {mean['info_nce']:.4f}  "
-              f"agree {mean['agreement']:.2f}  {wall:.0f} s" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
+              f"agree {mean['agreement']:.2f}" + (f"  node ce {mean['node_ce']:.3f}  recall@{student.config.shortlist} {mean['shortlist_recall']:.2f}" if np.isfinite(mean["shortlist_recall"]) else "") + f"  {wall:.0f} s" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
         if teacher is not None and args.replace_every and epoch % args.replace_every == 0 and epoch < args.epochs:
             buffer.add(teacher_episodes(buffer.replacement_count(0.25), update=args.teacher_updates))
     for name in ("last.ckpt",) if validation else ("last.ckpt", "best.ckpt"):

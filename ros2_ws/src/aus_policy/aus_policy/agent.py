@@ -6,7 +6,8 @@ policy carries a GRU trajectory code; every learned method of the comparison is 
 | method            | encoder | head     | guide    | recurrent |
 |-------------------|---------|----------|----------|-----------|
 | MPGPD-RC teacher  | mge     | joint    | metapath | no        |
-| MPGPD-RC student  | mge     | factored | none     | yes       |
+| MPGPD-RC student  | mge     | shortlist| none     | yes       |
+| (student-joint, student-factored: the student with the other heads)             |
 | w/o MPA           | mge     | joint    | none     | no        |
 | w/o MGE (teacher) | gcn     | joint    | metapath | no        |
 | CGPPO             | gcn     | joint    | carci    | no        |
@@ -22,9 +23,13 @@ repairing.
 Heads. "joint" scores every feasible pair (the teacher: `PairPolicyHead` over the pairs,
 plus the no-op). "factored" chooses the failed node v first (no-op or one of the nodes
 with a feasible pair), then u among v's candidates: log p(v, u) = log p(v) + log p(u | v).
-The first stage reads z_v, the context and `repair_features` (candidate and orphaned-link
-counts, no previews). At decision time it scores and previews only the chosen v's
-candidates, which is what makes it cheap on a large swarm.
+"shortlist" (the student) is the joint policy decoded through a node stage: at decision
+time a node scorer keeps the `shortlist` most promising failed nodes and only their
+candidates are listed, previewed and scored by the joint pair head (with the no-op); it is
+trained on the joint distribution plus a cross-entropy of the node scorer against the
+teacher's probability of acting on each node. Both node stages read z_v, the context and
+`repair_features` (candidate and orphaned-link counts, no previews), so neither ever
+previews every feasible pair at decision time, which is what makes them cheap on a large swarm.
 
 [R] choices:
 - Pair features: the action's one-step preview (links restored, operation-loop links,
@@ -62,10 +67,10 @@ from .policy_head import DEFAULT_EPS, PairPolicyHead
 
 LOOP_EDGE_TYPES = np.array([TS, SD, DI, IT])
 ENCODERS = ("mge", "gcn", "egcn")
-HEADS = ("joint", "factored")
+HEADS = ("joint", "factored", "shortlist")
 GUIDES = ("metapath", "carci", "none")
 N_PAIR_FEATURES = 6
-N_REPAIR_FEATURES = 3  # per failed node, for the factored head's first stage
+N_REPAIR_FEATURES = 3  # per failed node, for the node stages (factored, shortlist)
 
 
 @dataclass(frozen=True)
@@ -74,18 +79,19 @@ class AgentConfig:
     head: str = "joint"
     guide: str = "metapath"
     recurrent: bool = False
-    dim: int = 64
+    dim: int = 128  # the paper's embedding dimension (the student is narrower)
     layers: int = 1  # encoder layers per channel
     hidden: int = 64  # width of the head and critic MLPs
     gru_hidden: int = 128
     eps: float = DEFAULT_EPS  # the relaxed mask's weight on unguided pairs
+    shortlist: int = 16  # failed nodes whose candidates the shortlist head scores at decision time
 
     def __post_init__(self) -> None:
         for name, value, valid in (("encoder", self.encoder, ENCODERS), ("head", self.head, HEADS), ("guide", self.guide, GUIDES)):
             if value not in valid:
                 raise ValueError(f"{name} must be one of {', '.join(valid)}, got {value!r}")
-        if min(self.dim, self.layers, self.hidden, self.gru_hidden) < 1:
-            raise ValueError("dim, layers, hidden and gru_hidden must be positive")
+        if min(self.dim, self.layers, self.hidden, self.gru_hidden, self.shortlist) < 1:
+            raise ValueError("dim, layers, hidden, gru_hidden and shortlist must be positive")
         if not 0.0 < self.eps <= 1.0:
             raise ValueError(f"eps must be in (0, 1], got {self.eps}")
 
@@ -100,7 +106,8 @@ class AgentConfig:
 # The learned methods of the comparison (SPEC 3) as configs; checkpoints record theirs.
 METHODS: dict[str, AgentConfig] = {
     "teacher": AgentConfig(),
-    "student": AgentConfig(guide="none", recurrent=True, dim=32, hidden=32),
+    "student": AgentConfig(head="shortlist", guide="none", recurrent=True, dim=32, hidden=32),
+    "student-joint": AgentConfig(guide="none", recurrent=True, dim=32, hidden=32),
     "student-factored": AgentConfig(head="factored", guide="none", recurrent=True, dim=32, hidden=32),
     "wo-mpa": AgentConfig(guide="none"),
     "wo-mge": AgentConfig(encoder="gcn"),
@@ -149,8 +156,8 @@ def preview_features(state: SwarmState, pv: np.ndarray, pu: np.ndarray) -> tuple
 
 def observe(state: SwarmState, horizon: int, config: AgentConfig, previews: bool = True, pairs: bool = True) -> Observation:
     """The agent's view of a state. `previews=False` leaves the pair features for later;
-    `pairs=False` does not list the feasible pairs at all (the factored head at decision
-    time finds its candidates node by node)."""
+    `pairs=False` does not list the feasible pairs at all (the factored and shortlist heads
+    at decision time find their candidates node by node)."""
     pv, pu = state.feasible_pairs() if pairs else (np.empty(0, np.int64), np.empty(0, np.int64))
     edge_sets = state.metapath_pairs() if config.encoder == "mge" else [live_link_pairs(state)]
     _, orphan_v, orphan_peer, _, _ = state.orphans()
@@ -165,7 +172,7 @@ def observe(state: SwarmState, horizon: int, config: AgentConfig, previews: bool
     )
     if previews and pairs:
         add_previews(obs, state, config)
-    if config.head == "factored":
+    if config.head != "joint":
         obs.repair = repair_features(state)
     return obs
 
@@ -184,6 +191,13 @@ def repair_features(state: SwarmState) -> np.ndarray:
     out[:, 1] = np.bincount(v, minlength=n)
     out[:, 2] = np.bincount(v[np.isin(etype, LOOP_EDGE_TYPES)], minlength=n)
     return np.log1p(out)
+
+
+def acting_nodes(state: SwarmState) -> np.ndarray:
+    """The failed nodes with at least one feasible pair, sorted (without listing the pairs)."""
+    feasible = state.feasible()
+    as_v, _ = feasible.pair_counts()
+    return feasible.nodes[as_v > 0]
 
 
 def add_previews(obs: Observation, state: SwarmState, config: AgentConfig) -> None:
@@ -324,8 +338,8 @@ class Agent(nn.Module):
         self.gru = nn.GRUCell(c.channels * c.dim, c.gru_hidden) if c.recurrent else None
         self.context = nn.Linear(c.dim + 1 + (c.gru_hidden if c.recurrent else 0), c.dim)
         self.pairs = PairPolicyHead(c.dim, c.hidden, n_features=N_PAIR_FEATURES)
-        factored = c.head == "factored"
-        self.nodes = nn.Sequential(nn.Linear(2 * c.dim + N_REPAIR_FEATURES, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 1)) if factored else None
+        node_stage = c.head != "joint"
+        self.nodes = nn.Sequential(nn.Linear(2 * c.dim + N_REPAIR_FEATURES, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 1)) if node_stage else None
         self.critic = nn.Sequential(nn.Linear(c.dim, c.hidden), nn.Tanh(), nn.Linear(c.hidden, 1))
 
     def encode(self, batch: Batch) -> Encoded:
@@ -348,7 +362,7 @@ class Agent(nn.Module):
         """The policy over every feasible pair of every graph (the batch must carry previews)."""
         noop = self.pairs.noop(context).squeeze(-1)
         logits = self.pairs.pair_logits(z, context[batch.graph], batch.pv, batch.pu, batch.features)
-        if self.config.head == "joint":
+        if self.config.head != "factored":
             if self.config.guide != "none":
                 logits = logits + torch.where(batch.guide, 0.0, float(np.log(self.config.eps)))
             return normalise(noop, logits, batch.pair_graph, batch.pair_start)
@@ -356,6 +370,14 @@ class Agent(nn.Module):
         stage_one = normalise(noop, self.node_logits(z, context, batch.graph, nodes, batch.repair), batch.graph[nodes], batch.pair_start)
         within = logits - segment_logsumexp(logits, node_of_pair, len(nodes))[node_of_pair]
         return ActionLogProbs(stage_one.noop, stage_one.pairs[node_of_pair] + within, batch.pair_graph, batch.pair_start)
+
+    def shortlist_log_probs(self, batch: Batch, z: torch.Tensor, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The shortlist head's node scorer as a distribution over each graph's nodes with a
+        feasible pair: (log p(v) per such node, the node index of every pair)."""
+        nodes, node_of_pair = torch.unique(batch.pv, return_inverse=True)
+        logits = self.node_logits(z, context, batch.graph, nodes, batch.repair)
+        node_graph = batch.graph[nodes]
+        return logits - segment_logsumexp(logits, node_graph, batch.n_graphs)[node_graph], node_of_pair
 
     def node_logits(self, z: torch.Tensor, context: torch.Tensor, graph: torch.Tensor, nodes: torch.Tensor, repair: torch.Tensor) -> torch.Tensor:
         return self.nodes(torch.cat([z[nodes], context[graph[nodes]], repair[nodes]], dim=1)).squeeze(-1)
@@ -433,16 +455,23 @@ class LearnedPolicy:
             self.code = agent.gru(agent.path_code_input(out), self.code)
         context = agent.contexts(batch, out.state, self.code)
         self._last = None
-        if not joint:
+        if config.head == "factored":
             return self._act_factored(state, z, context, batch.repair)
+        if config.head == "shortlist":
+            return self._act_shortlist(state, z, context, batch.repair)
         log_probs = agent.log_probs(batch, z, context)
         self._last = (obs, log_probs, out, context)
         index = int(self._choose(log_probs)[0])
         return None if index == 0 else (int(obs.pv[index - 1]), int(obs.pu[index - 1]))
 
+    @property
+    def has_distribution(self) -> bool:
+        """Whether `output` gives a distribution over every feasible pair (joint heads only)."""
+        return self.agent.config.head == "joint"
+
     @torch.no_grad()
     def output(self, episode: int, step: int, stamp_ns: int) -> TeacherStep | None:
-        """The last decision as a TeacherStep (None before any, or with a factored head)."""
+        """The last decision as a TeacherStep (None before any, or with a node-stage head)."""
         if self._last is None:
             return None
         obs, log_probs, out, context = self._last
@@ -455,9 +484,8 @@ class LearnedPolicy:
     def _act_factored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> Action:
         """Choose v among the nodes with a feasible pair (or the no-op), then list, preview
         and score only v's candidates: the full pair list is never built."""
-        agent, feasible = self.agent, state.feasible()
-        as_v, _ = feasible.pair_counts()
-        nodes = torch.from_numpy(feasible.nodes[as_v > 0])
+        agent = self.agent
+        nodes = torch.from_numpy(acting_nodes(state))
         if len(nodes) == 0:
             return None
         one_graph = torch.zeros(len(z), dtype=torch.long)
@@ -467,14 +495,30 @@ class LearnedPolicy:
         index = int(self._choose(stage_one)[0])
         if index == 0:
             return None
-        v = int(nodes[index - 1])
-        pu = feasible.candidates(v)
-        pv = np.full(len(pu), v, np.int64)
+        return self._act_among(state, z, context, nodes[index - 1 : index].numpy(), noop=None)
+
+    def _act_shortlist(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> Action:
+        """Keep the `shortlist` nodes the node scorer ranks highest, then choose among their
+        candidates and the no-op with the joint pair head."""
+        agent, nodes = self.agent, acting_nodes(state)
+        if len(nodes) == 0:
+            return None
+        if len(nodes) > agent.config.shortlist:
+            scores = agent.node_logits(z, context, torch.zeros(len(z), dtype=torch.long), torch.from_numpy(nodes), repair)
+            nodes = np.sort(nodes[scores.topk(agent.config.shortlist).indices.numpy()])
+        return self._act_among(state, z, context, nodes, noop=agent.pairs.noop(context).squeeze(-1))
+
+    def _act_among(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, nodes: np.ndarray, noop: torch.Tensor | None) -> Action:
+        """List, preview and score the candidates of `nodes` only; choose one of them, or the
+        no-op when its logit `noop` is given."""
+        pv, pu = state.feasible().pairs(nodes)
         features, _, _ = preview_features(state, pv, pu)
-        logits = agent.pairs.pair_logits(z, context[one_graph], torch.from_numpy(pv), torch.from_numpy(pu), torch.from_numpy(features))
-        within = normalise(logits.new_full((1,), float("-inf")), logits, one_graph[: len(pu)], start)
-        choice = int(self._choose(within)[0])
-        return int(pv[choice - 1]), int(pu[choice - 1])
+        one_graph = torch.zeros(max(len(z), len(pu)), dtype=torch.long)
+        node_context = context[one_graph[: len(z)]]
+        logits = self.agent.pairs.pair_logits(z, node_context, torch.from_numpy(pv), torch.from_numpy(pu), torch.from_numpy(features))
+        noop = logits.new_full((1,), float("-inf")) if noop is None else noop
+        choice = int(self._choose(normalise(noop, logits, one_graph[: len(pu)], torch.zeros(1, dtype=torch.long)))[0])
+        return None if choice == 0 else (int(pv[choice - 1]), int(pu[choice - 1]))
 
 
 @dataclass

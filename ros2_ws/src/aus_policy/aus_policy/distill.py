@@ -4,7 +4,9 @@
 `StudentEpisode`: the student's observations of every state (rebuilt from the graph
 snapshots), the teacher's distribution over the same candidates and the teacher's z_t.
 `EpisodeBuffer` holds them and replaces a fraction with fresh episodes. `distillation_loss`
-is lambda_KD KL(pi_T || pi_S) + lambda_PaC InfoNCE(c_S, c_T) on a batch of episodes.
+is lambda_KD KL(pi_T || pi_S) + lambda_PaC InfoNCE(c_S, c_T) on a batch of episodes (for
+the shortlist head, lambda_KD also weighs its node scorer's cross-entropy against the
+teacher's probability of acting on each node).
 
 [R] choices:
 - The trajectory codes are the GRUs' last hidden states. c_S comes from the student's own
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +32,7 @@ from torch import nn
 from aus_msgs_py.bag import EpisodeRecord
 from aus_sim.snapshot import state_of
 
-from .agent import Agent, Observation, collate, observe
+from .agent import ActionLogProbs, Agent, Observation, collate, observe
 from .episode_log import EpisodeError, episode_name, from_bags
 
 
@@ -112,9 +115,15 @@ class DistillConfig:
     temperature: float = 0.1
 
 
-def student_rollout(student: Agent, episodes: list[StudentEpisode]):
-    """The student's log-probabilities on every state of `episodes` (equal lengths) and its
-    trajectory codes c_S (B, gru_hidden): one encoder pass, then the GRU step by step."""
+class Rollout(NamedTuple):
+    log_probs: ActionLogProbs  # the student's policy on every state, step-major
+    code: torch.Tensor  # (B, gru_hidden) the trajectory codes c_S
+    shortlist: tuple[torch.Tensor, torch.Tensor] | None  # the shortlist head's node scorer (Agent.shortlist_log_probs)
+
+
+def student_rollout(student: Agent, episodes: list[StudentEpisode]) -> Rollout:
+    """The student on every state of `episodes` (equal lengths): one encoder pass, then the
+    GRU step by step."""
     steps = len(episodes[0].observations)
     if any(len(e.observations) != steps for e in episodes):
         raise ValueError("a batch's episodes must have the same number of steps")
@@ -127,11 +136,12 @@ def student_rollout(student: Agent, episodes: list[StudentEpisode]):
         code = student.gru(inputs[t], code)
         codes.append(code)
     context = student.contexts(batch, out.state, torch.cat(codes))
-    return student.log_probs(batch, z, context), code
+    shortlist = student.shortlist_log_probs(batch, z, context) if student.config.head == "shortlist" else None
+    return Rollout(student.log_probs(batch, z, context), code, shortlist)
 
 
 def distillation_loss(student: Agent, teacher_code: TeacherCode, episodes: list[StudentEpisode], config: DistillConfig) -> tuple[torch.Tensor, dict]:
-    log_probs, c_student = student_rollout(student, episodes)
+    log_probs, c_student, shortlist = student_rollout(student, episodes)
     steps = len(episodes[0].observations)
     probs = [e.teacher_probs[t] for t in range(steps) for e in episodes]  # the same step-major order
     p_noop = torch.tensor([p[0] for p in probs])
@@ -139,13 +149,36 @@ def distillation_loss(student: Agent, teacher_code: TeacherCode, episodes: list[
     kl_terms = p_noop * (p_noop.clamp(min=1e-12).log() - log_probs.noop)
     pair_terms = p_pairs * (p_pairs.clamp(min=1e-12).log() - log_probs.pairs)
     kl = (kl_terms.sum() + pair_terms.sum()) / len(probs)
+    node_ce, recall = torch.zeros(()), float("nan")
+    if shortlist is not None:  # the node scorer learns where the teacher acts: sum_v p_T(v) (-log p(v))
+        node_log_probs, node_of_pair = shortlist
+        p_nodes = torch.zeros(len(node_log_probs)).index_add_(0, node_of_pair, p_pairs)
+        node_ce = -(p_nodes * node_log_probs).sum() / len(probs)
+        recall = shortlist_recall(node_log_probs.detach().numpy(), node_of_pair.numpy(), log_probs, probs, student.config.shortlist)
 
     c_teacher = teacher_code(torch.from_numpy(np.stack([e.teacher_codes for e in episodes])))
     similarity = F.normalize(c_student, dim=1) @ F.normalize(c_teacher, dim=1).T / config.temperature
     info_nce = F.cross_entropy(similarity, torch.arange(len(episodes)))
-    loss = config.lambda_kd * kl + config.lambda_pac * info_nce
+    loss = config.lambda_kd * (kl + node_ce) + config.lambda_pac * info_nce
     agreement = float((log_probs.mode() == torch.from_numpy(np.array([int(np.argmax(p)) for p in probs]))).float().mean())
-    return loss, {"loss": loss.item(), "kl": kl.item(), "info_nce": info_nce.item(), "agreement": agreement}
+    stats = {"loss": loss.item(), "kl": kl.item(), "node_ce": node_ce.item(), "info_nce": info_nce.item(), "agreement": agreement}
+    return loss, {**stats, "shortlist_recall": recall}
+
+
+def shortlist_recall(node_log_probs: np.ndarray, node_of_pair: np.ndarray, log_probs: ActionLogProbs, probs: list[np.ndarray], k: int) -> float:
+    """Of the states where the teacher's most likely action is a pair, the fraction whose
+    node is among the k the node scorer ranks highest in that state (what the shortlist
+    head needs to decide as the joint policy would)."""
+    pair_graph = log_probs.pair_graph.numpy()
+    node_graph = np.zeros(len(node_log_probs), np.int64)
+    node_graph[node_of_pair] = pair_graph
+    order = np.lexsort((-node_log_probs, node_graph))  # by graph, best first
+    first_of_graph = np.searchsorted(node_graph[order], node_graph[order])
+    rank = np.empty(len(order), np.int64)
+    rank[order] = np.arange(len(order)) - first_of_graph
+    starts = log_probs.pair_start.numpy()
+    hits = [rank[node_of_pair[starts[b] + int(np.argmax(p)) - 1]] < k for b, p in enumerate(probs) if np.argmax(p) > 0]
+    return float(np.mean(hits)) if hits else float("nan")
 
 
 def bag_episodes(path: Path | str, student: Agent) -> tuple[list[StudentEpisode], list[str]]:

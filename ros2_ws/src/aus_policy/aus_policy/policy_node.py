@@ -114,8 +114,9 @@ class PolicyNode(Node):
         self.policy = make_policy(policy, seed=seed or 0)
         self.name = self.policy.name
         publish_distribution = self.declare_parameter("publish_distribution", publish_distribution, descriptor).value
-        if publish_distribution and not hasattr(self.policy, "output"):
-            raise PolicyError(f"--publish-distribution needs a learned policy (kind:PATH); {self.name!r} has no action distribution")
+        if publish_distribution and not getattr(self.policy, "has_distribution", False):
+            raise PolicyError(f"--publish-distribution needs a learned policy with a joint head (teacher:PATH, cgppo:PATH, ...); "
+                              f"{self.name!r} has no distribution over every feasible pair")  # fmt: skip
 
         graph, failures, action = (topics.TOPICS[t] for t in (topics.GRAPH, topics.FAILURES, topics.ACTION))
         self.action_pub = self.create_publisher(action.msg_type, action.name, action.qos)
@@ -259,7 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="policy seed; episode e's spec gets seed S + e (RN reseeds from it; default: 0)")  # fmt: skip
     parser.add_argument("--publish-distribution", action="store_true",
                         help="with a learned policy: also publish its action distribution over the feasible pairs and its "
-                        "meta-path embeddings on /aus/teacher (record them with aus-record to distil a student from a live run)")
+                        "meta-path embeddings on /aus/teacher (joint heads: teacher, cgppo, egcn, wo-*; record them with aus-record to distil a student from a live run)")
     add_executor_argument(parser)
     return parser
 
