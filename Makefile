@@ -46,6 +46,7 @@ train: $(STAMP)
 	$(BIN)/python training/pipeline.py --budget full --seed 1 --out $(OUT)/train
 
 train-smoke: $(STAMP)
+	rm -rf $(OUT)/train-smoke
 	$(BIN)/python training/pipeline.py --budget smoke --seed 1 --out $(OUT)/train-smoke
 
 # The live system in one process (aus-run): simulator, the shipped MPGPD-RC student

@@ -1,8 +1,9 @@
 """`make train-smoke`: the whole learning pipeline on a tiny budget (training/pipeline.py --budget smoke).
 
-Checks the plumbing end to end, not the quality: every stage writes its checkpoint, the
-teacher's rollouts are MCAP bags with its distribution at every step, every checkpoint
-loads as a policy, and aus-eval scores them all next to the heuristics.
+Checks the plumbing end to end, not the quality: GA's demonstrations are bags every PPO
+agent clones, every stage writes its checkpoint, the teacher's rollouts are MCAP bags with
+its distribution at every step, every checkpoint loads as a policy, and aus-eval scores
+them all next to the heuristics.
 """
 
 from __future__ import annotations
@@ -43,6 +44,25 @@ def test_every_stage_writes_a_loadable_checkpoint(smoke):
         assert make_policy(f"{kind}:{path}").name == kind
         assert (out / kind / "progress.csv").stat().st_size > 0
         assert list((out / kind / "tb").iterdir()), f"{kind}: no TensorBoard events"
+
+
+def test_demonstrations_are_ga_bags_the_ppo_agents_cloned(smoke):
+    out, stdout = smoke
+    episodes = read_episodes(out / "demos")
+    assert len(episodes) == 2 and not episodes.warnings
+    for episode in episodes:
+        assert episode.complete and not episode.teacher
+        assert {a.policy for a in episode.actions} == {"ga"} and episode.summary.extra["policy"] == "ga"
+    assert stdout.count(f"--warm-start-bags {out / 'demos'}") == 5  # the teacher and the four PPO baselines
+    assert stdout.count("warm start: imitated") == 5
+
+
+def test_a_second_run_into_the_same_folder_is_refused_before_any_work(smoke):
+    out, _ = smoke
+    done = subprocess.run([sys.executable, "training/pipeline.py", "--budget", "smoke", "--out", str(out)],
+                          cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert done.returncode == 2 and "already holds bags from an earlier run" in done.stderr
+    assert "=== " not in done.stdout  # no stage started
 
 
 def test_teacher_bags_carry_the_distribution(smoke):

@@ -64,3 +64,11 @@ def start_run(seed: int, threads: int, out: str) -> tuple[Path, np.random.Genera
     torch.manual_seed(seed)
     torch.set_num_threads(threads)
     return path, np.random.default_rng(seed), torch.Generator().manual_seed(seed)
+
+
+def check_no_bags(path: Path | str, option: str = "--out") -> None:
+    """Bags are never overwritten: exit with a clear message, before any work, if `path`
+    already holds some (an earlier run's)."""
+    path = Path(path)
+    if path.is_dir() and any(path.iterdir()):
+        die(f"{path} already holds bags from an earlier run: remove it or choose another {option}")

@@ -3,16 +3,19 @@
     python training/pipeline.py --budget full --out runs/train
     python training/pipeline.py --budget smoke --out runs/train-smoke
 
-1. the teacher: behaviour-cloning warm start on Greedy, then PPO (train_teacher.py)
+0. demonstrations: GA's episodes on training topologies as MCAP bags (record_demos.py)
+1. the teacher: behaviour cloning of those bags, then PPO (train_teacher.py)
 2. the student: Algorithm 1, distilled offline from the teacher's MCAP episodes (train_student.py)
 3. the learned baselines and ablations with the same code: CGPPO, EGCN, w/o MGE, w/o MPA
-   (train_teacher.py --method ...), KD-only and PaC-only (train_student.py --bags: the
+   (train_teacher.py --method ..., cloning the same bags first), KD-only and PaC-only (train_student.py --bags: the
    student's own teacher bags, so the three students see the same episodes)
 4. aus-eval of every learned checkpoint and every baseline on evaluation seeds, which no
    training run ever sees (--eval-seeds per scenario x damage cell)
 
 --budget smoke runs every stage on a tiny budget (about two minutes on 2 cores) to check
-the plumbing, not the quality. --only picks stages (e.g. --only teacher,student).
+the plumbing, not the quality. --only picks stages (e.g. --only teacher,student); with
+--threads 1, `--only teacher,student,ablations` and `--only baselines` can run side by
+side on two cores after `--only demos`, then `--only eval`.
 Everything goes under --out; the last lines say where.
 """
 
@@ -22,28 +25,31 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import record_demos
 import train_student
 import train_teacher
-from cli import parse_args
+from cli import check_no_bags, parse_args
 
 from aus_policy import evaluate
 
-STAGES = ("teacher", "student", "baselines", "ablations", "eval")
+STAGES = ("demos", "teacher", "student", "baselines", "ablations", "eval")
 BASELINES = ("cgppo", "egcn", "wo-mge", "wo-mpa")
 ABLATIONS = ("kd-only", "pac-only")
 HEURISTICS = ("sr", "rn", "mdn", "greedy", "kcom", "ga")
 
-# Per budget: train_teacher.py and train_student.py arguments, and aus-eval's.
+# Per budget: record_demos.py, train_teacher.py and train_student.py arguments, and aus-eval's.
 BUDGETS = {
     "full": {
-        "teacher": ["--episodes", "240", "--warm-start-episodes", "64", "--learning-rate", "1e-4", "--validate-every", "6",
+        "demos": ["--policy", "ga", "--episodes", "96"],
+        "teacher": ["--episodes", "240", "--warm-start-epochs", "8", "--learning-rate", "1e-4", "--validate-every", "6",
                     "--validation-seeds", "2"],
         "student": ["--buffer-episodes", "64", "--epochs", "24", "--replace-every", "3", "--validation-seeds", "2"],
         "ablation": ["--epochs", "8", "--validation-seeds", "2"],  # all the student's bags (about 3x its buffer) per epoch
         "eval": ["--seeds", "10"],
     },
     "smoke": {
-        "teacher": ["--nodes", "40", "--episodes", "4", "--envs", "2", "--warm-start-episodes", "2", "--warm-start-epochs", "1",
+        "demos": ["--policy", "ga", "--episodes", "2", "--nodes", "40"],
+        "teacher": ["--nodes", "40", "--episodes", "4", "--envs", "2", "--warm-start-epochs", "1",
                     "--update-epochs", "1", "--validation-seeds", "0", "--dim", "16"],
         "student": ["--nodes", "40", "--buffer-episodes", "4", "--epochs", "2", "--replace-every", "1", "--batch-episodes", "2",
                     "--validation-seeds", "0"],
@@ -58,11 +64,14 @@ class Args:
     budget: str = field(default="full", metadata={"help": f"training budget: {', '.join(BUDGETS)}"})
     seed: int = field(default=1, metadata={"help": "seed of every stage"})
     only: str = field(default=",".join(STAGES), metadata={"help": f"comma-separated stages: {', '.join(STAGES)}"})
+    threads: int = field(default=2, metadata={"help": "torch threads of every training stage and aus-eval's workers (e.g. 1 to run two pipelines side by side)"})
     out: str = field(default="runs/train", metadata={"help": "output directory"})
 
     def __post_init__(self):
         if self.budget not in BUDGETS:
             raise ValueError(f"--budget must be one of {', '.join(BUDGETS)}, got {self.budget!r}")
+        if self.threads < 1:
+            raise ValueError(f"--threads must be at least 1, got {self.threads}")
         unknown = set(self.stages) - set(STAGES)
         if unknown:
             raise ValueError(f"--only: unknown stages {', '.join(sorted(unknown))} (valid: {', '.join(STAGES)})")
@@ -98,7 +107,8 @@ def plot_learning_curves(out: Path, path: Path, window: int = 24) -> Path:
     ax_val.set(title="validation (most likely actions, held-out topologies)", xlabel="PPO episode", ylabel="mean R")
     for ax in (ax_train, ax_val):
         ax.grid(alpha=0.3)
-        ax.legend()
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -107,7 +117,8 @@ def plot_learning_curves(out: Path, path: Path, window: int = 24) -> Path:
 
 def main(argv=None) -> Path:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
-    out, budget, seed = Path(args.out), BUDGETS[args.budget], ["--seed", str(args.seed)]
+    out, budget = Path(args.out), BUDGETS[args.budget]
+    seed = ["--seed", str(args.seed), "--threads", str(args.threads)]  # every training stage's
     started = time.monotonic()
 
     def stage(name: str, run, argv: list[str]) -> None:
@@ -116,14 +127,20 @@ def main(argv=None) -> Path:
         run(argv)
         print(f"=== {name} done in {time.monotonic() - begin:.0f} s", flush=True)
 
-    teacher_ckpt, student_dir = out / "teacher" / "best.ckpt", out / "student"
+    teacher_ckpt, student_dir, demos = out / "teacher" / "best.ckpt", out / "student", out / "demos"
+    for name, bags in (("demos", demos), ("student", student_dir / "bags")):
+        if name in args.stages:
+            check_no_bags(bags, "--out (or run the other stages with --only)")
+    if "demos" in args.stages:
+        stage("demonstrations", record_demos.main, [*budget["demos"], "--seed", str(args.seed), "--workers", str(args.threads), "--out", str(demos)])
+    ppo = [*budget["teacher"], *seed, "--warm-start-bags", str(demos)]
     if "teacher" in args.stages:
-        stage("teacher", train_teacher.main, [*budget["teacher"], *seed, "--method", "teacher", "--out", str(out / "teacher")])
+        stage("teacher", train_teacher.main, [*ppo, "--method", "teacher", "--out", str(out / "teacher")])
     if "student" in args.stages:
         stage("student", train_student.main, [*budget["student"], *seed, "--teacher", str(teacher_ckpt), "--out", str(student_dir)])
     if "baselines" in args.stages:
         for method in BASELINES:
-            stage(method, train_teacher.main, [*budget["teacher"], *seed, "--method", method, "--out", str(out / method)])
+            stage(method, train_teacher.main, [*ppo, "--method", method, "--out", str(out / method)])
     if "ablations" in args.stages:
         for method in ABLATIONS:
             stage(method, train_student.main, [*budget["ablation"], *seed, "--method", method, "--bags", str(student_dir / "bags"),
@@ -132,7 +149,9 @@ def main(argv=None) -> Path:
         learned = [f"{kind}:{out / kind / 'best.ckpt'}" for kind in ("student", "teacher", *BASELINES, *ABLATIONS)]
         learned = [name for name in learned if Path(name.partition(":")[2]).is_file()]
         policies = ",".join([*learned, *HEURISTICS])
-        stage("evaluation", evaluate.main, [*budget["eval"], "--policies", policies, "--out", str(out / "eval")])
+        reference = ["--reference", learned[0]] if learned and learned[0].startswith("student:") else []  # paired against the deployed policy
+        stage("evaluation", evaluate.main, [*budget["eval"], "--workers", str(args.threads), "--policies", policies, *reference,
+                                            "--out", str(out / "eval")])  # fmt: skip
     if (out / "teacher" / "episodes.csv").is_file():
         print(f"learning curves: {plot_learning_curves(out, out / 'learning-curves.png')}")
     print(f"\npipeline ({args.budget}) done in {time.monotonic() - started:.0f} s. Outputs under {out}:")

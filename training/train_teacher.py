@@ -28,12 +28,13 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from aus_policy.agent import METHODS, Agent, LearnedPolicy, parameter_count, save_agent
+from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, parameter_count, save_agent
+from aus_policy.checkpoint import CheckpointError
 from aus_policy.ppo import (
     PPOConfig, bag_demonstrations, behaviour_cloning, collect, demonstrations, mean_resilience, ppo_update, sample_specs, validation_specs,
 )  # fmt: skip
 from aus_policy.registry import POLICY_NAMES, make_policy
-from cli import die, parse_args, start_run
+from cli import check_no_bags, die, parse_args, start_run
 
 PPO_METHODS = ("teacher", "wo-mpa", "wo-mge", "cgppo", "egcn")
 
@@ -46,16 +47,18 @@ class Args:
     episodes: int = field(default=400, metadata={"help": "training episodes in total"})
     envs: int = field(default=8, metadata={"help": "episodes per iteration, played in lockstep"})
     learning_rate: float = field(default=3e-4, metadata={"help": "Adam step size, linearly annealed to 0"})
-    dim: int = field(default=64, metadata={"help": "embedding dimension"})
+    dim: int = field(default=128, metadata={"help": "embedding dimension (the paper's: 128)"})
     update_epochs: int = field(default=4, metadata={"help": "PPO epochs per iteration"})
     minibatch_states: int = field(default=50, metadata={"help": "states per gradient step"})
     entropy_coef: float = field(default=0.01, metadata={"help": "entropy bonus weight"})
     reconstruction_coef: float = field(default=0.0, metadata={"help": "weight of MGE's contrastive reconstruction loss, added to every update (0: off)"})
+    damages: str = field(default="0.25,0.5,0.75", metadata={"help": "comma-separated attack fractions the training episodes draw from"})
+    init: str = field(default="", metadata={"help": "start from this checkpoint of the same --method (fine-tuning; --dim is then the checkpoint's)"})
     warm_start_episodes: int = field(default=0, metadata={"help": "behaviour-cloning episodes before PPO (0: PPO from scratch)"})
     warm_start_epochs: int = field(default=8, metadata={"help": "behaviour-cloning passes over those episodes"})
     warm_start_lr: float = field(default=3e-3, metadata={"help": "Adam step size of the behaviour cloning"})
-    warm_start_policy: str = field(default="greedy", metadata={"help": "the policy imitated (an aus-eval policy name)"})
-    warm_start_bags: str = field(default="", metadata={"help": "imitate the episodes of these bags instead (e.g. recorded live with aus-record)"})
+    warm_start_policy: str = field(default="greedy", metadata={"help": "the policy imitated (an aus-eval policy name; ga: the planner's choices, planned per episode given its attack)"})
+    warm_start_bags: str = field(default="", metadata={"help": "imitate the episodes of these bags instead (record_demos.py, or recorded live with aus-record)"})
     validate_every: int = field(default=5, metadata={"help": "iterations between validations (0: only at the end)"})
     validation_seeds: int = field(default=1, metadata={"help": "held-out topologies per scenario x damage cell (0: no validation, best = last)"})
     bags: bool = field(default=False, metadata={"help": "write every rollout as an MCAP bag with the teacher's distribution"})
@@ -74,16 +77,34 @@ class Args:
             raise ValueError(f"--reconstruction-coef must be non-negative, got {self.reconstruction_coef}")
         if min(self.learning_rate, self.warm_start_lr) <= 0 or min(self.validate_every, self.validation_seeds, self.warm_start_episodes, self.warm_start_epochs) < 0:
             raise ValueError("--learning-rate and --warm-start-lr must be positive; --validate-every, --validation-seeds and the --warm-start counts non-negative")
-        if self.warm_start_policy not in POLICY_NAMES or self.warm_start_policy == "ga":
-            raise ValueError(f"--warm-start-policy must be an online policy of {', '.join(POLICY_NAMES)}, got {self.warm_start_policy!r}")
+        if not self.damage_fractions or not all(0 < d < 1 for d in self.damage_fractions):
+            raise ValueError(f"--damages must be comma-separated fractions in (0, 1), got {self.damages!r}")
+        if self.warm_start_policy not in POLICY_NAMES:
+            raise ValueError(f"--warm-start-policy must be one of {', '.join(POLICY_NAMES)}, got {self.warm_start_policy!r}")
+
+    @property
+    def damage_fractions(self) -> tuple[float, ...]:
+        try:
+            return tuple(float(d) for d in self.damages.split(",") if d.strip())
+        except ValueError:
+            return ()
 
 
 def main(argv=None) -> None:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
     out, rng, generator = start_run(args.seed, args.threads, args.out)
+    if args.bags:
+        check_no_bags(out / "bags")
 
-    config = replace(METHODS[args.method], dim=args.dim)
-    agent = Agent(config)
+    if args.init:
+        try:
+            agent, _ = load_agent(args.init, args.method)
+        except CheckpointError as error:
+            die(str(error))
+        config = agent.config
+    else:
+        config = replace(METHODS[args.method], dim=args.dim)
+        agent = Agent(config)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
     ppo = PPOConfig(update_epochs=args.update_epochs, minibatch_states=args.minibatch_states, entropy_coef=args.entropy_coef,
                     reconstruction_coef=args.reconstruction_coef)  # fmt: skip
@@ -106,20 +127,21 @@ def main(argv=None) -> None:
         if not demos:
             die(f"--warm-start-bags {args.warm_start_bags}: no usable episode")
     elif args.warm_start_episodes:
-        demos = demonstrations(make_policy(args.warm_start_policy, seed=args.seed), sample_specs(rng, args.warm_start_episodes, args.nodes), agent)
+        demos = demonstrations(make_policy(args.warm_start_policy, seed=args.seed), sample_specs(rng, args.warm_start_episodes, args.nodes, damages=args.damage_fractions), agent)
     if args.warm_start_bags or args.warm_start_episodes:
         source = args.warm_start_bags or args.warm_start_policy
         cloning = torch.optim.Adam(agent.parameters(), lr=args.warm_start_lr)
         stats = behaviour_cloning(agent, cloning, demos, args.warm_start_epochs, ppo, rng)
-        if validation:
-            best_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
-            save_agent(out / "best.ckpt", agent, args.method, {"episodes": 0, "validation_R": best_R, "seed": args.seed})
         print(f"warm start: imitated {source} on {len(demos)} episodes (mean R {np.mean([d.R for d in demos]):.4f}), "
-              f"accuracy {stats['accuracy']:.2f}, validation R {best_R:.4f}, {time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
+              f"accuracy {stats['accuracy']:.2f}, {time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
+    if validation and (args.init or args.warm_start_bags or args.warm_start_episodes):  # PPO must beat where it starts
+        best_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
+        save_agent(out / "best.ckpt", agent, args.method, {"episodes": 0, "validation_R": best_R, "seed": args.seed})
+        print(f"start: validation R {best_R:.4f}", flush=True)
     for iteration in range(1, iterations + 1):
         for group in optimizer.param_groups:  # linear annealing, as CleanRL
             group["lr"] = args.learning_rate * (1 - (iteration - 1) / iterations)
-        specs = sample_specs(rng, min(args.envs, args.episodes - episodes), args.nodes)
+        specs = sample_specs(rng, min(args.envs, args.episodes - episodes), args.nodes, damages=args.damage_fractions)
         collect_start = time.monotonic()
         trajectories = collect(agent, specs, generator, record=args.bags, first_episode_id=episodes, policy_name=args.method)
         collect_s = time.monotonic() - collect_start

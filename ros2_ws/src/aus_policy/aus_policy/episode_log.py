@@ -6,7 +6,8 @@ the action, the failures, the metrics and the graph; the summary at the end. `wr
 turns them into an MCAP bag with the live encoding, so a training bag and a bag recorded
 from the live graph read the same way (`aus_msgs_py.bag.read_episodes`). `from_bags` is
 the way back: every episode of some bags converted to training data, with the reasons
-for those that could not be.
+for those that could not be. `play_episode` logs a whole episode of any policy (e.g. GA
+demonstrations for behaviour cloning, `training/record_demos.py`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from pathlib import Path
 
 from aus_msgs_py.bag import EpisodeRecord, read_episodes, write_episode
 from aus_msgs_py.messages import NO_NODE, EpisodeSummary, Failure, FailureBatch, RecoveryAction, StepMetrics, TeacherStep
-from aus_sim.episode import Action, Episode, StepReport
+from aus_sim.episode import Action, Episode, EpisodeSpec, StepReport
 from aus_sim.snapshot import snapshot_of
 
 STEP_NS = 100_000_000  # offline episodes are stamped as if stepped at 10 Hz
@@ -41,6 +42,17 @@ def from_bags(path: Path | str, convert: Callable[[EpisodeRecord], object]) -> t
         except EpisodeError as error:
             skipped.append(str(error))
     return converted, skipped
+
+
+def play_episode(policy, spec: EpisodeSpec, episode_id: int) -> "EpisodeLog":
+    """One whole episode of `policy` (any Policy: reset, act) logged for a bag."""
+    run = Episode(spec)
+    policy.reset(spec)
+    log = EpisodeLog(episode_id, run, policy.name)
+    while not run.done:
+        action = policy.act(run.state)
+        log.step(action, run.step(action))
+    return log
 
 
 class EpisodeLog:

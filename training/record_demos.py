@@ -1,0 +1,75 @@
+"""Record a policy's episodes as MCAP bags: demonstrations for behaviour cloning.
+
+    python training/record_demos.py --policy ga --episodes 96 --out runs/train/demos
+
+Plays --episodes training episodes (topologies from the training seeds, scenario and
+damage uniform, drawn with --seed exactly as train_teacher.py draws its own) with any
+aus-eval policy, in --workers processes, and writes each as a bag in the live encoding
+(graphs, actions, failures, metrics, summary; no /aus/teacher). `train_teacher.py
+--warm-start-bags DIR` clones them. GA plans every episode given its attack, so its bags
+are a planner's choices for an online policy to imitate; planning once here lets every
+PPO method of the pipeline start from the same demonstrations.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from cli import check_no_bags, parse_args
+
+from aus_policy.episode_log import play_episode
+from aus_policy.ppo import sample_specs
+from aus_policy.registry import POLICY_NAMES, make_policy
+
+
+@dataclass
+class Args:
+    policy: str = field(default="ga", metadata={"help": f"the policy recorded: {', '.join(POLICY_NAMES)} (or kind:PATH)"})
+    episodes: int = field(default=96, metadata={"help": "episodes to record"})
+    nodes: int = field(default=185, metadata={"help": "swarm size"})
+    seed: int = field(default=1, metadata={"help": "seeds the episode draw and the policy"})
+    workers: int = field(default=2, metadata={"help": "parallel processes"})
+    out: str = field(default="runs/train/demos", metadata={"help": "output folder: one bag per episode"})
+
+    def __post_init__(self):
+        for name in ("episodes", "workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be at least 1, got {getattr(self, name)}")
+        if self.nodes < 20:
+            raise ValueError(f"--nodes must be at least 20 (the generator needs every type), got {self.nodes}")
+        try:
+            make_policy(self.policy)
+        except (ValueError, KeyError, OSError) as error:
+            raise ValueError(f"--policy {self.policy}: {error}") from None
+
+
+def record(job: tuple[str, int, object, int, Path]) -> tuple[int, float]:
+    policy_name, seed, spec, k, out = job
+    log = play_episode(make_policy(policy_name, seed=seed), spec, k)
+    log.write(out / f"episode_{k:05d}")
+    return k, log.run.result().R
+
+
+def main(argv=None) -> Path:
+    args = parse_args(Args, __doc__.split("\n\n")[0], argv)
+    out = Path(args.out)
+    check_no_bags(out)
+    out.mkdir(parents=True, exist_ok=True)
+    specs = sample_specs(np.random.default_rng(args.seed), args.episodes, args.nodes)
+    jobs = [(args.policy, args.seed, spec, k, out) for k, spec in enumerate(specs)]
+    started, results = time.monotonic(), []
+    with ProcessPoolExecutor(args.workers) as pool:
+        for k, R in pool.map(record, jobs):
+            results.append(R)
+            if len(results) % 8 == 0 or len(results) == len(jobs):
+                print(f"{len(results)}/{len(jobs)} episodes  mean R {np.mean(results):.4f}  {time.monotonic() - started:.0f} s", flush=True)
+    print(f"recorded {len(results)} {args.policy} episodes (mean R {np.mean(results):.4f}) in {time.monotonic() - started:.0f} s -> {out}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
