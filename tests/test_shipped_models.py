@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from aus_policy.agent import load_agent, parameter_count
 from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.seeds import EVAL_SEED_START
@@ -31,3 +32,11 @@ def test_shipped_model_plays_a_feasible_episode(kind):
         run.step(action)
     assert run.counts.rejected == 0 and run.counts.applied > 0
     assert run.result().R > 0.3  # on this episode SR gets 0.024, RN 0.060, MDN 0.038, Greedy 0.468
+
+
+def test_the_shipped_student_is_lighter_than_its_teacher_and_never_lists_every_pair():
+    student, _ = load_agent(MODELS / "student.ckpt", "student")
+    teacher, _ = load_agent(MODELS / "teacher.ckpt", "teacher")
+    assert parameter_count(student).total < parameter_count(teacher).total
+    assert student.config.head == "shortlist" and student.config.recurrent and student.config.gru_hidden == 128
+    assert teacher.config.head == "joint" and teacher.config.guide == "metapath"
