@@ -7,7 +7,8 @@ policy carries a GRU trajectory code; every learned method of the comparison is 
 |-------------------|---------|----------|----------|-----------|
 | MPGPD-RC teacher  | mge     | joint    | metapath | no        |
 | MPGPD-RC student  | mge     | shortlist| none     | yes       |
-| (student-joint, student-factored: the student with the other heads)             |
+| student-joint     | mge     | joint    | none     | yes       |
+| student-factored  | mge     | factored | none     | yes       |
 | w/o MPA           | mge     | joint    | none     | no        |
 | w/o MGE (teacher) | gcn     | joint    | metapath | no        |
 | CGPPO             | gcn     | joint    | carci    | no        |
