@@ -1,9 +1,12 @@
 """Decision-time benchmark of the policies (no ROS): median and p99 of one `act`.
 
 Each policy plays whole MA-50 episodes on generated swarms of each size (topology seeds
-from the evaluation range); every decision is timed with perf_counter. By default the
-shipped learned policies (models/*.ckpt) are measured next to the heuristics, with
-torch on one thread (as in aus-eval's worker processes).
+from the evaluation range); every decision is timed with perf_counter. The policies take
+turns episode by episode, so a slow spell of the machine hits them alike, and every row
+gives its median as a ratio to the --baselines measured in the same run (e.g. the issue's
+student / Greedy and student / teacher). By default the shipped learned policies
+(models/*.ckpt) are measured next to the heuristics, with torch on one thread (as in
+aus-eval's worker processes).
 
     python benchmarks/bench_policies.py --sizes 185,1000 --policies greedy,kcom,mdn --out runs/bench
 """
@@ -28,19 +31,16 @@ from aus_sim.topology import generate
 MODELS = Path(__file__).resolve().parents[1] / "models"
 
 
-def decision_times_ms(policy_name: str, nodes: int, episodes: int) -> tuple[list[float], float]:
-    times, total_R = [], 0.0
-    for seed in eval_seeds(episodes):
-        spec = EpisodeSpec(generate(nodes, seed), "MA", 0.5, seed)
-        policy, episode = make_policy(policy_name, seed=seed), Episode(spec)
-        policy.reset(spec)
-        while not episode.done:
-            t0 = time.perf_counter()
-            action = policy.act(episode.state)
-            times.append((time.perf_counter() - t0) * 1e3)
-            episode.step(action)
-        total_R += episode.result().R
-    return times, total_R / episodes
+def play(policy_name: str, spec: EpisodeSpec) -> tuple[list[float], float]:
+    """(decision times in ms, R) of one episode."""
+    policy, episode, times = make_policy(policy_name, seed=spec.seed), Episode(spec), []
+    policy.reset(spec)
+    while not episode.done:
+        t0 = time.perf_counter()
+        action = policy.act(episode.state)
+        times.append((time.perf_counter() - t0) * 1e3)
+        episode.step(action)
+    return times, episode.result().R
 
 
 def main(argv=None) -> None:
@@ -48,20 +48,44 @@ def main(argv=None) -> None:
     parser.add_argument("--sizes", default="185,1000")
     shipped = [f"{p.stem}:{p}" for p in sorted(MODELS.glob("*.ckpt"))]
     parser.add_argument("--policies", default=",".join(["greedy", "kcom", "mdn", *shipped]))
+    parser.add_argument("--baselines", default="greedy,teacher", help="policy labels the medians are divided by (those measured in this run)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for learned policies")
     parser.add_argument("--episodes", type=int, default=4, help="episodes per (size, policy)")
     parser.add_argument("--out", type=Path, default=Path("runs/bench"))
     args = parser.parse_args(argv)
+    names = args.policies.split(",")
+    try:
+        sizes = [int(s) for s in args.sizes.split(",")]
+    except ValueError:
+        parser.error(f"--sizes must be comma-separated integers, got {args.sizes!r}")
+    if args.episodes < 1 or min(sizes) < 1:
+        parser.error("--episodes and every size must be at least 1")
+    for name in names:  # an unknown policy or a broken checkpoint fails before any timing
+        try:
+            make_policy(name)
+        except ValueError as error:
+            parser.error(str(error))
     torch.set_num_threads(args.threads)
-    labels = policy_labels(args.policies.split(","))
+    labels = policy_labels(names)
+    baselines = [b for b in args.baselines.split(",") if b in labels.values()]
     rows = []
-    for nodes in (int(s) for s in args.sizes.split(",")):
-        for name in args.policies.split(","):
-            times, mean_R = decision_times_ms(name, nodes, args.episodes)
-            rows.append({"nodes": nodes, "policy": labels[name], "decisions": len(times), "median_ms": float(np.median(times)),
-                         "p99_ms": float(np.percentile(times, 99)), "mean_R": mean_R})  # fmt: skip
-    lines = ["| nodes | policy | decisions | median ms | p99 ms | mean R (MA-50) |", "|---:|---|---:|---:|---:|---:|"]
-    lines += [f"| {r['nodes']} | {r['policy']} | {r['decisions']} | {r['median_ms']:.2f} | {r['p99_ms']:.2f} | {r['mean_R']:.3f} |" for r in rows]
+    for nodes in sizes:
+        times, total_R = {name: [] for name in names}, dict.fromkeys(names, 0.0)
+        for seed in eval_seeds(args.episodes):
+            spec = EpisodeSpec(generate(nodes, seed), "MA", 0.5, seed)
+            for name in names:  # in turns: one episode each
+                episode_times, R = play(name, spec)
+                times[name] += episode_times
+                total_R[name] += R / args.episodes
+        medians = {labels[name]: float(np.median(times[name])) for name in names}
+        for name in names:
+            rows.append({"nodes": nodes, "policy": labels[name], "decisions": len(times[name]), "median_ms": medians[labels[name]],
+                         "p99_ms": float(np.percentile(times[name], 99)), "mean_R": total_R[name],
+                         **{f"x_{b}": medians[labels[name]] / medians[b] for b in baselines}})  # fmt: skip
+    lines = ["| nodes | policy | decisions | median ms | p99 ms | " + "".join(f"x {b} | " for b in baselines) + "mean R (MA-50) |",
+             "|---:|---|---:|---:|---:|" + "---:|" * len(baselines) + "---:|"]  # fmt: skip
+    lines += [f"| {r['nodes']} | {r['policy']} | {r['decisions']} | {r['median_ms']:.2f} | {r['p99_ms']:.2f} | "
+              + "".join(f"{r[f'x_{b}']:.2f} | " for b in baselines) + f"{r['mean_R']:.3f} |" for r in rows]  # fmt: skip
     write_report(args.out, "bench_policies", rows, lines)
 
 
