@@ -7,7 +7,10 @@ publishing the graph of step s to receiving the action for step s + 1
 report gives p50 and p99 of both and of their difference (our transport and message
 overhead: encode, DDS both ways, decode, state rebuild), over at least `--steps` steps.
 
-    python benchmarks/bench_latency.py --sizes 185,1000 --policies greedy,mdn --out runs/bench
+    python benchmarks/bench_latency.py --sizes 185,1000 --policies greedy,mdn,student:models/student.ckpt --out runs/bench
+
+Each pair's stderr goes to LOG.sim.err / LOG.policy.err next to its latency log; a run
+that fails stops the benchmark with the end of those.
 """
 
 from __future__ import annotations
@@ -23,19 +26,28 @@ from pathlib import Path
 import numpy as np
 from report import write_report
 
+from aus_policy.evaluate import policy_labels
+from aus_policy.registry import make_policy
+
 BIN = Path(sys.executable).parent
 
 
 def run_pair(nodes: int, policy: str, episodes: int, log: Path, domain: int) -> None:
     env = {**os.environ, "ROS_DOMAIN_ID": str(domain)}
-    policy_proc = subprocess.Popen([str(BIN / "aus-policy"), "--policy", policy], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    sim_err, policy_err = log.with_suffix(".sim.err"), log.with_suffix(".policy.err")
+    with open(policy_err, "w") as err:
+        policy_proc = subprocess.Popen([str(BIN / "aus-policy"), "--policy", policy], env=env, stdout=subprocess.DEVNULL, stderr=err)
     try:
         sim = [str(BIN / "aus-sim"), "--mode", "lockstep", "--nodes", str(nodes), "--scenario", "MA", "--damage", "0.5",
                "--episodes", str(episodes), "--latency-log", str(log), "--action-timeout", "30"]  # fmt: skip
-        subprocess.run(sim, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=3600)
+        with open(sim_err, "w") as err:
+            done = subprocess.run(sim, env=env, stdout=subprocess.DEVNULL, stderr=err, timeout=3600)
     finally:
         policy_proc.terminate()
         policy_proc.wait(timeout=10)
+    if done.returncode != 0:
+        tails = "\n".join(f"--- {path}:\n" + "\n".join(path.read_text().splitlines()[-10:]) for path in (sim_err, policy_err))
+        sys.exit(f"bench_latency: aus-sim exited with {done.returncode} ({nodes} nodes, {policy})\n{tails}")
 
 
 def percentiles(values) -> tuple[float, float]:
@@ -49,19 +61,32 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, default=1000, help="at least this many steps per (size, policy)")
     parser.add_argument("--out", type=Path, default=Path("runs/bench"))
     args = parser.parse_args(argv)
+    try:
+        sizes = [int(s) for s in args.sizes.split(",")]
+    except ValueError:
+        parser.error(f"--sizes must be comma-separated integers, got {args.sizes!r}")
+    if args.steps < 1 or min(sizes) < 1:
+        parser.error("--steps and every size must be at least 1")
+    policies = args.policies.split(",")
+    for policy in policies:  # an unknown policy or a broken checkpoint fails before any process starts
+        try:
+            make_policy(policy)
+        except ValueError as error:
+            parser.error(str(error))
+    labels = policy_labels(policies)
     args.out.mkdir(parents=True, exist_ok=True)
     episodes = -(-args.steps // 50)  # the default horizon is 50 steps
     rows = []
-    for nodes in (int(s) for s in args.sizes.split(",")):
-        for policy in args.policies.split(","):
-            log = args.out / f"latency-{nodes}-{policy}.csv"
+    for nodes in sizes:
+        for policy in policies:
+            log = args.out / f"latency-{nodes}-{labels[policy].replace(':', '-').replace('/', '_')}.csv"
             log.unlink(missing_ok=True)
             print(f"{nodes} nodes, {policy}: {episodes} episodes ...", flush=True)
             run_pair(nodes, policy, episodes, log, domain=random.randint(120, 220))
             samples = list(csv.DictReader(log.open()))
             total = np.array([float(r["latency_ms"]) for r in samples])
             decision = np.array([float(r["decision_ms"]) for r in samples])
-            row = {"nodes": nodes, "policy": policy, "steps": len(samples)}
+            row = {"nodes": nodes, "policy": labels[policy], "steps": len(samples)}
             for name, values in (("e2e", total), ("decision", decision), ("overhead", total - decision)):
                 row[f"{name}_p50_ms"], row[f"{name}_p99_ms"] = percentiles(values)
             rows.append(row)
