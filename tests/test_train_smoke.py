@@ -9,6 +9,7 @@ them all next to the heuristics.
 from __future__ import annotations
 
 import csv
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -55,6 +56,26 @@ def test_demonstrations_are_ga_bags_the_ppo_agents_cloned(smoke):
         assert {a.policy for a in episode.actions} == {"ga"} and episode.summary.extra["policy"] == "ga"
     assert stdout.count(f"--warm-start-bags {out / 'demos'}") == 5  # the teacher and the four PPO baselines
     assert stdout.count("warm start: imitated") == 5
+
+
+def test_the_baselines_train_in_a_second_lane(smoke):
+    out, stdout = smoke
+    assert f"=== baselines: in a second process, log {out / 'baselines.log'}" in stdout
+    log = (out / "baselines.log").read_text()
+    for method in ("cgppo", "egcn", "wo-mge", "wo-mpa"):
+        assert f"=== {method} done in" in log and f"[baselines] === {method} done in" in stdout
+    assert "=== teacher done in" not in log  # the other stages stay in the first lane
+
+
+def test_a_failing_lane_stops_the_pipeline_with_its_log(smoke, tmp_path):
+    out, _ = smoke
+    shutil.copytree(out / "student" / "bags", tmp_path / "student" / "bags")  # the ablations can run; the baselines have no demonstrations
+    done = subprocess.run([sys.executable, "training/pipeline.py", "--budget", "smoke", "--only", "ablations,baselines", "--out", str(tmp_path)],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert done.returncode != 0
+    assert f"the baselines lane failed (exit 2); its output is in {tmp_path / 'baselines.log'}" in done.stderr
+    assert "=== pac-only done in" in done.stdout  # the first lane finished its stages
+    assert "demos" in (tmp_path / "baselines.log").read_text()
 
 
 def test_a_second_run_into_the_same_folder_is_refused_before_any_work(smoke):

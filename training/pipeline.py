@@ -13,14 +13,19 @@
    training run ever sees (--eval-seeds per scenario x damage cell)
 
 --budget smoke runs every stage on a tiny budget (about two minutes on 2 cores) to check
-the plumbing, not the quality. --only picks stages (e.g. --only teacher,student); with
---threads 1, `--only teacher,student,ablations` and `--only baselines` can run side by
-side on two cores after `--only demos`, then `--only eval`.
+the plumbing, not the quality. --only picks stages (e.g. --only teacher,student).
+With --lanes 2 (the default, for this machine's two cores) the learned baselines train in
+a second process next to the teacher, student and ablations, each stage on one torch
+thread; their lines are printed with a "[baselines]" prefix and kept in
+OUT/baselines.log. --lanes 1 runs one stage after another with --threads each.
 Everything goes under --out; the last lines say where.
 """
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -64,7 +69,8 @@ class Args:
     budget: str = field(default="full", metadata={"help": f"training budget: {', '.join(BUDGETS)}"})
     seed: int = field(default=1, metadata={"help": "seed of every stage"})
     only: str = field(default=",".join(STAGES), metadata={"help": f"comma-separated stages: {', '.join(STAGES)}"})
-    threads: int = field(default=2, metadata={"help": "torch threads of every training stage and aus-eval's workers (e.g. 1 to run two pipelines side by side)"})
+    lanes: int = field(default=2, metadata={"help": "2: the learned baselines train in a second process next to the other stages, one torch thread per stage; 1: one stage after another"})
+    threads: int = field(default=2, metadata={"help": "torch threads per training stage with --lanes 1, and aus-eval's workers"})
     out: str = field(default="runs/train", metadata={"help": "output directory"})
 
     def __post_init__(self):
@@ -72,6 +78,8 @@ class Args:
             raise ValueError(f"--budget must be one of {', '.join(BUDGETS)}, got {self.budget!r}")
         if self.threads < 1:
             raise ValueError(f"--threads must be at least 1, got {self.threads}")
+        if self.lanes not in (1, 2):
+            raise ValueError(f"--lanes must be 1 or 2, got {self.lanes}")
         unknown = set(self.stages) - set(STAGES)
         if unknown:
             raise ValueError(f"--only: unknown stages {', '.join(sorted(unknown))} (valid: {', '.join(STAGES)})")
@@ -115,10 +123,45 @@ def plot_learning_curves(out: Path, path: Path, window: int = 24) -> Path:
     return path
 
 
+class Lane:
+    """A second pipeline process running some stages (one torch thread), its output lines
+    echoed with a prefix and kept in a log file."""
+
+    def __init__(self, args: "Args", stages: list[str], log: Path):
+        command = [sys.executable, __file__, "--budget", args.budget, "--seed", str(args.seed), "--lanes", "1", "--threads", "1",
+                   "--only", ",".join(stages), "--out", args.out]  # fmt: skip
+        self.name, self.log = stages[0] if len(stages) == 1 else "lane 2", log
+        log.parent.mkdir(parents=True, exist_ok=True)
+        self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        self.echo = threading.Thread(target=self._echo, daemon=True)
+        self.echo.start()
+        print(f"=== {', '.join(stages)}: in a second process, log {log}", flush=True)
+
+    def _echo(self) -> None:
+        with open(self.log, "w") as log:
+            for line in self.process.stdout:
+                log.write(line)
+                log.flush()
+                print(f"[{self.name}] {line}", end="", flush=True)
+
+    def wait(self) -> None:
+        code = self.process.wait()
+        self.echo.join()
+        if code != 0:
+            raise SystemExit(f"error: the {self.name} lane failed (exit {code}); its output is in {self.log}")
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            self.process.wait(timeout=30)
+
+
 def main(argv=None) -> Path:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
     out, budget = Path(args.out), BUDGETS[args.budget]
-    seed = ["--seed", str(args.seed), "--threads", str(args.threads)]  # every training stage's
+    second_lane = args.lanes == 2 and "baselines" in args.stages and {"teacher", "student", "ablations"} & set(args.stages)
+    threads = 1 if args.lanes == 2 else args.threads
+    seed = ["--seed", str(args.seed), "--threads", str(threads)]  # every training stage's
     started = time.monotonic()
 
     def stage(name: str, run, argv: list[str]) -> None:
@@ -134,17 +177,24 @@ def main(argv=None) -> Path:
     if "demos" in args.stages:
         stage("demonstrations", record_demos.main, [*budget["demos"], "--seed", str(args.seed), "--workers", str(args.threads), "--out", str(demos)])
     ppo = [*budget["teacher"], *seed, "--warm-start-bags", str(demos)]
-    if "teacher" in args.stages:
-        stage("teacher", train_teacher.main, [*ppo, "--method", "teacher", "--out", str(out / "teacher")])
-    if "student" in args.stages:
-        stage("student", train_student.main, [*budget["student"], *seed, "--teacher", str(teacher_ckpt), "--out", str(student_dir)])
-    if "baselines" in args.stages:
-        for method in BASELINES:
-            stage(method, train_teacher.main, [*ppo, "--method", method, "--out", str(out / method)])
-    if "ablations" in args.stages:
-        for method in ABLATIONS:
-            stage(method, train_student.main, [*budget["ablation"], *seed, "--method", method, "--bags", str(student_dir / "bags"),
-                                               "--out", str(out / method)])  # fmt: skip
+    lane = Lane(args, ["baselines"], out / "baselines.log") if second_lane else None
+    try:
+        if "teacher" in args.stages:
+            stage("teacher", train_teacher.main, [*ppo, "--method", "teacher", "--out", str(out / "teacher")])
+        if "student" in args.stages:
+            stage("student", train_student.main, [*budget["student"], *seed, "--teacher", str(teacher_ckpt), "--out", str(student_dir)])
+        if "baselines" in args.stages and lane is None:
+            for method in BASELINES:
+                stage(method, train_teacher.main, [*ppo, "--method", method, "--out", str(out / method)])
+        if "ablations" in args.stages:
+            for method in ABLATIONS:
+                stage(method, train_student.main, [*budget["ablation"], *seed, "--method", method, "--bags", str(student_dir / "bags"),
+                                                   "--out", str(out / method)])  # fmt: skip
+        if lane is not None:
+            lane.wait()
+    finally:
+        if lane is not None:
+            lane.stop()
     if "eval" in args.stages:
         learned = [f"{kind}:{out / kind / 'best.ckpt'}" for kind in ("student", "teacher", *BASELINES, *ABLATIONS)]
         learned = [name for name in learned if Path(name.partition(":")[2]).is_file()]
@@ -152,7 +202,7 @@ def main(argv=None) -> Path:
         reference = ["--reference", learned[0]] if learned and learned[0].startswith("student:") else []  # paired against the deployed policy
         stage("evaluation", evaluate.main, [*budget["eval"], "--workers", str(args.threads), "--policies", policies, *reference,
                                             "--out", str(out / "eval")])  # fmt: skip
-    if (out / "teacher" / "episodes.csv").is_file():
+    if {"teacher", "eval"} & set(args.stages) and (out / "teacher" / "episodes.csv").is_file():  # not in a second lane
         print(f"learning curves: {plot_learning_curves(out, out / 'learning-curves.png')}")
     print(f"\npipeline ({args.budget}) done in {time.monotonic() - started:.0f} s. Outputs under {out}:")
     for path in sorted(out.glob("*/best.ckpt")) + sorted(out.glob("eval/summary.md")):

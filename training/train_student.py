@@ -73,6 +73,8 @@ class Args:
             raise ValueError("--batch-episodes must be at least 2: InfoNCE needs negatives")
         if self.learning_rate <= 0 or min(self.replace_every, self.validate_every, self.validation_seeds) < 0:
             raise ValueError("--learning-rate must be positive, --replace-every and --validate-every non-negative")
+        if self.bags and not Path(self.bags).exists():
+            raise ValueError(f"--bags {self.bags}: no such file or directory")
         if not self.bags and not Path(self.teacher).is_file():
             raise ValueError(f"--teacher {self.teacher}: no such file (train one with training/train_teacher.py, or give --bags)")
 

@@ -23,6 +23,7 @@ import csv
 import json
 import time
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -81,6 +82,10 @@ class Args:
             raise ValueError(f"--damages must be comma-separated fractions in (0, 1), got {self.damages!r}")
         if self.warm_start_policy not in POLICY_NAMES:
             raise ValueError(f"--warm-start-policy must be one of {', '.join(POLICY_NAMES)}, got {self.warm_start_policy!r}")
+        if self.warm_start_bags and not Path(self.warm_start_bags).exists():
+            raise ValueError(f"--warm-start-bags {self.warm_start_bags}: no such file or directory (record some with training/record_demos.py)")
+        if self.init and not Path(self.init).is_file():
+            raise ValueError(f"--init {self.init}: no such file")
 
     @property
     def damage_fractions(self) -> tuple[float, ...]:

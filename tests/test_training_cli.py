@@ -1,0 +1,39 @@
+"""The training scripts refuse bad arguments with a clear message before any work starts."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "training"))
+
+import pipeline  # noqa: E402
+import record_demos  # noqa: E402
+import train_student  # noqa: E402
+import train_teacher  # noqa: E402
+
+CASES = [
+    (train_teacher, ["--warm-start-bags", "/no/such/bags"], "--warm-start-bags /no/such/bags: no such file or directory"),
+    (train_teacher, ["--init", "/no/such.ckpt"], "--init /no/such.ckpt: no such file"),
+    (train_teacher, ["--method", "student"], "--method must be one of"),
+    (train_teacher, ["--damages", "0.5,1.5"], "--damages must be comma-separated fractions in (0, 1)"),
+    (train_student, ["--bags", "/no/such/bags"], "--bags /no/such/bags: no such file or directory"),
+    (train_student, ["--teacher", "/no/such.ckpt"], "--teacher /no/such.ckpt: no such file"),
+    (train_student, ["--agent", "teacher"], "--agent must be one of student, student-joint, student-factored"),
+    (record_demos, ["--policy", "nope"], "unknown policy 'nope'"),
+    (pipeline, ["--lanes", "3"], "--lanes must be 1 or 2, got 3"),
+    (pipeline, ["--only", "teacher,nope"], "--only: unknown stages nope"),
+    (pipeline, ["--budget", "huge"], "--budget must be one of full, smoke"),
+]
+
+
+@pytest.mark.parametrize("script, argv, message", CASES, ids=[f"{c[0].__name__} {' '.join(c[1])}" for c in CASES])
+def test_bad_arguments_exit_2_with_a_message_and_write_nothing(script, argv, message, tmp_path, capsys):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exit_info:
+        script.main([*argv, "--out", str(out)])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
