@@ -24,10 +24,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from report import write_report
+from report import checked_sizes_and_policies, write_report
 
 from aus_policy.evaluate import policy_labels
-from aus_policy.registry import make_policy
 
 BIN = Path(sys.executable).parent
 
@@ -61,18 +60,9 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, default=1000, help="at least this many steps per (size, policy)")
     parser.add_argument("--out", type=Path, default=Path("runs/bench"))
     args = parser.parse_args(argv)
-    try:
-        sizes = [int(s) for s in args.sizes.split(",")]
-    except ValueError:
-        parser.error(f"--sizes must be comma-separated integers, got {args.sizes!r}")
-    if args.steps < 1 or min(sizes) < 1:
-        parser.error("--steps and every size must be at least 1")
-    policies = args.policies.split(",")
-    for policy in policies:  # an unknown policy or a broken checkpoint fails before any process starts
-        try:
-            make_policy(policy)
-        except ValueError as error:
-            parser.error(str(error))
+    sizes, policies = checked_sizes_and_policies(parser, args.sizes, args.policies)
+    if args.steps < 1:
+        parser.error("--steps must be at least 1")
     labels = policy_labels(policies)
     args.out.mkdir(parents=True, exist_ok=True)
     episodes = -(-args.steps // 50)  # the default horizon is 50 steps

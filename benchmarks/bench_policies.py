@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from report import write_report
+from report import checked_sizes_and_policies, write_report
 
 from aus_policy.evaluate import policy_labels
 from aus_policy.registry import make_policy
@@ -53,18 +53,9 @@ def main(argv=None) -> None:
     parser.add_argument("--episodes", type=int, default=4, help="episodes per (size, policy)")
     parser.add_argument("--out", type=Path, default=Path("runs/bench"))
     args = parser.parse_args(argv)
-    names = args.policies.split(",")
-    try:
-        sizes = [int(s) for s in args.sizes.split(",")]
-    except ValueError:
-        parser.error(f"--sizes must be comma-separated integers, got {args.sizes!r}")
-    if args.episodes < 1 or min(sizes) < 1:
-        parser.error("--episodes and every size must be at least 1")
-    for name in names:  # an unknown policy or a broken checkpoint fails before any timing
-        try:
-            make_policy(name)
-        except ValueError as error:
-            parser.error(str(error))
+    sizes, names = checked_sizes_and_policies(parser, args.sizes, args.policies)
+    if args.episodes < 1:
+        parser.error("--episodes must be at least 1")
     torch.set_num_threads(args.threads)
     labels = policy_labels(names)
     baselines = [b for b in args.baselines.split(",") if b in labels.values()]

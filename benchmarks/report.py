@@ -1,5 +1,7 @@
-"""What every benchmark writes: NAME.json (the rows) and NAME.md (the table), also printed."""
+"""What the benchmarks share: their report (NAME.json with the rows and NAME.md with the
+table, also printed) and the check of their common arguments before any timing."""
 
+import argparse
 import json
 from pathlib import Path
 
@@ -10,3 +12,23 @@ def write_report(out: Path, name: str, rows: list[dict], lines: list[str]) -> No
     (out / f"{name}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"\nwrote {out / f'{name}.md'} and {out / f'{name}.json'}")
+
+
+def checked_sizes_and_policies(parser: argparse.ArgumentParser, sizes: str, policies: str) -> tuple[list[int], list[str]]:
+    """--sizes as positive integers and --policies as names every one of which loads (an
+    unknown policy or a broken checkpoint is a usage error, not a crash halfway)."""
+    from aus_policy.registry import make_policy
+
+    try:
+        sizes = [int(s) for s in sizes.split(",")]
+    except ValueError:
+        parser.error(f"--sizes must be comma-separated integers, got {sizes!r}")
+    if min(sizes) < 1:
+        parser.error("every size must be at least 1")
+    names = policies.split(",")
+    for name in names:
+        try:
+            make_policy(name)
+        except ValueError as error:
+            parser.error(str(error))
+    return sizes, names
