@@ -229,9 +229,12 @@ def test_behaviour_cloning_fits_greedy(specs):
     assert sum(a != 0 for t in demos for a in t.actions) > 0  # Greedy repairs something
     before = accuracy(agent.eval(), demos)
     optimizer = torch.optim.Adam(agent.parameters(), lr=3e-3)
-    stats = behaviour_cloning(agent, optimizer, demos, 20, PPOConfig(minibatch_states=50), np.random.default_rng(0))
+    passes = []
+    stats = behaviour_cloning(agent, optimizer, demos, 20, PPOConfig(minibatch_states=50), np.random.default_rng(0),
+                              on_epoch=lambda epoch, epoch_stats: passes.append((epoch, epoch_stats)))  # fmt: skip
     after = accuracy(agent.eval(), demos)
     assert np.isfinite(stats["loss"]) and 0 <= stats["accuracy"] <= 1
+    assert [epoch for epoch, _ in passes] == list(range(1, 21)) and passes[-1][1] == stats  # progress after every pass
     print(f"behaviour cloning accuracy {before:.3f} -> {after:.3f}")
     assert after > before, (before, after)
 

@@ -9,6 +9,7 @@ observations: a minibatch of states is one disjoint graph, `agent.collate`).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -210,16 +211,18 @@ def demonstration_of(record: EpisodeRecord, agent: Agent) -> Trajectory:
 
 
 def behaviour_cloning(
-    agent: Agent, optimizer: torch.optim.Optimizer, trajectories: list[Trajectory], epochs: int, config: PPOConfig, rng: np.random.Generator
+    agent: Agent, optimizer: torch.optim.Optimizer, trajectories: list[Trajectory], epochs: int, config: PPOConfig, rng: np.random.Generator,
+    on_epoch: Callable[[int, dict], None] | None = None,
 ) -> dict:
     """Fit the policy to the demonstrated actions (cross-entropy) and the critic to their
-    discounted returns: a warm start for PPO."""
+    discounted returns: a warm start for PPO. `on_epoch(epoch, stats)` follows every pass
+    (progress); the last pass's stats are returned."""
     observations = [obs for traj in trajectories for obs in traj.observations]
     actions = torch.tensor([a for traj in trajectories for a in traj.actions])
     returns = torch.from_numpy(np.concatenate([gae(np.array(t.rewards), np.zeros(len(t.rewards)), config.gamma, 1.0)[1] for t in trajectories]))
     agent.train()
     generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
-    for _ in range(epochs):
+    for epoch in range(1, epochs + 1):
         losses, hits = [], []
         order = rng.permutation(len(observations))
         for start in range(0, len(order), config.minibatch_states):
@@ -234,7 +237,10 @@ def behaviour_cloning(
             optimizer.step()
             losses.append(loss.item())
             hits.append((dist.mode() == actions[idx]).float().mean().item())
-    return {"loss": float(np.mean(losses)), "accuracy": float(np.mean(hits))}
+        stats = {"loss": float(np.mean(losses)), "accuracy": float(np.mean(hits))}
+        if on_epoch is not None:
+            on_epoch(epoch, stats)
+    return stats
 
 
 def ppo_update(agent: Agent, optimizer: torch.optim.Optimizer, trajectories: list[Trajectory], config: PPOConfig, rng: np.random.Generator) -> dict:
