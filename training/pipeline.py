@@ -124,18 +124,18 @@ def plot_learning_curves(out: Path, path: Path, window: int = 24) -> Path:
 
 
 class Lane:
-    """A second pipeline process running some stages (one torch thread), its output lines
-    echoed with a prefix and kept in a log file."""
+    """One stage in a second pipeline process (one torch thread), its output lines echoed
+    with the stage's name as a prefix and kept in a log file."""
 
-    def __init__(self, args: "Args", stages: list[str], log: Path):
+    def __init__(self, args: "Args", stage: str, log: Path):
         command = [sys.executable, __file__, "--budget", args.budget, "--seed", str(args.seed), "--lanes", "1", "--threads", "1",
-                   "--only", ",".join(stages), "--out", args.out]  # fmt: skip
-        self.name, self.log = stages[0] if len(stages) == 1 else "lane 2", log
+                   "--only", stage, "--out", args.out]  # fmt: skip
+        self.name, self.log = stage, log
         log.parent.mkdir(parents=True, exist_ok=True)
         self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
         self.echo = threading.Thread(target=self._echo, daemon=True)
         self.echo.start()
-        print(f"=== {', '.join(stages)}: in a second process, log {log}", flush=True)
+        print(f"=== {stage}: in a second process, log {log}", flush=True)
 
     def _echo(self) -> None:
         with open(self.log, "w") as log:
@@ -177,7 +177,7 @@ def main(argv=None) -> Path:
     if "demos" in args.stages:
         stage("demonstrations", record_demos.main, [*budget["demos"], "--seed", str(args.seed), "--workers", str(args.threads), "--out", str(demos)])
     ppo = [*budget["teacher"], *seed, "--warm-start-bags", str(demos)]
-    lane = Lane(args, ["baselines"], out / "baselines.log") if second_lane else None
+    lane = Lane(args, "baselines", out / "baselines.log") if second_lane else None
     try:
         if "teacher" in args.stages:
             stage("teacher", train_teacher.main, [*ppo, "--method", "teacher", "--out", str(out / "teacher")])

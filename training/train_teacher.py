@@ -136,9 +136,9 @@ def main(argv=None) -> None:
     if args.warm_start_bags or args.warm_start_episodes:
         source = args.warm_start_bags or args.warm_start_policy
         cloning = torch.optim.Adam(agent.parameters(), lr=args.warm_start_lr)
-        progress = lambda epoch, stats: print(f"warm start: epoch {epoch}/{args.warm_start_epochs}  loss {stats['loss']:.4f}  "  # noqa: E731
-                                              f"accuracy {stats['accuracy']:.2f}  {time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
-        stats = behaviour_cloning(agent, cloning, demos, args.warm_start_epochs, ppo, rng, on_epoch=progress)
+        report_pass = lambda epoch, stats: print(f"warm start: epoch {epoch}/{args.warm_start_epochs}  loss {stats['loss']:.4f}  "  # noqa: E731
+                                                 f"accuracy {stats['accuracy']:.2f}  {time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
+        stats = behaviour_cloning(agent, cloning, demos, args.warm_start_epochs, ppo, rng, on_epoch=report_pass)
         print(f"warm start: imitated {source} on {len(demos)} episodes (mean R {np.mean([d.R for d in demos]):.4f}), "
               f"accuracy {stats['accuracy']:.2f}, {time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
     if validation and (args.init or args.warm_start_bags or args.warm_start_episodes):  # PPO must beat where it starts
