@@ -19,7 +19,7 @@ import pytest
 from aus_msgs_py.bag import read_episodes
 from aus_policy.registry import make_policy
 
-pytestmark = pytest.mark.slow  # about 1.5 min: part of make test, skipped by make test-fast
+pytestmark = pytest.mark.slow  # about 25 s (a smoke run and a failing one): part of make test, skipped by make test-fast
 
 REPO = Path(__file__).resolve().parents[1]
 KINDS = ("teacher", "student", "cgppo", "egcn", "wo-mge", "wo-mpa", "kd-only", "pac-only")

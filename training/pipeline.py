@@ -12,7 +12,7 @@
 4. aus-eval of every learned checkpoint and every baseline on evaluation seeds, which no
    training run ever sees (--eval-seeds per scenario x damage cell)
 
---budget smoke runs every stage on a tiny budget (about two minutes on 2 cores) to check
+--budget smoke runs every stage on a tiny budget (about 15 s on 2 cores) to check
 the plumbing, not the quality. --only picks stages (e.g. --only teacher,student).
 With --lanes 2 (the default, for this machine's two cores) the learned baselines train in
 a second process next to the teacher, student and ablations, each stage on one torch
