@@ -29,6 +29,7 @@ from report import checked_sizes_and_policies, write_report
 from aus_policy.evaluate import policy_labels
 
 BIN = Path(sys.executable).parent
+STUDENT = Path(__file__).resolve().parents[1] / "models" / "student.ckpt"  # what `make run` deploys
 
 
 def run_pair(nodes: int, policy: str, episodes: int, log: Path, domain: int) -> None:
@@ -56,7 +57,7 @@ def percentiles(values) -> tuple[float, float]:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="185,1000")
-    parser.add_argument("--policies", default="greedy,mdn")
+    parser.add_argument("--policies", default=f"greedy,mdn,student:{STUDENT}", help="comma-separated policies (default: greedy, mdn and the shipped student)")
     parser.add_argument("--steps", type=int, default=1000, help="at least this many steps per (size, policy)")
     parser.add_argument("--out", type=Path, default=Path("runs/bench"))
     args = parser.parse_args(argv)
