@@ -11,7 +11,7 @@ OUT ?= runs
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
 	@echo "make test    set up if needed, then run the whole test suite (the CI gate)"
-	@echo "make bench   env step, policy decisions, message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
+	@echo "make bench   env step, policy decisions (and where the learned ones spend them), message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds (~9 min) -> $(OUT)/eval"
 	@echo "make run     the main job: one live episode (aus-run, the shipped student, MA at 50 %), recorded -> $(OUT)/demo-*"
 	@echo "make train   the whole MPGPD-RC pipeline from scratch (GA demonstrations, teacher, student, learned baselines, ablations, evaluation; about 51 min, the learned baselines in a second process) -> $(OUT)/train (remove an earlier one first)"
@@ -36,6 +36,7 @@ test-fast: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_env.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_policies.py --out $(OUT)/bench
+	$(BIN)/python benchmarks/bench_breakdown.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_codecs.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_latency.py --out $(OUT)/bench
 
