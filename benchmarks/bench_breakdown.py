@@ -15,10 +15,9 @@ from __future__ import annotations
 import argparse
 import time
 from contextlib import contextmanager
-from pathlib import Path
 
 import torch
-from report import checked_sizes_and_policies, write_report
+from report import decision_time_arguments, shipped_models, write_report
 
 from aus_policy import agent as agent_module
 from aus_policy.agent import Agent
@@ -30,7 +29,6 @@ from aus_sim.seeds import eval_seeds
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import generate
 
-MODELS = Path(__file__).resolve().parents[1] / "models"
 PARTS = {  # label: (owner, attribute) of the function timed
     "observation": (agent_module, "observe"),
     "node features": (agent_module, "node_features"),
@@ -87,15 +85,7 @@ def breakdown(policy_name: str, nodes: int, episodes: int) -> tuple[float, dict[
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", default="185,1000")
-    parser.add_argument("--policies", default=",".join(f"{p.stem}:{p}" for p in sorted(MODELS.glob("*.ckpt"))))
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
-    parser.add_argument("--episodes", type=int, default=2, help="episodes per (size, policy)")
-    parser.add_argument("--out", type=Path, default=Path("runs/bench"))
-    args = parser.parse_args(argv)
-    sizes, names = checked_sizes_and_policies(parser, args.sizes, args.policies)
-    if args.episodes < 1:
-        parser.error("--episodes must be at least 1")
+    args, sizes, names = decision_time_arguments(parser, ",".join(shipped_models()), 2, argv)
     torch.set_num_threads(args.threads)
     labels = policy_labels(names)
     rows = []

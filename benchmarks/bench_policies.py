@@ -15,11 +15,10 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
-from report import checked_sizes_and_policies, write_report
+from report import decision_time_arguments, shipped_models, write_report
 
 from aus_policy.evaluate import policy_labels
 from aus_policy.registry import make_policy
@@ -27,8 +26,6 @@ from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.seeds import eval_seeds
 from aus_sim.topology import generate
 
-
-MODELS = Path(__file__).resolve().parents[1] / "models"
 
 
 def play(policy_name: str, spec: EpisodeSpec) -> tuple[list[float], float]:
@@ -45,17 +42,8 @@ def play(policy_name: str, spec: EpisodeSpec) -> tuple[list[float], float]:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", default="185,1000")
-    shipped = [f"{p.stem}:{p}" for p in sorted(MODELS.glob("*.ckpt"))]
-    parser.add_argument("--policies", default=",".join(["greedy", "kcom", "mdn", *shipped]))
     parser.add_argument("--baselines", default="greedy,teacher", help="policy labels the medians are divided by (those measured in this run)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads for learned policies")
-    parser.add_argument("--episodes", type=int, default=4, help="episodes per (size, policy)")
-    parser.add_argument("--out", type=Path, default=Path("runs/bench"))
-    args = parser.parse_args(argv)
-    sizes, names = checked_sizes_and_policies(parser, args.sizes, args.policies)
-    if args.episodes < 1:
-        parser.error("--episodes must be at least 1")
+    args, sizes, names = decision_time_arguments(parser, ",".join(["greedy", "kcom", "mdn", *shipped_models()]), 4, argv)
     torch.set_num_threads(args.threads)
     labels = policy_labels(names)
     baselines = [b for b in args.baselines.split(",") if b in labels.values()]

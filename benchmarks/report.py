@@ -1,5 +1,6 @@
 """What the benchmarks share: their report (NAME.json with the rows and NAME.md with the
-table, also printed) and the check of their common arguments before any timing."""
+table, also printed), the decision-time benchmarks' arguments, and the check of the
+common ones before any timing."""
 
 import argparse
 import json
@@ -32,3 +33,25 @@ def checked_sizes_and_policies(parser: argparse.ArgumentParser, sizes: str, poli
         except ValueError as error:
             parser.error(str(error))
     return sizes, names
+
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+def shipped_models() -> list[str]:
+    """The shipped checkpoints as policy names, e.g. student:.../models/student.ckpt."""
+    return [f"{p.stem}:{p}" for p in sorted(MODELS.glob("*.ckpt"))]
+
+
+def decision_time_arguments(parser: argparse.ArgumentParser, policies: str, episodes: int, argv) -> tuple[argparse.Namespace, list[int], list[str]]:
+    """--sizes, --policies, --threads, --episodes and --out, parsed and checked: (args, sizes, policy names)."""
+    parser.add_argument("--sizes", default="185,1000")
+    parser.add_argument("--policies", default=policies)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads for learned policies")
+    parser.add_argument("--episodes", type=int, default=episodes, help="MA-50 episodes per (size, policy)")
+    parser.add_argument("--out", type=Path, default=Path("runs/bench"))
+    args = parser.parse_args(argv)
+    sizes, names = checked_sizes_and_policies(parser, args.sizes, args.policies)
+    if args.episodes < 1:
+        parser.error("--episodes must be at least 1")
+    return args, sizes, names
