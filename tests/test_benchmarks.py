@@ -1,0 +1,51 @@
+"""The decision-time benchmarks run, report what they say, and leave the code as they found it
+(their figures are not asserted: speed is for `make bench`, not for tests)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import bench_breakdown  # noqa: E402
+import bench_policies  # noqa: E402
+
+STUDENT = f"student:{REPO / 'models' / 'student.ckpt'}"
+
+
+def test_breakdown_times_the_parts_inside_act_and_restores_them(tmp_path):
+    originals = {label: getattr(owner, name) for label, (owner, name) in bench_breakdown.PARTS.items()}
+    bench_breakdown.main(["--sizes", "30", "--episodes", "1", "--policies", f"{STUDENT},greedy", "--out", str(tmp_path)])
+    assert {label: getattr(owner, name) for label, (owner, name) in bench_breakdown.PARTS.items()} == originals
+    student, greedy = json.loads((tmp_path / "bench_breakdown.json").read_text())
+    assert student["policy"] == "student" and student["decision_ms"] > 0
+    for label in bench_breakdown.PARTS:
+        assert 0 <= student[label] <= student["decision_ms"], label
+    assert student["observation"] >= student["node features"] and student["encoder (MGE + orphan attention)"] > 0
+    assert greedy["encoder (MGE + orphan attention)"] == 0 and greedy["pair previews"] == 0  # Greedy runs no network
+
+
+def test_policy_benchmark_ratios_are_medians_of_the_same_run(tmp_path):
+    bench_policies.main(["--sizes", "30", "--episodes", "1", "--policies", f"greedy,mdn,{STUDENT}", "--baselines", "greedy,teacher",
+                         "--out", str(tmp_path)])  # fmt: skip
+    rows = {r["policy"]: r for r in json.loads((tmp_path / "bench_policies.json").read_text())}
+    assert set(rows) == {"greedy", "mdn", "student"} and all(r["decisions"] == 50 for r in rows.values())
+    for row in rows.values():
+        assert row["x_greedy"] == pytest.approx(row["median_ms"] / rows["greedy"]["median_ms"])
+        assert "x_teacher" not in row  # a baseline that was not measured gives no column
+    assert "| x greedy |" in (tmp_path / "bench_policies.md").read_text()
+
+
+@pytest.mark.parametrize("script", [bench_policies, bench_breakdown])
+def test_bad_arguments_stop_before_any_timing(script, tmp_path, capsys):
+    for argv, message in ((["--sizes", "30,x"], "--sizes must be comma-separated integers"), (["--policies", "greedy,nope"], "unknown policy 'nope'"),
+                          (["--episodes", "0"], "--episodes must be at least 1")):  # fmt: skip
+        with pytest.raises(SystemExit) as exit_info:
+            script.main([*argv, "--out", str(tmp_path / "out")])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
