@@ -72,3 +72,14 @@ def check_no_bags(path: Path | str, option: str = "--out") -> None:
     path = Path(path)
     if path.is_dir() and any(path.iterdir()):
         die(f"{path} already holds bags from an earlier run: remove it or choose another {option}")
+
+
+MIN_NODES = 20  # the topology generator needs every node type
+
+
+def require_at_least(args, minimum: int, *names: str, why: str = "") -> None:
+    """For a dataclass's __post_init__: ValueError naming the first option in `names` below `minimum`."""
+    for name in names:
+        value = getattr(args, name)
+        if value < minimum:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least {minimum}{why}, got {value}")

@@ -33,7 +33,7 @@ from pathlib import Path
 import record_demos
 import train_student
 import train_teacher
-from cli import check_no_bags, parse_args
+from cli import check_no_bags, parse_args, require_at_least
 
 from aus_policy import evaluate
 
@@ -76,8 +76,7 @@ class Args:
     def __post_init__(self):
         if self.budget not in BUDGETS:
             raise ValueError(f"--budget must be one of {', '.join(BUDGETS)}, got {self.budget!r}")
-        if self.threads < 1:
-            raise ValueError(f"--threads must be at least 1, got {self.threads}")
+        require_at_least(self, 1, "threads")
         if self.lanes not in (1, 2):
             raise ValueError(f"--lanes must be 1 or 2, got {self.lanes}")
         unknown = set(self.stages) - set(STAGES)

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from cli import check_no_bags, parse_args
+from cli import MIN_NODES, check_no_bags, parse_args, require_at_least
 
 from aus_policy.episode_log import play_episode
 from aus_policy.ppo import sample_specs
@@ -36,11 +36,8 @@ class Args:
     out: str = field(default="runs/train/demos", metadata={"help": "output folder: one bag per episode"})
 
     def __post_init__(self):
-        for name in ("episodes", "workers"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name} must be at least 1, got {getattr(self, name)}")
-        if self.nodes < 20:
-            raise ValueError(f"--nodes must be at least 20 (the generator needs every type), got {self.nodes}")
+        require_at_least(self, 1, "episodes", "workers")
+        require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
         try:
             make_policy(self.policy)
         except (ValueError, KeyError, OSError) as error:

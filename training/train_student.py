@@ -34,7 +34,7 @@ from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, paramete
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.distill import DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
 from aus_policy.ppo import PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
-from cli import check_no_bags, die, parse_args, start_run
+from cli import check_no_bags, die, parse_args, require_at_least, start_run
 
 LOSS_WEIGHTS = {"student": (1.0, 0.5), "kd-only": (1.0, 0.0), "pac-only": (0.0, 0.5)}
 STUDENT_AGENTS = ("student", "student-joint", "student-factored")
@@ -66,9 +66,7 @@ class Args:
             raise ValueError(f"--agent must be one of {', '.join(STUDENT_AGENTS)}, got {self.agent!r}")
         if self.method not in LOSS_WEIGHTS:
             raise ValueError(f"--method must be one of {', '.join(LOSS_WEIGHTS)}, got {self.method!r}")
-        for name in ("nodes", "buffer_episodes", "epochs", "batch_episodes", "threads"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        require_at_least(self, 1, "nodes", "buffer_episodes", "epochs", "batch_episodes", "threads")
         if self.batch_episodes < 2 and self.method != "kd-only":
             raise ValueError("--batch-episodes must be at least 2: InfoNCE needs negatives")
         if self.learning_rate <= 0 or min(self.replace_every, self.validate_every, self.validation_seeds) < 0:

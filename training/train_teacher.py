@@ -35,7 +35,7 @@ from aus_policy.ppo import (
     PPOConfig, bag_demonstrations, behaviour_cloning, collect, demonstrations, mean_resilience, ppo_update, sample_specs, validation_specs,
 )  # fmt: skip
 from aus_policy.registry import POLICY_NAMES, make_policy
-from cli import check_no_bags, die, parse_args, start_run
+from cli import MIN_NODES, check_no_bags, die, parse_args, require_at_least, start_run
 
 PPO_METHODS = ("teacher", "wo-mpa", "wo-mge", "cgppo", "egcn")
 
@@ -69,11 +69,8 @@ class Args:
     def __post_init__(self):
         if self.method not in PPO_METHODS:
             raise ValueError(f"--method must be one of {', '.join(PPO_METHODS)}, got {self.method!r}")
-        for name in ("nodes", "episodes", "envs", "dim", "update_epochs", "minibatch_states", "threads"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
-        if self.nodes < 20:
-            raise ValueError(f"--nodes must be at least 20 (the generator needs every type), got {self.nodes}")
+        require_at_least(self, 1, "nodes", "episodes", "envs", "dim", "update_epochs", "minibatch_states", "threads")
+        require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
         if self.reconstruction_coef < 0:
             raise ValueError(f"--reconstruction-coef must be non-negative, got {self.reconstruction_coef}")
         if min(self.learning_rate, self.warm_start_lr) <= 0 or min(self.validate_every, self.validation_seeds, self.warm_start_episodes, self.warm_start_epochs) < 0:

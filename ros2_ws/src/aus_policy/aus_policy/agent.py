@@ -514,11 +514,10 @@ class LearnedPolicy:
         no-op when its logit `noop` is given."""
         pv, pu = state.feasible().pairs(nodes)
         features, _, _ = preview_features(state, pv, pu)
-        one_graph = torch.zeros(max(len(z), len(pu)), dtype=torch.long)
-        node_context = context[one_graph[: len(z)]]
-        logits = self.agent.pairs.pair_logits(z, node_context, torch.from_numpy(pv), torch.from_numpy(pu), torch.from_numpy(features))
+        logits = self.agent.pairs.pair_logits(z, context.expand(len(z), -1), torch.from_numpy(pv), torch.from_numpy(pu), torch.from_numpy(features))
         noop = logits.new_full((1,), float("-inf")) if noop is None else noop
-        choice = int(self._choose(normalise(noop, logits, one_graph[: len(pu)], torch.zeros(1, dtype=torch.long)))[0])
+        one_graph = torch.zeros(len(pu), dtype=torch.long)
+        choice = int(self._choose(normalise(noop, logits, one_graph, torch.zeros(1, dtype=torch.long)))[0])
         return None if choice == 0 else (int(pv[choice - 1]), int(pu[choice - 1]))
 
 
