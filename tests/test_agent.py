@@ -525,6 +525,32 @@ def test_registry_builds_learned_policies(student_checkpoint, tmp_path):
     assert sampling.sample and sampling.seed == 3
 
 
+def test_registry_shortlist_option_decodes_with_that_many_nodes(student_checkpoint, tmp_path):
+    path, agent = student_checkpoint
+    spec = spec_of(3)
+    for size in (1, 3):
+        resaved = tmp_path / f"student-{size}.ckpt"
+        save_agent(resaved, make_agent(dataclasses.replace(agent.config, shortlist=size)), "student")
+        same_weights, _ = load_agent(resaved)
+        same_weights.load_state_dict(agent.state_dict())
+        policy = make_policy(f"student:{path}", shortlist=size)
+        assert policy.shortlist == size and policy.agent.config.shortlist == agent.config.shortlist
+        assert run_episode(policy, spec) == run_episode(LearnedPolicy(same_weights), spec)
+    assert run_episode(make_policy(f"student:{path}", shortlist=1), spec) != run_episode(make_policy(f"student:{path}", shortlist=3), spec)
+
+
+def test_only_a_shortlist_head_takes_a_shortlist_size(student_checkpoint, tmp_path):
+    path, _ = student_checkpoint
+    teacher_path = tmp_path / "teacher.ckpt"
+    save_agent(teacher_path, make_agent(small("teacher")), "teacher")
+    with pytest.raises(ValueError, match="only a shortlist head takes one"):
+        make_policy(f"teacher:{teacher_path}", shortlist=4)
+    with pytest.raises(ValueError, match="at least 1"):
+        make_policy(f"student:{path}", shortlist=0)
+    with pytest.raises(ValueError, match="only 'sample' and 'shortlist'"):
+        make_policy(f"student:{path}", width=3)
+
+
 def test_registry_refuses_a_checkpoint_of_another_kind(student_checkpoint):
     path, _ = student_checkpoint
     with pytest.raises(CheckpointError, match="expected 'teacher'"):

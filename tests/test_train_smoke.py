@@ -104,3 +104,20 @@ def test_evaluation_scores_learned_and_heuristic_policies(smoke):
     assert not [r for r in rows if r["error"]]
     summary = (out / "eval" / "summary.md").read_text()
     assert "student" in summary and "greedy" in summary
+
+
+def test_shortlist_sweep_scores_every_size_on_validation_topologies(smoke, tmp_path, capsys):
+    sys.path.insert(0, str(REPO / "training"))
+    import shortlist_sweep
+
+    out, _ = smoke
+    student = out / "student" / "best.ckpt"
+    mean_R = shortlist_sweep.main(["--student", str(student), "--sizes", "1", "--nodes", "40", "--validation-seeds", "1",
+                                   "--workers", "1", "--out", str(tmp_path)])  # fmt: skip
+    rows = list(csv.DictReader(open(tmp_path / "results.csv")))
+    assert len(rows) == 2 * 12 and {r["seed"] for r in rows} == {"990000"}  # the first validation topology, every cell
+    for size, label in ((1, "shortlist 1"), (0, "every node")):
+        assert mean_R[size] == pytest.approx(sum(float(r["R"]) for r in rows if r["policy"] == label) / 12)
+    summary = (tmp_path / "summary.md").read_text()
+    assert "| shortlist 1 |" in summary and "Reference: **every node**" in summary
+    assert "recommended: " in capsys.readouterr().out

@@ -11,6 +11,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "training"))
 
 import pipeline  # noqa: E402
 import record_demos  # noqa: E402
+import shortlist_sweep  # noqa: E402
 import train_student  # noqa: E402
 import train_teacher  # noqa: E402
 
@@ -23,6 +24,8 @@ CASES = [
     (train_student, ["--teacher", "/no/such.ckpt"], "--teacher /no/such.ckpt: no such file"),
     (train_student, ["--agent", "teacher"], "--agent must be one of student, student-joint, student-factored"),
     (record_demos, ["--policy", "nope"], "unknown policy 'nope'"),
+    (shortlist_sweep, ["--sizes", "8,-1"], "--sizes must be 0 (every node) or positive"),
+    (shortlist_sweep, ["--student", "/no/such.ckpt"], "--student /no/such.ckpt: checkpoint /no/such.ckpt: no such file"),
     (pipeline, ["--lanes", "3"], "--lanes must be 1 or 2, got 3"),
     (pipeline, ["--only", "teacher,nope"], "--only: unknown stages nope"),
     (pipeline, ["--budget", "huge"], "--budget must be one of full, smoke"),

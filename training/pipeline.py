@@ -47,9 +47,9 @@ BUDGETS = {
     "full": {
         "demos": ["--policy", "ga", "--episodes", "96"],
         "teacher": ["--episodes", "240", "--warm-start-epochs", "8", "--learning-rate", "1e-4", "--validate-every", "6",
-                    "--validation-seeds", "2"],
-        "student": ["--buffer-episodes", "64", "--epochs", "24", "--replace-every", "3", "--validation-seeds", "2"],
-        "ablation": ["--epochs", "8", "--validation-seeds", "2"],  # all the student's bags (about 3x its buffer) per epoch
+                    "--validation-seeds", "8"],
+        "student": ["--buffer-episodes", "64", "--epochs", "24", "--replace-every", "3", "--validation-seeds", "8"],
+        "ablation": ["--epochs", "8", "--validation-seeds", "8"],  # all the student's bags (about 3x its buffer) per epoch
         "eval": ["--seeds", "10"],
     },
     "smoke": {

@@ -85,7 +85,7 @@ class AgentConfig:
     hidden: int = 64  # width of the head and critic MLPs
     gru_hidden: int = 128
     eps: float = DEFAULT_EPS  # the relaxed mask's weight on unguided pairs
-    shortlist: int = 16  # failed nodes whose candidates the shortlist head scores at decision time
+    shortlist: int = 24  # failed nodes whose candidates the shortlist head scores at decision time (chosen on validation)
 
     def __post_init__(self) -> None:
         for name, value, valid in (("encoder", self.encoder, ENCODERS), ("head", self.head, HEADS), ("guide", self.guide, GUIDES)):
@@ -427,13 +427,17 @@ class LearnedPolicy:
     """A trained `Agent` behind the `Policy` interface: the most likely action of its
     distribution (or a sample with `sample=True`), the GRU code carried through the episode.
     With a joint head, `output(episode, step, stamp_ns)` is the last decision's TeacherStep
-    (what a live teacher publishes on /aus/teacher)."""
+    (what a live teacher publishes on /aus/teacher). `shortlist` decodes a shortlist head
+    with that many nodes instead of its config's (the weights are the same)."""
 
-    def __init__(self, agent: Agent, name: str = "learned", sample: bool = False, seed: int = 0):
+    def __init__(self, agent: Agent, name: str = "learned", sample: bool = False, seed: int = 0, shortlist: int | None = None):
+        if shortlist is not None and (agent.config.head != "shortlist" or shortlist < 1):
+            raise ValueError(f"shortlist={shortlist}: only a shortlist head takes one, and it must be at least 1 (this head: {agent.config.head})")
         self.agent = agent.eval()
         self.name = name
         self.sample = sample
         self.seed = seed
+        self.shortlist = agent.config.shortlist if shortlist is None else shortlist
         self.horizon = 1
         self.code: torch.Tensor | None = None
         self.generator = torch.Generator().manual_seed(seed)
@@ -504,9 +508,9 @@ class LearnedPolicy:
         agent, nodes = self.agent, acting_nodes(state)
         if len(nodes) == 0:
             return None
-        if len(nodes) > agent.config.shortlist:
+        if len(nodes) > self.shortlist:
             scores = agent.node_logits(z, context, torch.zeros(len(z), dtype=torch.long), torch.from_numpy(nodes), repair)
-            nodes = np.sort(nodes[scores.topk(agent.config.shortlist).indices.numpy()])
+            nodes = np.sort(nodes[scores.topk(self.shortlist).indices.numpy()])
         return self._act_among(state, z, context, nodes, noop=agent.pairs.noop(context).squeeze(-1))
 
     def _act_among(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, nodes: np.ndarray, noop: torch.Tensor | None) -> Action:
