@@ -135,7 +135,7 @@ def test_loops_per_node_counts_every_loop_once_per_type():
     loops = loops_per_node(state)
     assert all(loops[ids].sum() == state.raw_performance() for ids in state.members)
     # brute force on the typed blocks
-    b = state.dense_blocks()
+    b = {k: np.asarray(v, bool) for k, v in state.blocks().items()}  # SMALL: dense blocks
     S, D, I, T = (int(t) for t in NodeType)  # noqa: E741
     count = np.zeros(state.n_nodes, np.int64)
     for t, s, d, i in zip(*np.nonzero(np.einsum("ts,sd,di,it->tsdi", b[(T, S)], b[(S, D)], b[(D, I)], b[(I, T)]))):

@@ -6,12 +6,14 @@ import math
 import networkx as nx
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from conftest import hand_topology, loop_topology
 
 from aus_sim.attacks import SCENARIOS, plan_attack
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.metapaths import METAPATHS
 from aus_sim.model import NodeState, NodeType
+from aus_sim import swarm
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import generate
 
@@ -282,6 +284,35 @@ def test_episode_step_order_and_horizon():
     while not replay.done:
         replay.step(None)
     assert replay.trace == episode.trace  # seeded: the same episode again
+
+
+def test_previews_do_not_depend_on_sparse_blocks(monkeypatch):
+    """Above DENSE_MAX_NODES the typed blocks and the loop path counts are sparse (no
+    |A| x |B| arrays): previews there equal the dense computation and the applied change."""
+    episode, rng, checked = Episode(EpisodeSpec(generate(swarm.DENSE_MAX_NODES + 100, 4), "MA", 0.5, 4)), np.random.default_rng(4), 0
+    while not episode.done:
+        state = episode.state
+        pv, pu = state.feasible_pairs()
+        if len(pv) and episode.t % 4 == 0:
+            sparse = state.copy()
+            assert sp.issparse(sparse.blocks()[(int(NodeType.S), int(NodeType.D))])
+            with monkeypatch.context() as patch:
+                patch.setattr(swarm, "DENSE_MAX_NODES", 10**9)
+                dense = state.copy()
+                expected = dense.previews_of(pv, pu)
+                assert not sp.issparse(dense.blocks()[(int(NodeType.S), int(NodeType.D))])
+            got = sparse.previews_of(pv, pu)
+            for name in ("links", "loop_links", "gain", "new_loops", "metapath", "replacement"):
+                assert np.array_equal(getattr(got, name), getattr(expected, name)), f"t={episode.t} {name}"
+            for k in rng.choice(len(pv), size=min(4, len(pv)), replace=False):
+                after = state.copy()
+                f_before, raw_before = after.performance(), after.raw_performance()
+                assert after.apply(int(pv[k]), int(pu[k])).links == got.links[k]
+                assert (after.performance() - f_before, after.raw_performance() - raw_before) == (got.gain[k], got.new_loops[k])
+            checked += 1
+        k = rng.integers(len(pv)) if len(pv) else None
+        episode.step(None if k is None else (int(pv[k]), int(pu[k])))
+    assert checked >= 5
 
 
 def test_batched_previews_equal_single_previews(attacked_states):

@@ -18,8 +18,6 @@ from torch import nn
 
 from aus_msgs_py.bag import EpisodeRecord
 from aus_sim.attacks import SCENARIOS
-
-SCENARIO_NAMES = tuple(SCENARIOS)
 from aus_sim.env import reward, step_reward
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.seeds import TRAIN_DRAW_SEEDS, VALIDATION_SEEDS
@@ -29,6 +27,8 @@ from aus_sim.topology import generate
 from .agent import Agent, Observation, collate, observe, teacher_step
 from .episode_log import EpisodeError, EpisodeLog, episode_name, from_bags
 from .mge import contrastive_reconstruction_loss
+
+SCENARIO_NAMES = tuple(SCENARIOS)
 
 
 @dataclass(frozen=True)

@@ -39,13 +39,35 @@ def capped_performance(loops: np.ndarray, share: np.ndarray) -> int:
     return int(np.minimum(loops, share).sum())
 
 
-def to_dense(matrix, dtype) -> np.ndarray:
-    """A dense array of `matrix` (numpy or scipy sparse) with the given dtype."""
-    return matrix.astype(dtype).toarray() if sp.issparse(matrix) else np.asarray(matrix, dtype)
+class SparseBlock:
+    """A scipy CSR matrix whose single entries are read vectorised, `block[rows, cols]`
+    (zeros where nothing is stored). `LoopBlocks` holds these above `DENSE_MAX_NODES`:
+    dense, its path counts would be |A| x |B| arrays, hundreds of MB on 10,000 nodes."""
+
+    def __init__(self, matrix):
+        csr = sp.csr_array(matrix, dtype=np.float64)
+        csr.sum_duplicates()  # canonical: sorted column indices, so the keys below are sorted
+        csr.eliminate_zeros()
+        self.csr, self.shape = csr, csr.shape
+        self._keys = np.repeat(np.arange(csr.shape[0], dtype=np.int64), np.diff(csr.indptr)) * csr.shape[1] + csr.indices
+
+    def __getitem__(self, index: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        rows, cols = index
+        keys = np.asarray(rows, np.int64) * self.shape[1] + np.asarray(cols, np.int64)
+        if len(self._keys) == 0:
+            return np.zeros(keys.shape)
+        at = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)
+        return np.where(self._keys[at] == keys, self.csr.data[at], 0.0)
+
+    @property
+    def T(self) -> "SparseBlock":
+        return SparseBlock(self.csr.T)
 
 
-def _lines(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The nonzeros of each row of a dense matrix: (indptr, columns, values)."""
+def _lines(matrix: "np.ndarray | SparseBlock") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The nonzeros of each row: (indptr, columns, values)."""
+    if isinstance(matrix, SparseBlock):
+        return matrix.csr.indptr, matrix.csr.indices, matrix.csr.data
     rows, cols = np.nonzero(matrix)
     return np.searchsorted(rows, np.arange(matrix.shape[0] + 1)), cols, matrix[rows, cols]
 
@@ -56,21 +78,24 @@ class LoopBlocks:
 
     A loop T->S->D->I->T visits one node of each type, so the loops a recovery action adds
     at its acting node u depend only on u's new loop neighbours and on path counts among
-    the other types (u itself is on none of those paths).
+    the other types (u itself is on none of those paths). Each block is a dense float64
+    array for dense adjacency blocks and a `SparseBlock` for scipy sparse ones; both are
+    read as block[rows, cols].
     """
 
-    ts: np.ndarray  # |T| x |S| links T->S
-    it: np.ndarray  # |I| x |T| links I->T
-    dt: np.ndarray  # |D| x |T| paths D->I->T
-    td: np.ndarray  # |T| x |D| paths T->S->D
-    si: np.ndarray  # |S| x |I| paths S->D->I
-    st: np.ndarray  # |S| x |T| paths S->D->I->T
-    ti: np.ndarray  # |T| x |I| paths T->S->D->I
+    ts: np.ndarray | SparseBlock  # |T| x |S| links T->S
+    it: np.ndarray | SparseBlock  # |I| x |T| links I->T
+    dt: np.ndarray | SparseBlock  # |D| x |T| paths D->I->T
+    td: np.ndarray | SparseBlock  # |T| x |D| paths T->S->D
+    si: np.ndarray | SparseBlock  # |S| x |I| paths S->D->I
+    st: np.ndarray | SparseBlock  # |S| x |T| paths S->D->I->T
+    ti: np.ndarray | SparseBlock  # |T| x |I| paths T->S->D->I
 
     @classmethod
     def from_blocks(cls, ts, sd, di, it) -> "LoopBlocks":
         products = (ts, it, di @ it, ts @ sd, sd @ di, sd @ di @ it, ts @ sd @ di)
-        return cls(*(to_dense(m, np.float64) for m in products))
+        block = SparseBlock if sp.issparse(ts) else (lambda m: np.asarray(m, np.float64))
+        return cls(*(block(m) for m in products))
 
     @cached_property
     def targets_of(self) -> dict[NodeType, tuple]:

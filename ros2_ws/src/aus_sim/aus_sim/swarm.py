@@ -201,9 +201,16 @@ class SwarmState:
 
         return self._cached("blocks", compute)
 
-    def dense_blocks(self) -> dict[tuple[int, int], np.ndarray]:
-        """Boolean dense copies of `blocks()`, for neighbour look-ups in previews."""
-        return self._cached("dense", lambda: {k: metrics.to_dense(v, bool) for k, v in self.blocks().items()})
+    def feedback_ends(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per D node (position within D): has it a live S->D link in, a live D->S link out?
+        (What previews need to tell whether a restored link closes an S->D->S chain.)"""
+
+        def compute():
+            b = self.blocks()
+            S, D = int(NodeType.S), int(NodeType.D)
+            return np.asarray(b[(S, D)].sum(axis=0)).ravel() > 0, np.asarray(b[(D, S)].sum(axis=1)).ravel() > 0
+
+        return self._cached("feedback_ends", compute)
 
     def loop_blocks(self) -> metrics.LoopBlocks:
         def compute():
@@ -438,22 +445,20 @@ class SwarmState:
     def _closes_feedback_chain(self, node_type, u_pos, pair, link, taken, row_of, n_rows) -> np.ndarray:
         """Per pair of one type: a restored S->D or D->S link closes an S->D->S chain (P4)."""
         _, p, _, e, _, _ = self._orphan_links()
-        dense = self.dense_blocks()
-        S, D = int(NodeType.S), int(NodeType.D)
-        sd, ds = dense[(S, D)], dense[(D, S)]
+        report_in, feedback_out = self.feedback_ends()
         mine = taken & (row_of[pair] >= 0)
         report, feedback = mine & (e[link] == SD), mine & (e[link] == DS)
         gets_report = np.bincount(row_of[pair[report]], minlength=n_rows) > 0
         gets_feedback = np.bincount(row_of[pair[feedback]], minlength=n_rows) > 0
         if node_type == NodeType.D:  # s -> u -> s' with a restored end
-            has_in = gets_report | sd[:, u_pos].any(axis=0)
-            has_out = gets_feedback | ds[u_pos].any(axis=1)
+            has_in = gets_report | report_in[u_pos]
+            has_out = gets_feedback | feedback_out[u_pos]
             return (gets_report & has_out) | (gets_feedback & has_in)
         if node_type == NodeType.S:  # u -> d -> s' or s' -> d -> u through a restored link
             closes_report = report.copy()
-            closes_report[report] = ds[self.position[p[link[report]]]].any(axis=1)
+            closes_report[report] = feedback_out[self.position[p[link[report]]]]
             closes_feedback = feedback.copy()
-            closes_feedback[feedback] = sd[:, self.position[p[link[feedback]]]].any(axis=0)
+            closes_feedback[feedback] = report_in[self.position[p[link[feedback]]]]
             return np.bincount(row_of[pair[closes_report | closes_feedback]], minlength=n_rows) > 0
         return np.zeros(n_rows, bool)
 
