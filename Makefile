@@ -14,7 +14,7 @@ help:
 	@echo "make bench   env step, policy decisions (and where the learned ones spend them), message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds (~9 min) -> $(OUT)/eval"
 	@echo "make run     the main job: one live episode (aus-run, the shipped student, MA at 50 %), recorded -> $(OUT)/demo-*"
-	@echo "make train   the whole MPGPD-RC pipeline from scratch (GA demonstrations, teacher, student, learned baselines, ablations, evaluation; about 51 min, the learned baselines in a second process) -> $(OUT)/train (remove an earlier one first)"
+	@echo "make train   the whole MPGPD-RC pipeline from scratch (GA demonstrations, teacher, student, learned baselines, ablations, evaluation; about an hour, the learned baselines in a second process) -> $(OUT)/train (remove an earlier one first)"
 	@echo "make train-smoke  the same pipeline on a tiny budget (about 15 s) -> $(OUT)/train-smoke"
 
 $(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py)
