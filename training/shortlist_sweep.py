@@ -8,8 +8,7 @@ the joint decision with the same weights) on every scenario x damage cell of
 training, disjoint from aus-eval's), and writes aus-eval's tables to --out/summary.md:
 R per cell, paired differences against decoding with every node, decision time. The
 recommendation is the smallest size whose mean R is within --tolerance of every-node
-decoding; `AgentConfig.shortlist` (24) was chosen this way, from the student of the run
-before it (`docs/results/learned-185-nodes.md`).
+decoding; `AgentConfig.shortlist` (24) was chosen this way (`docs/results/shortlist-sweep.md`).
 """
 
 from __future__ import annotations
