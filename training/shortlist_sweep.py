@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from cli import parse_args, require_at_least
+from cli import MIN_NODES, parse_args, require_at_least
 
 from aus_policy.evaluate import Job, run_jobs, write_results, write_summary
 from aus_policy.ppo import validation_specs
@@ -45,7 +45,7 @@ class Args:
         if min(self.size_list) < 0:
             raise ValueError(f"--sizes must be 0 (every node) or positive, got {self.sizes!r}")
         require_at_least(self, 1, "validation_seeds", "workers")
-        require_at_least(self, 20, "nodes", why=" (the generator needs every type)")
+        require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
         if self.validation_seeds > len(VALIDATION_SEEDS):
             raise ValueError(f"--validation-seeds must be at most {len(VALIDATION_SEEDS)}, got {self.validation_seeds}")
         if self.tolerance < 0:
