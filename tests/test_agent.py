@@ -459,6 +459,29 @@ def test_sample_frequencies_match_the_probabilities():
     np.testing.assert_allclose(lp[1::2], expected[1][draws[1::2]], atol=1e-6)
 
 
+@pytest.mark.parametrize("sample", [False, True])
+def test_pick_on_raw_logits_chooses_as_the_normalised_distribution(sample):
+    """LearnedPolicy._pick (one graph, unnormalised logits) against ActionLogProbs' mode and
+    sample on the same logits and the same random numbers: ties and a -inf no-op included."""
+    one_graph, start = torch.zeros(1, dtype=torch.long), torch.zeros(1, dtype=torch.long)
+    policy = LearnedPolicy(make_agent(small("student")), sample=sample)
+    rng = np.random.default_rng(0)
+    cases = [(torch.tensor([0.5]), torch.tensor([0.5, 0.5, 0.1])), (torch.tensor([0.0]), torch.tensor([0.2, 0.7, 0.7])),
+             (torch.tensor([float("-inf")]), torch.tensor([-3.0, -3.0]))]  # fmt: skip
+    cases += [(torch.from_numpy(rng.normal(size=1)).float(), torch.from_numpy(rng.normal(size=40)).float()) for _ in range(50)]
+    picked, expected = [], []
+    for noop, logits in cases:
+        state = torch.Generator().manual_seed(11)
+        policy.generator = torch.Generator().manual_seed(11)
+        picked.append(policy._pick(noop, logits))
+        dist = normalise(noop, logits, one_graph.expand(len(logits)), start)
+        expected.append(int((dist.sample(state) if sample else dist.mode())[0]))
+    assert picked == expected
+    if not sample:
+        assert picked[:3] == [0, 2, 1]  # the first of equal maxima; the no-op wins its ties
+    assert len(set(picked)) > 5  # the random cases do not all pick one index
+
+
 # ----- checkpoints and the registry -----------------------------------------------------------
 @pytest.fixture(scope="module")
 def student_checkpoint(tmp_path_factory):

@@ -486,6 +486,15 @@ class LearnedPolicy:
     def _choose(self, log_probs: ActionLogProbs) -> torch.Tensor:
         return log_probs.sample(self.generator) if self.sample else log_probs.mode()
 
+    def _pick(self, noop: torch.Tensor, logits: torch.Tensor) -> int:
+        """`_choose` for one graph on unnormalised logits: 0 the no-op (1,), i >= 1 the i-th
+        of `logits`. The argmax (plus Gumbel noise when sampling, drawn as `sample` draws it)
+        needs no normalisation, which is most of the cost on a few hundred candidates."""
+        scores = torch.cat([noop, logits])
+        if self.sample:
+            scores = scores - torch.empty(len(scores)).exponential_(generator=self.generator).log()
+        return int(scores.argmax())  # ties: the first, as in `mode`
+
     def _act_factored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> Action:
         """Choose v among the nodes with a feasible pair (or the no-op), then list, preview
         and score only v's candidates: the full pair list is never built."""
@@ -494,10 +503,7 @@ class LearnedPolicy:
         if len(nodes) == 0:
             return None
         one_graph = torch.zeros(len(z), dtype=torch.long)
-        start = torch.zeros(1, dtype=torch.long)
-        noop = agent.pairs.noop(context).squeeze(-1)
-        stage_one = normalise(noop, agent.node_logits(z, context, one_graph, nodes, repair), one_graph[: len(nodes)], start)
-        index = int(self._choose(stage_one)[0])
+        index = self._pick(agent.pairs.noop(context).squeeze(-1), agent.node_logits(z, context, one_graph, nodes, repair))
         if index == 0:
             return None
         return self._act_among(state, z, context, nodes[index - 1 : index].numpy(), noop=None)
@@ -518,10 +524,8 @@ class LearnedPolicy:
         no-op when its logit `noop` is given."""
         pv, pu = state.feasible().pairs(nodes)
         features, _, _ = preview_features(state, pv, pu)
-        logits = self.agent.pairs.pair_logits(z, context.expand(len(z), -1), torch.from_numpy(pv), torch.from_numpy(pu), torch.from_numpy(features))
-        noop = logits.new_full((1,), float("-inf")) if noop is None else noop
-        one_graph = torch.zeros(len(pu), dtype=torch.long)
-        choice = int(self._choose(normalise(noop, logits, one_graph, torch.zeros(1, dtype=torch.long)))[0])
+        logits = self.agent.pairs.pair_logits(z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), torch.from_numpy(features))
+        choice = self._pick(logits.new_full((1,), float("-inf")) if noop is None else noop, logits)
         return None if choice == 0 else (int(pv[choice - 1]), int(pu[choice - 1]))
 
 
