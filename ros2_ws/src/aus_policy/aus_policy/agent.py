@@ -466,7 +466,7 @@ class LearnedPolicy:
             return self._act_shortlist(state, z, context, batch.repair)
         log_probs = agent.log_probs(batch, z, context)
         self._last = (obs, log_probs, out, context)
-        index = int(self._choose(log_probs)[0])
+        index = self._pick(log_probs.noop, log_probs.pairs)  # one graph: (1,) and (M,)
         return None if index == 0 else (int(obs.pv[index - 1]), int(obs.pu[index - 1]))
 
     @property
@@ -483,13 +483,11 @@ class LearnedPolicy:
         value = float(self.agent.value(context)[0])
         return teacher_step(episode, step, stamp_ns, log_probs.probs_of(0), obs, out.path_states[0], out.beta[0], value, self.name)
 
-    def _choose(self, log_probs: ActionLogProbs) -> torch.Tensor:
-        return log_probs.sample(self.generator) if self.sample else log_probs.mode()
-
     def _pick(self, noop: torch.Tensor, logits: torch.Tensor) -> int:
-        """`_choose` for one graph on unnormalised logits: 0 the no-op (1,), i >= 1 the i-th
-        of `logits`. The argmax (plus Gumbel noise when sampling, drawn as `sample` draws it)
-        needs no normalisation: about 0.3 ms less per decision at 185 nodes."""
+        """The candidate index of one graph's decision: 0 the no-op (`noop`, (1,)), i >= 1 the
+        i-th of `logits`; `ActionLogProbs.mode` or `.sample` (the same Gumbel draws) of their
+        distribution. Log-probabilities or raw logits give the same choice (up to float
+        ties), and raw logits skip the normalisation: about 0.3 ms per decision at 185 nodes."""
         scores = torch.cat([noop, logits])
         if self.sample:
             scores = scores - torch.empty(len(scores)).exponential_(generator=self.generator).log()
