@@ -104,7 +104,12 @@ def test_paired_differences_against_a_chosen_reference(tmp_path):
     section = (tmp_path / "summary.md").read_text().split("## Paired per-seed differences")[1].split("##")[0]
     assert "Reference: **sr** (--reference)" in section
     rn_row = next(line for line in section.splitlines() if line.startswith("| rn |"))
-    assert f"{sum(delta) / len(delta):+.3f} ± " in rn_row
+    mean = sum(delta) / len(delta)
+    std = (sum((d - mean) ** 2 for d in delta) / (len(delta) - 1)) ** 0.5
+    assert f"| {mean:+.4f} ± {std / len(delta) ** 0.5:.4f} | {std:.4f} |" in rn_row
+    relative = (tmp_path / "summary.md").read_text().split("## The reference's mean R relative")[1].split("##")[0]
+    r_mean = {p: sum(float(r["R"]) for r in rows if r["policy"] == p) / 2 for p in ("sr", "rn")}
+    assert f"| rn | {100 * (r_mean['sr'] / r_mean['rn'] - 1):+.1f} % |" in relative
     with pytest.raises(SystemExit):
         evaluate.main([*TINY, "--reference", "greedy", "--out", str(tmp_path)])
 
@@ -203,7 +208,7 @@ def test_help_runs_as_a_command():
     done = subprocess.run([str(AUS_EVAL), "--help"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     for option in ("--policies", "--scenarios", "--damage", "--seeds", "--seed-start", "--nodes", "--topology",
-                   "--horizon", "--ga-population", "--ga-generations", "--workers", "--out"):  # fmt: skip
+                   "--horizon", "--ga-population", "--ga-generations", "--workers", "--out", "--merge"):  # fmt: skip
         assert option in done.stdout
     assert "EVAL_SEED_START+k" in done.stdout and "0..999999" in done.stdout
 
@@ -220,3 +225,109 @@ def test_topology_without_loops_is_refused_up_front(tmp_path, capsys):
         main(["--policies", "sr", "--topology", str(path), "--seeds", "1", "--out", str(tmp_path / "out")])
     assert exit_info.value.code == 2
     assert "no operation loop" in capsys.readouterr().err
+
+
+def test_in_process_episodes_use_one_torch_thread_and_restore_it(monkeypatch, tmp_path):
+    """--workers 1 decides with one torch thread, as worker processes do, and leaves the
+    caller's setting as it was."""
+    import torch
+
+    seen = []
+
+    class CountsThreads(_Scripted):
+        def act(self, state):
+            seen.append(torch.get_num_threads())
+            return None
+
+    monkeypatch.setattr(evaluate, "make_policy", lambda name, **kw: CountsThreads(name))
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        assert evaluate.main(["--policies", "sr", *TINY[2:], "--workers", "1", "--out", str(tmp_path)]) == 0
+        assert set(seen) == {1} and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_merge_of_one_run_reproduces_its_outputs(tiny_run, tmp_path):
+    out, _, _ = tiny_run
+    assert evaluate.main(["--merge", str(out), "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "results.csv").read_text() == (out / "results.csv").read_text()
+    assert (tmp_path / "traces.csv").read_text() == (out / "traces.csv").read_text()
+    original, merged = ((d / "summary.md").read_text() for d in (out, tmp_path))
+    assert merged.split("## Resilience R")[1] == original.split("## Resilience R")[1]
+    assert f"from {out}: 4 episodes; its command: `aus-eval --policies sr,rn" in merged
+    assert (tmp_path / "curves.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_merge_replaces_the_episodes_of_a_rerun(tiny_run, tmp_path):
+    """A later run's episode replaces the earlier one with the same policy, cell and seed;
+    the grid order of the first run is kept and the others' rows follow."""
+    out, _, _ = tiny_run
+    rerun = tmp_path / "rerun"
+    assert evaluate.main(["--policies", "rn,mdn", *TINY[2:], "--workers", "1", "--out", str(rerun)]) == 0
+    rows = read_csv(rerun / "results.csv")
+    rows[0]["R"] = "0.123456"  # as if rn had changed
+    with open(rerun / "results.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, REQUIRED_COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+    merged_dir = tmp_path / "merged"
+    assert evaluate.main(["--merge", f"{out},{rerun}", "--reference", "sr", "--out", str(merged_dir)]) == 0
+    merged = read_csv(merged_dir / "results.csv")
+    assert [(r["policy"], r["seed"]) for r in merged] == [
+        ("sr", "1000000"), ("sr", "1000001"), ("rn", "1000000"), ("rn", "1000001"), ("mdn", "1000000"), ("mdn", "1000001"),
+    ]  # fmt: skip
+    assert merged[2]["R"] == "0.123456" and merged[3] == rows[1]
+    summary = (merged_dir / "summary.md").read_text()
+    assert f"from {rerun}: 4 episodes, replacing 2 of the runs before" in summary
+    assert "Reference: **sr** (--reference)" in summary
+
+
+def test_merge_keeps_failed_episodes(monkeypatch, tmp_path):
+    monkeypatch.setattr(evaluate, "make_policy", lambda name, **kw: _Scripted(name, 2))
+    assert evaluate.main(["--policies", "boom", *TINY[2:], "--workers", "1", "--out", str(tmp_path / "run")]) == 1
+    assert evaluate.main(["--merge", str(tmp_path / "run"), "--out", str(tmp_path / "merged")]) == 1
+    assert (tmp_path / "merged" / "results.csv").read_text() == (tmp_path / "run" / "results.csv").read_text()
+
+
+def _truncate_results(run: Path, tmp_path: Path) -> str:
+    copy = tmp_path / "truncated"
+    copy.mkdir()
+    (copy / "traces.csv").write_text((run / "traces.csv").read_text())
+    text = (run / "results.csv").read_text()
+    (copy / "results.csv").write_text(text[: len(text) - 40])  # the last row cut short
+    return str(copy)
+
+
+def _lose_a_trace_point(run: Path, tmp_path: Path) -> str:
+    copy = tmp_path / "short-trace"
+    copy.mkdir()
+    (copy / "results.csv").write_text((run / "results.csv").read_text())
+    (copy / "traces.csv").write_text("".join((run / "traces.csv").read_text().splitlines(keepends=True)[:-1]))
+    return str(copy)
+
+
+@pytest.mark.parametrize(
+    "make_args, message",
+    [
+        (lambda run, tmp: ["--merge", run, "--seeds", "3"], "--seeds cannot be used with it"),
+        (lambda run, tmp: ["--merge", run, "--out", run], "would replace its results"),
+        (lambda run, tmp: ["--merge", str(tmp / "nowhere")], "cannot read"),
+        (lambda run, tmp: ["--merge", run, "--reference", "greedy"], "not a policy of the merged runs (sr, rn)"),
+        (lambda run, tmp: ["--merge", _truncate_results(Path(run), tmp)], "results.csv line 5: expected 17 fields"),
+        (lambda run, tmp: ["--merge", _lose_a_trace_point(Path(run), tmp)], "50 points for rn MA-50 seed 1000001, which ran 50 steps"),
+    ],
+)
+def test_merge_refuses_bad_input_with_one_line(tiny_run, make_args, message, tmp_path, capsys):
+    run = str(tiny_run[0])
+    args = make_args(run, tmp_path)
+    if "--out" not in args:
+        args += ["--out", str(tmp_path / "out")]
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate.main(args)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("aus-eval: error: ") and err.count("\n") == 1 and message in err, err
+    assert not (tmp_path / "out" / "results.csv").exists()
+    assert (tiny_run[0] / "results.csv").exists()

@@ -7,9 +7,13 @@ processes. Outputs in `--out`:
 - results.csv: one row per episode (R, R_auc, restoration, action counts, timing, error),
   in grid order (policy as given, then scenario, damage, seed) whatever the worker count;
 - traces.csv: f_t and f_t / f_0 for every step of every episode (long format);
-- summary.md: mean +- std tables per policy and scenario-damage cell, timing, and paired
-  per-seed differences against the best policy (R is bimodal, SPEC 2.5);
+- summary.md: mean +- std tables per policy and scenario-damage cell, timing, paired
+  per-seed differences against the reference (default the best policy; R is bimodal,
+  SPEC 2.5) with their standard errors, and the reference's R relative to each policy;
 - curves.png: mean f_t / f_0 over time per policy for the first cell.
+
+`--merge` writes the same outputs from earlier runs' results.csv and traces.csv (one
+policy rerun after a change, say) without running an episode.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import sys
 import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from itertools import product
@@ -121,7 +126,8 @@ def run_jobs(jobs: Sequence[Job], workers: int) -> list[dict]:
 def _completed(jobs: Sequence[Job], workers: int) -> Iterator[tuple[int, dict]]:
     """(job index, row) as episodes finish; in-process when workers == 1."""
     if workers == 1:
-        yield from enumerate(map(run_episode, jobs))
+        with _one_torch_thread_here():
+            yield from enumerate(map(run_episode, jobs))
         return
     pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), initializer=_one_torch_thread)
     try:
@@ -136,6 +142,21 @@ def _one_torch_thread() -> None:
     """Worker processes already run in parallel: one torch thread each (when torch is in use)."""
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
+
+
+@contextmanager
+def _one_torch_thread_here() -> Iterator[None]:
+    """Episodes run in this process use one torch thread too, as workers do; restored afterwards."""
+    torch = sys.modules.get("torch")  # imported by make_policy for learned policies only
+    if torch is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def policy_labels(names: Sequence[str]) -> dict[str, str]:
@@ -167,6 +188,80 @@ def write_traces(path: Path, rows: list[dict]) -> None:
             for t, value in enumerate(trace):
                 ratio = value / trace[0] if trace[0] > 0 else ""
                 writer.writerow([*(row[k] for k in KEY_COLUMNS), t, value, ratio])
+
+
+def _flag(text: str) -> bool:
+    if text not in ("True", "False"):
+        raise ValueError(f"expected True or False, got {text!r}")
+    return text == "True"
+
+
+_PARSERS = {  # results.csv column -> its type in run_episode's rows ("" stays "": a failed episode)
+    "damage": float, "seed": int, "R": float, "R_auc": float, "f0": float, "fmin": float, "restored": _flag,
+    "t_restored": int, "steps": int, "applied": int, "rejected": int, "noops": int, "act_ms": float, "plan_s": float,
+}  # fmt: skip
+
+
+def _typed(path: Path, line: int, record: dict, columns: Sequence[str]) -> dict:
+    if None in record or None in record.values():
+        raise UsageError(f"{path} line {line}: expected {len(columns)} fields (a truncated or edited file?)")
+    row = {}
+    for column in columns:
+        text, parse = record[column], _PARSERS.get(column, str)
+        try:
+            row[column] = parse(text) if text != "" or column in KEY_COLUMNS else ""
+        except ValueError as exc:
+            raise UsageError(f"{path} line {line}: column {column}: {exc}") from None
+    return row
+
+
+def _read_csv(path: Path, columns: Sequence[str]) -> Iterator[dict]:
+    """Typed rows of an aus-eval CSV; UsageError naming the file and line of anything else."""
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            missing = [c for c in columns if c not in (reader.fieldnames or [])]
+            if missing:
+                raise UsageError(f"{path}: not an aus-eval file (no column {', '.join(missing)})")
+            for record in reader:
+                yield _typed(path, reader.line_num, record, columns)
+    except OSError as exc:
+        raise UsageError(f"cannot read {path}: {exc.strerror or exc}") from None
+
+
+def read_run(directory: Path) -> list[dict]:
+    """An earlier run's results.csv rows, typed as `run_episode` returns them, each with its
+    trace from traces.csv."""
+    traces: dict[tuple, list[float]] = {}
+    for point in _read_csv(directory / "traces.csv", (*KEY_COLUMNS, "t", "f")):
+        f = point["f"]  # written as the episode's trace holds it, an int or a float
+        traces.setdefault(tuple(point[k] for k in KEY_COLUMNS), []).append(int(f) if f.lstrip("-").isdigit() else float(f))
+    rows = list(_read_csv(directory / "results.csv", COLUMNS))
+    for row in rows:
+        row["trace"] = traces.get(tuple(row[k] for k in KEY_COLUMNS), [])
+        if len(row["trace"]) != (row["steps"] + 1 if row["steps"] != "" else 0):
+            episode = f"{row['policy']} {cell_label(row['scenario'], row['damage'])} seed {row['seed']}"
+            raise UsageError(f"{directory / 'traces.csv'}: {len(row['trace'])} points for {episode}, which ran {row['steps']} steps")
+    return rows
+
+
+def merge_runs(directories: Sequence[Path]) -> tuple[list[dict], list[str]]:
+    """The rows of several runs, a later run's episode replacing an earlier one with the same
+    policy, scenario, damage and seed; and a context line per run (with its command)."""
+    merged: dict[tuple, dict] = {}
+    context = []
+    for directory in directories:
+        rows = read_run(directory)
+        keys = [tuple(row[k] for k in KEY_COLUMNS) for row in rows]
+        replaced = sum(1 for key in keys if key in merged)
+        merged.update(zip(keys, rows))
+        summary = directory / "summary.md"
+        commands = [line[2:] for line in summary.read_text().splitlines() if line.startswith("- command: ")] if summary.exists() else []
+        context.append(
+            f"from {directory}: {len(rows)} episodes" + (f", replacing {replaced} of the runs before" if replaced else "")
+            + (f"; its {commands[0]}" if commands else "")
+        )
+    return list(merged.values()), context
 
 
 def _ok(rows: list[dict]) -> list[dict]:
@@ -238,37 +333,73 @@ def _timing_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _paired_table(rows: list[dict], reference: str | None = None) -> str:
-    """Per-seed R differences of every policy against `reference` (default: the best mean R)."""
-    policies, cells = _grid(rows)
+def _paired(rows: list[dict], reference: str | None) -> tuple[str, str, dict[str, dict[tuple, tuple[float, float]]]] | None:
+    """(reference, why it is the reference, {policy: {(scenario, damage, seed): (R(policy), R(reference))}})
+    over the episodes both played; the reference defaults to the best mean R. None: no episodes."""
+    policies, _ = _grid(rows)
     r_of = {(r["policy"], r["scenario"], r["damage"], r["seed"]): float(r["R"]) for r in _ok(rows)}
     means = {p: np.mean([v for k, v in r_of.items() if k[0] == p]) for p in policies if any(k[0] == p for k in r_of)}
     if not means:
-        return "No successful episodes."
+        return None
     best = reference if reference in means else max(means, key=means.get)
-    why = "--reference" if best == reference else "best mean R"
+    pairs = {
+        p: {k[1:]: (v, r_of[(best, *k[1:])]) for k, v in r_of.items() if k[0] == p and (best, *k[1:]) in r_of}
+        for p in policies
+        if p != best
+    }
+    return best, "--reference" if best == reference else "best mean R", pairs
+
+
+def _paired_table(rows: list[dict], reference: str | None = None) -> str:
+    """Per-seed R differences of every policy against `reference` (default: the best mean R),
+    with the standard error of their mean."""
+    paired = _paired(rows, reference)
+    if paired is None:
+        return "No successful episodes."
+    best, why, pairs = paired
+    _, cells = _grid(rows)
     lines = [
-        f"Reference: **{best}** ({why}). ΔR = R(policy) − R({best}) on the same topology, attack and seed.",
+        f"Reference: **{best}** ({why}). ΔR = R(policy) − R({best}) on the same topology, attack and seed; "
+        "± the standard error of the mean ΔR (std / sqrt(episodes)).",
         "",
-        "| policy | mean ΔR ± std | episodes better / tied / worse | cells won |",
-        "|---|---|---|---|",
+        "| policy | mean ΔR ± s.e. | std ΔR | episodes better / tied / worse | cells won |",
+        "|---|---|---|---|---|",
     ]
-    for p in policies:
-        if p == best:
+    for p, mine in pairs.items():
+        if not mine:
+            lines.append(f"| {p} | — | — | — | — |")
             continue
-        pairs = {k[1:]: v - r_of[(best, *k[1:])] for k, v in r_of.items() if k[0] == p and (best, *k[1:]) in r_of}
-        if not pairs:
-            lines.append(f"| {p} | — | — | — |")
-            continue
-        diffs = np.array(list(pairs.values()))
+        diffs = np.array([r - ref for r, ref in mine.values()])
         spread = float(np.std(diffs, ddof=1)) if len(diffs) > 1 else 0.0
         better, worse = int(np.sum(diffs > _TIE)), int(np.sum(diffs < -_TIE))
-        cell_means = [np.mean([d for k, d in pairs.items() if k[:2] == cell]) for cell in cells if any(k[:2] == cell for k in pairs)]
+        cell_means = [np.mean([r - ref for k, (r, ref) in mine.items() if k[:2] == cell]) for cell in cells if any(k[:2] == cell for k in mine)]
         won = sum(1 for m in cell_means if m > _TIE)
         lines.append(
-            f"| {p} | {np.mean(diffs):+.3f} ± {spread:.3f} | {better} / {len(diffs) - better - worse} / {worse} "
-            f"| {won} / {len(cell_means)} |"
+            f"| {p} | {np.mean(diffs):+.4f} ± {spread / np.sqrt(len(diffs)):.4f} | {spread:.4f} "
+            f"| {better} / {len(diffs) - better - worse} / {worse} | {won} / {len(cell_means)} |"
         )
+    return "\n".join(lines)
+
+
+def _relative_table(rows: list[dict], reference: str | None = None) -> str:
+    """Per cell, the reference's mean R relative to each policy's, R(reference) / R(policy) − 1,
+    over the episodes both played (the form of "within 3 % of Greedy")."""
+    paired = _paired(rows, reference)
+    if paired is None:
+        return "No successful episodes."
+    best, _, pairs = paired
+    _, cells = _grid(rows)
+    lines = [
+        f"| {best} relative to | " + " | ".join([cell_label(*cell) for cell in cells] + ["all"]) + " |",
+        "|---" * (len(cells) + 2) + "|",
+    ]
+    for p, mine in pairs.items():
+        entries = []
+        for cell in [*cells, None]:
+            values = np.array([v for k, v in mine.items() if cell in (None, k[:2])]).reshape(-1, 2)
+            policy_mean, reference_mean = values.mean(axis=0) if len(values) else (0.0, 0.0)
+            entries.append(f"{100 * (reference_mean / policy_mean - 1):+.1f} %" if policy_mean > 0 else "—")
+        lines.append(f"| {p} | " + " | ".join(entries) + " |")
     return "\n".join(lines)
 
 
@@ -288,6 +419,8 @@ def write_summary(path: Path, rows: list[dict], context: list[str], reference: s
         "## Paired per-seed differences in R",
         _paired_table(rows, reference),
         "R is bimodal (its factors switch at f_b), so compare the paired counts, not only the means.",
+        "## The reference's mean R relative to each policy, per cell (R(reference) / R(policy) − 1, paired episodes)",
+        _relative_table(rows, reference),
         "## Decision time (median wall time of one `act` call, ms) and planning time (s)",
         _timing_table(rows),
     ]
@@ -295,7 +428,7 @@ def write_summary(path: Path, rows: list[dict], context: list[str], reference: s
     return r_table
 
 
-def plot_curves(path: Path, rows: list[dict], horizon: int) -> None:
+def plot_curves(path: Path, rows: list[dict]) -> None:
     """Mean f_t / f_0 over time per policy, for the first scenario-damage cell."""
     import matplotlib
 
@@ -314,6 +447,7 @@ def plot_curves(path: Path, rows: list[dict], horizon: int) -> None:
     baseline = metrics.BASELINE_RATIO
     ax.axhline(baseline, color="0.3", linestyle="--", linewidth=1.2, label=f"$f_b = {baseline:g}\\, f_0$")
     ax.axvspan(FIRST_ATTACK_STEP, LAST_ATTACK_STEP, color="0.9", zorder=0, label="attack steps")
+    horizon = max(len(r["trace"]) for r in rows) - 1
     ax.set(xlim=(0, horizon), ylim=(0, 1.05), xlabel="step $t$", ylabel="mean $f_t / f_0$")
     ax.set_title(f"{cell_label(*cell)}: mean performance over {n_seeds} seeds")
     ax.grid(alpha=0.3)
@@ -392,6 +526,10 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"parallel worker processes; 1 runs in this process (default: {os.cpu_count() or 1}, the number of CPUs)")
     add("--out", type=Path, default=Path("runs/eval"), metavar="DIR",
         help="output directory, created if needed (default: runs/eval)")
+    add("--merge", type=_names, metavar="DIRS",
+        help="run nothing: combine the results of earlier runs (comma-separated --out directories) into one set of "
+        "outputs in --out; a later run's episode replaces an earlier one with the same policy, cell and seed "
+        "(e.g. one policy rerun after a change). Takes --reference; the other run options are refused")
     return parser
 
 
@@ -447,6 +585,32 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
     ]
 
 
+RUN_OPTIONS = ("policies", "scenarios", "damage", "seeds", "seed_start", "nodes", "topology", "horizon",
+               "ga_population", "ga_generations", "workers")  # fmt: skip
+
+
+def plan_merge(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[list[dict], list[str], str | None]:
+    """Validate a --merge (raising UsageError) and read its runs: (rows, context lines, reference label)."""
+    given = [f"--{name.replace('_', '-')}" for name in RUN_OPTIONS if getattr(args, name) != parser.get_default(name)]
+    if given:
+        raise UsageError(f"--merge runs no episodes: {', '.join(given)} cannot be used with it")
+    directories = [Path(d) for d in args.merge]
+    if args.out.resolve() in {d.resolve() for d in directories}:
+        raise UsageError(f"--out {args.out} is one of the --merge runs: writing there would replace its results")
+    rows, context = merge_runs(directories)
+    labels = list(dict.fromkeys(row["policy"] for row in rows))
+    reference = None
+    if args.reference is not None:
+        reference = args.reference if args.reference in labels else policy_labels([args.reference])[args.reference]
+        if reference not in labels:
+            raise UsageError(f"--reference {args.reference!r} is not a policy of the merged runs ({', '.join(labels)})")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"cannot create --out {args.out}: {exc}") from None
+    return rows, context, reference
+
+
 def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict]) -> list[str]:
     """The context lines on top of summary.md."""
     first, last = args.seed_start, args.seed_start + args.seeds - 1
@@ -470,19 +634,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        jobs = plan_jobs(args)
+        if args.merge:
+            rows, runs, reference = plan_merge(args, parser)
+            context = [f"command: `{shlex.join([PROG, *argv])}` (no episodes run)", *runs, f"episodes: {len(rows)}"]
+        else:
+            jobs = plan_jobs(args)
+            reference = policy_labels(args.policies).get(args.reference)
     except UsageError as exc:
         parser.error(str(exc))
-    try:
-        rows = run_jobs(jobs, args.workers)
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+    if not args.merge:
+        try:
+            rows = run_jobs(jobs, args.workers)
+        except KeyboardInterrupt:
+            print(f"{PROG}: interrupted", file=sys.stderr)
+            return 130
+        context = describe_run(args, argv, rows)
     out = args.out
     write_results(out / "results.csv", rows)
     write_traces(out / "traces.csv", rows)
-    r_table = write_summary(out / "summary.md", rows, describe_run(args, argv, rows), policy_labels(args.policies).get(args.reference))
-    plot_curves(out / "curves.png", rows, args.horizon)
+    r_table = write_summary(out / "summary.md", rows, context, reference)
+    plot_curves(out / "curves.png", rows)
     print(f"wrote {out}/results.csv ({len(rows)} episodes), traces.csv, summary.md, curves.png")
     print(r_table)
     failed = [row for row in rows if row["error"]]
