@@ -31,6 +31,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from itertools import product
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from tqdm import tqdm
@@ -333,10 +334,18 @@ def _timing_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _paired(rows: list[dict], reference: str | None) -> tuple[str, str, dict[str, dict[tuple, tuple[float, float]]]] | None:
-    """(reference, why it is the reference, {policy: {(scenario, damage, seed): (R(policy), R(reference))}})
-    over the episodes both played; the reference defaults to the best mean R. None: no episodes."""
-    policies, _ = _grid(rows)
+class Paired(NamedTuple):
+    """Every policy's episodes next to the reference's: {policy: {(scenario, damage, seed): (R, R(reference))}}."""
+
+    reference: str
+    why: str  # why it is the reference
+    pairs: dict[str, dict[tuple, tuple[float, float]]]
+    cells: list[tuple[str, float]]
+
+
+def _paired(rows: list[dict], reference: str | None) -> Paired | None:
+    """The episodes every policy and `reference` (default: the best mean R) both played; None: no episodes."""
+    policies, cells = _grid(rows)
     r_of = {(r["policy"], r["scenario"], r["damage"], r["seed"]): float(r["R"]) for r in _ok(rows)}
     means = {p: np.mean([v for k, v in r_of.items() if k[0] == p]) for p in policies if any(k[0] == p for k in r_of)}
     if not means:
@@ -347,32 +356,27 @@ def _paired(rows: list[dict], reference: str | None) -> tuple[str, str, dict[str
         for p in policies
         if p != best
     }
-    return best, "--reference" if best == reference else "best mean R", pairs
+    return Paired(best, "--reference" if best == reference else "best mean R", pairs, cells)
 
 
-def _paired_table(rows: list[dict], reference: str | None = None) -> str:
-    """Per-seed R differences of every policy against `reference` (default: the best mean R),
-    with the standard error of their mean."""
-    paired = _paired(rows, reference)
-    if paired is None:
-        return "No successful episodes."
-    best, why, pairs = paired
-    _, cells = _grid(rows)
+def _paired_table(paired: Paired) -> str:
+    """Per-seed R differences of every policy against the reference, with the standard error of their mean."""
+    best = paired.reference
     lines = [
-        f"Reference: **{best}** ({why}). ΔR = R(policy) − R({best}) on the same topology, attack and seed; "
+        f"Reference: **{best}** ({paired.why}). ΔR = R(policy) − R({best}) on the same topology, attack and seed; "
         "± the standard error of the mean ΔR (std / sqrt(episodes)).",
         "",
         "| policy | mean ΔR ± s.e. | std ΔR | episodes better / tied / worse | cells won |",
         "|---|---|---|---|---|",
     ]
-    for p, mine in pairs.items():
+    for p, mine in paired.pairs.items():
         if not mine:
             lines.append(f"| {p} | — | — | — | — |")
             continue
         diffs = np.array([r - ref for r, ref in mine.values()])
         spread = float(np.std(diffs, ddof=1)) if len(diffs) > 1 else 0.0
         better, worse = int(np.sum(diffs > _TIE)), int(np.sum(diffs < -_TIE))
-        cell_means = [np.mean([r - ref for k, (r, ref) in mine.items() if k[:2] == cell]) for cell in cells if any(k[:2] == cell for k in mine)]
+        cell_means = [np.mean([r - ref for k, (r, ref) in mine.items() if k[:2] == cell]) for cell in paired.cells if any(k[:2] == cell for k in mine)]
         won = sum(1 for m in cell_means if m > _TIE)
         lines.append(
             f"| {p} | {np.mean(diffs):+.4f} ± {spread / np.sqrt(len(diffs)):.4f} | {spread:.4f} "
@@ -381,19 +385,15 @@ def _paired_table(rows: list[dict], reference: str | None = None) -> str:
     return "\n".join(lines)
 
 
-def _relative_table(rows: list[dict], reference: str | None = None) -> str:
+def _relative_table(paired: Paired) -> str:
     """Per cell, the reference's mean R relative to each policy's, R(reference) / R(policy) − 1,
     over the episodes both played (the form of "within 3 % of Greedy")."""
-    paired = _paired(rows, reference)
-    if paired is None:
-        return "No successful episodes."
-    best, _, pairs = paired
-    _, cells = _grid(rows)
+    cells = paired.cells
     lines = [
-        f"| {best} relative to | " + " | ".join([cell_label(*cell) for cell in cells] + ["all"]) + " |",
+        f"| {paired.reference} relative to | " + " | ".join([cell_label(*cell) for cell in cells] + ["all"]) + " |",
         "|---" * (len(cells) + 2) + "|",
     ]
-    for p, mine in pairs.items():
+    for p, mine in paired.pairs.items():
         entries = []
         for cell in [*cells, None]:
             values = np.array([v for k, v in mine.items() if cell in (None, k[:2])]).reshape(-1, 2)
@@ -407,6 +407,7 @@ def write_summary(path: Path, rows: list[dict], context: list[str], reference: s
     """Write summary.md (with `context` lines on top; paired differences against `reference`,
     default the best policy); return its R table, for the terminal."""
     r_table = _table(rows, "R", _mean_std)
+    paired = _paired(rows, reference)
     sections = [
         "# aus-eval summary",
         "\n".join(f"- {line}" for line in context),
@@ -417,10 +418,10 @@ def write_summary(path: Path, rows: list[dict], context: list[str], reference: s
         "## Restoration rate (share of episodes reaching f_b)",
         _table(rows, "restored", _percent),
         "## Paired per-seed differences in R",
-        _paired_table(rows, reference),
+        _paired_table(paired) if paired else "No successful episodes.",
         "R is bimodal (its factors switch at f_b), so compare the paired counts, not only the means.",
         "## The reference's mean R relative to each policy, per cell (R(reference) / R(policy) − 1, paired episodes)",
-        _relative_table(rows, reference),
+        _relative_table(paired) if paired else "No successful episodes.",
         "## Decision time (median wall time of one `act` call, ms) and planning time (s)",
         _timing_table(rows),
     ]
