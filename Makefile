@@ -6,13 +6,14 @@ STAMP := $(VENV)/.installed
 PACKAGES := ros2_ws/src/aus_sim ros2_ws/src/aus_policy ros2_ws/src/aus_msgs_py
 OUT ?= runs
 
-.PHONY: setup test test-fast bench run eval train train-smoke clean help
+.PHONY: setup test test-fast bench run eval eval-learned train train-smoke clean help
 
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
 	@echo "make test    set up if needed, then run the whole test suite (the CI gate)"
 	@echo "make bench   env step, policy decisions (and where the learned ones spend them), message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds (~9 min) -> $(OUT)/eval"
+	@echo "make eval-learned  the shipped learned policies (models/: student, teacher, CGPPO, EGCN) and every baseline, the same grid, paired against the student (~4 min) -> $(OUT)/eval-learned"
 	@echo "make run     the main job: one live episode (aus-run, the shipped student, MA at 50 %), recorded -> $(OUT)/demo-*"
 	@echo "make train   the whole MPGPD-RC pipeline from scratch (GA demonstrations, teacher, student, learned baselines, ablations, evaluation; about an hour, the learned baselines in a second process) -> $(OUT)/train (remove an earlier one first)"
 	@echo "make train-smoke  the same pipeline on a tiny budget (about 15 s) -> $(OUT)/train-smoke"
@@ -42,6 +43,12 @@ bench: $(STAMP)
 
 eval: $(STAMP)
 	$(BIN)/aus-eval --policies sr,rn,mdn,greedy,kcom,ga --scenarios SA,DA,IA,MA --damage 0.25,0.5,0.75 --seeds 10 --out $(OUT)/eval
+
+# The issue-4 comparison from the shipped checkpoints, without training (they are one `make
+# train`'s: models/*.ckpt are its student, teacher, cgppo and egcn best.ckpt).
+LEARNED := student:models/student.ckpt,teacher:models/teacher.ckpt,cgppo:models/cgppo.ckpt,egcn:models/egcn.ckpt
+eval-learned: $(STAMP)
+	$(BIN)/aus-eval --policies $(LEARNED),sr,rn,mdn,greedy,kcom,ga --seeds 10 --reference student --out $(OUT)/eval-learned
 
 train: $(STAMP)
 	$(BIN)/python training/pipeline.py --budget full --seed 1 --out $(OUT)/train

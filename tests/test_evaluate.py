@@ -114,6 +114,15 @@ def test_paired_differences_against_a_chosen_reference(tmp_path):
         evaluate.main([*TINY, "--reference", "greedy", "--out", str(tmp_path)])
 
 
+def test_a_reference_is_named_as_in_policies_or_by_its_label():
+    labels = evaluate.policy_labels(["student:a.ckpt", "greedy"])
+    assert evaluate.reference_label("student:a.ckpt", labels) == "student"
+    assert evaluate.reference_label("student", labels) == "student"
+    assert evaluate.reference_label(None, labels) is None
+    with pytest.raises(evaluate.UsageError, match=r"'student:b.ckpt' is not one of the policies \(student, greedy\)"):
+        evaluate.reference_label("student:b.ckpt", labels)
+
+
 def test_curves_png_is_written(tiny_run):
     out, _, _ = tiny_run
     assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -300,6 +309,14 @@ def _truncate_results(run: Path, tmp_path: Path) -> str:
     return str(copy)
 
 
+def _only_headers(run: Path, tmp_path: Path) -> str:
+    copy = tmp_path / "empty"
+    copy.mkdir()
+    for name in ("results.csv", "traces.csv"):
+        (copy / name).write_text((run / name).read_text().splitlines(keepends=True)[0])
+    return str(copy)
+
+
 def _lose_a_trace_point(run: Path, tmp_path: Path) -> str:
     copy = tmp_path / "short-trace"
     copy.mkdir()
@@ -314,8 +331,9 @@ def _lose_a_trace_point(run: Path, tmp_path: Path) -> str:
         (lambda run, tmp: ["--merge", run, "--seeds", "3"], "--seeds cannot be used with it"),
         (lambda run, tmp: ["--merge", run, "--out", run], "would replace its results"),
         (lambda run, tmp: ["--merge", str(tmp / "nowhere")], "cannot read"),
-        (lambda run, tmp: ["--merge", run, "--reference", "greedy"], "not a policy of the merged runs (sr, rn)"),
+        (lambda run, tmp: ["--merge", run, "--reference", "greedy"], "is not one of the policies (sr, rn)"),
         (lambda run, tmp: ["--merge", _truncate_results(Path(run), tmp)], "results.csv line 5: expected 17 fields"),
+        (lambda run, tmp: ["--merge", _only_headers(Path(run), tmp)], "hold no episodes"),
         (lambda run, tmp: ["--merge", _lose_a_trace_point(Path(run), tmp)], "50 points for rn MA-50 seed 1000001, which ran 50 steps"),
     ],
 )

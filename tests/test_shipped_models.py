@@ -1,4 +1,5 @@
-"""The trained policies shipped in models/ (what `make run` deploys) load in this build and act.
+"""The trained policies shipped in models/ (the student `make run` deploys, its teacher, and
+the learned baselines `make eval-learned` compares them with) load in this build and act.
 
 A change to the agent, the checkpoint format, the meta-path list or the metric that makes
 them unusable fails here: retrain with `make train` and copy the new checkpoints.
@@ -19,7 +20,7 @@ from aus_sim.topology import generate
 MODELS = Path(__file__).resolve().parents[1] / "models"
 
 
-@pytest.mark.parametrize("kind", ["student", "teacher"])
+@pytest.mark.parametrize("kind", ["student", "teacher", "cgppo", "egcn"])
 def test_shipped_model_plays_a_feasible_episode(kind):
     policy = make_policy(f"{kind}:{MODELS / f'{kind}.ckpt'}")
     assert policy.name == kind

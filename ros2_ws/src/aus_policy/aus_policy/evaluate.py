@@ -398,7 +398,8 @@ def _relative_table(paired: Paired) -> str:
         for cell in [*cells, None]:
             values = np.array([v for k, v in mine.items() if cell in (None, k[:2])]).reshape(-1, 2)
             policy_mean, reference_mean = values.mean(axis=0) if len(values) else (0.0, 0.0)
-            entries.append(f"{100 * (reference_mean / policy_mean - 1):+.1f} %" if policy_mean > 0 else "—")
+            percent = round(100 * (reference_mean / policy_mean - 1), 1) + 0.0 if policy_mean > 0 else None  # no "-0.0"
+            entries.append("—" if percent is None else f"{percent:+.1f} %")
         lines.append(f"| {p} | " + " | ".join(entries) + " |")
     return "\n".join(lines)
 
@@ -522,7 +523,8 @@ def build_parser() -> argparse.ArgumentParser:
     add("--ga-population", type=int, metavar="N", help="GA population size (default: the GA's own)")
     add("--ga-generations", type=int, metavar="N", help="GA generations (default: the GA's own)")
     add("--reference", metavar="POLICY",
-        help="the policy the paired per-seed differences are taken against, one of --policies (default: the best mean R)")
+        help="the policy the paired per-seed differences are taken against, one of --policies as given there or "
+        "its label (student for student:PATH; default: the best mean R)")
     add("--workers", type=_positive_int, default=os.cpu_count() or 1, metavar="N",
         help=f"parallel worker processes; 1 runs in this process (default: {os.cpu_count() or 1}, the number of CPUs)")
     add("--out", type=Path, default=Path("runs/eval"), metavar="DIR",
@@ -577,13 +579,22 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"cannot create --out {args.out}: {exc}") from None
-    if args.reference is not None and args.reference not in args.policies:
-        raise UsageError(f"--reference {args.reference!r} is not one of --policies")
     labels = policy_labels(args.policies)
+    reference_label(args.reference, labels)
     return [
         Job(policy, scenario, damage, seed, args.horizon, args.nodes, topology, policy_options(policy, args), labels[policy])
         for policy, scenario, damage, seed in product(args.policies, args.scenarios, args.damage, seeds)
     ]
+
+
+def reference_label(reference: str | None, labels: dict[str, str]) -> str | None:
+    """The output label of --reference, given as in --policies or as its label (student for
+    student:PATH); `labels` maps the policies to their labels."""
+    if reference is None or reference in labels.values():
+        return reference
+    if reference in labels:
+        return labels[reference]
+    raise UsageError(f"--reference {reference!r} is not one of the policies ({', '.join(dict.fromkeys(labels.values()))})")
 
 
 RUN_OPTIONS = ("policies", "scenarios", "damage", "seeds", "seed_start", "nodes", "topology", "horizon",
@@ -599,12 +610,9 @@ def plan_merge(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tup
     if args.out.resolve() in {d.resolve() for d in directories}:
         raise UsageError(f"--out {args.out} is one of the --merge runs: writing there would replace its results")
     rows, context = merge_runs(directories)
-    labels = list(dict.fromkeys(row["policy"] for row in rows))
-    reference = None
-    if args.reference is not None:
-        reference = args.reference if args.reference in labels else policy_labels([args.reference])[args.reference]
-        if reference not in labels:
-            raise UsageError(f"--reference {args.reference!r} is not a policy of the merged runs ({', '.join(labels)})")
+    if not rows:
+        raise UsageError(f"--merge: {', '.join(args.merge)} hold no episodes")
+    reference = reference_label(args.reference, {row["policy"]: row["policy"] for row in rows})
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -640,7 +648,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             context = [f"command: `{shlex.join([PROG, *argv])}` (no episodes run)", *runs, f"episodes: {len(rows)}"]
         else:
             jobs = plan_jobs(args)
-            reference = policy_labels(args.policies).get(args.reference)
+            reference = reference_label(args.reference, policy_labels(args.policies))
     except UsageError as exc:
         parser.error(str(exc))
     if not args.merge:
