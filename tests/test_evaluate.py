@@ -349,3 +349,29 @@ def test_merge_refuses_bad_input_with_one_line(tiny_run, make_args, message, tmp
     assert err.startswith("aus-eval: error: ") and err.count("\n") == 1 and message in err, err
     assert not (tmp_path / "out" / "results.csv").exists()
     assert (tiny_run[0] / "results.csv").exists()
+
+
+def _row(policy, scenario, damage, seed, R, error=""):
+    return {"policy": policy, "scenario": scenario, "damage": damage, "seed": seed, "R": R, "error": error}
+
+
+def test_robustness_series_is_mean_and_std_per_damage_in_order():
+    rows = [
+        _row("a", "SA", 0.5, 1, 0.4), _row("a", "SA", 0.5, 2, 0.6), _row("a", "SA", 0.25, 1, 0.9), _row("a", "SA", 0.25, 2, 0.9),
+        _row("a", "MA", 0.5, 1, 0.2), _row("a", "MA", 0.5, 2, 0.0, error="boom"),
+        _row("b", "SA", 0.25, 1, 0.8),
+    ]  # fmt: skip
+    series = evaluate.robustness_series(rows)
+    assert list(series) == ["SA", "MA"]
+    (d1, m1, s1), (d2, m2, s2) = series["SA"]["a"]
+    assert (d1, d2) == (0.25, 0.5) and m1 == pytest.approx(0.9) and s1 == 0.0
+    assert m2 == pytest.approx(0.5) and s2 == pytest.approx(0.1414, abs=1e-4)
+    assert series["MA"]["a"] == [(0.5, 0.2, 0.0)]  # the failed episode is left out
+    assert series["SA"]["b"] == [(0.25, 0.8, 0.0)] and series["MA"]["b"] == []
+
+
+def test_robustness_png_only_with_several_damage_ratios(tiny_run, tmp_path):
+    assert not (tiny_run[0] / "robustness.png").exists()  # one damage ratio
+    args = ["--policies", "sr", "--scenarios", "MA", "--damage", "0.25,0.5", "--seeds", "1", "--nodes", "60", "--workers", "1"]
+    assert evaluate.main([*args, "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "robustness.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

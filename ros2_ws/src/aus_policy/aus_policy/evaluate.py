@@ -10,7 +10,9 @@ processes. Outputs in `--out`:
 - summary.md: mean +- std tables per policy and scenario-damage cell, timing, paired
   per-seed differences against the reference (default the best policy; R is bimodal,
   SPEC 2.5) with their standard errors, and the reference's R relative to each policy;
-- curves.png: mean f_t / f_0 over time per policy for the first cell.
+- curves.png: mean f_t / f_0 over time per policy for the first cell;
+- robustness.png (with two or more damage ratios): mean R +- std against the damage ratio,
+  a panel per scenario.
 
 `--merge` writes the same outputs from earlier runs' results.csv and traces.csv (one
 policy rerun after a change, say) without running an episode.
@@ -459,6 +461,53 @@ def plot_curves(path: Path, rows: list[dict]) -> None:
     plt.close(fig)
 
 
+def robustness_series(rows: list[dict]) -> dict[str, dict[str, list[tuple[float, float, float]]]]:
+    """{scenario: {policy: [(damage, mean R, std R), ...] in damage order}} over the successful episodes."""
+    policies, cells = _grid(rows)
+    series: dict[str, dict[str, list[tuple[float, float, float]]]] = {}
+    for scenario in dict.fromkeys(c[0] for c in cells):
+        damages = sorted(d for c, d in cells if c == scenario)
+        for p in policies:
+            points = []
+            for damage in damages:
+                values = [float(r["R"]) for r in _select(rows, p, (scenario, damage))]
+                if values:
+                    points.append((damage, float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else 0.0))
+            series.setdefault(scenario, {})[p] = points
+    return series
+
+
+def plot_robustness(path: Path, rows: list[dict]) -> bool:
+    """Mean R ± std against the damage ratio, one panel per scenario (the paper's Fig. 4
+    layout); written only when some scenario has two or more damage ratios."""
+    series = robustness_series(rows)
+    if not any(len(points) > 1 for per_policy in series.values() for points in per_policy.values()):
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    policies, _ = _grid(rows)
+    colours = {p: plt.get_cmap("tab10")(i % 10) for i, p in enumerate(policies)}
+    fig, axes = plt.subplots(1, len(series), figsize=(3.2 * len(series) + 2.2, 3.6), dpi=120, sharey=True, squeeze=False)
+    for ax, (scenario, per_policy) in zip(axes[0], series.items()):
+        for p, points in per_policy.items():
+            if not points:
+                continue
+            damage, mean, std = (np.array(column) for column in zip(*points))
+            ax.plot(100 * damage, mean, "o-", color=colours[p], linewidth=1.6, markersize=3.5, label=p)
+            ax.fill_between(100 * damage, mean - std, mean + std, color=colours[p], alpha=0.10, linewidth=0)
+        ax.set(title=scenario, xlabel="damage (%)", ylim=(0, 1.02))
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("resilience R (mean ± std over seeds)")
+    axes[0][-1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
 # ----- command line ---------------------------------------------------------------------
 class UsageError(Exception):
     """A bad argument, found before any episode runs."""
@@ -494,8 +543,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Evaluate recovery policies over scenarios x damage ratios x seeds (no ROS needed).",
         epilog=(
             "Writes results.csv (one row per episode), traces.csv (f_t / f_0 per step), "
-            "summary.md (tables of R, R_auc, restoration rate, timing, paired differences) "
-            "and curves.png to --out. Exit codes: 0 success, 1 some episodes failed "
+            "summary.md (tables of R, R_auc, restoration rate, timing, paired differences), "
+            "curves.png (f_t / f_0 over time in the first cell) and, with two or more --damage ratios, "
+            "robustness.png (R against damage per scenario) to --out. Exit codes: 0 success, 1 some episodes failed "
             "(see the error column), 2 bad arguments."
         ),
     )
@@ -663,7 +713,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     write_traces(out / "traces.csv", rows)
     r_table = write_summary(out / "summary.md", rows, context, reference)
     plot_curves(out / "curves.png", rows)
-    print(f"wrote {out}/results.csv ({len(rows)} episodes), traces.csv, summary.md, curves.png")
+    robustness = ", robustness.png" if plot_robustness(out / "robustness.png", rows) else ""
+    print(f"wrote {out}/results.csv ({len(rows)} episodes), traces.csv, summary.md, curves.png{robustness}")
     print(r_table)
     failed = [row for row in rows if row["error"]]
     for row in failed:
