@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 PACKAGES := ros2_ws/src/aus_sim ros2_ws/src/aus_policy ros2_ws/src/aus_msgs_py
 OUT ?= runs
 
-.PHONY: setup test test-fast bench run eval eval-learned robustness train train-smoke clean help
+.PHONY: setup test test-fast bench run eval eval-learned robustness lambda-grid train train-smoke clean help
 
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
@@ -16,6 +16,7 @@ help:
 	@echo "make eval-learned  the shipped learned policies (models/: student, teacher, CGPPO, EGCN) and every baseline, the same grid, paired against the student (~4 min) -> $(OUT)/eval-learned"
 	@echo "make run     the main job: one live episode (aus-run, the shipped student, MA at 50 %), recorded -> $(OUT)/demo-*"
 	@echo "make robustness  the paper's Fig. 4 grid: the same policies at 40/50/60 % damage x 4 attack modes x 50 topologies (~20 min) -> $(OUT)/robustness (robustness.png)"
+	@echo "make lambda-grid  the paper's Fig. 5: students trained offline from make train's teacher bags over lambda_KD:lambda_PaC, validation and test R (~30 min) -> $(OUT)/lambda-grid (needs $(OUT)/train)"
 	@echo "make train   the whole MPGPD-RC pipeline from scratch (GA demonstrations, teacher, student, learned baselines, ablations, evaluation; about an hour, the learned baselines in a second process) -> $(OUT)/train (remove an earlier one first)"
 	@echo "make train-smoke  the same pipeline on a tiny budget (about 15 s) -> $(OUT)/train-smoke"
 
@@ -54,6 +55,10 @@ eval-learned: $(STAMP)
 # The paper's Fig. 4: mean R +- std over 50 topologies at 40, 50 and 60 % damage per attack mode.
 robustness: $(STAMP)
 	$(BIN)/aus-eval --policies $(LEARNED),sr,rn,mdn,greedy,kcom,ga --damage 0.4,0.5,0.6 --seeds 50 --reference student --out $(OUT)/robustness
+
+# The paper's Fig. 5: the student's R over its loss weights (offline from make train's teacher bags).
+lambda-grid: $(STAMP)
+	$(BIN)/python training/lambda_grid.py --bags $(OUT)/train/student/bags --out $(OUT)/lambda-grid
 
 train: $(STAMP)
 	$(BIN)/python training/pipeline.py --budget full --seed 1 --out $(OUT)/train

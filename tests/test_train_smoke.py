@@ -9,6 +9,7 @@ them all next to the heuristics.
 from __future__ import annotations
 
 import csv
+import json
 import shutil
 import subprocess
 import sys
@@ -121,3 +122,26 @@ def test_shortlist_sweep_scores_every_size_on_validation_topologies(smoke, tmp_p
     summary = (tmp_path / "summary.md").read_text()
     assert "| shortlist 1 |" in summary and "Reference: **every node**" in summary
     assert "recommended: " in capsys.readouterr().out
+
+
+def test_lambda_grid_trains_one_student_per_point_and_pairs_them_against_the_default(smoke, tmp_path):
+    """training/lambda_grid.py (the paper's Fig. 5) on the smoke run's student bags."""
+    out, _ = smoke
+    grid = tmp_path / "grid"
+    done = subprocess.run(
+        [sys.executable, "training/lambda_grid.py", "--bags", str(out / "student" / "bags"), "--grid", "1:0,1:0.5",
+         "--epochs", "1", "--validation-seeds", "1", "--eval-seeds", "1", "--nodes", "40", "--out", str(grid)],
+        cwd=REPO, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    for run, weights in (("kd1-pac0", (1.0, 0.0)), ("kd1-pac0.5", (1.0, 0.5))):
+        config = json.loads((grid / run / "config.json").read_text())["args"]
+        assert (config["lambda_kd"], config["lambda_pac"], config["bags"]) == (*weights, str(out / "student" / "bags"))
+        assert make_policy(f"student:{grid / run / 'best.ckpt'}").name == "student"
+    rows = list(csv.DictReader(open(grid / "results.csv")))
+    assert sorted({r["policy"] for r in rows}) == ["1:0", "1:0.5"] and len(rows) == 2 * 12
+    table = (grid / "grid.md").read_text().splitlines()
+    assert table[2].startswith("| 1:0.5 | 2 |") and table[2].endswith("| +0.0000 ± 0.0000 |")
+    assert table[3].startswith("| 1:0 | inf |")
+    assert (grid / "lambda-grid.png").read_bytes()[:4] == b"\x89PNG"
+    assert "Reference: **1:0.5** (--reference)" in (grid / "summary.md").read_text()

@@ -9,6 +9,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "training"))
 
+import lambda_grid  # noqa: E402
 import pipeline  # noqa: E402
 import record_demos  # noqa: E402
 import shortlist_sweep  # noqa: E402
@@ -26,6 +27,9 @@ CASES = [
     (record_demos, ["--policy", "nope"], "unknown policy 'nope'"),
     (shortlist_sweep, ["--sizes", "8,-1"], "--sizes must be 0 (every node) or positive"),
     (shortlist_sweep, ["--student", "/no/such.ckpt"], "--student /no/such.ckpt: checkpoint /no/such.ckpt: no such file"),
+    (lambda_grid, ["--bags", "/no/such/bags"], "--bags /no/such/bags: no MCAP bags there"),
+    (lambda_grid, ["--grid", "1:0,2"], "--grid: each point needs two non-negative weights"),
+    (lambda_grid, ["--grid", "1:0,0:0.5"], "--grid must contain the default weights 1:0.5"),
     (pipeline, ["--lanes", "3"], "--lanes must be 1 or 2, got 3"),
     (pipeline, ["--only", "teacher,nope"], "--only: unknown stages nope"),
     (pipeline, ["--budget", "huge"], "--budget must be one of full, smoke"),

@@ -1,0 +1,157 @@
+"""The paper's Fig. 5 on our simulator: the student's R against its loss weights.
+
+    python training/lambda_grid.py --bags runs/train/student/bags --out runs/lambda-grid
+
+Trains one student per (lambda_KD, lambda_PaC) of --grid offline from the same teacher
+bags (`train_student.py --bags`: no fresh rollouts, the recipe of `make train`'s KD-only and
+PaC-only ablations), each selected on the validation episodes, then evaluates every
+`best.ckpt` on the evaluation seeds and writes aus-eval's tables (paired against the
+default weights, lambda_KD = 2 lambda_PaC), a table of validation and test R per point and
+a plot of both against lambda_KD / lambda_PaC. AdamW is nearly invariant to the scale of
+the loss, so the ratio is what the grid varies: lambda_KD stays 1 (it also weighs the
+shortlist's node cross-entropy) and lambda_PaC moves, with PaC-only (lambda_KD = 0) at the
+other end.
+"""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from cli import MIN_NODES, parse_args, require_at_least
+
+from aus_policy.evaluate import Job, run_jobs, write_results, write_summary
+from aus_sim.episode import DEFAULT_HORIZON
+from aus_sim.seeds import eval_seeds
+
+TRAIN_STUDENT = Path(__file__).with_name("train_student.py")
+CELLS = [(scenario, damage) for scenario in ("SA", "DA", "IA", "MA") for damage in (0.25, 0.5, 0.75)]
+DEFAULT_POINT = (1.0, 0.5)  # train_student.py's --method student
+
+
+@dataclass
+class Args:
+    bags: str = field(default="runs/train/student/bags", metadata={"help": "the teacher's episodes (a student run's bags folder)"})
+    grid: str = field(default="1:0,1:0.25,1:0.5,1:1,1:2,0:0.5", metadata={"help": "comma-separated lambda_KD:lambda_PaC points"})
+    epochs: int = field(default=8, metadata={"help": "passes over the bags per point (as make train's ablations)"})
+    validation_seeds: int = field(default=8, metadata={"help": "held-out topologies per cell for each point's model selection"})
+    eval_seeds: int = field(default=10, metadata={"help": "evaluation topologies per cell for the test R"})
+    nodes: int = field(default=185, metadata={"help": "swarm size of the bags' episodes, the validation and the evaluation"})
+    seed: int = field(default=1, metadata={"help": "training seed of every point"})
+    workers: int = field(default=2, metadata={"help": "points trained (and episodes evaluated) in parallel, one torch thread each"})
+    out: str = field(default="runs/lambda-grid", metadata={"help": "output folder"})
+
+    def __post_init__(self):
+        try:
+            self.points = [tuple(float(v) for v in item.split(":")) for item in self.grid.split(",") if item.strip()]
+        except ValueError:
+            raise ValueError(f"--grid must be lambda_KD:lambda_PaC pairs such as 1:0.5, got {self.grid!r}") from None
+        if not self.points or any(len(p) != 2 or min(p) < 0 or max(p) == 0 for p in self.points):
+            raise ValueError(f"--grid: each point needs two non-negative weights, not both 0, got {self.grid!r}")
+        if DEFAULT_POINT not in self.points:
+            raise ValueError(f"--grid must contain the default weights {DEFAULT_POINT[0]:g}:{DEFAULT_POINT[1]:g} (the paired reference)")
+        require_at_least(self, 1, "epochs", "validation_seeds", "eval_seeds", "workers")
+        require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
+        if not Path(self.bags).is_dir() or not any(Path(self.bags).rglob("*.mcap")):
+            raise ValueError(f"--bags {self.bags}: no MCAP bags there (make train writes them to runs/train/student/bags)")
+
+
+def label(point: tuple[float, float]) -> str:
+    return f"{point[0]:g}:{point[1]:g}"
+
+
+def ratio(point: tuple[float, float]) -> float:
+    """lambda_KD / lambda_PaC (inf for KD-only, 0 for PaC-only)."""
+    return np.inf if point[1] == 0 else point[0] / point[1]
+
+
+def train(point: tuple[float, float], args: Args, out: Path) -> Path:
+    """One offline student (a train_student.py process, its output in train.log); its best.ckpt."""
+    run = out / f"kd{point[0]:g}-pac{point[1]:g}"
+    argv = [sys.executable, str(TRAIN_STUDENT), "--bags", args.bags, "--lambda-kd", f"{point[0]:g}", "--lambda-pac", f"{point[1]:g}",
+            "--epochs", str(args.epochs), "--validation-seeds", str(args.validation_seeds), "--seed", str(args.seed), "--nodes", str(args.nodes),
+            "--threads", "1", "--out", str(run)]  # fmt: skip
+    run.mkdir(parents=True, exist_ok=True)
+    with open(run / "train.log", "w") as log:
+        done = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT)
+    if done.returncode != 0:
+        raise SystemExit(f"error: the {label(point)} student failed (exit {done.returncode}); see {run / 'train.log'}")
+    print(f"trained {label(point)}: {run / 'best.ckpt'}", flush=True)
+    return run
+
+
+def best_validation_R(run: Path) -> float:
+    values = [float(row["validation_R"]) for row in csv.DictReader(open(run / "progress.csv")) if row["validation_R"]]
+    return max(values)
+
+
+def plot(path: Path, table: list[dict]) -> None:
+    """Validation and test R against lambda_KD / lambda_PaC (log axis; the two ends drawn apart)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    finite = [row["ratio"] for row in table if 0 < row["ratio"] < np.inf]
+    low, high = min(finite) / 4, max(finite) * 4
+    x = np.array([low if row["ratio"] == 0 else high if row["ratio"] == np.inf else row["ratio"] for row in table])
+    order = np.argsort(x)
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
+    validation, test, error = (np.array([row[key] for row in table]) for key in ("validation_R", "test_R", "paired_se"))
+    ax.plot(x[order], validation[order], "o-", label="validation (model selection)")
+    ax.errorbar(x[order], test[order], yerr=error[order], fmt="o-", capsize=3, label="evaluation seeds (± s.e. of the paired difference)")
+    ax.set_xscale("log")
+    ticks = sorted(set(x))
+    ax.set_xticks(ticks, ["PaC-only" if t == low else "KD-only" if t == high else f"{t:g}" for t in ticks])
+    ax.set(xlabel="lambda_KD / lambda_PaC", ylabel="mean R", title="student R against its loss weights")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main(argv=None) -> list[dict]:
+    args = parse_args(Args, __doc__.split("\n\n")[0], argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with ThreadPoolExecutor(max_workers=args.workers) as pool:
+        runs = dict(zip(args.points, pool.map(lambda point: train(point, args, out), args.points)))
+    jobs = [
+        Job(f"student:{run / 'best.ckpt'}", scenario, damage, seed, DEFAULT_HORIZON, args.nodes, label=label(point))
+        for point, run in runs.items() for scenario, damage in CELLS for seed in eval_seeds(args.eval_seeds)
+    ]  # fmt: skip
+    rows = run_jobs(jobs, args.workers)
+    failed = [row for row in rows if row["error"]]
+    if failed:
+        raise SystemExit(f"error: {len(failed)} evaluation episodes failed, e.g. {failed[0]['error']}")
+    write_results(out / "results.csv", rows)
+    context = [f"students trained offline from {args.bags}, {args.epochs} epochs, seed {args.seed}, each selected on "
+               f"{args.validation_seeds} validation topologies per cell", f"points: lambda_KD:lambda_PaC"]  # fmt: skip
+    write_summary(out / "summary.md", rows, context, reference=label(DEFAULT_POINT))
+    reference = {(r["scenario"], r["damage"], r["seed"]): r["R"] for r in rows if r["policy"] == label(DEFAULT_POINT)}
+    table = []
+    for point, run in runs.items():
+        mine = {(r["scenario"], r["damage"], r["seed"]): r["R"] for r in rows if r["policy"] == label(point)}
+        diffs = np.array([mine[k] - reference[k] for k in mine])
+        table.append({"point": label(point), "ratio": ratio(point), "validation_R": best_validation_R(run),
+                      "test_R": float(np.mean(list(mine.values()))), "paired": float(diffs.mean()),
+                      "paired_se": float(diffs.std(ddof=1) / np.sqrt(len(diffs)))})  # fmt: skip
+    table.sort(key=lambda row: row["ratio"])
+    lines = ["| lambda_KD:lambda_PaC | lambda_KD / lambda_PaC | validation R (best) | test R | test R − default ± s.e. |", "|---|---:|---:|---:|---:|"]
+    for row in table:
+        lines.append(f"| {row['point']} | {row['ratio']:g} | {row['validation_R']:.4f} | {row['test_R']:.4f} | {row['paired']:+.4f} ± {row['paired_se']:.4f} |")
+    (out / "grid.md").write_text("\n".join(lines) + "\n")
+    plot(out / "lambda-grid.png", table)
+    print("\n".join(lines))
+    print(f"wrote {out / 'grid.md'}, {out / 'lambda-grid.png'}, {out / 'summary.md'}")
+    return table
+
+
+if __name__ == "__main__":
+    main()
