@@ -91,26 +91,31 @@ def best_validation_R(run: Path) -> float:
 
 
 def plot(path: Path, table: list[dict]) -> None:
-    """Validation and test R against lambda_KD / lambda_PaC (log axis; the two ends drawn apart)."""
+    """Validation and test R against lambda_KD / lambda_PaC (log axis, the two ends drawn
+    apart); the right panel leaves PaC-only out, to show the differences among the rest."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     finite = [row["ratio"] for row in table if 0 < row["ratio"] < np.inf]
-    low, high = min(finite) / 4, max(finite) * 4
+    low, high = min(finite, default=1.0) / 4, max(finite, default=1.0) * 4
     x = np.array([low if row["ratio"] == 0 else high if row["ratio"] == np.inf else row["ratio"] for row in table])
-    order = np.argsort(x)
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
     validation, test, error = (np.array([row[key] for row in table]) for key in ("validation_R", "test_R", "paired_se"))
-    ax.plot(x[order], validation[order], "o-", label="validation (model selection)")
-    ax.errorbar(x[order], test[order], yerr=error[order], fmt="o-", capsize=3, label="evaluation seeds (± s.e. of the paired difference)")
-    ax.set_xscale("log")
-    ticks = sorted(set(x))
-    ax.set_xticks(ticks, ["PaC-only" if t == low else "KD-only" if t == high else f"{t:g}" for t in ticks])
-    ax.set(xlabel="lambda_KD / lambda_PaC", ylabel="mean R", title="student R against its loss weights")
-    ax.grid(alpha=0.3)
-    ax.legend()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=120)
+    for ax, keep in zip(axes, (x > 0, x > low)):
+        order = np.flatnonzero(keep)[np.argsort(x[keep])]
+        ax.plot(x[order], validation[order], "o-", label="validation (model selection)")
+        ax.errorbar(x[order], test[order], yerr=error[order], fmt="o-", capsize=3, label="evaluation seeds (± s.e. of the paired difference)")
+        ax.set_xscale("log")
+        ticks = sorted(set(x[order]))
+        ax.set_xticks(ticks, ["PaC-only" if t == low else "KD-only" if t == high else f"{t:g}" for t in ticks])
+        ax.minorticks_off()
+        ax.set(xlabel="lambda_KD / lambda_PaC", ylabel="mean R")
+        ax.grid(alpha=0.3)
+    axes[0].set_title("every point")
+    axes[1].set_title("without PaC-only")
+    axes[0].legend(loc="lower right")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
