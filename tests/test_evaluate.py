@@ -266,6 +266,7 @@ def test_merge_of_one_run_reproduces_its_outputs(tiny_run, tmp_path):
     original, merged = ((d / "summary.md").read_text() for d in (out, tmp_path))
     assert merged.split("## Resilience R")[1] == original.split("## Resilience R")[1]
     assert f"from {out}: 4 episodes; its command: `aus-eval --policies sr,rn" in merged
+    assert "- swarm: generated, 60 nodes, one realization per seed; horizon 50 steps" in merged
     assert (tmp_path / "curves.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -325,10 +326,17 @@ def _lose_a_trace_point(run: Path, tmp_path: Path) -> str:
     return str(copy)
 
 
+def _another_horizon(run: Path, tmp_path: Path) -> str:
+    other = tmp_path / "horizon-30"
+    assert evaluate.main([*TINY, "--horizon", "30", "--workers", "1", "--out", str(other)]) == 0
+    return f"{run},{other}"
+
+
 @pytest.mark.parametrize(
     "make_args, message",
     [
         (lambda run, tmp: ["--merge", run, "--seeds", "3"], "--seeds cannot be used with it"),
+        (lambda run, tmp: ["--merge", _another_horizon(Path(run), tmp)], "ran on different swarms or horizons"),
         (lambda run, tmp: ["--merge", run, "--out", run], "would replace its results"),
         (lambda run, tmp: ["--merge", str(tmp / "nowhere")], "cannot read"),
         (lambda run, tmp: ["--merge", run, "--reference", "greedy"], "is not one of the policies (sr, rn)"),
@@ -340,6 +348,7 @@ def _lose_a_trace_point(run: Path, tmp_path: Path) -> str:
 def test_merge_refuses_bad_input_with_one_line(tiny_run, make_args, message, tmp_path, capsys):
     run = str(tiny_run[0])
     args = make_args(run, tmp_path)
+    capsys.readouterr()  # what making the arguments printed
     if "--out" not in args:
         args += ["--out", str(tmp_path / "out")]
     with pytest.raises(SystemExit) as exit_info:

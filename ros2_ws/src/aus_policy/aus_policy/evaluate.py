@@ -248,23 +248,37 @@ def read_run(directory: Path) -> list[dict]:
     return rows
 
 
+def _summary_line(directory: Path, prefix: str) -> str | None:
+    """The first context line of a run's summary.md that starts with `prefix` (None: no such line or file)."""
+    summary = directory / "summary.md"
+    lines = summary.read_text().splitlines() if summary.exists() else []
+    return next((line[2:] for line in lines if line.startswith(f"- {prefix}")), None)
+
+
 def merge_runs(directories: Sequence[Path]) -> tuple[list[dict], list[str]]:
     """The rows of several runs, a later run's episode replacing an earlier one with the same
-    policy, scenario, damage and seed; and a context line per run (with its command)."""
+    policy, scenario, damage and seed; and the context lines: the swarm the runs share (runs
+    on other swarms or horizons are refused) and one line per run, with its command."""
     merged: dict[tuple, dict] = {}
-    context = []
+    context, swarms = [], {}
     for directory in directories:
         rows = read_run(directory)
         keys = [tuple(row[k] for k in KEY_COLUMNS) for row in rows]
         replaced = sum(1 for key in keys if key in merged)
         merged.update(zip(keys, rows))
-        summary = directory / "summary.md"
-        commands = [line[2:] for line in summary.read_text().splitlines() if line.startswith("- command: ")] if summary.exists() else []
+        if (swarm := _summary_line(directory, "swarm: ")) is not None:
+            swarms[directory] = swarm
+        command = _summary_line(directory, "command: ")
         context.append(
             f"from {directory}: {len(rows)} episodes" + (f", replacing {replaced} of the runs before" if replaced else "")
-            + (f"; its {commands[0]}" if commands else "")
+            + (f"; its {command}" if command else "")
         )
-    return list(merged.values()), context
+    first, shared = next(iter(swarms.items()), (None, None))
+    for directory, swarm in swarms.items():
+        if swarm != shared:
+            strip = len("swarm: ")
+            raise UsageError(f"--merge: {first} and {directory} ran on different swarms or horizons ({shared[strip:]} / {swarm[strip:]})")
+    return list(merged.values()), ([shared] if shared else []) + context
 
 
 def _ok(rows: list[dict]) -> list[dict]:
