@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from cli import MIN_NODES, parse_args, require_at_least
 
-from aus_policy.evaluate import Job, run_jobs, write_results, write_summary
+from aus_policy.evaluate import Job, paired, run_jobs, standard_error, write_results, write_summary
 from aus_sim.episode import DEFAULT_HORIZON
 from aus_sim.seeds import eval_seeds
 
@@ -139,14 +139,13 @@ def main(argv=None) -> list[dict]:
     context = [f"students trained offline from {args.bags}, {args.epochs} epochs, seed {args.seed}, each selected on "
                f"{args.validation_seeds} validation topologies per cell", f"points: lambda_KD:lambda_PaC"]  # fmt: skip
     write_summary(out / "summary.md", rows, context, reference=label(DEFAULT_POINT))
-    reference = {(r["scenario"], r["damage"], r["seed"]): r["R"] for r in rows if r["policy"] == label(DEFAULT_POINT)}
+    against_default = paired(rows, label(DEFAULT_POINT))
     table = []
     for point, run in runs.items():
-        mine = {(r["scenario"], r["damage"], r["seed"]): r["R"] for r in rows if r["policy"] == label(point)}
-        diffs = np.array([mine[k] - reference[k] for k in mine])
+        diffs = against_default.differences(label(point)) if point != DEFAULT_POINT else np.zeros(1)
         table.append({"point": label(point), "ratio": ratio(point), "validation_R": best_validation_R(run),
-                      "test_R": float(np.mean(list(mine.values()))), "paired": float(diffs.mean()),
-                      "paired_se": float(diffs.std(ddof=1) / np.sqrt(len(diffs)))})  # fmt: skip
+                      "test_R": float(np.mean([r["R"] for r in rows if r["policy"] == label(point)])),
+                      "paired": float(diffs.mean()), "paired_se": standard_error(diffs)})  # fmt: skip
     table.sort(key=lambda row: row["ratio"])
     lines = ["| lambda_KD:lambda_PaC | lambda_KD / lambda_PaC | validation R (best) | test R | test R − default ± s.e. |", "|---|---:|---:|---:|---:|"]
     for row in table:

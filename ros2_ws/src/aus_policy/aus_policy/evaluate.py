@@ -248,11 +248,10 @@ def read_run(directory: Path) -> list[dict]:
     return rows
 
 
-def _summary_line(directory: Path, prefix: str) -> str | None:
-    """The first context line of a run's summary.md that starts with `prefix` (None: no such line or file)."""
+def _context_lines(directory: Path) -> list[str]:
+    """The context lines ("- ...") on top of a run's summary.md, without the dash ([] without one)."""
     summary = directory / "summary.md"
-    lines = summary.read_text().splitlines() if summary.exists() else []
-    return next((line[2:] for line in lines if line.startswith(f"- {prefix}")), None)
+    return [line[2:] for line in summary.read_text().splitlines() if line.startswith("- ")] if summary.exists() else []
 
 
 def merge_runs(directories: Sequence[Path]) -> tuple[list[dict], list[str]]:
@@ -266,9 +265,10 @@ def merge_runs(directories: Sequence[Path]) -> tuple[list[dict], list[str]]:
         keys = [tuple(row[k] for k in KEY_COLUMNS) for row in rows]
         replaced = sum(1 for key in keys if key in merged)
         merged.update(zip(keys, rows))
-        if (swarm := _summary_line(directory, "swarm: ")) is not None:
+        lines = _context_lines(directory)
+        if (swarm := next((line for line in lines if line.startswith("swarm: ")), None)) is not None:
             swarms[directory] = swarm
-        command = _summary_line(directory, "command: ")
+        command = next((line for line in lines if line.startswith("command: ")), None)
         context.append(
             f"from {directory}: {len(rows)} episodes" + (f", replacing {replaced} of the runs before" if replaced else "")
             + (f"; its {command}" if command else "")
@@ -358,8 +358,17 @@ class Paired(NamedTuple):
     pairs: dict[str, dict[tuple, tuple[float, float]]]
     cells: list[tuple[str, float]]
 
+    def differences(self, policy: str) -> np.ndarray:
+        """R(policy) − R(reference) per paired episode."""
+        return np.array([r - ref for r, ref in self.pairs[policy].values()])
 
-def _paired(rows: list[dict], reference: str | None) -> Paired | None:
+
+def standard_error(values: np.ndarray) -> float:
+    """Of the mean: std / sqrt(n) (0 for fewer than two values)."""
+    return float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else 0.0
+
+
+def paired(rows: list[dict], reference: str | None) -> Paired | None:
     """The episodes every policy and `reference` (default: the best mean R) both played; None: no episodes."""
     policies, cells = _grid(rows)
     r_of = {(r["policy"], r["scenario"], r["damage"], r["seed"]): float(r["R"]) for r in _ok(rows)}
@@ -389,13 +398,13 @@ def _paired_table(paired: Paired) -> str:
         if not mine:
             lines.append(f"| {p} | — | — | — | — |")
             continue
-        diffs = np.array([r - ref for r, ref in mine.values()])
+        diffs = paired.differences(p)
         spread = float(np.std(diffs, ddof=1)) if len(diffs) > 1 else 0.0
         better, worse = int(np.sum(diffs > _TIE)), int(np.sum(diffs < -_TIE))
         cell_means = [np.mean([r - ref for k, (r, ref) in mine.items() if k[:2] == cell]) for cell in paired.cells if any(k[:2] == cell for k in mine)]
         won = sum(1 for m in cell_means if m > _TIE)
         lines.append(
-            f"| {p} | {np.mean(diffs):+.4f} ± {spread / np.sqrt(len(diffs)):.4f} | {spread:.4f} "
+            f"| {p} | {np.mean(diffs):+.4f} ± {standard_error(diffs):.4f} | {spread:.4f} "
             f"| {better} / {len(diffs) - better - worse} / {worse} | {won} / {len(cell_means)} |"
         )
     return "\n".join(lines)
@@ -424,7 +433,7 @@ def write_summary(path: Path, rows: list[dict], context: list[str], reference: s
     """Write summary.md (with `context` lines on top; paired differences against `reference`,
     default the best policy); return its R table, for the terminal."""
     r_table = _table(rows, "R", _mean_std)
-    paired = _paired(rows, reference)
+    pairing = paired(rows, reference)
     sections = [
         "# aus-eval summary",
         "\n".join(f"- {line}" for line in context),
@@ -435,10 +444,10 @@ def write_summary(path: Path, rows: list[dict], context: list[str], reference: s
         "## Restoration rate (share of episodes reaching f_b)",
         _table(rows, "restored", _percent),
         "## Paired per-seed differences in R",
-        _paired_table(paired) if paired else "No successful episodes.",
+        _paired_table(pairing) if pairing else "No successful episodes.",
         "R is bimodal (its factors switch at f_b), so compare the paired counts, not only the means.",
         "## The reference's mean R relative to each policy, per cell (R(reference) / R(policy) − 1, paired episodes)",
-        _relative_table(paired) if paired else "No successful episodes.",
+        _relative_table(pairing) if pairing else "No successful episodes.",
         "## Decision time (median wall time of one `act` call, ms) and planning time (s)",
         _timing_table(rows),
     ]
