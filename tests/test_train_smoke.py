@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from aus_msgs_py.bag import read_episodes
+from aus_policy import evaluate
 from aus_policy.registry import make_policy
 
 pytestmark = pytest.mark.slow  # about 25 s (a smoke run and a failing one): part of make test, skipped by make test-fast
@@ -122,6 +123,17 @@ def test_shortlist_sweep_scores_every_size_on_validation_topologies(smoke, tmp_p
     summary = (tmp_path / "summary.md").read_text()
     assert "| shortlist 1 |" in summary and "Reference: **every node**" in summary
     assert "recommended: " in capsys.readouterr().out
+    assert_mergeable(tmp_path, rows, "swarm: generated, 40 nodes")
+
+
+def assert_mergeable(run: Path, rows: list[dict], swarm: str) -> None:
+    """A training script's evaluation folder is an aus-eval run: --merge reads it back whole."""
+    assert f"- {swarm}" in (run / "summary.md").read_text() and "- command: `python training/" in (run / "summary.md").read_text()
+    assert evaluate.main(["--merge", str(run), "--out", str(run / "merged")]) == 0
+    assert (run / "merged" / "results.csv").read_text() == (run / "results.csv").read_text()
+    assert (run / "merged" / "traces.csv").read_text() == (run / "traces.csv").read_text()
+    merged = evaluate.read_run(run / "merged")
+    assert len(merged) == len(rows) and all(len(row["trace"]) == row["steps"] + 1 for row in merged)
 
 
 def test_lambda_grid_trains_one_student_per_point_and_pairs_them_against_the_default(smoke, tmp_path):
@@ -145,3 +157,4 @@ def test_lambda_grid_trains_one_student_per_point_and_pairs_them_against_the_def
     assert table[3].startswith("| 1:0 | inf |")
     assert (grid / "lambda-grid.png").read_bytes()[:4] == b"\x89PNG"
     assert "Reference: **1:0.5** (--reference)" in (grid / "summary.md").read_text()
+    assert_mergeable(grid, rows, "swarm: generated, 40 nodes")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import shlex
 import sys
 import typing
 from pathlib import Path
@@ -50,6 +51,11 @@ def parse_args(cls, description: str, argv=None):
         return cls(**vars(namespace))
     except ValueError as error:
         parser.exit(2, f"{parser.prog}: error: {error}\n")
+
+
+def command_line(script: str, argv=None) -> str:
+    """How a training script was invoked (`python training/NAME.py ...`), for a report's context."""
+    return shlex.join(["python", f"training/{Path(script).name}", *(sys.argv[1:] if argv is None else argv)])
 
 
 def die(message: str) -> typing.NoReturn:

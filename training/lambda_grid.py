@@ -5,9 +5,10 @@
 Trains one student per (lambda_KD, lambda_PaC) of --grid offline from the same teacher
 bags (`train_student.py --bags`: no fresh rollouts, the recipe of `make train`'s KD-only and
 PaC-only ablations), each selected on the validation episodes, then evaluates every
-`best.ckpt` on the evaluation seeds and writes aus-eval's tables (paired against the
-default weights, lambda_KD = 2 lambda_PaC), a table of validation and test R per point and
-a plot of both against lambda_KD / lambda_PaC. AdamW is nearly invariant to the scale of
+`best.ckpt` on the evaluation seeds and writes aus-eval's outputs (tables paired against
+the default weights, lambda_KD = 2 lambda_PaC; results and traces that `aus-eval --merge`
+reads), a table of validation and test R per point and a plot of both against
+lambda_KD / lambda_PaC. AdamW is nearly invariant to the scale of
 the loss, so the ratio is what the grid varies: lambda_KD stays 1 (it also weighs the
 shortlist's node cross-entropy) and lambda_PaC moves, with PaC-only (lambda_KD = 0) at the
 other end.
@@ -23,9 +24,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from cli import MIN_NODES, parse_args, require_at_least
+from cli import MIN_NODES, command_line, parse_args, require_at_least
 
-from aus_policy.evaluate import Job, paired, run_jobs, standard_error, write_results, write_summary
+from aus_policy.evaluate import Job, paired, run_jobs, standard_error, swarm_line, write_run
 from aus_sim.episode import DEFAULT_HORIZON
 from aus_sim.seeds import eval_seeds
 
@@ -125,20 +126,23 @@ def main(argv=None) -> list[dict]:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    seeds = eval_seeds(args.eval_seeds)
     with ThreadPoolExecutor(max_workers=args.workers) as pool:
         runs = dict(zip(args.points, pool.map(lambda point: train(point, args, out), args.points)))
     jobs = [
         Job(f"student:{run / 'best.ckpt'}", scenario, damage, seed, DEFAULT_HORIZON, args.nodes, label=label(point))
-        for point, run in runs.items() for scenario, damage in CELLS for seed in eval_seeds(args.eval_seeds)
+        for point, run in runs.items() for scenario, damage in CELLS for seed in seeds
     ]  # fmt: skip
     rows = run_jobs(jobs, args.workers)
     failed = [row for row in rows if row["error"]]
     if failed:
         raise SystemExit(f"error: {len(failed)} evaluation episodes failed, e.g. {failed[0]['error']}")
-    write_results(out / "results.csv", rows)
-    context = [f"students trained offline from {args.bags}, {args.epochs} epochs, seed {args.seed}, each selected on "
-               f"{args.validation_seeds} validation topologies per cell", f"points: lambda_KD:lambda_PaC"]  # fmt: skip
-    write_summary(out / "summary.md", rows, context, reference=label(DEFAULT_POINT))
+    context = [f"command: `{command_line(__file__, argv)}`",
+               f"students trained offline from {args.bags}, {args.epochs} epochs, seed {args.seed}, each selected on "
+               f"{args.validation_seeds} validation topologies per cell; policies are their lambda_KD:lambda_PaC",
+               f"seeds: {seeds.start}..{seeds.stop - 1} ({args.eval_seeds} per cell)",
+               swarm_line(args.nodes, DEFAULT_HORIZON), f"episodes: {len(rows)}"]  # fmt: skip
+    write_run(out, rows, context, reference=label(DEFAULT_POINT))
     against_default = paired(rows, label(DEFAULT_POINT))
     table = []
     for point, run in runs.items():
@@ -153,7 +157,7 @@ def main(argv=None) -> list[dict]:
     (out / "grid.md").write_text("\n".join(lines) + "\n")
     plot(out / "lambda-grid.png", table)
     print("\n".join(lines))
-    print(f"wrote {out / 'grid.md'}, {out / 'lambda-grid.png'}, {out / 'summary.md'}")
+    print(f"wrote {out / 'grid.md'}, {out / 'lambda-grid.png'} and aus-eval's outputs ({out / 'summary.md'}, results.csv, traces.csv, curves.png)")
     return table
 
 

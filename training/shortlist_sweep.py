@@ -5,8 +5,8 @@
 Decodes one shortlist student with each of --sizes (0: every failed node with a candidate,
 the joint decision with the same weights) on every scenario x damage cell of
 --validation-seeds held-out topologies per cell (seeds 990,000 and up: never drawn for
-training, disjoint from aus-eval's), and writes aus-eval's tables to --out/summary.md:
-R per cell, paired differences against decoding with every node, decision time. The
+training, disjoint from aus-eval's), and writes aus-eval's outputs to --out (summary.md:
+R per cell, paired differences against decoding with every node, decision time). The
 recommendation is the smallest size whose mean R is within --tolerance of every-node
 decoding; `AgentConfig.shortlist` (24) was chosen this way (`docs/results/shortlist-sweep.md`).
 """
@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from cli import MIN_NODES, parse_args, require_at_least
+from cli import MIN_NODES, command_line, parse_args, require_at_least
 
-from aus_policy.evaluate import Job, run_jobs, write_results, write_summary
+from aus_policy.evaluate import Job, run_jobs, swarm_line, write_run
 from aus_policy.ppo import validation_specs
 from aus_policy.registry import make_policy
 from aus_sim.seeds import VALIDATION_SEEDS
@@ -73,10 +73,11 @@ def main(argv=None) -> dict[int, float]:
     failed = [row for row in rows if row["error"]]
     if failed:
         raise SystemExit(f"error: {len(failed)} episodes failed, e.g. {failed[0]['error']}")
-    write_results(out / "results.csv", rows)
     seeds = VALIDATION_SEEDS[: args.validation_seeds]
-    context = [f"`{policy}` decoded with each shortlist size", f"validation topologies {seeds.start}..{seeds.stop - 1}, {args.nodes} nodes"]
-    print(write_summary(out / "summary.md", rows, context, reference=label(EVERY_NODE)))
+    context = [f"command: `{command_line(__file__, argv)}`",
+               f"`{policy}` decoded with each shortlist size", f"validation topologies {seeds.start}..{seeds.stop - 1}",
+               swarm_line(args.nodes, specs[0].horizon), f"episodes: {len(rows)}"]  # fmt: skip
+    print(write_run(out, rows, context, reference=label(EVERY_NODE))[0])
     mean_R = {size: float(np.mean([row["R"] for row in rows if row["policy"] == label(size)])) for size in args.size_list}
     for size, R in mean_R.items():
         print(f"{label(size):>13}: mean R {R:.4f} ({R - mean_R[EVERY_NODE]:+.4f} against every node)")

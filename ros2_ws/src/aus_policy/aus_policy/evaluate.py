@@ -531,6 +531,26 @@ def plot_robustness(path: Path, rows: list[dict]) -> bool:
     return True
 
 
+def write_run(out: Path, rows: list[dict], context: list[str], reference: str | None = None) -> tuple[str, list[str]]:
+    """Write every output of a run to `out` (results.csv, traces.csv, summary.md, curves.png
+    and, with two or more damage ratios, robustness.png), so any run, also a training
+    script's, can be merged; return summary.md's R table and the names written."""
+    write_results(out / "results.csv", rows)
+    write_traces(out / "traces.csv", rows)
+    r_table = write_summary(out / "summary.md", rows, context, reference)
+    plot_curves(out / "curves.png", rows)
+    written = ["results.csv", "traces.csv", "summary.md", "curves.png"]
+    if plot_robustness(out / "robustness.png", rows):
+        written.append("robustness.png")
+    return r_table, written
+
+
+def swarm_line(nodes: int, horizon: int, topology: str | None = None) -> str:
+    """The "swarm:" context line of summary.md, which --merge compares between runs."""
+    swarm = f"topology file {topology} (seeds vary the attack only)" if topology else f"generated, {nodes} nodes, one realization per seed"
+    return f"swarm: {swarm}; horizon {horizon} steps; f_b = {metrics.BASELINE_RATIO:g} f_0"
+
+
 # ----- command line ---------------------------------------------------------------------
 class UsageError(Exception):
     """A bad argument, found before any episode runs."""
@@ -696,17 +716,12 @@ def plan_merge(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tup
 def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict]) -> list[str]:
     """The context lines on top of summary.md."""
     first, last = args.seed_start, args.seed_start + args.seeds - 1
-    swarm = (
-        f"topology file {args.topology} (seeds vary the attack only)"
-        if args.topology
-        else f"generated, {args.nodes} nodes, one realization per seed"
-    )
     failed = sum(1 for row in rows if row["error"])
     return [
         f"command: `{shlex.join([PROG, *argv])}`",
         f"seeds: {first}..{last} ({args.seeds} per cell; disjoint from the training seeds "
         f"{TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1})",
-        f"swarm: {swarm}; horizon {args.horizon} steps; f_b = {metrics.BASELINE_RATIO:g} f_0",
+        swarm_line(args.nodes, args.horizon, args.topology),
         f"episodes: {len(rows)}" + (f", {failed} failed (see the error column of results.csv)" if failed else ""),
     ]
 
@@ -732,12 +747,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 130
         context = describe_run(args, argv, rows)
     out = args.out
-    write_results(out / "results.csv", rows)
-    write_traces(out / "traces.csv", rows)
-    r_table = write_summary(out / "summary.md", rows, context, reference)
-    plot_curves(out / "curves.png", rows)
-    robustness = ", robustness.png" if plot_robustness(out / "robustness.png", rows) else ""
-    print(f"wrote {out}/results.csv ({len(rows)} episodes), traces.csv, summary.md, curves.png{robustness}")
+    r_table, written = write_run(out, rows, context, reference)
+    print(f"wrote {out}/{written[0]} ({len(rows)} episodes), {', '.join(written[1:])}")
     print(r_table)
     failed = [row for row in rows if row["error"]]
     for row in failed:
