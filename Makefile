@@ -16,7 +16,7 @@ help:
 	@echo "make eval-learned  the shipped learned policies (models/: student, teacher, CGPPO, EGCN) and every baseline, the same grid, paired against the student (~4 min) -> $(OUT)/eval-learned"
 	@echo "make run     the main job: one live episode (aus-run, the shipped student, MA at 50 %), recorded -> $(OUT)/demo-*"
 	@echo "make robustness  the paper's Fig. 4 grid: the same policies at 40/50/60 % damage x 4 attack modes x 50 topologies (~18 min) -> $(OUT)/robustness (robustness.png)"
-	@echo "make lambda-grid  the paper's Fig. 5: students trained offline from make train's teacher bags over lambda_KD:lambda_PaC, validation and test R (~21 min) -> $(OUT)/lambda-grid (needs $(OUT)/train)"
+	@echo "make lambda-grid  the paper's Fig. 5: students over lambda_KD:lambda_PaC, trained offline from 176 recorded episodes of the shipped teacher, validation and test R (~25 min) -> $(OUT)/lambda-grid"
 	@echo "make train   the whole MPGPD-RC pipeline from scratch (GA demonstrations, teacher, student, learned baselines, ablations, evaluation; about an hour, the learned baselines in a second process) -> $(OUT)/train (remove an earlier one first)"
 	@echo "make train-smoke  the same pipeline on a tiny budget (about 15 s) -> $(OUT)/train-smoke"
 
@@ -56,9 +56,11 @@ eval-learned: $(STAMP)
 robustness: $(STAMP)
 	$(BIN)/aus-eval --policies $(LEARNED),sr,rn,mdn,greedy,kcom,ga --damage 0.4,0.5,0.6 --seeds 50 --reference student --out $(OUT)/robustness
 
-# The paper's Fig. 5: the student's R over its loss weights (offline from make train's teacher bags).
+# The paper's Fig. 5: the student's R over its loss weights, offline from one set of teacher
+# bags: rollouts of the shipped teacher, recorded into $(OUT)/lambda-grid/bags on the first run
+# (a make train run's student bags work too: lambda_grid.py --bags $(OUT)/train/student/bags).
 lambda-grid: $(STAMP)
-	$(BIN)/python training/lambda_grid.py --bags $(OUT)/train/student/bags --out $(OUT)/lambda-grid
+	$(BIN)/python training/lambda_grid.py --teacher models/teacher.ckpt --out $(OUT)/lambda-grid
 
 train: $(STAMP)
 	$(BIN)/python training/pipeline.py --budget full --seed 1 --out $(OUT)/train

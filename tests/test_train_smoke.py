@@ -158,3 +158,24 @@ def test_lambda_grid_trains_one_student_per_point_and_pairs_them_against_the_def
     assert (grid / "lambda-grid.png").read_bytes()[:4] == b"\x89PNG"
     assert "Reference: **1:0.5** (--reference)" in (grid / "summary.md").read_text()
     assert_mergeable(grid, rows, "swarm: generated, 40 nodes")
+
+
+def test_lambda_grid_records_its_teacher_bags_once(smoke, tmp_path):
+    """lambda_grid.py --teacher: the rollouts are recorded into OUT/bags, reused by a rerun with
+    the same recording, and another recording into the same folder is refused."""
+    sys.path.insert(0, str(REPO / "training"))
+    import lambda_grid
+
+    out, _ = smoke
+    teacher = str(out / "teacher" / "best.ckpt")
+    args = lambda_grid.Args(teacher=teacher, teacher_episodes=2, nodes=40, out=str(tmp_path))
+    lambda_grid.record_bags(args)
+    bags = tmp_path / "bags"
+    episodes = read_episodes(bags)
+    assert sorted(p.name for p in bags.glob("episode_*")) == ["episode_00000", "episode_00001"]
+    assert len(episodes) == 2 and not episodes.warnings and all(len(e.teacher) == e.graphs[0].horizon for e in episodes)
+    written = {p: p.stat().st_mtime_ns for p in bags.rglob("*.mcap")}
+    lambda_grid.record_bags(lambda_grid.Args(teacher=teacher, teacher_episodes=2, nodes=40, out=str(tmp_path)))
+    assert {p: p.stat().st_mtime_ns for p in bags.rglob("*.mcap")} == written
+    with pytest.raises(ValueError, match="already holds other bags"):
+        lambda_grid.Args(teacher=teacher, teacher_episodes=2, nodes=40, seed=2, out=str(tmp_path))

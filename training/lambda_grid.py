@@ -1,10 +1,14 @@
 """The paper's Fig. 5 on our simulator: the student's R against its loss weights.
 
     python training/lambda_grid.py --bags runs/train/student/bags --out runs/lambda-grid
+    python training/lambda_grid.py --teacher models/teacher.ckpt --out runs/lambda-grid
 
 Trains one student per (lambda_KD, lambda_PaC) of --grid offline from the same teacher
 bags (`train_student.py --bags`: no fresh rollouts, the recipe of `make train`'s KD-only and
-PaC-only ablations), each selected on the validation episodes, then evaluates every
+PaC-only ablations): a `make train` run's student bags, or with --teacher fresh rollouts of
+that checkpoint recorded into OUT/bags first (sampled as train_student.py fills its buffer;
+a rerun with the same teacher, count, seed and size reuses them). Each student is selected
+on the validation episodes, then the grid evaluates every
 `best.ckpt` on the evaluation seeds and writes aus-eval's outputs (tables paired against
 the default weights, lambda_KD = 2 lambda_PaC; results and traces that `aus-eval --merge`
 reads), a table of validation and test R per point and a plot of both against
@@ -17,27 +21,38 @@ other end.
 from __future__ import annotations
 
 import csv
+import hashlib
+import json
 import subprocess
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 from cli import MIN_NODES, command_line, parse_args, require_at_least
 
+from aus_policy.agent import load_agent
+from aus_policy.checkpoint import CheckpointError
 from aus_policy.evaluate import Job, paired, run_jobs, standard_error, swarm_line, write_run
+from aus_policy.ppo import collect, sample_specs
 from aus_sim.episode import DEFAULT_HORIZON
 from aus_sim.seeds import eval_seeds
 
 TRAIN_STUDENT = Path(__file__).with_name("train_student.py")
 CELLS = [(scenario, damage) for scenario in ("SA", "DA", "IA", "MA") for damage in (0.25, 0.5, 0.75)]
 DEFAULT_POINT = (1.0, 0.5)  # train_student.py's --method student
+RECORDING = "recording.json"  # in OUT/bags after --teacher's rollouts: what was recorded
+ROLLOUT_BATCH = 8  # episodes per batched rollout, as train_student.py
 
 
 @dataclass
 class Args:
-    bags: str = field(default="runs/train/student/bags", metadata={"help": "the teacher's episodes (a student run's bags folder)"})
+    bags: str = field(default="", metadata={"help": "the teacher's episodes (a student run's bags folder, e.g. runs/train/student/bags)"})
+    teacher: str = field(default="", metadata={"help": "instead of --bags: record --teacher-episodes rollouts of this checkpoint into OUT/bags first"})
+    teacher_episodes: int = field(default=176, metadata={"help": "rollouts to record with --teacher (176: as many as make train's student bags)"})
     grid: str = field(default="1:0,1:0.25,1:0.5,1:1,1:2,0:0.5", metadata={"help": "comma-separated lambda_KD:lambda_PaC points"})
     epochs: int = field(default=8, metadata={"help": "passes over the bags per point (as make train's ablations)"})
     validation_seeds: int = field(default=8, metadata={"help": "held-out topologies per cell for each point's model selection"})
@@ -57,9 +72,47 @@ class Args:
         if DEFAULT_POINT not in self.points:
             raise ValueError(f"--grid must contain the default weights {DEFAULT_POINT[0]:g}:{DEFAULT_POINT[1]:g} (the paired reference)")
         require_at_least(self, 1, "epochs", "validation_seeds", "eval_seeds", "workers")
+        require_at_least(self, 2, "teacher_episodes", why=" (InfoNCE needs negatives)")
         require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
-        if not Path(self.bags).is_dir() or not any(Path(self.bags).rglob("*.mcap")):
-            raise ValueError(f"--bags {self.bags}: no MCAP bags there (make train writes them to runs/train/student/bags)")
+        if bool(self.bags) == bool(self.teacher):
+            raise ValueError("give the teacher's episodes either as --bags DIR or as --teacher CKPT (recorded first), not both")
+        if self.bags and (not Path(self.bags).is_dir() or not any(Path(self.bags).rglob("*.mcap"))):
+            raise ValueError(f"--bags {self.bags}: no MCAP bags there (make train writes them to runs/train/student/bags; or give --teacher)")
+        if self.teacher:
+            try:
+                load_agent(self.teacher)
+            except CheckpointError as error:
+                raise ValueError(f"--teacher: {error}") from None
+            self.bags = str(Path(self.out) / "bags")
+            recorded = Path(self.bags) / RECORDING
+            if Path(self.bags).is_dir() and any(Path(self.bags).iterdir()) and (not recorded.exists() or json.loads(recorded.read_text()) != self.recording()):
+                raise ValueError(f"{self.bags} already holds other bags: remove it, choose another --out, or give them as --bags")
+
+    def recording(self) -> dict:
+        """What identifies the rollouts --teacher records (a rerun with the same reuses them)."""
+        digest = hashlib.sha256(Path(self.teacher).read_bytes()).hexdigest()
+        return {"teacher_sha256": digest, "episodes": self.teacher_episodes, "seed": self.seed, "nodes": self.nodes}
+
+
+def record_bags(args: Args) -> None:
+    """--teacher-episodes rollouts of --teacher (sampled as train_student.py fills its buffer),
+    one MCAP bag each in args.bags, unless an identical recording is already there."""
+    bags, recorded = Path(args.bags), Path(args.bags) / RECORDING
+    if recorded.exists():
+        print(f"reusing the {args.teacher_episodes} teacher episodes in {bags}", flush=True)
+        return
+    teacher, checkpoint = load_agent(args.teacher)
+    rng, generator = np.random.default_rng(args.seed), torch.Generator().manual_seed(args.seed)
+    torch.set_num_threads(args.workers)
+    started, R = time.monotonic(), []
+    for start in range(0, args.teacher_episodes, ROLLOUT_BATCH):
+        specs = sample_specs(rng, min(ROLLOUT_BATCH, args.teacher_episodes - start), args.nodes)
+        for trajectory in collect(teacher, specs, generator, record=True, first_episode_id=start, policy_name=checkpoint.kind):
+            trajectory.log.write_into(bags)
+            R.append(trajectory.R)
+        print(f"recorded {len(R)}/{args.teacher_episodes} episodes of {args.teacher} (mean R {np.mean(R):.4f}), "
+              f"{time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
+    recorded.write_text(json.dumps(args.recording(), indent=2))
 
 
 def label(point: tuple[float, float]) -> str:
@@ -126,6 +179,8 @@ def main(argv=None) -> list[dict]:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.teacher:
+        record_bags(args)
     seeds = eval_seeds(args.eval_seeds)
     with ThreadPoolExecutor(max_workers=args.workers) as pool:
         runs = dict(zip(args.points, pool.map(lambda point: train(point, args, out), args.points)))
@@ -138,7 +193,8 @@ def main(argv=None) -> list[dict]:
     if failed:
         raise SystemExit(f"error: {len(failed)} evaluation episodes failed, e.g. {failed[0]['error']}")
     context = [f"command: `{command_line(__file__, argv)}`",
-               f"students trained offline from {args.bags}, {args.epochs} epochs, seed {args.seed}, each selected on "
+               f"students trained offline from {args.bags}" + (f" ({args.teacher_episodes} episodes of {args.teacher})" if args.teacher else "")
+               + f", {args.epochs} epochs, seed {args.seed}, each selected on "
                f"{args.validation_seeds} validation topologies per cell; policies are their lambda_KD:lambda_PaC",
                f"seeds: {seeds.start}..{seeds.stop - 1} ({args.eval_seeds} per cell)",
                swarm_line(args.nodes, DEFAULT_HORIZON), f"episodes: {len(rows)}"]  # fmt: skip

@@ -47,7 +47,7 @@ class Args:
 def record(job: tuple[str, int, object, int, Path]) -> tuple[int, float]:
     policy_name, seed, spec, k, out = job
     log = play_episode(make_policy(policy_name, seed=seed), spec, k)
-    log.write(out / f"episode_{k:05d}")
+    log.write_into(out)
     return k, log.run.result().R
 
 

@@ -113,7 +113,7 @@ def main(argv=None) -> None:
             if update:
                 ppo_update(teacher, teacher_optimizer, trajectories, PPOConfig(), rng)
             for traj in trajectories:
-                path = traj.log.write(bags_dir / f"episode_{played:05d}")
+                path = traj.log.write_into(bags_dir)
                 loaded, skipped = bag_episodes(path, student)
                 if skipped:
                     die("; ".join(skipped))

@@ -153,7 +153,7 @@ def main(argv=None) -> None:
         for k, traj in enumerate(trajectories):
             episodes_csv.writerow([episodes + k, traj.spec.scenario, traj.spec.damage, traj.spec.seed, f"{traj.R:.5f}", f"{traj.R_auc:.5f}"])
             if traj.log is not None:
-                traj.log.write(out / "bags" / f"episode_{episodes + k:05d}")
+                traj.log.write_into(out / "bags")
         episodes += len(trajectories)
         steps = sum(len(t.actions) for t in trajectories)
         env_steps += steps

@@ -90,3 +90,7 @@ class EpisodeLog:
     def write(self, path: Path | str, **extra) -> Path:
         """The finished episode as one MCAP bag at `path` (a bag directory)."""
         return write_episode(path, [*self.messages, self.summary(**extra)])
+
+    def write_into(self, folder: Path | str) -> Path:
+        """The finished episode as the bag folder/episode_NNNNN (its episode id), as every training script names them."""
+        return self.write(Path(folder) / f"episode_{self.episode_id:05d}")
