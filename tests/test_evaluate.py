@@ -384,3 +384,13 @@ def test_robustness_png_only_with_several_damage_ratios(tiny_run, tmp_path):
     args = ["--policies", "sr", "--scenarios", "MA", "--damage", "0.25,0.5", "--seeds", "1", "--nodes", "60", "--workers", "1"]
     assert evaluate.main([*args, "--out", str(tmp_path)]) == 0
     assert (tmp_path / "robustness.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_progress_in_a_log_is_a_line_per_tenth_of_the_episodes(monkeypatch, capsys):
+    """stderr not a terminal (a log file, CI): plain lines, not a progress bar's carriage returns."""
+    monkeypatch.setattr(evaluate, "_completed", lambda jobs, workers: ((i, {"i": i}) for i in range(len(jobs))))
+    rows = evaluate.run_jobs([None] * 25, workers=2)
+    assert rows == [{"i": i} for i in range(25)]
+    lines = capsys.readouterr().err.splitlines()
+    assert [line.split(",")[0] for line in lines] == [f"aus-eval: {done}/25 episodes" for done in (2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 25)]
+    assert "\r" not in "".join(lines)

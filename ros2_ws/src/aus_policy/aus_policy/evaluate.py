@@ -117,13 +117,32 @@ def _play(job: Job, row: dict) -> None:
 
 
 def run_jobs(jobs: Sequence[Job], workers: int) -> list[dict]:
-    """Rows in job order, with a progress bar on stderr."""
+    """Rows in job order, with progress on stderr."""
     rows: list[dict] = [{}] * len(jobs)
-    with tqdm(total=len(jobs), desc=PROG, unit="episode", file=sys.stderr) as bar:
+    with _progress(len(jobs)) as advance:
         for index, row in _completed(jobs, workers):
             rows[index] = row
-            bar.update()
+            advance()
     return rows
+
+
+@contextmanager
+def _progress(total: int) -> Iterator:
+    """A function to call per finished episode: a progress bar on a terminal, and in a log
+    (stderr not a terminal) a plain line at every tenth of the episodes."""
+    if sys.stderr.isatty():
+        with tqdm(total=total, desc=PROG, unit="episode", file=sys.stderr) as bar:
+            yield bar.update
+        return
+    started, done, every = time.monotonic(), 0, max(1, total // 10)
+
+    def advance() -> None:
+        nonlocal done
+        done += 1
+        if done % every == 0 or done == total:
+            print(f"{PROG}: {done}/{total} episodes, {time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)
+
+    yield advance
 
 
 def _completed(jobs: Sequence[Job], workers: int) -> Iterator[tuple[int, dict]]:
