@@ -10,6 +10,7 @@ from aus_policy.mge import (
     contrastive_reconstruction_loss,
     edge_sets_to_tensors,
     encode_state,
+    reconstruction_auc,
     segment_softmax,
 )
 from aus_sim.env import N_FEATURES, node_features
@@ -189,3 +190,16 @@ def test_multi_layer_and_bad_inputs(demo_state):
         MGE(dim=8)(x, edges[:-1])
     with pytest.raises(ValueError):
         edge_sets_to_tensors([np.zeros((3, 2), np.int64)])
+
+
+def test_reconstruction_auc_ranks_pairs_against_random_non_pairs():
+    """1 when every pair of E_k scores above every non-pair, 0 when below, 0.5 when all tie."""
+    n, generator = 6, torch.Generator().manual_seed(0)
+    edges = [torch.tensor([[0, 1, 2, 3], [1, 0, 3, 2]])] + [torch.empty(2, 0, dtype=torch.long)] * (K - 1)
+    z = torch.zeros(K, n, 2)
+    z[0, :4] = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 1.0]])  # pairs: dot 1, non-pairs: dot 0
+    assert reconstruction_auc(z, edges, generator) == 1.0
+    z[0, 1], z[0, 3] = -z[0, 1], -z[0, 3]  # pairs: dot -1
+    assert reconstruction_auc(z, edges, generator) == 0.0
+    assert reconstruction_auc(torch.ones(K, n, 2), edges, generator) == 0.5
+    assert np.isnan(reconstruction_auc(torch.ones(K, n, 2), [torch.empty(2, 0, dtype=torch.long)] * K, generator))

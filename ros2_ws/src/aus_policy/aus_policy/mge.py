@@ -174,24 +174,51 @@ class MGE(nn.Module):
         return MGEOutput(z, fused, beta, state, path_states)
 
 
+def reconstruction_scores(
+    per_path: torch.Tensor, edge_sets: list[torch.Tensor], generator: torch.Generator, negatives_per_positive: int = 1
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Per meta-path with pairs, the logits z_v . z_u of its pairs E_k and of uniform random
+    non-pairs (`negatives_per_positive` per pair drawn; self pairs and accidental positives
+    dropped)."""
+    n = per_path.shape[1]
+    scores = []
+    for z, edge_index in zip(per_path, edge_sets):
+        if edge_index.shape[1] == 0:
+            continue
+        v, u = edge_index
+        count = edge_index.shape[1] * negatives_per_positive
+        nv, nu = torch.randint(n, (2, count), generator=generator, device=generator.device).to(z.device)
+        keep = (nv != nu) & ~torch.isin(nv * n + nu, v * n + u)
+        scores.append(((z[v] * z[u]).sum(-1), (z[nv[keep]] * z[nu[keep]]).sum(-1)))
+    return scores
+
+
 def contrastive_reconstruction_loss(
     per_path: torch.Tensor, edge_sets: list[torch.Tensor], generator: torch.Generator, negatives_per_positive: int = 1
 ) -> torch.Tensor:
     """Sum over k of the mean of -log sigmoid(z_v . z_u) on E_k and -log(1 - sigmoid(z_v . z_u))
     on uniform random non-pairs (`negatives_per_positive` per pair); an empty E_k gives 0."""
-    n = per_path.shape[1]
     total = per_path.new_zeros(())
-    for z, edge_index in zip(per_path, edge_sets):
-        if edge_index.shape[1] == 0:
-            continue
-        v, u = edge_index
-        positive = F.softplus(-(z[v] * z[u]).sum(-1))  # -log sigmoid
-        count = edge_index.shape[1] * negatives_per_positive
-        nv, nu = torch.randint(n, (2, count), generator=generator, device=generator.device).to(z.device)
-        keep = (nv != nu) & ~torch.isin(nv * n + nu, v * n + u)
-        negative = F.softplus((z[nv[keep]] * z[nu[keep]]).sum(-1))  # -log(1 - sigmoid)
-        total = total + torch.cat([positive, negative]).mean()
+    for positive, negative in reconstruction_scores(per_path, edge_sets, generator, negatives_per_positive):
+        total = total + torch.cat([F.softplus(-positive), F.softplus(negative)]).mean()  # -log sigmoid, -log(1 - sigmoid)
     return total
+
+
+@torch.no_grad()
+def reconstruction_auc(per_path: torch.Tensor, edge_sets: list[torch.Tensor], generator: torch.Generator) -> float:
+    """How well the embeddings reconstruct E_k: the chance that a pair of a meta-path scores
+    above a random non-pair of that meta-path (ties count half; 0.5 is chance), over all of
+    them. NaN without any pair."""
+    wins, total = 0.0, 0
+    for positive, negative in reconstruction_scores(per_path, edge_sets, generator):
+        if len(negative) == 0:
+            continue
+        ordered = torch.sort(negative).values
+        below = torch.searchsorted(ordered, positive, right=False)  # negatives strictly below each positive
+        ties = torch.searchsorted(ordered, positive, right=True) - below
+        wins += float((below + 0.5 * ties).sum())
+        total += len(positive) * len(negative)
+    return wins / total if total else float("nan")
 
 
 def edge_sets_to_tensors(pairs_list: list[np.ndarray]) -> list[torch.Tensor]:

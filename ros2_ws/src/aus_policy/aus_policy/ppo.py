@@ -181,6 +181,20 @@ def bag_demonstrations(path, agent: Agent) -> tuple[list[Trajectory], list[str]]
     return from_bags(path, lambda record: demonstration_of(record, agent))
 
 
+def bag_observations(path, agent: Agent) -> tuple[list[list[Observation]], list[str]]:
+    """Every recorded graph of the bags as the agent's observation (no previews, no pairs),
+    one list per episode: MGE pre-training data. Any bag serves, without actions or teacher
+    distributions, and damaged episodes give what was recorded. Also one line per damaged
+    file or episode, as `from_bags`."""
+    def graphs(record: EpisodeRecord) -> list[Observation]:
+        if not record.graphs:
+            raise EpisodeError(f"{episode_name(record)}: no graph")
+        horizon = record.graphs[0].horizon
+        return [observe(state_of(graph), horizon, agent.config, previews=False, pairs=False) for graph in record.graphs]
+
+    return from_bags(path, graphs)
+
+
 def demonstration_of(record: EpisodeRecord, agent: Agent) -> Trajectory:
     """One bag episode as a demonstration (EpisodeError if it is incomplete)."""
     where = episode_name(record)

@@ -1,0 +1,125 @@
+"""Pre-train a PPO agent's MGE encoder on recorded graphs with the contrastive reconstruction loss (SPEC 3).
+
+    python training/pretrain_mge.py --bags runs/live --out runs/pretrain
+    python training/train_teacher.py --init runs/pretrain/encoder.ckpt --out runs/teacher-pretrained
+
+Any bags serve: live recordings (aus-record), record_demos.py's, a student run's teacher
+bags; no action, teacher distribution or complete episode is needed, every recorded graph
+is one sample. The encoder learns sigmoid(z_v . z_u) -> 1 on each meta-path's pairs E_k
+and -> 0 on random non-pairs (AdamW, the paper's lr 1e-3 and batches of 64 graphs). A
+tenth of the episodes is held out: every epoch reports the loss and the link-prediction
+AUC there (the chance that a pair of E_k scores above a random non-pair; 0.5 is chance),
+epoch 0 being the untrained encoder.
+
+Writes to --out: encoder.ckpt (a whole agent of --method: the pre-trained encoder of the
+epoch with the best held-out AUC and freshly initialised heads, which `train_teacher.py
+--init` starts from, with or without a behaviour-cloning warm start), progress.csv, tb/.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+
+from aus_policy.agent import METHODS, Agent, collate, parameter_count, save_agent
+from aus_policy.mge import contrastive_reconstruction_loss, reconstruction_auc
+from aus_policy.ppo import bag_observations
+from cli import die, parse_args, require_at_least, start_run
+
+MGE_METHODS = ("teacher", "wo-mpa")  # the PPO agents with meta-path channels (what train_teacher.py --init takes)
+HOLD_OUT_EVERY = 10  # every 10th episode is held out
+
+
+@dataclass
+class Args:
+    bags: str = field(default="", metadata={"help": "the recorded episodes (a bag, an .mcap file or a folder of bags)"})
+    method: str = field(default="teacher", metadata={"help": f"the agent whose encoder is trained: {', '.join(MGE_METHODS)}"})
+    epochs: int = field(default=20, metadata={"help": "passes over the training graphs"})
+    batch_graphs: int = field(default=64, metadata={"help": "graphs per gradient step (the paper's batch: 64)"})
+    learning_rate: float = field(default=1e-3, metadata={"help": "AdamW step size (the paper's: 1e-3)"})
+    seed: int = field(default=1, metadata={"help": "seeds the initialisation, the batches and the negative pairs"})
+    threads: int = field(default=2, metadata={"help": "torch CPU threads"})
+    out: str = field(default="runs/pretrain", metadata={"help": "output directory"})
+
+    def __post_init__(self):
+        if not self.bags or not Path(self.bags).exists():
+            raise ValueError(f"--bags {self.bags or '(not given)'}: no such file or directory (record some with aus-record or training/record_demos.py)")
+        if self.method not in MGE_METHODS:
+            raise ValueError(f"--method must be one of {', '.join(MGE_METHODS)} (a PPO agent with the MGE encoder), got {self.method!r}")
+        require_at_least(self, 1, "epochs", "batch_graphs", "threads")
+        if self.learning_rate <= 0:
+            raise ValueError(f"--learning-rate must be positive, got {self.learning_rate}")
+
+
+def held_out_metrics(agent: Agent, graphs: list, batch_graphs: int, seed: int) -> tuple[float, float]:
+    """(mean reconstruction loss, link-prediction AUC) on `graphs`, with the same negative pairs every time."""
+    agent.eval()
+    generator, losses, aucs = torch.Generator().manual_seed(seed), [], []
+    with torch.no_grad():
+        for start in range(0, len(graphs), batch_graphs):
+            batch = collate(graphs[start : start + batch_graphs])
+            per_path = agent.encode(batch).out.per_path
+            losses.append(float(contrastive_reconstruction_loss(per_path, batch.edge_sets, generator)))
+            aucs.append(reconstruction_auc(per_path, batch.edge_sets, generator))
+    return float(np.mean(losses)), float(np.nanmean(aucs))
+
+
+def main(argv=None) -> Path:
+    args = parse_args(Args, __doc__.split("\n\n")[0], argv)
+    out, rng, generator = start_run(args.seed, args.threads, args.out)
+    agent = Agent(METHODS[args.method])
+    started = time.monotonic()
+    episodes, skipped = bag_observations(args.bags, agent)
+    for line in skipped:
+        print(f"skipped: {line}")
+    if len(episodes) < 2:
+        die(f"--bags {args.bags}: {len(episodes)} readable episodes (need at least 2: one is held out)")
+    held_out = [obs for k, episode in enumerate(episodes) if k % HOLD_OUT_EVERY == 0 for obs in episode]
+    train = [obs for k, episode in enumerate(episodes) if k % HOLD_OUT_EVERY != 0 for obs in episode]
+    print(f"{args.method} encoder: {parameter_count(agent).by_part['encoder']:,} parameters; {len(train)} training graphs, "
+          f"{len(held_out)} held out ({len(episodes)} episodes from {args.bags}); {time.monotonic() - started:.0f} s")  # fmt: skip
+
+    optimizer = torch.optim.AdamW(agent.encoder.parameters(), lr=args.learning_rate)
+    (out / "config.json").write_text(json.dumps({"args": asdict(args), "agent": agent.config.as_dict()}, indent=2))
+    writer = SummaryWriter(str(out / "tb"))
+    progress = csv.writer(open(out / "progress.csv", "w", newline=""))
+    progress.writerow(["epoch", "wall_s", "train_loss", "held_out_loss", "held_out_auc"])
+
+    best_auc, train_loss = -1.0, float("nan")
+    for epoch in range(args.epochs + 1):  # epoch 0: the untrained encoder
+        if epoch > 0:
+            agent.train()
+            losses = []
+            order = rng.permutation(len(train))
+            for start in range(0, len(order), args.batch_graphs):
+                batch = collate([train[i] for i in order[start : start + args.batch_graphs]])
+                loss = contrastive_reconstruction_loss(agent.encode(batch).out.per_path, batch.edge_sets, generator)
+                optimizer.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(agent.encoder.parameters(), 1.0)
+                optimizer.step()
+                losses.append(loss.item())
+            train_loss = float(np.mean(losses))
+        held_loss, auc = held_out_metrics(agent, held_out, args.batch_graphs, args.seed)
+        if auc > best_auc:
+            best_auc = auc
+            save_agent(out / "encoder.ckpt", agent, args.method, {"pretrained": {"epoch": epoch, "held_out_auc": auc, "bags": args.bags, "seed": args.seed}})
+        wall = time.monotonic() - started
+        progress.writerow([epoch, f"{wall:.1f}", f"{train_loss:.5f}", f"{held_loss:.5f}", f"{auc:.4f}"])
+        for key, value in {"train_loss": train_loss, "held_out_loss": held_loss, "held_out_auc": auc}.items():
+            writer.add_scalar(f"pretrain/{key}", value, epoch)
+        print(f"epoch {epoch}/{args.epochs}  train loss {train_loss:.4f}  held-out loss {held_loss:.4f}  AUC {auc:.4f}  {wall:.0f} s", flush=True)
+    writer.close()
+    print(f"done in {time.monotonic() - started:.0f} s: {out / 'encoder.ckpt'} (held-out AUC {best_auc:.4f}), {out / 'progress.csv'}, {out / 'tb'}")
+    return out / "encoder.ckpt"
+
+
+if __name__ == "__main__":
+    main()
