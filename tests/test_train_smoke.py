@@ -15,10 +15,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from aus_msgs_py.bag import read_episodes
 from aus_policy import evaluate
+from aus_policy.checkpoint import load_checkpoint
 from aus_policy.registry import make_policy
 
 pytestmark = pytest.mark.slow  # about 25 s (a smoke run and a failing one): part of make test, skipped by make test-fast
@@ -179,3 +181,29 @@ def test_lambda_grid_records_its_teacher_bags_once(smoke, tmp_path):
     assert {p: p.stat().st_mtime_ns for p in bags.rglob("*.mcap")} == written
     with pytest.raises(ValueError, match="already holds other bags"):
         lambda_grid.Args(teacher=teacher, teacher_episodes=2, nodes=40, seed=2, out=str(tmp_path))
+
+
+def test_mge_pretraining_on_bags_raises_the_held_out_auc_and_starts_a_teacher(smoke, tmp_path):
+    """training/pretrain_mge.py on the smoke run's bags (GA demonstrations and teacher
+    rollouts: any bag serves), then train_teacher.py --init from its encoder.ckpt."""
+    sys.path.insert(0, str(REPO / "training"))
+    import pretrain_mge
+
+    out, _ = smoke
+    ckpt = pretrain_mge.main(["--bags", str(out / "student" / "bags"), "--epochs", "3", "--batch-graphs", "16", "--out", str(tmp_path / "pre")])
+    rows = list(csv.DictReader(open(tmp_path / "pre" / "progress.csv")))
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3] and rows[0]["train_loss"] == "nan"
+    held_out = [float(r["held_out_loss"]) for r in rows]
+    assert held_out[-1] < 0.7 * held_out[0]  # the untrained encoder's loss on the held-out episodes, cut
+    assert all(0.5 < float(r["held_out_auc"]) <= 1 for r in rows)  # pairs of E_k score above random non-pairs
+    best = int(np.argmin(held_out))
+    assert load_checkpoint(ckpt).extra["pretrained"]["epoch"] == best
+    assert make_policy(f"teacher:{ckpt}").name == "teacher"
+    teacher = tmp_path / "teacher"
+    done = subprocess.run(
+        [sys.executable, "training/train_teacher.py", "--init", str(ckpt), "--nodes", "40", "--episodes", "2", "--envs", "2",
+         "--update-epochs", "1", "--validation-seeds", "0", "--out", str(teacher)],
+        cwd=REPO, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert (teacher / "best.ckpt").is_file()

@@ -11,6 +11,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "training"))
 
 import lambda_grid  # noqa: E402
 import pipeline  # noqa: E402
+import pretrain_mge  # noqa: E402
 import record_demos  # noqa: E402
 import shortlist_sweep  # noqa: E402
 import train_student  # noqa: E402
@@ -33,6 +34,9 @@ CASES = [
     (lambda_grid, ["--teacher", "models/teacher.ckpt", "--teacher-episodes", "1"], "--teacher-episodes must be at least 2"),
     (lambda_grid, ["--grid", "1:0,2"], "--grid: each point needs two non-negative weights"),
     (lambda_grid, ["--grid", "1:0,0:0.5"], "--grid must contain the default weights 1:0.5"),
+    (pretrain_mge, ["--bags", "/no/such/bags"], "--bags /no/such/bags: no such file or directory"),
+    (pretrain_mge, ["--bags", "tests", "--method", "cgppo"], "--method must be one of teacher, wo-mpa"),
+    (pretrain_mge, ["--bags", "tests", "--epochs", "0"], "--epochs must be at least 1"),
     (pipeline, ["--lanes", "3"], "--lanes must be 1 or 2, got 3"),
     (pipeline, ["--only", "teacher,nope"], "--only: unknown stages nope"),
     (pipeline, ["--budget", "huge"], "--budget must be one of full, smoke"),

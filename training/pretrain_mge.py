@@ -12,7 +12,7 @@ AUC there (the chance that a pair of E_k scores above a random non-pair; 0.5 is 
 epoch 0 being the untrained encoder.
 
 Writes to --out: encoder.ckpt (a whole agent of --method: the pre-trained encoder of the
-epoch with the best held-out AUC and freshly initialised heads, which `train_teacher.py
+epoch with the lowest held-out loss and freshly initialised heads, which `train_teacher.py
 --init` starts from, with or without a behaviour-cloning warm start), progress.csv, tb/.
 """
 
@@ -92,7 +92,7 @@ def main(argv=None) -> Path:
     progress = csv.writer(open(out / "progress.csv", "w", newline=""))
     progress.writerow(["epoch", "wall_s", "train_loss", "held_out_loss", "held_out_auc"])
 
-    best_auc, train_loss = -1.0, float("nan")
+    best_loss, train_loss = float("inf"), float("nan")
     for epoch in range(args.epochs + 1):  # epoch 0: the untrained encoder
         if epoch > 0:
             agent.train()
@@ -108,16 +108,17 @@ def main(argv=None) -> Path:
                 losses.append(loss.item())
             train_loss = float(np.mean(losses))
         held_loss, auc = held_out_metrics(agent, held_out, args.batch_graphs, args.seed)
-        if auc > best_auc:
-            best_auc = auc
-            save_agent(out / "encoder.ckpt", agent, args.method, {"pretrained": {"epoch": epoch, "held_out_auc": auc, "bags": args.bags, "seed": args.seed}})
+        if held_loss < best_loss:
+            best_loss, best = held_loss, (epoch, auc)
+            save_agent(out / "encoder.ckpt", agent, args.method, {"pretrained": {"epoch": epoch, "held_out_loss": held_loss, "held_out_auc": auc, "bags": args.bags, "seed": args.seed}})
         wall = time.monotonic() - started
         progress.writerow([epoch, f"{wall:.1f}", f"{train_loss:.5f}", f"{held_loss:.5f}", f"{auc:.4f}"])
         for key, value in {"train_loss": train_loss, "held_out_loss": held_loss, "held_out_auc": auc}.items():
             writer.add_scalar(f"pretrain/{key}", value, epoch)
         print(f"epoch {epoch}/{args.epochs}  train loss {train_loss:.4f}  held-out loss {held_loss:.4f}  AUC {auc:.4f}  {wall:.0f} s", flush=True)
     writer.close()
-    print(f"done in {time.monotonic() - started:.0f} s: {out / 'encoder.ckpt'} (held-out AUC {best_auc:.4f}), {out / 'progress.csv'}, {out / 'tb'}")
+    print(f"done in {time.monotonic() - started:.0f} s: {out / 'encoder.ckpt'} (epoch {best[0]}: held-out loss {best_loss:.4f}, AUC {best[1]:.4f}), "
+          f"{out / 'progress.csv'}, {out / 'tb'}")  # fmt: skip
     return out / "encoder.ckpt"
 
 
