@@ -41,7 +41,7 @@ HOLD_OUT_EVERY = 10  # every 10th episode is held out
 class Args:
     bags: str = field(default="", metadata={"help": "the recorded episodes (a bag, an .mcap file or a folder of bags)"})
     method: str = field(default="teacher", metadata={"help": f"the agent whose encoder is trained: {', '.join(MGE_METHODS)}"})
-    epochs: int = field(default=20, metadata={"help": "passes over the training graphs"})
+    epochs: int = field(default=10, metadata={"help": "passes over the training graphs (on 96 GA episodes the held-out loss is flat from epoch 8)"})
     batch_graphs: int = field(default=64, metadata={"help": "graphs per gradient step (the paper's batch: 64)"})
     learning_rate: float = field(default=1e-3, metadata={"help": "AdamW step size (the paper's: 1e-3)"})
     seed: int = field(default=1, metadata={"help": "seeds the initialisation, the batches and the negative pairs"})
