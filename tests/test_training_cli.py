@@ -19,24 +19,29 @@ import train_teacher  # noqa: E402
 
 CASES = [
     (train_teacher, ["--warm-start-bags", "/no/such/bags"], "--warm-start-bags /no/such/bags: no such file or directory"),
+    (train_teacher, ["--warm-start-bags", "docs"], "--warm-start-bags docs: no MCAP bag found (no *.mcap file under it) (record some"),
     (train_teacher, ["--init", "/no/such.ckpt"], "--init /no/such.ckpt: no such file"),
     (train_teacher, ["--method", "student"], "--method must be one of"),
     (train_teacher, ["--damages", "0.5,1.5"], "--damages must be comma-separated fractions in (0, 1)"),
     (train_student, ["--bags", "/no/such/bags"], "--bags /no/such/bags: no such file or directory"),
+    (train_student, ["--bags", "docs"], "--bags docs: no MCAP bag found"),
     (train_student, ["--teacher", "/no/such.ckpt"], "--teacher /no/such.ckpt: no such file"),
     (train_student, ["--agent", "teacher"], "--agent must be one of student, student-joint, student-factored"),
     (record_demos, ["--policy", "nope"], "unknown policy 'nope'"),
     (shortlist_sweep, ["--sizes", "8,-1"], "--sizes must be 0 (every node) or positive"),
     (shortlist_sweep, ["--student", "/no/such.ckpt"], "--student /no/such.ckpt: checkpoint /no/such.ckpt: no such file"),
-    (lambda_grid, ["--bags", "/no/such/bags"], "--bags /no/such/bags: no MCAP bags there"),
+    (lambda_grid, ["--bags", "/no/such/bags"], "--bags /no/such/bags: no such file or directory"),
+    (lambda_grid, ["--bags", "docs"], "--bags docs: no MCAP bag found"),
     (lambda_grid, [], "give the teacher's episodes either as --bags DIR or as --teacher CKPT"),
     (lambda_grid, ["--teacher", "/no/such.ckpt"], "--teacher: checkpoint /no/such.ckpt: no such file"),
     (lambda_grid, ["--teacher", "models/teacher.ckpt", "--teacher-episodes", "1"], "--teacher-episodes must be at least 2"),
     (lambda_grid, ["--grid", "1:0,2"], "--grid: each point needs two non-negative weights"),
     (lambda_grid, ["--grid", "1:0,0:0.5"], "--grid must contain the default weights 1:0.5"),
     (pretrain_mge, ["--bags", "/no/such/bags"], "--bags /no/such/bags: no such file or directory"),
-    (pretrain_mge, ["--bags", "tests", "--method", "cgppo"], "--method must be one of teacher, wo-mpa"),
-    (pretrain_mge, ["--bags", "tests", "--epochs", "0"], "--epochs must be at least 1"),
+    (pretrain_mge, ["--bags", "docs"], "--bags docs: no MCAP bag found"),
+    (pretrain_mge, [], "--bags is required"),
+    (pretrain_mge, ["--bags", "docs", "--method", "cgppo"], "--method must be one of teacher, wo-mpa"),
+    (pretrain_mge, ["--bags", "docs", "--epochs", "0"], "--epochs must be at least 1"),
     (pipeline, ["--lanes", "3"], "--lanes must be 1 or 2, got 3"),
     (pipeline, ["--only", "teacher,nope"], "--only: unknown stages nope"),
     (pipeline, ["--budget", "huge"], "--budget must be one of full, smoke"),
@@ -51,3 +56,14 @@ def test_bad_arguments_exit_2_with_a_message_and_write_nothing(script, argv, mes
     assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("script, option", [(pretrain_mge, "--bags"), (train_student, "--bags"), (train_teacher, "--warm-start-bags")])
+def test_bags_with_nothing_readable_exit_2_with_the_reason(script, option, tmp_path, capsys):
+    junk = tmp_path / "bags" / "episode_00000" / "episode_00000.mcap"
+    junk.parent.mkdir(parents=True)
+    junk.write_bytes(b"not a bag" * 100)
+    with pytest.raises(SystemExit) as exit_info:
+        script.main([option, str(tmp_path / "bags"), "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    assert f"{junk}: not an MCAP file" in capsys.readouterr().err

@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from aus_msgs_py.bag import BagError, bag_files
+
 
 def _parser_type(kind):
     if kind is bool:
@@ -78,6 +80,27 @@ def check_no_bags(path: Path | str, option: str = "--out") -> None:
     path = Path(path)
     if path.is_dir() and any(path.iterdir()):
         die(f"{path} already holds bags from an earlier run: remove it or choose another {option}")
+
+
+def require_bags(path: str, option: str, hint: str = "") -> None:
+    """For a dataclass's __post_init__: ValueError naming `option` unless `path` holds MCAP
+    bags (an .mcap file, a bag, or a folder of bags)."""
+    try:
+        bag_files(path)
+    except BagError as error:
+        raise ValueError(f"{option} {error}{hint}") from None
+
+
+def read_bags(read, path: str, agent):
+    """What `read(path, agent)` (a reader of aus_policy: items and skipped lines) recovers,
+    printing each skipped episode; exits with a clear message when nothing is readable."""
+    try:
+        items, skipped = read(path, agent)
+    except BagError as error:
+        die(str(error))
+    for line in skipped:
+        print(f"skipped: {line}")
+    return items
 
 
 MIN_NODES = 20  # the topology generator needs every node type

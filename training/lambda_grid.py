@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from cli import MIN_NODES, command_line, parse_args, require_at_least
+from cli import MIN_NODES, command_line, parse_args, require_at_least, require_bags
 
 from aus_policy.agent import load_agent
 from aus_policy.checkpoint import CheckpointError
@@ -76,8 +76,8 @@ class Args:
         require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
         if bool(self.bags) == bool(self.teacher):
             raise ValueError("give the teacher's episodes either as --bags DIR or as --teacher CKPT (recorded first), not both")
-        if self.bags and (not Path(self.bags).is_dir() or not any(Path(self.bags).rglob("*.mcap"))):
-            raise ValueError(f"--bags {self.bags}: no MCAP bags there (make train writes them to runs/train/student/bags; or give --teacher)")
+        if self.bags:
+            require_bags(self.bags, "--bags", " (make train writes them to runs/train/student/bags; or give --teacher)")
         if self.teacher:
             try:
                 load_agent(self.teacher)

@@ -31,7 +31,7 @@ from torch.utils.tensorboard import SummaryWriter
 from aus_policy.agent import METHODS, Agent, collate, parameter_count, save_agent
 from aus_policy.mge import contrastive_reconstruction_loss, reconstruction_auc
 from aus_policy.ppo import bag_observations
-from cli import die, parse_args, require_at_least, start_run
+from cli import die, parse_args, read_bags, require_at_least, require_bags, start_run
 
 MGE_METHODS = ("teacher", "wo-mpa")  # the PPO agents with meta-path channels (what train_teacher.py --init takes)
 HOLD_OUT_EVERY = 10  # every 10th episode is held out
@@ -49,13 +49,14 @@ class Args:
     out: str = field(default="runs/pretrain", metadata={"help": "output directory"})
 
     def __post_init__(self):
-        if not self.bags or not Path(self.bags).exists():
-            raise ValueError(f"--bags {self.bags or '(not given)'}: no such file or directory (record some with aus-record or training/record_demos.py)")
         if self.method not in MGE_METHODS:
             raise ValueError(f"--method must be one of {', '.join(MGE_METHODS)} (a PPO agent with the MGE encoder), got {self.method!r}")
         require_at_least(self, 1, "epochs", "batch_graphs", "threads")
         if self.learning_rate <= 0:
             raise ValueError(f"--learning-rate must be positive, got {self.learning_rate}")
+        if not self.bags:
+            raise ValueError("--bags is required: the recorded episodes to pre-train on")
+        require_bags(self.bags, "--bags", " (record some with aus-record or training/record_demos.py)")
 
 
 def held_out_metrics(agent: Agent, graphs: list, batch_graphs: int, seed: int) -> tuple[float, float]:
@@ -76,9 +77,7 @@ def main(argv=None) -> Path:
     out, rng, generator = start_run(args.seed, args.threads, args.out)
     agent = Agent(METHODS[args.method])
     started = time.monotonic()
-    episodes, skipped = bag_observations(args.bags, agent)
-    for line in skipped:
-        print(f"skipped: {line}")
+    episodes = read_bags(bag_observations, args.bags, agent)
     if len(episodes) < 2:
         die(f"--bags {args.bags}: {len(episodes)} readable episodes (need at least 2: one is held out)")
     held_out = [obs for k, episode in enumerate(episodes) if k % HOLD_OUT_EVERY == 0 for obs in episode]

@@ -34,7 +34,7 @@ from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, paramete
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.distill import DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
 from aus_policy.ppo import PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
-from cli import check_no_bags, die, parse_args, require_at_least, start_run
+from cli import check_no_bags, die, parse_args, read_bags, require_at_least, require_bags, start_run
 
 LOSS_WEIGHTS = {"student": (1.0, 0.5), "kd-only": (1.0, 0.0), "pac-only": (0.0, 0.5)}
 STUDENT_AGENTS = ("student", "student-joint", "student-factored")
@@ -71,8 +71,8 @@ class Args:
             raise ValueError("--batch-episodes must be at least 2: InfoNCE needs negatives")
         if self.learning_rate <= 0 or min(self.replace_every, self.validate_every, self.validation_seeds) < 0:
             raise ValueError("--learning-rate must be positive, --replace-every and --validate-every non-negative")
-        if self.bags and not Path(self.bags).exists():
-            raise ValueError(f"--bags {self.bags}: no such file or directory")
+        if self.bags:
+            require_bags(self.bags, "--bags")
         if not self.bags and not Path(self.teacher).is_file():
             raise ValueError(f"--teacher {self.teacher}: no such file (train one with training/train_teacher.py, or give --bags)")
 
@@ -123,9 +123,7 @@ def main(argv=None) -> None:
 
     started = time.monotonic()
     if args.bags:
-        episodes, skipped = bag_episodes(args.bags, student)
-        for line in skipped:
-            print(f"skipped: {line}")
+        episodes = read_bags(bag_episodes, args.bags, student)
         if len(episodes) < 2:
             die(f"{args.bags}: {len(episodes)} distillable episodes (need at least 2)")
         buffer = EpisodeBuffer(len(episodes))

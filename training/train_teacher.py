@@ -35,7 +35,7 @@ from aus_policy.ppo import (
     PPOConfig, bag_demonstrations, behaviour_cloning, collect, demonstrations, mean_resilience, ppo_update, sample_specs, validation_specs,
 )  # fmt: skip
 from aus_policy.registry import POLICY_NAMES, make_policy
-from cli import MIN_NODES, check_no_bags, die, parse_args, require_at_least, start_run
+from cli import MIN_NODES, check_no_bags, die, parse_args, read_bags, require_at_least, require_bags, start_run
 
 PPO_METHODS = ("teacher", "wo-mpa", "wo-mge", "cgppo", "egcn")
 
@@ -79,8 +79,8 @@ class Args:
             raise ValueError(f"--damages must be comma-separated fractions in (0, 1), got {self.damages!r}")
         if self.warm_start_policy not in POLICY_NAMES:
             raise ValueError(f"--warm-start-policy must be one of {', '.join(POLICY_NAMES)}, got {self.warm_start_policy!r}")
-        if self.warm_start_bags and not Path(self.warm_start_bags).exists():
-            raise ValueError(f"--warm-start-bags {self.warm_start_bags}: no such file or directory (record some with training/record_demos.py)")
+        if self.warm_start_bags:
+            require_bags(self.warm_start_bags, "--warm-start-bags", " (record some with training/record_demos.py or aus-record)")
         if self.init and not Path(self.init).is_file():
             raise ValueError(f"--init {self.init}: no such file")
 
@@ -123,9 +123,7 @@ def main(argv=None) -> None:
 
     best_R, episodes, env_steps, started = -1.0, 0, 0, time.monotonic()
     if args.warm_start_bags:
-        demos, skipped = bag_demonstrations(args.warm_start_bags, agent)
-        for line in skipped:
-            print(f"skipped: {line}")
+        demos = read_bags(bag_demonstrations, args.warm_start_bags, agent)
         if not demos:
             die(f"--warm-start-bags {args.warm_start_bags}: no usable episode")
     elif args.warm_start_episodes:
