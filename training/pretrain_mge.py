@@ -45,7 +45,7 @@ class Args:
     batch_graphs: int = field(default=64, metadata={"help": "graphs per gradient step (the paper's batch: 64)"})
     learning_rate: float = field(default=1e-3, metadata={"help": "AdamW step size (the paper's: 1e-3)"})
     seed: int = field(default=1, metadata={"help": "seeds the initialisation, the batches and the negative pairs"})
-    threads: int = field(default=2, metadata={"help": "torch CPU threads"})
+    threads: int = field(default=2, metadata={"help": "torch CPU threads (1: a rerun is bit-identical; with 2 the held-out loss differs in the fifth decimal)"})
     out: str = field(default="runs/pretrain", metadata={"help": "output directory"})
 
     def __post_init__(self):
