@@ -131,6 +131,7 @@ def train(point: tuple[float, float], args: Args, out: Path) -> Path:
             "--epochs", str(args.epochs), "--validation-seeds", str(args.validation_seeds), "--seed", str(args.seed), "--nodes", str(args.nodes),
             "--threads", "1", "--out", str(run)]  # fmt: skip
     run.mkdir(parents=True, exist_ok=True)
+    print(f"training {label(point)}: progress in {run / 'train.log'}", flush=True)
     with open(run / "train.log", "w") as log:
         done = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT)
     if done.returncode != 0:
