@@ -8,14 +8,13 @@ bags (`train_student.py --bags`: no fresh rollouts, the recipe of `make train`'s
 PaC-only ablations): a `make train` run's student bags, or with --teacher fresh rollouts of
 that checkpoint recorded into OUT/bags first (sampled as train_student.py fills its buffer;
 a rerun with the same teacher, count, seed and size reuses them). Each student is selected
-on the validation episodes, then the grid evaluates every
-`best.ckpt` on the evaluation seeds and writes aus-eval's outputs (tables paired against
-the default weights, lambda_KD = 2 lambda_PaC; results and traces that `aus-eval --merge`
-reads), a table of validation and test R per point and a plot of both against
-lambda_KD / lambda_PaC. AdamW is nearly invariant to the scale of
-the loss, so the ratio is what the grid varies: lambda_KD stays 1 (it also weighs the
-shortlist's node cross-entropy) and lambda_PaC moves, with PaC-only (lambda_KD = 0) at the
-other end.
+on the validation episodes; then every `best.ckpt` is evaluated on the evaluation seeds.
+Writes aus-eval's outputs (tables paired against the default weights, lambda_KD = 2
+lambda_PaC; results and traces that `aus-eval --merge` reads), a table of validation and
+test R per point and a plot of both against lambda_KD / lambda_PaC. AdamW is nearly
+invariant to the scale of the loss, so the ratio is what the grid varies: lambda_KD stays
+1 (it also weighs the shortlist's node cross-entropy) and lambda_PaC moves, with PaC-only
+(lambda_KD = 0) at the other end.
 """
 
 from __future__ import annotations
