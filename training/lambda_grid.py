@@ -36,7 +36,7 @@ from cli import MIN_NODES, command_line, parse_args, require_at_least, require_b
 from aus_policy.agent import load_agent
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.evaluate import Job, paired, run_jobs, standard_error, swarm_line, write_run
-from aus_policy.ppo import collect, sample_specs
+from aus_policy.ppo import ROLLOUT_BATCH, collect, sample_specs
 from aus_sim.episode import DEFAULT_HORIZON
 from aus_sim.seeds import eval_seeds
 
@@ -44,7 +44,6 @@ TRAIN_STUDENT = Path(__file__).with_name("train_student.py")
 CELLS = [(scenario, damage) for scenario in ("SA", "DA", "IA", "MA") for damage in (0.25, 0.5, 0.75)]
 DEFAULT_POINT = (1.0, 0.5)  # train_student.py's --method student
 RECORDING = "recording.json"  # in OUT/bags after --teacher's rollouts: what was recorded
-ROLLOUT_BATCH = 8  # episodes per batched rollout, as train_student.py
 
 
 @dataclass

@@ -66,7 +66,7 @@ def held_out_metrics(agent: Agent, graphs: list, batch_graphs: int, seed: int) -
     with torch.no_grad():
         for start in range(0, len(graphs), batch_graphs):
             batch = collate(graphs[start : start + batch_graphs])
-            per_path = agent.encode(batch).out.per_path
+            per_path = agent.embed(batch).per_path
             losses.append(float(contrastive_reconstruction_loss(per_path, batch.edge_sets, generator)))
             aucs.append(reconstruction_auc(per_path, batch.edge_sets, generator))
     return float(np.mean(losses)), float(np.nanmean(aucs))
@@ -99,7 +99,7 @@ def main(argv=None) -> Path:
             order = rng.permutation(len(train))
             for start in range(0, len(order), args.batch_graphs):
                 batch = collate([train[i] for i in order[start : start + args.batch_graphs]])
-                loss = contrastive_reconstruction_loss(agent.encode(batch).out.per_path, batch.edge_sets, generator)
+                loss = contrastive_reconstruction_loss(agent.embed(batch).per_path, batch.edge_sets, generator)
                 optimizer.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(agent.encoder.parameters(), 1.0)

@@ -33,7 +33,7 @@ from torch.utils.tensorboard import SummaryWriter
 from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, parameter_count, save_agent
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.distill import DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
-from aus_policy.ppo import PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
+from aus_policy.ppo import ROLLOUT_BATCH, PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
 from cli import check_no_bags, die, parse_args, read_bags, require_at_least, require_bags, start_run
 
 LOSS_WEIGHTS = {"student": (1.0, 0.5), "kd-only": (1.0, 0.0), "pac-only": (0.0, 0.5)}
@@ -107,8 +107,8 @@ def main(argv=None) -> None:
         """Fresh teacher rollouts -> MCAP bags -> the student's episodes (read back from the bags)."""
         nonlocal played
         episodes = []
-        for start in range(0, count, 8):
-            trajectories = collect(teacher, sample_specs(rng, min(8, count - start), args.nodes), generator, record=True,
+        for start in range(0, count, ROLLOUT_BATCH):
+            trajectories = collect(teacher, sample_specs(rng, min(ROLLOUT_BATCH, count - start), args.nodes), generator, record=True,
                                    first_episode_id=played, policy_name=teacher_checkpoint.kind)  # fmt: skip
             if update:
                 ppo_update(teacher, teacher_optimizer, trajectories, PPOConfig(), rng)

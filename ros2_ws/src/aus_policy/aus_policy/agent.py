@@ -343,8 +343,12 @@ class Agent(nn.Module):
         self.nodes = nn.Sequential(nn.Linear(2 * c.dim + N_REPAIR_FEATURES, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 1)) if node_stage else None
         self.critic = nn.Sequential(nn.Linear(c.dim, c.hidden), nn.Tanh(), nn.Linear(c.hidden, 1))
 
+    def embed(self, batch: Batch) -> MGEOutput:
+        """The encoder's output alone (what MGE pre-training trains), without the orphan layer."""
+        return self.encoder(batch.x, batch.edge_sets, batch.node_mask, batch.graph, batch.n_graphs)
+
     def encode(self, batch: Batch) -> Encoded:
-        out = self.encoder(batch.x, batch.edge_sets, batch.node_mask, batch.graph, batch.n_graphs)
+        out = self.embed(batch)
         return Encoded(self.orphans(out.fused, batch.orphan_edges), out)
 
     def path_code_input(self, out: MGEOutput) -> torch.Tensor:

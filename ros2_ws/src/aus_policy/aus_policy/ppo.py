@@ -29,6 +29,7 @@ from .episode_log import EpisodeError, EpisodeLog, episode_name, from_bags
 from .mge import contrastive_reconstruction_loss
 
 SCENARIO_NAMES = tuple(SCENARIOS)
+ROLLOUT_BATCH = 8  # episodes `collect` plays in lockstep when a script records teacher rollouts
 
 
 @dataclass(frozen=True)
