@@ -59,7 +59,7 @@ def test_bad_arguments_exit_2_with_a_message_and_write_nothing(script, argv, mes
 
 
 @pytest.mark.parametrize("script, option", [(pretrain_mge, "--bags"), (train_student, "--bags"), (train_teacher, "--warm-start-bags")])
-def test_bags_with_nothing_readable_exit_2_with_the_reason(script, option, tmp_path, capsys):
+def test_bags_with_nothing_readable_exit_2_with_the_reason_and_leave_no_output(script, option, tmp_path, capsys):
     junk = tmp_path / "bags" / "episode_00000" / "episode_00000.mcap"
     junk.parent.mkdir(parents=True)
     junk.write_bytes(b"not a bag" * 100)
@@ -67,3 +67,4 @@ def test_bags_with_nothing_readable_exit_2_with_the_reason(script, option, tmp_p
         script.main([option, str(tmp_path / "bags"), "--out", str(tmp_path / "out")])
     assert exit_info.value.code == 2
     assert f"{junk}: not an MCAP file" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -1,5 +1,5 @@
 """Command lines from hyper-parameter dataclasses (CleanRL's `tyro.cli`, in 40 lines of
-argparse), and the seeded set-up every training script starts with (`start_run`).
+argparse), and the seeded set-up every training script starts with (`start_run`, `create_output`).
 
 Every field becomes `--field-name` with its type, default and the comment-free help from
 the dataclass's `help` metadata; values are validated by the dataclass's `__post_init__`
@@ -65,13 +65,19 @@ def die(message: str) -> typing.NoReturn:
     raise SystemExit(2)
 
 
-def start_run(seed: int, threads: int, out: str) -> tuple[Path, np.random.Generator, torch.Generator]:
-    """Seed torch, set its threads, create the output folder; the run's numpy and torch generators."""
-    path = Path(out)
-    path.mkdir(parents=True, exist_ok=True)
+def start_run(seed: int, threads: int) -> tuple[np.random.Generator, torch.Generator]:
+    """Seed torch and set its threads; the run's numpy and torch generators."""
     torch.manual_seed(seed)
     torch.set_num_threads(threads)
-    return path, np.random.default_rng(seed), torch.Generator().manual_seed(seed)
+    return np.random.default_rng(seed), torch.Generator().manual_seed(seed)
+
+
+def create_output(out: str) -> Path:
+    """The output folder, created. Scripts call this once their inputs are read, so a run
+    refused for unreadable input leaves no folder behind."""
+    path = Path(out)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
 
 
 def check_no_bags(path: Path | str, option: str = "--out") -> None:

@@ -31,7 +31,7 @@ from torch.utils.tensorboard import SummaryWriter
 from aus_policy.agent import METHODS, Agent, collate, parameter_count, save_agent
 from aus_policy.mge import contrastive_reconstruction_loss, reconstruction_auc
 from aus_policy.ppo import bag_observations
-from cli import die, parse_args, read_bags, require_at_least, require_bags, start_run
+from cli import create_output, die, parse_args, read_bags, require_at_least, require_bags, start_run
 
 MGE_METHODS = ("teacher", "wo-mpa")  # the PPO agents with meta-path channels (what train_teacher.py --init takes)
 HOLD_OUT_EVERY = 10  # every 10th episode is held out
@@ -74,12 +74,13 @@ def held_out_metrics(agent: Agent, graphs: list, batch_graphs: int, seed: int) -
 
 def main(argv=None) -> Path:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
-    out, rng, generator = start_run(args.seed, args.threads, args.out)
+    rng, generator = start_run(args.seed, args.threads)
     agent = Agent(METHODS[args.method])
     started = time.monotonic()
     episodes = read_bags(bag_observations, args.bags, agent)
     if len(episodes) < 2:
         die(f"--bags {args.bags}: {len(episodes)} readable episodes (need at least 2: one is held out)")
+    out = create_output(args.out)
     held_out = [obs for k, episode in enumerate(episodes) if k % HOLD_OUT_EVERY == 0 for obs in episode]
     train = [obs for k, episode in enumerate(episodes) if k % HOLD_OUT_EVERY != 0 for obs in episode]
     print(f"{args.method} encoder: {parameter_count(agent).by_part['encoder']:,} parameters; {len(train)} training graphs, "

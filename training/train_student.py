@@ -34,7 +34,7 @@ from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, paramete
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.distill import DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
 from aus_policy.ppo import ROLLOUT_BATCH, PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
-from cli import check_no_bags, die, parse_args, read_bags, require_at_least, require_bags, start_run
+from cli import check_no_bags, create_output, die, parse_args, read_bags, require_at_least, require_bags, start_run
 
 LOSS_WEIGHTS = {"student": (1.0, 0.5), "kd-only": (1.0, 0.0), "pac-only": (0.0, 0.5)}
 STUDENT_AGENTS = ("student", "student-joint", "student-factored")
@@ -85,13 +85,14 @@ def finite_mean(values: list[float]) -> float:
 
 def main(argv=None) -> None:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
-    out, rng, generator = start_run(args.seed, args.threads, args.out)
+    rng, generator = start_run(args.seed, args.threads)
+    bags_dir, played = Path(args.out) / "bags", 0
     default_kd, default_pac = LOSS_WEIGHTS[args.method]
     loss_config = DistillConfig(args.lambda_kd if args.lambda_kd is not None else default_kd,
                                 args.lambda_pac if args.lambda_pac is not None else default_pac)  # fmt: skip
 
     if not args.bags:
-        check_no_bags(out / "bags")
+        check_no_bags(bags_dir)
     student = Agent(METHODS[args.agent])
     teacher = None
     if not args.bags:
@@ -101,7 +102,6 @@ def main(argv=None) -> None:
             die(str(error))
         teacher_optimizer = torch.optim.Adam(teacher.parameters(), lr=teacher_checkpoint.extra.get("learning_rate", 1e-4), eps=1e-5)
     buffer = EpisodeBuffer(args.buffer_episodes)
-    bags_dir, played = out / "bags", 0
 
     def teacher_episodes(count: int, update: bool) -> list:
         """Fresh teacher rollouts -> MCAP bags -> the student's episodes (read back from the bags)."""
@@ -128,7 +128,8 @@ def main(argv=None) -> None:
             die(f"{args.bags}: {len(episodes)} distillable episodes (need at least 2)")
         buffer = EpisodeBuffer(len(episodes))
         buffer.add(episodes)
-    else:
+    out = create_output(args.out)
+    if not args.bags:
         print(f"filling the buffer with {args.buffer_episodes} teacher episodes ({args.teacher}) -> {bags_dir}")
         buffer.add(teacher_episodes(args.buffer_episodes, update=False))
     print(f"student: {parameter_count(student).total:,} parameters; buffer {len(buffer)} episodes "

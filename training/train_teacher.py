@@ -35,7 +35,7 @@ from aus_policy.ppo import (
     PPOConfig, bag_demonstrations, behaviour_cloning, collect, demonstrations, mean_resilience, ppo_update, sample_specs, validation_specs,
 )  # fmt: skip
 from aus_policy.registry import POLICY_NAMES, make_policy
-from cli import MIN_NODES, check_no_bags, die, parse_args, read_bags, require_at_least, require_bags, start_run
+from cli import MIN_NODES, check_no_bags, create_output, die, parse_args, read_bags, require_at_least, require_bags, start_run
 
 PPO_METHODS = ("teacher", "wo-mpa", "wo-mge", "cgppo", "egcn")
 
@@ -94,9 +94,9 @@ class Args:
 
 def main(argv=None) -> None:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
-    out, rng, generator = start_run(args.seed, args.threads, args.out)
+    rng, generator = start_run(args.seed, args.threads)
     if args.bags:
-        check_no_bags(out / "bags")
+        check_no_bags(Path(args.out) / "bags")
 
     if args.init:
         try:
@@ -112,6 +112,11 @@ def main(argv=None) -> None:
                     reconstruction_coef=args.reconstruction_coef)  # fmt: skip
     validation = validation_specs(args.nodes, args.validation_seeds)
     iterations = -(-args.episodes // args.envs)
+    if args.warm_start_bags:  # read before the output folder exists: unreadable bags leave nothing behind
+        demos = read_bags(bag_demonstrations, args.warm_start_bags, agent)
+        if not demos:
+            die(f"--warm-start-bags {args.warm_start_bags}: no usable episode")
+    out = create_output(args.out)
     (out / "config.json").write_text(json.dumps({"args": asdict(args), "agent": config.as_dict(), "ppo": asdict(ppo)}, indent=2))
     writer = SummaryWriter(str(out / "tb"))
     progress = csv.writer(open(out / "progress.csv", "w", newline=""))
@@ -122,11 +127,7 @@ def main(argv=None) -> None:
     print(f"{args.method}: {parameter_count(agent).total:,} parameters, {iterations} iterations x {args.envs} episodes -> {out}")
 
     best_R, episodes, env_steps, started = -1.0, 0, 0, time.monotonic()
-    if args.warm_start_bags:
-        demos = read_bags(bag_demonstrations, args.warm_start_bags, agent)
-        if not demos:
-            die(f"--warm-start-bags {args.warm_start_bags}: no usable episode")
-    elif args.warm_start_episodes:
+    if args.warm_start_episodes and not args.warm_start_bags:
         demos = demonstrations(make_policy(args.warm_start_policy, seed=args.seed), sample_specs(rng, args.warm_start_episodes, args.nodes, damages=args.damage_fractions), agent)
     if args.warm_start_bags or args.warm_start_episodes:
         source = args.warm_start_bags or args.warm_start_policy
