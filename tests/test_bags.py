@@ -3,6 +3,7 @@
 import os
 import shutil
 import signal
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -14,9 +15,10 @@ from rosbags.typesys import Stores, get_typestore
 
 from aus_msgs_py import codecs
 from aus_msgs_py.bag import BagError, BagWarning, bag_qos, read_episodes, write_episode
-from aus_msgs_py.recorder import record_qos
+from aus_msgs_py import recorder as recorder_module
+from aus_msgs_py.recorder import RecorderNode, record_qos
 from aus_msgs_py.messages import NO_NODE, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, RecoveryAction, StepMetrics, TeacherStep
-from aus_msgs_py.topics import ACTION, GRAPH, METRICS, TEACHER, TOPICS
+from aus_msgs_py.topics import ACTION, EPISODE, FAILURES, GRAPH, METRICS, TEACHER, TOPICS
 from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
@@ -152,6 +154,73 @@ def test_garbage_and_missing_metadata(episode_bag, tmp_path):
     with pytest.warns(BagWarning, match="missing metadata.yaml"):
         [record] = read_episodes(bag)
     assert record.damaged and record.complete_data
+
+
+def test_an_episode_missing_graphs_is_incomplete_and_says_which(episode_messages, tmp_path):
+    steps = of_type(episode_messages, EpisodeSummary)[0].steps
+    kept = [m for m in episode_messages if not (isinstance(m, GraphSnapshot) and (m.step == 7 or m.step > steps - 10))]
+    [record] = read_episodes(write_episode(tmp_path / "gaps", kept))
+    assert not record.complete and record.summary is not None
+    assert record.gaps == f"no graph of step 7, {steps - 9}..{steps} (of 0..{steps})"
+    [whole] = read_episodes(write_episode(tmp_path / "whole", episode_messages))
+    assert whole.complete and whole.gaps is None
+    [unfinished] = read_episodes(write_episode(tmp_path / "unfinished", episode_messages[:-1]))
+    assert unfinished.gaps == "no summary" and not unfinished.complete
+
+
+def test_recorder_files_graphs_that_lag_several_episodes_behind(tmp_path):
+    """Under load the large graphs lag behind the small messages: here each episode's last ten
+    graphs arrive after the first messages of the three episodes that follow. Each still goes
+    to its own episode's bag, and every bag reads back whole."""
+    episodes = [core_episode(nodes=40, episode=k) for k in range(5)]
+    late = [[m for m in e if isinstance(m, GraphSnapshot) and m.step > e[-1].steps - 10] for e in episodes]
+    early = [[m for m in e if not any(m is g for g in lagging)] for e, lagging in zip(episodes, late)]
+    order = []
+    for k in range(len(episodes)):
+        order += early[k]
+        if k >= 3:
+            order += late[k - 3]
+    order += [m for lagging in late[-3:] for m in lagging]
+    topic = {GraphSnapshot: GRAPH, RecoveryAction: ACTION, StepMetrics: METRICS, FailureBatch: FAILURES, EpisodeSummary: EPISODE}
+    with ros_node(private_domain()) as (node, _):
+        recorder = RecorderNode(tmp_path / "rec", context=node.context)
+        try:
+            for m in order:
+                recorder._on_message(topic[type(m)], serialize_message(TOPICS[topic[type(m)]].encode(m)))
+        finally:
+            recorder.close()
+            recorder.destroy_node()
+    assert sorted(p.name for p in (tmp_path / "rec").iterdir()) == [f"episode_{k:04d}" for k in range(5)]  # no stragglers
+    records = read_episodes(tmp_path / "rec")
+    assert [r.episode for r in records] == list(range(5)) and all(r.complete for r in records)
+    assert [r.graphs for r in records] == [of_type(e, GraphSnapshot) for e in episodes]
+
+
+def test_recorder_closes_a_finished_bag_once_its_messages_stop(episode_messages, tmp_path, monkeypatch):
+    clock = [100.0]
+    monkeypatch.setattr(recorder_module, "time", SimpleNamespace(monotonic=lambda: clock[0]))
+    topic = {GraphSnapshot: GRAPH, RecoveryAction: ACTION, StepMetrics: METRICS, FailureBatch: FAILURES, EpisodeSummary: EPISODE}
+    with ros_node(private_domain()) as (node, _):
+        recorder = RecorderNode(tmp_path / "rec", context=node.context)
+        try:
+            deliver = lambda m: recorder._on_message(topic[type(m)], serialize_message(TOPICS[topic[type(m)]].encode(m)))  # noqa: E731
+            *body, last_graph, summary = episode_messages
+            for m in [*body, summary]:
+                deliver(m)
+            clock[0] += 0.9 * RecorderNode.GRACE_S
+            recorder._close_finished()
+            deliver(last_graph)  # after the summary: still its episode's
+            clock[0] += 0.9 * RecorderNode.GRACE_S
+            recorder._close_finished()
+            assert recorder._open, "closed while its messages were still coming"
+            clock[0] += 0.2 * RecorderNode.GRACE_S
+            recorder._close_finished()
+            assert not recorder._open
+        finally:
+            recorder.close()
+            recorder.destroy_node()
+    [record] = read_episodes(tmp_path / "rec")
+    assert record.complete and record.graphs == of_type(episode_messages, GraphSnapshot)
 
 
 # ----- live: recorder and replay ------------------------------------------------------------

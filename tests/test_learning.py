@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from aus_msgs_py.bag import read_episodes, write_episode
-from aus_msgs_py.messages import NO_NODE, TeacherStep
+from aus_msgs_py.messages import NO_NODE, RecoveryAction, TeacherStep
 from aus_policy.agent import METHODS, ActionLogProbs, Agent, collate, observe
 from aus_policy.distill import (
     DistillConfig,
@@ -282,6 +282,9 @@ def test_bag_demonstrations_match_playing_the_policy(specs, tmp_path):
     (record,) = read_episodes(path)
     write_episode(tmp_path / "cut", [m for m in record.messages() if getattr(m, "step", 0) < 10])
     trajectories, skipped = bag_demonstrations(tmp_path / "cut", agent)
+    assert trajectories == [] and f"incomplete (no graph of step 10..{record.summary.steps} (of 0..{record.summary.steps}))" in skipped[0]
+    write_episode(tmp_path / "no-actions", [m for m in record.messages() if not (isinstance(m, RecoveryAction) and m.step >= 10)])
+    trajectories, skipped = bag_demonstrations(tmp_path / "no-actions", agent)
     assert trajectories == [] and "no action answers the graph of step 9" in skipped[0]
 
 

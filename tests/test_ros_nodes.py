@@ -7,6 +7,7 @@ subprocesses are killed in `finally`. In-process test nodes use their own rclpy 
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 from contextlib import contextmanager
@@ -21,6 +22,7 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from std_msgs.msg import UInt8MultiArray  # noqa: E402
 
 from aus_msgs_py import codecs, topics  # noqa: E402
+from aus_msgs_py.bag import read_episodes  # noqa: E402
 from aus_msgs_py.messages import NO_NODE, RecoveryAction  # noqa: E402
 from aus_policy.agent import METHODS, Agent, save_agent  # noqa: E402
 from aus_policy.policy_node import PolicyNode  # noqa: E402
@@ -31,7 +33,7 @@ from aus_sim.model import NodeState  # noqa: E402
 from aus_sim.snapshot import snapshot_of  # noqa: E402
 from aus_sim.swarm import SwarmState  # noqa: E402
 from aus_sim.topology import generate  # noqa: E402
-from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until  # noqa: E402
+from ros_helpers import TIMEOUT, Proc, private_domain, ros_env, ros_node, wait_until  # noqa: E402
 
 NODES, HORIZON, SEED = 60, 15, 1_000_000
 SMALL = ["--nodes", str(NODES), "--horizon", str(HORIZON), "--seed", str(SEED), "--scenario", "MA", "--damage", "0.5"]
@@ -261,6 +263,25 @@ def test_realtime_mode_completes(tmp_path):
     assert row["mode"] == "realtime" and row["steps"] == HORIZON
     assert row["actions_applied"] + row["actions_rejected"] + row["noops"] == HORIZON
     assert row["wall_s"] >= (HORIZON - 1) / 20
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_mid_episode_ends_aus_run_cleanly(sig, tmp_path):
+    """Lockstep steps follow each other without a pause; a signal must still end the spin
+    between two callbacks, with ROS up (no publish on a shut-down context): status 130,
+    the plot and a readable bag of every finished episode."""
+    env = ros_env(private_domain(), tmp_path)
+    with processes() as procs:
+        argv = ["aus-run", "--quiet", "--episodes", "0", "--policy", "mdn", *SMALL, "--record", str(tmp_path / "bags"), "--out", str(tmp_path)]
+        procs.append(run := Proc("run", argv, env, tmp_path))
+        wait_until(lambda: len(run.summaries()) >= 3 or not run.running(), TIMEOUT, "three episodes")
+        rc = run.stop(sig, 20)
+    assert rc == 130, run.stderr()
+    assert "Traceback" not in run.stderr() and "interrupted episode" in run.stderr(), run.stderr()
+    assert (tmp_path / "performance.png").is_file()
+    finished = {row["episode"] for row in run.summaries()}
+    records = {r.episode: r for r in read_episodes(tmp_path / "bags")}
+    assert finished <= set(records) and all(records[k].complete for k in finished)
 
 
 @pytest.mark.parametrize("command", ["aus-sim", "aus-policy", "aus-run", "aus-record", "aus-replay"])

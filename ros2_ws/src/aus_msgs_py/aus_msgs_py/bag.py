@@ -432,9 +432,17 @@ class EpisodeRecord:
     damaged: bool = False  # read from a damaged file: its tail may be missing
 
     @property
+    def gaps(self) -> str | None:
+        """What the episode's data lacks (its summary, the graphs of some steps), or None if it is whole."""
+        if self.summary is None:
+            return "no summary"
+        missing = sorted(set(range(self.summary.steps + 1)) - {g.step for g in self.graphs})
+        return f"no graph of step {_ranges(missing)} (of 0..{self.summary.steps})" if missing else None
+
+    @property
     def complete_data(self) -> bool:
-        """Starts at step 0 and has its summary."""
-        return self.summary is not None and bool(self.graphs) and self.graphs[0].step == 0
+        """Has its summary and a graph of every step 0..summary.steps."""
+        return self.gaps is None
 
     @property
     def complete(self) -> bool:
@@ -459,6 +467,16 @@ class EpisodeRecord:
     def _sort(self) -> None:
         for items in self._per_step():
             items.sort(key=lambda m: m.step)  # stable: ties keep the recorded order
+
+
+def _ranges(steps: list[int]) -> str:
+    """[0, 1, 2, 7, 9, 10] -> "0..2, 7, 9..10"."""
+    runs, start = [], 0
+    for k in range(1, len(steps) + 1):
+        if k == len(steps) or steps[k] != steps[k - 1] + 1:
+            runs.append(f"{steps[start]}" if k - 1 == start else f"{steps[start]}..{steps[k - 1]}")
+            start = k
+    return ", ".join(runs)
 
 
 class EpisodeList(list):

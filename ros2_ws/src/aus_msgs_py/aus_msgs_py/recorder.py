@@ -5,16 +5,19 @@ already taken gets a suffix: episode_0003_1). Why one bag per episode rather tha
 with boundaries: the episode is the unit of training (the student samples episodes and
 Algorithm 1 replaces a quarter of the episode buffer), so a bag is a training sample to
 copy, delete or replace as a file; each bag is closed, and so readable by any rosbag2 tool,
-about a second after its episode ends, so a trainer can consume finished episodes while
-recording goes on; and a crash costs at most the episodes in flight.
+about a second after its episode's last message, so a trainer can consume finished
+episodes while recording goes on; and a crash costs at most the episodes in flight.
 
 Routing. The episode id is read from each message (the diagnostic and string messages are
 tiny; the graph decodes in about 1 ms at 10,000 nodes). DDS does not order messages across
-topics (the last graph of an episode can arrive after its summary), so:
-- a message goes to the open bag of its episode; the bags of the two latest episodes stay open;
+topics: under load the large graphs lag behind the small messages, so the last graphs of an
+episode can arrive after its summary and after the first messages of the next episodes. So:
+- a message goes to the open bag of its episode;
 - a graph of step 0 for an episode whose bag already holds a graph starts a new bag (a
   restarted simulator reuses episode ids);
-- a bag is closed GRACE_S after its summary, or when a third episode starts;
+- a bag is closed once it has its summary and GRACE_S has passed since its last message;
+  at most MAX_OPEN bags stay open (a new episode beyond that closes the oldest, finished
+  ones first);
 - a message of no open episode (a summary of an unseen episode, as the latched
   /aus/episode delivers at start; a straggler of a closed one; a message that does not
   decode) goes to DIR/stragglers, so nothing received is lost.
@@ -36,12 +39,12 @@ import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
-from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 
 from . import bag
 from .codecs import DecodeError
 from .messages import EpisodeSummary, GraphSnapshot
-from .runtime import init_ros, spin_until_stopped, split_argv, stop_on_signals
+from .runtime import init_ros, spin_until, split_argv
 from .topics import TOPICS
 
 PROG = "aus-record"
@@ -57,20 +60,22 @@ def record_qos(qos: QoSProfile) -> QoSProfile:
 class _OpenBag:
     writer: bag.BagWriter
     has_graph: bool = False
-    summary_at: float | None = None  # monotonic time its summary was written
+    has_summary: bool = False
+    last_at: float = 0.0  # monotonic time of its last message
 
 
 class RecorderNode(Node):
     """Subscribes (raw) to every topic of `topics.TOPICS` and writes one bag per episode under out_dir.
 
     Embedded in another process (aus-run): call `drain(executor)` once the work is done
-    to take messages already delivered, and `close()` in `finally`. A KeyboardInterrupt
-    raised inside a write can cut that one record (the reader then recovers the bag up to
-    it); `shell.stop_on_signals` avoids that, as `main` does.
+    to take messages already delivered, and `close()` in `finally`. The commands' signal
+    handling (`runtime.init_ros`) never interrupts a write; an embedding process whose
+    KeyboardInterrupt lands inside one can cut that one record (the reader then recovers
+    the bag up to it).
     """
 
     GRACE_S = 1.0
-    MAX_OPEN = 2
+    MAX_OPEN = 8
 
     def __init__(self, out_dir: Path, node_name: str = "aus_recorder", **node_options):
         super().__init__(node_name, **node_options)
@@ -108,8 +113,8 @@ class RecorderNode(Node):
         else:
             return self._straggler_bag()
         entry.has_graph |= graph
-        if isinstance(obj, EpisodeSummary):
-            entry.summary_at = time.monotonic()
+        entry.has_summary |= isinstance(obj, EpisodeSummary)
+        entry.last_at = time.monotonic()
         return entry.writer
 
     def _new_bag(self, name: str) -> bag.BagWriter:
@@ -125,7 +130,8 @@ class RecorderNode(Node):
         if episode in self._open:
             self._close(episode)
         while len(self._open) >= self.MAX_OPEN:
-            self._close(next(iter(self._open)))
+            finished = [e for e, entry in self._open.items() if entry.has_summary]
+            self._close(finished[0] if finished else next(iter(self._open)))
         entry = self._open[episode] = _OpenBag(self._new_bag(f"episode_{episode:04d}"))
         return entry
 
@@ -143,7 +149,7 @@ class RecorderNode(Node):
     def _close_finished(self) -> None:
         now = time.monotonic()
         for episode, entry in list(self._open.items()):
-            if entry.summary_at is not None and now - entry.summary_at >= self.GRACE_S:
+            if entry.has_summary and now - entry.last_at >= self.GRACE_S:
                 self._close(episode)
 
     def drain(self, executor, quiet_s: float = 0.1, limit_s: float = 2.0) -> None:
@@ -171,8 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=PROG, description="Record every AUS topic into one rosbag2 (MCAP) bag per episode: DIR/episode_NNNN.")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory for the bags (created if missing)")
     options = parser.parse_args(args)
-    stop = stop_on_signals()
-    if not init_ros(PROG, ros_argv, signal_handler_options=SignalHandlerOptions.NO):
+    stop = init_ros(PROG, ros_argv)
+    if stop is None:
         return 2
     recorder = None
     try:
@@ -180,12 +186,12 @@ def main(argv: list[str] | None = None) -> int:
         executor = SingleThreadedExecutor()
         executor.add_node(recorder)
         print(f"{PROG}: recording {', '.join(TOPICS)} into {options.out.resolve()}/episode_NNNN (Ctrl-C to stop)", flush=True)
-        spin_until_stopped(executor, stop)
+        spin_until(executor, Future(), stop)
         recorder.drain(executor)
     except OSError as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:
         pass
     finally:
         if recorder is not None:

@@ -31,10 +31,9 @@ from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 
 from . import bag, codecs
-from .runtime import init_ros, split_argv, stop_on_signals
+from .runtime import init_ros, split_argv
 from .topics import ACTION, GRAPH, TEACHER, TOPICS
 
 POLICY_OUTPUTS = (ACTION, TEACHER)  # what a live policy answers with: not replayed by default
@@ -216,8 +215,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _replay(ros_argv, messages, kind: str, options) -> int:
-    stop = stop_on_signals()
-    if not init_ros(PROG, ros_argv, signal_handler_options=SignalHandlerOptions.NO):
+    stop = init_ros(PROG, ros_argv)
+    if stop is None:
         return 2
     node = None
     try:
@@ -245,7 +244,7 @@ def _replay(ros_argv, messages, kind: str, options) -> int:
         counts = ", ".join(f"{t} {n}" for t, n in replay.sent.items())
         lockstep = f"; {replay.timeouts} step timeout(s)" if kind == "lockstep" else ""
         print(f"{PROG}: {sum(replay.sent.values())} messages ({counts}) in {time.monotonic() - started:.2f} s{lockstep}", flush=True)
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:
         pass
     finally:
         if node is not None:

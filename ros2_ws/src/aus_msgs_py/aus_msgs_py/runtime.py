@@ -3,14 +3,14 @@
 - `split_argv`: the command's own options (argparse) apart from `--ros-args ...`, which
   go to `rclpy.init` (so `--ros-args -p scenario:=SA` works with every command);
   `init_ros` initialises rclpy with them, reporting a malformed section as an error.
+- Signals: `init_ros` turns SIGINT and SIGTERM into a stop event (`stop_on_signals`)
+  instead of rclpy's handler, which shuts the context down at once: a callback running
+  at that moment (the simulator publishing a step, the recorder writing a bag) would
+  then fail on an invalid context. With the event, the spin loop ends between
+  callbacks, and the command cleans up with ROS still up.
 - `make_executor`: "events" (`rclpy.experimental.EventsExecutor`, the default: measured
   fastest, see README), "single" or "multi" (the stock rclpy executors).
-- `spin_until`: spin until a future is done; returns whether it ended by itself or by
-  Ctrl-C/SIGTERM (KeyboardInterrupt or ExternalShutdownException), never raises those.
-- `drain`: run pending callbacks for a short while (after the work is done, so that
-  in-process subscribers such as a recorder receive the last messages).
-- `stop_on_signals` / `spin_until_stopped`: for the bag commands, which must never be
-  cut mid-write: SIGINT and SIGTERM only set a flag that the spin loop checks.
+- `spin_until`: spin until a future is done or the stop event is set; returns which.
 """
 
 from __future__ import annotations
@@ -19,11 +19,11 @@ import argparse
 import signal
 import sys
 import threading
-import time
 from collections.abc import Sequence
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 
@@ -44,14 +44,17 @@ def split_argv(prog: str, argv: Sequence[str]) -> tuple[list[str], list[str]]:
         raise SystemExit(2) from None
 
 
-def init_ros(prog: str, args: list[str], **options) -> bool:
-    """`rclpy.init` with the command's ROS arguments; False, after one error line, if they are malformed."""
+def init_ros(prog: str, args: list[str]) -> Stop | None:
+    """`rclpy.init` with the command's ROS arguments, SIGINT and SIGTERM turned into the
+    returned stop event; None, after one error line, if the arguments are malformed.
+    Call from the main thread."""
+    stop = stop_on_signals()
     try:
-        rclpy.init(args=args, **options)
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # rclpy raises its own types for a bad --ros-args section
         print(f"{prog}: error: {exc}", file=sys.stderr)
-        return False
-    return True
+        return None
+    return stop
 
 
 def add_executor_argument(parser: argparse.ArgumentParser) -> None:
@@ -75,35 +78,41 @@ def make_executor(kind: str = DEFAULT_EXECUTOR):
     raise ValueError(f"unknown executor {kind!r}: choose one of {', '.join(EXECUTORS)}")
 
 
-def spin_until(executor, future: Future) -> bool:
-    """Spin until `future` is done. True if it is; False after Ctrl-C, SIGTERM or a shutdown."""
+def spin_until(executor, future: Future, stop: "Stop") -> bool:
+    """Spin until `future` is done (True) or a signal sets `stop` or the context shuts
+    down (False). A signal ends the spin between two callbacks even while they keep coming."""
+    either = Future()
+    for f in (future, stop.future):
+        f.add_done_callback(lambda _: either.done() or either.set_result(None))
     try:
-        while rclpy.ok() and not future.done():
-            executor.spin_until_future_complete(future, timeout_sec=1.0)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        while not stop.is_set() and executor.context.ok() and not future.done():
+            executor.spin_until_future_complete(either, timeout_sec=1.0)
+    except ExternalShutdownException:
         return False
     return future.done()
 
 
-def drain(executor, seconds: float = 0.3) -> None:
-    """Run whatever callbacks are ready for up to `seconds` (ignored once ROS is shut down)."""
-    end = time.monotonic() + seconds
-    try:
-        while rclpy.ok() and time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.02)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+class Stop(threading.Event):
+    """Set by SIGINT and SIGTERM (`stop_on_signals`); setting it also completes `future`,
+    on which `spin_until` returns."""
+
+    def __init__(self):
+        super().__init__()
+        self.future = Future()
+
+    def set(self) -> None:
+        super().set()
+        if not self.future.done():
+            self.future.set_result(None)
 
 
-def stop_on_signals() -> threading.Event:
-    """An event that SIGINT and SIGTERM set (instead of KeyboardInterrupt, or death by SIGTERM).
+def stop_on_signals() -> Stop:
+    """A `Stop` that SIGINT and SIGTERM set (instead of KeyboardInterrupt, or death by SIGTERM).
 
-    The handler never raises, so a signal cannot cut a write in half: the command checks
-    the event between callbacks and closes its files in `finally`. Call from the main
-    thread, and pass `signal_handler_options=SignalHandlerOptions.NO` to `rclpy.init` so
-    rclpy does not shut the context down before the command has drained and closed.
+    The handler never raises, so a signal cannot cut a callback in half: the command
+    checks the event between callbacks and cleans up in `finally`. Call from the main thread.
     """
-    stop = threading.Event()
+    stop = Stop()
 
     def handler(signum, frame):
         stop.set()
@@ -111,9 +120,3 @@ def stop_on_signals() -> threading.Event:
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, handler)
     return stop
-
-
-def spin_until_stopped(executor, stop: threading.Event, period_s: float = 0.1) -> None:
-    """Spin until `stop` is set or the context shuts down (a signal is noticed within period_s)."""
-    while not stop.is_set() and executor.context.ok():
-        executor.spin_once(timeout_sec=period_s)

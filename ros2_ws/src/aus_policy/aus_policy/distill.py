@@ -49,7 +49,7 @@ def load_episode(record: EpisodeRecord, student: Agent) -> StudentEpisode:
     """A bag episode as the student trains on it; EpisodeError if it lacks what KL needs."""
     where = episode_name(record)
     if not record.complete:
-        raise EpisodeError(f"{where}: incomplete (no summary, no graph at step 0, or a damaged file)")
+        raise EpisodeError(f"{where}: incomplete ({record.gaps or 'a damaged file'})")
     teacher = {step.step: step for step in record.teacher}
     graphs = {g.step: g for g in record.graphs}
     horizon = record.graphs[0].horizon

@@ -268,7 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     own, full = split_argv(PROG, sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)
-    if not init_ros(PROG, full):
+    stop = init_ros(PROG, full)
+    if stop is None:
         return 2
     node = None
     try:
@@ -279,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         executor = make_executor(args.executor)
         executor.add_node(node)
-        spin_until(executor, Future())  # until Ctrl-C or SIGTERM
+        spin_until(executor, Future(), stop)  # until Ctrl-C or SIGTERM
         return 0
     finally:
         if node is not None:

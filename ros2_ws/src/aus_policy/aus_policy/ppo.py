@@ -200,7 +200,7 @@ def demonstration_of(record: EpisodeRecord, agent: Agent) -> Trajectory:
     """One bag episode as a demonstration (EpisodeError if it is incomplete)."""
     where = episode_name(record)
     if not record.complete:
-        raise EpisodeError(f"{where}: incomplete")
+        raise EpisodeError(f"{where}: incomplete ({record.gaps or 'a damaged file'})")
     actions = {a.step: a.as_action() for a in record.actions}
     horizon = record.graphs[0].horizon
     traj = Trajectory(spec=None)

@@ -25,7 +25,7 @@ from aus_msgs_py.messages import EpisodeSummary
 from aus_sim import metrics
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP
 from aus_sim.episode import Episode
-from aus_msgs_py.runtime import add_executor_argument, drain, init_ros, make_executor, spin_until, split_argv
+from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
 from aus_sim.sim_node import ConfigError, SimulatorNode, StepEvent, add_sim_arguments, emit_summary, settings_of
 
 from .policy_node import LIVE_POLICIES, PolicyError, PolicyNode, check_live_policy
@@ -150,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     except PolicyError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
-    if not init_ros(PROG, full):
+    stop = init_ros(PROG, full)
+    if stop is None:
         return 2
     progress = Progress(args.progress)
     results: list[tuple[EpisodeSummary, list[int]]] = []
@@ -194,9 +195,11 @@ def main(argv: list[str] | None = None) -> int:
         executor = make_executor(args.executor)
         for node in nodes:
             executor.add_node(node)
-        completed = spin_until(executor, sim.done)
-        if completed and recorder is not None:  # let the recorder take the last messages
-            recorder.drain(executor) if hasattr(recorder, "drain") else drain(executor)
+        completed = spin_until(executor, sim.done, stop)
+        if recorder is not None:  # stop the simulator and the policy, let the recorder take the last messages
+            executor.remove_node(sim)
+            executor.remove_node(policy)
+            recorder.drain(executor)
         if not completed:
             print(f"\n{PROG}: interrupted {sim.describe_position()}", file=sys.stderr)
     finally:

@@ -491,7 +491,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     own, full = split_argv(PROG, sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)
-    if not init_ros(PROG, full):
+    stop = init_ros(PROG, full)
+    if stop is None:
         return 2
     node = None
     try:
@@ -502,7 +503,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         executor = make_executor(args.executor)
         executor.add_node(node)
-        if not spin_until(executor, node.done):
+        if not spin_until(executor, node.done, stop):
             print(f"{PROG}: interrupted {node.describe_position()}", file=sys.stderr)
             return 130
         return node.exit_code
