@@ -11,6 +11,7 @@ OUT ?= runs
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
 	@echo "make test    set up if needed, then run the whole test suite (the CI gate)"
+	@echo "make test-fast  the test suite without the tests marked slow"
 	@echo "make bench   env step, policy decisions (and where the learned ones spend them), message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds (~2 min) -> $(OUT)/eval"
 	@echo "make eval-learned  the shipped learned policies (models/: student, teacher, CGPPO, EGCN) and every baseline, the same grid, paired against the student (~4 min) -> $(OUT)/eval-learned"
@@ -18,7 +19,8 @@ help:
 	@echo "make robustness  the paper's Fig. 4 grid: the same policies at 40/50/60 % damage x 4 attack modes x 50 topologies (~18 min) -> $(OUT)/robustness (robustness.png)"
 	@echo "make lambda-grid  the paper's Fig. 5: students over lambda_KD:lambda_PaC, trained offline from 176 recorded episodes of the shipped teacher, validation and test R (~21 min) -> $(OUT)/lambda-grid"
 	@echo "make train   the whole MPGPD-RC pipeline from scratch (GA demonstrations, teacher, student, learned baselines, ablations, evaluation; about an hour, the learned baselines in a second process) -> $(OUT)/train (remove an earlier one first)"
-	@echo "make train-smoke  the same pipeline on a tiny budget (about 15 s) -> $(OUT)/train-smoke"
+	@echo "make train-smoke  the same pipeline on a tiny budget (about 30 s) -> $(OUT)/train-smoke"
+	@echo "make clean   remove .venv, $(OUT)/ (every run, bag and report in it) and the pytest cache"
 
 $(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py)
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (Python 3.11 is required)"; exit 1; }
