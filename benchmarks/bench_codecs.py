@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
-from report import write_report
+from report import add_out_argument, write_report
 from rclpy.serialization import deserialize_message, serialize_message
 
 from aus_msgs_py import topics
@@ -36,9 +35,9 @@ def round_trip_ms(topic: topics.Topic, sample, repeats: int) -> tuple[list[float
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", default="185,10000")
-    parser.add_argument("--repeats", type=int, default=300)
-    parser.add_argument("--out", type=Path, default=Path("runs/bench"))
+    parser.add_argument("--sizes", default="185,10000", help="comma-separated node counts (default: 185,10000)")
+    parser.add_argument("--repeats", type=int, default=300, help="encodings and decodings timed per message and size (default: 300)")
+    add_out_argument(parser)
     args = parser.parse_args(argv)
     rows = []
     for n in (int(s) for s in args.sizes.split(",")):

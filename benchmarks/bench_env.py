@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
-from report import write_report
+from report import add_out_argument, write_report
 
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.topology import generate
@@ -64,9 +63,9 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="185,1000,10000", help="comma-separated node counts")
     parser.add_argument("--steps", type=int, default=1000, help="target number of steps measured per size (>= 1 episode)")
-    parser.add_argument("--scenario", default="MA")
-    parser.add_argument("--damage", type=float, default=0.5)
-    parser.add_argument("--out", type=Path, default=Path("runs/bench"))
+    parser.add_argument("--scenario", default="MA", help="attack mode of the episodes: SA, DA, IA or MA (default: MA)")
+    parser.add_argument("--damage", type=float, default=0.5, help="attack damage ratio (default: 0.5)")
+    add_out_argument(parser)
     args = parser.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
     if any(n < 8 for n in sizes) or args.steps < 1:

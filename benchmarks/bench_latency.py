@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from report import checked_sizes_and_policies, write_report
+from report import add_out_argument, checked_sizes_and_policies, write_report
 
 from aus_policy.evaluate import policy_labels
 
@@ -56,10 +56,10 @@ def percentiles(values) -> tuple[float, float]:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", default="185,1000")
+    parser.add_argument("--sizes", default="185,1000", help="comma-separated node counts (default: 185,1000)")
     parser.add_argument("--policies", default=f"greedy,mdn,student:{STUDENT}", help="comma-separated policies (default: greedy, mdn and the shipped student)")
     parser.add_argument("--steps", type=int, default=1000, help="at least this many steps per (size, policy)")
-    parser.add_argument("--out", type=Path, default=Path("runs/bench"))
+    add_out_argument(parser)
     args = parser.parse_args(argv)
     sizes, policies = checked_sizes_and_policies(parser, args.sizes, args.policies)
     if args.steps < 1:

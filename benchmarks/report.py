@@ -7,6 +7,10 @@ import json
 from pathlib import Path
 
 
+def add_out_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("runs/bench"), help="folder for the report: NAME.md and NAME.json (default: runs/bench)")
+
+
 def write_report(out: Path, name: str, rows: list[dict], lines: list[str]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.json").write_text(json.dumps(rows, indent=2))
@@ -45,11 +49,11 @@ def shipped_models() -> list[str]:
 
 def decision_time_arguments(parser: argparse.ArgumentParser, policies: str, episodes: int, argv) -> tuple[argparse.Namespace, list[int], list[str]]:
     """--sizes, --policies, --threads, --episodes and --out, parsed and checked: (args, sizes, policy names)."""
-    parser.add_argument("--sizes", default="185,1000")
-    parser.add_argument("--policies", default=policies)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads for learned policies")
-    parser.add_argument("--episodes", type=int, default=episodes, help="MA-50 episodes per (size, policy)")
-    parser.add_argument("--out", type=Path, default=Path("runs/bench"))
+    parser.add_argument("--sizes", default="185,1000", help="comma-separated node counts (default: 185,1000)")
+    parser.add_argument("--policies", default=policies, help="comma-separated policies, learned ones as KIND:PATH (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads for learned policies (default: 1)")
+    parser.add_argument("--episodes", type=int, default=episodes, help=f"MA-50 episodes per (size, policy) (default: {episodes})")
+    add_out_argument(parser)
     args = parser.parse_args(argv)
     sizes, names = checked_sizes_and_policies(parser, args.sizes, args.policies)
     if args.episodes < 1:

@@ -192,6 +192,8 @@ def _bad_json(tmp_path: Path) -> str:
     "args, message",
     [
         (["--policies", "sr,nosuch"], "nosuch"),
+        (["--policies", "student"], "a learned policy is a checkpoint, student:PATH"),
+        (["--scenarios", "sa,SA"], "repeated entries in 'SA,SA'"),
         (["--policies", "ga", "--ga-population", "0"], "population"),
         (["--scenarios", "SA,XA"], "XA"),
         (["--damage", "0.5,1.5"], "[0, 1]"),
@@ -394,3 +396,12 @@ def test_progress_in_a_log_is_a_line_per_tenth_of_the_episodes(monkeypatch, caps
     lines = capsys.readouterr().err.splitlines()
     assert [line.split(",")[0] for line in lines] == [f"aus-eval: {done}/25 episodes" for done in (2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 25)]
     assert "\r" not in "".join(lines)
+
+
+def test_scenarios_are_taken_in_any_case(tmp_path):
+    """As aus-sim and aus-run take them: `ma` is MA, the same attack and the same episode."""
+    for name, scenarios in (("lower", "ma"), ("upper", "MA")):
+        assert evaluate.main(["--policies", "mdn", "--scenarios", scenarios, "--damage", "0.5", "--seeds", "1", "--nodes", "40",
+                              "--horizon", "12", "--workers", "1", "--out", str(tmp_path / name)]) == 0  # fmt: skip
+    lower, upper = (read_csv(tmp_path / name / "results.csv") for name in ("lower", "upper"))
+    assert [r["scenario"] for r in lower] == ["MA"] and [r["R"] for r in lower] == [r["R"] for r in upper]

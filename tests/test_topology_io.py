@@ -348,9 +348,11 @@ def test_cli_bad_file_is_one_error_line(capsys, tmp_path):
     path = write(tmp_path, doc)
     code, out, err = run(capsys, "--file", str(path))
     assert code == 2 and out == ""
-    assert err.startswith(f"error: {path}: nodes[1]") and "Traceback" not in err
+    assert err.startswith(f"aus-topology: error: {path}: nodes[1]") and "Traceback" not in err
     code, _, err = run(capsys, "--file", str(tmp_path / "none.json"))
-    assert code == 2 and err.startswith("error: ") and "none.json" in err
+    assert code == 2 and err == f"aus-topology: error: cannot read {tmp_path / 'none.json'}: No such file or directory\n"
+    code, _, err = run(capsys, "--save", str(tmp_path / "no" / "dir.json"))
+    assert code == 2 and err == f"aus-topology: error: cannot write {tmp_path / 'no' / 'dir.json'}: No such file or directory\n"
 
 
 def test_cli_entry_point():

@@ -23,7 +23,7 @@ from aus_msgs_py.bag import BagError, bag_files
 
 def _parser_type(kind):
     if kind is bool:
-        return _boolean
+        return boolean
     origin = typing.get_origin(kind)
     if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
         inner = next(a for a in typing.get_args(kind) if a is not type(None))
@@ -31,7 +31,7 @@ def _parser_type(kind):
     return kind
 
 
-def _boolean(text: str) -> bool:
+def boolean(text: str) -> bool:
     if text.lower() in ("1", "true", "yes"):
         return True
     if text.lower() in ("0", "false", "no"):
@@ -41,12 +41,15 @@ def _boolean(text: str) -> bool:
 
 def parse_args(cls, description: str, argv=None):
     """An instance of the dataclass `cls` from the command line."""
-    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(description=description)
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
+        text = f.metadata.get("help", "")
+        if f.default not in (None, "") and "default" not in text:  # an empty or None default means "off": the help says what
+            text += " (default: %(default)s)"
         parser.add_argument(
             f"--{f.name.replace('_', '-')}", dest=f.name, type=_parser_type(hints[f.name]), default=f.default,
-            help=f.metadata.get("help", " "), metavar=hints[f.name].__name__.upper() if isinstance(hints[f.name], type) else "VALUE",
+            help=text, metavar=hints[f.name].__name__.upper() if isinstance(hints[f.name], type) else "VALUE",
         )  # fmt: skip
     namespace = parser.parse_args(argv)
     try:
@@ -61,7 +64,8 @@ def command_line(script: str, argv=None) -> str:
 
 
 def die(message: str) -> typing.NoReturn:
-    print(f"error: {message}", file=sys.stderr)
+    """Exit with status 2 and one line, prefixed like argparse's errors (`train_student.py: error: ...`)."""
+    print(f"{Path(sys.argv[0]).name}: error: {message}", file=sys.stderr)
     raise SystemExit(2)
 
 

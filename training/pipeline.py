@@ -203,7 +203,7 @@ def main(argv=None) -> Path:
                                             "--out", str(out / "eval")])  # fmt: skip
     if {"teacher", "eval"} & set(args.stages) and (out / "teacher" / "episodes.csv").is_file():  # not in a second lane
         print(f"learning curves: {plot_learning_curves(out, out / 'learning-curves.png')}")
-    print(f"\npipeline ({args.budget}) done in {time.monotonic() - started:.0f} s. Outputs under {out}:")
+    print(f"\npipeline ({args.budget}, {','.join(args.stages)}) done in {time.monotonic() - started:.0f} s. Outputs under {out} so far:")
     for path in sorted(out.glob("*/best.ckpt")) + sorted(out.glob("eval/summary.md")):
         print(f"  {path}")
     return out

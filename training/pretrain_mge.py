@@ -115,7 +115,8 @@ def main(argv=None) -> Path:
         progress.writerow([epoch, f"{wall:.1f}", f"{train_loss:.5f}", f"{held_loss:.5f}", f"{auc:.4f}"])
         for key, value in {"train_loss": train_loss, "held_out_loss": held_loss, "held_out_auc": auc}.items():
             writer.add_scalar(f"pretrain/{key}", value, epoch)
-        print(f"epoch {epoch}/{args.epochs}  train loss {train_loss:.4f}  held-out loss {held_loss:.4f}  AUC {auc:.4f}  {wall:.0f} s", flush=True)
+        trained = f"train loss {train_loss:.4f}" if epoch else "untrained"
+        print(f"epoch {epoch}/{args.epochs}  {trained}  held-out loss {held_loss:.4f}  AUC {auc:.4f}  {wall:.0f} s", flush=True)
     writer.close()
     print(f"done in {time.monotonic() - started:.0f} s: {out / 'encoder.ckpt'} (epoch {best[0]}: held-out loss {best_loss:.4f}, AUC {best[1]:.4f}), "
           f"{out / 'progress.csv'}, {out / 'tb'}")  # fmt: skip

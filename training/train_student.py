@@ -69,8 +69,9 @@ class Args:
         require_at_least(self, 1, "nodes", "buffer_episodes", "epochs", "batch_episodes", "threads")
         if self.batch_episodes < 2 and self.method != "kd-only":
             raise ValueError("--batch-episodes must be at least 2: InfoNCE needs negatives")
-        if self.learning_rate <= 0 or min(self.replace_every, self.validate_every, self.validation_seeds) < 0:
-            raise ValueError("--learning-rate must be positive, --replace-every and --validate-every non-negative")
+        require_at_least(self, 0, "replace_every", "validate_every", "validation_seeds")
+        if self.learning_rate <= 0:
+            raise ValueError(f"--learning-rate must be positive, got {self.learning_rate}")
         if self.bags:
             require_bags(self.bags, "--bags")
         if not self.bags and not Path(self.teacher).is_file():
@@ -132,7 +133,7 @@ def main(argv=None) -> None:
     if not args.bags:
         print(f"filling the buffer with {args.buffer_episodes} teacher episodes ({args.teacher}) -> {bags_dir}")
         buffer.add(teacher_episodes(args.buffer_episodes, update=False))
-    print(f"student: {parameter_count(student).total:,} parameters; buffer {len(buffer)} episodes "
+    print(f"{args.method}: {parameter_count(student).total:,} parameters; buffer {len(buffer)} episodes "
           f"(teacher mean R {np.mean([e.R for e in buffer.episodes]):.4f}); {time.monotonic() - started:.0f} s")  # fmt: skip
 
     teacher_code = TeacherCode(buffer.episodes[0].teacher_codes.shape[1], student.config.gru_hidden)
@@ -183,7 +184,8 @@ def main(argv=None) -> None:
     if teacher is not None and args.teacher_updates:
         save_agent(out / "teacher.ckpt", teacher, teacher_checkpoint.kind, {"note": "the teacher after Algorithm 1's PPO steps"})
     writer.close()
-    print(f"done in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} (validation R {best_R:.4f}), {out / 'last.ckpt'}, "
+    kept = f"validation R {best_R:.4f}" if validation else "no validation: the last one"
+    print(f"done in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept}), {out / 'last.ckpt'}, "
           f"{out / 'progress.csv'}, {out / 'tb'}" + ("" if args.bags else f", {bags_dir}"))
 
 

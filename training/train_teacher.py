@@ -73,8 +73,10 @@ class Args:
         require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
         if self.reconstruction_coef < 0:
             raise ValueError(f"--reconstruction-coef must be non-negative, got {self.reconstruction_coef}")
-        if min(self.learning_rate, self.warm_start_lr) <= 0 or min(self.validate_every, self.validation_seeds, self.warm_start_episodes, self.warm_start_epochs) < 0:
-            raise ValueError("--learning-rate and --warm-start-lr must be positive; --validate-every, --validation-seeds and the --warm-start counts non-negative")
+        require_at_least(self, 0, "validate_every", "validation_seeds", "warm_start_episodes", "warm_start_epochs")
+        for name in ("learning_rate", "warm_start_lr"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         if not self.damage_fractions or not all(0 < d < 1 for d in self.damage_fractions):
             raise ValueError(f"--damages must be comma-separated fractions in (0, 1), got {self.damages!r}")
         if self.warm_start_policy not in POLICY_NAMES:
@@ -178,7 +180,8 @@ def main(argv=None) -> None:
     for name in ("last.ckpt",) if validation else ("last.ckpt", "best.ckpt"):
         save_agent(out / name, agent, args.method, {"episodes": episodes, "seed": args.seed})
     writer.close()
-    print(f"done in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} (validation R {best_R:.4f}), {out / 'last.ckpt'}, "
+    kept = f"validation R {best_R:.4f}" if validation else "no validation: the last one"
+    print(f"done in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept}), {out / 'last.ckpt'}, "
           f"{out / 'progress.csv'}, {out / 'episodes.csv'}, {out / 'tb'}" + (f", {out / 'bags'}" if args.bags else ""))
 
 

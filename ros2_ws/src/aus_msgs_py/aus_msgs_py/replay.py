@@ -235,9 +235,10 @@ def _replay(ros_argv, messages, kind: str, options) -> int:
         if key is not None and not replay.spin_for(options.wait, lambda: not node.peers_missing(key)):
             missing = node.peers_missing(key)
             if missing and not stop.is_set():
-                print(f"{PROG}: gave up after {options.wait} s waiting for {' and '.join(missing)}", file=sys.stderr)
                 if kind != "timed":
+                    print(f"{PROG}: gave up after {options.wait} s waiting for {' and '.join(missing)}", file=sys.stderr)
                     return 1
+                print(f"{PROG}: waited {options.wait} s for {' and '.join(missing)}; replaying anyway (a timed replay does not wait)", file=sys.stderr)
         started = time.monotonic()
         replay.run(messages)
         node.wait_acked(None, options.step_timeout)

@@ -592,6 +592,10 @@ def _names(text: str) -> list[str]:
     return items
 
 
+def _scenarios(text: str) -> list[str]:
+    return _names(text.upper())  # any case, as aus-sim and aus-run take them
+
+
 def _ratios(text: str) -> list[float]:
     try:
         return [float(item) for item in _names(text)]
@@ -615,7 +619,7 @@ def build_parser() -> argparse.ArgumentParser:
     add("--policies", type=_names, default=list(POLICY_NAMES), metavar="LIST",
         help=f"comma-separated policies, any name make_policy understands: {', '.join(POLICY_NAMES)} "
         "or a learned one such as student:PATH (default: all of those)")
-    add("--scenarios", type=_names, default=list(SCENARIOS), metavar="LIST",
+    add("--scenarios", type=_scenarios, default=list(SCENARIOS), metavar="LIST",
         help=f"comma-separated attacks: {', '.join(SCENARIOS)} (sensors, decision, influencers, all types; default: all)")
     add("--damage", type=_ratios, default=[0.25, 0.5, 0.75], metavar="LIST",
         help="comma-separated damage ratios in [0, 1]: the share of each attacked type's active nodes removed "

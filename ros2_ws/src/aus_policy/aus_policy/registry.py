@@ -41,7 +41,8 @@ def make_policy(name: str, seed: int = 0, **options) -> Policy:
     key = text.lower()
     factory = _FACTORIES.get(key)
     if factory is None:
-        raise ValueError(f"unknown policy {name!r}: valid names are {', '.join(POLICY_NAMES)}")
+        hint = f"; a learned policy is a checkpoint, {key}:PATH" if key in LEARNED_KINDS else ", or a checkpoint as KIND:PATH (student:PATH, teacher:PATH, ...)"
+        raise ValueError(f"unknown policy {name!r}: valid names are {', '.join(POLICY_NAMES)}{hint}")
     try:
         inspect.signature(factory).bind(seed=seed, **options)
     except TypeError as error:

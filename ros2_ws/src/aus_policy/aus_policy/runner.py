@@ -46,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_sim_arguments(parser)
     group = parser.add_argument_group("policy and outputs")
     group.add_argument("--policy", default="greedy", metavar="NAME",
-                       help=f"recovery policy: {', '.join(LIVE_POLICIES)} (default: greedy)")
+                       help=f"recovery policy: {', '.join(LIVE_POLICIES)}, or a checkpoint as student:PATH, teacher:PATH, cgppo:PATH, ... (default: greedy)")
     group.add_argument("--record", type=Path, metavar="DIR",
                        help="record every /aus topic to an MCAP bag in DIR (aus_msgs_py.recorder)")
     group.add_argument("--out", type=Path, metavar="DIR",
@@ -84,7 +84,7 @@ class Progress:
                 what = f"{pair} ({'replacement' if o.replacement else 'cooperation'}, {o.links} link{'s' * (o.links != 1)})"
             else:
                 what = f"{pair} rejected: {o.reason}"
-        failed = f"  {len(r.removed)} failed" if len(r.removed) else ""
+        failed = f"  attack: {len(r.removed)} node{'s' * (len(r.removed) != 1)} lost" if len(r.removed) else ""
         line = f"ep {event.episode} step {r.t:>3}/{event.horizon}  f/f0 {ratio:5.3f} |{bar:<20}|  {what}{failed}"
         if self.tty:
             self.stream.write("\r\033[K" + line)

@@ -106,8 +106,11 @@ def topology_main(argv: list[str] | None = None) -> int:
             topology = demo()
         if args.save:
             topology_io.save(topology, args.save)
-    except (topology_io.TopologyError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except topology_io.TopologyError as exc:
+        print(f"aus-topology: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # e.g. "cannot read my_swarm.graphml: No such file or directory"
+        print(f"aus-topology: error: cannot {'write' if args.save and exc.filename == args.save else 'read'} {exc.filename}: {exc.strerror}", file=sys.stderr)
         return 2
     summary = topology_summary(topology)
     if args.save:
