@@ -361,3 +361,14 @@ def test_cli_entry_point():
     summary = json.loads(done.stdout)
     assert set(summary) == SUMMARY_KEYS
     assert (summary["nodes"], summary["edges"]) == (185, 399)
+
+
+def test_the_example_swarm_of_the_readme_is_the_generator_s(capsys):
+    """docs/examples/swarm-40.graphml is what `aus-topology --nodes 40 --seed 1 --save` writes."""
+    example = Path(__file__).resolve().parents[1] / "docs" / "examples" / "swarm-40.graphml"
+    loaded, generated = topology_io.load(example), generate(40, seed=1)
+    assert loaded.names == generated.names
+    for name in ("node_type", "node_state", "capacity", "src", "dst", "edge_type"):
+        assert np.array_equal(getattr(loaded, name), getattr(generated, name)), name
+    code, out, _ = run(capsys, "--file", str(example))
+    assert code == 0 and "40 nodes, 86 edges, f_0 = 18 operation loops" in out
