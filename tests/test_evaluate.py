@@ -95,6 +95,13 @@ def test_summary_bolds_the_best_mean_and_records_the_run(tiny_run):
     assert "results.csv" in stdout and r_table in stdout
 
 
+def test_a_single_seed_shows_means_without_a_spread(tmp_path):
+    assert evaluate.main([*TINY[:-4], "--seeds", "1", "--nodes", "40", "--horizon", "12", "--workers", "1", "--out", str(tmp_path)]) == 0
+    section = (tmp_path / "summary.md").read_text().split("## Resilience R")[1].split("##")[0]
+    rows = [line for line in section.splitlines() if line.startswith("| sr |") or line.startswith("| rn |")]
+    assert len(rows) == 2 and not any("±" in row for row in rows)
+
+
 def test_paired_differences_against_a_chosen_reference(tmp_path):
     """--reference sr: every other policy's paired ΔR is taken against SR (which never acts,
     so RN's differences are all >= 0); a reference outside --policies is refused."""

@@ -319,8 +319,8 @@ def _select(rows: list[dict], policy: str, cell: tuple[str, float] | None) -> li
 def _table(rows: list[dict], column: str, show) -> str:
     """Markdown table of `column` per policy (rows) and cell (columns) plus "all".
 
-    `show(mean, std)` formats a cell; the best mean of each column is in bold (ties too,
-    unless every policy ties).
+    `show(mean, std)` formats a cell (std is NaN for a single seed); the best mean of each
+    column is in bold (ties too, unless every policy ties).
     """
     policies, cells = _grid(rows)
     columns = [*cells, None]
@@ -328,7 +328,7 @@ def _table(rows: list[dict], column: str, show) -> str:
     for p, (c, cell) in product(policies, enumerate(columns)):
         values = [float(r[column]) for r in _select(rows, p, cell)]
         if values:
-            stats[p, c] = (float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else 0.0)
+            stats[p, c] = (float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else float("nan"))
     bold = {}  # column index -> the best mean, or None when every policy ties
     for c in range(len(columns)):
         means = {stats[q, c][0] for q in policies if (q, c) in stats}
@@ -348,7 +348,7 @@ def _table(rows: list[dict], column: str, show) -> str:
 
 
 def _mean_std(mean: float, std: float) -> str:
-    return f"{mean:.3f} ± {std:.3f}"
+    return f"{mean:.3f}" if np.isnan(std) else f"{mean:.3f} ± {std:.3f}"  # one seed: no spread to show
 
 
 def _percent(mean: float, std: float) -> str:
