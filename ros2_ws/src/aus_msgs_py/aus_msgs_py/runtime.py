@@ -44,6 +44,36 @@ def split_argv(prog: str, argv: Sequence[str]) -> tuple[list[str], list[str]]:
         raise SystemExit(2) from None
 
 
+class Stop(threading.Event):
+    """Set by SIGINT and SIGTERM (`stop_on_signals`); setting it also completes `future`,
+    on which `spin_until` returns."""
+
+    def __init__(self):
+        super().__init__()
+        self.future = Future()
+
+    def set(self) -> None:
+        super().set()
+        if not self.future.done():
+            self.future.set_result(None)
+
+
+def stop_on_signals() -> Stop:
+    """A `Stop` that SIGINT and SIGTERM set (instead of KeyboardInterrupt, or death by SIGTERM).
+
+    The handler never raises, so a signal cannot cut a callback in half: the command
+    checks the event between callbacks and cleans up in `finally`. Call from the main thread.
+    """
+    stop = Stop()
+
+    def handler(signum, frame):
+        stop.set()
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, handler)
+    return stop
+
+
 def init_ros(prog: str, args: list[str]) -> Stop | None:
     """`rclpy.init` with the command's ROS arguments, SIGINT and SIGTERM turned into the
     returned stop event; None, after one error line, if the arguments are malformed.
@@ -78,7 +108,7 @@ def make_executor(kind: str = DEFAULT_EXECUTOR):
     raise ValueError(f"unknown executor {kind!r}: choose one of {', '.join(EXECUTORS)}")
 
 
-def spin_until(executor, future: Future, stop: "Stop") -> bool:
+def spin_until(executor, future: Future, stop: Stop) -> bool:
     """Spin until `future` is done (True) or a signal sets `stop` or the context shuts
     down (False). A signal ends the spin between two callbacks even while they keep coming."""
     either = Future()
@@ -90,33 +120,3 @@ def spin_until(executor, future: Future, stop: "Stop") -> bool:
     except ExternalShutdownException:
         return False
     return future.done()
-
-
-class Stop(threading.Event):
-    """Set by SIGINT and SIGTERM (`stop_on_signals`); setting it also completes `future`,
-    on which `spin_until` returns."""
-
-    def __init__(self):
-        super().__init__()
-        self.future = Future()
-
-    def set(self) -> None:
-        super().set()
-        if not self.future.done():
-            self.future.set_result(None)
-
-
-def stop_on_signals() -> Stop:
-    """A `Stop` that SIGINT and SIGTERM set (instead of KeyboardInterrupt, or death by SIGTERM).
-
-    The handler never raises, so a signal cannot cut a callback in half: the command
-    checks the event between callbacks and cleans up in `finally`. Call from the main thread.
-    """
-    stop = Stop()
-
-    def handler(signum, frame):
-        stop.set()
-
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, handler)
-    return stop
