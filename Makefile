@@ -22,12 +22,14 @@ help:
 	@echo "make train-smoke  the same pipeline on a tiny budget (about 30 s) -> $(OUT)/train-smoke"
 	@echo "make clean   remove .venv, $(OUT)/ (every run, bag and report in it) and the pytest cache"
 
+# PYTHONWARNINGS=ignore: setuptools warns, for every editable install, that folders named like
+# the package may shadow it; not our case, and 40 lines of it hid the real output.
 $(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py)
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (Python 3.11 is required)"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -r requirements.txt
-	$(BIN)/pip install --quiet $(foreach p,$(PACKAGES),-e $(p))
+	PYTHONWARNINGS=ignore $(BIN)/pip install --quiet $(foreach p,$(PACKAGES),-e $(p))
 	touch $(STAMP)
 
 setup: $(STAMP)
