@@ -196,6 +196,21 @@ def test_feasible_set_matches_plan_transfer(attacked_states):
     assert seen_blocked > 0  # the exclusion path (u is the peer / holds the link) was exercised
 
 
+def test_pair_at_and_best_pair_match_the_listed_pairs(attacked_states):
+    """The k-th pair and the best pair by a node key, from the factored set, are those of the
+    listed pairs (best: the largest key[u], ties the lowest (v, u)); blocked pairs included."""
+    rng = np.random.default_rng(0)
+    for state in attacked_states[::2]:
+        feasible, (pv, pu) = state.feasible(), state.feasible_pairs()
+        assert [feasible.pair_at(k) for k in range(len(pv))] == list(zip(pv.tolist(), pu.tolist()))
+        for key in (state.degree().sum(axis=1), rng.integers(0, 3, state.n_nodes)):  # few key values: many ties
+            if len(pv) == 0:
+                assert feasible.best_pair(key) is None
+                continue
+            best = max(zip((key[pu]).tolist(), (-pv).tolist(), (-pu).tolist()))
+            assert feasible.best_pair(key) == (-best[1], -best[2])
+
+
 def test_pair_counts_match_the_listed_pairs(attacked_states):
     """Counting feasible pairs per node from the factored set (blocked pairs included) equals
     counting the listed pairs."""

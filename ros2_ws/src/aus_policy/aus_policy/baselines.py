@@ -3,9 +3,10 @@
 Every policy decides from the `SwarmState` it is given and only reads it: the core's
 query methods (`feasible_pairs`, `preview`, `degree`, ...) fill the state's per-step
 caches, which the simulator would compute anyway, but no array of the state changes.
-Actions are chosen among `state.feasible_pairs()`, so a policy never sends an infeasible
-action. "The best pair by a key" is one helper, `best_pair`, with one tie rule: the lowest
-(v, u), which is the order `feasible_pairs()` returns.
+Actions are chosen among the feasible pairs (`state.feasible()`), so a policy never sends an
+infeasible action. "The best pair by a key" has one tie rule: the lowest (v, u), which is the
+order `feasible_pairs()` returns (`best_pair` over listed pairs; MDN and RN pick theirs from
+the factored set without listing the pairs, which run to millions at 10,000 nodes).
 """
 
 from __future__ import annotations
@@ -100,11 +101,11 @@ class RandomReconnection:
         self.rng = episode_rng(self.seed, spec, self.name)
 
     def act(self, state: SwarmState) -> Action:
-        pv, pu = state.feasible_pairs()
-        if len(pv) == 0:
+        feasible = state.feasible()
+        count = int(feasible.pair_counts()[0].sum())
+        if count == 0:
             return None
-        k = int(self.rng.integers(len(pv)))
-        return int(pv[k]), int(pu[k])
+        return feasible.pair_at(int(self.rng.integers(count)))  # the k-th of feasible_pairs(), not listing them
 
 
 class MaxDegreeNode(OnlinePolicy):
@@ -120,8 +121,7 @@ class MaxDegreeNode(OnlinePolicy):
         self.seed = seed
 
     def act(self, state: SwarmState) -> Action:
-        pv, pu = state.feasible_pairs()
-        return best_pair(pv, pu, state.degree().sum(axis=1)[pu])
+        return state.feasible().best_pair(state.degree().sum(axis=1))  # best_pair's rule, not listing the pairs
 
 
 class Greedy(OnlinePolicy):

@@ -568,6 +568,35 @@ class FeasibleSet:
         order = np.lexsort((pu, pv))
         return pv[order], pu[order]
 
+    def pair_at(self, k: int) -> tuple[int, int]:
+        """The k-th pair of `pairs()` (0 <= k < the number of pairs), without listing them."""
+        as_v, _ = self.pair_counts()
+        ends = np.cumsum(as_v)
+        entry = int(np.searchsorted(ends, k, side="right"))
+        v = int(self.nodes[entry])
+        return v, int(self.candidates(v)[k - int(ends[entry] - as_v[entry])])
+
+    def best_pair(self, key: np.ndarray) -> tuple[int, int] | None:
+        """The pair whose u has the largest key[u] (ties: the lowest (v, u)), None if there is
+        no pair; without listing the pairs: per type and slot pattern, v's best u is the first
+        of the ranked nodes that offers what v needs and is not blocked for v."""
+        best = None  # (key[u], -v, -u) of the best pair so far
+        for t, group in enumerate(self.members):
+            entries = np.flatnonzero(self.node_type[self.nodes] == t)
+            if len(entries) == 0:
+                continue
+            ranked = group[np.lexsort((group, -key[group]))]  # largest key first, then lowest id
+            for need in np.unique(self.need[entries]):
+                offered = ranked[(self.offer[ranked] & need) != 0]
+                for v in self.nodes[entries[self.need[entries] == need]].tolist():  # ascending
+                    open_to_v = offered[~self._is_blocked(np.full(len(offered), v), offered)]
+                    if len(open_to_v):
+                        u = int(open_to_v[0])
+                        best = max(best or (key[u], -v, -u), (key[u], -v, -u))
+                        if u == offered[0]:
+                            break  # a later v (larger, and no better u) cannot beat this one
+        return None if best is None else (-best[1], -best[2])
+
     def pair_counts(self) -> tuple[np.ndarray, np.ndarray]:
         """Feasible pairs per entry of `nodes` (as v) and per node (as u, shape (N,)),
         without listing the pairs: slot patterns are few, so counts go pattern by pattern.
