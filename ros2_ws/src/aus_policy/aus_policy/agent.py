@@ -194,13 +194,6 @@ def repair_features(state: SwarmState) -> np.ndarray:
     return np.log1p(out)
 
 
-def acting_nodes(state: SwarmState) -> np.ndarray:
-    """The failed nodes with at least one feasible pair, sorted (without listing the pairs)."""
-    feasible = state.feasible()
-    as_v, _ = feasible.pair_counts()
-    return feasible.nodes[as_v > 0]
-
-
 def add_previews(obs: Observation, state: SwarmState, config: AgentConfig) -> None:
     features, metapath, raises_f = preview_features(state, obs.pv, obs.pu)
     obs.features = features
@@ -501,7 +494,7 @@ class LearnedPolicy:
         """Choose v among the nodes with a feasible pair (or the no-op), then list, preview
         and score only v's candidates: the full pair list is never built."""
         agent = self.agent
-        nodes = torch.from_numpy(acting_nodes(state))
+        nodes = torch.from_numpy(state.feasible().acting_nodes())
         if len(nodes) == 0:
             return None
         one_graph = torch.zeros(len(z), dtype=torch.long)
@@ -513,7 +506,7 @@ class LearnedPolicy:
     def _act_shortlist(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> Action:
         """Keep the `shortlist` nodes the node scorer ranks highest, then choose among their
         candidates and the no-op with the joint pair head."""
-        agent, nodes = self.agent, acting_nodes(state)
+        agent, nodes = self.agent, state.feasible().acting_nodes()
         if len(nodes) == 0:
             return None
         if len(nodes) > self.shortlist:

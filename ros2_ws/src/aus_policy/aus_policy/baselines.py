@@ -185,12 +185,11 @@ class KillChainOptimisation:
     def act(self, state: SwarmState) -> Action:
         if self.topology is not state.topology:  # used without reset: the state's pre-attack topology
             self._prepare(state.topology)
-        pv, pu = state.feasible_pairs()
-        if len(pv) == 0:
+        acting = state.feasible().acting_nodes()
+        if len(acting) == 0:
             return None
-        phase = _PHASE[state.node_type[pv]]
-        in_phase = phase == phase.min()
-        failed = np.unique(pv[in_phase])
+        phase = _PHASE[state.node_type[acting]]
+        failed = acting[phase == phase.min()]
         v = int(failed[np.lexsort((failed, -self.priority[failed]))[0]])
         p = state.previews(v)
         kind = p.replacement == bool(self.hub[v])

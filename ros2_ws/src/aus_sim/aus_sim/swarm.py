@@ -568,6 +568,10 @@ class FeasibleSet:
         order = np.lexsort((pu, pv))
         return pv[order], pu[order]
 
+    def acting_nodes(self) -> np.ndarray:
+        """The failed nodes with at least one feasible pair, sorted (without listing the pairs)."""
+        return self.nodes[self.pair_counts()[0] > 0]
+
     def pair_at(self, k: int) -> tuple[int, int]:
         """The k-th pair of `pairs()` (0 <= k < the number of pairs), without listing them."""
         as_v, _ = self.pair_counts()
