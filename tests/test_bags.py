@@ -19,6 +19,7 @@ from aus_msgs_py import recorder as recorder_module
 from aus_msgs_py.recorder import RecorderNode, record_qos
 from aus_msgs_py.messages import NO_NODE, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, RecoveryAction, StepMetrics, TeacherStep
 from aus_msgs_py.topics import ACTION, EPISODE, FAILURES, GRAPH, METRICS, TEACHER, TOPICS
+from aus_policy.episode_log import from_bags
 from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
@@ -166,6 +167,18 @@ def test_an_episode_missing_graphs_is_incomplete_and_says_which(episode_messages
     assert whole.complete and whole.gaps is None
     [unfinished] = read_episodes(write_episode(tmp_path / "unfinished", episode_messages[:-1]))
     assert unfinished.gaps == "no summary" and not unfinished.complete
+
+
+def test_a_directory_read_leaves_the_stragglers_bag_out_and_says_so(episode_messages, tmp_path):
+    write_episode(tmp_path / "rec" / "episode_0000", episode_messages)
+    write_episode(tmp_path / "rec" / "stragglers", episode_messages[-3:])  # late messages of a closed episode
+    records = read_episodes(tmp_path / "rec")
+    assert [r.source.parent.name for r in records] == ["episode_0000"] and records[0].complete
+    assert records.left_out == [tmp_path / "rec" / "stragglers"] and not records.damaged
+    [late] = read_episodes(tmp_path / "rec" / "stragglers")  # given by itself, it is read
+    assert late.messages() == episode_messages[-3:]
+    _, skipped = from_bags(tmp_path / "rec", lambda record: record)
+    assert skipped == [f"{tmp_path / 'rec' / 'stragglers'}: messages of no open episode (aus-record's stragglers), not read"]
 
 
 def test_recorder_files_graphs_that_lag_several_episodes_behind(tmp_path):

@@ -24,6 +24,8 @@ nothing at all can be read, `BagError` is raised either way.
 
 Messages are grouped by the episode id they carry, per bag file, and each list is in step
 order (ties keep the recorded order). Messages that do not decode are counted, not raised.
+A directory read leaves out the recorder's `stragglers` bag (messages of no open episode:
+not an episode) and lists it in `EpisodeList.left_out`; give that bag as the path to read it.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
 _FRAME = struct.Struct("<BQ")  # opcode, record length
 _CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, crc
+STRAGGLERS = "stragglers"  # aus-record's bag of messages of no open episode (stragglers_1, ... if taken)
 
 
 class BagError(Exception):
@@ -487,6 +490,7 @@ class EpisodeList(list):
         super().__init__(records)
         self.warnings = list(warnings_ or [])
         self.malformed = malformed
+        self.left_out: list[Path] = []  # stragglers bags under the directory read, not read as episodes
 
     @property
     def damaged(self) -> bool:
@@ -518,6 +522,9 @@ def read_episodes(path: Path | str, *, strict: bool = False) -> EpisodeList:
     """
     given, result = Path(path), EpisodeList()
     for file in bag_files(given):
+        if file.parent != given and file.parent.name.partition("_")[0] == STRAGGLERS:  # stragglers, stragglers_1, ...
+            result.left_out.append(file.parent)
+            continue
         scan = McapScan(file)
         records, malformed = _file_episodes(file, scan)
         result.malformed += malformed

@@ -137,7 +137,7 @@ class RecorderNode(Node):
 
     def _straggler_bag(self) -> bag.BagWriter:
         if self._stragglers is None:
-            self._stragglers = self._new_bag("stragglers")
+            self._stragglers = self._new_bag(bag.STRAGGLERS)
         return self._stragglers
 
     def _close(self, episode: int) -> None:

@@ -36,6 +36,7 @@ def from_bags(path: Path | str, convert: Callable[[EpisodeRecord], object]) -> t
     bags), and one line per damaged file or episode `convert` refused (EpisodeError)."""
     records = read_episodes(path)
     converted, skipped = [], list(records.warnings)
+    skipped += [f"{folder}: messages of no open episode (aus-record's stragglers), not read" for folder in records.left_out]
     for record in records:
         try:
             converted.append(convert(record))
