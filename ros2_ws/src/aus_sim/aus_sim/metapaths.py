@@ -47,18 +47,26 @@ def induced_pairs(blocks: dict[tuple[int, int], sp.csr_array], members: list[np.
     `blocks[(a, b)]` is the live adjacency from type a to type b (dense or scipy sparse),
     indexed by position within each type; `members[t]` maps positions of type t back to global ids.
     """
-    out = []
+    n, counts, out = sum(len(m) for m in members), {}, []
     for path in metapaths:
-        parts = []
+        keys = []
         for seq in path.sequences:
-            product = blocks[(seq[0], seq[1])]
-            for a, b in zip(seq[1:], seq[2:]):
-                product = product @ blocks[(a, b)]
-            rows, cols = product.nonzero()
-            v, u = members[seq[0]][rows], members[seq[-1]][cols]
-            keep = v != u
-            parts.append(np.stack([v[keep], u[keep]]))
-        pairs = np.concatenate(parts, axis=1) if parts else np.empty((2, 0), np.int64)
-        order = np.lexsort((pairs[1], pairs[0]))
-        out.append(pairs[:, order].astype(np.int64))
+            rows, cols = _walks(blocks, tuple(seq), counts).nonzero()
+            v, u = members[seq[0]][rows].astype(np.int64), members[seq[-1]][cols].astype(np.int64)
+            keys.append((v * n + u)[v != u])
+        keys = np.sort(np.concatenate(keys)) if keys else np.empty(0, np.int64)  # the pairs are distinct: (v, u) order
+        out.append(np.stack([keys // n, keys % n]))
     return out
+
+
+def _walks(blocks, seq: tuple, counts: dict):
+    """Walks along the type sequence `seq` (the product of its blocks), as the product of its
+    two halves, each memoised in `counts`: the kill chain's rotations share their halves
+    (S-D-I-T-S is S-D-I times I-T-S, and I-T-S-D-I is I-T-S times S-D-I). The counts are
+    integers, so the grouping does not change which entries are nonzero."""
+    if len(seq) == 2:
+        return blocks[seq]
+    if seq not in counts:
+        mid = len(seq) // 2
+        counts[seq] = _walks(blocks, seq[: mid + 1], counts) @ _walks(blocks, seq[mid:], counts)
+    return counts[seq]
