@@ -122,3 +122,16 @@ def require_at_least(args, minimum: int, *names: str, why: str = "") -> None:
         value = getattr(args, name)
         if value < minimum:
             raise ValueError(f"--{name.replace('_', '-')} must be at least {minimum}{why}, got {value}")
+
+
+def require_positive(args, *names: str) -> None:
+    """For a dataclass's __post_init__: ValueError naming the first option in `names` that is not above 0."""
+    for name in names:
+        value = getattr(args, name)
+        if value <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {value}")
+
+
+def kept_checkpoint(best_R: float, validated: bool) -> str:
+    """How a training script's best.ckpt was chosen, for its last line."""
+    return f"validation R {best_R:.4f}" if validated else "no validation: the last one"

@@ -31,7 +31,7 @@ from torch.utils.tensorboard import SummaryWriter
 from aus_policy.agent import METHODS, Agent, collate, parameter_count, save_agent
 from aus_policy.mge import contrastive_reconstruction_loss, reconstruction_auc
 from aus_policy.ppo import bag_observations
-from cli import create_output, die, parse_args, read_bags, require_at_least, require_bags, start_run
+from cli import create_output, die, parse_args, read_bags, require_at_least, require_bags, require_positive, start_run
 
 MGE_METHODS = ("teacher", "wo-mpa")  # the PPO agents with meta-path channels (what train_teacher.py --init takes)
 HOLD_OUT_EVERY = 10  # every 10th episode is held out
@@ -52,8 +52,7 @@ class Args:
         if self.method not in MGE_METHODS:
             raise ValueError(f"--method must be one of {', '.join(MGE_METHODS)} (a PPO agent with the MGE encoder), got {self.method!r}")
         require_at_least(self, 1, "epochs", "batch_graphs", "threads")
-        if self.learning_rate <= 0:
-            raise ValueError(f"--learning-rate must be positive, got {self.learning_rate}")
+        require_positive(self, "learning_rate")
         if not self.bags:
             raise ValueError("--bags is required: the recorded episodes to pre-train on")
         require_bags(self.bags, "--bags", " (record some with aus-record or training/record_demos.py)")

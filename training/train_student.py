@@ -34,7 +34,7 @@ from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, paramete
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.distill import DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
 from aus_policy.ppo import ROLLOUT_BATCH, PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
-from cli import check_no_bags, create_output, die, parse_args, read_bags, require_at_least, require_bags, start_run
+from cli import check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_positive, start_run
 
 LOSS_WEIGHTS = {"student": (1.0, 0.5), "kd-only": (1.0, 0.0), "pac-only": (0.0, 0.5)}
 STUDENT_AGENTS = ("student", "student-joint", "student-factored")
@@ -70,8 +70,7 @@ class Args:
         if self.batch_episodes < 2 and self.method != "kd-only":
             raise ValueError("--batch-episodes must be at least 2: InfoNCE needs negatives")
         require_at_least(self, 0, "replace_every", "validate_every", "validation_seeds")
-        if self.learning_rate <= 0:
-            raise ValueError(f"--learning-rate must be positive, got {self.learning_rate}")
+        require_positive(self, "learning_rate")
         if self.bags:
             require_bags(self.bags, "--bags")
         if not self.bags and not Path(self.teacher).is_file():
@@ -184,8 +183,7 @@ def main(argv=None) -> None:
     if teacher is not None and args.teacher_updates:
         save_agent(out / "teacher.ckpt", teacher, teacher_checkpoint.kind, {"note": "the teacher after Algorithm 1's PPO steps"})
     writer.close()
-    kept = f"validation R {best_R:.4f}" if validation else "no validation: the last one"
-    print(f"done in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept}), {out / 'last.ckpt'}, "
+    print(f"done in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept_checkpoint(best_R, bool(validation))}), {out / 'last.ckpt'}, "
           f"{out / 'progress.csv'}, {out / 'tb'}" + ("" if args.bags else f", {bags_dir}"))
 
 

@@ -35,7 +35,7 @@ from aus_policy.ppo import (
     PPOConfig, bag_demonstrations, behaviour_cloning, collect, demonstrations, mean_resilience, ppo_update, sample_specs, validation_specs,
 )  # fmt: skip
 from aus_policy.registry import POLICY_NAMES, make_policy
-from cli import MIN_NODES, check_no_bags, create_output, die, parse_args, read_bags, require_at_least, require_bags, start_run
+from cli import MIN_NODES, check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_positive, start_run
 
 PPO_METHODS = ("teacher", "wo-mpa", "wo-mge", "cgppo", "egcn")
 
@@ -74,9 +74,7 @@ class Args:
         if self.reconstruction_coef < 0:
             raise ValueError(f"--reconstruction-coef must be non-negative, got {self.reconstruction_coef}")
         require_at_least(self, 0, "validate_every", "validation_seeds", "warm_start_episodes", "warm_start_epochs")
-        for name in ("learning_rate", "warm_start_lr"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
+        require_positive(self, "learning_rate", "warm_start_lr")
         if not self.damage_fractions or not all(0 < d < 1 for d in self.damage_fractions):
             raise ValueError(f"--damages must be comma-separated fractions in (0, 1), got {self.damages!r}")
         if self.warm_start_policy not in POLICY_NAMES:
@@ -180,8 +178,7 @@ def main(argv=None) -> None:
     for name in ("last.ckpt",) if validation else ("last.ckpt", "best.ckpt"):
         save_agent(out / name, agent, args.method, {"episodes": episodes, "seed": args.seed})
     writer.close()
-    kept = f"validation R {best_R:.4f}" if validation else "no validation: the last one"
-    print(f"done in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept}), {out / 'last.ckpt'}, "
+    print(f"done in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept_checkpoint(best_R, bool(validation))}), {out / 'last.ckpt'}, "
           f"{out / 'progress.csv'}, {out / 'episodes.csv'}, {out / 'tb'}" + (f", {out / 'bags'}" if args.bags else ""))
 
 

@@ -130,8 +130,8 @@ class RecorderNode(Node):
         if episode in self._open:
             self._close(episode)
         while len(self._open) >= self.MAX_OPEN:
-            finished = [e for e, entry in self._open.items() if entry.has_summary]
-            self._close(finished[0] if finished else next(iter(self._open)))
+            oldest = next(iter(self._open))
+            self._close(next((e for e, entry in self._open.items() if entry.has_summary), oldest))  # finished ones first
         entry = self._open[episode] = _OpenBag(self._new_bag(f"episode_{episode:04d}"))
         return entry
 

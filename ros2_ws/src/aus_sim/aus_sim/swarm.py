@@ -596,7 +596,8 @@ class FeasibleSet:
                     open_to_v = offered[~self._is_blocked(np.full(len(offered), v), offered)]
                     if len(open_to_v):
                         u = int(open_to_v[0])
-                        best = max(best or (key[u], -v, -u), (key[u], -v, -u))
+                        if best is None or (key[u], -v, -u) > best:
+                            best = (key[u], -v, -u)
                         if u == offered[0]:
                             break  # a later v (larger, and no better u) cannot beat this one
         return None if best is None else (-best[1], -best[2])
