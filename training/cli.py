@@ -1,5 +1,6 @@
 """Command lines from hyper-parameter dataclasses (CleanRL's `tyro.cli`, in 40 lines of
-argparse), and the seeded set-up every training script starts with (`start_run`, `create_output`).
+argparse), the seeded set-up every training script starts with (`start_run`, `create_output`),
+and how a long run stops on Ctrl-C (`GracefulStop`).
 
 Every field becomes `--field-name` with its type, default and the comment-free help from
 the dataclass's `help` metadata; values are validated by the dataclass's `__post_init__`
@@ -9,8 +10,10 @@ before any work starts, and a bad value exits with a clear message.
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import shlex
+import signal
 import sys
 import typing
 from pathlib import Path
@@ -67,6 +70,73 @@ def die(message: str) -> typing.NoReturn:
     """Exit with status 2 and one line, prefixed like argparse's errors (`train_student.py: error: ...`)."""
     print(f"{Path(sys.argv[0]).name}: error: {message}", file=sys.stderr)
     raise SystemExit(2)
+
+
+class CsvLog:
+    """A CSV log written a row at a time and flushed after each, so that a running or an
+    interrupted run's log is complete up to its last step."""
+
+    def __init__(self, path: Path, header: typing.Sequence[str]):
+        self._file = open(path, "w", newline="")
+        self._writer = csv.writer(self._file)
+        self.write(header)
+
+    def write(self, row: typing.Sequence) -> None:
+        self._writer.writerow(row)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+INTERRUPTED = 130  # the exit status of a run stopped by Ctrl-C or SIGTERM, as the ROS commands'
+
+
+class GracefulStop:
+    """Ctrl-C or SIGTERM during a training loop, turned into a request: `requested` becomes
+    true, the loop finishes the `step` in progress (an iteration, an epoch) and stops, and
+    the script writes its checkpoints and logs as at the end, then exits INTERRUPTED. A
+    second Ctrl-C stops at once (KeyboardInterrupt): only what was written before remains.
+    A repeated SIGTERM changes nothing (a pipeline stopping its second lane sends one)."""
+
+    def __init__(self, step: str):
+        self.step = step
+        self.requested = False
+        self._previous: dict = {}
+
+    def __enter__(self) -> "GracefulStop":
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            return
+        self.requested = True
+        again = "; Ctrl-C again to stop at once" if signum == signal.SIGINT else ""
+        print(f"{Path(sys.argv[0]).name}: {signal.Signals(signum).name}: stopping after this {self.step}, then writing the checkpoints{again}",
+              file=sys.stderr, flush=True)  # fmt: skip
+
+    def exit_if_requested(self) -> None:
+        """Exit INTERRUPTED if a stop was requested (call it once everything is written)."""
+        if self.requested:
+            raise SystemExit(INTERRUPTED)
+
+
+def run_script(main: typing.Callable[[], object]) -> None:
+    """A training script's entry point: Ctrl-C outside its training loop (while it reads
+    bags, say) ends it with one line and status INTERRUPTED rather than a traceback."""
+    try:
+        main()
+    except KeyboardInterrupt:
+        print(f"{Path(sys.argv[0]).name}: interrupted", file=sys.stderr)
+        raise SystemExit(INTERRUPTED) from None
 
 
 def start_run(seed: int, threads: int) -> tuple[np.random.Generator, torch.Generator]:
@@ -132,6 +202,11 @@ def require_positive(args, *names: str) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {value}")
 
 
-def kept_checkpoint(best_R: float, validated: bool) -> str:
+def validated(best_R: float) -> bool:
+    """Whether a validation ran: the scripts start best_R at -1, and R is in [0, 1]."""
+    return best_R >= 0
+
+
+def kept_checkpoint(best_R: float) -> str:
     """How a training script's best.ckpt was chosen, for its last line."""
-    return f"validation R {best_R:.4f}" if validated else "no validation: the last one"
+    return f"validation R {best_R:.4f}" if validated(best_R) else "no validation ran: the last one"

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from cli import MIN_NODES, command_line, parse_args, require_at_least, require_bags
+from cli import MIN_NODES, command_line, parse_args, require_at_least, require_bags, run_script
 
 from aus_policy.agent import load_agent
 from aus_policy.checkpoint import CheckpointError
@@ -217,4 +217,4 @@ def main(argv=None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

@@ -33,7 +33,7 @@ from pathlib import Path
 import record_demos
 import train_student
 import train_teacher
-from cli import check_no_bags, parse_args, require_at_least
+from cli import INTERRUPTED, check_no_bags, parse_args, require_at_least, run_script
 
 from aus_policy import evaluate
 
@@ -41,6 +41,7 @@ STAGES = ("demos", "teacher", "student", "baselines", "ablations", "eval")
 BASELINES = ("cgppo", "egcn", "wo-mge", "wo-mpa")
 ABLATIONS = ("kd-only", "pac-only")
 HEURISTICS = ("sr", "rn", "mdn", "greedy", "kcom", "ga")
+LANE_STOP_S = 600  # how long a stopping second lane may take to finish its step (a teacher iteration with validation: about 2 min)
 
 # Per budget: record_demos.py, train_teacher.py and train_student.py arguments, and aus-eval's.
 BUDGETS = {
@@ -146,13 +147,24 @@ class Lane:
     def wait(self) -> None:
         code = self.process.wait()
         self.echo.join()
+        if code == INTERRUPTED:
+            print(f"=== {self.name}: interrupted; its output is in {self.log}", flush=True)
+            raise SystemExit(INTERRUPTED)
         if code != 0:
             raise SystemExit(f"error: the {self.name} lane failed (exit {code}); its output is in {self.log}")
 
     def stop(self) -> None:
-        if self.process.poll() is None:
-            self.process.terminate()
-            self.process.wait(timeout=30)
+        """Ask the lane to stop (SIGTERM: its stage finishes the step in progress and writes
+        its checkpoints, see cli.GracefulStop); kill it if it has not after LANE_STOP_S."""
+        if self.process.poll() is not None:
+            return
+        print(f"=== {self.name}: stopping the second process after its current step (log {self.log})", flush=True)
+        self.process.terminate()
+        try:
+            self.process.wait(timeout=LANE_STOP_S)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait()
 
 
 def main(argv=None) -> Path:
@@ -164,9 +176,18 @@ def main(argv=None) -> Path:
     started = time.monotonic()
 
     def stage(name: str, run, argv: list[str]) -> None:
+        """Run one stage's main; an interrupted stage (Ctrl-C, SIGTERM) ends the pipeline there."""
         print(f"\n=== {name}: {' '.join(argv)}", flush=True)
         begin = time.monotonic()
-        run(argv)
+        try:
+            status = run(argv)
+        except SystemExit as exit_:
+            status = exit_.code
+            if status != INTERRUPTED:
+                raise
+        if status == INTERRUPTED:
+            print(f"=== {name} interrupted after {time.monotonic() - begin:.0f} s: the pipeline stops here (what it wrote is under {out})", flush=True)
+            raise SystemExit(INTERRUPTED)
         print(f"=== {name} done in {time.monotonic() - begin:.0f} s", flush=True)
 
     teacher_ckpt, student_dir, demos = out / "teacher" / "best.ckpt", out / "student", out / "demos"
@@ -210,4 +231,4 @@ def main(argv=None) -> Path:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

@@ -14,11 +14,11 @@ epoch 0 being the untrained encoder.
 Writes to --out: encoder.ckpt (a whole agent of --method: the pre-trained encoder of the
 epoch with the lowest held-out loss and freshly initialised heads, which `train_teacher.py
 --init` starts from, with or without a behaviour-cloning warm start), progress.csv, tb/.
+Ctrl-C or SIGTERM: the epoch in progress finishes, exit status 130.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -31,7 +31,7 @@ from torch.utils.tensorboard import SummaryWriter
 from aus_policy.agent import METHODS, Agent, collate, parameter_count, save_agent
 from aus_policy.mge import contrastive_reconstruction_loss, reconstruction_auc
 from aus_policy.ppo import bag_observations
-from cli import create_output, die, parse_args, read_bags, require_at_least, require_bags, require_positive, start_run
+from cli import CsvLog, GracefulStop, create_output, die, parse_args, read_bags, require_at_least, require_bags, require_positive, run_script, start_run
 
 MGE_METHODS = ("teacher", "wo-mpa")  # the PPO agents with meta-path channels (what train_teacher.py --init takes)
 HOLD_OUT_EVERY = 10  # every 10th episode is held out
@@ -88,39 +88,45 @@ def main(argv=None) -> Path:
     optimizer = torch.optim.AdamW(agent.encoder.parameters(), lr=args.learning_rate)
     (out / "config.json").write_text(json.dumps({"args": asdict(args), "agent": agent.config.as_dict()}, indent=2))
     writer = SummaryWriter(str(out / "tb"))
-    progress = csv.writer(open(out / "progress.csv", "w", newline=""))
-    progress.writerow(["epoch", "wall_s", "train_loss", "held_out_loss", "held_out_auc"])
+    progress = CsvLog(out / "progress.csv", ["epoch", "wall_s", "train_loss", "held_out_loss", "held_out_auc"])
 
     best_loss, train_loss = float("inf"), float("nan")
-    for epoch in range(args.epochs + 1):  # epoch 0: the untrained encoder
-        if epoch > 0:
-            agent.train()
-            losses = []
-            order = rng.permutation(len(train))
-            for start in range(0, len(order), args.batch_graphs):
-                batch = collate([train[i] for i in order[start : start + args.batch_graphs]])
-                loss = contrastive_reconstruction_loss(agent.embed(batch).per_path, batch.edge_sets, generator)
-                optimizer.zero_grad()
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(agent.encoder.parameters(), 1.0)
-                optimizer.step()
-                losses.append(loss.item())
-            train_loss = float(np.mean(losses))
-        held_loss, auc = held_out_metrics(agent, held_out, args.batch_graphs, args.seed)
-        if held_loss < best_loss:
-            best_loss, best = held_loss, (epoch, auc)
-            save_agent(out / "encoder.ckpt", agent, args.method, {"pretrained": {"epoch": epoch, "held_out_loss": held_loss, "held_out_auc": auc, "bags": args.bags, "seed": args.seed}})
-        wall = time.monotonic() - started
-        progress.writerow([epoch, f"{wall:.1f}", f"{train_loss:.5f}", f"{held_loss:.5f}", f"{auc:.4f}"])
-        for key, value in {"train_loss": train_loss, "held_out_loss": held_loss, "held_out_auc": auc}.items():
-            writer.add_scalar(f"pretrain/{key}", value, epoch)
-        trained = f"train loss {train_loss:.4f}" if epoch else "untrained"
-        print(f"epoch {epoch}/{args.epochs}  {trained}  held-out loss {held_loss:.4f}  AUC {auc:.4f}  {wall:.0f} s", flush=True)
-    writer.close()
-    print(f"done in {time.monotonic() - started:.0f} s: {out / 'encoder.ckpt'} (epoch {best[0]}: held-out loss {best_loss:.4f}, AUC {best[1]:.4f}), "
-          f"{out / 'progress.csv'}, {out / 'tb'}")  # fmt: skip
+    with GracefulStop("epoch") as stop:
+        for epoch in range(args.epochs + 1):  # epoch 0: the untrained encoder
+            if epoch > 0:
+                agent.train()
+                losses = []
+                order = rng.permutation(len(train))
+                for start in range(0, len(order), args.batch_graphs):
+                    batch = collate([train[i] for i in order[start : start + args.batch_graphs]])
+                    loss = contrastive_reconstruction_loss(agent.embed(batch).per_path, batch.edge_sets, generator)
+                    optimizer.zero_grad()
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(agent.encoder.parameters(), 1.0)
+                    optimizer.step()
+                    losses.append(loss.item())
+                train_loss = float(np.mean(losses))
+            held_loss, auc = held_out_metrics(agent, held_out, args.batch_graphs, args.seed)
+            if held_loss < best_loss:
+                best_loss, best = held_loss, (epoch, auc)
+                save_agent(out / "encoder.ckpt", agent, args.method, {"pretrained": {"epoch": epoch, "held_out_loss": held_loss, "held_out_auc": auc, "bags": args.bags, "seed": args.seed}})
+            wall = time.monotonic() - started
+            progress.write([epoch, f"{wall:.1f}", f"{train_loss:.5f}", f"{held_loss:.5f}", f"{auc:.4f}"])
+            for key, value in {"train_loss": train_loss, "held_out_loss": held_loss, "held_out_auc": auc}.items():
+                writer.add_scalar(f"pretrain/{key}", value, epoch)
+            trained = f"train loss {train_loss:.4f}" if epoch else "untrained"
+            print(f"epoch {epoch}/{args.epochs}  {trained}  held-out loss {held_loss:.4f}  AUC {auc:.4f}  {wall:.0f} s", flush=True)
+            completed = epoch
+            if stop.requested:
+                break
+        writer.close()
+        progress.close()
+        verdict = f"interrupted after epoch {completed}/{args.epochs}" if stop.requested else "done"
+        print(f"{verdict} in {time.monotonic() - started:.0f} s: {out / 'encoder.ckpt'} (epoch {best[0]}: held-out loss {best_loss:.4f}, AUC {best[1]:.4f}), "
+              f"{out / 'progress.csv'}, {out / 'tb'}")  # fmt: skip
+    stop.exit_if_requested()
     return out / "encoder.ckpt"
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

@@ -13,13 +13,15 @@ PPO method of the pipeline start from the same demonstrations.
 
 from __future__ import annotations
 
+import signal
+import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from cli import MIN_NODES, check_no_bags, parse_args, require_at_least
+from cli import INTERRUPTED, MIN_NODES, check_no_bags, parse_args, require_at_least, run_script
 
 from aus_policy.episode_log import play_episode
 from aus_policy.ppo import sample_specs
@@ -59,14 +61,28 @@ def main(argv=None) -> Path:
     specs = sample_specs(np.random.default_rng(args.seed), args.episodes, args.nodes)
     jobs = [(args.policy, args.seed, spec, k, out) for k, spec in enumerate(specs)]
     started, results = time.monotonic(), []
-    with ProcessPoolExecutor(args.workers) as pool:
-        for k, R in pool.map(record, jobs):
-            results.append(R)
+    pool = ProcessPoolExecutor(args.workers, initializer=leave_ctrl_c_to_the_parent)
+    futures = [pool.submit(record, job) for job in jobs]
+    try:
+        for future in as_completed(futures):
+            results.append(future.result()[1])
             if len(results) % 8 == 0 or len(results) == len(jobs):
                 print(f"{len(results)}/{len(jobs)} episodes  mean R {np.mean(results):.4f}  {time.monotonic() - started:.0f} s", flush=True)
+    except KeyboardInterrupt:
+        print("record_demos.py: interrupted: finishing the episodes in progress (Ctrl-C again: at once)", file=sys.stderr, flush=True)
+        pool.shutdown(cancel_futures=True)
+        recorded = sum(1 for f in futures if not f.cancelled() and f.exception() is None)
+        print(f"interrupted: {recorded} of {len(jobs)} episodes recorded -> {out} (each bag complete)")
+        raise SystemExit(INTERRUPTED) from None
+    pool.shutdown()
     print(f"recorded {len(results)} {args.policy} episodes (mean R {np.mean(results):.4f}) in {time.monotonic() - started:.0f} s -> {out}")
     return out
 
 
+def leave_ctrl_c_to_the_parent() -> None:
+    """In a worker: ignore SIGINT, so that Ctrl-C lets the episode in progress finish its bag."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 if __name__ == "__main__":
-    main()
+    run_script(main)

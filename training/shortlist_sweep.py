@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from cli import MIN_NODES, command_line, parse_args, require_at_least
+from cli import MIN_NODES, command_line, parse_args, require_at_least, run_script
 
 from aus_policy.evaluate import Job, run_jobs, swarm_line, write_run
 from aus_policy.ppo import validation_specs
@@ -88,4 +88,4 @@ def main(argv=None) -> dict[int, float]:
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

@@ -15,12 +15,12 @@ With --bags DIR the student distils from existing bags only (no teacher needed).
 
 Writes to --out: best.ckpt, last.ckpt, progress.csv (per epoch: loss, KL, InfoNCE, the
 student's agreement with the teacher's most likely action, validation R, wall time),
-tb/ (TensorBoard) and bags/ (the teacher episodes it trained on).
+tb/ (TensorBoard) and bags/ (the teacher episodes it trained on). Ctrl-C or SIGTERM: the
+epoch in progress finishes, the same files are written, exit status 130.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -34,7 +34,7 @@ from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, paramete
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.distill import DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
 from aus_policy.ppo import ROLLOUT_BATCH, PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
-from cli import check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_positive, start_run
+from cli import CsvLog, GracefulStop, check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_positive, run_script, start_run, validated
 
 LOSS_WEIGHTS = {"student": (1.0, 0.5), "kd-only": (1.0, 0.0), "pac-only": (0.0, 0.5)}
 STUDENT_AGENTS = ("student", "student-joint", "student-factored")
@@ -102,12 +102,16 @@ def main(argv=None) -> None:
             die(str(error))
         teacher_optimizer = torch.optim.Adam(teacher.parameters(), lr=teacher_checkpoint.extra.get("learning_rate", 1e-4), eps=1e-5)
     buffer = EpisodeBuffer(args.buffer_episodes)
+    stop = GracefulStop("epoch (or batch of teacher rollouts)")
 
     def teacher_episodes(count: int, update: bool) -> list:
-        """Fresh teacher rollouts -> MCAP bags -> the student's episodes (read back from the bags)."""
+        """Fresh teacher rollouts -> MCAP bags -> the student's episodes (read back from the
+        bags); fewer if a stop is requested meanwhile."""
         nonlocal played
         episodes = []
         for start in range(0, count, ROLLOUT_BATCH):
+            if stop.requested:
+                break
             trajectories = collect(teacher, sample_specs(rng, min(ROLLOUT_BATCH, count - start), args.nodes), generator, record=True,
                                    first_episode_id=played, policy_name=teacher_checkpoint.kind)  # fmt: skip
             if update:
@@ -129,63 +133,72 @@ def main(argv=None) -> None:
         buffer = EpisodeBuffer(len(episodes))
         buffer.add(episodes)
     out = create_output(args.out)
-    if not args.bags:
-        print(f"filling the buffer with {args.buffer_episodes} teacher episodes ({args.teacher}) -> {bags_dir}")
-        buffer.add(teacher_episodes(args.buffer_episodes, update=False))
-    print(f"{args.method}: {parameter_count(student).total:,} parameters; buffer {len(buffer)} episodes "
-          f"(teacher mean R {np.mean([e.R for e in buffer.episodes]):.4f}); {time.monotonic() - started:.0f} s")  # fmt: skip
+    with stop:
+        if not args.bags:
+            print(f"filling the buffer with {args.buffer_episodes} teacher episodes ({args.teacher}) -> {bags_dir}")
+            buffer.add(teacher_episodes(args.buffer_episodes, update=False))
+            if stop.requested:
+                print(f"interrupted while filling the buffer: no student trained; the {played} teacher episodes played are bags in {bags_dir}")
+                stop.exit_if_requested()
+        print(f"{args.method}: {parameter_count(student).total:,} parameters; buffer {len(buffer)} episodes "
+              f"(teacher mean R {np.mean([e.R for e in buffer.episodes]):.4f}); {time.monotonic() - started:.0f} s")  # fmt: skip
 
-    teacher_code = TeacherCode(buffer.episodes[0].teacher_codes.shape[1], student.config.gru_hidden)
-    parameters = [*student.parameters(), *teacher_code.parameters()]
-    optimizer = torch.optim.AdamW(parameters, lr=args.learning_rate)
-    steps_per_epoch = -(-len(buffer) // args.batch_episodes)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.epochs * steps_per_epoch)
-    validation = validation_specs(args.nodes, args.validation_seeds)
-    (out / "config.json").write_text(json.dumps({"args": asdict(args), "agent": student.config.as_dict(), "loss": asdict(loss_config)}, indent=2))
-    writer = SummaryWriter(str(out / "tb"))
-    progress = csv.writer(open(out / "progress.csv", "w", newline=""))
-    columns = ("loss", "kl", "node_ce", "info_nce", "agreement", "shortlist_recall")
-    progress.writerow(["epoch", "wall_s", *columns, "buffer_teacher_R", "validation_R"])
+        teacher_code = TeacherCode(buffer.episodes[0].teacher_codes.shape[1], student.config.gru_hidden)
+        parameters = [*student.parameters(), *teacher_code.parameters()]
+        optimizer = torch.optim.AdamW(parameters, lr=args.learning_rate)
+        steps_per_epoch = -(-len(buffer) // args.batch_episodes)
+        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.epochs * steps_per_epoch)
+        validation = validation_specs(args.nodes, args.validation_seeds)
+        (out / "config.json").write_text(json.dumps({"args": asdict(args), "agent": student.config.as_dict(), "loss": asdict(loss_config)}, indent=2))
+        writer = SummaryWriter(str(out / "tb"))
+        columns = ("loss", "kl", "node_ce", "info_nce", "agreement", "shortlist_recall")
+        progress = CsvLog(out / "progress.csv", ["epoch", "wall_s", *columns, "buffer_teacher_R", "validation_R"])
 
-    best_R = -1.0
-    for epoch in range(1, args.epochs + 1):
-        student.train()
-        stats = []
-        for episodes in buffer.batches(args.batch_episodes, rng):
-            loss, info = distillation_loss(student, teacher_code, episodes, loss_config)
-            optimizer.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(parameters, 1.0)
-            optimizer.step()
-            schedule.step()
-            stats.append(info)
-        mean = {key: finite_mean([s[key] for s in stats]) for key in stats[0]}
-        validation_R = ""
-        if validation and (epoch == args.epochs or (args.validate_every and epoch % args.validate_every == 0)):
-            validation_R = mean_resilience(LearnedPolicy(student, args.method), validation)
-            if validation_R > best_R:
-                best_R = validation_R
-                save_agent(out / "best.ckpt", student, args.method, {"epoch": epoch, "validation_R": validation_R, "seed": args.seed})
-        teacher_R = float(np.mean([e.R for e in buffer.episodes]))
-        for key, value in {**mean, "buffer_teacher_R": teacher_R}.items():
-            writer.add_scalar(f"distill/{key}", value, epoch)
-        if validation_R != "":
-            writer.add_scalar("validation/R", validation_R, epoch)
-        wall = time.monotonic() - started
-        progress.writerow([epoch, f"{wall:.1f}"] + [f"{mean[k]:.5f}" for k in columns]
-                          + [f"{teacher_R:.4f}", validation_R if validation_R == "" else f"{validation_R:.4f}"])  # fmt: skip
-        print(f"epoch {epoch}/{args.epochs}  loss {mean['loss']:.4f}  kl {mean['kl']:.4f}  infonce {mean['info_nce']:.4f}  "
-              f"agree {mean['agreement']:.2f}" + (f"  node ce {mean['node_ce']:.3f}  recall@{student.config.shortlist} {mean['shortlist_recall']:.2f}" if np.isfinite(mean["shortlist_recall"]) else "") + f"  {wall:.0f} s" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
-        if teacher is not None and args.replace_every and epoch % args.replace_every == 0 and epoch < args.epochs:
-            buffer.add(teacher_episodes(buffer.replacement_count(0.25), update=args.teacher_updates))
-    for name in ("last.ckpt",) if validation else ("last.ckpt", "best.ckpt"):
-        save_agent(out / name, student, args.method, {"epoch": args.epochs, "seed": args.seed})
-    if teacher is not None and args.teacher_updates:
-        save_agent(out / "teacher.ckpt", teacher, teacher_checkpoint.kind, {"note": "the teacher after Algorithm 1's PPO steps"})
-    writer.close()
-    print(f"done in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept_checkpoint(best_R, bool(validation))}), {out / 'last.ckpt'}, "
-          f"{out / 'progress.csv'}, {out / 'tb'}" + ("" if args.bags else f", {bags_dir}"))
+        best_R, completed = -1.0, 0
+        for epoch in range(1, args.epochs + 1):
+            if stop.requested:
+                break
+            student.train()
+            stats = []
+            for episodes in buffer.batches(args.batch_episodes, rng):
+                loss, info = distillation_loss(student, teacher_code, episodes, loss_config)
+                optimizer.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(parameters, 1.0)
+                optimizer.step()
+                schedule.step()
+                stats.append(info)
+            mean = {key: finite_mean([s[key] for s in stats]) for key in stats[0]}
+            validation_R = ""
+            if validation and (epoch == args.epochs or (args.validate_every and epoch % args.validate_every == 0)):
+                validation_R = mean_resilience(LearnedPolicy(student, args.method), validation)
+                if validation_R > best_R:
+                    best_R = validation_R
+                    save_agent(out / "best.ckpt", student, args.method, {"epoch": epoch, "validation_R": validation_R, "seed": args.seed})
+            teacher_R = float(np.mean([e.R for e in buffer.episodes]))
+            for key, value in {**mean, "buffer_teacher_R": teacher_R}.items():
+                writer.add_scalar(f"distill/{key}", value, epoch)
+            if validation_R != "":
+                writer.add_scalar("validation/R", validation_R, epoch)
+            wall = time.monotonic() - started
+            progress.write([epoch, f"{wall:.1f}"] + [f"{mean[k]:.5f}" for k in columns]
+                           + [f"{teacher_R:.4f}", validation_R if validation_R == "" else f"{validation_R:.4f}"])  # fmt: skip
+            print(f"epoch {epoch}/{args.epochs}  loss {mean['loss']:.4f}  kl {mean['kl']:.4f}  infonce {mean['info_nce']:.4f}  "
+                  f"agree {mean['agreement']:.2f}" + (f"  node ce {mean['node_ce']:.3f}  recall@{student.config.shortlist} {mean['shortlist_recall']:.2f}" if np.isfinite(mean["shortlist_recall"]) else "") + f"  {wall:.0f} s" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
+            if teacher is not None and args.replace_every and epoch % args.replace_every == 0 and epoch < args.epochs:
+                buffer.add(teacher_episodes(buffer.replacement_count(0.25), update=args.teacher_updates))
+            completed = epoch
+        for name in ("last.ckpt",) if validated(best_R) else ("last.ckpt", "best.ckpt"):
+            save_agent(out / name, student, args.method, {"epoch": completed, "seed": args.seed})
+        if teacher is not None and args.teacher_updates:
+            save_agent(out / "teacher.ckpt", teacher, teacher_checkpoint.kind, {"note": "the teacher after Algorithm 1's PPO steps"})
+        writer.close()
+        progress.close()
+        verdict = f"interrupted after epoch {completed}/{args.epochs}" if stop.requested else "done"
+        print(f"{verdict} in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept_checkpoint(best_R)}), {out / 'last.ckpt'}, "
+              f"{out / 'progress.csv'}, {out / 'tb'}" + ("" if args.bags else f", {bags_dir}"))
+    stop.exit_if_requested()
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

@@ -14,12 +14,12 @@ held-out training-range topologies (one per scenario x damage cell): the best is
 Writes to --out: best.ckpt and last.ckpt (aus-eval --policies learned:PATH), progress.csv
 (one row per iteration: losses, approx KL, clip fraction, explained variance, mean R,
 steps/s, validation R), episodes.csv (R of every training episode: the learning curve),
-tb/ (TensorBoard), and with --bags the rollouts as MCAP bags under bags/.
+tb/ (TensorBoard), and with --bags the rollouts as MCAP bags under bags/. Ctrl-C or
+SIGTERM: the step in progress finishes, the same files are written, exit status 130.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -35,7 +35,7 @@ from aus_policy.ppo import (
     PPOConfig, bag_demonstrations, behaviour_cloning, collect, demonstrations, mean_resilience, ppo_update, sample_specs, validation_specs,
 )  # fmt: skip
 from aus_policy.registry import POLICY_NAMES, make_policy
-from cli import MIN_NODES, check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_positive, start_run
+from cli import MIN_NODES, CsvLog, GracefulStop, check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_positive, run_script, start_run, validated
 
 PPO_METHODS = ("teacher", "wo-mpa", "wo-mge", "cgppo", "egcn")
 
@@ -119,68 +119,82 @@ def main(argv=None) -> None:
     out = create_output(args.out)
     (out / "config.json").write_text(json.dumps({"args": asdict(args), "agent": config.as_dict(), "ppo": asdict(ppo)}, indent=2))
     writer = SummaryWriter(str(out / "tb"))
-    progress = csv.writer(open(out / "progress.csv", "w", newline=""))
-    progress.writerow(["iteration", "episodes", "env_steps", "wall_s", "steps_per_s", "mean_R", "mean_R_auc", "policy_loss",
-                       "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance", "validation_R"])  # fmt: skip
-    episodes_csv = csv.writer(open(out / "episodes.csv", "w", newline=""))
-    episodes_csv.writerow(["episode", "scenario", "damage", "seed", "R", "R_auc"])
+    progress = CsvLog(out / "progress.csv", ["iteration", "episodes", "env_steps", "wall_s", "steps_per_s", "mean_R", "mean_R_auc", "policy_loss",
+                                             "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance", "validation_R"])  # fmt: skip
+    episodes_csv = CsvLog(out / "episodes.csv", ["episode", "scenario", "damage", "seed", "R", "R_auc"])
     print(f"{args.method}: {parameter_count(agent).total:,} parameters, {iterations} iterations x {args.envs} episodes -> {out}")
 
-    best_R, episodes, env_steps, started = -1.0, 0, 0, time.monotonic()
-    if args.warm_start_episodes and not args.warm_start_bags:
-        demos = demonstrations(make_policy(args.warm_start_policy, seed=args.seed), sample_specs(rng, args.warm_start_episodes, args.nodes, damages=args.damage_fractions), agent)
-    if args.warm_start_bags or args.warm_start_episodes:
-        source = args.warm_start_bags or args.warm_start_policy
-        cloning = torch.optim.Adam(agent.parameters(), lr=args.warm_start_lr)
-        report_pass = lambda epoch, stats: print(f"warm start: epoch {epoch}/{args.warm_start_epochs}  loss {stats['loss']:.4f}  "  # noqa: E731
-                                                 f"accuracy {stats['accuracy']:.2f}  {time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
-        stats = behaviour_cloning(agent, cloning, demos, args.warm_start_epochs, ppo, rng, on_epoch=report_pass)
-        print(f"warm start: imitated {source} on {len(demos)} episodes (mean R {np.mean([d.R for d in demos]):.4f}), "
-              f"accuracy {stats['accuracy']:.2f}, {time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
-    if validation and (args.init or args.warm_start_bags or args.warm_start_episodes):  # PPO must beat where it starts
-        best_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
-        save_agent(out / "best.ckpt", agent, args.method, {"episodes": 0, "validation_R": best_R, "seed": args.seed})
-        print(f"start: validation R {best_R:.4f}", flush=True)
-    for iteration in range(1, iterations + 1):
-        for group in optimizer.param_groups:  # linear annealing, as CleanRL
-            group["lr"] = args.learning_rate * (1 - (iteration - 1) / iterations)
-        specs = sample_specs(rng, min(args.envs, args.episodes - episodes), args.nodes, damages=args.damage_fractions)
-        collect_start = time.monotonic()
-        trajectories = collect(agent, specs, generator, record=args.bags, first_episode_id=episodes, policy_name=args.method)
-        collect_s = time.monotonic() - collect_start
-        stats = ppo_update(agent, optimizer, trajectories, ppo, rng)
-        for k, traj in enumerate(trajectories):
-            episodes_csv.writerow([episodes + k, traj.spec.scenario, traj.spec.damage, traj.spec.seed, f"{traj.R:.5f}", f"{traj.R_auc:.5f}"])
-            if traj.log is not None:
-                traj.log.write_into(out / "bags")
-        episodes += len(trajectories)
-        steps = sum(len(t.actions) for t in trajectories)
-        env_steps += steps
-        validation_R = ""
-        if validation and (iteration == iterations or (args.validate_every and iteration % args.validate_every == 0)):
-            validation_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
-            if validation_R > best_R:
-                best_R = validation_R
-                save_agent(out / "best.ckpt", agent, args.method, {"episodes": episodes, "validation_R": validation_R, "seed": args.seed})
-        mean_R = float(np.mean([t.R for t in trajectories]))
-        row = {"mean_R": mean_R, "mean_R_auc": float(np.mean([t.R_auc for t in trajectories])), **stats, "steps_per_s": steps / collect_s}
-        for key, value in row.items():
-            writer.add_scalar(f"train/{key}", value, episodes)
-        if validation_R != "":
-            writer.add_scalar("validation/R", validation_R, episodes)
-        wall = time.monotonic() - started
-        progress.writerow([iteration, episodes, env_steps, f"{wall:.1f}", f"{row['steps_per_s']:.1f}", f"{mean_R:.4f}", f"{row['mean_R_auc']:.4f}"]
-                          + [f"{stats[k]:.5f}" for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance")]
-                          + [validation_R if validation_R == "" else f"{validation_R:.4f}"])  # fmt: skip
-        print(f"iter {iteration}/{iterations}  episodes {episodes}  R {mean_R:.3f}  kl {stats['approx_kl']:.4f}  "
-              f"clip {stats['clip_fraction']:.2f}  ev {stats['explained_variance']:.2f}  {row['steps_per_s']:.0f} steps/s  "
-              f"{wall:.0f} s" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
-    for name in ("last.ckpt",) if validation else ("last.ckpt", "best.ckpt"):
-        save_agent(out / name, agent, args.method, {"episodes": episodes, "seed": args.seed})
-    writer.close()
-    print(f"done in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept_checkpoint(best_R, bool(validation))}), {out / 'last.ckpt'}, "
-          f"{out / 'progress.csv'}, {out / 'episodes.csv'}, {out / 'tb'}" + (f", {out / 'bags'}" if args.bags else ""))
+    best_R, episodes, env_steps, started, completed, cloned = -1.0, 0, 0, time.monotonic(), 0, 0
+    with GracefulStop("step (a warm-start epoch or a PPO iteration)") as stop:
+        if args.warm_start_episodes and not args.warm_start_bags:
+            demos = demonstrations(make_policy(args.warm_start_policy, seed=args.seed), sample_specs(rng, args.warm_start_episodes, args.nodes, damages=args.damage_fractions), agent)
+        if args.warm_start_bags or args.warm_start_episodes:
+            source = args.warm_start_bags or args.warm_start_policy
+            cloning = torch.optim.Adam(agent.parameters(), lr=args.warm_start_lr)
+
+            def report_pass(epoch: int, stats: dict) -> bool:
+                nonlocal cloned
+                cloned = epoch
+                print(f"warm start: epoch {epoch}/{args.warm_start_epochs}  loss {stats['loss']:.4f}  accuracy {stats['accuracy']:.2f}  "
+                      f"{time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
+                return stop.requested
+
+            stats = behaviour_cloning(agent, cloning, demos, args.warm_start_epochs, ppo, rng, on_epoch=report_pass)
+            print(f"warm start: imitated {source} on {len(demos)} episodes (mean R {np.mean([d.R for d in demos]):.4f}), "
+                  f"accuracy {stats['accuracy']:.2f}, {time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
+        if validation and (args.init or args.warm_start_bags or args.warm_start_episodes) and not stop.requested:  # PPO must beat where it starts
+            best_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
+            save_agent(out / "best.ckpt", agent, args.method, {"episodes": 0, "validation_R": best_R, "seed": args.seed})
+            print(f"start: validation R {best_R:.4f}", flush=True)
+        for iteration in range(1, iterations + 1):
+            if stop.requested:
+                break
+            for group in optimizer.param_groups:  # linear annealing, as CleanRL
+                group["lr"] = args.learning_rate * (1 - (iteration - 1) / iterations)
+            specs = sample_specs(rng, min(args.envs, args.episodes - episodes), args.nodes, damages=args.damage_fractions)
+            collect_start = time.monotonic()
+            trajectories = collect(agent, specs, generator, record=args.bags, first_episode_id=episodes, policy_name=args.method)
+            collect_s = time.monotonic() - collect_start
+            stats = ppo_update(agent, optimizer, trajectories, ppo, rng)
+            for k, traj in enumerate(trajectories):
+                episodes_csv.write([episodes + k, traj.spec.scenario, traj.spec.damage, traj.spec.seed, f"{traj.R:.5f}", f"{traj.R_auc:.5f}"])
+                if traj.log is not None:
+                    traj.log.write_into(out / "bags")
+            episodes += len(trajectories)
+            steps = sum(len(t.actions) for t in trajectories)
+            env_steps += steps
+            validation_R = ""
+            if validation and (iteration == iterations or (args.validate_every and iteration % args.validate_every == 0)):
+                validation_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
+                if validation_R > best_R:
+                    best_R = validation_R
+                    save_agent(out / "best.ckpt", agent, args.method, {"episodes": episodes, "validation_R": validation_R, "seed": args.seed})
+            mean_R = float(np.mean([t.R for t in trajectories]))
+            row = {"mean_R": mean_R, "mean_R_auc": float(np.mean([t.R_auc for t in trajectories])), **stats, "steps_per_s": steps / collect_s}
+            for key, value in row.items():
+                writer.add_scalar(f"train/{key}", value, episodes)
+            if validation_R != "":
+                writer.add_scalar("validation/R", validation_R, episodes)
+            wall = time.monotonic() - started
+            progress.write([iteration, episodes, env_steps, f"{wall:.1f}", f"{row['steps_per_s']:.1f}", f"{mean_R:.4f}", f"{row['mean_R_auc']:.4f}"]
+                           + [f"{stats[k]:.5f}" for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance")]
+                           + [validation_R if validation_R == "" else f"{validation_R:.4f}"])  # fmt: skip
+            print(f"iter {iteration}/{iterations}  episodes {episodes}  R {mean_R:.3f}  kl {stats['approx_kl']:.4f}  "
+                  f"clip {stats['clip_fraction']:.2f}  ev {stats['explained_variance']:.2f}  {row['steps_per_s']:.0f} steps/s  "
+                  f"{wall:.0f} s" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
+            completed = iteration
+        for name in ("last.ckpt",) if validated(best_R) else ("last.ckpt", "best.ckpt"):
+            save_agent(out / name, agent, args.method, {"episodes": episodes, "seed": args.seed})
+        writer.close()
+        progress.close()
+        episodes_csv.close()
+        verdict = "done"
+        if stop.requested:
+            verdict = f"interrupted after iteration {completed}/{iterations}" if completed or not cloned else f"interrupted after warm-start epoch {cloned}/{args.warm_start_epochs}"
+        print(f"{verdict} in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept_checkpoint(best_R)}), {out / 'last.ckpt'}, "
+              f"{out / 'progress.csv'}, {out / 'episodes.csv'}, {out / 'tb'}" + (f", {out / 'bags'}" if args.bags else ""))
+    stop.exit_if_requested()
 
 
 if __name__ == "__main__":
-    main()
+    run_script(main)

@@ -24,6 +24,7 @@ import argparse
 import csv
 import os
 import shlex
+import signal
 import sys
 import time
 from collections import Counter
@@ -58,6 +59,7 @@ COLUMNS = (
     "act_ms", "plan_s",
     "error",
 )  # fmt: skip
+INTERRUPTED = 130  # exit status after Ctrl-C (the finished episodes are written)
 TIMING_COLUMNS = ("act_ms", "plan_s")  # the only columns that differ between identical runs
 _TIE = 1e-12  # R differences below this count as ties in the paired comparison
 
@@ -116,13 +118,25 @@ def _play(job: Job, row: dict) -> None:
     row["t_restored"] = "" if result.t_restored is None else result.t_restored
 
 
+class Interrupted(Exception):
+    """Ctrl-C during `run_jobs`: `rows` are the finished episodes' rows (in job order) of `total` jobs."""
+
+    def __init__(self, rows: list[dict], total: int):
+        super().__init__(f"interrupted after {len(rows)} of {total} episodes")
+        self.rows, self.total = rows, total
+
+
 def run_jobs(jobs: Sequence[Job], workers: int) -> list[dict]:
-    """Rows in job order, with progress on stderr."""
-    rows: list[dict] = [{}] * len(jobs)
-    with _progress(len(jobs)) as advance:
-        for index, row in _completed(jobs, workers):
-            rows[index] = row
-            advance()
+    """Rows in job order, with progress on stderr; Ctrl-C raises `Interrupted` with the
+    rows of the episodes that finished (worker processes finish the ones in progress)."""
+    rows: list[dict | None] = [None] * len(jobs)
+    try:
+        with _progress(len(jobs)) as advance:
+            for index, row in _completed(jobs, workers):
+                rows[index] = row
+                advance()
+    except KeyboardInterrupt:
+        raise Interrupted([row for row in rows if row is not None], len(jobs)) from None
     return rows
 
 
@@ -146,22 +160,34 @@ def _progress(total: int) -> Iterator:
 
 
 def _completed(jobs: Sequence[Job], workers: int) -> Iterator[tuple[int, dict]]:
-    """(job index, row) as episodes finish; in-process when workers == 1."""
+    """(job index, row) as episodes finish; in-process when workers == 1. On Ctrl-C the
+    workers' episodes in progress finish and are yielded, then KeyboardInterrupt is raised."""
     if workers == 1:
         with _one_torch_thread_here():
             yield from enumerate(map(run_episode, jobs))
         return
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), initializer=_one_torch_thread)
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), initializer=_worker_setup)
+    futures = {pool.submit(run_episode, job): index for index, job in enumerate(jobs)}
+    pending = set(futures)
     try:
-        futures = {pool.submit(run_episode, job): index for index, job in enumerate(jobs)}
         for future in as_completed(futures):
+            pending.discard(future)
             yield futures[future], future.result()
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted: finishing the episodes in progress (Ctrl-C again: at once)", file=sys.stderr, flush=True)
+        pool.shutdown(cancel_futures=True)
+        for future in pending:
+            if not future.cancelled():
+                yield futures[future], future.result()
+        raise
     finally:
-        pool.shutdown(cancel_futures=True)  # on Ctrl-C, do not start the queued episodes
+        pool.shutdown(cancel_futures=True)  # do not start the queued episodes
 
 
-def _one_torch_thread() -> None:
-    """Worker processes already run in parallel: one torch thread each (when torch is in use)."""
+def _worker_setup() -> None:
+    """Worker processes already run in parallel: one torch thread each (when torch is in
+    use). They ignore Ctrl-C: the parent stops the run, and their episodes in progress finish."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
 
@@ -612,7 +638,8 @@ def build_parser() -> argparse.ArgumentParser:
             "summary.md (tables of R, R_auc, restoration rate, timing, paired differences), "
             "curves.png (f_t / f_0 over time in the first cell) and, with two or more --damage ratios, "
             "robustness.png (R against damage per scenario) to --out. Exit codes: 0 success, 1 some episodes failed "
-            "(see the error column), 2 bad arguments."
+            "(see the error column), 2 bad arguments, 130 interrupted (Ctrl-C: the episodes in progress finish, "
+            "and the finished ones are written)."
         ),
     )
     add = parser.add_argument
@@ -736,7 +763,7 @@ def plan_merge(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tup
     return rows, context, reference
 
 
-def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict]) -> list[str]:
+def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict], interrupted: Interrupted | None = None) -> list[str]:
     """The context lines on top of summary.md."""
     first, last = args.seed_start, args.seed_start + args.seeds - 1
     failed = sum(1 for row in rows if row["error"])
@@ -745,7 +772,8 @@ def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict]) ->
         f"seeds: {first}..{last} ({args.seeds} per cell; disjoint from the training seeds "
         f"{TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1})",
         swarm_line(args.nodes, args.horizon, args.topology),
-        f"episodes: {len(rows)}" + (f", {failed} failed (see the error column of results.csv)" if failed else ""),
+        f"episodes: {len(rows)}" + (f", {failed} failed (see the error column of results.csv)" if failed else "")
+        + (f"; **{interrupted} (Ctrl-C): the cells are incomplete**" if interrupted else ""),
     ]
 
 
@@ -762,13 +790,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             reference = reference_label(args.reference, policy_labels(args.policies))
     except UsageError as exc:
         parser.error(str(exc))
+    interrupted = None
     if not args.merge:
         try:
             rows = run_jobs(jobs, args.workers)
-        except KeyboardInterrupt:
-            print(f"{PROG}: interrupted", file=sys.stderr)
-            return 130
-        context = describe_run(args, argv, rows)
+        except Interrupted as stop:
+            interrupted, rows = stop, stop.rows
+            print(f"{PROG}: {stop}", file=sys.stderr)
+            if not rows:
+                return INTERRUPTED
+        context = describe_run(args, argv, rows, interrupted)
     out = args.out
     r_table, written = write_run(out, rows, context, reference)
     print(f"wrote {out}/{written[0]} ({len(rows)} episodes), {', '.join(written[1:])}")
@@ -776,6 +807,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     failed = [row for row in rows if row["error"]]
     for row in failed:
         print(f"{PROG}: {row['policy']} {cell_label(row['scenario'], row['damage'])} seed {row['seed']} failed: {row['error']}", file=sys.stderr)
+    if interrupted:
+        print(f"{PROG}: {interrupted}: {out} holds the finished ones only (its cells are incomplete)", file=sys.stderr)
+        return INTERRUPTED
     return 1 if failed else 0
 
 

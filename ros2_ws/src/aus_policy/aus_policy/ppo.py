@@ -227,11 +227,11 @@ def demonstration_of(record: EpisodeRecord, agent: Agent) -> Trajectory:
 
 def behaviour_cloning(
     agent: Agent, optimizer: torch.optim.Optimizer, trajectories: list[Trajectory], epochs: int, config: PPOConfig, rng: np.random.Generator,
-    on_epoch: Callable[[int, dict], None] | None = None,
+    on_epoch: Callable[[int, dict], bool | None] | None = None,
 ) -> dict:
     """Fit the policy to the demonstrated actions (cross-entropy) and the critic to their
     discounted returns: a warm start for PPO. `on_epoch(epoch, stats)` follows every pass
-    (progress); the last pass's stats are returned."""
+    (progress); a true return ends the cloning there. The last pass's stats are returned."""
     observations = [obs for traj in trajectories for obs in traj.observations]
     actions = torch.tensor([a for traj in trajectories for a in traj.actions])
     returns = torch.from_numpy(np.concatenate([gae(np.array(t.rewards), np.zeros(len(t.rewards)), config.gamma, 1.0)[1] for t in trajectories]))
@@ -253,8 +253,8 @@ def behaviour_cloning(
             losses.append(loss.item())
             hits.append((dist.mode() == actions[idx]).float().mean().item())
         stats = {"loss": float(np.mean(losses)), "accuracy": float(np.mean(hits))}
-        if on_epoch is not None:
-            on_epoch(epoch, stats)
+        if on_epoch is not None and on_epoch(epoch, stats):
+            break
     return stats
 
 
