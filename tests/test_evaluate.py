@@ -226,7 +226,7 @@ def test_help_runs_as_a_command():
     done = subprocess.run([str(AUS_EVAL), "--help"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     for option in ("--policies", "--scenarios", "--damage", "--seeds", "--seed-start", "--nodes", "--topology",
-                   "--horizon", "--ga-population", "--ga-generations", "--workers", "--out", "--merge"):  # fmt: skip
+                   "--horizon", "--ga-population", "--ga-generations", "--workers", "--out", "--merge", "--resume"):  # fmt: skip
         assert option in done.stdout
     assert "EVAL_SEED_START+k" in done.stdout and "0..999999" in done.stdout
 
@@ -367,6 +367,53 @@ def test_merge_refuses_bad_input_with_one_line(tiny_run, make_args, message, tmp
     assert err.startswith("aus-eval: error: ") and err.count("\n") == 1 and message in err, err
     assert not (tmp_path / "out" / "results.csv").exists()
     assert (tiny_run[0] / "results.csv").exists()
+
+
+def _interrupted_copy(run: Path, tmp_path: Path, keep: tuple[int, ...]) -> Path:
+    """`run` as if interrupted with only the results rows `keep` written (traces.csv as written)."""
+    copy = tmp_path / "interrupted"
+    copy.mkdir()
+    lines = (run / "results.csv").read_text().splitlines(keepends=True)
+    (copy / "results.csv").write_text(lines[0] + "".join(lines[1 + k] for k in keep))
+    for name in ("traces.csv", "summary.md"):
+        (copy / name).write_text((run / name).read_text())
+    return copy
+
+
+def test_resume_runs_only_the_missing_episodes_and_gives_the_same_results(tiny_run, tmp_path, capsys):
+    run = tiny_run[0]
+    resumed = _interrupted_copy(run, tmp_path, keep=(0, 3))
+    assert evaluate.main([*TINY, "--workers", "1", "--resume", "--out", str(resumed)]) == 0
+    assert "aus-eval: resuming " + str(resumed) + ": 2 of 4 episodes kept, 2 to run" in capsys.readouterr().err
+    assert without_timing(read_csv(resumed / "results.csv")) == without_timing(read_csv(run / "results.csv"))
+    assert read_csv(resumed / "results.csv")[3] == read_csv(run / "results.csv")[3]  # kept as written, timing too
+    assert (resumed / "traces.csv").read_text() == (run / "traces.csv").read_text()
+    summary = (resumed / "summary.md").read_text()
+    assert "- episodes: 4, 2 of them kept from the interrupted run (--resume)" in summary and "incomplete" not in summary
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--policies", "sr"], "holds 2 episodes this command does not plan (such as rn MA-50 seed 1000000)"),
+        (["--nodes", "70"], "is a run on another swarm (generated, 60 nodes"),
+    ],
+)
+def test_resume_refuses_a_run_of_other_options(tiny_run, tmp_path, capsys, extra, message):
+    resumed = _interrupted_copy(tiny_run[0], tmp_path, keep=(0, 2, 3))
+    before = (resumed / "results.csv").read_text()
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate.main([*TINY, *extra, "--workers", "1", "--resume", "--out", str(resumed)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("aus-eval: error: --resume: ") and message in err, err
+    assert (resumed / "results.csv").read_text() == before
+
+
+def test_resume_needs_a_run_to_resume(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        evaluate.main([*TINY, "--resume", "--out", str(tmp_path)])
+    assert "--resume: " + str(tmp_path) + " holds no results.csv (nothing to resume; run without --resume)" in capsys.readouterr().err
 
 
 def _row(policy, scenario, damage, seed, R, error=""):

@@ -130,17 +130,21 @@ def test_the_student_stops_after_its_epoch_and_writes_its_checkpoints(tmp_path, 
 
 @pytest.mark.slow  # a subprocess run: seconds
 @pytest.mark.parametrize("workers", [1, 2])
-def test_an_interrupted_aus_eval_writes_the_episodes_that_finished(tmp_path, workers):
+def test_an_interrupted_aus_eval_writes_the_episodes_that_finished_and_resumes(tmp_path, workers):
     out = tmp_path / "eval"
-    process = start(["-m", "aus_policy.evaluate", "--policies", "greedy,mdn", "--seeds", "40", "--nodes", "40", "--workers", str(workers),
-                     "--out", str(out)])  # fmt: skip
+    argv = ["-m", "aus_policy.evaluate", "--policies", "greedy,mdn", "--seeds", "40", "--nodes", "40", "--workers", str(workers), "--out", str(out)]
+    process = start(argv)
     text = "".join(signal_after(process, "aus-eval: 96/960 episodes"))
     assert process.returncode == 130, text
     assert "Traceback" not in text
     rows = data_rows(out / "results.csv")
     assert 96 <= len(rows) < 960 and all(row["R"] and not row["error"] for row in rows)
-    assert f"interrupted after {len(rows)} of 960 episodes" in text
-    assert f"interrupted after {len(rows)} of 960 episodes (Ctrl-C): the cells are incomplete" in (out / "summary.md").read_text()
+    assert f"{out} holds {len(rows)} of the 960 episodes; the same command with --resume runs the others" in text
+    assert f"**incomplete: interrupted (Ctrl-C) with {960 - len(rows)} of 960 episodes not run**" in (out / "summary.md").read_text()
+    resumed = subprocess.run([sys.executable, *argv, "--resume"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"resuming {out}: {len(rows)} of 960 episodes kept, {960 - len(rows)} to run" in resumed.stderr
+    assert len(data_rows(out / "results.csv")) == 960 and "incomplete" not in (out / "summary.md").read_text()
 
 
 @pytest.mark.slow  # a subprocess run: seconds

@@ -78,6 +78,22 @@ class Job:
     options: dict = field(default_factory=dict)  # make_policy options
     label: str = ""  # the name in the outputs (default: policy)
 
+    @property
+    def key(self) -> tuple:
+        """(policy label, scenario, damage, seed): its row's KEY_COLUMNS."""
+        return self.label or self.policy, self.scenario, self.damage, self.seed
+
+
+def row_key(row: dict) -> tuple:
+    """A results row's KEY_COLUMNS: which episode it is."""
+    return tuple(row[k] for k in KEY_COLUMNS)
+
+
+def describe_episode(key: tuple) -> str:
+    """"greedy SA-25 seed 1000000" for a row key."""
+    policy, scenario, damage, seed = key
+    return f"{policy} {cell_label(scenario, damage)} seed {seed}"
+
 
 # ----- one episode ----------------------------------------------------------------------
 def run_episode(job: Job) -> dict:
@@ -286,10 +302,9 @@ def read_run(directory: Path) -> list[dict]:
         traces.setdefault(tuple(point[k] for k in KEY_COLUMNS), []).append(int(f) if f.lstrip("-").isdigit() else float(f))
     rows = list(_read_csv(directory / "results.csv", COLUMNS))
     for row in rows:
-        row["trace"] = traces.get(tuple(row[k] for k in KEY_COLUMNS), [])
+        row["trace"] = traces.get(row_key(row), [])
         if len(row["trace"]) != (row["steps"] + 1 if row["steps"] != "" else 0):
-            episode = f"{row['policy']} {cell_label(row['scenario'], row['damage'])} seed {row['seed']}"
-            raise UsageError(f"{directory / 'traces.csv'}: {len(row['trace'])} points for {episode}, which ran {row['steps']} steps")
+            raise UsageError(f"{directory / 'traces.csv'}: {len(row['trace'])} points for {describe_episode(row_key(row))}, which ran {row['steps']} steps")
     return rows
 
 
@@ -307,7 +322,7 @@ def merge_runs(directories: Sequence[Path]) -> tuple[list[dict], list[str]]:
     context, swarms = [], {}
     for directory in directories:
         rows = read_run(directory)
-        keys = [tuple(row[k] for k in KEY_COLUMNS) for row in rows]
+        keys = [row_key(row) for row in rows]
         replaced = sum(1 for key in keys if key in merged)
         merged.update(zip(keys, rows))
         lines = _context_lines(directory)
@@ -676,6 +691,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="run nothing: combine the results of earlier runs (comma-separated --out directories) into one set of "
         "outputs in --out; a later run's episode replaces an earlier one with the same policy, cell and seed "
         "(e.g. one policy rerun after a change). Takes --reference; the other run options are refused")
+    add("--resume", action="store_true",
+        help="finish an interrupted run: give its options again; the episodes --out's results.csv holds are kept "
+        "(failed ones are rerun) and only the others run. Refused if --out holds episodes this command does not plan")
     return parser
 
 
@@ -730,6 +748,26 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
     ]
 
 
+def resume_from(out: Path, jobs: list[Job], swarm: str) -> tuple[list[dict], list[Job]]:
+    """For --resume: (the successful rows of the run in `out`, the jobs still to run).
+    UsageError if `out` holds no run, or a run this command does not continue: another
+    swarm, or an episode it does not plan."""
+    if not (out / "results.csv").is_file():
+        raise UsageError(f"--resume: {out} holds no results.csv (nothing to resume; run without --resume)")
+    rows = read_run(out)
+    theirs = next((line for line in _context_lines(out) if line.startswith("swarm: ")), swarm)
+    if theirs != swarm:
+        raise UsageError(f"--resume: {out} is a run on another swarm ({theirs.removeprefix('swarm: ')}); give its options again")
+    planned = {job.key for job in jobs}
+    foreign = [row_key(row) for row in rows if row_key(row) not in planned]
+    if foreign:
+        raise UsageError(f"--resume: {out} holds {len(foreign)} episode{'s' if len(foreign) > 1 else ''} this command does not plan (such as {describe_episode(foreign[0])}); "
+                         "give the interrupted run's options again")  # fmt: skip
+    kept = [row for row in rows if not row["error"]]
+    done = {row_key(row) for row in kept}
+    return kept, [job for job in jobs if job.key not in done]
+
+
 def reference_label(reference: str | None, labels: dict[str, str]) -> str | None:
     """The output label of --reference, given as in --policies or as its label (student for
     student:PATH); `labels` maps the policies to their labels."""
@@ -741,7 +779,7 @@ def reference_label(reference: str | None, labels: dict[str, str]) -> str | None
 
 
 RUN_OPTIONS = ("policies", "scenarios", "damage", "seeds", "seed_start", "nodes", "topology", "horizon",
-               "ga_population", "ga_generations", "workers")  # fmt: skip
+               "ga_population", "ga_generations", "workers", "resume")  # fmt: skip
 
 
 def plan_merge(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[list[dict], list[str], str | None]:
@@ -763,8 +801,9 @@ def plan_merge(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tup
     return rows, context, reference
 
 
-def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict], interrupted: Interrupted | None = None) -> list[str]:
-    """The context lines on top of summary.md."""
+def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict], planned: int, kept: int = 0) -> list[str]:
+    """The context lines on top of summary.md: `planned` episodes, of which `rows` ran
+    (fewer if interrupted), `kept` of them from the run --resume continued."""
     first, last = args.seed_start, args.seed_start + args.seeds - 1
     failed = sum(1 for row in rows if row["error"])
     return [
@@ -773,7 +812,8 @@ def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict], in
         f"{TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1})",
         swarm_line(args.nodes, args.horizon, args.topology),
         f"episodes: {len(rows)}" + (f", {failed} failed (see the error column of results.csv)" if failed else "")
-        + (f"; **{interrupted} (Ctrl-C): the cells are incomplete**" if interrupted else ""),
+        + (f", {kept} of them kept from the interrupted run (--resume)" if kept else "")
+        + (f"; **incomplete: interrupted (Ctrl-C) with {planned - len(rows)} of {planned} episodes not run** (--resume runs them)" if len(rows) < planned else ""),
     ]
 
 
@@ -786,29 +826,35 @@ def main(argv: Sequence[str] | None = None) -> int:
             rows, runs, reference = plan_merge(args, parser)
             context = [f"command: `{shlex.join([PROG, *argv])}` (no episodes run)", *runs, f"episodes: {len(rows)}"]
         else:
-            jobs = plan_jobs(args)
+            planned = jobs = plan_jobs(args)
             reference = reference_label(args.reference, policy_labels(args.policies))
+            kept: list[dict] = []
+            if args.resume:
+                kept, jobs = resume_from(args.out, planned, swarm_line(args.nodes, args.horizon, args.topology))
+                print(f"{PROG}: resuming {args.out}: {len(kept)} of {len(planned)} episodes kept, {len(jobs)} to run", file=sys.stderr)
     except UsageError as exc:
         parser.error(str(exc))
-    interrupted = None
+    interrupted = False
     if not args.merge:
         try:
             rows = run_jobs(jobs, args.workers)
         except Interrupted as stop:
-            interrupted, rows = stop, stop.rows
+            interrupted, rows = True, stop.rows
             print(f"{PROG}: {stop}", file=sys.stderr)
-            if not rows:
-                return INTERRUPTED
-        context = describe_run(args, argv, rows, interrupted)
+        order = {job.key: k for k, job in enumerate(planned)}
+        rows = sorted(kept + rows, key=lambda row: order[row_key(row)])
+        if not rows:
+            return INTERRUPTED
+        context = describe_run(args, argv, rows, len(planned), len(kept))
     out = args.out
     r_table, written = write_run(out, rows, context, reference)
     print(f"wrote {out}/{written[0]} ({len(rows)} episodes), {', '.join(written[1:])}")
     print(r_table)
     failed = [row for row in rows if row["error"]]
     for row in failed:
-        print(f"{PROG}: {row['policy']} {cell_label(row['scenario'], row['damage'])} seed {row['seed']} failed: {row['error']}", file=sys.stderr)
+        print(f"{PROG}: {describe_episode(row_key(row))} failed: {row['error']}", file=sys.stderr)
     if interrupted:
-        print(f"{PROG}: {interrupted}: {out} holds the finished ones only (its cells are incomplete)", file=sys.stderr)
+        print(f"{PROG}: {out} holds {len(rows)} of the {len(planned)} episodes; the same command with --resume runs the others", file=sys.stderr)
         return INTERRUPTED
     return 1 if failed else 0
 
