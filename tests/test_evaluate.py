@@ -452,6 +452,20 @@ def test_progress_in_a_log_is_a_line_per_tenth_of_the_episodes(monkeypatch, caps
     assert "\r" not in "".join(lines)
 
 
+def test_ctrl_c_in_run_jobs_keeps_the_finished_rows_in_job_order(monkeypatch):
+    def completed(jobs, workers):
+        yield 3, {"i": 3}
+        yield 1, {"i": 1}
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate, "_completed", completed)
+    with pytest.raises(evaluate.Interrupted) as stop:
+        evaluate.run_jobs([None] * 5, workers=2)
+    assert stop.value.rows == [{"i": 1}, {"i": 3}] and stop.value.total == 5
+    assert isinstance(stop.value, KeyboardInterrupt)  # callers that do not keep the rows stop as on Ctrl-C
+    assert str(stop.value) == "interrupted after 2 of 5 episodes"
+
+
 def test_scenarios_are_taken_in_any_case(tmp_path):
     """As aus-sim and aus-run take them: `ma` is MA, the same attack and the same episode."""
     for name, scenarios in (("lower", "ma"), ("upper", "MA")):

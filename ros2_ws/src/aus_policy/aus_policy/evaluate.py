@@ -134,8 +134,9 @@ def _play(job: Job, row: dict) -> None:
     row["t_restored"] = "" if result.t_restored is None else result.t_restored
 
 
-class Interrupted(Exception):
-    """Ctrl-C during `run_jobs`: `rows` are the finished episodes' rows (in job order) of `total` jobs."""
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C during `run_jobs`: `rows` are the finished episodes' rows (in job order) of
+    `total` jobs. A KeyboardInterrupt, so a caller that does not keep the rows stops as on Ctrl-C."""
 
     def __init__(self, rows: list[dict], total: int):
         super().__init__(f"interrupted after {len(rows)} of {total} episodes")
