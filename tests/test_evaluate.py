@@ -420,6 +420,18 @@ def _row(policy, scenario, damage, seed, R, error=""):
     return {"policy": policy, "scenario": scenario, "damage": damage, "seed": seed, "R": R, "error": error}
 
 
+def test_paired_table_counts_the_cells_a_policy_is_clearly_ahead_or_behind_in():
+    ahead = [0.1, 0.12, 0.11]  # SA-50: a steady gain, far beyond two standard errors
+    noisy = [0.3, -0.3, 0.05]  # DA-50: a positive mean inside the noise
+    behind = [-0.2, -0.21, -0.19]  # MA-50
+    rows = [_row("b", sc, 0.5, seed, 0.5) for sc in ("SA", "DA", "MA") for seed in range(3)]
+    rows += [_row("a", sc, 0.5, seed, 0.5 + d) for sc, diffs in (("SA", ahead), ("DA", noisy), ("MA", behind)) for seed, d in enumerate(diffs)]
+    table = evaluate._paired_table(evaluate.paired(rows, "b"))
+    assert table.splitlines()[-1].endswith("| 2 / 3 | 1 / 1 of 3 |"), table  # won in SA and DA, clearly only in SA
+    one_seed = [row for row in rows if row["seed"] == 0]
+    assert evaluate._paired_table(evaluate.paired(one_seed, "b")).splitlines()[-1].endswith("| 2 / 3 | — |")  # no spread to test
+
+
 def test_robustness_series_is_mean_and_std_per_damage_in_order():
     rows = [
         _row("a", "SA", 0.5, 1, 0.4), _row("a", "SA", 0.5, 2, 0.6), _row("a", "SA", 0.25, 1, 0.9), _row("a", "SA", 0.25, 2, 0.9),

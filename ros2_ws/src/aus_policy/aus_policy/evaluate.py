@@ -445,28 +445,41 @@ def paired(rows: list[dict], reference: str | None) -> Paired | None:
     return Paired(best, "--reference" if best == reference else "best mean R", pairs, cells)
 
 
+def _clear_cells(cell_diffs: list[np.ndarray]) -> str:
+    """"ahead / behind" over the cells with at least two paired episodes: how many have a mean
+    ΔR above +2 or below -2 standard errors ("—" if no cell has two episodes)."""
+    tested = [d for d in cell_diffs if len(d) > 1]
+    if not tested:
+        return "—"
+    ahead = sum(1 for d in tested if d.mean() > max(2 * standard_error(d), _TIE))
+    behind = sum(1 for d in tested if d.mean() < -max(2 * standard_error(d), _TIE))
+    return f"{ahead} / {behind} of {len(tested)}"
+
+
 def _paired_table(paired: Paired) -> str:
     """Per-seed R differences of every policy against the reference, with the standard error of their mean."""
     best = paired.reference
     lines = [
         f"Reference: **{best}** ({paired.why}). ΔR = R(policy) − R({best}) on the same topology, attack and seed; "
-        "± the standard error of the mean ΔR (std / sqrt(episodes)).",
+        "± the standard error of the mean ΔR (std / sqrt(episodes)). Cells won: the mean ΔR of the cell is above 0; "
+        "clearly ahead / behind: above 2 standard errors of the cell's mean ΔR, or below −2 (about a 95 % interval).",
         "",
-        "| policy | mean ΔR ± s.e. | std ΔR | episodes better / tied / worse | cells won |",
-        "|---|---|---|---|---|",
+        "| policy | mean ΔR ± s.e. | std ΔR | episodes better / tied / worse | cells won | cells clearly ahead / behind |",
+        "|---|---|---|---|---|---|",
     ]
     for p, mine in paired.pairs.items():
         if not mine:
-            lines.append(f"| {p} | — | — | — | — |")
+            lines.append(f"| {p} | — | — | — | — | — |")
             continue
         diffs = paired.differences(p)
         spread = float(np.std(diffs, ddof=1)) if len(diffs) > 1 else 0.0
         better, worse = int(np.sum(diffs > _TIE)), int(np.sum(diffs < -_TIE))
-        cell_means = [np.mean([r - ref for k, (r, ref) in mine.items() if k[:2] == cell]) for cell in paired.cells if any(k[:2] == cell for k in mine)]
-        won = sum(1 for m in cell_means if m > _TIE)
+        cell_diffs = [np.array([r - ref for k, (r, ref) in mine.items() if k[:2] == cell]) for cell in paired.cells]
+        cell_diffs = [d for d in cell_diffs if len(d)]
+        won = sum(1 for d in cell_diffs if d.mean() > _TIE)
         lines.append(
             f"| {p} | {np.mean(diffs):+.4f} ± {standard_error(diffs):.4f} | {spread:.4f} "
-            f"| {better} / {len(diffs) - better - worse} / {worse} | {won} / {len(cell_means)} |"
+            f"| {better} / {len(diffs) - better - worse} / {worse} | {won} / {len(cell_diffs)} | {_clear_cells(cell_diffs)} |"
         )
     return "\n".join(lines)
 
