@@ -8,6 +8,7 @@ import io
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -476,6 +477,13 @@ def test_ctrl_c_in_run_jobs_keeps_the_finished_rows_in_job_order(monkeypatch):
     assert stop.value.rows == [{"i": 1}, {"i": 3}] and stop.value.total == 5
     assert isinstance(stop.value, KeyboardInterrupt)  # callers that do not keep the rows stop as on Ctrl-C
     assert str(stop.value) == "interrupted after 2 of 5 episodes"
+
+
+def test_time_left_is_the_mean_pace_times_the_steps_left():
+    now = time.monotonic()
+    assert evaluate.time_left(now - 60, 1, 4) == "eta 3 min"  # 60 s a step, 3 to go
+    assert evaluate.time_left(now - 30, 3, 4) == "eta 10 s"
+    assert evaluate.time_left(now, 4, 4) == "eta 0 s"
 
 
 def test_scenarios_are_taken_in_any_case(tmp_path):

@@ -29,6 +29,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 
 from aus_policy.agent import METHODS, Agent, collate, parameter_count, save_agent
+from aus_policy.evaluate import time_left
 from aus_policy.mge import contrastive_reconstruction_loss, reconstruction_auc
 from aus_policy.ppo import bag_observations
 from cli import CsvLog, GracefulStop, create_output, die, parse_args, read_bags, require_at_least, require_bags, require_positive, run_script, start_run
@@ -92,6 +93,7 @@ def main(argv=None) -> Path:
 
     best_loss, train_loss = float("inf"), float("nan")
     with GracefulStop("epoch") as stop:
+        loop_started = time.monotonic()
         for epoch in range(args.epochs + 1):  # epoch 0: the untrained encoder
             if epoch > 0:
                 agent.train()
@@ -115,7 +117,8 @@ def main(argv=None) -> Path:
             for key, value in {"train_loss": train_loss, "held_out_loss": held_loss, "held_out_auc": auc}.items():
                 writer.add_scalar(f"pretrain/{key}", value, epoch)
             trained = f"train loss {train_loss:.4f}" if epoch else "untrained"
-            print(f"epoch {epoch}/{args.epochs}  {trained}  held-out loss {held_loss:.4f}  AUC {auc:.4f}  {wall:.0f} s", flush=True)
+            print(f"epoch {epoch}/{args.epochs}  {trained}  held-out loss {held_loss:.4f}  AUC {auc:.4f}  {wall:.0f} s  "
+                  f"{time_left(loop_started, epoch + 1, args.epochs + 1)}", flush=True)  # fmt: skip
             completed = epoch
             if stop.requested:
                 break

@@ -33,6 +33,7 @@ from torch.utils.tensorboard import SummaryWriter
 from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, parameter_count, save_agent
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.distill import DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
+from aus_policy.evaluate import time_left
 from aus_policy.ppo import ROLLOUT_BATCH, PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
 from cli import CsvLog, GracefulStop, check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_positive, run_script, start_run, validated
 
@@ -154,7 +155,7 @@ def main(argv=None) -> None:
         columns = ("loss", "kl", "node_ce", "info_nce", "agreement", "shortlist_recall")
         progress = CsvLog(out / "progress.csv", ["epoch", "wall_s", *columns, "buffer_teacher_R", "validation_R"])
 
-        best_R, completed = -1.0, 0
+        best_R, completed, epochs_started = -1.0, 0, time.monotonic()
         for epoch in range(1, args.epochs + 1):
             if stop.requested:
                 break
@@ -184,7 +185,7 @@ def main(argv=None) -> None:
             progress.write([epoch, f"{wall:.1f}"] + [f"{mean[k]:.5f}" for k in columns]
                            + [f"{teacher_R:.4f}", validation_R if validation_R == "" else f"{validation_R:.4f}"])  # fmt: skip
             print(f"epoch {epoch}/{args.epochs}  loss {mean['loss']:.4f}  kl {mean['kl']:.4f}  infonce {mean['info_nce']:.4f}  "
-                  f"agree {mean['agreement']:.2f}" + (f"  node ce {mean['node_ce']:.3f}  recall@{student.config.shortlist} {mean['shortlist_recall']:.2f}" if np.isfinite(mean["shortlist_recall"]) else "") + f"  {wall:.0f} s" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
+                  f"agree {mean['agreement']:.2f}" + (f"  node ce {mean['node_ce']:.3f}  recall@{student.config.shortlist} {mean['shortlist_recall']:.2f}" if np.isfinite(mean["shortlist_recall"]) else "") + f"  {wall:.0f} s  {time_left(epochs_started, epoch, args.epochs)}" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
             if teacher is not None and args.replace_every and epoch % args.replace_every == 0 and epoch < args.epochs:
                 buffer.add(teacher_episodes(buffer.replacement_count(0.25), update=args.teacher_updates))
             completed = epoch

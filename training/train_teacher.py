@@ -31,6 +31,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, parameter_count, save_agent
 from aus_policy.checkpoint import CheckpointError
+from aus_policy.evaluate import time_left
 from aus_policy.ppo import (
     PPOConfig, bag_demonstrations, behaviour_cloning, collect, demonstrations, mean_resilience, ppo_update, sample_specs, validation_specs,
 )  # fmt: skip
@@ -146,6 +147,7 @@ def main(argv=None) -> None:
             best_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
             save_agent(out / "best.ckpt", agent, args.method, {"episodes": 0, "validation_R": best_R, "seed": args.seed})
             print(f"start: validation R {best_R:.4f}", flush=True)
+        ppo_started = time.monotonic()
         for iteration in range(1, iterations + 1):
             if stop.requested:
                 break
@@ -181,7 +183,7 @@ def main(argv=None) -> None:
                            + [validation_R if validation_R == "" else f"{validation_R:.4f}"])  # fmt: skip
             print(f"iter {iteration}/{iterations}  episodes {episodes}  R {mean_R:.3f}  kl {stats['approx_kl']:.4f}  "
                   f"clip {stats['clip_fraction']:.2f}  ev {stats['explained_variance']:.2f}  {row['steps_per_s']:.0f} steps/s  "
-                  f"{wall:.0f} s" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
+                  f"{wall:.0f} s  {time_left(ppo_started, iteration, iterations)}" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
             completed = iteration
         for name in ("last.ckpt",) if validated(best_R) else ("last.ckpt", "best.ckpt"):
             save_agent(out / name, agent, args.method, {"episodes": episodes, "seed": args.seed})

@@ -157,6 +157,13 @@ def run_jobs(jobs: Sequence[Job], workers: int) -> list[dict]:
     return rows
 
 
+def time_left(started: float, done: int, total: int) -> str:
+    """"eta 12 min" (or "eta 40 s") for a loop begun at `started` (time.monotonic()) that
+    has done `done` of its `total` steps, at its mean pace so far."""
+    left = (time.monotonic() - started) / max(done, 1) * (total - done)
+    return f"eta {left / 60:.0f} min" if left >= 90 else f"eta {left:.0f} s"
+
+
 @contextmanager
 def _progress(total: int) -> Iterator:
     """A function to call per finished episode: a progress bar on a terminal, and in a log
@@ -171,7 +178,7 @@ def _progress(total: int) -> Iterator:
         nonlocal done
         done += 1
         if done % every == 0 or done == total:
-            print(f"{PROG}: {done}/{total} episodes, {time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)
+            print(f"{PROG}: {done}/{total} episodes, {time.monotonic() - started:.0f} s, {time_left(started, done, total)}", file=sys.stderr, flush=True)
 
     yield advance
 
