@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from aus_msgs_py.bag import BagError, bag_files
+from aus_sim.cli import EXIT_INTERRUPTED
 
 
 def _parser_type(kind):
@@ -89,13 +90,10 @@ class CsvLog:
         self._file.close()
 
 
-INTERRUPTED = 130  # the exit status of a run stopped by Ctrl-C or SIGTERM, as the ROS commands'
-
-
 class GracefulStop:
     """Ctrl-C or SIGTERM during a training loop, turned into a request: `requested` becomes
     true, the loop finishes the `step` in progress (an iteration, an epoch) and stops, and
-    the script writes its checkpoints and logs as at the end, then exits INTERRUPTED. A
+    the script writes its checkpoints and logs as at the end, then exits 130 (EXIT_INTERRUPTED). A
     second Ctrl-C stops at once (KeyboardInterrupt): only what was written before remains.
     A repeated SIGTERM changes nothing (a pipeline stopping its second lane sends one)."""
 
@@ -124,19 +122,19 @@ class GracefulStop:
               file=sys.stderr, flush=True)  # fmt: skip
 
     def exit_if_requested(self) -> None:
-        """Exit INTERRUPTED if a stop was requested (call it once everything is written)."""
+        """Exit 130 (EXIT_INTERRUPTED) if a stop was requested (call it once everything is written)."""
         if self.requested:
-            raise SystemExit(INTERRUPTED)
+            raise SystemExit(EXIT_INTERRUPTED)
 
 
 def run_script(main: typing.Callable[[], object]) -> None:
     """A training script's entry point: Ctrl-C outside its training loop (while it reads
-    bags, say) ends it with one line and status INTERRUPTED rather than a traceback."""
+    bags, say) ends it with one line and status 130 rather than a traceback."""
     try:
         main()
     except KeyboardInterrupt:
         print(f"{Path(sys.argv[0]).name}: interrupted", file=sys.stderr)
-        raise SystemExit(INTERRUPTED) from None
+        raise SystemExit(EXIT_INTERRUPTED) from None
 
 
 def start_run(seed: int, threads: int) -> tuple[np.random.Generator, torch.Generator]:

@@ -33,7 +33,7 @@ from pathlib import Path
 import record_demos
 import train_student
 import train_teacher
-from cli import INTERRUPTED, check_no_bags, parse_args, require_at_least, run_script
+from cli import EXIT_INTERRUPTED, check_no_bags, parse_args, require_at_least, run_script
 
 from aus_policy import evaluate
 
@@ -147,9 +147,9 @@ class Lane:
     def wait(self) -> None:
         code = self.process.wait()
         self.echo.join()
-        if code == INTERRUPTED:
+        if code == EXIT_INTERRUPTED:
             print(f"=== {self.name}: interrupted; its output is in {self.log}", flush=True)
-            raise SystemExit(INTERRUPTED)
+            raise SystemExit(EXIT_INTERRUPTED)
         if code != 0:
             raise SystemExit(f"error: the {self.name} lane failed (exit {code}); its output is in {self.log}")
 
@@ -183,11 +183,11 @@ def main(argv=None) -> Path:
             status = run(argv)
         except SystemExit as exit_:
             status = exit_.code
-            if status != INTERRUPTED:
+            if status != EXIT_INTERRUPTED:
                 raise
-        if status == INTERRUPTED:
+        if status == EXIT_INTERRUPTED:
             print(f"=== {name} interrupted after {time.monotonic() - begin:.0f} s: the pipeline stops here (what it wrote is under {out})", flush=True)
-            raise SystemExit(INTERRUPTED)
+            raise SystemExit(EXIT_INTERRUPTED)
         print(f"=== {name} done in {time.monotonic() - begin:.0f} s", flush=True)
 
     teacher_ckpt, student_dir, demos = out / "teacher" / "best.ckpt", out / "student", out / "demos"

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from cli import INTERRUPTED, MIN_NODES, check_no_bags, parse_args, require_at_least, run_script
+from cli import EXIT_INTERRUPTED, MIN_NODES, check_no_bags, parse_args, require_at_least, run_script
 
 from aus_policy.episode_log import play_episode
 from aus_policy.ppo import sample_specs
@@ -73,7 +73,7 @@ def main(argv=None) -> Path:
         pool.shutdown(cancel_futures=True)
         recorded = sum(1 for f in futures if not f.cancelled() and f.exception() is None)
         print(f"interrupted: {recorded} of {len(jobs)} episodes recorded -> {out} (each bag complete)")
-        raise SystemExit(INTERRUPTED) from None
+        raise SystemExit(EXIT_INTERRUPTED) from None
     pool.shutdown()
     print(f"recorded {len(results)} {args.policy} episodes (mean R {np.mean(results):.4f}) in {time.monotonic() - started:.0f} s -> {out}")
     return out

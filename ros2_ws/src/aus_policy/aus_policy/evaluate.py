@@ -46,7 +46,7 @@ from aus_sim.swarm import SwarmState
 from aus_sim.seeds import EVAL_SEED_START, TRAIN_SEEDS, eval_seeds
 from aus_sim.topology import DEMO_NODES, Topology, generate
 from aus_sim.topology_io import TopologyError, load
-from aus_sim.cli import int_at_least
+from aus_sim.cli import EXIT_INTERRUPTED, int_at_least
 
 from .registry import POLICY_NAMES, make_policy
 
@@ -59,7 +59,6 @@ COLUMNS = (
     "act_ms", "plan_s",
     "error",
 )  # fmt: skip
-INTERRUPTED = 130  # exit status after Ctrl-C (the finished episodes are written)
 TIMING_COLUMNS = ("act_ms", "plan_s")  # the only columns that differ between identical runs
 _TIE = 1e-12  # R differences below this count as ties in the paired comparison
 
@@ -865,7 +864,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         order = {job.key: k for k, job in enumerate(planned)}
         rows = sorted(kept + rows, key=lambda row: order[row_key(row)])
         if not rows:
-            return INTERRUPTED
+            return EXIT_INTERRUPTED
         context = describe_run(args, argv, rows, len(planned), len(kept))
     out = args.out
     r_table, written = write_run(out, rows, context, reference)
@@ -876,7 +875,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: {describe_episode(row_key(row))} failed: {row['error']}", file=sys.stderr)
     if interrupted:
         print(f"{PROG}: {out} holds {len(rows)} of the {len(planned)} episodes; the same command with --resume runs the others", file=sys.stderr)
-        return INTERRUPTED
+        return EXIT_INTERRUPTED
     return 1 if failed else 0
 
 

@@ -24,6 +24,7 @@ from aus_msgs_py import topics
 from aus_msgs_py.messages import EpisodeSummary
 from aus_sim import metrics
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP
+from aus_sim.cli import EXIT_INTERRUPTED
 from aus_sim.episode import Episode
 from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
 from aus_sim.sim_node import ConfigError, SimulatorNode, StepEvent, add_sim_arguments, emit_summary, settings_of
@@ -223,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{PROG}: bag  {_bag_paths(recorder, args.record)}", file=sys.stderr)
         print(f"{PROG}: plot {plot}", file=sys.stderr)
     if not completed:
-        return 130
+        return EXIT_INTERRUPTED
     return sim.exit_code
 
 

@@ -11,6 +11,7 @@ from .swarm import SwarmState
 from .topology import DEMO_NODES, Topology, demo, generate
 
 MIN_NODES = 8  # one active and one standby node per type
+EXIT_INTERRUPTED = 130  # every command's exit status after Ctrl-C or SIGTERM (128 + SIGINT, as shells report it)
 
 
 def topology_summary(topology: Topology) -> dict:

@@ -55,7 +55,7 @@ from aus_msgs_py.messages import EpisodeSummary, Failure, FailureBatch, Recovery
 
 from . import topology_io
 from .attacks import SCENARIOS, validate_scenario
-from .cli import MIN_NODES
+from .cli import EXIT_INTERRUPTED, MIN_NODES
 from .episode import DEFAULT_HORIZON, Episode, EpisodeSpec, StepReport
 from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
 from .seeds import EVAL_SEED_START
@@ -505,7 +505,7 @@ def main(argv: list[str] | None = None) -> int:
         executor.add_node(node)
         if not spin_until(executor, node.done, stop):
             print(f"{PROG}: interrupted {node.describe_position()}", file=sys.stderr)
-            return 130
+            return EXIT_INTERRUPTED
         return node.exit_code
     finally:
         if node is not None:
