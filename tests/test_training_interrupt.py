@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -160,6 +161,30 @@ def test_interrupted_demonstrations_keep_their_finished_bags_whole(tmp_path):
     episodes = read_episodes(out)
     assert 8 <= recorded < 400 and len(episodes) == recorded and not episodes.warnings
     assert all(episode.complete for episode in episodes)
+
+
+@pytest.mark.slow  # two processes cloning at 185 nodes: seconds
+@pytest.mark.parametrize("to_the_group", [True, False], ids=["Ctrl-C to both", "SIGTERM to the first, which stops the second"])
+def test_a_signal_stops_both_lanes_of_the_pipeline_after_their_step(tmp_path, teacher_bags, to_the_group):
+    shutil.copytree(teacher_bags, tmp_path / "demos")  # the full budget's teacher and baselines clone these first
+    process = start(["training/pipeline.py", "--budget", "full", "--only", "teacher,baselines", "--out", str(tmp_path)])
+    if to_the_group:
+        text = "".join(signal_after(process, "[baselines] warm start: epoch 1/"))
+    else:
+        lines = []
+        for line in process.stdout:
+            lines.append(line)
+            if line.startswith("[baselines] warm start: epoch 1/"):
+                process.send_signal(signal.SIGTERM)
+        process.wait(timeout=300)
+        text = "".join(lines)
+        assert "=== baselines: stopping the second process after its current step" in text
+    assert process.returncode == 130, text
+    assert "Traceback" not in text
+    assert "=== teacher interrupted after" in text and "[baselines] === cgppo interrupted after" in text
+    assert "egcn" not in text.split("[baselines] === cgppo interrupted")[1]  # the lane stopped too
+    for stage in ("teacher", "cgppo"):
+        assert load_checkpoint(tmp_path / stage / "last.ckpt").extra["episodes"] == 0  # stopped in the warm start
 
 
 def test_the_pipeline_stops_at_an_interrupted_stage(tmp_path, monkeypatch, capsys):
