@@ -73,3 +73,12 @@ def test_bags_with_nothing_readable_exit_2_with_the_reason_and_leave_no_output(s
     assert exit_info.value.code == 2
     assert f"{junk}: not an MCAP file" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("script", [train_teacher, train_student, pretrain_mge, pipeline, record_demos], ids=lambda s: s.__name__)
+def test_help_says_what_ctrl_c_does(script, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        script.main(["--help"])
+    assert exit_info.value.code == 0
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert "Ctrl-C" in help_text and "exit status 130" in help_text

@@ -43,9 +43,9 @@ def boolean(text: str) -> bool:
     raise ValueError(f"not a boolean: {text!r}")
 
 
-def parse_args(cls, description: str, argv=None):
-    """An instance of the dataclass `cls` from the command line."""
-    parser = argparse.ArgumentParser(description=description)
+def parse_args(cls, description: str, argv=None, epilog: str | None = None):
+    """An instance of the dataclass `cls` from the command line; `epilog` ends the help."""
+    parser = argparse.ArgumentParser(description=description, epilog=epilog)
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         text = f.metadata.get("help", "")
@@ -101,6 +101,12 @@ class GracefulStop:
         self.step = step
         self.requested = False
         self._previous: dict = {}
+
+    @staticmethod
+    def help(step: str) -> str:
+        """What a script using GracefulStop(step) does on Ctrl-C, for its --help."""
+        return (f"Ctrl-C or SIGTERM: the {step} in progress finishes, the checkpoints and logs are written, exit status "
+                f"{EXIT_INTERRUPTED}; a second Ctrl-C stops at once.")  # fmt: skip
 
     def __enter__(self) -> "GracefulStop":
         for signum in (signal.SIGINT, signal.SIGTERM):

@@ -168,7 +168,9 @@ class Lane:
 
 
 def main(argv=None) -> Path:
-    args = parse_args(Args, __doc__.split("\n\n")[0], argv)
+    args = parse_args(Args, __doc__.split("\n\n")[0], argv, epilog="Ctrl-C or SIGTERM: the stage in progress (and the second "
+                      "process's) finishes its step and writes its checkpoints, and the pipeline stops there, exit status "
+                      f"{EXIT_INTERRUPTED}; --only runs the stages left.")  # fmt: skip
     out, budget = Path(args.out), BUDGETS[args.budget]
     second_lane = args.lanes == 2 and "baselines" in args.stages and {"teacher", "student", "ablations"} & set(args.stages)
     threads = 1 if args.lanes == 2 else args.threads

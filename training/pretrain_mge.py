@@ -36,6 +36,7 @@ from cli import CsvLog, GracefulStop, create_output, die, parse_args, read_bags,
 
 MGE_METHODS = ("teacher", "wo-mpa")  # the PPO agents with meta-path channels (what train_teacher.py --init takes)
 HOLD_OUT_EVERY = 10  # every 10th episode is held out
+STOP_STEP = "epoch"  # what Ctrl-C lets finish
 
 
 @dataclass
@@ -73,7 +74,7 @@ def held_out_metrics(agent: Agent, graphs: list, batch_graphs: int, seed: int) -
 
 
 def main(argv=None) -> Path:
-    args = parse_args(Args, __doc__.split("\n\n")[0], argv)
+    args = parse_args(Args, __doc__.split("\n\n")[0], argv, epilog=GracefulStop.help(STOP_STEP))
     rng, generator = start_run(args.seed, args.threads)
     agent = Agent(METHODS[args.method])
     started = time.monotonic()
@@ -92,7 +93,7 @@ def main(argv=None) -> Path:
     progress = CsvLog(out / "progress.csv", ["epoch", "wall_s", "train_loss", "held_out_loss", "held_out_auc"])
 
     best_loss, train_loss = float("inf"), float("nan")
-    with GracefulStop("epoch") as stop:
+    with GracefulStop(STOP_STEP) as stop:
         loop_started = time.monotonic()
         for epoch in range(args.epochs + 1):  # epoch 0: the untrained encoder
             if epoch > 0:

@@ -54,7 +54,8 @@ def record(job: tuple[str, int, object, int, Path]) -> tuple[int, float]:
 
 
 def main(argv=None) -> Path:
-    args = parse_args(Args, __doc__.split("\n\n")[0], argv)
+    args = parse_args(Args, __doc__.split("\n\n")[0], argv,
+                      epilog=f"Ctrl-C: the episodes in progress finish, so every bag written is whole; exit status {EXIT_INTERRUPTED}.")
     out = Path(args.out)
     check_no_bags(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -39,6 +39,7 @@ from cli import CsvLog, GracefulStop, check_no_bags, create_output, die, kept_ch
 
 LOSS_WEIGHTS = {"student": (1.0, 0.5), "kd-only": (1.0, 0.0), "pac-only": (0.0, 0.5)}
 STUDENT_AGENTS = ("student", "student-joint", "student-factored")
+STOP_STEP = "epoch (or batch of teacher rollouts)"  # what Ctrl-C lets finish
 
 
 @dataclass
@@ -85,7 +86,7 @@ def finite_mean(values: list[float]) -> float:
 
 
 def main(argv=None) -> None:
-    args = parse_args(Args, __doc__.split("\n\n")[0], argv)
+    args = parse_args(Args, __doc__.split("\n\n")[0], argv, epilog=GracefulStop.help(STOP_STEP))
     rng, generator = start_run(args.seed, args.threads)
     bags_dir, played = Path(args.out) / "bags", 0
     default_kd, default_pac = LOSS_WEIGHTS[args.method]
@@ -103,7 +104,7 @@ def main(argv=None) -> None:
             die(str(error))
         teacher_optimizer = torch.optim.Adam(teacher.parameters(), lr=teacher_checkpoint.extra.get("learning_rate", 1e-4), eps=1e-5)
     buffer = EpisodeBuffer(args.buffer_episodes)
-    stop = GracefulStop("epoch (or batch of teacher rollouts)")
+    stop = GracefulStop(STOP_STEP)
 
     def teacher_episodes(count: int, update: bool) -> list:
         """Fresh teacher rollouts -> MCAP bags -> the student's episodes (read back from the

@@ -39,6 +39,7 @@ from aus_policy.registry import POLICY_NAMES, make_policy
 from cli import MIN_NODES, CsvLog, GracefulStop, check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_positive, run_script, start_run, validated
 
 PPO_METHODS = ("teacher", "wo-mpa", "wo-mge", "cgppo", "egcn")
+STOP_STEP = "step (a PPO iteration, or a warm-start epoch)"  # what Ctrl-C lets finish
 
 
 @dataclass
@@ -94,7 +95,7 @@ class Args:
 
 
 def main(argv=None) -> None:
-    args = parse_args(Args, __doc__.split("\n\n")[0], argv)
+    args = parse_args(Args, __doc__.split("\n\n")[0], argv, epilog=GracefulStop.help(STOP_STEP))
     rng, generator = start_run(args.seed, args.threads)
     if args.bags:
         check_no_bags(Path(args.out) / "bags")
@@ -126,7 +127,7 @@ def main(argv=None) -> None:
     print(f"{args.method}: {parameter_count(agent).total:,} parameters, {iterations} iterations x {args.envs} episodes -> {out}")
 
     best_R, episodes, env_steps, started, completed, cloned = -1.0, 0, 0, time.monotonic(), 0, 0
-    with GracefulStop("step (a warm-start epoch or a PPO iteration)") as stop:
+    with GracefulStop(STOP_STEP) as stop:
         if args.warm_start_episodes and not args.warm_start_bags:
             demos = demonstrations(make_policy(args.warm_start_policy, seed=args.seed), sample_specs(rng, args.warm_start_episodes, args.nodes, damages=args.damage_fractions), agent)
         if args.warm_start_bags or args.warm_start_episodes:
