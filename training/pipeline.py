@@ -41,6 +41,9 @@ STAGES = ("demos", "teacher", "student", "baselines", "ablations", "eval")
 BASELINES = ("cgppo", "egcn", "wo-mge", "wo-mpa")
 ABLATIONS = ("kd-only", "pac-only")
 HEURISTICS = ("sr", "rn", "mdn", "greedy", "kcom", "ga")
+STAGE_OF = {"demonstrations": "demos", "teacher": "teacher", "student": "student", "evaluation": "eval",
+            **dict.fromkeys(BASELINES, "baselines"), **dict.fromkeys(ABLATIONS, "ablations")}  # a printed stage name -> its --only name
+BAGS_OF = {"demos": "demos", "student": "student/bags"}  # the stages whose bags a rerun refuses to overwrite
 LANE_STOP_S = 600  # how long a stopping second lane may take to finish its step (a teacher iteration with validation: about 2 min)
 
 # Per budget: record_demos.py, train_teacher.py and train_student.py arguments, and aus-eval's.
@@ -87,6 +90,16 @@ class Args:
     @property
     def stages(self) -> list[str]:
         return [s.strip() for s in self.only.split(",") if s.strip()]
+
+
+def how_to_go_on(args: "Args", stage: str) -> str:
+    """The command that runs the pipeline again from `stage` (an --only name) on, after
+    removing the bags of those stages that it would otherwise refuse to overwrite."""
+    left = [s for s in args.stages if STAGES.index(s) >= STAGES.index(stage)]
+    command = (f"python training/pipeline.py --budget {args.budget} --seed {args.seed} --lanes {args.lanes} --threads {args.threads} "
+               f"--only {','.join(left)} --out {args.out}")  # fmt: skip
+    stale = [str(Path(args.out) / BAGS_OF[s]) for s in left if s in BAGS_OF and (Path(args.out) / BAGS_OF[s]).exists()]
+    return (f"rm -r {' '.join(stale)} && " if stale else "") + command
 
 
 def plot_learning_curves(out: Path, path: Path, window: int = 24) -> Path:
@@ -188,7 +201,8 @@ def main(argv=None) -> Path:
             if status != EXIT_INTERRUPTED:
                 raise
         if status == EXIT_INTERRUPTED:
-            print(f"=== {name} interrupted after {time.monotonic() - begin:.0f} s: the pipeline stops here (what it wrote is under {out})", flush=True)
+            print(f"=== {name} interrupted after {time.monotonic() - begin:.0f} s: the pipeline stops here; what it wrote is under {out}. "
+                  f"To go on from this stage: {how_to_go_on(args, STAGE_OF[name])}", flush=True)  # fmt: skip
             raise SystemExit(EXIT_INTERRUPTED)
         print(f"=== {name} done in {time.monotonic() - begin:.0f} s", flush=True)
 
