@@ -199,8 +199,11 @@ def test_the_pipeline_stops_at_an_interrupted_stage(tmp_path, monkeypatch, capsy
     with pytest.raises(SystemExit) as exit_:
         pipeline.main(["--budget", "smoke", "--only", "teacher,student", "--lanes", "1", "--out", str(tmp_path)])
     assert exit_.value.code == 130 and ran == ["teacher"]
-    assert (f"=== teacher interrupted after 0 s: the pipeline stops here; what it wrote is under {tmp_path}. To go on from this stage: "
-            f"python training/pipeline.py --budget smoke --seed 1 --lanes 1 --threads 2 --only teacher,student --out {tmp_path}\n") in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert f"=== teacher interrupted after 0 s: the pipeline stops here; what it wrote is under {tmp_path}. To go on from this stage: " in text
+    python, script, *options = text.split("To go on from this stage: ")[1].split()
+    assert Path(python).samefile(sys.executable) and Path(script).samefile(REPO / "training" / "pipeline.py")
+    assert options == ["--budget", "smoke", "--seed", "1", "--lanes", "1", "--threads", "2", "--only", "teacher,student", "--out", str(tmp_path)]
 
 
 def test_going_on_after_an_interrupted_student_removes_its_bags_first(tmp_path, monkeypatch, capsys):
@@ -212,7 +215,7 @@ def test_going_on_after_an_interrupted_student_removes_its_bags_first(tmp_path, 
     with pytest.raises(SystemExit):
         pipeline.main(["--budget", "smoke", "--only", "student,eval", "--out", str(tmp_path)])
     hint = capsys.readouterr().out.split("To go on from this stage: ")[1]
-    assert hint.startswith(f"rm -r {tmp_path / 'student' / 'bags'} && python training/pipeline.py ") and "--only student,eval " in hint
+    assert hint.startswith(f"rm -r {tmp_path / 'student' / 'bags'} && ") and "pipeline.py --budget smoke" in hint and "--only student,eval " in hint
 
 
 def test_the_pipeline_stops_when_its_evaluation_is_interrupted(tmp_path, monkeypatch, capsys):

@@ -92,12 +92,19 @@ class Args:
         return [s.strip() for s in self.only.split(",") if s.strip()]
 
 
+def as_typed(path: str) -> Path:
+    """`path` as a user would type it: relative to the working directory when inside it
+    (.venv/bin/python, training/pipeline.py from the repository)."""
+    path = Path(path)
+    return path.relative_to(Path.cwd()) if path.is_absolute() and path.is_relative_to(Path.cwd()) else path
+
+
 def how_to_go_on(args: "Args", stage: str) -> str:
     """The command that runs the pipeline again from `stage` (an --only name) on, after
     removing the bags of those stages that it would otherwise refuse to overwrite."""
     left = [s for s in args.stages if STAGES.index(s) >= STAGES.index(stage)]
-    command = (f"python training/pipeline.py --budget {args.budget} --seed {args.seed} --lanes {args.lanes} --threads {args.threads} "
-               f"--only {','.join(left)} --out {args.out}")  # fmt: skip
+    command = (f"{as_typed(sys.executable)} {as_typed(__file__)} --budget {args.budget} --seed {args.seed} --lanes {args.lanes} "
+               f"--threads {args.threads} --only {','.join(left)} --out {args.out}")  # fmt: skip
     stale = [str(Path(args.out) / BAGS_OF[s]) for s in left if s in BAGS_OF and (Path(args.out) / BAGS_OF[s]).exists()]
     return (f"rm -r {' '.join(stale)} && " if stale else "") + command
 
