@@ -130,12 +130,12 @@ def test_the_student_stops_after_its_epoch_and_writes_its_checkpoints(tmp_path, 
 
 
 @pytest.mark.slow  # a subprocess run: seconds
-@pytest.mark.parametrize("workers", [1, 2])
-def test_an_interrupted_aus_eval_writes_the_episodes_that_finished_and_resumes(tmp_path, workers):
+@pytest.mark.parametrize("workers, signum", [(1, signal.SIGINT), (2, signal.SIGINT), (2, signal.SIGTERM)], ids=["1 worker", "2 workers", "SIGTERM"])
+def test_an_interrupted_aus_eval_writes_the_episodes_that_finished_and_resumes(tmp_path, workers, signum):
     out = tmp_path / "eval"
     argv = ["-m", "aus_policy.evaluate", "--policies", "greedy,mdn", "--seeds", "40", "--nodes", "40", "--workers", str(workers), "--out", str(out)]
     process = start(argv)
-    text = "".join(signal_after(process, "aus-eval: 96/960 episodes"))
+    text = "".join(signal_after(process, "aus-eval: 96/960 episodes", signum))
     assert process.returncode == 130, text
     assert "Traceback" not in text
     rows = data_rows(out / "results.csv")

@@ -142,12 +142,26 @@ class Interrupted(KeyboardInterrupt):
         self.rows, self.total = rows, total
 
 
+@contextmanager
+def _sigterm_as_ctrl_c() -> Iterator[None]:
+    """SIGTERM (a service manager, `kill`) ends a run as Ctrl-C does; restored afterwards."""
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def run_jobs(jobs: Sequence[Job], workers: int) -> list[dict]:
-    """Rows in job order, with progress on stderr; Ctrl-C raises `Interrupted` with the
-    rows of the episodes that finished (worker processes finish the ones in progress)."""
+    """Rows in job order, with progress on stderr; Ctrl-C or SIGTERM raises `Interrupted`
+    with the rows of the episodes that finished (worker processes finish the ones in progress)."""
     rows: list[dict | None] = [None] * len(jobs)
     try:
-        with _progress(len(jobs)) as advance:
+        with _sigterm_as_ctrl_c(), _progress(len(jobs)) as advance:
             for index, row in _completed(jobs, workers):
                 rows[index] = row
                 advance()
@@ -200,7 +214,7 @@ def _completed(jobs: Sequence[Job], workers: int) -> Iterator[tuple[int, dict]]:
         print(f"{PROG}: interrupted: finishing the episodes in progress (Ctrl-C again: at once)", file=sys.stderr, flush=True)
         pool.shutdown(cancel_futures=True)
         for future in pending:
-            if not future.cancelled():
+            if not future.cancelled() and future.exception() is None:  # a worker killed meanwhile: its episode is lost
                 yield futures[future], future.result()
         raise
     finally:
@@ -209,8 +223,10 @@ def _completed(jobs: Sequence[Job], workers: int) -> Iterator[tuple[int, dict]]:
 
 def _worker_setup() -> None:
     """Worker processes already run in parallel: one torch thread each (when torch is in
-    use). They ignore Ctrl-C: the parent stops the run, and their episodes in progress finish."""
+    use). They ignore Ctrl-C and SIGTERM: the parent stops the run, and their episodes in
+    progress finish."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
 
@@ -673,8 +689,8 @@ def build_parser() -> argparse.ArgumentParser:
             "summary.md (tables of R, R_auc, restoration rate, timing, paired differences), "
             "curves.png (f_t / f_0 over time in the first cell) and, with two or more --damage ratios, "
             "robustness.png (R against damage per scenario) to --out. Exit codes: 0 success, 1 some episodes failed "
-            "(see the error column), 2 bad arguments, 130 interrupted (Ctrl-C: the episodes in progress finish, "
-            "and the finished ones are written)."
+            "(see the error column), 2 bad arguments, 130 interrupted (Ctrl-C or SIGTERM: the episodes in progress "
+            "finish, the finished ones are written, and the same command with --resume runs the others)."
         ),
     )
     add = parser.add_argument
