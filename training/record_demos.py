@@ -70,7 +70,7 @@ def main(argv=None) -> Path:
             if len(results) % 8 == 0 or len(results) == len(jobs):
                 print(f"{len(results)}/{len(jobs)} episodes  mean R {np.mean(results):.4f}  {time.monotonic() - started:.0f} s", flush=True)
     except KeyboardInterrupt:
-        print("record_demos.py: interrupted: finishing the episodes in progress (Ctrl-C again: at once)", file=sys.stderr, flush=True)
+        print("record_demos.py: interrupted: finishing the episodes in progress", file=sys.stderr, flush=True)
         pool.shutdown(cancel_futures=True)
         recorded = sum(1 for f in futures if not f.cancelled() and f.exception() is None)
         print(f"interrupted: {recorded} of {len(jobs)} episodes recorded -> {out} (each bag complete)")

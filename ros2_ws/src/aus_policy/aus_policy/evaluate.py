@@ -211,7 +211,7 @@ def _completed(jobs: Sequence[Job], workers: int) -> Iterator[tuple[int, dict]]:
             pending.discard(future)
             yield futures[future], future.result()
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted: finishing the episodes in progress (Ctrl-C again: at once)", file=sys.stderr, flush=True)
+        print(f"{PROG}: interrupted: finishing the episodes in progress", file=sys.stderr, flush=True)
         pool.shutdown(cancel_futures=True)
         for future in pending:
             if not future.cancelled() and future.exception() is None:  # a worker killed meanwhile: its episode is lost
