@@ -41,8 +41,6 @@ STAGES = ("demos", "teacher", "student", "baselines", "ablations", "eval")
 BASELINES = ("cgppo", "egcn", "wo-mge", "wo-mpa")
 ABLATIONS = ("kd-only", "pac-only")
 HEURISTICS = ("sr", "rn", "mdn", "greedy", "kcom", "ga")
-STAGE_OF = {"demonstrations": "demos", "teacher": "teacher", "student": "student", "evaluation": "eval",
-            **dict.fromkeys(BASELINES, "baselines"), **dict.fromkeys(ABLATIONS, "ablations")}  # a printed stage name -> its --only name
 BAGS_OF = {"demos": "demos", "student": "student/bags"}  # the stages whose bags a rerun refuses to overwrite
 LANE_STOP_S = 600  # how long a stopping second lane may take to finish its step (a teacher iteration with validation: about 2 min)
 
@@ -197,8 +195,9 @@ def main(argv=None) -> Path:
     seed = ["--seed", str(args.seed), "--threads", str(threads)]  # every training stage's
     started = time.monotonic()
 
-    def stage(name: str, run, argv: list[str]) -> None:
-        """Run one stage's main; an interrupted stage (Ctrl-C, SIGTERM) ends the pipeline there."""
+    def stage(name: str, run, argv: list[str], only: str | None = None) -> None:
+        """Run one stage's main (`only`: its --only name, default `name`); an interrupted
+        stage (Ctrl-C, SIGTERM) ends the pipeline there."""
         print(f"\n=== {name}: {' '.join(argv)}", flush=True)
         begin = time.monotonic()
         try:
@@ -209,7 +208,7 @@ def main(argv=None) -> Path:
                 raise
         if status == EXIT_INTERRUPTED:
             print(f"=== {name} interrupted after {time.monotonic() - begin:.0f} s: the pipeline stops here; what it wrote is under {out}. "
-                  f"To go on from this stage: {how_to_go_on(args, STAGE_OF[name])}", flush=True)  # fmt: skip
+                  f"To go on from this stage: {how_to_go_on(args, only or name)}", flush=True)  # fmt: skip
             raise SystemExit(EXIT_INTERRUPTED)
         print(f"=== {name} done in {time.monotonic() - begin:.0f} s", flush=True)
 
@@ -218,7 +217,7 @@ def main(argv=None) -> Path:
         if name in args.stages:
             check_no_bags(bags, "--out (or run the other stages with --only)")
     if "demos" in args.stages:
-        stage("demonstrations", record_demos.main, [*budget["demos"], "--seed", str(args.seed), "--workers", str(args.threads), "--out", str(demos)])
+        stage("demonstrations", record_demos.main, [*budget["demos"], "--seed", str(args.seed), "--workers", str(args.threads), "--out", str(demos)], "demos")
     ppo = [*budget["teacher"], *seed, "--warm-start-bags", str(demos)]
     lane = Lane(args, "baselines", out / "baselines.log") if second_lane else None
     try:
@@ -228,11 +227,11 @@ def main(argv=None) -> Path:
             stage("student", train_student.main, [*budget["student"], *seed, "--teacher", str(teacher_ckpt), "--out", str(student_dir)])
         if "baselines" in args.stages and lane is None:
             for method in BASELINES:
-                stage(method, train_teacher.main, [*ppo, "--method", method, "--out", str(out / method)])
+                stage(method, train_teacher.main, [*ppo, "--method", method, "--out", str(out / method)], "baselines")
         if "ablations" in args.stages:
             for method in ABLATIONS:
                 stage(method, train_student.main, [*budget["ablation"], *seed, "--method", method, "--bags", str(student_dir / "bags"),
-                                                   "--out", str(out / method)])  # fmt: skip
+                                                   "--out", str(out / method)], "ablations")  # fmt: skip
         if lane is not None:
             lane.wait()
     finally:
@@ -244,7 +243,7 @@ def main(argv=None) -> Path:
         policies = ",".join([*learned, *HEURISTICS])
         reference = ["--reference", learned[0]] if learned and learned[0].startswith("student:") else []  # paired against the deployed policy
         stage("evaluation", evaluate.main, [*budget["eval"], "--workers", str(args.threads), "--policies", policies, *reference,
-                                            "--out", str(out / "eval")])  # fmt: skip
+                                            "--out", str(out / "eval")], "eval")  # fmt: skip
     if {"teacher", "eval"} & set(args.stages) and (out / "teacher" / "episodes.csv").is_file():  # not in a second lane
         print(f"learning curves: {plot_learning_curves(out, out / 'learning-curves.png')}")
     print(f"\npipeline ({args.budget}, {','.join(args.stages)}) done in {time.monotonic() - started:.0f} s. Outputs under {out} so far:")
