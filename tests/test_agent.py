@@ -593,6 +593,12 @@ def test_registry_errors_are_value_errors_with_a_reason(name, message):
         make_policy(name)
 
 
+def test_policy_labels_take_a_given_label():
+    names = ["expert=student:/a/b.ckpt", "student:/c/d.ckpt", "student:/e=f.ckpt"]
+    assert policy_labels(names) == {names[0]: "expert", names[1]: names[1], names[2]: names[2]}
+    assert policy_labels(names[:2]) == {names[0]: "expert", names[1]: "student"}
+
+
 def test_policy_labels_shorten_learned_names():
     assert policy_labels(["greedy", "student:/a/b.ckpt"]) == {"greedy": "greedy", "student:/a/b.ckpt": "student"}
     two = ["student:/a/b.ckpt", "student:/c/d.ckpt", "teacher:/e.ckpt"]

@@ -122,6 +122,15 @@ def test_paired_differences_against_a_chosen_reference(tmp_path):
         evaluate.main([*TINY, "--reference", "greedy", "--out", str(tmp_path)])
 
 
+def test_a_labelled_policy_runs_under_its_label(tmp_path):
+    """LABEL=NAME: the same greedy under two labels gives two identical columns of episodes."""
+    assert evaluate.main(["--policies", "mine=greedy,greedy", "--scenarios", "SA", "--damage", "0.5", "--seeds", "1", "--nodes", "40",
+                          "--horizon", "12", "--workers", "1", "--reference", "mine", "--out", str(tmp_path)]) == 0  # fmt: skip
+    rows = read_csv(tmp_path / "results.csv")
+    assert [r["policy"] for r in rows] == ["mine", "greedy"] and rows[0]["R"] == rows[1]["R"]
+    assert "Reference: **mine** (--reference)" in (tmp_path / "summary.md").read_text()
+
+
 def test_a_reference_is_named_as_in_policies_or_by_its_label():
     labels = evaluate.policy_labels(["student:a.ckpt", "greedy"])
     assert evaluate.reference_label("student:a.ckpt", labels) == "student"

@@ -1,4 +1,4 @@
-"""The baseline policies (SR, RN, MDN, Greedy, KCOM, GA) and the policy registry."""
+"""The baseline policies (SR, RN, MDN, Greedy, KCOM, GA, the rollout planner) and the policy registry."""
 
 import numpy as np
 import pytest
@@ -206,8 +206,8 @@ def test_ga_falls_back_to_noop_off_plan():
 
 
 def test_make_policy_errors():
-    assert POLICY_NAMES == ("sr", "rn", "mdn", "greedy", "kcom", "ga")
-    with pytest.raises(ValueError, match="sr, rn, mdn, greedy, kcom, ga"):
+    assert POLICY_NAMES == ("sr", "rn", "mdn", "greedy", "kcom", "ga", "rollout")
+    with pytest.raises(ValueError, match="sr, rn, mdn, greedy, kcom, ga, rollout"):
         make_policy("nope")
     with pytest.raises(ValueError, match="population"):
         make_policy("greedy", population=3)

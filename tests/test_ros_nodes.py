@@ -96,6 +96,18 @@ def test_two_processes_match_runner_and_core(tmp_path):
     assert f"R {expected:.4f}" in run.stderr() and "plot" in run.stderr()
 
 
+def test_the_rollout_planner_serves_live_as_in_the_core(tmp_path):
+    """The planner keeps its own trace of f from the graphs it is sent: live, it decides as in aus-eval."""
+    env = ros_env(private_domain(), tmp_path)
+    with processes() as procs:
+        procs.append(Proc("policy", ["aus-policy", "--policy", "rollout"], env, tmp_path))
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--action-timeout", "30", *SMALL], env, tmp_path))
+        assert sim.wait() == 0, sim.stderr()
+    [row] = sim.summaries()
+    assert row["policy"] == "rollout" and row["actions_missed"] == 0 and row["actions_rejected"] == 0, row
+    assert row["R"] == core_R("rollout") > core_R("greedy")
+
+
 # ----- (b) a policy that joins late ------------------------------------------------------------
 def test_simulator_waits_for_a_late_policy(tmp_path):
     env = ros_env(private_domain(), tmp_path)

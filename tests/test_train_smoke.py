@@ -100,11 +100,25 @@ def test_teacher_bags_carry_the_distribution(smoke):
         assert [a.step for a in episode.actions] == list(range(1, horizon + 1))
 
 
+def test_expert_iteration_distils_the_planner_from_the_stage_2_student(smoke):
+    out, stdout = smoke
+    expert = out / "expert"
+    assert f"--init {out / 'student' / 'best.ckpt'}" in stdout and f"--encoder {out / 'teacher' / 'best.ckpt'}" in stdout
+    rounds = list(csv.DictReader(open(expert / "rounds.csv")))
+    assert [(r["round"], r["actor"]) for r in rounds] == [("0", "rollout"), ("1", "student")]
+    for k, actor in ((0, "rollout"), (1, "student+rollout")):
+        episodes = read_episodes(expert / "bags" / f"round-{k}")
+        assert len(episodes) == 2 and all(e.complete and len(e.teacher) == e.graphs[0].horizon for e in episodes)
+        assert {e.summary.extra["policy"] for e in episodes} == {actor} and {t.policy for e in episodes for t in e.teacher} == {"rollout"}
+    assert make_policy(f"student:{expert / 'student.ckpt'}").name == "student"
+
+
 def test_evaluation_scores_learned_and_heuristic_policies(smoke):
     out, _ = smoke
     with open(out / "eval" / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert {r["policy"] for r in rows} == {*KINDS, "sr", "rn", "mdn", "greedy", "kcom", "ga"}
+    students = {f"student:{out / 'expert' / 'student.ckpt'}", f"student:{out / 'student' / 'best.ckpt'}"}  # two students: full names
+    assert {r["policy"] for r in rows} == {*students, *(set(KINDS) - {"student"}), "sr", "rn", "mdn", "greedy", "kcom", "ga", "rollout"}
     assert not [r for r in rows if r["error"]]
     summary = (out / "eval" / "summary.md").read_text()
     assert "student" in summary and "greedy" in summary

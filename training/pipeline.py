@@ -9,7 +9,10 @@
 3. the learned baselines and ablations with the same code: CGPPO, EGCN, w/o MGE, w/o MPA
    (train_teacher.py --method ..., cloning the same bags first), KD-only and PaC-only (train_student.py --bags: the
    student's own teacher bags, so the three students see the same episodes)
-4. aus-eval of every learned checkpoint and every baseline on evaluation seeds, which no
+4. expert iteration: the rollout planner (Greedy's top-K scored by simulating the rest of
+   the episode) distilled into the student, starting from stage 2's, then DAgger on the
+   student's own states (expert_iteration.py; the teacher's MGE gives the PaC codes)
+5. aus-eval of every learned checkpoint and every baseline on evaluation seeds, which no
    training run ever sees (--eval-seeds per scenario x damage cell)
 
 --budget smoke runs every stage on a tiny budget (about 15 s on 2 cores) to check
@@ -30,6 +33,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import expert_iteration
 import record_demos
 import train_student
 import train_teacher
@@ -37,11 +41,11 @@ from cli import EXIT_INTERRUPTED, check_no_bags, parse_args, require_at_least, r
 
 from aus_policy import evaluate
 
-STAGES = ("demos", "teacher", "student", "baselines", "ablations", "eval")
+STAGES = ("demos", "teacher", "student", "baselines", "ablations", "expert", "eval")
 BASELINES = ("cgppo", "egcn", "wo-mge", "wo-mpa")
 ABLATIONS = ("kd-only", "pac-only")
-HEURISTICS = ("sr", "rn", "mdn", "greedy", "kcom", "ga")
-BAGS_OF = {"demos": "demos", "student": "student/bags"}  # the stages whose bags a rerun refuses to overwrite
+HEURISTICS = ("sr", "rn", "mdn", "greedy", "kcom", "ga", "rollout")
+BAGS_OF = {"demos": "demos", "student": "student/bags", "expert": "expert/bags"}  # the stages whose bags a rerun refuses to overwrite
 LANE_STOP_S = 600  # how long a stopping second lane may take to finish its step (a teacher iteration with validation: about 2 min)
 
 # Per budget: record_demos.py, train_teacher.py and train_student.py arguments, and aus-eval's.
@@ -52,6 +56,7 @@ BUDGETS = {
                     "--validation-seeds", "8"],
         "student": ["--buffer-episodes", "64", "--epochs", "24", "--replace-every", "3", "--validation-seeds", "8"],
         "ablation": ["--epochs", "8", "--validation-seeds", "8"],  # all the student's bags (about 3x its buffer) per epoch
+        "expert": [],  # expert_iteration.py's defaults
         "eval": ["--seeds", "10"],
     },
     "smoke": {
@@ -61,6 +66,8 @@ BUDGETS = {
         "student": ["--nodes", "40", "--buffer-episodes", "4", "--epochs", "2", "--replace-every", "1", "--batch-episodes", "2",
                     "--validation-seeds", "0"],
         "ablation": ["--epochs", "1", "--batch-episodes", "2", "--validation-seeds", "0", "--nodes", "40"],
+        "expert": ["--nodes", "40", "--episodes", "2", "--dagger-rounds", "1", "--dagger-episodes", "2", "--epochs", "1", "--dagger-epochs", "1",
+                   "--batch-episodes", "2", "--validation-seeds", "0", "--candidates", "2"],
         "eval": ["--seeds", "1", "--nodes", "40", "--scenarios", "SA,MA", "--damage", "0.5", "--ga-population", "2", "--ga-generations", "1"],
     },
 }
@@ -213,7 +220,7 @@ def main(argv=None) -> Path:
         print(f"=== {name} done in {time.monotonic() - begin:.0f} s", flush=True)
 
     teacher_ckpt, student_dir, demos = out / "teacher" / "best.ckpt", out / "student", out / "demos"
-    for name, bags in (("demos", demos), ("student", student_dir / "bags")):
+    for name, bags in (("demos", demos), ("student", student_dir / "bags"), ("expert", out / "expert" / "bags")):
         if name in args.stages:
             check_no_bags(bags, "--out (or run the other stages with --only)")
     if "demos" in args.stages:
@@ -232,13 +239,16 @@ def main(argv=None) -> Path:
             for method in ABLATIONS:
                 stage(method, train_student.main, [*budget["ablation"], *seed, "--method", method, "--bags", str(student_dir / "bags"),
                                                    "--out", str(out / method)], "ablations")  # fmt: skip
+        if "expert" in args.stages:
+            stage("expert iteration", expert_iteration.main, [*budget["expert"], *seed, "--workers", str(args.threads), "--encoder", str(teacher_ckpt),
+                                                              "--init", str(student_dir / "best.ckpt"), "--out", str(out / "expert")], "expert")  # fmt: skip
         if lane is not None:
             lane.wait()
     finally:
         if lane is not None:
             lane.stop()
     if "eval" in args.stages:
-        learned = [f"{kind}:{out / kind / 'best.ckpt'}" for kind in ("student", "teacher", *BASELINES, *ABLATIONS)]
+        learned = [f"student:{out / 'expert' / 'student.ckpt'}"] + [f"{kind}:{out / kind / 'best.ckpt'}" for kind in ("student", "teacher", *BASELINES, *ABLATIONS)]
         learned = [name for name in learned if Path(name.partition(":")[2]).is_file()]
         policies = ",".join([*learned, *HEURISTICS])
         reference = ["--reference", learned[0]] if learned and learned[0].startswith("student:") else []  # paired against the deployed policy

@@ -48,6 +48,7 @@ class Args:
     bags: str = field(default="", metadata={"help": "distil from these bags only (a bag, .mcap or folder); no teacher rollouts"})
     method: str = field(default="student", metadata={"help": f"loss weights: {', '.join(LOSS_WEIGHTS)}"})
     agent: str = field(default="student", metadata={"help": "student network: student (a node scorer shortlists failed nodes, the pair head scores only their candidates), student-joint (scores every feasible pair) or student-factored (one failed node, then its candidates)"})
+    init: str = field(default="", metadata={"help": "start from this student checkpoint of the same --method (DAgger rounds; --agent is then the checkpoint's)"})
     lambda_kd: float | None = field(default=None, metadata={"help": "KL weight (default: from --method)"})
     lambda_pac: float | None = field(default=None, metadata={"help": "InfoNCE weight (default: from --method)"})
     seed: int = field(default=1, metadata={"help": "seeds torch, the episode draws and the batches"})
@@ -75,6 +76,8 @@ class Args:
         require_positive(self, "learning_rate")
         if self.bags:
             require_bags(self.bags, "--bags")
+        if self.init and not Path(self.init).is_file():
+            raise ValueError(f"--init {self.init}: no such file")
         if not self.bags and not Path(self.teacher).is_file():
             raise ValueError(f"--teacher {self.teacher}: no such file (train one with training/train_teacher.py, or give --bags)")
 
@@ -96,6 +99,11 @@ def main(argv=None) -> None:
     if not args.bags:
         check_no_bags(bags_dir)
     student = Agent(METHODS[args.agent])
+    if args.init:
+        try:
+            student, _ = load_agent(args.init, args.method)
+        except CheckpointError as error:
+            die(str(error))
     teacher = None
     if not args.bags:
         try:

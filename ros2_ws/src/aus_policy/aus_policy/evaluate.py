@@ -247,10 +247,18 @@ def _one_torch_thread_here() -> Iterator[None]:
 
 
 def policy_labels(names: Sequence[str]) -> dict[str, str]:
-    """Output names: a learned "kind:PATH" is shown as its kind, unless two share a kind."""
-    short = {name: name.partition(":")[0].strip().lower() if ":" in name else name for name in names}
+    """Output names: "LABEL=NAME" is shown as LABEL; a learned "kind:PATH" as its kind,
+    unless two share a kind."""
+    given = {name: split_label(name)[0] for name in names}
+    short = {name: name.partition(":")[0].strip().lower() if ":" in name else name for name in names if not given[name]}
     counts = Counter(short.values())
-    return {name: label if counts[label] == 1 else name for name, label in short.items()}
+    return {name: given[name] or (short[name] if counts[short[name]] == 1 else name) for name in names}
+
+
+def split_label(name: str) -> tuple[str, str]:
+    """("LABEL", "NAME") of "LABEL=NAME" (e.g. expert=student:runs/x.ckpt); ("", name) without one."""
+    label, sep, policy = name.partition("=")
+    return (label.strip(), policy.strip()) if sep and ":" not in label else ("", name)
 
 
 # ----- outputs --------------------------------------------------------------------------
@@ -696,7 +704,8 @@ def build_parser() -> argparse.ArgumentParser:
     add = parser.add_argument
     add("--policies", type=_names, default=list(POLICY_NAMES), metavar="LIST",
         help=f"comma-separated policies, any name make_policy understands: {', '.join(POLICY_NAMES)} "
-        "or a learned one such as student:PATH (default: all of those)")
+        "or a learned one such as student:PATH (default: all of those); LABEL=NAME names one in the outputs "
+        "(e.g. expert=student:runs/expert/student.ckpt)")
     add("--scenarios", type=_scenarios, default=list(SCENARIOS), metavar="LIST",
         help=f"comma-separated attacks: {', '.join(SCENARIOS)} (sensors, decision, influencers, all types; default: all)")
     add("--damage", type=_ratios, default=[0.25, 0.5, 0.75], metavar="LIST",
@@ -716,6 +725,10 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"episode length in steps, one recovery action per step (default: {DEFAULT_HORIZON})")
     add("--ga-population", type=int, metavar="N", help="GA population size (default: the GA's own)")
     add("--ga-generations", type=int, metavar="N", help="GA generations (default: the GA's own)")
+    add("--rollout-candidates", type=int, metavar="K", help="rollout: the base policy's top K actions scored each step (default: the planner's own)")
+    add("--rollout-samples", type=int, metavar="S",
+        help="rollout: sampled future failures per decision, from the attack model given the episode's scenario and damage (default: 0, none)")
+    add("--rollout-depth", type=int, metavar="D", help="rollout: base-policy steps per simulation (default: to the horizon)")
     add("--reference", metavar="POLICY",
         help="the policy the paired per-seed differences are taken against, one of --policies as given there or "
         "its label (student for student:PATH; default: the best mean R)")
@@ -734,10 +747,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def policy_options(name: str, args: argparse.Namespace) -> dict:
-    """make_policy options from the command line: only the GA takes any."""
-    if name != "ga":
-        return {}
-    given = {"population": args.ga_population, "generations": args.ga_generations}
+    """make_policy options from the command line: only the GA and the rollout planner take any."""
+    given = {
+        "ga": {"population": args.ga_population, "generations": args.ga_generations},
+        "rollout": {"candidates": args.rollout_candidates, "samples": args.rollout_samples, "depth": args.rollout_depth},
+    }.get(name, {})
     return {key: value for key, value in given.items() if value is not None}
 
 
@@ -769,7 +783,7 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
             raise UsageError(f"--nodes: {exc}") from None
     for name in args.policies:
         try:
-            make_policy(name, seed=0, **policy_options(name, args))
+            make_policy(split_label(name)[1], seed=0, **policy_options(split_label(name)[1], args))
         except Exception as exc:  # whatever the registry raises for a name or file it cannot use
             raise UsageError(f"policy {name!r}: {exc}") from None
     try:
@@ -779,7 +793,7 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
     labels = policy_labels(args.policies)
     reference_label(args.reference, labels)
     return [
-        Job(policy, scenario, damage, seed, args.horizon, args.nodes, topology, policy_options(policy, args), labels[policy])
+        Job(split_label(policy)[1], scenario, damage, seed, args.horizon, args.nodes, topology, policy_options(split_label(policy)[1], args), labels[policy])
         for policy, scenario, damage, seed in product(args.policies, args.scenarios, args.damage, seeds)
     ]
 
@@ -815,7 +829,7 @@ def reference_label(reference: str | None, labels: dict[str, str]) -> str | None
 
 
 RUN_OPTIONS = ("policies", "scenarios", "damage", "seeds", "seed_start", "nodes", "topology", "horizon",
-               "ga_population", "ga_generations", "workers", "resume")  # fmt: skip
+               "ga_population", "ga_generations", "rollout_candidates", "rollout_samples", "rollout_depth", "workers", "resume")  # fmt: skip
 
 
 def plan_merge(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[list[dict], list[str], str | None]:

@@ -11,6 +11,7 @@ import inspect
 from .baselines import Greedy, KillChainOptimisation, MaxDegreeNode, RandomReconnection, SelfResistance
 from .ga import GeneticPlanner
 from .policy import Policy
+from .rollout import RolloutPlanner
 
 # Built-in policies, constructed as factory(seed=..., **options).
 _FACTORIES = {
@@ -20,8 +21,9 @@ _FACTORIES = {
     "greedy": Greedy,
     "kcom": KillChainOptimisation,
     "ga": GeneticPlanner,
+    "rollout": RolloutPlanner,
 }
-POLICY_NAMES = tuple(_FACTORIES)  # ("sr", "rn", "mdn", "greedy", "kcom", "ga")
+POLICY_NAMES = tuple(_FACTORIES)  # ("sr", "rn", "mdn", "greedy", "kcom", "ga", "rollout")
 LEARNED_KINDS = ("student", "teacher", "cgppo", "egcn", "wo-mge", "wo-mpa", "kd-only", "pac-only", "learned")
 
 
