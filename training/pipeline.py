@@ -56,7 +56,7 @@ BUDGETS = {
                     "--validation-seeds", "8"],
         "student": ["--buffer-episodes", "64", "--epochs", "24", "--replace-every", "3", "--validation-seeds", "8"],
         "ablation": ["--epochs", "8", "--validation-seeds", "8"],  # all the student's bags (about 3x its buffer) per epoch
-        "expert": [],  # expert_iteration.py's defaults
+        "expert": ["--candidates", "8", "--learning-rate", "1e-3", "--dagger-rounds", "1"],  # what `make expert` runs from the shipped models
         "eval": ["--seeds", "10"],
     },
     "smoke": {
