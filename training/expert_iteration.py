@@ -72,10 +72,10 @@ class Args:
         require_positive(self, "learning_rate")
         if self.temperature < 0:
             raise ValueError(f"--temperature must be at least 0 (0: the planner's best candidates), got {self.temperature}")
-        for option, path in (("--encoder", self.encoder), ("--init", self.init)):
+        for option, path, kind in (("--encoder", self.encoder, None), ("--init", self.init, "student")):
             try:
                 if path or option == "--encoder":
-                    load_checkpoint(path)
+                    load_checkpoint(path, expected_kind=kind)
             except (CheckpointError, OSError) as error:
                 raise ValueError(f"{option} {path}: {error}") from None
 

@@ -25,7 +25,7 @@ is a function of the state, and the state no longer changes) and no failure is t
 f then stays where it is. `depth` caps the base policy's steps per simulation (f is then
 held to the horizon): cheaper and more myopic.
 
-The base policy must rank its actions (`rank(state, k)`, best first): "greedy" ranks by
+The base policy must rank its actions (`ranked(state, k)`: its own action and its top k): "greedy" ranks by
 its own key (gain in f, then links restored, then lowest (v, u)), so the scratch planner
 of issue 21 is `rollout` with its defaults.
 
@@ -47,8 +47,7 @@ from aus_sim.episode import Action, EpisodeSpec
 from aus_sim.model import NodeState
 from aus_sim.swarm import FAILED, SwarmState
 
-from .baselines import Greedy, episode_rng
-from .ga import rank_by_lookahead
+from .baselines import Greedy, episode_rng, lookahead
 
 DEFAULT_CANDIDATES = 4
 DEFAULT_TEMPERATURE = 0.0  # the bags carry the best candidates alone: a softmax spreads mass over worse near-ties (and the no-op), and the student's argmax then no-ops
@@ -57,9 +56,13 @@ DEFAULT_TEMPERATURE = 0.0  # the bags carry the best candidates alone: a softmax
 class RankedGreedy(Greedy):
     """Greedy with its ranking exposed: the base policy of the default rollout."""
 
-    def rank(self, state: SwarmState, k: int) -> list[Action]:
-        pv, pu = rank_by_lookahead(state)
-        return [(int(v), int(u)) for v, u in zip(pv[:k], pu[:k])]
+    def ranked(self, state: SwarmState, k: int) -> tuple[Action, list[Action]]:
+        """(its own action, its top k by its key) from one lookahead: its action is the top
+        one when that gains, else the no-op."""
+        pv, pu, gain, links = lookahead(state)
+        order = np.lexsort((pu, pv, -links, -gain))[:k]
+        top = [(int(pv[i]), int(pu[i])) for i in order]
+        return (top[0] if len(top) and gain[order[0]] > 0 else None), top
 
 
 BASE_POLICIES = {"greedy": RankedGreedy}
@@ -117,8 +120,8 @@ class RolloutPlanner:
 
     def options(self, state: SwarmState) -> list[Action]:
         """The base policy's choice first, then its top-K, then the no-op (each once)."""
-        options = [self.base.act(state), *self.base.rank(state, self.candidates), None]
-        return list(dict.fromkeys(options))
+        own, top = self.base.ranked(state, self.candidates)
+        return list(dict.fromkeys([own, *top, None]))
 
     def history(self, t: int) -> list[int]:
         """f_0..f_t as observed; a step never observed (a missed graph) repeats the one before."""
