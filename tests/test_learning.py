@@ -21,6 +21,7 @@ from aus_policy.distill import (
     distillation_loss,
     load_episode,
     shortlist_recall,
+    support_nll,
 )
 from aus_policy.episode_log import play_episode
 from aus_policy.ppo import (
@@ -383,6 +384,52 @@ def test_distillation_teaches_the_shortlist_where_the_teacher_acts(student_episo
     with torch.no_grad():
         after = distillation_loss(student, code, student_episodes, DistillConfig())[1]
     assert after["node_ce"] < before["node_ce"], (before, after)
+
+
+def test_support_nll_by_hand():
+    # state 0: candidates with p = 0.5, 0.3, 0.2, the last two in the support; state 1: no member
+    log_probs = torch.tensor([0.5, 0.3, 0.2, 0.9, 0.1]).log().requires_grad_()
+    group, member = torch.tensor([0, 0, 0, 1, 1]), torch.tensor([False, True, True, False, False])
+    nll = support_nll(log_probs, group, member, 2)
+    assert nll.item() == pytest.approx(-np.log(0.5))  # averaged over state 0 only
+    nll.backward()
+    assert log_probs.grad[[0, 3, 4]].abs().sum() == 0 and (log_probs.grad[1:3] < 0).all()
+    # a member the student rules out (log p = -inf) adds nothing and keeps the gradient finite
+    log_probs = torch.tensor([0.0, -torch.inf, -1.0], requires_grad=True)
+    nll = support_nll(log_probs, torch.tensor([0, 0, 1]), torch.tensor([True, True, False]), 2)
+    nll.backward()
+    assert nll.item() == pytest.approx(0.0) and torch.isfinite(log_probs.grad).all()
+
+
+def test_support_target_is_the_cross_entropy_of_a_one_hot_teacher(student_episodes):
+    one_hot = [dataclasses.replace(e, teacher_probs=[np.eye(len(p), dtype=np.float32)[int(np.argmax(p))] for p in e.teacher_probs])
+               for e in student_episodes]  # fmt: skip
+    student, code = make_agent("student", seed=3), TeacherCode(K * 16, hidden=16)
+    with torch.no_grad():
+        kl = distillation_loss(student, code, one_hot, DistillConfig())[1]
+        support = distillation_loss(student, code, one_hot, DistillConfig(kd_target="support"))[1]
+    assert support["kl"] == pytest.approx(kl["kl"], rel=1e-4)  # KL to a point mass is its -log p
+    assert support["node_ce"] > 0
+
+
+def test_support_target_moves_mass_onto_the_teachers_best_actions(student_episodes):
+    """A teacher uniform over several actions: the support target raises the student's mass on
+    them without asking for it to be spread evenly."""
+    student, code = make_agent("student", seed=3), TeacherCode(K * 16, hidden=16)
+    config = DistillConfig(kd_target="support")
+    optimizer = torch.optim.AdamW([*student.parameters(), *code.parameters()], lr=3e-3)
+    with torch.no_grad():
+        before = distillation_loss(student, code, student_episodes, config)[1]
+    for _ in range(15):
+        loss, _ = distillation_loss(student, code, student_episodes, config)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        after = distillation_loss(student, code, student_episodes, config)[1]
+    assert after["kl"] < before["kl"] and after["node_ce"] < before["node_ce"], (before, after)
+    with pytest.raises(ValueError, match="kd_target must be one of"):
+        DistillConfig(kd_target="argmax")
 
 
 def test_shortlist_recall_by_hand():

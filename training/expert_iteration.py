@@ -37,6 +37,7 @@ from cli import EXIT_INTERRUPTED, MIN_NODES, CsvLog, check_no_bags, create_outpu
 
 from aus_policy.agent import load_agent
 from aus_policy.checkpoint import CheckpointError, load_checkpoint
+from aus_policy.distill import KD_TARGETS
 from aus_policy.expert import labelled_episode
 from aus_policy.ppo import sample_specs
 from aus_policy.registry import make_policy
@@ -53,6 +54,7 @@ class Args:
     candidates: int = field(default=DEFAULT_CANDIDATES, metadata={"help": "the planner's K: Greedy's top actions scored per step"})
     samples: int = field(default=0, metadata={"help": "the planner's sampled future failures per decision (0: none)"})
     temperature: float = field(default=DEFAULT_TEMPERATURE, metadata={"help": "0: the bags' distribution is uniform over the planner's best candidates (its choice and those tied with it); T > 0: a softmax over the candidates' R / T, the ties' mass on its choice"})
+    kd_target: str = field(default="support", metadata={"help": "the distillation's KD term (train_student.py --kd-target): support (-log of the student's mass on the planner's best candidates) or distribution (KL to the bags' distribution)"})
     nodes: int = field(default=185, metadata={"help": "swarm size"})
     epochs: int = field(default=16, metadata={"help": "distillation epochs of round 0"})
     dagger_epochs: int = field(default=8, metadata={"help": "distillation epochs of each DAgger round"})
@@ -70,6 +72,8 @@ class Args:
         require_at_least(self, 0, "dagger_rounds", "dagger_episodes", "dagger_epochs", "samples", "validation_seeds")
         require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
         require_positive(self, "learning_rate")
+        if self.kd_target not in KD_TARGETS:
+            raise ValueError(f"--kd-target must be one of {', '.join(KD_TARGETS)}, got {self.kd_target!r}")
         if self.temperature < 0:
             raise ValueError(f"--temperature must be at least 0 (0: the planner's best candidates), got {self.temperature}")
         for option, path, kind in (("--encoder", self.encoder, None), ("--init", self.init, "student")):
@@ -119,7 +123,7 @@ def distil(args: Args, bags: Path, out: Path, epochs: int, learning_rate: float,
     """train_student.py on every bag so far; the validation R of its best.ckpt."""
     argv = ["--bags", str(bags), "--out", str(out), "--epochs", str(epochs), "--batch-episodes", str(args.batch_episodes),
             "--learning-rate", str(learning_rate), "--validation-seeds", str(args.validation_seeds), "--validate-every", "2",
-            "--nodes", str(args.nodes), "--seed", str(args.seed), "--threads", str(args.threads)]  # fmt: skip
+            "--nodes", str(args.nodes), "--seed", str(args.seed), "--threads", str(args.threads), "--kd-target", args.kd_target]  # fmt: skip
     train_student.main(argv + (["--init", str(init)] if init else []))
     return float(load_checkpoint(out / "best.ckpt").extra.get("validation_R", float("nan")))
 

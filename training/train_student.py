@@ -14,7 +14,7 @@ With --bags DIR the student distils from existing bags only (no teacher needed).
 (lambda_KD = 0) sets the loss weights unless --lambda-kd / --lambda-pac are given.
 
 Writes to --out: best.ckpt, last.ckpt, progress.csv (per epoch: loss, KL, InfoNCE, the
-student's agreement with the teacher's most likely action, validation R, wall time),
+student's agreement with (one of) the teacher's most likely actions, validation R, wall time),
 tb/ (TensorBoard) and bags/ (the teacher episodes it trained on). Ctrl-C or SIGTERM: the
 epoch in progress finishes, the same files are written, exit status 130.
 """
@@ -32,7 +32,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, parameter_count, save_agent
 from aus_policy.checkpoint import CheckpointError
-from aus_policy.distill import DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
+from aus_policy.distill import KD_TARGETS, DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
 from aus_policy.evaluate import time_left
 from aus_policy.ppo import ROLLOUT_BATCH, PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
 from cli import CsvLog, GracefulStop, check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_positive, run_script, start_run, validated
@@ -51,6 +51,7 @@ class Args:
     init: str = field(default="", metadata={"help": "start from this student checkpoint of the same --method (DAgger rounds; --agent is then the checkpoint's)"})
     lambda_kd: float | None = field(default=None, metadata={"help": "KL weight (default: from --method)"})
     lambda_pac: float | None = field(default=None, metadata={"help": "InfoNCE weight (default: from --method)"})
+    kd_target: str = field(default="distribution", metadata={"help": "the KD term: distribution (KL to the teacher's distribution) or support (-log of the student's mass on the actions the teacher gives any probability: for a planner uniform over its tied best actions)"})
     seed: int = field(default=1, metadata={"help": "seeds torch, the episode draws and the batches"})
     nodes: int = field(default=185, metadata={"help": "swarm size of the teacher's episodes"})
     buffer_episodes: int = field(default=64, metadata={"help": "episodes in the buffer"})
@@ -67,6 +68,8 @@ class Args:
     def __post_init__(self):
         if self.agent not in STUDENT_AGENTS:
             raise ValueError(f"--agent must be one of {', '.join(STUDENT_AGENTS)}, got {self.agent!r}")
+        if self.kd_target not in KD_TARGETS:
+            raise ValueError(f"--kd-target must be one of {', '.join(KD_TARGETS)}, got {self.kd_target!r}")
         if self.method not in LOSS_WEIGHTS:
             raise ValueError(f"--method must be one of {', '.join(LOSS_WEIGHTS)}, got {self.method!r}")
         require_at_least(self, 1, "nodes", "buffer_episodes", "epochs", "batch_episodes", "threads")
@@ -94,7 +97,7 @@ def main(argv=None) -> None:
     bags_dir, played = Path(args.out) / "bags", 0
     default_kd, default_pac = LOSS_WEIGHTS[args.method]
     loss_config = DistillConfig(args.lambda_kd if args.lambda_kd is not None else default_kd,
-                                args.lambda_pac if args.lambda_pac is not None else default_pac)  # fmt: skip
+                                args.lambda_pac if args.lambda_pac is not None else default_pac, kd_target=args.kd_target)  # fmt: skip
 
     if not args.bags:
         check_no_bags(bags_dir)

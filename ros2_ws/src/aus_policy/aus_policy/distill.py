@@ -8,6 +8,11 @@ is lambda_KD KL(pi_T || pi_S) + lambda_PaC InfoNCE(c_S, c_T) on a batch of episo
 the shortlist head, lambda_KD also weighs its node scorer's cross-entropy against the
 teacher's probability of acting on each node).
 
+With `kd_target="support"` the KD term is instead the set likelihood
+-log sum_{a: p_T(a) > 0} pi_S(a) (and the node scorer's -log of its mass on the teacher's
+nodes): for a planner whose distribution is uniform over tied best actions, the student may
+put its mass on any of them rather than spread it evenly.
+
 [R] choices:
 - The trajectory codes are the GRUs' last hidden states. c_S comes from the student's own
   GRU (the one it acts with); c_T from a GRU of the same size over the teacher's z_t,
@@ -108,11 +113,19 @@ class TeacherCode(nn.Module):
         return self.gru(codes)[1][0]
 
 
+KD_TARGETS = ("distribution", "support")
+
+
 @dataclass(frozen=True)
 class DistillConfig:
     lambda_kd: float = 1.0
     lambda_pac: float = 0.5  # lambda_KD = 2 lambda_PaC, the paper's best
     temperature: float = 0.1
+    kd_target: str = "distribution"  # KL to p_T, or "support": the set likelihood of p_T's support
+
+    def __post_init__(self) -> None:
+        if self.kd_target not in KD_TARGETS:
+            raise ValueError(f"kd_target must be one of {', '.join(KD_TARGETS)}, got {self.kd_target!r}")
 
 
 class Rollout(NamedTuple):
@@ -146,23 +159,46 @@ def distillation_loss(student: Agent, teacher_code: TeacherCode, episodes: list[
     probs = [e.teacher_probs[t] for t in range(steps) for e in episodes]  # the same step-major order
     p_noop = torch.tensor([p[0] for p in probs])
     p_pairs = torch.from_numpy(np.concatenate([p[1:] for p in probs]))
-    kl_terms = p_noop * (p_noop.clamp(min=1e-12).log() - log_probs.noop)
-    pair_terms = p_pairs * (p_pairs.clamp(min=1e-12).log() - log_probs.pairs)
-    kl = (kl_terms.sum() + pair_terms.sum()) / len(probs)
+    if config.kd_target == "support":
+        states = torch.arange(len(probs))
+        kd = support_nll(torch.cat([log_probs.noop, log_probs.pairs]), torch.cat([states, log_probs.pair_graph]),
+                         torch.cat([p_noop > 0, p_pairs > 0]), len(probs))  # fmt: skip
+    else:
+        kl_terms = p_noop * (p_noop.clamp(min=1e-12).log() - log_probs.noop)
+        pair_terms = p_pairs * (p_pairs.clamp(min=1e-12).log() - log_probs.pairs)
+        kd = (kl_terms.sum() + pair_terms.sum()) / len(probs)
     node_ce, recall = torch.zeros(()), float("nan")
     if shortlist is not None:  # the node scorer learns where the teacher acts: sum_v p_T(v) (-log p(v))
         node_log_probs, node_of_pair = shortlist
         p_nodes = torch.zeros(len(node_log_probs)).index_add_(0, node_of_pair, p_pairs)
-        node_ce = -(p_nodes * node_log_probs).sum() / len(probs)
+        if config.kd_target == "support":  # over the states where the teacher may act on a node
+            node_graph = torch.zeros(len(node_log_probs), dtype=torch.long).scatter_(0, node_of_pair, log_probs.pair_graph)
+            node_ce = support_nll(node_log_probs, node_graph, p_nodes > 0, len(probs))
+        else:
+            node_ce = -(p_nodes * node_log_probs).sum() / len(probs)
         recall = shortlist_recall(node_log_probs.detach().numpy(), node_of_pair.numpy(), log_probs, probs, student.config.shortlist)
 
     c_teacher = teacher_code(torch.from_numpy(np.stack([e.teacher_codes for e in episodes])))
     similarity = F.normalize(c_student, dim=1) @ F.normalize(c_teacher, dim=1).T / config.temperature
     info_nce = F.cross_entropy(similarity, torch.arange(len(episodes)))
-    loss = config.lambda_kd * (kl + node_ce) + config.lambda_pac * info_nce
-    agreement = float((log_probs.mode() == torch.from_numpy(np.array([int(np.argmax(p)) for p in probs]))).float().mean())
-    stats = {"loss": loss.item(), "kl": kl.item(), "node_ce": node_ce.item(), "info_nce": info_nce.item(), "agreement": agreement}
+    loss = config.lambda_kd * (kd + node_ce) + config.lambda_pac * info_nce
+    mode = log_probs.mode().numpy()
+    agreement = float(np.mean([p[m] >= p.max() for p, m in zip(probs, mode)]))
+    stats = {"loss": loss.item(), "kl": kd.item(), "node_ce": node_ce.item(), "info_nce": info_nce.item(), "agreement": agreement}
     return loss, {**stats, "shortlist_recall": recall}
+
+
+def support_nll(log_probs: torch.Tensor, group: torch.Tensor, member: torch.Tensor, n_groups: int) -> torch.Tensor:
+    """-log of the probability mass on the member candidates of each group (a state),
+    averaged over the groups with at least one member. `log_probs`, `group` and `member` are
+    per candidate."""
+    masked = torch.where(member, log_probs, torch.full_like(log_probs, -torch.inf))
+    top = torch.full((n_groups,), -torch.inf).scatter_reduce(0, group, masked, reduce="amax").detach()
+    has_member = torch.isfinite(top)
+    top = torch.where(has_member, top, torch.zeros_like(top))
+    mass = torch.zeros(n_groups).index_add(0, group, torch.where(member, (log_probs - top[group]).exp(), torch.zeros_like(log_probs)))
+    nll = -(mass.clamp(min=1e-30).log() + top)
+    return nll[has_member].sum() / max(int(has_member.sum()), 1)
 
 
 def shortlist_recall(node_log_probs: np.ndarray, node_of_pair: np.ndarray, log_probs: ActionLogProbs, probs: list[np.ndarray], k: int) -> float:
