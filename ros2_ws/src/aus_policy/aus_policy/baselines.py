@@ -7,18 +7,25 @@ Actions are chosen among the feasible pairs (`state.feasible()`), so a policy ne
 infeasible action. "The best pair by a key" has one tie rule: the lowest (v, u), which is the
 order `feasible_pairs()` returns (`best_pair` over listed pairs; MDN and RN pick theirs from
 the factored set without listing the pairs, which run to millions at 10,000 nodes).
+
+With an action budget B (SPEC 2.7) each answers an ordered list (`act_list`): SR none, RN,
+MDN and KCOM their own rule re-applied to the state the earlier choices leave (the
+`OnlinePolicy` default), and Greedy-B sequential Greedy, re-previewing after each virtual
+choice only the pairs it can change (`lookahead_after`).
 """
 
 from __future__ import annotations
 
 import zlib
+from typing import NamedTuple
 
 import numpy as np
 
 from aus_sim import metrics
-from aus_sim.episode import Action, EpisodeSpec
+from aus_sim.budget import check_budget
+from aus_sim.episode import Action, Actions, EpisodeSpec
 from aus_sim.model import DI, EDGE_TYPES, IT, SD, TS, NodeType
-from aus_sim.swarm import SwarmState
+from aus_sim.swarm import STANDBY, SwarmState
 
 from .policy import OnlinePolicy
 
@@ -40,13 +47,63 @@ def best_pair(pv: np.ndarray, pu: np.ndarray, *keys: np.ndarray) -> Action:
     return int(pv[k]), int(pu[k])
 
 
-def lookahead(state: SwarmState) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Every feasible action with Greedy's key: (pv, pu, gain in f, links restored).
+class Lookahead(NamedTuple):
+    """Every feasible action (sorted by (v, u)) with Greedy's key: gain in f, links restored."""
 
-    One vectorised `state.previews_of` over all feasible pairs.
-    """
+    pv: np.ndarray
+    pu: np.ndarray
+    gain: np.ndarray
+    links: np.ndarray
+
+
+def lookahead(state: SwarmState) -> Lookahead:
+    """Every feasible action with Greedy's key: one vectorised `state.previews_of` over all feasible pairs."""
     p = state.previews_of(*state.feasible_pairs())
-    return p.v, p.u, p.gain, p.links
+    return Lookahead(p.v, p.u, p.gain, p.links)
+
+
+def lookahead_after(state: SwarmState, action: tuple[int, int], before: Lookahead, loops_before: np.ndarray) -> Lookahead:
+    """Apply `action` to `state` (a policy's virtual copy) and return the new `lookahead(state)`,
+    re-previewing only the pairs the action can change; `before` is the lookahead of the state
+    before it and `loops_before` its `loops()`. Equal to a full `lookahead` (tested).
+
+    Why the others keep their preview: the action (v*, u*) only adds live links u*-p at its
+    peers p, so only u* and those peers lose spare capacity, only u* becomes a holder of new
+    links, only v* loses orphaned links, and only the targets J* on the new loops change L.
+    A pair (v, u) previews the loops through u closed by its new links u-p: 4-cycles whose
+    nodes are u, its peers p and their live neighbours. Such a cycle changes only if it holds
+    u*, and its capped gain only if it holds a target of J*; every input above (spare, holders,
+    feedback ends, shares) sits at u* or at its neighbours. So with Z the closed live
+    neighbourhood of {u*} and J*, (v, u) is re-previewed if v = v*, u is in Z or one of v's
+    orphaned links has its peer in Z. Feasibility only shrinks (capacity is consumed, links
+    are only added), so the new feasible pairs are the old ones minus the re-previewed pairs
+    that restore no link; a standby u* that held links (not in generated swarms) could add
+    orphaned links, and then everything is previewed again.
+    """
+    v_star, u_star = action
+    was_standby = state.state[u_star] == STANDBY
+    if not state.apply(v_star, u_star).applied:
+        raise ValueError(f"lookahead_after: {action} is not feasible in this state")
+    _, orphan_v, orphan_peer, _, _ = state.orphans()
+    if was_standby and np.any(orphan_peer == u_star):
+        return lookahead(state)
+    seeds = np.zeros(state.n_nodes, bool)
+    seeds[u_star] = True
+    seeds[state.members[NodeType.T][state.loops() != loops_before]] = True
+    live = state.live()
+    near = live & (seeds[state.src] | seeds[state.dst])
+    zone = seeds.copy()
+    zone[state.src[near]] = zone[state.dst[near]] = True
+    touched_v = np.zeros(state.n_nodes, bool)
+    touched_v[orphan_v[zone[orphan_peer]]] = True
+    touched_v[v_star] = True
+    again = np.flatnonzero(touched_v[before.pv] | zone[before.pu])
+    p = state.previews_of(before.pv[again], before.pu[again])
+    gain, links = before.gain.copy(), before.links.copy()
+    gain[again], links[again] = p.gain, p.links
+    keep = np.ones(len(before.pv), bool)
+    keep[again] = p.links > 0
+    return Lookahead(before.pv[keep], before.pu[keep], gain[keep], links[keep])
 
 
 def episode_rng(seed: int, spec: EpisodeSpec, stream: str) -> np.random.Generator:
@@ -85,10 +142,12 @@ class SelfResistance(OnlinePolicy):
         return None
 
 
-class RandomReconnection:
+class RandomReconnection(OnlinePolicy):
     """RN: a uniformly random feasible action; a no-op only when nothing is feasible.
 
-    The generator is reseeded in `reset` from (seed, episode seed, scenario, damage).
+    The generator is reseeded in `reset` from (seed, episode seed, scenario, damage). With a
+    budget B: B draws, each among the actions feasible after the earlier ones (one draw
+    per action, so B = 1 draws exactly as a single action does).
     """
 
     name = "rn"
@@ -131,6 +190,11 @@ class Greedy(OnlinePolicy):
     feasible pairs) and the largest gain in f wins; ties go to the most links restored, then to the
     lowest (v, u). No-op when no action gains (gain <= 0). Its cost grows with the number
     of feasible actions: about 4 ms a decision under MA-50 at 185 nodes.
+
+    Greedy-B (`act_list`): sequential Greedy, the best action applied to a virtual copy, then
+    the best on the state it leaves, up to B or the first no-op; the same actions as
+    re-previewing everything after each choice, but only the pairs a choice can change are
+    previewed again (`lookahead_after`).
     """
 
     name = "greedy"
@@ -139,12 +203,29 @@ class Greedy(OnlinePolicy):
         self.seed = seed
 
     def act(self, state: SwarmState) -> Action:
-        pv, pu, gain, links = lookahead(state)
-        gains = gain > 0
-        return best_pair(pv[gains], pu[gains], gain[gains], links[gains])
+        return self.choose(lookahead(state))
+
+    @staticmethod
+    def choose(looked: Lookahead) -> Action:
+        """Greedy's rule over a lookahead: the largest gain > 0, then the most links, then the lowest (v, u)."""
+        gains = looked.gain > 0
+        return best_pair(looked.pv[gains], looked.pu[gains], looked.gain[gains], looked.links[gains])
+
+    def act_list(self, state: SwarmState, budget: int) -> Actions:
+        budget = check_budget(budget)
+        looked = lookahead(state)
+        loops, virtual, chosen = state.loops(), None, []
+        while (choice := self.choose(looked)) is not None:
+            chosen.append(choice)
+            if len(chosen) == budget:
+                break
+            virtual = state.copy() if virtual is None else virtual
+            looked = lookahead_after(virtual, choice, looked, loops)
+            loops = virtual.loops()
+        return chosen
 
 
-class KillChainOptimisation:
+class KillChainOptimisation(OnlinePolicy):
     """KCOM: restore the most broken S-D-I-T operation loops first, phase by phase.
 
     - Priority of a node = the operation loops T->S->D->I->T it lay on before the attack

@@ -5,13 +5,19 @@ states, capacities, typed links and target shares; everything a graph snapshot c
 and returns an action: (failed node v, acting node u) or None for a no-op. It must not
 modify the state. `reset` is called at the start of each episode with its `EpisodeSpec`;
 only offline planners (GA) may use the spec's attack, online policies ignore it.
+
+With an action budget B (SPEC 2.7) a policy answers an ordered list of up to B actions:
+`choose_actions(policy, state, budget)` calls the policy's own `act_list(state, budget)`
+if it has one, and otherwise re-observes after each choice (`sequential_actions`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
-from aus_sim.episode import Action, EpisodeSpec
+from aus_sim.budget import check_budget
+from aus_sim.episode import Action, Actions, EpisodeSpec
 from aus_sim.swarm import SwarmState
 
 
@@ -24,6 +30,35 @@ class Policy(Protocol):
     def act(self, state: SwarmState) -> Action: ...
 
 
+def sequential_actions(act: Callable[[SwarmState], Action], state: SwarmState, budget: int) -> Actions:
+    """Up to `budget` actions by re-observing ("naive sequential"): `act` on the state, the
+    choice applied to a copy, `act` again on the copy; stops at the first no-op (or at a
+    choice the copy rejects, which would only repeat). `state` itself is never changed;
+    B = 1 calls `act(state)` once, exactly as a single-action step does."""
+    budget = check_budget(budget)
+    chosen: Actions = []
+    virtual = state
+    while len(chosen) < budget:
+        action = act(virtual)
+        if action is None:
+            break
+        chosen.append(action)
+        if len(chosen) == budget:
+            break
+        if virtual is state:
+            virtual = state.copy()
+        if not virtual.apply(*action).applied:
+            break
+    return chosen
+
+
+def choose_actions(policy: Policy, state: SwarmState, budget: int) -> Actions:
+    """The ordered actions `policy` sends in one step with budget B: its own `act_list` if
+    it has one, else `sequential_actions` over its `act`."""
+    own = getattr(policy, "act_list", None)
+    return own(state, budget) if own is not None else sequential_actions(policy.act, state, budget)
+
+
 class OnlinePolicy:
     """Base for policies that need nothing from the episode spec."""
 
@@ -34,3 +69,7 @@ class OnlinePolicy:
 
     def act(self, state: SwarmState) -> Action:
         raise NotImplementedError
+
+    def act_list(self, state: SwarmState, budget: int) -> Actions:
+        """Up to `budget` actions; by default `sequential_actions` (re-observing after each)."""
+        return sequential_actions(self.act, state, budget)

@@ -1,7 +1,12 @@
 """One recovery episode: attack schedule, step order, performance trace, result.
 
-Order within a step (SPEC 2.5): apply the action, then that step's removals, then record
-f_t. The simulator node, the Gymnasium environment and `aus-eval` all run this class.
+Order within a step (SPEC 2.5, 2.7): apply the step's actions in order, each checked
+against the state the previous ones left, then that step's removals, then record f_t.
+A step takes one action ((v, u) or None, the paper's setting) or a Python list of up to
+`EpisodeSpec.budget` actions (None entries in a list are skipped). An infeasible action is
+rejected with its reason and counted, and the rest still apply; actions beyond the budget
+are rejected ("over budget") and counted, never applied. The simulator node, the Gymnasium
+environment and `aus-eval` all run this class.
 """
 
 from __future__ import annotations
@@ -11,11 +16,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import metrics
+from .budget import check_budget
 from .attacks import DEFAULT_HORIZON, Attack, plan_attack
 from .swarm import Outcome, SwarmState
 from .topology import Topology
 
 Action = tuple[int, int] | None  # (failed node v, acting node u) or None for a no-op
+Actions = list[Action]  # the ordered actions of one step, at most the episode's budget
 
 
 @dataclass(frozen=True)
@@ -27,6 +34,7 @@ class EpisodeSpec:
     damage: float
     seed: int
     horizon: int = DEFAULT_HORIZON
+    budget: int = 1  # B, actions per step (SPEC 2.7); 1 is the paper's setting
 
     def attack(self) -> Attack:
         return plan_attack(self.topology, self.scenario, self.damage, self.seed)
@@ -36,9 +44,16 @@ class EpisodeSpec:
 class StepReport:
     t: int
     f: int
-    outcome: Outcome | None  # None for a no-op
+    outcomes: tuple[Outcome, ...]  # one per action sent, in order (empty for a no-op)
     removed: np.ndarray
     done: bool
+
+    @property
+    def outcome(self) -> Outcome | None:
+        """The outcome of a step that sent at most one action (None: a no-op)."""
+        if len(self.outcomes) > 1:
+            raise ValueError(f"step {self.t} sent {len(self.outcomes)} actions: read StepReport.outcomes")
+        return self.outcomes[0] if self.outcomes else None
 
 
 @dataclass
@@ -50,10 +65,15 @@ class EpisodeCounts:
 
     MAX_REASONS = 20
 
-    def count(self, outcome: Outcome | None) -> None:
-        if outcome is None:
+    def count_step(self, outcomes: tuple[Outcome, ...]) -> None:
+        """Count one step's outcomes; a step that sent no action is a no-op."""
+        if not outcomes:
             self.noops += 1
-        elif outcome.applied:
+        for outcome in outcomes:
+            self.count(outcome)
+
+    def count(self, outcome: Outcome) -> None:
+        if outcome.applied:
             self.applied += 1
         else:
             self.rejected += 1
@@ -65,6 +85,7 @@ class Episode:
     def __init__(self, spec: EpisodeSpec):
         if spec.horizon < 1:
             raise ValueError(f"horizon must be at least 1 step, got {spec.horizon}")
+        check_budget(spec.budget)
         self.spec = spec
         self.attack = spec.attack()
         self.state = SwarmState(spec.topology)
@@ -90,17 +111,35 @@ class Episode:
         first = self.attack.first_step
         return first if first is not None and first <= self.t else None
 
-    def step(self, action: Action) -> StepReport:
+    def step(self, actions: Action | Actions) -> StepReport:
+        """One step: `actions` (one action, or a list of up to the budget), then the removals."""
         if self.done:
             raise RuntimeError(f"episode is over (horizon {self.spec.horizon}); start a new one")
         self.state.t += 1
-        outcome = None if action is None else self.state.apply(*action)
-        self.counts.count(outcome)
+        outcomes = self._apply_all(actions if isinstance(actions, list) else [actions])
+        self.counts.count_step(outcomes)
         removed = self.attack.removed_at(self.state.t)
         self.state.fail(removed)
         self.trace.append(self.state.performance())
         self.raw_trace.append(self.state.raw_performance())
-        return StepReport(self.state.t, self.trace[-1], outcome, removed, self.done)
+        return StepReport(self.state.t, self.trace[-1], outcomes, removed, self.done)
+
+    def _apply_all(self, actions: Actions) -> tuple[Outcome, ...]:
+        """Apply the actions in order (None entries skipped), the ones beyond the budget rejected."""
+        sent = [action for action in actions if action is not None]
+        budget = self.spec.budget
+        outcomes = [self._apply(action) for action in sent[:budget]]
+        for k in range(budget, len(sent)):
+            outcomes.append(Outcome(applied=False, reason=f"over budget: action {k + 1} of {len(sent)} in one step, the budget is {budget} per step"))
+        return tuple(outcomes)
+
+    def _apply(self, action) -> Outcome:
+        """`SwarmState.apply` of one (v, u); a malformed action is rejected, not raised."""
+        try:
+            v, u = action
+        except (TypeError, ValueError):
+            return Outcome(applied=False, reason=f"an action is a pair (v, u) or None, got {action!r}")
+        return self.state.apply(v, u)
 
     def resilience_so_far(self) -> float:
         """r_t (SPEC 2.4)."""
