@@ -20,7 +20,7 @@ from aus_sim.topology_io import save
 AUS_EVAL = Path(sys.executable).with_name("aus-eval")
 TINY = ["--policies", "sr,rn", "--scenarios", "MA", "--damage", "0.5", "--seeds", "2", "--nodes", "60"]
 REQUIRED_COLUMNS = (
-    "policy,scenario,damage,seed,R,R_auc,f0,fmin,restored,t_restored,steps,applied,rejected,noops,act_ms,plan_s,error"
+    "policy,scenario,damage,seed,budget,R,R_auc,f0,fmin,restored,t_restored,steps,applied,rejected,noops,act_ms,plan_s,error"
 ).split(",")
 
 
@@ -359,7 +359,7 @@ def _another_horizon(run: Path, tmp_path: Path) -> str:
         (lambda run, tmp: ["--merge", run, "--out", run], "would replace its results"),
         (lambda run, tmp: ["--merge", str(tmp / "nowhere")], "cannot read"),
         (lambda run, tmp: ["--merge", run, "--reference", "greedy"], "is not one of the policies (sr, rn)"),
-        (lambda run, tmp: ["--merge", _truncate_results(Path(run), tmp)], "results.csv line 5: expected 17 fields"),
+        (lambda run, tmp: ["--merge", _truncate_results(Path(run), tmp)], "results.csv line 5: expected 18 fields"),
         (lambda run, tmp: ["--merge", _only_headers(Path(run), tmp)], "hold no episodes"),
         (lambda run, tmp: ["--merge", _lose_a_trace_point(Path(run), tmp)], "50 points for rn MA-50 seed 1000001, which ran 50 steps"),
     ],

@@ -1,8 +1,9 @@
 """`aus-eval`: run recovery policies over scenarios x damage ratios x seeds, without ROS.
 
 One episode (`run_episode`) is one topology (`generate(nodes, seed)` or a `--topology`
-file), one seeded attack, and one policy deciding every step; episodes run in parallel
-processes. Outputs in `--out`:
+file), one seeded attack, and one policy deciding every step (up to `--budget` actions per
+step, SPEC 2.7: B resolved for the swarm's size, `auto` = ceil(N / 185)); episodes run in
+parallel processes. Outputs in `--out`:
 
 - results.csv: one row per episode (R, R_auc, restoration, action counts, timing, error),
   in grid order (policy as given, then scenario, damage, seed) whatever the worker count;
@@ -40,6 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from aus_sim import metrics
+from aus_sim.budget import AUTO, parse_budget, resolve_budget
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP, SCENARIOS, validate_scenario
 from aus_sim.episode import DEFAULT_HORIZON, Episode, EpisodeSpec
 from aus_sim.swarm import SwarmState
@@ -48,12 +50,13 @@ from aus_sim.topology import DEMO_NODES, Topology, generate
 from aus_sim.topology_io import TopologyError, load
 from aus_sim.cli import EXIT_INTERRUPTED, int_at_least
 
+from .policy import choose_actions
 from .registry import POLICY_NAMES, make_policy
 
 PROG = "aus-eval"
 KEY_COLUMNS = ("policy", "scenario", "damage", "seed")
 COLUMNS = (
-    *KEY_COLUMNS,
+    *KEY_COLUMNS, "budget",
     "R", "R_auc", "f0", "fmin", "restored", "t_restored",
     "steps", "applied", "rejected", "noops",
     "act_ms", "plan_s",
@@ -76,6 +79,7 @@ class Job:
     topology: Topology | None = None  # a user swarm (--topology); None: generate(nodes, seed)
     options: dict = field(default_factory=dict)  # make_policy options
     label: str = ""  # the name in the outputs (default: policy)
+    budget: int = 1  # B, actions per step (resolved for the swarm's size)
 
     @property
     def key(self) -> tuple:
@@ -101,7 +105,7 @@ def run_episode(job: Job) -> dict:
     Never raises: an exception from the policy (or anything else) is recorded in the
     row's "error" column, with the counts and trace up to the failing step.
     """
-    row = {"policy": job.label or job.policy, "scenario": job.scenario, "damage": job.damage, "seed": job.seed, "error": "", "trace": []}
+    row = {"policy": job.label or job.policy, "scenario": job.scenario, "damage": job.damage, "seed": job.seed, "budget": job.budget, "error": "", "trace": []}
     try:
         _play(job, row)
     except Exception as exc:  # one failing episode must not lose the others
@@ -112,7 +116,7 @@ def run_episode(job: Job) -> dict:
 def _play(job: Job, row: dict) -> None:
     policy = make_policy(job.policy, seed=job.seed, **job.options)
     topology = job.topology if job.topology is not None else generate(job.nodes, job.seed)
-    spec = EpisodeSpec(topology, job.scenario, job.damage, job.seed, job.horizon)
+    spec = EpisodeSpec(topology, job.scenario, job.damage, job.seed, job.horizon, job.budget)
     episode = Episode(spec)
     policy.reset(spec)
     row["plan_s"] = round(float(getattr(policy, "planning_seconds", 0.0)), 4)
@@ -120,9 +124,9 @@ def _play(job: Job, row: dict) -> None:
     try:
         while not episode.done:
             start = time.perf_counter()
-            action = policy.act(episode.state)
+            actions = choose_actions(policy, episode.state, job.budget)
             decision_ms.append(1000.0 * (time.perf_counter() - start))
-            episode.step(action)
+            episode.step(actions)
     finally:
         counts = episode.counts
         row.update(steps=episode.t, applied=counts.applied, rejected=counts.rejected, noops=counts.noops)
@@ -292,7 +296,7 @@ def _flag(text: str) -> bool:
 
 
 _PARSERS = {  # results.csv column -> its type in run_episode's rows ("" stays "": a failed episode)
-    "damage": float, "seed": int, "R": float, "R_auc": float, "f0": float, "fmin": float, "restored": _flag,
+    "damage": float, "seed": int, "budget": int, "R": float, "R_auc": float, "f0": float, "fmin": float, "restored": _flag,
     "t_restored": int, "steps": int, "applied": int, "rejected": int, "noops": int, "act_ms": float, "plan_s": float,
 }  # fmt: skip
 
@@ -310,16 +314,20 @@ def _typed(path: Path, line: int, record: dict, columns: Sequence[str]) -> dict:
     return row
 
 
+_DEFAULTS = {"budget": "1"}  # columns that files of earlier versions lack, and their value there
+
+
 def _read_csv(path: Path, columns: Sequence[str]) -> Iterator[dict]:
     """Typed rows of an aus-eval CSV; UsageError naming the file and line of anything else."""
     try:
         with open(path, newline="") as f:
             reader = csv.DictReader(f)
-            missing = [c for c in columns if c not in (reader.fieldnames or [])]
+            missing = [c for c in columns if c not in (reader.fieldnames or []) and c not in _DEFAULTS]
             if missing:
                 raise UsageError(f"{path}: not an aus-eval file (no column {', '.join(missing)})")
+            absent = {c: _DEFAULTS[c] for c in columns if c not in (reader.fieldnames or [])}
             for record in reader:
-                yield _typed(path, reader.line_num, record, columns)
+                yield _typed(path, reader.line_num, {**record, **absent}, columns)
     except OSError as exc:
         raise UsageError(f"cannot read {path}: {exc.strerror or exc}") from None
 
@@ -552,7 +560,7 @@ def write_summary(path: Path, rows: list[dict], context: list[str], reference: s
         "R is bimodal (its factors switch at f_b), so compare the paired counts, not only the means.",
         "## The reference's mean R relative to each policy, per cell (R(reference) / R(policy) − 1, paired episodes)",
         _relative_table(pairing) if pairing else "No successful episodes.",
-        "## Decision time (median wall time of one `act` call, ms) and planning time (s)",
+        "## Decision time (median wall time of one step's decision, all its actions, ms) and planning time (s)",
         _timing_table(rows),
     ]
     path.write_text("\n\n".join(sections) + "\n")
@@ -649,10 +657,15 @@ def write_run(out: Path, rows: list[dict], context: list[str], reference: str | 
     return r_table, written
 
 
-def swarm_line(nodes: int, horizon: int, topology: str | None = None) -> str:
-    """The "swarm:" context line of summary.md, which --merge compares between runs."""
+def swarm_line(nodes: int, horizon: int, topology: str | None = None, budget: int = 1, given="1") -> str:
+    """The "swarm:" context line of summary.md, which --merge compares between runs (the
+    budget is named only when it is not the paper's one action per step, so B = 1 runs
+    merge with runs of earlier versions)."""
     swarm = f"topology file {topology} (seeds vary the attack only)" if topology else f"generated, {nodes} nodes, one realization per seed"
-    return f"swarm: {swarm}; horizon {horizon} steps; f_b = {metrics.BASELINE_RATIO:g} f_0"
+    line = f"swarm: {swarm}; horizon {horizon} steps; f_b = {metrics.BASELINE_RATIO:g} f_0"
+    if budget != 1:
+        line += f"; budget {budget} actions per step" + (f" ({AUTO}: ceil(N / 185))" if given == AUTO else "")
+    return line
 
 
 # ----- command line ---------------------------------------------------------------------
@@ -666,6 +679,13 @@ class _Parser(argparse.ArgumentParser):
 
 
 _positive_int = int_at_least(1)
+
+
+def _budget(text: str) -> int | str:
+    try:
+        return parse_budget(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _names(text: str) -> list[str]:
@@ -722,7 +742,10 @@ def build_parser() -> argparse.ArgumentParser:
     add("--topology", metavar="FILE",
         help="evaluate on this swarm instead of generated ones; the seeds then only vary the attack")
     add("--horizon", type=_positive_int, default=DEFAULT_HORIZON, metavar="T",
-        help=f"episode length in steps, one recovery action per step (default: {DEFAULT_HORIZON})")
+        help=f"episode length in steps (default: {DEFAULT_HORIZON})")
+    add("--budget", type=_budget, default=1, metavar="N|auto",
+        help="recovery actions per step, B (SPEC 2.7): a positive integer, or auto = ceil(N / 185) for the swarm's N nodes "
+        "(1 at the paper's 185); each policy answers an ordered list of up to B actions (default: 1, the paper's setting)")
     add("--ga-population", type=int, metavar="N", help="GA population size (default: the GA's own)")
     add("--ga-generations", type=int, metavar="N", help="GA generations (default: the GA's own)")
     add("--rollout-candidates", type=int, metavar="K", help="rollout: the base policy's top K actions scored each step (default: the planner's own)")
@@ -792,10 +815,21 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
         raise UsageError(f"cannot create --out {args.out}: {exc}") from None
     labels = policy_labels(args.policies)
     reference_label(args.reference, labels)
+    budget = run_budget(args, topology)
     return [
-        Job(split_label(policy)[1], scenario, damage, seed, args.horizon, args.nodes, topology, policy_options(split_label(policy)[1], args), labels[policy])
+        Job(split_label(policy)[1], scenario, damage, seed, args.horizon, args.nodes, topology, policy_options(split_label(policy)[1], args), labels[policy], budget)
         for policy, scenario, damage, seed in product(args.policies, args.scenarios, args.damage, seeds)
     ]
+
+
+def run_budget(args: argparse.Namespace, topology: Topology | None = None) -> int:
+    """B of the run: --budget resolved for the swarm's size (the --topology file's or --nodes)."""
+    return resolve_budget(args.budget, topology.n_nodes if topology is not None else args.nodes)
+
+
+def run_swarm_line(args: argparse.Namespace, jobs: Sequence[Job]) -> str:
+    """The "swarm:" line of a run of `jobs` (their budget, resolved by `plan_jobs`)."""
+    return swarm_line(args.nodes, args.horizon, args.topology, jobs[0].budget if jobs else 1, args.budget)
 
 
 def resume_from(out: Path, jobs: list[Job], swarm: str) -> tuple[list[dict], list[Job]]:
@@ -828,7 +862,7 @@ def reference_label(reference: str | None, labels: dict[str, str]) -> str | None
     raise UsageError(f"--reference {reference!r} is not one of the policies ({', '.join(dict.fromkeys(labels.values()))})")
 
 
-RUN_OPTIONS = ("policies", "scenarios", "damage", "seeds", "seed_start", "nodes", "topology", "horizon",
+RUN_OPTIONS = ("policies", "scenarios", "damage", "seeds", "seed_start", "nodes", "topology", "horizon", "budget",
                "ga_population", "ga_generations", "rollout_candidates", "rollout_samples", "rollout_depth", "workers", "resume")  # fmt: skip
 
 
@@ -851,16 +885,17 @@ def plan_merge(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tup
     return rows, context, reference
 
 
-def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict], planned: int, kept: int = 0) -> list[str]:
-    """The context lines on top of summary.md: `planned` episodes, of which `rows` ran
+def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict], planned_jobs: Sequence[Job], kept: int = 0) -> list[str]:
+    """The context lines on top of summary.md: the `planned_jobs` episodes, of which `rows` ran
     (fewer if interrupted), `kept` of them from the run --resume continued."""
+    planned = len(planned_jobs)
     first, last = args.seed_start, args.seed_start + args.seeds - 1
     failed = sum(1 for row in rows if row["error"])
     return [
         f"command: `{shlex.join([PROG, *argv])}`",
         f"seeds: {first}..{last} ({args.seeds} per cell; disjoint from the training seeds "
         f"{TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1})",
-        swarm_line(args.nodes, args.horizon, args.topology),
+        run_swarm_line(args, planned_jobs),
         f"episodes: {len(rows)}" + (f", {failed} failed (see the error column of results.csv)" if failed else "")
         + (f", {kept} of them kept from the interrupted run (--resume)" if kept else "")
         + (f"; **incomplete: interrupted (Ctrl-C) with {planned - len(rows)} of {planned} episodes not run** (--resume runs them)" if len(rows) < planned else ""),
@@ -880,7 +915,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             reference = reference_label(args.reference, policy_labels(args.policies))
             kept: list[dict] = []
             if args.resume:
-                kept, jobs = resume_from(args.out, planned, swarm_line(args.nodes, args.horizon, args.topology))
+                kept, jobs = resume_from(args.out, planned, run_swarm_line(args, planned))
                 print(f"{PROG}: resuming {args.out}: {len(kept)} of {len(planned)} episodes kept, {len(jobs)} to run", file=sys.stderr)
     except UsageError as exc:
         parser.error(str(exc))
@@ -895,7 +930,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows = sorted(kept + rows, key=lambda row: order[row_key(row)])
         if not rows:
             return EXIT_INTERRUPTED
-        context = describe_run(args, argv, rows, len(planned), len(kept))
+        context = describe_run(args, argv, rows, planned, len(kept))
     out = args.out
     r_table, written = write_run(out, rows, context, reference)
     print(f"wrote {out}/{written[0]} ({len(rows)} episodes), {', '.join(written[1:])}")

@@ -11,6 +11,14 @@ Actions: `Discrete(1 + N*N)`. 0 is the no-op and `1 + v*N + u` the pair (v, u).
 An infeasible action is rejected by the core, never applied: its reason is in
 `info["rejected"]` and it is counted in `info["counts"]`.
 
+With `budget` B > 1 (SPEC 2.7; an int or "auto" = ceil(N / 185)) one step takes an ordered
+list of up to B flat actions, `MultiDiscrete([1 + N*N] * B)` (0 entries are no-ops and are
+skipped; a single int is one action), applied in order by the core, each checked against
+the state the previous ones left. `action_masks()` is the mask of the current state, so of
+the first action only. `info["outcomes"]` lists every action's (applied, reason);
+`info["applied"]` is True when actions were sent and all applied, `info["rejected"]` the
+first rejection's reason (the same keys as with B = 1).
+
 Reward: (f_t - f_{t-1}) / f_0 + shaping_weight * r_t, r_t the resilience so far. The
 default weight 1/50 makes the shaping sum to at most 1 over the default horizon, the
 scale of the base return (which sums to (f_te - f_0) / f_0).
@@ -59,6 +67,7 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 
 from .attacks import DEFAULT_HORIZON, SCENARIOS, validate_scenario
+from .budget import resolve_budget
 from .episode import Episode, EpisodeSpec
 from .model import N_EDGE_TYPES, N_SLOTS, NodeState, NodeType
 from .seeds import TRAIN_SEEDS
@@ -173,7 +182,7 @@ def _is_seed(value) -> bool:
 
 
 class SwarmRecoveryEnv(gym.Env):
-    """Online recovery of an attacked swarm: one recovery action per step (module docstring)."""
+    """Online recovery of an attacked swarm: up to `budget` recovery actions per step (module docstring)."""
 
     metadata = {"render_modes": []}
 
@@ -187,11 +196,13 @@ class SwarmRecoveryEnv(gym.Env):
         shaping_weight: float = DEFAULT_SHAPING_WEIGHT,
         topology_seeds=None,
         include_metapaths: bool = False,
+        budget: int | str = 1,
     ):
         """Episodes on generated topologies of `n_nodes` nodes (default 185) whose seeds are
         drawn from `topology_seeds` (default `TRAIN_SEEDS`), or on one fixed `topology`.
         Each reset draws a scenario and a damage ratio from `scenarios` and `damages`;
-        `shaping_weight` is the weight of r_t in the reward."""
+        `shaping_weight` is the weight of r_t in the reward; `budget` is B, actions per step
+        (an int or "auto"; module docstring)."""
         if topology is not None:
             if n_nodes not in (None, topology.n_nodes):
                 raise ValueError(f"n_nodes={n_nodes} disagrees with the fixed topology's {topology.n_nodes} nodes")
@@ -204,6 +215,7 @@ class SwarmRecoveryEnv(gym.Env):
             if len(topology_seeds) == 0:
                 raise ValueError("topology_seeds must not be empty")
         check_flat_size(n_nodes)
+        self.budget = resolve_budget(budget, n_nodes)
         if horizon < 1:
             raise ValueError(f"horizon must be at least 1 step, got {horizon}")
         self.scenarios, self.damages = tuple(scenarios), tuple(float(d) for d in damages)
@@ -222,7 +234,8 @@ class SwarmRecoveryEnv(gym.Env):
         self.shaping_weight = shaping_weight
         self.include_metapaths = include_metapaths
 
-        self.action_space = spaces.Discrete(1 + self.n_nodes * self.n_nodes)
+        flat = 1 + self.n_nodes * self.n_nodes
+        self.action_space = spaces.Discrete(flat) if self.budget == 1 else spaces.MultiDiscrete(np.full(self.budget, flat))
         self.observation_space = observation_space(self.n_nodes, self.n_links, horizon)
         self.episode: Episode | None = None
         self.setup: dict = {}  # the current episode's scenario, damage, topology_seed, episode_seed
@@ -238,9 +251,16 @@ class SwarmRecoveryEnv(gym.Env):
     def decode_action(self, action) -> tuple[int, int] | None:
         """None for the no-op 0, else the pair (v, u)."""
         a = operator.index(action)
-        if not 0 <= a < self.action_space.n:
-            raise ValueError(f"action {a} is outside Discrete({self.action_space.n})")
+        flat = 1 + self.n_nodes * self.n_nodes
+        if not 0 <= a < flat:
+            raise ValueError(f"action {a} is outside Discrete({flat})")
         return None if a == 0 else divmod(a - 1, self.n_nodes)
+
+    def decode_actions(self, action) -> tuple[int, int] | None | list:
+        """One step's actions: `decode_action` of an int, a list of them for a sequence (B > 1)."""
+        if np.ndim(action) == 0:
+            return self.decode_action(action)
+        return [self.decode_action(a) for a in np.asarray(action).ravel()]
 
     def action_masks(self) -> np.ndarray:
         """Bool (1 + N*N,): the no-op and every pair in `state.feasible_pairs()`."""
@@ -259,7 +279,7 @@ class SwarmRecoveryEnv(gym.Env):
             self.topology = generate(self.n_nodes, self.setup["topology_seed"])
             if self.topology.n_edges != self.n_links:
                 raise ValueError(f"topology seed {self.setup['topology_seed']} gives {self.topology.n_edges} links, the spaces are for {self.n_links}")
-        spec = EpisodeSpec(self.topology, self.setup["scenario"], self.setup["damage"], self.setup["episode_seed"], self.horizon)
+        spec = EpisodeSpec(self.topology, self.setup["scenario"], self.setup["damage"], self.setup["episode_seed"], self.horizon, self.budget)
         self.episode = Episode(spec)
         info = {**self._info(self.episode.resilience_so_far()), **self.setup}
         return observe(self.episode.state, self.horizon), info
@@ -293,14 +313,15 @@ class SwarmRecoveryEnv(gym.Env):
         return setup
 
     def step(self, action):
-        report = self.episode.step(self.decode_action(action))
+        report = self.episode.step(self.decode_actions(action))
         ep = self.episode
         r_t = ep.resilience_so_far()
         reward = step_reward(ep, self.shaping_weight)
-        outcome = report.outcome
+        outcomes = report.outcomes
         info = self._info(r_t)
-        info["applied"] = outcome is not None and outcome.applied
-        info["rejected"] = None if outcome is None or outcome.applied else outcome.reason
+        info["applied"] = bool(outcomes) and all(o.applied for o in outcomes)
+        info["rejected"] = next((o.reason for o in outcomes if not o.applied), None)
+        info["outcomes"] = [(o.applied, o.reason) for o in outcomes]
         info["removed"] = report.removed.tolist()
         if report.done:
             result = {key: -1 if value is None else value for key, value in ep.result().as_dict().items()}
