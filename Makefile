@@ -12,7 +12,7 @@ help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
 	@echo "make test    set up if needed, then run the whole test suite (the CI gate)"
 	@echo "make test-fast  the test suite without the tests marked slow"
-	@echo "make bench   env step, policy decisions (and where the learned ones spend them), message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
+	@echo "make bench   env step, policy decisions (and where the learned ones spend them), Greedy-B against the naive loop and one lookahead, message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds (~2 min) -> $(OUT)/eval"
 	@echo "make eval-learned  the shipped learned policies (models/: student, teacher, CGPPO, EGCN) and every baseline, the same grid, paired against the student (~4 min) -> $(OUT)/eval-learned"
 	@echo "make run     the main job: one live episode (aus-run, the shipped student, MA at 50 %), recorded -> $(OUT)/demo-*"
@@ -45,6 +45,7 @@ test-fast: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_env.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_policies.py --out $(OUT)/bench
+	$(BIN)/python benchmarks/bench_budget.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_breakdown.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_codecs.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_latency.py --out $(OUT)/bench
