@@ -5,8 +5,9 @@ that size (default auto = ceil(N / 185): 1 at 185 nodes, 6 at 1,000, 55 at 10,00
 every decision the same state is timed three ways, each on its own fresh copy (cold
 caches, the copy not timed): one full `lookahead` (Greedy's single decision), Greedy-B
 (`Greedy.act_list`, re-previewing only the pairs a choice can change) and the naive loop
-(`sequential_actions`: a full lookahead after every virtual choice). The two lists must be
-equal (the run stops otherwise). Ratios are of the same run: median over decisions of the
+(`sequential_actions`: a full lookahead after every virtual choice) on the decisions of two
+or more actions (where the two differ in cost). The two lists must be equal (the run stops
+otherwise). Ratios are of the same run: median over decisions of the
 per-decision ratio, and p99 of it.
 
     python benchmarks/bench_budget.py --sizes 185,1000 --out runs/bench
@@ -49,7 +50,7 @@ def measure(nodes: int, budget: int, episodes: int, steps: int, naive_decisions:
             times["lookahead"].append(timed(lookahead, state)[0])
             ms, chosen = timed(lambda s: greedy.act_list(s, budget), state)
             times["greedy_b"].append(ms)
-            if naive_left > 0:
+            if naive_left > 0 and len(chosen) > 1:  # where the loops differ: after the first choice
                 ms, naive = timed(lambda s: sequential_actions(greedy.act, s, budget), state)
                 if naive != chosen:
                     raise SystemExit(f"Greedy-B and the naive loop differ at {nodes} nodes, seed {seed}, step {state.t}: {chosen} / {naive}")
@@ -60,7 +61,8 @@ def measure(nodes: int, budget: int, episodes: int, steps: int, naive_decisions:
             episode.step(chosen)
     look, incr = np.array(times["lookahead"]), np.array(times["greedy_b"])
     naive, at = np.array(times["naive"]), np.array(times["naive_at"], int)
-    per_lookahead, per_naive = incr / look, naive / incr[at] if len(at) else np.array([np.nan])
+    per_lookahead = incr / look
+    per_naive = naive / incr[at] if len(at) else np.array([np.nan])
     return {
         "nodes": nodes, "budget": budget, "decisions": len(incr), "actions": actions, "naive_decisions": len(naive),
         "lookahead_median_ms": float(np.median(look)), "lookahead_p99_ms": float(np.percentile(look, 99)),
@@ -78,7 +80,8 @@ def main(argv=None) -> None:
     parser.add_argument("--budget", default="auto", help="B per step, a positive integer or auto = ceil(N / 185) (default: auto)")
     parser.add_argument("--episodes", type=int, default=2, help="MA-50 episodes per size (default: 2)")
     parser.add_argument("--steps", type=int, default=10**9, help="decisions timed per episode, from its start (default: the whole horizon)")
-    parser.add_argument("--naive-decisions", type=int, default=10**9, help="decisions per episode on which the naive loop is also timed (default: all)")
+    parser.add_argument("--naive-decisions", type=int, default=10**9,
+                        help="decisions per episode on which the naive loop is also timed, the first ones of two or more actions (default: all of those)")
     add_out_argument(parser)
     args = parser.parse_args(argv)
     try:
@@ -96,8 +99,10 @@ def main(argv=None) -> None:
     ]
     lines += [
         f"| {r['nodes']} | {r['budget']} | {r['decisions']} | {r['lookahead_median_ms']:.2f} / {r['lookahead_p99_ms']:.2f} "
-        f"| {r['greedy_b_median_ms']:.2f} / {r['greedy_b_p99_ms']:.2f} | {r['naive_median_ms']:.2f} / {r['naive_p99_ms']:.2f} ({r['naive_decisions']}) "
-        f"| {r['x_lookahead_median']:.2f} ({r['x_lookahead_p99']:.2f}) | {r['naive_over_greedy_b_median']:.2f} |"
+        f"| {r['greedy_b_median_ms']:.2f} / {r['greedy_b_p99_ms']:.2f} "
+        + (f"| {r['naive_median_ms']:.2f} / {r['naive_p99_ms']:.2f} ({r['naive_decisions']} decisions) " if r["naive_decisions"] else "| — ")
+        + f"| {r['x_lookahead_median']:.2f} ({r['x_lookahead_p99']:.2f}) | "
+        + (f"{r['naive_over_greedy_b_median']:.2f} |" if r["naive_decisions"] else "— |")
         for r in rows
     ]
     write_report(args.out, "bench_budget", rows, lines)

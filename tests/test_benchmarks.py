@@ -57,6 +57,6 @@ def test_budget_benchmark_compares_greedy_b_with_the_naive_loop_on_the_same_deci
     bench_budget.main(["--sizes", "60,400", "--episodes", "1", "--steps", "12", "--out", str(tmp_path)])
     small, large = json.loads((tmp_path / "bench_budget.json").read_text())
     assert (small["budget"], large["budget"]) == (1, 3)  # auto: ceil(N / 185)
-    assert small["decisions"] == large["decisions"] == large["naive_decisions"] == 12
+    assert small["decisions"] == large["decisions"] == 12 and small["naive_decisions"] == 0 < large["naive_decisions"]
     assert large["actions"] > 12 and large["x_lookahead_median"] > 0 and large["naive_over_greedy_b_median"] > 0
     assert "| Greedy-B / lookahead median (p99) |" in (tmp_path / "bench_budget.md").read_text()

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from aus_policy import evaluate
-from aus_policy.baselines import Greedy, lookahead, lookahead_after
+from aus_policy.baselines import Greedy, lookahead, update_lookahead
 from aus_policy.policy import choose_actions, sequential_actions
 from aus_policy.registry import make_policy
 from aus_sim.budget import auto_budget, parse_budget, resolve_budget
@@ -161,16 +161,16 @@ def test_rn_with_budget_one_draws_as_a_single_action_does():
 
 # ----- Greedy-B: incremental == re-previewing everything ---------------------------------------
 def assert_incremental_lookahead_matches(state, budget):
-    """Every virtual step of Greedy-B: `lookahead_after` equals a full `lookahead` array by array."""
+    """Every virtual step of Greedy-B: `update_lookahead` equals a full `lookahead` array by array."""
     virtual, looked, loops, greedy = state.copy(), lookahead(state), state.loops(), Greedy()
     for _ in range(budget - 1):
         choice = greedy.choose(looked)
         if choice is None:
             break
-        looked = lookahead_after(virtual, choice, looked, loops)
+        looked = update_lookahead(virtual, choice, looked, loops)
         loops = virtual.loops()
         full = lookahead(virtual.copy())
-        for name, mine, theirs in zip(full._fields, looked, full):
+        for name, mine, theirs in zip(full._fields, looked.feasible(), full):
             np.testing.assert_array_equal(mine, theirs, err_msg=name)
 
 

@@ -11,7 +11,7 @@ the factored set without listing the pairs, which run to millions at 10,000 node
 With an action budget B (SPEC 2.7) each answers an ordered list (`act_list`): SR none, RN,
 MDN and KCOM their own rule re-applied to the state the earlier choices leave (the
 `OnlinePolicy` default), and Greedy-B sequential Greedy, re-previewing after each virtual
-choice only the pairs it can change (`lookahead_after`).
+choice only the pairs it can change (`update_lookahead`).
 """
 
 from __future__ import annotations
@@ -48,12 +48,18 @@ def best_pair(pv: np.ndarray, pu: np.ndarray, *keys: np.ndarray) -> Action:
 
 
 class Lookahead(NamedTuple):
-    """Every feasible action (sorted by (v, u)) with Greedy's key: gain in f, links restored."""
+    """Every feasible action (sorted by (v, u)) with Greedy's key: gain in f, links restored.
+    After `update_lookahead`, pairs no longer feasible stay in place with links = gain = 0."""
 
     pv: np.ndarray
     pu: np.ndarray
     gain: np.ndarray
     links: np.ndarray
+
+    def feasible(self) -> "Lookahead":
+        """The pairs still feasible (links > 0), as a full `lookahead` would list them."""
+        keep = self.links > 0
+        return Lookahead(*(column[keep] for column in self))
 
 
 def lookahead(state: SwarmState) -> Lookahead:
@@ -62,10 +68,11 @@ def lookahead(state: SwarmState) -> Lookahead:
     return Lookahead(p.v, p.u, p.gain, p.links)
 
 
-def lookahead_after(state: SwarmState, action: tuple[int, int], before: Lookahead, loops_before: np.ndarray) -> Lookahead:
-    """Apply `action` to `state` (a policy's virtual copy) and return the new `lookahead(state)`,
-    re-previewing only the pairs the action can change; `before` is the lookahead of the state
-    before it and `loops_before` its `loops()`. Equal to a full `lookahead` (tested).
+def update_lookahead(state: SwarmState, action: tuple[int, int], looked: Lookahead, loops_before: np.ndarray) -> Lookahead:
+    """Apply `action` to `state` (a policy's virtual copy) and return the new state's lookahead:
+    `looked` updated in place, re-previewing only the pairs the action can change
+    (`loops_before`: the state's `loops()` before the action). Its `feasible()` equals a full
+    `lookahead(state)` (tested).
 
     Why the others keep their preview: the action (v*, u*) only adds live links u*-p at its
     peers p, so only u* and those peers lose spare capacity, only u* becomes a holder of new
@@ -83,7 +90,7 @@ def lookahead_after(state: SwarmState, action: tuple[int, int], before: Lookahea
     v_star, u_star = action
     was_standby = state.state[u_star] == STANDBY
     if not state.apply(v_star, u_star).applied:
-        raise ValueError(f"lookahead_after: {action} is not feasible in this state")
+        raise ValueError(f"update_lookahead: {action} is not feasible in this state")
     _, orphan_v, orphan_peer, _, _ = state.orphans()
     if was_standby and np.any(orphan_peer == u_star):
         return lookahead(state)
@@ -97,13 +104,16 @@ def lookahead_after(state: SwarmState, action: tuple[int, int], before: Lookahea
     touched_v = np.zeros(state.n_nodes, bool)
     touched_v[orphan_v[zone[orphan_peer]]] = True
     touched_v[v_star] = True
-    again = np.flatnonzero(touched_v[before.pv] | zone[before.pu])
-    p = state.previews_of(before.pv[again], before.pu[again])
-    gain, links = before.gain.copy(), before.links.copy()
-    gain[again], links[again] = p.gain, p.links
-    keep = np.ones(len(before.pv), bool)
-    keep[again] = p.links > 0
-    return Lookahead(before.pv[keep], before.pu[keep], gain[keep], links[keep])
+    again = np.flatnonzero((touched_v[looked.pv] | zone[looked.pu]) & (looked.links > 0))
+    _preview_into(state, looked, again)
+    return looked
+
+
+def _preview_into(state: SwarmState, looked: Lookahead, rows: np.ndarray) -> None:
+    """Preview the pairs `looked[rows]` on `state` into `looked` (links = gain = 0 where infeasible)."""
+    p = state.previews_of(looked.pv[rows], looked.pu[rows])
+    looked.links[rows] = p.links
+    looked.gain[rows] = np.where(p.links > 0, p.gain, 0)
 
 
 def episode_rng(seed: int, spec: EpisodeSpec, stream: str) -> np.random.Generator:
@@ -194,7 +204,7 @@ class Greedy(OnlinePolicy):
     Greedy-B (`act_list`): sequential Greedy, the best action applied to a virtual copy, then
     the best on the state it leaves, up to B or the first no-op; the same actions as
     re-previewing everything after each choice, but only the pairs a choice can change are
-    previewed again (`lookahead_after`).
+    previewed again (`update_lookahead`).
     """
 
     name = "greedy"
@@ -207,9 +217,12 @@ class Greedy(OnlinePolicy):
 
     @staticmethod
     def choose(looked: Lookahead) -> Action:
-        """Greedy's rule over a lookahead: the largest gain > 0, then the most links, then the lowest (v, u)."""
-        gains = looked.gain > 0
-        return best_pair(looked.pv[gains], looked.pu[gains], looked.gain[gains], looked.links[gains])
+        """Greedy's rule over a lookahead: the largest gain > 0, then the most links, then the
+        lowest (v, u); `best_pair` over the pairs of the largest gain only (no sort of them all)."""
+        if len(looked.gain) == 0 or (top := looked.gain.max()) <= 0:
+            return None
+        best = np.flatnonzero(looked.gain == top)
+        return best_pair(looked.pv[best], looked.pu[best], looked.links[best])
 
     def act_list(self, state: SwarmState, budget: int) -> Actions:
         budget = check_budget(budget)
@@ -220,7 +233,7 @@ class Greedy(OnlinePolicy):
             if len(chosen) == budget:
                 break
             virtual = state.copy() if virtual is None else virtual
-            looked = lookahead_after(virtual, choice, looked, loops)
+            looked = update_lookahead(virtual, choice, looked, loops)
             loops = virtual.loops()
         return chosen
 
