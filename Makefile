@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 PACKAGES := ros2_ws/src/aus_sim ros2_ws/src/aus_policy ros2_ws/src/aus_msgs_py
 OUT ?= runs
 
-.PHONY: setup test test-fast bench run eval eval-learned eval-rollout expert robustness lambda-grid train train-smoke clean help
+.PHONY: setup test test-fast bench run eval eval-budget eval-learned eval-rollout expert robustness lambda-grid train train-smoke clean help
 
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
@@ -14,6 +14,7 @@ help:
 	@echo "make test-fast  the test suite without the tests marked slow"
 	@echo "make bench   env step, policy decisions (and where the learned ones spend them), Greedy-B against the naive loop and one lookahead, message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds (~2 min) -> $(OUT)/eval"
+	@echo "make eval-budget  the auto action budget (SPEC 2.7): the baselines at 185 nodes (B = 1) and 1,000 nodes (B = 6), 12 scenarios x 10 seeds, restoration per cell side by side (~25 min) -> $(OUT)/eval-budget-*"
 	@echo "make eval-learned  the shipped learned policies (models/: student, teacher, CGPPO, EGCN) and every baseline, the same grid, paired against the student (~4 min) -> $(OUT)/eval-learned"
 	@echo "make run     the main job: one live episode (aus-run, the shipped student, MA at 50 %), recorded -> $(OUT)/demo-*"
 	@echo "make eval-rollout  the rollout planner (Greedy's top 4 and the no-op, each scored by simulating the rest of the episode with Greedy) against Greedy, 12 scenarios x 30 seeds (~12 min) -> $(OUT)/eval-rollout"
@@ -52,6 +53,13 @@ bench: $(STAMP)
 
 eval: $(STAMP)
 	$(BIN)/aus-eval --policies sr,rn,mdn,greedy,kcom,ga --scenarios SA,DA,IA,MA --damage 0.25,0.5,0.75 --seeds 10 --out $(OUT)/eval
+
+# SPEC 2.7: is a 1,000-node swarm with B = auto = ceil(N / 185) about as hard as the 185-node one?
+BUDGET_POLICIES := greedy,kcom,mdn,rn,sr
+eval-budget: $(STAMP)
+	$(BIN)/aus-eval --policies $(BUDGET_POLICIES) --nodes 185 --budget auto --seeds 10 --out $(OUT)/eval-budget-185
+	$(BIN)/aus-eval --policies $(BUDGET_POLICIES) --nodes 1000 --budget auto --seeds 10 --out $(OUT)/eval-budget-1000
+	$(BIN)/python benchmarks/restoration_by_size.py $(OUT)/eval-budget-185 $(OUT)/eval-budget-1000 --policy greedy
 
 # The issue-4 comparison from the shipped checkpoints, without training (they are one `make
 # train`'s: models/*.ckpt are its student, teacher, cgppo and egcn best.ckpt).

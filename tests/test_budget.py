@@ -246,6 +246,15 @@ def test_budget_decisions_are_deterministic_for_a_seed(name):
     assert run() == run()
 
 
+def test_the_naive_loop_sends_no_repeat_and_sends_an_infeasible_first_choice_as_b_1_does():
+    state = attacked().state
+    a = feasible(state)[0]
+    assert sequential_actions(lambda s: a, state, 4) == [a]  # a policy that repeats itself (GA replays its plan by step)
+    assert sequential_actions(lambda s: (0, 0), state, 4) == [(0, 0)]  # rejected by the simulator, as with B = 1
+    looked_at = []
+    assert sequential_actions(lambda s: looked_at.append(s) or None, state, 4) == [] and looked_at == [state]
+
+
 def test_policies_refuse_a_bad_budget():
     state = attacked().state
     for name in BASELINES:

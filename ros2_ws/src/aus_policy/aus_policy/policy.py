@@ -32,23 +32,23 @@ class Policy(Protocol):
 
 def sequential_actions(act: Callable[[SwarmState], Action], state: SwarmState, budget: int) -> Actions:
     """Up to `budget` actions by re-observing ("naive sequential"): `act` on the state, the
-    choice applied to a copy, `act` again on the copy; stops at the first no-op (or at a
-    choice the copy rejects, which would only repeat). `state` itself is never changed;
-    B = 1 calls `act(state)` once, exactly as a single-action step does."""
+    choice applied to a copy, `act` again on the copy, and so on; stops at the first no-op or
+    at a later choice the copy rejects (not sent). `state` itself is never changed; B = 1
+    calls `act(state)` once and sends its answer, exactly as a single-action step does."""
     budget = check_budget(budget)
-    chosen: Actions = []
-    virtual = state
+    first = act(state)
+    if first is None:
+        return []
+    chosen, virtual = [first], None
     while len(chosen) < budget:
+        if virtual is None:
+            virtual = state.copy()
+            if not virtual.apply(*first).applied:
+                break  # the policy's own first choice is infeasible: sent as is, for the simulator to reject
         action = act(virtual)
-        if action is None:
+        if action is None or not virtual.apply(*action).applied:
             break
         chosen.append(action)
-        if len(chosen) == budget:
-            break
-        if virtual is state:
-            virtual = state.copy()
-        if not virtual.apply(*action).applied:
-            break
     return chosen
 
 
