@@ -657,14 +657,14 @@ def write_run(out: Path, rows: list[dict], context: list[str], reference: str | 
     return r_table, written
 
 
-def swarm_line(nodes: int, horizon: int, topology: str | None = None, budget: int = 1, given="1") -> str:
+def swarm_line(nodes: int, horizon: int, topology: str | None = None, budget: int = 1, budget_given: int | str = 1) -> str:
     """The "swarm:" context line of summary.md, which --merge compares between runs (the
     budget is named only when it is not the paper's one action per step, so B = 1 runs
     merge with runs of earlier versions)."""
     swarm = f"topology file {topology} (seeds vary the attack only)" if topology else f"generated, {nodes} nodes, one realization per seed"
     line = f"swarm: {swarm}; horizon {horizon} steps; f_b = {metrics.BASELINE_RATIO:g} f_0"
     if budget != 1:
-        line += f"; budget {budget} actions per step" + (f" ({AUTO}: ceil(N / 185))" if given == AUTO else "")
+        line += f"; budget {budget} actions per step" + (f" ({AUTO}: ceil(N / 185))" if budget_given == AUTO else "")
     return line
 
 
