@@ -1,19 +1,22 @@
 """The action budget (SPEC 2.7): list steps in the core, the budget rule, policies answering B
 actions (Greedy-B against the naive loop), B = 1 identical to single actions, aus-eval and env."""
 
+import contextlib
 import csv
 import io
-import contextlib
+import warnings
 
+import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
 
 from aus_policy import evaluate
 from aus_policy.baselines import Greedy, lookahead, update_lookahead
 from aus_policy.policy import choose_actions, sequential_actions
 from aus_policy.registry import make_policy
 from aus_sim.budget import auto_budget, parse_budget, resolve_budget
-from aus_sim.env import SwarmRecoveryEnv
+from aus_sim.env import ENV_ID, SwarmRecoveryEnv
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.topology import generate
 
@@ -329,3 +332,10 @@ def test_env_with_a_budget_takes_lists_of_flat_actions():
     assert env.action_space.contains(np.array(flat))
     _, _, _, _, info = env.step(np.zeros(3, np.int64))
     assert info["outcomes"] == [] and info["counts"]["noops"] >= 1
+
+
+def test_env_with_a_budget_passes_the_gymnasium_checker():
+    env = gym.make(ENV_ID, n_nodes=100, budget=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped)
