@@ -17,7 +17,7 @@ from aus_msgs_py import codecs
 from aus_msgs_py.bag import BagError, BagWarning, bag_qos, read_episodes, write_episode
 from aus_msgs_py import recorder as recorder_module
 from aus_msgs_py.recorder import RecorderNode, record_qos
-from aus_msgs_py.messages import NO_NODE, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, RecoveryAction, StepMetrics, TeacherStep
+from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, StepMetrics, TeacherStep
 from aus_msgs_py.topics import ACTION, EPISODE, FAILURES, GRAPH, METRICS, TEACHER, TOPICS
 from aus_policy.episode_log import from_bags
 from aus_policy.registry import make_policy
@@ -37,10 +37,9 @@ def core_episode(nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_70
     out = [snapshot_of(run.state, episode, t0, spec.horizon)]
     while not run.done:
         t, action = run.t + 1, policy.act(run.state)
-        v, u = action if action is not None else (NO_NODE, NO_NODE)
         if teacher:
             out.append(teacher_step(run, episode, t, t0 + t * dt - 1, action))
-        out.append(RecoveryAction(episode, t, t0 + t * dt, int(v), int(u), policy.name, 1000))
+        out.append(ActionList.of(episode, t, t0 + t * dt, action, policy.name, 1000))
         report = run.step(action)
         if len(report.removed):
             failures = tuple(Failure(int(n), topology.names[n], f"attack {scenario}") for n in report.removed)
@@ -81,7 +80,7 @@ def test_round_trip_of_a_core_episode(episode_bag, episode_messages):
     [record] = read_episodes(episode_bag)
     assert record.complete and record.episode == 0
     assert record.graphs == of_type(episode_messages, GraphSnapshot) and len(record.graphs) == 51
-    assert record.actions == of_type(episode_messages, RecoveryAction) and len(record.actions) == 50
+    assert record.actions == of_type(episode_messages, ActionList) and len(record.actions) == 50
     assert record.failures == of_type(episode_messages, FailureBatch) and record.failures
     assert record.metrics == of_type(episode_messages, StepMetrics)
     assert record.summary == episode_messages[-1]
@@ -120,13 +119,13 @@ def test_bag_recorded_before_the_teacher_topic(episode_messages, tmp_path):
     """A bag with no /aus/teacher connection at all (as recorded before the topic existed) reads with teacher == []."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    typestore, kinds = get_typestore(Stores.ROS2_JAZZY), {GraphSnapshot: GRAPH, RecoveryAction: ACTION, StepMetrics: METRICS}
+    typestore, kinds = get_typestore(Stores.ROS2_JAZZY), {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS}
     with Writer(tmp_path / "old", version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         connections = {t: writer.add_connection(t, TOPICS[t].type_name, typestore=typestore, offered_qos_profiles=[bag_qos(TOPICS[t].qos)]) for t in kinds.values()}
-        for m in of_type(episode_messages, (GraphSnapshot, RecoveryAction, StepMetrics)):
+        for m in of_type(episode_messages, (GraphSnapshot, ActionList, StepMetrics)):
             writer.write(connections[kinds[type(m)]], m.stamp_ns, serialize_message(TOPICS[kinds[type(m)]].encode(m)))
     [record] = read_episodes(tmp_path / "old")
-    assert record.teacher == [] and record.actions == of_type(episode_messages, RecoveryAction) and record.graphs == of_type(episode_messages, GraphSnapshot)
+    assert record.teacher == [] and record.actions == of_type(episode_messages, ActionList) and record.graphs == of_type(episode_messages, GraphSnapshot)
 
 
 def test_cut_bag_is_recovered_or_refused(episode_bag, episode_messages, tmp_path):
@@ -194,7 +193,7 @@ def test_recorder_files_graphs_that_lag_several_episodes_behind(tmp_path):
         if k >= 3:
             order += late[k - 3]
     order += [m for lagging in late[-3:] for m in lagging]
-    topic = {GraphSnapshot: GRAPH, RecoveryAction: ACTION, StepMetrics: METRICS, FailureBatch: FAILURES, EpisodeSummary: EPISODE}
+    topic = {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS, FailureBatch: FAILURES, EpisodeSummary: EPISODE}
     with ros_node(private_domain()) as (node, _):
         recorder = RecorderNode(tmp_path / "rec", context=node.context)
         try:
@@ -212,7 +211,7 @@ def test_recorder_files_graphs_that_lag_several_episodes_behind(tmp_path):
 def test_recorder_closes_a_finished_bag_once_its_messages_stop(episode_messages, tmp_path, monkeypatch):
     clock = [100.0]
     monkeypatch.setattr(recorder_module, "time", SimpleNamespace(monotonic=lambda: clock[0]))
-    topic = {GraphSnapshot: GRAPH, RecoveryAction: ACTION, StepMetrics: METRICS, FailureBatch: FAILURES, EpisodeSummary: EPISODE}
+    topic = {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS, FailureBatch: FAILURES, EpisodeSummary: EPISODE}
     with ros_node(private_domain()) as (node, _):
         recorder = RecorderNode(tmp_path / "rec", context=node.context)
         try:
@@ -246,8 +245,8 @@ def test_recorder_keeps_every_acknowledged_message(sig, episode_messages, tmp_pa
             # the topics' QoS, with a writer history that keeps every message until it is acknowledged
             pubs = {t: node.create_publisher(TOPICS[t].msg_type, t, record_qos(TOPICS[t].qos)) for t in (GRAPH, ACTION, METRICS)}
             wait_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 20, "the recorder's subscriptions", executor)
-            stream = [m for m in episode_messages if type(m) in (GraphSnapshot, RecoveryAction, StepMetrics)]
-            topic = {GraphSnapshot: GRAPH, RecoveryAction: ACTION, StepMetrics: METRICS}
+            stream = [m for m in episode_messages if type(m) in (GraphSnapshot, ActionList, StepMetrics)]
+            topic = {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS}
             for m in stream[:60]:
                 pubs[topic[type(m)]].publish(TOPICS[topic[type(m)]].encode(m))
             assert all(p.wait_for_all_acked(Duration(seconds=20)) for p in pubs.values())

@@ -12,7 +12,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import MultiArrayDimension, MultiArrayLayout, String, UInt8MultiArray
 
 from aus_msgs_py import codecs
-from aus_msgs_py.messages import EpisodeSummary, Failure, FailureBatch, RecoveryAction, StepMetrics, TeacherStep
+from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBatch, StepMetrics, TeacherStep
 from aus_msgs_py.topics import TOPICS
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of, state_of
@@ -57,9 +57,9 @@ def test_small_messages_round_trip():
     batch = FailureBatch(1, 4, 123, tuple(Failure(k, f"S{k}", "attack MA") for k in range(100)))
     assert codecs.decode_failures(through_cdr(codecs.encode_failures(batch))) == batch
     assert codecs.decode_failures(through_cdr(codecs.encode_failures(FailureBatch(1, 5, 9)))) == FailureBatch(1, 5, 9)
-    action = RecoveryAction(2, 3, 10**18 + 5, v=17, u=40, policy="greedy", latency_ns=12345)
+    action = ActionList(2, 3, 10**18 + 5, v=(17,), u=(40,), policy="greedy", latency_ns=12345)
     assert codecs.decode_action(through_cdr(codecs.encode_action(action))) == action
-    noop = RecoveryAction(2, 4, 0, v=-1, u=-1, policy="sr", latency_ns=0)
+    noop = ActionList.of(2, 4, 0, None, "sr")
     assert codecs.decode_action(through_cdr(codecs.encode_action(noop))).as_action() is None
     metrics = StepMetrics(2, 3, 99, f=61.0, f0=90.0, r_t=0.123456789012345)
     assert codecs.decode_metrics(through_cdr(codecs.encode_metrics(metrics))) == metrics
@@ -70,7 +70,7 @@ def test_small_messages_round_trip():
 def test_every_topic_has_a_codec_pair():
     samples = {
         "/aus/failures": FailureBatch(0, 1, 2),
-        "/aus/action": RecoveryAction(0, 1, 2, 3, 4, "rn", 5),
+        "/aus/action": ActionList(0, 1, 2, (3,), (4,), "rn", 5),
         "/aus/teacher": teacher_step(),
         "/aus/metrics": StepMetrics(0, 1, 2, 3.0, 4.0, 0.5),
         "/aus/episode": EpisodeSummary(0, "SA", 0.25, 1, 0.5, 0.5, 50, 1, 0, 0, 0),
@@ -101,13 +101,13 @@ def test_default_and_empty_messages_are_refused(decode, msg, reason):
 
 
 def test_wrong_schema_and_content_are_refused_with_a_reason(attacked_episode):
-    action = codecs.encode_action(RecoveryAction(0, 1, 2, 3, 4, "rn", 5))
-    action.status[0].values[0].value = "2"
-    with pytest.raises(codecs.DecodeError, match="schema version '2'"):
+    action = codecs.encode_action(ActionList(0, 1, 2, (3,), (4,), "rn", 5))
+    action.status[0].values[0].value = "3"
+    with pytest.raises(codecs.DecodeError, match="schema version '3', this build reads 1 and 2"):
         codecs.decode_action(action)
-    action = codecs.encode_action(RecoveryAction(0, 1, 2, 3, 4, "rn", 5))
+    action = codecs.encode_action(ActionList(0, 1, 2, (3,), (4,), "rn", 5))
     action.status[0].values = [kv if kv.key != "v" else KeyValue(key="v", value="abc") for kv in action.status[0].values]
-    with pytest.raises(codecs.DecodeError, match="v='abc' is not an integer"):
+    with pytest.raises(codecs.DecodeError, match="v='abc' is not a list of integers"):
         codecs.decode_action(action)
     failures = codecs.encode_failures(FailureBatch(0, 1, 2, (Failure(3, "S3", "x"),)))
     failures.status.pop()
@@ -122,6 +122,71 @@ def test_wrong_schema_and_content_are_refused_with_a_reason(attacked_episode):
     header[0] = 7
     graph.data = header.tobytes() + bytes(graph.data)[48:]
     with pytest.raises(codecs.DecodeError, match="schema version 7"):
+        codecs.decode_graph(graph)
+
+
+# ----- action lists (schema 2) and single actions (schema 1) ------------------------------
+@pytest.mark.parametrize("n", [0, 1, 3, 55])
+def test_action_lists_round_trip_in_order(n):
+    rng = np.random.default_rng(n)
+    pairs = [(int(v), int(u)) for v, u in rng.integers(0, 10_000, (n, 2))]
+    answer = ActionList.of(4, 9, 1_700_000_000_000_000_001, pairs, "greedy", 777)
+    back = codecs.decode_action(through_cdr(codecs.encode_action(answer)))
+    assert back == answer and back.actions == pairs and len(back) == n and back.is_noop == (n == 0)
+    if n > 1:
+        with pytest.raises(ValueError, match=f"has {n} actions, not one"):
+            back.as_action()
+
+
+def schema1_action(v: int, u: int) -> DiagnosticArray:
+    """A /aus/action message as schema 1 wrote it (one action; v = u = -1 for a no-op)."""
+    msg = DiagnosticArray()
+    values = {"schema": 1, "episode": 2, "step": 3, "v": v, "u": u, "latency_ns": 12}
+    msg.status.append(DiagnosticStatus(name="aus/action", message="greedy", values=[KeyValue(key=k, value=str(x)) for k, x in values.items()]))
+    return msg
+
+
+def test_schema_1_actions_decode_as_lists_of_at_most_one():
+    assert codecs.decode_action(through_cdr(schema1_action(17, 40))) == ActionList(2, 3, 0, (17,), (40,), "greedy", 12)
+    noop = codecs.decode_action(through_cdr(schema1_action(-1, -1)))
+    assert noop.is_noop and noop.actions == [] and noop.as_action() is None
+
+
+def _with(msg, **values):
+    msg.status[0].values = [KeyValue(key=kv.key, value=values.pop(kv.key, kv.value)) for kv in msg.status[0].values]
+    msg.status[0].values += [KeyValue(key=k, value=v) for k, v in values.items()]
+    return msg
+
+
+@pytest.mark.parametrize(
+    "change, reason",
+    [
+        ({"count": "3"}, "v has 2 entries, the list announces 3"),
+        ({"u": "4"}, "u has 1 entries, the list announces 2"),
+        ({"v": "3 -1"}, "negative node index"),
+        ({"u": "4 x"}, "u='4 x' is not a list of integers"),
+        ({"count": "-2"}, "count=-2 is negative"),
+        ({"count": "two"}, "count='two' is not an integer"),
+    ],
+)
+def test_malformed_action_lists_are_refused_with_a_reason(change, reason):
+    msg = codecs.encode_action(ActionList(0, 1, 2, (3, 5), (4, 6), "greedy", 0))
+    with pytest.raises(codecs.DecodeError, match=reason):
+        codecs.decode_action(_with(msg, **change))
+
+
+def test_an_action_list_without_count_is_refused():
+    msg = codecs.encode_action(ActionList(0, 1, 2, (3,), (4,), "greedy", 0))
+    msg.status[0].values = [kv for kv in msg.status[0].values if kv.key != "count"]
+    with pytest.raises(codecs.DecodeError, match="missing count"):
+        codecs.decode_action(msg)
+
+
+def test_the_graph_carries_the_budget(attacked_episode):
+    snapshot = snapshot_of(attacked_episode.state, 0, 0, horizon=50, budget=6)
+    assert codecs.decode_graph(through_cdr(codecs.encode_graph(snapshot))).budget == 6
+    graph = codecs.encode_graph(dataclasses.replace(snapshot, budget=0))
+    with pytest.raises(codecs.DecodeError, match="budget of 0"):
         codecs.decode_graph(graph)
 
 
@@ -233,7 +298,7 @@ def encoded(**changes):
 @pytest.mark.parametrize(
     "make, reason",
     [
-        (lambda: with_header(encoded(), schema=2), "schema version 2, this build reads 1"),
+        (lambda: with_header(encoded(), schema=3), "schema version 3, this build reads 1 and 2"),
         (lambda: UInt8MultiArray(layout=encoded().layout, data=bytes(encoded().data)[:-3]), "section 'policy' .* overruns"),
         (lambda: UInt8MultiArray(layout=encoded().layout, data=bytes(encoded().data)[:100]), "overruns the 100-byte payload"),
         (lambda: encoded(probs=np.full(7, 0.1, np.float32)), "probs sum to 0.7, not 1"),
@@ -254,7 +319,7 @@ def encoded(**changes):
         (lambda: relabelled(encoded(), "probs:<f4", "probs:<i4"), "section 'probs' is <i4, expected <f4"),
         (lambda: relabelled(encoded(), "policy:utf8", None), "missing section 'policy'"),
         (lambda: UInt8MultiArray(layout=encoded(policy="ab").layout, data=bytes(encoded(policy="ab").data)[:-2] + b"\xff\xfe"), "'policy' is not UTF-8"),
-        (lambda: codecs.encode_graph(snapshot_of(Episode(EpisodeSpec(generate(20, 1), "MA", 0.5, 1)).state, 0, 0)), "header has 7 fields, expected 8"),
+        (lambda: codecs.encode_graph(snapshot_of(Episode(EpisodeSpec(generate(20, 1), "MA", 0.5, 1)).state, 0, 0)), "teacher step: header says"),
     ],
     ids=[
         "schema", "truncated-policy", "truncated-mid", "probs-sum", "probs-sum-just-off", "probs-nan", "probs-negative", "active-high",

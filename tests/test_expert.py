@@ -36,7 +36,7 @@ def test_the_planners_own_episode_carries_its_choices(encoder, spec, tmp_path):
     assert record.complete and record.episode == 7 and len(record.teacher) == spec.horizon
     for step, action in zip(record.teacher, record.actions):
         assert abs(float(step.probs.sum()) - 1) < 1e-4 and step.policy == "rollout"
-        chosen = 0 if action.v < 0 else 1 + int(np.flatnonzero((step.pv == action.v) & (step.pu == action.u))[0])
+        chosen = 0 if action.is_noop else 1 + int(np.flatnonzero((step.pv == action.v[0]) & (step.pu == action.u[0]))[0])
         assert step.probs[chosen] == step.probs.max()  # the played action is a most likely one
         assert 1 <= np.count_nonzero(step.probs) <= 3 + 2  # the scored candidates only: K, the base's choice, the no-op
     replanner = RolloutPlanner(candidates=3)

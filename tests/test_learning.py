@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from aus_msgs_py.bag import read_episodes, write_episode
-from aus_msgs_py.messages import NO_NODE, RecoveryAction, TeacherStep
+from aus_msgs_py.messages import ActionList, TeacherStep
 from aus_policy.agent import METHODS, ActionLogProbs, Agent, collate, observe
 from aus_policy.distill import (
     DistillConfig,
@@ -139,10 +139,11 @@ def test_recorded_bags_read_back_with_the_teacher_outputs(recorded):
             assert np.array_equal(step.pv, obs.pv) and np.array_equal(step.pu, obs.pu)
             assert step.path_embeddings.shape == (K, 16) and 0 <= step.active_path < K
             assert step.value == pytest.approx(traj.values[t], abs=1e-5)
-            if action.v == NO_NODE:
+            if action.is_noop:
                 index = 0
             else:
-                (hits,) = np.nonzero((step.pv == action.v) & (step.pu == action.u))
+                v, u = action.as_action()
+                (hits,) = np.nonzero((step.pv == v) & (step.pu == u))
                 assert len(hits) == 1
                 index = int(hits[0]) + 1
             assert index == traj.actions[t]
@@ -283,7 +284,7 @@ def test_bag_demonstrations_match_playing_the_policy(specs, tmp_path):
     write_episode(tmp_path / "cut", [m for m in record.messages() if getattr(m, "step", 0) < 10])
     trajectories, skipped = bag_demonstrations(tmp_path / "cut", agent)
     assert trajectories == [] and f"incomplete (no graph of step 10..{record.summary.steps} (of 0..{record.summary.steps}))" in skipped[0]
-    write_episode(tmp_path / "no-actions", [m for m in record.messages() if not (isinstance(m, RecoveryAction) and m.step >= 10)])
+    write_episode(tmp_path / "no-actions", [m for m in record.messages() if not (isinstance(m, ActionList) and m.step >= 10)])
     trajectories, skipped = bag_demonstrations(tmp_path / "no-actions", agent)
     assert trajectories == [] and "no action answers the graph of step 9" in skipped[0]
 

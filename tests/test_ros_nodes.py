@@ -23,7 +23,7 @@ from std_msgs.msg import UInt8MultiArray  # noqa: E402
 
 from aus_msgs_py import codecs, topics  # noqa: E402
 from aus_msgs_py.bag import read_episodes  # noqa: E402
-from aus_msgs_py.messages import NO_NODE, RecoveryAction  # noqa: E402
+from aus_msgs_py.messages import ActionList  # noqa: E402
 from aus_policy.agent import METHODS, Agent, save_agent  # noqa: E402
 from aus_policy.policy_node import PolicyNode  # noqa: E402
 from aus_policy.registry import make_policy  # noqa: E402
@@ -61,8 +61,9 @@ def core_R(policy: str = "greedy", nodes: int = NODES, horizon: int = HORIZON, s
     return episode.result().R
 
 
-def action_msg(episode: int, step: int, v: int = NO_NODE, u: int = NO_NODE, **changes) -> DiagnosticArray:
-    msg = codecs.encode_action(RecoveryAction(episode, step, 0, v, u, "test", 0))
+def action_msg(episode: int, step: int, actions=None, **changes) -> DiagnosticArray:
+    """The answer `actions` (one (v, u), a list, or None for a no-op), its values then replaced by `changes`."""
+    msg = codecs.encode_action(ActionList.of(episode, step, 0, actions, "test"))
     for kv in msg.status[0].values:
         if kv.key in changes:
             kv.value = str(changes[kv.key])
@@ -140,7 +141,7 @@ def test_no_policy_bad_settings_and_offline_policy_exit_with_an_error(tmp_path):
 
 # ----- (c) garbage on /aus/action ---------------------------------------------------------------
 def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
-    """The test node is the (bad) policy: 3 malformed messages, then one action per step.
+    """The test node is the (bad) policy: 4 malformed messages, then one action per step.
 
     At step 3 it sends an infeasible action (v is active, not failed) and a stale one
     (another episode); otherwise no-ops. Counts are exact: one publisher, reliable, in order.
@@ -163,17 +164,18 @@ def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
             pub.publish(DiagnosticArray())  # default-constructed: no status at all
             pub.publish(action_msg(s.episode, s.step + 1, schema=99))  # another schema version
             pub.publish(action_msg(s.episode, s.step + 1, v="abc"))  # not an integer
+            pub.publish(action_msg(s.episode, s.step + 1, (1, 2), count=2))  # a list shorter than it announces
             if s.step + 1 == infeasible_step:
                 active = int(np.flatnonzero(s.node_state == NodeState.ACTIVE)[0])
                 pub.publish(action_msg(s.episode + 7, s.step + 1))  # stale: another episode
-                pub.publish(action_msg(s.episode, s.step + 1, v=active, u=active))  # infeasible
+                pub.publish(action_msg(s.episode, s.step + 1, (active, active)))  # infeasible
             else:
                 pub.publish(action_msg(s.episode, s.step + 1))  # a no-op
             answered += 1
         assert sim.wait() == 0, sim.stderr()
     [row] = sim.summaries()
     assert row["steps"] == HORIZON and row["actions_missed"] == 0, row
-    assert row["messages_malformed"] == 3 * HORIZON, row
+    assert row["messages_malformed"] == 4 * HORIZON, row
     assert row["actions_rejected"] == 1 and row["actions_applied"] == 0 and row["actions_stale"] == 1, row
     assert "not failed" in row["first_rejection"], row
     assert "malformed action dropped" in sim.stderr() and "rejected" in sim.stderr()
@@ -342,7 +344,7 @@ def test_live_teacher_bag_is_a_distillation_set(tmp_path):
     [record] = read_episodes(tmp_path / "live")
     assert [t.step for t in record.teacher] == list(range(1, HORIZON + 1))
     for t, action in zip(record.teacher, record.actions):
-        chosen = 0 if action.is_noop else 1 + int(np.flatnonzero((t.pv == action.v) & (t.pu == action.u))[0])
+        chosen = 0 if action.is_noop else 1 + int(np.flatnonzero((t.pv == action.v[0]) & (t.pu == action.u[0]))[0])
         assert t.probs[chosen] == t.probs.max()  # the live teacher sent its most likely action
     episode = load_episode(record, Agent(dataclasses.replace(METHODS["student"], **small)))
     assert len(episode.observations) == HORIZON and episode.R == pytest.approx(row["R"])

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import codecs
-from .messages import EpisodeSummary, FailureBatch, GraphSnapshot, RecoveryAction, StepMetrics, TeacherStep
+from .messages import ActionList, EpisodeSummary, FailureBatch, GraphSnapshot, StepMetrics, TeacherStep
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
@@ -76,7 +76,7 @@ def _topic_of(obj) -> str:
     from . import topics
 
     kinds = {
-        GraphSnapshot: topics.GRAPH, FailureBatch: topics.FAILURES, RecoveryAction: topics.ACTION,
+        GraphSnapshot: topics.GRAPH, FailureBatch: topics.FAILURES, ActionList: topics.ACTION,
         TeacherStep: topics.TEACHER, StepMetrics: topics.METRICS, EpisodeSummary: topics.EPISODE,
     }  # fmt: skip
     try:
@@ -427,7 +427,7 @@ class EpisodeRecord:
     episode: int
     graphs: list[GraphSnapshot] = field(default_factory=list)
     failures: list[FailureBatch] = field(default_factory=list)
-    actions: list[RecoveryAction] = field(default_factory=list)
+    actions: list[ActionList] = field(default_factory=list)
     teacher: list[TeacherStep] = field(default_factory=list)  # empty if the bag has no /aus/teacher
     metrics: list[StepMetrics] = field(default_factory=list)
     summary: EpisodeSummary | None = None
@@ -461,7 +461,7 @@ class EpisodeRecord:
         if isinstance(obj, EpisodeSummary):
             self.summary = obj
         else:
-            {GraphSnapshot: self.graphs, FailureBatch: self.failures, TeacherStep: self.teacher, RecoveryAction: self.actions, StepMetrics: self.metrics}[type(obj)].append(obj)
+            {GraphSnapshot: self.graphs, FailureBatch: self.failures, TeacherStep: self.teacher, ActionList: self.actions, StepMetrics: self.metrics}[type(obj)].append(obj)
 
     def _per_step(self) -> tuple[list, ...]:
         """The per-step lists, in the order of one step of the protocol."""

@@ -4,16 +4,18 @@ Carriers (standard types only, so any ROS 2 tool and rosbags' Jazzy typestore re
 
 | topic | type | why |
 |---|---|---|
-| /aus/graph | std_msgs/UInt8MultiArray | numeric tables as raw little-endian sections: one copy each way; `layout.dim` is the section table (label "name:dtype", size = element count, stride = byte offset), so the payload is self-describing. Int32MultiArray would be the obvious choice but rclpy serialises its data element by element (50 ms for 10,000 nodes against 1 ms). |
+| /aus/graph | std_msgs/UInt8MultiArray | numeric tables as raw little-endian sections: one copy each way; `layout.dim` is the section table (label "name:dtype", size = element count, stride = byte offset), so the payload is self-describing. Int32MultiArray would be the obvious choice but rclpy serialises its data element by element (50 ms for 10,000 nodes against 1 ms). Schema 2 adds the budget B to the header (a schema 1 graph reads as B = 1). |
 | /aus/failures | diagnostic_msgs/DiagnosticArray | the idiomatic carrier of "which component failed, when, why": one ERROR status per failed node (name aus/node/ID, message = cause) after an OK status with the batch's episode, step and count |
-| /aus/action | diagnostic_msgs/DiagnosticArray | header stamp + one status: message = policy, values episode, step, v, u, latency_ns |
+| /aus/action | diagnostic_msgs/DiagnosticArray | schema 2 (`ActionList`): header stamp + one status: message = policy, values episode, step, count, v and u (the ordered list's nodes as space-separated integers; empty for a no-op), latency_ns. Schema 1 (one action: v, u, with v = u = -1 for a no-op) still decodes, as a list of at most one. The carrier type is unchanged, so bags of either schema read alike, and a node of the other schema gets a clear decode error instead of silently not matching; at B = 55 the list is about 600 bytes of text (codec cost in README). |
 | /aus/teacher | std_msgs/UInt8MultiArray | the graph's section table: header (schema, episode, step, stamp_ns, n_pairs M, n_paths K, dim D, active_path), pv and pu (M), probs (M + 1, the no-op first), path_embeddings (K x D, row-major), value, policy. Added under schema version 1: the topic is additive and the other messages are unchanged, so older bags (without it) still read. |
 | /aus/metrics | diagnostic_msgs/DiagnosticArray | header stamp + key-values f, f0, r_t |
 | /aus/episode | std_msgs/String | the episode summary as JSON (the same line `aus-sim` prints) |
 
-Every message carries SCHEMA_VERSION. Decoders accept any object with the message's
-fields (rclpy messages, or rosbags' deserialised ones) and raise `DecodeError`, and only
-that, for anything malformed or of another schema version; its message says what is wrong.
+Every message carries SCHEMA_VERSION (2: action lists and the graph's budget, SPEC 2.7).
+Decoders read every version of READABLE_SCHEMAS (1 and 2: bags of schema 1 still read,
+replay and train). They accept any object with the message's fields (rclpy messages, or
+rosbags' deserialised ones) and raise `DecodeError`, and only that, for anything malformed
+or of an unknown schema version; its message says what is wrong.
 """
 
 from __future__ import annotations
@@ -26,14 +28,23 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import MultiArrayDimension, String, UInt8MultiArray
 
-from .messages import EpisodeSummary, Failure, FailureBatch, GraphSnapshot, RecoveryAction, StepMetrics, TeacherStep
+from .messages import NO_NODE, ActionList, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, StepMetrics, TeacherStep
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # what this build writes
+READABLE_SCHEMAS = (1, 2)  # what it reads
 OK, ERROR = b"\x00", b"\x02"
 
 
 class DecodeError(ValueError):
     """A message that is malformed, incomplete or of another schema version."""
+
+
+def _readable(schema, what: str) -> int:
+    """The schema version as an int, if this build reads it; DecodeError otherwise."""
+    if str(schema) not in {str(v) for v in READABLE_SCHEMAS}:
+        readable = " and ".join(str(v) for v in READABLE_SCHEMAS)
+        raise DecodeError(f"{what}: schema version {schema!r}, this build reads {readable}")
+    return int(schema)
 
 
 # ----- helpers -------------------------------------------------------------------------------
@@ -60,8 +71,7 @@ def _status_values(status, what: str, keys: tuple[str, ...]) -> dict[str, str]:
         raise DecodeError(f"{what}: status values are not key-value pairs ({error})") from None
     if "schema" not in values:
         raise DecodeError(f"{what}: no schema version (expected schema={SCHEMA_VERSION})")
-    if values["schema"] != str(SCHEMA_VERSION):
-        raise DecodeError(f"{what}: schema version {values['schema']!r}, this build reads {SCHEMA_VERSION}")
+    _readable(values["schema"], what)
     missing = [k for k in keys if k not in values]
     if missing:
         raise DecodeError(f"{what}: missing {', '.join(missing)}")
@@ -144,21 +154,24 @@ def _section(table: dict, name: str, dtype: str, what: str, length: int | None =
     return array
 
 
-def _header(table: dict, fields: tuple[str, ...], what: str) -> dict[str, int]:
-    """The int64 header section as {field: value}, of this schema version."""
+def _header(table: dict, fields: tuple[str, ...], what: str, since: dict[str, int] | None = None) -> dict[str, int]:
+    """The int64 header section as {field: value}, of a readable schema version (its first field).
+    `since` names fields added in a later version (field -> version): older headers lack them."""
     if "header" not in table:
         raise DecodeError(f"{what}: no header section (is this an AUS {what}?)")
     header = _section(table, "header", "<i8", what)
+    if not len(header):
+        raise DecodeError(f"{what}: empty header")
+    schema = _readable(int(header[0]), what)
+    fields = tuple(f for f in fields if (since or {}).get(f, 1) <= schema)
     if len(header) != len(fields):
-        raise DecodeError(f"{what}: header has {len(header)} fields, expected {len(fields)}")
-    values = dict(zip(fields, header.tolist()))
-    if values["schema"] != SCHEMA_VERSION:
-        raise DecodeError(f"{what}: schema version {values['schema']}, this build reads {SCHEMA_VERSION}")
-    return values
+        raise DecodeError(f"{what}: header has {len(header)} fields, expected {len(fields)} for schema {schema}")
+    return dict(zip(fields, header.tolist()))
 
 
 # ----- graph ----------------------------------------------------------------------------------
-_GRAPH_HEADER = ("schema", "episode", "step", "stamp_ns", "n_nodes", "n_edges", "horizon")
+_GRAPH_HEADER = ("schema", "episode", "step", "stamp_ns", "n_nodes", "n_edges", "horizon", "budget")
+_GRAPH_SINCE = {"budget": 2}  # schema 1 graphs have no budget: B = 1
 # (field, dtype, length as a function of (n_nodes, n_edges))
 _GRAPH_SECTIONS = (
     ("node_type", "i1", lambda n, e: n),
@@ -174,7 +187,7 @@ _GRAPH_SECTIONS = (
 
 def encode_graph(snapshot: GraphSnapshot) -> UInt8MultiArray:
     n, e = len(snapshot.names), len(snapshot.src)
-    header = [SCHEMA_VERSION, snapshot.episode, snapshot.step, snapshot.stamp_ns, n, e, snapshot.horizon]
+    header = [SCHEMA_VERSION, snapshot.episode, snapshot.step, snapshot.stamp_ns, n, e, snapshot.horizon, snapshot.budget]
     sections = [("header", "<i8", header)] + [(name, dtype, getattr(snapshot, name)) for name, dtype, _ in _GRAPH_SECTIONS]
     return _pack(sections + [("names", "utf8", "\n".join(snapshot.names))])
 
@@ -182,10 +195,12 @@ def encode_graph(snapshot: GraphSnapshot) -> UInt8MultiArray:
 def decode_graph(msg) -> GraphSnapshot:
     what = "graph snapshot"
     table = _unpack(msg, what)
-    fields = _header(table, _GRAPH_HEADER, what)
-    n, e = fields["n_nodes"], fields["n_edges"]
+    fields = _header(table, _GRAPH_HEADER, what, _GRAPH_SINCE)
+    n, e, budget = fields["n_nodes"], fields["n_edges"], fields.get("budget", 1)
     if n < 1 or e < 0:
         raise DecodeError(f"{what}: header says {n} nodes and {e} links")
+    if budget < 1:
+        raise DecodeError(f"{what}: header says a budget of {budget} actions per step (at least 1)")
     arrays = {name: _section(table, name, dtype, what, length(n, e)) for name, dtype, length in _GRAPH_SECTIONS}
     if len(arrays["capacity"]) % n:
         raise DecodeError(f"{what}: capacity has {len(arrays['capacity'])} entries, not a multiple of {n} nodes")
@@ -195,7 +210,7 @@ def decode_graph(msg) -> GraphSnapshot:
         raise DecodeError(f"{what}: {len(names)} node names for {n} nodes")
     if e and (min(arrays["src"].min(), arrays["dst"].min()) < 0 or max(arrays["src"].max(), arrays["dst"].max()) >= n):
         raise DecodeError(f"{what}: a link refers to a node outside 0..{n - 1}")
-    return GraphSnapshot(fields["episode"], fields["step"], fields["stamp_ns"], names, **arrays, horizon=fields["horizon"])
+    return GraphSnapshot(fields["episode"], fields["step"], fields["stamp_ns"], names, **arrays, horizon=fields["horizon"], budget=budget)
 
 
 # ----- teacher --------------------------------------------------------------------------------
@@ -281,17 +296,43 @@ def _single_status(name: str, stamp_ns: int, message: str, values: dict) -> Diag
     return msg
 
 
-def encode_action(action: RecoveryAction) -> DiagnosticArray:
-    values = {"episode": action.episode, "step": action.step, "v": action.v, "u": action.u, "latency_ns": action.latency_ns}
+def _node_list(values: dict, key: str, count: int, what: str) -> tuple[int, ...]:
+    """The space-separated node indices of `key`: `count` non-negative integers."""
+    try:
+        nodes = tuple(int(x) for x in values[key].split())
+    except ValueError:
+        raise DecodeError(f"{what}: {key}={values[key][:80]!r} is not a list of integers") from None
+    if len(nodes) != count:
+        raise DecodeError(f"{what}: {key} has {len(nodes)} entries, the list announces {count}")
+    if nodes and min(nodes) < 0:
+        raise DecodeError(f"{what}: {key} has a negative node index ({min(nodes)}); a no-op is an empty list")
+    return nodes
+
+
+def encode_action(action: ActionList) -> DiagnosticArray:
+    """The schema 2 answer: the ordered list (module docstring)."""
+    values = {"episode": action.episode, "step": action.step, "count": len(action.v),
+              "v": " ".join(map(str, action.v)), "u": " ".join(map(str, action.u)), "latency_ns": action.latency_ns}  # fmt: skip
     return _single_status("aus/action", action.stamp_ns, action.policy, values)
 
 
-def decode_action(msg) -> RecoveryAction:
+def decode_action(msg) -> ActionList:
+    """An ActionList from a schema 2 list or a schema 1 single action (at most one entry)."""
     what = "recovery action"
     status = _statuses(msg, what, "aus/action")[0]
     values = _status_values(status, what, ("episode", "step", "v", "u", "latency_ns"))
-    ints = {k: _number(values, k, what) for k in ("episode", "step", "v", "u", "latency_ns")}
-    return RecoveryAction(stamp_ns=_stamp_ns(msg.header), policy=str(status.message), **ints)
+    ints = {k: _number(values, k, what) for k in ("episode", "step", "latency_ns")}
+    if int(values["schema"]) == 1:
+        v, u = _number(values, "v", what), _number(values, "u", what)
+        v, u = ((), ()) if v == NO_NODE else ((v,), (u,))
+    else:
+        if "count" not in values:
+            raise DecodeError(f"{what}: missing count")
+        count = _number(values, "count", what)
+        if count < 0:
+            raise DecodeError(f"{what}: count={count} is negative")
+        v, u = (_node_list(values, key, count, what) for key in ("v", "u"))
+    return ActionList(stamp_ns=_stamp_ns(msg.header), policy=str(status.message), v=v, u=u, **ints)
 
 
 def encode_metrics(m: StepMetrics) -> DiagnosticArray:
@@ -331,8 +372,9 @@ def decode_summary(msg) -> EpisodeSummary:
         raise DecodeError(f"{what}: not a JSON object ({error})") from None
     if not isinstance(fields, dict):
         raise DecodeError(f"{what}: not a JSON object")
-    if fields.pop("schema", None) != SCHEMA_VERSION:
-        raise DecodeError(f"{what}: schema version missing or not {SCHEMA_VERSION}")
+    if "schema" not in fields:
+        raise DecodeError(f"{what}: no schema version (expected schema={SCHEMA_VERSION})")
+    _readable(fields.pop("schema"), what)
     missing = [f for f in _SUMMARY_FIELDS if f not in fields]
     if missing:
         raise DecodeError(f"{what}: missing {', '.join(missing)}")

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-NO_NODE = -1  # v and u of a no-op action
+NO_NODE = -1  # v and u of a no-op action in schema 1 (schema 2 sends an empty list)
 
 
 def _same_fields(a, b, arrays: tuple[str, ...]) -> bool:
@@ -37,6 +37,7 @@ class GraphSnapshot:
     dst: np.ndarray  # int32 (E,)
     edge_type: np.ndarray  # int8 (E,)
     horizon: int = 0  # the episode's last step (0: unknown); the graph at the horizon asks for no action
+    budget: int = 1  # B, the actions a policy may answer per step (SPEC 2.7; schema 1 graphs read as 1)
 
     def __eq__(self, other) -> bool:
         arrays = ("node_type", "node_state", "capacity", "share", "failed_at", "src", "dst", "edge_type")
@@ -61,28 +62,54 @@ class FailureBatch:
 
 
 @dataclass(frozen=True)
-class RecoveryAction:
-    """One policy decision for one step: (v, u) or a no-op (v = u = NO_NODE)."""
+class ActionList:
+    """One policy answer for one step (schema 2): an ordered list of up to B recovery actions
+    (v[i], u[i]), applied in that order; an empty list is a no-op. v and u are tuples of ints
+    (lists and arrays given are converted), so answers compare and hash by value."""
 
     episode: int
     step: int
     stamp_ns: int
-    v: int
-    u: int
+    v: tuple[int, ...]
+    u: tuple[int, ...]
     policy: str
-    latency_ns: int  # wall time of the decision
+    latency_ns: int  # wall time of the whole decision (every action of the list)
+
+    def __post_init__(self):
+        v, u = tuple(int(x) for x in self.v), tuple(int(x) for x in self.u)
+        if len(v) != len(u):
+            raise ValueError(f"an action list needs as many u as v, got {len(v)} v and {len(u)} u")
+        object.__setattr__(self, "v", v)
+        object.__setattr__(self, "u", u)
+
+    @classmethod
+    def of(cls, episode: int, step: int, stamp_ns: int, actions, policy: str, latency_ns: int = 0) -> ActionList:
+        """From a policy's actions: one (v, u), None (a no-op), or a list of them (None entries left out)."""
+        pairs = [a for a in (actions if isinstance(actions, list) else [actions]) if a is not None]
+        return cls(episode, step, stamp_ns, tuple(a[0] for a in pairs), tuple(a[1] for a in pairs), policy, int(latency_ns))
+
+    def __len__(self) -> int:
+        return len(self.v)
 
     @property
     def is_noop(self) -> bool:
-        return self.v == NO_NODE
+        return not self.v
+
+    @property
+    def actions(self) -> list[tuple[int, int]]:
+        """The ordered (v, u) pairs, as `Episode.step` takes them."""
+        return list(zip(self.v, self.u))
 
     def as_action(self):
-        return None if self.is_noop else (self.v, self.u)
+        """The one action of an answer of at most one (None: a no-op), as a single-action step takes it."""
+        if len(self.v) > 1:
+            raise ValueError(f"the answer for episode {self.episode} step {self.step} has {len(self.v)} actions, not one")
+        return (self.v[0], self.u[0]) if self.v else None
 
 
 @dataclass(frozen=True, eq=False)
 class TeacherStep:
-    """The teacher's output behind its action for `step` (as RecoveryAction: the graph of step s asks for s + 1).
+    """The teacher's output behind its action for `step` (as ActionList: the graph of step s asks for s + 1).
 
     probs[0] is the no-op, probs[1 + i] the pair (pv[i], pu[i]); they sum to 1 within 1e-4.
     value is carried as float32.

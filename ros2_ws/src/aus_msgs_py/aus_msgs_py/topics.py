@@ -13,15 +13,18 @@
 The step protocol (lockstep and real time alike):
 1. At the start of episode e the simulator publishes the graph at step 0.
 2. A policy answers every graph snapshot of step s < horizon (the snapshot carries the
-   horizon) with one action for step s + 1 (a no-op is an action too), stamped with its
+   horizon and the budget B) with one answer for step s + 1: an ordered list of up to B
+   actions (`ActionList`; the empty list is a no-op, an answer too), stamped with its
    decision latency. The graph at the horizon is the final state: no action is asked.
-3. The simulator applies the action for step t (lockstep: it waits for it up to a
+3. The simulator applies the answer for step t (lockstep: it waits for it up to a
    timeout, then applies a no-op and counts it as missed; real time: whatever arrived
-   by the tick), then that step's removals, and publishes, in this order, the failure
+   by the tick), its actions in order, each checked against the state the previous ones
+   left (an infeasible one, or one beyond B, is rejected with its reason and counted; the
+   rest still apply), then that step's removals, and publishes, in this order, the failure
    batch of step t (only when nodes failed), the metrics of step t and the graph at
    step t, which asks for the action of step t + 1.
 4. After the horizon it publishes the episode summary; the next episode has id e + 1.
-Actions for another episode or step are stale: counted and dropped. Messages that do
+Answers for another episode or step are stale: counted and dropped. Messages that do
 not decode (`codecs.DecodeError`) are logged, counted as malformed and dropped.
 """
 

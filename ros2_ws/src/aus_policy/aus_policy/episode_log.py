@@ -16,8 +16,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from aus_msgs_py.bag import EpisodeRecord, read_episodes, write_episode
-from aus_msgs_py.messages import NO_NODE, EpisodeSummary, Failure, FailureBatch, RecoveryAction, StepMetrics, TeacherStep
-from aus_sim.episode import Action, Episode, EpisodeSpec, StepReport
+from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBatch, StepMetrics, TeacherStep
+from aus_sim.episode import Action, Actions, Episode, EpisodeSpec, StepReport
 from aus_sim.snapshot import snapshot_of
 
 STEP_NS = 100_000_000  # offline episodes are stamped as if stepped at 10 Hz
@@ -59,7 +59,10 @@ def play_episode(policy, spec: EpisodeSpec, episode_id: int) -> "EpisodeLog":
 class EpisodeLog:
     def __init__(self, episode_id: int, run: Episode, policy: str, t0_ns: int = 0):
         self.episode_id, self.run, self.policy, self.t0_ns = episode_id, run, policy, t0_ns
-        self.messages: list = [snapshot_of(run.state, episode_id, t0_ns, run.spec.horizon)]
+        self.messages: list = [self._graph(t0_ns)]
+
+    def _graph(self, stamp_ns: int):
+        return snapshot_of(self.run.state, self.episode_id, stamp_ns, self.run.spec.horizon, self.run.spec.budget)
 
     def _stamp(self, step: int, order: int) -> int:
         return self.t0_ns + step * STEP_NS + order
@@ -67,17 +70,16 @@ class EpisodeLog:
     def teacher(self, step: TeacherStep) -> None:
         self.messages.append(step)
 
-    def step(self, action: Action, report: StepReport, latency_ns: int = 0) -> None:
-        """Log one step the caller has just applied: `report = run.step(action)`."""
+    def step(self, action: Action | Actions, report: StepReport, latency_ns: int = 0) -> None:
+        """Log one step the caller has just applied: `report = run.step(action)` (one action or a list)."""
         k, run, t = self.episode_id, self.run, report.t
-        v, u = action if action is not None else (NO_NODE, NO_NODE)
-        self.messages.append(RecoveryAction(k, t, self._stamp(t, 0), int(v), int(u), self.policy, int(latency_ns)))
+        self.messages.append(ActionList.of(k, t, self._stamp(t, 0), action, self.policy, latency_ns))
         if len(report.removed):
             names, cause = run.spec.topology.names, f"attack {run.spec.scenario}"
             failures = tuple(Failure(int(n), names[n], cause) for n in report.removed)
             self.messages.append(FailureBatch(k, t, self._stamp(t, 1), failures))
         self.messages.append(StepMetrics(k, t, self._stamp(t, 2), float(report.f), float(run.f0), float(run.resilience_so_far())))
-        self.messages.append(snapshot_of(run.state, k, self._stamp(t, 3), run.spec.horizon))
+        self.messages.append(self._graph(self._stamp(t, 3)))
 
     def summary(self, **extra) -> EpisodeSummary:
         run, result = self.run, self.run.result()

@@ -41,14 +41,14 @@ import numpy as np
 from tqdm import tqdm
 
 from aus_sim import metrics
-from aus_sim.budget import AUTO, parse_budget, resolve_budget
+from aus_sim.budget import AUTO, HELP as BUDGET_HELP, resolve_budget
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP, SCENARIOS, validate_scenario
 from aus_sim.episode import DEFAULT_HORIZON, Episode, EpisodeSpec
 from aus_sim.swarm import SwarmState
 from aus_sim.seeds import EVAL_SEED_START, TRAIN_SEEDS, eval_seeds
 from aus_sim.topology import DEMO_NODES, Topology, generate
 from aus_sim.topology_io import TopologyError, load
-from aus_sim.cli import EXIT_INTERRUPTED, int_at_least
+from aus_sim.cli import EXIT_INTERRUPTED, budget_arg, int_at_least
 
 from .policy import choose_actions
 from .registry import POLICY_NAMES, make_policy
@@ -681,13 +681,6 @@ class _Parser(argparse.ArgumentParser):
 _positive_int = int_at_least(1)
 
 
-def _budget(text: str) -> int | str:
-    try:
-        return parse_budget(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def _names(text: str) -> list[str]:
     items = [item.strip() for item in text.split(",") if item.strip()]
     if not items:
@@ -743,9 +736,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="evaluate on this swarm instead of generated ones; the seeds then only vary the attack")
     add("--horizon", type=_positive_int, default=DEFAULT_HORIZON, metavar="T",
         help=f"episode length in steps (default: {DEFAULT_HORIZON})")
-    add("--budget", type=_budget, default=1, metavar="N|auto",
-        help="recovery actions per step, B (SPEC 2.7): a positive integer, or auto = ceil(N / 185) for the swarm's N nodes "
-        "(1 at the paper's 185); each policy answers an ordered list of up to B actions (default: 1, the paper's setting)")
+    add("--budget", type=budget_arg, default=1, metavar="N|auto",
+        help=f"{BUDGET_HELP}; each policy answers an ordered list of up to B actions (default: 1, the paper's setting)")
     add("--ga-population", type=int, metavar="N", help="GA population size (default: the GA's own)")
     add("--ga-generations", type=int, metavar="N", help="GA generations (default: the GA's own)")
     add("--rollout-candidates", type=int, metavar="K", help="rollout: the base policy's top K actions scored each step (default: the planner's own)")

@@ -1,9 +1,11 @@
-"""`aus-policy`: a recovery policy as a ROS 2 node (a thin shell around `Policy.act`).
+"""`aus-policy`: a recovery policy as a ROS 2 node (a thin shell around `choose_actions`).
 
 Per the step protocol of `aus_msgs_py.topics`: every graph snapshot of step s on
-/aus/graph is answered with one RecoveryAction for step s + 1 on /aus/action (a no-op is
-an action too), stamped with the decision latency (`time.perf_counter_ns` around
-`policy.act`) and the policy's name.
+/aus/graph is answered with one `ActionList` for step s + 1 on /aus/action: the ordered
+actions of `choose_actions(policy, state, B)`, up to the budget B the snapshot carries
+(the simulator is the authority on B; an empty list is a no-op, an answer too), stamped
+with the decision latency (`time.perf_counter_ns` around the whole choice) and the
+policy's name. In real time an answer that arrives after the tick is a missed step.
 
 - /aus/graph is transient local, so a policy that joins late gets the current graph at
   once and answers it; a snapshot of a step already answered (a duplicate) is ignored.
@@ -37,13 +39,14 @@ from rclpy.node import Node
 from rclpy.task import Future
 
 from aus_msgs_py import codecs, topics
-from aus_msgs_py.messages import NO_NODE, GraphSnapshot, RecoveryAction
+from aus_msgs_py.messages import ActionList, GraphSnapshot
 from aus_sim.episode import DEFAULT_HORIZON, EpisodeSpec
 from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
 from aus_sim.snapshot import state_of
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import Topology
 
+from .policy import choose_actions
 from .registry import POLICY_NAMES, make_policy
 
 PROG = "aus-policy"
@@ -142,7 +145,7 @@ class PolicyNode(Node):
         if spec is None:
             topology = state_of(s).topology  # the first snapshot seen: pre-attack when it is step 0
             seed = (self.seed or 0) + max(s.episode, 0)
-            spec = EpisodeSpec(topology, "?", 0.0, seed, s.horizon or DEFAULT_HORIZON)
+            spec = EpisodeSpec(topology, "?", 0.0, seed, s.horizon or DEFAULT_HORIZON, s.budget)
         if self.seed is None:
             self.policy = make_policy(self.policy_key, seed=spec.seed)
         self.topology = spec.topology
@@ -185,21 +188,20 @@ class PolicyNode(Node):
             return
         start = time.perf_counter_ns()
         try:
-            action = self.policy.act(state)
+            actions = choose_actions(self.policy, state, s.budget)
         except Exception as exc:
-            action = None
+            actions = []
             self.errors += 1
-            self.get_logger().error(f"{self.name}.act failed at step {s.step}: {type(exc).__name__}: {exc}; no-op",
+            self.get_logger().error(f"{self.name} failed to choose at step {s.step}: {type(exc).__name__}: {exc}; no-op",
                                     throttle_duration_sec=1.0)  # fmt: skip
         latency = time.perf_counter_ns() - start
-        v, u = (NO_NODE, NO_NODE) if action is None else (int(action[0]), int(action[1]))
         stamp = self.get_clock().now().nanoseconds
         self.last_step = s.step
         self.answered += 1
         output = self.policy.output(s.episode, s.step + 1, stamp) if self.teacher_pub is not None else None
         if output is not None:  # before the action, as the step protocol orders them
             self.teacher_pub.publish(codecs.encode_teacher(output))
-        self._publish(codecs.encode_action(RecoveryAction(s.episode, s.step + 1, stamp, v, u, self.name, latency)))
+        self._publish(codecs.encode_action(ActionList.of(s.episode, s.step + 1, stamp, actions, self.name, latency)))
 
     def _on_failures(self, msg) -> None:
         try:
@@ -249,7 +251,8 @@ class PolicyNode(Node):
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG,
-        description="A recovery policy as a ROS 2 node: answers every /aus/graph snapshot with one /aus/action.",
+        description="A recovery policy as a ROS 2 node: answers every /aus/graph snapshot with one /aus/action, an ordered "
+        "list of up to B actions (B, the action budget, is the simulator's: aus-sim --budget, carried by every snapshot).",
         epilog="--policy and --seed are also read-only ROS parameters (policy, seed). Runs until Ctrl-C/SIGTERM. "
         "Exit status: 0 stopped, 2 bad settings.",
     )

@@ -6,7 +6,8 @@ fresh policy per episode seeded with the episode's seed, as `aus-eval` does, so 
 seed gives the same R in lockstep as aus-eval and as two processes.
 
 Output: the JSON line of every episode on stdout (the same as aus-sim); live progress on
-stderr (step, f_t / f_0, the action taken) unless --quiet; at the end R, R_auc, the bag
+stderr (step, f_t / f_0, the action taken, or with a budget B > 1 the count of actions
+applied and rejected) unless --quiet; at the end R, R_auc, the bag
 path and a PNG of f_t / f_0 over time (in --out, else next to the bag, else runs/aus-run).
 """
 
@@ -78,13 +79,19 @@ class Progress:
             what = "missed: no-op"
         elif event.action.is_noop:
             what = "no-op"
-        else:
-            pair = f"{self._name(names, event.action.v)}->{self._name(names, event.action.u)}"
-            o = r.outcome
+        elif len(event.action) == 1:
+            (v, u), o = event.action.actions[0], r.outcomes[0]
+            pair = f"{self._name(names, v)}->{self._name(names, u)}"
             if o.applied:
                 what = f"{pair} ({'replacement' if o.replacement else 'cooperation'}, {o.links} link{'s' * (o.links != 1)})"
             else:
                 what = f"{pair} rejected: {o.reason}"
+        else:
+            applied = [o for o in r.outcomes if o.applied]
+            rejected = [o for o in r.outcomes if not o.applied]
+            links = sum(o.links for o in applied)
+            what = f"{len(r.outcomes)} actions: {len(applied)} applied ({links} link{'s' * (links != 1)})"
+            what += f", {len(rejected)} rejected (first: {rejected[0].reason})" if rejected else ""
         failed = f"  attack: {len(r.removed)} node{'s' * (len(r.removed) != 1)} lost" if len(r.removed) else ""
         line = f"ep {event.episode} step {r.t:>3}/{event.horizon}  f/f0 {ratio:5.3f} |{bar:<20}|  {what}{failed}"
         if self.tty:

@@ -7,6 +7,7 @@ import json
 import sys
 
 from . import topology_io
+from .budget import parse_budget
 from .swarm import SwarmState
 from .topology import DEMO_NODES, Topology, demo, generate
 
@@ -40,6 +41,14 @@ def int_at_least(minimum: int, why: str = ""):
         return value
 
     return parse
+
+
+def budget_arg(text: str) -> int | str:
+    """An argparse type: an action budget, N (a positive integer) or auto (`aus_sim.budget`)."""
+    try:
+        return parse_budget(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 _node_count = int_at_least(MIN_NODES, " (one active and one standby node per type)")

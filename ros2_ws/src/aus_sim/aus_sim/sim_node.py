@@ -9,10 +9,13 @@ The node follows the step protocol of `aus_msgs_py.topics` exactly:
    ``generate(nodes, seed + k)`` unless ``--topology FILE`` is given: the same episodes as
    ``aus-eval --seed-start SEED``, so R matches aus-eval for a deterministic policy.
    It publishes the graph at step 0 (alone: every metrics message carries f_0).
-3. Step t applies the action for step t: lockstep waits for it up to
+3. Step t applies the answer for step t, an ordered list of up to B = ``--budget``
+   actions (SPEC 2.7; the graph tells the policy B): lockstep waits for it up to
    ``--action-timeout`` s (then a no-op counted as missed); real time applies what
-   arrived by the tick of a ``--rate`` Hz timer (else a no-op counted as missed). Then
-   the core removes that step's attacked nodes, and the node publishes the failure batch
+   arrived by the tick of a ``--rate`` Hz timer (else a no-op counted as missed). The core
+   applies the actions in order (`Episode.step`), each against the state the previous
+   ones left; an infeasible one, or one beyond B, is rejected with its reason, logged and
+   counted, and the rest still apply. Then the core removes that step's attacked nodes, and the node publishes the failure batch
    (when nodes failed; cause "attack <scenario>"), the metrics and the graph of step t.
    The graph at the horizon is published too (the final state; it carries the horizon,
    so a policy knows that no action is asked for it).
@@ -22,9 +25,9 @@ The node follows the step protocol of `aus_msgs_py.topics` exactly:
    published to the action for s + 1 received, p50/p99 ms) and the policy's own decision
    time (the actions' latency_ns, p50/p99 ms).
 
-Actions for another episode or step, and second actions for a step, are stale: counted
+Answers for another episode or step, and second answers for a step, are stale: counted
 and dropped. Messages that do not decode are logged (rate-limited), counted as malformed
-and dropped. Infeasible actions are rejected by the core with a reason, logged, counted.
+and dropped. B = 1 (the default) is the paper's setting: one action per step, as before.
 Logs go to stderr, JSON lines to stdout.
 
 Settings are command-line options and read-only ROS parameters of the same names
@@ -51,11 +54,12 @@ from rclpy.node import Node
 from rclpy.task import Future
 
 from aus_msgs_py import codecs, topics
-from aus_msgs_py.messages import EpisodeSummary, Failure, FailureBatch, RecoveryAction, StepMetrics
+from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBatch, StepMetrics
 
 from . import topology_io
 from .attacks import SCENARIOS, validate_scenario
-from .cli import EXIT_INTERRUPTED, MIN_NODES
+from .budget import HELP as BUDGET_HELP, parse_budget, resolve_budget
+from .cli import EXIT_INTERRUPTED, MIN_NODES, budget_arg
 from .episode import DEFAULT_HORIZON, Episode, EpisodeSpec, StepReport
 from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
 from .seeds import EVAL_SEED_START
@@ -71,7 +75,8 @@ SETTINGS: dict[str, tuple[object, type, str]] = {
     "scenario": ("MA", str, f"attack: {', '.join(SCENARIOS)} (sensors, decision, influencers, all types)"),
     "damage": (0.5, float, "damage ratio in [0, 1]: the share of each attacked type's active nodes removed"),
     "seed": (EVAL_SEED_START, int, "seed of episode 0; episode k uses seed + k for its topology and attack"),
-    "horizon": (DEFAULT_HORIZON, int, "episode length in steps, one recovery action per step"),
+    "horizon": (DEFAULT_HORIZON, int, "episode length in steps, up to B recovery actions per step"),
+    "budget": (1, budget_arg, BUDGET_HELP),
     "nodes": (DEMO_NODES, int, f"swarm size of the generated topology (>= {MIN_NODES}; ignored with --topology)"),
     "topology": ("", str, "a .json or .graphml swarm to use for every episode instead of generated ones"),
     "episodes": (1, int, "number of episodes before exiting; 0 runs until interrupted"),
@@ -83,7 +88,7 @@ SETTINGS: dict[str, tuple[object, type, str]] = {
 }
 
 
-METAVARS = {"scenario": "NAME", "damage": "RATIO", "seed": "S", "horizon": "T", "nodes": "N", "topology": "FILE",
+METAVARS = {"scenario": "NAME", "damage": "RATIO", "seed": "S", "horizon": "T", "budget": "N|auto", "nodes": "N", "topology": "FILE",
             "episodes": "N", "rate": "HZ", "action_timeout": "SECONDS", "wait_policy": "SECONDS",
             "latency_log": "FILE"}  # fmt: skip
 
@@ -98,6 +103,7 @@ class SimConfig:
     damage: float
     seed: int
     horizon: int
+    budget: int | str  # as given: N or "auto" (resolved per episode for its swarm)
     nodes: int
     topology: str
     episodes: int
@@ -142,13 +148,18 @@ class SimConfig:
         """Episode k: seed + k, and the topology file or generate(nodes, seed + k) (as aus-eval)."""
         seed = self.seed + k
         topology = self.topology_file if self.topology_file is not None else generate(self.nodes, seed)
-        return EpisodeSpec(topology, self.scenario, self.damage, seed, self.horizon)
+        return EpisodeSpec(topology, self.scenario, self.damage, seed, self.horizon, resolve_budget(self.budget, topology.n_nodes))
 
 
 def _coerce(name: str, value):
     kind = SETTINGS[name][1]
     if value is None:
         value = SETTINGS[name][0]
+    if kind is budget_arg:
+        try:
+            return parse_budget(value)
+        except ValueError as exc:
+            raise ConfigError(f"budget: {exc}") from None
     if kind is str:
         if not isinstance(value, str):
             raise ConfigError(f"{name} must be a string, got {value!r}")
@@ -208,7 +219,7 @@ class StepEvent:
 
     episode: int
     report: StepReport
-    action: RecoveryAction | None  # None: missed
+    action: ActionList | None  # the answer applied (report.outcomes: one per action); None: missed
     f0: int
     horizon: int
     names: tuple[str, ...]
@@ -256,7 +267,7 @@ class SimulatorNode(Node):
         self.episode: Episode | None = None
         self.spec: EpisodeSpec | None = None
         self.running = False
-        self._pending: RecoveryAction | None = None  # realtime: the action for the next tick
+        self._pending: ActionList | None = None  # realtime: the answer for the next tick
         self._graph_sent_ns = 0
         self._reset_counters()
         self._wait_timer = self.create_timer(0.1, self._check_ready, autostart=False)
@@ -321,7 +332,7 @@ class SimulatorNode(Node):
         self._started = time.monotonic()
         self.get_logger().info(
             f"episode {self.k}: {c.scenario} at {100 * c.damage:g} % damage, seed {self.spec.seed}, "
-            f"{self.spec.topology.n_nodes} nodes, horizon {c.horizon}, {c.mode}"
+            f"{self.spec.topology.n_nodes} nodes, horizon {c.horizon}, budget {self.spec.budget}, {c.mode}"
             + (f" at {c.rate:g} Hz" if not self.lockstep else f", action timeout {c.action_timeout:g} s")
         )
         self._publish_step(None)
@@ -338,7 +349,7 @@ class SimulatorNode(Node):
         if report is not None:  # step 0 is the graph alone (protocol item 1); f_0 rides on every metrics message
             metrics = StepMetrics(k, ep.t, stamp, float(ep.trace[-1]), float(ep.f0), float(ep.resilience_so_far()))
             self.pubs[topics.METRICS].publish(codecs.encode_metrics(metrics))
-        graph = codecs.encode_graph(snapshot_of(ep.state, k, stamp, self.spec.horizon))
+        graph = codecs.encode_graph(snapshot_of(ep.state, k, stamp, self.spec.horizon, self.spec.budget))
         self._graph_sent_ns = time.perf_counter_ns()
         self.pubs[topics.GRAPH].publish(graph)
 
@@ -376,17 +387,19 @@ class SimulatorNode(Node):
             )
         self._advance(action)
 
-    def _advance(self, action: RecoveryAction | None) -> None:
+    def _advance(self, action: ActionList | None) -> None:
         ep = self.episode
         if action is not None:
             self.policy_name = action.policy
-        report = ep.step(None if action is None else action.as_action())
-        if report.outcome is not None and not report.outcome.applied:
-            self.get_logger().warning(
-                f"episode {self.k} step {report.t}: action ({action.v}, {action.u}) from {action.policy!r} rejected: "
-                f"{report.outcome.reason}",
-                throttle_duration_sec=1.0,
-            )
+        pairs = [] if action is None else action.actions
+        report = ep.step(pairs)  # [] is the no-op; B = 1 steps exactly as one action did
+        for i, ((v, u), outcome) in enumerate(zip(pairs, report.outcomes)):
+            if not outcome.applied:
+                which = f"action ({v}, {u})" if len(pairs) == 1 else f"action {i + 1} of {len(pairs)} ({v}, {u})"
+                self.get_logger().warning(
+                    f"episode {self.k} step {report.t}: {which} from {action.policy!r} rejected: {outcome.reason}",
+                    throttle_duration_sec=1.0,
+                )
         self._publish_step(report)
         if self._on_step is not None:
             self._on_step(StepEvent(self.k, report, action, ep.f0, self.spec.horizon, self.spec.topology.names))
@@ -424,6 +437,7 @@ class SimulatorNode(Node):
             "t_restored": result.t_restored,
             "nodes": spec.topology.n_nodes,
             "horizon": spec.horizon,
+            "budget": spec.budget,
             "mode": self.config.mode,
             "wall_s": round(time.monotonic() - self._started, 3),
             "first_rejection": ep.counts.rejections[0] if ep.counts.rejections else None,

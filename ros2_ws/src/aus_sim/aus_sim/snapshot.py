@@ -8,8 +8,8 @@ from .swarm import SwarmState
 from .topology import Topology
 
 
-def snapshot_of(state: SwarmState, episode: int, stamp_ns: int, horizon: int = 0) -> GraphSnapshot:
-    """The graph message of a state; `horizon` tells a policy when no action is wanted."""
+def snapshot_of(state: SwarmState, episode: int, stamp_ns: int, horizon: int = 0, budget: int = 1) -> GraphSnapshot:
+    """The graph message of a state; `horizon` tells a policy when no action is wanted, `budget` how many it may send."""
     topology = state.topology
     return GraphSnapshot(
         episode=episode,
@@ -25,6 +25,7 @@ def snapshot_of(state: SwarmState, episode: int, stamp_ns: int, horizon: int = 0
         dst=state.dst.copy(),
         edge_type=topology.edge_type,
         horizon=horizon,
+        budget=budget,
     )
 
 
