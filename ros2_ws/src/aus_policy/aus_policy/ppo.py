@@ -201,7 +201,10 @@ def demonstration_of(record: EpisodeRecord, agent: Agent) -> Trajectory:
     where = episode_name(record)
     if not record.complete:
         raise EpisodeError(f"{where}: incomplete ({record.gaps or 'a damaged file'})")
-    actions = {a.step: a.as_action() for a in record.actions}
+    try:
+        actions = {a.step: a.as_action() for a in record.actions}
+    except ValueError as error:  # an answer of several actions (B > 1)
+        raise EpisodeError(f"{where}: {error} (demonstrations have one action per step)") from None
     horizon = record.graphs[0].horizon
     traj = Trajectory(spec=None)
     for graph in record.graphs:
