@@ -25,6 +25,7 @@ from aus_msgs_py import codecs, topics  # noqa: E402
 from aus_msgs_py.bag import read_episodes  # noqa: E402
 from aus_msgs_py.messages import ActionList  # noqa: E402
 from aus_policy.agent import METHODS, Agent, save_agent  # noqa: E402
+from aus_policy.evaluate import Job, run_episode  # noqa: E402
 from aus_policy.policy_node import PolicyNode  # noqa: E402
 from aus_policy.registry import make_policy  # noqa: E402
 from aus_sim.attacks import plan_attack  # noqa: E402
@@ -97,6 +98,29 @@ def test_two_processes_match_runner_and_core(tmp_path):
     assert f"R {expected:.4f}" in run.stderr() and "plot" in run.stderr()
 
 
+def test_action_lists_live_match_aus_eval(tmp_path):
+    """With a budget (SPEC 2.7) the live system gives aus-eval's R for Greedy-B: --budget 3 in two
+    processes, --budget auto (ceil(200 / 185) = 2) in aus-run; the policy learns B from the graph."""
+    bigger = ["--nodes", "200", "--horizon", str(HORIZON), "--seed", str(SEED), "--scenario", "MA", "--damage", "0.5"]
+    two, one = private_domain(), private_domain()
+    with processes() as procs:
+        procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], ros_env(two, tmp_path), tmp_path))
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--budget", "3", *SMALL], ros_env(two, tmp_path), tmp_path))
+        argv = ["aus-run", "--quiet", "--budget", "auto", *bigger, "--action-timeout", "20", "--out", str(tmp_path)]
+        procs.append(run := Proc("run", argv, ros_env(one, tmp_path), tmp_path))
+        assert sim.wait() == 0, sim.stderr()
+        assert run.wait() == 0, run.stderr()
+    [two_proc], [in_proc] = sim.summaries(), run.summaries()
+    for row, nodes, budget in ((two_proc, NODES, 3), (in_proc, 200, 2)):
+        expected = run_episode(Job("greedy", "MA", 0.5, SEED, HORIZON, nodes, budget=budget))
+        assert row["budget"] == budget and row["steps"] == HORIZON and row["actions_missed"] == 0, row
+        assert row["messages_malformed"] == row["actions_stale"] == 0, row
+        assert (row["R"], row["R_auc"]) == (expected["R"], expected["R_auc"]), (row, expected)
+        assert (row["actions_applied"], row["actions_rejected"], row["noops"]) == (expected["applied"], expected["rejected"], expected["noops"])
+        assert row["actions_applied"] > HORIZON - row["noops"], row  # some steps applied several actions
+    assert two_proc["R"] > core_R()  # three actions per step restore more than one
+
+
 def test_the_rollout_planner_serves_live_as_in_the_core(tmp_path):
     """The planner keeps its own trace of f from the graphs it is sent: live, it decides as in aus-eval."""
     env = ros_env(private_domain(), tmp_path)
@@ -143,8 +167,8 @@ def test_no_policy_bad_settings_and_offline_policy_exit_with_an_error(tmp_path):
 def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
     """The test node is the (bad) policy: 4 malformed messages, then one action per step.
 
-    At step 3 it sends an infeasible action (v is active, not failed) and a stale one
-    (another episode); otherwise no-ops. Counts are exact: one publisher, reliable, in order.
+    At step 3 it sends a stale answer (another episode) and a list of two infeasible actions
+    (v is active, not failed; the second is also beyond the budget B = 1); otherwise no-ops. Counts are exact: one publisher, reliable, in order.
     """
     domain = private_domain()
     infeasible_step = 3
@@ -168,7 +192,7 @@ def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
             if s.step + 1 == infeasible_step:
                 active = int(np.flatnonzero(s.node_state == NodeState.ACTIVE)[0])
                 pub.publish(action_msg(s.episode + 7, s.step + 1))  # stale: another episode
-                pub.publish(action_msg(s.episode, s.step + 1, (active, active)))  # infeasible
+                pub.publish(action_msg(s.episode, s.step + 1, [(active, active), (active, active)]))  # infeasible, over budget
             else:
                 pub.publish(action_msg(s.episode, s.step + 1))  # a no-op
             answered += 1
@@ -176,9 +200,10 @@ def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
     [row] = sim.summaries()
     assert row["steps"] == HORIZON and row["actions_missed"] == 0, row
     assert row["messages_malformed"] == 4 * HORIZON, row
-    assert row["actions_rejected"] == 1 and row["actions_applied"] == 0 and row["actions_stale"] == 1, row
-    assert "not failed" in row["first_rejection"], row
-    assert "malformed action dropped" in sim.stderr() and "rejected" in sim.stderr()
+    assert row["actions_rejected"] == 2 and row["actions_applied"] == 0 and row["actions_stale"] == 1, row
+    assert "not failed" in row["first_rejection"] and row["budget"] == 1, row
+    assert "malformed action dropped" in sim.stderr() and "2 of 2 actions from 'test' rejected: 1. " in sim.stderr()
+    assert "2. ({0}, {0}): over budget".format(active) in sim.stderr(), sim.stderr()
 
 
 # ----- (d) malformed graph messages do not stop the policy --------------------------------------

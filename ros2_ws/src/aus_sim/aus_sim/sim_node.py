@@ -68,6 +68,7 @@ from .topology import DEMO_NODES, Topology, generate
 
 PROG = "aus-sim"
 MODES = ("lockstep", "realtime")
+REJECTIONS_LOGGED = 5  # rejections of one step named in its log line (all are counted)
 
 # The simulator's settings: name -> (default, type, help). One table for the command-line
 # options (--name-with-dashes), the ROS parameters (name_with_underscores) and validation.
@@ -393,13 +394,12 @@ class SimulatorNode(Node):
             self.policy_name = action.policy
         pairs = [] if action is None else action.actions
         report = ep.step(pairs)  # [] is the no-op; B = 1 steps exactly as one action did
-        for i, ((v, u), outcome) in enumerate(zip(pairs, report.outcomes)):
-            if not outcome.applied:
-                which = f"action ({v}, {u})" if len(pairs) == 1 else f"action {i + 1} of {len(pairs)} ({v}, {u})"
-                self.get_logger().warning(
-                    f"episode {self.k} step {report.t}: {which} from {action.policy!r} rejected: {outcome.reason}",
-                    throttle_duration_sec=1.0,
-                )
+        rejected = [f"{i + 1}. ({v}, {u}): {o.reason}" for i, ((v, u), o) in enumerate(zip(pairs, report.outcomes)) if not o.applied]
+        if rejected:  # one line per step, every rejection in it (the first few of a long list)
+            (v, u), shown = pairs[0], "; ".join(rejected[:REJECTIONS_LOGGED]) + ("; ..." if len(rejected) > REJECTIONS_LOGGED else "")
+            which = f"action ({v}, {u}) from {action.policy!r} rejected: {report.outcomes[0].reason}" if len(pairs) == 1 else (
+                f"{len(rejected)} of {len(pairs)} actions from {action.policy!r} rejected: {shown}")  # fmt: skip
+            self.get_logger().warning(f"episode {self.k} step {report.t}: {which}", throttle_duration_sec=1.0)
         self._publish_step(report)
         if self._on_step is not None:
             self._on_step(StepEvent(self.k, report, action, ep.f0, self.spec.horizon, self.spec.topology.names))
