@@ -1,7 +1,10 @@
 """Message-contract benchmark: encode + CDR serialise + deserialise + decode per topic.
 
 Measured at several swarm sizes on a state six steps into an MA-50 attack (the graph
-message grows with the swarm; the others do not). Median and p99 over many repetitions.
+message grows with the swarm; the others do not). The action list is timed with one
+action (the paper's B = 1) and, where it is larger, with B = auto = ceil(N / 185) actions
+(55 at 10,000 nodes; SPEC 2.7): B failed nodes, each with a distinct acting node.
+Median and p99 over many repetitions.
 
     python benchmarks/bench_codecs.py --sizes 185,10000 --out runs/bench
 """
@@ -16,7 +19,8 @@ from report import add_out_argument, write_report
 from rclpy.serialization import deserialize_message, serialize_message
 
 from aus_msgs_py import topics
-from aus_msgs_py.messages import Failure, FailureBatch, RecoveryAction, StepMetrics
+from aus_msgs_py.messages import ActionList, Failure, FailureBatch, StepMetrics
+from aus_sim.budget import auto_budget
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
 from aus_sim.topology import generate
@@ -45,19 +49,26 @@ def main(argv=None) -> None:
         for _ in range(6):
             episode.step(None)
         failed = np.flatnonzero(episode.state.failed_at >= 0)[:100]
-        samples = {
-            topics.GRAPH: snapshot_of(episode.state, 0, time.time_ns()),
-            topics.FAILURES: FailureBatch(0, 6, 0, tuple(Failure(int(k), episode.state.topology.names[k], "attack MA") for k in failed)),
-            topics.ACTION: RecoveryAction(0, 7, 0, 3, 4, "greedy", 12345),
-            topics.METRICS: StepMetrics(0, 6, 0, 40.0, 90.0, 0.5),
-        }
+        budget = auto_budget(n)
+        actions = [(int(v), int(n - 1 - v)) for v in np.flatnonzero(episode.state.failed_at >= 0)[:budget]]
+        samples = [
+            (topics.GRAPH, None, snapshot_of(episode.state, 0, time.time_ns(), episode.spec.horizon, budget)),
+            (topics.FAILURES, None, FailureBatch(0, 6, 0, tuple(Failure(int(k), episode.state.topology.names[k], "attack MA") for k in failed))),
+            (topics.ACTION, 1, ActionList.of(0, 7, 0, actions[:1], "greedy", 12345)),
+            (topics.METRICS, None, StepMetrics(0, 6, 0, 40.0, 90.0, 0.5)),
+        ]
+        if budget > 1:
+            samples.insert(3, (topics.ACTION, len(actions), ActionList.of(0, 7, 0, actions, "greedy", 12345)))
         repeats = max(20, args.repeats * 185 // n) if n > 185 else args.repeats
-        for name, sample in samples.items():
-            times, size = round_trip_ms(topics.TOPICS[name], sample, repeats)
-            rows.append({"nodes": n, "topic": name, "bytes": size, "repeats": repeats, "median_ms": float(np.median(times)), "p99_ms": float(np.percentile(times, 99))})
+        for name, count, sample in samples:
+            reps = args.repeats if name == topics.ACTION else repeats  # a list does not grow with the swarm beyond its B
+            times, size = round_trip_ms(topics.TOPICS[name], sample, reps)
+            rows.append({"nodes": n, "topic": name, "actions": count, "bytes": size, "repeats": reps,
+                         "median_ms": float(np.median(times)), "p99_ms": float(np.percentile(times, 99))})  # fmt: skip
     lines = ["| nodes | topic | carrier | bytes | encode+decode median / p99 ms |", "|---:|---|---|---:|---:|"]
     for r in rows:
-        lines.append(f"| {r['nodes']} | {r['topic']} | {topics.TOPICS[r['topic']].type_name} | {r['bytes']} | {r['median_ms']:.3f} / {r['p99_ms']:.3f} |")
+        topic = f"{r['topic']} ({r['actions']} action{'s' * (r['actions'] != 1)})" if r["actions"] else r["topic"]
+        lines.append(f"| {r['nodes']} | {topic} | {topics.TOPICS[r['topic']].type_name} | {r['bytes']} | {r['median_ms']:.3f} / {r['p99_ms']:.3f} |")
     write_report(args.out, "bench_codecs", rows, lines)
 
 
