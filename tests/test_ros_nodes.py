@@ -154,6 +154,8 @@ def test_no_policy_bad_settings_and_offline_policy_exit_with_an_error(tmp_path):
         "param": (["aus-sim", "--ros-args", "-p", "scenario:=XX"], 2, "unknown scenario 'XX'"),
         "ga": (["aus-policy", "--policy", "ga"], 2, "not supported live"),
         "topology": (["aus-run", "--topology", str(tmp_path / "missing.json")], 2, "cannot read"),
+        "budget": (["aus-sim", "--ros-args", "-p", "budget:=0"], 2, "budget: the action budget must be at least 1 action per step, got 0"),
+        "budget_option": (["aus-run", "--budget", "many"], 2, "argument --budget: the action budget is a positive integer or 'auto', got 'many'"),
     }
     with processes() as procs:
         started = {name: Proc(name, argv, env, tmp_path) for name, (argv, _, _) in cases.items()}

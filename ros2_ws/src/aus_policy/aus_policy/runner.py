@@ -225,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
         mean_auc = float(np.mean([s.R_auc for s, _ in results]))
         first = results[0][0]
         which = f"mean of {len(results)} episodes" if len(results) > 1 else f"seed {first.seed}"
+        budget = first.extra.get("budget", 1)
+        which += f", budget {budget} actions per step" if budget != 1 else ""
         print(f"{PROG}: R {mean_r:.4f}  R_auc {mean_auc:.4f}  ({args.policy}, {first.scenario} at "
               f"{100 * first.damage:g} % damage, {which})", file=sys.stderr)  # fmt: skip
         if recorder is not None:
