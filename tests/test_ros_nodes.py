@@ -362,8 +362,11 @@ def test_live_teacher_bag_is_a_distillation_set(tmp_path):
     env = ros_env(domain, tmp_path)
     with processes() as procs:
         procs.append(recorder := Proc("record", ["aus-record", "--out", str(tmp_path / "live")], env, tmp_path))
-        procs.append(Proc("policy", ["aus-policy", "--policy", f"teacher:{checkpoint}", "--publish-distribution"], env, tmp_path))
         procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--wait-policy", "60", *SMALL], env, tmp_path))
+        with ros_node(domain, "watcher") as (node, executor):  # the simulator waits for a policy, not for a recorder: start it last
+            wait_until(lambda: all(node.count_subscribers(t) >= 1 for t in topics.TOPICS) and node.count_publishers(topics.GRAPH) >= 1,
+                       30, "the recorder's subscriptions and the simulator's publishers", executor)  # fmt: skip
+        procs.append(Proc("policy", ["aus-policy", "--policy", f"teacher:{checkpoint}", "--publish-distribution"], env, tmp_path))
         assert sim.wait() == 0, sim.stderr()
         recorder.stop()
     [row] = sim.summaries()
