@@ -23,8 +23,9 @@ from std_msgs.msg import UInt8MultiArray  # noqa: E402
 
 from aus_msgs_py import codecs, topics  # noqa: E402
 from aus_msgs_py.bag import read_episodes  # noqa: E402
-from aus_msgs_py.messages import NO_NODE, RecoveryAction  # noqa: E402
+from aus_msgs_py.messages import ActionList  # noqa: E402
 from aus_policy.agent import METHODS, Agent, save_agent  # noqa: E402
+from aus_policy.evaluate import Job, run_episode  # noqa: E402
 from aus_policy.policy_node import PolicyNode  # noqa: E402
 from aus_policy.registry import make_policy  # noqa: E402
 from aus_sim.attacks import plan_attack  # noqa: E402
@@ -61,8 +62,9 @@ def core_R(policy: str = "greedy", nodes: int = NODES, horizon: int = HORIZON, s
     return episode.result().R
 
 
-def action_msg(episode: int, step: int, v: int = NO_NODE, u: int = NO_NODE, **changes) -> DiagnosticArray:
-    msg = codecs.encode_action(RecoveryAction(episode, step, 0, v, u, "test", 0))
+def action_msg(episode: int, step: int, actions=None, **changes) -> DiagnosticArray:
+    """The answer `actions` (one (v, u), a list, or None for a no-op), its values then replaced by `changes`."""
+    msg = codecs.encode_action(ActionList.of(episode, step, 0, actions, "test"))
     for kv in msg.status[0].values:
         if kv.key in changes:
             kv.value = str(changes[kv.key])
@@ -94,6 +96,29 @@ def test_two_processes_match_runner_and_core(tmp_path):
     bag = tmp_path / "bags" / "episode_0000"
     assert (bag / "metadata.yaml").exists() and f"bag  {bag}" in run.stderr(), run.stderr()
     assert f"R {expected:.4f}" in run.stderr() and "plot" in run.stderr()
+
+
+def test_action_lists_live_match_aus_eval(tmp_path):
+    """With a budget (SPEC 2.7) the live system gives aus-eval's R for Greedy-B: --budget 3 in two
+    processes, --budget auto (ceil(200 / 185) = 2) in aus-run; the policy learns B from the graph."""
+    bigger = ["--nodes", "200", "--horizon", str(HORIZON), "--seed", str(SEED), "--scenario", "MA", "--damage", "0.5"]
+    two, one = private_domain(), private_domain()
+    with processes() as procs:
+        procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], ros_env(two, tmp_path), tmp_path))
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--budget", "3", *SMALL], ros_env(two, tmp_path), tmp_path))
+        argv = ["aus-run", "--quiet", "--budget", "auto", *bigger, "--action-timeout", "20", "--out", str(tmp_path)]
+        procs.append(run := Proc("run", argv, ros_env(one, tmp_path), tmp_path))
+        assert sim.wait() == 0, sim.stderr()
+        assert run.wait() == 0, run.stderr()
+    [two_proc], [in_proc] = sim.summaries(), run.summaries()
+    for row, nodes, budget in ((two_proc, NODES, 3), (in_proc, 200, 2)):
+        expected = run_episode(Job("greedy", "MA", 0.5, SEED, HORIZON, nodes, budget=budget))
+        assert row["budget"] == budget and row["steps"] == HORIZON and row["actions_missed"] == 0, row
+        assert row["messages_malformed"] == row["actions_stale"] == 0, row
+        assert (row["R"], row["R_auc"]) == (expected["R"], expected["R_auc"]), (row, expected)
+        assert (row["actions_applied"], row["actions_rejected"], row["noops"]) == (expected["applied"], expected["rejected"], expected["noops"])
+        assert row["actions_applied"] > HORIZON - row["noops"], row  # some steps applied several actions
+    assert two_proc["R"] > core_R()  # three actions per step restore more than one
 
 
 def test_the_rollout_planner_serves_live_as_in_the_core(tmp_path):
@@ -129,6 +154,8 @@ def test_no_policy_bad_settings_and_offline_policy_exit_with_an_error(tmp_path):
         "param": (["aus-sim", "--ros-args", "-p", "scenario:=XX"], 2, "unknown scenario 'XX'"),
         "ga": (["aus-policy", "--policy", "ga"], 2, "not supported live"),
         "topology": (["aus-run", "--topology", str(tmp_path / "missing.json")], 2, "cannot read"),
+        "budget": (["aus-sim", "--ros-args", "-p", "budget:=0"], 2, "budget: the action budget must be at least 1 action per step, got 0"),
+        "budget_option": (["aus-run", "--budget", "many"], 2, "argument --budget: the action budget is a positive integer or 'auto', got 'many'"),
     }
     with processes() as procs:
         started = {name: Proc(name, argv, env, tmp_path) for name, (argv, _, _) in cases.items()}
@@ -140,10 +167,10 @@ def test_no_policy_bad_settings_and_offline_policy_exit_with_an_error(tmp_path):
 
 # ----- (c) garbage on /aus/action ---------------------------------------------------------------
 def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
-    """The test node is the (bad) policy: 3 malformed messages, then one action per step.
+    """The test node is the (bad) policy: 4 malformed messages, then one action per step.
 
-    At step 3 it sends an infeasible action (v is active, not failed) and a stale one
-    (another episode); otherwise no-ops. Counts are exact: one publisher, reliable, in order.
+    At step 3 it sends a stale answer (another episode) and a list of two infeasible actions
+    (v is active, not failed; the second is also beyond the budget B = 1); otherwise no-ops. Counts are exact: one publisher, reliable, in order.
     """
     domain = private_domain()
     infeasible_step = 3
@@ -163,20 +190,22 @@ def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
             pub.publish(DiagnosticArray())  # default-constructed: no status at all
             pub.publish(action_msg(s.episode, s.step + 1, schema=99))  # another schema version
             pub.publish(action_msg(s.episode, s.step + 1, v="abc"))  # not an integer
+            pub.publish(action_msg(s.episode, s.step + 1, (1, 2), count=2))  # a list shorter than it announces
             if s.step + 1 == infeasible_step:
                 active = int(np.flatnonzero(s.node_state == NodeState.ACTIVE)[0])
                 pub.publish(action_msg(s.episode + 7, s.step + 1))  # stale: another episode
-                pub.publish(action_msg(s.episode, s.step + 1, v=active, u=active))  # infeasible
+                pub.publish(action_msg(s.episode, s.step + 1, [(active, active), (active, active)]))  # infeasible, over budget
             else:
                 pub.publish(action_msg(s.episode, s.step + 1))  # a no-op
             answered += 1
         assert sim.wait() == 0, sim.stderr()
     [row] = sim.summaries()
     assert row["steps"] == HORIZON and row["actions_missed"] == 0, row
-    assert row["messages_malformed"] == 3 * HORIZON, row
-    assert row["actions_rejected"] == 1 and row["actions_applied"] == 0 and row["actions_stale"] == 1, row
-    assert "not failed" in row["first_rejection"], row
-    assert "malformed action dropped" in sim.stderr() and "rejected" in sim.stderr()
+    assert row["messages_malformed"] == 4 * HORIZON, row
+    assert row["actions_rejected"] == 2 and row["actions_applied"] == 0 and row["actions_stale"] == 1, row
+    assert "not failed" in row["first_rejection"] and row["budget"] == 1, row
+    assert "malformed action dropped" in sim.stderr() and "2 of 2 actions from 'test' rejected: 1. " in sim.stderr()
+    assert "2. ({0}, {0}): over budget".format(active) in sim.stderr(), sim.stderr()
 
 
 # ----- (d) malformed graph messages do not stop the policy --------------------------------------
@@ -333,8 +362,11 @@ def test_live_teacher_bag_is_a_distillation_set(tmp_path):
     env = ros_env(domain, tmp_path)
     with processes() as procs:
         procs.append(recorder := Proc("record", ["aus-record", "--out", str(tmp_path / "live")], env, tmp_path))
-        procs.append(Proc("policy", ["aus-policy", "--policy", f"teacher:{checkpoint}", "--publish-distribution"], env, tmp_path))
         procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--wait-policy", "60", *SMALL], env, tmp_path))
+        with ros_node(domain, "watcher") as (node, executor):  # the simulator waits for a policy, not for a recorder: start it last
+            wait_until(lambda: all(node.count_subscribers(t) >= 1 for t in topics.TOPICS) and node.count_publishers(topics.GRAPH) >= 1,
+                       30, "the recorder's subscriptions and the simulator's publishers", executor)  # fmt: skip
+        procs.append(Proc("policy", ["aus-policy", "--policy", f"teacher:{checkpoint}", "--publish-distribution"], env, tmp_path))
         assert sim.wait() == 0, sim.stderr()
         recorder.stop()
     [row] = sim.summaries()
@@ -342,7 +374,7 @@ def test_live_teacher_bag_is_a_distillation_set(tmp_path):
     [record] = read_episodes(tmp_path / "live")
     assert [t.step for t in record.teacher] == list(range(1, HORIZON + 1))
     for t, action in zip(record.teacher, record.actions):
-        chosen = 0 if action.is_noop else 1 + int(np.flatnonzero((t.pv == action.v) & (t.pu == action.u))[0])
+        chosen = 0 if action.is_noop else 1 + int(np.flatnonzero((t.pv == action.v[0]) & (t.pu == action.u[0]))[0])
         assert t.probs[chosen] == t.probs.max()  # the live teacher sent its most likely action
     episode = load_episode(record, Agent(dataclasses.replace(METHODS["student"], **small)))
     assert len(episode.observations) == HORIZON and episode.R == pytest.approx(row["R"])
