@@ -54,7 +54,7 @@ class Args:
     candidates: int = field(default=DEFAULT_CANDIDATES, metadata={"help": "the planner's K: Greedy's top actions scored per step"})
     samples: int = field(default=0, metadata={"help": "the planner's sampled future failures per decision (0: none)"})
     temperature: float = field(default=DEFAULT_TEMPERATURE, metadata={"help": "0: the bags' distribution is uniform over the planner's best candidates (its choice and those tied with it); T > 0: a softmax over the candidates' R / T, the ties' mass on its choice"})
-    kd_target: str = field(default="support", metadata={"help": "the distillation's KD term (train_student.py --kd-target): support (-log of the student's mass on the planner's best candidates) or distribution (KL to the bags' distribution)"})
+    kd_target: str = field(default="distribution", metadata={"help": "the distillation's KD term (train_student.py --kd-target): distribution (KL to the bags' distribution) or support (-log of the student's mass on the planner's best candidates)"})
     nodes: int = field(default=185, metadata={"help": "swarm size"})
     epochs: int = field(default=16, metadata={"help": "distillation epochs of round 0"})
     dagger_epochs: int = field(default=8, metadata={"help": "distillation epochs of each DAgger round"})
