@@ -102,3 +102,29 @@ class Proc:
     def summaries(self) -> list[dict]:
         """The JSON lines it printed (one per episode for aus-sim and aus-run)."""
         return [json.loads(line) for line in self.stdout().splitlines() if line.startswith("{")]
+
+
+def replay_to_live_greedy(bag_path: Path, n_answers: int, tmp_path: Path, timeout: float = 120) -> list:
+    """`aus-replay --lockstep` of a bag to a live `aus-policy --policy greedy` (two processes
+    on a private domain): the policy's decoded answers, once it has given `n_answers`."""
+    from aus_msgs_py import codecs
+    from aus_msgs_py.topics import ACTION, TOPICS
+
+    domain = private_domain()
+    policy = Proc("aus-policy", ["aus-policy", "--policy", "greedy"], ros_env(domain, tmp_path), tmp_path)
+    replay = None
+    try:
+        with ros_node(domain) as (node, executor):
+            answers = []
+            sub = node.create_subscription(TOPICS[ACTION].msg_type, ACTION, lambda m: answers.append(codecs.decode_action(m)), TOPICS[ACTION].qos)
+            wait_until(lambda: sub.get_publisher_count() > 0, 30, "the policy's /aus/action publisher", executor)
+            replay = Proc("aus-replay", ["aus-replay", str(bag_path), "--lockstep"], ros_env(domain, tmp_path), tmp_path)
+            wait_until(lambda: not replay.running(), timeout, "aus-replay to finish", executor)
+            wait_until(lambda: len(answers) >= n_answers, 10, "the policy's last answer", executor)
+        assert replay.wait() == 0, replay.output()
+        assert "0 step timeout(s)" in replay.stdout(), replay.output()
+    finally:
+        if replay is not None:
+            replay.stop(signal.SIGKILL, 5)
+        policy.stop()
+    return answers

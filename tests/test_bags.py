@@ -13,7 +13,6 @@ from rosbags.highlevel import AnyReader
 from rosbags.interfaces import QosDurability
 from rosbags.typesys import Stores, get_typestore
 
-from aus_msgs_py import codecs
 from aus_msgs_py.bag import BagError, BagWarning, bag_qos, read_episodes, write_episode
 from aus_msgs_py import recorder as recorder_module
 from aus_msgs_py.recorder import RecorderNode, record_qos
@@ -24,7 +23,7 @@ from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
 from aus_sim.topology import generate
-from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until
+from ros_helpers import Proc, private_domain, replay_to_live_greedy, ros_env, ros_node, wait_until
 
 
 
@@ -265,24 +264,8 @@ def test_recorder_keeps_every_acknowledged_message(sig, episode_messages, tmp_pa
 
 
 def test_replay_lockstep_to_a_live_policy_gives_the_same_actions(episode_bag, tmp_path):
-    domain = private_domain()
     [record] = read_episodes(episode_bag)
-    policy = Proc("aus-policy", ["aus-policy", "--policy", "greedy"], ros_env(domain, tmp_path), tmp_path)
-    replay = None
-    try:
-        with ros_node(domain) as (node, executor):
-            actions = []
-            sub = node.create_subscription(TOPICS[ACTION].msg_type, ACTION, lambda m: actions.append(codecs.decode_action(m)), TOPICS[ACTION].qos)
-            wait_until(lambda: sub.get_publisher_count() > 0, 30, "the policy's /aus/action publisher", executor)
-            replay = Proc("aus-replay", ["aus-replay", str(episode_bag), "--lockstep"], ros_env(domain, tmp_path), tmp_path)
-            wait_until(lambda: not replay.running(), 120, "aus-replay to finish", executor)
-            wait_until(lambda: len(actions) >= len(record.actions), 10, "the policy's last action", executor)
-        assert replay.wait() == 0, replay.output()
-        assert "0 step timeout(s)" in replay.stdout(), replay.output()
-    finally:
-        if replay is not None:
-            replay.stop(signal.SIGKILL, 5)
-        policy.stop()
+    actions = replay_to_live_greedy(episode_bag, len(record.actions), tmp_path)
     expected = [(a.episode, a.step, a.v, a.u) for a in record.actions]
     got = [(a.episode, a.step, a.v, a.u) for a in actions]
     assert got == expected  # and no answer to the final graph, at the horizon

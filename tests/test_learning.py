@@ -354,36 +354,30 @@ def test_distillation_loss_is_finite_with_finite_gradients(student_episodes, met
     assert all(p.grad is not None for p in code.gru.parameters())
 
 
-def test_distillation_reduces_the_kl(student_episodes):
+def stats_before_and_after_distilling(episodes, config: DistillConfig, steps: int = 15) -> tuple[dict, dict]:
+    """The loss statistics of a fresh student before and after `steps` AdamW steps on `episodes`."""
     student, code = make_agent("student", seed=3), TeacherCode(K * 16, hidden=16)
-    config = DistillConfig()
     optimizer = torch.optim.AdamW([*student.parameters(), *code.parameters()], lr=3e-3)
     student.train()
     with torch.no_grad():
-        kl_before = distillation_loss(student, code, student_episodes, config)[1]["kl"]
-    for _ in range(15):
-        loss, _ = distillation_loss(student, code, student_episodes, config)
+        before = distillation_loss(student, code, episodes, config)[1]
+    for _ in range(steps):
+        loss, _ = distillation_loss(student, code, episodes, config)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
     with torch.no_grad():
-        kl_after = distillation_loss(student, code, student_episodes, config)[1]["kl"]
-    assert kl_after < kl_before, (kl_before, kl_after)
+        after = distillation_loss(student, code, episodes, config)[1]
+    return before, after
+
+
+def test_distillation_reduces_the_kl(student_episodes):
+    before, after = stats_before_and_after_distilling(student_episodes, DistillConfig())
+    assert after["kl"] < before["kl"], (before, after)
 
 
 def test_distillation_teaches_the_shortlist_where_the_teacher_acts(student_episodes):
-    student, code = make_agent("student", seed=3), TeacherCode(K * 16, hidden=16)
-    optimizer = torch.optim.AdamW([*student.parameters(), *code.parameters()], lr=3e-3)
-    student.train()
-    with torch.no_grad():
-        before = distillation_loss(student, code, student_episodes, DistillConfig())[1]
-    for _ in range(15):
-        loss, _ = distillation_loss(student, code, student_episodes, DistillConfig())
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    with torch.no_grad():
-        after = distillation_loss(student, code, student_episodes, DistillConfig())[1]
+    before, after = stats_before_and_after_distilling(student_episodes, DistillConfig())
     assert after["node_ce"] < before["node_ce"], (before, after)
 
 
@@ -416,18 +410,7 @@ def test_support_target_is_the_cross_entropy_of_a_one_hot_teacher(student_episod
 def test_support_target_moves_mass_onto_the_teachers_best_actions(student_episodes):
     """A teacher uniform over several actions: the support target raises the student's mass on
     them without asking for it to be spread evenly."""
-    student, code = make_agent("student", seed=3), TeacherCode(K * 16, hidden=16)
-    config = DistillConfig(kd_target="support")
-    optimizer = torch.optim.AdamW([*student.parameters(), *code.parameters()], lr=3e-3)
-    with torch.no_grad():
-        before = distillation_loss(student, code, student_episodes, config)[1]
-    for _ in range(15):
-        loss, _ = distillation_loss(student, code, student_episodes, config)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    with torch.no_grad():
-        after = distillation_loss(student, code, student_episodes, config)[1]
+    before, after = stats_before_and_after_distilling(student_episodes, DistillConfig(kd_target="support"))
     assert after["kl"] < before["kl"] and after["node_ce"] < before["node_ce"], (before, after)
     with pytest.raises(ValueError, match="kd_target must be one of"):
         DistillConfig(kd_target="argmax")

@@ -3,7 +3,6 @@ read, replay and train. The fixture is a real schema 1 bag: a Greedy episode (60
 50 %, seed 3, horizon 20) written by `EpisodeLog.write` at commit f28c0d5, before schema 2."""
 
 import dataclasses
-import signal
 from pathlib import Path
 
 import numpy as np
@@ -12,14 +11,14 @@ import torch
 
 from aus_msgs_py import bag, codecs
 from aus_msgs_py.bag import read_episodes, write_episode
-from aus_msgs_py.topics import ACTION, GRAPH, TOPICS
+from aus_msgs_py.topics import ACTION, GRAPH
 from aus_policy.agent import METHODS, Agent
 from aus_policy.ppo import PPOConfig, bag_demonstrations, bag_observations, behaviour_cloning, demonstrations
 from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import state_of
 from aus_sim.topology import generate
-from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until
+from ros_helpers import replay_to_live_greedy
 
 SCHEMA1_BAG = Path(__file__).parent / "fixtures" / "schema1_greedy_60"
 SPEC = EpisodeSpec(generate(60, 3), "MA", 0.5, 3, 20)  # the episode the fixture recorded
@@ -81,22 +80,6 @@ def test_a_schema_1_bag_trains():
 
 def test_a_schema_1_bag_replays_in_lockstep_to_a_live_policy(tmp_path):
     """aus-replay publishes the schema 1 graphs as recorded; a schema 2 policy answers each (B = 1) with Greedy's action."""
-    domain = private_domain()
     [record] = read_episodes(SCHEMA1_BAG)
-    policy = Proc("aus-policy", ["aus-policy", "--policy", "greedy"], ros_env(domain, tmp_path), tmp_path)
-    replay = None
-    try:
-        with ros_node(domain) as (node, executor):
-            answers = []
-            sub = node.create_subscription(TOPICS[ACTION].msg_type, ACTION, lambda m: answers.append(codecs.decode_action(m)), TOPICS[ACTION].qos)
-            wait_until(lambda: sub.get_publisher_count() > 0, 30, "the policy's /aus/action publisher", executor)
-            replay = Proc("aus-replay", ["aus-replay", str(SCHEMA1_BAG), "--lockstep"], ros_env(domain, tmp_path), tmp_path)
-            wait_until(lambda: not replay.running(), 60, "aus-replay to finish", executor)
-            wait_until(lambda: len(answers) >= len(record.actions), 10, "the policy's last answer", executor)
-        assert replay.wait() == 0, replay.output()
-        assert "0 step timeout(s)" in replay.stdout(), replay.output()
-    finally:
-        if replay is not None:
-            replay.stop(signal.SIGKILL, 5)
-        policy.stop()
+    answers = replay_to_live_greedy(SCHEMA1_BAG, len(record.actions), tmp_path, timeout=60)
     assert [(a.episode, a.step, a.actions) for a in answers] == [(a.episode, a.step, a.actions) for a in record.actions]
