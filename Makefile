@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 PACKAGES := ros2_ws/src/aus_sim ros2_ws/src/aus_policy ros2_ws/src/aus_msgs_py
 OUT ?= runs
 
-.PHONY: setup test test-fast bench run eval eval-budget eval-learned eval-rollout expert robustness lambda-grid train train-smoke clean help
+.PHONY: setup test test-fast bench run eval eval-budget eval-learned eval-rollout eval-rollout-sampled expert robustness lambda-grid train train-smoke clean help
 
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
@@ -18,6 +18,7 @@ help:
 	@echo "make eval-learned  the shipped learned policies (models/: student, teacher, CGPPO, EGCN) and every baseline, the same grid, paired against the student (~4 min) -> $(OUT)/eval-learned"
 	@echo "make run     the main job: one live episode (aus-run, the shipped student, MA at 50 %), recorded -> $(OUT)/demo-*"
 	@echo "make eval-rollout  the rollout planner (Greedy's top 4 and the no-op, each scored by simulating the rest of the episode with Greedy) against Greedy, 12 scenarios x 30 seeds (~12 min) -> $(OUT)/eval-rollout"
+	@echo "make eval-rollout-sampled  the same with each candidate averaged over 4 sampled futures of the attack (~40 min) -> $(OUT)/eval-rollout-sampled"
 	@echo "make expert  expert iteration: the rollout planner (K = 8) distilled into the shipped student, one DAgger round (~35 min) -> $(OUT)/expert (remove an earlier one first)"
 	@echo "make robustness  the paper's Fig. 4 grid: the same policies at 40/50/60 % damage x 4 attack modes x 50 topologies (~18 min) -> $(OUT)/robustness (robustness.png)"
 	@echo "make lambda-grid  the paper's Fig. 5: students over lambda_KD:lambda_PaC, trained offline from 176 recorded episodes of the shipped teacher, validation and test R (~21 min) -> $(OUT)/lambda-grid"
@@ -70,6 +71,9 @@ eval-learned: $(STAMP)
 # Issue 21: rollout policy improvement over Greedy, online (it never sees the attack), paired against Greedy.
 eval-rollout: $(STAMP)
 	$(BIN)/aus-eval --policies rollout,greedy --seeds 30 --reference greedy --out $(OUT)/eval-rollout
+
+eval-rollout-sampled: $(STAMP)
+	$(BIN)/aus-eval --policies rollout,greedy --seeds 30 --reference greedy --rollout-samples 4 --out $(OUT)/eval-rollout-sampled
 
 # The planner distilled into the shipped student from its bags, then DAgger on the student's own states
 # (the shipped teacher's MGE gives the PaC codes); `make train` runs the same as its stage `expert`.
