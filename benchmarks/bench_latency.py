@@ -10,44 +10,37 @@ overhead: encode, DDS both ways, decode, state rebuild), over at least `--steps`
     python benchmarks/bench_latency.py --sizes 185,1000 --policies greedy,mdn,student:models/student.ckpt --out runs/bench
 
 Each pair's stderr goes to LOG.sim.err / LOG.policy.err next to its latency log; a run
-that fails stops the benchmark with the end of those.
+that fails stops the benchmark with the end of those. Starting and stopping the two
+processes is `live.py`'s, shared with bench_realtime.py.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import os
 import random
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+from live import LiveRunError, live_env, policy_process, run_sim
 from report import add_out_argument, checked_sizes_and_policies, write_report
 
 from aus_policy.evaluate import policy_labels
 
-BIN = Path(sys.executable).parent
 STUDENT = Path(__file__).resolve().parents[1] / "models" / "student.ckpt"  # what `make run` deploys
 
 
 def run_pair(nodes: int, policy: str, episodes: int, log: Path, domain: int) -> None:
-    env = {**os.environ, "ROS_DOMAIN_ID": str(domain)}
+    env = live_env(domain)
     sim_err, policy_err = log.with_suffix(".sim.err"), log.with_suffix(".policy.err")
-    with open(policy_err, "w") as err:
-        policy_proc = subprocess.Popen([str(BIN / "aus-policy"), "--policy", policy], env=env, stdout=subprocess.DEVNULL, stderr=err)
+    sim = ["--mode", "lockstep", "--nodes", str(nodes), "--scenario", "MA", "--damage", "0.5",
+           "--episodes", str(episodes), "--latency-log", str(log), "--action-timeout", "30"]  # fmt: skip
     try:
-        sim = [str(BIN / "aus-sim"), "--mode", "lockstep", "--nodes", str(nodes), "--scenario", "MA", "--damage", "0.5",
-               "--episodes", str(episodes), "--latency-log", str(log), "--action-timeout", "30"]  # fmt: skip
-        with open(sim_err, "w") as err:
-            done = subprocess.run(sim, env=env, stdout=subprocess.DEVNULL, stderr=err, timeout=3600)
-    finally:
-        policy_proc.terminate()
-        policy_proc.wait(timeout=10)
-    if done.returncode != 0:
-        tails = "\n".join(f"--- {path}:\n" + "\n".join(path.read_text().splitlines()[-10:]) for path in (sim_err, policy_err))
-        sys.exit(f"bench_latency: aus-sim exited with {done.returncode} ({nodes} nodes, {policy})\n{tails}")
+        with policy_process(policy, env, policy_err, stop_timeout=10):
+            run_sim(sim, env, sim_err, timeout=3600, policy_err=policy_err)
+    except LiveRunError as error:
+        sys.exit(f"bench_latency: {nodes} nodes, {policy}: {error}")
 
 
 def percentiles(values) -> tuple[float, float]:

@@ -421,6 +421,86 @@ def test_sampling_is_reproducible_by_seed(method):
 
 
 # ----- ActionLogProbs.sample -------------------------------------------------------------------
+# ----- action lists (SPEC 2.7) ------------------------------------------------------------------
+BUDGET = 4
+
+
+def budget_states(n_steps=8, seed=3):
+    """States of a no-op MA-50 episode after the attack (several failed nodes to repair)."""
+    run = Episode(spec_of(seed))
+    for _ in range(n_steps):
+        run.step(None)
+    return run.state
+
+
+def acting(method, seed=0):
+    agent = make_agent(small(method), seed=seed)
+    with torch.no_grad():
+        agent.pairs.noop[-1].bias -= 6.0  # act whenever it can, so that lists are long
+    return agent
+
+
+def ready(policy: LearnedPolicy) -> LearnedPolicy:
+    policy.reset(spec_of(3))
+    return policy
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+def test_action_lists_are_feasible_in_order_and_step_the_code_once(method):
+    agent, state = acting(method), budget_states()
+    listing, single = ready(LearnedPolicy(agent)), ready(LearnedPolicy(agent))
+    before = state.copy()
+    actions = listing.act_list(state, BUDGET)
+    assert all(np.array_equal(a, b) for a, b in zip(state.arrays().values(), before.arrays().values()))  # unchanged
+    assert len(actions) == BUDGET and len(set(actions)) == BUDGET
+    assert actions[0] == single.act(state)  # the first choice is the single-action decision
+    virtual = state.copy()
+    for action in actions:
+        assert virtual.apply(*action).applied, f"{method}: {action} infeasible after {actions}"
+    if agent.config.recurrent:
+        torch.testing.assert_close(listing.code, single.code, atol=0, rtol=0)
+
+
+def test_a_budget_of_one_is_the_single_action_decision():
+    agent, spec = acting("student"), spec_of(3)
+    lists, singles = LearnedPolicy(agent), LearnedPolicy(agent)
+    lists.reset(spec), singles.reset(spec)
+    run = Episode(spec)
+    while not run.done:
+        action = singles.act(run.state)
+        assert lists.act_list(run.state, 1) == ([] if action is None else [action])
+        run.step(action)
+
+
+def test_reencoding_a_memoryless_policy_is_re_observing_after_each_choice():
+    from aus_policy.policy import sequential_actions
+
+    agent, state = acting("teacher"), budget_states()
+    reencoding, plain = ready(LearnedPolicy(agent, reencode=True)), ready(LearnedPolicy(agent))
+    assert reencoding.act_list(state, BUDGET) == sequential_actions(plain.act, state, BUDGET)
+
+
+def test_later_choices_reuse_the_first_embeddings_on_the_updated_pairs():
+    agent, state = acting("teacher"), budget_states()
+    first, second = ready(LearnedPolicy(agent)).act_list(state, 2)
+    virtual = state.copy()
+    virtual.apply(*first)
+    with torch.no_grad():
+        z, out = agent.encode(collate([observe(state, HORIZON, agent.config)]))
+        view = collate([observe(virtual, HORIZON, agent.config)])  # the pairs and previews after the first choice
+        log_probs = agent.log_probs(view, z, agent.contexts(view, out.state, None))
+    k = int(log_probs.mode()[0])
+    assert k > 0 and second == (int(view.pv[k - 1]), int(view.pu[k - 1]))
+    assert ready(LearnedPolicy(agent, reencode=True)).act_list(state, 2)[0] == first
+
+
+def test_an_action_list_stops_at_the_first_noop():
+    agent, state = make_agent(small("teacher")), budget_states()
+    with torch.no_grad():
+        agent.pairs.noop[-1].bias += 20.0  # the no-op always wins
+    assert ready(LearnedPolicy(agent)).act_list(state, BUDGET) == []
+
+
 def small_distribution(copies: int) -> tuple[ActionLogProbs, list[np.ndarray]]:
     """`copies` copies of two graphs: [no-op] + 3 pairs and [no-op] + 1 pair."""
     noop = torch.tensor([0.5, -1.0]).repeat(copies)
@@ -570,7 +650,7 @@ def test_only_a_shortlist_head_takes_a_shortlist_size(student_checkpoint, tmp_pa
         make_policy(f"teacher:{teacher_path}", shortlist=4)
     with pytest.raises(ValueError, match="at least 1"):
         make_policy(f"student:{path}", shortlist=0)
-    with pytest.raises(ValueError, match="only 'sample' and 'shortlist'"):
+    with pytest.raises(ValueError, match="only 'sample', 'shortlist' and 'reencode'"):
         make_policy(f"student:{path}", width=3)
 
 

@@ -56,7 +56,8 @@ from torch import nn
 
 from aus_msgs_py.messages import TeacherStep
 from aus_sim.env import node_features
-from aus_sim.episode import Action, EpisodeSpec
+from aus_sim.budget import check_budget
+from aus_sim.episode import Action, Actions, EpisodeSpec
 from aus_sim.metapaths import METAPATHS
 from aus_sim.model import DI, IT, SD, TS, NodeState
 from aus_sim.swarm import SwarmState
@@ -420,14 +421,28 @@ def load_agent(path, kind: str | None = None) -> tuple[Agent, Checkpoint]:
 
 
 # ----- the policy ------------------------------------------------------------------------------
+class _View(NamedTuple):
+    """What `LearnedPolicy` reads from one state: embeddings, context, encoder output and
+    the observation (None: not built for this state)."""
+
+    z: torch.Tensor
+    context: torch.Tensor
+    out: MGEOutput
+    obs: Observation | None
+
+
 class LearnedPolicy:
     """A trained `Agent` behind the `Policy` interface: the most likely action of its
     distribution (or a sample with `sample=True`), the GRU code carried through the episode.
     With a joint head, `output(episode, step, stamp_ns)` is the last decision's TeacherStep
     (what a live teacher publishes on /aus/teacher). `shortlist` decodes a shortlist head
-    with that many nodes instead of its config's (the weights are the same)."""
+    with that many nodes instead of its config's (the weights are the same). With a budget
+    (`act_list`) the later choices of a step reuse its embeddings, or re-encode the state
+    their predecessors left with `reencode=True`."""
 
-    def __init__(self, agent: Agent, name: str = "learned", sample: bool = False, seed: int = 0, shortlist: int | None = None):
+    def __init__(
+        self, agent: Agent, name: str = "learned", sample: bool = False, seed: int = 0, shortlist: int | None = None, reencode: bool = False,
+    ):  # fmt: skip
         if shortlist is not None and (agent.config.head != "shortlist" or shortlist < 1):
             raise ValueError(f"shortlist={shortlist}: only a shortlist head takes one, and it must be at least 1 (this head: {agent.config.head})")
         self.agent = agent.eval()
@@ -435,6 +450,7 @@ class LearnedPolicy:
         self.sample = sample
         self.seed = seed
         self.shortlist = agent.config.shortlist if shortlist is None else shortlist
+        self.reencode = reencode
         self.horizon = 1
         self.code: torch.Tensor | None = None
         self.generator = torch.Generator().manual_seed(seed)
@@ -448,21 +464,61 @@ class LearnedPolicy:
 
     @torch.no_grad()
     def act(self, state: SwarmState) -> Action:
+        chosen = self.act_list(state, 1)
+        return chosen[0] if chosen else None
+
+    @torch.no_grad()
+    def act_list(self, state: SwarmState, budget: int) -> Actions:
+        """Up to `budget` actions (SPEC 2.7), an ordered choice without replacement.
+
+        The state is encoded, and the GRU stepped, once per step. Each later choice is
+        made on a copy with the earlier ones applied: its feasible candidates, their
+        previews and the repair features are listed again there, so the head never
+        chooses a pair an earlier choice made infeasible or pointless; the embeddings are
+        re-encoded on the copy only with `reencode=True`. It stops at the first no-op.
+        The log-probability of the set is the sum over its choices. With a joint head,
+        `output` gives the distribution of the first choice."""
+        budget = check_budget(budget)
+        view = self._view(state, step_code=True)
+        self._last = None
+        chosen, virtual = [], state
+        while len(chosen) < budget:
+            if chosen:
+                virtual = state.copy() if virtual is state else virtual
+                virtual.apply(*chosen[-1])  # feasible there: chosen among the copy's feasible pairs
+                view = self._view(virtual, step_code=False) if self.reencode else view._replace(obs=None)
+            action = self._choose(virtual, view, remember=not chosen)
+            if action is None:
+                break
+            chosen.append(action)
+        return chosen
+
+    def _view(self, state: SwarmState, step_code: bool) -> "_View":
+        """The agent's reading of a state; `step_code` advances the GRU code (once per step:
+        the later choices of a step read the code as it is)."""
         agent, config = self.agent, self.agent.config
-        joint = config.head == "joint"
-        obs = observe(state, self.horizon, config, pairs=joint)
+        obs = observe(state, self.horizon, config, pairs=config.head == "joint")
         batch = collate([obs])
         z, out = agent.encode(batch)
-        if config.recurrent:
+        if config.recurrent and step_code:
             self.code = agent.gru(agent.path_code_input(out), self.code)
-        context = agent.contexts(batch, out.state, self.code)
-        self._last = None
-        if config.head == "factored":
-            return self._act_factored(state, z, context, batch.repair)
-        if config.head == "shortlist":
-            return self._act_shortlist(state, z, context, batch.repair)
-        log_probs = agent.log_probs(batch, z, context)
-        self._last = (obs, log_probs, out, context)
+        return _View(z, agent.contexts(batch, out.state, self.code), out, obs)
+
+    def _choose(self, state: SwarmState, view: "_View", remember: bool) -> Action:
+        """One choice on `state` with the view's embeddings and context. Without the view's
+        observation (a later choice that is not re-encoded) the pairs (joint head) or the
+        repair features (node stages) are read from `state`; `remember` keeps the joint
+        head's distribution for `output`."""
+        agent, config = self.agent, self.agent.config
+        z, context = view.z, view.context
+        if config.head != "joint":
+            repair = torch.from_numpy(view.obs.repair if view.obs is not None else repair_features(state))
+            act = self._act_factored if config.head == "factored" else self._act_shortlist
+            return act(state, z, context, repair)
+        obs = view.obs if view.obs is not None else observe(state, self.horizon, config)
+        log_probs = agent.log_probs(collate([obs]), z, context)
+        if remember:
+            self._last = (obs, log_probs, view.out, context)
         index = self._pick(log_probs.noop, log_probs.pairs)  # one graph: (1,) and (M,)
         return None if index == 0 else (int(obs.pv[index - 1]), int(obs.pu[index - 1]))
 

@@ -55,12 +55,13 @@ def make_policy(name: str, seed: int = 0, **options) -> Policy:
 def _learned(text: str, seed: int, **options) -> Policy:
     """"kind:PATH" -> the checkpoint's agent as a policy (CheckpointError, a ValueError, if unusable).
     Options: sample=True samples actions instead of taking the most likely one; shortlist=K
-    decodes a shortlist head with K nodes instead of its checkpoint's."""
+    decodes a shortlist head with K nodes instead of its checkpoint's; reencode=True
+    re-encodes the state before each later choice of an action list (`LearnedPolicy`)."""
     from .agent import LearnedPolicy, load_agent  # torch is imported only when a learned policy is asked for
 
-    unknown = sorted(set(options) - {"sample", "shortlist"})
+    unknown = sorted(set(options) - {"sample", "shortlist", "reencode"})
     if unknown:
-        raise ValueError(f"learned policy {text!r} does not take these options {unknown}: only 'sample' and 'shortlist'")
+        raise ValueError(f"learned policy {text!r} does not take these options {unknown}: only 'sample', 'shortlist' and 'reencode'")
     kind, _, path = text.partition(":")
     kind = kind.strip().lower()
     if kind not in LEARNED_KINDS:
@@ -68,4 +69,7 @@ def _learned(text: str, seed: int, **options) -> Policy:
     if not path:
         raise ValueError(f"{text!r}: give a checkpoint path after '{kind}:'")
     agent, checkpoint = load_agent(path, None if kind == "learned" else kind)
-    return LearnedPolicy(agent, name=checkpoint.kind, sample=bool(options.get("sample", False)), seed=seed, shortlist=options.get("shortlist"))
+    return LearnedPolicy(
+        agent, name=checkpoint.kind, sample=bool(options.get("sample", False)), seed=seed, shortlist=options.get("shortlist"),
+        reencode=bool(options.get("reencode", False)),
+    )  # fmt: skip
