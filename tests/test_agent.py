@@ -15,6 +15,7 @@ from aus_policy.agent import (
     Agent,
     LearnedPolicy,
     collate,
+    features_of,
     load_agent,
     normalise,
     repair_features,
@@ -492,6 +493,53 @@ def test_later_choices_reuse_the_first_embeddings_on_the_updated_pairs():
     k = int(log_probs.mode()[0])
     assert k > 0 and second == (int(view.pv[k - 1]), int(view.pu[k - 1]))
     assert ready(LearnedPolicy(agent, reencode=True)).act_list(state, 2)[0] == first
+
+
+def reference_shortlist_list(agent, state, budget):
+    """The shortlist head's list the slow way: after each choice the shortlisted nodes'
+    candidates are listed and previewed again on the copy (a new shortlist when they have
+    none left), all scored with the step's embeddings."""
+    with torch.no_grad():
+        obs = observe(state, HORIZON, agent.config, pairs=False)
+        batch = collate([obs])
+        z, out = agent.encode(batch)
+        code = agent.gru(agent.path_code_input(out), torch.zeros(1, agent.config.gru_hidden))
+        context = agent.contexts(batch, out.state, code)
+        one_graph = torch.zeros(len(z), dtype=torch.long)
+        chosen, virtual, nodes = [], state.copy(), None
+        while len(chosen) < budget:
+            if nodes is None or len(virtual.feasible().pairs(nodes)[0]) == 0:
+                nodes = virtual.feasible().acting_nodes()
+                if len(nodes) == 0:
+                    break
+                scores = agent.node_logits(z, context, one_graph, torch.from_numpy(nodes), torch.from_numpy(repair_features(virtual)))
+                nodes = nodes[scores.topk(min(agent.config.shortlist, len(nodes))).indices.numpy()]
+            pv, pu = virtual.feasible().pairs(nodes)
+            features = torch.from_numpy(features_of(virtual.previews_of(pv, pu)))
+            logits = agent.pairs.pair_logits(z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), features)
+            k = int(torch.cat([agent.pairs.noop(context).squeeze(-1), logits]).argmax())
+            if k == 0:
+                break
+            chosen.append((int(pv[k - 1]), int(pu[k - 1])))
+            assert virtual.apply(*chosen[-1]).applied
+    return chosen
+
+
+@pytest.mark.parametrize("shortlist", [2, 24])
+def test_the_incremental_shortlist_list_equals_listing_and_previewing_again(shortlist):
+    agent = acting("student", seed=2)
+    agent.config = dataclasses.replace(agent.config, shortlist=shortlist)
+    spec, checked = spec_of(3), 0
+    policy = ready(LearnedPolicy(agent))
+    run = Episode(dataclasses.replace(spec, budget=6))
+    while not run.done:
+        expected = reference_shortlist_list(agent, run.state, 6)
+        code = policy.code
+        policy.code = torch.zeros_like(code)  # the reference starts from a zero code: compare one step at a time
+        assert policy.act_list(run.state, 6) == expected, f"step {run.t}"
+        checked += len(expected) > 2
+        run.step(expected)
+    assert checked > 3
 
 
 def test_an_action_list_stops_at_the_first_noop():

@@ -165,16 +165,49 @@ def test_rn_with_budget_one_draws_as_a_single_action_does():
 # ----- Greedy-B: incremental == re-previewing everything ---------------------------------------
 def assert_incremental_lookahead_matches(state, budget):
     """Every virtual step of Greedy-B: `update_lookahead` equals a full `lookahead` array by array."""
-    virtual, looked, loops, greedy = state.copy(), lookahead(state), state.loops(), Greedy()
+    virtual, looked, greedy = state.copy(), lookahead(state), Greedy()
     for _ in range(budget - 1):
         choice = greedy.choose(looked)
         if choice is None:
             break
-        looked = update_lookahead(virtual, choice, looked, loops)
-        loops = virtual.loops()
+        looked = update_lookahead(virtual, choice, looked)
         full = lookahead(virtual.copy())
         for name, mine, theirs in zip(full._fields, looked.feasible(), full):
             np.testing.assert_array_equal(mine, theirs, err_msg=name)
+
+
+@pytest.mark.parametrize("scenario", ["MA", "SA", "DA", "IA"])
+def test_an_action_changes_no_preview_outside_its_tracked_pairs(scenario):
+    """`apply_tracked`: every field of every pair's preview that it does not mark stale is the
+    same after the action (a full preview of the pairs before and after), over a whole
+    Greedy-B step at 1,000 nodes and its RN-chosen actions at 185."""
+    for n_nodes, chooser in ((1000, "greedy"), (185, "rn")):
+        episode = Episode(EpisodeSpec(generate(n_nodes, 1_000_003), scenario, 0.5, 1_000_003))
+        for _ in range(6):
+            episode.step(None)
+        state, policy, checked = episode.state.copy(), make_policy(chooser, seed=5), 0
+        policy.reset(episode.spec)
+        for _ in range(6):
+            action = policy.act(state)
+            if action is None:
+                break
+            pv, pu = state.feasible_pairs()
+            before = state.previews_of(pv, pu)
+            outcome, change = state.apply_tracked(*action)
+            assert outcome.applied and not change.everything
+            after, kept = state.previews_of(pv, pu), ~change.stale(pv, pu)
+            for field in ("links", "loop_links", "gain", "new_loops", "metapath", "replacement"):
+                np.testing.assert_array_equal(getattr(after, field)[kept], getattr(before, field)[kept], err_msg=field)
+            still = set(zip(*state.feasible_pairs()))
+            assert still == {(v, u) for v, u, k in zip(pv.tolist(), pu.tolist(), after.links.tolist()) if k > 0}
+            checked += int(kept.sum())
+        assert checked > 0, f"{n_nodes} nodes: no pair kept its preview, nothing was checked"
+
+
+def test_a_rejected_action_tracks_nothing():
+    state = Episode(EpisodeSpec(generate(185, 3), "MA", 0.5, 3)).state
+    outcome, change = state.apply_tracked(0, 0)
+    assert not outcome.applied and change is None
 
 
 @pytest.mark.parametrize("scenario", ["MA", "SA", "DA", "IA"])

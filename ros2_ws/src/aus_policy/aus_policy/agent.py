@@ -60,7 +60,7 @@ from aus_sim.budget import check_budget
 from aus_sim.episode import Action, Actions, EpisodeSpec
 from aus_sim.metapaths import METAPATHS
 from aus_sim.model import DI, IT, SD, TS, NodeState
-from aus_sim.swarm import SwarmState
+from aus_sim.swarm import PreviewChange, Previews, SwarmState
 
 from .baselines import episode_rng
 from .checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
@@ -149,11 +149,15 @@ def live_link_pairs(state: SwarmState) -> np.ndarray:
 def preview_features(state: SwarmState, pv: np.ndarray, pu: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(features (M, 6) float32, meta-path completion (M,), raises f (M,)) of pairs, from one preview pass."""
     p = state.previews_of(pv, pu)
+    return features_of(p), np.asarray(p.metapath, bool), np.asarray(p.gain > 0, bool)
+
+
+def features_of(p: Previews) -> np.ndarray:
+    """The (M, 6) float32 pair features of previews."""
     signed = lambda a: np.sign(a) * np.log1p(np.abs(a))  # noqa: E731
-    features = np.stack(
+    return np.stack(
         [np.log1p(p.links), np.log1p(p.loop_links), signed(p.gain), signed(p.new_loops), p.metapath, p.replacement], axis=1
     ).astype(np.float32)
-    return features, np.asarray(p.metapath, bool), np.asarray(p.gain > 0, bool)
 
 
 def observe(state: SwarmState, horizon: int, config: AgentConfig, previews: bool = True, pairs: bool = True) -> Observation:
@@ -481,6 +485,8 @@ class LearnedPolicy:
         budget = check_budget(budget)
         view = self._view(state, step_code=True)
         self._last = None
+        if self.agent.config.head == "shortlist" and not self.reencode:
+            return self._shortlist_list(state, view, budget)
         chosen, virtual = [], state
         while len(chosen) < budget:
             if chosen:
@@ -562,22 +568,83 @@ class LearnedPolicy:
     def _act_shortlist(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> Action:
         """Keep the `shortlist` nodes the node scorer ranks highest, then choose among their
         candidates and the no-op with the joint pair head."""
-        agent, nodes = self.agent, state.feasible().acting_nodes()
+        pairs = self._shortlisted(state, z, context, repair)
+        if pairs is None:
+            return None
+        pv, pu, logits, _ = pairs
+        choice = self._pick(self.agent.pairs.noop(context).squeeze(-1), logits)
+        return None if choice == 0 else (int(pv[choice - 1]), int(pu[choice - 1]))
+
+    def _shortlist_list(self, state: SwarmState, view: "_View", budget: int) -> Actions:
+        """The shortlist head's action list, incrementally: the candidates of the shortlisted
+        nodes are previewed and scored once; after each choice (applied to a copy) only the
+        pairs it may have changed (`SwarmState.apply_tracked`) are previewed and scored again,
+        and those it made infeasible drop out. When none is left the node scorer shortlists
+        again on the copy. Its first choice is `_act_shortlist`'s."""
+        z, context = view.z, view.context
+        noop = self.agent.pairs.noop(context).squeeze(-1)
+        chosen, virtual = [], state
+        pairs = self._shortlisted(state, z, context, torch.from_numpy(view.obs.repair))
+        while pairs is not None and len(chosen) < budget:
+            pv, pu, logits, _ = pairs
+            choice = self._pick(noop, logits)
+            if choice == 0:
+                break
+            chosen.append((int(pv[choice - 1]), int(pu[choice - 1])))
+            if len(chosen) == budget:
+                break
+            virtual = state.copy() if virtual is state else virtual
+            _, change = virtual.apply_tracked(*chosen[-1])  # feasible: one of the copy's feasible pairs
+            pairs = self._rescored(virtual, z, context, pairs, change)
+            if pairs is None:
+                pairs = self._shortlisted(virtual, z, context, torch.from_numpy(repair_features(virtual)))
+        return chosen
+
+    def _shortlisted(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> "_Scored | None":
+        """The candidates of the `shortlist` nodes the node scorer ranks highest, previewed and
+        scored (None if no node has a feasible pair)."""
+        nodes = state.feasible().acting_nodes()
         if len(nodes) == 0:
             return None
         if len(nodes) > self.shortlist:
-            scores = agent.node_logits(z, context, torch.zeros(len(z), dtype=torch.long), torch.from_numpy(nodes), repair)
+            scores = self.agent.node_logits(z, context, torch.zeros(len(z), dtype=torch.long), torch.from_numpy(nodes), repair)
             nodes = np.sort(nodes[scores.topk(self.shortlist).indices.numpy()])
-        return self._act_among(state, z, context, nodes, noop=agent.pairs.noop(context).squeeze(-1))
+        pv, pu = state.feasible().pairs(nodes)
+        return self._scored(state, z, context, pv, pu)
+
+    def _scored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, pv: np.ndarray, pu: np.ndarray) -> "_Scored":
+        p = state.previews_of(pv, pu)
+        logits = self.agent.pairs.pair_logits(z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), torch.from_numpy(features_of(p)))
+        return _Scored(pv, pu, logits, p.links)
+
+    def _rescored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, pairs: "_Scored", change: PreviewChange) -> "_Scored | None":
+        """`pairs` after an action: the stale ones previewed and scored again on `state`, the
+        infeasible ones (no link to restore) left out; None if none is left."""
+        stale = np.flatnonzero(change.stale(pairs.pv, pairs.pu))
+        fresh = self._scored(state, z, context, pairs.pv[stale], pairs.pu[stale])
+        logits, links = pairs.logits.clone(), pairs.links.copy()
+        logits[stale], links[stale] = fresh.logits, fresh.links
+        keep = links > 0
+        if not keep.any():
+            return None
+        return _Scored(pairs.pv[keep], pairs.pu[keep], logits[torch.from_numpy(keep)], links[keep])
 
     def _act_among(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, nodes: np.ndarray, noop: torch.Tensor | None) -> Action:
         """List, preview and score the candidates of `nodes` only; choose one of them, or the
         no-op when its logit `noop` is given."""
         pv, pu = state.feasible().pairs(nodes)
-        features, _, _ = preview_features(state, pv, pu)
-        logits = self.agent.pairs.pair_logits(z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), torch.from_numpy(features))
-        choice = self._pick(logits.new_full((1,), float("-inf")) if noop is None else noop, logits)
+        scored = self._scored(state, z, context, pv, pu)
+        choice = self._pick(scored.logits.new_full((1,), float("-inf")) if noop is None else noop, scored.logits)
         return None if choice == 0 else (int(pv[choice - 1]), int(pu[choice - 1]))
+
+
+class _Scored(NamedTuple):
+    """Candidate pairs with their logits and the links each restores (0: infeasible)."""
+
+    pv: np.ndarray
+    pu: np.ndarray
+    logits: torch.Tensor
+    links: np.ndarray
 
 
 @dataclass

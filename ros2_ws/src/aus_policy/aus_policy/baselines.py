@@ -68,44 +68,17 @@ def lookahead(state: SwarmState) -> Lookahead:
     return Lookahead(p.v, p.u, p.gain, p.links)
 
 
-def update_lookahead(state: SwarmState, action: tuple[int, int], looked: Lookahead, loops_before: np.ndarray) -> Lookahead:
+def update_lookahead(state: SwarmState, action: tuple[int, int], looked: Lookahead) -> Lookahead:
     """Apply `action` to `state` (a policy's virtual copy) and return the new state's lookahead:
     `looked` updated in place, re-previewing only the pairs the action can change
-    (`loops_before`: the state's `loops()` before the action). Its `feasible()` equals a full
-    `lookahead(state)` (tested).
-
-    Why the others keep their preview: the action (v*, u*) only adds live links u*-p at its
-    peers p, so only u* and those peers lose spare capacity, only u* becomes a holder of new
-    links, only v* loses orphaned links, and only the targets J* on the new loops change L.
-    A pair (v, u) previews the loops through u closed by its new links u-p: 4-cycles whose
-    nodes are u, its peers p and their live neighbours. Such a cycle changes only if it holds
-    u*, and its capped gain only if it holds a target of J*; every input above (spare, holders,
-    feedback ends, shares) sits at u* or at its neighbours. So with Z the closed live
-    neighbourhood of {u*} and J*, (v, u) is re-previewed if v = v*, u is in Z or one of v's
-    orphaned links has its peer in Z. Feasibility only shrinks (capacity is consumed, links
-    are only added), so the new feasible pairs are the old ones minus the re-previewed pairs
-    that restore no link; a standby u* that held links (not in generated swarms) could add
-    orphaned links, and then everything is previewed again.
-    """
-    v_star, u_star = action
-    was_standby = state.state[u_star] == STANDBY
-    if not state.apply(v_star, u_star).applied:
+    (`SwarmState.apply_tracked` says which, and why). Its `feasible()` equals a full
+    `lookahead(state)` (tested)."""
+    outcome, change = state.apply_tracked(*action)
+    if not outcome.applied:
         raise ValueError(f"update_lookahead: {action} is not feasible in this state")
-    _, orphan_v, orphan_peer, _, _ = state.orphans()
-    if was_standby and np.any(orphan_peer == u_star):
+    if change.everything:
         return lookahead(state)
-    seeds = np.zeros(state.n_nodes, bool)
-    seeds[u_star] = True
-    seeds[state.members[NodeType.T][state.loops() != loops_before]] = True
-    live = state.live()
-    near = live & (seeds[state.src] | seeds[state.dst])
-    zone = seeds.copy()
-    zone[state.src[near]] = zone[state.dst[near]] = True
-    touched_v = np.zeros(state.n_nodes, bool)
-    touched_v[orphan_v[zone[orphan_peer]]] = True
-    touched_v[v_star] = True
-    again = np.flatnonzero((touched_v[looked.pv] | zone[looked.pu]) & (looked.links > 0))
-    _preview_into(state, looked, again)
+    _preview_into(state, looked, np.flatnonzero(change.stale(looked.pv, looked.pu) & (looked.links > 0)))
     return looked
 
 
@@ -227,14 +200,13 @@ class Greedy(OnlinePolicy):
     def act_list(self, state: SwarmState, budget: int) -> Actions:
         budget = check_budget(budget)
         looked = lookahead(state)
-        loops, virtual, chosen = state.loops(), None, []
+        virtual, chosen = None, []
         while (choice := self.choose(looked)) is not None:
             chosen.append(choice)
             if len(chosen) == budget:
                 break
             virtual = state.copy() if virtual is None else virtual
-            looked = update_lookahead(virtual, choice, looked, loops)
-            loops = virtual.loops()
+            looked = update_lookahead(virtual, choice, looked)
         return chosen
 
 

@@ -89,6 +89,20 @@ class Previews:
 
 
 @dataclass(frozen=True)
+class PreviewChange:
+    """Which pairs' previews an applied action may have changed (`SwarmState.apply_tracked`):
+    (v, u) with `v_touched[v]` or `zone[u]`; every pair when `everything`."""
+
+    v_touched: np.ndarray  # bool (N,)
+    zone: np.ndarray  # bool (N,)
+    everything: bool = False
+
+    def stale(self, pv: np.ndarray, pu: np.ndarray) -> np.ndarray:
+        """Mask of the pairs (v, u) to preview again."""
+        return np.ones(len(pv), bool) if self.everything else self.v_touched[pv] | self.zone[pu]
+
+
+@dataclass(frozen=True)
 class Outcome:
     """The result of sending an action to the simulator."""
 
@@ -338,6 +352,46 @@ class SwarmState:
             self.share[v] = 0
         self._changed()
         return Outcome(applied=True, links=len(transfer.records), replacement=bool(replacement))
+
+    def apply_tracked(self, v: int, u: int) -> tuple[Outcome, PreviewChange | None]:
+        """`apply`, and which pairs' previews it may have changed (None if it was rejected):
+        after a choice, a policy previews only those again (Greedy-B, the student's lists).
+
+        Why the others keep their preview: the action (v*, u*) only adds live links u*-p at its
+        peers p, so only u* and those peers lose spare capacity, only u* becomes a holder of new
+        links, only v* loses orphaned links, and only the targets J* on the new loops change L.
+        A pair (v, u) previews the loops through u closed by its new links u-p: 4-cycles whose
+        nodes are u, its peers p and their live neighbours (and the S-D-S chains and S-S, D-D
+        links of its meta-path completion, within the same reach). Such a cycle changes only
+        if it holds u*, and its capped gain only if it holds a target of J*; every input above
+        (spare, holders, feedback ends, shares) sits at u* or at its neighbours. So with Z the
+        closed live neighbourhood of {u*} and J*, (v, u) may change if v = v*, u is in Z or one
+        of v's orphaned links has its peer in Z. Feasibility only shrinks (capacity is consumed,
+        links are only added), so the pairs that stay feasible are the old ones minus the
+        changed pairs that restore no link; a standby u* that held links (not in generated
+        swarms) could add orphaned links, and then every pair may change.
+        """
+        v_star, u_star = int(v), int(u)
+        was_standby = self.state[u_star] == STANDBY
+        loops_before = self.loops()
+        outcome = self.apply(v_star, u_star)
+        if not outcome.applied:
+            return outcome, None
+        _, orphan_v, orphan_peer, _, _ = self.orphans()
+        n = self.n_nodes
+        if was_standby and np.any(orphan_peer == u_star):
+            return outcome, PreviewChange(np.ones(n, bool), np.ones(n, bool), everything=True)
+        seeds = np.zeros(n, bool)
+        seeds[u_star] = True
+        seeds[self.members[NodeType.T][self.loops() != loops_before]] = True
+        live = self.live()
+        near = live & (seeds[self.src] | seeds[self.dst])
+        zone = seeds.copy()
+        zone[self.src[near]] = zone[self.dst[near]] = True
+        touched_v = np.zeros(n, bool)
+        touched_v[orphan_v[zone[orphan_peer]]] = True
+        touched_v[v_star] = True
+        return outcome, PreviewChange(touched_v, zone)
 
     def preview(self, v: int, u: int) -> Preview:
         """Links restored, change in f and meta-path completion of (v, u), without applying it."""
