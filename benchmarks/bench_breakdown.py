@@ -19,22 +19,23 @@ from contextlib import contextmanager
 import torch
 from report import decision_time_arguments, shipped_models, write_report
 
-from aus_policy import agent as agent_module
+from aus_policy import learned_policy
 from aus_policy.agent import Agent
 from aus_policy.evaluate import policy_labels
 from aus_policy.policy_head import PairPolicyHead
 from aus_policy.registry import make_policy
+from aus_sim import observation
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.seeds import eval_seeds
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import generate
 
 PARTS = {  # label: (owner, attribute) of the function timed
-    "observation": (agent_module, "observe"),
-    "node features": (agent_module, "node_features"),
+    "observation": (learned_policy, "observe"),
+    "node features": (observation, "node_features"),
     "meta-path pairs E_k": (SwarmState, "metapath_pairs"),
     "feasible set": (SwarmState, "feasible"),
-    "pair previews": (agent_module, "preview_features"),
+    "pair previews": (SwarmState, "previews_of"),
     "encoder (MGE + orphan attention)": (Agent, "encode"),
     "pair head": (PairPolicyHead, "pair_logits"),
 }

@@ -8,27 +8,18 @@ import numpy as np
 import pytest
 import torch
 
-from aus_policy.agent import (
-    METHODS,
-    N_PAIR_FEATURES,
-    ActionLogProbs,
-    Agent,
-    LearnedPolicy,
-    collate,
-    features_of,
-    load_agent,
-    normalise,
-    repair_features,
-    observe,
-    save_agent,
-)
+from aus_policy.agent import Agent, load_agent, save_agent
+from aus_policy.batching import collate
 from aus_policy.checkpoint import CheckpointError, save_checkpoint
+from aus_policy.config import METHODS
+from aus_policy.distributions import ActionLogProbs, normalise
 from aus_policy.evaluate import policy_labels
+from aus_policy.learned_policy import LearnedPolicy
 from aus_policy.registry import make_policy
-from aus_sim.env import N_FEATURES
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.metapaths import METAPATHS
 from aus_sim.model import NodeState
+from aus_sim.observation import N_FEATURES, N_PAIR_FEATURES, features_of, observe, repair_features
 from aus_sim.topology import generate
 
 torch.set_num_threads(1)  # the machine's cores are shared: one thread is also the fastest here

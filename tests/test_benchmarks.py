@@ -27,7 +27,7 @@ def test_breakdown_times_the_parts_inside_act_and_restores_them(tmp_path):
     for label in bench_breakdown.PARTS:
         assert 0 <= student[label] <= student["decision_ms"], label
     assert student["observation"] >= student["node features"] and student["encoder (MGE + orphan attention)"] > 0
-    assert greedy["encoder (MGE + orphan attention)"] == 0 and greedy["pair previews"] == 0  # Greedy runs no network
+    assert greedy["encoder (MGE + orphan attention)"] == 0 and greedy["pair previews"] > 0  # Greedy runs no network, previews every pair
 
 
 def test_policy_benchmark_ratios_are_medians_of_the_same_run(tmp_path):

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from aus_msgs_py.bag import read_episodes
-from aus_policy.agent import METHODS, Agent
+from aus_policy.agent import Agent
+from aus_policy.config import METHODS
 from aus_policy.baselines import Greedy
 from aus_policy.distill import load_episode
 from aus_policy.expert import labelled_episode

@@ -10,7 +10,9 @@ import torch
 
 from aus_msgs_py.bag import read_episodes, write_episode
 from aus_msgs_py.messages import ActionList, TeacherStep
-from aus_policy.agent import METHODS, ActionLogProbs, Agent, collate, observe
+from aus_policy.agent import Agent
+from aus_policy.batching import collate
+from aus_policy.config import METHODS
 from aus_policy.distill import (
     DistillConfig,
     EpisodeBuffer,
@@ -23,6 +25,7 @@ from aus_policy.distill import (
     shortlist_recall,
     support_nll,
 )
+from aus_policy.distributions import ActionLogProbs
 from aus_policy.episode_log import play_episode
 from aus_policy.ppo import (
     PPOConfig, action_index, bag_demonstrations, reconstruction_term, behaviour_cloning, collect, demonstrations, gae, ppo_update, sample_specs,
@@ -31,6 +34,7 @@ from aus_policy.registry import make_policy
 from aus_sim.env import DEFAULT_SHAPING_WEIGHT
 from aus_sim.episode import Episode
 from aus_sim.metapaths import METAPATHS
+from aus_sim.observation import observe
 
 torch.set_num_threads(1)  # the machine's cores are shared: one thread is also the fastest here
 

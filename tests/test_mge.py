@@ -13,7 +13,7 @@ from aus_policy.mge import (
     reconstruction_auc,
     segment_softmax,
 )
-from aus_sim.env import N_FEATURES, node_features
+from aus_sim.observation import N_FEATURES, node_features
 from aus_sim.metapaths import METAPATHS
 from aus_sim.model import NodeState
 from aus_sim.swarm import SwarmState

@@ -24,7 +24,8 @@ from std_msgs.msg import UInt8MultiArray  # noqa: E402
 from aus_msgs_py import codecs, topics  # noqa: E402
 from aus_msgs_py.bag import read_episodes  # noqa: E402
 from aus_msgs_py.messages import ActionList  # noqa: E402
-from aus_policy.agent import METHODS, Agent, save_agent  # noqa: E402
+from aus_policy.agent import Agent, save_agent  # noqa: E402
+from aus_policy.config import METHODS  # noqa: E402
 from aus_policy.evaluate import Job, run_episode  # noqa: E402
 from aus_policy.policy_node import PolicyNode  # noqa: E402
 from aus_policy.registry import make_policy  # noqa: E402
@@ -352,7 +353,8 @@ def test_live_teacher_bag_is_a_distillation_set(tmp_path):
     import torch
 
     from aus_msgs_py.bag import read_episodes
-    from aus_policy.agent import METHODS, Agent, save_agent
+    from aus_policy.agent import Agent, save_agent
+    from aus_policy.config import METHODS
     from aus_policy.distill import load_episode
 
     torch.manual_seed(0)

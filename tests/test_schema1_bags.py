@@ -12,7 +12,8 @@ import torch
 from aus_msgs_py import bag, codecs
 from aus_msgs_py.bag import read_episodes, write_episode
 from aus_msgs_py.topics import ACTION, GRAPH
-from aus_policy.agent import METHODS, Agent
+from aus_policy.agent import Agent
+from aus_policy.config import METHODS
 from aus_policy.ppo import PPOConfig, bag_demonstrations, bag_observations, behaviour_cloning, demonstrations
 from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec

@@ -28,7 +28,9 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from aus_policy.agent import METHODS, Agent, collate, parameter_count, save_agent
+from aus_policy.agent import Agent, parameter_count, save_agent
+from aus_policy.batching import collate
+from aus_policy.config import METHODS
 from aus_policy.evaluate import time_left
 from aus_policy.mge import contrastive_reconstruction_loss, reconstruction_auc
 from aus_policy.ppo import bag_observations

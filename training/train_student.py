@@ -30,7 +30,9 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, parameter_count, save_agent
+from aus_policy.agent import Agent, load_agent, parameter_count, save_agent
+from aus_policy.config import METHODS
+from aus_policy.learned_policy import LearnedPolicy
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.distill import KD_TARGETS, DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
 from aus_policy.evaluate import time_left

@@ -2,7 +2,7 @@
 
     python training/train_teacher.py --method teacher --episodes 400 --out runs/train/teacher
 
---method picks the agent (aus_policy.agent.METHODS): teacher (MGE + relaxed meta-path
+--method picks the agent (aus_policy.config.METHODS): teacher (MGE + relaxed meta-path
 mask), wo-mpa (no meta-path mask), wo-mge (GCN encoder), cgppo (GCN + CARCI-guided mask),
 egcn (attention GCN, no mask). Every iteration plays --envs training episodes in lockstep
 (topologies from the training seeds, scenario and damage uniform), then one PPO update.
@@ -29,7 +29,9 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from aus_policy.agent import METHODS, Agent, LearnedPolicy, load_agent, parameter_count, save_agent
+from aus_policy.agent import Agent, load_agent, parameter_count, save_agent
+from aus_policy.config import METHODS
+from aus_policy.learned_policy import LearnedPolicy
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.evaluate import time_left
 from aus_policy.ppo import (

@@ -25,7 +25,7 @@ from aus_sim import metrics
 from aus_sim.budget import check_budget
 from aus_sim.episode import Action, Actions, EpisodeSpec
 from aus_sim.model import DI, EDGE_TYPES, IT, SD, TS, NodeType
-from aus_sim.swarm import STANDBY, SwarmState
+from aus_sim.swarm import SwarmState
 
 from .policy import OnlinePolicy
 

@@ -35,9 +35,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from aus_msgs_py.bag import EpisodeRecord
+from aus_sim.observation import Observation, observe
 from aus_sim.snapshot import state_of
 
-from .agent import ActionLogProbs, Agent, Observation, collate, observe
+from .agent import Agent
+from .batching import collate
+from .distributions import ActionLogProbs
 from .episode_log import EpisodeError, episode_name, from_bags
 
 

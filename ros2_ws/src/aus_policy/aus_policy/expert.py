@@ -17,9 +17,11 @@ import time
 import torch
 
 from aus_sim.episode import Episode, EpisodeSpec
+from aus_sim.observation import observe
 from aus_sim.swarm import SwarmState
 
-from .agent import Agent, collate, observe, teacher_step
+from .agent import Agent, teacher_step
+from .batching import collate
 from .episode_log import EpisodeLog
 from .rollout import DEFAULT_TEMPERATURE, RolloutPlanner
 

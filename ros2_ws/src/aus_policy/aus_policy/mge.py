@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from aus_sim.env import N_FEATURES, node_features
+from aus_sim.observation import N_FEATURES, node_features
 from aus_sim.metapaths import METAPATHS
 
 

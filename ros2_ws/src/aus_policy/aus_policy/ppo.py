@@ -3,7 +3,7 @@
 `collect` runs a batch of episodes from the core in lockstep, one batched forward pass per
 step over all of them; `gae` is generalised advantage estimation; `ppo_update` the clipped
 objective with a value loss and an entropy bonus (CleanRL's `ppo.py`, with graphs for
-observations: a minibatch of states is one disjoint graph, `agent.collate`).
+observations: a minibatch of states is one disjoint graph, `batching.collate`).
 """
 
 from __future__ import annotations
@@ -20,11 +20,13 @@ from aus_msgs_py.bag import EpisodeRecord
 from aus_sim.attacks import SCENARIOS
 from aus_sim.env import reward, step_reward
 from aus_sim.episode import Episode, EpisodeSpec
+from aus_sim.observation import Observation, observe
 from aus_sim.seeds import TRAIN_DRAW_SEEDS, VALIDATION_SEEDS
 from aus_sim.snapshot import state_of
 from aus_sim.topology import generate
 
-from .agent import Agent, Observation, collate, observe, teacher_step
+from .agent import Agent, teacher_step
+from .batching import collate
 from .episode_log import EpisodeError, EpisodeLog, episode_name, from_bags
 from .mge import contrastive_reconstruction_loss
 

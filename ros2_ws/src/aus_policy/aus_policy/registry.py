@@ -57,7 +57,8 @@ def _learned(text: str, seed: int, **options) -> Policy:
     Options: sample=True samples actions instead of taking the most likely one; shortlist=K
     decodes a shortlist head with K nodes instead of its checkpoint's; reencode=True
     re-encodes the state before each later choice of an action list (`LearnedPolicy`)."""
-    from .agent import LearnedPolicy, load_agent  # torch is imported only when a learned policy is asked for
+    from .agent import load_agent  # torch is imported only when a learned policy is asked for
+    from .learned_policy import LearnedPolicy
 
     unknown = sorted(set(options) - {"sample", "shortlist", "reencode"})
     if unknown:

@@ -70,6 +70,7 @@ from .attacks import DEFAULT_HORIZON, SCENARIOS, validate_scenario
 from .budget import resolve_budget
 from .episode import Episode, EpisodeSpec
 from .model import N_EDGE_TYPES, N_SLOTS, NodeState, NodeType
+from .observation import N_FEATURES, node_features
 from .seeds import TRAIN_SEEDS
 from .swarm import SwarmState
 from .topology import DEMO_NODES, Topology, generate
@@ -79,15 +80,6 @@ DEFAULT_DAMAGES = (0.25, 0.5, 0.75)
 DEFAULT_SHAPING_WEIGHT = 1.0 / DEFAULT_HORIZON  # [R] weight of r_t in the shaped reward
 MAX_FLAT_NODES = 2000  # the flat action space has 1 + N*N entries
 RESET_OPTIONS = ("scenario", "damage", "topology_seed", "episode_seed")
-
-# node_features columns (see the module docstring)
-TYPE_COLS = slice(0, len(NodeType))
-STATE_COLS = slice(TYPE_COLS.stop, TYPE_COLS.stop + len(NodeState))
-SPARE_COLS = slice(STATE_COLS.stop, STATE_COLS.stop + N_SLOTS)
-FAILED_TIME_COL = SPARE_COLS.stop
-POOL_COL = FAILED_TIME_COL + 1
-FEASIBLE_COL = POOL_COL + 1
-N_FEATURES = FEASIBLE_COL + 1
 
 _COUNT_MAX = np.iinfo(np.int32).max  # upper bound of capacities and shares in the spaces
 
@@ -112,24 +104,6 @@ def observation_space(n_nodes: int, n_links: int, horizon: int) -> spaces.Dict:
             "t": ints(0, horizon, (1,)),
         }
     )
-
-
-def node_features(state: SwarmState, horizon: int) -> np.ndarray:
-    """The (N, N_FEATURES) float32 node features of the module docstring."""
-    n = state.n_nodes
-    rows = np.arange(n)
-    features = np.zeros((n, N_FEATURES), np.float32)
-    features[rows, TYPE_COLS.start + state.node_type] = 1.0
-    features[rows, STATE_COLS.start + state.state] = 1.0
-    features[:, SPARE_COLS] = state.spare() / np.maximum(state.capacity, 1)
-    failed = state.state == NodeState.FAILED
-    features[failed, FAILED_TIME_COL] = (state.t - state.failed_at[failed]) / horizon
-    features[state.pool(), POOL_COL] = 1.0
-    feasible = state.feasible()
-    as_v, as_u = feasible.pair_counts()
-    features[feasible.nodes[as_v > 0], FEASIBLE_COL] = 1.0
-    features[as_u > 0, FEASIBLE_COL] = 1.0
-    return features
 
 
 def reward(f_before: float, f_after: float, f0: float, r_t: float, shaping_weight: float = DEFAULT_SHAPING_WEIGHT) -> float:

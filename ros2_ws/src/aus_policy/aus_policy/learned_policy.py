@@ -1,0 +1,242 @@
+"""A trained `Agent` behind the `Policy` interface: decisions at inference time, single
+actions and action lists (SPEC 2.7)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from aus_msgs_py.messages import TeacherStep
+from aus_sim.budget import check_budget
+from aus_sim.episode import Action, Actions, EpisodeSpec
+from aus_sim.observation import Observation, features_of, observe, repair_features
+from aus_sim.swarm import PreviewChange, SwarmState
+
+from .agent import Agent, teacher_step
+from .baselines import episode_rng
+from .batching import collate
+from .mge import MGEOutput
+
+
+class _View(NamedTuple):
+    """What `LearnedPolicy` reads from one state: embeddings, context, encoder output and
+    the observation (None: not built for this state)."""
+
+    z: torch.Tensor
+    context: torch.Tensor
+    out: MGEOutput
+    obs: Observation | None
+
+
+class LearnedPolicy:
+    """A trained `Agent` behind the `Policy` interface: the most likely action of its
+    distribution (or a sample with `sample=True`), the GRU code carried through the episode.
+    With a joint head, `output(episode, step, stamp_ns)` is the last decision's TeacherStep
+    (what a live teacher publishes on /aus/teacher). `shortlist` decodes a shortlist head
+    with that many nodes instead of its config's (the weights are the same). With a budget
+    (`act_list`) the later choices of a step reuse its embeddings, or re-encode the state
+    their predecessors left with `reencode=True`."""
+
+    def __init__(
+        self, agent: Agent, name: str = "learned", sample: bool = False, seed: int = 0, shortlist: int | None = None, reencode: bool = False,
+    ):  # fmt: skip
+        if shortlist is not None and (agent.config.head != "shortlist" or shortlist < 1):
+            raise ValueError(f"shortlist={shortlist}: only a shortlist head takes one, and it must be at least 1 (this head: {agent.config.head})")
+        self.agent = agent.eval()
+        self.name = name
+        self.sample = sample
+        self.seed = seed
+        self.shortlist = agent.config.shortlist if shortlist is None else shortlist
+        self.reencode = reencode
+        self.horizon = 1
+        self.code: torch.Tensor | None = None
+        self.generator = torch.Generator().manual_seed(seed)
+        self._last = None  # (observation, log-probabilities, encoder output, context) of the last joint decision
+
+    def reset(self, spec: EpisodeSpec) -> None:
+        self.horizon = spec.horizon
+        c = self.agent.config
+        self.code = torch.zeros(1, c.gru_hidden) if c.recurrent else None
+        self.generator = torch.Generator().manual_seed(int(episode_rng(self.seed, spec, "learned").integers(2**62)))
+
+    @torch.no_grad()
+    def act(self, state: SwarmState) -> Action:
+        chosen = self.act_list(state, 1)
+        return chosen[0] if chosen else None
+
+    @torch.no_grad()
+    def act_list(self, state: SwarmState, budget: int) -> Actions:
+        """Up to `budget` actions (SPEC 2.7), an ordered choice without replacement.
+
+        The state is encoded, and the GRU stepped, once per step. Each later choice is
+        made on a copy with the earlier ones applied: its feasible candidates, their
+        previews and the repair features are listed again there, so the head never
+        chooses a pair an earlier choice made infeasible or pointless; the embeddings are
+        re-encoded on the copy only with `reencode=True`. It stops at the first no-op.
+        The log-probability of the set is the sum over its choices. With a joint head,
+        `output` gives the distribution of the first choice."""
+        budget = check_budget(budget)
+        view = self._view(state, step_code=True)
+        self._last = None
+        if self.agent.config.head == "shortlist" and not self.reencode:
+            return self._shortlist_list(state, view, budget)
+        chosen, virtual = [], state
+        while len(chosen) < budget:
+            if chosen:
+                virtual = state.copy() if virtual is state else virtual
+                virtual.apply(*chosen[-1])  # feasible there: chosen among the copy's feasible pairs
+                view = self._view(virtual, step_code=False) if self.reencode else view._replace(obs=None)
+            action = self._choose(virtual, view, remember=not chosen)
+            if action is None:
+                break
+            chosen.append(action)
+        return chosen
+
+    def _view(self, state: SwarmState, step_code: bool) -> "_View":
+        """The agent's reading of a state; `step_code` advances the GRU code (once per step:
+        the later choices of a step read the code as it is)."""
+        agent, config = self.agent, self.agent.config
+        obs = observe(state, self.horizon, config, pairs=config.head == "joint")
+        batch = collate([obs])
+        z, out = agent.encode(batch)
+        if config.recurrent and step_code:
+            self.code = agent.gru(agent.path_code_input(out), self.code)
+        return _View(z, agent.contexts(batch, out.state, self.code), out, obs)
+
+    def _choose(self, state: SwarmState, view: "_View", remember: bool) -> Action:
+        """One choice on `state` with the view's embeddings and context. Without the view's
+        observation (a later choice that is not re-encoded) the pairs (joint head) or the
+        repair features (node stages) are read from `state`; `remember` keeps the joint
+        head's distribution for `output`."""
+        agent, config = self.agent, self.agent.config
+        z, context = view.z, view.context
+        if config.head != "joint":
+            repair = torch.from_numpy(view.obs.repair if view.obs is not None else repair_features(state))
+            act = self._act_factored if config.head == "factored" else self._act_shortlist
+            return act(state, z, context, repair)
+        obs = view.obs if view.obs is not None else observe(state, self.horizon, config)
+        log_probs = agent.log_probs(collate([obs]), z, context)
+        if remember:
+            self._last = (obs, log_probs, view.out, context)
+        index = self._pick(log_probs.noop, log_probs.pairs)  # one graph: (1,) and (M,)
+        return None if index == 0 else (int(obs.pv[index - 1]), int(obs.pu[index - 1]))
+
+    @property
+    def has_distribution(self) -> bool:
+        """Whether `output` gives a distribution over every feasible pair (joint heads only)."""
+        return self.agent.config.head == "joint"
+
+    @torch.no_grad()
+    def output(self, episode: int, step: int, stamp_ns: int) -> TeacherStep | None:
+        """The last decision as a TeacherStep (None before any, or with a node-stage head)."""
+        if self._last is None:
+            return None
+        obs, log_probs, out, context = self._last
+        value = float(self.agent.value(context)[0])
+        return teacher_step(episode, step, stamp_ns, log_probs.probs_of(0), obs, out.path_states[0], out.beta[0], value, self.name)
+
+    def _pick(self, noop: torch.Tensor, logits: torch.Tensor) -> int:
+        """The candidate index of one graph's decision: 0 the no-op (`noop`, (1,)), i >= 1 the
+        i-th of `logits`; `ActionLogProbs.mode` or `.sample` (the same Gumbel draws) of their
+        distribution. Log-probabilities or raw logits give the same choice (up to float
+        ties), and raw logits skip the normalisation: about 0.3 ms per decision at 185 nodes."""
+        scores = torch.cat([noop, logits])
+        if self.sample:
+            scores = scores - torch.empty(len(scores)).exponential_(generator=self.generator).log()
+        return int(scores.argmax())  # ties: the first, as in `mode`
+
+    def _act_factored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> Action:
+        """Choose v among the nodes with a feasible pair (or the no-op), then list, preview
+        and score only v's candidates: the full pair list is never built."""
+        agent = self.agent
+        nodes = torch.from_numpy(state.feasible().acting_nodes())
+        if len(nodes) == 0:
+            return None
+        one_graph = torch.zeros(len(z), dtype=torch.long)
+        index = self._pick(agent.pairs.noop(context).squeeze(-1), agent.node_logits(z, context, one_graph, nodes, repair))
+        if index == 0:
+            return None
+        return self._act_among(state, z, context, nodes[index - 1 : index].numpy(), noop=None)
+
+    def _act_shortlist(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> Action:
+        """Keep the `shortlist` nodes the node scorer ranks highest, then choose among their
+        candidates and the no-op with the joint pair head."""
+        pairs = self._shortlisted(state, z, context, repair)
+        if pairs is None:
+            return None
+        pv, pu, logits, _ = pairs
+        choice = self._pick(self.agent.pairs.noop(context).squeeze(-1), logits)
+        return None if choice == 0 else (int(pv[choice - 1]), int(pu[choice - 1]))
+
+    def _shortlist_list(self, state: SwarmState, view: "_View", budget: int) -> Actions:
+        """The shortlist head's action list, incrementally: the candidates of the shortlisted
+        nodes are previewed and scored once; after each choice (applied to a copy) only the
+        pairs it may have changed (`SwarmState.apply_tracked`) are previewed and scored again,
+        and those it made infeasible drop out. When none is left the node scorer shortlists
+        again on the copy. Its first choice is `_act_shortlist`'s."""
+        z, context = view.z, view.context
+        noop = self.agent.pairs.noop(context).squeeze(-1)
+        chosen, virtual = [], state
+        pairs = self._shortlisted(state, z, context, torch.from_numpy(view.obs.repair))
+        while pairs is not None and len(chosen) < budget:
+            pv, pu, logits, _ = pairs
+            choice = self._pick(noop, logits)
+            if choice == 0:
+                break
+            chosen.append((int(pv[choice - 1]), int(pu[choice - 1])))
+            if len(chosen) == budget:
+                break
+            virtual = state.copy() if virtual is state else virtual
+            _, change = virtual.apply_tracked(*chosen[-1])  # feasible: one of the copy's feasible pairs
+            pairs = self._rescored(virtual, z, context, pairs, change)
+            if pairs is None:
+                pairs = self._shortlisted(virtual, z, context, torch.from_numpy(repair_features(virtual)))
+        return chosen
+
+    def _shortlisted(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> "_Scored | None":
+        """The candidates of the `shortlist` nodes the node scorer ranks highest, previewed and
+        scored (None if no node has a feasible pair)."""
+        nodes = state.feasible().acting_nodes()
+        if len(nodes) == 0:
+            return None
+        if len(nodes) > self.shortlist:
+            scores = self.agent.node_logits(z, context, torch.zeros(len(z), dtype=torch.long), torch.from_numpy(nodes), repair)
+            nodes = np.sort(nodes[scores.topk(self.shortlist).indices.numpy()])
+        pv, pu = state.feasible().pairs(nodes)
+        return self._scored(state, z, context, pv, pu)
+
+    def _scored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, pv: np.ndarray, pu: np.ndarray) -> "_Scored":
+        p = state.previews_of(pv, pu)
+        logits = self.agent.pairs.pair_logits(z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), torch.from_numpy(features_of(p)))
+        return _Scored(pv, pu, logits, p.links)
+
+    def _rescored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, pairs: "_Scored", change: PreviewChange) -> "_Scored | None":
+        """`pairs` after an action: the stale ones previewed and scored again on `state`, the
+        infeasible ones (no link to restore) left out; None if none is left."""
+        stale = np.flatnonzero(change.stale(pairs.pv, pairs.pu))
+        fresh = self._scored(state, z, context, pairs.pv[stale], pairs.pu[stale])
+        logits, links = pairs.logits.clone(), pairs.links.copy()
+        logits[stale], links[stale] = fresh.logits, fresh.links
+        keep = links > 0
+        if not keep.any():
+            return None
+        return _Scored(pairs.pv[keep], pairs.pu[keep], logits[torch.from_numpy(keep)], links[keep])
+
+    def _act_among(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, nodes: np.ndarray, noop: torch.Tensor | None) -> Action:
+        """List, preview and score the candidates of `nodes` only; choose one of them, or the
+        no-op when its logit `noop` is given."""
+        pv, pu = state.feasible().pairs(nodes)
+        scored = self._scored(state, z, context, pv, pu)
+        choice = self._pick(scored.logits.new_full((1,), float("-inf")) if noop is None else noop, scored.logits)
+        return None if choice == 0 else (int(pv[choice - 1]), int(pu[choice - 1]))
+
+
+class _Scored(NamedTuple):
+    """Candidate pairs with their logits and the links each restores (0: infeasible)."""
+
+    pv: np.ndarray
+    pu: np.ndarray
+    logits: torch.Tensor
+    links: np.ndarray
