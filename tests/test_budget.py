@@ -13,6 +13,7 @@ from gymnasium.utils.env_checker import check_env
 
 from aus_policy import evaluate
 from aus_policy.baselines import Greedy, lookahead, update_lookahead
+from aus_policy.ga import RANKINGS, GeneticPlanner
 from aus_policy.policy import choose_actions, sequential_actions
 from aus_policy.registry import make_policy
 from aus_sim.budget import auto_budget, parse_budget, resolve_budget
@@ -240,6 +241,34 @@ def test_greedy_b_equals_the_naive_loop_at_1000_nodes(scenario):
             assert_incremental_lookahead_matches(state, budget)
         episode.step(mine)
     assert episode.counts.rejected == 0 and episode.counts.applied > 2 * budget
+
+
+# ----- GA plans with the budget -------------------------------------------------------------------
+def test_ga_with_a_budget_replays_its_plan_and_uses_the_budget():
+    spec = EpisodeSpec(SMALL, "MA", 0.5, 5, budget=3)
+    ga = GeneticPlanner(seed=1, population=3, generations=1)
+    ga.reset(spec)
+    episode = Episode(spec)
+    while not episode.done:
+        episode.step(choose_actions(ga, episode.state, spec.budget))
+    assert episode.result().R == ga.best_R >= ga.heuristic_R and episode.counts.rejected == 0
+    assert max(len(step) for step in ga.plan) == 3 and all(len(step) <= 3 for step in ga.plan)
+    assert ga.act_list(episode.state, 3) == []  # past the plan
+
+
+@pytest.mark.parametrize("ranking", ["gain", "estimate"])
+def test_ga_heuristic_first_takes_the_first_ranked_action_after_each_choice(ranking):
+    spec = EpisodeSpec(SMALL, "DA", 0.5, 5, budget=4)
+    _, plan = GeneticPlanner(ranking=ranking).simulate(spec, np.zeros(spec.horizon * spec.budget))
+    episode, rank = Episode(spec), RANKINGS[ranking]
+    for actions in plan:
+        virtual, expected = episode.state.copy(), []
+        while len(expected) < spec.budget and len((ranked := rank(virtual))[0]):
+            expected.append((int(ranked[0][0]), int(ranked[1][0])))
+            virtual.apply(*expected[-1])
+        assert actions == expected, episode.t
+        episode.step(actions)
+    assert any(len(actions) > 1 for actions in plan)
 
 
 # ----- every baseline answers a budget ------------------------------------------------------

@@ -161,14 +161,14 @@ def test_ga_is_at_least_its_heuristic_and_replays_its_plan():
         assert ga.planning_seconds > 0 and ga.evaluations == 3 + 1 * 2
         heuristic_R, heuristic_plan = ga.simulate(spec, np.zeros(spec.horizon))
         assert heuristic_R == ga.heuristic_R and ga.best_R >= heuristic_R
-        assert result.R == ga.best_R and actions == ga.plan
+        assert result.R == ga.best_R and actions == [step[0] if step else None for step in ga.plan]
 
 
 def test_ga_heuristic_first_follows_the_ranking():
     spec = EpisodeSpec(SMALL, "SA", 0.5, seed=3)
     _, plan = GeneticPlanner(population=1, generations=0, ranking="estimate").simulate(spec, np.zeros(spec.horizon))
     episode = Episode(spec)
-    for action in plan:
+    for action in (step[0] if step else None for step in plan):
         pv, pu = rank_actions(episode.state)
         assert action == ((int(pv[0]), int(pu[0])) if len(pv) else None)
         episode.step(action)
@@ -178,7 +178,7 @@ def test_ga_gain_ranking_starts_from_greedy():
     spec = EpisodeSpec(SMALL, "MA", 0.5, seed=3)
     _, plan = GeneticPlanner(ranking="gain").simulate(spec, np.zeros(spec.horizon))
     episode = Episode(spec)
-    for action in plan:
+    for action in (step[0] if step else None for step in plan):
         greedy = Greedy().act(episode.state)
         assert greedy is None or action == greedy
         episode.step(action)

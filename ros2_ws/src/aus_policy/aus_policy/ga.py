@@ -28,7 +28,13 @@ heuristic first): the GA is never worse than its ranking's first choices. Within
 the state after a given sequence of choices is always the same (the attack is fixed), so
 rankings are cached by choice prefix and computed once per prefix.
 
-Budget. The default, population 8 x 4 generations = 36 simulated episodes (fewer
+Action budget B (SPEC 2.7). A chromosome has B genes per step, one per choice, decoded in
+order: each choice is ranked on the state the step's earlier choices left (a copy; with
+the "gain" ranking Greedy's lookahead is updated incrementally, as Greedy-B does), so the
+all-zero chromosome takes Greedy-B's choices (and goes on where Greedy-B stops at gain <= 0).
+B = 1 is the single-action GA, gene for gene.
+
+Search budget. The default, population 8 x 4 generations = 36 simulated episodes (fewer
 rankings, thanks to the cache), plans one 185-node episode in 1-30 s on the reference
 machine (2 cores; MA-50 the slowest, a single-type attack at 25 % the fastest). On four
 cells of topology seed 1,000,001 it gave R 0.419 / 0.637 / 0.718 / 0.889 at MA-50 /
@@ -45,11 +51,12 @@ import time
 
 import numpy as np
 
-from aus_sim.episode import Action, Episode, EpisodeSpec
+from aus_sim.budget import check_budget
+from aus_sim.episode import Action, Actions, Episode, EpisodeSpec
 from aus_sim.model import DI, IT, N_SLOTS, SD, TS
 from aus_sim.swarm import SwarmState
 
-from .baselines import episode_rng, lookahead
+from .baselines import Lookahead, episode_rng, lookahead, update_lookahead
 
 DEFAULT_POPULATION = 8
 DEFAULT_GENERATIONS = 4
@@ -81,12 +88,39 @@ def rank_actions(state: SwarmState) -> tuple[np.ndarray, np.ndarray]:
 
 def rank_by_lookahead(state: SwarmState) -> tuple[np.ndarray, np.ndarray]:
     """Feasible actions ranked by Greedy's key (gain, links) descending, then (v, u) ascending."""
-    pv, pu, gain, links = lookahead(state)
+    return rank_looked(lookahead(state))
+
+
+def rank_looked(looked: Lookahead) -> tuple[np.ndarray, np.ndarray]:
+    pv, pu, gain, links = looked.feasible()
     order = np.lexsort((pu, pv, -links, -gain))
     return pv[order], pu[order]
 
 
 RANKINGS = {"estimate": rank_actions, "gain": rank_by_lookahead}
+
+
+class StepRanker:
+    """The rankings of one step's successive choices: each on the state the earlier choices
+    left (a copy of the step's state), Greedy's lookahead updated incrementally ("gain")."""
+
+    def __init__(self, ranking: str, state: SwarmState):
+        self.ranking, self.state, self.copied = ranking, state, False
+        self.looked: Lookahead | None = None
+
+    def ranked(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.ranking == "estimate":
+            return rank_actions(self.state)
+        self.looked = lookahead(self.state) if self.looked is None else self.looked
+        return rank_looked(self.looked)
+
+    def apply(self, action: tuple[int, int]) -> None:
+        if not self.copied:
+            self.state, self.copied = self.state.copy(), True
+        if self.looked is not None:
+            self.looked = update_lookahead(self.state, action, self.looked)
+        else:
+            self.state.apply(*action)
 
 
 class GeneticPlanner:
@@ -120,36 +154,41 @@ class GeneticPlanner:
         self.elite = elite
         self.crossover = crossover
         self.mutation = mutation
-        self.plan: list[Action] = []
+        self.plan: list[Actions] = []  # per step, the planned actions in order
         self.planning_seconds = 0.0
         self.best_R = float("nan")
         self.heuristic_R = float("nan")
         self.evaluations = 0
 
     # ----- planning -------------------------------------------------------------------
-    def simulate(self, spec: EpisodeSpec, genes: np.ndarray, ranked: dict | None = None) -> tuple[float, list[Action]]:
-        """R of the episode that the chromosome decodes to, and its action per step.
+    def simulate(self, spec: EpisodeSpec, genes: np.ndarray, ranked: dict | None = None) -> tuple[float, list[Actions]]:
+        """R of the episode that the chromosome (B genes per step) decodes to, and its
+        actions per step.
 
         `ranked` caches the candidates by the prefix of choices that leads to a state; it
         is only valid for one spec (`reset` passes a fresh one per plan).
         """
         ranked = {} if ranked is None else ranked
-        rank = RANKINGS[self.ranking]
         episode = Episode(spec)
-        plan: list[Action] = []
+        plan: list[Actions] = []
         prefix: tuple[int, ...] = ()
         while not episode.done:
-            if prefix not in ranked:
-                pv, pu = rank(episode.state)
-                ranked[prefix] = pv[: self.candidates], pu[: self.candidates]
-            pv, pu = ranked[prefix]
-            k, action = -1, None
-            if len(pv):
-                k = min(int(genes[episode.t] * len(pv)), len(pv) - 1)
-                action = int(pv[k]), int(pu[k])
-            plan.append(action)
-            prefix += (k,)
-            episode.step(action)
+            ranker, actions = StepRanker(self.ranking, episode.state), []
+            for choice in range(spec.budget):
+                if prefix not in ranked:
+                    pv, pu = ranker.ranked()
+                    ranked[prefix] = pv[: self.candidates], pu[: self.candidates]
+                pv, pu = ranked[prefix]
+                if not len(pv):
+                    prefix += (-1,)
+                    break
+                k = min(int(genes[episode.t * spec.budget + choice] * len(pv)), len(pv) - 1)
+                actions.append((int(pv[k]), int(pu[k])))
+                prefix += (k,)
+                if choice + 1 < spec.budget:
+                    ranker.apply(actions[-1])
+            plan.append(actions)
+            episode.step(actions)
         self.evaluations += 1
         return episode.result().R, plan
 
@@ -158,7 +197,8 @@ class GeneticPlanner:
         rng = episode_rng(self.seed, spec, self.name)
         ranked: dict = {}
         self.evaluations = 0
-        genes = [np.zeros(spec.horizon)] + [rng.random(spec.horizon) for _ in range(self.population - 1)]
+        n_genes = spec.horizon * check_budget(spec.budget)
+        genes = [np.zeros(n_genes)] + [rng.random(n_genes) for _ in range(self.population - 1)]
         scored = [self.simulate(spec, g, ranked) for g in genes]
         self.heuristic_R = scored[0][0]
         best = max(scored, key=lambda s: s[0])  # the first of the best: earlier plans win ties
@@ -185,8 +225,21 @@ class GeneticPlanner:
 
     # ----- replay ---------------------------------------------------------------------
     def act(self, state: SwarmState) -> Action:
-        """The planned action for this step (`state.t`), if it is still feasible; else a no-op."""
-        if not 0 <= state.t < len(self.plan) or self.plan[state.t] is None:
-            return None
-        action = self.plan[state.t]
-        return action if action in state.feasible() else None
+        """The first planned action for this step (`state.t`), if it is still feasible; else a no-op."""
+        planned = self.act_list(state, 1)
+        return planned[0] if planned else None
+
+    def act_list(self, state: SwarmState, budget: int) -> Actions:
+        """This step's planned actions (at most `budget`) while each is feasible after the
+        earlier ones (on a copy); off plan (e.g. a step missed live) the rest is dropped."""
+        if not 0 <= state.t < len(self.plan):
+            return []
+        kept, virtual = [], state
+        for action in self.plan[state.t][: check_budget(budget)]:
+            if action not in virtual.feasible():
+                break
+            kept.append(action)
+            if len(kept) < budget:
+                virtual = state.copy() if virtual is state else virtual
+                virtual.apply(*action)
+        return kept
