@@ -160,7 +160,15 @@ class SwarmState:
         return {"state": self.state, "src": self.src, "dst": self.dst, "share": self.share, "failed_at": self.failed_at}
 
     def copy(self) -> "SwarmState":
-        return SwarmState.restore(self.topology, self.state, self.src, self.dst, self.share, self.failed_at, self.t)
+        """An independent copy of the state (its derived caches start empty; the per-type
+        `members` and `position` index arrays, fixed by the topology, are shared)."""
+        clone = object.__new__(SwarmState)
+        clone.__dict__.update(self.__dict__)
+        for name in ("state", "src", "dst", "share", "failed_at"):
+            setattr(clone, name, getattr(self, name).copy())
+        clone._keys = set(self._keys)
+        clone._cache = {}
+        return clone
 
     @property
     def n_nodes(self) -> int:
@@ -431,25 +439,20 @@ class SwarmState:
             order = np.lexsort((p, side, e, v))
             v, p, side, e = v[order], p[order], side[order], e[order]
             peer_ok = self.spare()[p, 2 * e + (1 - side)] > 0
-            links, holders = self._excluded(p, side, e)
-            excluded = np.unique(links * self.n_nodes + holders)
-            return v, p, side, e, peer_ok, excluded
+            return v, p, side, e, peer_ok
 
         return self._cached("orphan_links", compute)
 
     def _previews_chunk(self, pv: np.ndarray, pu: np.ndarray) -> "Previews":
         n = self.n_nodes
-        v, p, side, e, peer_ok, excluded = self._orphan_links()
+        v, p, side, e, peer_ok = self._orphan_links()
         # One entry per (pair, orphaned link of the pair's v), grouped by pair in link order.
         lo, hi = np.searchsorted(v, pv, "left"), np.searchsorted(v, pv, "right")
         counts = hi - lo
         pair = np.repeat(np.arange(len(pv)), counts)
         link = np.repeat(lo, counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
         u = pu[pair]
-        key = link * n + u
-        at = np.searchsorted(excluded, key)
-        is_excluded = (at < len(excluded)) & (excluded[np.minimum(at, len(excluded) - 1)] == key) if len(excluded) else np.zeros(len(key), bool)
-        eligible = peer_ok[link] & (p[link] != u) & ~is_excluded
+        eligible = peer_ok[link] & (p[link] != u) & ~self._holds(u, p[link], side[link], e[link])
         # u takes the eligible links of each slot in order, up to its spare capacity there.
         slot = 2 * e[link] + side[link]
         rank = np.cumsum(eligible)
@@ -498,7 +501,7 @@ class SwarmState:
 
     def _closes_feedback_chain(self, node_type, u_pos, pair, link, taken, row_of, n_rows) -> np.ndarray:
         """Per pair of one type: a restored S->D or D->S link closes an S->D->S chain (P4)."""
-        _, p, _, e, _, _ = self._orphan_links()
+        _, p, _, e, _ = self._orphan_links()
         report_in, feedback_out = self.feedback_ends()
         mine = taken & (row_of[pair] >= 0)
         report, feedback = mine & (e[link] == SD), mine & (e[link] == DS)
@@ -546,6 +549,23 @@ class SwarmState:
         np.add.at(slot_counts, (link_node, v_slot), 1)
         matching = (slot_counts[np.searchsorted(nodes, keys // n)] * offer[keys % n]).sum(axis=1)
         return FeasibleSet(self.node_type, self.members, nodes, need, offer_bits, keys[matching == excluded])
+
+    def _holds(self, u: np.ndarray, peers: np.ndarray, sides: np.ndarray, etypes: np.ndarray) -> np.ndarray:
+        """Whether each node u already holds the link (its peer, v's side, type) it would take
+        over, as a link record (a duplicate): one search in the sorted record keys."""
+        n = self.n_nodes
+        src, dst = np.where(sides == OUT, u, peers), np.where(sides == OUT, peers, u)
+        keys = (src.astype(np.int64) * n + dst) * len(EDGE_TYPES) + etypes
+        records = self._record_keys()
+        if len(records) == 0:
+            return np.zeros(len(keys), bool)
+        at = np.minimum(np.searchsorted(records, keys), len(records) - 1)
+        return records[at] == keys
+
+    def _record_keys(self) -> np.ndarray:
+        """Every link record (src, dst, type) as one int64 key, sorted."""
+        n = self.n_nodes
+        return self._cached("record_keys", lambda: np.sort((self.src.astype(np.int64) * n + self.dst) * len(EDGE_TYPES) + self.edge_type))
 
     def _excluded(self, peers, sides, etypes):
         """For orphaned links (peer, v's side, type): the nodes that may not take them.
