@@ -6,13 +6,14 @@ STAMP := $(VENV)/.installed
 PACKAGES := ros2_ws/src/aus_sim ros2_ws/src/aus_policy ros2_ws/src/aus_msgs_py
 OUT ?= runs
 
-.PHONY: setup test test-fast bench run eval eval-budget eval-learned eval-rollout eval-rollout-sampled expert robustness lambda-grid train train-smoke clean help
+.PHONY: setup test test-fast bench bench-realtime run eval eval-budget eval-learned eval-rollout eval-rollout-sampled expert robustness lambda-grid train train-smoke clean help
 
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
 	@echo "make test    set up if needed, then run the whole test suite (the CI gate)"
 	@echo "make test-fast  the test suite without the tests marked slow"
 	@echo "make bench   env step, policy decisions (and where the learned ones spend them), Greedy-B against the naive loop and one lookahead, message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
+	@echo "make bench-realtime  the live system in two processes (aus-policy, aus-sim --mode realtime) at fixed rates: the student, Greedy-B, KCOM and MDN with B = auto, SA/DA/IA/MA at 50 % x 3 seeds, 1,000 nodes at 10 Hz and 10,000 nodes at the fastest rate of 10..1 Hz the student sustains with no missed step; R, R_auc, missed and stale steps, decision p50/p99 (not in make bench: ~30 min to 1 h, longer the slower that rate; PUBLISH=1 also writes docs/results/realtime.md) -> $(OUT)/bench-realtime"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds (~2 min) -> $(OUT)/eval"
 	@echo "make eval-budget  the auto action budget (SPEC 2.7): the baselines at 185 nodes (B = 1) and 1,000 nodes (B = 6), 12 scenarios x 10 seeds, restoration per cell side by side (~13 min) -> $(OUT)/eval-budget-*"
 	@echo "make eval-learned  the shipped learned policies (models/: student, teacher, CGPPO, EGCN) and every baseline, the same grid, paired against the student (~4 min) -> $(OUT)/eval-learned"
@@ -51,6 +52,11 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_breakdown.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_codecs.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_latency.py --out $(OUT)/bench
+
+# Issue 16, part 6: real time at scale. Long, so not part of `make bench`; the rules (the rate ladder,
+# missed and stale steps) are in benchmarks/bench_realtime.py --help and in the report's header.
+bench-realtime: $(STAMP)
+	$(BIN)/python benchmarks/bench_realtime.py --out $(OUT)/bench-realtime $(if $(PUBLISH),--publish)
 
 eval: $(STAMP)
 	$(BIN)/aus-eval --policies sr,rn,mdn,greedy,kcom,ga --scenarios SA,DA,IA,MA --damage 0.25,0.5,0.75 --seeds 10 --out $(OUT)/eval

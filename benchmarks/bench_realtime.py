@@ -20,10 +20,13 @@ by default, the same for every policy, so episodes pair):
   slowest is used and the report says so).
 
 Each part runs, for every policy and scenario, one aus-sim process of --episodes episodes
-against a fresh aus-policy process. Per episode (episodes.csv) the simulator's summary
-line (R, R_auc, missed and stale steps, applied and rejected actions, ...) and the
-decision time of every answer the policy sent (a listener node on /aus/action, which
-also sees the late answers the simulator drops; answers.csv). The report (realtime.md,
+against a fresh aus-policy process, which first answers a lockstep warm-up episode of
+--warmup-steps steps (seed SEED_START + EPISODES, discarded): measured episodes start
+from a warm process, as on a deployed node, not from its first call into torch. Per
+episode (episodes.csv) the simulator's summary line (R, R_auc, missed and stale steps,
+applied and rejected actions, ...) and the decision time of every answer the policy sent
+(a listener node on /aus/action, which also sees the late answers the simulator drops;
+answers.csv). The report (realtime.md,
 with the aggregates in realtime.json) gives per policy and per policy and scenario mean
 R and R_auc, R paired against --reference, missed and stale steps, decision p50/p99
 (the policy's own time for its whole list of up to B actions) and the end-to-end step
@@ -31,7 +34,7 @@ latency of the answers that arrived in time (the simulator's --latency-log).
 Progress goes to stderr, the report to stdout; each process's stderr and each run's
 latency log are kept in OUT/logs.
 
-    python benchmarks/bench_realtime.py                  # what `make bench-realtime` runs (hours)
+    python benchmarks/bench_realtime.py                  # what `make bench-realtime` runs (~30 min to 1 h)
     python benchmarks/bench_realtime.py --fixed-nodes 185 --ladder-nodes 0 --policies greedy \\
         --scenarios MA --episodes 1 --horizon 10 --out runs/bench-realtime-small   # seconds
 """
@@ -67,6 +70,7 @@ NAME = "realtime"  # OUT/realtime.md and OUT/realtime.json
 PROG = "bench-realtime"
 MIN_NODES = 8  # aus_sim.cli.MIN_NODES (checked again by aus-sim itself)
 WAIT_POLICY_S = 120  # aus-sim --wait-policy: loading a checkpoint and DDS discovery, with margin
+WARMUP_TIMEOUT_S = 600  # the warm-up's --action-timeout: it waits for every answer, however slow
 EPISODE_COLUMNS = ("part", "nodes", "rate_hz", "budget", "policy", "scenario", "damage", "seed", "episode", "horizon", "R", "R_auc",
                    "restored", "missed", "stale", "applied", "rejected", "malformed", "answers", "decision_p50_ms",
                    "decision_p99_ms", "latency_p50_ms", "latency_p99_ms", "wall_s")  # fmt: skip
@@ -96,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
     add("--probe-policy", default=STUDENT, help="the policy whose probe episodes choose the ladder rate (default: the shipped student)")
     add("--probe-scenario", default="MA", help="attack mode of the probe episodes (default: %(default)s)")
     add("--probe-horizon", type=int, default=20, help="steps of each probe episode (default: %(default)s: the attack's steps 1..10 and as many after)")
+    add("--warmup-steps", type=int, default=2, help="steps of the lockstep warm-up episode each policy process answers before "
+        "its measured episodes, discarded (default: %(default)s; 0: none, the first step then pays the process's cold start)")
     add("--domain", type=int, default=None, help="ROS_DOMAIN_ID of every process (default: a random one in 150..200)")
     add("--out", type=Path, default=Path("runs/bench-realtime"), help="folder for realtime.md, realtime.json, episodes.csv, answers.csv and logs/ (default: %(default)s)")
     add("--publish", nargs="?", type=Path, const=DOCS, default=None, metavar="PATH",
@@ -138,6 +144,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     for option in ("episodes", "horizon", "probe_horizon"):
         if getattr(args, option) < 1:
             parser.error(f"--{option.replace('_', '-')} must be at least 1")
+    if args.warmup_steps < 0:
+        parser.error("--warmup-steps must be 0 (none) or more")
     try:
         eval_seeds(args.episodes, args.seed_start)
     except ValueError as error:
@@ -163,6 +171,8 @@ def parse_args(argv=None) -> argparse.Namespace:
             check_live_policy(name)  # loads it: an unknown name or a broken checkpoint stops here, not hours later
         except PolicyError as error:
             parser.error(str(error))
+        except Exception as error:  # a checkpoint that does not load (or code that does not import)
+            parser.error(f"policy {name!r} does not load: {type(error).__name__}: {error}")
     labels = policy_labels(args.policies)
     if len(set(labels.values())) != len(labels):
         parser.error(f"--policies gives two policies the same label: {', '.join(labels.values())}")
@@ -236,6 +246,21 @@ class Bench:
                 "--horizon", str(run.horizon), "--budget", str(a.budget), "--latency-log", str(latency_log),
                 "--wait-policy", str(WAIT_POLICY_S)]  # fmt: skip
 
+    def warmup_args(self, run: Run) -> list[str]:
+        """The warm-up episode: lockstep, --warmup-steps steps, on seed SEED_START + EPISODES (none of the run's)."""
+        a = self.args
+        return ["--mode", "lockstep", "--action-timeout", str(WARMUP_TIMEOUT_S), "--nodes", str(run.nodes), "--scenario", run.scenario,
+                "--damage", f"{a.damage:g}", "--seed", str(a.seed_start + run.episodes), "--episodes", "1",
+                "--horizon", str(a.warmup_steps), "--budget", str(a.budget), "--wait-policy", str(WAIT_POLICY_S)]  # fmt: skip
+
+    def drain_warmup(self, timeout: float = 5.0) -> None:
+        """Drop the warm-up's answers, once the listener has all of them (steps 1..W; the simulator
+        had them all, lockstep), so that none is counted in the measured episodes."""
+        seen, end = set(), time.monotonic() + timeout
+        while not set(range(1, self.args.warmup_steps + 1)) <= seen and time.monotonic() < end:
+            seen |= {a.step for a in self.listener.take()}
+            time.sleep(0.05)
+
     def run(self, run: Run) -> tuple[list[dict], list[dict]]:
         """(episode rows, answer rows) of one aus-sim run against a fresh aus-policy."""
         err_policy, err_sim = self.logs / f"{run.stem}.policy.err", self.logs / f"{run.stem}.sim.err"
@@ -254,6 +279,10 @@ class Bench:
 
         with policy_process(run.policy, self.env, err_policy) as proc:
             wait_until(lambda: self.listener.publishers() >= 1, WAIT_POLICY_S, f"aus-policy --policy {run.policy} on /aus/action", proc, err_policy)
+            if self.args.warmup_steps:  # lockstep: when it ends the policy has answered every graph of it, and is idle
+                err_warmup = self.logs / f"{run.stem}.warmup.err"
+                run_sim(self.warmup_args(run), self.env, err_warmup, self.args.warmup_steps * WARMUP_TIMEOUT_S + 300, policy_err=err_policy)
+                self.drain_warmup()
             timeout = run.episodes * (run.horizon / run.rate + 300) + 300
             summaries = run_sim(self.sim_args(run, latency_log), self.env, err_sim, timeout, on_summary, policy_err=err_policy)
         time.sleep(0.5)  # answers the policy sent while it was being stopped
@@ -410,12 +439,13 @@ def render(meta: dict, rows: list[dict], answers: list[dict]) -> tuple[list[str]
         "# Real time: the live system in two processes at fixed rates",
         "",
         f"- command: `{meta['command']}`",
-        f"- date: {meta['date']}; wall time {meta['wall']}" + ("; **incomplete: interrupted**" if meta.get("incomplete") else ""),
+        f"- date: {meta['date']}; wall time {meta['wall']}" + (f"; **incomplete: {meta['incomplete']}**" if meta.get("incomplete") else ""),
         f"- machine: {meta['machine']}",
         f"- code: {meta['code']}",
         f"- live system: `aus-policy --policy P` and `aus-sim --mode realtime --rate HZ` as two OS processes over DDS "
-        f"(ROS_DOMAIN_ID {meta['domain']}, default executors and settings), a fresh pair per policy and scenario; a third "
-        "participant (this script) listens to /aus/action",
+        f"(ROS_DOMAIN_ID {meta['domain']}, default executors and settings), a fresh pair per policy and scenario"
+        + (f"; each policy process first answers a {meta['warmup_steps']}-step lockstep warm-up episode (discarded)" if meta.get("warmup_steps") else "")
+        + "; a third participant (this script) listens to /aus/action",
         f"- episodes: {', '.join(scenarios)} at {100 * meta['damage']:g} % damage x {meta['episodes']} seeds {seeds} per policy "
         f"(aus-eval's evaluation topologies and attacks, the same for every policy: ΔR pairs them), horizon {meta['horizon']}, "
         f"budget {meta['budget']} (auto = ceil(N / 185))",
@@ -511,14 +541,15 @@ def main(argv=None) -> int:
         "episodes": args.episodes, "seed_start": args.seed_start, "horizon": args.horizon, "budget": args.budget,
         "domain": args.domain, "ladder_nodes": args.ladder_nodes, "ladder_rates": args.ladder_rates, "ladder_rate": None,
         "ladder_sustained": False, "ladder": [], "probe_label": args.probe_label, "probe_scenario": args.probe_scenario,
-        "probe_horizon": args.probe_horizon, "out": str(args.out), "code": code_facts(),
+        "probe_horizon": args.probe_horizon, "warmup_steps": args.warmup_steps, "out": str(args.out), "code": code_facts(),
     }  # fmt: skip
     parts = [(p, n) for p, n in (("fixed", args.fixed_nodes), ("ladder", args.ladder_nodes)) if n]
     total = len(parts) * len(args.policies) * len(args.scenarios)
     steps = len(args.policies) * len(args.scenarios) * args.episodes * args.horizon
-    ticks = {p: steps / (args.fixed_rate if p == "fixed" else args.ladder_rates[0]) for p, _ in parts}
+    ticks = {"fixed": f"{duration(steps / args.fixed_rate)} of ticks",
+             "ladder": f"{duration(steps / args.ladder_rates[0])} to {duration(steps / args.ladder_rates[-1])} of ticks (fastest to slowest rate)"}
     progress(f"{total} runs of {args.episodes} episode(s) on ROS_DOMAIN_ID {args.domain}, writing {args.out}; "
-             + ", ".join(f"{p}: {duration(t)} of ticks" + (" at the fastest rate" if p == "ladder" else "") for p, t in ticks.items())
+             + ", ".join(f"{p}: {ticks[p]}" for p, _ in parts)
              + ", plus about 10 s per run to start the processes (and the ladder's probes)")  # fmt: skip
     rows: list[dict] = []
     answers: list[dict] = []
@@ -557,11 +588,11 @@ def main(argv=None) -> int:
                     rows += new_rows
                     answers += new_answers
     except KeyboardInterrupt:
-        meta["incomplete"] = True
+        meta["incomplete"] = "interrupted"
         code = 130
         progress("interrupted: the report covers the finished runs")
     except LiveRunError as error:
-        meta["incomplete"] = True
+        meta["incomplete"] = f"stopped by an error ({str(error).splitlines()[0]})"
         code = 1
         progress(f"error: {error}")
     finally:

@@ -117,7 +117,7 @@ def test_report_states_the_rule_the_ladder_and_both_parts(synthetic):
 def test_report_says_when_no_rate_was_sustained_or_the_run_was_cut(synthetic):
     rows, ans = synthetic
     ladder = [{**r, "missed": 5} for r in meta()["ladder"]]
-    text = "\n".join(br.render(meta(ladder=ladder, ladder_rate=2.0, ladder_sustained=False, incomplete=True), rows, ans)[0])
+    text = "\n".join(br.render(meta(ladder=ladder, ladder_rate=2.0, ladder_sustained=False, incomplete="interrupted"), rows, ans)[0])
     assert "**No rate of the ladder was sustained**" in text
     assert "use the slowest, 2 Hz" in text and "**incomplete: interrupted**" in text and "**the rate**" not in text
 
