@@ -73,7 +73,7 @@ WAIT_POLICY_S = 120  # aus-sim --wait-policy: loading a checkpoint and DDS disco
 WARMUP_TIMEOUT_S = 600  # the warm-up's --action-timeout: it waits for every answer, however slow
 EPISODE_COLUMNS = ("part", "nodes", "rate_hz", "budget", "policy", "scenario", "damage", "seed", "episode", "horizon", "R", "R_auc",
                    "restored", "missed", "stale", "applied", "rejected", "malformed", "answers", "decision_p50_ms",
-                   "decision_p99_ms", "latency_p50_ms", "latency_p99_ms", "wall_s")  # fmt: skip
+                   "decision_p99_ms", "latency_p50_ms", "latency_p99_ms", "wall_s", "load_1min")  # fmt: skip
 ANSWER_COLUMNS = ("part", "nodes", "rate_hz", "policy", "scenario", "seed", "step", "actions", "decision_ms")
 
 
@@ -210,6 +210,13 @@ def percentiles(values) -> tuple[float, float]:
     return float(np.percentile(values, 50)), float(np.percentile(values, 99))
 
 
+def _load_1min() -> float:
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return math.nan
+
+
 def episode_row(run: Run, summary: dict, answers: list[dict], latencies_ms: list[float]) -> dict:
     """One episode's CSV row: the simulator's summary line, the decision times of the answers
     of that episode (every one the listener saw) and the step latencies the simulator logged."""
@@ -223,6 +230,7 @@ def episode_row(run: Run, summary: dict, answers: list[dict], latencies_ms: list
         "applied": summary["actions_applied"], "rejected": summary["actions_rejected"], "malformed": summary["messages_malformed"],
         "answers": len(answers), "decision_p50_ms": decision[0], "decision_p99_ms": decision[1],
         "latency_p50_ms": latency[0], "latency_p99_ms": latency[1], "wall_s": summary.get("wall_s"),
+        "load_1min": _load_1min(),  # at the end of the run: two cores are easily shared, and real time shows it
     }  # fmt: skip
 
 
