@@ -157,6 +157,8 @@ def test_no_policy_bad_settings_and_offline_policy_exit_with_an_error(tmp_path):
         "topology": (["aus-run", "--topology", str(tmp_path / "missing.json")], 2, "cannot read"),
         "budget": (["aus-sim", "--ros-args", "-p", "budget:=0"], 2, "budget: the action budget must be at least 1 action per step, got 0"),
         "budget_option": (["aus-run", "--budget", "many"], 2, "argument --budget: the action budget is a positive integer or 'auto', got 'many'"),
+        "threads": (["aus-policy", "--torch-threads", "0"], 2, "--torch-threads must be at least 1, got 0"),
+        "run_threads": (["aus-run", "--torch-threads", "-1"], 2, "--torch-threads must be at least 1, got -1"),
     }
     with processes() as procs:
         started = {name: Proc(name, argv, env, tmp_path) for name, (argv, _, _) in cases.items()}
@@ -164,6 +166,22 @@ def test_no_policy_bad_settings_and_offline_policy_exit_with_an_error(tmp_path):
         for name, (_, status, text) in cases.items():
             assert started[name].wait() == status, started[name].stderr()
             assert text in started[name].stderr(), started[name].stderr()
+
+
+def test_a_learned_policy_gets_the_torch_threads_it_is_given():
+    import torch
+
+    from aus_policy.policy_node import limit_torch_threads
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        limit_torch_threads("greedy", 1)
+        assert torch.get_num_threads() == 2  # not a learned policy: torch is left alone
+        limit_torch_threads("student:models/student.ckpt", 1)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
 
 
 # ----- (c) garbage on /aus/action ---------------------------------------------------------------

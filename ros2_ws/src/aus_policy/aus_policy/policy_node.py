@@ -47,13 +47,29 @@ from aus_sim.swarm import SwarmState
 from aus_sim.topology import Topology
 
 from .policy import choose_actions
-from .registry import POLICY_NAMES, make_policy
+from .registry import POLICY_NAMES, is_learned, make_policy
 
 PROG = "aus-policy"
 OFFLINE_POLICIES = {"ga": "GA plans the whole episode offline from the attack plan, which a live node does not know; "
                           "evaluate it with `aus-eval --policies ga`"}  # fmt: skip
 LIVE_POLICIES = tuple(name for name in POLICY_NAMES if name not in OFFLINE_POLICIES)
 PUBLISH_WAIT_S = 5.0  # how long an action waits for the simulator's subscription before it is sent anyway
+
+
+def add_torch_threads_argument(parser) -> None:
+    parser.add_argument("--torch-threads", type=int, default=1, metavar="N",
+                        help="torch threads of a learned policy (default: 1: the simulator shares the cores, and on two "
+                        "shared cores a second thread made the student's decisions up to twice as slow)")  # fmt: skip
+
+
+def limit_torch_threads(policy: str, threads: int) -> None:
+    """Give a learned policy's torch `threads` threads (nothing for the other policies)."""
+    if threads < 1:
+        raise PolicyError(f"--torch-threads must be at least 1, got {threads}")
+    if is_learned(policy):
+        import torch
+
+        torch.set_num_threads(threads)
 
 
 class PolicyError(ValueError):
@@ -264,6 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--publish-distribution", action="store_true",
                         help="with a learned policy: also publish its action distribution over the feasible pairs and its "
                         "meta-path embeddings on /aus/teacher (joint heads: teacher, cgppo, egcn, wo-*; record them with aus-record to distil a student from a live run)")
+    add_torch_threads_argument(parser)
     add_executor_argument(parser)
     return parser
 
@@ -277,6 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     node = None
     try:
         try:
+            limit_torch_threads(args.policy, args.torch_threads)
             node = PolicyNode(args.policy, args.seed, publish_distribution=args.publish_distribution)
         except PolicyError as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)

@@ -30,7 +30,7 @@ from aus_sim.episode import Episode
 from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
 from aus_sim.sim_node import ConfigError, SimulatorNode, StepEvent, add_sim_arguments, emit_summary, settings_of
 
-from .policy_node import LIVE_POLICIES, PolicyError, PolicyNode, check_live_policy
+from .policy_node import LIVE_POLICIES, PolicyError, PolicyNode, add_torch_threads_argument, check_live_policy, limit_torch_threads
 
 PROG = "aus-run"
 DEFAULT_OUT = Path("runs/aus-run")
@@ -57,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     shown.add_argument("--progress", dest="progress", action="store_true", default=True,
                        help="live progress on stderr: step, f_t / f_0, the action taken (the default)")
     shown.add_argument("--quiet", dest="progress", action="store_false", help="no live progress")  # fmt: skip
+    add_torch_threads_argument(group)
     add_executor_argument(parser)
     return parser
 
@@ -155,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(own)
     try:
         check_live_policy(args.policy)
+        limit_torch_threads(args.policy, args.torch_threads)
     except PolicyError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

@@ -121,19 +121,12 @@ class SwarmState:
 
     def __init__(self, topology: Topology, share: np.ndarray | None = None):
         """A swarm at t = 0; `share` defaults to each target's initial loop count L_0."""
-        self.topology = topology
-        self.node_type = topology.node_type
-        self.capacity = topology.capacity
-        self.edge_type = topology.edge_type
+        self._set_topology(topology)
         self.state = topology.node_state.copy()
         self.src = topology.src.copy()
         self.dst = topology.dst.copy()
         self.failed_at = np.where(self.state == FAILED, 0, -1).astype(np.int64)
         self.t = 0
-        self.members = [np.flatnonzero(self.node_type == t) for t in NodeType]
-        self.position = np.empty(topology.n_nodes, np.int64)
-        for ids in self.members:
-            self.position[ids] = np.arange(len(ids))
         self._keys = set(zip(self.src.tolist(), self.dst.tolist(), self.edge_type.tolist()))
         self._cache: dict[str, object] = {}
         if share is None:
@@ -146,15 +139,31 @@ class SwarmState:
     def restore(cls, topology: Topology, state, src, dst, share, failed_at, t: int) -> "SwarmState":
         """Rebuild a state from its arrays (a graph snapshot): the inverse of `arrays()`."""
         n, e = topology.n_nodes, topology.n_edges
-        swarm = cls(topology, share=np.zeros(n, np.int64))
-        for name, value, size in (("state", state, n), ("src", src, e), ("dst", dst, e), ("share", share, n), ("failed_at", failed_at, n)):
-            value = np.asarray(value, dtype=getattr(swarm, name).dtype)
+        swarm = cls.__new__(cls)
+        swarm._set_topology(topology)
+        for name, value, size, dtype in (
+            ("state", state, n, topology.node_state.dtype), ("src", src, e, topology.src.dtype), ("dst", dst, e, topology.dst.dtype),
+            ("share", share, n, np.int64), ("failed_at", failed_at, n, np.int64),
+        ):  # fmt: skip
+            value = np.asarray(value, dtype=dtype)
             if value.shape != (size,):
                 raise ValueError(f"{name} has shape {value.shape}, expected ({size},)")
             setattr(swarm, name, value.copy())
         swarm.t = int(t)
         swarm._keys = set(zip(swarm.src.tolist(), swarm.dst.tolist(), swarm.edge_type.tolist()))
+        swarm._cache = {}
         return swarm
+
+    def _set_topology(self, topology: Topology) -> None:
+        """The fixed parts: the topology's arrays and the per-type index of the nodes."""
+        self.topology = topology
+        self.node_type = topology.node_type
+        self.capacity = topology.capacity
+        self.edge_type = topology.edge_type
+        self.members = [np.flatnonzero(self.node_type == t) for t in NodeType]
+        self.position = np.empty(topology.n_nodes, np.int64)
+        for ids in self.members:
+            self.position[ids] = np.arange(len(ids))
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"state": self.state, "src": self.src, "dst": self.dst, "share": self.share, "failed_at": self.failed_at}
