@@ -1,6 +1,8 @@
-"""Decision-time benchmark of the policies (no ROS): median and p99 of one `act`.
+"""Decision-time benchmark of the policies (no ROS): median and p99 of one step's decision.
 
-Each policy plays whole MA-50 episodes on generated swarms of each size (topology seeds
+With `--budget` (SPEC 2.7; default 1, one `act`) a decision is the whole ordered list of up
+to B actions (`choose_actions`), B resolved per size (`auto`: ceil(N / 185)). Each policy
+plays whole MA-50 episodes on generated swarms of each size (topology seeds
 from the evaluation range); every decision is timed with perf_counter. The policies take
 turns episode by episode, so a slow spell of the machine hits them alike, and every row
 gives its median as a ratio to the --baselines measured in the same run (e.g. the issue's
@@ -9,6 +11,7 @@ student / Greedy and student / teacher). By default the shipped learned policies
 aus-eval's worker processes).
 
     python benchmarks/bench_policies.py --sizes 185,1000 --policies greedy,kcom,mdn --out runs/bench
+    python benchmarks/bench_policies.py --sizes 1000,10000 --budget auto --episodes 1 --policies student:models/student.ckpt,greedy
 """
 
 from __future__ import annotations
@@ -21,7 +24,10 @@ import torch
 from report import decision_time_arguments, shipped_models, write_report
 
 from aus_policy.evaluate import policy_labels
+from aus_policy.policy import choose_actions
 from aus_policy.registry import make_policy
+from aus_sim.budget import resolve_budget
+from aus_sim.cli import budget_arg
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.seeds import eval_seeds
 from aus_sim.topology import generate
@@ -29,20 +35,22 @@ from aus_sim.topology import generate
 
 
 def play(policy_name: str, spec: EpisodeSpec) -> tuple[list[float], float]:
-    """(decision times in ms, R) of one episode."""
+    """(decision times in ms, R) of one episode: `act` with B = 1, else the list of B actions."""
     policy, episode, times = make_policy(policy_name, seed=spec.seed), Episode(spec), []
     policy.reset(spec)
     while not episode.done:
         t0 = time.perf_counter()
-        action = policy.act(episode.state)
+        actions = policy.act(episode.state) if spec.budget == 1 else choose_actions(policy, episode.state, spec.budget)
         times.append((time.perf_counter() - t0) * 1e3)
-        episode.step(action)
+        episode.step(actions)
     return times, episode.result().R
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--baselines", default="greedy,teacher", help="policy labels the medians are divided by (those measured in this run)")
+    parser.add_argument("--budget", type=budget_arg, default=1, metavar="N|auto",
+                        help="actions per step, B (auto: ceil(N / 185) per size; default: 1, one act per decision)")  # fmt: skip
     args, sizes, names = decision_time_arguments(parser, ",".join(["greedy", "kcom", "mdn", *shipped_models()]), 4, argv)
     torch.set_num_threads(args.threads)
     labels = policy_labels(names)
@@ -51,19 +59,19 @@ def main(argv=None) -> None:
     for nodes in sizes:
         times, total_R = {name: [] for name in names}, dict.fromkeys(names, 0.0)
         for seed in eval_seeds(args.episodes):
-            spec = EpisodeSpec(generate(nodes, seed), "MA", 0.5, seed)
+            spec = EpisodeSpec(generate(nodes, seed), "MA", 0.5, seed, budget=resolve_budget(args.budget, nodes))
             for name in names:  # in turns: one episode each
                 episode_times, R = play(name, spec)
                 times[name] += episode_times
                 total_R[name] += R / args.episodes
         medians = {labels[name]: float(np.median(times[name])) for name in names}
         for name in names:
-            rows.append({"nodes": nodes, "policy": labels[name], "decisions": len(times[name]), "median_ms": medians[labels[name]],
+            rows.append({"nodes": nodes, "budget": resolve_budget(args.budget, nodes), "policy": labels[name], "decisions": len(times[name]), "median_ms": medians[labels[name]],
                          "p99_ms": float(np.percentile(times[name], 99)), "mean_R": total_R[name],
                          **{f"x_{b}": medians[labels[name]] / medians[b] for b in baselines}})  # fmt: skip
-    lines = ["| nodes | policy | decisions | median ms | p99 ms | " + "".join(f"x {b} | " for b in baselines) + "mean R (MA-50) |",
-             "|---:|---|---:|---:|---:|" + "---:|" * len(baselines) + "---:|"]  # fmt: skip
-    lines += [f"| {r['nodes']} | {r['policy']} | {r['decisions']} | {r['median_ms']:.2f} | {r['p99_ms']:.2f} | "
+    lines = ["| nodes | B | policy | decisions | median ms | p99 ms | " + "".join(f"x {b} | " for b in baselines) + "mean R (MA-50) |",
+             "|---:|---:|---|---:|---:|---:|" + "---:|" * len(baselines) + "---:|"]  # fmt: skip
+    lines += [f"| {r['nodes']} | {r['budget']} | {r['policy']} | {r['decisions']} | {r['median_ms']:.2f} | {r['p99_ms']:.2f} | "
               + "".join(f"{r[f'x_{b}']:.2f} | " for b in baselines) + f"{r['mean_R']:.3f} |" for r in rows]  # fmt: skip
     write_report(args.out, "bench_policies", rows, lines)
 

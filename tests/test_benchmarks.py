@@ -41,6 +41,18 @@ def test_policy_benchmark_ratios_are_medians_of_the_same_run(tmp_path):
     assert "| x greedy |" in (tmp_path / "bench_policies.md").read_text()
 
 
+def test_policy_benchmark_with_a_budget_times_whole_action_lists(tmp_path):
+    bench_policies.main(["--sizes", "60,400", "--episodes", "1", "--policies", f"greedy,{STUDENT}", "--budget", "auto", "--baselines", "greedy",
+                         "--out", str(tmp_path)])  # fmt: skip
+    rows = json.loads((tmp_path / "bench_policies.json").read_text())
+    assert [(r["nodes"], r["budget"]) for r in rows] == [(60, 1), (60, 1), (400, 3), (400, 3)]
+    assert "| nodes | B |" in (tmp_path / "bench_policies.md").read_text()
+    from aus_policy.evaluate import Job, run_episode
+
+    greedy_b = run_episode(Job("greedy", "MA", 0.5, 1_000_000, 50, 400, budget=3))  # the episode it timed, as aus-eval plays it
+    assert rows[2]["mean_R"] == pytest.approx(greedy_b["R"])
+
+
 @pytest.mark.parametrize("script", [bench_policies, bench_breakdown])
 def test_bad_arguments_stop_before_any_timing(script, tmp_path, capsys):
     for argv, message in ((["--sizes", "30,x"], "--sizes must be comma-separated integers"), (["--policies", "greedy,nope"], "unknown policy 'nope'"),
