@@ -401,3 +401,29 @@ def test_env_with_a_budget_passes_the_gymnasium_checker():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         check_env(env.unwrapped)
+
+
+@pytest.mark.parametrize("scenario", ["MA", "SA", "DA", "IA"])
+def test_tracked_actions_carry_loops_and_blocks_over_exactly(scenario):
+    """`apply_tracked` keeps the loop counts and typed blocks it derives from the old state
+    instead of recomputing them: equal to a recomputation after every virtual choice of
+    Greedy-B (dense blocks at 185 nodes, sparse at 1,000)."""
+    for n_nodes in (185, 1000):
+        episode = Episode(EpisodeSpec(generate(n_nodes, 1_000_002), scenario, 0.5, 1_000_002))
+        for _ in range(6):
+            episode.step(None)
+        virtual, greedy, carried = episode.state.copy(), Greedy(), 0
+        looked = lookahead(virtual)
+        for _ in range(8):
+            choice = greedy.choose(looked)
+            if choice is None:
+                break
+            looked = update_lookahead(virtual, choice, looked)
+            carried += "loops" in virtual._cache
+            fresh = virtual.copy()  # empty caches: everything recomputed
+            np.testing.assert_array_equal(virtual.loops(), fresh.loops())
+            for key, block in fresh.blocks().items():
+                mine = virtual.blocks()[key]
+                np.testing.assert_array_equal(mine.toarray() if hasattr(mine, "toarray") else mine, block.toarray() if hasattr(block, "toarray") else block)
+            assert virtual.performance() == fresh.performance()
+        assert carried > 0

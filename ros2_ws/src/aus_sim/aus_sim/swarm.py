@@ -345,6 +345,10 @@ class SwarmState:
 
     def apply(self, v, u) -> Outcome:
         """Apply (v, u) if it is feasible; otherwise reject it with a reason. Never raises."""
+        return self._apply(v, u)[0]
+
+    def _apply(self, v, u) -> tuple[Outcome, Transfer | None]:
+        """`apply`, and the links that moved (None if rejected)."""
         rejected = self.check(v, u)
         if rejected is None:
             v, u = int(v), int(u)
@@ -354,7 +358,7 @@ class SwarmState:
                 why = "has no orphaned link left" if not self.in_pool(v) else f"has no link that {name[u]} can take over (capacity, duplicates)"
                 rejected = Rejected(f"infeasible: v={v} ({name[v]}) {why}")
         if rejected is not None:
-            return Outcome(applied=False, reason=rejected.reason)
+            return Outcome(applied=False, reason=rejected.reason), None
         replacement = self.state[u] == STANDBY
         for r, side in zip(transfer.records.tolist(), transfer.sides.tolist()):
             self._keys.discard((int(self.src[r]), int(self.dst[r]), int(self.edge_type[r])))
@@ -368,7 +372,7 @@ class SwarmState:
             self.share[u] += self.share[v]
             self.share[v] = 0
         self._changed()
-        return Outcome(applied=True, links=len(transfer.records), replacement=bool(replacement))
+        return Outcome(applied=True, links=len(transfer.records), replacement=bool(replacement)), transfer
 
     def apply_tracked(self, v: int, u: int) -> tuple[Outcome, PreviewChange | None]:
         """`apply`, and which pairs' previews it may have changed (None if it was rejected):
@@ -390,10 +394,14 @@ class SwarmState:
         """
         v_star, u_star = int(v), int(u)
         was_standby = self.state[u_star] == STANDBY
-        loops_before = self.loops()
-        outcome = self.apply(v_star, u_star)
+        held_links = was_standby and bool(np.any(self.src == u_star) or np.any(self.dst == u_star))
+        loops_before, blocks_before = self.loops(), self.blocks()
+        changed_targets, delta = self._loop_change(v_star, u_star) if self.check(v_star, u_star) is None else (None, None)  # before the change
+        outcome, transfer = self._apply(v_star, u_star)
         if not outcome.applied:
             return outcome, None
+        if not held_links:  # else u*'s own links turn live too: the caches are recomputed
+            self._carry_over(loops_before, changed_targets, delta, blocks_before, transfer)
         _, orphan_v, orphan_peer, _, _ = self.orphans()
         n = self.n_nodes
         if was_standby and np.any(orphan_peer == u_star):
@@ -409,6 +417,35 @@ class SwarmState:
         touched_v[orphan_v[zone[orphan_peer]]] = True
         touched_v[v_star] = True
         return outcome, PreviewChange(touched_v, zone)
+
+    def _loop_change(self, v: int, u: int) -> tuple[np.ndarray, np.ndarray]:
+        """(target positions, change in their loop counts L) that applying (v, u) would make:
+        the loop part of its preview, on the current state."""
+        changes: list = []
+        self._previews_chunk(np.array([v], np.int64), np.array([u], np.int64), changes)
+        targets = np.concatenate([j for j, _ in changes]).astype(np.int64) if changes else np.empty(0, np.int64)
+        delta = np.concatenate([d for _, d in changes]) if changes else np.empty(0)
+        return targets, delta
+
+    def _carry_over(self, loops_before, targets, delta, blocks_before, transfer: Transfer) -> None:
+        """After an action whose moved links all turned live (u* held none before): the loop
+        counts and typed blocks of the new state from the old ones, without recomputing them
+        (the same values; tested against a recomputation)."""
+        loops = loops_before.copy()
+        np.add.at(loops, targets, delta.astype(loops.dtype))
+        blocks = dict(blocks_before)
+        records = transfer.records
+        for e in np.unique(self.edge_type[records]).tolist():
+            moved = records[self.edge_type[records] == e]
+            key = tuple(int(t) for t in EDGE_TYPES[e])
+            rows, cols = self.position[self.src[moved]], self.position[self.dst[moved]]
+            block = blocks[key]
+            if sp.issparse(block):
+                blocks[key] = block + sp.csr_array((np.ones(len(rows), block.dtype), (rows, cols)), shape=block.shape)
+            else:
+                blocks[key] = block.copy()
+                blocks[key][rows, cols] = 1
+        self._cache["loops"], self._cache["blocks"] = loops, blocks
 
     def preview(self, v: int, u: int) -> Preview:
         """Links restored, change in f and meta-path completion of (v, u), without applying it."""
@@ -452,7 +489,9 @@ class SwarmState:
 
         return self._cached("orphan_links", compute)
 
-    def _previews_chunk(self, pv: np.ndarray, pu: np.ndarray) -> "Previews":
+    def _previews_chunk(self, pv: np.ndarray, pu: np.ndarray, loop_changes: list | None = None) -> "Previews":
+        """Previews of pairs; `loop_changes` (a list) receives (target positions, change in L)
+        of every type's pairs (what `_loop_change` needs)."""
         n = self.n_nodes
         v, p, side, e, peer_ok = self._orphan_links()
         # One entry per (pair, orphaned link of the pair's v), grouped by pair in link order.
@@ -494,6 +533,8 @@ class SwarmState:
                 gained[1].append(self.position[p[link[mask]]])
                 gained[2].append(np.full(int(mask.sum()), kind))
             k, j, delta = metrics.loop_changes(node_type, u_pos, tuple(np.concatenate(g) for g in gained), blocks)
+            if loop_changes is not None:
+                loop_changes.append((j, delta))
             if node_type == NodeType.T:  # the mission load moves with the links: share[u] += share[v]
                 full = np.zeros(len(rows))
                 full[k] = delta
