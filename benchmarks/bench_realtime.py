@@ -64,7 +64,7 @@ from report import write_report
 REPO = Path(__file__).resolve().parents[1]
 STUDENT = f"student:{REPO / 'models' / 'student.ckpt'}"  # the shipped student, as `make run` deploys it
 DEFAULT_POLICIES = f"{STUDENT},greedy,kcom,mdn"
-DEFAULT_LADDER = "10,5,4,3,2,1"
+DEFAULT_LADDER = "10,5,4,3,2,1,0.5"
 DOCS = REPO / "docs" / "results" / "realtime.md"
 NAME = "realtime"  # OUT/realtime.md and OUT/realtime.json
 PROG = "bench-realtime"
