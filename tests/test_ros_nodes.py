@@ -100,20 +100,22 @@ def test_two_processes_match_runner_and_core(tmp_path):
 
 
 def test_action_lists_live_match_aus_eval(tmp_path):
-    """With a budget (SPEC 2.7) the live system gives aus-eval's R for Greedy-B: --budget 3 in two
-    processes, --budget auto (ceil(200 / 185) = 2) in aus-run; the policy learns B from the graph."""
+    """With a budget (SPEC 2.7) the live system gives aus-eval's R: Greedy-B with --budget 3 in two
+    processes, the shipped student's lists with --budget auto (ceil(200 / 185) = 2) in aus-run;
+    the policy learns B from the graph."""
+    student = f"student:{Path(__file__).resolve().parents[1] / 'models' / 'student.ckpt'}"
     bigger = ["--nodes", "200", "--horizon", str(HORIZON), "--seed", str(SEED), "--scenario", "MA", "--damage", "0.5"]
     two, one = private_domain(), private_domain()
     with processes() as procs:
         procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], ros_env(two, tmp_path), tmp_path))
         procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--budget", "3", *SMALL], ros_env(two, tmp_path), tmp_path))
-        argv = ["aus-run", "--quiet", "--budget", "auto", *bigger, "--action-timeout", "20", "--out", str(tmp_path)]
+        argv = ["aus-run", "--quiet", "--policy", student, "--budget", "auto", *bigger, "--action-timeout", "20", "--out", str(tmp_path)]
         procs.append(run := Proc("run", argv, ros_env(one, tmp_path), tmp_path))
         assert sim.wait() == 0, sim.stderr()
         assert run.wait() == 0, run.stderr()
     [two_proc], [in_proc] = sim.summaries(), run.summaries()
-    for row, nodes, budget in ((two_proc, NODES, 3), (in_proc, 200, 2)):
-        expected = run_episode(Job("greedy", "MA", 0.5, SEED, HORIZON, nodes, budget=budget))
+    for row, policy, nodes, budget in ((two_proc, "greedy", NODES, 3), (in_proc, student, 200, 2)):
+        expected = run_episode(Job(policy, "MA", 0.5, SEED, HORIZON, nodes, budget=budget))
         assert row["budget"] == budget and row["steps"] == HORIZON and row["actions_missed"] == 0, row
         assert row["messages_malformed"] == row["actions_stale"] == 0, row
         assert (row["R"], row["R_auc"]) == (expected["R"], expected["R_auc"]), (row, expected)
