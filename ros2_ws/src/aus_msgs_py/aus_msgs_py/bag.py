@@ -1,4 +1,4 @@
-"""Episode bags: rosbag2 (metadata.yaml + MCAP storage) written with rosbags, read back as dataclasses.
+"""Episode bags: rosbag2 (metadata.yaml + MCAP storage) written with the `mcap` library, read back as dataclasses.
 
 **The training data path.** Everything that trains reads episodes through `read_episodes`:
 
@@ -13,14 +13,27 @@ of the standard carrier types (`codecs`), so any rosbag2 tool, or rosbags' `AnyR
 the Jazzy typestore, reads them too. Reading needs no ROS context: CDR is deserialised with
 rosbags' Jazzy typestore and decoded with the project's codecs (which accept those objects).
 
+**Crash-safe writing.** `BagWriter` flushes an open bag at least every FLUSH_S seconds
+(and whenever asked, e.g. by the recorder when an episode's summary arrives): the chunk in
+progress is written with the MCAP end records after it (DataEnd and a footer without
+summary), fsynced, and metadata.yaml is updated. So a bag whose writer is killed at any
+moment is a valid rosbag2 bag of every message up to its last flush, which rosbags'
+`AnyReader`, the `mcap` readers and `read_episodes` read; the last lists it in
+`EpisodeList.unclosed` and its episodes as `unclosed`, not damaged (an episode whose
+messages were all flushed is `complete`). Closing adds the summary section (indexes,
+statistics), as any rosbag2 bag has.
+
 **Damaged bags.** The reader scans the MCAP file record by record (it needs no footer,
 summary or index) and salvages the readable part of a cut chunk. Anything wrong (a cut
 file, garbage bytes, a missing metadata.yaml) is described by one message naming the file
 and what was recovered, e.g. "runs/x/episode_0003/episode_0003.mcap: MCAP file truncated
 after 412 messages; recovered 412 messages of 3 episode(s) (last one incomplete)". By
-default the recovered episodes are returned, flagged `damaged`, with the message in
-`EpisodeList.warnings` and a `BagWarning`; `strict=True` raises `BagError` instead. When
-nothing at all can be read, `BagError` is raised either way.
+default the recovered episodes are returned with the message in `EpisodeList.warnings` and
+a `BagWarning`; `strict=True` raises `BagError` instead. Episodes of a cut file (any
+prefix of a bag) that lack data are flagged `damaged`, the whole ones before the cut are
+not (they stay `complete`); garbage or a bad metadata.yaml flags every episode of the
+file. When nothing at all can be read, `BagError` is raised either way, unless the files
+were only cut short (a prefix holding no message yet reads as no episodes, with the warning).
 
 Messages are grouped by the episode id they carry, per bag file, and each list is in step
 order (ties keep the recorded order). Messages that do not decode are counted, not raised.
@@ -30,7 +43,13 @@ not an episode) and lists it in `EpisodeList.left_out`; give that bag as the pat
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import io
+import json
+import os
 import struct
+import time
 import warnings
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -40,7 +59,7 @@ from . import codecs
 from .messages import ActionList, EpisodeSummary, FailureBatch, GraphSnapshot, StepMetrics, TeacherStep
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
+_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x02, 0x03, 0x04, 0x05, 0x06, 0x0F
 _FRAME = struct.Struct("<BQ")  # opcode, record length
 _CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, crc
 STRAGGLERS = "stragglers"  # aus-record's bag of messages of no open episode (stragglers_1, ... if taken)
@@ -120,32 +139,207 @@ def bag_qos(profile):
 
 
 # ----- writing --------------------------------------------------------------------------------
-class BagWriter:
-    """A rosbag2 bag (MCAP storage) with a connection for every topic of `topics.TOPICS`.
+FLUSH_S = 0.5  # an open bag's messages reach its file (fsynced) at most this long after they are written
+CHUNK_SIZE = 1 << 20  # the mcap writer's chunk size (its default): a chunk is closed beyond it, and at every flush
 
-    Use as a context manager; the bag is closed (metadata.yaml written, MCAP footer and
-    index) on leaving it even after an exception, so what was written is kept.
+
+@functools.cache
+def _end_records() -> bytes:
+    """DataEnd + Footer (no summary) + magic: what makes the data written so far a whole MCAP file."""
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import DataEnd, Footer
+
+    builder = RecordBuilder()
+    DataEnd(data_section_crc=0).write(builder)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
+    return builder.end() + MCAP_MAGIC
+
+
+class _FlushedFile:
+    """The output stream of an open bag's mcap writer: what the writer writes is held in
+    memory, and reaches the file only in `commit`, as one write of those bytes followed by
+    DataEnd and a Footer (`_end_records`) where the previous commit's end records were.
+    So the file on disk always ends a whole, valid MCAP file (the end of the data written so
+    far, no summary section) that every reader opens; the next commit overwrites the end
+    records, and the final one (`mcap.Writer.finish`: summary, footer) replaces them.
+
+    A SIGKILL leaves the file of the last commit (or, killed inside the write itself, a cut
+    in the new bytes, which `McapScan` reads up to). A write that fails (a full disk) puts
+    the previous end records back and cuts the file there (neither needs new space), so the
+    file stays whole, and the bytes stay pending for the next commit."""
+
+    def __init__(self, path: Path, fsync: bool):
+        self.path, self.fsync = path, fsync
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        self._committed = 0  # bytes of the file that stay: the end records follow them
+        self._pending: list[bytes] = []
+        self._pending_size = 0
+
+    # the stream interface the mcap writer uses
+    def write(self, data) -> int:
+        self._pending.append(bytes(data))
+        self._pending_size += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self._committed + self._pending_size
+
+    def flush(self) -> None:
+        """(mcap.Writer.flush calls it; the bytes reach the file in `commit`.)"""
+
+    @property
+    def pending(self) -> int:
+        return self._pending_size
+
+    def commit(self, final: bool = False) -> None:
+        """Write the pending bytes, then the end records unless `final` (the writer wrote its own), and fsync."""
+        parts = self._pending + ([] if final else [_end_records()])
+        size = sum(len(p) for p in parts)
+        try:
+            _pwrite_all(self._fd, parts, self._committed)
+        except OSError:
+            self._restore()
+            raise
+        if final:
+            os.ftruncate(self._fd, self._committed + size)  # nothing of older end records after the footer
+        if self.fsync:
+            os.fsync(self._fd)
+        self._committed += self._pending_size
+        self._pending, self._pending_size = [], 0
+
+    def _restore(self) -> None:
+        """The file as the last commit left it, after a failed write (best effort: it needs no new space)."""
+        try:
+            _pwrite_all(self._fd, [_end_records()], self._committed)
+            os.ftruncate(self._fd, self._committed + len(_end_records()))
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        if self._fd is not None:
+            fd, self._fd = self._fd, None
+            os.close(fd)
+
+
+def _pwrite_all(fd: int, parts: list[bytes], offset: int) -> None:
+    """One positional write of every part (os.pwritev), continued if the kernel wrote less."""
+    view = [memoryview(p) for p in parts if p]
+    while view:
+        written = os.pwritev(fd, view, offset)
+        offset += written
+        while view and written >= len(view[0]):
+            written -= len(view[0])
+            view.pop(0)
+        if view and written:
+            view[0] = view[0][written:]
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _replace_file(path: Path, text: str, fsync: bool) -> None:
+    """Write `text` to path atomically: a temporary file, fsynced, renamed over it."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf8") as out:
+        out.write(text)
+        out.flush()
+        if fsync:
+            os.fsync(out.fileno())
+    os.replace(tmp, path)
+
+
+class BagWriter:
+    """A rosbag2 bag (metadata.yaml + one MCAP file) with a connection for every topic of `topics.TOPICS`.
+
+    Crash-safe: the MCAP file is written by the `mcap` library's writer (uncompressed chunks of
+    CHUNK_SIZE) into a `_FlushedFile`, and **flushed** (the chunk in progress closed, written,
+    the end records after it, fsync, metadata.yaml updated) on `flush()`, by `write` once
+    the oldest unflushed message is `flush_s` old, and by `flush_due()` (a recorder's
+    timer). metadata.yaml exists from `open` on. So at any moment the bag on disk is a valid
+    rosbag2 bag holding every message up to the last flush: rosbags' `AnyReader`, the `mcap`
+    readers and `read_episodes` read it (the last as `unclosed`, not damaged). `close` writes
+    the summary section, footer and final metadata.yaml, as a closed rosbag2 bag has.
+
+    Use as a context manager; the bag is closed on leaving it even after an exception, so
+    what was written is kept. `flush_on_write=False` leaves the timed flushes to
+    `flush_due` (a caller that handles their errors); `clock` (monotonic seconds) is for
+    tests; `fsync=False` skips the fsyncs (the data still reaches the file: safe against a
+    killed process, not against power loss).
     """
 
-    def __init__(self, path: Path | str):
+    def __init__(self, path: Path | str, *, flush_s: float | None = FLUSH_S, flush_on_write: bool = True, fsync: bool = True, clock=None):
         self.path = Path(path)
         if self.path.exists():
             raise FileExistsError(f"{self.path} exists already: a bag is never overwritten")
         self.count = 0
-        self._writer = None
-        self._connections = {}
+        self.flushes = 0
+        self.flush_s, self.flush_on_write, self.fsync = flush_s, flush_on_write, fsync
+        self._clock = clock if clock is not None else time.monotonic
+        self._writer = self._file = None
+        self._channels: dict[str, int] = {}  # topic -> mcap channel id
+        self._connections: list[dict] = []  # metadata.yaml's topics_with_message_count entries
+        self._counts: dict[str, int] = {}
+        self._times = [None, None]  # first and last log time
+        self._unflushed_since: float | None = None
+
+    @property
+    def mcap_path(self) -> Path:
+        return self.path / f"{self.path.name}.mcap"
 
     def open(self) -> BagWriter:
-        from rosbags.rosbag2 import StoragePlugin, Writer
-
-        if self._writer is None:
-            writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
-            writer.open()
-            for topic in _topics().values():
-                self._connections[topic.name] = writer.add_connection(topic.name, topic.type_name, typestore=_typestore(), offered_qos_profiles=[bag_qos(topic.qos)])
-            writer.set_custom_data("aus_schema_version", str(codecs.SCHEMA_VERSION))
-            self._writer = writer
+        if self._writer is not None:
+            return self
+        self.path.mkdir(parents=True)  # FileExistsError if it appeared meanwhile
+        try:
+            self._open_files()
+        except BaseException:  # (a full disk): no half-made bag is left behind
+            with contextlib.suppress(OSError):
+                if self._file is not None:
+                    self._file.close()
+                for leftover in (self.mcap_path, self.path / "metadata.yaml", self.path / "metadata.yaml.tmp"):
+                    leftover.unlink(missing_ok=True)
+                self.path.rmdir()
+            self._file, self._connections, self._channels, self._counts = None, [], {}, {}
+            raise
         return self
+
+    def _open_files(self) -> None:
+        from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
+        from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+        from rosbags.rosbag2.metadata import dump_qos_v9
+
+        if self.fsync:
+            _fsync_dir(self.path.parent)
+        typestore = _typestore()
+        for topic in _topics().values():
+            qos = dump_qos_v9([bag_qos(topic.qos)])
+            self._connections.append({
+                "topic_metadata": {"name": topic.name, "type": topic.type_name, "serialization_format": "cdr",
+                                   "offered_qos_profiles": qos, "type_description_hash": typestore.hash_rihs01(topic.type_name)},
+                "message_count": 0,
+            })  # fmt: skip
+            self._counts[topic.name] = 0
+        self._write_metadata()  # before the MCAP file: a bag directory always has it
+        self._file = _FlushedFile(self.mcap_path, self.fsync)
+        writer = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.NONE)
+        writer.start(profile=Profile.ROS2, library=f"aus_msgs_py; {LIBRARY_IDENTIFIER}")
+        schemas = {}
+        for entry in self._connections:
+            meta = entry["topic_metadata"]
+            if meta["type"] not in schemas:
+                msgdef, _ = typestore.generate_msgdef(meta["type"], ros_version=2)
+                schemas[meta["type"]] = writer.register_schema(meta["type"], SchemaEncoding.ROS2, msgdef.encode())
+            qos = _yaml_text(meta["offered_qos_profiles"])
+            self._channels[meta["name"]] = writer.register_channel(meta["name"], MessageEncoding.CDR, schemas[meta["type"]], {"offered_qos_profiles": qos})
+        self._file.commit()  # the header: from now on the file is a valid (empty) MCAP file
+        if self.fsync:
+            _fsync_dir(self.path)
+        self._writer = writer
 
     def write(self, topic: str, msg, stamp_ns: int) -> None:
         """Write one message: CDR bytes (as a raw subscription delivers them) or an rclpy message."""
@@ -156,11 +350,19 @@ class BagWriter:
 
             msg = serialize_message(msg)
         try:
-            connection = self._connections[topic]
+            channel = self._channels[topic]
         except KeyError:
-            raise KeyError(f"{topic} is not an AUS topic ({', '.join(self._connections)})") from None
-        self._writer.write(connection, int(stamp_ns), msg)
+            raise KeyError(f"{topic} is not an AUS topic ({', '.join(self._channels)})") from None
+        stamp = int(stamp_ns)
+        self._writer.add_message(channel, log_time=stamp, data=bytes(msg), publish_time=stamp)
         self.count += 1
+        self._counts[topic] += 1
+        self._times = [stamp if self._times[0] is None else min(self._times[0], stamp), max(self._times[1] or 0, stamp)]
+        now = self._clock()
+        if self._unflushed_since is None:
+            self._unflushed_since = now
+        elif self.flush_on_write and self.flush_s is not None and now - self._unflushed_since >= self.flush_s:
+            self.flush()
 
     def write_message(self, obj, stamp_ns: int | None = None) -> None:
         """Write one dataclass (GraphSnapshot, FailureBatch, TeacherStep, ...) on its topic, encoded by its codec."""
@@ -170,16 +372,91 @@ class BagWriter:
             raise ValueError(f"a {type(obj).__name__} has no stamp: give stamp_ns")
         self.write(topic, _topics()[topic].encode(obj), stamp)
 
+    @property
+    def unflushed(self) -> bool:
+        """Messages written since the last flush (not yet on disk)."""
+        return self._unflushed_since is not None
+
+    def flush_due(self) -> bool:
+        """Flush if the oldest unflushed message is flush_s old; whether it flushed."""
+        if self._unflushed_since is None or self.flush_s is None or self._clock() - self._unflushed_since < self.flush_s:
+            return False
+        self.flush()
+        return True
+
+    def flush(self) -> None:
+        """Every message written so far to disk: the chunk in progress closed and written with the
+        end records after it, fsynced, and metadata.yaml updated. An OSError (a full disk) leaves
+        the file as the last flush left it, and the messages pending for the next flush."""
+        if self._writer is None or self._unflushed_since is None:
+            return
+        self._writer.flush()  # mcap: finishes the chunk in progress (into the _FlushedFile)
+        self._file.commit()
+        self._unflushed_since = None
+        self.flushes += 1
+        self._write_metadata()
+
     def close(self) -> None:
+        """The summary section and footer written, metadata.yaml final (idempotent)."""
+        if self._writer is None:
+            return
+        try:
+            self.flush()  # the messages first, so a kill while the summary is written cuts only the summary
+        except BaseException:
+            self._writer = None
+            self._file.close()
+            raise
         writer, self._writer = self._writer, None
-        if writer is not None:
-            writer.close()
+        try:
+            writer.add_metadata("rosbag2", {"serialized_metadata": _yaml_text(self._metadata()["rosbag2_bagfile_information"])})
+            writer.finish()
+            self._file.commit(final=True)
+            self._unflushed_since = None
+            self._write_metadata(final=True)
+            if self.fsync:
+                _fsync_dir(self.path)
+        finally:
+            self._file.close()
+
+    def _metadata(self) -> dict:
+        first, last = self._times
+        start, duration = (first, last - first) if first is not None else (0, 0)
+        for entry in self._connections:
+            entry["message_count"] = self._counts[entry["topic_metadata"]["name"]]
+        name = self.mcap_path.name
+        return {
+            "rosbag2_bagfile_information": {
+                "version": 9, "storage_identifier": "mcap", "relative_file_paths": [name],
+                "duration": {"nanoseconds": duration}, "starting_time": {"nanoseconds_since_epoch": start},
+                "message_count": self.count, "topics_with_message_count": self._connections,
+                "compression_format": "", "compression_mode": "",
+                "files": [{"path": name, "starting_time": {"nanoseconds_since_epoch": start}, "duration": {"nanoseconds": duration}, "message_count": self.count}],
+                "custom_data": {"aus_schema_version": str(codecs.SCHEMA_VERSION)}, "ros_distro": "jazzy",
+            }
+        }  # fmt: skip
+
+    def _write_metadata(self, final: bool = False) -> None:
+        """metadata.yaml as rosbag2 writes it when a bag closes; while the bag is open, the same
+        content as JSON (YAML 1.2: every YAML reader reads it; ruamel takes 7 ms per dump, JSON 0.1)."""
+        meta = self._metadata()
+        text = _yaml_text(meta) + "\n" if final else json.dumps(meta, indent=1) + "\n"
+        _replace_file(self.path / "metadata.yaml", text, self.fsync)
 
     def __enter__(self) -> BagWriter:
         return self.open()
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _yaml_text(data) -> str:
+    from ruamel.yaml import YAML
+
+    yaml = YAML(typ="safe")
+    yaml.default_flow_style = False
+    stream = io.StringIO()
+    yaml.dump(data, stream)
+    return stream.getvalue().strip()
 
 
 def write_episode(path: Path | str, messages: EpisodeRecord | Iterable) -> Path:
@@ -239,14 +516,24 @@ def _string(body, pos: int) -> tuple[str, int]:
 
 
 class McapScan:
-    """One MCAP file read front to back; `problem` says what was wrong (None for a clean file)."""
+    """One MCAP file read front to back.
+
+    `problem` says what was wrong (None for a whole file); `cut` whether that problem is
+    only that the file ends early (a prefix of a valid file: its records up to the cut
+    are read, the part of a cut uncompressed chunk too), as opposed to garbage. `unclosed`:
+    the data section is whole but the file has no summary section, as a `BagWriter` leaves
+    it between flushes (its writer was killed before closing it), or it was cut after its
+    data section; nothing is lost then, and it is not a problem."""
 
     def __init__(self, path: Path):
         self.path = Path(path)
         self.count = 0
         self.problem: str | None = None
+        self.cut = False
+        self.unclosed = False
         self._schemas: dict[int, str] = {}
         self._channels: dict[int, tuple[str, str, tuple]] = {}
+        self._data_end = False
 
     def messages(self) -> Iterator[RawMessage]:
         try:
@@ -255,18 +542,29 @@ class McapScan:
             self.problem = f"cannot read the file ({error.strerror or error})"
             return
         if data[: len(MCAP_MAGIC)] != MCAP_MAGIC:
-            self.problem = f"not an MCAP file (no MCAP magic at the start of its {len(data)} bytes)"
+            if len(data) < len(MCAP_MAGIC) and MCAP_MAGIC.startswith(data):
+                self.problem, self.cut = f"MCAP file truncated after 0 messages (cut at byte {len(data)}, inside its magic)", True
+            else:
+                self.problem = f"not an MCAP file (no MCAP magic at the start of its {len(data)} bytes)"
             return
         cut = None
         try:
             for opcode, body in _frames(memoryview(data), len(MCAP_MAGIC)):
                 if opcode == _OP_FOOTER:
+                    (summary_start,) = struct.unpack_from("<Q", body, 0)
+                    self.unclosed = summary_start == 0
                     return
-                yield from self._record(opcode, body)
+                if opcode == _OP_DATA_END:
+                    self._data_end = True
+                elif not self._data_end:
+                    yield from self._record(opcode, body)
         except _Cut as error:
             cut = error
         except _BAD_RECORD as error:
             self.problem = f"corrupt MCAP record after {self.count} messages ({type(error).__name__}: {error})"
+            return
+        if self._data_end:  # cut in the summary section: every message is there
+            self.unclosed = True
             return
         if cut is not None and cut.opcode == _OP_CHUNK:
             try:
@@ -274,7 +572,7 @@ class McapScan:
             except _BAD_RECORD:
                 pass
         where = f" (the record at byte {cut.at} runs past the end)" if cut else " (no footer)"
-        self.problem = f"MCAP file truncated after {self.count} messages{where}"
+        self.problem, self.cut = f"MCAP file truncated after {self.count} messages{where}", True
 
     def _record(self, opcode: int, body) -> Iterator[RawMessage]:
         if opcode == _OP_SCHEMA:
@@ -375,9 +673,11 @@ def _damage(file: Path, problems: list[str], count: int, episodes: list) -> str:
     return f"{file}: {'; '.join(problems)}; recovered {count} messages of {len(episodes)} episode(s){incomplete}"
 
 
-def _checked(result, texts: list[str], content=None):
-    """result, after a BagWarning per damaged file; BagError if damage left nothing readable."""
-    if texts and not (result if content is None else content):
+def _checked(result, texts: list[str], content=None, fatal: bool = True):
+    """result, after a BagWarning per damaged file; BagError if damage left nothing readable,
+    unless (`fatal` False) every damaged file was only cut short: a prefix of a bag reads as
+    what it holds, possibly nothing."""
+    if texts and fatal and not (result if content is None else content):
         raise BagError("; ".join(texts))
     for text in texts:
         warnings.warn(text, BagWarning, stacklevel=3)
@@ -390,6 +690,7 @@ class RawBag:
 
     messages: list[RawMessage]
     warnings: list[str] = field(default_factory=list)
+    unclosed: list[Path] = field(default_factory=list)  # files their writer did not close (McapScan.unclosed)
 
     @property
     def topics(self) -> dict[str, RawMessage]:
@@ -405,18 +706,22 @@ def read_messages(path: Path | str, *, strict: bool = False) -> RawBag:
 
     Damaged files as in read_episodes: a warning each (BagError if strict or if nothing was readable).
     """
-    given, bag = Path(path), RawBag([])
+    given, bag, fatal = Path(path), RawBag([]), False
     for file in bag_files(given):
         scan = McapScan(file)
         messages = list(scan.messages())
-        problems = [p for p in (scan.problem, _metadata_problem(file, given)) if p]
+        meta = _metadata_problem(file, given)
+        problems = [p for p in (scan.problem, meta) if p]
         if problems:
             text = f"{file}: {'; '.join(problems)}; recovered {scan.count} messages"
             if strict:
                 raise BagError(text)
             bag.warnings.append(text)
+            fatal |= bool(meta) or not scan.cut
+        if scan.unclosed:
+            bag.unclosed.append(file)
         bag.messages += messages
-    return _checked(bag, bag.warnings, bag.messages)
+    return _checked(bag, bag.warnings, bag.messages, fatal)
 
 
 # ----- reading: episodes ----------------------------------------------------------------------
@@ -432,7 +737,8 @@ class EpisodeRecord:
     metrics: list[StepMetrics] = field(default_factory=list)
     summary: EpisodeSummary | None = None
     source: Path | None = None  # the MCAP file it was read from
-    damaged: bool = False  # read from a damaged file: its tail may be missing
+    damaged: bool = False  # read from a damaged file, and lacking data the damage may have taken (read_episodes)
+    unclosed: bool = False  # read from a file its writer did not close: whole up to the writer's last flush
 
     @property
     def gaps(self) -> str | None:
@@ -491,6 +797,7 @@ class EpisodeList(list):
         self.warnings = list(warnings_ or [])
         self.malformed = malformed
         self.left_out: list[Path] = []  # stragglers bags under the directory read, not read as episodes
+        self.unclosed: list[Path] = []  # files their writer did not close (e.g. aus-record killed): not damage
 
     @property
     def damaged(self) -> bool:
@@ -520,7 +827,7 @@ def read_episodes(path: Path | str, *, strict: bool = False) -> EpisodeList:
     Damaged files: strict raises BagError at the first; otherwise their episodes come back
     flagged `damaged` with a warning, and BagError is raised only if nothing was readable.
     """
-    given, result = Path(path), EpisodeList()
+    given, result, fatal = Path(path), EpisodeList(), False
     for file in bag_files(given):
         if file.parent != given and file.parent.name.partition("_")[0] == STRAGGLERS:  # stragglers, stragglers_1, ...
             result.left_out.append(file.parent)
@@ -528,13 +835,20 @@ def read_episodes(path: Path | str, *, strict: bool = False) -> EpisodeList:
         scan = McapScan(file)
         records, malformed = _file_episodes(file, scan)
         result.malformed += malformed
-        problems = [p for p in (scan.problem, _metadata_problem(file, given)) if p]
+        meta = _metadata_problem(file, given)
+        problems = [p for p in (scan.problem, meta) if p]
         if problems:
             text = _damage(file, problems, scan.count, records)
             if strict:
                 raise BagError(text)
-            for record in records:
-                record.damaged = True
+            only_cut = scan.cut and not meta
+            for record in records:  # a cut takes the file's tail: it damaged the episodes that lack data, not the whole ones
+                record.damaged = not (only_cut and record.complete_data)
             result.warnings.append(text)
+            fatal |= not only_cut
+        if scan.unclosed:
+            result.unclosed.append(file)
+            for record in records:
+                record.unclosed = True
         result.extend(records)
-    return _checked(result, result.warnings)
+    return _checked(result, result.warnings, fatal=fatal)

@@ -16,6 +16,13 @@ Decoders read every version of READABLE_SCHEMAS (1 and 2: bags of schema 1 still
 replay and train). They accept any object with the message's fields (rclpy messages, or
 rosbags' deserialised ones) and raise `DecodeError`, and only that, for anything malformed
 or of an unknown schema version; its message says what is wrong.
+
+Bounds (SPEC 5: bad input gets a clear error). A message that is well-formed but absurd is
+refused the same way: every id, step, count, array size and index is range-checked against
+the limits below (an episode id of 300 digits, a negative step, a list announcing 10^12
+actions, a node type that does not exist), so every node counts it as malformed instead of
+meeting it later as an exception (a file name too long, an overflow, a huge allocation).
+The limits are far beyond what the system produces (1,000x its largest tested swarm).
 """
 
 from __future__ import annotations
@@ -33,6 +40,19 @@ from .messages import NO_NODE, ActionList, EpisodeSummary, Failure, FailureBatch
 SCHEMA_VERSION = 2  # what this build writes
 READABLE_SCHEMAS = (1, 2)  # what it reads
 OK, ERROR = b"\x00", b"\x02"
+
+# ----- bounds: what a decoded message may hold (module docstring) ------------------------------
+MAX_EPISODE = 2**31 - 1  # episode ids 0..MAX_EPISODE (aus-sim counts from 0)
+MAX_STEP = 1_000_000  # steps and horizons 0..MAX_STEP (the paper's horizon is 50)
+MAX_NODES = 10_000_000  # nodes of a swarm; node indices 0..MAX_NODES - 1 (the largest tested: 10,000)
+MAX_EDGES = 2**31 - 1  # links of a graph (int32 indices)
+MAX_ACTIONS = MAX_NODES  # actions in one answer, and the budget B (B <= N in practice)
+MAX_PAIRS = 2**31 - 1  # candidate pairs of a teacher step
+MAX_PATHS, MAX_DIM = 64, 65_536  # meta-paths and embedding width of a teacher step (4 and 128 today)
+MAX_SLOTS = 64  # capacity slots per node (14 today: 2 per link type)
+MAX_TEXT = 4096  # characters of a policy name, a node name, a failure cause, a scenario
+MAX_INT64 = 2**63 - 1  # stamps, latencies, seeds and counters are non-negative int64
+N_NODE_TYPES, N_NODE_STATES, N_EDGE_TYPES = 4, 3, 7  # aus_sim.model's S/D/I/T, active/failed/standby, link types
 
 
 class DecodeError(ValueError):
@@ -54,9 +74,11 @@ def _stamp(stamp_ns: int) -> Time:
 
 def _stamp_ns(header) -> int:
     try:
-        return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+        sec, nanosec = int(header.stamp.sec), int(header.stamp.nanosec)
     except (AttributeError, TypeError, ValueError) as error:
         raise DecodeError(f"bad header stamp: {error}") from None
+    _bounded(sec, "stamp.sec", "header stamp", 0, MAX_INT64 // 1_000_000_000 - 1)
+    return sec * 1_000_000_000 + _bounded(nanosec, "stamp.nanosec", "header stamp", 0, 999_999_999)
 
 
 def _key_values(values: dict) -> list:
@@ -78,14 +100,40 @@ def _status_values(status, what: str, keys: tuple[str, ...]) -> dict[str, str]:
     return values
 
 
-def _number(values: dict, key: str, what: str, kind=int):
+def _shown(value) -> str:
+    """A value for an error message, a long one cut (an id of 300 digits shows as 12 and its length)."""
+    text = repr(value)
+    return text if len(text) <= 40 else f"{text[:24]}... ({len(text)} characters)"
+
+
+def _bounded(value, key: str, what: str, low, high):
+    """value if low <= value <= high (either may be None: unbounded), else DecodeError."""
+    if (low is not None and value < low) or (high is not None and value > high):
+        span = f"{low}..{high}" if low is not None and high is not None else f">= {low}" if low is not None else f"<= {high}"
+        raise DecodeError(f"{what}: {key}={_shown(value)} is out of range ({span})")
+    return value
+
+
+def _number(values: dict, key: str, what: str, kind=int, low=0, high=MAX_INT64):
+    """values[key] as an int (or a finite float) within low..high."""
     try:
         value = kind(values[key])
     except ValueError:
-        raise DecodeError(f"{what}: {key}={values[key]!r} is not {'an integer' if kind is int else 'a number'}") from None
+        raise DecodeError(f"{what}: {key}={_shown(values[key])} is not {'an integer' if kind is int else 'a number'}") from None
     if kind is float and not math.isfinite(value):
         raise DecodeError(f"{what}: {key}={values[key]!r} is not finite")
-    return value
+    return _bounded(value, key, what, low, high)
+
+
+def _text(value, key: str, what: str) -> str:
+    text = str(value)
+    if len(text) > MAX_TEXT:
+        raise DecodeError(f"{what}: {key} has {len(text)} characters (at most {MAX_TEXT})")
+    return text
+
+
+def _episode_step(values: dict, what: str) -> tuple[int, int]:
+    return _number(values, "episode", what, high=MAX_EPISODE), _number(values, "step", what, high=MAX_STEP)
 
 
 def _statuses(msg, what: str, name: str) -> list:
@@ -192,6 +240,23 @@ def encode_graph(snapshot: GraphSnapshot) -> UInt8MultiArray:
     return _pack(sections + [("names", "utf8", "\n".join(snapshot.names))])
 
 
+def _header_bounds(fields: dict, what: str, bounds: dict) -> None:
+    for key, (low, high) in bounds.items():
+        if key in fields:
+            _bounded(fields[key], key, what, low, high)
+
+
+def _values_within(array, name: str, what: str, low: int, high: int | None = None) -> None:
+    """Every entry of an integer array within low..high (high None: unbounded)."""
+    if len(array) and (array.min() < low or (high is not None and array.max() > high)):
+        bad = array.min() if array.min() < low else array.max()
+        raise DecodeError(f"{what}: {name} has an entry {int(bad)} out of range ({low}..{'' if high is None else high})")
+
+
+_GRAPH_BOUNDS = {"episode": (0, MAX_EPISODE), "step": (0, MAX_STEP), "stamp_ns": (0, MAX_INT64), "n_nodes": (1, MAX_NODES),
+                 "n_edges": (0, MAX_EDGES), "horizon": (0, MAX_STEP), "budget": (1, MAX_ACTIONS)}  # fmt: skip
+
+
 def decode_graph(msg) -> GraphSnapshot:
     what = "graph snapshot"
     table = _unpack(msg, what)
@@ -201,15 +266,22 @@ def decode_graph(msg) -> GraphSnapshot:
         raise DecodeError(f"{what}: header says {n} nodes and {e} links")
     if budget < 1:
         raise DecodeError(f"{what}: header says a budget of {budget} actions per step (at least 1)")
+    _header_bounds(fields, what, _GRAPH_BOUNDS)
+    if fields["horizon"] and fields["step"] > fields["horizon"]:
+        raise DecodeError(f"{what}: step {fields['step']} is beyond the horizon {fields['horizon']}")
     arrays = {name: _section(table, name, dtype, what, length(n, e)) for name, dtype, length in _GRAPH_SECTIONS}
-    if len(arrays["capacity"]) % n:
-        raise DecodeError(f"{what}: capacity has {len(arrays['capacity'])} entries, not a multiple of {n} nodes")
+    if len(arrays["capacity"]) % n or not 1 <= len(arrays["capacity"]) // n <= MAX_SLOTS:
+        raise DecodeError(f"{what}: capacity has {len(arrays['capacity'])} entries, not 1..{MAX_SLOTS} slots for each of {n} nodes")
     arrays["capacity"] = arrays["capacity"].reshape(n, -1)
     names = tuple(_section(table, "names", "utf8", what).split("\n"))
     if len(names) != n:
         raise DecodeError(f"{what}: {len(names)} node names for {n} nodes")
     if e and (min(arrays["src"].min(), arrays["dst"].min()) < 0 or max(arrays["src"].max(), arrays["dst"].max()) >= n):
         raise DecodeError(f"{what}: a link refers to a node outside 0..{n - 1}")
+    for name, low, high in (("node_type", 0, N_NODE_TYPES - 1), ("node_state", 0, N_NODE_STATES - 1), ("edge_type", 0, N_EDGE_TYPES - 1),
+                            ("failed_at", -1, MAX_STEP), ("share", 0, None)):  # fmt: skip
+        _values_within(arrays[name], name, what, low, high)
+    _values_within(arrays["capacity"].ravel(), "capacity", what, 0)
     return GraphSnapshot(fields["episode"], fields["step"], fields["stamp_ns"], names, **arrays, horizon=fields["horizon"], budget=budget)
 
 
@@ -234,9 +306,13 @@ def decode_teacher(msg) -> TeacherStep:
         raise DecodeError(f"{what}: header says {m} pairs and {k} meta-paths of dimension {d}")
     if not 0 <= active < k:
         raise DecodeError(f"{what}: active meta-path {active} outside 0..{k - 1}")
+    _header_bounds(fields, what, {"episode": (0, MAX_EPISODE), "step": (0, MAX_STEP), "stamp_ns": (0, MAX_INT64),
+                                  "n_pairs": (0, MAX_PAIRS), "n_paths": (1, MAX_PATHS), "dim": (1, MAX_DIM)})  # fmt: skip
     pv, pu = (_section(table, name, "<i4", what, m) for name in ("pv", "pu"))
     if m and min(pv.min(), pu.min()) < 0:
         raise DecodeError(f"{what}: a candidate pair refers to a negative node index")
+    _values_within(pv, "pv", what, 0, MAX_NODES - 1)
+    _values_within(pu, "pu", what, 0, MAX_NODES - 1)
     probs = _section(table, "probs", "<f4", what, m + 1)
     if not np.isfinite(probs).all():
         raise DecodeError(f"{what}: probs has non-finite entries")
@@ -251,7 +327,7 @@ def decode_teacher(msg) -> TeacherStep:
     [value] = _section(table, "value", "<f4", what, 1).tolist()
     if not math.isfinite(value):
         raise DecodeError(f"{what}: value {value} is not finite")
-    policy = _section(table, "policy", "utf8", what)
+    policy = _text(_section(table, "policy", "utf8", what), "policy", what)
     return TeacherStep(fields["episode"], fields["step"], fields["stamp_ns"], pv, pu, probs, embeddings.reshape(k, d), active, value, policy)
 
 
@@ -278,14 +354,17 @@ def decode_failures(msg) -> FailureBatch:
     what = "failure batch"
     statuses = _statuses(msg, what, "aus/failures")
     head = _status_values(statuses[0], what, ("episode", "step", "count"))
-    count = _number(head, "count", what)
+    episode, step = _episode_step(head, what)
+    count = _number(head, "count", what, high=MAX_NODES)
     if count != len(statuses) - 1:
         raise DecodeError(f"{what}: announces {count} failure(s) but carries {len(statuses) - 1}")
     failures = []
     for k, status in enumerate(statuses[1:]):
-        values = _status_values(status, f"{what}, failure {k}", ("node",))
-        failures.append(Failure(_number(values, "node", what), str(status.hardware_id), str(status.message)))
-    return FailureBatch(_number(head, "episode", what), _number(head, "step", what), _stamp_ns(msg.header), tuple(failures))
+        where = f"{what}, failure {k}"
+        values = _status_values(status, where, ("node",))
+        node = _number(values, "node", where, high=MAX_NODES - 1)
+        failures.append(Failure(node, _text(status.hardware_id, "name", where), _text(status.message, "cause", where)))
+    return FailureBatch(episode, step, _stamp_ns(msg.header), tuple(failures))
 
 
 # ----- actions and metrics --------------------------------------------------------------------
@@ -297,7 +376,7 @@ def _single_status(name: str, stamp_ns: int, message: str, values: dict) -> Diag
 
 
 def _node_list(values: dict, key: str, count: int, what: str) -> tuple[int, ...]:
-    """The space-separated node indices of `key`: `count` non-negative integers."""
+    """The space-separated node indices of `key`: `count` integers in 0..MAX_NODES - 1."""
     try:
         nodes = tuple(int(x) for x in values[key].split())
     except ValueError:
@@ -305,7 +384,9 @@ def _node_list(values: dict, key: str, count: int, what: str) -> tuple[int, ...]
     if len(nodes) != count:
         raise DecodeError(f"{what}: {key} has {len(nodes)} entries, the list announces {count}")
     if nodes and min(nodes) < 0:
-        raise DecodeError(f"{what}: {key} has a negative node index ({min(nodes)}); a no-op is an empty list")
+        raise DecodeError(f"{what}: {key} has a negative node index ({_shown(min(nodes))}); a no-op is an empty list")
+    if nodes and max(nodes) >= MAX_NODES:
+        raise DecodeError(f"{what}: {key} has a node index {_shown(max(nodes))} out of range (0..{MAX_NODES - 1})")
     return nodes
 
 
@@ -321,18 +402,21 @@ def decode_action(msg) -> ActionList:
     what = "recovery action"
     status = _statuses(msg, what, "aus/action")[0]
     values = _status_values(status, what, ("episode", "step", "v", "u", "latency_ns"))
-    ints = {k: _number(values, k, what) for k in ("episode", "step", "latency_ns")}
+    episode, step = _episode_step(values, what)
+    latency_ns = _number(values, "latency_ns", what)
     if int(values["schema"]) == 1:
-        v, u = _number(values, "v", what), _number(values, "u", what)
+        v = _number(values, "v", what, low=NO_NODE, high=MAX_NODES - 1)
+        u = _number(values, "u", what, low=NO_NODE if v == NO_NODE else 0, high=MAX_NODES - 1)
         v, u = ((), ()) if v == NO_NODE else ((v,), (u,))
     else:
         if "count" not in values:
             raise DecodeError(f"{what}: missing count")
-        count = _number(values, "count", what)
+        count = _number(values, "count", what, low=None, high=MAX_ACTIONS)
         if count < 0:
             raise DecodeError(f"{what}: count={count} is negative")
         v, u = (_node_list(values, key, count, what) for key in ("v", "u"))
-    return ActionList(stamp_ns=_stamp_ns(msg.header), policy=str(status.message), v=v, u=u, **ints)
+    policy = _text(status.message, "policy", what)
+    return ActionList(episode=episode, step=step, stamp_ns=_stamp_ns(msg.header), v=v, u=u, policy=policy, latency_ns=latency_ns)
 
 
 def encode_metrics(m: StepMetrics) -> DiagnosticArray:
@@ -343,12 +427,10 @@ def encode_metrics(m: StepMetrics) -> DiagnosticArray:
 def decode_metrics(msg) -> StepMetrics:
     what = "step metrics"
     values = _status_values(_statuses(msg, what, "aus/metrics")[0], what, ("episode", "step", "f", "f0", "r_t"))
-    return StepMetrics(
-        episode=_number(values, "episode", what),
-        step=_number(values, "step", what),
-        stamp_ns=_stamp_ns(msg.header),
-        **{k: _number(values, k, what, float) for k in ("f", "f0", "r_t")},
-    )
+    episode, step = _episode_step(values, what)
+    f, f0 = (_number(values, k, what, float, high=None) for k in ("f", "f0"))  # loop counts: >= 0
+    r_t = _number(values, "r_t", what, float, low=None, high=None)
+    return StepMetrics(episode=episode, step=step, stamp_ns=_stamp_ns(msg.header), f=f, f0=f0, r_t=r_t)
 
 
 # ----- episode summary ------------------------------------------------------------------------
@@ -368,7 +450,7 @@ def decode_summary(msg) -> EpisodeSummary:
     what = "episode summary"
     try:
         fields = json.loads(msg.data)
-    except (AttributeError, TypeError, ValueError) as error:
+    except (AttributeError, TypeError, ValueError, RecursionError) as error:
         raise DecodeError(f"{what}: not a JSON object ({error})") from None
     if not isinstance(fields, dict):
         raise DecodeError(f"{what}: not a JSON object")
@@ -378,5 +460,24 @@ def decode_summary(msg) -> EpisodeSummary:
     missing = [f for f in _SUMMARY_FIELDS if f not in fields]
     if missing:
         raise DecodeError(f"{what}: missing {', '.join(missing)}")
-    core = {f: fields.pop(f) for f in _SUMMARY_FIELDS}
+    core = {f: _summary_field(f, fields.pop(f), what) for f in _SUMMARY_FIELDS}
     return EpisodeSummary(**core, extra=fields)
+
+
+# field -> (kind, low, high) of the summary's core fields; counts and seeds are non-negative int64
+_SUMMARY_BOUNDS = {"episode": (int, 0, MAX_EPISODE), "scenario": (str, 0, MAX_TEXT), "damage": (float, 0.0, 1.0), "seed": (int, 0, MAX_INT64),
+                   "R": (float, None, None), "R_auc": (float, None, None), "steps": (int, 0, MAX_STEP)}  # fmt: skip
+
+
+def _summary_field(name: str, value, what: str):
+    kind, low, high = _SUMMARY_BOUNDS.get(name, (int, 0, MAX_INT64))
+    if kind is str:
+        if not isinstance(value, str):
+            raise DecodeError(f"{what}: {name}={_shown(value)} is not a string")
+        return _text(value, name, what)
+    numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not numeric or (kind is int and not isinstance(value, int)):
+        raise DecodeError(f"{what}: {name}={_shown(value)} is not {'an integer' if kind is int else 'a number'}")
+    if kind is float and not math.isfinite(value):
+        raise DecodeError(f"{what}: {name}={value!r} is not finite")
+    return _bounded(value, name, what, low, high)

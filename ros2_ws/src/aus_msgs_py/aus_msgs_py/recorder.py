@@ -21,9 +21,24 @@ episode can arrive after its summary and after the first messages of the next ep
 - a message of no open episode (a summary of an unseen episode, as the latched
   /aus/episode delivers at start; a straggler of a closed one; a message that does not
   decode) goes to DIR/stragglers, so nothing received is lost.
-The log time of a message is its receive time. Subscriptions take each topic's reliability
+The log time of a message is its receive time, never earlier than the previous one in its
+bag (a clock stepped back repeats the last one): rosbags' AnyReader reads a bag that is not
+closed yet (no index) only if its log times do not decrease. Subscriptions take each topic's reliability
 and durability (transient local: the current graph and recent summaries arrive at start)
 with a history of at least MIN_DEPTH, so a busy recorder does not lose messages to keep-last.
+
+Crash safety. Every open bag is flushed to disk (fsynced, a valid MCAP file and
+metadata.yaml at every moment: `bag.BagWriter`) at most `bag.FLUSH_S` after a message is
+written, checked at each message and by a timer every TICK_S, and at once when its
+episode's summary arrives. So a SIGKILL costs only the messages of the last second or less,
+every episode that ended earlier reads back complete even if its bag was still open, and
+the open ones read (in every reader) as unclosed bags, not damaged ones.
+
+Bad input. A message that does not decode, or is out of the codecs' bounds (an episode id
+of 300 digits, a negative step), is counted (`malformed`), logged and kept in stragglers;
+bag names come only from in-range episode ids, so no message can name a file. An error
+writing a bag (a full disk) is logged and counted (`write_errors`); the message goes to
+stragglers, or is dropped (`dropped`) if that fails too. Nothing a message holds ends the node.
 """
 
 from __future__ import annotations
@@ -42,7 +57,7 @@ from rclpy.qos import QoSProfile
 from rclpy.task import Future
 
 from . import bag
-from .codecs import DecodeError
+from .codecs import MAX_EPISODE, DecodeError
 from .messages import EpisodeSummary, GraphSnapshot
 from .runtime import init_ros, spin_until, split_argv
 from .topics import TOPICS
@@ -64,6 +79,14 @@ class _OpenBag:
     last_at: float = 0.0  # monotonic time of its last message
 
 
+def bag_name(episode) -> str | None:
+    """The bag name of an episode id (episode_0003), or None for an id no bag may be named after
+    (the codecs refuse those; this keeps file names safe whatever reaches it)."""
+    if isinstance(episode, int) and not isinstance(episode, bool) and 0 <= episode <= MAX_EPISODE:
+        return f"episode_{episode:04d}"
+    return None
+
+
 class RecorderNode(Node):
     """Subscribes (raw) to every topic of `topics.TOPICS` and writes one bag per episode under out_dir.
 
@@ -76,55 +99,95 @@ class RecorderNode(Node):
 
     GRACE_S = 1.0
     MAX_OPEN = 8
+    TICK_S = 0.25  # the timer that flushes and closes bags
 
     def __init__(self, out_dir: Path, node_name: str = "aus_recorder", **node_options):
         super().__init__(node_name, **node_options)
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.received = 0
+        self.malformed = 0  # messages that did not decode or were out of bounds (kept in stragglers)
+        self.write_errors = 0  # bags that could not be created, written or flushed (OSError)
+        self.dropped = 0  # messages not recorded at all (even stragglers failed)
         self.bags: list[Path] = []  # every bag started, in order
         self._open: dict[int, _OpenBag] = {}
         self._done: set[int] = set()
         self._stragglers: bag.BagWriter | None = None
+        self._last_log: dict[Path, int] = {}  # bag -> its latest log time
         self._closed = False
         for topic in TOPICS.values():
             self.create_subscription(topic.msg_type, topic.name, partial(self._on_message, topic.name), record_qos(topic.qos), raw=True)
-        self._timer = self.create_timer(0.25, self._close_finished)
+        self._timer = self.create_timer(self.TICK_S, self._tick)
 
     def _on_message(self, topic: str, data: bytes) -> None:
         if self._closed:
             return
-        self._writer_for(topic, data).write(topic, data, self.get_clock().now().nanoseconds)
         self.received += 1
+        try:
+            writer, summary = self._writer_for(topic, data)
+            if writer is None:  # not even stragglers could be created (logged there)
+                self.dropped += 1
+                return
+            writer.write(topic, data, self._log_time(writer))
+        except Exception as error:  # never a node exit: a message is dropped, counted and logged
+            self.dropped += 1
+            self.get_logger().error(f"a message on {topic} was not recorded: {type(error).__name__}: {error}", throttle_duration_sec=1.0)
+            return
+        self._flush(writer, now=summary)  # the episode ended: on disk now, not at the next flush
 
-    def _writer_for(self, topic: str, data: bytes) -> bag.BagWriter:
+    def _log_time(self, writer: bag.BagWriter) -> int:
+        """The receive time, never before the bag's previous one (module docstring)."""
+        stamp = max(self.get_clock().now().nanoseconds, self._last_log.get(writer.path, 0))
+        self._last_log[writer.path] = stamp
+        return stamp
+
+    def _flush(self, writer: bag.BagWriter, now: bool = False) -> None:
+        """Flush `writer` if due (or `now`); a failure is counted and logged, the messages kept for the next try."""
+        try:
+            writer.flush() if now else writer.flush_due()
+        except OSError as error:
+            self.write_errors += 1
+            self.get_logger().error(f"cannot flush {writer.path}: {error}", throttle_duration_sec=1.0)
+
+    def _writer_for(self, topic: str, data: bytes) -> tuple[bag.BagWriter | None, bool]:
+        """The bag a message goes to, and whether it is its episode's summary."""
         try:
             obj = bag.decode(topic, data)
         except DecodeError as error:
+            self.malformed += 1
             self.get_logger().warning(f"recording a message that does not decode in stragglers: {error}", throttle_duration_sec=1.0)
-            return self._straggler_bag()
+            return self._straggler_bag(), False
         episode, entry = obj.episode, self._open.get(obj.episode)
-        graph = isinstance(obj, GraphSnapshot)
+        graph, summary = isinstance(obj, GraphSnapshot), isinstance(obj, EpisodeSummary)
         first_graph = graph and obj.step == 0
         if entry is not None and not (first_graph and entry.has_graph):
             pass  # the open bag of its episode
-        elif first_graph or not (isinstance(obj, EpisodeSummary) or episode in self._done):
+        elif bag_name(episode) is not None and (first_graph or not (summary or episode in self._done)):
             entry = self._start(episode)  # a new episode, or a restarted one
         else:
-            return self._straggler_bag()
+            return self._straggler_bag(), False
+        if entry is None:  # its bag could not be created
+            return self._straggler_bag(), False
         entry.has_graph |= graph
-        entry.has_summary |= isinstance(obj, EpisodeSummary)
+        entry.has_summary |= summary
         entry.last_at = time.monotonic()
-        return entry.writer
+        return entry.writer, summary
 
-    def _new_bag(self, name: str) -> bag.BagWriter:
+    def _new_bag(self, name: str) -> bag.BagWriter | None:
+        """A new bag DIR/name (name_1, ... if taken), or None after logging why it could not be created."""
         path, k = self.out_dir / name, 0
         while path.exists():
             k += 1
             path = self.out_dir / f"{name}_{k}"
+        try:
+            writer = bag.BagWriter(path, flush_on_write=False).open()  # flushed by _flush, which survives a full disk
+        except OSError as error:
+            self.write_errors += 1
+            self.get_logger().error(f"cannot create the bag {path}: {error}", throttle_duration_sec=1.0)
+            return None
         self.bags.append(path)
         self.get_logger().info(f"recording into {path}")
-        return bag.BagWriter(path).open()
+        return writer
 
     def _start(self, episode: int) -> _OpenBag:
         if episode in self._open:
@@ -132,19 +195,36 @@ class RecorderNode(Node):
         while len(self._open) >= self.MAX_OPEN:
             oldest = next(iter(self._open))
             self._close(next((e for e, entry in self._open.items() if entry.has_summary), oldest))  # finished ones first
-        entry = self._open[episode] = _OpenBag(self._new_bag(f"episode_{episode:04d}"))
+        writer = self._new_bag(bag_name(episode))
+        if writer is None:
+            return None
+        entry = self._open[episode] = _OpenBag(writer)
         return entry
 
-    def _straggler_bag(self) -> bag.BagWriter:
+    def _straggler_bag(self) -> bag.BagWriter | None:
         if self._stragglers is None:
             self._stragglers = self._new_bag(bag.STRAGGLERS)
         return self._stragglers
 
     def _close(self, episode: int) -> None:
         entry = self._open.pop(episode)
-        entry.writer.close()
         self._done.add(episode)
+        try:
+            entry.writer.close()
+        except OSError as error:  # its file stays as its last flush left it: readable, unclosed
+            self.write_errors += 1
+            self.get_logger().error(f"cannot close {entry.writer.path}: {error}")
+            return
         self.get_logger().info(f"closed {entry.writer.path} ({entry.writer.count} messages)")
+
+    def _writers(self) -> list[bag.BagWriter]:
+        return [entry.writer for entry in self._open.values()] + ([self._stragglers] if self._stragglers is not None else [])
+
+    def _tick(self) -> None:
+        """Flush what is due (bag.FLUSH_S), then close the finished bags."""
+        for writer in self._writers():
+            self._flush(writer)
+        self._close_finished()
 
     def _close_finished(self) -> None:
         now = time.monotonic()
@@ -169,7 +249,15 @@ class RecorderNode(Node):
         for episode in list(self._open):
             self._close(episode)
         if self._stragglers is not None:
-            self._stragglers.close()
+            try:
+                self._stragglers.close()
+            except OSError as error:
+                self.write_errors += 1
+                self.get_logger().error(f"cannot close {self._stragglers.path}: {error}")
+
+    def stats(self) -> str:
+        extra = [f"{n} {what}" for n, what in ((self.malformed, "malformed (in stragglers)"), (self.write_errors, "write error(s)"), (self.dropped, "dropped")) if n]
+        return f"{self.received} messages in {len(self.bags)} bag(s)" + (f" ({', '.join(extra)})" if extra else "")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -196,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if recorder is not None:
             recorder.close()
-            print(f"{PROG}: {recorder.received} messages in {len(recorder.bags)} bag(s) under {options.out}", flush=True)
+            print(f"{PROG}: {recorder.stats()} under {options.out}", flush=True)
             recorder.destroy_node()
         rclpy.try_shutdown()
     return 0

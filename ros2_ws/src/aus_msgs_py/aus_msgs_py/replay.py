@@ -172,7 +172,7 @@ def _select(raw: bag.RawBag, topics: str | None, parser) -> list[bag.RawMessage]
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=PROG, description="Publish a recorded AUS bag back onto the ROS graph.",
-                                     epilog="Exit status: 0 done, 1 no subscriber matched (--fast, --lockstep), 2 unreadable bag or bad options.")  # fmt: skip
+                                     epilog="Exit status: 0 done, 1 no subscriber matched (--fast, --lockstep), 2 unreadable or empty bag, or bad options.")  # fmt: skip
     parser.add_argument("bag", metavar="BAG", help="bag directory, MCAP file or directory of bags")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--rate", type=float, default=1.0, help="recorded timing scaled by this factor (default 1)")
@@ -205,6 +205,9 @@ def main(argv: list[str] | None = None) -> int:
         raw = _load(options.bag, options.strict)
     except bag.BagError as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
+        return 2
+    if not raw.messages:  # e.g. a bag cut before its first message (read as empty, with the warning above)
+        print(f"{PROG}: error: {options.bag}: no messages to replay", file=sys.stderr)
         return 2
     messages = _select(raw, options.topics, parser)
     chosen = {m.topic for m in messages}
