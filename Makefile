@@ -15,13 +15,14 @@ help:
 	@echo "make bench   env step, policy decisions (and where the learned ones spend them), Greedy-B against the naive loop and one lookahead, message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
 	@echo "make bench-realtime  the live system in two processes (aus-policy, aus-sim --mode realtime) at fixed rates: the student, Greedy-B, KCOM and MDN with B = auto, SA/DA/IA/MA at 50 % x 3 seeds, 1,000 nodes at 10 Hz and 10,000 nodes at the fastest rate of 10..0.5 Hz the student sustains with no missed step; R, R_auc, missed and stale steps, decision p50/p99 (not in make bench: ~30 min to 1 h, longer the slower that rate; PUBLISH=1 also writes docs/results/realtime.md) -> $(OUT)/bench-realtime"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds (~2 min) -> $(OUT)/eval"
-	@echo "make eval-budget  the auto action budget (SPEC 2.7): the baselines at 185 nodes (B = 1) and 1,000 nodes (B = 6), 12 scenarios x 10 seeds, restoration per cell side by side (~13 min) -> $(OUT)/eval-budget-*"
-	@echo "make eval-learned  the shipped learned policies (models/: student, teacher, CGPPO, EGCN) and every baseline, the same grid, paired against the student (~4 min) -> $(OUT)/eval-learned"
+	@echo "             (every eval target and robustness: a rerun replaces its earlier outputs, aus-eval --overwrite; RESUME=1 finishes an interrupted one instead, --resume)"
+	@echo "make eval-budget  the auto action budget (SPEC 2.7): the baselines at 185 nodes (B = 1) and 1,000 nodes (B = 6), 12 scenarios x 10 seeds, restoration per cell side by side (~13 min; a rerun replaces it) -> $(OUT)/eval-budget-*"
+	@echo "make eval-learned  the shipped learned policies (models/: student, teacher, CGPPO, EGCN) and every baseline, the same grid, paired against the student (~4 min; a rerun replaces it) -> $(OUT)/eval-learned"
 	@echo "make run     the main job: one live episode (aus-run, the shipped student, MA at 50 %), recorded -> $(OUT)/demo-*"
-	@echo "make eval-rollout  the rollout planner (Greedy's top 4 and the no-op, each scored by simulating the rest of the episode with Greedy) against Greedy, 12 scenarios x 30 seeds (~12 min) -> $(OUT)/eval-rollout"
-	@echo "make eval-rollout-sampled  the same with each candidate averaged over 4 sampled futures of the attack (~40 min) -> $(OUT)/eval-rollout-sampled"
+	@echo "make eval-rollout  the rollout planner (Greedy's top 4 and the no-op, each scored by simulating the rest of the episode with Greedy) against Greedy, 12 scenarios x 30 seeds (~12 min; a rerun replaces it) -> $(OUT)/eval-rollout"
+	@echo "make eval-rollout-sampled  the same with each candidate averaged over 4 sampled futures of the attack (~40 min; a rerun replaces it, RESUME=1 finishes an interrupted one) -> $(OUT)/eval-rollout-sampled"
 	@echo "make expert  expert iteration: the rollout planner (K = 8) distilled into the shipped student, one DAgger round (~35 min) -> $(OUT)/expert (remove an earlier one first)"
-	@echo "make robustness  the paper's Fig. 4 grid: the same policies at 40/50/60 % damage x 4 attack modes x 50 topologies (~18 min) -> $(OUT)/robustness (robustness.png)"
+	@echo "make robustness  the paper's Fig. 4 grid: the same policies at 40/50/60 % damage x 4 attack modes x 50 topologies (~18 min; a rerun replaces it) -> $(OUT)/robustness (robustness.png)"
 	@echo "make lambda-grid  the paper's Fig. 5: students over lambda_KD:lambda_PaC, trained offline from 176 recorded episodes of the shipped teacher, validation and test R (~21 min) -> $(OUT)/lambda-grid"
 	@echo "make train   the whole MPGPD-RC pipeline from scratch (GA demonstrations, teacher, student, learned baselines, ablations, evaluation; about an hour, the learned baselines in a second process) -> $(OUT)/train (remove an earlier one first)"
 	@echo "make train-smoke  the same pipeline on a tiny budget (about 30 s) -> $(OUT)/train-smoke"
@@ -58,28 +59,33 @@ bench: $(STAMP)
 bench-realtime: $(STAMP)
 	$(BIN)/python benchmarks/bench_realtime.py --out $(OUT)/bench-realtime $(if $(PUBLISH),--publish)
 
+# aus-eval refuses an --out that holds a run unless told what to do with it: these targets are meant
+# to be rerun (after a change, say), so a rerun replaces the earlier outputs; RESUME=1 finishes an
+# interrupted run instead (Ctrl-C keeps the finished episodes).
+EVAL_RERUN = $(if $(RESUME),--resume,--overwrite)
+
 eval: $(STAMP)
-	$(BIN)/aus-eval --policies sr,rn,mdn,greedy,kcom,ga --scenarios SA,DA,IA,MA --damage 0.25,0.5,0.75 --seeds 10 --out $(OUT)/eval
+	$(BIN)/aus-eval --policies sr,rn,mdn,greedy,kcom,ga --scenarios SA,DA,IA,MA --damage 0.25,0.5,0.75 --seeds 10 $(EVAL_RERUN) --out $(OUT)/eval
 
 # SPEC 2.7: is a 1,000-node swarm with B = auto = ceil(N / 185) about as hard as the 185-node one?
 BUDGET_POLICIES := greedy,kcom,mdn,rn,sr
 eval-budget: $(STAMP)
-	$(BIN)/aus-eval --policies $(BUDGET_POLICIES) --nodes 185 --budget auto --seeds 10 --out $(OUT)/eval-budget-185
-	$(BIN)/aus-eval --policies $(BUDGET_POLICIES) --nodes 1000 --budget auto --seeds 10 --out $(OUT)/eval-budget-1000
+	$(BIN)/aus-eval --policies $(BUDGET_POLICIES) --nodes 185 --budget auto --seeds 10 $(EVAL_RERUN) --out $(OUT)/eval-budget-185
+	$(BIN)/aus-eval --policies $(BUDGET_POLICIES) --nodes 1000 --budget auto --seeds 10 $(EVAL_RERUN) --out $(OUT)/eval-budget-1000
 	$(BIN)/python benchmarks/restoration_by_size.py $(OUT)/eval-budget-185 $(OUT)/eval-budget-1000 --policy greedy
 
 # The issue-4 comparison from the shipped checkpoints, without training (they are one `make
 # train`'s: models/*.ckpt are its student, teacher, cgppo and egcn best.ckpt).
 LEARNED := student:models/student.ckpt,teacher:models/teacher.ckpt,cgppo:models/cgppo.ckpt,egcn:models/egcn.ckpt
 eval-learned: $(STAMP)
-	$(BIN)/aus-eval --policies $(LEARNED),sr,rn,mdn,greedy,kcom,ga --seeds 10 --reference student --out $(OUT)/eval-learned
+	$(BIN)/aus-eval --policies $(LEARNED),sr,rn,mdn,greedy,kcom,ga --seeds 10 --reference student $(EVAL_RERUN) --out $(OUT)/eval-learned
 
 # Issue 21: rollout policy improvement over Greedy, online (it never sees the attack), paired against Greedy.
 eval-rollout: $(STAMP)
-	$(BIN)/aus-eval --policies rollout,greedy --seeds 30 --reference greedy --out $(OUT)/eval-rollout
+	$(BIN)/aus-eval --policies rollout,greedy --seeds 30 --reference greedy $(EVAL_RERUN) --out $(OUT)/eval-rollout
 
 eval-rollout-sampled: $(STAMP)
-	$(BIN)/aus-eval --policies rollout,greedy --seeds 30 --reference greedy --rollout-samples 4 --out $(OUT)/eval-rollout-sampled
+	$(BIN)/aus-eval --policies rollout,greedy --seeds 30 --reference greedy --rollout-samples 4 $(EVAL_RERUN) --out $(OUT)/eval-rollout-sampled
 
 # The planner distilled into the shipped student from its bags, then DAgger on the student's own states
 # (the shipped teacher's MGE gives the PaC codes); `make train` runs the same as its stage `expert`.
@@ -89,7 +95,7 @@ expert: $(STAMP)
 
 # The paper's Fig. 4: mean R +- std over 50 topologies at 40, 50 and 60 % damage per attack mode.
 robustness: $(STAMP)
-	$(BIN)/aus-eval --policies $(LEARNED),sr,rn,mdn,greedy,kcom,ga --damage 0.4,0.5,0.6 --seeds 50 --reference student --out $(OUT)/robustness
+	$(BIN)/aus-eval --policies $(LEARNED),sr,rn,mdn,greedy,kcom,ga --damage 0.4,0.5,0.6 --seeds 50 --reference student $(EVAL_RERUN) --out $(OUT)/robustness
 
 # The paper's Fig. 5: the student's R over its loss weights, offline from one set of teacher
 # bags: rollouts of the shipped teacher, recorded into $(OUT)/lambda-grid/bags on the first run

@@ -6,15 +6,17 @@ import argparse
 import json
 from pathlib import Path
 
+from aus_sim.outputs import output_dir_arg, write_atomically
+
 
 def add_out_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=Path("runs/bench"), help="folder for the report: NAME.md and NAME.json (default: runs/bench)")
+    parser.add_argument("--out", type=output_dir_arg, default="runs/bench", help="folder for the report: NAME.md and NAME.json (default: runs/bench)")
 
 
 def write_report(out: Path, name: str, rows: list[dict], lines: list[str]) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"{name}.json").write_text(json.dumps(rows, indent=2))
-    (out / f"{name}.md").write_text("\n".join(lines) + "\n")
+    write_atomically(out / f"{name}.json", json.dumps(rows, indent=2))
+    write_atomically(out / f"{name}.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"\nwrote {out / f'{name}.md'} and {out / f'{name}.json'}")
 

@@ -1,6 +1,10 @@
-"""Shared helpers: small hand-built swarms."""
+"""Shared helpers: small hand-built swarms, a read-only folder."""
+
+import os
+from pathlib import Path
 
 import numpy as np
+import pytest
 
 from aus_sim.model import EDGE_TYPE_NAMES, IN, N_SLOTS, OUT, NodeState, NodeType, edge_type_of, slot
 from aus_sim.topology import Topology
@@ -39,3 +43,21 @@ def loop_topology(**kwargs) -> Topology:
     ]
     edges = [("T0", "S0"), ("S0", "D0"), ("D0", "I0"), ("I0", "T0"), ("S1", "S0")]
     return hand_topology(nodes, edges, **kwargs)
+
+
+@pytest.fixture
+def read_only_dir(tmp_path, monkeypatch):
+    """A folder nobody may write into (mode 0555). Root writes anyway, so for root the
+    writability check (`os.access`) is told the truth a normal user would see."""
+    folder = tmp_path / "read-only"
+    folder.mkdir(mode=0o555)
+    if os.geteuid() == 0:
+        real_access = os.access
+
+        def access(path, mode, *args, **kwargs):
+            inside = Path(path).resolve() == folder.resolve() or folder.resolve() in Path(path).resolve().parents
+            return False if inside and mode & os.W_OK else real_access(path, mode, *args, **kwargs)
+
+        monkeypatch.setattr(os, "access", access)
+    yield folder
+    folder.chmod(0o755)

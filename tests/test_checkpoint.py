@@ -5,7 +5,10 @@ import json
 import os
 import pickle
 import struct
+import subprocess
+import sys
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import pytest
 import torch
@@ -16,6 +19,7 @@ from aus_policy.checkpoint import (
     DEFAULT_STATE,
     MAGIC,
     CheckpointError,
+    check_checkpoint,
     load_checkpoint,
     metapath_signature,
     save_checkpoint,
@@ -59,13 +63,20 @@ def rewrite(path, header, payload):
     path.write_bytes(struct.pack("<8sQ32s", MAGIC, len(raw), hashlib.sha256(raw).digest()) + raw + payload)
 
 
-def refused(path, *words, **kwargs) -> str:
+def refused(path, *words, header_only=True, **kwargs) -> str:
+    """load_checkpoint's message; with header_only, check_checkpoint (the header, no weights read) gives the same."""
     with pytest.raises(CheckpointError) as info:
         load_checkpoint(path, **kwargs)
     message = str(info.value)
     assert str(path) in message
     for word in words:
         assert word in message, message
+    if header_only:
+        with pytest.raises(CheckpointError) as early:
+            check_checkpoint(path, **kwargs)
+        assert str(early.value) == message
+    else:  # what only the weights show
+        check_checkpoint(path, **kwargs)
     return message
 
 
@@ -153,7 +164,7 @@ def test_flipped_weight_byte_is_a_checksum_mismatch(saved):
     data = bytearray(saved.read_bytes())
     data[-10] ^= 0xFF
     saved.write_bytes(bytes(data))
-    refused(saved, "weights checksum mismatch")
+    refused(saved, "weights checksum mismatch", header_only=False)
 
 
 def test_flipped_header_byte_is_detected(saved):
@@ -205,7 +216,7 @@ def test_malformed_weights_index(saved):
     key = next(iter(header["weights"]["tensors"]["model"]))
     header["weights"]["tensors"]["model"][key]["shape"] = [10**6]
     rewrite(saved, header, payload)
-    refused(saved, "malformed weights index")
+    refused(saved, "malformed weights index", header_only=False)
 
 
 class Evil:
@@ -235,3 +246,27 @@ def test_never_unpickles(tmp_path):
     ckpt = load_checkpoint(path)
     assert bytes(ckpt.state_dict["w"].numpy()) == payload
     assert not Evil.marker.exists()
+
+
+def test_the_header_check_reads_no_weights_and_imports_no_torch(tmp_path):
+    """A command checks a checkpoint in well under a second, before torch and the weights load:
+    a bad path or header is refused by the registry without importing torch."""
+    code = (
+        "import sys\n"
+        "from aus_policy.registry import check_policy_name, make_policy\n"
+        "check_policy_name('student:models/student.ckpt')\n"
+        "for name in ('student:models/teacher.ckpt', 'teacher:/no/such.ckpt', 'student:README.md'):\n"
+        "    try:\n"
+        "        make_policy(name)\n"
+        "    except ValueError as error:\n"
+        "        print(error)\n"
+        "print('torch' in sys.modules)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == [
+        "checkpoint models/teacher.ckpt: holds a 'teacher' checkpoint, expected 'student'",
+        "checkpoint /no/such.ckpt: no such file",
+        "checkpoint README.md: not an aus-checkpoint file: it does not start with b'AUSCKPT\\n'",
+        "False",
+    ]

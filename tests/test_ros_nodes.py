@@ -170,6 +170,37 @@ def test_no_policy_bad_settings_and_offline_policy_exit_with_an_error(tmp_path):
             assert text in started[name].stderr(), started[name].stderr()
 
 
+def test_bad_swarms_unknown_parameters_and_outputs_are_an_error_before_the_first_episode(tmp_path):
+    """Issue 19: a swarm with no operation loop (f_0 = 0) used to pass as a file and crash the
+    simulator's first callback ([FATAL], a traceback); an unknown -p was ignored. Now each is
+    one error line and status 2 before anything runs, and a refused aus-run leaves no folder."""
+    from conftest import hand_topology
+    from aus_sim.topology_io import save
+
+    no_loop = tmp_path / "no_loop.json"
+    save(hand_topology([("T0", "T", "active"), ("S0", "S", "active"), ("D0", "D", "active"), ("I0", "I", "active")], [("T0", "S0"), ("S0", "D0")]), no_loop)
+    env, bags = ros_env(private_domain(), tmp_path), tmp_path / "bags"
+    loopless = f"topology: {no_loop}: no operation loop T->S->D->I->T (f_0 = 0): resilience is undefined"
+    cases = {
+        "sim_no_loop": (["aus-sim", "--topology", str(no_loop)], f"aus-sim: error: {loopless}"),
+        "run_no_loop": (["aus-run", "--topology", str(no_loop), "--out", str(tmp_path / "plots")], f"aus-run: error: {loopless}"),
+        "sim_param": (["aus-sim", "--ros-args", "-p", "bogus:=1"], "aus-sim: error: unknown ROS parameter 'bogus' (this command's are: action_timeout, budget, damage, "),
+        "policy_param": (["aus-policy", "--ros-args", "-p", "bogus:=1", "-p", "seed:=3"], "aus-policy: error: unknown ROS parameter 'bogus' (this command's are: policy, publish_distribution, seed)"),
+        "run_param": (["aus-run", "--record", str(bags), "--ros-args", "-p", "scenario:=SA", "-p", "policy_typo:=mdn"], "aus-run: error: unknown ROS parameter 'policy_typo'"),
+        "latency_log": (["aus-sim", "--ros-args", "-p", f"latency_log:={tmp_path}"], f"aus-sim: error: latency_log: {tmp_path} is a folder, not a file"),
+    }
+    with processes() as procs:
+        started = {name: Proc(name, argv, env, tmp_path) for name, (argv, _) in cases.items()}
+        procs.extend(started.values())
+        for name, (_, line) in cases.items():
+            assert started[name].wait() == 2, started[name].stderr()
+            err = started[name].stderr()
+            errors = [text for text in err.splitlines() if ": error: " in text]
+            assert len(errors) == 1 and errors[0].startswith(line), err
+            assert "Traceback" not in err and "[FATAL]" not in err, err
+    assert not bags.exists() and not (tmp_path / "plots").exists()
+
+
 def test_a_learned_policy_gets_the_torch_threads_it_is_given():
     import torch
 

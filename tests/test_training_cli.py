@@ -21,11 +21,14 @@ CASES = [
     (train_teacher, ["--warm-start-bags", "/no/such/bags"], "--warm-start-bags /no/such/bags: no such file or directory"),
     (train_teacher, ["--warm-start-bags", "docs"], "--warm-start-bags docs: no MCAP bag found (no *.mcap file under it) (record some"),
     (train_teacher, ["--init", "/no/such.ckpt"], "--init /no/such.ckpt: no such file"),
+    (train_teacher, ["--init", "models/student.ckpt"], "--init models/student.ckpt: holds a 'student' checkpoint, expected 'teacher'"),
     (train_teacher, ["--method", "student"], "--method must be one of"),
     (train_teacher, ["--damages", "0.5,1.5"], "--damages must be comma-separated fractions in (0, 1)"),
     (train_student, ["--bags", "/no/such/bags"], "--bags /no/such/bags: no such file or directory"),
     (train_student, ["--bags", "docs"], "--bags docs: no MCAP bag found"),
     (train_student, ["--teacher", "/no/such.ckpt"], "--teacher /no/such.ckpt: no such file"),
+    (train_student, ["--teacher", "README.md"], "--teacher README.md: not an aus-checkpoint file"),
+    (train_student, ["--init", "models/teacher.ckpt"], "--init models/teacher.ckpt: holds a 'teacher' checkpoint, expected 'student'"),
     (train_student, ["--agent", "teacher"], "--agent must be one of student, student-joint, student-factored"),
     (train_student, ["--validation-seeds", "-2"], "--validation-seeds must be at least 0, got -2"),
     (train_student, ["--learning-rate", "0"], "--learning-rate must be positive, got 0.0"),
@@ -34,11 +37,15 @@ CASES = [
     (train_teacher, ["--validate-every", "-1"], "--validate-every must be at least 0, got -1"),
     (record_demos, ["--policy", "nope"], "unknown policy 'nope'"),
     (shortlist_sweep, ["--sizes", "8,-1"], "--sizes must be 0 (every node) or positive"),
-    (shortlist_sweep, ["--student", "/no/such.ckpt"], "--student /no/such.ckpt: checkpoint /no/such.ckpt: no such file"),
+    (shortlist_sweep, ["--student", "/no/such.ckpt"], "--student /no/such.ckpt: no such file"),
+    (shortlist_sweep, ["--student", "models/teacher.ckpt"], "--student models/teacher.ckpt: holds a 'teacher' checkpoint, expected 'student'"),
+    (shortlist_sweep, ["--sizes", "8,,16"], "--sizes: empty item in '8,,16'"),
     (lambda_grid, ["--bags", "/no/such/bags"], "--bags /no/such/bags: no such file or directory"),
     (lambda_grid, ["--bags", "docs"], "--bags docs: no MCAP bag found"),
     (lambda_grid, [], "give the teacher's episodes either as --bags DIR or as --teacher CKPT"),
-    (lambda_grid, ["--teacher", "/no/such.ckpt"], "--teacher: checkpoint /no/such.ckpt: no such file"),
+    (lambda_grid, ["--teacher", "/no/such.ckpt"], "--teacher /no/such.ckpt: no such file"),
+    (lambda_grid, ["--teacher", "README.md"], "--teacher README.md: not an aus-checkpoint file"),
+    (lambda_grid, ["--bags", "docs", "--grid", "1:0.5,"], "--grid: empty item in '1:0.5,'"),
     (lambda_grid, ["--teacher", "models/teacher.ckpt", "--teacher-episodes", "1"], "--teacher-episodes must be at least 2"),
     (lambda_grid, ["--grid", "1:0,2"], "--grid: each point needs two non-negative weights"),
     (lambda_grid, ["--grid", "1:0,0:0.5"], "--grid must contain the default weights 1:0.5"),
@@ -50,6 +57,7 @@ CASES = [
     (pipeline, ["--lanes", "3"], "--lanes must be 1 or 2, got 3"),
     (pipeline, ["--only", "teacher,nope"], "--only: unknown stages nope"),
     (pipeline, ["--budget", "huge"], "--budget must be one of full, smoke"),
+    (pipeline, ["--only", "teacher,,eval"], "--only: empty item in 'teacher,,eval'"),
 ]
 
 
@@ -82,3 +90,36 @@ def test_help_says_what_ctrl_c_does(script, capsys):
     assert exit_info.value.code == 0
     help_text = " ".join(capsys.readouterr().out.split())
     assert "Ctrl-C" in help_text and "exit status 130" in help_text
+
+
+SCRIPTS = [train_teacher, train_student, pretrain_mge, pipeline, record_demos, lambda_grid, shortlist_sweep]
+OUTPUT_CASES = {  # --out given as: the problem named
+    "empty": ("", "--out: empty path (it would write into the current folder"),
+    "a file": ("FILE", "--out: FILE is a file, not a folder"),
+    "under a file": ("FILE/run", "--out: cannot create FILE/run: FILE is a file, not a folder"),
+}
+
+
+@pytest.mark.parametrize("case", OUTPUT_CASES)
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda s: s.__name__)
+def test_an_unusable_output_folder_is_refused_before_any_work(script, case, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # an empty --out would be this folder
+    (tmp_path / "FILE").write_text("keep me\n")
+    out, message = OUTPUT_CASES[case]
+    with pytest.raises(SystemExit) as exit_info:
+        script.main(["--out", out])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["FILE"] and (tmp_path / "FILE").read_text() == "keep me\n"
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda s: s.__name__)
+def test_a_read_only_output_folder_is_refused_before_any_work(script, read_only_dir, capsys):
+    for out in (read_only_dir, read_only_dir / "run"):
+        with pytest.raises(SystemExit) as exit_info:
+            script.main(["--out", str(out)])
+        assert exit_info.value.code == 2
+        what = f"{out} is not writable" if out == read_only_dir else f"cannot create {out}: {read_only_dir} is not writable"
+        assert f"--out: {what}" in capsys.readouterr().err
+    assert not any(read_only_dir.iterdir())

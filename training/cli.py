@@ -22,7 +22,9 @@ import numpy as np
 import torch
 
 from aus_msgs_py.bag import BagError, bag_files
-from aus_sim.cli import EXIT_INTERRUPTED
+from aus_policy.checkpoint import CheckpointError, check_checkpoint
+from aus_sim.cli import EXIT_INTERRUPTED, list_items
+from aus_sim.outputs import OutputError, check_output_dir
 
 
 def _parser_type(kind):
@@ -57,6 +59,11 @@ def parse_args(cls, description: str, argv=None, epilog: str | None = None):
         )  # fmt: skip
     namespace = parser.parse_args(argv)
     try:
+        if "out" in vars(namespace):  # every script's output folder, before any work (aus_sim.outputs)
+            try:
+                check_output_dir(namespace.out)
+            except OutputError as error:
+                raise ValueError(f"--out: {error}") from None
         return cls(**vars(namespace))
     except ValueError as error:
         parser.exit(2, f"{parser.prog}: error: {error}\n")
@@ -164,6 +171,25 @@ def check_no_bags(path: Path | str, option: str = "--out") -> None:
     path = Path(path)
     if path.is_dir() and any(path.iterdir()):
         die(f"{path} already holds bags from an earlier run: remove it or choose another {option}")
+
+
+def require_checkpoint(path: str, option: str, kind: str | None = None, hint: str = "") -> None:
+    """For a dataclass's __post_init__: ValueError naming `option` unless `path` is a
+    checkpoint of this build (of `kind`, if given), from its header alone
+    (`checkpoint.check_checkpoint`: no weights read), so the script stops before any work."""
+    try:
+        check_checkpoint(path, kind)
+    except CheckpointError as error:
+        raise ValueError(f"{option} {path}: {error.reason}{hint}") from None
+
+
+def items(text: str, option: str) -> list[str]:
+    """For a dataclass's __post_init__: the items of a comma-separated option; ValueError
+    naming `option` for an empty list or an empty item ("0.5,,0.7")."""
+    try:
+        return list_items(text)
+    except argparse.ArgumentTypeError as error:
+        raise ValueError(f"{option}: {error}") from None
 
 
 def require_bags(path: str, option: str, hint: str = "") -> None:

@@ -22,7 +22,6 @@ the mean R of the actor and the planner's labels, validation R and wall time.
 
 from __future__ import annotations
 
-import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -33,7 +32,7 @@ import numpy as np
 import torch
 import train_student
 from record_demos import leave_ctrl_c_to_the_parent
-from cli import EXIT_INTERRUPTED, MIN_NODES, CsvLog, check_no_bags, create_output, parse_args, require_at_least, require_positive, run_script
+from cli import EXIT_INTERRUPTED, MIN_NODES, CsvLog, check_no_bags, create_output, parse_args, require_at_least, require_checkpoint, require_positive, run_script
 
 from aus_policy.agent import load_agent
 from aus_policy.checkpoint import CheckpointError, load_checkpoint
@@ -42,6 +41,7 @@ from aus_policy.expert import labelled_episode
 from aus_policy.ppo import sample_specs
 from aus_policy.registry import make_policy
 from aus_policy.rollout import DEFAULT_CANDIDATES, DEFAULT_TEMPERATURE
+from aus_sim.outputs import write_atomically
 
 
 @dataclass
@@ -77,11 +77,12 @@ class Args:
         if self.temperature < 0:
             raise ValueError(f"--temperature must be at least 0 (0: the planner's best candidates), got {self.temperature}")
         for option, path, kind in (("--encoder", self.encoder, None), ("--init", self.init, "student")):
-            try:
-                if path or option == "--encoder":
-                    load_checkpoint(path, expected_kind=kind)
-            except (CheckpointError, OSError) as error:
-                raise ValueError(f"{option} {path}: {error}") from None
+            if path or option == "--encoder":
+                require_checkpoint(path, option, kind)  # the header first: no weights read
+                try:
+                    load_checkpoint(path, expected_kind=kind)  # and the weights' checksum, before any episode
+                except CheckpointError as error:
+                    raise ValueError(f"{option} {path}: {error.reason}") from None
 
 
 _ENCODERS: dict = {}  # per worker process: the encoder, loaded once
@@ -150,7 +151,7 @@ def main(argv=None) -> None:
         rounds.write([k, args.dagger_episodes, "student", f"{actor_R:.4f}", f"{validation_R:.4f}", f"{time.monotonic() - started:.0f}"])
         latest = out / f"round-{k}" / "best.ckpt"
     rounds.close()
-    shutil.copyfile(latest, out / "student.ckpt")
+    write_atomically(out / "student.ckpt", latest.read_bytes())
     print(f"done in {time.monotonic() - started:.0f} s: {out / 'student.ckpt'} (from {latest}), {out / 'rounds.csv'}, bags in {out / 'bags'}")
 
 

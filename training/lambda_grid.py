@@ -31,13 +31,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from cli import MIN_NODES, command_line, parse_args, require_at_least, require_bags, run_script
+from cli import MIN_NODES, command_line, items, parse_args, require_at_least, require_bags, require_checkpoint, run_script
 
 from aus_policy.agent import load_agent
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.evaluate import Job, paired, run_jobs, standard_error, swarm_line, write_run
 from aus_policy.ppo import ROLLOUT_BATCH, collect, sample_specs
 from aus_sim.episode import DEFAULT_HORIZON
+from aus_sim.outputs import save_figure, write_atomically
 from aus_sim.seeds import eval_seeds
 
 TRAIN_STUDENT = Path(__file__).with_name("train_student.py")
@@ -61,8 +62,9 @@ class Args:
     out: str = field(default="runs/lambda-grid", metadata={"help": "output folder"})
 
     def __post_init__(self):
+        points = items(self.grid, "--grid")
         try:
-            self.points = [tuple(float(v) for v in item.split(":")) for item in self.grid.split(",") if item.strip()]
+            self.points = [tuple(float(v) for v in item.split(":")) for item in points]
         except ValueError:
             raise ValueError(f"--grid must be lambda_KD:lambda_PaC pairs such as 1:0.5, got {self.grid!r}") from None
         if not self.points or any(len(p) != 2 or min(p) < 0 or max(p) == 0 for p in self.points):
@@ -77,10 +79,11 @@ class Args:
         if self.bags:
             require_bags(self.bags, "--bags", " (make train writes them to runs/train/student/bags; or give --teacher)")
         if self.teacher:
+            require_checkpoint(self.teacher, "--teacher")  # the header first: no weights read
             try:
                 load_agent(self.teacher)
             except CheckpointError as error:
-                raise ValueError(f"--teacher: {error}") from None
+                raise ValueError(f"--teacher {self.teacher}: {error.reason}") from None
             self.bags = str(Path(self.out) / "bags")
             recorded = Path(self.bags) / RECORDING
             if Path(self.bags).is_dir() and any(Path(self.bags).iterdir()) and (not recorded.exists() or json.loads(recorded.read_text()) != self.recording()):
@@ -110,7 +113,7 @@ def record_bags(args: Args) -> None:
             R.append(trajectory.R)
         print(f"recorded {len(R)}/{args.teacher_episodes} episodes of {args.teacher} (mean R {np.mean(R):.4f}), "
               f"{time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
-    recorded.write_text(json.dumps(args.recording(), indent=2))
+    write_atomically(recorded, json.dumps(args.recording(), indent=2))
 
 
 def label(point: tuple[float, float]) -> str:
@@ -170,7 +173,7 @@ def plot(path: Path, table: list[dict]) -> None:
     axes[1].set_title("without PaC-only")
     axes[0].legend(loc="lower right")
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -209,7 +212,7 @@ def main(argv=None) -> list[dict]:
     lines = ["| lambda_KD:lambda_PaC | lambda_KD / lambda_PaC | validation R (best) | test R | test R − default ± s.e. |", "|---|---:|---:|---:|---:|"]
     for row in table:
         lines.append(f"| {row['point']} | {row['ratio']:g} | {row['validation_R']:.4f} | {row['test_R']:.4f} | {row['paired']:+.4f} ± {row['paired_se']:.4f} |")
-    (out / "grid.md").write_text("\n".join(lines) + "\n")
+    write_atomically(out / "grid.md", "\n".join(lines) + "\n")
     plot(out / "lambda-grid.png", table)
     print("\n".join(lines))
     print(f"wrote {out / 'grid.md'}, {out / 'lambda-grid.png'} and aus-eval's outputs ({out / 'summary.md'}, results.csv, traces.csv, curves.png)")

@@ -37,9 +37,10 @@ import expert_iteration
 import record_demos
 import train_student
 import train_teacher
-from cli import EXIT_INTERRUPTED, check_no_bags, parse_args, require_at_least, run_script
+from cli import EXIT_INTERRUPTED, check_no_bags, items, parse_args, require_at_least, run_script
 
 from aus_policy import evaluate
+from aus_sim.outputs import save_figure
 
 STAGES = ("demos", "teacher", "student", "baselines", "ablations", "expert", "eval")
 BASELINES = ("cgppo", "egcn", "wo-mge", "wo-mpa")
@@ -94,7 +95,7 @@ class Args:
 
     @property
     def stages(self) -> list[str]:
-        return [s.strip() for s in self.only.split(",") if s.strip()]
+        return items(self.only, "--only")
 
 
 def as_typed(path: str) -> Path:
@@ -143,7 +144,7 @@ def plot_learning_curves(out: Path, path: Path, window: int = 24) -> Path:
         if ax.get_legend_handles_labels()[0]:
             ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
     return path
 
@@ -253,7 +254,7 @@ def main(argv=None) -> Path:
         policies = ",".join([*learned, *HEURISTICS])
         reference = ["--reference", learned[0]] if learned and learned[0].startswith("student:") else []  # paired against the deployed policy
         stage("evaluation", evaluate.main, [*budget["eval"], "--workers", str(args.threads), "--policies", policies, *reference,
-                                            "--out", str(out / "eval")], "eval")  # fmt: skip
+                                            "--overwrite", "--out", str(out / "eval")], "eval")  # a rerun (--only eval) replaces it  # fmt: skip
     if {"teacher", "eval"} & set(args.stages) and (out / "teacher" / "episodes.csv").is_file():  # not in a second lane
         print(f"learning curves: {plot_learning_curves(out, out / 'learning-curves.png')}")
     print(f"\npipeline ({args.budget}, {','.join(args.stages)}) done in {time.monotonic() - started:.0f} s. Outputs under {out} so far:")

@@ -34,6 +34,7 @@ from aus_policy.config import METHODS
 from aus_policy.evaluate import time_left
 from aus_policy.mge import contrastive_reconstruction_loss, reconstruction_auc
 from aus_policy.ppo import bag_observations
+from aus_sim.outputs import write_atomically
 from cli import CsvLog, GracefulStop, create_output, die, parse_args, read_bags, require_at_least, require_bags, require_positive, run_script, start_run
 
 MGE_METHODS = ("teacher", "wo-mpa")  # the PPO agents with meta-path channels (what train_teacher.py --init takes)
@@ -90,7 +91,7 @@ def main(argv=None) -> Path:
           f"{len(held_out)} held out ({len(episodes)} episodes from {args.bags}); {time.monotonic() - started:.0f} s")  # fmt: skip
 
     optimizer = torch.optim.AdamW(agent.encoder.parameters(), lr=args.learning_rate)
-    (out / "config.json").write_text(json.dumps({"args": asdict(args), "agent": agent.config.as_dict()}, indent=2))
+    write_atomically(out / "config.json", json.dumps({"args": asdict(args), "agent": agent.config.as_dict()}, indent=2))
     writer = SummaryWriter(str(out / "tb"))
     progress = CsvLog(out / "progress.csv", ["epoch", "wall_s", "train_loss", "held_out_loss", "held_out_auc"])
 

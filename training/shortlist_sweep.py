@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from cli import MIN_NODES, command_line, parse_args, require_at_least, run_script
+from cli import MIN_NODES, command_line, items, parse_args, require_at_least, require_checkpoint, run_script
 
 from aus_policy.evaluate import Job, run_jobs, swarm_line, write_run
 from aus_policy.ppo import validation_specs
@@ -38,8 +38,9 @@ class Args:
     out: str = field(default="runs/shortlist-sweep", metadata={"help": "output folder"})
 
     def __post_init__(self):
+        sizes = items(self.sizes, "--sizes")
         try:
-            self.size_list = sorted({int(s) for s in self.sizes.split(",") if s.strip()} | {EVERY_NODE})
+            self.size_list = sorted({int(s) for s in sizes} | {EVERY_NODE})
         except ValueError:
             raise ValueError(f"--sizes must be comma-separated integers, got {self.sizes!r}") from None
         if min(self.size_list) < 0:
@@ -50,6 +51,7 @@ class Args:
             raise ValueError(f"--validation-seeds must be at most {len(VALIDATION_SEEDS)}, got {self.validation_seeds}")
         if self.tolerance < 0:
             raise ValueError(f"--tolerance must be non-negative, got {self.tolerance}")
+        require_checkpoint(self.student, "--student", "student")  # the header first: no weights read
         try:
             make_policy(f"student:{self.student}", shortlist=1)
         except (ValueError, OSError) as error:

@@ -37,7 +37,8 @@ from aus_policy.checkpoint import CheckpointError
 from aus_policy.distill import KD_TARGETS, DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
 from aus_policy.evaluate import time_left
 from aus_policy.ppo import ROLLOUT_BATCH, PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
-from cli import CsvLog, GracefulStop, check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_positive, run_script, start_run, validated
+from aus_sim.outputs import write_atomically
+from cli import CsvLog, GracefulStop, check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_checkpoint, require_positive, run_script, start_run, validated
 
 LOSS_WEIGHTS = {"student": (1.0, 0.5), "kd-only": (1.0, 0.0), "pac-only": (0.0, 0.5)}
 STUDENT_AGENTS = ("student", "student-joint", "student-factored")
@@ -81,10 +82,10 @@ class Args:
         require_positive(self, "learning_rate")
         if self.bags:
             require_bags(self.bags, "--bags")
-        if self.init and not Path(self.init).is_file():
-            raise ValueError(f"--init {self.init}: no such file")
-        if not self.bags and not Path(self.teacher).is_file():
-            raise ValueError(f"--teacher {self.teacher}: no such file (train one with training/train_teacher.py, or give --bags)")
+        if self.init:
+            require_checkpoint(self.init, "--init", self.method)
+        if not self.bags:
+            require_checkpoint(self.teacher, "--teacher", hint=" (train one with training/train_teacher.py, or give --bags)")
 
 
 def finite_mean(values: list[float]) -> float:
@@ -164,7 +165,7 @@ def main(argv=None) -> None:
         steps_per_epoch = -(-len(buffer) // args.batch_episodes)
         schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.epochs * steps_per_epoch)
         validation = validation_specs(args.nodes, args.validation_seeds)
-        (out / "config.json").write_text(json.dumps({"args": asdict(args), "agent": student.config.as_dict(), "loss": asdict(loss_config)}, indent=2))
+        write_atomically(out / "config.json", json.dumps({"args": asdict(args), "agent": student.config.as_dict(), "loss": asdict(loss_config)}, indent=2))
         writer = SummaryWriter(str(out / "tb"))
         columns = ("loss", "kl", "node_ce", "info_nce", "agreement", "shortlist_recall")
         progress = CsvLog(out / "progress.csv", ["epoch", "wall_s", *columns, "buffer_teacher_R", "validation_R"])

@@ -38,7 +38,8 @@ from aus_policy.ppo import (
     PPOConfig, bag_demonstrations, behaviour_cloning, collect, demonstrations, mean_resilience, ppo_update, sample_specs, validation_specs,
 )  # fmt: skip
 from aus_policy.registry import POLICY_NAMES, make_policy
-from cli import MIN_NODES, CsvLog, GracefulStop, check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_positive, run_script, start_run, validated
+from aus_sim.outputs import write_atomically
+from cli import MIN_NODES, CsvLog, GracefulStop, check_no_bags, create_output, die, items, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_checkpoint, require_positive, run_script, start_run, validated
 
 PPO_METHODS = ("teacher", "wo-mpa", "wo-mge", "cgppo", "egcn")
 STOP_STEP = "step (a PPO iteration, or a warm-start epoch)"  # what Ctrl-C lets finish
@@ -85,14 +86,14 @@ class Args:
             raise ValueError(f"--warm-start-policy must be one of {', '.join(POLICY_NAMES)}, got {self.warm_start_policy!r}")
         if self.warm_start_bags:
             require_bags(self.warm_start_bags, "--warm-start-bags", " (record some with training/record_demos.py or aus-record)")
-        if self.init and not Path(self.init).is_file():
-            raise ValueError(f"--init {self.init}: no such file")
+        if self.init:
+            require_checkpoint(self.init, "--init", self.method)
 
     @property
     def damage_fractions(self) -> tuple[float, ...]:
         try:
-            return tuple(float(d) for d in self.damages.split(",") if d.strip())
-        except ValueError:
+            return tuple(float(d) for d in items(self.damages, "--damages"))
+        except ValueError:  # not numbers, or an empty item
             return ()
 
 
@@ -121,7 +122,7 @@ def main(argv=None) -> None:
         if not demos:
             die(f"--warm-start-bags {args.warm_start_bags}: no usable episode")
     out = create_output(args.out)
-    (out / "config.json").write_text(json.dumps({"args": asdict(args), "agent": config.as_dict(), "ppo": asdict(ppo)}, indent=2))
+    write_atomically(out / "config.json", json.dumps({"args": asdict(args), "agent": config.as_dict(), "ppo": asdict(ppo)}, indent=2))
     writer = SummaryWriter(str(out / "tb"))
     progress = CsvLog(out / "progress.csv", ["iteration", "episodes", "env_steps", "wall_s", "steps_per_s", "mean_R", "mean_R_auc", "policy_loss",
                                              "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance", "validation_R"])  # fmt: skip

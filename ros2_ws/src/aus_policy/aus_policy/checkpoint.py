@@ -24,25 +24,31 @@ The 48-byte prefix is fixed for all versions; everything after it may change wit
 
 A loaded file must match this build: same format version, same meta-path names and type
 sequences (descriptions may differ), same metric version. JSON turns tuples into lists.
+`check_checkpoint` makes every check but the weights' checksum and shapes from the prefix,
+the header and the file size alone, without importing torch: a command checks the
+checkpoints it is given with it before loading anything (torch and the weights take seconds).
 """
 
 from __future__ import annotations
 
 import datetime
+import functools
 import hashlib
 import json
 import os
 import struct
 import sys
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import torch
+from typing import TYPE_CHECKING
 
 from aus_sim.metapaths import METAPATHS
 from aus_sim.metrics import METRIC_VERSION
+from aus_sim.outputs import atomic_write
+
+if TYPE_CHECKING:  # torch is imported where tensors are made: check_checkpoint needs none
+    import torch
 
 CHECKPOINT_FORMAT = "aus-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -51,13 +57,20 @@ _PREFIX = struct.Struct("<8sQ32s")  # magic, header length, header SHA-256
 _ALIGN = 64
 DEFAULT_STATE = "model"  # the name a single state dict is stored under
 
-_DTYPES = {
-    str(d).removeprefix("torch."): d
-    for d in (
-        torch.float16, torch.bfloat16, torch.float32, torch.float64, torch.complex64, torch.complex128,
-        torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64, torch.bool,
-    )
-}
+
+
+@functools.cache
+def _dtypes() -> dict:
+    """{name: torch dtype} of the tensors a checkpoint may hold (torch is imported on first use)."""
+    import torch
+
+    return {
+        str(d).removeprefix("torch."): d
+        for d in (
+            torch.float16, torch.bfloat16, torch.float32, torch.float64, torch.complex64, torch.complex128,
+            torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64, torch.bool,
+        )
+    }  # fmt: skip
 
 
 class CheckpointError(ValueError):
@@ -101,6 +114,8 @@ def save_checkpoint(path, *, kind: str, config: Mapping, state_dict: Mapping, ex
     `state_dict` is one {key: tensor} or several named ones ({"actor": {...}, "mge": {...}}).
     `config` and `extra` must be JSON-serialisable. Returns the path written.
     """
+    import torch
+
     path = Path(path)
     if not isinstance(kind, str) or not kind.strip() or kind != kind.strip():
         raise ValueError(f"kind must be a non-empty name without surrounding spaces, got {kind!r}")
@@ -155,7 +170,31 @@ def load_checkpoint(path, expected_kind: str | None = None) -> Checkpoint:
     """
     header, payload = _read(path)
     fail = lambda reason: CheckpointError(path, reason)
+    _check_header(path, header, expected_kind)
+    weights, kind = header["weights"], header["kind"]
+    state_dicts = {}
+    try:
+        for name, entries in weights["tensors"].items():
+            state_dicts[name] = {key: _tensor_from(payload, entry) for key, entry in entries.items()}
+    except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as error:
+        raise fail(f"malformed weights index in the header ({type(error).__name__}: {error})") from None
+    metapaths = tuple((p["name"], tuple(tuple(s) for s in p["sequences"])) for p in header["metapaths"])
+    return Checkpoint(kind, header["config"], state_dicts, metapaths, header["metric_version"], header)
 
+
+def check_checkpoint(path, expected_kind: str | None = None) -> dict:
+    """The header of the checkpoint at `path` after every check `load_checkpoint` makes
+    that needs no weights (the file, its prefix, header, size, format version, kind,
+    meta-path list, metric version, byte order); CheckpointError as `load_checkpoint`
+    raises it. Reads the header only and imports no torch."""
+    header, _ = _read(path, payload=False)
+    _check_header(path, header, expected_kind)
+    return header
+
+
+def _check_header(path, header: dict, expected_kind: str | None) -> None:
+    """The header's fields against this build (CheckpointError naming `path`)."""
+    fail = lambda reason: CheckpointError(path, reason)
     kind = header.get("kind")
     if not isinstance(kind, str) or not isinstance(header.get("config"), dict):
         raise fail("malformed header: 'kind' must be a string and 'config' an object")
@@ -169,18 +208,9 @@ def load_checkpoint(path, expected_kind: str | None = None) -> Checkpoint:
             f"saved with metric version {header.get('metric_version')!r}, this build has METRIC_VERSION "
             f"{METRIC_VERSION}: its training rewards and scores are not comparable"
         )
-
     weights = header["weights"]
     if weights.get("byteorder") != sys.byteorder:
         raise fail(f"weights are {weights.get('byteorder')}-endian, this machine is {sys.byteorder}-endian")
-    state_dicts = {}
-    try:
-        for name, entries in weights["tensors"].items():
-            state_dicts[name] = {key: _tensor_from(payload, entry) for key, entry in entries.items()}
-    except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as error:
-        raise fail(f"malformed weights index in the header ({type(error).__name__}: {error})") from None
-    metapaths = tuple((p["name"], tuple(tuple(s) for s in p["sequences"])) for p in header["metapaths"])
-    return Checkpoint(kind, header["config"], state_dicts, metapaths, header["metric_version"], header)
 
 
 # ---- layout ----
@@ -188,27 +218,23 @@ def load_checkpoint(path, expected_kind: str | None = None) -> Checkpoint:
 
 def _write_atomically(path: Path, header_bytes: bytes, payload: bytes) -> None:
     prefix = _PREFIX.pack(MAGIC, len(header_bytes), hashlib.sha256(header_bytes).digest())
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(prefix + header_bytes + payload)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make shared checkpoints private
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "wb") as f:  # a temporary file in the same folder, then os.replace
+        f.write(prefix + header_bytes + payload)
 
 
-def _read(path) -> tuple[dict, bytes]:
-    """Header and payload of a file after the structural checks: magic, lengths, both checksums, version."""
+def _read(path, payload: bool = True) -> tuple[dict, bytes | None]:
+    """Header and payload of a file after the structural checks: magic, lengths, both
+    checksums, version. payload=False reads the prefix and the header only (the payload's
+    length from the file size; its checksum is not checked) and returns None for it."""
     fail = lambda reason: CheckpointError(path, reason)
     try:
         with open(path, "rb") as f:
-            data = f.read()
+            size = os.fstat(f.fileno()).st_size
+            data = f.read(_PREFIX.size)
+            if data.startswith(MAGIC) and len(data) == _PREFIX.size:
+                header_length = _PREFIX.unpack_from(data)[1]
+                if _PREFIX.size + header_length <= size:
+                    data += f.read(header_length) + (f.read() if payload else b"")
     except FileNotFoundError:
         raise fail("no such file") from None
     except OSError as error:
@@ -225,8 +251,8 @@ def _read(path) -> tuple[dict, bytes]:
         raise fail(f"truncated: {len(data)} bytes, shorter than the {_PREFIX.size}-byte prefix")
     _, header_length, header_sha = _PREFIX.unpack_from(data)
     header_end = _PREFIX.size + header_length
-    if header_end > len(data):
-        have = len(data) - _PREFIX.size
+    if header_end > size:
+        have = size - _PREFIX.size
         raise fail(f"truncated: the header needs {header_length} bytes, the file has {have} after the prefix")
     header_bytes = data[_PREFIX.size : header_end]
     if hashlib.sha256(header_bytes).digest() != header_sha:
@@ -248,17 +274,22 @@ def _read(path) -> tuple[dict, bytes]:
     valid = isinstance(weights, dict) and isinstance(weights.get("nbytes"), int)
     if not (valid and isinstance(weights.get("tensors"), dict)):
         raise fail("malformed header: no valid 'weights' entry")
-    payload = data[header_end:]
-    if len(payload) < weights["nbytes"]:
-        raise fail(f"truncated: the weights need {weights['nbytes']} bytes, the file has {len(payload)}")
-    if len(payload) > weights["nbytes"]:
-        raise fail(f"corrupt: {len(payload) - weights['nbytes']} unexpected bytes after the weights")
-    if hashlib.sha256(payload).hexdigest() != weights.get("sha256"):
+    payload_size = size - header_end
+    if payload_size < weights["nbytes"]:
+        raise fail(f"truncated: the weights need {weights['nbytes']} bytes, the file has {payload_size}")
+    if payload_size > weights["nbytes"]:
+        raise fail(f"corrupt: {payload_size - weights['nbytes']} unexpected bytes after the weights")
+    if not payload:
+        return header, None
+    weights_bytes = data[header_end:]
+    if len(weights_bytes) != payload_size or hashlib.sha256(weights_bytes).hexdigest() != weights.get("sha256"):
         raise fail("corrupt: weights checksum mismatch (SHA-256 of the payload differs from the header's)")
-    return header, payload
+    return header, weights_bytes
 
 
 def _named_state_dicts(state_dict: Mapping) -> dict[str, dict[str, torch.Tensor]]:
+    import torch
+
     if not isinstance(state_dict, Mapping):
         raise TypeError(f"state_dict must be a mapping, got {type(state_dict).__name__}")
     values = list(state_dict.values())
@@ -270,15 +301,19 @@ def _named_state_dicts(state_dict: Mapping) -> dict[str, dict[str, torch.Tensor]
 
 
 def _tensor_bytes(tensor: torch.Tensor, name: str) -> bytes:
+    import torch
+
     if tensor.layout != torch.strided:
         raise TypeError(f"{name}: only dense tensors can be saved, got {tensor.layout}")
-    if str(tensor.dtype).removeprefix("torch.") not in _DTYPES:
+    if str(tensor.dtype).removeprefix("torch.") not in _dtypes():
         raise TypeError(f"{name}: unsupported dtype {tensor.dtype}")
     return tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
 
 
 def _tensor_from(payload: bytes, entry: dict) -> torch.Tensor:
-    dtype = _DTYPES[entry["dtype"]]
+    import torch
+
+    dtype = _dtypes()[entry["dtype"]]
     shape = [int(s) for s in entry["shape"]]
     offset, nbytes = int(entry["offset"]), int(entry["nbytes"])
     numel = 1

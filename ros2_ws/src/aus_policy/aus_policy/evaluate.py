@@ -17,6 +17,11 @@ parallel processes. Outputs in `--out`:
 
 `--merge` writes the same outputs from earlier runs' results.csv and traces.csv (one
 policy rerun after a change, say) without running an episode.
+
+Nothing is lost by mistake: --out is checked before any episode runs (`aus_sim.outputs`),
+a folder holding a run is refused unless --resume, --overwrite or (an earlier merge's
+outputs) --merge says what to do with it, and every file is written atomically; if --out
+fails anyway after the run, the outputs go to a new temporary folder, named in the error.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import os
 import shlex
 import signal
 import sys
+import tempfile
 import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -44,14 +50,14 @@ from aus_sim import metrics
 from aus_sim.budget import AUTO, HELP as BUDGET_HELP, resolve_budget
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP, SCENARIOS, validate_scenario
 from aus_sim.episode import DEFAULT_HORIZON, Episode, EpisodeSpec
-from aus_sim.swarm import SwarmState
 from aus_sim.seeds import EVAL_SEED_START, TRAIN_SEEDS, eval_seeds
 from aus_sim.topology import DEMO_NODES, Topology, generate
-from aus_sim.topology_io import TopologyError, load
-from aus_sim.cli import EXIT_INTERRUPTED, budget_arg, int_at_least
+from aus_sim.topology_io import TopologyError, load_swarm
+from aus_sim.cli import EXIT_INTERRUPTED, budget_arg, int_at_least, list_items, node_count
+from aus_sim.outputs import atomic_write, output_dir_arg, save_figure, write_atomically
 
 from .policy import choose_actions
-from .registry import POLICY_NAMES, make_policy
+from .registry import POLICY_NAMES, check_policy_name, make_policy
 
 PROG = "aus-eval"
 KEY_COLUMNS = ("policy", "scenario", "damage", "seed")
@@ -203,7 +209,7 @@ def _progress(total: int) -> Iterator:
 def _completed(jobs: Sequence[Job], workers: int) -> Iterator[tuple[int, dict]]:
     """(job index, row) as episodes finish; in-process when workers == 1. On Ctrl-C the
     workers' episodes in progress finish and are yielded, then KeyboardInterrupt is raised."""
-    if workers == 1:
+    if workers == 1 or not jobs:  # no jobs: a --resume of a finished run
         with _one_torch_thread_here():
             yield from enumerate(map(run_episode, jobs))
         return
@@ -272,14 +278,14 @@ def cell_label(scenario: str, damage: float) -> str:
 
 
 def write_results(path: Path, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as f:
+    with atomic_write(path, "w", newline="") as f:
         writer = csv.DictWriter(f, COLUMNS, restval="", extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
 
 
 def write_traces(path: Path, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as f:
+    with atomic_write(path, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow([*KEY_COLUMNS, "t", "f", "f_over_f0"])
         for row in rows:
@@ -563,7 +569,7 @@ def write_summary(path: Path, rows: list[dict], context: list[str], reference: s
         "## Decision time (median wall time of one step's decision, all its actions, ms) and planning time (s)",
         _timing_table(rows),
     ]
-    path.write_text("\n\n".join(sections) + "\n")
+    write_atomically(path, "\n\n".join(sections) + "\n")
     return r_table
 
 
@@ -592,7 +598,7 @@ def plot_curves(path: Path, rows: list[dict]) -> None:
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -638,15 +644,15 @@ def plot_robustness(path: Path, rows: list[dict]) -> bool:
     axes[0][0].set_ylabel("resilience R (mean ± std over seeds)")
     axes[0][-1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
     return True
 
 
 def write_run(out: Path, rows: list[dict], context: list[str], reference: str | None = None) -> tuple[str, list[str]]:
     """Write every output of a run to `out` (results.csv, traces.csv, summary.md, curves.png
-    and, with two or more damage ratios, robustness.png), so any run, also a training
-    script's, can be merged; return summary.md's R table and the names written."""
+    and, with two or more damage ratios, robustness.png; each atomically), so any run, also
+    a training script's, can be merged; return summary.md's R table and the names written."""
     write_results(out / "results.csv", rows)
     write_traces(out / "traces.csv", rows)
     r_table = write_summary(out / "summary.md", rows, context, reference)
@@ -654,6 +660,8 @@ def write_run(out: Path, rows: list[dict], context: list[str], reference: str | 
     written = ["results.csv", "traces.csv", "summary.md", "curves.png"]
     if plot_robustness(out / "robustness.png", rows):
         written.append("robustness.png")
+    else:
+        (out / "robustness.png").unlink(missing_ok=True)  # an earlier run's, which these rows do not give
     return r_table, written
 
 
@@ -682,9 +690,7 @@ _positive_int = int_at_least(1)
 
 
 def _names(text: str) -> list[str]:
-    items = [item.strip() for item in text.split(",") if item.strip()]
-    if not items:
-        raise argparse.ArgumentTypeError("expected a comma-separated list")
+    items = list_items(text)
     if len(set(items)) < len(items):
         raise argparse.ArgumentTypeError(f"repeated entries in {text!r}")
     return items
@@ -729,7 +735,7 @@ def build_parser() -> argparse.ArgumentParser:
     add("--seed-start", type=int, default=EVAL_SEED_START, metavar="K",
         help=f"first seed (default: {EVAL_SEED_START}); evaluation seeds are EVAL_SEED_START+k, disjoint from the "
         f"training seeds {TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1}")
-    add("--nodes", type=_positive_int, default=DEMO_NODES, metavar="N",
+    add("--nodes", type=node_count, default=DEMO_NODES, metavar="N",
         help=f"swarm size for the topology generator (default: {DEMO_NODES}, the paper's demo network; "
         "ignored with --topology)")
     add("--topology", metavar="FILE",
@@ -749,8 +755,11 @@ def build_parser() -> argparse.ArgumentParser:
         "its label (student for student:PATH; default: the best mean R)")
     add("--workers", type=_positive_int, default=os.cpu_count() or 1, metavar="N",
         help=f"parallel worker processes; 1 runs in this process (default: {os.cpu_count() or 1}, the number of CPUs)")
-    add("--out", type=Path, default=Path("runs/eval"), metavar="DIR",
-        help="output directory, created if needed (default: runs/eval)")
+    add("--out", type=output_dir_arg, default="runs/eval", metavar="DIR",
+        help="output directory, created if needed (default: runs/eval); a folder that already holds a run is refused "
+        "unless --resume, --overwrite or (for an earlier --merge's outputs) --merge is given")
+    add("--overwrite", action="store_true",
+        help="replace the run --out holds (its results.csv, traces.csv, summary.md and plots) by this one")
     add("--merge", type=_names, metavar="DIRS",
         help="run nothing: combine the results of earlier runs (comma-separated --out directories) into one set of "
         "outputs in --out; a later run's episode replaces an earlier one with the same policy, cell and seed "
@@ -771,7 +780,9 @@ def policy_options(name: str, args: argparse.Namespace) -> dict:
 
 
 def plan_jobs(args: argparse.Namespace) -> list[Job]:
-    """Validate every argument (raising UsageError) and list the episodes, in row order."""
+    """Validate every argument (raising UsageError) and list the episodes, in row order.
+    The cheap checks come first, loading the learned policies last; --out is created only
+    once everything passed."""
     for scenario, damage in product(args.scenarios, args.damage):
         try:
             validate_scenario(scenario, damage)
@@ -781,37 +792,73 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
         seeds = list(eval_seeds(args.seeds, start=args.seed_start))
     except ValueError as exc:
         raise UsageError(f"--seed-start: {exc}") from None
+    check_out(args)
     topology = None
     if args.topology:
-        try:
-            topology = load(args.topology)
-        except TopologyError as exc:
-            raise UsageError(f"--topology: {exc}") from None
-        except OSError as exc:
-            raise UsageError(f"--topology: cannot read {args.topology}: {exc.strerror or exc}") from None
-        if SwarmState(topology).performance() == 0:
-            raise UsageError(f"--topology: {args.topology} has no operation loop T->S->D->I->T (f_0 = 0): resilience is undefined")
+        topology = load_topology(args.topology)
     else:
         try:
             generate(args.nodes, seeds[0])
         except ValueError as exc:
             raise UsageError(f"--nodes: {exc}") from None
+    labels = policy_labels(args.policies)
+    reference_label(args.reference, labels)
+    for name in args.policies:  # every learned policy's checkpoint path and header, before any weights load
+        try:
+            if ":" in split_label(name)[1]:
+                check_policy_name(split_label(name)[1])
+        except ValueError as exc:
+            raise UsageError(f"policy {name!r}: {exc}") from None
     for name in args.policies:
         try:
             make_policy(split_label(name)[1], seed=0, **policy_options(split_label(name)[1], args))
         except Exception as exc:  # whatever the registry raises for a name or file it cannot use
             raise UsageError(f"policy {name!r}: {exc}") from None
-    try:
-        args.out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"cannot create --out {args.out}: {exc}") from None
-    labels = policy_labels(args.policies)
-    reference_label(args.reference, labels)
+    create_out(args.out)
     budget = run_budget(args, topology)
     return [
         Job(split_label(policy)[1], scenario, damage, seed, args.horizon, args.nodes, topology, policy_options(split_label(policy)[1], args), labels[policy], budget)
         for policy, scenario, damage, seed in product(args.policies, args.scenarios, args.damage, seeds)
     ]
+
+
+def load_topology(path: str) -> Topology:
+    """--topology: the swarm file, checked for a mission (UsageError); its warnings on stderr."""
+    try:
+        topology, warnings = load_swarm(path)
+    except TopologyError as exc:
+        raise UsageError(f"--topology: {exc}") from None
+    except OSError as exc:
+        raise UsageError(f"--topology: cannot read {path}: {exc.strerror or exc}") from None
+    for warning in warnings:
+        print(f"{PROG}: warning: --topology: {warning}", file=sys.stderr)
+    return topology
+
+
+RUN_FILES = ("results.csv", "traces.csv", "summary.md")  # what makes a folder an aus-eval run's
+
+
+def check_out(args: argparse.Namespace) -> None:
+    """--out may hold an earlier run only if told what to do with it: --resume finishes it,
+    --overwrite replaces it; --merge may replace an earlier merge's outputs (they are
+    derived from runs kept elsewhere). UsageError otherwise, before anything runs."""
+    if args.resume and args.overwrite:
+        raise UsageError("--resume keeps the episodes --out holds and --overwrite replaces them: give one of the two")
+    held = [name for name in RUN_FILES if (args.out / name).exists()]
+    if not held or args.resume or args.overwrite:
+        return
+    if args.merge and any(line.startswith("command: ") and line.endswith("(no episodes run)") for line in _context_lines(args.out)):
+        return
+    what = "the outputs of a run" if (args.out / "results.csv").exists() else "aus-eval outputs"
+    hint = "--overwrite replaces them" if args.merge else "--resume finishes an interrupted run, --overwrite replaces it"
+    raise UsageError(f"--out {args.out} already holds {what} ({', '.join(held)}): {hint}; or choose another --out")
+
+
+def create_out(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"cannot create --out {out}: {exc.strerror or exc}") from None
 
 
 def run_budget(args: argparse.Namespace, topology: Topology | None = None) -> int:
@@ -866,14 +913,12 @@ def plan_merge(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tup
     directories = [Path(d) for d in args.merge]
     if args.out.resolve() in {d.resolve() for d in directories}:
         raise UsageError(f"--out {args.out} is one of the --merge runs: writing there would replace its results")
+    check_out(args)
     rows, context = merge_runs(directories)
     if not rows:
         raise UsageError(f"--merge: {', '.join(args.merge)} hold no episodes")
     reference = reference_label(args.reference, {row["policy"]: row["policy"] for row in rows})
-    try:
-        args.out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"cannot create --out {args.out}: {exc}") from None
+    create_out(args.out)
     return rows, context, reference
 
 
@@ -892,6 +937,16 @@ def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict], pl
         + (f", {kept} of them kept from the interrupted run (--resume)" if kept else "")
         + (f"; **incomplete: interrupted (Ctrl-C) with {planned - len(rows)} of {planned} episodes not run** (--resume runs them)" if len(rows) < planned else ""),
     ]
+
+
+def rescue(rows: list[dict], context: list[str], reference: str | None) -> str:
+    """The outputs written to a new temporary folder instead of --out, when --out failed; what became of them."""
+    try:
+        folder = Path(tempfile.mkdtemp(prefix=f"{PROG}-"))
+        write_run(folder, rows, context, reference)
+    except OSError as exc:
+        return f"nor into a temporary folder ({exc.strerror or exc}): the {len(rows)} episodes are lost"
+    return f"the {len(rows)} episodes are in {folder} instead (aus-eval --merge {folder} --out DIR moves them)"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -924,7 +979,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_INTERRUPTED
         context = describe_run(args, argv, rows, planned, len(kept))
     out = args.out
-    r_table, written = write_run(out, rows, context, reference)
+    try:
+        r_table, written = write_run(out, rows, context, reference)
+    except OSError as exc:  # checked before the run, so something changed meanwhile (a full disk, a removed folder)
+        print(f"{PROG}: error: cannot write {exc.filename or out}: {exc.strerror or exc}; {rescue(rows, context, reference)}", file=sys.stderr)
+        return 1
     print(f"wrote {out}/{written[0]} ({len(rows)} episodes), {', '.join(written[1:])}")
     print(r_table)
     failed = [row for row in rows if row["error"]]

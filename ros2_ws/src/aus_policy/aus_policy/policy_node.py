@@ -41,13 +41,14 @@ from rclpy.task import Future
 from aus_msgs_py import codecs, topics
 from aus_msgs_py.messages import ActionList, GraphSnapshot
 from aus_sim.episode import DEFAULT_HORIZON, EpisodeSpec
+from aus_sim.sim_node import ConfigError, refuse_unknown_parameters
 from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
 from aus_sim.snapshot import state_of
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import Topology
 
 from .policy import choose_actions
-from .registry import POLICY_NAMES, is_learned, make_policy
+from .registry import POLICY_NAMES, check_policy_name, is_learned, make_policy
 
 PROG = "aus-policy"
 OFFLINE_POLICIES = {"ga": "GA plans the whole episode offline from the attack plan, which a live node does not know; "
@@ -76,12 +77,17 @@ class PolicyError(ValueError):
     """A policy that cannot run live (unknown name, offline planner, bad option)."""
 
 
-def check_live_policy(name: str, seed: int = 0) -> None:
+def check_live_policy(name: str, seed: int = 0, load: bool = True) -> None:
+    """PolicyError unless `name` is a policy that can run live. The name, and a learned
+    policy's checkpoint path and header, are checked first (`check_policy_name`: no weights
+    read); then, if `load`, the policy is built (a checkpoint's weights loaded)."""
     key = name.strip().lower()
     if key in OFFLINE_POLICIES:  # learned "kind:PATH" policies are all online
         raise PolicyError(f"policy {key!r} is not supported live: {OFFLINE_POLICIES[key]}")
     try:
-        make_policy(name, seed=seed)
+        check_policy_name(name)
+        if load:
+            make_policy(name, seed=seed)
     except ValueError as exc:
         raise PolicyError(str(exc)) from None
 
@@ -126,11 +132,14 @@ class PolicyNode(Node):
                 raise PolicyError(f"seed must be a non-negative integer, got {seed!r}")
         if not isinstance(policy, str):
             raise PolicyError(f"policy must be a name, got {policy!r}")
-        check_live_policy(policy, seed or 0)
+        check_live_policy(policy, seed or 0, load=False)
         self.policy_key = policy.strip()  # case kept: a learned policy's name holds a path
         self.seed = seed
         self.spec_for = spec_for
-        self.policy = make_policy(policy, seed=seed or 0)
+        try:
+            self.policy = make_policy(policy, seed=seed or 0)
+        except ValueError as exc:  # what only loading shows (a checkpoint that is not an agent of this build)
+            raise PolicyError(str(exc)) from None
         self.name = self.policy.name
         publish_distribution = self.declare_parameter("publish_distribution", publish_distribution, descriptor).value
         if publish_distribution and not getattr(self.policy, "has_distribution", False):
@@ -288,16 +297,25 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     own, full = split_argv(PROG, sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)
+    try:  # before ROS starts: the name and a checkpoint's header (a -p policy:=... is checked by the node)
+        check_live_policy(args.policy, load=False)
+        limit_torch_threads(args.policy, args.torch_threads)
+    except PolicyError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
     stop = init_ros(PROG, full)
     if stop is None:
         return 2
     node = None
     try:
         try:
-            limit_torch_threads(args.policy, args.torch_threads)
             node = PolicyNode(args.policy, args.seed, publish_distribution=args.publish_distribution)
-        except PolicyError as exc:
+            refuse_unknown_parameters(node)
+        except (PolicyError, ConfigError) as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)
+            if node is not None:  # refused before serving: no statistics to print
+                node.destroy_node()
+                node = None
             return 2
         executor = make_executor(args.executor)
         executor.add_node(node)

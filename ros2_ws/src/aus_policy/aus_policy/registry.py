@@ -9,6 +9,7 @@ from __future__ import annotations
 import inspect
 
 from .baselines import Greedy, KillChainOptimisation, MaxDegreeNode, RandomReconnection, SelfResistance
+from .checkpoint import check_checkpoint
 from .ga import GeneticPlanner
 from .policy import Policy
 from .rollout import RolloutPlanner
@@ -29,6 +30,31 @@ LEARNED_KINDS = ("student", "teacher", "cgppo", "egcn", "wo-mge", "wo-mpa", "kd-
 
 def is_learned(name: str) -> bool:
     return name.partition(":")[0].strip().lower() in LEARNED_KINDS and ":" in name
+
+
+def check_policy_name(name: str) -> None:
+    """What can be checked of a policy name without building it: a known name, or a learned
+    kind with a checkpoint whose file and header are valid (`checkpoint.check_checkpoint`:
+    no weights read, no torch imported). ValueError (CheckpointError) saying what is wrong;
+    `make_policy` still refuses what only loading the weights shows."""
+    text = name.strip()
+    if ":" in text:
+        kind, path = _learned_name(text)
+        check_checkpoint(path, None if kind == "learned" else kind)
+        return
+    if text.lower() not in _FACTORIES:
+        make_policy(text)  # raises the ValueError listing the valid names
+
+
+def _learned_name(text: str) -> tuple[str, str]:
+    """(kind, path) of "kind:PATH"; ValueError for an unknown kind or no path."""
+    kind, _, path = text.partition(":")
+    kind = kind.strip().lower()
+    if kind not in LEARNED_KINDS:
+        raise ValueError(f"unknown learned policy kind {kind!r} in {text!r}: valid kinds are {', '.join(LEARNED_KINDS)}")
+    if not path:
+        raise ValueError(f"{text!r}: give a checkpoint path after '{kind}:'")
+    return kind, path
 
 
 def make_policy(name: str, seed: int = 0, **options) -> Policy:
@@ -57,18 +83,15 @@ def _learned(text: str, seed: int, **options) -> Policy:
     Options: sample=True samples actions instead of taking the most likely one; shortlist=K
     decodes a shortlist head with K nodes instead of its checkpoint's; reencode=True
     re-encodes the state before each later choice of an action list (`LearnedPolicy`)."""
-    from .agent import load_agent  # torch is imported only when a learned policy is asked for
-    from .learned_policy import LearnedPolicy
-
     unknown = sorted(set(options) - {"sample", "shortlist", "reencode"})
     if unknown:
         raise ValueError(f"learned policy {text!r} does not take these options {unknown}: only 'sample', 'shortlist' and 'reencode'")
-    kind, _, path = text.partition(":")
-    kind = kind.strip().lower()
-    if kind not in LEARNED_KINDS:
-        raise ValueError(f"unknown learned policy kind {kind!r} in {text!r}: valid kinds are {', '.join(LEARNED_KINDS)}")
-    if not path:
-        raise ValueError(f"{text!r}: give a checkpoint path after '{kind}:'")
+    kind, path = _learned_name(text)
+    check_checkpoint(path, None if kind == "learned" else kind)  # the path and header first: seconds before the weights would say
+
+    from .agent import load_agent  # torch is imported only when a learned policy is asked for
+    from .learned_policy import LearnedPolicy
+
     agent, checkpoint = load_agent(path, None if kind == "learned" else kind)
     return LearnedPolicy(
         agent, name=checkpoint.kind, sample=bool(options.get("sample", False)), seed=seed, shortlist=options.get("shortlist"),

@@ -28,7 +28,8 @@ from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP
 from aus_sim.cli import EXIT_INTERRUPTED
 from aus_sim.episode import Episode
 from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
-from aus_sim.sim_node import ConfigError, SimulatorNode, StepEvent, add_sim_arguments, emit_summary, settings_of
+from aus_sim.outputs import OutputError, check_output_dir, check_output_file, output_dir_arg, save_figure
+from aus_sim.sim_node import ConfigError, SimulatorNode, StepEvent, add_sim_arguments, emit_summary, refuse_unknown_parameters, settings_of
 
 from .policy_node import LIVE_POLICIES, PolicyError, PolicyNode, add_torch_threads_argument, check_live_policy, limit_torch_threads
 
@@ -49,9 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     group = parser.add_argument_group("policy and outputs")
     group.add_argument("--policy", default="greedy", metavar="NAME",
                        help=f"recovery policy: {', '.join(LIVE_POLICIES)}, or a checkpoint as student:PATH, teacher:PATH, cgppo:PATH, ... (default: greedy)")
-    group.add_argument("--record", type=Path, metavar="DIR",
-                       help="record every /aus topic to an MCAP bag in DIR (aus_msgs_py.recorder)")
-    group.add_argument("--out", type=Path, metavar="DIR",
+    group.add_argument("--record", type=output_dir_arg, metavar="DIR",
+                       help="record every /aus topic to an MCAP bag in DIR (aus_msgs_py.recorder), one bag folder per episode")
+    group.add_argument("--out", type=output_dir_arg, metavar="DIR",
                        help=f"where the PNG of f_t / f_0 goes (default: the --record DIR, else {DEFAULT_OUT})")
     shown = group.add_mutually_exclusive_group()
     shown.add_argument("--progress", dest="progress", action="store_true", default=True,
@@ -139,7 +140,7 @@ def plot_performance(path: Path, results: list[tuple[EpisodeSummary, list[int]]]
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -151,11 +152,28 @@ def _bag_paths(recorder, record_dir: Path) -> str:
     return bags[0] if len(bags) == 1 else f"{record_dir} ({len(bags)} bags: {Path(bags[0]).name} .. {Path(bags[-1]).name})"
 
 
+def _remove_if_empty(folder: Path) -> None:
+    try:
+        folder.rmdir()
+    except OSError:
+        pass  # not empty, or gone: leave it
+
+
 def main(argv: list[str] | None = None) -> int:
     own, full = split_argv(PROG, sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)
+    # Every output path (--out and --record: their argparse types) and the policy's name (a checkpoint's
+    # header) before ROS starts; the weights load in the node. A -p latency_log:=... is the simulator node's to check.
+    checks = [("--out (default)", check_output_dir, DEFAULT_OUT)] if args.out is None and args.record is None else []
+    checks += [("--latency-log", check_output_file, args.latency_log)] if args.latency_log else []
+    for option, check, path in checks:
+        try:
+            check(path)
+        except OutputError as exc:
+            print(f"{PROG}: error: {option}: {exc}", file=sys.stderr)
+            return 2
     try:
-        check_live_policy(args.policy)
+        check_live_policy(args.policy, load=False)
         limit_torch_threads(args.policy, args.torch_threads)
     except PolicyError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
@@ -163,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = init_ros(PROG, full)
     if stop is None:
         return 2
+    record_existed = args.record is not None and args.record.exists()
     progress = Progress(args.progress)
     results: list[tuple[EpisodeSummary, list[int]]] = []
     nodes, recorder, completed = [], None, False
@@ -188,19 +207,21 @@ def main(argv: list[str] | None = None) -> int:
             rclpy.logging.set_logger_level(name, LoggingSeverity.WARN)
     try:
         try:
-            sim = SimulatorNode(settings_of(args), node_name=SIM_NODE, ready=ready, on_step=progress.step, on_episode=on_episode)
-        except ConfigError as exc:
-            print(f"{PROG}: error: {exc}", file=sys.stderr)
-            return 2
-        nodes.append(sim)
-        policy = PolicyNode(args.policy, seed=None, spec_for=sim.spec_for, node_name=POLICY_NODE)
-        nodes.append(policy)
-        if args.record is not None:
-            from aus_msgs_py.recorder import RecorderNode  # only when asked: it needs the bag writer
+            nodes.append(sim := SimulatorNode(settings_of(args), node_name=SIM_NODE, ready=ready, on_step=progress.step, on_episode=on_episode))
+            nodes.append(policy := PolicyNode(args.policy, seed=None, spec_for=sim.spec_for, node_name=POLICY_NODE))
+            if args.record is not None:
+                from aus_msgs_py.recorder import RecorderNode  # only when asked: it needs the bag writer
 
-            args.record.mkdir(parents=True, exist_ok=True)
-            recorder = RecorderNode(args.record, node_name=RECORDER_NODE)
-            nodes.append(recorder)
+                args.record.mkdir(parents=True, exist_ok=True)
+                nodes.append(recorder := RecorderNode(args.record, node_name=RECORDER_NODE))
+            refuse_unknown_parameters(*nodes)  # the parameters of every node of the process are known by now
+        except (ConfigError, PolicyError) as exc:
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            if recorder is not None and not record_existed:
+                recorder.close()
+                recorder = None
+                _remove_if_empty(args.record)  # a refused run leaves no folder behind
+            return 2
 
         executor = make_executor(args.executor)
         for node in nodes:
@@ -222,7 +243,11 @@ def main(argv: list[str] | None = None) -> int:
     if results:
         out = args.out or args.record or DEFAULT_OUT
         plot = out / PLOT_NAME
-        plot_performance(plot, results, args.policy)
+        try:
+            plot_performance(plot, results, args.policy)
+        except OSError as exc:  # checked before the run: something changed meanwhile
+            print(f"{PROG}: error: cannot write {exc.filename or plot}: {exc.strerror or exc}", file=sys.stderr)
+            plot = None
         mean_r = float(np.mean([s.R for s, _ in results]))
         mean_auc = float(np.mean([s.R_auc for s, _ in results]))
         first = results[0][0]
@@ -233,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * first.damage:g} % damage, {which})", file=sys.stderr)  # fmt: skip
         if recorder is not None:
             print(f"{PROG}: bag  {_bag_paths(recorder, args.record)}", file=sys.stderr)
-        print(f"{PROG}: plot {plot}", file=sys.stderr)
+        if plot is not None:
+            print(f"{PROG}: plot {plot}", file=sys.stderr)
     if not completed:
         return EXIT_INTERRUPTED
     return sim.exit_code

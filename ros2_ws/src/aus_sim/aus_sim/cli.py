@@ -51,7 +51,19 @@ def budget_arg(text: str) -> int | str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-_node_count = int_at_least(MIN_NODES, " (one active and one standby node per type)")
+def list_items(text: str) -> list[str]:
+    """An argparse helper: the items of a comma-separated list, stripped. An empty list or an
+    empty item ("0.5,,0.7", "greedy,") is an error, not silently dropped."""
+    items = [item.strip() for item in text.split(",")]
+    if not any(items):
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}")
+    if "" in items:
+        raise argparse.ArgumentTypeError(f"empty item in {text!r} (two commas in a row, or one at an end)")
+    return items
+
+
+node_count = int_at_least(MIN_NODES, " (one active and one standby node per type)")  # an argparse type: a generated swarm's size
+_node_count = node_count
 _non_negative = int_at_least(0)
 
 
@@ -75,7 +87,9 @@ def _topology_parser() -> argparse.ArgumentParser:
             "  aus-topology --nodes 1000 --seed 3 --json\n"
             "  aus-topology --file swarm.graphml --save swarm.json\n\n"
             "File formats (.json, .graphml) are described in aus_sim.topology_io.\n"
-            "An invalid file prints 'error: ...' to stderr and exits with status 2."
+            "An invalid file prints 'error: ...' to stderr and exits with status 2, and so\n"
+            "does a swarm no episode can run on: a type with no active node, or no\n"
+            "operation loop (f_0 = 0). Active targets on no loop are warned about."
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -114,6 +128,7 @@ def topology_main(argv: list[str] | None = None) -> int:
             topology = generate(args.nodes or DEMO_NODES, seed=args.seed or 0)
         else:
             topology = demo()
+        warnings = topology_io.check_mission(topology, args.file or "topology")
         if args.save:
             topology_io.save(topology, args.save)
     except topology_io.TopologyError as exc:
@@ -125,5 +140,9 @@ def topology_main(argv: list[str] | None = None) -> int:
     summary = topology_summary(topology)
     if args.save:
         summary["saved"] = args.save
+    if warnings:
+        summary["warnings"] = warnings
+    for warning in warnings:
+        print(f"aus-topology: warning: {warning}", file=sys.stderr)
     print(json.dumps(summary) if args.json else _table(summary))
     return 0

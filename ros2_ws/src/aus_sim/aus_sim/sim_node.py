@@ -32,7 +32,10 @@ Logs go to stderr, JSON lines to stdout.
 
 Settings are command-line options and read-only ROS parameters of the same names
 (underscores): an option sets the parameter's default, ``--ros-args -p name:=value``
-overrides it. Everything is validated before the first episode (exit status 2).
+overrides it. Everything is validated before the first episode (exit status 2), also
+an unknown parameter (`refuse_unknown_parameters`), a swarm file no episode can run on
+(`topology_io.check_mission`: no operation loop, a type without active nodes) and a
+latency_log that cannot be written (`aus_sim.outputs`).
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ from . import topology_io
 from .attacks import SCENARIOS, validate_scenario
 from .budget import HELP as BUDGET_HELP, parse_budget, resolve_budget
 from .cli import EXIT_INTERRUPTED, MIN_NODES, budget_arg
+from .outputs import OutputError, check_output_file
 from .episode import DEFAULT_HORIZON, Episode, EpisodeSpec, StepReport
 from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
 from .seeds import EVAL_SEED_START
@@ -114,6 +118,7 @@ class SimConfig:
     wait_policy: float
     latency_log: str
     topology_file: Topology | None = None  # loaded from `topology`
+    warnings: tuple[str, ...] = ()  # what is legal but likely a mistake (topology_io.check_mission), logged at start
 
     @classmethod
     def from_values(cls, values: dict) -> "SimConfig":
@@ -135,15 +140,20 @@ class SimConfig:
                 raise ConfigError(f"{name} must be positive, got {v[name]}")
         if v["wait_policy"] < 0:
             raise ConfigError(f"wait_policy must be 0 (do not wait) or positive, got {v['wait_policy']}")
-        loaded = None
+        if v["latency_log"]:
+            try:
+                check_output_file(v["latency_log"])
+            except OutputError as exc:
+                raise ConfigError(f"latency_log: {exc}") from None
+        loaded, warnings = None, ()
         if v["topology"]:
             try:
-                loaded = topology_io.load(v["topology"])
+                loaded, warnings = topology_io.load_swarm(v["topology"])
             except topology_io.TopologyError as exc:
                 raise ConfigError(f"topology: {exc}") from None
             except OSError as exc:
                 raise ConfigError(f"topology: cannot read {v['topology']}: {exc.strerror or exc}") from None
-        return cls(**v, topology_file=loaded)
+        return cls(**v, topology_file=loaded, warnings=tuple(warnings))
 
     def spec(self, k: int) -> EpisodeSpec:
         """Episode k: seed + k, and the topology file or generate(nodes, seed + k) (as aus-eval)."""
@@ -205,6 +215,25 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
                            help=f"{text} (default: {shown})", **extra)  # fmt: skip
 
 
+def unknown_parameters(*nodes: Node) -> list[str]:
+    """The ROS parameters given to these nodes (`--ros-args -p name:=value`, a params file)
+    that none of them declares: misspelt or meant for another command, so an error rather
+    than silently ignored. A process's nodes share global overrides (`-p name:=value`), so a
+    name is unknown only if no node of the process takes it."""
+    given = dict.fromkeys(name for node in nodes for name in node._parameter_overrides)  # rclpy keeps them there, declared or not
+    return [name for name in given if not any(node.has_parameter(name) for node in nodes)]
+
+
+def refuse_unknown_parameters(*nodes: Node) -> None:
+    """ConfigError naming the unknown ROS parameters (`unknown_parameters`) and the known ones."""
+    unknown = unknown_parameters(*nodes)
+    if unknown:
+        declared = {name for node in nodes for name in node.list_parameters([], 0).names}
+        known = sorted(declared - {"use_sim_time", "start_type_description_service"})  # rclpy's own
+        names = ", ".join(map(repr, unknown))
+        raise ConfigError(f"unknown ROS parameter{'s' * (len(unknown) > 1)} {names} (this command's are: {', '.join(known)})")
+
+
 def settings_of(args: argparse.Namespace) -> dict:
     return {name: getattr(args, name) for name in SETTINGS}
 
@@ -251,6 +280,8 @@ class SimulatorNode(Node):
             descriptor = ParameterDescriptor(description=text, read_only=True, dynamic_typing=True)
             values[name] = self.declare_parameter(name, settings[name], descriptor).value
         self.config = SimConfig.from_values(values)  # ConfigError: the caller exits with 2
+        for warning in self.config.warnings:
+            self.get_logger().warning(f"topology: {warning}")
         self._ready, self._on_step, self._on_episode = ready, on_step, on_episode
 
         self.pubs = {
@@ -411,6 +442,7 @@ class SimulatorNode(Node):
     def _append_latencies(self, path: str) -> None:
         """One CSV row per accepted action of this episode: episode, latency_ms, decision_ms."""
         new = not Path(path).exists()
+        Path(path).parent.mkdir(parents=True, exist_ok=True)  # checked before the first episode (SimConfig)
         with open(path, "a") as out:
             if new:
                 out.write("episode,policy,nodes,latency_ms,decision_ms\n")
@@ -512,6 +544,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         try:
             node = SimulatorNode(settings_of(args), on_episode=lambda summary, _: emit_summary(summary))
+            refuse_unknown_parameters(node)
         except ConfigError as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)
             return 2

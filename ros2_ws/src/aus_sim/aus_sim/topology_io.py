@@ -31,6 +31,11 @@ non-negative integers, standby nodes with edges (a spare has none, SPEC 2.1) and
 with more links on a slot than its capacity. Each refusal is a `TopologyError` whose
 message starts with the file path and names the item: `nodes[12] (id "S12")` or
 `edges[3] ("T0" -> "S0")` in JSON, `node "S12" (line 40)` in GraphML.
+
+A valid file need not be a swarm episodes can run on: `check_mission` (and `load_swarm`,
+which every command loading a swarm uses) also refuses a type with no active node and a
+swarm with no operation loop (f_0 = 0), and warns about active targets on no loop.
+Files are written atomically (a temporary file, then renamed over the target).
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ import networkx as nx
 import numpy as np
 
 from .model import EDGE_TYPE_NAMES, IN, N_EDGE_TYPES, N_SLOTS, OUT, NodeState, NodeType, edge_type_of, slot
+from .outputs import atomic_write, write_atomically
 from .topology import Topology, capacities_from_degrees, slot_degrees
 
 FORMAT = "aus-topology"
@@ -253,7 +259,7 @@ def save_json(topology: Topology, path) -> None:
     parts = [f'"format": {json.dumps(FORMAT)}', f'"version": {VERSION}', f'"meta": {json.dumps(topology.meta)}']
     for key, items in (("nodes", nodes), ("edges", edges)):
         parts.append(f'"{key}": [\n' + ",\n".join("  " + json.dumps(item) for item in items) + "\n ]")
-    Path(path).write_text("{" + ",\n ".join(parts) + "\n}\n", encoding="utf-8")
+    write_atomically(path, "{" + ",\n ".join(parts) + "\n}\n")
 
 
 def load_json(path) -> Topology:
@@ -299,7 +305,8 @@ def save_graphml(topology: Topology, path) -> None:
     """Write GraphML (via networkx), meta as a JSON string graph attribute."""
     graph = to_networkx(topology)
     graph.graph["meta"] = json.dumps(topology.meta)  # GraphML attributes are scalars
-    nx.write_graphml(graph, str(path))
+    with atomic_write(path, "wb") as file:
+        nx.write_graphml(graph, file)
 
 
 def load_graphml(path) -> Topology:
@@ -408,6 +415,43 @@ class _GraphMLReader:
 
 def _is_int(text: str) -> bool:
     return text.lstrip("+-").isdigit()
+
+
+# ----- the mission: a swarm whose resilience is defined -------------------------------
+TARGETS_NAMED = 5  # unreachable targets named in a warning (all are counted)
+
+
+def check_mission(topology: Topology, source: str = "topology") -> list[str]:
+    """What a command that runs episodes needs beyond a valid file (SPEC 2.3): at least one
+    active node of every type and at least one operation loop T->S->D->I->T (f_0 > 0; R
+    divides by f_0). TopologyError, naming `source`, if not. Returns warnings for what is
+    legal but likely a mistake: active targets on no loop (they never count toward f)."""
+    from .swarm import SwarmState  # the loop counts; swarm imports nothing of this module
+
+    for node_type in NodeType:
+        of_type = topology.node_type == node_type
+        if not of_type.any():
+            raise TopologyError(f"{source}: no {node_type.name} node: every operation loop T->S->D->I->T needs one of each type (f_0 = 0)")
+        if not (of_type & (topology.node_state == NodeState.ACTIVE)).any():
+            raise TopologyError(f"{source}: no active {node_type.name} node (only standby or failed ones): "
+                                "no operation loop T->S->D->I->T can close (f_0 = 0)")  # fmt: skip
+    state = SwarmState(topology)
+    if state.performance() == 0:
+        raise TopologyError(f"{source}: no operation loop T->S->D->I->T (f_0 = 0): resilience is undefined")
+    targets = state.members[NodeType.T]
+    stranded = targets[(state.loops() == 0) & (topology.node_state[targets] == NodeState.ACTIVE)]
+    if not len(stranded):
+        return []
+    names = ", ".join(topology.names[t] for t in stranded[:TARGETS_NAMED]) + (", ..." if len(stranded) > TARGETS_NAMED else "")
+    count = f"{len(stranded)} active targets are" if len(stranded) > 1 else "1 active target is"
+    return [f"{source}: {count} on no operation loop ({names}): no recovery can make them count toward f"]
+
+
+def load_swarm(path) -> tuple[Topology, list[str]]:
+    """A swarm file for running episodes: `load`, then `check_mission` (TopologyError for
+    either); (the topology, its warnings)."""
+    topology = load(path)
+    return topology, check_mission(topology, str(path))
 
 
 # ----- by file extension -----------------------------------------------------------
