@@ -218,13 +218,13 @@ def bad_swarm(request, tmp_path):
     return path, f"{path}: {message}"
 
 
-def stranded_target_swarm(tmp_path: Path) -> Path:
-    """A swarm with one loop and an active target on none: legal, warned about."""
+def stranded_target_swarm(tmp_path: Path, stranded: int = 1) -> Path:
+    """A swarm with one loop and `stranded` active targets on none: legal, warned about."""
     topology = loop_topology()
     nodes = [(name, "SDIT"[t], ("active", "standby", "failed")[s]) for name, t, s in zip(topology.names, topology.node_type, topology.node_state)]
     edges = [(topology.names[s], topology.names[d]) for s, d in zip(topology.src, topology.dst)]
-    path = tmp_path / "stranded.json"
-    save(hand_topology([*nodes, ("T1", "T", "active")], edges), path)
+    path = tmp_path / f"stranded-{stranded}.json"
+    save(hand_topology([*nodes, *((f"T{k}", "T", "active") for k in range(1, stranded + 1))], edges), path)
     return path
 
 
@@ -236,7 +236,9 @@ def test_check_mission_refuses_swarms_without_a_mission_and_warns_of_stranded_ta
         check_mission(load(path), str(path))
     assert str(info.value) == message
     stranded = stranded_target_swarm(tmp_path)
-    assert check_mission(load(stranded), "x.json") == ["x.json: 1 active target is on no operation loop (T1): no recovery can make them count toward f"]
+    assert check_mission(load(stranded), "x.json") == ["x.json: 1 active target is on no operation loop (T1): no recovery can make it count toward f"]
+    many = load(stranded_target_swarm(tmp_path, 7))
+    assert check_mission(many, "y.json") == ["y.json: 7 active targets are on no operation loop (T1, T2, T3, T4, T5, ...): no recovery can make them count toward f"]
 
 
 def test_aus_topology_refuses_a_swarm_without_a_mission_and_saves_nothing(bad_swarm, tmp_path, capsys):
@@ -251,8 +253,8 @@ def test_aus_topology_warns_of_a_target_on_no_loop(tmp_path, capsys):
     path = stranded_target_swarm(tmp_path)
     assert topology_main(["--file", str(path), "--json"]) == 0
     out, err = capsys.readouterr()
-    assert json.loads(out)["warnings"] == [f"{path}: 1 active target is on no operation loop (T1): no recovery can make them count toward f"]
-    assert err == f"aus-topology: warning: {path}: 1 active target is on no operation loop (T1): no recovery can make them count toward f\n"
+    assert json.loads(out)["warnings"] == [f"{path}: 1 active target is on no operation loop (T1): no recovery can make it count toward f"]
+    assert err == f"aus-topology: warning: {path}: 1 active target is on no operation loop (T1): no recovery can make it count toward f\n"
 
 
 def test_aus_eval_refuses_a_swarm_without_a_mission_and_warns_of_stranded_targets(bad_swarm, tmp_path, capsys, monkeypatch):
@@ -268,11 +270,14 @@ def test_aus_eval_refuses_a_swarm_without_a_mission_and_warns_of_stranded_target
     assert "aus-eval: warning: --topology: " in capsys.readouterr().err
 
 
-def test_the_simulator_s_settings_refuse_a_swarm_without_a_mission(bad_swarm):
+def test_the_simulator_s_settings_refuse_a_swarm_without_a_mission_and_keep_the_warnings(bad_swarm, tmp_path):
     path, message = bad_swarm
     with pytest.raises(ConfigError) as info:
         SimConfig.from_values({"topology": str(path)})
     assert str(info.value) == f"topology: {message}"
+    stranded = stranded_target_swarm(tmp_path)
+    assert SimConfig.from_values({"topology": str(stranded)}).warnings == (
+        f"{stranded}: 1 active target is on no operation loop (T1): no recovery can make it count toward f",)  # logged by the node
 
 
 def test_the_simulator_s_settings_check_the_latency_log(tmp_path, read_only_dir):

@@ -63,6 +63,16 @@ def test_bad_arguments_stop_before_any_timing(script, tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("script", [bench_policies, bench_breakdown])
+def test_an_unusable_out_stops_before_any_timing(script, tmp_path, capsys):
+    (tmp_path / "file").write_text("keep\n")
+    for out, message in (("", "argument --out: empty path"), (str(tmp_path / "file"), f"argument --out: {tmp_path / 'file'} is a file, not a folder")):
+        with pytest.raises(SystemExit) as exit_info:
+            script.main(["--sizes", "30", "--out", out])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+    assert (tmp_path / "file").read_text() == "keep\n" and [p.name for p in tmp_path.iterdir()] == ["file"]
+
+
 def test_budget_benchmark_compares_greedy_b_with_the_naive_loop_on_the_same_decisions(tmp_path):
     import bench_budget
 

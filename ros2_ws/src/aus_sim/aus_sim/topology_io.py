@@ -443,8 +443,8 @@ def check_mission(topology: Topology, source: str = "topology") -> list[str]:
     if not len(stranded):
         return []
     names = ", ".join(topology.names[t] for t in stranded[:TARGETS_NAMED]) + (", ..." if len(stranded) > TARGETS_NAMED else "")
-    count = f"{len(stranded)} active targets are" if len(stranded) > 1 else "1 active target is"
-    return [f"{source}: {count} on no operation loop ({names}): no recovery can make them count toward f"]
+    count, them = (f"{len(stranded)} active targets are", "them") if len(stranded) > 1 else ("1 active target is", "it")
+    return [f"{source}: {count} on no operation loop ({names}): no recovery can make {them} count toward f"]
 
 
 def load_swarm(path) -> tuple[Topology, list[str]]:
