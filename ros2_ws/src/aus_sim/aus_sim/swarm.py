@@ -492,7 +492,6 @@ class SwarmState:
     def _previews_chunk(self, pv: np.ndarray, pu: np.ndarray, loop_changes: list | None = None) -> "Previews":
         """Previews of pairs; `loop_changes` (a list) receives (target positions, change in L)
         of every type's pairs (what `_loop_change` needs)."""
-        n = self.n_nodes
         v, p, side, e, peer_ok = self._orphan_links()
         # One entry per (pair, orphaned link of the pair's v), grouped by pair in link order.
         lo, hi = np.searchsorted(v, pv, "left"), np.searchsorted(v, pv, "right")
