@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 import signal
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -32,6 +33,7 @@ from rclpy.duration import Duration
 from rclpy.serialization import serialize_message
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
+from ruamel.yaml import YAML
 
 from aus_msgs_py import bag, codecs
 from aus_msgs_py.bag import BagWarning, BagWriter, read_episodes, read_messages, write_episode
@@ -87,6 +89,10 @@ def snapshot_dir(bag_dir: Path, into: Path) -> Path:
     return Path(shutil.copytree(bag_dir, into))
 
 
+def yaml_of(path: Path):
+    return YAML(typ="safe").load(path.read_text())
+
+
 class Clock:
     def __init__(self):
         self.now = 100.0
@@ -102,7 +108,7 @@ def test_an_open_bag_is_a_valid_bag_from_the_start(tmp_path):
         got = readers(snapshot_dir(writer.path, tmp_path / "at_open"))
         assert got["anyreader"] == got["mcap"] == 0 and list(got["episodes"]) == []
         assert got["episodes"].unclosed == [tmp_path / "at_open" / "episode_0000.mcap"] and not got["episodes"].warnings
-        meta = json.loads((writer.path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        meta = yaml_of(writer.path / "metadata.yaml")["rosbag2_bagfile_information"]
         assert meta["relative_file_paths"] == ["episode_0000.mcap"] and len(meta["topics_with_message_count"]) == len(TOPICS)
     finally:
         writer.close()
@@ -124,14 +130,19 @@ def test_messages_reach_the_file_at_the_flush_not_before(tmp_path):
         assert got["anyreader"] == got["mcap"] == 20
         [record] = got["episodes"]
         assert record.unclosed and not record.damaged and not record.complete and record.graphs == [m for m in first if isinstance(m, GraphSnapshot)]
-        meta = json.loads((tmp_path / "flushed" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-        assert meta["message_count"] == 20
-        for m in rest:  # written later than FLUSH_S after the first unflushed one: write flushes by itself
+        count = lambda: yaml_of(writer.path / "metadata.yaml")["rosbag2_bagfile_information"]["message_count"]  # noqa: E731
+        assert count() == 0  # its counts are updated every METADATA_S only (or when asked)
+        for m in rest[:-1]:  # written later than FLUSH_S after the first unflushed one: write flushes by itself
             writer.write(*cdr(m), m.stamp_ns)
             clock.now += bag.FLUSH_S / 4
         assert writer.flushes > 1
+        clock.now += bag.METADATA_S
+        writer.write(*cdr(rest[-1]), rest[-1].stamp_ns)
+        writer.flush()
+        assert count() == writer.count == len(stream) - 1  # METADATA_S passed: all written so far
         writer.write(*cdr(stream[-1]), stream[-2].stamp_ns)
-        writer.flush()  # asked (the recorder does at a summary)
+        writer.flush(metadata=True)  # asked (the recorder does at a summary)
+        assert count() == len(stream)
         [record] = readers(snapshot_dir(writer.path, tmp_path / "ended"))["episodes"]
         assert record.complete and record.unclosed and record.messages() == stream
     finally:
@@ -141,20 +152,49 @@ def test_messages_reach_the_file_at_the_flush_not_before(tmp_path):
     assert record.complete and not record.unclosed and got["anyreader"] == got["mcap"] == len(stream)
     with open(writer.mcap_path, "rb") as file:
         assert make_reader(file).get_summary().statistics.message_count == len(stream)  # closed: a summary section
-    assert (writer.path / "metadata.yaml").read_text().startswith("rosbag2_bagfile_information:\n")  # rosbag2's YAML again
+    meta = yaml_of(writer.path / "metadata.yaml")["rosbag2_bagfile_information"]
+    assert meta["message_count"] == len(stream) and (writer.path / "metadata.yaml").read_text().startswith("rosbag2_bagfile_information:\n  version: 9\n")
+    with open(writer.mcap_path, "rb") as file:  # the copy rosbag2 keeps in the MCAP file
+        [record] = make_reader(file).iter_metadata()
+    assert record.name == "rosbag2" and YAML(typ="safe").load(record.metadata["serialized_metadata"]) == meta
 
 
-def test_a_flush_is_fsynced(tmp_path, monkeypatch):
-    synced = []
-    real = os.fsync
-    monkeypatch.setattr(bag.os, "fsync", lambda fd: (synced.append(os.readlink(f"/proc/self/fd/{fd}")), real(fd)))
+def test_a_flush_is_synced_to_disk_in_the_background(tmp_path, monkeypatch):
+    synced, real, release = [], os.fdatasync, threading.Event()
+
+    def slow_sync(fd):
+        release.wait(10)  # a slow disk: the writer does not wait for it
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real(fd)
+
+    monkeypatch.setattr(bag.os, "fdatasync", slow_sync)
     writer = BagWriter(tmp_path / "b", clock=Clock()).open()
     m = episode_stream()[0]
-    synced.clear()
     writer.write(*cdr(m), m.stamp_ns)
     writer.flush()
-    assert str(writer.mcap_path) in synced and any(p.endswith("metadata.yaml.tmp") for p in synced)
+    assert not writer.wait_synced(0.2) and readers(snapshot_dir(writer.path, tmp_path / "unsynced"))["mcap"] == 1  # written, not yet synced
+    release.set()
+    assert writer.wait_synced(10) and set(synced) == {str(writer.mcap_path)}  # (the header's, at open, and the flush's)
+    before = len(synced)
     writer.close()
+    assert len(synced) == before + 1  # the final commit syncs before close returns
+
+
+def test_a_failed_background_sync_is_raised_by_the_next_flush(tmp_path, monkeypatch):
+    writer = BagWriter(tmp_path / "b", clock=Clock()).open()
+    assert writer.wait_synced()
+    monkeypatch.setattr(bag.os, "fdatasync", lambda fd: (_ for _ in ()).throw(OSError(errno.EIO, "Input/output error")))
+    stream = episode_stream()
+    writer.write(*cdr(stream[0]), 1)
+    writer.flush()  # written; its sync fails in the background
+    writer.wait_synced()
+    writer.write(*cdr(stream[1]), 2)
+    with pytest.raises(OSError, match="Input/output error"):
+        writer.flush()
+    monkeypatch.undo()
+    writer.flush()
+    writer.close()
+    assert len(read_episodes(writer.path)[0].messages()) == 2
 
 
 def test_a_failed_write_leaves_the_file_as_the_last_flush_did(tmp_path, monkeypatch):
@@ -483,10 +523,12 @@ def test_aus_policy_counts_absurd_graphs_and_failure_batches(tmp_path):
             answers = []
             node.create_subscription(TOPICS[ACTION].msg_type, ACTION, lambda m: answers.append(codecs.decode_action(m)), TOPICS[ACTION].qos)
             wait_until(lambda: pubs[GRAPH].get_subscription_count() and pubs[FAILURES].get_subscription_count(), 30, "the policy's subscriptions", executor)
+            pubs[FAILURES].publish(absurd_messages()[0])
+            wait_until(lambda: "malformed failure batch dropped" in policy.stderr(), 30, "the policy to drop the absurd failure batch", executor)
+            time.sleep(1.1)  # the policy logs drops at most once a second: the next one would not show
             pubs[GRAPH].publish(graph_with_header(graph0, episode=codecs.MAX_EPISODE + 1))
             # (the policy keeps one graph, KEEP_LAST 1: the next one only once this one is taken)
             wait_until(lambda: "malformed graph snapshot dropped" in policy.stderr(), 30, "the policy to drop the absurd graph", executor)
-            pubs[FAILURES].publish(absurd_messages()[0])
             pubs[GRAPH].publish(TOPICS[GRAPH].encode(graph0))
             all_acked(pubs)
             wait_until(lambda: answers, 30, "the answer to the valid graph", executor)
@@ -496,3 +538,34 @@ def test_aus_policy_counts_absurd_graphs_and_failure_batches(tmp_path):
     assert [(a.episode, a.step) for a in answers] == [(0, 1)]
     assert f"episode={codecs.MAX_EPISODE + 1} is out of range" in policy.stderr(), policy.stderr()
     assert "2 malformed message(s) dropped" in policy.output(), policy.output()  # the graph and the failure batch
+
+
+# ----- the benchmarks of part 1 ------------------------------------------------------------
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def test_the_throughput_benchmark_compares_with_the_code_before(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    import bench_recorder
+
+    bench_recorder.main(["--sizes", "30", "--repeats", "1", "--out", str(tmp_path)])
+    rows = json.loads((tmp_path / "bench_recorder.json").read_text())
+    assert [r["variant"] for r in rows] == list(bench_recorder.MODES) and rows[0]["x_baseline"] == 1.0
+    assert all(r["messages"] == rows[0]["messages"] > 50 for r in rows) and not (tmp_path / "bench_recorder_bags").exists()
+
+
+@pytest.mark.slow
+def test_the_kill_script_finds_no_unreadable_bag_and_no_old_loss(tmp_path, monkeypatch):
+    """Two SIGKILLs of aus-record at 185 nodes against a witness: every bag reads, nothing older than a second is lost.
+    (At 40 nodes, 6 episodes a second, a recorder sharing 2 busy cores falls behind and DDS drops graphs from its
+    KEEP_LAST history, a loss of issue 17's part 3, not of the kill.)"""
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    import fault_recorder_kills
+
+    fault_recorder_kills.main(["--sizes", "185", "--kills", "2", "--delay", "2,3", "--throughput-repeats", "0", "--out", str(tmp_path)])
+    report = json.loads((tmp_path / "faults.json").read_text())
+    [row] = report["totals"]
+    assert row["kills"] == 2 and row["bags"] >= 2 and row["expected_open"] > 0, row
+    assert row["unreadable_anyreader"] == row["unreadable_mcap"] == row["unreadable_read_episodes"] == 0, row
+    assert row["lost_closed"] == 0 and row["lost_open_older_than_1s"] == 0 and row["closed_complete"] == row["closed_seen_whole"], row
+    assert "| 185 | crash-safe (this build) | 2 |" in (tmp_path / "faults.md").read_text() and not (tmp_path / "faults_work").exists()

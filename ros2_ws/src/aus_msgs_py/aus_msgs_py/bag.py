@@ -16,7 +16,9 @@ rosbags' Jazzy typestore and decoded with the project's codecs (which accept tho
 **Crash-safe writing.** `BagWriter` flushes an open bag at least every FLUSH_S seconds
 (and whenever asked, e.g. by the recorder when an episode's summary arrives): the chunk in
 progress is written with the MCAP end records after it (DataEnd and a footer without
-summary), fsynced, and metadata.yaml is updated. So a bag whose writer is killed at any
+summary), then synced to disk (fdatasync, by a thread, so the writer does not wait for the
+disk); metadata.yaml exists from the start, its counts updated every few seconds and when
+asked. So a bag whose writer is killed at any
 moment is a valid rosbag2 bag of every message up to its last flush, which rosbags'
 `AnyReader`, the `mcap` readers and `read_episodes` read; the last lists it in
 `EpisodeList.unclosed` and its episodes as `unclosed`, not damaged (an episode whose
@@ -45,14 +47,15 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import io
 import json
 import os
 import struct
+import threading
 import time
 import warnings
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 from . import codecs
@@ -139,7 +142,8 @@ def bag_qos(profile):
 
 
 # ----- writing --------------------------------------------------------------------------------
-FLUSH_S = 0.5  # an open bag's messages reach its file (fsynced) at most this long after they are written
+FLUSH_S = 0.4  # an open bag's messages reach its file (fsynced) at most this long after they are written
+METADATA_S = 5.0  # an open bag's metadata.yaml counts are updated at a flush at most this often (and when asked)
 CHUNK_SIZE = 1 << 20  # the mcap writer's chunk size (its default): a chunk is closed beyond it, and at every flush
 
 
@@ -166,14 +170,20 @@ class _FlushedFile:
     A SIGKILL leaves the file of the last commit (or, killed inside the write itself, a cut
     in the new bytes, which `McapScan` reads up to). A write that fails (a full disk) puts
     the previous end records back and cuts the file there (neither needs new space), so the
-    file stays whole, and the bytes stay pending for the next commit."""
+    file stays whole, and the bytes stay pending for the next commit.
+
+    With `fsync`, each commit is also fdatasynced, by a thread of the file's own (`_Syncer`)
+    so that the writer does not wait for the disk (against a killed process the write is
+    enough; the sync is for power loss); the final commit syncs before it returns, and an
+    error of a background sync is raised by the next commit."""
 
     def __init__(self, path: Path, fsync: bool):
         self.path, self.fsync = path, fsync
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        self._fd = None  # the file is created by `create`, before the first commit
         self._committed = 0  # bytes of the file that stay: the end records follow them
         self._pending: list[bytes] = []
         self._pending_size = 0
+        self._syncer: _Syncer | None = None
 
     # the stream interface the mcap writer uses
     def write(self, data) -> int:
@@ -191,8 +201,14 @@ class _FlushedFile:
     def pending(self) -> int:
         return self._pending_size
 
-    def commit(self, final: bool = False) -> None:
-        """Write the pending bytes, then the end records unless `final` (the writer wrote its own), and fsync."""
+    def create(self) -> None:
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+
+    def commit(self, final: bool = False, then_sync=()) -> None:
+        """Write the pending bytes, then the end records unless `final` (the writer wrote its own);
+        sync them (and run the syncs `then_sync`) in the background, or at once if `final`."""
+        if self._syncer is not None:
+            self._syncer.raise_error()
         parts = self._pending + ([] if final else [_end_records()])
         size = sum(len(p) for p in parts)
         try:
@@ -202,10 +218,29 @@ class _FlushedFile:
             raise
         if final:
             os.ftruncate(self._fd, self._committed + size)  # nothing of older end records after the footer
-        if self.fsync:
-            os.fsync(self._fd)
         self._committed += self._pending_size
         self._pending, self._pending_size = [], 0
+        if not self.fsync:
+            return
+        if final:
+            self._stop_syncer()
+            os.fdatasync(self._fd)
+            for job in then_sync:
+                job()
+        else:
+            if self._syncer is None:
+                self._syncer = _Syncer(self._fd, self.path.name)
+            self._syncer.request(*then_sync)
+
+    def wait_synced(self, timeout: float = 10.0) -> bool:
+        """Whether every commit so far reached the disk within `timeout` s (for tests and benchmarks)."""
+        return self._syncer is None or self._syncer.wait(timeout)
+
+    def _stop_syncer(self) -> None:
+        if self._syncer is not None:
+            syncer, self._syncer = self._syncer, None
+            syncer.stop()
+            syncer.raise_error()
 
     def _restore(self) -> None:
         """The file as the last commit left it, after a failed write (best effort: it needs no new space)."""
@@ -217,21 +252,86 @@ class _FlushedFile:
 
     def close(self) -> None:
         if self._fd is not None:
-            fd, self._fd = self._fd, None
-            os.close(fd)
+            try:
+                self._stop_syncer()
+            finally:
+                fd, self._fd = self._fd, None
+                os.close(fd)
+
+
+class _Syncer:
+    """A thread that fdatasyncs one file descriptor whenever `request`ed (requests while it
+    syncs are served by one more sync), and runs the one-off syncs given to `request`
+    (a bag's metadata.yaml and folders); `stop` does what was requested and ends it."""
+
+    def __init__(self, fd: int, name: str):
+        self._fd, self._cv = fd, threading.Condition()
+        self._requested = self._done = 0
+        self._jobs: list = []
+        self._stopping, self._error = False, None
+        self._thread = threading.Thread(target=self._run, name=f"fsync {name}", daemon=True)
+        self._thread.start()
+
+    def request(self, *jobs) -> None:
+        with self._cv:
+            self._requested += 1
+            self._jobs += jobs
+            self._cv.notify_all()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                self._cv.wait_for(lambda: self._requested > self._done or self._stopping)
+                if self._requested == self._done:
+                    return
+                target, jobs, self._jobs = self._requested, self._jobs, []
+            for job in (lambda: os.fdatasync(self._fd), *jobs):
+                try:
+                    job()
+                except OSError as error:
+                    self._error = error
+            with self._cv:
+                self._done = target
+                self._cv.notify_all()
+
+    def wait(self, timeout: float) -> bool:
+        with self._cv:
+            return self._cv.wait_for(lambda: self._done >= self._requested, timeout)
+
+    def stop(self) -> None:
+        with self._cv:
+            self._stopping = True
+            self._cv.notify_all()
+        self._thread.join()
+
+    def raise_error(self) -> None:
+        error, self._error = self._error, None
+        if error is not None:
+            raise error
+
+
+_IOV_MAX = 512  # buffers per pwritev call (the kernel's limit is 1024)
 
 
 def _pwrite_all(fd: int, parts: list[bytes], offset: int) -> None:
-    """One positional write of every part (os.pwritev), continued if the kernel wrote less."""
+    """Positional writes of every part (os.pwritev), continued if the kernel wrote less."""
     view = [memoryview(p) for p in parts if p]
     while view:
-        written = os.pwritev(fd, view, offset)
+        written = os.pwritev(fd, view[:_IOV_MAX], offset)
         offset += written
         while view and written >= len(view[0]):
             written -= len(view[0])
             view.pop(0)
         if view and written:
             view[0] = view[0][written:]
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _fsync_dir(path: Path) -> None:
@@ -258,9 +358,10 @@ class BagWriter:
 
     Crash-safe: the MCAP file is written by the `mcap` library's writer (uncompressed chunks of
     CHUNK_SIZE) into a `_FlushedFile`, and **flushed** (the chunk in progress closed, written,
-    the end records after it, fsync, metadata.yaml updated) on `flush()`, by `write` once
-    the oldest unflushed message is `flush_s` old, and by `flush_due()` (a recorder's
-    timer). metadata.yaml exists from `open` on. So at any moment the bag on disk is a valid
+    the end records after it, synced in the background; metadata.yaml's counts every
+    METADATA_S) on `flush()`, by `write` once the oldest unflushed message is `flush_s` old,
+    and by `flush_due()` (a recorder's timer). metadata.yaml exists from `open` on (the
+    first one, like the last, synced). So at any moment the bag on disk is a valid
     rosbag2 bag holding every message up to the last flush: rosbags' `AnyReader`, the `mcap`
     readers and `read_episodes` read it (the last as `unclosed`, not damaged). `close` writes
     the summary section, footer and final metadata.yaml, as a closed rosbag2 bag has.
@@ -286,6 +387,7 @@ class BagWriter:
         self._counts: dict[str, int] = {}
         self._times = [None, None]  # first and last log time
         self._unflushed_since: float | None = None
+        self._metadata_at = 0.0  # clock time of the last metadata.yaml
 
     @property
     def mcap_path(self) -> Path:
@@ -311,35 +413,29 @@ class BagWriter:
     def _open_files(self) -> None:
         from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
         from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
-        from rosbags.rosbag2.metadata import dump_qos_v9
 
-        if self.fsync:
-            _fsync_dir(self.path.parent)
-        typestore = _typestore()
         for topic in _topics().values():
-            qos = dump_qos_v9([bag_qos(topic.qos)])
-            self._connections.append({
-                "topic_metadata": {"name": topic.name, "type": topic.type_name, "serialization_format": "cdr",
-                                   "offered_qos_profiles": qos, "type_description_hash": typestore.hash_rihs01(topic.type_name)},
-                "message_count": 0,
-            })  # fmt: skip
+            self._connections.append({"topic_metadata": dict(_connection(topic.name)[0]), "message_count": 0})
             self._counts[topic.name] = 0
-        self._write_metadata()  # before the MCAP file: a bag directory always has it
-        self._file = _FlushedFile(self.mcap_path, self.fsync)
-        writer = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.NONE)
+        writer = Writer(self._file_stream(), chunk_size=CHUNK_SIZE, compression=CompressionType.NONE)
         writer.start(profile=Profile.ROS2, library=f"aus_msgs_py; {LIBRARY_IDENTIFIER}")
         schemas = {}
-        for entry in self._connections:
-            meta = entry["topic_metadata"]
-            if meta["type"] not in schemas:
-                msgdef, _ = typestore.generate_msgdef(meta["type"], ros_version=2)
-                schemas[meta["type"]] = writer.register_schema(meta["type"], SchemaEncoding.ROS2, msgdef.encode())
-            qos = _yaml_text(meta["offered_qos_profiles"])
-            self._channels[meta["name"]] = writer.register_channel(meta["name"], MessageEncoding.CDR, schemas[meta["type"]], {"offered_qos_profiles": qos})
-        self._file.commit()  # the header: from now on the file is a valid (empty) MCAP file
-        if self.fsync:
-            _fsync_dir(self.path)
+        for topic in _topics().values():
+            meta, msgdef, qos = _connection(topic.name)
+            if topic.type_name not in schemas:
+                schemas[topic.type_name] = writer.register_schema(topic.type_name, SchemaEncoding.ROS2, msgdef)
+            self._channels[topic.name] = writer.register_channel(topic.name, MessageEncoding.CDR, schemas[topic.type_name], {"offered_qos_profiles": qos})
+        # metadata.yaml, then the MCAP file with its header at once (a bag folder holds both, but for
+        # the microseconds between the two), then everything synced: the two files and the folders
+        self._write_metadata()
+        self._file.create()
+        syncs = (partial(_fsync_file, self.path / "metadata.yaml"), partial(_fsync_dir, self.path), partial(_fsync_dir, self.path.parent))
+        self._file.commit(then_sync=syncs)  # the header: from now on the file is a valid (empty) MCAP file
         self._writer = writer
+
+    def _file_stream(self) -> _FlushedFile:
+        self._file = _FlushedFile(self.mcap_path, self.fsync)
+        return self._file
 
     def write(self, topic: str, msg, stamp_ns: int) -> None:
         """Write one message: CDR bytes (as a raw subscription delivers them) or an rclpy message."""
@@ -372,6 +468,10 @@ class BagWriter:
             raise ValueError(f"a {type(obj).__name__} has no stamp: give stamp_ns")
         self.write(topic, _topics()[topic].encode(obj), stamp)
 
+    def wait_synced(self, timeout: float = 10.0) -> bool:
+        """Whether every flush so far has reached the disk (fdatasync) within `timeout` s."""
+        return self._file is None or self._file.wait_synced(timeout)
+
     @property
     def unflushed(self) -> bool:
         """Messages written since the last flush (not yet on disk)."""
@@ -384,17 +484,19 @@ class BagWriter:
         self.flush()
         return True
 
-    def flush(self) -> None:
+    def flush(self, metadata: bool = False) -> None:
         """Every message written so far to disk: the chunk in progress closed and written with the
-        end records after it, fsynced, and metadata.yaml updated. An OSError (a full disk) leaves
-        the file as the last flush left it, and the messages pending for the next flush."""
+        end records after it, synced, and metadata.yaml's counts updated if `metadata` or
+        METADATA_S since the last update (the renaming costs 2 ms). An OSError (a full disk)
+        leaves the file as the last flush left it, and the messages pending for the next flush."""
         if self._writer is None or self._unflushed_since is None:
             return
         self._writer.flush()  # mcap: finishes the chunk in progress (into the _FlushedFile)
         self._file.commit()
         self._unflushed_since = None
         self.flushes += 1
-        self._write_metadata()
+        if metadata or self._clock() - self._metadata_at >= METADATA_S:
+            self._write_metadata()
 
     def close(self) -> None:
         """The summary section and footer written, metadata.yaml final (idempotent)."""
@@ -408,11 +510,11 @@ class BagWriter:
             raise
         writer, self._writer = self._writer, None
         try:
-            writer.add_metadata("rosbag2", {"serialized_metadata": _yaml_text(self._metadata()["rosbag2_bagfile_information"])})
+            writer.add_metadata("rosbag2", {"serialized_metadata": _yaml(self._metadata()["rosbag2_bagfile_information"])})
             writer.finish()
             self._file.commit(final=True)
             self._unflushed_since = None
-            self._write_metadata(final=True)
+            _replace_file(self.path / "metadata.yaml", _yaml(self._metadata()) + "\n", self.fsync)
             if self.fsync:
                 _fsync_dir(self.path)
         finally:
@@ -435,12 +537,11 @@ class BagWriter:
             }
         }  # fmt: skip
 
-    def _write_metadata(self, final: bool = False) -> None:
-        """metadata.yaml as rosbag2 writes it when a bag closes; while the bag is open, the same
-        content as JSON (YAML 1.2: every YAML reader reads it; ruamel takes 7 ms per dump, JSON 0.1)."""
-        meta = self._metadata()
-        text = _yaml_text(meta) + "\n" if final else json.dumps(meta, indent=1) + "\n"
-        _replace_file(self.path / "metadata.yaml", text, self.fsync)
+    def _write_metadata(self) -> None:
+        """metadata.yaml of an open bag. Only the first one is synced (by `open`): the ones after
+        it only update the counts, and the rename keeps the previous one whole if they do not survive."""
+        _replace_file(self.path / "metadata.yaml", _yaml(self._metadata()) + "\n", fsync=False)
+        self._metadata_at = self._clock()
 
     def __enter__(self) -> BagWriter:
         return self.open()
@@ -449,14 +550,51 @@ class BagWriter:
         self.close()
 
 
-def _yaml_text(data) -> str:
-    from ruamel.yaml import YAML
+@functools.cache
+def _connection(topic: str) -> tuple[dict, bytes, str]:
+    """A topic's metadata.yaml topic_metadata, message definition and offered QoS as YAML (the
+    channel's metadata), as rosbag2 records them (computed once per process)."""
+    from rosbags.rosbag2.metadata import dump_qos_v9
 
-    yaml = YAML(typ="safe")
-    yaml.default_flow_style = False
-    stream = io.StringIO()
-    yaml.dump(data, stream)
-    return stream.getvalue().strip()
+    spec, typestore = _topics()[topic], _typestore()
+    qos = dump_qos_v9([bag_qos(spec.qos)])
+    meta = {"name": topic, "type": spec.type_name, "serialization_format": "cdr", "offered_qos_profiles": qos,
+            "type_description_hash": typestore.hash_rihs01(spec.type_name)}  # fmt: skip
+    msgdef, _ = typestore.generate_msgdef(spec.type_name, ros_version=2)
+    return meta, msgdef.encode(), _yaml(qos)
+
+
+def _yaml(data, indent: str = "") -> str:
+    """Block YAML of dicts, lists, strings, numbers and booleans, as rosbag2's metadata.yaml lays
+    them out (ruamel emits the same in 60 ms per bag; this takes 0.2). Strings are double-quoted
+    (JSON's escapes are YAML's), so none is read as another type."""
+    def scalar(value) -> str:
+        if isinstance(value, bool):
+            return "true" if value else "false"
+        if isinstance(value, (int, float)):
+            return json.dumps(value)
+        if isinstance(value, str):
+            return json.dumps(value)
+        raise TypeError(f"no YAML for {type(value).__name__}")
+
+    lines = []
+    if isinstance(data, dict):
+        for key, value in data.items():
+            if isinstance(value, (dict, list)) and value:
+                lines.append(f"{indent}{key}:")
+                lines.append(_yaml(value, indent + "  " if isinstance(value, dict) else indent))
+            else:
+                lines.append(f"{indent}{key}: {({} if isinstance(value, dict) else []) if isinstance(value, (dict, list)) else scalar(value)}")
+    elif isinstance(data, list):
+        for item in data:
+            if isinstance(item, (dict, list)) and item:
+                nested = _yaml(item, indent + "  ")
+                lines.append(f"{indent}- {nested[len(indent) + 2:]}")
+            else:
+                lines.append(f"{indent}- {scalar(item) if not isinstance(item, (dict, list)) else item}")
+    else:
+        return indent + scalar(data)
+    return "\n".join(lines)
 
 
 def write_episode(path: Path | str, messages: EpisodeRecord | Iterable) -> Path:

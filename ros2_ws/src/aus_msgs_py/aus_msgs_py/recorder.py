@@ -99,7 +99,7 @@ class RecorderNode(Node):
 
     GRACE_S = 1.0
     MAX_OPEN = 8
-    TICK_S = 0.25  # the timer that flushes and closes bags
+    TICK_S = 0.1  # the timer that flushes and closes bags
 
     def __init__(self, out_dir: Path, node_name: str = "aus_recorder", **node_options):
         super().__init__(node_name, **node_options)
@@ -144,7 +144,7 @@ class RecorderNode(Node):
     def _flush(self, writer: bag.BagWriter, now: bool = False) -> None:
         """Flush `writer` if due (or `now`); a failure is counted and logged, the messages kept for the next try."""
         try:
-            writer.flush() if now else writer.flush_due()
+            writer.flush(metadata=True) if now else writer.flush_due()
         except OSError as error:
             self.write_errors += 1
             self.get_logger().error(f"cannot flush {writer.path}: {error}", throttle_duration_sec=1.0)
