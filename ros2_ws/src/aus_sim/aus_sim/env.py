@@ -26,13 +26,8 @@ scale of the base return (which sums to (f_te - f_0) / f_0).
 Observation: a `spaces.Dict` whose shapes are fixed by N nodes and E0 link records
 (links are moved by recovery, never added, so E0 is constant):
 
-    node_features  float32 (N, F), F = N_FEATURES = 24, values in [0, 1], columns:
-                   0-3    node type one-hot (S, D, I, T)
-                   4-6    node state one-hot (active, failed, standby)
-                   7-20   spare capacity per slot / max(capacity, 1), slot = 2 * edge type + direction
-                   21     time since failure / horizon (0 if not failed)
-                   22     in the action pool (failed, with an orphaned link left)
-                   23     in a feasible pair: a failed v with a feasible candidate, or a feasible candidate u
+    node_features  float32 (N, F), F = N_FEATURES = 24, values in [0, 1]: the learned
+                   policies' node features (`aus_sim.observation`, which lists the columns)
     node_type      int64 (N,)      NodeType
     node_state     int64 (N,)      NodeState
     capacity       int64 (N, 14)   per slot
