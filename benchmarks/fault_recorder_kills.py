@@ -14,14 +14,18 @@ victim's folder is read:
   bag is damaged (cut inside a record) or unclosed (killed between two flushes: not damage);
 - the messages the witness received while the victim was up (on each topic from the
   victim's first message on it: its subscriptions match one by one, up to seconds apart,
-  to the kill) are looked up in the victim's bags (by topic and bytes). A missing message is lost; it belongs to a **closed** episode if that episode's
-  summary reached the witness more than 1 s before the kill, else to the **open** one,
-  which may lose its last second (`lost > 1 s before the kill` is the target 0 there);
+  to the kill) are looked up in the victim's bags (by topic and bytes). A missing message
+  is lost, unless a later one of its topic is in the bags: a kill costs only a tail (the
+  bags hold a prefix of what the recorder received), so that one was never received (a
+  gap, counted apart: dropped upstream, issue 17 part 3). A lost message belongs to a
+  **closed** episode if that episode's summary reached the witness more than 1 s before
+  the kill, else to the **open** one, which may lose its last second (`lost > 1 s before
+  the kill` is the target 0 there);
 - the closed episodes that the victim saw from their first graph must read `complete`.
 
 `--baseline REV` runs the same kills against the recorder of git revision REV (its
 `aus_msgs_py` loaded from git, run as `python -c ...`; default: none) for comparison. With
-`--throughput-repeats N` (default 5; 0: skip) the report also has `bench_recorder.py`'s
+`--throughput-repeats N` (default 15; 0: skip) the report also has `bench_recorder.py`'s
 table: the cost of crash safety in recording throughput at 185 and 10,000 nodes.
 
     python benchmarks/fault_recorder_kills.py --sizes 185,1000 --kills 20 --out runs/faults [--publish]
@@ -181,7 +185,18 @@ def analyse(run: dict, witness: list, summaries_at: dict[int, int]) -> dict:
     window = [(d, t, e, topic) for d, t, e, _, topic in witness if first <= t <= killed]
     expected = [(d, t, e) for d, t, e, topic in window if topic in matched and t >= matched[topic]]
     unmatched = len(window) - len(expected)
-    lost = [(t, e) for d, t, e in expected if d not in kept]
+    # A kill can only cost a tail: what a recorder has on disk is a prefix of what it received. A message missing
+    # before a kept one of its topic was never received (dropped upstream: /aus/graph's writer keeps one graph,
+    # KEEP_LAST 1, so a recorder busy at its start loses graphs; issue 17, part 3): a gap, counted apart.
+    at = {d: t for d, t, *_ in witness}
+    last_kept = {}
+    for d, _, _, _, topic in victim:
+        if d in at:
+            last_kept[topic] = max(last_kept.get(topic, 0), at[d])
+    topic_of = {d: topic for d, t, e, topic in window}
+    missing = [(d, t, e) for d, t, e in expected if d not in kept]
+    gaps = [x for x in missing if x[1] < last_kept.get(topic_of[x[0]], 0)]
+    lost = [(t, e) for d, t, e in missing if t >= last_kept.get(topic_of[d], 0)]
     in_closed = [x for x in expected if x[2] in closed]
     open_ = [x for x in expected if x[2] not in closed]
     lost_closed = [t for t, e in lost if e in closed]
@@ -207,7 +222,8 @@ def analyse(run: dict, witness: list, summaries_at: dict[int, int]) -> dict:
         "unreadable_read_episodes": sum(not c["read_episodes"] for c in checks.values()), "damaged": sum(c["damaged"] for c in checks.values()),
         "unclosed": sum(c["unclosed"] for c in checks.values()),
         "errors": sorted({c["error"] for c in checks.values() if c["error"]}),
-        "not_yet_matched": unmatched, "expected_closed": len(in_closed), "lost_closed": len(lost_closed),
+        "not_yet_matched": unmatched, "gaps": len(gaps), "gaps_closed": sum(1 for x in gaps if x[2] in closed),
+        "expected_closed": len(in_closed), "lost_closed": len(lost_closed),
         "expected_open": len(open_), "lost_open": len(lost_open), "lost_open_older_than_1s": len(old),
         "lost_open_max_age_s": round(max((killed - t for t in lost_open), default=0) / 1e9, 3),
         "closed_seen_whole": len(whole), "closed_complete": sum(1 for e in whole if e in records and records[e].complete),
@@ -217,7 +233,8 @@ def analyse(run: dict, witness: list, summaries_at: dict[int, int]) -> dict:
 
 
 def totals(rows: list[dict]) -> dict:
-    keys = ("bags", "unreadable_anyreader", "unreadable_mcap", "unreadable_read_episodes", "damaged", "unclosed", "not_yet_matched", "expected_closed", "lost_closed",
+    keys = ("bags", "unreadable_anyreader", "unreadable_mcap", "unreadable_read_episodes", "damaged", "unclosed", "not_yet_matched", "gaps", "gaps_closed",
+            "expected_closed", "lost_closed",
             "expected_open", "lost_open", "lost_open_older_than_1s", "closed_seen_whole", "closed_complete", "open_episodes", "open_damaged",
             "open_readable_unclosed")  # fmt: skip
     out = {k: sum(r[k] for r in rows) for k in keys}
@@ -233,7 +250,8 @@ def main(argv=None) -> None:
     parser.add_argument("--delay", default="1,8", metavar="LOW,HIGH", help="seconds from the victim's first bag to its kill, uniform (default: 1,8)")
     parser.add_argument("--seed", type=int, default=17, help="seed of the kill moments and the domain id (default: 17)")
     parser.add_argument("--baseline", metavar="REV", help="also kill the recorder of git revision REV (e.g. 3f8ccdc, before crash safety)")
-    parser.add_argument("--throughput-repeats", type=int, default=5, metavar="N", help="bench_recorder.py's repeats for the throughput table (0: none)")
+    parser.add_argument("--throughput-repeats", type=int, default=15, metavar="N", help="bench_recorder.py's repeats for the throughput table (default: 15; 0: none)")
+    parser.add_argument("--from-json", type=Path, metavar="FILE", help="run nothing: write the report again from an earlier run's faults.json")
     parser.add_argument("--keep", action="store_true", help="keep the bags (OUT/faults_work); removed by default (the logs stay: OUT/faults_logs)")
     parser.add_argument("--publish", nargs="?", type=Path, const=DOCS, default=None, metavar="PATH", help=f"also write the report to PATH (default {DOCS.relative_to(REPO)})")
     add_out_argument(parser)
@@ -245,6 +263,14 @@ def main(argv=None) -> None:
         parser.error("--sizes must be integers and --delay two numbers LOW,HIGH")
     if args.kills < 1 or not 0 < low <= high:
         parser.error("--kills must be at least 1 and --delay 0 < LOW <= HIGH")
+    if args.from_json is not None:
+        earlier = json.loads(args.from_json.read_text())
+        lines = report_lines(earlier["totals"], earlier["kills"], earlier["throughput"], earlier["settings"])
+        write_report(args.out, "faults", earlier, lines)
+        if args.publish is not None:
+            write_atomically(args.publish, "\n".join(lines) + "\n")
+            print(f"wrote {args.publish}")
+        return
     rng, work = random.Random(args.seed), args.out / "faults_work"
     shutil.rmtree(work, ignore_errors=True)
     variants = [("crash-safe (this build)", None)]
@@ -275,37 +301,49 @@ def main(argv=None) -> None:
     if args.throughput_repeats > 0:
         bench_recorder.main(["--repeats", str(args.throughput_repeats), "--out", str(args.out)])
         throughput = json.loads((args.out / "bench_recorder.json").read_text())
-    lines = report_lines(rows, per_kill, throughput, args, time.time() - started)
-    write_report(args.out, "faults", {"totals": rows, "kills": per_kill, "throughput": throughput}, lines)
+    settings = {"command": command_of(args), "seconds": round(time.time() - started)}
+    lines = report_lines(rows, per_kill, throughput, settings)
+    write_report(args.out, "faults", {"settings": settings, "totals": rows, "kills": per_kill, "throughput": throughput}, lines)
     if args.publish is not None:
         args.publish.parent.mkdir(parents=True, exist_ok=True)
         write_atomically(args.publish, "\n".join(lines) + "\n")
         print(f"wrote {args.publish}")
 
 
-def report_lines(rows, per_kill, throughput, args, seconds: float) -> list[str]:
+def command_of(args) -> str:
     command = f"python benchmarks/fault_recorder_kills.py --sizes {args.sizes} --kills {args.kills} --delay {args.delay} --seed {args.seed}"
     command += f" --baseline {args.baseline}" if args.baseline else ""
+    return command
+
+
+def report_lines(rows, per_kill, throughput, settings: dict) -> list[str]:
+    command, minutes = settings["command"], settings["seconds"] / 60
+    kills = rows[0]["kills"] if rows else 0
+    delay = command.split("--delay ")[1].split()[0].replace(",", " to ") if "--delay " in command else "?"
+    repeats = throughput[0]["repeats"] if throughput else 0
     lines = [
         "# Faults: the recorder killed (issue 17, part 1)",
         "",
-        f"`{command}` (`make faults`; {seconds / 60:.0f} min on 2 shared cores). The live system (`aus-policy --policy greedy`,",
+        f"`{command}` (`make faults`; {minutes:.0f} min on 2 cores shared with other jobs). The live system (`aus-policy --policy greedy`,",
         "`aus-sim --mode lockstep`, MA at 50 %) in separate processes on a private domain, a witness `aus-record` never killed,",
-        f"and {args.kills} victim `aus-record`s per row, each SIGKILLed {args.delay.replace(',', ' to ')} s (uniform, seeded) after it opened its first bag.",
+        f"and {kills} victim `aus-record`s per row, each SIGKILLed {delay} s (uniform, seeded) after it opened its first bag.",
         "A bag is unreadable by a reader that raises on it. A message is lost if the witness received it before the kill and after",
         "the victim's first message on its topic (the victim's subscriptions match one by one, up to seconds apart: what came on a topic",
         "after the victim's first message but before its first on that topic is counted as not yet matched, issue 17 part 3) and no bag",
-        "of the victim holds it. Closed episodes: their summary",
-        f"reached the witness more than {WINDOW_S:g} s before the kill (target: nothing lost, complete); the open one may lose its last second.",
+        "of the victim holds it. A kill can only cost a tail (a recorder's bags hold a prefix of what it received): a lost message",
+        "that comes before a kept one of its topic was never received (a gap: dropped upstream, e.g. by /aus/graph's writer, which",
+        "keeps one graph, while the recorder is busy at its start; issue 17, part 3) and is counted apart from the kill's losses.",
+        f"Closed episodes: their summary reached the witness more than {WINDOW_S:g} s before the kill (target: nothing lost, complete);",
+        "the open one may lose its last second.",
         "",
-        "| nodes | recorder | kills | bags | unreadable: AnyReader / mcap / read_episodes | damaged / unclosed | closed episodes: lost / expected messages | closed episodes seen whole: complete | open episode: lost / expected messages | lost > 1 s before the kill | oldest lost (s before the kill) | not yet matched |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| nodes | recorder | kills | bags | unreadable: AnyReader / mcap / read_episodes | damaged / unclosed | closed episodes: lost / expected messages | closed episodes seen whole: complete | open episode: lost / expected messages | lost > 1 s before the kill | oldest lost (s before the kill) | gaps (of them in closed episodes) | not yet matched |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]  # fmt: skip
     for r in rows:
         lines.append(
             f"| {r['nodes']} | {r['variant']} | {r['kills']} | {r['bags']} | {r['unreadable_anyreader']} / {r['unreadable_mcap']} / {r['unreadable_read_episodes']} | "
             f"{r['damaged']} / {r['unclosed']} | {r['lost_closed']} / {r['expected_closed']} | {r['closed_complete']} of {r['closed_seen_whole']} | "
-            f"{r['lost_open']} / {r['expected_open']} | {r['lost_open_older_than_1s']} | {r['lost_open_max_age_s']:.2f} | {r['not_yet_matched']} |"
+            f"{r['lost_open']} / {r['expected_open']} | {r['lost_open_older_than_1s']} | {r['lost_open_max_age_s']:.2f} | {r['gaps']} ({r['gaps_closed']}) | {r['not_yet_matched']} |"
         )  # fmt: skip
     errors = sorted({(r["nodes"], r["variant"], e) for r in per_kill for e in r["errors"]})
     if errors:
@@ -316,13 +354,43 @@ def report_lines(rows, per_kill, throughput, args, seconds: float) -> list[str]:
             if key not in seen:
                 seen.add(key)
                 lines.append(f"- {n} nodes, {variant}: {error[:200]}")
+    lines += [
+        "", "## What a killed or cut bag reads as", "",
+        "- Killed at any moment but inside the write of a flush, an open bag is a whole MCAP file (its data up to the last flush,",
+        "  then DataEnd and a footer without summary) with its metadata.yaml: AnyReader, the mcap reader and `read_episodes` read it,",
+        "  the last (strict too) as `unclosed`, not damaged; its episode is `complete` if its messages were all flushed. A bag is",
+        "  flushed every 0.4 s (the recorder checks every 0.1 s) and when its summary arrives, then synced in the background.",
+        "- Killed inside that write (one `pwritev` per flush: well under a millisecond at 185 and 1,000 nodes), or cut by power",
+        "  loss or truncation, the file ends inside a record. `read_episodes` and `read_messages` read every record up to the cut",
+        "  and every whole message of a cut (uncompressed) chunk, flag the episodes that lack data `damaged` and keep the whole",
+        "  ones before the cut `complete`; a cut before the first message reads as no episodes, with the warning; garbage still",
+        "  raises `BagError`. AnyReader and the mcap readers need the footer and refuse such a file (no kill above landed there).",
+        "  `tests/test_crash_safe_bags.py` cuts a three-episode bag at every record boundary, a byte either side, and 60 random",
+        "  offsets: every prefix reads without an exception, as whole episodes and at most one cut one.",
+        "- The recorder before crash safety kept a bag's file header and its chunk in progress (up to 1 MiB) in memory until it",
+        "  closed the bag, a second after the episode's last message, and wrote metadata.yaml only then: a kill left each open bag",
+        "  without metadata.yaml and its MCAP file empty (at 185 nodes) or cut after its last whole chunk (at 1,000 nodes).",
+        "",
+        "Not lost to the kill, counted apart: the *gaps* are messages a victim never received while a later one of the same",
+        "topic reached it. They come at its start, when it is busy with the history the other nodes deliver to a new subscriber",
+        "(the latched summaries, and metrics and failure batches of episodes that ended up to 2 s earlier, which their volatile",
+        "writers still hold), and /aus/graph's writer, which keeps one graph (KEEP_LAST 1), replaces the graphs it has not yet",
+        f"acknowledged ({sum(r['gaps'] for r in rows)} messages in the runs above). *Not yet matched* are the",
+        "messages of a topic before the victim's first on it (DDS matches a subscription topic by topic). Both belong to issue 17,",
+        "part 3 (QoS, recording from the first step).",
+    ]  # fmt: skip
     if throughput:
         lines += ["", "## What crash safety costs in recording throughput", "",
-                  f"`python benchmarks/bench_recorder.py --repeats {args.throughput_repeats}` (its docstring has the rules): the recorder's own work per",
+                  f"`python benchmarks/bench_recorder.py --repeats {repeats}` (its docstring has the rules): the recorder's own work per",
                   "message (the routing decode and the write), no DDS, one MA-50 episode, median of the repeats; baseline = the writer and codecs",
                   f"before issue 17 (git {bench_recorder.BASELINE}), which wrote nothing to disk before a bag was closed and never synced.", "",
                   "| nodes | variant | MB per episode | episode median s | MB/s | messages/s | x baseline | extra ms per step |",
                   "|---:|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+        lines[-2:-2] = ["At 185 nodes the new writer is faster than the old: that one spent about 65 ms per bag on ruamel's YAML (each",
+                        "channel's QoS, 2.5 ms, and the metadata twice, 25 ms), which the new writer's own YAML does in under 1 ms. At 10,000 nodes",
+                        "the cost is the copies into the mcap writer's chunks, their CRCs and the background sync: *extra ms per step*",
+                        "against a live step of about a second there (the student's). Medians of a machine shared with other jobs: runs of",
+                        "this benchmark on the same day gave 1.1 to 1.5 x at 10,000 nodes.", ""]  # fmt: skip
         for r in throughput:
             variant = r["variant"] + (f" (a step = {r['step_s']:g} s)" if r["step_s"] else "")
             lines.append(f"| {r['nodes']} | {variant} | {r['mb']:.2f} | {r['median_s']:.3f} | {r['mb_per_s']:.0f} | {r['messages_per_s']:.0f} | "

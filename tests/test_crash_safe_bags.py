@@ -285,6 +285,8 @@ def test_every_prefix_of_a_bag_reads_as_whole_episodes_and_at_most_one_cut_one(t
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", BagWarning)
             records = read_episodes(cut)  # never an exception
+            raw = read_messages(cut)  # (aus-replay's reader) neither
+        assert len(raw.messages) == sum(len(r.messages()) for r in records), offset
         total = sum(len(r.messages()) for r in records)
         assert total >= previous, f"fewer messages at byte {offset}"
         previous = total
@@ -474,7 +476,7 @@ def test_aus_record_counts_300_digit_episode_ids(tmp_path):
         rc = recorder.stop(signal.SIGINT, 20)
     assert rc == 0, recorder.output()
     assert "2 malformed (in stragglers)" in recorder.stdout() and "out of range" in recorder.stderr(), recorder.output()
-    [record] = read_episodes(out)
+    [record] = [r for r in read_episodes(out) if r.episode == 0]  # (another test run drawing the same domain may add its own)
     assert record.complete and record.messages() == stream
 
 

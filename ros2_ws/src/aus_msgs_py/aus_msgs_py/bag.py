@@ -566,7 +566,7 @@ def _connection(topic: str) -> tuple[dict, bytes, str]:
 
 def _yaml(data, indent: str = "") -> str:
     """Block YAML of dicts, lists, strings, numbers and booleans, as rosbag2's metadata.yaml lays
-    them out (ruamel emits the same in 60 ms per bag; this takes 0.2). Strings are double-quoted
+    them out (ruamel takes 25 ms for a bag's metadata, this 0.2: a bag writes it three times). Strings are double-quoted
     (JSON's escapes are YAML's), so none is read as another type."""
     def scalar(value) -> str:
         if isinstance(value, bool):

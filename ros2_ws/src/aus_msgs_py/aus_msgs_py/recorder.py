@@ -6,7 +6,8 @@ with boundaries: the episode is the unit of training (the student samples episod
 Algorithm 1 replaces a quarter of the episode buffer), so a bag is a training sample to
 copy, delete or replace as a file; each bag is closed, and so readable by any rosbag2 tool,
 about a second after its episode's last message, so a trainer can consume finished
-episodes while recording goes on; and a crash costs at most the episodes in flight.
+episodes while recording goes on; and a crash costs at most the last moments of the episodes in
+flight (crash safety, below).
 
 Routing. The episode id is read from each message (the diagnostic and string messages are
 tiny; the graph decodes in about 1 ms at 10,000 nodes). DDS does not order messages across
@@ -27,10 +28,11 @@ closed yet (no index) only if its log times do not decrease. Subscriptions take 
 and durability (transient local: the current graph and recent summaries arrive at start)
 with a history of at least MIN_DEPTH, so a busy recorder does not lose messages to keep-last.
 
-Crash safety. Every open bag is flushed to disk (fsynced, a valid MCAP file and
-metadata.yaml at every moment: `bag.BagWriter`) at most `bag.FLUSH_S` after a message is
-written, checked at each message and by a timer every TICK_S, and at once when its
-episode's summary arrives. So a SIGKILL costs only the messages of the last second or less,
+Crash safety. Every open bag is flushed (written to its file, which is a valid MCAP file
+with its metadata.yaml at every moment, then synced to disk in the background:
+`bag.BagWriter`) at most `bag.FLUSH_S` after a message is written, checked at each message
+and by a timer every TICK_S, and at once when its episode's summary arrives (with its
+metadata.yaml counts). So a SIGKILL costs only the messages of the last second or less,
 every episode that ended earlier reads back complete even if its bag was still open, and
 the open ones read (in every reader) as unclosed bags, not damaged ones.
 
@@ -209,6 +211,7 @@ class RecorderNode(Node):
     def _close(self, episode: int) -> None:
         entry = self._open.pop(episode)
         self._done.add(episode)
+        self._last_log.pop(entry.writer.path, None)
         try:
             entry.writer.close()
         except OSError as error:  # its file stays as its last flush left it: readable, unclosed
