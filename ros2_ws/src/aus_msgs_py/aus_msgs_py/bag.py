@@ -962,8 +962,10 @@ def _file_episodes(file: Path, scan: McapScan) -> tuple[list[EpisodeRecord], int
 def read_episodes(path: Path | str, *, strict: bool = False) -> EpisodeList:
     """The episodes of a bag, an MCAP file or a directory of bags (see the module docstring).
 
-    Damaged files: strict raises BagError at the first; otherwise their episodes come back
-    flagged `damaged` with a warning, and BagError is raised only if nothing was readable.
+    Damaged files: strict raises BagError at the first; otherwise their episodes come back with
+    a warning, flagged `damaged` (of a cut file, only those that lack data), and BagError is
+    raised only if nothing was readable and some file was more than cut short. Files their
+    writer never closed (a killed recorder's) are no damage: listed in `unclosed`.
     """
     given, result, fatal = Path(path), EpisodeList(), False
     for file in bag_files(given):
