@@ -164,14 +164,22 @@ def snapshot():
     return snapshot_of(run.state, 3, 1_700_000_000_000_000_000, horizon=50)
 
 
-def with_header(msg, **fields):
-    """The graph message with header fields replaced (as a forger would: the sections unchanged)."""
-    names = ("schema", "episode", "step", "stamp_ns", "n_nodes", "n_edges", "horizon", "budget")
+GRAPH_HEADER = ("schema", "episode", "step", "stamp_ns", "n_nodes", "n_edges", "horizon", "budget")
+TEACHER_HEADER = ("schema", "episode", "step", "stamp_ns", "n_pairs", "n_paths", "dim", "active_path")
+
+
+def rewritten(msg, names, **fields):
+    """The message with fields of its int64 header (laid out as `names`) replaced, as a forger
+    would: the sections unchanged."""
     header = np.frombuffer(bytes(msg.data)[: 8 * len(names)], "<i8").copy()
     for key, value in fields.items():
         header[names.index(key)] = value
     msg.data = header.tobytes() + bytes(msg.data)[8 * len(names) :]
     return msg
+
+
+def with_header(msg, **fields):
+    return rewritten(msg, GRAPH_HEADER, **fields)
 
 
 @pytest.mark.parametrize("key, low, high", [("episode", 0, MAX_EPISODE), ("stamp_ns", 0, MAX_INT64), ("budget", 1, MAX_ACTIONS)])
@@ -237,12 +245,7 @@ def teacher(m=3, k=2, d=4, **changes):
 
 
 def teacher_header(msg, **fields):
-    names = ("schema", "episode", "step", "stamp_ns", "n_pairs", "n_paths", "dim", "active_path")
-    header = np.frombuffer(bytes(msg.data)[: 8 * len(names)], "<i8").copy()
-    for key, value in fields.items():
-        header[names.index(key)] = value
-    msg.data = header.tobytes() + bytes(msg.data)[8 * len(names) :]
-    return msg
+    return rewritten(msg, TEACHER_HEADER, **fields)
 
 
 def test_teacher_bounds():
