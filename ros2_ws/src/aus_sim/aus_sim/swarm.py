@@ -127,7 +127,6 @@ class SwarmState:
         self.dst = topology.dst.copy()
         self.failed_at = np.where(self.state == FAILED, 0, -1).astype(np.int64)
         self.t = 0
-        self._keys = set(zip(self.src.tolist(), self.dst.tolist(), self.edge_type.tolist()))
         self._cache: dict[str, object] = {}
         if share is None:
             share = np.zeros(topology.n_nodes, np.int64)
@@ -150,7 +149,6 @@ class SwarmState:
                 raise ValueError(f"{name} has shape {value.shape}, expected ({size},)")
             setattr(swarm, name, value.copy())
         swarm.t = int(t)
-        swarm._keys = set(zip(swarm.src.tolist(), swarm.dst.tolist(), swarm.edge_type.tolist()))
         swarm._cache = {}
         return swarm
 
@@ -175,7 +173,6 @@ class SwarmState:
         clone.__dict__.update(self.__dict__)
         for name in ("state", "src", "dst", "share", "failed_at"):
             setattr(clone, name, getattr(self, name).copy())
-        clone._keys = set(self._keys)
         clone._cache = {}
         return clone
 
@@ -331,12 +328,12 @@ class SwarmState:
         mine = mine[np.lexsort((peers[mine], sides[mine], etypes[mine]))]
         spare = self.spare()
         u_spare = spare[u].copy()
+        duplicate = self._holds(np.full(len(mine), u, np.int64), peers[mine], sides[mine], etypes[mine])
         taken = []
-        for k in mine:
+        for k, held in zip(mine.tolist(), duplicate.tolist()):
             p, side, e = int(peers[k]), int(sides[k]), int(etypes[k])
             u_slot, p_slot = 2 * e + side, 2 * e + (1 - side)
-            key = (u, p, e) if side == OUT else (p, u, e)
-            if p == u or key in self._keys or u_spare[u_slot] <= 0 or spare[p, p_slot] <= 0:
+            if p == u or held or u_spare[u_slot] <= 0 or spare[p, p_slot] <= 0:
                 continue
             u_spare[u_slot] -= 1
             taken.append(k)
@@ -361,12 +358,10 @@ class SwarmState:
             return Outcome(applied=False, reason=rejected.reason), None
         replacement = self.state[u] == STANDBY
         for r, side in zip(transfer.records.tolist(), transfer.sides.tolist()):
-            self._keys.discard((int(self.src[r]), int(self.dst[r]), int(self.edge_type[r])))
             if side == OUT:
                 self.src[r] = u
             else:
                 self.dst[r] = u
-            self._keys.add((int(self.src[r]), int(self.dst[r]), int(self.edge_type[r])))
         self.state[u] = ACTIVE
         if self.node_type[v] == NodeType.T:
             self.share[u] += self.share[v]
