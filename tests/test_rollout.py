@@ -75,16 +75,22 @@ def test_ties_go_to_the_base_policy_and_the_noop_is_scored():
     assert actions == options and abs(probs.sum() - 1) < 1e-9 and probs[options.index(choice)] == probs.max()
 
 
-def test_the_distribution_is_the_best_candidates_or_a_softmax_with_the_ties_on_the_choice():
+def test_the_distribution_is_the_best_candidates_the_choice_or_a_softmax_with_the_ties_on_the_choice():
     planner = RolloutPlanner()
     planner.candidates_scored = [(1, 2), (1, 3), (4, 5), None]
     planner.values, planner.choice = np.array([0.50, 0.52, 0.52, 0.40]), 1
     planner.tied = np.array([False, True, True, False])  # (4, 5) has the same R and R_auc as the choice
-    _, soft = planner.distribution(0.01)
+    _, soft = planner.distribution("softmax", 0.01)
     e = np.exp(-2.0)
     np.testing.assert_allclose(soft, np.array([e, 2.0, 0.0, np.exp(-12.0)]) / (e + 2.0 + np.exp(-12.0)))
-    _, best = planner.distribution(0.0)
+    _, best = planner.distribution("tied")
     assert best.tolist() == [0.0, 0.5, 0.5, 0.0]
+    _, choice = planner.distribution("choice")
+    assert choice.tolist() == [0.0, 1.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="unknown planner label"):
+        planner.distribution("best")
+    with pytest.raises(ValueError, match="temperature > 0"):
+        planner.distribution("softmax", 0.0)
 
 
 def test_decisions_are_deterministic_for_a_seed_and_sampled_futures_depend_on_it():

@@ -4,8 +4,9 @@
 
 1. The planner (`rollout`: Greedy's top-K and the no-op, each scored by simulating the
    rest of the episode with Greedy) plays --episodes training episodes, recorded as MCAP
-   bags with its action distribution on /aus/teacher (uniform over its best candidates, or
-   a softmax over their R with --temperature) and the --encoder's meta-path embeddings for PaC.
+   bags with its action distribution on /aus/teacher (--label: uniform over its best
+   candidates, its choice alone, or a softmax over their R with --temperature) and the
+   --encoder's meta-path embeddings for PaC.
 2. The student (fresh, or --init) is distilled offline from those bags with the KL + PaC
    loss (train_student.py --bags) -> OUT/round-0.
 3. DAgger, --dagger-rounds times: the latest student plays --dagger-episodes episodes
@@ -40,7 +41,7 @@ from aus_policy.distill import KD_TARGETS
 from aus_policy.expert import labelled_episode
 from aus_policy.ppo import sample_specs
 from aus_policy.registry import make_policy
-from aus_policy.rollout import DEFAULT_CANDIDATES, DEFAULT_TEMPERATURE
+from aus_policy.rollout import DEFAULT_CANDIDATES, DEFAULT_LABEL, DEFAULT_TEMPERATURE, LABELS
 from aus_sim.outputs import write_atomically
 
 
@@ -53,7 +54,8 @@ class Args:
     dagger_episodes: int = field(default=64, metadata={"help": "student episodes labelled by the planner per DAgger round"})
     candidates: int = field(default=DEFAULT_CANDIDATES, metadata={"help": "the planner's K: Greedy's top actions scored per step"})
     samples: int = field(default=0, metadata={"help": "the planner's sampled future failures per decision (0: none)"})
-    temperature: float = field(default=DEFAULT_TEMPERATURE, metadata={"help": "0: the bags' distribution is uniform over the planner's best candidates (its choice and those tied with it); T > 0: a softmax over the candidates' R / T, the ties' mass on its choice"})
+    label: str = field(default=DEFAULT_LABEL, metadata={"help": "the bags' distribution: tied (uniform over the planner's best candidates, its choice and those tied with it), choice (its choice alone: ties go to Greedy's order) or softmax (over the candidates' R / --temperature, the ties' mass on its choice)"})
+    temperature: float = field(default=DEFAULT_TEMPERATURE, metadata={"help": "the softmax label's temperature"})
     kd_target: str = field(default="distribution", metadata={"help": "the distillation's KD term (train_student.py --kd-target): distribution (KL to the bags' distribution) or support (-log of the student's mass on the planner's best candidates)"})
     nodes: int = field(default=185, metadata={"help": "swarm size"})
     epochs: int = field(default=16, metadata={"help": "distillation epochs of round 0"})
@@ -74,8 +76,9 @@ class Args:
         require_positive(self, "learning_rate")
         if self.kd_target not in KD_TARGETS:
             raise ValueError(f"--kd-target must be one of {', '.join(KD_TARGETS)}, got {self.kd_target!r}")
-        if self.temperature < 0:
-            raise ValueError(f"--temperature must be at least 0 (0: the planner's best candidates), got {self.temperature}")
+        if self.label not in LABELS:
+            raise ValueError(f"--label must be one of {', '.join(LABELS)}, got {self.label!r}")
+        require_positive(self, "temperature")
         for option, path, kind in (("--encoder", self.encoder, None), ("--init", self.init, "student")):
             if path or option == "--encoder":
                 require_checkpoint(path, option, kind)  # the header first: no weights read
@@ -90,13 +93,13 @@ _ENCODERS: dict = {}  # per worker process: the encoder, loaded once
 
 def label(job: tuple) -> float:
     """In a worker: play one labelled episode, write its bag, return the actor's R."""
-    actor_name, planner_options, encoder_path, spec, k, folder, temperature, seed = job
+    actor_name, planner_options, encoder_path, spec, k, folder, label, temperature, seed = job
     torch.set_num_threads(1)
     if encoder_path not in _ENCODERS:
         _ENCODERS[encoder_path] = load_agent(encoder_path)[0]
     planner = make_policy("rollout", seed=seed, **planner_options)
     actor = planner if actor_name is None else make_policy(actor_name, seed=seed)
-    log = labelled_episode(actor, planner, spec, k, _ENCODERS[encoder_path], temperature)
+    log = labelled_episode(actor, planner, spec, k, _ENCODERS[encoder_path], label, temperature)
     log.write_into(folder)
     return log.run.result().R
 
@@ -104,7 +107,7 @@ def label(job: tuple) -> float:
 def play_round(args: Args, actor: str | None, specs: list, first_id: int, folder: Path) -> float:
     """Label `specs` (the planner acting, or `actor`: a make_policy name) into bags in `folder`; mean R."""
     options = {"candidates": args.candidates, "samples": args.samples}
-    jobs = [(actor, options, args.encoder, spec, first_id + k, folder, args.temperature, args.seed) for k, spec in enumerate(specs)]
+    jobs = [(actor, options, args.encoder, spec, first_id + k, folder, args.label, args.temperature, args.seed) for k, spec in enumerate(specs)]
     folder.mkdir(parents=True)
     started, results = time.monotonic(), []
     with ProcessPoolExecutor(args.workers, initializer=leave_ctrl_c_to_the_parent) as pool:

@@ -30,9 +30,9 @@ its own key (gain in f, then links restored, then lowest (v, u)), so the scratch
 of issue 21 is `rollout` with its defaults.
 
 After each decision, `candidates_scored` and `values` hold what was scored (the no-op as
-None) and `choice` the index played; `distribution(temperature)` turns them into the
-planner's action distribution (uniform over the best candidates by default, or a softmax
-over their R; 0 elsewhere): what its bags carry for distillation.
+None) and `choice` the index played; `distribution(label)` turns them into the planner's
+action distribution (uniform over the best candidates by default, its choice alone, or a
+softmax over their R; 0 elsewhere): what its bags carry for distillation.
 """
 
 from __future__ import annotations
@@ -50,7 +50,9 @@ from aus_sim.swarm import FAILED, SwarmState
 from .baselines import Greedy, episode_rng, lookahead
 
 DEFAULT_CANDIDATES = 4
-DEFAULT_TEMPERATURE = 0.0  # the bags carry the best candidates alone: a softmax spreads mass over worse near-ties (and the no-op), and the student's argmax then no-ops
+LABELS = ("tied", "choice", "softmax")  # what `distribution` puts its mass on; see there
+DEFAULT_LABEL = "tied"
+DEFAULT_TEMPERATURE = 0.1  # of the softmax label
 
 
 class RankedGreedy(Greedy):
@@ -188,18 +190,26 @@ class RolloutPlanner:
         return result.R, result.R_auc
 
     # ----- what the bags carry ----------------------------------------------------------
-    def distribution(self, temperature: float = DEFAULT_TEMPERATURE) -> tuple[list[Action], np.ndarray]:
+    def distribution(self, label: str = DEFAULT_LABEL, temperature: float = DEFAULT_TEMPERATURE) -> tuple[list[Action], np.ndarray]:
         """The last decision's candidates and a distribution over them.
 
-        temperature 0: uniform over the best candidates (the choice and those tied with it:
-        the same R and R_auc, so the same simulated outcome); most decisions have several,
-        and the planner's tie rule (the base's action) is no reason to prefer one of them.
-        temperature T > 0: a softmax over R / T, the ties' mass on the choice.
+        "tied": uniform over the best candidates (the choice and those tied with it: the
+        same R and R_auc, so the same simulated outcome); most decisions have several.
+        "choice": all mass on the action played, so ties go to the base policy's order:
+        the base policy itself wherever the simulations see no strict improvement.
+        "softmax": a softmax over R / temperature, the ties' mass on the choice (it spreads
+        mass over worse near-ties and the no-op, and a student's argmax then no-ops).
         """
+        if label not in LABELS:
+            raise ValueError(f"unknown planner label {label!r}: choose one of {', '.join(LABELS)}")
         p = np.zeros(len(self.values))
-        if temperature == 0:
+        if label == "tied":
             p[self.tied] = 1.0
+        elif label == "choice":
+            p[self.choice] = 1.0
         else:
+            if temperature <= 0:
+                raise ValueError(f"the softmax label needs a temperature > 0, got {temperature}")
             z = self.values / temperature
             p = np.exp(z - z.max())
             p[self.choice] = p[self.tied].sum()
