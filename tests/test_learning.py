@@ -414,8 +414,14 @@ def test_support_target_is_the_cross_entropy_of_a_one_hot_teacher(student_episod
 def test_support_target_moves_mass_onto_the_teachers_best_actions(student_episodes):
     """A teacher uniform over several actions: the support target raises the student's mass on
     them without asking for it to be spread evenly."""
-    before, after = stats_before_and_after_distilling(student_episodes, DistillConfig(kd_target="support"))
-    assert after["kl"] < before["kl"] and after["node_ce"] < before["node_ce"], (before, after)
+    def uniform_over_best(p, k=3):
+        q = np.zeros_like(p)
+        q[np.argsort(-p, kind="stable")[:k]] = 1.0
+        return q / q.sum()
+
+    tied = [dataclasses.replace(e, teacher_probs=[uniform_over_best(p) for p in e.teacher_probs]) for e in student_episodes]
+    before, after = stats_before_and_after_distilling(tied, DistillConfig(kd_target="support"))
+    assert before["kl"] > 0.1 and after["kl"] < before["kl"] and after["node_ce"] < before["node_ce"], (before, after)
     with pytest.raises(ValueError, match="kd_target must be one of"):
         DistillConfig(kd_target="argmax")
 

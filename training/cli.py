@@ -192,6 +192,18 @@ def items(text: str, option: str) -> list[str]:
         raise ValueError(f"{option}: {error}") from None
 
 
+def swarm_sizes(text: str, option: str) -> list[int]:
+    """For a dataclass's __post_init__: the swarm sizes of a comma-separated option ("185,1000"),
+    each at least MIN_NODES; ValueError naming `option` otherwise."""
+    texts = items(text, option)
+    if not all(t.isdigit() for t in texts):
+        raise ValueError(f"{option}: swarm sizes are whole numbers, got {text!r}")
+    sizes = [int(t) for t in texts]
+    if min(sizes) < MIN_NODES:
+        raise ValueError(f"{option}: each swarm size must be at least {MIN_NODES} (the generator needs every type), got {text}")
+    return sizes
+
+
 def require_bags(path: str, option: str, hint: str = "") -> None:
     """For a dataclass's __post_init__: ValueError naming `option` unless `path` holds MCAP
     bags (an .mcap file, a bag, or a folder of bags)."""

@@ -3,10 +3,13 @@
     python training/record_demos.py --policy ga --episodes 96 --out runs/train/demos
 
 Plays --episodes training episodes (topologies from the training seeds, scenario and
-damage uniform, drawn with --seed exactly as train_teacher.py draws its own) with any
-aus-eval policy, in --workers processes, and writes each as a bag in the live encoding
+damage uniform, drawn with --seed exactly as train_teacher.py draws its own; with several
+--nodes each episode's size uniformly among them) with any aus-eval policy and --budget
+actions per step, in --workers processes, and writes each as a bag in the live encoding
 (graphs, actions, failures, metrics, summary; no /aus/teacher). `train_teacher.py
---warm-start-bags DIR` clones them. GA plans every episode given its attack, so its bags
+--warm-start-bags DIR` clones them; `train_student.py --bags DIR` clones every choice of
+their action lists (Greedy-B at several sizes: `--policy greedy --nodes 185,500,1000,2000
+--budget auto`). GA plans every episode given its attack, so its bags
 are a planner's choices for an online policy to imitate; planning once here lets every
 PPO method of the pipeline start from the same demonstrations.
 """
@@ -21,25 +24,31 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from cli import EXIT_INTERRUPTED, MIN_NODES, check_no_bags, parse_args, require_at_least, run_script
+from cli import EXIT_INTERRUPTED, check_no_bags, parse_args, require_at_least, run_script, swarm_sizes
 
 from aus_policy.episode_log import play_episode
 from aus_policy.ppo import sample_specs
 from aus_policy.registry import POLICY_NAMES, make_policy
+from aus_sim.budget import HELP as BUDGET_HELP, parse_budget
 
 
 @dataclass
 class Args:
     policy: str = field(default="ga", metadata={"help": f"the policy recorded: {', '.join(POLICY_NAMES)} (or kind:PATH)"})
     episodes: int = field(default=96, metadata={"help": "episodes to record"})
-    nodes: int = field(default=185, metadata={"help": "swarm size"})
+    nodes: str = field(default="185", metadata={"help": "swarm size, or several comma-separated (each episode's drawn uniformly)"})
+    budget: str = field(default="1", metadata={"help": BUDGET_HELP})
     seed: int = field(default=1, metadata={"help": "seeds the episode draw and the policy"})
     workers: int = field(default=2, metadata={"help": "parallel processes"})
     out: str = field(default="runs/train/demos", metadata={"help": "output folder: one bag per episode"})
 
     def __post_init__(self):
         require_at_least(self, 1, "episodes", "workers")
-        require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
+        self.sizes = swarm_sizes(self.nodes, "--nodes")
+        try:
+            parse_budget(self.budget)
+        except ValueError as error:
+            raise ValueError(f"--budget: {error}") from None
         try:
             make_policy(self.policy)
         except (ValueError, KeyError, OSError) as error:
@@ -59,7 +68,7 @@ def main(argv=None) -> Path:
     out = Path(args.out)
     check_no_bags(out)
     out.mkdir(parents=True, exist_ok=True)
-    specs = sample_specs(np.random.default_rng(args.seed), args.episodes, args.nodes)
+    specs = sample_specs(np.random.default_rng(args.seed), args.episodes, args.sizes, budget=args.budget)
     jobs = [(args.policy, args.seed, spec, k, out) for k, spec in enumerate(specs)]
     started, results = time.monotonic(), []
     pool = ProcessPoolExecutor(args.workers, initializer=leave_ctrl_c_to_the_parent)

@@ -8,7 +8,10 @@ meta-path embeddings) and read back from them; the student trains offline on the
 with lambda_KD KL(pi_T || pi_S) + lambda_PaC InfoNCE(c_S, c_T), AdamW with cosine
 annealing; every --replace-every epochs the teacher plays fresh episodes (and, with
 --teacher-updates, takes a PPO step on them) that replace 25 % of the buffer.
-With --bags DIR the student distils from existing bags only (no teacher needed).
+With --bags DIR the student distils from existing bags only (no teacher needed); bags
+without /aus/teacher (e.g. `record_demos.py --policy greedy --budget auto`, at several sizes)
+are behaviour cloning of their own action lists, every choice of every list, with the
+--encoder's meta-path embeddings as PaC's teacher codes.
 
 --method student (lambda_KD = 2 lambda_PaC), kd-only (lambda_PaC = 0) or pac-only
 (lambda_KD = 0) sets the loss weights unless --lambda-kd / --lambda-pac are given.
@@ -38,7 +41,8 @@ from aus_policy.distill import KD_TARGETS, DistillConfig, EpisodeBuffer, Teacher
 from aus_policy.evaluate import time_left
 from aus_policy.ppo import ROLLOUT_BATCH, PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
 from aus_sim.outputs import write_atomically
-from cli import CsvLog, GracefulStop, check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_checkpoint, require_positive, run_script, start_run, validated
+from aus_sim.budget import HELP as BUDGET_HELP, parse_budget
+from cli import CsvLog, GracefulStop, check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_checkpoint, require_positive, run_script, start_run, swarm_sizes, validated
 
 LOSS_WEIGHTS = {"student": (1.0, 0.5), "kd-only": (1.0, 0.0), "pac-only": (0.0, 0.5)}
 STUDENT_AGENTS = ("student", "student-joint", "student-factored")
@@ -57,6 +61,9 @@ class Args:
     kd_target: str = field(default="distribution", metadata={"help": "the KD term: distribution (KL to the teacher's distribution) or support (-log of the student's mass on the actions the teacher gives any probability: for a planner uniform over its tied best actions)"})
     seed: int = field(default=1, metadata={"help": "seeds torch, the episode draws and the batches"})
     nodes: int = field(default=185, metadata={"help": "swarm size of the teacher's episodes"})
+    encoder: str = field(default="models/teacher.ckpt", metadata={"help": "with --bags: the agent whose meta-path embeddings are PaC's teacher codes in bags without /aus/teacher (behaviour cloning)"})
+    validation_nodes: str = field(default="", metadata={"help": "swarm sizes of the validation episodes, comma-separated (default: --nodes)"})
+    budget: str = field(default="1", metadata={"help": "validation episodes' action budget: " + BUDGET_HELP})
     buffer_episodes: int = field(default=64, metadata={"help": "episodes in the buffer"})
     epochs: int = field(default=30, metadata={"help": "passes over the buffer"})
     replace_every: int = field(default=3, metadata={"help": "K: epochs between replacing 25 %% of the buffer (0: never)"})
@@ -80,6 +87,11 @@ class Args:
             raise ValueError("--batch-episodes must be at least 2: InfoNCE needs negatives")
         require_at_least(self, 0, "replace_every", "validate_every", "validation_seeds")
         require_positive(self, "learning_rate")
+        self.validation_sizes = swarm_sizes(self.validation_nodes, "--validation-nodes") if self.validation_nodes else [self.nodes]
+        try:
+            parse_budget(self.budget)
+        except ValueError as error:
+            raise ValueError(f"--budget: {error}") from None
         if self.bags:
             require_bags(self.bags, "--bags")
         if self.init:
@@ -110,7 +122,12 @@ def main(argv=None) -> None:
             student, _ = load_agent(args.init, args.method)
         except CheckpointError as error:
             die(str(error))
-    teacher = None
+    teacher = encoder = None
+    if args.bags and args.encoder:
+        try:
+            encoder, _ = load_agent(args.encoder)
+        except CheckpointError as error:
+            die(str(error))
     if not args.bags:
         try:
             teacher, teacher_checkpoint = load_agent(args.teacher)
@@ -143,7 +160,7 @@ def main(argv=None) -> None:
 
     started = time.monotonic()
     if args.bags:
-        episodes = read_bags(bag_episodes, args.bags, student)
+        episodes = read_bags(lambda path, agent: bag_episodes(path, agent, encoder), args.bags, student)
         if len(episodes) < 2:
             die(f"{args.bags}: {len(episodes)} distillable episodes (need at least 2)")
         buffer = EpisodeBuffer(len(episodes))
@@ -164,7 +181,7 @@ def main(argv=None) -> None:
         optimizer = torch.optim.AdamW(parameters, lr=args.learning_rate)
         steps_per_epoch = -(-len(buffer) // args.batch_episodes)
         schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.epochs * steps_per_epoch)
-        validation = validation_specs(args.nodes, args.validation_seeds)
+        validation = validation_specs(args.validation_sizes, args.validation_seeds, budget=args.budget)
         write_atomically(out / "config.json", json.dumps({"args": asdict(args), "agent": student.config.as_dict(), "loss": asdict(loss_config)}, indent=2))
         writer = SummaryWriter(str(out / "tb"))
         columns = ("loss", "kl", "node_ce", "info_nce", "agreement", "shortlist_recall")

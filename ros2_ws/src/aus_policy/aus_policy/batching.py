@@ -33,11 +33,13 @@ class Batch(NamedTuple):
         return len(self.time)
 
 
-def collate(observations: list[Observation]) -> Batch:
-    sizes = np.array([len(o.x) for o in observations])
+def collate(observations: list[Observation], encoder_inputs: bool = True) -> Batch:
+    """One disjoint graph; `encoder_inputs=False` leaves out the node features, edge sets and
+    orphan links (empty), for states scored with embeddings computed elsewhere."""
+    sizes = np.array([len(o.node_mask) for o in observations])
     offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
     pairs = np.array([o.n_pairs for o in observations])
-    channels = len(observations[0].edge_sets)
+    channels = len(observations[0].edge_sets) if encoder_inputs else 0
 
     def cat(arrays, dtype):
         return torch.from_numpy(np.concatenate(arrays).astype(dtype, copy=False))
@@ -48,9 +50,9 @@ def collate(observations: list[Observation]) -> Batch:
     features = [o.features if o.features is not None else np.zeros((o.n_pairs, N_PAIR_FEATURES), np.float32) for o in observations]
     guide = [o.guide if o.guide is not None else np.ones(o.n_pairs, bool) for o in observations]
     return Batch(
-        x=cat([o.x for o in observations], np.float32),
+        x=cat([o.x for o in observations], np.float32) if encoder_inputs else torch.empty(0, observations[0].x.shape[1]),
         edge_sets=[shifted(lambda o: o.edge_sets[k]) for k in range(channels)],
-        orphan_edges=shifted(lambda o: o.orphan_edges),
+        orphan_edges=shifted(lambda o: o.orphan_edges) if encoder_inputs else torch.empty(2, 0, dtype=torch.long),
         node_mask=cat([o.node_mask for o in observations], bool),
         graph=torch.from_numpy(np.repeat(np.arange(len(observations)), sizes)),
         time=torch.tensor([o.time for o in observations], dtype=torch.float32),
@@ -60,5 +62,5 @@ def collate(observations: list[Observation]) -> Batch:
         pair_start=torch.from_numpy(np.concatenate([[0], np.cumsum(pairs)[:-1]])),
         features=torch.from_numpy(np.concatenate(features).reshape(-1, N_PAIR_FEATURES)),
         guide=cat(guide, bool),
-        repair=torch.from_numpy(np.concatenate([o.repair if o.repair is not None else np.zeros((len(o.x), N_REPAIR_FEATURES), np.float32) for o in observations])),
+        repair=torch.from_numpy(np.concatenate([o.repair if o.repair is not None else np.zeros((len(o.node_mask), N_REPAIR_FEATURES), np.float32) for o in observations])),
     )

@@ -25,7 +25,7 @@ put its mass on any of them rather than spread it evenly.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
@@ -35,13 +35,24 @@ import torch.nn.functional as F
 from torch import nn
 
 from aus_msgs_py.bag import EpisodeRecord
-from aus_sim.observation import Observation, observe
+from aus_sim.observation import Observation, observe, observe_later_choice
 from aus_sim.snapshot import state_of
 
 from .agent import Agent
 from .batching import collate
 from .distributions import ActionLogProbs
 from .episode_log import EpisodeError, episode_name, from_bags
+
+
+class LaterChoice(NamedTuple):
+    """A choice after the first of a step with an action budget B > 1: the state the step's
+    earlier actions left (`observe_later_choice`: its pairs, previews and repair features,
+    the step's node embeddings and context, as at decision time) and the target over
+    [no-op] + its pairs."""
+
+    step: int
+    obs: Observation
+    probs: np.ndarray
 
 
 @dataclass
@@ -51,18 +62,28 @@ class StudentEpisode:
     teacher_codes: np.ndarray  # (T, K * D) z_t of the teacher: e_k masked by the active meta-path
     R: float
     source: str
+    later: list[LaterChoice] = field(default_factory=list)  # behaviour cloning with B > 1: every choice after a step's first
 
 
-def load_episode(record: EpisodeRecord, student: Agent) -> StudentEpisode:
-    """A bag episode as the student trains on it; EpisodeError if it lacks what KL needs."""
+def load_episode(record: EpisodeRecord, student: Agent, encoder: Agent | None = None) -> StudentEpisode:
+    """A bag episode as the student trains on it; EpisodeError if it lacks what KL needs.
+
+    With /aus/teacher the targets are the teacher's distributions (one per step: of its first
+    choice). Without it and with an `encoder`, the episode is behaviour cloning of its own
+    actions: the target of each choice of each step's list is that action (`_demonstrated`;
+    the no-op after a list shorter than the budget), the later choices on the states the earlier ones left,
+    and the encoder's meta-path embeddings give PaC's teacher codes (e.g. Greedy-B's
+    demonstrations, whose lists are the teacher's own)."""
     where = episode_name(record)
     if not record.complete:
         raise EpisodeError(f"{where}: incomplete ({record.gaps or 'a damaged file'})")
-    teacher = {step.step: step for step in record.teacher}
     graphs = {g.step: g for g in record.graphs}
     horizon = record.graphs[0].horizon
-    if not teacher:
-        raise EpisodeError(f"{where}: no teacher distributions (/aus/teacher); usable for behaviour cloning only")
+    if not record.teacher:
+        if encoder is None:
+            raise EpisodeError(f"{where}: no teacher distributions (/aus/teacher); usable for behaviour cloning only (give an encoder)")
+        return _cloned_episode(record, student, encoder, graphs, horizon, where)
+    teacher = {step.step: step for step in record.teacher}
     observations, probs, codes = [], [], []
     for step in range(horizon):
         if step not in graphs or step + 1 not in teacher:
@@ -73,11 +94,61 @@ def load_episode(record: EpisodeRecord, student: Agent) -> StudentEpisode:
             raise EpisodeError(f"{where}: step {step}: the teacher's candidates are not this state's feasible pairs")
         observations.append(obs)
         probs.append(np.asarray(t.probs, np.float32))
-        active = np.zeros((len(t.path_embeddings), 1), np.float32)
-        active[t.active_path] = 1.0
-        codes.append((t.path_embeddings * active).ravel())
-    R = record.summary.R if record.summary is not None else float("nan")
-    return StudentEpisode(observations, probs, np.stack(codes), R, where)
+        codes.append(masked_path_code(t.path_embeddings, t.active_path))
+    return StudentEpisode(observations, probs, np.stack(codes), _summary_R(record), where)
+
+
+def _cloned_episode(record: EpisodeRecord, student: Agent, encoder: Agent, graphs: dict, horizon: int, where: str) -> StudentEpisode:
+    """`load_episode` without /aus/teacher: behaviour cloning of the bag's action lists."""
+    answers: dict[int, list] = {}
+    for answer in record.actions:  # the graph of step s asks for s + 1; the first answer of a step is the one applied first
+        answers.setdefault(answer.step, answer.actions)
+    observations, probs, codes, later = [], [], [], []
+    for step in range(horizon):
+        if step not in graphs:
+            raise EpisodeError(f"{where}: step {step} has no graph")
+        state, budget, actions = state_of(graphs[step]), graphs[step].budget, answers.get(step + 1, [])
+        obs = observe(state, horizon, student.config)
+        with torch.no_grad():
+            out = encoder.embed(collate([observe(state, horizon, encoder.config, previews=False, pairs=False)]))
+        observations.append(obs)
+        probs.append(_demonstrated(obs, actions[0] if actions else None, where, step))
+        codes.append(masked_path_code(out.path_states[0].numpy(), int(out.beta[0].argmax())))
+        if actions and budget > 1:
+            virtual = state.copy()
+            for k in range(1, min(len(actions) + 1, budget)):
+                virtual.apply(*actions[k - 1])
+                choice = observe_later_choice(virtual, obs, student.config)
+                later.append(LaterChoice(step, choice, _demonstrated(choice, actions[k] if k < len(actions) else None, where, step)))
+    return StudentEpisode(observations, probs, np.stack(codes), _summary_R(record), where, later)
+
+
+def _demonstrated(obs: Observation, action, where: str, step: int) -> np.ndarray:
+    """The target of one demonstrated choice over [no-op] + obs's pairs: the no-op, or
+    uniform over the pairs whose one-step previews equal the action's (the action among
+    them). A demonstrator's choice among pairs with the same preview is its tie-break (the
+    lowest (v, u) for Greedy), not something a policy of the state should learn."""
+    p = np.zeros(obs.n_pairs + 1, np.float32)
+    if action is None:
+        p[0] = 1.0
+        return p
+    hit = np.flatnonzero((obs.pv == action[0]) & (obs.pu == action[1]))
+    if len(hit) != 1:
+        raise EpisodeError(f"{where}: step {step}: the action {action} is not a feasible pair of its state (rejected?): not a demonstration")
+    same = np.all(obs.features == obs.features[hit[0]], axis=1)
+    p[1:][same] = 1.0 / same.sum()
+    return p
+
+
+def masked_path_code(path_embeddings: np.ndarray, active_path: int) -> np.ndarray:
+    """z_t: the meta-path embeddings e_k (K, D) with all but the active one zeroed, flattened."""
+    active = np.zeros((len(path_embeddings), 1), np.float32)
+    active[active_path] = 1.0
+    return (path_embeddings * active).ravel()
+
+
+def _summary_R(record: EpisodeRecord) -> float:
+    return record.summary.R if record.summary is not None else float("nan")
 
 
 class EpisodeBuffer:
@@ -139,7 +210,8 @@ class Rollout(NamedTuple):
 
 def student_rollout(student: Agent, episodes: list[StudentEpisode]) -> Rollout:
     """The student on every state of `episodes` (equal lengths): one encoder pass, then the
-    GRU step by step."""
+    GRU step by step. The distributions are step-major, then the episodes' later choices
+    (in episode order), scored with their step's embeddings and context."""
     steps = len(episodes[0].observations)
     if any(len(e.observations) != steps for e in episodes):
         raise ValueError("a batch's episodes must have the same number of steps")
@@ -152,14 +224,26 @@ def student_rollout(student: Agent, episodes: list[StudentEpisode]) -> Rollout:
         code = student.gru(inputs[t], code)
         codes.append(code)
     context = student.contexts(batch, out.state, torch.cat(codes))
+    log_probs = student.log_probs(batch, z, context)
     shortlist = student.shortlist_log_probs(batch, z, context) if student.config.head == "shortlist" else None
-    return Rollout(student.log_probs(batch, z, context), code, shortlist)
+    later = [(c.step * len(episodes) + b, c.obs) for b, e in enumerate(episodes) for c in e.later]  # (its step's graph, state)
+    if later:
+        graphs = torch.tensor([g for g, _ in later])
+        sizes = torch.bincount(batch.graph, minlength=batch.n_graphs)
+        starts = torch.cumsum(sizes, 0) - sizes
+        nodes = torch.cat([torch.arange(int(starts[g]), int(starts[g] + sizes[g])) for g in graphs])
+        choices, z_later, context_later = collate([obs for _, obs in later], encoder_inputs=False), z[nodes], context[graphs]
+        log_probs = log_probs.joined(student.log_probs(choices, z_later, context_later))
+        if shortlist is not None:
+            node_log_probs, node_of_pair = student.shortlist_log_probs(choices, z_later, context_later)
+            shortlist = (torch.cat([shortlist[0], node_log_probs]), torch.cat([shortlist[1], node_of_pair + len(shortlist[0])]))
+    return Rollout(log_probs, code, shortlist)
 
 
 def distillation_loss(student: Agent, teacher_code: TeacherCode, episodes: list[StudentEpisode], config: DistillConfig) -> tuple[torch.Tensor, dict]:
     log_probs, c_student, shortlist = student_rollout(student, episodes)
     steps = len(episodes[0].observations)
-    probs = [e.teacher_probs[t] for t in range(steps) for e in episodes]  # the same step-major order
+    probs = [e.teacher_probs[t] for t in range(steps) for e in episodes] + [c.probs for e in episodes for c in e.later]  # the rollout's order
     p_noop = torch.tensor([p[0] for p in probs])
     p_pairs = torch.from_numpy(np.concatenate([p[1:] for p in probs]))
     if config.kd_target == "support":
@@ -220,7 +304,8 @@ def shortlist_recall(node_log_probs: np.ndarray, node_of_pair: np.ndarray, log_p
     return float(np.mean(hits)) if hits else float("nan")
 
 
-def bag_episodes(path: Path | str, student: Agent) -> tuple[list[StudentEpisode], list[str]]:
+def bag_episodes(path: Path | str, student: Agent, encoder: Agent | None = None) -> tuple[list[StudentEpisode], list[str]]:
     """Every distillable episode under `path` (a bag, an .mcap file or a folder of bags) and
-    one line per episode or file that was skipped, saying why."""
-    return from_bags(path, lambda record: load_episode(record, student))
+    one line per episode or file that was skipped, saying why (`load_episode`: `encoder`
+    lets episodes without /aus/teacher be cloned)."""
+    return from_bags(path, lambda record: load_episode(record, student, encoder))

@@ -54,6 +54,13 @@ class ActionLogProbs(NamedTuple):
         gumbel = -torch.empty(len(self.noop) + len(self.pairs)).exponential_(generator=generator).log()
         return self._best(self.noop + gumbel[: len(self.noop)], self.pairs + gumbel[len(self.noop) :])
 
+    def joined(self, other: "ActionLogProbs") -> "ActionLogProbs":
+        """The distributions of this batch's graphs, then `other`'s."""
+        return ActionLogProbs(
+            torch.cat([self.noop, other.noop]), torch.cat([self.pairs, other.pairs]),
+            torch.cat([self.pair_graph, other.pair_graph + len(self.noop)]), torch.cat([self.pair_start, other.pair_start + len(self.pairs)]),
+        )  # fmt: skip
+
     def probs_of(self, graph: int) -> torch.Tensor:
         """(M_b + 1,) probabilities of one graph, the no-op first."""
         start = int(self.pair_start[graph])

@@ -20,6 +20,8 @@ from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBat
 from aus_sim.episode import Action, Actions, Episode, EpisodeSpec, StepReport
 from aus_sim.snapshot import snapshot_of
 
+from .policy import choose_actions
+
 STEP_NS = 100_000_000  # offline episodes are stamped as if stepped at 10 Hz
 
 
@@ -46,12 +48,13 @@ def from_bags(path: Path | str, convert: Callable[[EpisodeRecord], object]) -> t
 
 
 def play_episode(policy, spec: EpisodeSpec, episode_id: int) -> "EpisodeLog":
-    """One whole episode of `policy` (any Policy: reset, act) logged for a bag."""
+    """One whole episode of `policy` (any Policy: reset, act) logged for a bag; with a
+    budget B > 1 (the spec's) each step is the policy's list of up to B actions."""
     run = Episode(spec)
     policy.reset(spec)
     log = EpisodeLog(episode_id, run, policy.name)
     while not run.done:
-        action = policy.act(run.state)
+        action = policy.act(run.state) if spec.budget == 1 else choose_actions(policy, run.state, spec.budget)
         log.step(action, run.step(action))
     return log
 

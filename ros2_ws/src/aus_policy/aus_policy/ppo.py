@@ -9,7 +9,7 @@ observations: a minibatch of states is one disjoint graph, `batching.collate`).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,6 +18,7 @@ from torch import nn
 
 from aus_msgs_py.bag import EpisodeRecord
 from aus_sim.attacks import SCENARIOS
+from aus_sim.budget import resolve_budget
 from aus_sim.env import reward, step_reward
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.observation import Observation, observe
@@ -29,6 +30,7 @@ from .agent import Agent, teacher_step
 from .batching import collate
 from .episode_log import EpisodeError, EpisodeLog, episode_name, from_bags
 from .mge import contrastive_reconstruction_loss
+from .policy import choose_actions
 
 SCENARIO_NAMES = tuple(SCENARIOS)
 ROLLOUT_BATCH = 8  # episodes `collect` plays in lockstep when a script records teacher rollouts
@@ -55,29 +57,39 @@ def reconstruction_term(agent: Agent, batch, out, config: PPOConfig, generator: 
     return config.reconstruction_coef * contrastive_reconstruction_loss(out.per_path, batch.edge_sets, generator)
 
 
-def sample_specs(rng: np.random.Generator, count: int, nodes: int, scenarios=SCENARIO_NAMES, damages=(0.25, 0.5, 0.75)) -> list[EpisodeSpec]:
-    """Training episodes: a topology seed from TRAIN_DRAW_SEEDS, a scenario and a damage, uniformly."""
+def sample_specs(
+    rng: np.random.Generator, count: int, nodes: int | Sequence[int], scenarios=SCENARIO_NAMES, damages=(0.25, 0.5, 0.75), budget: int | str = 1,
+) -> list[EpisodeSpec]:  # fmt: skip
+    """Training episodes: a topology seed from TRAIN_DRAW_SEEDS, a swarm size of `nodes`
+    (one, or uniformly among several), a scenario and a damage, uniformly; the action budget
+    `budget` (an int, or "auto" per size: aus_sim.budget)."""
+    sizes = [nodes] if isinstance(nodes, int) else list(nodes)
     specs = []
     for _ in range(count):
         seed = int(rng.integers(TRAIN_DRAW_SEEDS.start, TRAIN_DRAW_SEEDS.stop))
-        specs.append(EpisodeSpec(generate(nodes, seed), str(rng.choice(scenarios)), float(rng.choice(damages)), seed))
+        n = sizes[0] if len(sizes) == 1 else int(rng.choice(sizes))  # one size draws nothing: the episodes of one size stay as they were
+        specs.append(EpisodeSpec(generate(n, seed), str(rng.choice(scenarios)), float(rng.choice(damages)), seed, budget=resolve_budget(budget, n)))
     return specs
 
 
-def validation_specs(nodes: int, per_cell: int = 1, scenarios=SCENARIO_NAMES, damages=(0.25, 0.5, 0.75)) -> list[EpisodeSpec]:
-    """Fixed model-selection episodes: every (scenario, damage) cell on `per_cell` held-out topologies."""
+def validation_specs(
+    nodes: int | Sequence[int], per_cell: int = 1, scenarios=SCENARIO_NAMES, damages=(0.25, 0.5, 0.75), budget: int | str = 1,
+) -> list[EpisodeSpec]:  # fmt: skip
+    """Fixed model-selection episodes: every (scenario, damage) cell on `per_cell` held-out
+    topologies, at each size of `nodes` with the action budget `budget` (as in `sample_specs`)."""
     seeds = VALIDATION_SEEDS[:per_cell]
-    return [EpisodeSpec(generate(nodes, s), sc, d, s) for sc in scenarios for d in damages for s in seeds]
+    sizes = [nodes] if isinstance(nodes, int) else list(nodes)
+    return [EpisodeSpec(generate(n, s), sc, d, s, budget=resolve_budget(budget, n)) for n in sizes for sc in scenarios for d in damages for s in seeds]
 
 
 def mean_resilience(policy, specs: list[EpisodeSpec]) -> float:
-    """Mean R of a `Policy` over episodes."""
+    """Mean R of a `Policy` over episodes (each step up to the spec's budget of actions)."""
     results = []
     for spec in specs:
         run = Episode(spec)
         policy.reset(spec)
         while not run.done:
-            run.step(policy.act(run.state))
+            run.step(policy.act(run.state) if spec.budget == 1 else choose_actions(policy, run.state, spec.budget))
         results.append(run.result().R)
     return float(np.mean(results))
 

@@ -19,7 +19,7 @@ Node features, (N, N_FEATURES) float32 in [0, 1], columns:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -128,6 +128,19 @@ def observe(state: SwarmState, horizon: int, view: ObservationView, previews: bo
     )
     if previews and pairs:
         add_previews(obs, state, view.guide)
+    if view.repair:
+        obs.repair = repair_features(state)
+    return obs
+
+
+def observe_later_choice(state: SwarmState, step: Observation, view: ObservationView) -> Observation:
+    """The observation of a later choice within one step (an action budget B > 1): `state`
+    is the step's state with the step's earlier choices applied. Its pairs, previews and
+    repair features are `state`'s; the node features and edge sets stay those of `step`,
+    whose embeddings the later choices reuse (as `LearnedPolicy.act_list` decides)."""
+    pv, pu = state.feasible_pairs()
+    obs = replace(step, pv=pv, pu=pu, features=None, guide=None, repair=None)
+    add_previews(obs, state, view.guide)
     if view.repair:
         obs.repair = repair_features(state)
     return obs
