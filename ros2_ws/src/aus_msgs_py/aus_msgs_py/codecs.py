@@ -35,6 +35,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import MultiArrayDimension, String, UInt8MultiArray
 
+from . import auth
 from .messages import NO_NODE, ActionList, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, StepMetrics, TeacherStep
 
 SCHEMA_VERSION = 2  # what this build writes
@@ -457,6 +458,7 @@ def decode_summary(msg) -> EpisodeSummary:
     if "schema" not in fields:
         raise DecodeError(f"{what}: no schema version (expected schema={SCHEMA_VERSION})")
     _readable(fields.pop("schema"), what)
+    fields.pop(auth.TEXT_KEY, None)  # the signature (aus_msgs_py.auth), not a field
     missing = [f for f in _SUMMARY_FIELDS if f not in fields]
     if missing:
         raise DecodeError(f"{what}: missing {', '.join(missing)}")
