@@ -1,4 +1,4 @@
-"""Shared helpers: small hand-built swarms, a read-only folder."""
+"""Shared helpers: small hand-built swarms, a read-only folder, the test suite's key."""
 
 import os
 from pathlib import Path
@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from aus_msgs_py.auth import KEY_ENV
 from aus_sim.model import EDGE_TYPE_NAMES, IN, N_SLOTS, OUT, NodeState, NodeType, edge_type_of, slot
 from aus_sim.topology import Topology
 
@@ -61,3 +62,22 @@ def read_only_dir(tmp_path, monkeypatch):
         monkeypatch.setattr(os, "access", access)
     yield folder
     folder.chmod(0o755)
+
+
+TEST_KEY = b"the AUS test suite's shared key (not a secret)"
+
+
+@pytest.fixture(autouse=True, scope="session")
+def aus_key_file(tmp_path_factory):
+    """Every node the tests start, in process or as a subprocess ($AUS_KEY_FILE is inherited),
+    signs with TEST_KEY: no test makes or reads the user's default key file."""
+    path = tmp_path_factory.mktemp("aus-key") / "key"
+    path.write_bytes(TEST_KEY)
+    path.chmod(0o600)
+    before = os.environ.get(KEY_ENV)
+    os.environ[KEY_ENV] = str(path)
+    yield path
+    if before is None:
+        os.environ.pop(KEY_ENV, None)
+    else:
+        os.environ[KEY_ENV] = before

@@ -13,6 +13,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.interfaces import QosDurability
 from rosbags.typesys import Stores, get_typestore
 
+from aus_msgs_py.auth import Authenticator
 from aus_msgs_py.bag import BagError, BagWarning, bag_qos, read_episodes, write_episode
 from aus_msgs_py import recorder as recorder_module
 from aus_msgs_py.recorder import RecorderNode, record_qos
@@ -23,6 +24,7 @@ from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
 from aus_sim.topology import generate
+from conftest import TEST_KEY
 from ros_helpers import Proc, private_domain, replay_to_live_greedy, ros_env, ros_node, wait_until
 
 
@@ -194,7 +196,7 @@ def test_recorder_files_graphs_that_lag_several_episodes_behind(tmp_path):
     order += [m for lagging in late[-3:] for m in lagging]
     topic = {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS, FailureBatch: FAILURES, EpisodeSummary: EPISODE}
     with ros_node(private_domain()) as (node, _):
-        recorder = RecorderNode(tmp_path / "rec", context=node.context)
+        recorder = RecorderNode(tmp_path / "rec", auth=Authenticator(None), context=node.context)  # routing; authentication: test_auth.py
         try:
             for m in order:
                 recorder._on_message(topic[type(m)], serialize_message(TOPICS[topic[type(m)]].encode(m)))
@@ -212,7 +214,7 @@ def test_recorder_closes_a_finished_bag_once_its_messages_stop(episode_messages,
     monkeypatch.setattr(recorder_module, "time", SimpleNamespace(monotonic=lambda: clock[0]))
     topic = {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS, FailureBatch: FAILURES, EpisodeSummary: EPISODE}
     with ros_node(private_domain()) as (node, _):
-        recorder = RecorderNode(tmp_path / "rec", context=node.context)
+        recorder = RecorderNode(tmp_path / "rec", auth=Authenticator(None), context=node.context)  # routing; authentication: test_auth.py
         try:
             deliver = lambda m: recorder._on_message(topic[type(m)], serialize_message(TOPICS[topic[type(m)]].encode(m)))  # noqa: E731
             *body, last_graph, summary = episode_messages
@@ -245,14 +247,15 @@ def test_recorder_keeps_every_acknowledged_message(sig, episode_messages, tmp_pa
             pubs = {t: node.create_publisher(TOPICS[t].msg_type, t, record_qos(TOPICS[t].qos)) for t in (GRAPH, ACTION, METRICS)}
             wait_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 20, "the recorder's subscriptions", executor)
             stream = [m for m in episode_messages if type(m) in (GraphSnapshot, ActionList, StepMetrics)]
+            signer = Authenticator(TEST_KEY)
             topic = {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS}
             for m in stream[:60]:
-                pubs[topic[type(m)]].publish(TOPICS[topic[type(m)]].encode(m))
+                pubs[topic[type(m)]].publish(signer.seal(topic[type(m)], TOPICS[topic[type(m)]].encode(m)))
             assert all(p.wait_for_all_acked(Duration(seconds=20)) for p in pubs.values())
             acked = [(topic[type(m)], m.step) for m in stream[:60]]
             recorder.popen.send_signal(sig)
             for m in stream[60:]:  # mid-stream: the recorder may or may not get these
-                pubs[topic[type(m)]].publish(TOPICS[topic[type(m)]].encode(m))
+                pubs[topic[type(m)]].publish(signer.seal(topic[type(m)], TOPICS[topic[type(m)]].encode(m)))
     finally:
         rc = recorder.stop(sig, 20)  # (the recorder takes a repeated signal like the first)
     assert rc == 0, recorder.output()

@@ -36,6 +36,7 @@ from rosbags.typesys import Stores, get_typestore
 from ruamel.yaml import YAML
 
 from aus_msgs_py import bag, codecs
+from aus_msgs_py.auth import Authenticator
 from aus_msgs_py.bag import BagWarning, BagWriter, read_episodes, read_messages, write_episode
 from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, StepMetrics
 from aus_msgs_py.recorder import RecorderNode, bag_name, record_qos
@@ -44,10 +45,12 @@ from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
 from aus_sim.topology import generate
+from conftest import TEST_KEY
 from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until
 
 TOPIC_OF = {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS, FailureBatch: FAILURES, EpisodeSummary: EPISODE}
 JAZZY = get_typestore(Stores.ROS2_JAZZY)
+SIGNER = Authenticator(TEST_KEY)  # what this test process publishes to live nodes is signed, as a node's is
 
 
 def episode_stream(episode=0, nodes=30, seed=4, horizon=12, t0=1_700_000_000_000_000_000, dt=10_000_000):
@@ -322,7 +325,7 @@ def test_a_cut_chunk_is_read_up_to_its_last_whole_message(tmp_path):
 @pytest.fixture
 def recorder(tmp_path):
     with ros_node(private_domain()) as (node, _):
-        rec = RecorderNode(tmp_path / "rec", context=node.context)
+        rec = RecorderNode(tmp_path / "rec", auth=Authenticator(None), context=node.context)  # routing here; authentication: test_auth.py
         try:
             yield rec
         finally:
@@ -365,8 +368,8 @@ def test_300_digit_episode_ids_are_counted_and_kept_in_stragglers(recorder, tmp_
 
 def test_no_file_is_named_after_an_id_the_codecs_would_not_pass(recorder, tmp_path, monkeypatch):
     """Even if an absurd id got past the codecs, it names no bag: its messages go to stragglers."""
-    real = bag.decode
-    monkeypatch.setattr(bag, "decode", lambda topic, data, msgtype=None: FailureBatch(10**300, 1, 2) if topic == FAILURES else real(topic, data, msgtype))
+    real = recorder._decoded
+    monkeypatch.setattr(recorder, "_decoded", lambda topic, data: FailureBatch(10**300, 1, 2) if topic == FAILURES else real(topic, data))
     assert [bag_name(x) for x in (0, 3, codecs.MAX_EPISODE, codecs.MAX_EPISODE + 1, -1, 10**300, True, "3")] == \
         ["episode_0000", "episode_0003", "episode_2147483647", None, None, None, None, None]  # fmt: skip
     deliver(recorder, [FailureBatch(0, 1, 2, (Failure(1, "S1", "x"),))])
@@ -409,7 +412,7 @@ def publishers(node):
 def publish(pubs, messages):
     for m in messages:
         topic = TOPIC_OF[type(m)]
-        pubs[topic].publish(TOPICS[topic].encode(m))
+        pubs[topic].publish(SIGNER.seal(topic, TOPICS[topic].encode(m)))
 
 
 def all_acked(pubs):
@@ -467,8 +470,8 @@ def test_aus_record_counts_300_digit_episode_ids(tmp_path):
             pubs = publishers(node)
             wait_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 30, "the recorder's subscriptions", executor)
             failures, action = absurd_messages()
-            pubs[FAILURES].publish(failures)
-            pubs[ACTION].publish(action)
+            pubs[FAILURES].publish(SIGNER.seal(FAILURES, failures))
+            pubs[ACTION].publish(SIGNER.seal(ACTION, action))
             publish_episode(pubs, stream, out / "episode_0000", executor)
             all_acked(pubs)
             wait_until(lambda: "out of range" in recorder.stderr() or not recorder.running(), 20, "the recorder's warning", executor)
@@ -491,7 +494,7 @@ def test_aus_run_with_record_counts_300_digit_ids(tmp_path):
         try:
             while run.running():  # the absurd pair, over and over, through the whole episode
                 for topic, msg in zip((FAILURES, ACTION), absurd_messages()):
-                    pubs[topic].publish(msg)
+                    pubs[topic].publish(SIGNER.seal(topic, msg))
                 executor.spin_once(timeout_sec=0.02)
             assert run.wait(60) == 0, run.output()
         finally:
@@ -525,13 +528,13 @@ def test_aus_policy_counts_absurd_graphs_and_failure_batches(tmp_path):
             answers = []
             node.create_subscription(TOPICS[ACTION].msg_type, ACTION, lambda m: answers.append(codecs.decode_action(m)), TOPICS[ACTION].qos)
             wait_until(lambda: pubs[GRAPH].get_subscription_count() and pubs[FAILURES].get_subscription_count(), 30, "the policy's subscriptions", executor)
-            pubs[FAILURES].publish(absurd_messages()[0])
+            pubs[FAILURES].publish(SIGNER.seal(FAILURES, absurd_messages()[0]))
             wait_until(lambda: "malformed failure batch dropped" in policy.stderr(), 30, "the policy to drop the absurd failure batch", executor)
             time.sleep(1.1)  # the policy logs drops at most once a second: the next one would not show
-            pubs[GRAPH].publish(graph_with_header(graph0, episode=codecs.MAX_EPISODE + 1))
+            pubs[GRAPH].publish(SIGNER.seal(GRAPH, graph_with_header(graph0, episode=codecs.MAX_EPISODE + 1)))
             # (the policy keeps one graph, KEEP_LAST 1: the next one only once this one is taken)
             wait_until(lambda: "malformed graph snapshot dropped" in policy.stderr(), 30, "the policy to drop the absurd graph", executor)
-            pubs[GRAPH].publish(TOPICS[GRAPH].encode(graph0))
+            pubs[GRAPH].publish(SIGNER.seal(GRAPH, TOPICS[GRAPH].encode(graph0)))
             all_acked(pubs)
             wait_until(lambda: answers, 30, "the answer to the valid graph", executor)
     finally:

@@ -22,6 +22,7 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from std_msgs.msg import UInt8MultiArray  # noqa: E402
 
 from aus_msgs_py import codecs, topics  # noqa: E402
+from aus_msgs_py.auth import Authenticator  # noqa: E402
 from aus_msgs_py.bag import read_episodes  # noqa: E402
 from aus_msgs_py.messages import ActionList  # noqa: E402
 from aus_policy.agent import Agent, save_agent  # noqa: E402
@@ -35,6 +36,7 @@ from aus_sim.model import NodeState  # noqa: E402
 from aus_sim.snapshot import snapshot_of  # noqa: E402
 from aus_sim.swarm import SwarmState  # noqa: E402
 from aus_sim.topology import generate  # noqa: E402
+from conftest import TEST_KEY  # noqa: E402
 from ros_helpers import TIMEOUT, Proc, private_domain, ros_env, ros_node, wait_until  # noqa: E402
 
 NODES, HORIZON, SEED = 60, 15, 1_000_000
@@ -63,13 +65,13 @@ def core_R(policy: str = "greedy", nodes: int = NODES, horizon: int = HORIZON, s
     return episode.result().R
 
 
-def action_msg(episode: int, step: int, actions=None, **changes) -> DiagnosticArray:
-    """The answer `actions` (one (v, u), a list, or None for a no-op), its values then replaced by `changes`."""
+def action_msg(episode: int, step: int, actions=None, signer: Authenticator | None = None, **changes) -> DiagnosticArray:
+    """The answer `actions` (one (v, u), a list, or None for a no-op), its values then replaced by `changes`, signed by `signer`."""
     msg = codecs.encode_action(ActionList.of(episode, step, 0, actions, "test"))
     for kv in msg.status[0].values:
         if kv.key in changes:
             kv.value = str(changes[kv.key])
-    return msg
+    return msg if signer is None else signer.seal(topics.ACTION, msg)
 
 
 # ----- (a) two processes == in-process runner == pure core -----------------------------------
@@ -219,10 +221,12 @@ def test_a_learned_policy_gets_the_torch_threads_it_is_given():
 
 # ----- (c) garbage on /aus/action ---------------------------------------------------------------
 def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
-    """The test node is the (bad) policy: 4 malformed messages, then one action per step.
+    """The test node is the (bad) policy, with the key: 4 malformed messages, then one action per step.
 
     At step 3 it sends a stale answer (another episode) and a list of two infeasible actions
-    (v is active, not failed; the second is also beyond the budget B = 1); otherwise no-ops. Counts are exact: one publisher, reliable, in order.
+    (v is active, not failed; the second is also beyond the budget B = 1); otherwise no-ops.
+    Before each, a rogue answers with v = u = 0: unsigned, signed with another key, and a
+    replay of the last valid answer; none counts. Counts are exact: one publisher, reliable, in order.
     """
     domain = private_domain()
     infeasible_step = 3
@@ -233,27 +237,34 @@ def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
         node.create_subscription(graph.msg_type, graph.name, lambda m: snapshots.append(codecs.decode_graph(m)), graph.qos)
         procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--action-timeout", "30", *SMALL], ros_env(domain, tmp_path), tmp_path))
         wait_until(lambda: pub.get_subscription_count() >= 1, 20, "the simulator's /aus/action subscription", executor)
-        answered = 0
+        signer, other_key = Authenticator(TEST_KEY), Authenticator(b"another key of 16 bytes or more")
+        answered, last = 0, None
         while sim.popen.poll() is None and answered < HORIZON:
             wait_until(lambda: snapshots or sim.popen.poll() is not None, 20, f"graph snapshot {answered}", executor)
             if not snapshots:
                 break
             s = snapshots.pop(0)
-            pub.publish(DiagnosticArray())  # default-constructed: no status at all
-            pub.publish(action_msg(s.episode, s.step + 1, schema=99))  # another schema version
-            pub.publish(action_msg(s.episode, s.step + 1, v="abc"))  # not an integer
-            pub.publish(action_msg(s.episode, s.step + 1, (1, 2), count=2))  # a list shorter than it announces
+            pub.publish(action_msg(s.episode, s.step + 1, (0, 0)))  # unsigned
+            pub.publish(action_msg(s.episode, s.step + 1, (0, 0), other_key))  # forged: another key
+            if last is not None:
+                pub.publish(last)  # replayed: the last valid answer again
+            pub.publish(signer.seal(topics.ACTION, DiagnosticArray()))  # default-constructed: no status at all
+            pub.publish(action_msg(s.episode, s.step + 1, signer=signer, schema=99))  # another schema version
+            pub.publish(action_msg(s.episode, s.step + 1, signer=signer, v="abc"))  # not an integer
+            pub.publish(action_msg(s.episode, s.step + 1, (1, 2), signer, count=2))  # a list shorter than it announces
             if s.step + 1 == infeasible_step:
                 active = int(np.flatnonzero(s.node_state == NodeState.ACTIVE)[0])
-                pub.publish(action_msg(s.episode + 7, s.step + 1))  # stale: another episode
-                pub.publish(action_msg(s.episode, s.step + 1, [(active, active), (active, active)]))  # infeasible, over budget
+                pub.publish(action_msg(s.episode + 7, s.step + 1, signer=signer))  # stale: another episode
+                pub.publish(last := action_msg(s.episode, s.step + 1, [(active, active), (active, active)], signer))  # infeasible, over budget
             else:
-                pub.publish(action_msg(s.episode, s.step + 1))  # a no-op
+                pub.publish(last := action_msg(s.episode, s.step + 1, signer=signer))  # a no-op
             answered += 1
         assert sim.wait() == 0, sim.stderr()
     [row] = sim.summaries()
     assert row["steps"] == HORIZON and row["actions_missed"] == 0, row
     assert row["messages_malformed"] == 4 * HORIZON, row
+    assert row["messages_unauthenticated"] == {"unsigned": HORIZON, "forged": HORIZON, "replayed": HORIZON - 1, "expired": 0}, row
+    assert row["messages_lost"] == 0 and row["actions_duplicate"] == 0, row
     assert row["actions_rejected"] == 2 and row["actions_applied"] == 0 and row["actions_stale"] == 1, row
     assert "not failed" in row["first_rejection"] and row["budget"] == 1, row
     assert "malformed action dropped" in sim.stderr() and "2 of 2 actions from 'test' rejected: 1. " in sim.stderr()
@@ -269,7 +280,7 @@ def test_policy_keeps_serving_after_a_malformed_graph(tmp_path):
         with ros_node(domain, "garbage_graph") as (node, executor):
             graph = topics.TOPICS[topics.GRAPH]
             pub = node.create_publisher(graph.msg_type, graph.name, graph.qos)
-            pub.publish(UInt8MultiArray())  # latched: the policy gets it when it matches
+            pub.publish(Authenticator(TEST_KEY).seal(graph.name, UInt8MultiArray()))  # latched: the policy gets it when it matches
             wait_until(lambda: "malformed graph snapshot dropped" in policy.stderr(), 30,
                        "the policy's 'malformed graph snapshot dropped' warning", executor)  # fmt: skip
         procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", *SMALL], env, tmp_path))
@@ -293,6 +304,7 @@ def test_every_failure_of_a_burst_is_received(tmp_path):
         node.create_subscription(failures.msg_type, failures.name, lambda m: batches.append(codecs.decode_failures(m)), failures.qos)
         node.create_subscription(graph.msg_type, graph.name, lambda m: snapshots.append(codecs.decode_graph(m)), graph.qos)
         pub = node.create_publisher(action.msg_type, action.name, action.qos)
+        signer = Authenticator(TEST_KEY)
         argv = ["aus-sim", "--episodes", "1", "--nodes", str(nodes), "--scenario", "MA", "--damage", str(damage),
                 "--horizon", str(horizon), "--seed", str(seed), "--action-timeout", "30"]  # fmt: skip
         procs.append(sim := Proc("sim", argv, ros_env(domain, tmp_path), tmp_path))
@@ -304,7 +316,7 @@ def test_every_failure_of_a_burst_is_received(tmp_path):
             if not snapshots:
                 break
             s = snapshots.pop(0)
-            pub.publish(action_msg(s.episode, s.step + 1))
+            pub.publish(action_msg(s.episode, s.step + 1, signer=signer))
             answered += 1
         assert sim.wait() == 0, sim.stderr()
         wait_until(lambda: len(batches) >= len(expected), 10, f"{len(expected)} failure batches", executor)
@@ -323,21 +335,23 @@ def test_policy_node_answers_a_latched_graph_once_and_survives_garbage(tmp_path)
     state = SwarmState(topology)
     with ros_node(domain, "fake_sim") as (node, executor):
         graph, action = topics.TOPICS[topics.GRAPH], topics.TOPICS[topics.ACTION]
-        answers = []
+        answers, signer = [], Authenticator(TEST_KEY)
         node.create_subscription(action.msg_type, action.name, lambda m: answers.append(codecs.decode_action(m)), action.qos)
         pub = node.create_publisher(graph.msg_type, graph.name, graph.qos)
-        pub.publish(codecs.encode_graph(snapshot_of(state, 4, 1)))  # before the policy exists
-        policy = PolicyNode("mdn", 0, context=node.context)
+        pub.publish(signer.seal(graph.name, codecs.encode_graph(snapshot_of(state, 4, 1))))  # before the policy exists
+        policy = PolicyNode("mdn", 0, auth=Authenticator(TEST_KEY), context=node.context)
         executor.add_node(policy)
         wait_until(lambda: len(answers) == 1, 20, "the late policy's answer to the latched graph", executor)
         assert (answers[0].episode, answers[0].step, answers[0].policy) == (4, 1, "mdn") and answers[0].is_noop
-        pub.publish(codecs.encode_graph(snapshot_of(state, 4, 2)))  # the same step again: a duplicate
+        pub.publish(signer.seal(graph.name, codecs.encode_graph(snapshot_of(state, 4, 2))))  # the same step again: a duplicate
         wait_until(lambda: policy.duplicates == 1, 20, "the duplicate to be seen and ignored", executor)
-        pub.publish(UInt8MultiArray())  # garbage (the graph topic keeps one sample: one at a time)
+        pub.publish(signer.seal(graph.name, UInt8MultiArray()))  # signed garbage (the graph topic keeps one sample: one at a time)
         wait_until(lambda: policy.malformed == 1, 20, "the garbage to be counted", executor)
+        pub.publish(codecs.encode_graph(snapshot_of(state, 4, 5)))  # unsigned
+        wait_until(lambda: policy.unauthenticated["unsigned"] == 1, 20, "the unsigned graph to be counted", executor)
         state.t = 1
         state.fail([int(np.flatnonzero(topology.node_state == NodeState.ACTIVE)[0])])
-        pub.publish(codecs.encode_graph(snapshot_of(state, 4, 3)))
+        pub.publish(signer.seal(graph.name, codecs.encode_graph(snapshot_of(state, 4, 3))))
         wait_until(lambda: len(answers) == 2, 20, "the answer to step 1", executor)
         assert len(answers) == 2 and answers[1].step == 2
         expected = make_policy("mdn").act(state)

@@ -107,18 +107,23 @@ def _topic_of(obj) -> str:
         raise TypeError(f"not an AUS message dataclass: {type(obj).__name__}") from None
 
 
-def decode(topic: str, data: bytes, msgtype: str | None = None):
-    """The dataclass of one serialised message of an AUS topic; `codecs.DecodeError` if it does not decode."""
+def deserialize(topic: str, data: bytes, msgtype: str | None = None):
+    """One serialised message of an AUS topic as its carrier (rosbags' object, which the codecs and
+    `auth` read); `codecs.DecodeError` if it is not that carrier's CDR."""
     spec = _topics().get(topic)
     if spec is None:
         raise codecs.DecodeError(f"{topic} is not an AUS topic")
     if msgtype is not None and msgtype != spec.type_name:
         raise codecs.DecodeError(f"{topic}: recorded as {msgtype}, expected {spec.type_name}")
     try:
-        msg = _typestore().deserialize_cdr(bytes(data), spec.type_name)
+        return _typestore().deserialize_cdr(bytes(data), spec.type_name)
     except Exception as error:  # rosbags raises assorted errors for bad CDR
         raise codecs.DecodeError(f"{topic}: CDR does not deserialise as {spec.type_name} ({type(error).__name__}: {error})") from None
-    return spec.decode(msg)
+
+
+def decode(topic: str, data: bytes, msgtype: str | None = None):
+    """The dataclass of one serialised message of an AUS topic; `codecs.DecodeError` if it does not decode."""
+    return _topics()[topic].decode(deserialize(topic, data, msgtype))
 
 
 # ----- QoS ------------------------------------------------------------------------------------

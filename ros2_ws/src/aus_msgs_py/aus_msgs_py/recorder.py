@@ -36,6 +36,13 @@ metadata.yaml counts). So a SIGKILL costs only the messages of the last second o
 every episode that ended earlier reads back complete even if its bag was still open, and
 the open ones read (in every reader) as unclosed bags, not damaged ones.
 
+Authentication (`aus_msgs_py.auth`). Every message is checked before it is routed: an
+unsigned, forged, replayed or expired one is logged (rate-limited), counted by reason
+(`unauthenticated`) and not recorded at all, so a forged episode id opens no bag and a
+flood of forgeries costs no disk; gaps in a publisher's sequence numbers (messages DDS
+dropped before they reached the recorder) are counted as `lost`. A bag holds the messages
+as received, signatures included (readers ignore them).
+
 Bad input. A message that does not decode, or is out of the codecs' bounds (an episode id
 of 300 digits, a negative step), is counted (`malformed`), logged and kept in stragglers;
 bag names come only from in-range episode ids, so no message can name a file. An error
@@ -48,6 +55,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -59,9 +67,10 @@ from rclpy.qos import QoSProfile
 from rclpy.task import Future
 
 from . import bag
+from .auth import REASONS, Authenticator, AuthError
 from .codecs import MAX_EPISODE, DecodeError
 from .messages import EpisodeSummary, GraphSnapshot
-from .runtime import init_ros, spin_until, split_argv
+from .runtime import add_auth_arguments, init_ros, load_auth_key, spin_until, split_argv
 from .topics import TOPICS
 
 PROG = "aus-record"
@@ -103,14 +112,17 @@ class RecorderNode(Node):
     MAX_OPEN = 8
     TICK_S = 0.1  # the timer that flushes and closes bags
 
-    def __init__(self, out_dir: Path, node_name: str = "aus_recorder", **node_options):
+    def __init__(self, out_dir: Path, *, auth: Authenticator, node_name: str = "aus_recorder", **node_options):
         super().__init__(node_name, **node_options)
+        self.auth = auth
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.received = 0
         self.malformed = 0  # messages that did not decode or were out of bounds (kept in stragglers)
         self.write_errors = 0  # bags that could not be created, written or flushed (OSError)
         self.dropped = 0  # messages not recorded at all (even stragglers failed)
+        self.unauthenticated = Counter(dict.fromkeys(REASONS, 0))  # messages refused by `auth`, not recorded
+        self.lost = 0  # gaps in the publishers' sequence numbers: messages sent that never arrived
         self.bags: list[Path] = []  # every bag started, in order
         self._open: dict[int, _OpenBag] = {}
         self._done: set[int] = set()
@@ -126,7 +138,17 @@ class RecorderNode(Node):
             return
         self.received += 1
         try:
-            writer, summary = self._writer_for(topic, data)
+            try:
+                obj = self._decoded(topic, data)
+            except AuthError as error:
+                self.unauthenticated[error.reason] += 1
+                self.get_logger().warning(f"not recorded: {error}", throttle_duration_sec=1.0)
+                return
+            except DecodeError as error:
+                self.malformed += 1
+                self.get_logger().warning(f"recording a message that does not decode in stragglers: {error}", throttle_duration_sec=1.0)
+                obj = None
+            writer, summary = self._writer_for(obj)
             if writer is None:  # not even stragglers could be created (logged there)
                 self.dropped += 1
                 return
@@ -151,13 +173,17 @@ class RecorderNode(Node):
             self.write_errors += 1
             self.get_logger().error(f"cannot flush {writer.path}: {error}", throttle_duration_sec=1.0)
 
-    def _writer_for(self, topic: str, data: bytes) -> tuple[bag.BagWriter | None, bool]:
-        """The bag a message goes to, and whether it is its episode's summary."""
-        try:
-            obj = bag.decode(topic, data)
-        except DecodeError as error:
-            self.malformed += 1
-            self.get_logger().warning(f"recording a message that does not decode in stragglers: {error}", throttle_duration_sec=1.0)
+    def _decoded(self, topic: str, data: bytes):
+        """The message as its dataclass, once `auth` accepted it (counting a gap before it as lost);
+        AuthError if it did not, DecodeError if it does not decode (CDR not checked: stragglers)."""
+        msg = bag.deserialize(topic, data)
+        envelope = self.auth.verify(topic, msg)
+        self.lost += envelope.lost if envelope is not None else 0
+        return TOPICS[topic].decode(msg)
+
+    def _writer_for(self, obj) -> tuple[bag.BagWriter | None, bool]:
+        """The bag a decoded message goes to (None: one that did not decode, to stragglers), and whether it is its episode's summary."""
+        if obj is None:
             return self._straggler_bag(), False
         episode, entry = obj.episode, self._open.get(obj.episode)
         graph, summary = isinstance(obj, GraphSnapshot), isinstance(obj, EpisodeSummary)
@@ -259,7 +285,9 @@ class RecorderNode(Node):
                 self.get_logger().error(f"cannot close {self._stragglers.path}: {error}")
 
     def stats(self) -> str:
-        extra = [f"{n} {what}" for n, what in ((self.malformed, "malformed (in stragglers)"), (self.write_errors, "write error(s)"), (self.dropped, "dropped")) if n]
+        refused = ", ".join(f"{n} {reason}" for reason, n in self.unauthenticated.items() if n)
+        extra = [f"{n} {what}" for n, what in ((self.malformed, "malformed (in stragglers)"), (self.write_errors, "write error(s)"), (self.dropped, "dropped"),
+                                               (sum(self.unauthenticated.values()), f"unauthenticated, not recorded ({refused})"), (self.lost, "lost before they arrived")) if n]  # fmt: skip
         return f"{self.received} messages in {len(self.bags)} bag(s)" + (f" ({', '.join(extra)})" if extra else "")
 
 
@@ -267,13 +295,17 @@ def main(argv: list[str] | None = None) -> int:
     args, ros_argv = split_argv(PROG, sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog=PROG, description="Record every AUS topic into one rosbag2 (MCAP) bag per episode: DIR/episode_NNNN.")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory for the bags (created if missing)")
+    add_auth_arguments(parser)
     options = parser.parse_args(args)
+    usable, key = load_auth_key(PROG, options)
+    if not usable:
+        return 2
     stop = init_ros(PROG, ros_argv)
     if stop is None:
         return 2
     recorder = None
     try:
-        recorder = RecorderNode(options.out)
+        recorder = RecorderNode(options.out, auth=Authenticator(key))
         executor = SingleThreadedExecutor()
         executor.add_node(recorder)
         print(f"{PROG}: recording {', '.join(TOPICS)} into {options.out.resolve()}/episode_NNNN (Ctrl-C to stop)", flush=True)

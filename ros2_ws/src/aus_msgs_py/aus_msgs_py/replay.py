@@ -15,6 +15,10 @@ By default every topic but /aus/action is replayed, so a live policy can answer.
 bag directory, an MCAP file or a directory of bags (messages in log-time order). A bag that
 cannot be read exits with code 2 and the `bag.BagError` message; a damaged one is replayed
 as far as it reads, with a warning.
+
+Every message is signed anew as it is published (`aus_msgs_py.auth`: this run's id and
+sequence numbers; the recorded signatures, if any, are of a run long gone and would be
+refused as expired), and in lockstep only authenticated actions count.
 """
 
 from __future__ import annotations
@@ -28,12 +32,14 @@ from collections import Counter
 
 import rclpy
 from rclpy.duration import Duration
+from rclpy.serialization import deserialize_message
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
 from . import bag, codecs
-from .runtime import init_ros, split_argv
+from .auth import Authenticator, AuthError
+from .runtime import add_auth_arguments, init_ros, load_auth_key, split_argv
 from .topics import ACTION, GRAPH, TEACHER, TOPICS
 
 POLICY_OUTPUTS = (ACTION, TEACHER)  # what a live policy answers with: not replayed by default
@@ -73,10 +79,13 @@ def ros_qos(recorded: tuple, fallback: QoSProfile, reliable: bool = False) -> Qo
 
 
 class ReplayNode(Node):
-    """One publisher per replayed topic (recorded type and QoS); in lockstep, notes the actions it sees."""
+    """One publisher per replayed topic (recorded type and QoS), signing what it publishes with `auth`;
+    in lockstep, notes the authenticated actions it sees."""
 
-    def __init__(self, topics: dict[str, bag.RawMessage], reliable: bool, lockstep: bool, node_name: str = "aus_replay", **node_options):
+    def __init__(self, topics: dict[str, bag.RawMessage], reliable: bool, lockstep: bool, *, auth: Authenticator, node_name: str = "aus_replay",
+                 **node_options):  # fmt: skip
         super().__init__(node_name, **node_options)
+        self.auth = auth
         self.topic_publishers = {
             name: self.create_publisher(message_class(m.msgtype), name, ros_qos(m.qos, TOPICS[name].qos if name in TOPICS else QoSProfile(depth=10), reliable))
             for name, m in topics.items()
@@ -87,9 +96,10 @@ class ReplayNode(Node):
 
     def _on_action(self, msg) -> None:
         try:
+            self.auth.verify(ACTION, msg)
             action = codecs.decode_action(msg)
-        except codecs.DecodeError as error:
-            self.get_logger().warning(f"ignoring a malformed action: {error}")
+        except (AuthError, codecs.DecodeError) as error:
+            self.get_logger().warning(f"ignoring an action: {error}", throttle_duration_sec=1.0)
             return
         self.seen.add((action.episode, action.step))
 
@@ -106,9 +116,19 @@ class ReplayNode(Node):
         acked = True
         if ack_timeout_s is not None and self.unacked[message.topic] >= max(publisher.qos_profile.depth, 1):
             acked = self.wait_acked(message.topic, ack_timeout_s)
-        publisher.publish(message.data)
+        publisher.publish(self._signed(message))
         self.unacked[message.topic] += 1
         return acked
+
+    def _signed(self, message: bag.RawMessage):
+        """The message signed anew (an AUS topic's), or as recorded if it is not of its type's CDR (receivers count it)."""
+        if message.topic not in TOPICS:
+            return message.data
+        try:
+            msg = deserialize_message(message.data, self.topic_publishers[message.topic].msg_type)
+        except Exception:  # rclpy raises assorted errors for bad CDR
+            return message.data
+        return self.auth.seal(message.topic, msg)
 
     def wait_acked(self, topic: str | None, timeout_s: float) -> bool:
         names = list(self.topic_publishers) if topic is None else [topic]
@@ -182,6 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--wait", type=float, default=10.0, metavar="S", help="seconds to wait for subscribers to match (default 10)")
     parser.add_argument("--step-timeout", type=float, default=5.0, metavar="S", help="--lockstep/--fast: seconds to wait per action or acknowledgement (default 5)")
     parser.add_argument("--strict", action="store_true", help="refuse a damaged bag instead of replaying what reads")
+    add_auth_arguments(parser)
     return parser
 
 
@@ -214,10 +235,13 @@ def main(argv: list[str] | None = None) -> int:
     if options.lockstep and (GRAPH not in chosen or ACTION in chosen):
         parser.error(f"--lockstep replays {GRAPH} and waits for a live policy's {ACTION}: select the first, not the second")
     kind = "lockstep" if options.lockstep else "fast" if options.fast else "timed"
-    return _replay(ros_argv, messages, kind, options)
+    usable, key = load_auth_key(PROG, options)
+    if not usable:
+        return 2
+    return _replay(ros_argv, messages, kind, options, key)
 
 
-def _replay(ros_argv, messages, kind: str, options) -> int:
+def _replay(ros_argv, messages, kind: str, options, key: bytes | None) -> int:
     stop = init_ros(PROG, ros_argv)
     if stop is None:
         return 2
@@ -227,7 +251,7 @@ def _replay(ros_argv, messages, kind: str, options) -> int:
         for m in messages:
             first.setdefault(m.topic, m)
         try:
-            node = ReplayNode(first, reliable=kind != "timed", lockstep=kind == "lockstep")
+            node = ReplayNode(first, reliable=kind != "timed", lockstep=kind == "lockstep", auth=Authenticator(key))
         except (ImportError, AttributeError, ValueError) as error:
             print(f"{PROG}: error: cannot publish the recorded types ({', '.join(m.msgtype for m in first.values())}): {error}", file=sys.stderr)
             return 2

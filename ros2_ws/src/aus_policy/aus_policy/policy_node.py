@@ -11,14 +11,19 @@ policy's name. In real time an answer that arrives after the tick is a missed st
   once and answers it; a snapshot of a step already answered (a duplicate) is ignored.
 - The graph at the horizon (the snapshot says which step that is) is the final state:
   it is not answered.
-- A new episode id (or the step going back, i.e. a restarted simulator) calls
-  `policy.reset(spec)`. Online policies ignore the spec's attack: a standalone node gives
+- A new episode id, a new simulator run (the run id of the graph's signature,
+  `aus_msgs_py.auth`: a restarted simulator is answered from its step 0 even where the old
+  run stopped at that step) or the step going back calls `policy.reset(spec)`. Online policies ignore the spec's attack: a standalone node gives
   them `EpisodeSpec(topology of the first snapshot, scenario "?", damage 0, seed = --seed +
   episode)`; an in-process runner passes the simulator's real spec (`spec_for`). KCOM
   uses the spec's pre-attack topology, so snapshots are rebuilt against that topology
   (`SwarmState.restore`, as `aus_sim.snapshot.state_of` does) to keep its priorities.
 - GA plans offline from the attack, which a live node does not know: refused.
 - /aus/failures batches are logged and counted.
+- What it publishes is signed and what it receives checked (`auth`): unsigned, forged,
+  replayed or expired graphs and failure batches are logged (rate-limited), counted by
+  reason and dropped; gaps in the simulator's sequence numbers are counted as lost (e.g.
+  graphs a slow policy skipped).
 - Malformed messages are logged (rate-limited), counted and dropped; an exception from
   the policy is logged and answered with a no-op. The node keeps serving.
 - An action is published once the simulator's subscription is matched (the action topic
@@ -30,6 +35,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable
 
 import numpy as np
@@ -38,11 +44,12 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.task import Future
 
-from aus_msgs_py import codecs, topics
+from aus_msgs_py import auth, codecs, topics
+from aus_msgs_py.auth import REASONS
 from aus_msgs_py.messages import ActionList, GraphSnapshot
 from aus_sim.episode import DEFAULT_HORIZON, EpisodeSpec
 from aus_sim.sim_node import ConfigError, refuse_unknown_parameters
-from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
+from aus_msgs_py.runtime import add_auth_arguments, add_executor_argument, init_ros, load_auth_key, make_executor, spin_until, split_argv
 from aus_sim.snapshot import state_of
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import Topology
@@ -110,7 +117,8 @@ class PolicyNode(Node):
 
     seed: the policy's seed; None makes a fresh policy per episode with the episode's seed
     (aus-eval's rule, for a runner that knows the real spec). spec_for(episode) returns the
-    real EpisodeSpec of an episode, or None when it is not known.
+    real EpisodeSpec of an episode, or None when it is not known. `auth` signs and checks
+    its messages (`aus_msgs_py.auth`: one per node).
     """
 
     def __init__(
@@ -118,6 +126,7 @@ class PolicyNode(Node):
         policy: str = "greedy",
         seed: int | None = 0,
         *,
+        auth: auth.Authenticator,
         spec_for: Callable[[int], EpisodeSpec | None] | None = None,
         node_name: str = "aus_policy",
         publish_distribution: bool = False,
@@ -136,6 +145,7 @@ class PolicyNode(Node):
         self.policy_key = policy.strip()  # case kept: a learned policy's name holds a path
         self.seed = seed
         self.spec_for = spec_for
+        self.auth = auth
         try:
             self.policy = make_policy(policy, seed=seed or 0)
         except ValueError as exc:  # what only loading shows (a checkpoint that is not an agent of this build)
@@ -156,14 +166,16 @@ class PolicyNode(Node):
         self._pending = None  # (message, since): an action waiting for the simulator's subscription
 
         self.episode: int | None = None
+        self.run: str | None = None  # the simulator run of the current episode (its signature's run id)
         self.last_step: int | None = None
         self.topology: Topology | None = None
-        self.answered = self.duplicates = self.malformed = self.errors = 0
+        self.answered = self.duplicates = self.malformed = self.errors = self.lost = 0
+        self.unauthenticated = Counter(dict.fromkeys(REASONS, 0))
         self.failure_batches = self.failures_seen = 0
         self.get_logger().info(f"policy {self.name!r} ready on {graph.name} -> {action.name}")
 
     # ----- episodes and states ----------------------------------------------------------
-    def _new_episode(self, s: GraphSnapshot) -> None:
+    def _new_episode(self, s: GraphSnapshot, run: str | None) -> None:
         spec = self.spec_for(s.episode) if self.spec_for is not None else None
         if spec is not None and not _same_topology(spec.topology, s):
             spec = None
@@ -174,7 +186,7 @@ class PolicyNode(Node):
         if self.seed is None:
             self.policy = make_policy(self.policy_key, seed=spec.seed)
         self.topology = spec.topology
-        self.episode, self.last_step = s.episode, None
+        self.episode, self.run, self.last_step = s.episode, run, None
         try:
             self.policy.reset(spec)
         except Exception as exc:  # a policy bug must not stop the node
@@ -188,15 +200,30 @@ class PolicyNode(Node):
         return state_of(s)
 
     # ----- callbacks --------------------------------------------------------------------
-    def _on_graph(self, msg) -> None:
+    def _verified(self, topic: str, msg, decode, what: str):
+        """(the decoded message, its envelope), or None after counting and logging why it was dropped."""
         try:
-            s = codecs.decode_graph(msg)
+            envelope = self.auth.verify(topic, msg)
+            obj = decode(msg)
+        except auth.AuthError as exc:
+            self.unauthenticated[exc.reason] += 1
+            self.get_logger().warning(f"{what} dropped: {exc}", throttle_duration_sec=1.0)
+            return None
         except codecs.DecodeError as exc:
-            self._drop(f"malformed graph snapshot dropped: {exc}")
+            self._drop(f"malformed {what} dropped: {exc}")
+            return None
+        self.lost += envelope.lost if envelope is not None else 0
+        return obj, envelope
+
+    def _on_graph(self, msg) -> None:
+        received = self._verified(topics.GRAPH, msg, codecs.decode_graph, "graph snapshot")
+        if received is None:
             return
-        if s.episode != self.episode or (self.last_step is not None and s.step < self.last_step):
+        s, envelope = received
+        run = envelope.run if envelope is not None else None
+        if s.episode != self.episode or run != self.run or (self.last_step is not None and s.step < self.last_step):
             try:
-                self._new_episode(s)
+                self._new_episode(s, run)
             except (ValueError, IndexError) as exc:
                 self._drop(f"graph snapshot of episode {s.episode} step {s.step} dropped: {exc}")
                 return
@@ -225,15 +252,14 @@ class PolicyNode(Node):
         self.answered += 1
         output = self.policy.output(s.episode, s.step + 1, stamp) if self.teacher_pub is not None else None
         if output is not None:  # before the action, as the step protocol orders them
-            self.teacher_pub.publish(codecs.encode_teacher(output))
-        self._publish(codecs.encode_action(ActionList.of(s.episode, s.step + 1, stamp, actions, self.name, latency)))
+            self.teacher_pub.publish(self.auth.seal(topics.TEACHER, codecs.encode_teacher(output)))
+        self._publish(self.auth.seal(topics.ACTION, codecs.encode_action(ActionList.of(s.episode, s.step + 1, stamp, actions, self.name, latency))))
 
     def _on_failures(self, msg) -> None:
-        try:
-            batch = codecs.decode_failures(msg)
-        except codecs.DecodeError as exc:
-            self._drop(f"malformed failure batch dropped: {exc}")
+        received = self._verified(topics.FAILURES, msg, codecs.decode_failures, "failure batch")
+        if received is None:
             return
+        batch, _ = received
         self.failure_batches += 1
         self.failures_seen += len(batch.failures)
         causes = sorted({f.cause for f in batch.failures})
@@ -265,9 +291,11 @@ class PolicyNode(Node):
             self._retry.cancel()
 
     def stats(self) -> str:
+        refused = ", ".join(f"{n} {reason}" for reason, n in self.unauthenticated.items() if n) or "none"
         return (
             f"answered {self.answered} snapshot(s), {self.duplicates} duplicate(s) ignored, {self.malformed} malformed "
-            f"message(s) dropped, {self.failures_seen} failure(s) in {self.failure_batches} batch(es), "
+            f"message(s) dropped, {sum(self.unauthenticated.values())} unauthenticated message(s) dropped ({refused}), "
+            f"{self.lost} message(s) lost, {self.failures_seen} failure(s) in {self.failure_batches} batch(es), "
             f"{self.errors} policy error(s)"
         )
 
@@ -290,6 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="with a learned policy: also publish its action distribution over the feasible pairs and its "
                         "meta-path embeddings on /aus/teacher (joint heads: teacher, cgppo, egcn, wo-*; record them with aus-record to distil a student from a live run)")
     add_torch_threads_argument(parser)
+    add_auth_arguments(parser)
     add_executor_argument(parser)
     return parser
 
@@ -303,13 +332,16 @@ def main(argv: list[str] | None = None) -> int:
     except PolicyError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    usable, key = load_auth_key(PROG, args)
+    if not usable:
+        return 2
     stop = init_ros(PROG, full)
     if stop is None:
         return 2
     node = None
     try:
         try:
-            node = PolicyNode(args.policy, args.seed, publish_distribution=args.publish_distribution)
+            node = PolicyNode(args.policy, args.seed, auth=auth.Authenticator(key), publish_distribution=args.publish_distribution)
             refuse_unknown_parameters(node)
         except (PolicyError, ConfigError) as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)

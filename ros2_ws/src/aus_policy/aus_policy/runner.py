@@ -22,12 +22,13 @@ import rclpy
 from rclpy.logging import LoggingSeverity
 
 from aus_msgs_py import topics
+from aus_msgs_py.auth import Authenticator
 from aus_msgs_py.messages import EpisodeSummary
 from aus_sim import metrics
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP
 from aus_sim.cli import EXIT_INTERRUPTED
 from aus_sim.episode import Episode
-from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
+from aus_msgs_py.runtime import add_auth_arguments, add_executor_argument, init_ros, load_auth_key, make_executor, spin_until, split_argv
 from aus_sim.outputs import OutputError, check_output_dir, check_output_file, output_dir_arg, save_figure
 from aus_sim.sim_node import ConfigError, SimulatorNode, StepEvent, add_sim_arguments, emit_summary, refuse_unknown_parameters, settings_of
 
@@ -59,6 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="live progress on stderr: step, f_t / f_0, the action taken (the default)")
     shown.add_argument("--quiet", dest="progress", action="store_false", help="no live progress")  # fmt: skip
     add_torch_threads_argument(group)
+    add_auth_arguments(parser)
     add_executor_argument(parser)
     return parser
 
@@ -178,6 +180,9 @@ def main(argv: list[str] | None = None) -> int:
     except PolicyError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    usable, key = load_auth_key(PROG, args)  # the nodes talk over ROS topics as separate processes do: each signs and checks
+    if not usable:
+        return 2
     stop = init_ros(PROG, full)
     if stop is None:
         return 2
@@ -207,13 +212,13 @@ def main(argv: list[str] | None = None) -> int:
             rclpy.logging.set_logger_level(name, LoggingSeverity.WARN)
     try:
         try:
-            nodes.append(sim := SimulatorNode(settings_of(args), node_name=SIM_NODE, ready=ready, on_step=progress.step, on_episode=on_episode))
-            nodes.append(policy := PolicyNode(args.policy, seed=None, spec_for=sim.spec_for, node_name=POLICY_NODE))
+            nodes.append(sim := SimulatorNode(settings_of(args), auth=Authenticator(key), node_name=SIM_NODE, ready=ready, on_step=progress.step, on_episode=on_episode))
+            nodes.append(policy := PolicyNode(args.policy, seed=None, auth=Authenticator(key), spec_for=sim.spec_for, node_name=POLICY_NODE))
             if args.record is not None:
                 from aus_msgs_py.recorder import RecorderNode  # only when asked: it needs the bag writer
 
                 args.record.mkdir(parents=True, exist_ok=True)
-                nodes.append(recorder := RecorderNode(args.record, node_name=RECORDER_NODE))
+                nodes.append(recorder := RecorderNode(args.record, auth=Authenticator(key), node_name=RECORDER_NODE))
             refuse_unknown_parameters(*nodes)  # the parameters of every node of the process are known by now
         except (ConfigError, PolicyError) as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)

@@ -3,8 +3,11 @@
 The node follows the step protocol of `aus_msgs_py.topics` exactly:
 
 1. Before each episode it waits until a policy is there: a subscriber matched on
-   /aus/graph and a publisher matched on /aus/action (``--wait-policy`` seconds at most,
-   then it exits with status 1; 0 starts at once).
+   /aus/graph and a publisher matched on /aus/action, and then an authenticated answer to
+   the episode's graph of step 0 (any matched publisher is no proof of a policy: a rogue
+   one would be); the step clock (the lockstep timeout, the real-time timer) starts with
+   that answer. ``--wait-policy`` seconds at most for all of it, then it exits with status
+   1; 0 starts the clock at once.
 2. Episode k (id k, 0-based) uses seed ``seed + k`` and the topology
    ``generate(nodes, seed + k)`` unless ``--topology FILE`` is given: the same episodes as
    ``aus-eval --seed-start SEED``, so R matches aus-eval for a deterministic policy.
@@ -25,9 +28,14 @@ The node follows the step protocol of `aus_msgs_py.topics` exactly:
    published to the action for s + 1 received, p50/p99 ms) and the policy's own decision
    time (the actions' latency_ns, p50/p99 ms).
 
-Answers for another episode or step, and second answers for a step, are stale: counted
-and dropped. Messages that do not decode are logged (rate-limited), counted as malformed
-and dropped. B = 1 (the default) is the paper's setting: one action per step, as before.
+Every message it publishes is signed and every answer checked (`aus_msgs_py.auth`; the
+`auth` given, from --key-file / $AUS_KEY_FILE / the default key, or --insecure): an unsigned,
+forged, replayed or expired answer is logged (rate-limited), counted by reason
+(``messages_unauthenticated`` in the episode's JSON line and summary) and dropped; a gap in
+a policy's sequence numbers is counted as ``messages_lost``. Of two authenticated
+answers for one step (two policies) the first is applied and the other counted
+(``actions_duplicate``). Answers for another episode or step are stale: counted and
+dropped. Messages that do not decode are logged (rate-limited), counted as malformed and dropped. B = 1 (the default) is the paper's setting: one action per step, as before.
 Logs go to stderr, JSON lines to stdout.
 
 Settings are command-line options and read-only ROS parameters of the same names
@@ -46,6 +54,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,7 +65,7 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.task import Future
 
-from aus_msgs_py import codecs, topics
+from aus_msgs_py import auth, codecs, topics
 from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBatch, StepMetrics
 
 from . import topology_io
@@ -65,7 +74,7 @@ from .budget import HELP as BUDGET_HELP, parse_budget, resolve_budget
 from .cli import EXIT_INTERRUPTED, MIN_NODES, budget_arg
 from .outputs import OutputError, check_output_file
 from .episode import DEFAULT_HORIZON, Episode, EpisodeSpec, StepReport
-from aus_msgs_py.runtime import add_executor_argument, init_ros, make_executor, spin_until, split_argv
+from aus_msgs_py.runtime import add_auth_arguments, add_executor_argument, init_ros, load_auth_key, make_executor, spin_until, split_argv
 from .seeds import EVAL_SEED_START
 from .snapshot import snapshot_of
 from .topology import DEMO_NODES, Topology, generate
@@ -258,6 +267,7 @@ class StepEvent:
 class SimulatorNode(Node):
     """Runs episodes of `Episode` over ROS topics (see the module docstring).
 
+    `auth` signs what it publishes and checks the answers (`aus_msgs_py.auth`: one per node).
     `ready` (optional) returns None when extra subscribers (e.g. an in-process recorder)
     are there, or a text saying what is still missing; `on_step` and `on_episode` are
     called after each step and each finished episode (summary, episode).
@@ -267,6 +277,7 @@ class SimulatorNode(Node):
         self,
         settings: dict | None = None,
         *,
+        auth: auth.Authenticator,
         ready: Callable[[], str | None] | None = None,
         on_step: Callable[[StepEvent], None] | None = None,
         on_episode: Callable[[EpisodeSummary, Episode], None] | None = None,
@@ -283,6 +294,7 @@ class SimulatorNode(Node):
         for warning in self.config.warnings:
             self.get_logger().warning(f"topology: {warning}")
         self._ready, self._on_step, self._on_episode = ready, on_step, on_episode
+        self.auth = auth
 
         self.pubs = {
             name: self.create_publisher(topics.TOPICS[name].msg_type, name, topics.TOPICS[name].qos)
@@ -299,7 +311,9 @@ class SimulatorNode(Node):
         self.episode: Episode | None = None
         self.spec: EpisodeSpec | None = None
         self.running = False
+        self.awaiting_policy = False  # graph 0 published, no authenticated answer yet: the step clock waits
         self._pending: ActionList | None = None  # realtime: the answer for the next tick
+        self._applied: tuple[int, int] | None = None  # (episode, step) of the last answer applied
         self._graph_sent_ns = 0
         self._reset_counters()
         self._wait_timer = self.create_timer(0.1, self._check_ready, autostart=False)
@@ -313,7 +327,8 @@ class SimulatorNode(Node):
         return self.spec if self.spec is not None and episode == self.k else None
 
     def _reset_counters(self) -> None:
-        self.missed = self.stale = self.malformed = 0
+        self.missed = self.stale = self.malformed = self.duplicate = self.lost = 0
+        self.unauthenticated = Counter(dict.fromkeys(auth.REASONS, 0))
         self.latencies_ms: list[float] = []  # graph published -> action received, per accepted action
         self.decisions_ms: list[float] = []  # the policy's own decision time (the action's latency_ns)
         self.policy_name = ""
@@ -335,12 +350,11 @@ class SimulatorNode(Node):
         return self._ready() if self._ready is not None else None
 
     def _check_ready(self) -> None:
-        if self.done.done() or self.running:
+        if self.done.done() or (self.running and not self.awaiting_policy):
             self._wait_timer.cancel()
             return
-        reason = self._not_ready()
-        if reason is None:
-            self._wait_timer.cancel()
+        reason = self._not_ready() if not self.running else self._no_answer_yet()
+        if reason is None and not self.running:
             self._start_episode()
             return
         waited = time.monotonic() - self._wait_since
@@ -351,9 +365,13 @@ class SimulatorNode(Node):
         if waited > self.config.wait_policy:
             self.get_logger().error(
                 f"no policy within {self.config.wait_policy:g} s ({reason}); start one, e.g. `aus-policy --policy greedy` "
-                "with the same ROS_DOMAIN_ID, or raise --wait-policy"
+                "with the same ROS_DOMAIN_ID and key file, or raise --wait-policy"
             )
             self._complete(1)
+
+    def _no_answer_yet(self) -> str:
+        refused = ", ".join(f"{n} {reason}" for reason, n in self.unauthenticated.items() if n)
+        return f"no authenticated answer to graph 0 yet" + (f"; dropped {refused} (another key, or --insecure?)" if refused else "")
 
     def _start_episode(self) -> None:
         c = self.config
@@ -368,7 +386,9 @@ class SimulatorNode(Node):
             + (f" at {c.rate:g} Hz" if not self.lockstep else f", action timeout {c.action_timeout:g} s")
         )
         self._publish_step(None)
-        self._step_timer.reset()
+        self.awaiting_policy = self.config.wait_policy > 0  # the clock starts with the first authenticated answer
+        if not self.awaiting_policy:
+            self._step_timer.reset()
 
     def _publish_step(self, report: StepReport | None) -> None:
         """Failures (if any), metrics and graph of the current step, in the protocol's order (step 0: the graph)."""
@@ -377,22 +397,38 @@ class SimulatorNode(Node):
         if report is not None and len(report.removed):
             names, cause = self.spec.topology.names, f"attack {self.spec.scenario}"
             failures = tuple(Failure(int(v), names[v], cause) for v in report.removed.tolist())
-            self.pubs[topics.FAILURES].publish(codecs.encode_failures(FailureBatch(k, ep.t, stamp, failures)))
+            self._publish(topics.FAILURES, codecs.encode_failures(FailureBatch(k, ep.t, stamp, failures)))
         if report is not None:  # step 0 is the graph alone (protocol item 1); f_0 rides on every metrics message
             metrics = StepMetrics(k, ep.t, stamp, float(ep.trace[-1]), float(ep.f0), float(ep.resilience_so_far()))
-            self.pubs[topics.METRICS].publish(codecs.encode_metrics(metrics))
-        graph = codecs.encode_graph(snapshot_of(ep.state, k, stamp, self.spec.horizon, self.spec.budget))
+            self._publish(topics.METRICS, codecs.encode_metrics(metrics))
+        graph = self.auth.seal(topics.GRAPH, codecs.encode_graph(snapshot_of(ep.state, k, stamp, self.spec.horizon, self.spec.budget)))
         self._graph_sent_ns = time.perf_counter_ns()
         self.pubs[topics.GRAPH].publish(graph)
 
+    def _publish(self, topic: str, msg) -> None:
+        self.pubs[topic].publish(self.auth.seal(topic, msg))
+
     def _on_action(self, msg) -> None:
         try:
+            envelope = self.auth.verify(topics.ACTION, msg)
             action = codecs.decode_action(msg)
+        except auth.AuthError as exc:
+            self.unauthenticated[exc.reason] += 1
+            self.get_logger().warning(f"action dropped: {exc}", throttle_duration_sec=1.0)
+            return
         except codecs.DecodeError as exc:
             self.malformed += 1
             self.get_logger().warning(f"malformed action dropped: {exc}", throttle_duration_sec=1.0)
             return
-        if not self.running or action.episode != self.k or action.step != self.episode.t + 1 or self._pending is not None:
+        self.lost += envelope.lost if envelope is not None else 0
+        pending = self._pending
+        if (action.episode, action.step) in (self._applied, (pending.episode, pending.step) if pending is not None else None):
+            # a second answer for a step (another policy's): the first one counts
+            self.duplicate += 1
+            self.get_logger().info(f"second answer for episode {action.episode} step {action.step} dropped (from {action.policy!r})",
+                                   throttle_duration_sec=1.0)  # fmt: skip
+            return
+        if not self.running or action.episode != self.k or action.step != self.episode.t + 1:
             self.stale += 1
             now = f"episode {self.k} step {self.episode.t + 1}" if self.running else "no running episode"
             self.get_logger().info(
@@ -403,8 +439,12 @@ class SimulatorNode(Node):
         self.decisions_ms.append(action.latency_ns / 1e6)
         if self.lockstep:
             self._advance(action)
-        else:
-            self._pending = action
+            return
+        self._pending = action
+        if self.awaiting_policy:  # real time: the answer to graph 0 starts the clock, applied at once
+            self.awaiting_policy = False
+            self._step_timer.reset()
+            self._on_step_timer()
 
     def _on_step_timer(self) -> None:
         if not self.running:
@@ -421,8 +461,10 @@ class SimulatorNode(Node):
 
     def _advance(self, action: ActionList | None) -> None:
         ep = self.episode
+        self.awaiting_policy = False
         if action is not None:
             self.policy_name = action.policy
+            self._applied = (action.episode, action.step)
         pairs = [] if action is None else action.actions
         report = ep.step(pairs)  # [] is the no-op; B = 1 steps exactly as one action did
         rejected = [f"{i + 1}. ({v}, {u}): {o.reason}" for i, ((v, u), o) in enumerate(zip(pairs, report.outcomes)) if not o.applied]
@@ -457,6 +499,9 @@ class SimulatorNode(Node):
         latency, decision = _percentiles(self.latencies_ms), _percentiles(self.decisions_ms)
         extra = {
             "actions_stale": self.stale,
+            "actions_duplicate": self.duplicate,
+            "messages_unauthenticated": dict(self.unauthenticated),
+            "messages_lost": self.lost,
             "restored": bool(result.restored),
             "latency_p50_ms": latency[0],
             "latency_p99_ms": latency[1],
@@ -479,14 +524,15 @@ class SimulatorNode(Node):
             steps=ep.t, actions_applied=ep.counts.applied, actions_rejected=ep.counts.rejected,
             actions_missed=self.missed, messages_malformed=self.malformed, extra=extra,
         )  # fmt: skip
-        self.pubs[topics.EPISODE].publish(codecs.encode_summary(summary))
+        self._publish(topics.EPISODE, codecs.encode_summary(summary))
         if self.config.latency_log:
             self._append_latencies(self.config.latency_log)
         if self._on_episode is not None:
             self._on_episode(summary, ep)
         self.get_logger().info(
             f"episode {self.k} done: R {result.R:.4f}, R_auc {result.R_auc:.4f}, applied {ep.counts.applied}, "
-            f"rejected {ep.counts.rejected}, missed {self.missed}, stale {self.stale}, malformed {self.malformed}"
+            f"rejected {ep.counts.rejected}, missed {self.missed}, stale {self.stale}, duplicate {self.duplicate}, "
+            f"malformed {self.malformed}, unauthenticated {sum(self.unauthenticated.values())}, lost {self.lost}"
         )
         self._reset_counters()  # what arrives between episodes counts for the next one
         self.k += 1
@@ -530,6 +576,7 @@ def build_parser() -> argparse.ArgumentParser:
         "within --wait-policy, 2 bad settings, 130 interrupted.",
     )
     add_sim_arguments(parser)
+    add_auth_arguments(parser)
     add_executor_argument(parser)
     return parser
 
@@ -537,13 +584,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     own, full = split_argv(PROG, sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)
+    usable, key = load_auth_key(PROG, args)
+    if not usable:
+        return 2
     stop = init_ros(PROG, full)
     if stop is None:
         return 2
     node = None
     try:
         try:
-            node = SimulatorNode(settings_of(args), on_episode=lambda summary, _: emit_summary(summary))
+            node = SimulatorNode(settings_of(args), auth=auth.Authenticator(key), on_episode=lambda summary, _: emit_summary(summary))
             refuse_unknown_parameters(node)
         except ConfigError as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)
