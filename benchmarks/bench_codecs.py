@@ -4,7 +4,9 @@ Measured at several swarm sizes on a state six steps into an MA-50 attack (the g
 message grows with the swarm; the others do not). The action list is timed with one
 action (the paper's B = 1) and, where it is larger, with B = auto = ceil(N / 185) actions
 (55 at 10,000 nodes; SPEC 2.7): B failed nodes, each with a distinct acting node.
-Median and p99 over many repetitions.
+Median and p99 over many repetitions. Also the cost of authentication (`aus_msgs_py.auth`,
+issue 17): signing an encoded message and verifying a received one (HMAC-SHA256), each
+timed on its own next to the encoding alone, in the same run, and as a ratio to it.
 
     python benchmarks/bench_codecs.py --sizes 185,10000 --out runs/bench
 """
@@ -19,6 +21,7 @@ from report import add_out_argument, write_report
 from rclpy.serialization import deserialize_message, serialize_message
 
 from aus_msgs_py import topics
+from aus_msgs_py.auth import Authenticator
 from aus_msgs_py.messages import ActionList, Failure, FailureBatch, StepMetrics
 from aus_sim.budget import auto_budget
 from aus_sim.episode import Episode, EpisodeSpec
@@ -26,14 +29,30 @@ from aus_sim.snapshot import snapshot_of
 from aus_sim.topology import generate
 
 
-def round_trip_ms(topic: topics.Topic, sample, repeats: int) -> tuple[list[float], int]:
-    times, size = [], 0
+KEY = b"bench_codecs key, not a secret"
+
+
+def round_trip_ms(topic: topics.Topic, sample, repeats: int) -> tuple[dict[str, list[float]], int]:
+    """Per repetition (ms): encode + CDR + decode (unsigned, as before authentication), and on their own
+    encode, sign (seal) and verify (a fresh receiver each time: a repeated message would be a replay)."""
+    times, size, signer = {"round_trip": [], "encode": [], "sign": [], "verify": []}, 0, Authenticator(KEY)
     for _ in range(repeats):
         t0 = time.perf_counter()
         payload = serialize_message(topic.encode(sample))
         topic.decode(deserialize_message(payload, topic.msg_type))
-        times.append((time.perf_counter() - t0) * 1e3)
+        times["round_trip"].append((time.perf_counter() - t0) * 1e3)
         size = len(payload)
+        t0 = time.perf_counter()
+        msg = topic.encode(sample)
+        t1 = time.perf_counter()
+        signer.seal(topic.name, msg)
+        t2 = time.perf_counter()
+        received, receiver = deserialize_message(serialize_message(msg), topic.msg_type), Authenticator(KEY)
+        t3 = time.perf_counter()
+        receiver.verify(topic.name, received)
+        t4 = time.perf_counter()
+        for key, dt in (("encode", t1 - t0), ("sign", t2 - t1), ("verify", t4 - t3)):
+            times[key].append(dt * 1e3)
     return times, size
 
 
@@ -63,12 +82,17 @@ def main(argv=None) -> None:
         for name, count, sample in samples:
             reps = args.repeats if name == topics.ACTION else repeats  # a list does not grow with the swarm beyond its B
             times, size = round_trip_ms(topics.TOPICS[name], sample, reps)
+            medians = {key: float(np.median(values)) for key, values in times.items()}
             rows.append({"nodes": n, "topic": name, "actions": count, "bytes": size, "repeats": reps,
-                         "median_ms": float(np.median(times)), "p99_ms": float(np.percentile(times, 99))})  # fmt: skip
-    lines = ["| nodes | topic | carrier | bytes | encode+decode median / p99 ms |", "|---:|---|---|---:|---:|"]
+                         "median_ms": medians["round_trip"], "p99_ms": float(np.percentile(times["round_trip"], 99)),
+                         "encode_ms": medians["encode"], "sign_ms": medians["sign"], "verify_ms": medians["verify"],
+                         "sign_x_encode": medians["sign"] / medians["encode"], "verify_x_encode": medians["verify"] / medians["encode"]})  # fmt: skip
+    lines = ["| nodes | topic | carrier | bytes | encode+decode median / p99 ms | encode / sign / verify median ms | sign, verify x encode |",
+             "|---:|---|---|---:|---:|---:|---:|"]  # fmt: skip
     for r in rows:
         topic = f"{r['topic']} ({r['actions']} action{'s' * (r['actions'] != 1)})" if r["actions"] else r["topic"]
-        lines.append(f"| {r['nodes']} | {topic} | {topics.TOPICS[r['topic']].type_name} | {r['bytes']} | {r['median_ms']:.3f} / {r['p99_ms']:.3f} |")
+        lines.append(f"| {r['nodes']} | {topic} | {topics.TOPICS[r['topic']].type_name} | {r['bytes']} | {r['median_ms']:.3f} / {r['p99_ms']:.3f} "
+                     f"| {r['encode_ms']:.3f} / {r['sign_ms']:.3f} / {r['verify_ms']:.3f} | {r['sign_x_encode']:.2f}, {r['verify_x_encode']:.2f} |")  # fmt: skip
     write_report(args.out, "bench_codecs", rows, lines)
 
 
