@@ -23,6 +23,10 @@ the limits below (an episode id of 300 digits, a negative step, a list announcin
 actions, a node type that does not exist), so every node counts it as malformed instead of
 meeting it later as an exception (a file name too long, an overflow, a huge allocation).
 The limits are far beyond what the system produces (1,000x its largest tested swarm).
+
+Signatures (`aus_msgs_py.auth`) ride where these decoders do not look (a last "auth:utf8"
+section, a DiagnosticArray's header.frame_id, the summary's "auth" key, which
+`decode_summary` drops), so signed and unsigned messages decode alike.
 """
 
 from __future__ import annotations

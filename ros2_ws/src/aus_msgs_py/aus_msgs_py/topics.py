@@ -26,6 +26,10 @@ The step protocol (lockstep and real time alike):
 4. After the horizon it publishes the episode summary; the next episode has id e + 1.
 Answers for another episode or step are stale: counted and dropped. Messages that do
 not decode (`codecs.DecodeError`) are logged, counted as malformed and dropped.
+Every message is signed by its publisher and checked by every receiver (`aus_msgs_py.auth`):
+unsigned, forged, replayed and expired ones are logged, counted by reason and dropped
+before they are decoded; the episode's clock starts with the first authenticated answer
+to its graph 0, and a second authenticated answer for a step is counted as a duplicate.
 """
 
 from __future__ import annotations
