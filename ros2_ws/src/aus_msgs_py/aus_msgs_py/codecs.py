@@ -23,6 +23,10 @@ the limits below (an episode id of 300 digits, a negative step, a list announcin
 actions, a node type that does not exist), so every node counts it as malformed instead of
 meeting it later as an exception (a file name too long, an overflow, a huge allocation).
 The limits are far beyond what the system produces (1,000x its largest tested swarm).
+
+Signatures (`aus_msgs_py.auth`) ride where these decoders do not look (a last "auth:utf8"
+section, a DiagnosticArray's header.frame_id, the summary's "auth" key, which
+`decode_summary` drops), so signed and unsigned messages decode alike.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import MultiArrayDimension, String, UInt8MultiArray
 
+from . import auth
 from .messages import NO_NODE, ActionList, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, StepMetrics, TeacherStep
 
 SCHEMA_VERSION = 2  # what this build writes
@@ -457,6 +462,7 @@ def decode_summary(msg) -> EpisodeSummary:
     if "schema" not in fields:
         raise DecodeError(f"{what}: no schema version (expected schema={SCHEMA_VERSION})")
     _readable(fields.pop("schema"), what)
+    fields.pop(auth.TEXT_KEY, None)  # the signature (aus_msgs_py.auth), not a field
     missing = [f for f in _SUMMARY_FIELDS if f not in fields]
     if missing:
         raise DecodeError(f"{what}: missing {', '.join(missing)}")
