@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 
-from aus_msgs_py import auth, bag, codecs, runtime
+from aus_msgs_py import auth, bag, runtime
 from aus_msgs_py.auth import Authenticator, AuthError, KeyFileError
 from aus_msgs_py.bag import read_episodes, read_messages
 from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBatch, StepMetrics, TeacherStep

@@ -371,7 +371,7 @@ class SimulatorNode(Node):
 
     def _no_answer_yet(self) -> str:
         refused = ", ".join(f"{n} {reason}" for reason, n in self.unauthenticated.items() if n)
-        return f"no authenticated answer to graph 0 yet" + (f"; dropped {refused} (another key, or --insecure?)" if refused else "")
+        return "no authenticated answer to graph 0 yet" + (f"; dropped {refused} (another key, or --insecure?)" if refused else "")
 
     def _start_episode(self) -> None:
         c = self.config
