@@ -139,7 +139,7 @@ def test_any_integer_action_in_range_is_applied_or_rejected():
     for action in np.random.default_rng(1).integers(env.action_space.n, size=env.horizon):
         _, _, _, _, info = env.step(action)
         assert info["applied"] or info["rejected"]
-    assert info["episode"]["counts"]["rejected"] + info["episode"]["counts"]["applied"] == env.horizon
+    assert info["aus"]["counts"]["rejected"] + info["aus"]["counts"]["applied"] == env.horizon
     with pytest.raises(ValueError, match="outside"):
         env.decode_action(env.action_space.n)
 
@@ -155,7 +155,7 @@ def test_random_masked_policy_runs_to_termination():
         assert not truncated and info["t"] == steps and info["rejected"] is None
         assert reward == pytest.approx((info["f"] - f_prev) / info["f0"] + 0.1 * info["r_t"])
         f_prev = info["f"]
-    summary = info["episode"]
+    summary = info["aus"]
     assert steps == env.horizon == summary["steps"]
     assert 0.0 <= summary["R"] <= 1.0 and 0.0 <= summary["R_auc"] <= 1.0
     assert summary["counts"]["rejected"] == 0
@@ -172,8 +172,8 @@ def test_noop_episode_resilience_matches_its_trace():
         if info["removed"] and t_attack is None:
             t_attack = info["t"]
     expected = metrics.resilience(trace, t_attack)
-    assert info["episode"]["R"] == expected.R and info["episode"]["R_auc"] == expected.R_auc
-    assert info["episode"]["counts"]["noops"] == env.horizon
+    assert info["aus"]["R"] == expected.R and info["aus"]["R_auc"] == expected.R_auc
+    assert info["aus"]["counts"]["noops"] == env.horizon
 
 
 def test_observation_round_trip_rebuilds_the_state():
@@ -226,7 +226,7 @@ def test_vector_env_batches_episode_summaries_across_autoreset():
         actions = np.array([rng.choice(np.flatnonzero(m)) for m in vec_action_masks(envs)])
         _, _, terminated, _, infos = envs.step(actions)
         if terminated.any():
-            assert ((0 <= infos["episode"]["R"]) & (infos["episode"]["R"] <= 1))[terminated].all()
+            assert ((0 <= infos["aus"]["R"]) & (infos["aus"]["R"] <= 1))[terminated].all()
     envs.close()
 
 

@@ -5,8 +5,10 @@ against the state the previous ones left, then that step's removals, then record
 A step takes one action ((v, u) or None, the paper's setting) or a Python list of up to
 `EpisodeSpec.budget` actions (None entries in a list are skipped). An infeasible action is
 rejected with its reason and counted, and the rest still apply; actions beyond the budget
-are rejected ("over budget") and counted, never applied. The simulator node, the Gymnasium
-environment and `aus-eval` all run this class.
+are rejected ("over budget") and counted, never applied. A caller that already knows why an
+action cannot be taken sends `swarm.Rejected(reason)` in its place (the env's empty candidate
+slot): it is counted as a rejection with that reason, in order. The simulator node, the
+Gymnasium environment and `aus-eval` all run this class.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import numpy as np
 from . import metrics
 from .budget import check_budget
 from .attacks import DEFAULT_HORIZON, Attack, plan_attack
-from .swarm import Outcome, SwarmState
+from .swarm import Outcome, Rejected, SwarmState
 from .topology import Topology
 
 Action = tuple[int, int] | None  # (failed node v, acting node u) or None for a no-op
@@ -135,6 +137,8 @@ class Episode:
 
     def _apply(self, action) -> Outcome:
         """`SwarmState.apply` of one (v, u); a malformed action is rejected, not raised."""
+        if isinstance(action, Rejected):
+            return Outcome(applied=False, reason=action.reason)
         try:
             v, u = action
         except (TypeError, ValueError):
