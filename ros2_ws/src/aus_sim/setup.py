@@ -13,6 +13,10 @@ setup(
     python_requires=">=3.11",
     # aus_msgs_py is a sibling package of this workspace; rclpy comes from ROS 2 or the ros-jazzy-* wheels.
     install_requires=["numpy", "scipy", "networkx", "gymnasium"],
+    # Optional, for the env with standard libraries (examples/, README "Using the core from Python"):
+    # Stable-Baselines3 with sb3-contrib's MaskablePPO, and torch-geometric for aus_sim.graph_data.
+    # torch stays pinned to the project's CPU build.
+    extras_require={"examples": ["torch==2.13.0", "stable-baselines3", "sb3-contrib", "torch-geometric"]},
     zip_safe=True,
     description="Swarm model and simulator for online resilient recovery (MPGPD-RC)",
     license="Apache-2.0",
