@@ -1,4 +1,5 @@
-"""Checkpoint file format: round trip, every refusal with its message, no pickle ever run."""
+"""Checkpoint file format: round trip, every refusal with its message, no pickle ever run;
+version 2 (safetensors) is written, version 1 files (models/*.ckpt) still load."""
 
 import hashlib
 import json
@@ -17,7 +18,9 @@ from aus_policy.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
     DEFAULT_STATE,
-    MAGIC,
+    HEADER_KEY,
+    HEADER_SHA_KEY,
+    V1_MAGIC,
     CheckpointError,
     check_checkpoint,
     load_checkpoint,
@@ -27,6 +30,8 @@ from aus_policy.checkpoint import (
 from aus_policy.mge import MGE
 from aus_sim.metapaths import METAPATHS
 from aus_sim.metrics import METRIC_VERSION
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
 
 
 @dataclass
@@ -50,17 +55,35 @@ def saved(tmp_path):
     return path
 
 
-# Editing helpers: they know the layout (48-byte prefix, header, payload).
+# Editing helpers: they know the layouts. Version 2: a safetensors file (8-byte header length,
+# JSON header with the tensor index and __metadata__, tensor bytes); version 1: the 48-byte
+# prefix, the JSON header, the payload.
 def split(path):
+    """(header, safetensors tensor index, tensor bytes) of a version 2 file."""
+    data = path.read_bytes()
+    (length,) = struct.unpack_from("<Q", data)
+    index = json.loads(data[8 : 8 + length])
+    meta = index.pop("__metadata__")
+    return json.loads(meta[HEADER_KEY]), index, data[8 + length :]
+
+
+def rewrite(path, header, index, tensor_bytes):
+    """A well-formed version 2 file (valid header checksum) with the given header: as if another build wrote it."""
+    text = json.dumps(header)
+    meta = {HEADER_KEY: text, HEADER_SHA_KEY: hashlib.sha256(text.encode()).hexdigest()}
+    raw = json.dumps({"__metadata__": meta, **index}).encode()
+    path.write_bytes(struct.pack("<Q", len(raw)) + raw + tensor_bytes)
+
+
+def split_v1(path):
     data = path.read_bytes()
     _, length, _ = struct.unpack_from("<8sQ32s", data)
     return json.loads(data[48 : 48 + length]), data[48 + length :]
 
 
-def rewrite(path, header, payload):
-    """A well-formed file (valid checksums) with the given header: as if another build wrote it."""
+def rewrite_v1(path, header, payload):
     raw = json.dumps(header).encode()
-    path.write_bytes(struct.pack("<8sQ32s", MAGIC, len(raw), hashlib.sha256(raw).digest()) + raw + payload)
+    path.write_bytes(struct.pack("<8sQ32s", V1_MAGIC, len(raw), hashlib.sha256(raw).digest()) + raw + payload)
 
 
 def refused(path, *words, header_only=True, **kwargs) -> str:
@@ -169,7 +192,7 @@ def test_flipped_weight_byte_is_a_checksum_mismatch(saved):
 
 def test_flipped_header_byte_is_detected(saved):
     data = bytearray(saved.read_bytes())
-    data[60] ^= 0x01
+    data[data.index(b"student")] ^= 0x01  # still valid JSON: only the checksum tells
     saved.write_bytes(bytes(data))
     refused(saved, "header checksum mismatch")
 
@@ -180,30 +203,30 @@ def test_trailing_bytes(saved):
 
 
 def test_other_format_version(saved):
-    header, payload = split(saved)
-    rewrite(saved, {**header, "version": 2}, payload)
-    message = refused(saved, "format version 2", f"version {CHECKPOINT_VERSION}")
-    assert "reads" in message
+    header, index, data = split(saved)
+    rewrite(saved, {**header, "version": 3}, index, data)
+    message = refused(saved, "format version 3", f"version {CHECKPOINT_VERSION}")
+    assert "reads" in message and "version 1" in message
 
 
 def test_other_metapath_list(saved):
-    header, payload = split(saved)
+    header, index, data = split(saved)
     paths = header["metapaths"]
-    rewrite(saved, {**header, "metapaths": paths + [{"name": "P5", "sequences": [["T", "T"]]}]}, payload)
+    rewrite(saved, {**header, "metapaths": paths + [{"name": "P5", "sequences": [["T", "T"]]}]}, index, data)
     refused(saved, "meta-path list differs", "not in this build: P5")
-    rewrite(saved, {**header, "metapaths": paths[:3]}, payload)
+    rewrite(saved, {**header, "metapaths": paths[:3]}, index, data)
     refused(saved, "missing from the file: P4")
     changed = [dict(p) for p in paths]
     changed[3] = {"name": "P4", "sequences": [["S", "D", "D"]]}
-    rewrite(saved, {**header, "metapaths": changed}, payload)
+    rewrite(saved, {**header, "metapaths": changed}, index, data)
     refused(saved, "P4 is S-D-D in the file, S-D-S here")
-    rewrite(saved, {**header, "metapaths": paths[::-1]}, payload)
+    rewrite(saved, {**header, "metapaths": paths[::-1]}, index, data)
     refused(saved, "order differs")
 
 
 def test_other_metric_version(saved):
-    header, payload = split(saved)
-    rewrite(saved, {**header, "metric_version": METRIC_VERSION + 1}, payload)
+    header, index, data = split(saved)
+    rewrite(saved, {**header, "metric_version": METRIC_VERSION + 1}, index, data)
     refused(saved, f"metric version {METRIC_VERSION + 1}", f"METRIC_VERSION {METRIC_VERSION}")
 
 
@@ -212,11 +235,16 @@ def test_wrong_kind(saved):
 
 
 def test_malformed_weights_index(saved):
-    header, payload = split(saved)
-    key = next(iter(header["weights"]["tensors"]["model"]))
-    header["weights"]["tensors"]["model"][key]["shape"] = [10**6]
-    rewrite(saved, header, payload)
+    header, index, data = split(saved)
+    key = f"model/{header['weights']['tensors']['model'][0]}"
+    rewrite(saved, header, {**index, key: {**index[key], "shape": [10**6]}}, data)  # safetensors' own index
     refused(saved, "malformed weights index", header_only=False)
+    missing = {**header, "weights": {**header["weights"], "tensors": {"model": [*header["weights"]["tensors"]["model"], "extra.weight"]}}}
+    rewrite(saved, missing, index, data)
+    refused(saved, "malformed weights index", "extra.weight", header_only=False)
+    unlisted = {**header, "weights": {**header["weights"], "tensors": {"model": header["weights"]["tensors"]["model"][1:]}}}
+    rewrite(saved, unlisted, index, data)
+    refused(saved, "in no state dict", header_only=False)
 
 
 class Evil:
@@ -233,16 +261,9 @@ def test_never_unpickles(tmp_path):
     refused(path, "not an aus-checkpoint file")
     torch.save({"w": Evil()}, path)
     refused(path, "not an aus-checkpoint file")
-    # A well-formed checkpoint whose payload is a pickle: read as raw bytes, never run.
-    good = tmp_path / "good.ckpt"
-    save_checkpoint(good, kind="student", config={}, state_dict={})
-    header, _ = split(good)
+    # A well-formed checkpoint whose tensor bytes are a pickle: read as raw bytes, never run.
     payload = pickle.dumps(Evil())
-    header["weights"].update(
-        sha256=hashlib.sha256(payload).hexdigest(), nbytes=len(payload),
-        tensors={"model": {"w": {"dtype": "uint8", "shape": [len(payload)], "offset": 0, "nbytes": len(payload)}}},
-    )
-    rewrite(path, header, payload)
+    save_checkpoint(path, kind="student", config={}, state_dict={"w": torch.frombuffer(bytearray(payload), dtype=torch.uint8)})
     ckpt = load_checkpoint(path)
     assert bytes(ckpt.state_dict["w"].numpy()) == payload
     assert not Evil.marker.exists()
@@ -251,10 +272,13 @@ def test_never_unpickles(tmp_path):
 def test_the_header_check_reads_no_weights_and_imports_no_torch(tmp_path):
     """A command checks a checkpoint in well under a second, before torch and the weights load:
     a bad path or header is refused by the registry without importing torch."""
+    v2 = tmp_path / "v2.ckpt"
+    save_checkpoint(v2, kind="student", config={}, state_dict=tiny_mge().state_dict())
     code = (
         "import sys\n"
         "from aus_policy.registry import check_policy_name, make_policy\n"
         "check_policy_name('student:models/student.ckpt')\n"
+        f"check_policy_name('student:{v2}')\n"
         "for name in ('student:models/teacher.ckpt', 'teacher:/no/such.ckpt', 'student:README.md'):\n"
         "    try:\n"
         "        make_policy(name)\n"
@@ -267,6 +291,64 @@ def test_the_header_check_reads_no_weights_and_imports_no_torch(tmp_path):
     assert done.stdout.splitlines() == [
         "checkpoint models/teacher.ckpt: holds a 'teacher' checkpoint, expected 'student'",
         "checkpoint /no/such.ckpt: no such file",
-        "checkpoint README.md: not an aus-checkpoint file: it does not start with b'AUSCKPT\\n'",
+        "checkpoint README.md: not an aus-checkpoint file: neither a safetensors file nor one starting with b'AUSCKPT\\n'",
         "False",
     ]
+
+
+def test_a_saved_file_is_plain_safetensors(saved):
+    from safetensors import safe_open
+
+    with safe_open(saved, framework="pt") as f:
+        header = json.loads(f.metadata()[HEADER_KEY])
+        assert sorted(f.keys()) == sorted(f"model/{key}" for key in header["weights"]["tensors"]["model"])
+        expected = tiny_mge().state_dict()
+        for key in expected:
+            assert torch.equal(f.get_tensor(f"model/{key}"), expected[key]), key
+
+
+def test_version_1_files_still_load_and_resave_as_version_2(tmp_path):
+    old = load_checkpoint(MODELS / "student.ckpt", expected_kind="student")
+    assert old.header["version"] == 1 and check_checkpoint(MODELS / "student.ckpt")["version"] == 1
+    path = save_checkpoint(tmp_path / "student.ckpt", kind=old.kind, config=old.config, state_dict=old.state_dicts, extra=old.extra)
+    new = load_checkpoint(path, expected_kind="student")
+    assert new.header["version"] == CHECKPOINT_VERSION == 2
+    assert (new.config, new.extra, new.metapaths, list(new.state_dicts)) == (old.config, old.extra, old.metapaths, list(old.state_dicts))
+    for name, sd in old.state_dicts.items():
+        assert list(new.state_dicts[name]) == list(sd)
+        for key, tensor in sd.items():
+            assert torch.equal(new.state_dicts[name][key], tensor), key
+
+
+@pytest.fixture
+def saved_v1(tmp_path):
+    path = tmp_path / "old.ckpt"
+    path.write_bytes((MODELS / "cgppo.ckpt").read_bytes())
+    return path
+
+
+@pytest.mark.parametrize("keep", [5, 40, 100, -1])
+def test_version_1_truncated(saved_v1, keep):
+    saved_v1.write_bytes(saved_v1.read_bytes()[:keep])
+    refused(saved_v1, "truncated")
+
+
+def test_version_1_damage_is_detected(saved_v1):
+    data = bytearray(saved_v1.read_bytes())
+    data[-10] ^= 0xFF
+    saved_v1.write_bytes(bytes(data))
+    refused(saved_v1, "weights checksum mismatch", header_only=False)
+    data[-10] ^= 0xFF
+    data[60] ^= 0x01
+    saved_v1.write_bytes(bytes(data))
+    refused(saved_v1, "header checksum mismatch")
+
+
+def test_version_1_layout_claiming_another_version_or_byte_order(saved_v1):
+    header, payload = split_v1(saved_v1)
+    rewrite_v1(saved_v1, {**header, "version": 2}, payload)
+    refused(saved_v1, "format version 2", "older version 1")
+    rewrite_v1(saved_v1, {**header, "weights": {**header["weights"], "byteorder": "big"}}, payload)
+    refused(saved_v1, "big-endian")
+    rewrite_v1(saved_v1, header, payload)
+    assert load_checkpoint(saved_v1, expected_kind="cgppo").header["version"] == 1

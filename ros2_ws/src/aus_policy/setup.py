@@ -12,7 +12,7 @@ setup(
     ],
     python_requires=">=3.11",
     # aus_sim is a sibling package of this workspace (installed by `make setup` or colcon).
-    install_requires=["numpy", "matplotlib", "tqdm", "torch==2.13.0"],  # pinned: the CPU build
+    install_requires=["numpy", "matplotlib", "tqdm", "safetensors", "torch==2.13.0"],  # torch pinned: the CPU build
     zip_safe=True,
     description="Recovery policies for autonomous unmanned swarms and the evaluation command",
     license="Apache-2.0",

@@ -1,32 +1,37 @@
 """Checkpoints: one versioned file holding a learned policy's config, weights, meta-path
 list and metric version (`save_checkpoint`, `load_checkpoint`).
 
-File layout (format "aus-checkpoint", version 1). No pickle anywhere: the header is JSON
-and the weights are raw tensor bytes, so loading never runs code from the file.
+File layout (format "aus-checkpoint", version 2): a safetensors file, so any safetensors
+reader opens it, and no pickle anywhere (loading never runs code from the file):
 
-    offset 0    8 bytes   magic b"AUSCKPT\\n"
-    offset 8    8 bytes   H, the header length, unsigned little-endian
-    offset 16   32 bytes  SHA-256 of the header bytes
-    offset 48   H bytes   header, UTF-8 JSON (readable with `head -c`)
-    offset 48+H           weights payload: raw little-endian tensor bytes, 64-byte aligned
+    8 bytes      N, the safetensors header length, unsigned little-endian
+    N bytes      the safetensors header, JSON: the tensor index (dtype, shape, offsets) and
+                 `__metadata__` with two strings:
+                     "aus-checkpoint"         this module's header, JSON (the fields below)
+                     "aus-checkpoint-sha256"  the SHA-256 of that JSON text
+    the rest     the tensor bytes (safetensors' layout, little-endian)
 
-The 48-byte prefix is fixed for all versions; everything after it may change with
-`CHECKPOINT_VERSION`. Header fields:
+Tensors are named "<state dict name>/<key>" ("model/paths.0.weight"). Header fields:
 
-    format, version       "aus-checkpoint", 1
+    format, version       "aus-checkpoint", 2
     kind                  what the weights are for: "student", "teacher", "cgppo", ...
     config                the model's config (a dataclass's asdict), JSON
     metapaths             [{"name": "P1", "sequences": [["S", "D", "I", "T", "S"], ...]}, ...]
     metric_version        aus_sim.metrics.METRIC_VERSION at save time
     torch_version, created (UTC ISO 8601), extra (free JSON)
-    weights               {"sha256", "nbytes", "byteorder",
-                           "tensors": {state dict name: {key: {"dtype", "shape", "offset", "nbytes"}}}}
+    weights               {"sha256": of the tensors' bytes in the order below, "nbytes",
+                           "tensors": {state dict name: [its keys, in state dict order]}}
 
-A loaded file must match this build: same format version, same meta-path names and type
-sequences (descriptions may differ), same metric version. JSON turns tuples into lists.
-`check_checkpoint` makes every check but the weights' checksum and shapes from the prefix,
-the header and the file size alone, without importing torch: a command checks the
-checkpoints it is given with it before loading anything (torch and the weights take seconds).
+Version 1 files (the 48-byte prefix b"AUSCKPT\\n", header length and header SHA-256, the
+same JSON header with a per-tensor index and a byte order, then raw 64-byte aligned tensor
+bytes) still load; they are never written.
+
+A loaded file must match this build: a version it reads, the same meta-path names and
+type sequences (descriptions may differ), the same metric version. JSON turns tuples into
+lists. `check_checkpoint` makes every check but the weights' checksum and shapes from the
+file's first bytes, its header and its size alone, without importing torch: a command
+checks the checkpoints it is given with it before loading anything (torch and the weights
+take seconds).
 """
 
 from __future__ import annotations
@@ -38,10 +43,10 @@ import json
 import os
 import struct
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, BinaryIO
 
 from aus_sim.metapaths import METAPATHS
 from aus_sim.metrics import METRIC_VERSION
@@ -51,17 +56,19 @@ if TYPE_CHECKING:  # torch is imported where tensors are made: check_checkpoint 
     import torch
 
 CHECKPOINT_FORMAT = "aus-checkpoint"
-CHECKPOINT_VERSION = 1
-MAGIC = b"AUSCKPT\n"
-_PREFIX = struct.Struct("<8sQ32s")  # magic, header length, header SHA-256
-_ALIGN = 64
+CHECKPOINT_VERSION = 2  # written; version 1 is read too
+HEADER_KEY = CHECKPOINT_FORMAT  # the safetensors metadata entry holding the header
+HEADER_SHA_KEY = f"{CHECKPOINT_FORMAT}-sha256"
 DEFAULT_STATE = "model"  # the name a single state dict is stored under
-
+_LENGTH = struct.Struct("<Q")  # safetensors' header length
+_MAX_HEADER = 100 * 2**20  # safetensors' own limit on its header
+V1_MAGIC = b"AUSCKPT\n"
+_V1_PREFIX = struct.Struct("<8sQ32s")  # version 1: magic, header length, header SHA-256
 
 
 @functools.cache
 def _dtypes() -> dict:
-    """{name: torch dtype} of the tensors a checkpoint may hold (torch is imported on first use)."""
+    """{name: torch dtype} of the tensors a version 1 checkpoint may hold (torch is imported on first use)."""
     import torch
 
     return {
@@ -115,27 +122,18 @@ def save_checkpoint(path, *, kind: str, config: Mapping, state_dict: Mapping, ex
     `config` and `extra` must be JSON-serialisable. Returns the path written.
     """
     import torch
+    from safetensors.torch import save
 
     path = Path(path)
     if not isinstance(kind, str) or not kind.strip() or kind != kind.strip():
         raise ValueError(f"kind must be a non-empty name without surrounding spaces, got {kind!r}")
     state_dicts = _named_state_dicts(state_dict)
-    index, chunks, offset = {}, [], 0
+    tensors = {}
     for name, sd in state_dicts.items():
-        index[name] = {}
         for key, tensor in sd.items():
-            data = _tensor_bytes(tensor, f"{name}/{key}")
-            pad = -offset % _ALIGN
-            chunks += [b"\0" * pad, data]
-            offset += pad
-            index[name][key] = {
-                "dtype": str(tensor.dtype).removeprefix("torch."),
-                "shape": list(tensor.shape),
-                "offset": offset,
-                "nbytes": len(data),
-            }
-            offset += len(data)
-    payload = b"".join(chunks)
+            if tensor.layout != torch.strided:
+                raise TypeError(f"{name}/{key}: only dense tensors can be saved, got {tensor.layout}")
+            tensors[f"{name}/{key}"] = tensor.detach().cpu().contiguous().clone()  # own storage: safetensors refuses shared memory
     header = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
@@ -147,17 +145,21 @@ def save_checkpoint(path, *, kind: str, config: Mapping, state_dict: Mapping, ex
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "extra": dict(extra or {}),
         "weights": {
-            "sha256": hashlib.sha256(payload).hexdigest(),
-            "nbytes": len(payload),
-            "byteorder": sys.byteorder,
-            "tensors": index,
+            "sha256": _tensors_sha256(tensors.values()),
+            "nbytes": sum(t.nbytes for t in tensors.values()),
+            "tensors": {name: list(sd) for name, sd in state_dicts.items()},
         },
     }
     try:
-        header_bytes = json.dumps(header, allow_nan=False).encode()
+        text = json.dumps(header, allow_nan=False)
     except (TypeError, ValueError) as error:
         raise ValueError(f"config and extra must be JSON-serialisable: {error}") from None
-    _write_atomically(path, header_bytes, payload)
+    try:
+        blob = save(tensors, metadata={HEADER_KEY: text, HEADER_SHA_KEY: hashlib.sha256(text.encode()).hexdigest()})
+    except (ValueError, TypeError, KeyError) as error:  # an unsupported dtype
+        raise TypeError(f"cannot store these tensors as safetensors: {error}") from None
+    with atomic_write(path, "wb") as f:  # a temporary file in the same folder, then os.replace
+        f.write(blob)
     return path
 
 
@@ -165,29 +167,23 @@ def load_checkpoint(path, expected_kind: str | None = None) -> Checkpoint:
     """Read and check a checkpoint; CheckpointError says what is wrong with it.
 
     Refused: a missing or unreadable file, a file that is not a checkpoint, a truncated or
-    corrupt one, a weights checksum mismatch, another format version, a meta-path list or
-    metric version other than this build's, and a kind other than `expected_kind` (if given).
+    corrupt one, a weights checksum mismatch, a format version this build does not read, a
+    meta-path list or metric version other than this build's, and a kind other than
+    `expected_kind` (if given).
     """
-    header, payload = _read(path)
-    fail = lambda reason: CheckpointError(path, reason)
+    header, read_weights = _read(path)
     _check_header(path, header, expected_kind)
-    weights, kind = header["weights"], header["kind"]
-    state_dicts = {}
-    try:
-        for name, entries in weights["tensors"].items():
-            state_dicts[name] = {key: _tensor_from(payload, entry) for key, entry in entries.items()}
-    except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as error:
-        raise fail(f"malformed weights index in the header ({type(error).__name__}: {error})") from None
+    state_dicts = read_weights()
     metapaths = tuple((p["name"], tuple(tuple(s) for s in p["sequences"])) for p in header["metapaths"])
-    return Checkpoint(kind, header["config"], state_dicts, metapaths, header["metric_version"], header)
+    return Checkpoint(header["kind"], header["config"], state_dicts, metapaths, header["metric_version"], header)
 
 
 def check_checkpoint(path, expected_kind: str | None = None) -> dict:
     """The header of the checkpoint at `path` after every check `load_checkpoint` makes
     that needs no weights (the file, its prefix, header, size, format version, kind,
-    meta-path list, metric version, byte order); CheckpointError as `load_checkpoint`
-    raises it. Reads the header only and imports no torch."""
-    header, _ = _read(path, payload=False)
+    meta-path list, metric version); CheckpointError as `load_checkpoint` raises it.
+    Reads the header only and imports no torch."""
+    header, _ = _read(path, weights=False)
     _check_header(path, header, expected_kind)
     return header
 
@@ -208,83 +204,159 @@ def _check_header(path, header: dict, expected_kind: str | None) -> None:
             f"saved with metric version {header.get('metric_version')!r}, this build has METRIC_VERSION "
             f"{METRIC_VERSION}: its training rewards and scores are not comparable"
         )
-    weights = header["weights"]
-    if weights.get("byteorder") != sys.byteorder:
-        raise fail(f"weights are {weights.get('byteorder')}-endian, this machine is {sys.byteorder}-endian")
 
 
-# ---- layout ----
+# ---- reading ----
 
 
-def _write_atomically(path: Path, header_bytes: bytes, payload: bytes) -> None:
-    prefix = _PREFIX.pack(MAGIC, len(header_bytes), hashlib.sha256(header_bytes).digest())
-    with atomic_write(path, "wb") as f:  # a temporary file in the same folder, then os.replace
-        f.write(prefix + header_bytes + payload)
-
-
-def _read(path, payload: bool = True) -> tuple[dict, bytes | None]:
-    """Header and payload of a file after the structural checks: magic, lengths, both
-    checksums, version. payload=False reads the prefix and the header only (the payload's
-    length from the file size; its checksum is not checked) and returns None for it."""
+def _read(path, weights: bool = True) -> tuple[dict, Callable[[], dict] | None]:
+    """The header after the structural checks (what the file is, lengths, the header's
+    checksum, format and version, the size of the weights) and, with `weights`, a function
+    that decodes and checks the state dicts (None without: only the header is read).
+    Version 1 or 2 by the first bytes."""
     fail = lambda reason: CheckpointError(path, reason)
     try:
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
-            data = f.read(_PREFIX.size)
-            if data.startswith(MAGIC) and len(data) == _PREFIX.size:
-                header_length = _PREFIX.unpack_from(data)[1]
-                if _PREFIX.size + header_length <= size:
-                    data += f.read(header_length) + (f.read() if payload else b"")
+            data = f.read() if weights else _head(f)
     except FileNotFoundError:
         raise fail("no such file") from None
     except OSError as error:
         raise fail(f"cannot read the file: {error.strerror or error}") from None
-
     if not data:
         raise fail("empty file")
-    if not data.startswith(MAGIC):
-        if MAGIC.startswith(data):
-            raise fail(f"truncated: {len(data)} bytes, shorter than the {_PREFIX.size}-byte prefix")
-        hint = " (it looks like a zip / torch.save file)" if data.startswith(b"PK") else ""
-        raise fail(f"not an {CHECKPOINT_FORMAT} file: it does not start with {MAGIC!r}{hint}")
-    if len(data) < _PREFIX.size:
-        raise fail(f"truncated: {len(data)} bytes, shorter than the {_PREFIX.size}-byte prefix")
-    _, header_length, header_sha = _PREFIX.unpack_from(data)
-    header_end = _PREFIX.size + header_length
-    if header_end > size:
-        have = size - _PREFIX.size
-        raise fail(f"truncated: the header needs {header_length} bytes, the file has {have} after the prefix")
-    header_bytes = data[_PREFIX.size : header_end]
-    if hashlib.sha256(header_bytes).digest() != header_sha:
-        raise fail("corrupt: header checksum mismatch (the header bytes were changed or damaged)")
+    v1 = data.startswith(V1_MAGIC) or (len(data) < len(V1_MAGIC) and V1_MAGIC.startswith(data))
+    return (_read_v1 if v1 else _read_v2)(path, data, size, weights)
+
+
+def _head(f: BinaryIO) -> bytes:
+    """The file's first bytes up to the end of its header (either version)."""
+    data = f.read(_V1_PREFIX.size)
+    if data.startswith(V1_MAGIC) and len(data) == _V1_PREFIX.size:
+        return data + f.read(_V1_PREFIX.unpack_from(data)[1])
+    if len(data) >= _LENGTH.size and (length := _LENGTH.unpack_from(data)[0]) <= _MAX_HEADER:
+        return data + f.read(max(0, _LENGTH.size + length - len(data)))
+    return data
+
+
+def _not_a_checkpoint(path, data: bytes) -> CheckpointError:
+    hint = " (it looks like a zip / torch.save file)" if data.startswith(b"PK") else ""
+    return CheckpointError(path, f"not an {CHECKPOINT_FORMAT} file: neither a safetensors file nor one starting with {V1_MAGIC!r}{hint}")
+
+
+def _parse_header(path, text, version: int) -> dict:
+    """The header JSON if it is of this format and `version`, else CheckpointError."""
+    fail = lambda reason: CheckpointError(path, reason)
     try:
-        header = json.loads(header_bytes)
+        header = json.loads(text)
     except ValueError as error:
         raise fail(f"corrupt: the header is not valid JSON ({error})") from None
     if not isinstance(header, dict) or header.get("format") != CHECKPOINT_FORMAT:
         found = header.get("format") if isinstance(header, dict) else header
         raise fail(f"not an {CHECKPOINT_FORMAT} file: header format is {found!r}")
-    if header.get("version") != CHECKPOINT_VERSION:
+    if header.get("version") != version:
         raise fail(
-            f"format version {header.get('version')!r}; this build reads {CHECKPOINT_FORMAT} "
-            f"version {CHECKPOINT_VERSION} only"
+            f"format version {header.get('version')!r}; this build reads {CHECKPOINT_FORMAT} version "
+            f"{CHECKPOINT_VERSION} (safetensors) and the older version 1, each in its own layout"
         )
-
-    weights = header.get("weights")
-    valid = isinstance(weights, dict) and isinstance(weights.get("nbytes"), int)
-    if not (valid and isinstance(weights.get("tensors"), dict)):
+    index = header.get("weights")
+    if not (isinstance(index, dict) and isinstance(index.get("nbytes"), int) and isinstance(index.get("tensors"), dict)):
         raise fail("malformed header: no valid 'weights' entry")
-    payload_size = size - header_end
-    if payload_size < weights["nbytes"]:
-        raise fail(f"truncated: the weights need {weights['nbytes']} bytes, the file has {payload_size}")
-    if payload_size > weights["nbytes"]:
-        raise fail(f"corrupt: {payload_size - weights['nbytes']} unexpected bytes after the weights")
-    if not payload:
+    return header
+
+
+def _check_size(path, have: int, need: int) -> None:
+    if have < need:
+        raise CheckpointError(path, f"truncated: the weights need {need} bytes, the file has {have}")
+    if have > need:
+        raise CheckpointError(path, f"corrupt: {have - need} unexpected bytes after the weights")
+
+
+def _read_v2(path, data: bytes, size: int, weights: bool):
+    """Version 2: a safetensors file whose metadata holds the header."""
+    fail = lambda reason: CheckpointError(path, reason)
+    if len(data) < _LENGTH.size:
+        raise fail(f"truncated: {len(data)} bytes, shorter than the {_LENGTH.size}-byte length of a safetensors header")
+    (length,) = _LENGTH.unpack_from(data)
+    if length > _MAX_HEADER or data[_LENGTH.size : _LENGTH.size + 1] not in (b"{", b""):
+        raise _not_a_checkpoint(path, data)
+    end = _LENGTH.size + length
+    if end > size:
+        raise fail(f"truncated: the safetensors header needs {length} bytes, the file has {size - _LENGTH.size}")
+    try:
+        meta = json.loads(data[_LENGTH.size : end]).get("__metadata__") or {}
+        text = meta.get(HEADER_KEY)
+    except (ValueError, AttributeError) as error:
+        raise fail(f"corrupt: the safetensors header is not a valid JSON object ({error})") from None
+    if not isinstance(text, str):
+        raise fail(f"not an {CHECKPOINT_FORMAT} file: a safetensors file without the {HEADER_KEY!r} metadata")
+    if hashlib.sha256(text.encode()).hexdigest() != meta.get(HEADER_SHA_KEY):
+        raise fail("corrupt: header checksum mismatch (the header bytes were changed or damaged)")
+    header = _parse_header(path, text, 2)
+    index = header["weights"]
+    _check_size(path, size - end, index["nbytes"])
+    if not weights:
         return header, None
-    weights_bytes = data[header_end:]
-    if len(weights_bytes) != payload_size or hashlib.sha256(weights_bytes).hexdigest() != weights.get("sha256"):
-        raise fail("corrupt: weights checksum mismatch (SHA-256 of the payload differs from the header's)")
-    return header, weights_bytes
+
+    def read_weights() -> dict:
+        from safetensors import SafetensorError
+        from safetensors.torch import load
+
+        try:
+            tensors = load(data)
+            state_dicts = {name: {key: tensors.pop(f"{name}/{key}") for key in keys} for name, keys in index["tensors"].items()}
+        except (SafetensorError, KeyError, TypeError, AttributeError) as error:
+            raise fail(f"malformed weights index in the header ({type(error).__name__}: {error})") from None
+        if tensors:
+            raise fail(f"malformed weights index in the header: tensors {sorted(tensors)} are in no state dict")
+        if _tensors_sha256(t for sd in state_dicts.values() for t in sd.values()) != index.get("sha256"):
+            raise fail("corrupt: weights checksum mismatch (SHA-256 of the tensors differs from the header's)")
+        return state_dicts
+
+    return header, read_weights
+
+
+def _read_v1(path, data: bytes, size: int, weights: bool):
+    """Version 1: the 48-byte prefix, the JSON header, the raw 64-byte aligned tensor bytes."""
+    fail = lambda reason: CheckpointError(path, reason)
+    if len(data) < _V1_PREFIX.size:
+        raise fail(f"truncated: {len(data)} bytes, shorter than the {_V1_PREFIX.size}-byte prefix")
+    _, header_length, header_sha = _V1_PREFIX.unpack_from(data)
+    header_end = _V1_PREFIX.size + header_length
+    if header_end > size:
+        have = size - _V1_PREFIX.size
+        raise fail(f"truncated: the header needs {header_length} bytes, the file has {have} after the prefix")
+    header_bytes = data[_V1_PREFIX.size : header_end]
+    if hashlib.sha256(header_bytes).digest() != header_sha:
+        raise fail("corrupt: header checksum mismatch (the header bytes were changed or damaged)")
+    header = _parse_header(path, header_bytes, 1)
+    index = header["weights"]
+    _check_size(path, size - header_end, index["nbytes"])
+    if index.get("byteorder") != sys.byteorder:
+        raise fail(f"weights are {index.get('byteorder')}-endian, this machine is {sys.byteorder}-endian")
+    if not weights:
+        return header, None
+
+    def read_weights() -> dict:
+        payload = data[header_end:]
+        if hashlib.sha256(payload).hexdigest() != index.get("sha256"):
+            raise fail("corrupt: weights checksum mismatch (SHA-256 of the payload differs from the header's)")
+        try:
+            return {name: {key: _v1_tensor(payload, entry) for key, entry in entries.items()} for name, entries in index["tensors"].items()}
+        except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as error:
+            raise fail(f"malformed weights index in the header ({type(error).__name__}: {error})") from None
+
+    return header, read_weights
+
+
+def _tensors_sha256(tensors) -> str:
+    """SHA-256 of the tensors' bytes, one after the other (contiguous, native byte order)."""
+    import torch
+
+    digest = hashlib.sha256()
+    for tensor in tensors:
+        digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def _named_state_dicts(state_dict: Mapping) -> dict[str, dict[str, torch.Tensor]]:
@@ -300,17 +372,7 @@ def _named_state_dicts(state_dict: Mapping) -> dict[str, dict[str, torch.Tensor]
     raise TypeError("state_dict must map names to tensors, or names to such state dicts")
 
 
-def _tensor_bytes(tensor: torch.Tensor, name: str) -> bytes:
-    import torch
-
-    if tensor.layout != torch.strided:
-        raise TypeError(f"{name}: only dense tensors can be saved, got {tensor.layout}")
-    if str(tensor.dtype).removeprefix("torch.") not in _dtypes():
-        raise TypeError(f"{name}: unsupported dtype {tensor.dtype}")
-    return tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
-
-
-def _tensor_from(payload: bytes, entry: dict) -> torch.Tensor:
+def _v1_tensor(payload: bytes, entry: dict) -> torch.Tensor:
     import torch
 
     dtype = _dtypes()[entry["dtype"]]
