@@ -16,8 +16,9 @@ Actions (`actions=`):
   the most links restored, then the lowest (v, u) (so candidate 1 is Greedy's action
   whenever its gain is positive); the first K of them are the candidates (`candidates()`,
   `info["n_feasible"]` says how many pairs there were). 0 is the no-op and i the i-th
-  candidate; the mask is 1 + K bools, and the observation carries each candidate's
-  features (below). An index past the list (its slot is empty: masked out) is rejected
+  candidate; the mask is 1 + K bools (a rollout buffer keeps 65 mask values a step at
+  185 nodes instead of 34,226), and the observation carries each candidate's features
+  (below). An index past the list (its slot is empty: masked out) is rejected
   with its reason and counted, never applied. Any swarm size works (every feasible pair
   is previewed each step, as Greedy does: about 4 ms under MA-50 at 185 nodes).
 
