@@ -6,11 +6,11 @@ STAMP := $(VENV)/.installed
 PACKAGES := ros2_ws/src/aus_sim ros2_ws/src/aus_policy ros2_ws/src/aus_msgs_py
 OUT ?= runs
 
-.PHONY: setup test test-fast bench bench-realtime faults run eval eval-budget eval-learned eval-rollout eval-rollout-sampled expert robustness lambda-grid train train-smoke clean help
+.PHONY: setup test test-fast bench bench-realtime faults run eval eval-budget eval-learned eval-rollout eval-rollout-sampled expert student-at-scale robustness lambda-grid train train-smoke clean help
 
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
-	@echo "make test    set up if needed, then run the whole test suite (the CI gate)"
+	@echo "make test    set up if needed (with the optional libraries of examples/), then run the whole test suite (the CI gate)"
 	@echo "make test-fast  the test suite without the tests marked slow"
 	@echo "make bench   env step, policy decisions (and where the learned ones spend them), Greedy-B against the naive loop and one lookahead, message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
 	@echo "make bench-realtime  the live system in two processes (aus-policy, aus-sim --mode realtime) at fixed rates: the student, Greedy-B, KCOM and MDN with B = auto, SA/DA/IA/MA at 50 % x 3 seeds, 1,000 nodes at 10 Hz and 10,000 nodes at the fastest rate of 10..0.5 Hz the student sustains with no missed step; R, R_auc, missed and stale steps, decision p50/p99 (not in make bench: ~30 min to 1 h, longer the slower that rate; PUBLISH=1 also writes docs/results/realtime.md) -> $(OUT)/bench-realtime"
@@ -23,6 +23,7 @@ help:
 	@echo "make eval-rollout  the rollout planner (Greedy's top 4 and the no-op, each scored by simulating the rest of the episode with Greedy) against Greedy, 12 scenarios x 30 seeds (~12 min; a rerun replaces it) -> $(OUT)/eval-rollout"
 	@echo "make eval-rollout-sampled  the same with each candidate averaged over 4 sampled futures of the attack (~40 min; a rerun replaces it, RESUME=1 finishes an interrupted one) -> $(OUT)/eval-rollout-sampled"
 	@echo "make expert  expert iteration: the rollout planner (K = 8) distilled into the shipped student, one DAgger round (~35 min) -> $(OUT)/expert (remove an earlier one first)"
+	@echo "make student-at-scale  issue 16: Greedy-B's episodes at 185-2,000 nodes (B = auto) as bags, the shipped student distilled from every choice of their action lists, validated at 185 and 1,000 nodes (~1 h) -> $(OUT)/student-at-scale (remove an earlier one first)"
 	@echo "make robustness  the paper's Fig. 4 grid: the same policies at 40/50/60 % damage x 4 attack modes x 50 topologies (~18 min; a rerun replaces it) -> $(OUT)/robustness (robustness.png)"
 	@echo "make lambda-grid  the paper's Fig. 5: students over lambda_KD:lambda_PaC, trained offline from 176 recorded episodes of the shipped teacher, validation and test R (~21 min) -> $(OUT)/lambda-grid"
 	@echo "make train   the whole MPGPD-RC pipeline from scratch (GA demonstrations, teacher, student, learned baselines, ablations, evaluation; about an hour, the learned baselines in a second process) -> $(OUT)/train (remove an earlier one first)"
@@ -41,10 +42,17 @@ $(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py)
 
 setup: $(STAMP)
 
-test: $(STAMP)
+# The test gate also installs the optional libraries of examples/ (SB3, sb3-contrib, torch-geometric),
+# so that their tests run rather than skip; `make setup` leaves them out.
+EXAMPLES_STAMP := $(VENV)/.examples-installed
+$(EXAMPLES_STAMP): $(STAMP) requirements-examples.txt
+	PYTHONWARNINGS=ignore $(BIN)/pip install --quiet -r requirements-examples.txt
+	touch $(EXAMPLES_STAMP)
+
+test: $(EXAMPLES_STAMP)
 	$(BIN)/python -m pytest -q tests
 
-test-fast: $(STAMP)
+test-fast: $(EXAMPLES_STAMP)
 	$(BIN)/python -m pytest -q -m "not slow" tests
 
 bench: $(STAMP)
@@ -97,6 +105,16 @@ eval-rollout-sampled: $(STAMP)
 expert: $(STAMP)
 	$(BIN)/python training/expert_iteration.py --init models/student.ckpt --encoder models/teacher.ckpt --candidates 8 \
 		--learning-rate 1e-3 --dagger-rounds 1 --out $(OUT)/expert
+
+# Issue 16, part 4: one student for every size. Greedy-B's episodes at 185 to 2,000 nodes (B = auto)
+# as bags, and the shipped student distilled from every choice of their action lists (behaviour
+# cloning; the shipped teacher's MGE gives the PaC codes), validated at 185 and 1,000 nodes.
+SCALE_SIZES := 185,500,1000,2000
+student-at-scale: $(STAMP)
+	$(BIN)/python training/record_demos.py --policy greedy --nodes $(SCALE_SIZES) --budget auto --episodes 96 --seed 1 --out $(OUT)/student-at-scale/demos
+	$(BIN)/python training/train_student.py --bags $(OUT)/student-at-scale/demos --init models/student.ckpt --encoder models/teacher.ckpt \
+		--epochs 8 --batch-episodes 8 --learning-rate 1e-3 --validation-nodes 185,1000 --budget auto --validation-seeds 1 --validate-every 2 \
+		--seed 1 --out $(OUT)/student-at-scale/student
 
 # The paper's Fig. 4: mean R +- std over 50 topologies at 40, 50 and 60 % damage per attack mode.
 robustness: $(STAMP)

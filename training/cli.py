@@ -15,6 +15,7 @@ import dataclasses
 import shlex
 import signal
 import sys
+import time
 import typing
 from pathlib import Path
 
@@ -214,10 +215,17 @@ def require_bags(path: str, option: str, hint: str = "") -> None:
 
 
 def read_bags(read, path: str, agent):
-    """What `read(path, agent)` (a reader of aus_policy: items and skipped lines) recovers,
-    printing each skipped episode; exits with a clear message when nothing is readable."""
+    """What `read(path, agent, progress)` (a reader of aus_policy: items and skipped lines)
+    recovers, printing its progress and each skipped episode; exits with a clear message when
+    nothing is readable."""
+    started = time.monotonic()
+
+    def progress(done: int, total: int) -> None:
+        if done % 8 == 0 or done == total:
+            print(f"  read {done}/{total} episodes of {path}  {time.monotonic() - started:.0f} s", flush=True)
+
     try:
-        items, skipped = read(path, agent)
+        items, skipped = read(path, agent, progress)
     except BagError as error:
         die(str(error))
     for line in skipped:

@@ -160,7 +160,7 @@ def main(argv=None) -> None:
 
     started = time.monotonic()
     if args.bags:
-        episodes = read_bags(lambda path, agent: bag_episodes(path, agent, encoder), args.bags, student)
+        episodes = read_bags(lambda path, agent, progress: bag_episodes(path, agent, encoder, progress), args.bags, student)
         if len(episodes) < 2:
             die(f"{args.bags}: {len(episodes)} distillable episodes (need at least 2)")
         buffer = EpisodeBuffer(len(episodes))

@@ -41,7 +41,7 @@ from aus_sim.snapshot import state_of
 from .agent import Agent
 from .batching import collate
 from .distributions import ActionLogProbs
-from .episode_log import EpisodeError, episode_name, from_bags
+from .episode_log import EpisodeError, Progress, episode_name, from_bags
 
 
 class LaterChoice(NamedTuple):
@@ -304,8 +304,8 @@ def shortlist_recall(node_log_probs: np.ndarray, node_of_pair: np.ndarray, log_p
     return float(np.mean(hits)) if hits else float("nan")
 
 
-def bag_episodes(path: Path | str, student: Agent, encoder: Agent | None = None) -> tuple[list[StudentEpisode], list[str]]:
+def bag_episodes(path: Path | str, student: Agent, encoder: Agent | None = None, progress: Progress | None = None) -> tuple[list[StudentEpisode], list[str]]:
     """Every distillable episode under `path` (a bag, an .mcap file or a folder of bags) and
     one line per episode or file that was skipped, saying why (`load_episode`: `encoder`
     lets episodes without /aus/teacher be cloned)."""
-    return from_bags(path, lambda record: load_episode(record, student, encoder))
+    return from_bags(path, lambda record: load_episode(record, student, encoder), progress)

@@ -22,6 +22,7 @@ from aus_sim.snapshot import snapshot_of
 
 from .policy import choose_actions
 
+Progress = Callable[[int, int], None]  # (episodes converted, episodes in all)
 STEP_NS = 100_000_000  # offline episodes are stamped as if stepped at 10 Hz
 
 
@@ -33,17 +34,20 @@ def episode_name(record: EpisodeRecord) -> str:
     return f"{record.source or 'bag'} episode {record.episode}"
 
 
-def from_bags(path: Path | str, convert: Callable[[EpisodeRecord], object]) -> tuple[list, list[str]]:
+def from_bags(path: Path | str, convert: Callable[[EpisodeRecord], object], progress: Progress | None = None) -> tuple[list, list[str]]:
     """`convert` applied to every episode under `path` (a bag, an .mcap file or a folder of
-    bags), and one line per damaged file or episode `convert` refused (EpisodeError)."""
+    bags), and one line per damaged file or episode `convert` refused (EpisodeError);
+    `progress(done, total)` after each episode."""
     records = read_episodes(path)
     converted, skipped = [], list(records.warnings)
     skipped += [f"{folder}: messages of no open episode (aus-record's stragglers), not read" for folder in records.left_out]
-    for record in records:
+    for done, record in enumerate(records, start=1):
         try:
             converted.append(convert(record))
         except EpisodeError as error:
             skipped.append(str(error))
+        if progress is not None:
+            progress(done, len(records))
     return converted, skipped
 
 

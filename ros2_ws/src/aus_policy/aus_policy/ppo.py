@@ -28,7 +28,7 @@ from aus_sim.topology import generate
 
 from .agent import Agent, teacher_step
 from .batching import collate
-from .episode_log import EpisodeError, EpisodeLog, episode_name, from_bags
+from .episode_log import EpisodeError, EpisodeLog, Progress, episode_name, from_bags
 from .mge import contrastive_reconstruction_loss
 from .policy import choose_actions
 
@@ -189,14 +189,14 @@ def demonstrations(policy, specs: list[EpisodeSpec], agent: Agent) -> list[Traje
     return trajectories
 
 
-def bag_demonstrations(path, agent: Agent) -> tuple[list[Trajectory], list[str]]:
+def bag_demonstrations(path, agent: Agent, progress: Progress | None = None) -> tuple[list[Trajectory], list[str]]:
     """Demonstrations from recorded bags (e.g. a live Greedy run recorded with aus-record):
     each complete episode's graphs and the actions answering them. Returns them and one line
     per episode that was skipped, saying why."""
-    return from_bags(path, lambda record: demonstration_of(record, agent))
+    return from_bags(path, lambda record: demonstration_of(record, agent), progress)
 
 
-def bag_observations(path, agent: Agent) -> tuple[list[list[Observation]], list[str]]:
+def bag_observations(path, agent: Agent, progress: Progress | None = None) -> tuple[list[list[Observation]], list[str]]:
     """Every recorded graph of the bags as the agent's observation (no previews, no pairs),
     one list per episode: MGE pre-training data. Any bag serves, without actions or teacher
     distributions, and damaged episodes give what was recorded. Also one line per damaged
@@ -207,7 +207,7 @@ def bag_observations(path, agent: Agent) -> tuple[list[list[Observation]], list[
         horizon = record.graphs[0].horizon
         return [observe(state_of(graph), horizon, agent.config, previews=False, pairs=False) for graph in record.graphs]
 
-    return from_bags(path, graphs)
+    return from_bags(path, graphs, progress)
 
 
 def demonstration_of(record: EpisodeRecord, agent: Agent) -> Trajectory:
