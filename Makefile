@@ -23,7 +23,7 @@ help:
 	@echo "make eval-rollout  the rollout planner (Greedy's top 4 and the no-op, each scored by simulating the rest of the episode with Greedy) against Greedy, 12 scenarios x 30 seeds (~12 min; a rerun replaces it) -> $(OUT)/eval-rollout"
 	@echo "make eval-rollout-sampled  the same with each candidate averaged over 4 sampled futures of the attack (~40 min; a rerun replaces it, RESUME=1 finishes an interrupted one) -> $(OUT)/eval-rollout-sampled"
 	@echo "make expert  expert iteration: the rollout planner (K = 8) distilled into the shipped student, one DAgger round (~35 min) -> $(OUT)/expert (remove an earlier one first)"
-	@echo "make student-at-scale  issue 16: Greedy-B's episodes at 185-2,000 nodes (B = auto) as bags, the shipped student distilled from every choice of their action lists, validated at 185 and 1,000 nodes (~1 h) -> $(OUT)/student-at-scale (remove an earlier one first)"
+	@echo "make student-at-scale  issue 16: Greedy-B's episodes at 185-1,000 nodes (B = auto) as bags, the shipped student distilled from every choice of their action lists, validated at 185 and 1,000 nodes (~1 h) -> $(OUT)/student-at-scale (remove an earlier one first)"
 	@echo "make robustness  the paper's Fig. 4 grid: the same policies at 40/50/60 % damage x 4 attack modes x 50 topologies (~18 min; a rerun replaces it) -> $(OUT)/robustness (robustness.png)"
 	@echo "make lambda-grid  the paper's Fig. 5: students over lambda_KD:lambda_PaC, trained offline from 176 recorded episodes of the shipped teacher, validation and test R (~21 min) -> $(OUT)/lambda-grid"
 	@echo "make train   the whole MPGPD-RC pipeline from scratch (GA demonstrations, teacher, student, learned baselines, ablations, evaluation; about an hour, the learned baselines in a second process) -> $(OUT)/train (remove an earlier one first)"
@@ -106,14 +106,15 @@ expert: $(STAMP)
 	$(BIN)/python training/expert_iteration.py --init models/student.ckpt --encoder models/teacher.ckpt --candidates 8 \
 		--learning-rate 1e-3 --dagger-rounds 1 --out $(OUT)/expert
 
-# Issue 16, part 4: one student for every size. Greedy-B's episodes at 185 to 2,000 nodes (B = auto)
+# Issue 16, part 4: one student for every size. Greedy-B's episodes at 185 to 1,000 nodes (B = auto)
 # as bags, and the shipped student distilled from every choice of their action lists (behaviour
-# cloning; the shipped teacher's MGE gives the PaC codes), validated at 185 and 1,000 nodes.
-SCALE_SIZES := 185,500,1000,2000
+# cloning; the shipped student's own MGE gives the PaC codes: 2,000-node states and the teacher's
+# wider MGE make reading the bags take most of an hour), validated at 185 and 1,000 nodes.
+SCALE_SIZES := 185,500,1000
 student-at-scale: $(STAMP)
-	$(BIN)/python training/record_demos.py --policy greedy --nodes $(SCALE_SIZES) --budget auto --episodes 96 --seed 1 --out $(OUT)/student-at-scale/demos
-	$(BIN)/python training/train_student.py --bags $(OUT)/student-at-scale/demos --init models/student.ckpt --encoder models/teacher.ckpt \
-		--epochs 8 --batch-episodes 8 --learning-rate 1e-3 --validation-nodes 185,1000 --budget auto --validation-seeds 1 --validate-every 2 \
+	$(BIN)/python training/record_demos.py --policy greedy --nodes $(SCALE_SIZES) --budget auto --episodes 72 --seed 1 --out $(OUT)/student-at-scale/demos
+	$(BIN)/python training/train_student.py --bags $(OUT)/student-at-scale/demos --init models/student.ckpt --encoder models/student.ckpt \
+		--epochs 4 --batch-episodes 8 --learning-rate 1e-3 --validation-nodes 185,1000 --budget auto --validation-seeds 1 --validate-every 2 \
 		--seed 1 --out $(OUT)/student-at-scale/student
 
 # The paper's Fig. 4: mean R +- std over 50 topologies at 40, 50 and 60 % damage per attack mode.
