@@ -12,7 +12,7 @@ of older builds still read signed messages:
 | carrier | where the token is | what the MAC covers (besides the token's fields) |
 |---|---|---|
 | std_msgs/UInt8MultiArray (graph, teacher) | a last section "auth:utf8" of the section table | the table of the other sections and the payload bytes before the token |
-| diagnostic_msgs/DiagnosticArray (failures, action, metrics) | header.frame_id (unused otherwise) | the header stamp and every status: level, name, message, hardware id, key-values |
+| diagnostic_msgs/DiagnosticArray (failures, action, applied, metrics) | header.frame_id (unused otherwise) | the header stamp and every status: level, name, message, hardware id, key-values |
 | std_msgs/String (episode summary) | a last JSON key "auth" | the JSON text without that key |
 
 RUN is the publishing node's run id (random, new at every start: a restarted simulator is

@@ -4,11 +4,13 @@
 
     live system --aus-record--> runs/x/episode_0003/        (one rosbag2 bag per episode)
     teacher rollouts --write_episode--> the same layout      (same codecs, same CDR bytes)
-    read_episodes("runs/x") -> [EpisodeRecord(graphs, failures, actions, teacher, metrics, summary), ...]
+    read_episodes("runs/x") -> [EpisodeRecord(graphs, failures, actions, applied, teacher, metrics, summary), ...]
 
-A bag holds the six topics of `topics.TOPICS` with their ROS type names and offered QoS
+A bag holds the seven topics of `topics.TOPICS` with their ROS type names and offered QoS
 (so `aus-replay` restores reliability and transient-local durability); /aus/teacher is
-optional, and a bag without it reads with `teacher == []`. Payloads are the CDR
+optional, and a bag without it reads with `teacher == []`. /aus/applied (what the simulator
+applied in each step) is what training uses (`EpisodeRecord.applied_answers`); bags written
+before it existed read with `applied == []`, their first answer of each step standing in. Payloads are the CDR
 of the standard carrier types (`codecs`), so any rosbag2 tool, or rosbags' `AnyReader` with
 the Jazzy typestore, reads them too. Reading needs no ROS context: CDR is deserialised with
 rosbags' Jazzy typestore and decoded with the project's codecs (which accept those objects).
@@ -59,7 +61,7 @@ from functools import partial
 from pathlib import Path
 
 from . import codecs
-from .messages import ActionList, EpisodeSummary, FailureBatch, GraphSnapshot, StepMetrics, TeacherStep
+from .messages import ActionList, AppliedActions, EpisodeSummary, FailureBatch, GraphSnapshot, StepMetrics, TeacherStep
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x02, 0x03, 0x04, 0x05, 0x06, 0x0F
@@ -99,7 +101,7 @@ def _topic_of(obj) -> str:
 
     kinds = {
         GraphSnapshot: topics.GRAPH, FailureBatch: topics.FAILURES, ActionList: topics.ACTION,
-        TeacherStep: topics.TEACHER, StepMetrics: topics.METRICS, EpisodeSummary: topics.EPISODE,
+        AppliedActions: topics.APPLIED, TeacherStep: topics.TEACHER, StepMetrics: topics.METRICS, EpisodeSummary: topics.EPISODE,
     }  # fmt: skip
     try:
         return kinds[type(obj)]
@@ -606,7 +608,7 @@ def write_episode(path: Path | str, messages: EpisodeRecord | Iterable) -> Path:
     """Write one episode as a bag at `path`, in exactly the live encoding.
 
     `messages`: an EpisodeRecord, or dataclasses in the order of the step protocol
-    (graph 0, then per step: teacher step if any, action, failures, metrics, graph; the summary last). A
+    (graph 0, then per step: teacher step if any, action, applied actions, failures, metrics, graph; the summary last). A
     message's log time is its stamp; the summary, which has none, gets the latest stamp.
     """
     items = messages.messages() if isinstance(messages, EpisodeRecord) else messages
@@ -875,7 +877,8 @@ class EpisodeRecord:
     episode: int
     graphs: list[GraphSnapshot] = field(default_factory=list)
     failures: list[FailureBatch] = field(default_factory=list)
-    actions: list[ActionList] = field(default_factory=list)
+    actions: list[ActionList] = field(default_factory=list)  # every answer sent (several per step if several policies answered)
+    applied: list[AppliedActions] = field(default_factory=list)  # what the simulator applied per step; empty in bags older than /aus/applied
     teacher: list[TeacherStep] = field(default_factory=list)  # empty if the bag has no /aus/teacher
     metrics: list[StepMetrics] = field(default_factory=list)
     summary: EpisodeSummary | None = None
@@ -885,23 +888,50 @@ class EpisodeRecord:
 
     @property
     def gaps(self) -> str | None:
-        """What the episode's data lacks (its summary, the graphs of some steps), or None if it is whole."""
+        """What the episode's data lacks (its summary, the graphs of some steps, what was applied
+        in some steps), or None if it is whole."""
         if self.summary is None:
             return "no summary"
-        missing = sorted(set(range(self.summary.steps + 1)) - {g.step for g in self.graphs})
-        return f"no graph of step {_ranges(missing)} (of 0..{self.summary.steps})" if missing else None
+        steps = self.summary.steps
+        missing = sorted(set(range(steps + 1)) - {g.step for g in self.graphs})
+        lacks = [f"no graph of step {_ranges(missing)} (of 0..{steps})"] if missing else []
+        if self.has_applied:
+            unapplied = sorted(set(range(1, steps + 1)) - {a.step for a in self.applied})
+            lacks += [f"no applied actions of step {_ranges(unapplied)} (of 1..{steps})"] if unapplied else []
+        return "; ".join(lacks) or None
+
+    @property
+    def has_applied(self) -> bool:
+        """Whether the episode comes from a simulator that publishes /aus/applied (its summary names
+        the topic, or some were recorded): then they are its record of what happened. Bags from
+        before that topic have neither."""
+        return bool(self.applied) or (self.summary is not None and "applied_topic" in self.summary.extra)
 
     @property
     def complete_data(self) -> bool:
-        """Has its summary and a graph of every step 0..summary.steps."""
+        """Has its summary, a graph of every step 0..summary.steps and, if it has /aus/applied
+        (`has_applied`), what was applied in every step 1..summary.steps."""
         return self.gaps is None
+
+    @property
+    def applied_answers(self) -> list[ActionList]:
+        """Per step, in step order, the answer that was applied, as an ActionList: the actions the
+        simulator applied (/aus/applied; its rejected ones left out, a missed step a no-op); for a
+        bag without /aus/applied, the first answer recorded for each step (the one the simulator
+        applies), stepping in for it."""
+        if self.has_applied:
+            return [a.as_answer() for a in self.applied]
+        first: dict[int, ActionList] = {}
+        for answer in self.actions:
+            first.setdefault(answer.step, answer)
+        return [first[step] for step in sorted(first)]
 
     @property
     def complete(self) -> bool:
         return self.complete_data and not self.damaged
 
     def messages(self) -> list:
-        """All messages in step-protocol order: graph 0, then per step teacher step, action, failures, metrics, graph; summary."""
+        """All messages in step-protocol order: graph 0, then per step teacher step, action, applied actions, failures, metrics, graph; summary."""
         ranked = [(m.step, rank, k, m) for rank, items in enumerate(self._per_step()) for k, m in enumerate(items)]
         ordered = [m for *_, m in sorted(ranked, key=lambda r: r[:3])]
         return ordered + ([self.summary] if self.summary is not None else [])
@@ -910,11 +940,13 @@ class EpisodeRecord:
         if isinstance(obj, EpisodeSummary):
             self.summary = obj
         else:
-            {GraphSnapshot: self.graphs, FailureBatch: self.failures, TeacherStep: self.teacher, ActionList: self.actions, StepMetrics: self.metrics}[type(obj)].append(obj)
+            kinds = {GraphSnapshot: self.graphs, FailureBatch: self.failures, TeacherStep: self.teacher, ActionList: self.actions,
+                     AppliedActions: self.applied, StepMetrics: self.metrics}  # fmt: skip
+            kinds[type(obj)].append(obj)
 
     def _per_step(self) -> tuple[list, ...]:
         """The per-step lists, in the order of one step of the protocol."""
-        return self.teacher, self.actions, self.failures, self.metrics, self.graphs
+        return self.teacher, self.actions, self.applied, self.failures, self.metrics, self.graphs
 
     def _sort(self) -> None:
         for items in self._per_step():

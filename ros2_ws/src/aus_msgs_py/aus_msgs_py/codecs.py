@@ -8,6 +8,7 @@ Carriers (standard types only, so any ROS 2 tool and rosbags' Jazzy typestore re
 | /aus/failures | diagnostic_msgs/DiagnosticArray | the idiomatic carrier of "which component failed, when, why": one ERROR status per failed node (name aus/node/ID, message = cause) after an OK status with the batch's episode, step and count |
 | /aus/action | diagnostic_msgs/DiagnosticArray | schema 2 (`ActionList`): header stamp + one status: message = policy, values episode, step, count, v and u (the ordered list's nodes as space-separated integers; empty for a no-op), latency_ns. Schema 1 (one action: v, u, with v = u = -1 for a no-op) still decodes, as a list of at most one. The carrier type is unchanged, so bags of either schema read alike, and a node of the other schema gets a clear decode error instead of silently not matching; a list of 55 actions is a 658-byte CDR message (codec cost in the README). |
 | /aus/teacher | std_msgs/UInt8MultiArray | the graph's section table: header (schema, episode, step, stamp_ns, n_pairs M, n_paths K, dim D, active_path), pv and pu (M), probs (M + 1, the no-op first), path_embeddings (K x D, row-major), value, policy. Added under schema version 1: the topic is additive and the other messages are unchanged, so older bags (without it) still read. |
+| /aus/applied | diagnostic_msgs/DiagnosticArray | what the simulator did with a step's answer (`AppliedActions`): header stamp + an OK status (message = the answer's policy; values episode, step, count, v and u: the applied actions in order, as /aus/action's lists; rejected: how many follow), then one WARN status per rejected action (name aus/rejected, message = the reason, values v, u). Added under schema version 2: the topic is additive, so older bags (without it) still read. |
 | /aus/metrics | diagnostic_msgs/DiagnosticArray | header stamp + key-values f, f0, r_t |
 | /aus/episode | std_msgs/String | the episode summary as JSON (the same line `aus-sim` prints) |
 
@@ -40,11 +41,11 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import MultiArrayDimension, String, UInt8MultiArray
 
 from . import auth
-from .messages import NO_NODE, ActionList, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, StepMetrics, TeacherStep
+from .messages import NO_NODE, ActionList, AppliedActions, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, Rejection, StepMetrics, TeacherStep
 
 SCHEMA_VERSION = 2  # what this build writes
 READABLE_SCHEMAS = (1, 2)  # what it reads
-OK, ERROR = b"\x00", b"\x02"
+OK, WARN, ERROR = b"\x00", b"\x01", b"\x02"
 
 # ----- bounds: what a decoded message may hold (module docstring) ------------------------------
 MAX_EPISODE = 2**31 - 1  # episode ids 0..MAX_EPISODE (aus-sim counts from 0)
@@ -422,6 +423,38 @@ def decode_action(msg) -> ActionList:
         v, u = (_node_list(values, key, count, what) for key in ("v", "u"))
     policy = _text(status.message, "policy", what)
     return ActionList(episode=episode, step=step, stamp_ns=_stamp_ns(msg.header), v=v, u=u, policy=policy, latency_ns=latency_ns)
+
+
+def encode_applied(applied: AppliedActions) -> DiagnosticArray:
+    """What the simulator applied in one step, then its rejections (module docstring)."""
+    values = {"episode": applied.episode, "step": applied.step, "count": len(applied.v), "v": " ".join(map(str, applied.v)),
+              "u": " ".join(map(str, applied.u)), "rejected": len(applied.rejected)}  # fmt: skip
+    msg = _single_status("aus/applied", applied.stamp_ns, applied.policy, values)
+    for r in applied.rejected:
+        msg.status.append(DiagnosticStatus(level=WARN, name="aus/rejected", message=r.reason, values=_key_values({"schema": SCHEMA_VERSION, "v": r.v, "u": r.u})))
+    return msg
+
+
+def decode_applied(msg) -> AppliedActions:
+    what = "applied actions"
+    statuses = _statuses(msg, what, "aus/applied")
+    values = _status_values(statuses[0], what, ("episode", "step", "count", "v", "u", "rejected"))
+    episode, step = _episode_step(values, what)
+    count = _number(values, "count", what, high=MAX_ACTIONS)
+    v, u = (_node_list(values, key, count, what) for key in ("v", "u"))
+    n_rejected = _number(values, "rejected", what, high=MAX_ACTIONS)
+    if n_rejected != len(statuses) - 1:
+        raise DecodeError(f"{what}: announces {n_rejected} rejected action(s) but carries {len(statuses) - 1}")
+    rejected = []
+    for k, status in enumerate(statuses[1:]):
+        where = f"{what}, rejection {k}"
+        if getattr(status, "name", None) != "aus/rejected":
+            raise DecodeError(f"{where}: expected a status named 'aus/rejected'")
+        pair = _status_values(status, where, ("v", "u"))
+        v_r, u_r = (_number(pair, key, where, high=MAX_NODES - 1) for key in ("v", "u"))
+        rejected.append(Rejection(v_r, u_r, _text(status.message, "reason", where)))
+    policy = _text(statuses[0].message, "policy", what)
+    return AppliedActions(episode, step, _stamp_ns(msg.header), v, u, policy, tuple(rejected))
 
 
 def encode_metrics(m: StepMetrics) -> DiagnosticArray:

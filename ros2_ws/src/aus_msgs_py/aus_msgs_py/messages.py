@@ -107,6 +107,47 @@ class ActionList:
         return (self.v[0], self.u[0]) if self.v else None
 
 
+@dataclass(frozen=True)
+class Rejection:
+    """An action of an answer the simulator did not apply, and why (infeasible, beyond B)."""
+
+    v: int
+    u: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class AppliedActions:
+    """What the simulator did with the answer for one step (one per step 1..T, on /aus/applied):
+    the actions it applied, in order (v[i], u[i]; empty: a no-op), and the ones it rejected
+    with their reasons. `policy` is the answer's ("" when none arrived: a missed step)."""
+
+    episode: int
+    step: int
+    stamp_ns: int
+    v: tuple[int, ...]
+    u: tuple[int, ...]
+    policy: str
+    rejected: tuple[Rejection, ...] = ()
+
+    def __post_init__(self):
+        v, u = tuple(int(x) for x in self.v), tuple(int(x) for x in self.u)
+        if len(v) != len(u):
+            raise ValueError(f"applied actions need as many u as v, got {len(v)} v and {len(u)} u")
+        object.__setattr__(self, "v", v)
+        object.__setattr__(self, "u", u)
+        object.__setattr__(self, "rejected", tuple(self.rejected))
+
+    @property
+    def actions(self) -> list[tuple[int, int]]:
+        """The applied (v, u) pairs, in the order they were applied."""
+        return list(zip(self.v, self.u))
+
+    def as_answer(self) -> ActionList:
+        """The applied actions as an answer (what a policy would have sent to get exactly them)."""
+        return ActionList(self.episode, self.step, self.stamp_ns, self.v, self.u, self.policy, 0)
+
+
 @dataclass(frozen=True, eq=False)
 class TeacherStep:
     """The teacher's output behind its action for `step` (as ActionList: the graph of step s asks for s + 1).

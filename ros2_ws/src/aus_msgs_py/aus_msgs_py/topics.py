@@ -7,6 +7,9 @@
 - /aus/teacher: reliable, depth 100: published by a teacher policy for each action it sends
   (the `TeacherStep` behind it, same episode and step), for offline distillation. Optional:
   bags without it serve pre-training and behaviour cloning.
+- /aus/applied: reliable, depth 1,000: what the simulator applied in each step (the actions in
+  order, the rejected ones with their reasons), the record of what happened that bags and
+  training use.
 - /aus/metrics: reliable, depth 100.
 - /aus/episode: reliable + transient local, depth 10: late listeners see recent summaries.
 
@@ -20,9 +23,10 @@ The step protocol (lockstep and real time alike):
    timeout, then applies a no-op and counts it as missed; real time: whatever arrived
    by the tick), its actions in order, each checked against the state the previous ones
    left (an infeasible one, or one beyond B, is rejected with its reason and counted; the
-   rest still apply), then that step's removals, and publishes, in this order, the failure
-   batch of step t (only when nodes failed), the metrics of step t and the graph at
-   step t, which asks for the action of step t + 1.
+   rest still apply), then that step's removals, and publishes, in this order, what it
+   applied in step t (`AppliedActions`, every step, a missed one as an empty list), the
+   failure batch of step t (only when nodes failed), the metrics of step t and the graph
+   at step t, which asks for the action of step t + 1.
 4. After the horizon it publishes the episode summary; the next episode has id e + 1.
 Answers for another episode or step are stale: counted and dropped. Messages that do
 not decode (`codecs.DecodeError`) are logged, counted as malformed and dropped.
@@ -48,6 +52,7 @@ GRAPH = f"{NAMESPACE}/graph"
 FAILURES = f"{NAMESPACE}/failures"
 ACTION = f"{NAMESPACE}/action"
 TEACHER = f"{NAMESPACE}/teacher"
+APPLIED = f"{NAMESPACE}/applied"
 METRICS = f"{NAMESPACE}/metrics"
 EPISODE = f"{NAMESPACE}/episode"
 
@@ -78,6 +83,7 @@ TOPICS: dict[str, Topic] = {
         Topic(FAILURES, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), codecs.encode_failures, codecs.decode_failures),
         Topic(ACTION, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), codecs.encode_action, codecs.decode_action),
         Topic(TEACHER, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(100), codecs.encode_teacher, codecs.decode_teacher),
+        Topic(APPLIED, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), codecs.encode_applied, codecs.decode_applied),
         Topic(METRICS, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(100), codecs.encode_metrics, codecs.decode_metrics),
         Topic(EPISODE, String, "std_msgs/msg/String", _qos(10, latched=True), codecs.encode_summary, codecs.decode_summary),
     )

@@ -101,7 +101,7 @@ def load_episode(record: EpisodeRecord, student: Agent, encoder: Agent | None = 
 def _cloned_episode(record: EpisodeRecord, student: Agent, encoder: Agent, graphs: dict, horizon: int, where: str) -> StudentEpisode:
     """`load_episode` without /aus/teacher: behaviour cloning of the bag's action lists."""
     answers: dict[int, list] = {}
-    for answer in record.actions:  # the graph of step s asks for s + 1; the first answer of a step is the one applied first
+    for answer in record.applied_answers:  # the graph of step s asks for s + 1; what was applied (old bags: the first answer sent)
         answers.setdefault(answer.step, answer.actions)
     observations, probs, codes, later = [], [], [], []
     for step in range(horizon):

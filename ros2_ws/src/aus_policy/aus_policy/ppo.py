@@ -216,7 +216,7 @@ def demonstration_of(record: EpisodeRecord, agent: Agent) -> Trajectory:
     if not record.complete:
         raise EpisodeError(f"{where}: incomplete ({record.gaps or 'a damaged file'})")
     try:
-        actions = {a.step: a.as_action() for a in record.actions}
+        actions = {a.step: a.as_action() for a in record.applied_answers}  # what was applied (old bags: the first answer sent)
     except ValueError as error:  # an answer of several actions (B > 1)
         raise EpisodeError(f"{where}: {error} (demonstrations have one action per step)") from None
     horizon = record.graphs[0].horizon

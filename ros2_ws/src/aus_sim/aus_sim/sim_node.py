@@ -18,7 +18,9 @@ The node follows the step protocol of `aus_msgs_py.topics` exactly:
    arrived by the tick of a ``--rate`` Hz timer (else a no-op counted as missed). The core
    applies the actions in order (`Episode.step`), each against the state the previous
    ones left; an infeasible one, or one beyond B, is rejected with its reason, logged and
-   counted, and the rest still apply. Then the core removes that step's attacked nodes, and the node publishes the failure batch
+   counted, and the rest still apply. Then the core removes that step's attacked nodes, and the node publishes what it
+   applied on /aus/applied (every step: the applied actions in order, the rejected ones with their reasons; a missed
+   step as an empty list; signed like the rest: the record bags and training use), the failure batch
    (when nodes failed; cause "attack <scenario>"), the metrics and the graph of step t.
    The graph at the horizon is published too (the final state; it carries the horizon,
    so a policy knows that no action is asked for it).
@@ -66,7 +68,7 @@ from rclpy.node import Node
 from rclpy.task import Future
 
 from aus_msgs_py import auth, codecs, topics
-from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBatch, StepMetrics
+from aus_msgs_py.messages import ActionList, AppliedActions, EpisodeSummary, Failure, FailureBatch, Rejection, StepMetrics
 
 from . import topology_io
 from .attacks import SCENARIOS, validate_scenario
@@ -298,7 +300,7 @@ class SimulatorNode(Node):
 
         self.pubs = {
             name: self.create_publisher(topics.TOPICS[name].msg_type, name, topics.TOPICS[name].qos)
-            for name in (topics.GRAPH, topics.FAILURES, topics.METRICS, topics.EPISODE)
+            for name in (topics.GRAPH, topics.APPLIED, topics.FAILURES, topics.METRICS, topics.EPISODE)
         }
         action = topics.TOPICS[topics.ACTION]
         self.action_sub = self.create_subscription(action.msg_type, action.name, self._on_action, action.qos)
@@ -390,10 +392,19 @@ class SimulatorNode(Node):
         if not self.awaiting_policy:
             self._step_timer.reset()
 
-    def _publish_step(self, report: StepReport | None) -> None:
-        """Failures (if any), metrics and graph of the current step, in the protocol's order (step 0: the graph)."""
+    def _publish_step(self, report: StepReport | None, action: ActionList | None = None) -> None:
+        """What was applied, failures (if any), metrics and graph of the current step, in the
+        protocol's order (step 0: the graph alone); `action` is the answer the step applied."""
         ep, k = self.episode, self.k
         stamp = self.get_clock().now().nanoseconds
+        if report is not None:
+            pairs = [] if action is None else action.actions
+            done = list(zip(pairs, report.outcomes))
+            applied = [pair for pair, o in done if o.applied]
+            rejected = tuple(Rejection(v, u, o.reason or "rejected") for (v, u), o in done if not o.applied)
+            record = AppliedActions(k, ep.t, stamp, tuple(v for v, _ in applied), tuple(u for _, u in applied),
+                                    "" if action is None else action.policy, rejected)  # fmt: skip
+            self._publish(topics.APPLIED, codecs.encode_applied(record))
         if report is not None and len(report.removed):
             names, cause = self.spec.topology.names, f"attack {self.spec.scenario}"
             failures = tuple(Failure(int(v), names[v], cause) for v in report.removed.tolist())
@@ -473,7 +484,7 @@ class SimulatorNode(Node):
             which = f"action ({v}, {u}) from {action.policy!r} rejected: {report.outcomes[0].reason}" if len(pairs) == 1 else (
                 f"{len(rejected)} of {len(pairs)} actions from {action.policy!r} rejected: {shown}")  # fmt: skip
             self.get_logger().warning(f"episode {self.k} step {report.t}: {which}", throttle_duration_sec=1.0)
-        self._publish_step(report)
+        self._publish_step(report, action)
         if self._on_step is not None:
             self._on_step(StepEvent(self.k, report, action, ep.f0, self.spec.horizon, self.spec.topology.names))
         if report.done:
@@ -518,6 +529,7 @@ class SimulatorNode(Node):
             "mode": self.config.mode,
             "wall_s": round(time.monotonic() - self._started, 3),
             "first_rejection": ep.counts.rejections[0] if ep.counts.rejections else None,
+            "applied_topic": topics.APPLIED,  # what was applied in each step is there: a bag of this episode needs it to be complete
         }
         summary = EpisodeSummary(
             episode=self.k, scenario=spec.scenario, damage=spec.damage, seed=spec.seed, R=result.R, R_auc=result.R_auc,
