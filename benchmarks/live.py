@@ -147,7 +147,7 @@ class ActionListener:
         rclpy.init(context=self._context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
         self._node = Node("aus_bench_listener", context=self._context)
         topic = TOPICS[ACTION]
-        self._sub = self._node.create_subscription(topic.msg_type, topic.name, self._on_action, topic.qos)
+        self._sub = self._node.create_subscription(topic.msg_type, topic.name, self._on_action, topic.live_qos)
         self._executor = SingleThreadedExecutor(context=self._context)
         self._executor.add_node(self._node)
         self._stop = threading.Event()

@@ -18,7 +18,7 @@ from aus_msgs_py.bag import BagError, BagWarning, bag_qos, read_episodes, write_
 from aus_msgs_py import recorder as recorder_module
 from aus_msgs_py.recorder import RecorderNode, record_qos
 from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, StepMetrics, TeacherStep
-from aus_msgs_py.topics import ACTION, EPISODE, FAILURES, GRAPH, METRICS, TEACHER, TOPICS
+from aus_msgs_py.topics import ACTION, EPISODE, FAILURES, GRAPH, GRAPH_DEPTH, METRICS, TEACHER, TOPICS
 from aus_policy.episode_log import from_bags
 from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
@@ -92,7 +92,7 @@ def test_round_trip_of_a_core_episode(episode_bag, episode_messages):
     with AnyReader([episode_bag], default_typestore=typestore) as reader:
         qos = {c.topic: c.ext.offered_qos_profiles[0] for c in reader.connections}
         decoded = [TOPICS[c.topic].decode(reader.deserialize(raw, c.msgtype)) for c, _, raw in reader.messages()]
-    assert qos[GRAPH].durability == QosDurability.TRANSIENT_LOCAL and qos[GRAPH].depth == 1
+    assert qos[GRAPH].durability == QosDurability.TRANSIENT_LOCAL and qos[GRAPH].depth == GRAPH_DEPTH
     assert decoded == episode_messages
 
 
@@ -112,7 +112,7 @@ def test_round_trip_with_teacher_steps(tmp_path):
     with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         qos = {c.topic: c.ext.offered_qos_profiles[0] for c in reader.connections}
         decoded = [TOPICS[c.topic].decode(reader.deserialize(raw, c.msgtype)) for c, _, raw in reader.messages()]
-    assert qos[TEACHER].depth == 100 and qos[TEACHER].durability == QosDurability.VOLATILE
+    assert qos[TEACHER].depth == 100 and qos[TEACHER].durability == QosDurability.TRANSIENT_LOCAL
     assert decoded == messages
 
 

@@ -24,9 +24,13 @@ episode can arrive after its summary and after the first messages of the next ep
   decode) goes to DIR/stragglers, so nothing received is lost.
 The log time of a message is its receive time, never earlier than the previous one in its
 bag (a clock stepped back repeats the last one): rosbags' AnyReader reads a bag that is not
-closed yet (no index) only if its log times do not decrease. Subscriptions take each topic's reliability
-and durability (transient local: the current graph and recent summaries arrive at start)
-with a history of at least MIN_DEPTH, so a busy recorder does not lose messages to keep-last.
+closed yet (no index) only if its log times do not decrease. Subscriptions take each topic's
+reliability and durability (transient local, as every publisher offers: `topics`), so what
+the publishers still hold arrives at start, or when a publisher is discovered late: a
+recorder started mid-episode records it from its first step (the graphs of up to
+`topics.GRAPH_DEPTH` steps back; earlier ones are gone, and the bag reads as not complete,
+`bag.EpisodeRecord.gaps`); with a history of at least MIN_DEPTH, so a busy recorder does not
+lose messages to keep-last.
 
 Crash safety. Every open bag is flushed (written to its file, which is a valid MCAP file
 with its metadata.yaml at every moment, then synced to disk in the background:

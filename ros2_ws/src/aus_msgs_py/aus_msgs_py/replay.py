@@ -92,7 +92,7 @@ class ReplayNode(Node):
         }  # fmt: skip
         self.unacked = dict.fromkeys(self.topic_publishers, 0)
         self.seen: set[tuple[int, int]] = set()  # (episode, step) of the actions seen
-        self.action_sub = self.create_subscription(TOPICS[ACTION].msg_type, ACTION, self._on_action, TOPICS[ACTION].qos) if lockstep else None
+        self.action_sub = self.create_subscription(TOPICS[ACTION].msg_type, ACTION, self._on_action, TOPICS[ACTION].live_qos) if lockstep else None
 
     def _on_action(self, msg) -> None:
         try:

@@ -1,17 +1,30 @@
 """Topic names, message types and QoS profiles: the one table every node, recorder and bag reader uses.
 
-- /aus/graph: reliable + transient local, depth 1, so a policy that joins late gets the
-  current graph at once.
-- /aus/failures and /aus/action: reliable with deep queues (1,000), so a burst of a
-  hundred failures in one step, or a backlog of actions, is never dropped.
-- /aus/teacher: reliable, depth 100: published by a teacher policy for each action it sends
-  (the `TeacherStep` behind it, same episode and step), for offline distillation. Optional:
-  bags without it serve pre-training and behaviour cloning.
-- /aus/applied: reliable, depth 1,000: what the simulator applied in each step (the actions in
+Every topic is reliable, and every publisher offers transient local durability with a keep-last
+history (`Topic.qos`): a reader that matches late (a recorder started after the simulator, or one
+that discovers a policy's publishers a second after the simulator does) still receives the
+messages in that history, and a reliable reader never misses one it was matched for unless it
+falls `depth` messages behind. The recorder requests exactly that (`recorder.record_qos`). The
+live nodes request `Topic.live_qos`: volatile (only what is published from then on: a restarted
+simulator must never be handed the answers a policy gave the previous run), except the
+policy's graph subscription and the summaries, which stay transient local.
+
+- /aus/graph: history of GRAPH_DEPTH graphs (two episodes of the paper's 50 steps; at
+  10,000 nodes about 100 MB of the simulator's memory once it has published as many), so a
+  recorder that lags behind a fast simulator, whatever the swarm size, loses no graph
+  (KEEP_LAST 1 lost one mid-run). A policy reads it with depth 1, transient local: joining
+  late it gets the current graph at once (and possibly some older ones of that history, which
+  it ignores: `aus_policy.policy_node`).
+- /aus/failures and /aus/action: depth 1,000, so a burst of failures, or a backlog of
+  actions, is never dropped.
+- /aus/applied: depth 1,000: what the simulator applied in each step (the actions in
   order, the rejected ones with their reasons), the record of what happened that bags and
   training use.
-- /aus/metrics: reliable, depth 100.
-- /aus/episode: reliable + transient local, depth 10: late listeners see recent summaries.
+- /aus/teacher: depth 100: published by a teacher policy for each action it sends
+  (the `TeacherStep` behind it, same episode and step), for offline distillation. Optional:
+  bags without it serve pre-training and behaviour cloning.
+- /aus/metrics: depth 100.
+- /aus/episode: depth 10, transient local for every reader: late listeners see recent summaries.
 
 The step protocol (lockstep and real time alike):
 1. At the start of episode e the simulator publishes the graph at step 0.
@@ -57,7 +70,10 @@ METRICS = f"{NAMESPACE}/metrics"
 EPISODE = f"{NAMESPACE}/episode"
 
 
-def _qos(depth: int, latched: bool = False) -> QoSProfile:
+GRAPH_DEPTH = 102  # graphs a simulator keeps for late or lagging readers: two episodes of the paper's 50 steps (51 graphs each)
+
+
+def _qos(depth: int, latched: bool = True) -> QoSProfile:
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
         depth=depth,
@@ -71,7 +87,8 @@ class Topic:
     name: str
     msg_type: type
     type_name: str  # the ROS type name, as bags record it
-    qos: QoSProfile
+    qos: QoSProfile  # what every publisher offers (and the recorder requests)
+    live_qos: QoSProfile  # what a live node subscribes with (module docstring)
     encode: Callable
     decode: Callable
 
@@ -79,12 +96,12 @@ class Topic:
 TOPICS: dict[str, Topic] = {
     t.name: t
     for t in (
-        Topic(GRAPH, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(1, latched=True), codecs.encode_graph, codecs.decode_graph),
-        Topic(FAILURES, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), codecs.encode_failures, codecs.decode_failures),
-        Topic(ACTION, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), codecs.encode_action, codecs.decode_action),
-        Topic(TEACHER, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(100), codecs.encode_teacher, codecs.decode_teacher),
-        Topic(APPLIED, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), codecs.encode_applied, codecs.decode_applied),
-        Topic(METRICS, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(100), codecs.encode_metrics, codecs.decode_metrics),
-        Topic(EPISODE, String, "std_msgs/msg/String", _qos(10, latched=True), codecs.encode_summary, codecs.decode_summary),
+        Topic(GRAPH, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(GRAPH_DEPTH), _qos(GRAPH_DEPTH), codecs.encode_graph, codecs.decode_graph),
+        Topic(FAILURES, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), _qos(1000, latched=False), codecs.encode_failures, codecs.decode_failures),
+        Topic(ACTION, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), _qos(1000, latched=False), codecs.encode_action, codecs.decode_action),
+        Topic(TEACHER, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(100), _qos(100, latched=False), codecs.encode_teacher, codecs.decode_teacher),
+        Topic(APPLIED, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), _qos(1000, latched=False), codecs.encode_applied, codecs.decode_applied),
+        Topic(METRICS, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(100), _qos(100, latched=False), codecs.encode_metrics, codecs.decode_metrics),
+        Topic(EPISODE, String, "std_msgs/msg/String", _qos(10), _qos(10), codecs.encode_summary, codecs.decode_summary),
     )
 }

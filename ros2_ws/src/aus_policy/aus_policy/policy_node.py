@@ -8,7 +8,15 @@ with the decision latency (`time.perf_counter_ns` around the whole choice) and t
 policy's name. In real time an answer that arrives after the tick is a missed step.
 
 - /aus/graph is transient local, so a policy that joins late gets the current graph at
-  once and answers it; a snapshot of a step already answered (a duplicate) is ignored.
+  once and answers it; a snapshot of a step already answered (a duplicate) is ignored, and
+  so is an older one (counted as old): of the same simulator run, an earlier step or
+  episode (the simulator keeps a history of graphs for late readers, `topics.GRAPH_DEPTH`,
+  which a late joiner may receive before the current graph); of another run, one signed
+  before the current run's first graph (an older run's). The subscription keeps that whole
+  history (a shallower one than the simulator's loses the graphs after a late join), so
+  before answering a graph the node takes the ones already queued behind it and answers the
+  newest (each one checked; the others counted as skipped): a policy slower than the
+  simulator, or one handed the history on joining, answers the current state, not a backlog.
 - The graph at the horizon (the snapshot says which step that is) is the final state:
   it is not answered.
 - A new episode id, a new simulator run (the run id of the graph's signature,
@@ -160,8 +168,8 @@ class PolicyNode(Node):
         self.action_pub = self.create_publisher(action.msg_type, action.name, action.qos)
         teacher = topics.TOPICS[topics.TEACHER]
         self.teacher_pub = self.create_publisher(teacher.msg_type, teacher.name, teacher.qos) if publish_distribution else None
-        self.graph_sub = self.create_subscription(graph.msg_type, graph.name, self._on_graph, graph.qos)
-        self.failures_sub = self.create_subscription(failures.msg_type, failures.name, self._on_failures, failures.qos)
+        self.graph_sub = self.create_subscription(graph.msg_type, graph.name, self._on_graph, graph.live_qos)
+        self.failures_sub = self.create_subscription(failures.msg_type, failures.name, self._on_failures, failures.live_qos)
         self._retry = self.create_timer(0.01, self._publish_pending, autostart=False)
         self._pending = None  # (message, since): an action waiting for the simulator's subscription
 
@@ -169,13 +177,15 @@ class PolicyNode(Node):
         self.run: str | None = None  # the simulator run of the current episode (its signature's run id)
         self.last_step: int | None = None
         self.topology: Topology | None = None
-        self.answered = self.duplicates = self.malformed = self.errors = self.lost = 0
+        self.answered = self.duplicates = self.old_graphs = self.skipped = self.malformed = self.errors = self.lost = 0
+        self._run_since_ns = 0  # when the current simulator run's first graph seen was signed
         self.unauthenticated = Counter(dict.fromkeys(REASONS, 0))
         self.failure_batches = self.failures_seen = 0
         self.get_logger().info(f"policy {self.name!r} ready on {graph.name} -> {action.name}")
 
     # ----- episodes and states ----------------------------------------------------------
-    def _new_episode(self, s: GraphSnapshot, run: str | None) -> None:
+    def _new_episode(self, s: GraphSnapshot, envelope: auth.Envelope | None) -> None:
+        run = envelope.run if envelope is not None else None
         spec = self.spec_for(s.episode) if self.spec_for is not None else None
         if spec is not None and not _same_topology(spec.topology, s):
             spec = None
@@ -186,6 +196,8 @@ class PolicyNode(Node):
         if self.seed is None:
             self.policy = make_policy(self.policy_key, seed=spec.seed)
         self.topology = spec.topology
+        if run != self.run:
+            self._run_since_ns = envelope.time_ns if envelope is not None else 0
         self.episode, self.run, self.last_step = s.episode, run, None
         try:
             self.policy.reset(spec)
@@ -217,13 +229,21 @@ class PolicyNode(Node):
 
     def _on_graph(self, msg) -> None:
         received = self._verified(topics.GRAPH, msg, codecs.decode_graph, "graph snapshot")
+        while (queued := self._take_queued_graph()) is not None:  # answer the newest graph there is (module docstring)
+            newer = self._verified(topics.GRAPH, queued, codecs.decode_graph, "graph snapshot")
+            if newer is not None:
+                self.skipped += received is not None
+                received = newer
         if received is None:
             return
         s, envelope = received
         run = envelope.run if envelope is not None else None
+        if self._is_old(s, envelope):
+            self.old_graphs += 1
+            return
         if s.episode != self.episode or run != self.run or (self.last_step is not None and s.step < self.last_step):
             try:
-                self._new_episode(s, run)
+                self._new_episode(s, envelope)
             except (ValueError, IndexError) as exc:
                 self._drop(f"graph snapshot of episode {s.episode} step {s.step} dropped: {exc}")
                 return
@@ -254,6 +274,23 @@ class PolicyNode(Node):
         if output is not None:  # before the action, as the step protocol orders them
             self.teacher_pub.publish(self.auth.seal(topics.TEACHER, codecs.encode_teacher(output)))
         self._publish(self.auth.seal(topics.ACTION, codecs.encode_action(ActionList.of(s.episode, s.step + 1, stamp, actions, self.name, latency))))
+
+    def _take_queued_graph(self):
+        """The next graph already delivered to the subscription, or None (taken as the executor takes it)."""
+        with self.graph_sub.handle:
+            taken = self.graph_sub.handle.take_message(self.graph_sub.msg_type, self.graph_sub.raw)
+        return None if taken is None else taken[0]
+
+    def _is_old(self, s: GraphSnapshot, envelope: auth.Envelope | None) -> bool:
+        """Whether a graph is older than what this node already answered (module docstring): of the
+        current run, an earlier episode or step; of another run, signed before the current run's
+        first graph. Unsigned graphs (--insecure) carry no run: there a step going back is a
+        restarted simulator, answered."""
+        if envelope is None or self.run is None:
+            return False
+        if envelope.run == self.run:
+            return (s.episode, s.step) < (self.episode, -1 if self.last_step is None else self.last_step)
+        return envelope.time_ns < self._run_since_ns
 
     def _on_failures(self, msg) -> None:
         received = self._verified(topics.FAILURES, msg, codecs.decode_failures, "failure batch")
@@ -293,7 +330,8 @@ class PolicyNode(Node):
     def stats(self) -> str:
         refused = ", ".join(f"{n} {reason}" for reason, n in self.unauthenticated.items() if n) or "none"
         return (
-            f"answered {self.answered} snapshot(s), {self.duplicates} duplicate(s) ignored, {self.malformed} malformed "
+            f"answered {self.answered} snapshot(s), {self.duplicates} duplicate(s) and {self.old_graphs} older one(s) ignored, "
+            f"{self.skipped} skipped for a newer one, {self.malformed} malformed "
             f"message(s) dropped, {sum(self.unauthenticated.values())} unauthenticated message(s) dropped ({refused}), "
             f"{self.lost} message(s) lost, {self.failures_seen} failure(s) in {self.failure_batches} batch(es), "
             f"{self.errors} policy error(s)"

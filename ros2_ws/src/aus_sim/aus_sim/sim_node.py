@@ -303,7 +303,7 @@ class SimulatorNode(Node):
             for name in (topics.GRAPH, topics.APPLIED, topics.FAILURES, topics.METRICS, topics.EPISODE)
         }
         action = topics.TOPICS[topics.ACTION]
-        self.action_sub = self.create_subscription(action.msg_type, action.name, self._on_action, action.qos)
+        self.action_sub = self.create_subscription(action.msg_type, action.name, self._on_action, action.live_qos)
 
         c = self.config
         self.lockstep = c.mode == "lockstep"
