@@ -12,9 +12,10 @@ policy's graph subscription and the summaries, which stay transient local.
 - /aus/graph: history of GRAPH_DEPTH graphs (two episodes of the paper's 50 steps; at
   10,000 nodes about 100 MB of the simulator's memory once it has published as many), so a
   recorder that lags behind a fast simulator, whatever the swarm size, loses no graph
-  (KEEP_LAST 1 lost one mid-run). A policy reads it with depth 1, transient local: joining
-  late it gets the current graph at once (and possibly some older ones of that history, which
-  it ignores: `aus_policy.policy_node`).
+  (KEEP_LAST 1 lost one mid-run). A policy reads it with the same depth, transient local
+  (with a shallower history, Fast DDS delivered no graph for a while after a late join):
+  joining late it gets the current graph at once, after the older ones of that history,
+  which it ignores or skips (`aus_policy.policy_node`).
 - /aus/failures and /aus/action: depth 1,000, so a burst of failures, or a backlog of
   actions, is never dropped.
 - /aus/applied: depth 1,000: what the simulator applied in each step (the actions in
