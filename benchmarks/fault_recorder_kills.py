@@ -202,8 +202,8 @@ def analyse(run: dict, witness: list, summaries_at: dict[int, int]) -> dict:
     lost_closed = [t for t, e in lost if e in closed]
     lost_open = [t for t, e in lost if e not in closed]
     old = [t for t in lost_open if t < killed - WINDOW_S * 1e9]
-    # the closed episodes the victim saw from their first message on (graphs, actions and metrics matched): complete?
-    everything = max((matched.get(t, killed) for t in ("/aus/graph", "/aus/action", "/aus/metrics")), default=killed)
+    # the closed episodes the victim saw from their first message on (graphs, actions, applied actions and metrics matched): complete?
+    everything = max((matched.get(t, killed) for t in ("/aus/graph", "/aus/action", "/aus/applied", "/aus/metrics")), default=killed)
     first_at: dict[int, int] = {}
     for _, t, e, _, _ in witness:
         first_at[e] = min(first_at.get(e, t), t)
