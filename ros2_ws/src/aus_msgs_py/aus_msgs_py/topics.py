@@ -1,14 +1,31 @@
 """Topic names, message types and QoS profiles: the one table every node, recorder and bag reader uses.
 
-- /aus/graph: reliable + transient local, depth 1, so a policy that joins late gets the
-  current graph at once.
-- /aus/failures and /aus/action: reliable with deep queues (1,000), so a burst of a
-  hundred failures in one step, or a backlog of actions, is never dropped.
-- /aus/teacher: reliable, depth 100: published by a teacher policy for each action it sends
+Every topic is reliable, and every publisher offers transient local durability with a keep-last
+history (`Topic.qos`): a reader that matches late (a recorder started after the simulator, or one
+that discovers a policy's publishers a second after the simulator does) still receives the
+messages in that history, and a reliable reader never misses one it was matched for unless it
+falls `depth` messages behind. The recorder requests exactly that (`recorder.record_qos`). The
+live nodes request `Topic.live_qos`: volatile (only what is published from then on: a restarted
+simulator must never be handed the answers a policy gave the previous run), except the
+policy's graph subscription and the summaries, which stay transient local.
+
+- /aus/graph: history of GRAPH_DEPTH graphs (two episodes of the paper's 50 steps; at
+  10,000 nodes about 100 MB of the simulator's memory once it has published as many), so a
+  recorder that lags behind a fast simulator, whatever the swarm size, loses no graph
+  (KEEP_LAST 1 lost one mid-run). A policy reads it with the same depth, transient local
+  (with a shallower history, Fast DDS delivered no graph for a while after a late join):
+  joining late it gets the current graph at once, after the older ones of that history,
+  which it ignores or skips (`aus_policy.policy_node`).
+- /aus/failures and /aus/action: depth 1,000, so a burst of failures, or a backlog of
+  actions, is never dropped.
+- /aus/applied: depth 1,000: what the simulator applied in each step (the actions in
+  order, the rejected ones with their reasons), the record of what happened that bags and
+  training use.
+- /aus/teacher: depth 100: published by a teacher policy for each action it sends
   (the `TeacherStep` behind it, same episode and step), for offline distillation. Optional:
   bags without it serve pre-training and behaviour cloning.
-- /aus/metrics: reliable, depth 100.
-- /aus/episode: reliable + transient local, depth 10: late listeners see recent summaries.
+- /aus/metrics: depth 100.
+- /aus/episode: depth 10, transient local for every reader: late listeners see recent summaries.
 
 The step protocol (lockstep and real time alike):
 1. At the start of episode e the simulator publishes the graph at step 0.
@@ -20,9 +37,10 @@ The step protocol (lockstep and real time alike):
    timeout, then applies a no-op and counts it as missed; real time: whatever arrived
    by the tick), its actions in order, each checked against the state the previous ones
    left (an infeasible one, or one beyond B, is rejected with its reason and counted; the
-   rest still apply), then that step's removals, and publishes, in this order, the failure
-   batch of step t (only when nodes failed), the metrics of step t and the graph at
-   step t, which asks for the action of step t + 1.
+   rest still apply), then that step's removals, and publishes, in this order, what it
+   applied in step t (`AppliedActions`, every step, a missed one as an empty list), the
+   failure batch of step t (only when nodes failed), the metrics of step t and the graph
+   at step t, which asks for the action of step t + 1.
 4. After the horizon it publishes the episode summary; the next episode has id e + 1.
 Answers for another episode or step are stale: counted and dropped. Messages that do
 not decode (`codecs.DecodeError`) are logged, counted as malformed and dropped.
@@ -48,11 +66,15 @@ GRAPH = f"{NAMESPACE}/graph"
 FAILURES = f"{NAMESPACE}/failures"
 ACTION = f"{NAMESPACE}/action"
 TEACHER = f"{NAMESPACE}/teacher"
+APPLIED = f"{NAMESPACE}/applied"
 METRICS = f"{NAMESPACE}/metrics"
 EPISODE = f"{NAMESPACE}/episode"
 
 
-def _qos(depth: int, latched: bool = False) -> QoSProfile:
+GRAPH_DEPTH = 102  # graphs a simulator keeps for late or lagging readers: two episodes of the paper's 50 steps (51 graphs each)
+
+
+def _qos(depth: int, latched: bool = True) -> QoSProfile:
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
         depth=depth,
@@ -66,7 +88,8 @@ class Topic:
     name: str
     msg_type: type
     type_name: str  # the ROS type name, as bags record it
-    qos: QoSProfile
+    qos: QoSProfile  # what every publisher offers (and the recorder requests)
+    live_qos: QoSProfile  # what a live node subscribes with (module docstring)
     encode: Callable
     decode: Callable
 
@@ -74,11 +97,12 @@ class Topic:
 TOPICS: dict[str, Topic] = {
     t.name: t
     for t in (
-        Topic(GRAPH, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(1, latched=True), codecs.encode_graph, codecs.decode_graph),
-        Topic(FAILURES, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), codecs.encode_failures, codecs.decode_failures),
-        Topic(ACTION, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), codecs.encode_action, codecs.decode_action),
-        Topic(TEACHER, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(100), codecs.encode_teacher, codecs.decode_teacher),
-        Topic(METRICS, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(100), codecs.encode_metrics, codecs.decode_metrics),
-        Topic(EPISODE, String, "std_msgs/msg/String", _qos(10, latched=True), codecs.encode_summary, codecs.decode_summary),
+        Topic(GRAPH, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(GRAPH_DEPTH), _qos(GRAPH_DEPTH), codecs.encode_graph, codecs.decode_graph),
+        Topic(FAILURES, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), _qos(1000, latched=False), codecs.encode_failures, codecs.decode_failures),
+        Topic(ACTION, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), _qos(1000, latched=False), codecs.encode_action, codecs.decode_action),
+        Topic(TEACHER, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(100), _qos(100, latched=False), codecs.encode_teacher, codecs.decode_teacher),
+        Topic(APPLIED, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), _qos(1000, latched=False), codecs.encode_applied, codecs.decode_applied),
+        Topic(METRICS, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(100), _qos(100, latched=False), codecs.encode_metrics, codecs.decode_metrics),
+        Topic(EPISODE, String, "std_msgs/msg/String", _qos(10), _qos(10), codecs.encode_summary, codecs.decode_summary),
     )
 }
