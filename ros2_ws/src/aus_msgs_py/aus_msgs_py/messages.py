@@ -61,6 +61,15 @@ class FailureBatch:
     failures: tuple[Failure, ...] = ()
 
 
+def _freeze_pairs(message, what: str) -> None:
+    """A frozen message's v and u (any ints given) as tuples of ints of one length."""
+    v, u = tuple(int(x) for x in message.v), tuple(int(x) for x in message.u)
+    if len(v) != len(u):
+        raise ValueError(f"{what} needs as many u as v, got {len(v)} v and {len(u)} u")
+    object.__setattr__(message, "v", v)
+    object.__setattr__(message, "u", u)
+
+
 @dataclass(frozen=True)
 class ActionList:
     """One policy answer for one step (schema 2): an ordered list of up to B recovery actions
@@ -76,11 +85,7 @@ class ActionList:
     latency_ns: int  # wall time of the whole decision (every action of the list)
 
     def __post_init__(self):
-        v, u = tuple(int(x) for x in self.v), tuple(int(x) for x in self.u)
-        if len(v) != len(u):
-            raise ValueError(f"an action list needs as many u as v, got {len(v)} v and {len(u)} u")
-        object.__setattr__(self, "v", v)
-        object.__setattr__(self, "u", u)
+        _freeze_pairs(self, "an action list")
 
     @classmethod
     def of(cls, episode: int, step: int, stamp_ns: int, actions, policy: str, latency_ns: int = 0) -> ActionList:
@@ -131,11 +136,7 @@ class AppliedActions:
     rejected: tuple[Rejection, ...] = ()
 
     def __post_init__(self):
-        v, u = tuple(int(x) for x in self.v), tuple(int(x) for x in self.u)
-        if len(v) != len(u):
-            raise ValueError(f"applied actions need as many u as v, got {len(v)} v and {len(u)} u")
-        object.__setattr__(self, "v", v)
-        object.__setattr__(self, "u", u)
+        _freeze_pairs(self, "applied actions")
         object.__setattr__(self, "rejected", tuple(self.rejected))
 
     @property
