@@ -300,8 +300,7 @@ def no_ros(monkeypatch):
     def never(*args, **kwargs):
         raise AssertionError("started ROS or loaded weights although the arguments were refused")
 
-    monkeypatch.setattr(runner, "init_ros", never)
-    monkeypatch.setattr(policy_node, "init_ros", never)
+    monkeypatch.setattr("aus_msgs_py.runtime.init_ros", never)  # every command starts ROS there (runtime.run_command)
     monkeypatch.setattr("aus_policy.agent.load_agent", never)
 
 

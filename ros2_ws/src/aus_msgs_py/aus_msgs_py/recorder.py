@@ -64,17 +64,14 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
-from rclpy.task import Future
 
 from . import bag
 from .auth import REASONS, Authenticator, AuthError
 from .codecs import MAX_EPISODE, DecodeError
 from .messages import EpisodeSummary, GraphSnapshot
-from .runtime import add_auth_arguments, init_ros, load_auth_key, spin_until, split_argv
+from .runtime import CommandError, Session, add_auth_arguments, add_executor_argument, run_command, split_argv
 from .topics import TOPICS
 
 PROG = "aus-record"
@@ -297,36 +294,30 @@ class RecorderNode(Node):
 
 def main(argv: list[str] | None = None) -> int:
     args, ros_argv = split_argv(PROG, sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog=PROG, description="Record every AUS topic into one rosbag2 (MCAP) bag per episode: DIR/episode_NNNN.")
+    parser = argparse.ArgumentParser(prog=PROG, description="Record every AUS topic into one rosbag2 (MCAP) bag per episode: DIR/episode_NNNN.",
+                                     epilog="Runs until Ctrl-C/SIGTERM. Exit status: 0 stopped, 2 bad options or an unusable --out.")  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory for the bags (created if missing)")
     add_auth_arguments(parser)
+    add_executor_argument(parser, default="single")
     options = parser.parse_args(args)
-    usable, key = load_auth_key(PROG, options)
-    if not usable:
-        return 2
-    stop = init_ros(PROG, ros_argv)
-    if stop is None:
-        return 2
-    recorder = None
-    try:
-        recorder = RecorderNode(options.out, auth=Authenticator(key))
-        executor = SingleThreadedExecutor()
-        executor.add_node(recorder)
-        print(f"{PROG}: recording {', '.join(TOPICS)} into {options.out.resolve()}/episode_NNNN (Ctrl-C to stop)", flush=True)
-        spin_until(executor, Future(), stop)
-        recorder.drain(executor)
-    except OSError as error:
-        print(f"{PROG}: error: {error}", file=sys.stderr)
-        return 2
-    except ExternalShutdownException:
-        pass
-    finally:
-        if recorder is not None:
+
+    def body(ros: Session) -> int:
+        try:
+            recorder = ros.add(RecorderNode(options.out, auth=ros.authenticator()))
+        except OSError as error:
+            raise CommandError(str(error)) from None
+
+        def close() -> None:
             recorder.close()
             print(f"{PROG}: {recorder.stats()} under {options.out}", flush=True)
-            recorder.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+
+        ros.on_close(close)
+        print(f"{PROG}: recording {', '.join(TOPICS)} into {options.out.resolve()}/episode_NNNN (Ctrl-C to stop)", flush=True)
+        ros.spin()
+        recorder.drain(ros.executor)
+        return 0
+
+    return run_command(PROG, options, ros_argv, body)
 
 
 if __name__ == "__main__":

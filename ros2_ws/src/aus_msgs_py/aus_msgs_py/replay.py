@@ -30,16 +30,14 @@ import time
 import warnings
 from collections import Counter
 
-import rclpy
 from rclpy.duration import Duration
 from rclpy.serialization import deserialize_message
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
 from . import bag, codecs
 from .auth import Authenticator, AuthError
-from .runtime import add_auth_arguments, init_ros, load_auth_key, split_argv
+from .runtime import CommandError, Session, add_auth_arguments, add_executor_argument, run_command, split_argv
 from .topics import ACTION, GRAPH, TEACHER, TOPICS
 
 POLICY_OUTPUTS = (ACTION, TEACHER)  # what a live policy answers with: not replayed by default
@@ -203,6 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--step-timeout", type=float, default=5.0, metavar="S", help="--lockstep/--fast: seconds to wait per action or acknowledgement (default 5)")
     parser.add_argument("--strict", action="store_true", help="refuse a damaged bag instead of replaying what reads")
     add_auth_arguments(parser)
+    add_executor_argument(parser, default="single")
     return parser
 
 
@@ -235,49 +234,32 @@ def main(argv: list[str] | None = None) -> int:
     if options.lockstep and (GRAPH not in chosen or ACTION in chosen):
         parser.error(f"--lockstep replays {GRAPH} and waits for a live policy's {ACTION}: select the first, not the second")
     kind = "lockstep" if options.lockstep else "fast" if options.fast else "timed"
-    usable, key = load_auth_key(PROG, options)
-    if not usable:
-        return 2
-    return _replay(ros_argv, messages, kind, options, key)
+    return run_command(PROG, options, ros_argv, lambda ros: _replay(ros, messages, kind, options))
 
 
-def _replay(ros_argv, messages, kind: str, options, key: bytes | None) -> int:
-    stop = init_ros(PROG, ros_argv)
-    if stop is None:
-        return 2
-    node = None
+def _replay(ros: Session, messages, kind: str, options) -> int:
+    first = {}
+    for m in messages:
+        first.setdefault(m.topic, m)
     try:
-        first = {}
-        for m in messages:
-            first.setdefault(m.topic, m)
-        try:
-            node = ReplayNode(first, reliable=kind != "timed", lockstep=kind == "lockstep", auth=Authenticator(key))
-        except (ImportError, AttributeError, ValueError) as error:
-            print(f"{PROG}: error: cannot publish the recorded types ({', '.join(m.msgtype for m in first.values())}): {error}", file=sys.stderr)
-            return 2
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        replay = Replay(node, executor, stop, kind, options.rate, options.step_timeout)
-        key = GRAPH if GRAPH in first else next(iter(first), None)
-        if key is not None and not replay.spin_for(options.wait, lambda: not node.peers_missing(key)):
-            missing = node.peers_missing(key)
-            if missing and not stop.is_set():
-                if kind != "timed":
-                    print(f"{PROG}: gave up after {options.wait} s waiting for {' and '.join(missing)}", file=sys.stderr)
-                    return 1
-                print(f"{PROG}: waited {options.wait} s for {' and '.join(missing)}; replaying anyway (a timed replay does not wait)", file=sys.stderr)
-        started = time.monotonic()
-        replay.run(messages)
-        node.wait_acked(None, options.step_timeout)
-        counts = ", ".join(f"{t} {n}" for t, n in replay.sent.items())
-        lockstep = f"; {replay.timeouts} step timeout(s)" if kind == "lockstep" else ""
-        print(f"{PROG}: {sum(replay.sent.values())} messages ({counts}) in {time.monotonic() - started:.2f} s{lockstep}", flush=True)
-    except ExternalShutdownException:
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        node = ros.add(ReplayNode(first, reliable=kind != "timed", lockstep=kind == "lockstep", auth=ros.authenticator()))
+    except (ImportError, AttributeError, ValueError) as error:
+        raise CommandError(f"cannot publish the recorded types ({', '.join(m.msgtype for m in first.values())}): {error}") from None
+    replay = Replay(node, ros.executor, ros.stop, kind, options.rate, options.step_timeout)
+    key = GRAPH if GRAPH in first else next(iter(first), None)
+    if key is not None and not replay.spin_for(options.wait, lambda: not node.peers_missing(key)):
+        missing = node.peers_missing(key)
+        if missing and not ros.stop.is_set():
+            if kind != "timed":
+                print(f"{PROG}: gave up after {options.wait} s waiting for {' and '.join(missing)}", file=sys.stderr)
+                return 1
+            print(f"{PROG}: waited {options.wait} s for {' and '.join(missing)}; replaying anyway (a timed replay does not wait)", file=sys.stderr)
+    started = time.monotonic()
+    replay.run(messages)
+    node.wait_acked(None, options.step_timeout)
+    counts = ", ".join(f"{t} {n}" for t, n in replay.sent.items())
+    lockstep = f"; {replay.timeouts} step timeout(s)" if kind == "lockstep" else ""
+    print(f"{PROG}: {sum(replay.sent.values())} messages ({counts}) in {time.monotonic() - started:.2f} s{lockstep}", flush=True)
     return 0
 
 

@@ -1,5 +1,11 @@
 """What every AUS command's `main` shares: ROS arguments, the executor, and how spinning ends.
 
+- `run_command`: the one start and clean-up path of every node command (aus-sim, aus-policy,
+  aus-run, aus-record, aus-replay): the key (`load_auth_key`), `init_ros`, the command's body
+  with a `Session` (its nodes, the executor of --executor, the stop event), then, whatever
+  happened, the clean-up callbacks, every node destroyed, the executor and rclpy shut down.
+  A `CommandError` (a setting the nodes refuse once ROS is up) is one error line and exit
+  status 2; otherwise the body's exit status.
 - `split_argv`: the command's own options (argparse) apart from `--ros-args ...`, which
   go to `rclpy.init` (so `--ros-args -p scenario:=SA` works with every command);
   `init_ros` initialises rclpy with them, reporting a malformed section as an error.
@@ -9,7 +15,8 @@
   then fail on an invalid context. With the event, the spin loop ends between
   callbacks, and the command cleans up with ROS still up.
 - `make_executor`: "events" (`rclpy.experimental.EventsExecutor`, the default: measured
-  fastest, see README), "single" or "multi" (the stock rclpy executors).
+  fastest, see README), "single" or "multi" (the stock rclpy executors); `add_executor_argument`
+  gives every command the same --executor.
 - `spin_until`: spin until a future is done or the stop event is set; returns which.
 - Authentication (`aus_msgs_py.auth`): `add_auth_arguments` gives a command --key-file
   and --insecure, `load_auth_key` the key they select (one error line if it cannot be
@@ -24,7 +31,7 @@ import os
 import signal
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
@@ -36,6 +43,11 @@ from . import auth
 
 EXECUTORS = ("events", "single", "multi")
 DEFAULT_EXECUTOR = "events"
+EXIT_USAGE = 2  # bad options or settings, an unusable key, a ROS that cannot start
+
+
+class CommandError(ValueError):
+    """A setting or input a command refuses after ROS started: `run_command` prints it as one error line, exit status 2."""
 
 
 def split_argv(prog: str, argv: Sequence[str]) -> tuple[list[str], list[str]]:
@@ -140,12 +152,15 @@ def load_auth_key(prog: str, args: argparse.Namespace) -> tuple[bool, bytes | No
         return False, None
 
 
-def add_executor_argument(parser: argparse.ArgumentParser) -> None:
+def add_executor_argument(parser: argparse.ArgumentParser, default: str = DEFAULT_EXECUTOR) -> None:
+    """--executor of every node command (`make_executor`). The recorder and the replay default to
+    single: a recorder on the EventsExecutor that joins a running system (the publishers' histories
+    arriving at once) recorded only its first messages (tests/test_qos.py)."""
     parser.add_argument(
         "--executor",
         choices=EXECUTORS,
-        default=DEFAULT_EXECUTOR,
-        help=f"rclpy executor: events (EventsExecutor), single or multi (default: {DEFAULT_EXECUTOR})",
+        default=default,
+        help=f"rclpy executor: events (EventsExecutor), single or multi (default: {default})",
     )
 
 
@@ -173,3 +188,73 @@ def spin_until(executor, future: Future, stop: Stop) -> bool:
     except ExternalShutdownException:
         return False
     return future.done()
+
+
+class Session:
+    """What a command's body gets from `run_command`: an `Authenticator` per node, the nodes
+    (`add`: destroyed at the end, in reverse order), clean-up callbacks (`on_close`: run
+    before the nodes are destroyed, the last registered first), the executor of --executor
+    (made on first use, with every node added so far and later) and the stop event."""
+
+    def __init__(self, key: bytes | None, stop: Stop, executor_kind: str):
+        self.key, self.stop, self._kind = key, stop, executor_kind
+        self._nodes: list = []
+        self._closers: list[Callable[[], None]] = []
+        self._executor = None
+
+    def authenticator(self) -> auth.Authenticator:
+        return auth.Authenticator(self.key)
+
+    def add(self, node):
+        self._nodes.append(node)
+        if self._executor is not None:
+            self._executor.add_node(node)
+        return node
+
+    def on_close(self, callback: Callable[[], None]) -> None:
+        self._closers.append(callback)
+
+    @property
+    def executor(self):
+        if self._executor is None:
+            self._executor = make_executor(self._kind)
+            for node in self._nodes:
+                self._executor.add_node(node)
+        return self._executor
+
+    def spin(self, until: Future | None = None) -> bool:
+        """`spin_until` `until` (None: until a signal): True if it completed, False if stopped."""
+        return spin_until(self.executor, Future() if until is None else until, self.stop)
+
+    def close(self) -> None:
+        """The clean-up callbacks, then every node destroyed and rclpy shut down (even if a callback raised)."""
+        try:
+            for callback in reversed(self._closers):
+                callback()
+        finally:
+            for node in reversed(self._nodes):
+                node.destroy_node()
+            rclpy.try_shutdown()
+
+
+def run_command(prog: str, args: argparse.Namespace, ros_argv: list[str], body: Callable[[Session], int]) -> int:
+    """Run a node command's `body(session)` between ROS start-up and the clean-up (module docstring);
+    `args` has the options of `add_auth_arguments` and `add_executor_argument`. The exit status:
+    the body's, or EXIT_USAGE after one error line (an unusable key, bad ROS arguments, a
+    `CommandError`). SIGINT and SIGTERM set `session.stop`; a context shut down from outside ends the body (status 0)."""
+    usable, key = load_auth_key(prog, args)
+    if not usable:
+        return EXIT_USAGE
+    stop = init_ros(prog, ros_argv)
+    if stop is None:
+        return EXIT_USAGE
+    session = Session(key, stop, args.executor)
+    try:
+        return body(session)
+    except CommandError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except ExternalShutdownException:
+        return 0
+    finally:
+        session.close()

@@ -47,17 +47,15 @@ from collections import Counter
 from collections.abc import Callable
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
-from rclpy.task import Future
 
 from aus_msgs_py import auth, codecs, topics
 from aus_msgs_py.auth import REASONS
 from aus_msgs_py.messages import ActionList, GraphSnapshot
 from aus_sim.episode import DEFAULT_HORIZON, EpisodeSpec
-from aus_sim.sim_node import ConfigError, refuse_unknown_parameters
-from aus_msgs_py.runtime import add_auth_arguments, add_executor_argument, init_ros, load_auth_key, make_executor, spin_until, split_argv
+from aus_sim.sim_node import refuse_unknown_parameters
+from aus_msgs_py.runtime import CommandError, Session, add_auth_arguments, add_executor_argument, run_command, split_argv
 from aus_sim.snapshot import state_of
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import Topology
@@ -88,7 +86,7 @@ def limit_torch_threads(policy: str, threads: int) -> None:
         torch.set_num_threads(threads)
 
 
-class PolicyError(ValueError):
+class PolicyError(CommandError):
     """A policy that cannot run live (unknown name, offline planner, bad option)."""
 
 
@@ -370,32 +368,15 @@ def main(argv: list[str] | None = None) -> int:
     except PolicyError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
-    usable, key = load_auth_key(PROG, args)
-    if not usable:
-        return 2
-    stop = init_ros(PROG, full)
-    if stop is None:
-        return 2
-    node = None
-    try:
-        try:
-            node = PolicyNode(args.policy, args.seed, auth=auth.Authenticator(key), publish_distribution=args.publish_distribution)
-            refuse_unknown_parameters(node)
-        except (PolicyError, ConfigError) as exc:
-            print(f"{PROG}: error: {exc}", file=sys.stderr)
-            if node is not None:  # refused before serving: no statistics to print
-                node.destroy_node()
-                node = None
-            return 2
-        executor = make_executor(args.executor)
-        executor.add_node(node)
-        spin_until(executor, Future(), stop)  # until Ctrl-C or SIGTERM
+
+    def body(ros: Session) -> int:
+        node = ros.add(PolicyNode(args.policy, args.seed, auth=ros.authenticator(), publish_distribution=args.publish_distribution))
+        refuse_unknown_parameters(node)  # refused before serving: no statistics to print
+        ros.on_close(lambda: print(f"{PROG}: {node.stats()}", file=sys.stderr))
+        ros.spin()  # until Ctrl-C or SIGTERM
         return 0
-    finally:
-        if node is not None:
-            print(f"{PROG}: {node.stats()}", file=sys.stderr)
-            node.destroy_node()
-        rclpy.try_shutdown()
+
+    return run_command(PROG, args, full, body)
 
 
 if __name__ == "__main__":

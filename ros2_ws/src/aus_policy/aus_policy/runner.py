@@ -22,13 +22,12 @@ import rclpy
 from rclpy.logging import LoggingSeverity
 
 from aus_msgs_py import topics
-from aus_msgs_py.auth import Authenticator
 from aus_msgs_py.messages import EpisodeSummary
 from aus_sim import metrics
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP
 from aus_sim.cli import EXIT_INTERRUPTED
 from aus_sim.episode import Episode
-from aus_msgs_py.runtime import add_auth_arguments, add_executor_argument, init_ros, load_auth_key, make_executor, spin_until, split_argv
+from aus_msgs_py.runtime import Session, add_auth_arguments, add_executor_argument, run_command, split_argv
 from aus_sim.outputs import OutputError, check_output_dir, check_output_file, output_dir_arg, save_figure
 from aus_sim.sim_node import ConfigError, SimulatorNode, StepEvent, add_sim_arguments, emit_summary, refuse_unknown_parameters, settings_of
 
@@ -180,71 +179,60 @@ def main(argv: list[str] | None = None) -> int:
     except PolicyError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
-    usable, key = load_auth_key(PROG, args)  # the nodes talk over ROS topics as separate processes do: each signs and checks
-    if not usable:
-        return 2
-    stop = init_ros(PROG, full)
-    if stop is None:
-        return 2
     record_existed = args.record is not None and args.record.exists()
     progress = Progress(args.progress)
     results: list[tuple[EpisodeSummary, list[int]]] = []
-    nodes, recorder, completed = [], None, False
+    recorder = None
 
     def on_episode(summary: EpisodeSummary, episode: Episode) -> None:
         emit_summary(summary)
         results.append((summary, list(episode.trace)))
         progress.end_episode(summary)
 
-    def ready() -> str | None:
-        """Also the in-process policy's actions (and, with a recorder, every topic) matched, before an episode."""
-        wanted = 1 + (recorder is not None)
-        if policy.action_pub.get_subscription_count() < wanted:
-            return f"{topics.ACTION} not matched to {'the simulator and the recorder' if recorder else 'the simulator'}"
-        if recorder is not None:
-            for name, pub in sim.pubs.items():
-                if pub.get_subscription_count() < (2 if name == topics.GRAPH else 1):
-                    return f"{name} not matched to the recorder"
-        return None
+    def body(ros: Session) -> int:
+        """The nodes talk over ROS topics as separate processes do: each signs and checks with its own authenticator."""
+        nonlocal recorder
 
-    if "--log-level" not in full:  # progress and the final lines say it all; keep warnings and errors
-        for name in (SIM_NODE, POLICY_NODE, RECORDER_NODE):
-            rclpy.logging.set_logger_level(name, LoggingSeverity.WARN)
-    try:
+        def ready() -> str | None:
+            """Also the in-process policy's actions (and, with a recorder, every topic) matched, before an episode."""
+            wanted = 1 + (recorder is not None)
+            if policy.action_pub.get_subscription_count() < wanted:
+                return f"{topics.ACTION} not matched to {'the simulator and the recorder' if recorder else 'the simulator'}"
+            if recorder is not None:
+                for name, pub in sim.pubs.items():
+                    if pub.get_subscription_count() < (2 if name == topics.GRAPH else 1):
+                        return f"{name} not matched to the recorder"
+            return None
+
+        if "--log-level" not in full:  # progress and the final lines say it all; keep warnings and errors
+            for name in (SIM_NODE, POLICY_NODE, RECORDER_NODE):
+                rclpy.logging.set_logger_level(name, LoggingSeverity.WARN)
         try:
-            nodes.append(sim := SimulatorNode(settings_of(args), auth=Authenticator(key), node_name=SIM_NODE, ready=ready, on_step=progress.step, on_episode=on_episode))
-            nodes.append(policy := PolicyNode(args.policy, seed=None, auth=Authenticator(key), spec_for=sim.spec_for, node_name=POLICY_NODE))
+            sim = ros.add(SimulatorNode(settings_of(args), auth=ros.authenticator(), node_name=SIM_NODE, ready=ready, on_step=progress.step, on_episode=on_episode))
+            policy = ros.add(PolicyNode(args.policy, seed=None, auth=ros.authenticator(), spec_for=sim.spec_for, node_name=POLICY_NODE))
             if args.record is not None:
                 from aus_msgs_py.recorder import RecorderNode  # only when asked: it needs the bag writer
 
                 args.record.mkdir(parents=True, exist_ok=True)
-                nodes.append(recorder := RecorderNode(args.record, auth=Authenticator(key), node_name=RECORDER_NODE))
-            refuse_unknown_parameters(*nodes)  # the parameters of every node of the process are known by now
-        except (ConfigError, PolicyError) as exc:
-            print(f"{PROG}: error: {exc}", file=sys.stderr)
+                recorder = ros.add(RecorderNode(args.record, auth=ros.authenticator(), node_name=RECORDER_NODE))
+                ros.on_close(recorder.close)
+            refuse_unknown_parameters(sim, policy, *([recorder] if recorder else []))  # every node of the process is known by now
+        except (ConfigError, PolicyError):
             if recorder is not None and not record_existed:
                 recorder.close()
-                recorder = None
                 _remove_if_empty(args.record)  # a refused run leaves no folder behind
-            return 2
-
-        executor = make_executor(args.executor)
-        for node in nodes:
-            executor.add_node(node)
-        completed = spin_until(executor, sim.done, stop)
+            raise
+        completed = ros.spin(sim.done)
         if recorder is not None:  # stop the simulator and the policy, let the recorder take the last messages
-            executor.remove_node(sim)
-            executor.remove_node(policy)
-            recorder.drain(executor)
+            ros.executor.remove_node(sim)
+            ros.executor.remove_node(policy)
+            recorder.drain(ros.executor)
         if not completed:
             print(f"\n{PROG}: interrupted {sim.describe_position()}", file=sys.stderr)
-    finally:
-        if recorder is not None:
-            recorder.close()
-        for node in reversed(nodes):
-            node.destroy_node()
-        rclpy.try_shutdown()
+            return EXIT_INTERRUPTED
+        return sim.exit_code
 
+    code = run_command(PROG, args, full, body)
     if results:
         out = args.out or args.record or DEFAULT_OUT
         plot = out / PLOT_NAME
@@ -265,9 +253,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{PROG}: bag  {_bag_paths(recorder, args.record)}", file=sys.stderr)
         if plot is not None:
             print(f"{PROG}: plot {plot}", file=sys.stderr)
-    if not completed:
-        return EXIT_INTERRUPTED
-    return sim.exit_code
+    return code
 
 
 if __name__ == "__main__":

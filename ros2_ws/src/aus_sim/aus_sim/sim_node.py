@@ -76,7 +76,7 @@ from .budget import HELP as BUDGET_HELP, parse_budget, resolve_budget
 from .cli import EXIT_INTERRUPTED, MIN_NODES, budget_arg
 from .outputs import OutputError, check_output_file
 from .episode import DEFAULT_HORIZON, Episode, EpisodeSpec, StepReport
-from aus_msgs_py.runtime import add_auth_arguments, add_executor_argument, init_ros, load_auth_key, make_executor, spin_until, split_argv
+from aus_msgs_py.runtime import CommandError, Session, add_auth_arguments, add_executor_argument, run_command, split_argv
 from .seeds import EVAL_SEED_START
 from .snapshot import snapshot_of
 from .topology import DEMO_NODES, Topology, generate
@@ -109,7 +109,7 @@ METAVARS = {"scenario": "NAME", "damage": "RATIO", "seed": "S", "horizon": "T", 
             "latency_log": "FILE"}  # fmt: skip
 
 
-class ConfigError(ValueError):
+class ConfigError(CommandError):
     """A setting that cannot be used; the message names it."""
 
 
@@ -596,31 +596,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     own, full = split_argv(PROG, sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)
-    usable, key = load_auth_key(PROG, args)
-    if not usable:
-        return 2
-    stop = init_ros(PROG, full)
-    if stop is None:
-        return 2
-    node = None
-    try:
-        try:
-            node = SimulatorNode(settings_of(args), auth=auth.Authenticator(key), on_episode=lambda summary, _: emit_summary(summary))
-            refuse_unknown_parameters(node)
-        except ConfigError as exc:
-            print(f"{PROG}: error: {exc}", file=sys.stderr)
-            return 2
-        executor = make_executor(args.executor)
-        executor.add_node(node)
-        if not spin_until(executor, node.done, stop):
+
+    def body(ros: Session) -> int:
+        node = ros.add(SimulatorNode(settings_of(args), auth=ros.authenticator(), on_episode=lambda summary, _: emit_summary(summary)))
+        ros.on_close(node.close)
+        refuse_unknown_parameters(node)
+        if not ros.spin(node.done):
             print(f"{PROG}: interrupted {node.describe_position()}", file=sys.stderr)
             return EXIT_INTERRUPTED
         return node.exit_code
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
+
+    return run_command(PROG, args, full, body)
 
 
 if __name__ == "__main__":
