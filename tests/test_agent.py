@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from aus_policy.agent import Agent, load_agent, save_agent
+from aus_policy.agent import Agent, load_agent, save_agent, with_noop
 from aus_policy.batching import collate
 from aus_policy.checkpoint import CheckpointError, save_checkpoint
 from aus_policy.config import METHODS
@@ -313,12 +313,92 @@ def test_learned_policy_shortlist_decides_as_the_joint_policy_among_its_nodes(sh
     assert (narrowed > 0) == (shortlist < 10_000)
 
 
-def test_a_wide_shortlist_acts_as_the_joint_student():
-    shortlist = make_agent(small("student", shortlist=10_000), seed=1)
-    joint = Agent(small("student-joint")).eval()
+@pytest.mark.parametrize("noop", ["context", "gate"])
+def test_a_wide_shortlist_acts_as_the_joint_student(noop):
+    shortlist = make_agent(small("student", shortlist=10_000, noop=noop), seed=1)
+    joint = Agent(small("student-joint", noop=noop)).eval()
+    with torch.no_grad():
+        shortlist.pairs.noop[-1].bias -= 0.5 if noop == "gate" else 0.0  # this untrained gate never acts otherwise
     joint.load_state_dict({k: v for k, v in shortlist.state_dict().items() if not k.startswith("nodes.")})
     spec = spec_of(3)
-    assert run_episode(LearnedPolicy(shortlist), spec) == run_episode(LearnedPolicy(joint), spec)
+    actions, _ = run_episode(LearnedPolicy(shortlist), spec)
+    assert (actions, _) == run_episode(LearnedPolicy(joint), spec)
+    assert any(a is None for a in actions[5:]) and any(a is not None for a in actions)  # both decisions occur after the attack
+
+
+# ----- the no-op gate (AgentConfig.noop = "gate") ----------------------------------------------
+def gate_head(seed=0):
+    from aus_policy.policy_head import PairPolicyHead
+
+    torch.manual_seed(seed)
+    return PairPolicyHead(dim=8, hidden=8, n_features=N_PAIR_FEATURES, noop_gate=True)
+
+
+def test_a_gate_acts_with_a_probability_that_does_not_depend_on_how_many_pairs_are_listed():
+    """p(no-op) = sigmoid(gate(context, the pairs' softmax-weighted previews)): listing each
+    pair twice (or only the best pairs, as a shortlist does) leaves it unchanged, and the
+    pairs keep their relative probabilities; the context no-op's p(no-op) would halve."""
+    head, rng = gate_head(), np.random.default_rng(0)
+    s = torch.randn(2, 8, generator=torch.Generator().manual_seed(1))
+    logits = torch.from_numpy(rng.normal(size=7)).float()
+    features = torch.from_numpy(rng.normal(size=(7, N_PAIR_FEATURES))).float()
+    graph = torch.tensor([0, 0, 0, 1, 1, 1, 1])
+
+    def p_noop(logits, features, graph):
+        with torch.no_grad():
+            noop = head.noop_logits(s, logits, features, graph)
+        return normalise(noop, logits, graph, torch.tensor([0, int((graph == 0).sum())])).noop.exp()
+
+    once = p_noop(logits, features, graph)
+    twice = p_noop(logits.repeat(2), features.repeat(2, 1), graph.repeat(2))
+    torch.testing.assert_close(once, twice)
+    assert ((0.01 < once) & (once < 0.99)).all()
+    # no pairs at all: only the no-op
+    assert p_noop(logits[:0], features[:0], graph[:0]).tolist() == [1.0, 1.0]
+
+
+def test_a_gate_reads_the_previews_of_the_pairs_the_head_favours():
+    head, rng = gate_head(seed=2), np.random.default_rng(3)
+    with torch.no_grad():
+        head.gate_from_pairs.weight.normal_()
+    s = torch.zeros(1, 8)
+    features = torch.from_numpy(rng.normal(size=(2, N_PAIR_FEATURES))).float()
+    with torch.no_grad():
+        favour_first = head.noop_logits(s, torch.tensor([20.0, 0.0]), features) - 20.0
+        favour_second = head.noop_logits(s, torch.tensor([0.0, 20.0]), features) - 20.0
+        first_alone = head.noop_logits(s, torch.tensor([0.0]), features[:1])
+    torch.testing.assert_close(favour_first, first_alone, atol=1e-4, rtol=0)
+    assert abs(float(favour_first - favour_second)) > 1e-3
+
+
+def test_the_gated_mode_acts_iff_the_noop_is_less_likely_than_not():
+    logits = ActionLogProbs(torch.log(torch.tensor([0.4, 0.6, 0.3])), torch.log(torch.tensor([0.35, 0.25, 0.2, 0.2, 0.7])),
+                            torch.tensor([0, 0, 0, 1, 2]), torch.tensor([0, 3, 4]))  # fmt: skip
+    assert logits.mode().tolist() == [0, 0, 1]  # the joint mode: the no-op is the likeliest single candidate of graph 0
+    assert logits.mode(gated=True).tolist() == [1, 0, 1]
+
+
+def test_with_noop_keeps_every_other_weight_and_a_gated_agent_round_trips(tmp_path, states):
+    context_agent = make_agent(small("student"), seed=4)
+    gated = with_noop(context_agent, "gate")
+    assert gated.config.noop == "gate" and torch.count_nonzero(gated.pairs.gate_from_pairs.weight) == 0
+    for key, value in context_agent.state_dict().items():
+        assert torch.equal(gated.state_dict()[key], value), key
+    assert with_noop(gated, "gate") is gated
+    path = tmp_path / "gated.ckpt"
+    with torch.no_grad():
+        gated.pairs.gate_from_pairs.weight.normal_()
+    save_agent(path, gated, "student")
+    loaded, _ = load_agent(path, "student")
+    spec = spec_of(4, "DA")
+    assert loaded.config.gated and run_episode(LearnedPolicy(loaded), spec) == run_episode(LearnedPolicy(gated), spec)
+
+
+def test_a_factored_head_has_no_gate():
+    with pytest.raises(ValueError, match="factored head"):
+        small("student-factored", noop="gate")
+    with pytest.raises(ValueError, match="noop must be one of"):
+        small("student", noop="sometimes")
 
 
 @pytest.mark.parametrize("noop_shift", [0.0, -0.1, -6.0])  # all no-ops, a mix, (nearly) all pairs
@@ -425,10 +505,16 @@ def budget_states(n_steps=8, seed=3):
     return run.state
 
 
-def acting(method, seed=0):
-    agent = make_agent(small(method), seed=seed)
+def acting(method, seed=0, **changes):
+    """An agent that acts whenever it can, so that lists are long; a gate acts as the previews
+    of its favoured pairs say (its preview weights scaled up), stopping some lists early."""
+    agent = make_agent(small(method, **changes), seed=seed)
     with torch.no_grad():
-        agent.pairs.noop[-1].bias -= 6.0  # act whenever it can, so that lists are long
+        if agent.config.gated:
+            agent.pairs.gate_from_pairs.weight.mul_(30.0)
+            agent.pairs.noop[-1].bias += 2.5
+        else:
+            agent.pairs.noop[-1].bias -= 6.0
     return agent
 
 
@@ -508,7 +594,11 @@ def reference_shortlist_list(agent, state, budget):
             pv, pu = virtual.feasible().pairs(nodes)
             features = torch.from_numpy(features_of(virtual.previews_of(pv, pu)))
             logits = agent.pairs.pair_logits(z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), features)
-            k = int(torch.cat([agent.pairs.noop(context).squeeze(-1), logits]).argmax())
+            noop = agent.pairs.noop_logits(context, logits, features)
+            if agent.config.gated:  # p(no-op) = sigmoid(gate) >= 1/2
+                k = 0 if noop[0] - logits.logsumexp(0) >= 0 else 1 + int(logits.argmax())
+            else:
+                k = int(torch.cat([noop, logits]).argmax())
             if k == 0:
                 break
             chosen.append((int(pv[k - 1]), int(pu[k - 1])))
@@ -517,8 +607,9 @@ def reference_shortlist_list(agent, state, budget):
 
 
 @pytest.mark.parametrize("shortlist", [2, 24])
-def test_the_incremental_shortlist_list_equals_listing_and_previewing_again(shortlist):
-    agent = acting("student", seed=2)
+@pytest.mark.parametrize("noop", ["context", "gate"])
+def test_the_incremental_shortlist_list_equals_listing_and_previewing_again(shortlist, noop):
+    agent = acting("student", seed=2, noop=noop)
     agent.config = dataclasses.replace(agent.config, shortlist=shortlist)
     spec, checked = spec_of(3), 0
     policy = ready(LearnedPolicy(agent))

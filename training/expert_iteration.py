@@ -37,6 +37,7 @@ from cli import EXIT_INTERRUPTED, MIN_NODES, CsvLog, check_no_bags, create_outpu
 
 from aus_policy.agent import load_agent
 from aus_policy.checkpoint import CheckpointError, load_checkpoint
+from aus_policy.config import NOOPS
 from aus_policy.distill import KD_TARGETS
 from aus_policy.expert import labelled_episode
 from aus_policy.ppo import sample_specs
@@ -56,6 +57,7 @@ class Args:
     samples: int = field(default=0, metadata={"help": "the planner's sampled future failures per decision (0: none)"})
     label: str = field(default=DEFAULT_LABEL, metadata={"help": "the bags' distribution: tied (uniform over the planner's best candidates, its choice and those tied with it), choice (its choice alone: ties go to Greedy's order) or softmax (over the candidates' R / --temperature, the ties' mass on its choice)"})
     temperature: float = field(default=DEFAULT_TEMPERATURE, metadata={"help": "the softmax label's temperature"})
+    noop: str = field(default="", metadata={"help": "the student's no-op logit (train_student.py --noop): context or gate; default: --init's, else context"})
     kd_target: str = field(default="distribution", metadata={"help": "the distillation's KD term (train_student.py --kd-target): distribution (KL to the bags' distribution) or support (-log of the student's mass on the planner's best candidates)"})
     nodes: int = field(default=185, metadata={"help": "swarm size"})
     epochs: int = field(default=16, metadata={"help": "distillation epochs of round 0"})
@@ -76,6 +78,8 @@ class Args:
         require_positive(self, "learning_rate")
         if self.kd_target not in KD_TARGETS:
             raise ValueError(f"--kd-target must be one of {', '.join(KD_TARGETS)}, got {self.kd_target!r}")
+        if self.noop and self.noop not in NOOPS:
+            raise ValueError(f"--noop must be one of {', '.join(NOOPS)}, got {self.noop!r}")
         if self.label not in LABELS:
             raise ValueError(f"--label must be one of {', '.join(LABELS)}, got {self.label!r}")
         require_positive(self, "temperature")
@@ -128,7 +132,7 @@ def distil(args: Args, bags: Path, out: Path, epochs: int, learning_rate: float,
     argv = ["--bags", str(bags), "--out", str(out), "--epochs", str(epochs), "--batch-episodes", str(args.batch_episodes),
             "--learning-rate", str(learning_rate), "--validation-seeds", str(args.validation_seeds), "--validate-every", "2",
             "--nodes", str(args.nodes), "--seed", str(args.seed), "--threads", str(args.threads), "--kd-target", args.kd_target]  # fmt: skip
-    train_student.main(argv + (["--init", str(init)] if init else []))
+    train_student.main(argv + (["--init", str(init)] if init else []) + (["--noop", args.noop] if args.noop else []))
     return float(load_checkpoint(out / "best.ckpt").extra.get("validation_R", float("nan")))
 
 

@@ -33,8 +33,8 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from aus_policy.agent import Agent, load_agent, parameter_count, save_agent
-from aus_policy.config import METHODS
+from aus_policy.agent import Agent, load_agent, parameter_count, save_agent, with_noop
+from aus_policy.config import METHODS, NOOPS
 from aus_policy.learned_policy import LearnedPolicy
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.distill import KD_TARGETS, DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
@@ -56,6 +56,7 @@ class Args:
     method: str = field(default="student", metadata={"help": f"loss weights: {', '.join(LOSS_WEIGHTS)}"})
     agent: str = field(default="student", metadata={"help": "student network: student (a node scorer shortlists failed nodes, the pair head scores only their candidates), student-joint (scores every feasible pair) or student-factored (one failed node, then its candidates)"})
     init: str = field(default="", metadata={"help": "start from this student checkpoint of the same --method (DAgger rounds; --agent is then the checkpoint's)"})
+    noop: str = field(default="", metadata={"help": "the student's no-op logit: context (an MLP of the context) or gate (p(no-op) = sigmoid(MLP of the context and the previews of the pairs it favours), decided before the pair; from --init: its other weights kept); default: --init's, else context"})
     lambda_kd: float | None = field(default=None, metadata={"help": "KL weight (default: from --method)"})
     lambda_pac: float | None = field(default=None, metadata={"help": "InfoNCE weight (default: from --method)"})
     kd_target: str = field(default="distribution", metadata={"help": "the KD term: distribution (KL to the teacher's distribution) or support (-log of the student's mass on the actions the teacher gives any probability: for a planner uniform over its tied best actions)"})
@@ -80,6 +81,10 @@ class Args:
             raise ValueError(f"--agent must be one of {', '.join(STUDENT_AGENTS)}, got {self.agent!r}")
         if self.kd_target not in KD_TARGETS:
             raise ValueError(f"--kd-target must be one of {', '.join(KD_TARGETS)}, got {self.kd_target!r}")
+        if self.noop and self.noop not in NOOPS:
+            raise ValueError(f"--noop must be one of {', '.join(NOOPS)}, got {self.noop!r}")
+        if self.noop == "gate" and self.agent == "student-factored" and not self.init:
+            raise ValueError("--noop gate: a factored head chooses its node before any pair is listed, so it has no gate")
         if self.method not in LOSS_WEIGHTS:
             raise ValueError(f"--method must be one of {', '.join(LOSS_WEIGHTS)}, got {self.method!r}")
         require_at_least(self, 1, "nodes", "buffer_episodes", "epochs", "batch_episodes", "threads")
@@ -122,6 +127,11 @@ def main(argv=None) -> None:
             student, _ = load_agent(args.init, args.method)
         except CheckpointError as error:
             die(str(error))
+    if args.noop:
+        try:
+            student = with_noop(student, args.noop)
+        except ValueError as error:
+            die(f"--noop {args.noop}: {error} ({args.init})")
     teacher = encoder = None
     if args.bags and args.encoder:
         try:

@@ -30,11 +30,15 @@ previews every feasible pair at decision time, which is what makes them cheap on
 - The active meta-path at step t (which block of z_t = concat_k(e_k) the GRU sees) is the
   one with the largest semantic weight beta_k at that step.
 - The context every head reads is tanh(W [s, t / horizon, c]) (c: the GRU code, if any).
+- The no-op's logit is an MLP of the context (`noop="context"`, every shipped model), or a
+  stop gate that also reads the previews of the pairs the head favours (`noop="gate"`):
+  p(no-op) = sigmoid(gate) whatever pairs are listed, and the decision is act iff
+  p(no-op) < 1/2, then the most likely pair (`PairPolicyHead.noop_logits`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -69,7 +73,7 @@ class Agent(nn.Module):
         self.orphans = MetaPathAttention(c.dim, c.dim)
         self.gru = nn.GRUCell(c.channels * c.dim, c.gru_hidden) if c.recurrent else None
         self.context = nn.Linear(c.dim + 1 + (c.gru_hidden if c.recurrent else 0), c.dim)
-        self.pairs = PairPolicyHead(c.dim, c.hidden, n_features=N_PAIR_FEATURES)
+        self.pairs = PairPolicyHead(c.dim, c.hidden, n_features=N_PAIR_FEATURES, noop_gate=c.gated)
         node_stage = c.head != "joint"
         self.nodes = nn.Sequential(nn.Linear(2 * c.dim + N_REPAIR_FEATURES, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 1)) if node_stage else None
         self.critic = nn.Sequential(nn.Linear(c.dim, c.hidden), nn.Tanh(), nn.Linear(c.hidden, 1))
@@ -96,12 +100,13 @@ class Agent(nn.Module):
 
     def log_probs(self, batch: Batch, z: torch.Tensor, context: torch.Tensor) -> ActionLogProbs:
         """The policy over every feasible pair of every graph (the batch must carry previews)."""
-        noop = self.pairs.noop(context).squeeze(-1)
         logits = self.pairs.pair_logits(z, context[batch.graph], batch.pv, batch.pu, batch.features)
         if self.config.head != "factored":
             if self.config.guide != "none":
                 logits = logits + torch.where(batch.guide, 0.0, float(np.log(self.config.eps)))
+            noop = self.pairs.noop_logits(context, logits, batch.features, batch.pair_graph)
             return normalise(noop, logits, batch.pair_graph, batch.pair_start)
+        noop = self.pairs.noop_logits(context)
         nodes, node_of_pair = torch.unique(batch.pv, return_inverse=True)
         stage_one = normalise(noop, self.node_logits(z, context, batch.graph, nodes, batch.repair), batch.graph[nodes], batch.pair_start)
         within = logits - segment_logsumexp(logits, node_of_pair, len(nodes))[node_of_pair]
@@ -144,6 +149,19 @@ def teacher_step(
 def save_agent(path, agent: Agent, kind: str, extra: dict | None = None):
     """An agent as a checkpoint of `kind` (a METHODS name), with its config."""
     return save_checkpoint(path, kind=kind, config=agent.config.as_dict(), state_dict=agent.state_dict(), extra=extra)
+
+
+def with_noop(agent: Agent, noop: str) -> Agent:
+    """The agent with another kind of no-op logit (`AgentConfig.noop`), every other weight
+    kept: a gate starts from the context no-op's MLP, the pairs' previews weighted 0."""
+    if noop == agent.config.noop:
+        return agent
+    changed = Agent(replace(agent.config, noop=noop))
+    missing, unexpected = changed.load_state_dict(agent.state_dict(), strict=False)
+    assert not unexpected and all(name.startswith("pairs.gate_from_pairs") for name in missing), (missing, unexpected)
+    if changed.pairs.gate_from_pairs is not None:
+        nn.init.zeros_(changed.pairs.gate_from_pairs.weight)
+    return changed
 
 
 def load_agent(path, kind: str | None = None) -> tuple[Agent, Checkpoint]:

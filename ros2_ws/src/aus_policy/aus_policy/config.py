@@ -26,6 +26,7 @@ from .policy_head import DEFAULT_EPS
 
 ENCODERS = ("mge", "gcn", "egcn")
 HEADS = ("joint", "factored", "shortlist")
+NOOPS = ("context", "gate")  # the no-op logit: `policy_head.PairPolicyHead.noop_logits`
 
 
 @dataclass(frozen=True)
@@ -40,15 +41,23 @@ class AgentConfig:
     gru_hidden: int = 128
     eps: float = DEFAULT_EPS  # the relaxed mask's weight on unguided pairs
     shortlist: int = 24  # failed nodes whose candidates the shortlist head scores at decision time (chosen on validation)
+    noop: str = "context"  # "gate": p(no-op) = sigmoid(MLP(context, the listed pairs' previews)), decided first (joint and shortlist heads)
 
     def __post_init__(self) -> None:
-        for name, value, valid in (("encoder", self.encoder, ENCODERS), ("head", self.head, HEADS), ("guide", self.guide, GUIDES)):
+        for name, value, valid in (("encoder", self.encoder, ENCODERS), ("head", self.head, HEADS), ("guide", self.guide, GUIDES), ("noop", self.noop, NOOPS)):
             if value not in valid:
                 raise ValueError(f"{name} must be one of {', '.join(valid)}, got {value!r}")
         if min(self.dim, self.layers, self.hidden, self.gru_hidden, self.shortlist) < 1:
             raise ValueError("dim, layers, hidden, gru_hidden and shortlist must be positive")
+        if self.noop == "gate" and self.head == "factored":
+            raise ValueError("the no-op gate reads the listed pairs: a factored head chooses its node before any pair is listed")
         if not 0.0 < self.eps <= 1.0:
             raise ValueError(f"eps must be in (0, 1], got {self.eps}")
+
+    @property
+    def gated(self) -> bool:
+        """Whether the no-op is a gate, decided first: act iff p(no-op) < 1/2, then the best pair."""
+        return self.noop == "gate"
 
     @property
     def metapaths(self) -> bool:

@@ -269,7 +269,7 @@ def distillation_loss(student: Agent, teacher_code: TeacherCode, episodes: list[
     similarity = F.normalize(c_student, dim=1) @ F.normalize(c_teacher, dim=1).T / config.temperature
     info_nce = F.cross_entropy(similarity, torch.arange(len(episodes)))
     loss = config.lambda_kd * (kd + node_ce) + config.lambda_pac * info_nce
-    mode = log_probs.mode().numpy()
+    mode = log_probs.mode(student.config.gated).numpy()
     agreement = float(np.mean([p[m] >= p.max() for p, m in zip(probs, mode)]))
     stats = {"loss": loss.item(), "kl": kd.item(), "node_ce": node_ce.item(), "info_nce": info_nce.item(), "agreement": agreement}
     return loss, {**stats, "shortlist_recall": recall}

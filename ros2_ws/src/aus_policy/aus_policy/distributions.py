@@ -3,6 +3,7 @@ log-probabilities on flat tensors (a graph's pairs are a segment)."""
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -46,7 +47,11 @@ class ActionLogProbs(NamedTuple):
         first = torch.full((b,), torch.iinfo(torch.long).max).scatter_reduce(0, self.pair_graph, hit, reduce="amin")
         return torch.where(noop >= top, torch.zeros_like(first), first)
 
-    def mode(self) -> torch.Tensor:
+    def mode(self, gated: bool = False) -> torch.Tensor:
+        """The most likely candidate of each graph; `gated`: the no-op iff p(no-op) >= 1/2,
+        else the most likely pair (a no-op gate's decision, `AgentConfig.gated`)."""
+        if gated:
+            return self._best(torch.where(self.noop >= math.log(0.5), math.inf, -math.inf), self.pairs)
         return self._best(self.noop, self.pairs)
 
     def sample(self, generator: torch.Generator) -> torch.Tensor:

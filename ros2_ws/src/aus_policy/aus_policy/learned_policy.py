@@ -140,8 +140,11 @@ class LearnedPolicy:
     def _pick(self, noop: torch.Tensor, logits: torch.Tensor) -> int:
         """The candidate index of one graph's decision: 0 the no-op (`noop`, (1,)), i >= 1 the
         i-th of `logits`; `ActionLogProbs.mode` or `.sample` (the same Gumbel draws) of their
-        distribution. Log-probabilities or raw logits give the same choice (up to float
-        ties), and raw logits skip the normalisation: about 0.3 ms per decision at 185 nodes."""
+        distribution (with a no-op gate: the no-op iff p(no-op) >= 1/2, else the best pair).
+        Log-probabilities or raw logits give the same choice (up to float ties), and raw
+        logits skip the normalisation: about 0.3 ms per decision at 185 nodes."""
+        if self.agent.config.gated and not self.sample:  # `ActionLogProbs.mode(gated=True)`
+            return 0 if len(logits) == 0 or bool(noop[0] >= logits.logsumexp(0)) else 1 + int(logits.argmax())
         scores = torch.cat([noop, logits])
         if self.sample:
             scores = scores - torch.empty(len(scores)).exponential_(generator=self.generator).log()
@@ -155,7 +158,7 @@ class LearnedPolicy:
         if len(nodes) == 0:
             return None
         one_graph = torch.zeros(len(z), dtype=torch.long)
-        index = self._pick(agent.pairs.noop(context).squeeze(-1), agent.node_logits(z, context, one_graph, nodes, repair))
+        index = self._pick(agent.pairs.noop_logits(context), agent.node_logits(z, context, one_graph, nodes, repair))
         if index == 0:
             return None
         return self._act_among(state, z, context, nodes[index - 1 : index].numpy(), noop=None)
@@ -166,9 +169,8 @@ class LearnedPolicy:
         pairs = self._shortlisted(state, z, context, repair)
         if pairs is None:
             return None
-        pv, pu, logits, _ = pairs
-        choice = self._pick(self.agent.pairs.noop(context).squeeze(-1), logits)
-        return None if choice == 0 else (int(pv[choice - 1]), int(pu[choice - 1]))
+        choice = self._pick(self._noop(context, pairs), pairs.logits)
+        return None if choice == 0 else (int(pairs.pv[choice - 1]), int(pairs.pu[choice - 1]))
 
     def _shortlist_list(self, state: SwarmState, view: "_View", budget: int) -> Actions:
         """The shortlist head's action list, incrementally: the candidates of the shortlisted
@@ -177,15 +179,13 @@ class LearnedPolicy:
         and those it made infeasible drop out. When none is left the node scorer shortlists
         again on the copy. Its first choice is `_act_shortlist`'s."""
         z, context = view.z, view.context
-        noop = self.agent.pairs.noop(context).squeeze(-1)
         chosen, virtual = [], state
         pairs = self._shortlisted(state, z, context, torch.from_numpy(view.obs.repair))
         while pairs is not None and len(chosen) < budget:
-            pv, pu, logits, _ = pairs
-            choice = self._pick(noop, logits)
+            choice = self._pick(self._noop(context, pairs), pairs.logits)
             if choice == 0:
                 break
-            chosen.append((int(pv[choice - 1]), int(pu[choice - 1])))
+            chosen.append((int(pairs.pv[choice - 1]), int(pairs.pu[choice - 1])))
             if len(chosen) == budget:
                 break
             virtual = state.copy() if virtual is state else virtual
@@ -194,6 +194,10 @@ class LearnedPolicy:
             if pairs is None:
                 pairs = self._shortlisted(virtual, z, context, torch.from_numpy(repair_features(virtual)))
         return chosen
+
+    def _noop(self, context: torch.Tensor, pairs: "_Scored") -> torch.Tensor:
+        """(1,) the no-op logit against the scored candidates `pairs` (a gate reads them)."""
+        return self.agent.pairs.noop_logits(context, pairs.logits, pairs.features)
 
     def _shortlisted(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> "_Scored | None":
         """The candidates of the `shortlist` nodes the node scorer ranks highest, previewed and
@@ -209,20 +213,22 @@ class LearnedPolicy:
 
     def _scored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, pv: np.ndarray, pu: np.ndarray) -> "_Scored":
         p = state.previews_of(pv, pu)
-        logits = self.agent.pairs.pair_logits(z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), torch.from_numpy(features_of(p)))
-        return _Scored(pv, pu, logits, p.links)
+        features = torch.from_numpy(features_of(p))
+        logits = self.agent.pairs.pair_logits(z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), features)
+        return _Scored(pv, pu, logits, p.links, features)
 
     def _rescored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, pairs: "_Scored", change: PreviewChange) -> "_Scored | None":
         """`pairs` after an action: the stale ones previewed and scored again on `state`, the
         infeasible ones (no link to restore) left out; None if none is left."""
         stale = np.flatnonzero(change.stale(pairs.pv, pairs.pu))
         fresh = self._scored(state, z, context, pairs.pv[stale], pairs.pu[stale])
-        logits, links = pairs.logits.clone(), pairs.links.copy()
-        logits[stale], links[stale] = fresh.logits, fresh.links
+        logits, links, features = pairs.logits.clone(), pairs.links.copy(), pairs.features.clone()
+        logits[stale], links[stale], features[stale] = fresh.logits, fresh.links, fresh.features
         keep = links > 0
         if not keep.any():
             return None
-        return _Scored(pairs.pv[keep], pairs.pu[keep], logits[torch.from_numpy(keep)], links[keep])
+        kept = torch.from_numpy(keep)
+        return _Scored(pairs.pv[keep], pairs.pu[keep], logits[kept], links[keep], features[kept])
 
     def _act_among(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, nodes: np.ndarray, noop: torch.Tensor | None) -> Action:
         """List, preview and score the candidates of `nodes` only; choose one of them, or the
@@ -234,9 +240,11 @@ class LearnedPolicy:
 
 
 class _Scored(NamedTuple):
-    """Candidate pairs with their logits and the links each restores (0: infeasible)."""
+    """Candidate pairs with their logits, the links each restores (0: infeasible) and their
+    preview features."""
 
     pv: np.ndarray
     pu: np.ndarray
     logits: torch.Tensor
     links: np.ndarray
+    features: torch.Tensor

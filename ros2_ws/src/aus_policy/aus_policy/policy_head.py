@@ -14,6 +14,11 @@ teacher's exploration mask; `PairDistribution` is the resulting masked categoric
   node, only W_p (z_v * z_u) runs per pair. This is the full (unfactorised) MLP, exactly;
   the split only saves work (per pair: dim x hidden multiply-adds).
 - No-op logit = MLP(s), same hidden width: a learned function of the global state only.
+  With `noop_gate` it is a stop gate instead: g = MLP over s and the mean preview features
+  of the listed pairs under their softmax (the features of what the head would do; weights
+  detached), plus the logsumexp of the pair logits, so that p(no-op) = sigmoid(g) and
+  p(pair) = sigmoid(-g) softmax(pair logits): whether to act no longer depends on how many
+  pairs are listed (a shortlist lists fewer than training saw) nor on their logits' scale.
 - Pairs are scored in chunks of `chunk_size` (default 65,536) so the activations stay
   bounded; with gradients on, each chunk is checkpointed (recomputed in backward), so
   training memory is O(pairs) for the logits only, not O(pairs x hidden).
@@ -35,6 +40,8 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from aus_sim.episode import Action
+
+from .distributions import segment_logsumexp
 
 DEFAULT_EPS = 0.1
 DEFAULT_CHUNK = 65_536
@@ -105,10 +112,13 @@ class PairDistribution:
 
 
 class PairPolicyHead(nn.Module):
-    """logit(v, u) = MLP([z_v, z_u, z_v * z_u, s, f_vu]) on candidate pairs, logit(no-op) = MLP(s)."""
+    """logit(v, u) = MLP([z_v, z_u, z_v * z_u, s, f_vu]) on candidate pairs, logit(no-op) = MLP(s)
+    (or the stop gate: `noop_gate`, see `noop_logits`)."""
 
-    def __init__(self, dim: int = 128, hidden: int = 128, chunk_size: int = DEFAULT_CHUNK, n_features: int = 0):
+    def __init__(self, dim: int = 128, hidden: int = 128, chunk_size: int = DEFAULT_CHUNK, n_features: int = 0, noop_gate: bool = False):
         super().__init__()
+        if noop_gate and not n_features:
+            raise ValueError("the no-op gate reads the pairs' features: it needs n_features > 0")
         self.chunk_size = chunk_size
         self.from_features = nn.Linear(n_features, hidden, bias=False) if n_features else None
         self.feature_skip = nn.Linear(n_features, 1, bias=False) if n_features else None  # a linear path to the logit
@@ -118,6 +128,22 @@ class PairPolicyHead(nn.Module):
         self.from_state = nn.Linear(dim, hidden, bias=False)
         self.out = nn.Linear(hidden, 1)
         self.noop = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        self.gate_from_pairs = nn.Linear(n_features, hidden, bias=False) if noop_gate else None
+
+    def noop_logits(
+        self, s: torch.Tensor, logits: torch.Tensor | None = None, features: torch.Tensor | None = None, pair_graph: torch.Tensor | None = None,
+    ) -> torch.Tensor:  # fmt: skip
+        """(B,) no-op logits of the B graphs whose contexts are `s` (B, dim). The gate also
+        reads the graphs' pair `logits` (M,), their `features` (M, n_features) and the graph of
+        each pair (`pair_graph`; default: all of one graph)."""
+        if self.gate_from_pairs is None:
+            return self.noop(s).squeeze(-1)
+        graph = torch.zeros(len(logits), dtype=torch.long) if pair_graph is None else pair_graph.to(logits.device)
+        log_z = segment_logsumexp(logits, graph, len(s))  # -inf for a graph without pairs
+        weight = (logits - log_z[graph]).detach().exp()
+        pooled = s.new_zeros(len(s), features.shape[1]).index_add_(0, graph, weight[:, None] * features.to(s))
+        gate = self.noop[2](torch.relu(self.noop[0](s) + self.gate_from_pairs(pooled))).squeeze(-1)
+        return gate + torch.where(torch.isfinite(log_z), log_z, torch.zeros_like(log_z))
 
     def pair_logits(
         self, z: torch.Tensor, s: torch.Tensor, pv: torch.Tensor, pu: torch.Tensor, features: torch.Tensor | None = None
@@ -149,7 +175,7 @@ class PairPolicyHead(nn.Module):
         return self.out(hidden).squeeze(-1)
 
     def forward(self, z: torch.Tensor, s: torch.Tensor, pv: torch.Tensor, pu: torch.Tensor) -> torch.Tensor:
-        """(M + 1,) unnormalised logits: the no-op first, then the pairs."""
+        """(M + 1,) unnormalised logits: the no-op first, then the pairs (no pair features)."""
         return torch.cat([self.noop(s), self.pair_logits(z, s, pv, pu)])
 
     def distribution(

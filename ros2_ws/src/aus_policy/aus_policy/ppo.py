@@ -268,7 +268,7 @@ def behaviour_cloning(
             nn.utils.clip_grad_norm_(agent.parameters(), config.max_grad_norm)
             optimizer.step()
             losses.append(loss.item())
-            hits.append((dist.mode() == actions[idx]).float().mean().item())
+            hits.append((dist.mode(agent.config.gated) == actions[idx]).float().mean().item())
         stats = {"loss": float(np.mean(losses)), "accuracy": float(np.mean(hits))}
         if on_epoch is not None and on_epoch(epoch, stats):
             break
