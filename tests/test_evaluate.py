@@ -103,6 +103,17 @@ def test_a_single_seed_shows_means_without_a_spread(tmp_path):
     assert len(rows) == 2 and not any("±" in row for row in rows)
 
 
+def test_the_summary_counts_the_actions_each_policy_applied(tmp_path):
+    """SR never acts (0.0 in every cell), RN does; the counts are the episodes' means, not bolded."""
+    assert evaluate.main([*TINY, "--workers", "1", "--out", str(tmp_path)]) == 0
+    rows = read_csv(tmp_path / "results.csv")
+    section = (tmp_path / "summary.md").read_text().split("## Recovery actions applied per episode")[1].split("##")[0]
+    lines = {line.split(" | ")[0]: line for line in section.splitlines() if line.startswith("| sr |") or line.startswith("| rn |")}
+    rn_mean = sum(int(r["applied"]) for r in rows if r["policy"] == "rn") / sum(r["policy"] == "rn" for r in rows)
+    assert lines["| sr"].endswith("| 0.0 |") and lines["| rn"].endswith(f"| {rn_mean:.1f} |") and rn_mean > 0
+    assert "**" not in section
+
+
 def test_paired_differences_against_a_chosen_reference(tmp_path):
     """--reference sr: every other policy's paired ΔR is taken against SR (which never acts,
     so RN's differences are all >= 0); a reference outside --policies is refused."""

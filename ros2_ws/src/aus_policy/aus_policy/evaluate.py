@@ -402,11 +402,11 @@ def _select(rows: list[dict], policy: str, cell: tuple[str, float] | None) -> li
     return [r for r in _ok(rows) if r["policy"] == policy and cell in (None, (r["scenario"], r["damage"]))]
 
 
-def _table(rows: list[dict], column: str, show) -> str:
+def _table(rows: list[dict], column: str, show, bold_best: bool = True) -> str:
     """Markdown table of `column` per policy (rows) and cell (columns) plus "all".
 
-    `show(mean, std)` formats a cell (std is NaN for a single seed); the best mean of each
-    column is in bold (ties too, unless every policy ties).
+    `show(mean, std)` formats a cell (std is NaN for a single seed); with `bold_best` the
+    best mean of each column is in bold (ties too, unless every policy ties).
     """
     policies, cells = _grid(rows)
     columns = [*cells, None]
@@ -418,7 +418,7 @@ def _table(rows: list[dict], column: str, show) -> str:
     bold = {}  # column index -> the best mean, or None when every policy ties
     for c in range(len(columns)):
         means = {stats[q, c][0] for q in policies if (q, c) in stats}
-        bold[c] = max(means) if len(means) > 1 else None
+        bold[c] = max(means) if len(means) > 1 and bold_best else None
     lines = ["| policy | " + " | ".join([cell_label(*cell) for cell in cells] + ["all"]) + " |", "|---" * (len(columns) + 1) + "|"]
     for p in policies:
         entries = []
@@ -439,6 +439,10 @@ def _mean_std(mean: float, std: float) -> str:
 
 def _percent(mean: float, std: float) -> str:
     return f"{100 * mean:.0f}%"
+
+
+def _one_decimal(mean: float, std: float) -> str:
+    return f"{mean:.1f}"
 
 
 def _timing_table(rows: list[dict]) -> str:
@@ -561,6 +565,8 @@ def write_summary(path: Path, rows: list[dict], context: list[str], reference: s
         _table(rows, "R_auc", _mean_std),
         "## Restoration rate (share of episodes reaching f_b)",
         _table(rows, "restored", _percent),
+        "## Recovery actions applied per episode (mean; acting more is not better: a policy that acts where another waits spends spares)",
+        _table(rows, "applied", _one_decimal, bold_best=False),
         "## Paired per-seed differences in R",
         _paired_table(pairing) if pairing else "No successful episodes.",
         "R is bimodal (its factors switch at f_b), so compare the paired counts, not only the means.",
