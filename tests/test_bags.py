@@ -244,7 +244,7 @@ def test_recorder_keeps_every_acknowledged_message(sig, episode_messages, tmp_pa
     try:
         with ros_node(domain) as (node, executor):
             # the topics' QoS, with a writer history that keeps every message until it is acknowledged
-            pubs = {t: node.create_publisher(TOPICS[t].msg_type, t, record_qos(TOPICS[t].qos)) for t in (GRAPH, ACTION, METRICS)}
+            pubs = {t: node.create_publisher(TOPICS[t].msg_type, t, record_qos(TOPICS[t])) for t in (GRAPH, ACTION, METRICS)}
             wait_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 20, "the recorder's subscriptions", executor)
             stream = [m for m in episode_messages if type(m) in (GraphSnapshot, ActionList, StepMetrics)]
             signer = Authenticator(TEST_KEY)

@@ -406,7 +406,7 @@ def test_a_bag_that_cannot_be_created_costs_that_bag_only(recorder, tmp_path, mo
 # ----- live: aus-record killed, and absurd messages to every node ------------------------------
 def publishers(node):
     """A publisher per topic with the topic's QoS and a history that keeps every message until acknowledged."""
-    return {t: node.create_publisher(TOPICS[t].msg_type, t, record_qos(TOPICS[t].qos)) for t in (GRAPH, ACTION, METRICS, FAILURES, EPISODE)}
+    return {t: node.create_publisher(TOPICS[t].msg_type, t, record_qos(TOPICS[t])) for t in (GRAPH, ACTION, METRICS, FAILURES, EPISODE)}
 
 
 def publish(pubs, messages):

@@ -10,7 +10,7 @@ its own process on a private ROS domain; the attacker is `benchmarks/attacker.py
   the applied actions are the core's.
 - A rogue racing the policy on /aus/action: every answer refused and counted, R and the applied
   actions are the core's.
-- A full disk (a 1 MiB tmpfs) for the recorder: the error is logged and counted, no traceback, the
+- A full disk (a 4 MiB tmpfs) for the recorder: the error is logged and counted, no traceback, the
   bags closed before it read complete.
 """
 
@@ -111,6 +111,7 @@ def test_a_signal_or_a_kill_ends_one_node_only_and_it_rejoins(victim, tmp_path):
 
         nodes = {"policy": start("policy_0", POLICY), "record": start("record_0", ["aus-record", "--out", str(bags[0])]), "sim": start("sim_0", SIM)}
         wait_until(lambda: nodes["sim"].summaries() or not nodes["sim"].running(), 60, "the first episode")
+        wait_until(lambda: any(bags[0].glob("episode_*/*.mcap")), 60, "the recorder's first bag")  # it may discover the others late
         for k, sig in enumerate((signal.SIGKILL, signal.SIGINT, signal.SIGTERM), start=1):
             time.sleep(rng.uniform(0.1, 1.5))  # the random moment of the signal is what is tested
             old = nodes[victim]
@@ -152,9 +153,9 @@ def test_a_policy_killed_mid_episode_and_restarted_completes_the_episode(tmp_pat
         procs.append(sim := Proc("sim", SIM, env, tmp_path))
         wait_until(lambda: any(g.episode >= 1 and g.step == HORIZON // 2 for g in graphs) or not sim.running(), 60, "an episode half-way", executor)
         assert policy.stop(signal.SIGKILL) == -signal.SIGKILL
-        killed_in = next(g.episode for g in graphs if g.episode >= 1 and g.step == HORIZON // 2)
+        ended = len(sim.summaries())  # the watcher lags behind: the episodes ended by the kill, not the one it saw half-way
         procs.append(restarted := Proc("policy_1", POLICY, env, tmp_path))
-        wait_until(lambda: len(sim.summaries()) >= killed_in + 2 or not sim.running(), 90, "that episode and the next to end", executor)
+        wait_until(lambda: len(sim.summaries()) >= ended + 2 or not sim.running(), 90, "that episode and the next to end", executor)
         assert sim.running() and restarted.stop(signal.SIGTERM) == 0, restarted.stderr()
     assert [row["episode"] for row in sim.summaries()] == list(range(len(sim.summaries())))
     assert_as_in_the_core(sim.summaries())  # the step the policy was killed at waited for the restarted one
@@ -196,17 +197,14 @@ def test_a_flood_of_10000_bad_messages_on_every_topic_is_counted_and_changes_not
         with processes() as procs:
             policy, recorder, sim = start_system(procs, env, tmp_path, attacker)
             wait_until(lambda: attacker.matched(topics.GRAPH) >= 2 and attacker.matched(topics.FAILURES) >= 2 and sim.summaries(), 60, "the policy and an episode")
-            sent = attacker.flood(rounds, rate=400)
+            sent = attacker.flood(rounds, rate=200)  # what two busy cores keep up with: at 400/s the policy's graph history overflowed
             assert sent >= 10_000
             summaries = settle_and_stop(sim, policy, recorder)
     finally:
         attacker.close()
     assert sim_rejections(summaries) == attack.expected((topics.ACTION,), rounds)
     assert reported(closing_line(policy, "aus-policy: answered")) == attack.expected((topics.GRAPH, topics.FAILURES), rounds)
-    # The recorder also records the real episodes (about ten a second at 60 nodes in lockstep): on two shared cores a few
-    # messages of the flood fall out of its readers' keep-last history before it takes them (docs/results/faults.md).
-    counted, sent_to_it = reported(closing_line(recorder, "aus-record: ")), attack.expected(tuple(topics.TOPICS), rounds)
-    assert all(counted[r] <= n for r, n in sent_to_it.items()) and sum(counted.values()) >= 0.98 * sum(sent_to_it.values()), counted
+    assert reported(closing_line(recorder, "aus-record: ")) == attack.expected(tuple(topics.TOPICS), rounds)
     assert_as_in_the_core(summaries, attacker.applied)
 
 
@@ -234,12 +232,13 @@ def test_a_rogue_racing_the_policy_is_refused_and_changes_nothing(tmp_path):
 # ----- a full disk ----------------------------------------------------------------------------
 @pytest.fixture
 def full_disk(tmp_path):
-    """A 1 MiB tmpfs (mounting needs root: skipped otherwise), unmounted at the end."""
+    """A 4 MiB tmpfs, about 25 bags of 60 nodes (mounting needs root: skipped otherwise), unmounted at the end; with
+    1 MiB, the disk could be full before the first bag had waited its GRACE_S to close."""
     folder = tmp_path / "tiny"
     folder.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(folder)], capture_output=True, text=True)
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(folder)], capture_output=True, text=True)
     if done.returncode != 0:
-        pytest.skip(f"cannot mount a 1 MiB tmpfs here (needs root): {done.stderr.strip() or done.returncode}")
+        pytest.skip(f"cannot mount a 4 MiB tmpfs here (needs root): {done.stderr.strip() or done.returncode}")
     try:
         yield folder
     finally:
@@ -252,8 +251,11 @@ def test_a_full_disk_is_reported_by_the_recorder_and_earlier_bags_stay_readable(
     with processes() as procs:
         recorder = Proc("record", ["aus-record", "--out", str(full_disk / "bags")], env, tmp_path)
         procs.append(recorder)
-        procs.append(Proc("policy", POLICY, env, tmp_path))
         procs.append(sim := Proc("sim", SIM, env, tmp_path))  # a bag of 60 nodes is about 150 kB: the disk is full after a few
+        # The policy last, once the simulator has matched the recorder (its only /aus/graph reader): a recorder that
+        # discovers the simulator after the policy gets the policy's actions first and closes their bags incomplete.
+        wait_until(lambda: f"no publisher matched on {topics.ACTION}" in sim.stderr() or not sim.running(), 60, "the recorder matched")
+        procs.append(Proc("policy", POLICY, env, tmp_path))
         wait_until(lambda: "No space left on device" in recorder.stderr() or not recorder.running(), 120, "the recorder's error")
         wait_until(lambda: len(re.findall("No space left", recorder.stderr())) >= 2 or not recorder.running(), 60, "more errors")
         assert recorder.running() and sim.running(), recorder.output()

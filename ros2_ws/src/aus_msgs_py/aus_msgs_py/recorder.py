@@ -29,8 +29,9 @@ reliability and durability (transient local, as every publisher offers: `topics`
 the publishers still hold arrives at start, or when a publisher is discovered late: a
 recorder started mid-episode records it from its first step (the graphs of up to
 `topics.GRAPH_DEPTH` steps back; earlier ones are gone, and the bag reads as not complete,
-`bag.EpisodeRecord.gaps`); with a history of at least MIN_DEPTH, so a busy recorder does not
-lose messages to keep-last.
+`bag.EpisodeRecord.gaps`); with a history of at least MIN_DEPTH on every topic but /aus/graph
+(whose messages are large: its own GRAPH_DEPTH), so a busy recorder does not lose messages to
+keep-last (with 100, it missed about 3 % of a 400 messages/s flood on two busy cores: tests/test_faults.py).
 
 Crash safety. Every open bag is flushed (written to its file, which is a valid MCAP file
 with its metadata.yaml at every moment, then synced to disk in the background:
@@ -72,15 +73,17 @@ from .auth import REASONS, Authenticator, AuthError
 from .codecs import MAX_EPISODE, DecodeError
 from .messages import EpisodeSummary, GraphSnapshot
 from .runtime import CommandError, Session, add_auth_arguments, add_executor_argument, run_command, split_argv
-from .topics import TOPICS
+from .topics import GRAPH, TOPICS, Topic
 
 PROG = "aus-record"
-MIN_DEPTH = 100
+MIN_DEPTH = 1000
 
 
-def record_qos(qos: QoSProfile) -> QoSProfile:
-    """The topic's QoS with a history deep enough for a recorder."""
-    return QoSProfile(history=qos.history, depth=max(qos.depth, MIN_DEPTH), reliability=qos.reliability, durability=qos.durability)
+def record_qos(topic: Topic) -> QoSProfile:
+    """The topic's QoS with a history deep enough for a recorder (module docstring)."""
+    qos = topic.qos
+    depth = qos.depth if topic.name == GRAPH else max(qos.depth, MIN_DEPTH)
+    return QoSProfile(history=qos.history, depth=depth, reliability=qos.reliability, durability=qos.durability)
 
 
 @dataclass
@@ -131,7 +134,7 @@ class RecorderNode(Node):
         self._last_log: dict[Path, int] = {}  # bag -> its latest log time
         self._closed = False
         for topic in TOPICS.values():
-            self.create_subscription(topic.msg_type, topic.name, partial(self._on_message, topic.name), record_qos(topic.qos), raw=True)
+            self.create_subscription(topic.msg_type, topic.name, partial(self._on_message, topic.name), record_qos(topic), raw=True)
         self._timer = self.create_timer(self.TICK_S, self._tick)
 
     def _on_message(self, topic: str, data: bytes) -> None:
