@@ -14,7 +14,7 @@ help:
 	@echo "make test-fast  the test suite without the tests marked slow"
 	@echo "make bench   env step, policy decisions (and where the learned ones spend them), Greedy-B against the naive loop and one lookahead, message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
 	@echo "make bench-realtime  the live system in two processes (aus-policy, aus-sim --mode realtime) at fixed rates: the student, Greedy-B, KCOM and MDN with B = auto, SA/DA/IA/MA at 50 % x 3 seeds, 1,000 nodes at 10 Hz and 10,000 nodes at the fastest rate of 10..0.5 Hz the student sustains with no missed step; R, R_auc, missed and stale steps, decision p50/p99 (not in make bench: ~30 min to 1 h, longer the slower that rate; PUBLISH=1 also writes docs/results/realtime.md) -> $(OUT)/bench-realtime"
-	@echo "make faults  issue 17's recorder figures: aus-record SIGKILLed 20 times at random moments at 185 and 1,000 nodes (and the recorder before crash safety, git 3f8ccdc), unreadable bags and messages lost in closed and open episodes against a witness recorder; the throughput cost of crash safety at 185 and 10,000 nodes (~15 min; PUBLISH=1 also writes docs/results/faults.md) -> $(OUT)/faults"
+	@echo "make faults  issue 17's recorder figures: aus-record SIGKILLed 20 times at random moments at 185 and 1,000 nodes (and the recorder before crash safety, git 3f8ccdc), unreadable bags and messages lost in closed and open episodes against a witness recorder; the throughput cost of crash safety at 185 and 10,000 nodes; then the live system under a flood of 10,073 bad messages, a rogue racing the policy, 20 signals per node and the largest failure burst at 10,000 nodes (~45 min; PUBLISH=1 also writes docs/results/faults.md) -> $(OUT)/faults"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds (~2 min) -> $(OUT)/eval"
 	@echo "             (every eval target and robustness: a rerun replaces its earlier outputs, aus-eval --overwrite; RESUME=1 finishes an interrupted one instead, --resume)"
 	@echo "make eval-budget  the auto action budget (SPEC 2.7): the baselines at 185 nodes (B = 1) and 1,000 nodes (B = 6), 12 scenarios x 10 seeds, restoration per cell side by side (~13 min; a rerun replaces it) -> $(OUT)/eval-budget-*"
@@ -76,6 +76,7 @@ EVAL_RERUN = $(if $(RESUME),--resume,--overwrite)
 # Issue 17, part 1: crash-safe recording, measured (the rules are in benchmarks/fault_recorder_kills.py --help).
 faults: $(STAMP)
 	$(BIN)/python benchmarks/fault_recorder_kills.py --sizes 185,1000 --kills 20 --delay 1,10 --baseline 3f8ccdc --out $(OUT)/faults $(if $(PUBLISH),--publish)
+	$(BIN)/python benchmarks/fault_attacks.py --out $(OUT)/faults $(if $(PUBLISH),--publish)
 
 eval: $(STAMP)
 	$(BIN)/aus-eval --policies sr,rn,mdn,greedy,kcom,ga --scenarios SA,DA,IA,MA --damage 0.25,0.5,0.75 --seeds 10 $(EVAL_RERUN) --out $(OUT)/eval

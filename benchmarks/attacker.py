@@ -20,12 +20,16 @@ malformed and absurd as malformed; `expected(topics, rounds)` is what a node rea
 policy can, with three answers for its next step, each a no-op that claims to be "greedy":
 unsigned, forged (another key), and the last authentic answer seen on /aus/action replayed.
 `raced` counts what was sent by kind.
+
+What the nodes report: `reported` (a closing line), `sim_rejections` (the simulator's episode lines);
+what they must reproduce: `core_episode`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import re
 import threading
 import time
 from collections import Counter
@@ -99,6 +103,37 @@ def expected(read: tuple[str, ...], rounds: int) -> Counter:
     per_topic["malformed"] = 2 * rounds
     per_topic["replayed"] = rounds - 1
     return Counter({reason: n * len(read) for reason, n in per_topic.items()})
+
+
+def reported(line: str) -> Counter:
+    """The rejections a node's closing line reports (aus-policy's, aus-record's), by reason."""
+    return Counter({reason: int(n) for n, reason in re.findall(r"(\d+) (unsigned|forged|replayed|expired|malformed)", line)})
+
+
+def sim_rejections(summaries: list[dict]) -> Counter:
+    """The rejections the simulator reports (its episode lines, summed), by reason."""
+    out = Counter()
+    for row in summaries:
+        out.update(row["messages_unauthenticated"])
+        out["malformed"] += row["messages_malformed"]
+    return +out
+
+
+def core_episode(nodes: int, horizon: int, seed: int, scenario: str = "MA", damage: float = 0.5) -> tuple[float, dict[int, list[tuple[int, int]]]]:
+    """What the live system must reproduce: the episode of `seed` in the pure core, with Greedy (the policy the
+    fault suite runs): its R and the actions applied in each step."""
+    from aus_policy.registry import make_policy
+    from aus_sim.episode import Episode, EpisodeSpec
+    from aus_sim.topology import generate
+
+    spec = EpisodeSpec(generate(nodes, seed), scenario, damage, seed, horizon)
+    agent, episode, applied = make_policy("greedy", seed=seed), Episode(spec), {}
+    agent.reset(spec)
+    while not episode.done:
+        action = agent.act(episode.state)
+        report = episode.step(action)
+        applied[report.t] = [action] if action is not None and report.outcomes[0].applied else []
+    return episode.result().R, applied
 
 
 class Attacker:

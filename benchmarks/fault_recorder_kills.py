@@ -48,16 +48,16 @@ from pathlib import Path
 
 import bench_recorder
 from live import BIN, LiveRunError, live_env, stop_process, tails, wait_until
-from report import add_out_argument, write_report
+from report import add_out_argument, publish_section, write_report
 
 from aus_msgs_py import bag
 from aus_msgs_py.codecs import DecodeError
 from aus_msgs_py.messages import EpisodeSummary
-from aus_sim.outputs import write_atomically
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = REPO / "docs" / "results" / "faults.md"
 WINDOW_S = 1.0  # the open episode may lose its last second
+SECTION = "recorder-kills"  # this report's section of docs/results/faults.md (fault_attacks.py writes another)
 
 
 def digest(topic: str, data: bytes) -> bytes:
@@ -253,7 +253,7 @@ def main(argv=None) -> None:
     parser.add_argument("--throughput-repeats", type=int, default=15, metavar="N", help="bench_recorder.py's repeats for the throughput table (default: 15; 0: none)")
     parser.add_argument("--from-json", type=Path, metavar="FILE", help="run nothing: write the report again from an earlier run's faults.json")
     parser.add_argument("--keep", action="store_true", help="keep the bags (OUT/faults_work); removed by default (the logs stay: OUT/faults_logs)")
-    parser.add_argument("--publish", nargs="?", type=Path, const=DOCS, default=None, metavar="PATH", help=f"also write the report to PATH (default {DOCS.relative_to(REPO)})")
+    parser.add_argument("--publish", nargs="?", type=Path, const=DOCS, default=None, metavar="PATH", help=f"also write the report as the section '{SECTION}' of PATH (default {DOCS.relative_to(REPO)})")
     add_out_argument(parser)
     args = parser.parse_args(argv)
     try:
@@ -268,7 +268,7 @@ def main(argv=None) -> None:
         lines = report_lines(earlier["totals"], earlier["kills"], earlier["throughput"], earlier["settings"])
         write_report(args.out, "faults", earlier, lines)
         if args.publish is not None:
-            write_atomically(args.publish, "\n".join(lines) + "\n")
+            publish_section(args.publish, SECTION, lines)
             print(f"wrote {args.publish}")
         return
     rng, work = random.Random(args.seed), args.out / "faults_work"
@@ -305,8 +305,7 @@ def main(argv=None) -> None:
     lines = report_lines(rows, per_kill, throughput, settings)
     write_report(args.out, "faults", {"settings": settings, "totals": rows, "kills": per_kill, "throughput": throughput}, lines)
     if args.publish is not None:
-        args.publish.parent.mkdir(parents=True, exist_ok=True)
-        write_atomically(args.publish, "\n".join(lines) + "\n")
+        publish_section(args.publish, SECTION, lines)
         print(f"wrote {args.publish}")
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import subprocess
 import sys
 import threading
@@ -31,6 +32,11 @@ BIN = Path(sys.executable).parent  # this venv's entry points
 
 class LiveRunError(RuntimeError):
     """A live run that did not complete (the message ends with the processes' stderr)."""
+
+
+def private_domain() -> int:
+    """A ROS_DOMAIN_ID for one run, drawn afresh (never from a --seed: two runs at once must not share one)."""
+    return random.SystemRandom().randint(100, 200)
 
 
 def live_env(domain: int, log_dir: Path | None = None) -> dict:

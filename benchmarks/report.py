@@ -21,6 +21,21 @@ def write_report(out: Path, name: str, rows: list[dict], lines: list[str]) -> No
     print(f"\nwrote {out / f'{name}.md'} and {out / f'{name}.json'}")
 
 
+def publish_section(path: Path, name: str, lines: list[str]) -> None:
+    """Write `lines` as the section `name` of the Markdown file `path`, between the comments <!-- name -->
+    and <!-- /name -->: that section replaced if the file has it, else appended; the rest of the file kept."""
+    begin, end = f"<!-- {name} -->", f"<!-- /{name} -->"
+    block = "\n".join([begin, *lines, end])
+    text = path.read_text() if path.exists() else ""
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        text = head + block + rest.split(end, 1)[1]
+    else:
+        text = (text.rstrip("\n") + "\n\n" if text.strip() else "") + block + "\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomically(path, text)
+
+
 def checked_sizes_and_policies(parser: argparse.ArgumentParser, sizes: str, policies: str) -> tuple[list[int], list[str]]:
     """--sizes as positive integers and --policies as names every one of which loads (an
     unknown policy or a broken checkpoint is a usage error, not a crash halfway)."""

@@ -16,13 +16,13 @@ its own process on a private ROS domain; the attacker is `benchmarks/attacker.py
 
 from __future__ import annotations
 
+import json
 import random
 import re
 import signal
 import subprocess
 import sys
 import time
-from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -31,9 +31,6 @@ rclpy = pytest.importorskip("rclpy")
 
 from aus_msgs_py import codecs, topics  # noqa: E402
 from aus_msgs_py.bag import read_episodes  # noqa: E402
-from aus_policy.registry import make_policy  # noqa: E402
-from aus_sim.episode import Episode, EpisodeSpec  # noqa: E402
-from aus_sim.topology import generate  # noqa: E402
 from conftest import TEST_KEY  # noqa: E402
 from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until  # noqa: E402
 from test_ros_nodes import HORIZON, NODES, SEED, SMALL, processes  # noqa: E402
@@ -47,45 +44,20 @@ CLEAN_EXIT = {"sim": 130, "policy": 0, "record": 0}  # after SIGINT or SIGTERM
 CLEAN_LINE = {"sim": "aus-sim: interrupted", "policy": "aus-policy: answered", "record": "aus-record: "}
 
 
-def core_episode(k: int) -> tuple[float, dict[int, list[tuple[int, int]]]]:
-    """Episode k of SIM in the pure core (Greedy): R and the actions applied in each step."""
-    spec = EpisodeSpec(generate(NODES, SEED + k), "MA", 0.5, SEED + k, HORIZON)
-    agent, episode, applied = make_policy("greedy", seed=SEED + k), Episode(spec), {}
-    agent.reset(spec)
-    while not episode.done:
-        action = agent.act(episode.state)
-        report = episode.step(action)
-        applied[report.t] = [action] if action is not None and report.outcomes[0].applied else []
-    return episode.result().R, applied
-
-
 def assert_as_in_the_core(summaries: list[dict], applied: dict | None = None) -> None:
     """Every episode's R (and, if given, its applied actions per step, from /aus/applied) is the core's; no step missed."""
     assert summaries
     for row in summaries:
-        R, actions = core_episode(row["episode"])
+        R, actions = attack.core_episode(NODES, HORIZON, SEED + row["episode"])  # episode k of SIM
         assert row["R"] == R and row["steps"] == HORIZON and row["policy"] == "greedy" and row["actions_missed"] == 0, row
         if applied is not None:
             live = {step: list(zip(a.v, a.u)) for (e, step), a in applied.items() if e == row["episode"]}
             assert live == actions, (row["episode"], live, actions)
 
 
-def reported(line: str) -> Counter:
-    """The rejections a node's closing line reports, by reason (malformed and the auth reasons)."""
-    return Counter({reason: int(n) for n, reason in re.findall(r"(\d+) (unsigned|forged|replayed|expired|malformed)", line)})
-
-
 def closing_line(proc: Proc, prefix: str) -> str:
     """The last line of its output that starts with `prefix`: the node's closing line."""
     return [text for text in proc.output().splitlines() if text.startswith(prefix)][-1]
-
-
-def sim_rejections(summaries: list[dict]) -> Counter:
-    out = Counter()
-    for row in summaries:
-        out.update(row["messages_unauthenticated"])
-        out["malformed"] += row["messages_malformed"]
-    return +out
 
 
 def readable(folder: Path, clean: bool) -> None:
@@ -202,9 +174,9 @@ def test_a_flood_of_10000_bad_messages_on_every_topic_is_counted_and_changes_not
             summaries = settle_and_stop(sim, policy, recorder)
     finally:
         attacker.close()
-    assert sim_rejections(summaries) == attack.expected((topics.ACTION,), rounds)
-    assert reported(closing_line(policy, "aus-policy: answered")) == attack.expected((topics.GRAPH, topics.FAILURES), rounds)
-    assert reported(closing_line(recorder, "aus-record: ")) == attack.expected(tuple(topics.TOPICS), rounds)
+    assert attack.sim_rejections(summaries) == attack.expected((topics.ACTION,), rounds)
+    assert attack.reported(closing_line(policy, "aus-policy: answered")) == attack.expected((topics.GRAPH, topics.FAILURES), rounds)
+    assert attack.reported(closing_line(recorder, "aus-record: ")) == attack.expected(tuple(topics.TOPICS), rounds)
     assert_as_in_the_core(summaries, attacker.applied)
 
 
@@ -224,7 +196,7 @@ def test_a_rogue_racing_the_policy_is_refused_and_changes_nothing(tmp_path):
     finally:
         attacker.close()
     assert attacker.raced["unsigned"] == attacker.raced["forged"] >= 10 * HORIZON and attacker.raced["replayed"] > HORIZON, attacker.raced
-    assert sim_rejections(summaries) == attacker.raced
+    assert attack.sim_rejections(summaries) == attacker.raced
     assert all(row["actions_rejected"] == row["actions_duplicate"] == 0 for row in summaries), summaries
     assert_as_in_the_core(summaries, attacker.applied)
 
@@ -268,3 +240,35 @@ def test_a_full_disk_is_reported_by_the_recorder_and_earlier_bags_stay_readable(
     for bag in closed:
         [record] = read_episodes(bag)
         assert record.complete, (bag, record.gaps)
+
+
+# ----- the report -----------------------------------------------------------------------------
+def test_a_report_section_is_replaced_in_place_and_the_rest_of_the_file_kept(tmp_path):
+    from report import publish_section
+
+    doc = tmp_path / "faults.md"
+    publish_section(doc, "kills", ["# kills", "old"])
+    publish_section(doc, "attacks", ["## attacks", "first"])
+    publish_section(doc, "kills", ["# kills", "new"])
+    assert doc.read_text() == "<!-- kills -->\n# kills\nnew\n<!-- /kills -->\n\n<!-- attacks -->\n## attacks\nfirst\n<!-- /attacks -->\n"
+
+
+@pytest.mark.slow
+def test_the_attack_report_finds_every_rejection_counted_and_nothing_changed(tmp_path):
+    """`make faults`' second script on a tiny budget: flood, race, both, a signal per node and a burst episode."""
+    import fault_attacks
+
+    fault_attacks.main(["--nodes", "60", "--horizon", "15", "--rounds", "10", "--race-episodes", "1", "--moments", "1",
+                        "--burst-nodes", "200", "--out", str(tmp_path)])  # fmt: skip
+    report = json.loads((tmp_path / "fault_attacks.json").read_text())
+    for run in report["runs"]:
+        assert run["deaths"] == [], run["name"]
+        nonzero = {key: {node: {r: n for r, n in counts.items() if n} for node, counts in run[key].items()} for key in ("counted", "expected")}
+        assert nonzero["counted"] == nonzero["expected"], run["name"]
+    for name, c in report["comparisons"].items():
+        assert c["episodes"] >= 2 and c["same_R"] == c["episodes"] and c["same_applied"] == c["steps"] > 0, (name, c)
+    for s in report["signals"]:
+        assert s["rejoined"] == 1 and s["tracebacks"] == s["others_died"] == s["R_differs"] == s["missed_steps"] == s["unreadable_bag_folders"] == 0, s
+    burst = report["burst"]
+    assert burst["deaths"] == [] and burst["R"] == burst["core_R"] and burst["applied_same"] and burst["bag_complete"], burst
+    assert "| flood | policy |" in (tmp_path / "fault_attacks.md").read_text()
