@@ -36,6 +36,7 @@ import json
 import os
 import random
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -338,6 +339,8 @@ def report_lines(runs: list[dict], comparisons: dict, signals: list[dict], burst
             cells = " | ".join(f"{got[r]:,} / {exp[r]:,}" for r in REASONS_COUNTED)
             total = sum(exp.values())
             share = f"{100 * sum(min(got[r], exp[r]) for r in REASONS_COUNTED) / total:.1f} %" if total else "-"
+            extra = sum(max(got[r] - exp[r], 0) for r in REASONS_COUNTED)
+            share += f", {extra:,} more than sent" if extra else ""
             lines.append(f"| {run['name']} | {node} | {cells} | {share} |")
     if signals:
         lines += [
@@ -361,7 +364,7 @@ def report_lines(runs: list[dict], comparisons: dict, signals: list[dict], burst
             "",
             f"The largest failure burst: one live episode of {b['nodes']:,} nodes, {b['scenario']} at {b['damage']:.0%} damage (the attack with",
             f"the most failures in one step: {b['burst']:,}), recorded, {b['seconds']} s. Node deaths: {len(b['deaths'])}"
-            + (f" ({'; '.join(b['deaths'])})" if b["deaths"] else "") + f"; R {b['R']} (the core's: {b['core_R']}); applied actions"
+            + (f" ({'; '.join(b['deaths'])})" if b["deaths"] else "") + f"; R {b['R']:.4f} ({'equal to' if b['R'] == b['core_R'] else 'NOT'} the core's {b['core_R']:.4f}); applied actions"
             f" {'identical to' if b['applied_same'] else 'different from'} the core's; missed steps {b['missed']}; bag"
             f" {'complete' if b['bag_complete'] else 'NOT complete'}. Peak memory (VmHWM): simulator {rss.get('sim', 0)} MB, policy"
             f" {rss.get('policy', 0)} MB, recorder {rss.get('record', 0)} MB.",
@@ -382,8 +385,18 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=17, help="seed of the signals' moments (default: 17)")
     parser.add_argument("--publish", nargs="?", type=Path, const=DOCS, default=None, metavar="PATH",
                         help=f"also write the report as the section '{SECTION}' of PATH (default {DOCS.relative_to(REPO)})")  # fmt: skip
+    parser.add_argument("--from-json", type=Path, metavar="FILE", help="run nothing: write the report again from an earlier run's fault_attacks.json")
     add_out_argument(parser)
     args = parser.parse_args(argv)
+    if args.from_json is not None:
+        earlier = json.loads(args.from_json.read_text())
+        runs = earlier["runs"]
+        lines = report_lines(runs, earlier["comparisons"], earlier["signals"], earlier["burst"], earlier["settings"])
+        write_report(args.out, "fault_attacks", earlier, lines)
+        if args.publish is not None:
+            publish_section(args.publish, SECTION, lines)
+            print(f"wrote the section '{SECTION}' of {args.publish}")
+        return
     try:
         low, high = (float(x) for x in args.delay.split(","))
     except ValueError:
@@ -392,7 +405,8 @@ def main(argv=None) -> None:
         parser.error("--rounds must be at least 2, --rate positive, --race-episodes at least 1, --moments at least 0, --delay 0 < LOW <= HIGH, "
                      "--burst-nodes 0 or at least 8")  # fmt: skip
     rng, work = random.Random(args.seed), args.out / "fault_attacks_work"
-    work.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(work, ignore_errors=True)  # an earlier run's bags and logs would mix with this one's
+    work.mkdir(parents=True)
     key = os.urandom(32)  # this run's key: another system on a colliding domain cannot talk to this one
     key_file = work / "key"
     key_file.write_bytes(key)
