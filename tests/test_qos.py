@@ -72,14 +72,14 @@ def test_a_late_policy_answers_the_current_graph_and_ignores_older_ones(tmp_path
 def test_a_recorder_started_mid_episode_records_it_from_its_first_step(tmp_path):
     """aus-sim (real time, 5 Hz) and aus-policy run; aus-record starts once the episode is past
     step 4. The publishers' histories give it what it missed: the bag of that episode is
-    complete from step 0, graphs, answers and applied actions, as is the next episode's."""
+    complete from step 0, graphs, answers and applied actions, as are the next episodes'."""
     from aus_msgs_py.bag import read_episodes
     from ros_helpers import Proc, ros_env
 
     domain = private_domain()
     env = ros_env(domain, tmp_path)
     horizon = 15
-    small = ["--nodes", "60", "--horizon", str(horizon), "--seed", "1000000", "--mode", "realtime", "--rate", "5", "--episodes", "2"]
+    small = ["--nodes", "60", "--horizon", str(horizon), "--seed", "1000000", "--mode", "realtime", "--rate", "5", "--episodes", "3"]  # the third: time for a recorder slow to start on busy cores
     procs = []
     try:
         procs.append(Proc("policy", ["aus-policy", "--policy", "mdn"], env, tmp_path))
@@ -91,14 +91,14 @@ def test_a_recorder_started_mid_episode_records_it_from_its_first_step(tmp_path)
             wait_until(lambda: seen and seen[-1] >= 4, 60, "the episode to pass step 4", executor)
         procs.append(recorder := Proc("record", ["aus-record", "--out", str(tmp_path / "bags")], env, tmp_path))
         assert sim.wait(120) == 0, sim.stderr()
-        wait_until(lambda: "closed" in recorder.stderr() and recorder.stderr().count("closed") >= 2, 20, "the recorder to close both bags")
+        wait_until(lambda: "closed" in recorder.stderr() and recorder.stderr().count("closed") >= 3, 20, "the recorder to close every bag")
         started_at = seen[-1]
     finally:
         for proc in procs:
             proc.stop()
     rows = sim.summaries()
     records = read_episodes(tmp_path / "bags")
-    assert [r.episode for r in records] == [0, 1] and started_at >= 4, recorder.stderr()
+    assert [r.episode for r in records] == [0, 1, 2] and started_at >= 4, recorder.stderr()
     for record, row in zip(records, rows):
         assert record.complete, record.gaps
         assert [g.step for g in record.graphs] == list(range(horizon + 1)) and [a.step for a in record.applied] == list(range(1, horizon + 1))
