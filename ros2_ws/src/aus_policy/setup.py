@@ -13,6 +13,8 @@ setup(
     python_requires=">=3.11",
     # aus_sim is a sibling package of this workspace (installed by `make setup` or colcon).
     install_requires=["numpy", "matplotlib", "tqdm", "safetensors", "torch==2.13.0"],  # torch pinned: the CPU build
+    # Optional: the live view in Foxglove (aus-view, aus-run --foxglove; make setup-foxglove).
+    extras_require={"foxglove": ["foxglove-sdk>=0.30,<0.31"]},
     zip_safe=True,
     description="Recovery policies for autonomous unmanned swarms and the evaluation command",
     license="Apache-2.0",
@@ -21,6 +23,7 @@ setup(
             "aus-eval = aus_policy.evaluate:main",
             "aus-policy = aus_policy.policy_node:main",
             "aus-run = aus_policy.runner:main",
+            "aus-view = aus_policy.view_node:main",
         ],
     },
 )

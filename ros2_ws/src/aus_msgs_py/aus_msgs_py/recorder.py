@@ -72,7 +72,7 @@ from . import bag
 from .auth import REASONS, Authenticator, AuthError
 from .codecs import MAX_EPISODE, DecodeError
 from .messages import EpisodeSummary, GraphSnapshot
-from .runtime import CommandError, Session, add_auth_arguments, add_executor_argument, run_command, split_argv
+from .runtime import CommandError, Session, add_auth_arguments, add_executor_argument, drain, run_command, split_argv
 from .topics import GRAPH, TOPICS, Topic
 
 PROG = "aus-record"
@@ -265,15 +265,10 @@ class RecorderNode(Node):
             if entry.has_summary and now - entry.last_at >= self.GRACE_S:
                 self._close(episode)
 
-    def drain(self, executor, quiet_s: float = 0.1, limit_s: float = 2.0) -> None:
-        """Spin until no message arrived for quiet_s (at most limit_s): take what is already delivered."""
+    def drain(self, executor) -> None:
+        """Take the messages already delivered (`runtime.drain`), with no more timed flushes meanwhile."""
         self._timer.cancel()
-        deadline = time.monotonic() + limit_s
-        while time.monotonic() < deadline and executor.context.ok():
-            before, started = self.received, time.monotonic()
-            executor.spin_once(timeout_sec=quiet_s)
-            if self.received == before and time.monotonic() - started >= 0.9 * quiet_s:
-                break
+        drain(executor, lambda: self.received)
 
     def close(self) -> None:
         """Close every bag (idempotent); messages arriving afterwards are ignored."""

@@ -31,6 +31,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 
 import rclpy
@@ -188,6 +189,17 @@ def spin_until(executor, future: Future, stop: Stop) -> bool:
     except ExternalShutdownException:
         return False
     return future.done()
+
+
+def drain(executor, received: Callable[[], int], quiet_s: float = 0.1, limit_s: float = 2.0) -> None:
+    """Spin until no message arrived for quiet_s (at most limit_s): a node that stays after the others
+    (a recorder, a view) takes what is already delivered. `received()` counts the node's messages."""
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline and executor.context.ok():
+        before, started = received(), time.monotonic()
+        executor.spin_once(timeout_sec=quiet_s)
+        if received() == before and time.monotonic() - started >= 0.9 * quiet_s:
+            break
 
 
 class Session:

@@ -18,7 +18,8 @@ Each line list holds the points of the nodes it touches and indices into them, s
 primitive per node and a few flat index lists (measured: README, "Live view in Foxglove").
 
 Plots: `metrics_sample` (f_t, f_0, f_t / f_0, r_t) and `action_counts` (applied, rejected,
-no-op) are plain dicts, logged as JSON on channels with `METRICS_SCHEMA` and `ACTIONS_SCHEMA`.
+no-op) are plain dicts, logged as JSON on channels with `METRICS_SCHEMA` and `ACTIONS_SCHEMA`;
+`foxglove_layout` is the layout that shows them all (docs/foxglove-layout.json: `aus-view --print-layout`).
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ from foxglove.messages import (
 from aus_msgs_py.messages import AppliedActions, GraphSnapshot, StepMetrics
 from aus_sim.model import NodeState, NodeType
 
+SCENE_TOPIC, METRICS_TOPIC, ACTIONS_TOPIC, EPISODE_TOPIC = "/aus/view/scene", "/aus/view/metrics", "/aus/view/actions", "/aus/view/episode"
 FRAME = "swarm"
 ENTITY = "swarm"
 SPACING = 1.0  # distance between neighbouring nodes of a disc
@@ -226,3 +228,19 @@ def action_counts(applied: AppliedActions) -> dict:
     """One point of the action plot (ACTIONS_SCHEMA): applied, rejected and whether the step was a no-op."""
     return {"episode": applied.episode, "step": applied.step, "applied": len(applied.v), "rejected": len(applied.rejected),
             "noop": int(not applied.v and not applied.rejected), "policy": applied.policy}  # fmt: skip
+
+
+def foxglove_layout():
+    """The 3D scene on the left; f_t / f_0 and r_t, and the action counts, plotted on the right."""
+    import foxglove.layouts as fl  # 150 ms to import: only when a layout is asked for
+
+    def plot(title: str, series: list[tuple[str, str]]) -> fl.SplitItem:
+        paths = [fl.PlotSeries(value=path, label=label, timestamp_method="receiveTime") for path, label in series]
+        return fl.SplitItem(content=fl.PlotPanel(title=title, config=fl.PlotConfig(paths=paths, show_legend=True)))
+
+    scene = fl.ThreeDeePanel(title="swarm", config=fl.ThreeDeeConfig(follow_tf=FRAME, topics={SCENE_TOPIC: fl.BaseRendererSceneUpdateTopicSettings(visible=True)}))
+    plots = fl.SplitContainer(direction="column", items=[
+        plot("performance", [(f"{METRICS_TOPIC}.f_ratio", "f_t / f_0"), (f"{METRICS_TOPIC}.r_t", "r_t")]),
+        plot("actions per step", [(f"{ACTIONS_TOPIC}.applied", "applied"), (f"{ACTIONS_TOPIC}.rejected", "rejected"), (f"{ACTIONS_TOPIC}.noop", "no-op")]),
+    ])  # fmt: skip
+    return fl.Layout(content=fl.SplitContainer(direction="row", items=[fl.SplitItem(proportion=2, content=scene), fl.SplitItem(content=plots)]))

@@ -1,4 +1,4 @@
-"""`aus-run`: simulator, policy and (with --record) recorder nodes in one process, one executor.
+"""`aus-run`: simulator, policy, (with --record) recorder and (with --foxglove) view nodes in one process, one executor.
 
 The nodes talk over the same ROS topics as separate processes do (`aus-sim` + `aus-policy`
 + `aus-record`); the in-process policy is given the simulator's real episode spec, and a
@@ -27,16 +27,17 @@ from aus_sim import metrics
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP
 from aus_sim.cli import EXIT_INTERRUPTED
 from aus_sim.episode import Episode
-from aus_msgs_py.runtime import Session, add_auth_arguments, add_executor_argument, run_command, split_argv
+from aus_msgs_py.runtime import Session, add_auth_arguments, add_executor_argument, drain, run_command, split_argv
 from aus_sim.outputs import OutputError, check_output_dir, check_output_file, output_dir_arg, save_figure
 from aus_sim.sim_node import ConfigError, SimulatorNode, StepEvent, add_sim_arguments, emit_summary, refuse_unknown_parameters, settings_of
 
 from .policy_node import LIVE_POLICIES, PolicyError, PolicyNode, add_torch_threads_argument, check_live_policy, limit_torch_threads
+from .view_node import DEFAULT_HOST, DEFAULT_PORT, FOXGLOVE_MISSING, ViewNode, host_arg, port_arg, start_view
 
 PROG = "aus-run"
 DEFAULT_OUT = Path("runs/aus-run")
 PLOT_NAME = "performance.png"
-SIM_NODE, POLICY_NODE, RECORDER_NODE = "aus_sim", "aus_policy", "aus_recorder"
+SIM_NODE, POLICY_NODE, RECORDER_NODE, VIEW_NODE = "aus_sim", "aus_policy", "aus_recorder", "aus_view"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,6 +53,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"recovery policy: {', '.join(LIVE_POLICIES)}, or a checkpoint as student:PATH, teacher:PATH, cgppo:PATH, ... (default: greedy)")
     group.add_argument("--record", type=output_dir_arg, metavar="DIR",
                        help="record every /aus topic to an MCAP bag in DIR (aus_msgs_py.recorder), one bag folder per episode")
+    group.add_argument("--foxglove", nargs="?", const=DEFAULT_PORT, type=port_arg, metavar="PORT",
+                       help=f"serve the live view (aus-view) on PORT (default: {DEFAULT_PORT}; 0: a free one): Foxglove app -> "
+                       f"Open connection -> ws://localhost:PORT, layout docs/foxglove-layout.json (needs foxglove-sdk: make setup-foxglove)")
+    group.add_argument("--foxglove-host", type=host_arg, default=DEFAULT_HOST, metavar="HOST",
+                       help=f"the address the view listens on (default: {DEFAULT_HOST})")
     group.add_argument("--out", type=output_dir_arg, metavar="DIR",
                        help=f"where the PNG of f_t / f_0 goes (default: the --record DIR, else {DEFAULT_OUT})")
     shown = group.add_mutually_exclusive_group()
@@ -173,6 +179,9 @@ def main(argv: list[str] | None = None) -> int:
         except OutputError as exc:
             print(f"{PROG}: error: {option}: {exc}", file=sys.stderr)
             return 2
+    if args.foxglove is not None and FOXGLOVE_MISSING is not None:
+        print(f"{PROG}: error: --foxglove: {FOXGLOVE_MISSING}", file=sys.stderr)
+        return 2
     try:
         check_live_policy(args.policy, load=False)
         limit_torch_threads(args.policy, args.torch_threads)
@@ -192,20 +201,23 @@ def main(argv: list[str] | None = None) -> int:
     def body(ros: Session) -> int:
         """The nodes talk over ROS topics as separate processes do: each signs and checks with its own authenticator."""
         nonlocal recorder
+        view = None
 
         def ready() -> str | None:
-            """Also the in-process policy's actions (and, with a recorder, every topic) matched, before an episode."""
+            """Also the in-process policy's actions (and every topic of the recorder and the view, if there) matched, before an episode."""
             wanted = 1 + (recorder is not None)
             if policy.action_pub.get_subscription_count() < wanted:
                 return f"{topics.ACTION} not matched to {'the simulator and the recorder' if recorder else 'the simulator'}"
-            if recorder is not None:
-                for name, pub in sim.pubs.items():
-                    if pub.get_subscription_count() < (2 if name == topics.GRAPH else 1):
-                        return f"{name} not matched to the recorder"
+            listeners = [("the policy", (topics.GRAPH,))] + [(what, node_topics) for what, node, node_topics in
+                                                             (("the recorder", recorder, topics.TOPICS), ("the view", view, ViewNode.TOPICS)) if node is not None]  # fmt: skip
+            for name, pub in sim.pubs.items():
+                readers = [what for what, node_topics in listeners if name in node_topics]
+                if pub.get_subscription_count() < len(readers):
+                    return f"{name} not matched to {' and '.join(readers)}"
             return None
 
         if "--log-level" not in full:  # progress and the final lines say it all; keep warnings and errors
-            for name in (SIM_NODE, POLICY_NODE, RECORDER_NODE):
+            for name in (SIM_NODE, POLICY_NODE, RECORDER_NODE, VIEW_NODE):
                 rclpy.logging.set_logger_level(name, LoggingSeverity.WARN)
         try:
             sim = ros.add(SimulatorNode(settings_of(args), auth=ros.authenticator(), node_name=SIM_NODE, ready=ready, on_step=progress.step, on_episode=on_episode))
@@ -216,17 +228,22 @@ def main(argv: list[str] | None = None) -> int:
                 args.record.mkdir(parents=True, exist_ok=True)
                 recorder = ros.add(RecorderNode(args.record, auth=ros.authenticator(), node_name=RECORDER_NODE))
                 ros.on_close(recorder.close)
-            refuse_unknown_parameters(sim, policy, *([recorder] if recorder else []))  # every node of the process is known by now
+            if args.foxglove is not None:
+                view = start_view(ros, PROG, args.foxglove_host, args.foxglove, node_name=VIEW_NODE)
+            refuse_unknown_parameters(sim, policy, *(node for node in (recorder, view) if node is not None))  # every node of the process is known by now
         except (ConfigError, PolicyError):
             if recorder is not None and not record_existed:
                 recorder.close()
                 _remove_if_empty(args.record)  # a refused run leaves no folder behind
             raise
         completed = ros.spin(sim.done)
-        if recorder is not None:  # stop the simulator and the policy, let the recorder take the last messages
+        if recorder is not None or view is not None:  # stop the simulator and the policy, let the others take the last messages
             ros.executor.remove_node(sim)
             ros.executor.remove_node(policy)
-            recorder.drain(ros.executor)
+            if recorder is not None:
+                recorder.drain(ros.executor)  # the view's messages too: one executor
+            else:
+                drain(ros.executor, view.messages)
         if not completed:
             print(f"\n{PROG}: interrupted {sim.describe_position()}", file=sys.stderr)
             return EXIT_INTERRUPTED
