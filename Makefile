@@ -6,11 +6,12 @@ STAMP := $(VENV)/.installed
 PACKAGES := ros2_ws/src/aus_sim ros2_ws/src/aus_policy ros2_ws/src/aus_msgs_py
 OUT ?= runs
 
-.PHONY: setup test test-fast bench bench-realtime faults run eval eval-budget eval-learned eval-rollout eval-rollout-sampled expert student-at-scale robustness lambda-grid train train-smoke clean help
+.PHONY: setup setup-foxglove test test-fast bench bench-realtime faults run eval eval-budget eval-learned eval-rollout eval-rollout-sampled expert student-at-scale robustness lambda-grid train train-smoke clean help
 
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
-	@echo "make test    set up if needed (with the optional libraries of examples/), then run the whole test suite (the CI gate)"
+	@echo "make setup-foxglove  also install foxglove-sdk, for the live view (aus-view, aus-run --foxglove)"
+	@echo "make test    set up if needed (with the optional libraries of examples/ and the live view), then run the whole test suite (the CI gate)"
 	@echo "make test-fast  the test suite without the tests marked slow"
 	@echo "make bench   env step, policy decisions (and where the learned ones spend them), Greedy-B against the naive loop and one lookahead, message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
 	@echo "make bench-realtime  the live system in two processes (aus-policy, aus-sim --mode realtime) at fixed rates: the student, Greedy-B, KCOM and MDN with B = auto, SA/DA/IA/MA at 50 % x 3 seeds, 1,000 nodes at 10 Hz and 10,000 nodes at the fastest rate of 10..0.5 Hz the student sustains with no missed step; R, R_auc, missed and stale steps, decision p50/p99 (not in make bench: ~30 min to 1 h, longer the slower that rate; PUBLISH=1 also writes docs/results/realtime.md) -> $(OUT)/bench-realtime"
@@ -42,8 +43,13 @@ $(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py)
 
 setup: $(STAMP)
 
-# The test gate also installs the optional libraries of examples/ (SB3, sb3-contrib, torch-geometric),
-# so that their tests run rather than skip; `make setup` leaves them out.
+# Optional: the live view in Foxglove (aus_policy's "foxglove" extra); `make test` installs it too.
+setup-foxglove: $(STAMP)
+	PYTHONWARNINGS=ignore $(BIN)/pip install --quiet -e 'ros2_ws/src/aus_policy[foxglove]'
+
+# The test gate also installs the optional libraries of examples/ (SB3, sb3-contrib, torch-geometric)
+# and of the live view (foxglove-sdk, and websockets for its test client), so that their tests run
+# rather than skip; `make setup` leaves them out.
 EXAMPLES_STAMP := $(VENV)/.examples-installed
 $(EXAMPLES_STAMP): $(STAMP) requirements-examples.txt
 	PYTHONWARNINGS=ignore $(BIN)/pip install --quiet -r requirements-examples.txt

@@ -5,9 +5,11 @@ message's signature as the other nodes do (an unsigned, forged, replayed or expi
 one that does not decode, is counted, logged and dropped: nothing a message holds ends the
 node), and logs what `aus_policy.foxglove_view` makes of them on the Foxglove channels
 (SCENE_TOPIC, METRICS_TOPIC, ACTIONS_TOPIC, EPISODE_TOPIC); the SDK's server sends them to
-every connected client. The graph is read with a history of 1 (transient local): a view that
-joins late shows the current graph at once, and one that falls behind a large fast swarm
-skips to the newest graph rather than queueing old ones.
+every connected client. Every topic is read transient local, as the publishers offer it (the
+view only shows, so unlike a policy it may be handed what was published before it joined):
+a view that joins late plots the publishers' history of metrics and actions at once. The
+graph with a history of GRAPH_DEPTH: it shows the current graph, and a view that falls behind a
+large fast swarm skips to the newest graphs rather than queueing every old one.
 
 `aus-run --foxglove [PORT]` adds the same node and server to its one process (`start_view`).
 """
@@ -46,7 +48,8 @@ DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 8765
 LAYOUT_FILE = Path("docs/foxglove-layout.json")
 CONNECT = "Foxglove app -> Open connection -> Foxglove WebSocket -> ws://localhost:{port}"
 HOST_NAME = re.compile(r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
-LATEST_GRAPH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+GRAPH_DEPTH = 4  # graphs the view may queue: an episode's last and the next one's first arrive together
+LATEST_GRAPH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=GRAPH_DEPTH, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def port_arg(text: str) -> int:
@@ -92,7 +95,7 @@ class ViewNode(Node):
         handlers = {topics.GRAPH: self._on_graph, topics.APPLIED: self._on_applied, topics.METRICS: self._on_metrics, topics.EPISODE: self._on_episode}
         for name, handler in handlers.items():
             topic = topics.TOPICS[name]
-            qos = LATEST_GRAPH_QOS if name == topics.GRAPH else topic.live_qos
+            qos = LATEST_GRAPH_QOS if name == topics.GRAPH else topic.qos
             self.create_subscription(topic.msg_type, name, self._guarded(name, handler), qos)
 
     def _guarded(self, name: str, handler):
