@@ -270,10 +270,22 @@ def send_bad_messages(domain: int, view: Proc) -> None:
         wait_until(lambda: "wrong signature" in view.stderr() or "malformed message" in view.stderr(), WAIT_S, "the view to log a bad message", executor)
 
 
+def recorded_view(path: Path) -> dict:
+    """topic -> the messages of an MCAP file the view wrote (scenes decoded with the file's own schema)."""
+    from mcap.reader import make_reader
+
+    messages = {}
+    with open(path, "rb") as file:
+        for schema, channel, message in make_reader(file).iter_messages():
+            decode = (lambda data: decoded_scene(data, message_class(schema.name, schema.data))) if schema.encoding == "protobuf" else json.loads
+            messages.setdefault(channel.topic, []).append(decode(message.data))
+    return messages
+
+
 def test_aus_view_drops_bad_messages_and_serves_a_run(tmp_path):
     domain = private_domain()
     env = ros_env(domain, tmp_path)
-    view = Proc("aus-view", ["aus-view", "--port", "0"], env, tmp_path)
+    view = Proc("aus-view", ["aus-view", "--port", "0", "--mcap", str(tmp_path / "view" / "live.mcap")], env, tmp_path)
     run = None
     try:
         port = served_port(view, "aus-view")
@@ -293,6 +305,9 @@ def test_aus_view_drops_bad_messages_and_serves_a_run(tmp_path):
         code = view.stop()
     assert code == 0, view.output()
     assert re.search(r"2 unauthenticated message\(s\) dropped \(1 unsigned, 1 forged\), 1 malformed, 0 error\(s\)", view.stderr()), view.stderr()
+    recorded = recorded_view(tmp_path / "view" / "live.mcap")  # --mcap: what the clients were sent, in a file
+    assert len(recorded[fv.METRICS_TOPIC]) >= 15 and recorded[fv.SCENE_TOPIC][-1]["entities"][0]["id"] == fv.ENTITY
+    assert {"key": "step", "value": "15"} in recorded[fv.SCENE_TOPIC][-1]["entities"][0]["metadata"]
 
 
 def test_aus_run_foxglove_serves_the_same_view(tmp_path):
@@ -311,6 +326,7 @@ def test_aus_run_foxglove_serves_the_same_view(tmp_path):
     (["aus-view", "--port", "http"], "argument --port: not a port number: 'http'"),
     (["aus-view", "--host", "not a host"], "argument --host: not an IP address or host name: 'not a host'"),
     (["aus-run", "--foxglove", "-1"], "argument --foxglove: a port is 0 (any free one) to 65535, got -1"),
+    (["aus-view", "--mcap", str(ROOT / "README.md")], f"argument --mcap: {ROOT / 'README.md'} exists: give a new file (a recording is never overwritten)"),
 ])  # fmt: skip
 def test_bad_view_options_are_one_error_line(tmp_path, argv, error):
     proc = Proc(argv[0], argv, ros_env(private_domain(), tmp_path), tmp_path)

@@ -31,6 +31,7 @@ from aus_msgs_py import codecs, topics
 from aus_msgs_py.auth import REASONS, Authenticator, AuthError
 from aus_msgs_py.messages import AppliedActions
 from aus_msgs_py.runtime import CommandError, Session, add_auth_arguments, add_executor_argument, run_command, split_argv
+from aus_sim.outputs import output_file_arg
 from aus_sim.sim_node import refuse_unknown_parameters
 
 try:
@@ -71,6 +72,14 @@ def host_arg(text: str) -> str:
         if HOST_NAME.fullmatch(text):
             return text
         raise argparse.ArgumentTypeError(f"not an IP address or host name: {text!r}") from None
+
+
+def new_file_arg(text: str) -> Path:
+    """argparse type: an output file that does not exist yet (a recording is never overwritten)."""
+    path = output_file_arg(text)
+    if path.exists():
+        raise argparse.ArgumentTypeError(f"{path} exists: give a new file (a recording is never overwritten)")
+    return path
 
 
 class ViewNode(Node):
@@ -146,15 +155,22 @@ class ViewNode(Node):
                 f"{self.malformed} malformed, {self.errors} error(s)")  # fmt: skip
 
 
-def start_view(ros: Session, prog: str, host: str, port: int, node_name: str = "aus_view") -> ViewNode:
-    """Start the Foxglove server on host:port (0: any free port) and the view node in `ros`; both stop with it.
-    Prints (on stderr) the address clients connect to (with the port the server got). CommandError if it cannot listen there."""
+def start_view(ros: Session, prog: str, host: str, port: int, node_name: str = "aus_view", mcap: Path | None = None) -> ViewNode:
+    """Start the Foxglove server on host:port (0: any free port) and the view node in `ros`, and with `mcap`
+    also write every view message into that MCAP file; all of them stop with `ros`. Prints (on stderr) the
+    address clients connect to (with the port the server got). CommandError if it cannot listen or write there."""
     context = foxglove.Context()
     try:
         server = foxglove.start_server(name=prog, host=host, port=port, context=context)
     except Exception as exc:  # the SDK raises its own error types (address in use, unknown host)
         raise CommandError(f"cannot serve the Foxglove view on {host}:{port}: {exc}") from None
     ros.on_close(server.stop)
+    if mcap is not None:
+        try:
+            mcap.parent.mkdir(parents=True, exist_ok=True)
+            ros.on_close(foxglove.open_mcap(mcap, context=context).close)
+        except Exception as exc:  # OSError, or the SDK's own error for a file it cannot create
+            raise CommandError(f"cannot write {mcap}: {exc}") from None
     view = ros.add(ViewNode(context, auth=ros.authenticator(), node_name=node_name))
     ros.on_close(lambda: print(f"{prog}: view: {view.stats()}", file=sys.stderr, flush=True))
     print(f"{prog}: Foxglove view on ws://{host}:{server.port} ({CONNECT.format(port=server.port)}; layout: {LAYOUT_FILE})", file=sys.stderr, flush=True)
@@ -175,6 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--host", type=host_arg, default=DEFAULT_HOST,
                         help=f"address to listen on (default: {DEFAULT_HOST}, this machine only; 0.0.0.0: every interface, unauthenticated clients)")
     parser.add_argument("--port", type=port_arg, default=DEFAULT_PORT, help=f"TCP port; 0 picks a free one, printed at start (default: {DEFAULT_PORT})")
+    parser.add_argument("--mcap", type=new_file_arg, metavar="FILE",
+                        help="also write the view's messages (the scene, the plots) into this new MCAP file, to open in Foxglove later with the same layout")
     parser.add_argument("--print-layout", action="store_true", help="print the Foxglove layout (docs/foxglove-layout.json) and exit")  # fmt: skip
     add_auth_arguments(parser)
     add_executor_argument(parser)
@@ -197,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     def body(ros: Session) -> int:
-        view = start_view(ros, PROG, args.host, args.port)
+        view = start_view(ros, PROG, args.host, args.port, mcap=args.mcap)
         refuse_unknown_parameters(view)
         ros.spin()  # until Ctrl-C or SIGTERM
         return 0
