@@ -6,6 +6,8 @@ import base64
 import json
 import re
 import struct
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -344,3 +346,15 @@ def test_a_port_in_use_is_one_error_line(tmp_path):
         assert f"aus-view: error: cannot serve the Foxglove view on 127.0.0.1:{port}" in second.stderr() and "Traceback" not in second.stderr()
     finally:
         first.stop()
+
+
+def test_without_foxglove_sdk_the_commands_say_how_to_install_it(tmp_path):
+    """foxglove-sdk is optional: aus-view and aus-run --foxglove refuse with one line, before ROS starts."""
+    script = ("import sys; sys.modules['foxglove'] = None\n"
+              "from aus_policy import runner, view_node\n"
+              "sys.exit(10 * view_node.main(['--port', '0']) + runner.main(['--foxglove']))")  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", script], env=ros_env(private_domain(), tmp_path), capture_output=True, text=True, timeout=WAIT_S)
+    assert done.returncode == 22, done.stderr
+    lines = done.stderr.splitlines()
+    assert len(lines) == 2 and lines[0].startswith("aus-view: error: the live view needs foxglove-sdk") and lines[1].startswith("aus-run: error: --foxglove:")
+    assert all("make setup-foxglove" in line for line in lines)
