@@ -43,7 +43,7 @@ SIM_NODE, POLICY_NODE, RECORDER_NODE, VIEW_NODE = "aus_sim", "aus_policy", "aus_
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG,
-        description="Run the simulator, a policy and optionally the recorder as ROS 2 nodes in one process.",
+        description="Run the simulator, a policy and optionally the recorder and the live view (Foxglove) as ROS 2 nodes in one process.",
         epilog="Simulator options are also ROS parameters of the aus_sim node (--ros-args -p scenario:=SA). "
         "Exit status: 0 done, 1 the policy never matched, 2 bad settings, 130 interrupted.",
     )
