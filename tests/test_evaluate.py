@@ -9,6 +9,7 @@ import json
 import subprocess
 import sys
 import time
+from concurrent.futures import Future
 from pathlib import Path
 
 import pytest
@@ -477,7 +478,7 @@ def test_robustness_png_only_with_several_damage_ratios(tiny_run, tmp_path):
 
 def test_progress_in_a_log_is_a_line_per_tenth_of_the_episodes(monkeypatch, capsys):
     """stderr not a terminal (a log file, CI): plain lines, not a progress bar's carriage returns."""
-    monkeypatch.setattr(evaluate, "_completed", lambda jobs, workers: ((i, {"i": i}) for i in range(len(jobs))))
+    monkeypatch.setattr(evaluate, "_completed", lambda jobs, *engine: ((i, {"i": i}) for i in range(len(jobs))))
     rows = evaluate.run_jobs([None] * 25, workers=2)
     assert rows == [{"i": i} for i in range(25)]
     lines = capsys.readouterr().err.splitlines()
@@ -486,7 +487,7 @@ def test_progress_in_a_log_is_a_line_per_tenth_of_the_episodes(monkeypatch, caps
 
 
 def test_ctrl_c_in_run_jobs_keeps_the_finished_rows_in_job_order(monkeypatch):
-    def completed(jobs, workers):
+    def completed(jobs, *engine):
         yield 3, {"i": 3}
         yield 1, {"i": 1}
         raise KeyboardInterrupt
@@ -497,6 +498,23 @@ def test_ctrl_c_in_run_jobs_keeps_the_finished_rows_in_job_order(monkeypatch):
     assert stop.value.rows == [{"i": 1}, {"i": 3}] and stop.value.total == 5
     assert isinstance(stop.value, KeyboardInterrupt)  # callers that do not keep the rows stop as on Ctrl-C
     assert str(stop.value) == "interrupted after 2 of 5 episodes"
+
+
+def test_as_finished_keeps_at_most_capacity_episodes_in_flight():
+    """No episode waits in a backend's queue: one is submitted only when another finished."""
+    submitted, rows, most = 0, [], 0
+
+    def submit(job):
+        nonlocal submitted, most
+        submitted += 1
+        most = max(most, submitted - len(rows))
+        future = Future()
+        future.set_result({"job": job})
+        return future
+
+    for row in evaluate._as_finished(list("abcde"), submit, capacity=2):
+        rows.append(row)
+    assert sorted(rows) == [(k, {"job": job}) for k, job in enumerate("abcde")] and most == 2
 
 
 def test_time_left_is_the_mean_pace_times_the_steps_left():

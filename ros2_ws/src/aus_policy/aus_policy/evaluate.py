@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib.util
 import os
 import shlex
 import signal
@@ -37,11 +38,12 @@ import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
-from itertools import product
+from functools import partial
+from itertools import islice, product
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 from tqdm import tqdm
@@ -60,6 +62,8 @@ from .policy import choose_actions
 from .registry import POLICY_NAMES, check_policy_name, make_policy
 
 PROG = "aus-eval"
+BACKENDS = ("local", "ray")  # where the episodes run: --backend
+RAY_INSTALL = "pip install -e ros2_ws/src/aus_policy[ray] (or make setup-ray)"
 KEY_COLUMNS = ("policy", "scenario", "damage", "seed")
 COLUMNS = (
     *KEY_COLUMNS, "budget",
@@ -166,13 +170,13 @@ def _sigterm_as_ctrl_c() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def run_jobs(jobs: Sequence[Job], workers: int) -> list[dict]:
+def run_jobs(jobs: Sequence[Job], workers: int, backend: str = "local", address: str | None = None) -> list[dict]:
     """Rows in job order, with progress on stderr; Ctrl-C or SIGTERM raises `Interrupted`
-    with the rows of the episodes that finished (worker processes finish the ones in progress)."""
+    with the rows of the episodes that finished (the episodes in progress finish)."""
     rows: list[dict | None] = [None] * len(jobs)
     try:
         with _sigterm_as_ctrl_c(), _progress(len(jobs)) as advance:
-            for index, row in _completed(jobs, workers):
+            for index, row in _completed(jobs, workers, backend, address):
                 rows[index] = row
                 advance()
     except KeyboardInterrupt:
@@ -206,29 +210,87 @@ def _progress(total: int) -> Iterator:
     yield advance
 
 
-def _completed(jobs: Sequence[Job], workers: int) -> Iterator[tuple[int, dict]]:
-    """(job index, row) as episodes finish; in-process when workers == 1. On Ctrl-C the
-    workers' episodes in progress finish and are yielded, then KeyboardInterrupt is raised."""
-    if workers == 1 or not jobs:  # no jobs: a --resume of a finished run
+def _completed(jobs: Sequence[Job], workers: int, backend: str = "local", address: str | None = None) -> Iterator[tuple[int, dict]]:
+    """(job index, row) as episodes finish: in this process (the local backend with
+    workers == 1), in `workers` local processes, or as Ray tasks (`_ray_cluster`). On
+    Ctrl-C the episodes in progress finish and are yielded, then KeyboardInterrupt is raised."""
+    if not jobs or (backend == "local" and workers == 1):  # no jobs: a --resume of a finished run
         with _one_torch_thread_here():
             yield from enumerate(map(run_episode, jobs))
         return
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), initializer=_worker_setup)
-    futures = {pool.submit(run_episode, job): index for index, job in enumerate(jobs)}
-    pending = set(futures)
+    engine = _ray_cluster(workers, address) if backend == "ray" else _process_pool(min(workers, len(jobs)))
+    with engine as (submit, capacity):
+        yield from _as_finished(jobs, submit, capacity)
+
+
+Submit = Callable[[Job], Future]  # starts one episode; the Future's result is its row
+
+
+def _as_finished(jobs: Sequence[Job], submit: Submit, capacity: int) -> Iterator[tuple[int, dict]]:
+    """(job index, row) as episodes finish, with `capacity` episodes in flight: no more,
+    so that none waits in a queue when Ctrl-C comes and every one in flight is in progress."""
+    queued = iter(enumerate(jobs))
+    in_flight: dict[Future, int] = {}
+
+    def refill() -> None:
+        for index, job in islice(queued, capacity - len(in_flight)):
+            in_flight[submit(job)] = index
+
     try:
-        for future in as_completed(futures):
-            pending.discard(future)
-            yield futures[future], future.result()
+        refill()
+        while in_flight:
+            done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+            for future in done:
+                yield in_flight.pop(future), future.result()
+            refill()
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted: finishing the episodes in progress", file=sys.stderr, flush=True)
-        pool.shutdown(cancel_futures=True)
-        for future in pending:
-            if not future.cancelled() and future.exception() is None:  # a worker killed meanwhile: its episode is lost
-                yield futures[future], future.result()
+        for future in wait(in_flight).done:
+            if future.exception() is None:  # a worker lost meanwhile: its episode is lost
+                yield in_flight[future], future.result()
         raise
+
+
+@contextmanager
+def _process_pool(workers: int) -> Iterator[tuple[Submit, int]]:
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=_worker_setup)
+    try:
+        yield partial(pool.submit, run_episode), workers
     finally:
-        pool.shutdown(cancel_futures=True)  # do not start the queued episodes
+        pool.shutdown(cancel_futures=True)
+
+
+RAY_TASK_RETRIES = 3  # reruns of an episode whose Ray worker process died (a node lost, the OOM killer)
+
+
+@contextmanager
+def _ray_cluster(workers: int, address: str | None) -> Iterator[tuple[Submit, int]]:
+    """Episodes as Ray tasks of one CPU each, as many in flight as the cluster has CPUs:
+    on a new local Ray instance of `workers` CPUs, or on the running cluster at `address`
+    (--address, else RAY_ADDRESS). A task whose worker process dies mid-episode is rerun
+    by Ray (`max_retries`, RAY_TASK_RETRIES times), so a lost worker costs only its
+    episodes' time; an episode's own failure is its row's error, as locally."""
+    import ray
+
+    sigterm = signal.getsignal(signal.SIGTERM)  # ray.init installs its own
+    address = address or os.environ.get("RAY_ADDRESS")
+    if address:
+        ray.init(address=address, logging_level="WARNING")
+    else:
+        ray.init(address="local", num_cpus=workers, include_dashboard=False, logging_level="WARNING")
+    signal.signal(signal.SIGTERM, sigterm)
+    try:
+        task = ray.remote(num_cpus=1, max_retries=RAY_TASK_RETRIES)(_ray_episode)
+        yield (lambda job: task.remote(job).future()), max(1, int(ray.cluster_resources().get("CPU", 1)))
+    finally:
+        ray.shutdown()
+
+
+def _ray_episode(job: Job) -> dict:
+    """`run_episode` in a Ray worker process, set up as a local worker (Ray itself sets
+    OMP_NUM_THREADS=1 for a one-CPU task, which holds for torch imported by the episode)."""
+    _worker_setup()
+    return run_episode(job)
 
 
 def _worker_setup() -> None:
@@ -761,6 +823,12 @@ def build_parser() -> argparse.ArgumentParser:
         "its label (student for student:PATH; default: the best mean R)")
     add("--workers", type=_positive_int, default=os.cpu_count() or 1, metavar="N",
         help=f"parallel worker processes; 1 runs in this process (default: {os.cpu_count() or 1}, the number of CPUs)")
+    add("--backend", choices=BACKENDS, default="local",
+        help="where the episodes run: local worker processes (default), or Ray tasks (needs Ray: " + RAY_INSTALL + "), "
+        "on a new local Ray instance of --workers CPUs or, with --address, on a running Ray cluster")
+    add("--address", metavar="HOST:PORT",
+        help="--backend ray: the head of a running Ray cluster to join (as `ray start --head` prints it; default: "
+        "RAY_ADDRESS if set, else a new local instance); the cluster's CPUs then set the parallelism, not --workers")
     add("--out", type=output_dir_arg, default="runs/eval", metavar="DIR",
         help="output directory, created if needed (default: runs/eval); a folder that already holds a run is refused "
         "unless --resume, --overwrite or (for an earlier --merge's outputs) --merge is given")
@@ -798,6 +866,7 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
         seeds = list(eval_seeds(args.seeds, start=args.seed_start))
     except ValueError as exc:
         raise UsageError(f"--seed-start: {exc}") from None
+    check_backend(args)
     check_out(args)
     topology = None
     if args.topology:
@@ -826,6 +895,15 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
         Job(split_label(policy)[1], scenario, damage, seed, args.horizon, args.nodes, topology, policy_options(split_label(policy)[1], args), labels[policy], budget)
         for policy, scenario, damage, seed in product(args.policies, args.scenarios, args.damage, seeds)
     ]
+
+
+def check_backend(args: argparse.Namespace) -> None:
+    """--backend and --address go together, and --backend ray needs Ray installed (UsageError)."""
+    if args.address and args.backend != "ray":
+        raise UsageError("--address joins a Ray cluster: it needs --backend ray")
+    if args.backend == "ray":
+        if importlib.util.find_spec("ray") is None:
+            raise UsageError(f"--backend ray: Ray is not installed; {RAY_INSTALL}")
 
 
 def load_topology(path: str) -> Topology:
@@ -908,7 +986,8 @@ def reference_label(reference: str | None, labels: dict[str, str]) -> str | None
 
 
 RUN_OPTIONS = ("policies", "scenarios", "damage", "seeds", "seed_start", "nodes", "topology", "horizon", "budget",
-               "ga_population", "ga_generations", "rollout_candidates", "rollout_samples", "rollout_depth", "workers", "resume")  # fmt: skip
+               "ga_population", "ga_generations", "rollout_candidates", "rollout_samples", "rollout_depth", "workers", "backend",
+               "address", "resume")  # fmt: skip
 
 
 def plan_merge(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[list[dict], list[str], str | None]:
@@ -975,7 +1054,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     interrupted = False
     if not args.merge:
         try:
-            rows = run_jobs(jobs, args.workers)
+            rows = run_jobs(jobs, args.workers, args.backend, args.address)
         except Interrupted as stop:
             interrupted, rows = True, stop.rows
             print(f"{PROG}: {stop}", file=sys.stderr)
