@@ -6,11 +6,12 @@ STAMP := $(VENV)/.installed
 PACKAGES := ros2_ws/src/aus_sim ros2_ws/src/aus_policy ros2_ws/src/aus_msgs_py
 OUT ?= runs
 
-.PHONY: setup test test-fast bench bench-realtime faults run eval eval-budget eval-learned eval-rollout eval-rollout-sampled expert student-at-scale robustness lambda-grid train train-smoke clean help
+.PHONY: setup setup-ray test test-fast bench bench-realtime faults run eval eval-budget eval-learned eval-rollout eval-rollout-sampled expert student-at-scale robustness lambda-grid train train-smoke clean help
 
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
-	@echo "make test    set up if needed (with the optional libraries of examples/), then run the whole test suite (the CI gate)"
+	@echo "make setup-ray  also install Ray (aus_policy's ray extra) for aus-eval --backend ray"
+	@echo "make test    set up if needed (with the optional libraries of examples/ and Ray), then run the whole test suite (the CI gate)"
 	@echo "make test-fast  the test suite without the tests marked slow"
 	@echo "make bench   env step, policy decisions (and where the learned ones spend them), Greedy-B against the naive loop and one lookahead, message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
 	@echo "make bench-realtime  the live system in two processes (aus-policy, aus-sim --mode realtime) at fixed rates: the student, Greedy-B, KCOM and MDN with B = auto, SA/DA/IA/MA at 50 % x 3 seeds, 1,000 nodes at 10 Hz and 10,000 nodes at the fastest rate of 10..0.5 Hz the student sustains with no missed step; R, R_auc, missed and stale steps, decision p50/p99 (not in make bench: ~30 min to 1 h, longer the slower that rate; PUBLISH=1 also writes docs/results/realtime.md) -> $(OUT)/bench-realtime"
@@ -49,10 +50,19 @@ $(EXAMPLES_STAMP): $(STAMP) requirements-examples.txt
 	PYTHONWARNINGS=ignore $(BIN)/pip install --quiet -r requirements-examples.txt
 	touch $(EXAMPLES_STAMP)
 
-test: $(EXAMPLES_STAMP)
+# aus-eval --backend ray (aus_policy's "ray" extra: about 250 MB and half a minute); the test gate
+# installs it too, so that tests/test_ray_backend.py runs rather than skips.
+RAY_STAMP := $(VENV)/.ray-installed
+$(RAY_STAMP): $(STAMP) ros2_ws/src/aus_policy/setup.py
+	PYTHONWARNINGS=ignore $(BIN)/pip install --quiet -e "ros2_ws/src/aus_policy[ray]"
+	touch $(RAY_STAMP)
+
+setup-ray: $(RAY_STAMP)
+
+test: $(EXAMPLES_STAMP) $(RAY_STAMP)
 	$(BIN)/python -m pytest -q tests
 
-test-fast: $(EXAMPLES_STAMP)
+test-fast: $(EXAMPLES_STAMP) $(RAY_STAMP)
 	$(BIN)/python -m pytest -q -m "not slow" tests
 
 bench: $(STAMP)

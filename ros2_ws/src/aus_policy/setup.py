@@ -13,6 +13,8 @@ setup(
     python_requires=">=3.11",
     # aus_sim is a sibling package of this workspace (installed by `make setup` or colcon).
     install_requires=["numpy", "matplotlib", "tqdm", "safetensors", "torch==2.13.0"],  # torch pinned: the CPU build
+    # Optional: `aus-eval --backend ray` (make setup-ray); never part of the default install.
+    extras_require={"ray": ["ray==2.61.0"]},
     zip_safe=True,
     description="Recovery policies for autonomous unmanned swarms and the evaluation command",
     license="Apache-2.0",
