@@ -1,0 +1,206 @@
+"""`aus-eval --backend ray`: the same episodes as the local backend on a new local Ray instance
+and on a running two-node cluster of this machine, a worker process killed mid-episode costs
+only its rerun, and the argument errors. The Ray runs are aus-eval subprocesses: ray.init
+would move this process into a new process group and take over its SIGTERM handler."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from aus_policy import evaluate
+
+needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed (make setup-ray)")
+BIN = Path(sys.executable).parent
+GRID = ["--nodes", "40", "--seeds", "2", "--policies", "greedy,rn", "--scenarios", "MA", "--damage", "0.5"]
+LONG_GRID = ["--nodes", "185", "--seeds", "4", "--policies", "greedy", "--scenarios", "MA", "--damage", "0.5"]  # ~0.5 s episodes
+RAY_ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}  # Ray sends no usage report from a test
+RUN_TIMEOUT = 300  # s, one aus-eval run
+
+
+def episodes(out: Path) -> tuple[list[dict], str]:
+    """results.csv's rows without the wall-clock columns, and traces.csv's text."""
+    with open(out / "results.csv", newline="") as f:
+        rows = [{k: v for k, v in row.items() if k not in evaluate.TIMING_COLUMNS} for row in csv.DictReader(f)]
+    return rows, (out / "traces.csv").read_text()
+
+
+def local_episodes(grid: list[str], out: Path) -> tuple[list[dict], str]:
+    assert evaluate.main([*grid, "--workers", "1", "--out", str(out)]) == 0
+    return episodes(out)
+
+
+def aus_eval(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / "aus-eval"), *args], env=RAY_ENV, capture_output=True, text=True, timeout=RUN_TIMEOUT)
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory) -> tuple[list[dict], str]:
+    return local_episodes(GRID, tmp_path_factory.mktemp("local"))
+
+
+@needs_ray
+@pytest.mark.slow
+def test_a_local_ray_instance_gives_the_episodes_of_the_local_backend(local_run, tmp_path):
+    run = aus_eval(*GRID, "--backend", "ray", "--workers", "1", "--out", str(tmp_path))
+    assert run.returncode == 0, run.stderr
+    assert episodes(tmp_path) == local_run
+    assert "4/4 episodes" in run.stderr  # progress as with the local pool
+
+
+# ----- a two-node cluster of this machine ------------------------------------------------
+def _children(pid: int) -> list[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except OSError:  # gone
+        return []
+    return [int(child) for child in text.split()]
+
+
+def _descendants(pid: int) -> list[int]:
+    found, todo = [], [pid]
+    while todo:
+        for child in _children(todo.pop()):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
+def _command(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+class RayNode:
+    """`ray start --block` in a session of its own: stopped by signalling that session
+    (never `ray stop`, which stops every Ray instance on the machine)."""
+
+    STARTED = "Ray runtime started."
+
+    def __init__(self, *args: str, timeout: float = 120):
+        self.process = subprocess.Popen([str(BIN / "ray"), "start", "--block", "--num-cpus", "1", *args], env=RAY_ENV,
+                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)  # fmt: skip
+        self.lines: list[str] = []
+        started = threading.Event()
+
+        def read() -> None:
+            for line in self.process.stdout:
+                self.lines.append(line)
+                if self.STARTED in line:
+                    started.set()
+
+        threading.Thread(target=read, daemon=True).start()
+        if not started.wait(timeout):
+            self.stop()
+            raise RuntimeError(f"ray start did not start in {timeout:.0f} s:\n{''.join(self.lines)[-2000:]}")
+
+    def stop(self, timeout: float = 45) -> None:
+        """SIGTERM to its session, SIGKILL to whatever of it is left after `timeout`."""
+        processes = [self.process.pid, *_descendants(self.process.pid)]
+        try:
+            os.killpg(self.process.pid, signal.SIGTERM)
+            self.process.wait(timeout)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            pass
+        for pid in processes:  # workers may sit in sessions of their own
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        self.process.wait(10)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def cluster() -> tuple[str, list[RayNode]]:
+    """A head and a worker node of one CPU each, their files in a fresh short folder
+    (Ray's socket paths must stay under 108 characters); the head's address."""
+    folder = tempfile.mkdtemp(prefix="aus-ray-", dir="/tmp")
+    address = f"127.0.0.1:{_free_port()}"
+    nodes: list[RayNode] = []
+    try:
+        nodes.append(RayNode("--head", "--port", address.rpartition(":")[2], "--temp-dir", folder, "--include-dashboard=false"))
+        nodes.append(RayNode("--address", address))
+        yield address, nodes
+    finally:
+        for node in reversed(nodes):  # the worker first, while the head can still let it drain
+            node.stop()
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+@needs_ray
+@pytest.mark.slow
+def test_a_ray_cluster_gives_the_episodes_of_the_local_backend(cluster, local_run, tmp_path):
+    address, _ = cluster
+    run = aus_eval(*GRID, "--backend", "ray", "--address", address, "--out", str(tmp_path))
+    assert run.returncode == 0, run.stderr
+    assert episodes(tmp_path) == local_run
+
+
+@needs_ray
+@pytest.mark.slow
+def test_a_worker_killed_mid_episode_costs_only_its_rerun(cluster, tmp_path):
+    """Ray reruns the task of a worker process that died (max_retries): every episode comes
+    back, each as the local backend plays it."""
+    address, nodes = cluster
+    run = subprocess.Popen([str(BIN / "aus-eval"), *LONG_GRID, "--backend", "ray", "--address", address, "--out", str(tmp_path / "ray")],
+                           env=RAY_ENV, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    killed = None
+    deadline = time.monotonic() + RUN_TIMEOUT
+    while killed is None and run.poll() is None and time.monotonic() < deadline:
+        playing = [pid for node in nodes for pid in _descendants(node.process.pid) if _command(pid).startswith("ray::_ray_episode")]
+        if playing:
+            os.kill(playing[0], signal.SIGKILL)
+            killed = playing[0]
+        time.sleep(0.02)
+    stderr = run.communicate(timeout=RUN_TIMEOUT)[1]
+    assert killed is not None, "no worker was caught playing an episode"
+    assert run.returncode == 0, stderr
+    assert episodes(tmp_path / "ray") == local_episodes(LONG_GRID, tmp_path / "local")
+
+
+# ----- argument errors ------------------------------------------------------------------
+def test_address_needs_the_ray_backend(tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        evaluate.main([*GRID, "--address", "127.0.0.1:6379", "--out", str(tmp_path / "out")])
+    assert stop.value.code == 2
+    assert capsys.readouterr().err == "aus-eval: error: --address joins a Ray cluster: it needs --backend ray\n"
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_ray_backend_without_ray_says_how_to_install_it(monkeypatch, tmp_path, capsys):
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *rest: None if name == "ray" else find_spec(name, *rest))
+    with pytest.raises(SystemExit) as stop:
+        evaluate.main([*GRID, "--backend", "ray", "--out", str(tmp_path / "out")])
+    assert stop.value.code == 2
+    assert capsys.readouterr().err == (
+        "aus-eval: error: --backend ray: Ray is not installed; pip install -e ros2_ws/src/aus_policy[ray] (or make setup-ray)\n"
+    )
+    assert not (tmp_path / "out").exists()
+
+
+def test_merge_refuses_the_backend_options(tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        evaluate.main(["--merge", str(tmp_path), "--backend", "ray", "--out", str(tmp_path / "out")])
+    assert stop.value.code == 2
+    assert "--backend cannot be used with it" in capsys.readouterr().err
