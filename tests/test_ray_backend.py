@@ -86,8 +86,8 @@ def _command(pid: int) -> str:
 
 
 class RayNode:
-    """`ray start --block` in a session of its own: stopped by signalling that session
-    (never `ray stop`, which stops every Ray instance on the machine)."""
+    """`ray start --block`, stopped by its pid and its descendants' (never `ray stop`, which
+    stops every Ray instance on the machine)."""
 
     STARTED = "Ray runtime started."
 
@@ -109,12 +109,13 @@ class RayNode:
             raise RuntimeError(f"ray start did not start in {timeout:.0f} s:\n{''.join(self.lines)[-2000:]}")
 
     def stop(self, timeout: float = 45) -> None:
-        """SIGTERM to its session, SIGKILL to whatever of it is left after `timeout`."""
+        """SIGTERM to `ray start`, which stops the node's processes (signalled too, the GCS
+        would be gone before the node had drained), then SIGKILL to whatever is left."""
         processes = [self.process.pid, *_descendants(self.process.pid)]
+        self.process.terminate()
         try:
-            os.killpg(self.process.pid, signal.SIGTERM)
             self.process.wait(timeout)
-        except (ProcessLookupError, subprocess.TimeoutExpired):
+        except subprocess.TimeoutExpired:
             pass
         for pid in processes:  # workers may sit in sessions of their own
             try:
