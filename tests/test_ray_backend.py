@@ -200,6 +200,20 @@ def test_the_ray_backend_without_ray_says_how_to_install_it(monkeypatch, tmp_pat
     assert not (tmp_path / "out").exists()
 
 
+@needs_ray
+@pytest.mark.parametrize(("address", "message"), [
+    ("6379", "--address: expected HOST:PORT, the head's address as `ray start --head` prints it, got '6379'"),
+    ("127.0.0.1:{free}", "--address 127.0.0.1:{free}: no Ray cluster answers there (Connection refused)"),
+])  # fmt: skip
+def test_an_address_where_no_cluster_answers_is_refused_up_front(address, message, tmp_path, capsys):
+    free = _free_port()
+    with pytest.raises(SystemExit) as stop:
+        evaluate.main([*GRID, "--backend", "ray", "--address", address.format(free=free), "--out", str(tmp_path / "out")])
+    assert stop.value.code == 2
+    assert capsys.readouterr().err == f"aus-eval: error: {message.format(free=free)}\n"
+    assert not (tmp_path / "out").exists()
+
+
 def test_merge_refuses_the_backend_options(tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
         evaluate.main(["--merge", str(tmp_path), "--backend", "ray", "--out", str(tmp_path / "out")])

@@ -32,6 +32,7 @@ import importlib.util
 import os
 import shlex
 import signal
+import socket
 import sys
 import tempfile
 import time
@@ -266,10 +267,11 @@ RAY_TASK_RETRIES = 3  # reruns of an episode whose Ray worker process died (a no
 @contextmanager
 def _ray_cluster(workers: int, address: str | None) -> Iterator[tuple[Submit, int]]:
     """Episodes as Ray tasks of one CPU each, as many in flight as the cluster has CPUs:
-    on a new local Ray instance of `workers` CPUs, or on the running cluster at `address`
-    (--address, else RAY_ADDRESS). A task whose worker process dies mid-episode is rerun
-    by Ray (`max_retries`, RAY_TASK_RETRIES times), so a lost worker costs only its
-    episodes' time; an episode's own failure is its row's error, as locally."""
+    on a new local Ray instance of `workers` CPUs (no dashboard, no usage report), or on
+    the running cluster at `address` (--address, else RAY_ADDRESS). A task whose worker
+    process dies mid-episode is rerun by Ray (`max_retries`, RAY_TASK_RETRIES times), so
+    a lost worker costs only its episodes' time; an episode's own failure is its row's
+    error, as locally."""
     import ray
 
     sigterm = signal.getsignal(signal.SIGTERM)  # ray.init installs its own
@@ -277,6 +279,7 @@ def _ray_cluster(workers: int, address: str | None) -> Iterator[tuple[Submit, in
     if address:
         ray.init(address=address, logging_level="WARNING")
     else:
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # an instance of ours sends no usage report unless asked to
         ray.init(address="local", num_cpus=workers, include_dashboard=False, logging_level="WARNING")
     signal.signal(signal.SIGTERM, sigterm)
     try:
@@ -898,12 +901,24 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
 
 
 def check_backend(args: argparse.Namespace) -> None:
-    """--backend and --address go together, and --backend ray needs Ray installed (UsageError)."""
+    """--backend and --address go together, --backend ray needs Ray installed, and a
+    cluster's address (--address, else RAY_ADDRESS) must answer (UsageError)."""
     if args.address and args.backend != "ray":
         raise UsageError("--address joins a Ray cluster: it needs --backend ray")
-    if args.backend == "ray":
-        if importlib.util.find_spec("ray") is None:
-            raise UsageError(f"--backend ray: Ray is not installed; {RAY_INSTALL}")
+    if args.backend != "ray":
+        return
+    if importlib.util.find_spec("ray") is None:
+        raise UsageError(f"--backend ray: Ray is not installed; {RAY_INSTALL}")
+    address, option = (args.address, "--address") if args.address else (os.environ.get("RAY_ADDRESS"), "RAY_ADDRESS")
+    if not address:
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise UsageError(f"{option}: expected HOST:PORT, the head's address as `ray start --head` prints it, got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as exc:  # Ray itself would retry for minutes
+        raise UsageError(f"{option} {address}: no Ray cluster answers there ({exc.strerror or exc})") from None
 
 
 def load_topology(path: str) -> Topology:
