@@ -248,7 +248,7 @@ def test_help_runs_as_a_command():
     done = subprocess.run([str(AUS_EVAL), "--help"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     for option in ("--policies", "--scenarios", "--damage", "--seeds", "--seed-start", "--nodes", "--topology",
-                   "--horizon", "--ga-population", "--ga-generations", "--workers", "--out", "--merge", "--resume"):  # fmt: skip
+                   "--horizon", "--ga-population", "--ga-generations", "--workers", "--backend", "--address", "--out", "--merge", "--resume"):  # fmt: skip
         assert option in done.stdout
     assert "EVAL_SEED_START+k" in done.stdout and "0..999999" in done.stdout
 
