@@ -25,7 +25,7 @@ from aus_policy import evaluate
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed (make setup-ray)")
 BIN = Path(sys.executable).parent
 GRID = ["--nodes", "40", "--seeds", "2", "--policies", "greedy,rn", "--scenarios", "MA", "--damage", "0.5"]
-LONG_GRID = ["--nodes", "185", "--seeds", "4", "--policies", "greedy", "--scenarios", "MA", "--damage", "0.5"]  # ~0.5 s episodes
+LONG_GRID = ["--nodes", "185", "--policies", "greedy", "--scenarios", "MA", "--damage", "0.5"]  # ~0.5 s episodes
 RAY_ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}  # Ray sends no usage report from a test
 RUN_TIMEOUT = 300  # s, one aus-eval run
 
@@ -58,6 +58,29 @@ def test_a_local_ray_instance_gives_the_episodes_of_the_local_backend(local_run,
     assert run.returncode == 0, run.stderr
     assert episodes(tmp_path) == local_run
     assert "4/4 episodes" in run.stderr  # progress as with the local pool
+
+
+@needs_ray
+@pytest.mark.slow
+def test_sigterm_keeps_the_finished_episodes_and_resume_runs_the_others(tmp_path):
+    """Rows stream back as they finish: an interrupted Ray run writes those, and --resume
+    (on Ray too) completes the local backend's episodes."""
+    command = [str(BIN / "aus-eval"), *LONG_GRID, "--seeds", "12", "--backend", "ray", "--workers", "1", "--out", str(tmp_path / "ray")]
+    run = subprocess.Popen(command, env=RAY_ENV, stderr=subprocess.PIPE, text=True)
+    lines = []
+    for line in run.stderr:  # a line per finished episode (12 episodes: a line per tenth)
+        lines.append(line)
+        if line.startswith("aus-eval: 1/12 episodes"):
+            run.terminate()
+            break
+    lines += run.communicate(timeout=RUN_TIMEOUT)[1].splitlines(keepends=True)
+    assert run.returncode == evaluate.EXIT_INTERRUPTED, "".join(lines)
+    kept = len(episodes(tmp_path / "ray")[0])
+    assert 1 <= kept < 12
+    resumed = subprocess.run([*command, "--resume"], env=RAY_ENV, capture_output=True, text=True, timeout=RUN_TIMEOUT)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"{kept} of 12 episodes kept, {12 - kept} to run" in resumed.stderr
+    assert episodes(tmp_path / "ray") == local_episodes([*LONG_GRID, "--seeds", "12"], tmp_path / "local")
 
 
 # ----- a two-node cluster of this machine ------------------------------------------------
@@ -163,7 +186,7 @@ def test_a_worker_killed_mid_episode_costs_only_its_rerun(cluster, tmp_path):
     """Ray reruns the task of a worker process that died (max_retries): every episode comes
     back, each as the local backend plays it."""
     address, nodes = cluster
-    run = subprocess.Popen([str(BIN / "aus-eval"), *LONG_GRID, "--backend", "ray", "--address", address, "--out", str(tmp_path / "ray")],
+    run = subprocess.Popen([str(BIN / "aus-eval"), *LONG_GRID, "--seeds", "4", "--backend", "ray", "--address", address, "--out", str(tmp_path / "ray")],
                            env=RAY_ENV, stderr=subprocess.PIPE, text=True)  # fmt: skip
     killed = None
     deadline = time.monotonic() + RUN_TIMEOUT
@@ -176,7 +199,7 @@ def test_a_worker_killed_mid_episode_costs_only_its_rerun(cluster, tmp_path):
     stderr = run.communicate(timeout=RUN_TIMEOUT)[1]
     assert killed is not None, "no worker was caught playing an episode"
     assert run.returncode == 0, stderr
-    assert episodes(tmp_path / "ray") == local_episodes(LONG_GRID, tmp_path / "local")
+    assert episodes(tmp_path / "ray") == local_episodes([*LONG_GRID, "--seeds", "4"], tmp_path / "local")
 
 
 # ----- argument errors ------------------------------------------------------------------

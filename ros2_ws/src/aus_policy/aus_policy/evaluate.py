@@ -3,7 +3,8 @@
 One episode (`run_episode`) is one topology (`generate(nodes, seed)` or a `--topology`
 file), one seeded attack, and one policy deciding every step (up to `--budget` actions per
 step, SPEC 2.7: B resolved for the swarm's size, `auto` = ceil(N / 185)); episodes run in
-parallel processes. Outputs in `--out`:
+parallel processes, or with `--backend ray` as Ray tasks on a local instance or a cluster
+(`_ray_cluster`), with the same rows. Outputs in `--out`:
 
 - results.csv: one row per episode (R, R_auc, restoration, action counts, timing, error),
   in grid order (policy as given, then scenario, damage, seed) whatever the worker count;
@@ -825,7 +826,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="the policy the paired per-seed differences are taken against, one of --policies as given there or "
         "its label (student for student:PATH; default: the best mean R)")
     add("--workers", type=_positive_int, default=os.cpu_count() or 1, metavar="N",
-        help=f"parallel worker processes; 1 runs in this process (default: {os.cpu_count() or 1}, the number of CPUs)")
+        help=f"parallel worker processes, 1 running in this process; with --backend ray, the CPUs of its local instance "
+        f"(default: {os.cpu_count() or 1}, the number of CPUs)")
     add("--backend", choices=BACKENDS, default="local",
         help="where the episodes run: local worker processes (default), or Ray tasks (needs Ray: " + RAY_INSTALL + "), "
         "on a new local Ray instance of --workers CPUs or, with --address, on a running Ray cluster")
