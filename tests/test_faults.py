@@ -169,7 +169,7 @@ def test_a_flood_of_10000_bad_messages_on_every_topic_is_counted_and_changes_not
         with processes() as procs:
             policy, recorder, sim = start_system(procs, env, tmp_path, attacker)
             wait_until(lambda: attacker.matched(topics.GRAPH) >= 2 and attacker.matched(topics.FAILURES) >= 2 and sim.summaries(), 60, "the policy and an episode")
-            sent = attacker.flood(rounds, rate=200)  # what two busy cores keep up with: at 400/s the policy's graph history overflowed
+            sent = attacker.flood(rounds, rate=100)  # with margin on busy cores: at 400/s the policy's graph history overflowed, at 200/s the recorder's next to a second test suite
             assert sent >= 10_000
             summaries = settle_and_stop(sim, policy, recorder)
     finally:

@@ -13,8 +13,9 @@ setup(
     python_requires=">=3.11",
     # aus_sim is a sibling package of this workspace (installed by `make setup` or colcon).
     install_requires=["numpy", "matplotlib", "tqdm", "safetensors", "torch==2.13.0"],  # torch pinned: the CPU build
-    # Optional: the live view in Foxglove (aus-view, aus-run --foxglove; make setup-foxglove).
-    extras_require={"foxglove": ["foxglove-sdk>=0.30,<0.31"]},
+    # Optional, never part of the default install: the live view in Foxglove (aus-view, aus-run --foxglove;
+    # make setup-foxglove) and `aus-eval --backend ray` (make setup-ray).
+    extras_require={"foxglove": ["foxglove-sdk>=0.30,<0.31"], "ray": ["ray==2.61.0"]},
     zip_safe=True,
     description="Recovery policies for autonomous unmanned swarms and the evaluation command",
     license="Apache-2.0",
