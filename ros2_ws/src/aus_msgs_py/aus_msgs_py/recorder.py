@@ -296,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
                                      epilog="Runs until Ctrl-C/SIGTERM. Exit status: 0 stopped, 2 bad options or an unusable --out.")  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory for the bags (created if missing)")
     add_auth_arguments(parser)
-    add_executor_argument(parser, default="single")
+    add_executor_argument(parser)
     options = parser.parse_args(args)
 
     def body(ros: Session) -> int:
