@@ -567,13 +567,10 @@ def test_the_kill_script_finds_no_unreadable_bag_and_no_old_loss(tmp_path, monke
     monkeypatch.syspath_prepend(str(BENCHMARKS))
     import fault_recorder_kills
 
-    for attempt in range(2):  # once more if a closed episode seen whole reads incomplete: it did in 2 of 4 CI runs (not yet explained)
-        out = tmp_path / f"attempt_{attempt}"
-        fault_recorder_kills.main(["--sizes", "185", "--kills", "2", "--delay", "2,3", "--throughput-repeats", "0", "--out", str(out)])
-        [row] = json.loads((out / "faults.json").read_text())["totals"]
-        if row["closed_complete"] == row["closed_seen_whole"]:
-            break
+    fault_recorder_kills.main(["--sizes", "185", "--kills", "2", "--delay", "2,3", "--throughput-repeats", "0", "--out", str(tmp_path)])
+    report = json.loads((tmp_path / "faults.json").read_text())
+    [row] = report["totals"]
     assert row["kills"] == 2 and row["bags"] >= 2 and row["expected_open"] > 0, row
     assert row["unreadable_anyreader"] == row["unreadable_mcap"] == row["unreadable_read_episodes"] == 0, row
     assert row["lost_closed"] == 0 and row["lost_open_older_than_1s"] == 0 and row["closed_complete"] == row["closed_seen_whole"], row
-    assert "| 185 | crash-safe (this build) | 2 |" in (out / "faults.md").read_text() and not (out / "faults_work").exists()
+    assert "| 185 | crash-safe (this build) | 2 |" in (tmp_path / "faults.md").read_text() and not (tmp_path / "faults_work").exists()
