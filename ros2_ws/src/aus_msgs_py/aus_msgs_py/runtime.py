@@ -156,7 +156,7 @@ def load_auth_key(prog: str, args: argparse.Namespace) -> tuple[bool, bytes | No
 def add_executor_argument(parser: argparse.ArgumentParser, default: str = DEFAULT_EXECUTOR) -> None:
     """--executor of every node command (`make_executor`). The replay defaults to single; the recorder
     keeps the EventsExecutor: on single, a recorder killed mid-run lost closed episodes
-    (tests/test_crash_safe_bags.py's kill script failed 4 runs of 4)."""
+    (tests/test_crash_safe_bags.py's kill script failed 5 of 6 runs here)."""
     parser.add_argument(
         "--executor",
         choices=EXECUTORS,
