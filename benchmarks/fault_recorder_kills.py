@@ -4,7 +4,8 @@ For each swarm size, the live system runs as separate processes on a private ROS
 `aus-policy --policy greedy`, `aus-sim --mode lockstep --episodes 0` (MA at 50 %, until
 stopped) and a **witness** `aus-record` that is never killed (what a recorder receives: the
 ground truth). Then, `--kills` times, a **victim** `aus-record --out DIR_k` is started, and
-once it has opened its first bag it is SIGKILLed after a random delay (uniform in
+once it has opened the bag of an episode that began after it started (it has caught up
+with the history the other nodes deliver to a new subscriber) it is SIGKILLed after a random delay (uniform in
 `--delay`, seeded by `--seed`). When all kills are done the system is stopped and each
 victim's folder is read:
 
@@ -83,6 +84,11 @@ def load_baseline(rev: str, into: Path) -> Path:
     return into
 
 
+def newest_episode(folder: Path) -> int:
+    """The highest episode number of the bags under `folder` (episode_0012 or episode_0012_1: 12); -1 if none."""
+    return max((int(p.name.split("_")[1]) for p in folder.glob("episode_*")), default=-1)
+
+
 def run_kills(nodes: int, kills: int, delay: tuple[float, float], rng: random.Random, work: Path, baseline: Path | None) -> list[dict]:
     """The live system with a witness recorder; `kills` victims killed at random moments. One dict per kill."""
     domain = rng.randint(100, 200)
@@ -105,9 +111,12 @@ def run_kills(nodes: int, kills: int, delay: tuple[float, float], rng: random.Ra
                             "--episodes", "0", "--action-timeout", "30", "--wait-policy", "120"])  # fmt: skip
         wait_until(lambda: any(witness_dir.glob("episode_*")), 180, "the witness recorder's first bag", witness, logs / "witness.err")
         for k in range(kills):
-            out = work / f"victim_{k:02d}"
+            out, last = work / f"victim_{k:02d}", newest_episode(witness_dir)
             victim = start(f"victim_{k:02d}", [*recorder_command(baseline), "--out", str(out)])
-            wait_until(lambda: any(out.glob("episode_*")), 120, f"victim {k}'s first bag", victim, logs / f"victim_{k:02d}.err")
+            # The clock starts once the victim has caught up: a bag of an episode that began after it started. Before,
+            # it works through the history the other nodes deliver to a new subscriber (seconds on busy cores), and
+            # what it has not yet taken from DDS no recorder could keep.
+            wait_until(lambda: newest_episode(out) > last, 120, f"victim {k}'s first live bag", victim, logs / f"victim_{k:02d}.err")
             wait = rng.uniform(*delay)
             time.sleep(wait)  # the random moment of the kill is what is measured
             if victim.poll() is not None:
@@ -215,9 +224,12 @@ def analyse(run: dict, witness: list, summaries_at: dict[int, int]) -> dict:
         except bag.BagError:
             records = {}
     open_records = [r for e, r in records.items() if e not in closed and e in first_at and first_at[e] <= killed]
+    # How far the victim's callbacks ran behind the witness's (same clock): what it had not yet taken from DDS dies with it.
+    lags = sorted((t, t - at[d]) for d, t, *_ in victim if d in at)
     return {
         "kill": run["kill"], "delay_s": round(run["delay_s"], 3), "killed_ns": killed, "bags": len(bags),
         "last_kept_s": round((killed - max((t for _, t, *_ in victim), default=killed)) / 1e9, 3),  # the victim's last message on disk
+        "lag_max_s": round(max((lag for _, lag in lags), default=0) / 1e9, 3), "lag_last_s": round((lags[-1][1] if lags else 0) / 1e9, 3),
         "unreadable_anyreader": sum(not c["anyreader"] for c in checks.values()), "unreadable_mcap": sum(not c["mcap"] for c in checks.values()),
         "unreadable_read_episodes": sum(not c["read_episodes"] for c in checks.values()), "damaged": sum(c["damaged"] for c in checks.values()),
         "unclosed": sum(c["unclosed"] for c in checks.values()),
@@ -239,6 +251,7 @@ def totals(rows: list[dict]) -> dict:
             "open_readable_unclosed")  # fmt: skip
     out = {k: sum(r[k] for r in rows) for k in keys}
     out["lost_open_max_age_s"] = max((r["lost_open_max_age_s"] for r in rows), default=0.0)
+    out["lag_last_max_s"] = max((r["lag_last_s"] for r in rows), default=0.0)
     out["kills"] = len(rows)
     return out
 
@@ -247,7 +260,7 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="185,1000", help="comma-separated node counts (default: 185,1000)")
     parser.add_argument("--kills", type=int, default=20, help="SIGKILLs of the recorder per size (default: 20)")
-    parser.add_argument("--delay", default="1,8", metavar="LOW,HIGH", help="seconds from the victim's first bag to its kill, uniform (default: 1,8)")
+    parser.add_argument("--delay", default="1,8", metavar="LOW,HIGH", help="seconds from the victim's first live bag (of an episode that began after it started) to its kill, uniform (default: 1,8)")
     parser.add_argument("--seed", type=int, default=17, help="seed of the kill moments and the domain id (default: 17)")
     parser.add_argument("--baseline", metavar="REV", help="also kill the recorder of git revision REV (e.g. 3f8ccdc, before crash safety)")
     parser.add_argument("--throughput-repeats", type=int, default=15, metavar="N", help="bench_recorder.py's repeats for the throughput table (default: 15; 0: none)")
@@ -325,7 +338,7 @@ def report_lines(rows, per_kill, throughput, settings: dict) -> list[str]:
         "",
         f"`{command}` (`make faults`; {minutes:.0f} min on 2 cores shared with other jobs). The live system (`aus-policy --policy greedy`,",
         "`aus-sim --mode lockstep`, MA at 50 %) in separate processes on a private domain, a witness `aus-record` never killed,",
-        f"and {kills} victim `aus-record`s per row, each SIGKILLed {delay} s (uniform, seeded) after it opened its first bag.",
+        f"and {kills} victim `aus-record`s per row, each SIGKILLed {delay} s (uniform, seeded) after it opened the bag of an episode that began after it started.",
         "A bag is unreadable by a reader that raises on it. A message is lost if the witness received it before the kill and after",
         "the victim's first message on its topic (the victim's subscriptions match one by one, up to seconds apart: what came on a topic",
         "after the victim's first message but before its first on that topic is counted as not yet matched, issue 17 part 3) and no bag",
@@ -335,14 +348,14 @@ def report_lines(rows, per_kill, throughput, settings: dict) -> list[str]:
         f"Closed episodes: their summary reached the witness more than {WINDOW_S:g} s before the kill (target: nothing lost, complete);",
         "the open one may lose its last second.",
         "",
-        "| nodes | recorder | kills | bags | unreadable: AnyReader / mcap / read_episodes | damaged / unclosed | closed episodes: lost / expected messages | closed episodes seen whole: complete | open episode: lost / expected messages | lost > 1 s before the kill | oldest lost (s before the kill) | gaps (of them in closed episodes) | not yet matched |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| nodes | recorder | kills | bags | unreadable: AnyReader / mcap / read_episodes | damaged / unclosed | closed episodes: lost / expected messages | closed episodes seen whole: complete | open episode: lost / expected messages | lost > 1 s before the kill | oldest lost (s before the kill) | victim's lag behind the witness at its last message (s, worst kill) | gaps (of them in closed episodes) | not yet matched |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]  # fmt: skip
     for r in rows:
         lines.append(
             f"| {r['nodes']} | {r['variant']} | {r['kills']} | {r['bags']} | {r['unreadable_anyreader']} / {r['unreadable_mcap']} / {r['unreadable_read_episodes']} | "
             f"{r['damaged']} / {r['unclosed']} | {r['lost_closed']} / {r['expected_closed']} | {r['closed_complete']} of {r['closed_seen_whole']} | "
-            f"{r['lost_open']} / {r['expected_open']} | {r['lost_open_older_than_1s']} | {r['lost_open_max_age_s']:.2f} | {r['gaps']} ({r['gaps_closed']}) | {r['not_yet_matched']} |"
+            f"{r['lost_open']} / {r['expected_open']} | {r['lost_open_older_than_1s']} | {r['lost_open_max_age_s']:.2f} | {r.get('lag_last_max_s', float('nan')):.2f} | {r['gaps']} ({r['gaps_closed']}) | {r['not_yet_matched']} |"
         )  # fmt: skip
     errors = sorted({(r["nodes"], r["variant"], e) for r in per_kill for e in r["errors"]})
     if errors:

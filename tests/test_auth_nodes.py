@@ -97,8 +97,8 @@ def test_of_two_authenticated_policies_the_first_answer_counts(tmp_path):
     with processes() as procs:
         procs.append(greedy := Proc("greedy", ["aus-policy", "--policy", "greedy"], env, tmp_path))
         procs.append(mdn := Proc("mdn", ["aus-policy", "--policy", "mdn"], env, tmp_path))
-        wait_until(lambda: all("ready on" in p.stderr() for p in (greedy, mdn)), 60, "both policies")  # else one may join after the episode
-        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", *SMALL], env, tmp_path))
+        # --policies 2: the simulator waits for both (a policy matched after the episode answers nothing)
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--policies", "2", *SMALL], env, tmp_path))
         assert sim.wait() == 0, sim.stderr()
     [row] = sim.summaries()
     assert row["steps"] == HORIZON and row["actions_missed"] == 0 and row["policy"] in ("greedy", "mdn"), row

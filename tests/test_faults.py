@@ -227,7 +227,7 @@ def test_a_full_disk_is_reported_by_the_recorder_and_earlier_bags_stay_readable(
         procs.append(sim := Proc("sim", SIM, env, tmp_path))  # a bag of 60 nodes is about 150 kB: the disk is full after a few
         # The policy last, once the simulator has matched the recorder (its only /aus/graph reader): a recorder that
         # discovers the simulator after the policy gets the policy's actions first and closes their bags incomplete.
-        wait_until(lambda: f"no publisher matched on {topics.ACTION}" in sim.stderr() or not sim.running(), 60, "the recorder matched")
+        wait_until(lambda: f"0 of 1 publisher(s) matched on {topics.ACTION}" in sim.stderr() or not sim.running(), 60, "the recorder matched")
         procs.append(Proc("policy", POLICY, env, tmp_path))
         wait_until(lambda: "No space left on device" in recorder.stderr() or not recorder.running(), 120, "the recorder's error")
         wait_until(lambda: len(re.findall("No space left", recorder.stderr())) >= 2 or not recorder.running(), 60, "more errors")

@@ -160,6 +160,7 @@ def test_no_policy_bad_settings_and_offline_policy_exit_with_an_error(tmp_path):
         "ga": (["aus-policy", "--policy", "ga"], 2, "not supported live"),
         "topology": (["aus-run", "--topology", str(tmp_path / "missing.json")], 2, "cannot read"),
         "budget": (["aus-sim", "--ros-args", "-p", "budget:=0"], 2, "budget: the action budget must be at least 1 action per step, got 0"),
+        "policies": (["aus-sim", "--policies", "0"], 2, "policies must be at least 1, got 0"),
         "budget_option": (["aus-run", "--budget", "many"], 2, "argument --budget: the action budget is a positive integer or 'auto', got 'many'"),
         "threads": (["aus-policy", "--torch-threads", "0"], 2, "--torch-threads must be at least 1, got 0"),
         "run_threads": (["aus-run", "--torch-threads", "-1"], 2, "--torch-threads must be at least 1, got -1"),

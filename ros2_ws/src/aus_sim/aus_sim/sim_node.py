@@ -100,13 +100,14 @@ SETTINGS: dict[str, tuple[object, type, str]] = {
     "rate": (10.0, float, "steps per second in realtime mode"),
     "action_timeout": (2.0, float, "lockstep: seconds to wait for the action of a step before a no-op (missed)"),
     "wait_policy": (30.0, float, "seconds to wait for a policy before an episode, then exit with status 1; 0: do not wait"),
+    "policies": (1, int, "policies to wait for before an episode (publishers matched on /aus/action): 2 or more for a standby"),
     "latency_log": ("", str, "append every step's end-to-end latency and decision time (ms) to this CSV file"),
 }
 
 
 METAVARS = {"scenario": "NAME", "damage": "RATIO", "seed": "S", "horizon": "T", "budget": "N|auto", "nodes": "N", "topology": "FILE",
             "episodes": "N", "rate": "HZ", "action_timeout": "SECONDS", "wait_policy": "SECONDS",
-            "latency_log": "FILE"}  # fmt: skip
+            "policies": "N", "latency_log": "FILE"}  # fmt: skip
 
 
 class ConfigError(CommandError):
@@ -127,6 +128,7 @@ class SimConfig:
     rate: float
     action_timeout: float
     wait_policy: float
+    policies: int
     latency_log: str
     topology_file: Topology | None = None  # loaded from `topology`
     warnings: tuple[str, ...] = ()  # what is legal but likely a mistake (topology_io.check_mission), logged at start
@@ -141,7 +143,7 @@ class SimConfig:
             validate_scenario(v["scenario"], v["damage"])
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
-        for name, minimum in (("seed", 0), ("horizon", 1), ("nodes", MIN_NODES), ("episodes", 0)):
+        for name, minimum in (("seed", 0), ("horizon", 1), ("nodes", MIN_NODES), ("episodes", 0), ("policies", 1)):
             if v[name] < minimum:
                 raise ConfigError(f"{name} must be at least {minimum}, got {v[name]}")
         if v["mode"] not in MODES:
@@ -345,10 +347,11 @@ class SimulatorNode(Node):
     def _not_ready(self) -> str | None:
         if self.config.wait_policy == 0:
             return None
-        if self.pubs[topics.GRAPH].get_subscription_count() < 1:
-            return f"no subscriber matched on {topics.GRAPH}"
-        if self.action_sub.get_publisher_count() < 1:
-            return f"no publisher matched on {topics.ACTION}"
+        wanted = self.config.policies
+        if (matched := self.pubs[topics.GRAPH].get_subscription_count()) < wanted:
+            return f"{matched} of {wanted} subscriber(s) matched on {topics.GRAPH}"
+        if (matched := self.action_sub.get_publisher_count()) < wanted:
+            return f"{matched} of {wanted} publisher(s) matched on {topics.ACTION}"
         return self._ready() if self._ready is not None else None
 
     def _check_ready(self) -> None:
