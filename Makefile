@@ -153,7 +153,7 @@ POLICY ?= student:models/student.ckpt
 RUN_DIR ?= $(OUT)/demo-$(shell date +%Y%m%d-%H%M%S)
 run: $(STAMP)
 	$(BIN)/aus-run --mode lockstep --nodes 185 --seed 1000000 --scenario MA --damage 0.5 \
-		--policy $(POLICY) --record $(RUN_DIR) --progress
+		--policy $(POLICY) --record --out $(RUN_DIR) --progress
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

@@ -35,7 +35,7 @@ def run_pair(nodes: int, policy: str, episodes: int, log: Path, domain: int) -> 
     env = live_env(domain)
     sim_err, policy_err = log.with_suffix(".sim.err"), log.with_suffix(".policy.err")
     sim = ["--mode", "lockstep", "--nodes", str(nodes), "--scenario", "MA", "--damage", "0.5",
-           "--episodes", str(episodes), "--latency-log", str(log), "--action-timeout", "30"]  # fmt: skip
+           "--episodes", str(episodes), "--latency-log", str(log), "--step-timeout", "30"]  # fmt: skip
     try:
         with policy_process(policy, env, policy_err, stop_timeout=10):
             run_sim(sim, env, sim_err, timeout=3600, policy_err=policy_err)

@@ -8,14 +8,14 @@ drops it as stale. This benchmark does not change those semantics; it measures t
 
 Two parts, every policy with the action budget --budget (default auto = ceil(N / 185),
 SPEC 2.7: 6 actions per step at 1,000 nodes, 55 at 10,000), on the evaluation topologies
-and attacks of aus-eval (episode k of a scenario uses seed --seed-start + k, 1,000,000..
+and attacks of aus-eval (episode k of a scenario uses seed --seed + k, 1,000,000..
 by default, the same for every policy, so episodes pair):
 
 - fixed: --fixed-nodes (1,000) at --fixed-rate (10 Hz);
 - ladder: --ladder-nodes (10,000) at the fastest rate the probe policy (the student)
   sustains with no missed step. The rule: the rates of --ladder-rates are tried fastest
   first, each with one short episode of --probe-policy (--probe-scenario MA at --damage,
-  seed --seed-start, --probe-horizon steps; a fresh pair of processes per rate); the
+  seed --seed, --probe-horizon steps; a fresh pair of processes per rate); the
   first rate with 0 missed steps is the rate of every policy there (if none has 0, the
   slowest is used and the report says so).
 
@@ -60,6 +60,7 @@ from pathlib import Path
 import numpy as np
 from live import ActionListener, LiveRunError, live_env, policy_process, run_sim, wait_until
 from report import write_report
+from aus_msgs_py.options import add_renamed
 
 REPO = Path(__file__).resolve().parents[1]
 STUDENT = f"student:{REPO / 'models' / 'student.ckpt'}"  # the shipped student, as `make run` deploys it
@@ -69,8 +70,8 @@ DOCS = REPO / "docs" / "results" / "realtime.md"
 NAME = "realtime"  # OUT/realtime.md and OUT/realtime.json
 PROG = "bench-realtime"
 MIN_NODES = 8  # aus_sim.cli.MIN_NODES (checked again by aus-sim itself)
-WAIT_POLICY_S = 120  # aus-sim --wait-policy: loading a checkpoint and DDS discovery, with margin
-WARMUP_TIMEOUT_S = 600  # the warm-up's --action-timeout: it waits for every answer, however slow
+START_TIMEOUT_S = 120  # aus-sim --start-timeout: loading a checkpoint and DDS discovery, with margin
+WARMUP_TIMEOUT_S = 600  # the warm-up's --step-timeout: it waits for every answer, however slow
 EPISODE_COLUMNS = ("part", "nodes", "rate_hz", "budget", "policy", "scenario", "damage", "seed", "episode", "horizon", "R", "R_auc",
                    "restored", "missed", "stale", "applied", "rejected", "malformed", "answers", "decision_p50_ms",
                    "decision_p99_ms", "latency_p50_ms", "latency_p99_ms", "wall_s", "load_1min")  # fmt: skip
@@ -89,8 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     add("--reference", default="", help="the policy label the others are paired against (default: the first of --policies)")
     add("--scenarios", default="SA,DA,IA,MA", help="comma-separated attack modes (default: %(default)s)")
     add("--damage", type=float, default=0.5, help="damage ratio of every episode (default: %(default)s)")
-    add("--episodes", type=int, default=3, help="episodes per policy and scenario: seeds SEED_START.. (default: %(default)s)")
-    add("--seed-start", type=int, default=1_000_000, help="seed of the first episode of every scenario (default: %(default)s, the first evaluation seed)")
+    add("--episodes", type=int, default=3, help="episodes per policy and scenario: seeds SEED.. (default: %(default)s)")
+    add("--seed", dest="seed_start", type=int, default=1_000_000, help="seed of the first episode of every scenario (default: %(default)s, the first evaluation seed)")
+    add_renamed(parser, "--seed-start", "--seed", "seed_start", type=int)
     add("--horizon", type=int, default=50, help="steps per episode (default: %(default)s)")
     add("--budget", default="auto", help="actions per step, N or auto = ceil(N / 185) (default: %(default)s)")
     add("--fixed-nodes", type=int, default=1000, help="swarm size of the fixed-rate part; 0 skips it (default: %(default)s)")
@@ -149,7 +151,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     try:
         eval_seeds(args.episodes, args.seed_start)
     except ValueError as error:
-        parser.error(f"--seed-start: {error}")
+        parser.error(f"--seed: {error}")
     try:
         args.budget = parse_budget(args.budget)
     except ValueError as error:
@@ -252,14 +254,14 @@ class Bench:
         return ["--mode", "realtime", "--rate", f"{run.rate:g}", "--nodes", str(run.nodes), "--scenario", run.scenario,
                 "--damage", f"{a.damage:g}", "--seed", str(a.seed_start), "--episodes", str(run.episodes),
                 "--horizon", str(run.horizon), "--budget", str(a.budget), "--latency-log", str(latency_log),
-                "--wait-policy", str(WAIT_POLICY_S)]  # fmt: skip
+                "--start-timeout", str(START_TIMEOUT_S)]  # fmt: skip
 
     def warmup_args(self, run: Run) -> list[str]:
         """The warm-up episode: lockstep, --warmup-steps steps, on seed SEED_START + EPISODES (none of the run's)."""
         a = self.args
-        return ["--mode", "lockstep", "--action-timeout", str(WARMUP_TIMEOUT_S), "--nodes", str(run.nodes), "--scenario", run.scenario,
+        return ["--mode", "lockstep", "--step-timeout", str(WARMUP_TIMEOUT_S), "--nodes", str(run.nodes), "--scenario", run.scenario,
                 "--damage", f"{a.damage:g}", "--seed", str(a.seed_start + run.episodes), "--episodes", "1",
-                "--horizon", str(a.warmup_steps), "--budget", str(a.budget), "--wait-policy", str(WAIT_POLICY_S)]  # fmt: skip
+                "--horizon", str(a.warmup_steps), "--budget", str(a.budget), "--start-timeout", str(START_TIMEOUT_S)]  # fmt: skip
 
     def drain_warmup(self, timeout: float = 5.0) -> None:
         """Drop the warm-up's answers, once the listener has all of them (steps 1..W; the simulator
@@ -286,7 +288,7 @@ class Bench:
                      f"{s['actions_missed']}, stale {s.get('actions_stale', 0)} of {s['steps']} steps ({s.get('wall_s', 0):.1f} s)")  # fmt: skip
 
         with policy_process(run.policy, self.env, err_policy) as proc:
-            wait_until(lambda: self.listener.publishers() >= 1, WAIT_POLICY_S, f"aus-policy --policy {run.policy} on /aus/action", proc, err_policy)
+            wait_until(lambda: self.listener.publishers() >= 1, START_TIMEOUT_S, f"aus-policy --policy {run.policy} on /aus/action", proc, err_policy)
             if self.args.warmup_steps:  # lockstep: when it ends the policy has answered every graph of it, and is idle
                 err_warmup = self.logs / f"{run.stem}.warmup.err"
                 run_sim(self.warmup_args(run), self.env, err_warmup, self.args.warmup_steps * WARMUP_TIMEOUT_S + 300, policy_err=err_policy)

@@ -166,7 +166,7 @@ def compare(run: dict, clean: dict) -> dict:
 def signal_runs(victim: str, moments: int, delay: tuple[float, float], rng: random.Random, domain: int, key_file: Path, work: Path,
                 nodes: int, horizon: int, seed: int) -> dict:  # fmt: skip
     """`moments` signals to `victim` (SIGKILL, SIGINT, SIGTERM in turn), each followed by its restart."""
-    sim_args = ["--nodes", str(nodes), "--horizon", str(horizon), "--seed", str(seed), "--scenario", "MA", "--damage", "0.5", "--action-timeout", "30"]
+    sim_args = ["--nodes", str(nodes), "--horizon", str(horizon), "--seed", str(seed), "--scenario", "MA", "--damage", "0.5", "--step-timeout", "30"]
     system = System(domain, key_file, work / f"signals-{victim}", sim_args)
     out = Counter()
     sigs = (signal.SIGKILL, signal.SIGINT, signal.SIGTERM)
@@ -241,7 +241,7 @@ def burst_run(domain: int, key: bytes, key_file: Path, work: Path, nodes: int, s
     plan = plan_attack(generate(nodes, seed), scenario, damage, seed)
     burst = max(len(plan.removed_at(t)) for t in range(horizon + 1))
     sim_args = ["--episodes", "1", "--nodes", str(nodes), "--horizon", str(horizon), "--seed", str(seed), "--scenario", scenario,
-                "--damage", str(damage), "--action-timeout", "120", "--wait-policy", "300"]  # fmt: skip
+                "--damage", str(damage), "--step-timeout", "120", "--start-timeout", "300"]  # fmt: skip
     system, deaths, started = System(domain, key_file, work / "burst", sim_args), [], time.monotonic()
     rogue = attack.Attacker(domain, key)  # only a witness of /aus/applied here: it sends nothing
     try:
@@ -412,7 +412,7 @@ def main(argv=None) -> None:
     key_file.write_bytes(key)
     key_file.chmod(0o600)
     sim_args = ["--nodes", str(args.nodes), "--horizon", str(args.horizon), "--seed", "1000000", "--scenario", "MA", "--damage", "0.5",
-                "--action-timeout", "30", "--wait-policy", "120"]  # fmt: skip
+                "--step-timeout", "30", "--start-timeout", "120"]  # fmt: skip
     started = time.time()
     runs = []
     for name, rounds, race in (("flood", args.rounds, False), ("race", 0, True), ("all", args.rounds, True)):

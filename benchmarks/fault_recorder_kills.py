@@ -108,7 +108,7 @@ def run_kills(nodes: int, kills: int, delay: tuple[float, float], rng: random.Ra
         start("policy", [str(BIN / "aus-policy"), "--policy", "greedy"])
         witness = start("witness", [str(BIN / "aus-record"), "--out", str(witness_dir)])
         sim = start("sim", [str(BIN / "aus-sim"), "--mode", "lockstep", "--nodes", str(nodes), "--scenario", "MA", "--damage", "0.5",
-                            "--episodes", "0", "--action-timeout", "30", "--wait-policy", "120"])  # fmt: skip
+                            "--episodes", "0", "--step-timeout", "30", "--start-timeout", "120"])  # fmt: skip
         wait_until(lambda: any(witness_dir.glob("episode_*")), 180, "the witness recorder's first bag", witness, logs / "witness.err")
         for k in range(kills):
             out, last = work / f"victim_{k:02d}", newest_episode(witness_dir)

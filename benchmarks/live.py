@@ -2,7 +2,7 @@
 two OS processes of this venv, `aus-policy` and `aus-sim`, on a private ROS_DOMAIN_ID.
 
 The policy starts first and runs until it is stopped; `aus-sim` waits for it itself
-(`--wait-policy`: a subscriber matched on /aus/graph and a publisher matched on
+(`--start-timeout`: a subscriber matched on /aus/graph and a publisher matched on
 /aus/action, i.e. DDS discovery done, never sleep-and-hope), runs its episodes, prints one
 JSON line per episode (`codecs.summary_dict`, collected here) and exits; then the policy is
 stopped (SIGTERM, which it handles between two callbacks; killed if it does not end).

@@ -132,7 +132,7 @@ def test_the_live_simulator_publishes_what_it_applied_and_the_bag_has_it(tmp_pat
     from ros_helpers import Proc, private_domain, ros_env
 
     argv = ["aus-run", "--quiet", "--policy", "greedy", "--nodes", "60", "--horizon", "10", "--budget", "3", "--episodes", "2",
-            "--record", str(tmp_path / "bags"), "--out", str(tmp_path)]  # fmt: skip
+            "--record", "--out", str(tmp_path / "bags")]  # fmt: skip
     run = Proc("run", argv, ros_env(private_domain(), tmp_path), tmp_path)
     assert run.wait(120) == 0, run.stderr()
     rows = run.summaries()

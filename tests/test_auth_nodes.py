@@ -74,14 +74,14 @@ def test_a_rogue_answering_first_changes_nothing(signed, tmp_path):
 
 def test_the_simulator_waits_for_an_authenticated_policy(tmp_path):
     """A policy with another key, and one started --insecure, are matched publishers but no policy: the simulator
-    publishes graph 0 and gives up after --wait-policy, saying why. The first drops the graph (forged for it),
+    publishes graph 0 and gives up after --start-timeout, saying why. The first drops the graph (forged for it),
     the second answers unsigned: dropped."""
     env = ros_env(private_domain(), tmp_path)
     other = key_file(tmp_path, "other.key", OTHER_KEY)
     with processes() as procs:
         procs.append(wrong_key := Proc("wrong-key", ["aus-policy", "--policy", "greedy", "--key-file", str(other)], env, tmp_path))
         procs.append(insecure := Proc("insecure", ["aus-policy", "--policy", "mdn", "--insecure"], env, tmp_path))
-        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--wait-policy", "12", *SMALL], env, tmp_path))
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--start-timeout", "12", *SMALL], env, tmp_path))
         assert sim.wait() == 1, sim.stderr()
     err = sim.stderr()
     assert "no policy within 12 s (no authenticated answer to graph 0 yet; dropped 1 unsigned (another key, or --insecure?))" in err, err

@@ -147,7 +147,7 @@ def test_ladder_takes_the_fastest_rate_without_a_missed_step_and_stops_there():
     (["--fixed-nodes", "0", "--ladder-nodes", "0"], "nothing to run"),
     (["--ladder-nodes", "5"], "at least 8"),
     (["--episodes", "0"], "--episodes must be at least 1"),
-    (["--seed-start", "10"], "evaluation seeds must start at 1000000"),
+    (["--seed", "10"], "evaluation seeds must start at 1000000"),
     (["--budget", "0"], "--budget"),
     (["--policies", "greedy", "--reference", "kcom"], "--reference 'kcom' is not one of"),
     (["--domain", "300"], "--domain must be a ROS_DOMAIN_ID"),

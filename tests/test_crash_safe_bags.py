@@ -490,7 +490,7 @@ def test_aus_run_with_record_counts_300_digit_ids(tmp_path):
     with ros_node(domain) as (node, executor):
         pubs = publishers(node)  # (before aus-run starts: matched while it starts up)
         run = Proc("aus-run", ["aus-run", "--policy", "greedy", "--episodes", "2", "--nodes", "40", "--horizon", "50", "--mode", "realtime",
-                               "--rate", "20", "--record", str(out), "--quiet"], ros_env(domain, tmp_path), tmp_path)  # fmt: skip
+                               "--rate", "20", "--record", "--out", str(out), "--quiet"], ros_env(domain, tmp_path), tmp_path)  # fmt: skip
         try:
             while run.running():  # the absurd pair, over and over, through the whole episode
                 for topic, msg in zip((FAILURES, ACTION), absurd_messages()):

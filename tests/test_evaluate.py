@@ -228,7 +228,7 @@ def _bad_json(tmp_path: Path) -> str:
         (["--damage", "0.5,1.5"], "[0, 1]"),
         (["--damage", "half"], "--damage"),
         (["--seeds", "0"], "--seeds"),
-        (["--seed-start", "5"], "--seed-start"),
+        (["--seed", "5"], "--seed"),
         (["--topology", "/nonexistent/swarm.json"], "--topology"),
         (["--topology", "BAD_JSON"], "nodes must be a list"),
     ],
@@ -247,10 +247,10 @@ def test_bad_arguments_exit_2_with_one_line(args, message, tmp_path, capsys):
 def test_help_runs_as_a_command():
     done = subprocess.run([str(AUS_EVAL), "--help"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
-    for option in ("--policies", "--scenarios", "--damage", "--seeds", "--seed-start", "--nodes", "--topology",
+    for option in ("--policies", "--scenarios", "--damage", "--seeds", "--seed", "--nodes", "--topology",
                    "--horizon", "--ga-population", "--ga-generations", "--workers", "--backend", "--address", "--out", "--merge", "--resume"):  # fmt: skip
         assert option in done.stdout
-    assert "EVAL_SEED_START+k" in done.stdout and "0..999999" in done.stdout
+    assert "seed k of a cell is S + k" in done.stdout and "EVAL_SEED_START" in done.stdout and "0..999999" in done.stdout
 
 
 def test_topology_without_loops_is_refused_up_front(tmp_path, capsys):

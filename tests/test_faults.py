@@ -39,7 +39,7 @@ from test_ros_nodes import HORIZON, NODES, SEED, SMALL, processes  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import attacker as attack  # noqa: E402
 
-SIM = ["aus-sim", "--episodes", "0", "--action-timeout", "30", *SMALL]  # a step waits for a restarted policy: none is missed
+SIM = ["aus-sim", "--episodes", "0", "--step-timeout", "30", *SMALL]  # a step waits for a restarted policy: none is missed
 POLICY = ["aus-policy", "--policy", "greedy"]
 CLEAN_EXIT = {"sim": 130, "policy": 0, "record": 0}  # after SIGINT or SIGTERM
 CLEAN_LINE = {"sim": "aus-sim: interrupted", "policy": "aus-policy: answered", "record": "aus-record: "}

@@ -82,7 +82,7 @@ def test_two_processes_match_runner_and_core(tmp_path):
         procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], ros_env(two, tmp_path), tmp_path))
         latency_log = tmp_path / "latency.csv"
         procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--latency-log", str(latency_log), *SMALL], ros_env(two, tmp_path), tmp_path))
-        argv = ["aus-run", "--quiet", *SMALL, "--record", str(tmp_path / "bags"), "--out", str(tmp_path)]
+        argv = ["aus-run", "--quiet", *SMALL, "--record", "--out", str(tmp_path / "bags")]
         procs.append(run := Proc("run", argv, ros_env(one, tmp_path), tmp_path))
         assert sim.wait() == 0, sim.stderr()
         assert run.wait() == 0, run.stderr()
@@ -95,7 +95,7 @@ def test_two_processes_match_runner_and_core(tmp_path):
     assert two_proc["R_auc"] == in_proc["R_auc"]
     latencies = latency_log.read_text().splitlines()
     assert latencies[0] == "episode,policy,nodes,latency_ms,decision_ms" and len(latencies) == 1 + HORIZON
-    assert (tmp_path / "performance.png").stat().st_size > 0
+    assert (tmp_path / "bags" / "performance.png").stat().st_size > 0
     bag = tmp_path / "bags" / "episode_0000"
     assert (bag / "metadata.yaml").exists() and f"bag  {bag}" in run.stderr(), run.stderr()
     assert f"R {expected:.4f}" in run.stderr() and "plot" in run.stderr()
@@ -111,7 +111,7 @@ def test_action_lists_live_match_aus_eval(tmp_path):
     with processes() as procs:
         procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], ros_env(two, tmp_path), tmp_path))
         procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--budget", "3", *SMALL], ros_env(two, tmp_path), tmp_path))
-        argv = ["aus-run", "--quiet", "--policy", student, "--budget", "auto", *bigger, "--action-timeout", "20", "--out", str(tmp_path)]
+        argv = ["aus-run", "--quiet", "--policy", student, "--budget", "auto", *bigger, "--step-timeout", "20", "--out", str(tmp_path)]
         procs.append(run := Proc("run", argv, ros_env(one, tmp_path), tmp_path))
         assert sim.wait() == 0, sim.stderr()
         assert run.wait() == 0, run.stderr()
@@ -131,7 +131,7 @@ def test_the_rollout_planner_serves_live_as_in_the_core(tmp_path):
     env = ros_env(private_domain(), tmp_path)
     with processes() as procs:
         procs.append(Proc("policy", ["aus-policy", "--policy", "rollout"], env, tmp_path))
-        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--action-timeout", "30", *SMALL], env, tmp_path))
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--step-timeout", "30", *SMALL], env, tmp_path))
         assert sim.wait() == 0, sim.stderr()
     [row] = sim.summaries()
     assert row["policy"] == "rollout" and row["actions_missed"] == 0 and row["actions_rejected"] == 0, row
@@ -142,7 +142,7 @@ def test_the_rollout_planner_serves_live_as_in_the_core(tmp_path):
 def test_simulator_waits_for_a_late_policy(tmp_path):
     env = ros_env(private_domain(), tmp_path)
     with processes() as procs:
-        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--wait-policy", "40", *SMALL], env, tmp_path))
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--start-timeout", "40", *SMALL], env, tmp_path))
         wait_until(lambda: "waiting for a policy" in sim.stderr(), 20, "the simulator's 'waiting for a policy' log line")
         assert sim.popen.poll() is None, "the simulator must wait for a policy, not finish"
         procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], env, tmp_path))
@@ -154,7 +154,9 @@ def test_simulator_waits_for_a_late_policy(tmp_path):
 def test_no_policy_bad_settings_and_offline_policy_exit_with_an_error(tmp_path):
     env = ros_env(private_domain(), tmp_path)
     cases = {
-        "nopolicy": (["aus-sim", "--wait-policy", "0.5", *SMALL], 1, "no policy within"),
+        "nopolicy": (["aus-sim", "--start-timeout", "0.5", *SMALL], 1, "no policy within"),
+        "old_option": (["aus-sim", "--wait-policy", "0.5", *SMALL], 1, "aus-sim: warning: --wait-policy is deprecated and will be removed in 0.3: use --start-timeout"),
+        "old_param": (["aus-sim", *SMALL, "--ros-args", "-p", "wait_policy:=0.5"], 1, "the parameter wait_policy is deprecated and will be removed in 0.3: use start_timeout"),
         "damage": (["aus-sim", "--damage", "1.5"], 2, "damage ratio must be in [0, 1]"),
         "param": (["aus-sim", "--ros-args", "-p", "scenario:=XX"], 2, "unknown scenario 'XX'"),
         "ga": (["aus-policy", "--policy", "ga"], 2, "not supported live"),
@@ -187,7 +189,7 @@ def test_bad_swarms_unknown_parameters_and_outputs_are_an_error_before_the_first
     cases = {
         "sim_no_loop": (["aus-sim", "--topology", str(no_loop)], f"aus-sim: error: {loopless}"),
         "run_no_loop": (["aus-run", "--topology", str(no_loop), "--out", str(tmp_path / "plots")], f"aus-run: error: {loopless}"),
-        "sim_param": (["aus-sim", "--ros-args", "-p", "bogus:=1"], "aus-sim: error: unknown ROS parameter 'bogus' (this command's are: action_timeout, budget, damage, "),
+        "sim_param": (["aus-sim", "--ros-args", "-p", "bogus:=1"], "aus-sim: error: unknown ROS parameter 'bogus' (this command's are: budget, damage, "),
         "policy_param": (["aus-policy", "--ros-args", "-p", "bogus:=1", "-p", "seed:=3"], "aus-policy: error: unknown ROS parameter 'bogus' (this command's are: policy, publish_distribution, seed)"),
         "run_param": (["aus-run", "--record", str(bags), "--ros-args", "-p", "scenario:=SA", "-p", "policy_typo:=mdn"], "aus-run: error: unknown ROS parameter 'policy_typo'"),
         "latency_log": (["aus-sim", "--ros-args", "-p", f"latency_log:={tmp_path}"], f"aus-sim: error: latency_log: {tmp_path} is a folder, not a file"),
@@ -202,6 +204,7 @@ def test_bad_swarms_unknown_parameters_and_outputs_are_an_error_before_the_first
             assert len(errors) == 1 and errors[0].startswith(line), err
             assert "Traceback" not in err and "[FATAL]" not in err, err
     assert not bags.exists() and not (tmp_path / "plots").exists()
+    assert "aus-run: warning: --record DIR is deprecated and will be removed in 0.3: use --record --out DIR" in started["run_param"].stderr()
 
 
 def test_a_learned_policy_gets_the_torch_threads_it_is_given():
@@ -236,7 +239,7 @@ def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
         pub = node.create_publisher(action.msg_type, action.name, action.qos)
         snapshots = []
         node.create_subscription(graph.msg_type, graph.name, lambda m: snapshots.append(codecs.decode_graph(m)), graph.qos)
-        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--action-timeout", "30", *SMALL], ros_env(domain, tmp_path), tmp_path))
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--step-timeout", "30", *SMALL], ros_env(domain, tmp_path), tmp_path))
         wait_until(lambda: pub.get_subscription_count() >= 1, 20, "the simulator's /aus/action subscription", executor)
         signer, other_key = Authenticator(TEST_KEY), Authenticator(b"another key of 16 bytes or more")
         answered, last = 0, None
@@ -307,7 +310,7 @@ def test_every_failure_of_a_burst_is_received(tmp_path):
         pub = node.create_publisher(action.msg_type, action.name, action.qos)
         signer = Authenticator(TEST_KEY)
         argv = ["aus-sim", "--episodes", "1", "--nodes", str(nodes), "--scenario", "MA", "--damage", str(damage),
-                "--horizon", str(horizon), "--seed", str(seed), "--action-timeout", "30"]  # fmt: skip
+                "--horizon", str(horizon), "--seed", str(seed), "--step-timeout", "30"]  # fmt: skip
         procs.append(sim := Proc("sim", argv, ros_env(domain, tmp_path), tmp_path))
         wait_until(lambda: pub.get_subscription_count() >= 1 and node.count_publishers(failures.name) >= 1, 20,
                    "the simulator's /aus/action subscription and /aus/failures publisher", executor)  # fmt: skip
@@ -380,13 +383,13 @@ def test_a_signal_mid_episode_ends_aus_run_cleanly(sig, tmp_path):
     the plot and a readable bag of every finished episode."""
     env = ros_env(private_domain(), tmp_path)
     with processes() as procs:
-        argv = ["aus-run", "--quiet", "--episodes", "0", "--policy", "mdn", *SMALL, "--record", str(tmp_path / "bags"), "--out", str(tmp_path)]
+        argv = ["aus-run", "--quiet", "--episodes", "0", "--policy", "mdn", *SMALL, "--record", "--out", str(tmp_path / "bags")]
         procs.append(run := Proc("run", argv, env, tmp_path))
         wait_until(lambda: len(run.summaries()) >= 3 or not run.running(), TIMEOUT, "three episodes")
         rc = run.stop(sig, 20)
     assert rc == 130, run.stderr()
     assert "Traceback" not in run.stderr() and "interrupted episode" in run.stderr(), run.stderr()
-    assert (tmp_path / "performance.png").is_file()
+    assert (tmp_path / "bags" / "performance.png").is_file()
     finished = {row["episode"] for row in run.summaries()}
     records = {r.episode: r for r in read_episodes(tmp_path / "bags")}
     assert finished <= set(records) and all(records[k].complete for k in finished)
@@ -430,7 +433,7 @@ def test_live_teacher_bag_is_a_distillation_set(tmp_path):
     env = ros_env(domain, tmp_path)
     with processes() as procs:
         procs.append(recorder := Proc("record", ["aus-record", "--out", str(tmp_path / "live")], env, tmp_path))
-        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--wait-policy", "60", *SMALL], env, tmp_path))
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--start-timeout", "60", *SMALL], env, tmp_path))
         with ros_node(domain, "watcher") as (node, executor):  # the simulator waits for a policy, not for a recorder: start it last
             wait_until(lambda: all(node.count_subscribers(t) >= 1 for t in topics.TOPICS) and node.count_publishers(topics.GRAPH) >= 1,
                        30, "the recorder's subscriptions and the simulator's publishers", executor)  # fmt: skip

@@ -290,14 +290,18 @@ class RecorderNode(Node):
         return f"{self.received} messages in {len(self.bags)} bag(s)" + (f" ({', '.join(extra)})" if extra else "")
 
 
-def main(argv: list[str] | None = None) -> int:
-    args, ros_argv = split_argv(PROG, sys.argv[1:] if argv is None else argv)
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=PROG, description="Record every AUS topic into one rosbag2 (MCAP) bag per episode: DIR/episode_NNNN.",
                                      epilog="Runs until Ctrl-C/SIGTERM. Exit status: 0 stopped, 2 bad options or an unusable --out.")  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory for the bags (created if missing)")
     add_auth_arguments(parser)
     add_executor_argument(parser)
-    options = parser.parse_args(args)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, ros_argv = split_argv(PROG, sys.argv[1:] if argv is None else argv)
+    options = build_parser().parse_args(args)
 
     def body(ros: Session) -> int:
         try:

@@ -1,15 +1,15 @@
-"""`aus-replay BAG [--rate X | --fast | --lockstep]`: publish a recorded bag back onto the graph.
+"""`aus-replay BAG [--speed X | --fast | --lockstep]`: publish a recorded bag back onto the graph.
 
 Each topic is published with its recorded type and offered QoS (so /aus/graph is transient
 local again). Modes:
-- default: at the recorded timing (log times), scaled by --rate;
+- default: at the recorded timing (log times), --speed times as fast;
 - --fast: as fast as subscribers take it: reliable, and a topic never has more messages
   unacknowledged than its history depth, so the writer cannot overwrite one that a
   subscriber has not received (waiting for every acknowledgement would cost up to Fast
   DDS's 3 s heartbeat period per message on a deep queue);
 - --lockstep: like --fast, and after each graph snapshot of step s it waits (up to
   --step-timeout) until a live policy's /aus/action for step s + 1 has been seen.
-All modes first wait (up to --wait) for a subscriber on /aus/graph (--lockstep: and for a
+All modes first wait (up to --start-timeout) for a subscriber on /aus/graph (--lockstep: and for a
 publisher on /aus/action); --fast and --lockstep give up with exit code 1 if none comes.
 By default every topic but /aus/action is replayed, so a live policy can answer. BAG is a
 bag directory, an MCAP file or a directory of bags (messages in log-time order). A bag that
@@ -37,6 +37,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProf
 
 from . import bag, codecs
 from .auth import Authenticator, AuthError
+from .options import add_renamed
 from .runtime import CommandError, Session, add_auth_arguments, add_executor_argument, run_command, split_argv
 from .topics import ACTION, GRAPH, TEACHER, TOPICS
 
@@ -138,9 +139,9 @@ class ReplayNode(Node):
 class Replay:
     """Publishes the messages of a bag through a ReplayNode in one of the three modes."""
 
-    def __init__(self, node: ReplayNode, executor, stop, mode: str, rate: float, step_timeout_s: float):
+    def __init__(self, node: ReplayNode, executor, stop, mode: str, speed: float, step_timeout_s: float):
         self.node, self.executor, self.stop = node, executor, stop
-        self.mode, self.rate, self.step_timeout_s = mode, rate, step_timeout_s
+        self.mode, self.speed, self.step_timeout_s = mode, speed, step_timeout_s
         self.sent: Counter = Counter()
         self.timeouts = 0
 
@@ -157,7 +158,7 @@ class Replay:
         start, t0 = time.monotonic(), messages[0].log_time if messages else 0
         for m in messages:
             if self.mode == "timed":
-                self.spin_for(start + (m.log_time - t0) / 1e9 / self.rate - time.monotonic())
+                self.spin_for(start + (m.log_time - t0) / 1e9 / self.speed - time.monotonic())
             if self.stop.is_set():
                 return
             if not self.node.publish(m, None if self.mode == "timed" else self.step_timeout_s):
@@ -193,12 +194,15 @@ def build_parser() -> argparse.ArgumentParser:
                                      epilog="Exit status: 0 done, 1 no subscriber matched (--fast, --lockstep), 2 unreadable or empty bag, or bad options.")  # fmt: skip
     parser.add_argument("bag", metavar="BAG", help="bag directory, MCAP file or directory of bags")
     mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--rate", type=float, default=1.0, help="recorded timing scaled by this factor (default 1)")
+    mode.add_argument("--speed", type=float, default=1.0, metavar="X", help="the recorded timing, X times as fast (default: 1.0)")
+    add_renamed(mode, "--rate", "--speed", "speed", type=float, metavar="X")
     mode.add_argument("--fast", action="store_true", help="as fast as subscribers acknowledge")
     mode.add_argument("--lockstep", action="store_true", help="after each graph, wait for the policy's action for the next step")
     parser.add_argument("--topics", help=f"comma-separated topics to replay (default: all but the policy's outputs {', '.join(POLICY_OUTPUTS)})")
-    parser.add_argument("--wait", type=float, default=10.0, metavar="S", help="seconds to wait for subscribers to match (default 10)")
-    parser.add_argument("--step-timeout", type=float, default=5.0, metavar="S", help="--lockstep/--fast: seconds to wait per action or acknowledgement (default 5)")
+    parser.add_argument("--start-timeout", type=float, default=10.0, metavar="SECONDS", help="seconds to wait for subscribers to match (default: 10.0)")
+    add_renamed(parser, "--wait", "--start-timeout", "start_timeout", type=float, metavar="SECONDS")
+    parser.add_argument("--step-timeout", type=float, default=5.0, metavar="SECONDS",
+                        help="--lockstep/--fast: seconds to wait per action or acknowledgement (default: 5.0)")
     parser.add_argument("--strict", action="store_true", help="refuse a damaged bag instead of replaying what reads")
     add_auth_arguments(parser)
     add_executor_argument(parser, default="single")
@@ -219,8 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     args, ros_argv = split_argv(PROG, sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     options = parser.parse_args(args)
-    if options.rate <= 0:
-        parser.error("--rate must be positive")
+    if options.speed <= 0:
+        parser.error("--speed must be positive")
     try:
         raw = _load(options.bag, options.strict)
     except bag.BagError as error:
@@ -245,15 +249,15 @@ def _replay(ros: Session, messages, kind: str, options) -> int:
         node = ros.add(ReplayNode(first, reliable=kind != "timed", lockstep=kind == "lockstep", auth=ros.authenticator()))
     except (ImportError, AttributeError, ValueError) as error:
         raise CommandError(f"cannot publish the recorded types ({', '.join(m.msgtype for m in first.values())}): {error}") from None
-    replay = Replay(node, ros.executor, ros.stop, kind, options.rate, options.step_timeout)
+    replay = Replay(node, ros.executor, ros.stop, kind, options.speed, options.step_timeout)
     key = GRAPH if GRAPH in first else next(iter(first), None)
-    if key is not None and not replay.spin_for(options.wait, lambda: not node.peers_missing(key)):
+    if key is not None and not replay.spin_for(options.start_timeout, lambda: not node.peers_missing(key)):
         missing = node.peers_missing(key)
         if missing and not ros.stop.is_set():
             if kind != "timed":
-                print(f"{PROG}: gave up after {options.wait} s waiting for {' and '.join(missing)}", file=sys.stderr)
+                print(f"{PROG}: gave up after {options.start_timeout} s waiting for {' and '.join(missing)}", file=sys.stderr)
                 return 1
-            print(f"{PROG}: waited {options.wait} s for {' and '.join(missing)}; replaying anyway (a timed replay does not wait)", file=sys.stderr)
+            print(f"{PROG}: waited {options.start_timeout} s for {' and '.join(missing)}; replaying anyway (a timed replay does not wait)", file=sys.stderr)
     started = time.monotonic()
     replay.run(messages)
     node.wait_acked(None, options.step_timeout)

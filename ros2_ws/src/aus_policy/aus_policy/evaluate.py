@@ -50,6 +50,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 from tqdm import tqdm
 
+from aus_msgs_py.options import add_renamed
 from aus_sim import metrics
 from aus_sim.budget import AUTO, HELP as BUDGET_HELP, resolve_budget
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP, SCENARIOS, validate_scenario
@@ -798,15 +799,16 @@ def build_parser() -> argparse.ArgumentParser:
         "or a learned one such as student:PATH (default: all of those); LABEL=NAME names one in the outputs "
         "(e.g. expert=student:runs/expert/student.ckpt)")
     add("--scenarios", type=_scenarios, default=list(SCENARIOS), metavar="LIST",
-        help=f"comma-separated attacks: {', '.join(SCENARIOS)} (sensors, decision, influencers, all types; default: all)")
+        help=f"comma-separated attacks: {', '.join(SCENARIOS)} (sensors, decision, influencers, all types) (default: all)")
     add("--damage", type=_ratios, default=[0.25, 0.5, 0.75], metavar="LIST",
         help="comma-separated damage ratios in [0, 1]: the share of each attacked type's active nodes removed "
         "(default: 0.25,0.5,0.75)")
     add("--seeds", type=_positive_int, default=10, metavar="N",
         help="number of seeds per scenario-damage cell: topology realizations (and attacks) (default: 10)")
-    add("--seed-start", type=int, default=EVAL_SEED_START, metavar="K",
-        help=f"first seed (default: {EVAL_SEED_START}); evaluation seeds are EVAL_SEED_START+k, disjoint from the "
-        f"training seeds {TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1}")
+    add("--seed", type=int, default=EVAL_SEED_START, metavar="S",
+        help=f"first seed: seed k of a cell is S + k (default: {EVAL_SEED_START}, EVAL_SEED_START); evaluation seeds "
+        f"start there, disjoint from the training seeds {TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1}")
+    add_renamed(parser, "--seed-start", "--seed", "seed", type=int, metavar="S")
     add("--nodes", type=node_count, default=DEMO_NODES, metavar="N",
         help=f"swarm size for the topology generator (default: {DEMO_NODES}, the paper's demo network; "
         "ignored with --topology)")
@@ -829,8 +831,8 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"parallel worker processes, 1 running in this process; with --backend ray, the CPUs of its local instance "
         f"(default: {os.cpu_count() or 1}, the number of CPUs)")
     add("--backend", choices=BACKENDS, default="local",
-        help="where the episodes run: local worker processes (default), or Ray tasks (needs Ray: " + RAY_INSTALL + "), "
-        "on a new local Ray instance of --workers CPUs or, with --address, on a running Ray cluster")
+        help="where the episodes run: local worker processes, or Ray tasks (needs Ray: " + RAY_INSTALL + "), "
+        "on a new local Ray instance of --workers CPUs or, with --address, on a running Ray cluster (default: local)")
     add("--address", metavar="HOST:PORT",
         help="--backend ray: the head of a running Ray cluster to join (as `ray start --head` prints it; default: "
         "RAY_ADDRESS if set, else a new local instance); the cluster's CPUs then set the parallelism, not --workers")
@@ -868,9 +870,9 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
         except ValueError as exc:
             raise UsageError(str(exc)) from None
     try:
-        seeds = list(eval_seeds(args.seeds, start=args.seed_start))
+        seeds = list(eval_seeds(args.seeds, start=args.seed))
     except ValueError as exc:
-        raise UsageError(f"--seed-start: {exc}") from None
+        raise UsageError(f"--seed: {exc}") from None
     check_backend(args)
     check_out(args)
     topology = None
@@ -1002,7 +1004,7 @@ def reference_label(reference: str | None, labels: dict[str, str]) -> str | None
     raise UsageError(f"--reference {reference!r} is not one of the policies ({', '.join(dict.fromkeys(labels.values()))})")
 
 
-RUN_OPTIONS = ("policies", "scenarios", "damage", "seeds", "seed_start", "nodes", "topology", "horizon", "budget",
+RUN_OPTIONS = ("policies", "scenarios", "damage", "seeds", "seed", "nodes", "topology", "horizon", "budget",
                "ga_population", "ga_generations", "rollout_candidates", "rollout_samples", "rollout_depth", "workers", "backend",
                "address", "resume")  # fmt: skip
 
@@ -1028,7 +1030,7 @@ def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict], pl
     """The context lines on top of summary.md: the `planned_jobs` episodes, of which `rows` ran
     (fewer if interrupted), `kept` of them from the run --resume continued."""
     planned = len(planned_jobs)
-    first, last = args.seed_start, args.seed_start + args.seeds - 1
+    first, last = args.seed, args.seed + args.seeds - 1
     failed = sum(1 for row in rows if row["error"])
     return [
         f"command: `{shlex.join([PROG, *argv])}`",

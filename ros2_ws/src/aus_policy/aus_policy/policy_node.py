@@ -347,9 +347,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--policy", default="greedy", metavar="NAME",
                         help=f"policy name for make_policy: {', '.join(LIVE_POLICIES)}, or a checkpoint as student:PATH, teacher:PATH, "
-                        "cgppo:PATH, ... (ga is offline only; default: greedy)")
+                        "cgppo:PATH, ... (ga is offline only) (default: greedy)")
     parser.add_argument("--seed", type=int, default=0, metavar="S",
-                        help="policy seed; episode e's spec gets seed S + e (RN reseeds from it; default: 0)")  # fmt: skip
+                        help="the first seed, as aus-sim's --seed: episode e's policy (RN's draws) and spec get seed S + e; give the simulator's to reproduce aus-eval (default: 0)")  # fmt: skip
     parser.add_argument("--publish-distribution", action="store_true",
                         help="with a learned policy: also publish its action distribution over the feasible pairs and its "
                         "meta-path embeddings on /aus/teacher (joint heads: teacher, cgppo, egcn, wo-*; record them with aus-record to distil a student from a live run)")

@@ -8,7 +8,8 @@ seed gives the same R in lockstep as aus-eval and as two processes.
 Output: the JSON line of every episode on stdout (the same as aus-sim); live progress on
 stderr (step, f_t / f_0, the action taken, or with a budget B > 1 the count of actions
 applied and rejected) unless --quiet; at the end R, R_auc, the bag
-path and a PNG of f_t / f_0 over time (in --out, else next to the bag, else runs/aus-run).
+path and a PNG of f_t / f_0 over time. Everything goes to --out (default runs/aus-run):
+the PNG, and with --record one bag folder per episode.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import rclpy
 from rclpy.logging import LoggingSeverity
 
 from aus_msgs_py import topics
+from aus_msgs_py.options import deprecation
 from aus_msgs_py.messages import EpisodeSummary
 from aus_sim import metrics
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP
@@ -51,15 +53,16 @@ def build_parser() -> argparse.ArgumentParser:
     group = parser.add_argument_group("policy and outputs")
     group.add_argument("--policy", default="greedy", metavar="NAME",
                        help=f"recovery policy: {', '.join(LIVE_POLICIES)}, or a checkpoint as student:PATH, teacher:PATH, cgppo:PATH, ... (default: greedy)")
-    group.add_argument("--record", type=output_dir_arg, metavar="DIR",
-                       help="record every /aus topic to an MCAP bag in DIR (aus_msgs_py.recorder), one bag folder per episode")
+    group.add_argument("--record", nargs="?", const=True, type=output_dir_arg, metavar="DIR",
+                       help="record every /aus topic to MCAP bags in --out (aus_msgs_py.recorder), one bag folder per episode "
+                       "(--record DIR, the old spelling: bags in DIR)")
     group.add_argument("--foxglove", nargs="?", const=DEFAULT_PORT, type=port_arg, metavar="PORT",
                        help=f"serve the live view (aus-view) on PORT (default: {DEFAULT_PORT}; 0: a free one): Foxglove app -> "
                        f"Open connection -> ws://localhost:PORT, layout docs/foxglove-layout.json (needs foxglove-sdk: make setup-foxglove)")
     group.add_argument("--foxglove-host", type=host_arg, default=DEFAULT_HOST, metavar="HOST",
                        help=f"the address the view listens on (default: {DEFAULT_HOST})")
     group.add_argument("--out", type=output_dir_arg, metavar="DIR",
-                       help=f"where the PNG of f_t / f_0 goes (default: the --record DIR, else {DEFAULT_OUT})")
+                       help=f"the output folder: the PNG of f_t / f_0, and with --record the bags (default: {DEFAULT_OUT})")
     shown = group.add_mutually_exclusive_group()
     shown.add_argument("--progress", dest="progress", action="store_true", default=True,
                        help="live progress on stderr: step, f_t / f_0, the action taken (the default)")
@@ -169,9 +172,13 @@ def _remove_if_empty(folder: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     own, full = split_argv(PROG, sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)
+    if isinstance(args.record, Path):
+        print(deprecation(PROG, "--record DIR", "--record --out DIR"), file=sys.stderr)
     # Every output path (--out and --record: their argparse types) and the policy's name (a checkpoint's
     # header) before ROS starts; the weights load in the node. A -p latency_log:=... is the simulator node's to check.
-    checks = [("--out (default)", check_output_dir, DEFAULT_OUT)] if args.out is None and args.record is None else []
+    checks = [("--out (default)", check_output_dir, DEFAULT_OUT)] if args.out is None and not isinstance(args.record, Path) else []
+    args.out = args.out or (args.record if isinstance(args.record, Path) else DEFAULT_OUT)
+    args.record = args.out if args.record is True else args.record  # the bag folder, or None
     checks += [("--latency-log", check_output_file, args.latency_log)] if args.latency_log else []
     for option, check, path in checks:
         try:
@@ -251,8 +258,7 @@ def main(argv: list[str] | None = None) -> int:
 
     code = run_command(PROG, args, full, body)
     if results:
-        out = args.out or args.record or DEFAULT_OUT
-        plot = out / PLOT_NAME
+        plot = args.out / PLOT_NAME
         try:
             plot_performance(plot, results, args.policy)
         except OSError as exc:  # checked before the run: something changed meanwhile

@@ -97,7 +97,7 @@ def _topology_parser() -> argparse.ArgumentParser:
     source.add_argument("--demo", action="store_true", help="the demo network: 185 nodes, seed 0 (the default)")
     source.add_argument("--nodes", type=_node_count, metavar="N", help=f"generate N nodes (N >= {MIN_NODES}) with the demo proportions")
     source.add_argument("--file", type=_topology_path, metavar="PATH", help="load a user swarm from a .json or .graphml file")
-    parser.add_argument("--seed", type=_non_negative, metavar="S", help=f"generator seed (default 0; with --nodes, or alone for {DEMO_NODES} nodes)")
+    parser.add_argument("--seed", type=_non_negative, metavar="S", help=f"generator seed (default: 0; with --nodes, or alone for {DEMO_NODES} nodes)")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     parser.add_argument("--save", type=_topology_path, metavar="PATH", help="write the topology to a .json or .graphml file")
     return parser

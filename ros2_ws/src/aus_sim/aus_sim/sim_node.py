@@ -6,15 +6,15 @@ The node follows the step protocol of `aus_msgs_py.topics` exactly:
    /aus/graph and a publisher matched on /aus/action, and then an authenticated answer to
    the episode's graph of step 0 (any matched publisher is no proof of a policy: a rogue
    one would be); the step clock (the lockstep timeout, the real-time timer) starts with
-   that answer. ``--wait-policy`` seconds at most for all of it, then it exits with status
+   that answer. ``--start-timeout`` seconds at most for all of it, then it exits with status
    1; 0 starts the clock at once.
 2. Episode k (id k, 0-based) uses seed ``seed + k`` and the topology
    ``generate(nodes, seed + k)`` unless ``--topology FILE`` is given: the same episodes as
-   ``aus-eval --seed-start SEED``, so R matches aus-eval for a deterministic policy.
+   ``aus-eval --seed SEED``, so R matches aus-eval for a deterministic policy.
    It publishes the graph at step 0 (alone: every metrics message carries f_0).
 3. Step t applies the answer for step t, an ordered list of up to B = ``--budget``
    actions (SPEC 2.7; the graph tells the policy B): lockstep waits for it up to
-   ``--action-timeout`` s (then a no-op counted as missed); real time applies what
+   ``--step-timeout`` s (then a no-op counted as missed); real time applies what
    arrived by the tick of a ``--rate`` Hz timer (else a no-op counted as missed). The core
    applies the actions in order (`Episode.step`), each against the state the previous
    ones left; an infeasible one, or one beyond B, is rejected with its reason, logged and
@@ -69,6 +69,7 @@ from rclpy.task import Future
 
 from aus_msgs_py import auth, codecs, topics
 from aus_msgs_py.messages import ActionList, AppliedActions, EpisodeSummary, Failure, FailureBatch, Rejection, StepMetrics
+from aus_msgs_py.options import REMOVED_IN, add_renamed
 
 from . import topology_io
 from .attacks import SCENARIOS, validate_scenario
@@ -98,16 +99,19 @@ SETTINGS: dict[str, tuple[object, type, str]] = {
     "episodes": (1, int, "number of episodes before exiting; 0 runs until interrupted"),
     "mode": ("lockstep", str, "lockstep: each step waits for its action; realtime: a fixed-rate timer"),
     "rate": (10.0, float, "steps per second in realtime mode"),
-    "action_timeout": (2.0, float, "lockstep: seconds to wait for the action of a step before a no-op (missed)"),
-    "wait_policy": (30.0, float, "seconds to wait for a policy before an episode, then exit with status 1; 0: do not wait"),
+    "step_timeout": (2.0, float, "lockstep: seconds to wait for the action of a step before a no-op (missed)"),
+    "start_timeout": (30.0, float, "seconds to wait for a policy before an episode, then exit with status 1; 0: do not wait"),
     "policies": (1, int, "policies to wait for before an episode (publishers matched on /aus/action): 2 or more for a standby"),
     "latency_log": ("", str, "append every step's end-to-end latency and decision time (ms) to this CSV file"),
 }
 
 
 METAVARS = {"scenario": "NAME", "damage": "RATIO", "seed": "S", "horizon": "T", "budget": "N|auto", "nodes": "N", "topology": "FILE",
-            "episodes": "N", "rate": "HZ", "action_timeout": "SECONDS", "wait_policy": "SECONDS",
+            "episodes": "N", "rate": "HZ", "step_timeout": "SECONDS", "start_timeout": "SECONDS",
             "policies": "N", "latency_log": "FILE"}  # fmt: skip
+
+
+RENAMED = {"action_timeout": "step_timeout", "wait_policy": "start_timeout"}  # old setting -> new (aus_msgs_py.options)
 
 
 class ConfigError(CommandError):
@@ -126,8 +130,8 @@ class SimConfig:
     episodes: int
     mode: str
     rate: float
-    action_timeout: float
-    wait_policy: float
+    step_timeout: float
+    start_timeout: float
     policies: int
     latency_log: str
     topology_file: Topology | None = None  # loaded from `topology`
@@ -148,11 +152,11 @@ class SimConfig:
                 raise ConfigError(f"{name} must be at least {minimum}, got {v[name]}")
         if v["mode"] not in MODES:
             raise ConfigError(f"unknown mode {v['mode']!r}: choose {' or '.join(MODES)}")
-        for name in ("rate", "action_timeout"):
+        for name in ("rate", "step_timeout"):
             if not v[name] > 0:
                 raise ConfigError(f"{name} must be positive, got {v[name]}")
-        if v["wait_policy"] < 0:
-            raise ConfigError(f"wait_policy must be 0 (do not wait) or positive, got {v['wait_policy']}")
+        if v["start_timeout"] < 0:
+            raise ConfigError(f"start_timeout must be 0 (do not wait) or positive, got {v['start_timeout']}")
         if v["latency_log"]:
             try:
                 check_output_file(v["latency_log"])
@@ -226,6 +230,8 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
         metavar = None if extra else METAVARS[name]
         group.add_argument(option_name(name), dest=name, type=kind, default=default, metavar=metavar,
                            help=f"{text} (default: {shown})", **extra)  # fmt: skip
+    for old, name in RENAMED.items():
+        add_renamed(group, option_name(old), option_name(name), name, type=SETTINGS[name][1], metavar=METAVARS[name])
 
 
 def unknown_parameters(*nodes: Node) -> list[str]:
@@ -242,7 +248,7 @@ def refuse_unknown_parameters(*nodes: Node) -> None:
     unknown = unknown_parameters(*nodes)
     if unknown:
         declared = {name for node in nodes for name in node.list_parameters([], 0).names}
-        known = sorted(declared - {"use_sim_time", "start_type_description_service"})  # rclpy's own
+        known = sorted(declared - {"use_sim_time", "start_type_description_service"} - set(RENAMED))  # rclpy's own, the deprecated
         names = ", ".join(map(repr, unknown))
         raise ConfigError(f"unknown ROS parameter{'s' * (len(unknown) > 1)} {names} (this command's are: {', '.join(known)})")
 
@@ -294,6 +300,11 @@ class SimulatorNode(Node):
         for name, (_, _, text) in SETTINGS.items():
             descriptor = ParameterDescriptor(description=text, read_only=True, dynamic_typing=True)
             values[name] = self.declare_parameter(name, settings[name], descriptor).value
+        for old, name in RENAMED.items():  # the old names, for one release: a value given wins, with a warning
+            descriptor = ParameterDescriptor(description=f"deprecated: use {name}", read_only=True, dynamic_typing=True)
+            if (value := self.declare_parameter(old, None, descriptor).value) is not None:
+                self.get_logger().warning(f"the parameter {old} is deprecated and will be removed in {REMOVED_IN}: use {name}")
+                values[name] = value
         self.config = SimConfig.from_values(values)  # ConfigError: the caller exits with 2
         for warning in self.config.warnings:
             self.get_logger().warning(f"topology: {warning}")
@@ -321,7 +332,7 @@ class SimulatorNode(Node):
         self._graph_sent_ns = 0
         self._reset_counters()
         self._wait_timer = self.create_timer(0.1, self._check_ready, autostart=False)
-        period = c.action_timeout if self.lockstep else 1.0 / c.rate
+        period = c.step_timeout if self.lockstep else 1.0 / c.rate
         self._step_timer = self.create_timer(period, self._on_step_timer, autostart=False)
         self._begin_waiting(check_now=False)  # the first check runs in the executor
 
@@ -345,7 +356,7 @@ class SimulatorNode(Node):
             self._check_ready()
 
     def _not_ready(self) -> str | None:
-        if self.config.wait_policy == 0:
+        if self.config.start_timeout == 0:
             return None
         wanted = self.config.policies
         if (matched := self.pubs[topics.GRAPH].get_subscription_count()) < wanted:
@@ -364,13 +375,13 @@ class SimulatorNode(Node):
             return
         waited = time.monotonic() - self._wait_since
         if self._wait_reported is None or waited - self._wait_reported >= 5.0:
-            limit = self.config.wait_policy
+            limit = self.config.start_timeout
             self.get_logger().info(f"waiting for a policy before episode {self.k}: {reason} ({waited:.0f} of {limit:g} s)")
             self._wait_reported = waited
-        if waited > self.config.wait_policy:
+        if waited > self.config.start_timeout:
             self.get_logger().error(
-                f"no policy within {self.config.wait_policy:g} s ({reason}); start one, e.g. `aus-policy --policy greedy` "
-                "with the same ROS_DOMAIN_ID and key file, or raise --wait-policy"
+                f"no policy within {self.config.start_timeout:g} s ({reason}); start one, e.g. `aus-policy --policy greedy` "
+                "with the same ROS_DOMAIN_ID and key file, or raise --start-timeout"
             )
             self._complete(1)
 
@@ -388,10 +399,10 @@ class SimulatorNode(Node):
         self.get_logger().info(
             f"episode {self.k}: {c.scenario} at {100 * c.damage:g} % damage, seed {self.spec.seed}, "
             f"{self.spec.topology.n_nodes} nodes, horizon {c.horizon}, budget {self.spec.budget}, {c.mode}"
-            + (f" at {c.rate:g} Hz" if not self.lockstep else f", action timeout {c.action_timeout:g} s")
+            + (f" at {c.rate:g} Hz" if not self.lockstep else f", step timeout {c.step_timeout:g} s")
         )
         self._publish_step(None)
-        self.awaiting_policy = self.config.wait_policy > 0  # the clock starts with the first authenticated answer
+        self.awaiting_policy = self.config.start_timeout > 0  # the clock starts with the first authenticated answer
         if not self.awaiting_policy:
             self._step_timer.reset()
 
@@ -467,7 +478,7 @@ class SimulatorNode(Node):
         action, self._pending = self._pending, None
         if action is None:
             self.missed += 1
-            why = f"within {self.config.action_timeout:g} s" if self.lockstep else "by the tick"
+            why = f"within {self.config.step_timeout:g} s" if self.lockstep else "by the tick"
             self.get_logger().warning(
                 f"episode {self.k}: no action for step {self.episode.t + 1} {why}: no-op (missed)", throttle_duration_sec=1.0
             )
@@ -586,9 +597,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="The AUS swarm simulator as a ROS 2 node: publishes /aus/graph, /aus/failures, /aus/metrics and "
         "/aus/episode, applies the recovery actions of /aus/action.",
         epilog="Every simulator option is also a read-only ROS parameter (underscores), e.g. "
-        "`aus-sim --ros-args -p scenario:=SA -p action_timeout:=1.0`; a -p value wins over the option. "
+        "`aus-sim --ros-args -p scenario:=SA -p step_timeout:=1.0`; a -p value wins over the option. "
         "One JSON line per episode goes to stdout, logs to stderr. Exit status: 0 done, 1 no policy "
-        "within --wait-policy, 2 bad settings, 130 interrupted.",
+        "within --start-timeout, 2 bad settings, 130 interrupted.",
     )
     add_sim_arguments(parser)
     add_auth_arguments(parser)
