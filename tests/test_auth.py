@@ -116,13 +116,37 @@ def test_a_replay_is_refused_and_a_gap_is_counted_as_lost():
     signer, receiver, obj = Authenticator(TEST_KEY), Authenticator(TEST_KEY), samples()[ACTION]
     sent = [wire(ACTION, signed(ACTION, obj, signer)) for _ in range(5)]
     assert receiver.verify(ACTION, sent[0]).lost == 0
-    assert receiver.verify(ACTION, sent[3]).lost == 2  # 1 and 2 never arrived
+    assert receiver.verify(ACTION, sent[3]).lost == 2  # 1 and 2 not arrived (yet)
     assert "sequence number 3" in refused(receiver, ACTION, sent[3], "replayed")
-    refused(receiver, ACTION, sent[1], "replayed")  # older than the last accepted: too late, or a replay
+    assert receiver.verify(ACTION, sent[1]).lost == -1  # late, not a replay: it fills the gap
+    refused(receiver, ACTION, sent[1], "replayed")  # now it is one
+    refused(receiver, ACTION, sent[0], "replayed")
     assert receiver.verify(ACTION, sent[4]).lost == 0
     assert receiver.verify(METRICS, wire(METRICS, signed(METRICS, samples()[METRICS], signer))).seq == 0  # numbered per topic
     restarted = Authenticator(TEST_KEY)  # a new run starts at 0 again: another publisher
     assert receiver.verify(ACTION, wire(ACTION, signed(ACTION, obj, restarted))).run == restarted.run_id
+
+
+def test_a_publishers_history_matched_late_is_accepted_after_a_replayed_copy_of_a_later_message():
+    """The fault suite's race (issue 17): a rogue replays the policy's answer 14 to a recorder that has not yet
+    matched the policy; then the policy's transient-local history 0..14 arrives. 0..13 are genuine, 14 the copy."""
+    signer, receiver, obj = Authenticator(TEST_KEY), Authenticator(TEST_KEY), samples()[ACTION]
+    sent = [wire(ACTION, signed(ACTION, obj, signer)) for _ in range(15)]
+    assert receiver.verify(ACTION, sent[14]).lost == 0  # the rogue's copy comes first: from there on gaps count
+    assert [receiver.verify(ACTION, m).lost for m in sent[:14]] == [0] * 14  # older than the first seen: no gap was counted
+    refused(receiver, ACTION, sent[14], "replayed")
+
+
+def test_the_replay_window_refuses_what_is_too_old_to_tell(monkeypatch):
+    monkeypatch.setattr(auth, "REPLAY_WINDOW", 8)
+    signer, receiver, obj = Authenticator(TEST_KEY), Authenticator(TEST_KEY), samples()[ACTION]
+    sent = [wire(ACTION, signed(ACTION, obj, signer)) for _ in range(20)]
+    assert receiver.verify(ACTION, sent[0]).lost == 0
+    assert receiver.verify(ACTION, sent[10]).lost == 9
+    assert receiver.verify(ACTION, sent[3]).lost == -1  # 7 below the highest: inside the window
+    assert "older than the replay window" in refused(receiver, ACTION, sent[2], "replayed")  # 8 below: outside
+    assert receiver.verify(ACTION, sent[19]).lost == 8  # a jump beyond the window forgets it whole
+    refused(receiver, ACTION, sent[10], "replayed")
 
 
 def test_a_signature_far_from_the_receivers_clock_is_expired():
@@ -165,7 +189,7 @@ def test_the_receivers_memory_of_publishers_is_bounded(monkeypatch):
     signers = [Authenticator(TEST_KEY) for _ in range(5)]
     for signer in signers:
         receiver.verify(METRICS, wire(METRICS, signed(METRICS, obj, signer)))
-    assert len(receiver._last_seq) == 3 and (signers[0].run_id, METRICS) not in receiver._last_seq
+    assert len(receiver._windows) == 3 and (signers[0].run_id, METRICS) not in receiver._windows
 
 
 # ----- the key file ------------------------------------------------------------------------------

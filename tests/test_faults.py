@@ -265,9 +265,6 @@ def test_the_attack_report_finds_every_rejection_counted_and_nothing_changed(tmp
     for run in report["runs"]:
         assert run["deaths"] == [], run["name"]
         counted, expected = ({node: Counter(counts) for node, counts in run[key].items()} for key in ("counted", "expected"))
-        if run["raced"]:  # the recorder counts more replayed answers than the rogue sent (docs/results/faults.md: not explained yet)
-            assert counted["record"]["replayed"] >= expected["record"]["replayed"], run["name"]
-            counted["record"]["replayed"] = expected["record"]["replayed"]
         assert {node: +c for node, c in counted.items()} == {node: +c for node, c in expected.items()}, run["name"]
     for name, c in report["comparisons"].items():
         assert c["episodes"] >= 2 and c["same_R"] == c["episodes"] and c["same_applied"] == c["steps"] > 0, (name, c)

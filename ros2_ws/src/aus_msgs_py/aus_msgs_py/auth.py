@@ -25,11 +25,17 @@ same carrier (an action passed off as metrics).
 - unsigned: no token, or a token without MAC (a node started with --insecure);
 - forged: a MAC that does not match (another key, or an altered message), or a token that
   does not parse;
-- replayed: a sequence number not above the last one accepted from that publisher (run and topic);
+- replayed: a sequence number already accepted from that publisher (run and topic), or one
+  more than REPLAY_WINDOW below the highest accepted (too old to tell). Within that window a
+  sequence number not seen yet is accepted, late: the window of IPsec's anti-replay check
+  (RFC 4303, 3.4.3). A strict "above the last" check refused genuine messages: a reader that
+  matched a publisher late (transient local: its history comes then) after a rogue had
+  replayed it a later one dropped that history (the fault suite's race, issue 17);
 - expired: signed more than MAX_AGE_S from now (a message replayed from an earlier run,
   which no receiver saw, or clocks that disagree: keep the hosts' clocks synchronised).
-An accepted message returns its `Envelope`, with the gap in sequence numbers since the
-previous one of its publisher (`lost`: messages sent that never arrived, issue 17 part 3).
+An accepted message returns its `Envelope`, with the gap in sequence numbers it opens above
+the highest one accepted from its publisher (`lost`: messages sent that have not arrived, issue
+17 part 3); a late one that fills such a gap has `lost` -1.
 
 With no key (`--insecure`) nothing is signed or refused: messages carry the token without
 a MAC (so receivers still see runs and count gaps), and every message is accepted.
@@ -58,7 +64,8 @@ from pathlib import Path
 VERSION = "aus1"
 REASONS = ("unsigned", "forged", "replayed", "expired")
 MAX_AGE_S = 60.0  # how far a signature's time may be from the receiver's clock
-MAX_TRACKED = 4096  # publishers (run, topic) whose last sequence number a receiver keeps (the oldest forgotten first)
+MAX_TRACKED = 4096  # publishers (run, topic) a receiver remembers (the oldest forgotten first)
+REPLAY_WINDOW = 4096  # sequence numbers below a publisher's highest that are still told apart (more than any topic's history)
 KEY_ENV = "AUS_KEY_FILE"
 MIN_KEY_BYTES = 16
 ARRAY_SECTION = "auth:utf8"  # the section of a UInt8MultiArray that holds the token
@@ -87,7 +94,7 @@ class Envelope:
     run: str  # the publishing node's run id
     seq: int  # its sequence number on the topic
     time_ns: int  # when it was signed (the publisher's wall clock)
-    lost: int  # messages of that publisher (run, topic) skipped since the previous one received: a gap in seq
+    lost: int  # messages of that publisher (run, topic) skipped by this one (a gap in seq); -1: a late one filling a gap
 
 
 # ----- carriers: where the token is and what is signed ------------------------------------------
@@ -232,7 +239,7 @@ class Authenticator:
     """Signs what one node publishes and checks what it receives (module docstring).
 
     One per node: it numbers the node's messages per topic and remembers, per publisher
-    (run, topic), the last sequence number it accepted. key None: insecure (nothing is
+    (run, topic), the sequence numbers it accepted (`_Window`). key None: insecure (nothing is
     signed or refused). `clock` (ns) is for tests.
     """
 
@@ -243,7 +250,7 @@ class Authenticator:
         self.run_id = run_id if run_id is not None else secrets.token_hex(8)
         self._clock, self._max_age_ns = clock, int(max_age_s * 1e9)
         self._next_seq: dict[str, int] = {}
-        self._last_seq: dict[tuple[str, str], int] = {}
+        self._windows: dict[tuple[str, str], _Window] = {}
 
     @property
     def secure(self) -> bool:
@@ -289,17 +296,45 @@ class Authenticator:
         return self._track(topic, run, seq, when)
 
     def _track(self, topic: str, run: str, seq: int, when: int, replay_ok: bool = False) -> Envelope:
+        """Remember `seq` of publisher (run, topic) in its window; AuthError "replayed" if seen or too old (unless `replay_ok`)."""
         key = (run, topic)
-        last = self._last_seq.get(key)
-        if last is not None and seq <= last:
+        window = self._windows.pop(key, None)  # re-inserted last: the dictionary's order is the age of the last message
+        if window is None:
+            window = _Window(seq)
+        lost = window.add(seq)
+        self._windows[key] = window
+        while len(self._windows) > MAX_TRACKED:
+            del self._windows[next(iter(self._windows))]
+        if lost is None:
             if not replay_ok:
-                raise AuthError("replayed", f"replayed message on {topic}: sequence number {seq} of run {run}, {last} seen already")
-            return Envelope(run, seq, when, 0)
-        self._last_seq.pop(key, None)  # re-inserted last: the dictionary's order is the age of the last message
-        self._last_seq[key] = seq
-        while len(self._last_seq) > MAX_TRACKED:
-            del self._last_seq[next(iter(self._last_seq))]
-        return Envelope(run, seq, when, 0 if last is None else seq - last - 1)
+                raise AuthError("replayed", f"replayed message on {topic}: sequence number {seq} of run {run}, "
+                                f"{'seen already' if seq > window.highest - REPLAY_WINDOW else 'older than the replay window'} "
+                                f"(highest {window.highest})")  # fmt: skip
+            lost = 0
+        return Envelope(run, seq, when, lost)
+
+
+class _Window:
+    """The sequence numbers of one publisher seen within REPLAY_WINDOW below its highest (a bit mask: bit i is highest - i)."""
+
+    __slots__ = ("highest", "seen", "first")
+
+    def __init__(self, seq: int):
+        self.highest, self.seen, self.first = seq, 0, seq  # gaps are counted from the first one received
+
+    def add(self, seq: int) -> int | None:
+        """Mark `seq` seen: the messages it shows lost (a gap above the highest), -1 for a late one filling a gap,
+        0 for one older than the first received; None if it was seen already or is too old to tell."""
+        if seq > self.highest:
+            shift = seq - self.highest
+            self.seen = ((self.seen << shift) | 1) & ((1 << REPLAY_WINDOW) - 1) if shift < REPLAY_WINDOW else 1
+            self.highest = seq
+            return shift - 1
+        age = self.highest - seq
+        if age >= REPLAY_WINDOW or self.seen >> age & 1:
+            return None
+        self.seen |= 1 << age
+        return -1 if seq > self.first else 0
 
 
 # ----- the key ------------------------------------------------------------------------------------
