@@ -347,7 +347,7 @@ def report_lines(runs: list[dict], comparisons: dict, signals: list[dict], burst
             "",
             f"Signals: for each node, {signals[0]['moments']} seeded random moments ({settings['delay']} s after the last progress) with",
             "SIGKILL, SIGINT and SIGTERM in turn, each followed by a restart of the node; the system at "
-            f"{settings['signal_nodes']} nodes, horizon {settings['signal_horizon']}, lockstep with a 30 s action timeout",
+            f"{settings['signal_nodes']} nodes, horizon {settings['signal_horizon']}, lockstep with a 30 s step timeout",
             "(a step waits for a restarted policy). Rejoined: two more episodes within 90 s. Episodes: every episode any simulator",
             "reported; R against the core's for its seed. Bag folders: every recorder's, read by `read_episodes`.",
             "",

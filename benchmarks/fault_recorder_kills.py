@@ -195,8 +195,8 @@ def analyse(run: dict, witness: list, summaries_at: dict[int, int]) -> dict:
     expected = [(d, t, e) for d, t, e, topic in window if topic in matched and t >= matched[topic]]
     unmatched = len(window) - len(expected)
     # A kill can only cost a tail: what a recorder has on disk is a prefix of what it received. A message missing
-    # before a kept one of its topic was never received (dropped upstream: /aus/graph's writer keeps one graph,
-    # KEEP_LAST 1, so a recorder busy at its start loses graphs; issue 17, part 3): a gap, counted apart.
+    # before a kept one of its topic was never received (dropped upstream: a recorder more than a topic's history
+    # behind, e.g. 102 graphs on /aus/graph, loses the oldest; issue 17, part 3): a gap, counted apart.
     at = {d: t for d, t, *_ in witness}
     last_kept = {}
     for d, _, _, _, topic in victim:
@@ -343,8 +343,9 @@ def report_lines(rows, per_kill, throughput, settings: dict) -> list[str]:
         "the victim's first message on its topic (the victim's subscriptions match one by one, up to seconds apart: what came on a topic",
         "after the victim's first message but before its first on that topic is counted as not yet matched, issue 17 part 3) and no bag",
         "of the victim holds it. A kill can only cost a tail (a recorder's bags hold a prefix of what it received): a lost message",
-        "that comes before a kept one of its topic was never received (a gap: dropped upstream, e.g. by /aus/graph's writer, which",
-        "keeps one graph, while the recorder is busy at its start; issue 17, part 3) and is counted apart from the kill's losses.",
+        "that comes before a kept one of its topic was never received (a gap: dropped upstream, when the recorder fell more than the",
+        "topic's history behind, issue 17 part 3) and is counted apart from the kill's losses. *Lag*: how far the victim's callbacks",
+        "ran behind the witness's at its last message on disk (the same clock).",
         f"Closed episodes: their summary reached the witness more than {WINDOW_S:g} s before the kill (target: nothing lost, complete);",
         "the open one may lose its last second.",
         "",
@@ -384,10 +385,10 @@ def report_lines(rows, per_kill, throughput, settings: dict) -> list[str]:
         "  without metadata.yaml and its MCAP file empty (at 185 nodes) or cut after its last whole chunk (at 1,000 nodes).",
         "",
         "Not lost to the kill, counted apart: the *gaps* are messages a victim never received while a later one of the same",
-        "topic reached it. They come at its start, when it is busy with the history the other nodes deliver to a new subscriber",
-        "(the latched summaries, and metrics and failure batches of episodes that ended up to 2 s earlier, which their volatile",
-        "writers still hold), and /aus/graph's writer, which keeps one graph (KEEP_LAST 1), replaces the graphs it has not yet",
-        f"acknowledged ({sum(r['gaps'] for r in rows)} messages in the runs above). *Not yet matched* are the",
+        "topic reached it: a recorder that falls more than a topic's history behind (/aus/graph keeps 102 graphs, the other topics",
+        "1,000 messages) loses the oldest it has not taken. In lockstep the simulator and Greedy run as fast as they can, and at",
+        "185 nodes two recorders (witness and victim) sharing 2 cores with them fall up to a second behind, about that history",
+        f"({sum(r['gaps'] for r in rows)} messages in the runs above; the lag column). *Not yet matched* are the",
         "messages of a topic before the victim's first on it (DDS matches a subscription topic by topic). Both belong to issue 17,",
         "part 3 (QoS, recording from the first step).",
     ]  # fmt: skip

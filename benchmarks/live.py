@@ -22,7 +22,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,10 +69,10 @@ def stop_process(proc: subprocess.Popen, timeout: float = 60.0) -> int:
 
 
 @contextmanager
-def policy_process(policy: str, env: dict, err_path: Path, stop_timeout: float = 60.0):
-    """`aus-policy --policy POLICY` running for the duration of the block (stderr to `err_path`)."""
+def policy_process(policy: str, env: dict, err_path: Path, stop_timeout: float = 60.0, extra: Sequence[str] = ()):
+    """`aus-policy --policy POLICY [EXTRA]` running for the duration of the block (stderr to `err_path`)."""
     with open(err_path, "w") as err:
-        proc = subprocess.Popen([str(BIN / "aus-policy"), "--policy", policy], env=env, stdout=subprocess.DEVNULL, stderr=err)
+        proc = subprocess.Popen([str(BIN / "aus-policy"), "--policy", policy, *extra], env=env, stdout=subprocess.DEVNULL, stderr=err)
     try:
         yield proc
     finally:

@@ -82,3 +82,16 @@ def test_budget_benchmark_compares_greedy_b_with_the_naive_loop_on_the_same_deci
     assert small["decisions"] == large["decisions"] == 12 and small["naive_decisions"] == 0 < large["naive_decisions"]
     assert large["actions"] > 12 and large["x_lookahead_median"] > 0 and large["naive_over_greedy_b_median"] > 0
     assert "| Greedy-B / lookahead median (p99) |" in (tmp_path / "bench_budget.md").read_text()
+
+
+@pytest.mark.slow
+def test_latency_benchmark_measures_signed_against_insecure_in_the_same_run(tmp_path):
+    """Two processes over DDS per half: signed, insecure, signed, insecure; one row per mode and their difference."""
+    import bench_latency
+
+    bench_latency.main(["--sizes", "40", "--policies", "greedy", "--steps", "20", "--auth", "both", "--out", str(tmp_path)])
+    rows = json.loads((tmp_path / "bench_latency.json").read_text())
+    assert [(r["auth"], r["steps"]) for r in rows] == [("on", 100), ("off", 100)]  # 2 halves x 1 episode x 50 steps each
+    assert all(r["e2e_p50_ms"] >= r["decision_p50_ms"] > 0 for r in rows), rows
+    assert sorted(p.name for p in tmp_path.glob("latency-*.csv")) == [f"latency-40-greedy-{k}-{a}.csv" for k, a in enumerate(("on", "off", "on", "off"))]
+    assert "| 40 | greedy |" in (tmp_path / "bench_latency.md").read_text().split("What authentication costs")[1]
