@@ -97,8 +97,11 @@ def test_of_two_authenticated_policies_the_first_answer_counts(tmp_path):
     with processes() as procs:
         procs.append(greedy := Proc("greedy", ["aus-policy", "--policy", "greedy"], env, tmp_path))
         procs.append(mdn := Proc("mdn", ["aus-policy", "--policy", "mdn"], env, tmp_path))
-        # --policies 2: the simulator waits for both (a policy matched after the episode answers nothing)
-        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--policies", "2", *SMALL], env, tmp_path))
+        # --policies 2: the simulator waits for both (a policy matched after the episode answers nothing); real time at
+        # 5 Hz: both answer every graph (in lockstep the faster one can finish the episode while the other still
+        # takes its first graph, and then skips to the last: 1 answer in a CI run)
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--policies", "2", "--mode", "realtime", "--rate", "5", *SMALL],
+                                 env, tmp_path))
         assert sim.wait() == 0, sim.stderr()
     [row] = sim.summaries()
     assert row["steps"] == HORIZON and row["actions_missed"] == 0 and row["policy"] in ("greedy", "mdn"), row
