@@ -70,7 +70,7 @@ def test_a_late_policy_answers_the_current_graph_and_ignores_older_ones(tmp_path
 
 
 def test_a_recorder_started_mid_episode_records_it_from_its_first_step(tmp_path):
-    """aus-sim (real time, 5 Hz) and aus-policy run; aus-record starts once the episode is past
+    """aus-sim (real time, 1 Hz) and aus-policy run; aus-record starts once the episode is past
     step 4. The publishers' histories give it what it missed: the bag of that episode is
     complete from step 0, graphs, answers and applied actions, as are the next episodes'."""
     from aus_msgs_py.bag import read_episodes
@@ -79,7 +79,9 @@ def test_a_recorder_started_mid_episode_records_it_from_its_first_step(tmp_path)
     domain = private_domain()
     env = ros_env(domain, tmp_path)
     horizon = 15
-    small = ["--nodes", "60", "--horizon", str(horizon), "--seed", "1000000", "--mode", "realtime", "--rate", "5", "--episodes", "3"]  # the third: time for a recorder slow to start on busy cores
+    # 1 Hz: a recorder slow to start on busy cores, whose /aus/action matched the policy 2.7 s after the rest (topics
+    # match one by one), got episode 0's answers after that bag had closed at 5 Hz (into stragglers, in a CI run)
+    small = ["--nodes", "60", "--horizon", str(horizon), "--seed", "1000000", "--mode", "realtime", "--rate", "1", "--episodes", "3"]
     procs = []
     try:
         procs.append(Proc("policy", ["aus-policy", "--policy", "mdn"], env, tmp_path))
