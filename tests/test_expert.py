@@ -7,13 +7,19 @@ import pytest
 import torch
 
 from aus_msgs_py.bag import read_episodes
-from aus_policy.agent import Agent
+from aus_policy.agent import Agent, with_rerank
 from aus_policy.config import METHODS
 from aus_policy.baselines import Greedy
+from aus_policy.baselines import lookahead
 from aus_policy.distill import load_episode
+from aus_policy.episode_log import EpisodeError
 from aus_policy.expert import labelled_episode
+from aus_policy.learned_policy import LearnedPolicy
 from aus_policy.ppo import sample_specs
-from aus_policy.rollout import RolloutPlanner
+from aus_policy.rollout import RolloutPlanner, greedy_order
+from aus_sim.episode import Episode
+from aus_sim.observation import observe
+from aus_sim.snapshot import state_of
 
 torch.set_num_threads(1)
 SMALL = {"dim": 16, "hidden": 16, "gru_hidden": 16}
@@ -55,3 +61,58 @@ def test_dagger_labels_the_actors_states_and_the_student_reads_them(encoder, spe
     student = Agent(dataclasses.replace(METHODS["student"], **SMALL))
     episode = load_episode(record, student)
     assert len(episode.teacher_probs) == spec.horizon and episode.teacher_codes.shape == (spec.horizon, 4 * 16)
+
+
+def greedy_top(state, k):
+    looked = lookahead(state)
+    return {(int(looked.pv[i]), int(looked.pu[i])) for i in greedy_order(looked, k)}
+
+
+def test_a_reranking_student_distils_the_planners_options_only(encoder, spec, tmp_path):
+    """With rerank = K the student's candidates at a state are Greedy's top K pairs (best
+    first) and the no-op: the planner's options, the teacher's mass renormalised over them."""
+    planner = RolloutPlanner(candidates=3)
+    (record,) = read_episodes(labelled_episode(planner, planner, spec, 0, encoder).write_into(tmp_path))
+    student = with_rerank(Agent(dataclasses.replace(METHODS["student"], **SMALL)), 3)
+    episode = load_episode(record, student)
+    for step, (obs, probs, teacher) in enumerate(zip(episode.observations, episode.teacher_probs, record.teacher)):
+        state = state_of(next(g for g in record.graphs if g.step == step))
+        assert set(zip(obs.pv.tolist(), obs.pu.tolist())) == greedy_top(state, 3) and len(probs) == obs.n_pairs + 1
+        full = observe(state, spec.horizon, student.config)
+        rows = [int(np.flatnonzero((full.pv == v) & (full.pu == u))[0]) for v, u in zip(obs.pv, obs.pu)]
+        assert np.array_equal(obs.features, full.features[rows])  # the same previews, in Greedy's order
+        assert np.allclose(probs, np.concatenate([teacher.probs[:1], teacher.probs[1:][rows]]) / (teacher.probs[0] + teacher.probs[1:][rows].sum()))
+    cloned = dataclasses.replace(record, teacher=[])
+    with pytest.raises(EpisodeError, match="planner's bags only"):
+        load_episode(cloned, student, encoder)
+    too_few = with_rerank(Agent(dataclasses.replace(METHODS["student"], **SMALL)), 1)
+    with pytest.raises(EpisodeError, match="rerank >= its K"):  # some state where the planner prefers Greedy's second
+        for k in range(1, 20):
+            spec_k = sample_specs(np.random.default_rng(k), 1, nodes=60)[0]
+            (record_k,) = read_episodes(labelled_episode(RolloutPlanner(candidates=3), RolloutPlanner(candidates=3), spec_k, k, encoder).write_into(tmp_path / str(k)))
+            load_episode(record_k, too_few)
+
+
+def test_a_reranking_student_acts_among_greedys_top_k_at_every_state_and_budget(spec):
+    """Every choice, the later ones of a budget too, is one of Greedy's top K on the state the
+    earlier ones left (or the no-op); the shortlist student's pair head is kept."""
+    shortlist = Agent(dataclasses.replace(METHODS["student"], **SMALL))
+    student = with_rerank(shortlist, 2)
+    assert student.config.head == "joint" and student.nodes is None
+    assert all(torch.equal(value, shortlist.state_dict()[key]) for key, value in student.state_dict().items())
+    policy = LearnedPolicy(student)
+    for budget in (1, 3):
+        run = Episode(dataclasses.replace(spec, budget=budget))
+        policy.reset(run.spec)
+        acted = 0
+        while not run.done:
+            chosen = policy.act_list(run.state, budget)
+            virtual = run.state.copy()
+            for action in chosen:
+                assert action in greedy_top(virtual, 2)
+                virtual.apply(*action)
+            acted += len(chosen)
+            assert all(o.applied for o in run.step(chosen).outcomes)
+        assert acted > 0
+    with pytest.raises(ValueError, match="joint head"):
+        dataclasses.replace(METHODS["student"], rerank=2)

@@ -58,6 +58,7 @@ class Args:
     label: str = field(default=DEFAULT_LABEL, metadata={"help": "the bags' distribution: tied (uniform over the planner's best candidates, its choice and those tied with it), choice (its choice alone: ties go to Greedy's order) or softmax (over the candidates' R / --temperature, the ties' mass on its choice)"})
     temperature: float = field(default=DEFAULT_TEMPERATURE, metadata={"help": "the softmax label's temperature"})
     noop: str = field(default="", metadata={"help": "the student's no-op logit (train_student.py --noop): context or gate; default: --init's, else context"})
+    rerank: int = field(default=0, metadata={"help": "the student chooses among Greedy's top K pairs and the no-op only (train_student.py --rerank; at least --candidates): the planner's options; 0: every feasible pair"})
     kd_target: str = field(default="distribution", metadata={"help": "the distillation's KD term (train_student.py --kd-target): distribution (KL to the bags' distribution) or support (-log of the student's mass on the planner's best candidates)"})
     nodes: int = field(default=185, metadata={"help": "swarm size"})
     epochs: int = field(default=16, metadata={"help": "distillation epochs of round 0"})
@@ -73,7 +74,9 @@ class Args:
     def __post_init__(self):
         require_at_least(self, 2, "episodes", "batch_episodes")
         require_at_least(self, 1, "candidates", "epochs", "workers", "threads")
-        require_at_least(self, 0, "dagger_rounds", "dagger_episodes", "dagger_epochs", "samples", "validation_seeds")
+        require_at_least(self, 0, "dagger_rounds", "dagger_episodes", "dagger_epochs", "samples", "validation_seeds", "rerank")
+        if 0 < self.rerank < self.candidates:
+            raise ValueError(f"--rerank {self.rerank} < --candidates {self.candidates}: the student must be able to choose every action the planner scores")
         require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
         require_positive(self, "learning_rate")
         if self.kd_target not in KD_TARGETS:
@@ -132,7 +135,7 @@ def distil(args: Args, bags: Path, out: Path, epochs: int, learning_rate: float,
     argv = ["--bags", str(bags), "--out", str(out), "--epochs", str(epochs), "--batch-episodes", str(args.batch_episodes),
             "--learning-rate", str(learning_rate), "--validation-seeds", str(args.validation_seeds), "--validate-every", "2",
             "--nodes", str(args.nodes), "--seed", str(args.seed), "--threads", str(args.threads), "--kd-target", args.kd_target]  # fmt: skip
-    train_student.main(argv + (["--init", str(init)] if init else []) + (["--noop", args.noop] if args.noop else []))
+    train_student.main(argv + (["--init", str(init)] if init else []) + (["--noop", args.noop] if args.noop else []) + (["--rerank", str(args.rerank)] if args.rerank else []))
     return float(load_checkpoint(out / "best.ckpt").extra.get("validation_R", float("nan")))
 
 

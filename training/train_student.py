@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from aus_policy.agent import Agent, load_agent, parameter_count, save_agent, with_noop
+from aus_policy.agent import Agent, load_agent, parameter_count, save_agent, with_noop, with_rerank
 from aus_policy.config import METHODS, NOOPS
 from aus_policy.learned_policy import LearnedPolicy
 from aus_policy.checkpoint import CheckpointError
@@ -57,6 +57,7 @@ class Args:
     agent: str = field(default="student", metadata={"help": "student network: student (a node scorer shortlists failed nodes, the pair head scores only their candidates), student-joint (scores every feasible pair) or student-factored (one failed node, then its candidates)"})
     init: str = field(default="", metadata={"help": "start from this student checkpoint of the same --method (DAgger rounds; --agent is then the checkpoint's)"})
     noop: str = field(default="", metadata={"help": "the student's no-op logit: context (an MLP of the context) or gate (p(no-op) = sigmoid(MLP of the context and the previews of the pairs it favours), decided before the pair; from --init: its other weights kept); default: --init's, else context"})
+    rerank: int = field(default=0, metadata={"help": "K >= 1: the student chooses among Greedy's top K pairs and the no-op only, scored by a joint pair head (from --init: its node scorer dropped); distil a rollout planner of the same K (its options); 0: every feasible pair (default: --init's)"})
     lambda_kd: float | None = field(default=None, metadata={"help": "KL weight (default: from --method)"})
     lambda_pac: float | None = field(default=None, metadata={"help": "InfoNCE weight (default: from --method)"})
     kd_target: str = field(default="distribution", metadata={"help": "the KD term: distribution (KL to the teacher's distribution) or support (-log of the student's mass on the actions the teacher gives any probability: for a planner uniform over its tied best actions)"})
@@ -90,7 +91,9 @@ class Args:
         require_at_least(self, 1, "nodes", "buffer_episodes", "epochs", "batch_episodes", "threads")
         if self.batch_episodes < 2 and self.method != "kd-only":
             raise ValueError("--batch-episodes must be at least 2: InfoNCE needs negatives")
-        require_at_least(self, 0, "replace_every", "validate_every", "validation_seeds")
+        require_at_least(self, 0, "replace_every", "validate_every", "validation_seeds", "rerank")
+        if self.rerank and not self.bags:
+            raise ValueError("--rerank: a reranking student learns from a rollout planner's bags (--bags), not from the PPO teacher's distributions")
         require_positive(self, "learning_rate")
         self.validation_sizes = swarm_sizes(self.validation_nodes, "--validation-nodes") if self.validation_nodes else [self.nodes]
         try:
@@ -132,6 +135,8 @@ def main(argv=None) -> None:
             student = with_noop(student, args.noop)
         except ValueError as error:
             die(f"--noop {args.noop}: {error} ({args.init})")
+    if args.rerank:
+        student = with_rerank(student, args.rerank)
     teacher = encoder = None
     if args.bags and args.encoder:
         try:

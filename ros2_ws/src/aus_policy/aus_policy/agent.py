@@ -154,14 +154,29 @@ def save_agent(path, agent: Agent, kind: str, extra: dict | None = None):
 def with_noop(agent: Agent, noop: str) -> Agent:
     """The agent with another kind of no-op logit (`AgentConfig.noop`), every other weight
     kept: a gate starts from the context no-op's MLP, the pairs' previews weighted 0."""
-    if noop == agent.config.noop:
+    return reconfigured(agent, noop=noop)
+
+
+def with_rerank(agent: Agent, k: int) -> Agent:
+    """The agent as a reranking joint head over Greedy's top k pairs (`AgentConfig.rerank`),
+    every weight kept but a node stage's (a shortlist student's node scorer)."""
+    return reconfigured(agent, head="joint", rerank=k)
+
+
+def reconfigured(agent: Agent, **changes) -> Agent:
+    """The agent under a config with `changes` (only the no-op, head and rerank), every
+    weight both configs share kept; a new gate reads the pairs' previews with weight 0."""
+    assert set(changes) <= {"noop", "head", "rerank"}, changes
+    config = replace(agent.config, **changes)
+    if config == agent.config:
         return agent
-    changed = Agent(replace(agent.config, noop=noop))
+    changed = Agent(config)
     missing, unexpected = changed.load_state_dict(agent.state_dict(), strict=False)
-    assert not unexpected and all(name.startswith("pairs.gate_from_pairs") for name in missing), (missing, unexpected)
-    if changed.pairs.gate_from_pairs is not None:
+    assert all(name.startswith("pairs.gate_from_pairs") for name in missing), missing
+    assert all(name.startswith("nodes.") for name in unexpected), unexpected
+    if changed.pairs.gate_from_pairs is not None and agent.pairs.gate_from_pairs is None:
         nn.init.zeros_(changed.pairs.gate_from_pairs.weight)
-    return changed
+    return changed.train(agent.training)
 
 
 def load_agent(path, kind: str | None = None) -> tuple[Agent, Checkpoint]:

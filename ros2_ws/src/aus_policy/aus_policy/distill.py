@@ -39,9 +39,11 @@ from aus_sim.observation import Observation, observe, observe_later_choice
 from aus_sim.snapshot import state_of
 
 from .agent import Agent
+from .baselines import lookahead
 from .batching import collate
 from .distributions import ActionLogProbs
 from .episode_log import EpisodeError, Progress, episode_name, from_bags
+from .rollout import greedy_order
 
 
 class LaterChoice(NamedTuple):
@@ -82,6 +84,8 @@ def load_episode(record: EpisodeRecord, student: Agent, encoder: Agent | None = 
     if not record.teacher:
         if encoder is None:
             raise EpisodeError(f"{where}: no teacher distributions (/aus/teacher); usable for behaviour cloning only (give an encoder)")
+        if student.config.rerank:
+            raise EpisodeError(f"{where}: no teacher distributions (/aus/teacher): a reranking student learns from a planner's bags only")
         return _cloned_episode(record, student, encoder, graphs, horizon, where)
     teacher = {step.step: step for step in record.teacher}
     observations, probs, codes = [], [], []
@@ -89,13 +93,28 @@ def load_episode(record: EpisodeRecord, student: Agent, encoder: Agent | None = 
         if step not in graphs or step + 1 not in teacher:
             raise EpisodeError(f"{where}: step {step} has no graph or no teacher output")
         t = teacher[step + 1]
-        obs = observe(state_of(graphs[step]), horizon, student.config)
+        state = state_of(graphs[step])
+        obs = observe(state, horizon, student.config)
         if not (np.array_equal(obs.pv, t.pv) and np.array_equal(obs.pu, t.pu)):
             raise EpisodeError(f"{where}: step {step}: the teacher's candidates are not this state's feasible pairs")
+        target = np.asarray(t.probs, np.float32)
+        if student.config.rerank:
+            obs, target = _reranked(obs, target, state, student.config.rerank, f"{where}: step {step}")
         observations.append(obs)
-        probs.append(np.asarray(t.probs, np.float32))
+        probs.append(target)
         codes.append(masked_path_code(t.path_embeddings, t.active_path))
     return StudentEpisode(observations, probs, np.stack(codes), _summary_R(record), where)
+
+
+def _reranked(obs: Observation, probs: np.ndarray, state, k: int, where: str) -> tuple[Observation, np.ndarray]:
+    """A reranking student's view of one teacher state (`AgentConfig.rerank`): the observation
+    with Greedy's top k pairs only (best first), the teacher's distribution over [no-op] + them,
+    renormalised; EpisodeError if the teacher puts no mass there."""
+    rows = greedy_order(lookahead(state), k)  # lists the pairs as `observe` does: sorted by (v, u)
+    target = np.concatenate([probs[:1], probs[1:][rows]])
+    if target.sum() <= 0:
+        raise EpisodeError(f"{where}: the teacher puts no probability on the no-op or Greedy's top {k} actions: distil a planner's bags with rerank >= its K")
+    return obs.with_pairs(rows), target / target.sum()
 
 
 def _cloned_episode(record: EpisodeRecord, student: Agent, encoder: Agent, graphs: dict, horizon: int, where: str) -> StudentEpisode:

@@ -15,9 +15,10 @@ from aus_sim.observation import Observation, features_of, observe, repair_featur
 from aus_sim.swarm import PreviewChange, SwarmState
 
 from .agent import Agent, teacher_step
-from .baselines import episode_rng
+from .baselines import episode_rng, lookahead, update_lookahead
 from .batching import collate
 from .mge import MGEOutput
+from .rollout import greedy_order
 
 
 class _View(NamedTuple):
@@ -80,6 +81,8 @@ class LearnedPolicy:
         budget = check_budget(budget)
         view = self._view(state, step_code=True)
         self._last = None
+        if self.agent.config.rerank:
+            return self._reranked_list(state, view, budget)
         if self.agent.config.head == "shortlist" and not self.reencode:
             return self._shortlist_list(state, view, budget)
         chosen, virtual = [], state
@@ -98,7 +101,7 @@ class LearnedPolicy:
         """The agent's reading of a state; `step_code` advances the GRU code (once per step:
         the later choices of a step read the code as it is)."""
         agent, config = self.agent, self.agent.config
-        obs = observe(state, self.horizon, config, pairs=config.head == "joint")
+        obs = observe(state, self.horizon, config, pairs=config.head == "joint" and not config.rerank)
         batch = collate([obs])
         z, out = agent.encode(batch)
         if config.recurrent and step_code:
@@ -126,7 +129,7 @@ class LearnedPolicy:
     @property
     def has_distribution(self) -> bool:
         """Whether `output` gives a distribution over every feasible pair (joint heads only)."""
-        return self.agent.config.head == "joint"
+        return self.agent.config.head == "joint" and not self.agent.config.rerank
 
     @torch.no_grad()
     def output(self, episode: int, step: int, stamp_ns: int) -> TeacherStep | None:
@@ -193,6 +196,24 @@ class LearnedPolicy:
             pairs = self._rescored(virtual, z, context, pairs, change)
             if pairs is None:
                 pairs = self._shortlisted(virtual, z, context, torch.from_numpy(repair_features(virtual)))
+        return chosen
+
+    def _reranked_list(self, state: SwarmState, view: "_View", budget: int) -> Actions:
+        """A reranking head's action list (`AgentConfig.rerank` = K): Greedy's top K pairs and
+        the no-op, previewed and scored by the pair head; each later choice among Greedy's top
+        K on a copy with the earlier ones applied (its lookahead updated, not redone: as
+        Greedy-B). It stops at the first no-op."""
+        looked, virtual, chosen = lookahead(state), state, []
+        while len(chosen) < budget and len((top := looked.feasible()).pv):
+            rows = greedy_order(top, self.agent.config.rerank)
+            pairs = self._scored(virtual, view.z, view.context, top.pv[rows], top.pu[rows])
+            choice = self._pick(self._noop(view.context, pairs), pairs.logits)
+            if choice == 0:
+                break
+            chosen.append((int(pairs.pv[choice - 1]), int(pairs.pu[choice - 1])))
+            if len(chosen) < budget:
+                virtual = state.copy() if virtual is state else virtual
+                looked = update_lookahead(virtual, chosen[-1], looked)
         return chosen
 
     def _noop(self, context: torch.Tensor, pairs: "_Scored") -> torch.Tensor:

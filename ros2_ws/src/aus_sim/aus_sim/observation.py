@@ -88,6 +88,12 @@ class Observation:
     def n_pairs(self) -> int:
         return len(self.pv)
 
+    def with_pairs(self, rows: np.ndarray) -> "Observation":
+        """The observation with only the pairs `rows`, in that order (no longer sorted), their
+        previews and mask kept."""
+        pick = lambda a: None if a is None else a[rows]  # noqa: E731
+        return replace(self, pv=self.pv[rows], pu=self.pu[rows], features=pick(self.features), guide=pick(self.guide))
+
 
 def live_link_pairs(state: SwarmState) -> np.ndarray:
     """The live links in both directions, (2, 2L) [v; u]."""
