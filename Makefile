@@ -6,13 +6,14 @@ STAMP := $(VENV)/.installed
 PACKAGES := ros2_ws/src/aus_sim ros2_ws/src/aus_policy ros2_ws/src/aus_msgs_py
 OUT ?= runs
 
-.PHONY: setup setup-foxglove setup-ray test test-fast bench bench-realtime faults run eval eval-budget eval-learned eval-rollout eval-rollout-sampled expert student-at-scale robustness lambda-grid train train-smoke clean help
+.PHONY: setup setup-foxglove setup-ray lint test test-fast bench bench-realtime faults run eval eval-budget eval-learned eval-rollout eval-rollout-sampled expert student-at-scale robustness lambda-grid train train-smoke clean help
 
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
 	@echo "make setup-foxglove  also install foxglove-sdk, for the live view (aus-view, aus-run --foxglove)"
 	@echo "make setup-ray  also install Ray (aus_policy's ray extra) for aus-eval --backend ray"
 	@echo "make test    set up if needed (with the optional libraries of examples/, the live view and Ray), then run the whole test suite (the CI gate)"
+	@echo "make lint    ruff: lint and formatting (ruff.toml, 120 columns); make test and test-fast run it first"
 	@echo "make test-fast  the test suite without the tests marked slow"
 	@echo "make bench   env step, policy decisions (and where the learned ones spend them), Greedy-B against the naive loop and one lookahead, message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
 	@echo "make bench-realtime  the live system in two processes (aus-policy, aus-sim --mode realtime) at fixed rates: the student, Greedy-B, KCOM and MDN with B = auto, SA/DA/IA/MA at 50 % x 3 seeds, 1,000 nodes at 10 Hz and 10,000 nodes at the fastest rate of 10..0.5 Hz the student sustains with no missed step; R, R_auc, missed and stale steps, decision p50/p99 (not in make bench: ~30 min to 1 h, longer the slower that rate; PUBLISH=1 also writes docs/results/realtime.md) -> $(OUT)/bench-realtime"
@@ -59,10 +60,14 @@ $(EXAMPLES_STAMP): $(STAMP) requirements-examples.txt ros2_ws/src/aus_policy/set
 	PYTHONWARNINGS=ignore $(BIN)/pip install --quiet -r requirements-examples.txt
 	touch $(EXAMPLES_STAMP)
 
-test: $(EXAMPLES_STAMP)
+lint: $(EXAMPLES_STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+test: lint
 	$(BIN)/python -m pytest -q tests
 
-test-fast: $(EXAMPLES_STAMP)
+test-fast: lint
 	$(BIN)/python -m pytest -q -m "not slow" tests
 
 bench: $(STAMP)

@@ -38,10 +38,25 @@ import numpy as np
 
 from aus_msgs_py import codecs, topics
 from aus_msgs_py.auth import Authenticator, AuthError
-from aus_msgs_py.messages import ActionList, AppliedActions, EpisodeSummary, Failure, FailureBatch, StepMetrics, TeacherStep
+from aus_msgs_py.messages import (
+    ActionList,
+    AppliedActions,
+    EpisodeSummary,
+    Failure,
+    FailureBatch,
+    StepMetrics,
+    TeacherStep,
+)
 
 KINDS = ("unsigned", "forged", "expired", "malformed", "absurd", "replayed")
-REASON_OF = {"unsigned": "unsigned", "forged": "forged", "expired": "expired", "replayed": "replayed", "malformed": "malformed", "absurd": "malformed"}
+REASON_OF = {
+    "unsigned": "unsigned",
+    "forged": "forged",
+    "expired": "expired",
+    "replayed": "replayed",
+    "malformed": "malformed",
+    "absurd": "malformed",
+}
 OTHER_KEY = b"the attacker's key, not the system's"
 HUGE = 10**300
 SUBSCRIBED = (topics.GRAPH, topics.ACTION, topics.APPLIED)  # what the attacker reads itself
@@ -107,7 +122,9 @@ def expected(read: tuple[str, ...], rounds: int) -> Counter:
 
 def reported(line: str) -> Counter:
     """The rejections a node's closing line reports (aus-policy's, aus-record's), by reason."""
-    return Counter({reason: int(n) for n, reason in re.findall(r"(\d+) (unsigned|forged|replayed|expired|malformed)", line)})
+    return Counter(
+        {reason: int(n) for n, reason in re.findall(r"(\d+) (unsigned|forged|replayed|expired|malformed)", line)}
+    )
 
 
 def sim_rejections(summaries: list[dict]) -> Counter:
@@ -119,7 +136,9 @@ def sim_rejections(summaries: list[dict]) -> Counter:
     return +out
 
 
-def core_episode(nodes: int, horizon: int, seed: int, scenario: str = "MA", damage: float = 0.5) -> tuple[float, dict[int, list[tuple[int, int]]]]:
+def core_episode(
+    nodes: int, horizon: int, seed: int, scenario: str = "MA", damage: float = 0.5
+) -> tuple[float, dict[int, list[tuple[int, int]]]]:
     """What the live system must reproduce: the episode of `seed` in the pure core, with Greedy (the policy the
     fault suite runs): its R and the actions applied in each step."""
     from aus_policy.registry import make_policy
@@ -154,8 +173,15 @@ class Attacker:
         self.expirer = Authenticator(key, clock=lambda: time.time_ns() - 3600 * 10**9)
         self.checker = Authenticator(key)  # what the attacker accepts as authentic (graphs, applied, answers)
         self.pubs = {}
-        for name, t in topics.TOPICS.items():  # the topic's own QoS (transient local: every reader matches), a history no flood outruns
-            qos = QoSProfile(history=t.qos.history, depth=10_000, reliability=t.qos.reliability, durability=t.qos.durability)
+        for (
+            name,
+            t,
+        ) in (
+            topics.TOPICS.items()
+        ):  # the topic's own QoS (transient local: every reader matches), a history no flood outruns
+            qos = QoSProfile(
+                history=t.qos.history, depth=10_000, reliability=t.qos.reliability, durability=t.qos.durability
+            )
             self.pubs[name] = self.node.create_publisher(t.msg_type, name, qos)
         self.sent: Counter = Counter()  # (topic, kind) -> messages sent by the flood
         self.raced: Counter = Counter()  # kind -> answers sent by the race
@@ -164,7 +190,9 @@ class Attacker:
         graph, action, applied = (topics.TOPICS[t] for t in (topics.GRAPH, topics.ACTION, topics.APPLIED))
         self.node.create_subscription(graph.msg_type, graph.name, self._on_graph, graph.live_qos)
         self.node.create_subscription(action.msg_type, action.name, self._on_action, action.live_qos)
-        self.node.create_subscription(applied.msg_type, applied.name, self._on_applied, applied.qos)  # transient local: every step since the simulator started
+        self.node.create_subscription(
+            applied.msg_type, applied.name, self._on_applied, applied.qos
+        )  # transient local: every step since the simulator started
         self._executor = SingleThreadedExecutor(context=self._context)
         self._executor.add_node(self.node)
         self._thread = threading.Thread(target=self._spin, daemon=True)
@@ -192,7 +220,7 @@ class Attacker:
         """Send `rounds` rounds of every kind on every topic at `rate` messages/s; the number sent."""
         previous: dict[str, object] = {}
         start, n = time.monotonic(), 0
-        for r in range(rounds):
+        for _ in range(rounds):
             for topic, pub in self.pubs.items():
                 malformed = self.signer.seal(topic, empty(topic))
                 batch = [("unsigned", well_formed(topic)), ("forged", self.forger.seal(topic, well_formed(topic))),

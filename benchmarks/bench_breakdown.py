@@ -95,7 +95,10 @@ def main(argv=None) -> None:
             mean_ms, parts = breakdown(name, nodes, args.episodes)
             rows.append({"nodes": nodes, "policy": labels[name], "decision_ms": mean_ms, **parts})
     lines = ["| nodes | policy | decision ms | " + " | ".join(PARTS) + " |", "|---:|---|---:|" + "---:|" * len(PARTS)]
-    lines += [f"| {r['nodes']} | {r['policy']} | {r['decision_ms']:.2f} | " + " | ".join(f"{r[p]:.2f}" for p in PARTS) + " |" for r in rows]
+    lines += [
+        f"| {r['nodes']} | {r['policy']} | {r['decision_ms']:.2f} | " + " | ".join(f"{r[p]:.2f}" for p in PARTS) + " |"
+        for r in rows
+    ]
     write_report(args.out, "bench_breakdown", rows, lines)
 
 

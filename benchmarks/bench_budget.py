@@ -53,7 +53,9 @@ def measure(nodes: int, budget: int, episodes: int, steps: int, naive_decisions:
             if naive_left > 0 and len(chosen) > 1:  # where the loops differ: after the first choice
                 ms, naive = timed(lambda s: sequential_actions(greedy.act, s, budget), state)
                 if naive != chosen:
-                    raise SystemExit(f"Greedy-B and the naive loop differ at {nodes} nodes, seed {seed}, step {state.t}: {chosen} / {naive}")
+                    raise SystemExit(
+                        f"Greedy-B and the naive loop differ at {nodes} nodes, seed {seed}, step {state.t}: {chosen} / {naive}"
+                    )
                 times["naive"].append(ms)
                 times["naive_at"].append(len(times["greedy_b"]) - 1)
                 naive_left -= 1
@@ -77,11 +79,22 @@ def measure(nodes: int, budget: int, episodes: int, steps: int, naive_decisions:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="185,1000", help="comma-separated node counts (default: 185,1000)")
-    parser.add_argument("--budget", default="auto", help="B per step, a positive integer or auto = ceil(N / 185) (default: auto)")
+    parser.add_argument(
+        "--budget", default="auto", help="B per step, a positive integer or auto = ceil(N / 185) (default: auto)"
+    )
     parser.add_argument("--episodes", type=int, default=2, help="MA-50 episodes per size (default: 2)")
-    parser.add_argument("--steps", type=int, default=10**9, help="decisions timed per episode, from its start (default: the whole horizon)")
-    parser.add_argument("--naive-decisions", type=int, default=10**9,
-                        help="decisions per episode on which the naive loop is also timed, the first ones of two or more actions (default: all of those)")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=10**9,
+        help="decisions timed per episode, from its start (default: the whole horizon)",
+    )
+    parser.add_argument(
+        "--naive-decisions",
+        type=int,
+        default=10**9,
+        help="decisions per episode on which the naive loop is also timed, the first ones of two or more actions (default: all of those)",
+    )
     add_out_argument(parser)
     args = parser.parse_args(argv)
     try:
@@ -100,7 +113,11 @@ def main(argv=None) -> None:
     lines += [
         f"| {r['nodes']} | {r['budget']} | {r['decisions']} | {r['lookahead_median_ms']:.2f} / {r['lookahead_p99_ms']:.2f} "
         f"| {r['greedy_b_median_ms']:.2f} / {r['greedy_b_p99_ms']:.2f} "
-        + (f"| {r['naive_median_ms']:.2f} / {r['naive_p99_ms']:.2f} ({r['naive_decisions']} decisions) " if r["naive_decisions"] else "| — ")
+        + (
+            f"| {r['naive_median_ms']:.2f} / {r['naive_p99_ms']:.2f} ({r['naive_decisions']} decisions) "
+            if r["naive_decisions"]
+            else "| — "
+        )
         + f"| {r['x_lookahead_median']:.2f} ({r['x_lookahead_p99']:.2f}) | "
         + (f"{r['naive_over_greedy_b_median']:.2f} |" if r["naive_decisions"] else "— |")
         for r in rows

@@ -17,8 +17,8 @@ import argparse
 import time
 
 import numpy as np
-from report import add_out_argument, write_report
 from rclpy.serialization import deserialize_message, serialize_message
+from report import add_out_argument, write_report
 
 from aus_msgs_py import topics
 from aus_msgs_py.auth import Authenticator
@@ -27,7 +27,6 @@ from aus_sim.budget import auto_budget
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
 from aus_sim.topology import generate
-
 
 KEY = b"bench_codecs key, not a secret"
 
@@ -59,7 +58,9 @@ def round_trip_ms(topic: topics.Topic, sample, repeats: int) -> tuple[dict[str, 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="185,10000", help="comma-separated node counts (default: 185,10000)")
-    parser.add_argument("--repeats", type=int, default=300, help="encodings and decodings timed per message and size (default: 300)")
+    parser.add_argument(
+        "--repeats", type=int, default=300, help="encodings and decodings timed per message and size (default: 300)"
+    )
     add_out_argument(parser)
     args = parser.parse_args(argv)
     rows = []
@@ -72,7 +73,13 @@ def main(argv=None) -> None:
         actions = [(int(v), int(n - 1 - v)) for v in np.flatnonzero(episode.state.failed_at >= 0)[:budget]]
         samples = [
             (topics.GRAPH, None, snapshot_of(episode.state, 0, time.time_ns(), episode.spec.horizon, budget)),
-            (topics.FAILURES, None, FailureBatch(0, 6, 0, tuple(Failure(int(k), episode.state.topology.names[k], "attack MA") for k in failed))),
+            (
+                topics.FAILURES,
+                None,
+                FailureBatch(
+                    0, 6, 0, tuple(Failure(int(k), episode.state.topology.names[k], "attack MA") for k in failed)
+                ),
+            ),
             (topics.ACTION, 1, ActionList.of(0, 7, 0, actions[:1], "greedy", 12345)),
             (topics.METRICS, None, StepMetrics(0, 6, 0, 40.0, 90.0, 0.5)),
         ]
@@ -80,7 +87,9 @@ def main(argv=None) -> None:
             samples.insert(3, (topics.ACTION, len(actions), ActionList.of(0, 7, 0, actions, "greedy", 12345)))
         repeats = max(20, args.repeats * 185 // n) if n > 185 else args.repeats
         for name, count, sample in samples:
-            reps = args.repeats if name == topics.ACTION else repeats  # a list does not grow with the swarm beyond its B
+            reps = (
+                args.repeats if name == topics.ACTION else repeats
+            )  # a list does not grow with the swarm beyond its B
             times, size = round_trip_ms(topics.TOPICS[name], sample, reps)
             medians = {key: float(np.median(values)) for key, values in times.items()}
             rows.append({"nodes": n, "topic": name, "actions": count, "bytes": size, "repeats": reps,

@@ -62,7 +62,9 @@ def measure(n_nodes: int, episodes: int, scenario: str, damage: float) -> dict:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="185,1000,10000", help="comma-separated node counts")
-    parser.add_argument("--steps", type=int, default=1000, help="target number of steps measured per size (>= 1 episode)")
+    parser.add_argument(
+        "--steps", type=int, default=1000, help="target number of steps measured per size (>= 1 episode)"
+    )
     parser.add_argument("--scenario", default="MA", help="attack mode of the episodes: SA, DA, IA or MA (default: MA)")
     parser.add_argument("--damage", type=float, default=0.5, help="attack damage ratio (default: 0.5)")
     add_out_argument(parser)
@@ -88,7 +90,11 @@ def main(argv=None) -> None:
         per_link = ratio / (row["edges"] / base["edges"])
         row["total_ratio"], row["per_link_ratio"] = ratio, per_link
         cells = [f"{row[f'{p}_median_ms']:.3f} / {row[f'{p}_p99_ms']:.3f}" for p in PHASES]
-        lines.append(f"| {row['nodes']} | {row['edges']} | {row['steps']} | " + " | ".join(cells) + f" | {ratio:.1f}x | {per_link:.2f}x |")
+        lines.append(
+            f"| {row['nodes']} | {row['edges']} | {row['steps']} | "
+            + " | ".join(cells)
+            + f" | {ratio:.1f}x | {per_link:.2f}x |"
+        )
     write_report(args.out, "bench_env", rows, lines)
 
 

@@ -59,10 +59,20 @@ def percentiles(values) -> tuple[float, float]:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="185,1000", help="comma-separated node counts (default: 185,1000)")
-    parser.add_argument("--policies", default=f"greedy,mdn,student:{STUDENT}", help="comma-separated policies (default: greedy, mdn and the shipped student)")
-    parser.add_argument("--steps", type=int, default=1000, help="at least this many steps per (size, policy) (default: 1000)")
-    parser.add_argument("--auth", choices=("on", "off", "both"), default="on",
-                        help="messages signed and checked (on), --insecure (off), or both in alternating halves (default: on)")
+    parser.add_argument(
+        "--policies",
+        default=f"greedy,mdn,student:{STUDENT}",
+        help="comma-separated policies (default: greedy, mdn and the shipped student)",
+    )
+    parser.add_argument(
+        "--steps", type=int, default=1000, help="at least this many steps per (size, policy) (default: 1000)"
+    )
+    parser.add_argument(
+        "--auth",
+        choices=("on", "off", "both"),
+        default="on",
+        help="messages signed and checked (on), --insecure (off), or both in alternating halves (default: on)",
+    )
     add_out_argument(parser)
     args = parser.parse_args(argv)
     sizes, policies = checked_sizes_and_policies(parser, args.sizes, args.policies)

@@ -33,7 +33,6 @@ from aus_sim.seeds import eval_seeds
 from aus_sim.topology import generate
 
 
-
 def play(policy_name: str, spec: EpisodeSpec) -> tuple[list[float], float]:
     """(decision times in ms, R) of one episode: `act` with B = 1, else the list of B actions."""
     policy, episode, times = make_policy(policy_name, seed=spec.seed), Episode(spec), []
@@ -48,10 +47,16 @@ def play(policy_name: str, spec: EpisodeSpec) -> tuple[list[float], float]:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--baselines", default="greedy,teacher", help="policy labels the medians are divided by (those measured in this run)")
+    parser.add_argument(
+        "--baselines",
+        default="greedy,teacher",
+        help="policy labels the medians are divided by (those measured in this run)",
+    )
     parser.add_argument("--budget", type=budget_arg, default=1, metavar="N|auto",
                         help="actions per step, B (auto: ceil(N / 185) per size; default: 1, one act per decision)")  # fmt: skip
-    args, sizes, names = decision_time_arguments(parser, ",".join(["greedy", "kcom", "mdn", *shipped_models()]), 4, argv)
+    args, sizes, names = decision_time_arguments(
+        parser, ",".join(["greedy", "kcom", "mdn", *shipped_models()]), 4, argv
+    )
     torch.set_num_threads(args.threads)
     labels = policy_labels(names)
     baselines = [b for b in args.baselines.split(",") if b in labels.values()]

@@ -41,7 +41,9 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=185, help="swarm size (default: 185)")
     parser.add_argument("--dim", type=int, default=128, help="embedding dimension (default: 128)")
     parser.add_argument("--chunk", type=int, default=65_536, help="pairs scored per chunk (default: 65536)")
-    parser.add_argument("--mask-sample", type=int, default=200_000, help="pairs whose meta-path mask is timed (default: 200000)")
+    parser.add_argument(
+        "--mask-sample", type=int, default=200_000, help="pairs whose meta-path mask is timed (default: 200000)"
+    )
     args = parser.parse_args()
 
     torch.manual_seed(0)

@@ -60,6 +60,7 @@ from pathlib import Path
 import numpy as np
 from live import ActionListener, LiveRunError, live_env, policy_process, run_sim, wait_until
 from report import write_report
+
 from aus_msgs_py.options import add_renamed
 
 REPO = Path(__file__).resolve().parents[1]
@@ -84,28 +85,77 @@ def progress(text: str) -> None:
 
 # ----- arguments ----------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="bench_realtime.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="bench_realtime.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     add = parser.add_argument
-    add("--policies", default=DEFAULT_POLICIES, help="comma-separated live policies, learned ones as KIND:PATH (default: the shipped student, greedy, kcom, mdn)")
-    add("--reference", default="", help="the policy label the others are paired against (default: the first of --policies)")
+    add(
+        "--policies",
+        default=DEFAULT_POLICIES,
+        help="comma-separated live policies, learned ones as KIND:PATH (default: the shipped student, greedy, kcom, mdn)",
+    )
+    add(
+        "--reference",
+        default="",
+        help="the policy label the others are paired against (default: the first of --policies)",
+    )
     add("--scenarios", default="SA,DA,IA,MA", help="comma-separated attack modes (default: %(default)s)")
     add("--damage", type=float, default=0.5, help="damage ratio of every episode (default: %(default)s)")
     add("--episodes", type=int, default=3, help="episodes per policy and scenario: seeds SEED.. (default: %(default)s)")
-    add("--seed", dest="seed_start", type=int, default=1_000_000, help="seed of the first episode of every scenario (default: %(default)s, the first evaluation seed)")
+    add(
+        "--seed",
+        dest="seed_start",
+        type=int,
+        default=1_000_000,
+        help="seed of the first episode of every scenario (default: %(default)s, the first evaluation seed)",
+    )
     add_renamed(parser, "--seed-start", "--seed", "seed_start", type=int)
     add("--horizon", type=int, default=50, help="steps per episode (default: %(default)s)")
     add("--budget", default="auto", help="actions per step, N or auto = ceil(N / 185) (default: %(default)s)")
-    add("--fixed-nodes", type=int, default=1000, help="swarm size of the fixed-rate part; 0 skips it (default: %(default)s)")
+    add(
+        "--fixed-nodes",
+        type=int,
+        default=1000,
+        help="swarm size of the fixed-rate part; 0 skips it (default: %(default)s)",
+    )
     add("--fixed-rate", type=float, default=10.0, help="steps per second of the fixed-rate part (default: %(default)s)")
-    add("--ladder-nodes", type=int, default=10000, help="swarm size of the part whose rate the ladder chooses; 0 skips it (default: %(default)s)")
-    add("--ladder-rates", default=DEFAULT_LADDER, help="candidate rates in Hz, tried fastest first (default: %(default)s)")
-    add("--probe-policy", default=STUDENT, help="the policy whose probe episodes choose the ladder rate (default: the shipped student)")
+    add(
+        "--ladder-nodes",
+        type=int,
+        default=10000,
+        help="swarm size of the part whose rate the ladder chooses; 0 skips it (default: %(default)s)",
+    )
+    add(
+        "--ladder-rates",
+        default=DEFAULT_LADDER,
+        help="candidate rates in Hz, tried fastest first (default: %(default)s)",
+    )
+    add(
+        "--probe-policy",
+        default=STUDENT,
+        help="the policy whose probe episodes choose the ladder rate (default: the shipped student)",
+    )
     add("--probe-scenario", default="MA", help="attack mode of the probe episodes (default: %(default)s)")
-    add("--probe-horizon", type=int, default=20, help="steps of each probe episode (default: %(default)s: the attack's steps 1..10 and as many after)")
-    add("--warmup-steps", type=int, default=2, help="steps of the lockstep warm-up episode each policy process answers before "
-        "its measured episodes, discarded (default: %(default)s; 0: none, the first step then pays the process's cold start)")
+    add(
+        "--probe-horizon",
+        type=int,
+        default=20,
+        help="steps of each probe episode (default: %(default)s: the attack's steps 1..10 and as many after)",
+    )
+    add(
+        "--warmup-steps",
+        type=int,
+        default=2,
+        help="steps of the lockstep warm-up episode each policy process answers before "
+        "its measured episodes, discarded (default: %(default)s; 0: none, the first step then pays the process's cold start)",
+    )
     add("--domain", type=int, default=None, help="ROS_DOMAIN_ID of every process (default: a random one in 150..200)")
-    add("--out", type=Path, default=Path("runs/bench-realtime"), help="folder for realtime.md, realtime.json, episodes.csv, answers.csv and logs/ (default: %(default)s)")
+    add(
+        "--out",
+        type=Path,
+        default=Path("runs/bench-realtime"),
+        help="folder for realtime.md, realtime.json, episodes.csv, answers.csv and logs/ (default: %(default)s)",
+    )
     add("--publish", nargs="?", type=Path, const=DOCS, default=None, metavar="PATH",
         help=f"also write the report to PATH (default PATH: {DOCS.relative_to(REPO)})")  # fmt: skip
     return parser
@@ -288,13 +338,27 @@ class Bench:
                      f"{s['actions_missed']}, stale {s.get('actions_stale', 0)} of {s['steps']} steps ({s.get('wall_s', 0):.1f} s)")  # fmt: skip
 
         with policy_process(run.policy, self.env, err_policy) as proc:
-            wait_until(lambda: self.listener.publishers() >= 1, START_TIMEOUT_S, f"aus-policy --policy {run.policy} on /aus/action", proc, err_policy)
+            wait_until(
+                lambda: self.listener.publishers() >= 1,
+                START_TIMEOUT_S,
+                f"aus-policy --policy {run.policy} on /aus/action",
+                proc,
+                err_policy,
+            )
             if self.args.warmup_steps:  # lockstep: when it ends the policy has answered every graph of it, and is idle
                 err_warmup = self.logs / f"{run.stem}.warmup.err"
-                run_sim(self.warmup_args(run), self.env, err_warmup, self.args.warmup_steps * WARMUP_TIMEOUT_S + 300, policy_err=err_policy)
+                run_sim(
+                    self.warmup_args(run),
+                    self.env,
+                    err_warmup,
+                    self.args.warmup_steps * WARMUP_TIMEOUT_S + 300,
+                    policy_err=err_policy,
+                )
                 self.drain_warmup()
             timeout = run.episodes * (run.horizon / run.rate + 300) + 300
-            summaries = run_sim(self.sim_args(run, latency_log), self.env, err_sim, timeout, on_summary, policy_err=err_policy)
+            summaries = run_sim(
+                self.sim_args(run, latency_log), self.env, err_sim, timeout, on_summary, policy_err=err_policy
+            )
         time.sleep(0.5)  # answers the policy sent while it was being stopped
         answers = [{"part": run.part, "nodes": run.nodes, "rate_hz": run.rate, "policy": run.label, "scenario": run.scenario,
                     "seed": seed0 + a.episode, "step": a.step, "actions": a.actions, "decision_ms": a.decision_ms}
@@ -303,7 +367,10 @@ class Bench:
         if latency_log.exists():
             for r in csv.DictReader(latency_log.open()):
                 latencies[int(r["episode"])].append(float(r["latency_ms"]))
-        rows = [episode_row(run, s, [a for a in answers if a["seed"] == s["seed"]], latencies[s["episode"]]) for s in summaries]
+        rows = [
+            episode_row(run, s, [a for a in answers if a["seed"] == s["seed"]], latencies[s["episode"]])
+            for s in summaries
+        ]
         if len(rows) != run.episodes:
             raise LiveRunError(f"aus-sim reported {len(rows)} of {run.episodes} episodes ({run.stem})")
         return rows, answers
@@ -324,7 +391,12 @@ def _mean(values) -> float:
     return float(np.mean(values)) if len(values) else math.nan
 
 
-def aggregate(rows: list[dict], answers: list[dict], reference: str, keys: tuple[str, ...] = ("part", "nodes", "rate_hz", "policy")) -> list[dict]:
+def aggregate(
+    rows: list[dict],
+    answers: list[dict],
+    reference: str,
+    keys: tuple[str, ...] = ("part", "nodes", "rate_hz", "policy"),
+) -> list[dict]:
     """Per group of `keys` (probe episodes left out): episodes, mean and std of R, mean R_auc,
     restored share, missed and stale steps (mean per episode and totals), decision p50/p99 over
     every answer of the group's episodes (pooled, not a mean of per-episode percentiles), the
@@ -332,7 +404,11 @@ def aggregate(rows: list[dict], answers: list[dict], reference: str, keys: tuple
     `reference`'s episode of the same part, size, rate, scenario and seed: mean ΔR, its
     standard error, and better / tied / worse episode counts."""
     rows = [r for r in rows if r["part"] != "probe"]
-    ref_r = {(r["part"], r["nodes"], r["rate_hz"], r["scenario"], r["seed"]): float(r["R"]) for r in rows if r["policy"] == reference}
+    ref_r = {
+        (r["part"], r["nodes"], r["rate_hz"], r["scenario"], r["seed"]): float(r["R"])
+        for r in rows
+        if r["policy"] == reference
+    }
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault(tuple(r[k] for k in keys), []).append(r)
@@ -345,7 +421,13 @@ def aggregate(rows: list[dict], answers: list[dict], reference: str, keys: tuple
         R = np.array([float(r["R"]) for r in group])
         missed, stale = [int(r["missed"]) for r in group], [int(r["stale"]) for r in group]
         d50, d99 = percentiles(decisions[key])
-        diffs = np.array([float(r["R"]) - ref_r[k] for r in group if (k := (r["part"], r["nodes"], r["rate_hz"], r["scenario"], r["seed"])) in ref_r])
+        diffs = np.array(
+            [
+                float(r["R"]) - ref_r[k]
+                for r in group
+                if (k := (r["part"], r["nodes"], r["rate_hz"], r["scenario"], r["seed"])) in ref_r
+            ]
+        )
         row = dict(zip(keys, key))
         row.update({
             "budget": group[0]["budget"], "episodes": len(group), "steps": sum(int(r["horizon"]) for r in group),
@@ -422,7 +504,11 @@ def ladder_section(meta: dict) -> list[str]:
              "| rate Hz | missed steps | stale | decision p50 / p99 ms | step latency p50 / p99 ms | R (probe) | |",
              "|---:|---:|---:|---:|---:|---:|---|"]  # fmt: skip
     for r in ladder:
-        verdict = "**the rate**" if r["rate_hz"] == meta["ladder_rate"] and r["missed"] == 0 else ("missed steps" if r["missed"] else "")
+        verdict = (
+            "**the rate**"
+            if r["rate_hz"] == meta["ladder_rate"] and r["missed"] == 0
+            else ("missed steps" if r["missed"] else "")
+        )
         lines.append(f"| {r['rate_hz']:g} | {r['missed']} of {r['horizon']} | {r['stale']} | {_pair(r['decision_p50_ms'], r['decision_p99_ms'])} | "
                      f"{_pair(r['latency_p50_ms'], r['latency_p99_ms'])} | {_f(r['R'])} | {verdict} |")  # fmt: skip
     untried = [f"{x:g}" for x in meta["ladder_rates"] if x not in {r["rate_hz"] for r in ladder}]
@@ -449,12 +535,17 @@ def render(meta: dict, rows: list[dict], answers: list[dict]) -> tuple[list[str]
         "# Real time: the live system in two processes at fixed rates",
         "",
         f"- command: `{meta['command']}`",
-        f"- date: {meta['date']}; wall time {meta['wall']}" + (f"; **incomplete: {meta['incomplete']}**" if meta.get("incomplete") else ""),
+        f"- date: {meta['date']}; wall time {meta['wall']}"
+        + (f"; **incomplete: {meta['incomplete']}**" if meta.get("incomplete") else ""),
         f"- machine: {meta['machine']}",
         f"- code: {meta['code']}",
         f"- live system: `aus-policy --policy P` and `aus-sim --mode realtime --rate HZ` as two OS processes over DDS "
         f"(ROS_DOMAIN_ID {meta['domain']}, default executors and settings), a fresh pair per policy and scenario"
-        + (f"; each policy process first answers a {meta['warmup_steps']}-step lockstep warm-up episode (discarded)" if meta.get("warmup_steps") else "")
+        + (
+            f"; each policy process first answers a {meta['warmup_steps']}-step lockstep warm-up episode (discarded)"
+            if meta.get("warmup_steps")
+            else ""
+        )
         + "; a third participant (this script) listens to /aus/action",
         f"- episodes: {', '.join(scenarios)} at {100 * meta['damage']:g} % damage x {meta['episodes']} seeds {seeds} per policy "
         f"(aus-eval's evaluation topologies and attacks, the same for every policy: ΔR pairs them), horizon {meta['horizon']}, "
@@ -486,9 +577,17 @@ def render(meta: dict, rows: list[dict], answers: list[dict]) -> tuple[list[str]
         mine = [s for s in by_policy if (s["part"], s["nodes"], s["rate_hz"]) == (part, nodes, rate)]
         mine.sort(key=lambda s: policies.index(s["policy"]) if s["policy"] in policies else len(policies))
         how = "fixed rate" if part == "fixed" else "the ladder's rate"
-        lines += [f"## {nodes:,} nodes at {rate:g} Hz ({how}, B = {mine[0]['budget']})", ""] + policy_table(mine, reference) + [""]
+        lines += (
+            [f"## {nodes:,} nodes at {rate:g} Hz ({how}, B = {mine[0]['budget']})", ""]
+            + policy_table(mine, reference)
+            + [""]
+        )
         cells = [s for s in by_scenario if (s["part"], s["nodes"], s["rate_hz"]) == (part, nodes, rate)]
-        lines += ["Per scenario (best mean R in bold):", ""] + scenario_table(cells, policies, scenarios, meta["damage"]) + [""]
+        lines += (
+            ["Per scenario (best mean R in bold):", ""]
+            + scenario_table(cells, policies, scenarios, meta["damage"])
+            + [""]
+        )
     lines.append(f"Files in `{meta['out']}`: episodes.csv (one row per episode, probe episodes as part `probe`), answers.csv (every "
                  "answer the listener saw), realtime.json (the aggregates), logs/ (each process's stderr and the simulator's latency log per run).")  # fmt: skip
     return lines, by_policy + by_scenario
@@ -498,7 +597,9 @@ def render(meta: dict, rows: list[dict], answers: list[dict]) -> tuple[list[str]
 def machine_facts() -> str:
     model = ""
     try:
-        model = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), "")
+        model = next(
+            (line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), ""
+        )
     except OSError:
         pass
     return f"{os.cpu_count()} CPU cores{f' ({model})' if model else ''}, {platform.system()} {platform.release()}, Python {platform.python_version()}"
@@ -507,7 +608,9 @@ def machine_facts() -> str:
 def code_facts() -> str:
     def git(*a) -> str:
         try:
-            return subprocess.run(["git", "-C", str(REPO), *a], capture_output=True, text=True, timeout=10).stdout.strip()
+            return subprocess.run(
+                ["git", "-C", str(REPO), *a], capture_output=True, text=True, timeout=10
+            ).stdout.strip()
         except (OSError, subprocess.SubprocessError):
             return ""
 
@@ -556,8 +659,10 @@ def main(argv=None) -> int:
     parts = [(p, n) for p, n in (("fixed", args.fixed_nodes), ("ladder", args.ladder_nodes)) if n]
     total = len(parts) * len(args.policies) * len(args.scenarios)
     steps = len(args.policies) * len(args.scenarios) * args.episodes * args.horizon
-    ticks = {"fixed": f"{duration(steps / args.fixed_rate)} of ticks",
-             "ladder": f"{duration(steps / args.ladder_rates[0])} to {duration(steps / args.ladder_rates[-1])} of ticks (fastest to slowest rate)"}
+    ticks = {
+        "fixed": f"{duration(steps / args.fixed_rate)} of ticks",
+        "ladder": f"{duration(steps / args.ladder_rates[0])} to {duration(steps / args.ladder_rates[-1])} of ticks (fastest to slowest rate)",
+    }
     progress(f"{total} runs of {args.episodes} episode(s) on ROS_DOMAIN_ID {args.domain}, writing {args.out}; "
              + ", ".join(f"{p}: {ticks[p]}" for p, _ in parts)
              + ", plus about 10 s per run to start the processes (and the ladder's probes)")  # fmt: skip
@@ -576,7 +681,18 @@ def main(argv=None) -> int:
 
                 def probe(rate: float, nodes=nodes) -> dict:
                     progress(f"probe at {rate:g} Hz ...")
-                    new_rows, new_answers = bench.run(Run("probe", nodes, rate, args.probe_policy, args.probe_label, args.probe_scenario, 1, args.probe_horizon))
+                    new_rows, new_answers = bench.run(
+                        Run(
+                            "probe",
+                            nodes,
+                            rate,
+                            args.probe_policy,
+                            args.probe_label,
+                            args.probe_scenario,
+                            1,
+                            args.probe_horizon,
+                        )
+                    )
                     rows.extend(new_rows)
                     answers.extend(new_answers)
                     meta["ladder"].append(new_rows[0])
@@ -588,13 +704,17 @@ def main(argv=None) -> int:
                 if meta["ladder_sustained"]:
                     progress(f"the rate at {nodes} nodes: {rate:g} Hz (the fastest probe without a missed step)")
                 else:
-                    progress(f"warning: no rate of the ladder without missed steps; {nodes} nodes run at the slowest, {rate:g} Hz")
+                    progress(
+                        f"warning: no rate of the ladder without missed steps; {nodes} nodes run at the slowest, {rate:g} Hz"
+                    )
             for policy, label in zip(args.policies, args.labels):
                 for scenario in args.scenarios:
                     done += 1
                     progress(f"[{done}/{total}] {nodes} nodes at {rate:g} Hz: {label}, {scenario}-{100 * args.damage:g}, "
                              f"{args.episodes} episode(s), seeds {args.seed_start}..{args.seed_start + args.episodes - 1}")  # fmt: skip
-                    new_rows, new_answers = bench.run(Run(part, nodes, rate, policy, label, scenario, args.episodes, args.horizon))
+                    new_rows, new_answers = bench.run(
+                        Run(part, nodes, rate, policy, label, scenario, args.episodes, args.horizon)
+                    )
                     rows += new_rows
                     answers += new_answers
     except KeyboardInterrupt:
@@ -612,7 +732,12 @@ def main(argv=None) -> int:
     meta["wall"] = duration(time.monotonic() - t0)
     meta["machine"] = f"{machine_facts()}; load average (1 / 5 / 15 min) {load_start} at the start, {load()} at the end"
     lines, aggregates = render(meta, rows, answers)
-    write_report(args.out, NAME, [{k: None if isinstance(v, float) and math.isnan(v) else v for k, v in a.items()} for a in aggregates], lines)
+    write_report(
+        args.out,
+        NAME,
+        [{k: None if isinstance(v, float) and math.isnan(v) else v for k, v in a.items()} for a in aggregates],
+        lines,
+    )
     write_csv(args.out / "episodes.csv", EPISODE_COLUMNS, rows)
     write_csv(args.out / "answers.csv", ANSWER_COLUMNS, answers)
     if args.publish is not None:

@@ -36,8 +36,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from report import add_out_argument, write_report
 from rclpy.serialization import serialize_message
+from report import add_out_argument, write_report
 
 from aus_msgs_py import bag, topics
 from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBatch, StepMetrics
@@ -57,9 +57,13 @@ def load_baseline(rev: str, into: Path):
     package.mkdir(parents=True)
     for name in ("__init__.py", "bag.py", "codecs.py", "messages.py", "topics.py"):
         try:
-            text = subprocess.run(["git", "show", f"{rev}:{PACKAGE}/{name}"], cwd=REPO, capture_output=True, text=True, check=True).stdout
+            text = subprocess.run(
+                ["git", "show", f"{rev}:{PACKAGE}/{name}"], cwd=REPO, capture_output=True, text=True, check=True
+            ).stdout
         except (OSError, subprocess.CalledProcessError) as error:
-            sys.exit(f"bench_recorder: cannot read {PACKAGE}/{name} at revision {rev} from git: {getattr(error, 'stderr', '') or error}")
+            sys.exit(
+                f"bench_recorder: cannot read {PACKAGE}/{name} at revision {rev} from git: {getattr(error, 'stderr', '') or error}"
+            )
         (package / name).write_text(text)
     sys.path.insert(0, str(into))
     return importlib.import_module("aus_msgs_py_baseline.bag")
@@ -80,7 +84,12 @@ def episode_messages(n: int, seed: int = 1) -> list[tuple[str, bytes, int]]:
         add(ActionList.of(k, t, t, None, "noop", 1000), t)
         report = run.step(None)
         if len(report.removed):
-            add(FailureBatch(k, t, t, tuple(Failure(int(v), spec.topology.names[v], "attack MA") for v in report.removed)), t)
+            add(
+                FailureBatch(
+                    k, t, t, tuple(Failure(int(v), spec.topology.names[v], "attack MA") for v in report.removed)
+                ),
+                t,
+            )
         add(StepMetrics(k, t, t, float(report.f), float(run.f0), float(run.resilience_so_far())), t)
         add(snapshot_of(run.state, k, t, spec.horizon), t)
     r = run.result()
@@ -128,12 +137,20 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=5, help="episodes recorded per size and variant (default: 5)")
     parser.add_argument("--step-s", default="", metavar="N:S,...", help="seconds per live step for the as-live flushes, per size "
                         f"(default: {', '.join(f'{n}:{s:g}' for n, s in DEFAULT_STEP_S.items())}; other sizes 0.1)")  # fmt: skip
-    parser.add_argument("--baseline", default=BASELINE, metavar="REV", help=f"git revision of the code to compare with (default: {BASELINE})")
+    parser.add_argument(
+        "--baseline",
+        default=BASELINE,
+        metavar="REV",
+        help=f"git revision of the code to compare with (default: {BASELINE})",
+    )
     add_out_argument(parser)
     args = parser.parse_args(argv)
     try:
         sizes = [int(s) for s in args.sizes.split(",")]
-        step_s = {**DEFAULT_STEP_S, **{int(k): float(v) for k, v in (p.split(":") for p in args.step_s.split(",") if p)}}
+        step_s = {
+            **DEFAULT_STEP_S,
+            **{int(k): float(v) for k, v in (p.split(":") for p in args.step_s.split(",") if p)},
+        }
     except ValueError:
         parser.error("--sizes must be integers and --step-s N:SECONDS pairs")
     if args.repeats < 1:
@@ -152,7 +169,9 @@ def main(argv=None) -> None:
             for k in range(args.repeats):
                 for mode in MODES:
                     path = bags / f"{n}-{k}-{MODES.index(mode)}"
-                    times[mode].append(record(old if mode == "baseline" else bag, path, messages, mode, step_s.get(n, 0.1)))
+                    times[mode].append(
+                        record(old if mode == "baseline" else bag, path, messages, mode, step_s.get(n, 0.1))
+                    )
                     shutil.rmtree(path)
             base = float(np.median(times["baseline"]))
             for mode in MODES:

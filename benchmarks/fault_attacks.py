@@ -55,7 +55,11 @@ REPO = Path(__file__).resolve().parents[1]
 DOCS = REPO / "docs" / "results" / "faults.md"
 SECTION = "attacks"
 CLEAN_EXIT = {"sim": 130, "policy": 0, "record": 0}
-READS = {"sim": (topics.ACTION,), "policy": (topics.GRAPH, topics.FAILURES), "record": tuple(topics.TOPICS)}  # what each node reads
+READS = {
+    "sim": (topics.ACTION,),
+    "policy": (topics.GRAPH, topics.FAILURES),
+    "record": tuple(topics.TOPICS),
+}  # what each node reads
 REASONS_COUNTED = (*REASONS, "malformed")
 
 
@@ -105,7 +109,10 @@ def attacked_run(name: str, domain: int, key: bytes, key_file: Path, work: Path,
     sent, deaths, flood_s = 0, [], 0.0
     try:
         rogue.race(race)
-        for node in ("record", "sim"):  # the policy once the attacker is matched to these two: it sees every episode from its start
+        for node in (
+            "record",
+            "sim",
+        ):  # the policy once the attacker is matched to these two: it sees every episode from its start
             system.start(node)
         sim = system.procs["sim"]
         wait_until(lambda: all(rogue.matched(t) >= (2 if t == topics.ACTION else 1) for t in topics.TOPICS) and rogue.publishers(topics.GRAPH) >= 1,
@@ -117,10 +124,22 @@ def attacked_run(name: str, domain: int, key: bytes, key_file: Path, work: Path,
             started = time.monotonic()
             sent = rogue.flood(rounds, rate)
             flood_s = time.monotonic() - started
-        wait_until(lambda: len(system.summaries()) >= episodes, 600, f"{name}: {episodes} episodes", sim, work / name / "sim.err")
+        wait_until(
+            lambda: len(system.summaries()) >= episodes,
+            600,
+            f"{name}: {episodes} episodes",
+            sim,
+            work / name / "sim.err",
+        )
         rogue.race(False)
         before = len(system.summaries())
-        wait_until(lambda: len(system.summaries()) >= before + settle_episodes, 300, f"{name}: the episodes after the attack", sim, work / name / "sim.err")
+        wait_until(
+            lambda: len(system.summaries()) >= before + settle_episodes,
+            300,
+            f"{name}: the episodes after the attack",
+            sim,
+            work / name / "sim.err",
+        )
         for node in ("sim", "policy", "record"):
             proc = system.procs[node]
             if proc.poll() is not None:
@@ -166,14 +185,33 @@ def compare(run: dict, clean: dict) -> dict:
 def signal_runs(victim: str, moments: int, delay: tuple[float, float], rng: random.Random, domain: int, key_file: Path, work: Path,
                 nodes: int, horizon: int, seed: int) -> dict:  # fmt: skip
     """`moments` signals to `victim` (SIGKILL, SIGINT, SIGTERM in turn), each followed by its restart."""
-    sim_args = ["--nodes", str(nodes), "--horizon", str(horizon), "--seed", str(seed), "--scenario", "MA", "--damage", "0.5", "--step-timeout", "30"]
+    sim_args = [
+        "--nodes",
+        str(nodes),
+        "--horizon",
+        str(horizon),
+        "--seed",
+        str(seed),
+        "--scenario",
+        "MA",
+        "--damage",
+        "0.5",
+        "--step-timeout",
+        "30",
+    ]
     system = System(domain, key_file, work / f"signals-{victim}", sim_args)
     out = Counter()
     sigs = (signal.SIGKILL, signal.SIGINT, signal.SIGTERM)
     try:
         for node in ("policy", "record", "sim"):
             system.start(node, "_0")
-        wait_until(lambda: system.summaries("sim_0"), 180, f"signals {victim}: a first episode", system.procs["sim"], work / f"signals-{victim}" / "sim_0.err")
+        wait_until(
+            lambda: system.summaries("sim_0"),
+            180,
+            f"signals {victim}: a first episode",
+            system.procs["sim"],
+            work / f"signals-{victim}" / "sim_0.err",
+        )
         sim_tag = "sim_0"
         for k in range(1, moments + 1):
             sig = sigs[(k - 1) % 3]
@@ -185,7 +223,9 @@ def signal_runs(victim: str, moments: int, delay: tuple[float, float], rng: rand
             except subprocess.TimeoutExpired:
                 proc.kill()
                 code = proc.wait()
-            before = len(system.summaries(sim_tag))  # from here on, an episode needs the restarted node (lockstep waits for a policy)
+            before = len(
+                system.summaries(sim_tag)
+            )  # from here on, an episode needs the restarted node (lockstep waits for a policy)
             out[f"{sig.name}"] += 1
             if sig != signal.SIGKILL:
                 out["clean_exits"] += code == CLEAN_EXIT[victim]
@@ -194,9 +234,18 @@ def signal_runs(victim: str, moments: int, delay: tuple[float, float], rng: rand
             if victim == "sim":
                 sim_tag, before = f"sim_{k}", 0
             try:
-                wait_until(lambda: len(system.summaries(sim_tag)) >= before + 2, 90, "two episodes after the restart", system.procs["sim"])
+                wait_until(
+                    lambda: len(system.summaries(sim_tag)) >= before + 2,
+                    90,
+                    "two episodes after the restart",
+                    system.procs["sim"],
+                )
                 if victim == "record":
-                    wait_until(lambda: any((system.logs / f"bags_{k}").glob("episode_*")), 30, "the restarted recorder's first bag")
+                    wait_until(
+                        lambda: any((system.logs / f"bags_{k}").glob("episode_*")),
+                        30,
+                        "the restarted recorder's first bag",
+                    )
                 out["rejoined"] += 1
             except LiveRunError:
                 out["not_rejoined"] += 1
@@ -230,7 +279,9 @@ def peak_rss_mb(proc: subprocess.Popen) -> float:
     return int(re.search(r"VmHWM:\s+(\d+) kB", status).group(1)) / 1024
 
 
-def burst_run(domain: int, key: bytes, key_file: Path, work: Path, nodes: int, scenario: str, damage: float, seed: int) -> dict:
+def burst_run(
+    domain: int, key: bytes, key_file: Path, work: Path, nodes: int, scenario: str, damage: float, seed: int
+) -> dict:
     """One live episode of `nodes` nodes under the attack with the largest failure burst, recorded: does it
     complete, with the core's R and applied actions, its bag complete; each process's peak memory."""
     from aus_msgs_py.bag import read_episodes
@@ -245,7 +296,10 @@ def burst_run(domain: int, key: bytes, key_file: Path, work: Path, nodes: int, s
     system, deaths, started = System(domain, key_file, work / "burst", sim_args), [], time.monotonic()
     rogue = attack.Attacker(domain, key)  # only a witness of /aus/applied here: it sends nothing
     try:
-        for node in ("record", "sim"):  # the policy once the recorder is matched to the simulator: the bag is the whole episode
+        for node in (
+            "record",
+            "sim",
+        ):  # the policy once the recorder is matched to the simulator: the bag is the whole episode
             system.start(node)
         sim = system.procs["sim"]
         wait_until(lambda: all(rogue.matched(t) >= (2 if t == topics.ACTION else 1) for t in topics.TOPICS) and rogue.publishers(topics.GRAPH) >= 1,
@@ -268,7 +322,9 @@ def burst_run(domain: int, key: bytes, key_file: Path, work: Path, nodes: int, s
             system.procs[node].terminate()
             if system.procs[node].wait(120) != CLEAN_EXIT[node]:
                 deaths.append(f"{node} exited with status {system.procs[node].returncode} after SIGTERM")
-        deaths += [f"{node} printed a traceback" for node in ("sim", "policy", "record") if "Traceback" in system.text(node)]
+        deaths += [
+            f"{node} printed a traceback" for node in ("sim", "policy", "record") if "Traceback" in system.text(node)
+        ]
     finally:
         rogue.close()
         system.stop_all()
@@ -296,7 +352,9 @@ def _reads(folder: Path) -> bool:
 
 
 # ----- report -------------------------------------------------------------------------------
-def report_lines(runs: list[dict], comparisons: dict, signals: list[dict], burst: dict | None, settings: dict) -> list[str]:
+def report_lines(
+    runs: list[dict], comparisons: dict, signals: list[dict], burst: dict | None, settings: dict
+) -> list[str]:
     lines = [
         "## The live system under attack and signals (issue 17, part 5)",
         "",
@@ -316,12 +374,16 @@ def report_lines(runs: list[dict], comparisons: dict, signals: list[dict], burst
     for run in runs:
         sent = run["sent"] + sum(run["raced"].values())
         if run["name"] == "clean":
-            lines.append(f"| clean (the reference) | 0 | {len(run['deaths'])} | {len(run['summaries'])} episodes | {len(run['applied'])} steps |")
+            lines.append(
+                f"| clean (the reference) | 0 | {len(run['deaths'])} | {len(run['summaries'])} episodes | {len(run['applied'])} steps |"
+            )
             continue
         c = comparisons[run["name"]]
-        lines.append(f"| {run['name']} | {sent:,} | {len(run['deaths'])} | {c['same_R']} of {c['episodes']} | {c['same_applied']} of {c['steps']} |")
+        lines.append(
+            f"| {run['name']} | {sent:,} | {len(run['deaths'])} | {c['same_R']} of {c['episodes']} | {c['same_applied']} of {c['steps']} |"
+        )
     deaths = [f"- {run['name']}: {d}" for run in runs for d in run["deaths"]]
-    lines += (["", "Deaths:", "", *deaths] if deaths else [])
+    lines += ["", "Deaths:", "", *deaths] if deaths else []
     lines += [
         "",
         "Every rejected message counted by reason: what each node reports (the simulator's episode lines, summed; the policy's and the",
@@ -364,7 +426,8 @@ def report_lines(runs: list[dict], comparisons: dict, signals: list[dict], burst
             "",
             f"The largest failure burst: one live episode of {b['nodes']:,} nodes, {b['scenario']} at {b['damage']:.0%} damage (the attack with",
             f"the most failures in one step: {b['burst']:,}), recorded, {b['seconds']} s. Node deaths: {len(b['deaths'])}"
-            + (f" ({'; '.join(b['deaths'])})" if b["deaths"] else "") + f"; R {b['R']:.4f} ({'equal to' if b['R'] == b['core_R'] else 'NOT'} the core's {b['core_R']:.4f}); applied actions"
+            + (f" ({'; '.join(b['deaths'])})" if b["deaths"] else "")
+            + f"; R {b['R']:.4f} ({'equal to' if b['R'] == b['core_R'] else 'NOT'} the core's {b['core_R']:.4f}); applied actions"
             f" {'identical to' if b['applied_same'] else 'different from'} the core's; missed steps {b['missed']}; bag"
             f" {'complete' if b['bag_complete'] else 'NOT complete'}. Peak memory (VmHWM): simulator {rss.get('sim', 0)} MB, policy"
             f" {rss.get('policy', 0)} MB, recorder {rss.get('record', 0)} MB.",
@@ -376,16 +439,36 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--nodes", type=int, default=185, help="swarm size of the attacked runs (default: 185)")
     parser.add_argument("--horizon", type=int, default=50, help="episode length of the attacked runs (default: 50)")
-    parser.add_argument("--rounds", type=int, default=240, help="flood rounds: 7 topics x 6 kinds each, 240 = 10,073 messages (default: 240)")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=240,
+        help="flood rounds: 7 topics x 6 kinds each, 240 = 10,073 messages (default: 240)",
+    )
     parser.add_argument("--rate", type=float, default=200.0, help="flood messages per second (default: 200)")
     parser.add_argument("--race-episodes", type=int, default=5, help="episodes the rogue races (default: 5)")
     parser.add_argument("--moments", type=int, default=20, help="signals per node (default: 20; 0: no signal runs)")
-    parser.add_argument("--delay", default="0.2,3", metavar="LOW,HIGH", help="seconds from the last progress to a signal, uniform (default: 0.2,3)")
-    parser.add_argument("--burst-nodes", type=int, default=10_000, help="swarm size of the largest-burst episode (MA at 75 %%; default: 10000; 0: none)")
+    parser.add_argument(
+        "--delay",
+        default="0.2,3",
+        metavar="LOW,HIGH",
+        help="seconds from the last progress to a signal, uniform (default: 0.2,3)",
+    )
+    parser.add_argument(
+        "--burst-nodes",
+        type=int,
+        default=10_000,
+        help="swarm size of the largest-burst episode (MA at 75 %%; default: 10000; 0: none)",
+    )
     parser.add_argument("--seed", type=int, default=17, help="seed of the signals' moments (default: 17)")
     parser.add_argument("--publish", nargs="?", type=Path, const=DOCS, default=None, metavar="PATH",
                         help=f"also write the report as the section '{SECTION}' of PATH (default {DOCS.relative_to(REPO)})")  # fmt: skip
-    parser.add_argument("--from-json", type=Path, metavar="FILE", help="run nothing: write the report again from an earlier run's fault_attacks.json")
+    parser.add_argument(
+        "--from-json",
+        type=Path,
+        metavar="FILE",
+        help="run nothing: write the report again from an earlier run's fault_attacks.json",
+    )
     add_out_argument(parser)
     args = parser.parse_args(argv)
     if args.from_json is not None:
@@ -401,7 +484,14 @@ def main(argv=None) -> None:
         low, high = (float(x) for x in args.delay.split(","))
     except ValueError:
         parser.error("--delay must be two numbers LOW,HIGH")
-    if args.rounds < 2 or args.rate <= 0 or args.race_episodes < 1 or args.moments < 0 or not 0 < low <= high or not (args.burst_nodes == 0 or args.burst_nodes >= 8):
+    if (
+        args.rounds < 2
+        or args.rate <= 0
+        or args.race_episodes < 1
+        or args.moments < 0
+        or not 0 < low <= high
+        or not (args.burst_nodes == 0 or args.burst_nodes >= 8)
+    ):
         parser.error("--rounds must be at least 2, --rate positive, --race-episodes at least 1, --moments at least 0, --delay 0 < LOW <= HIGH, "
                      "--burst-nodes 0 or at least 8")  # fmt: skip
     rng, work = random.Random(args.seed), args.out / "fault_attacks_work"
@@ -417,7 +507,21 @@ def main(argv=None) -> None:
     runs = []
     for name, rounds, race in (("flood", args.rounds, False), ("race", 0, True), ("all", args.rounds, True)):
         try:
-            runs.append(attacked_run(name, private_domain(), key, key_file, work, sim_args, rounds, args.rate, race, args.race_episodes if race else 0, 2))
+            runs.append(
+                attacked_run(
+                    name,
+                    private_domain(),
+                    key,
+                    key_file,
+                    work,
+                    sim_args,
+                    rounds,
+                    args.rate,
+                    race,
+                    args.race_episodes if race else 0,
+                    2,
+                )
+            )
         except LiveRunError as error:
             sys.exit(f"fault_attacks: {name}: {error}")
         print(json.dumps({k: runs[-1][k] for k in ("name", "sent", "raced", "deaths", "counted")}), flush=True)
@@ -430,7 +534,9 @@ def main(argv=None) -> None:
     print(json.dumps(comparisons), flush=True)
     signals = []
     for victim in ("sim", "policy", "record") if args.moments else ():
-        signals.append(signal_runs(victim, args.moments, (low, high), rng, private_domain(), key_file, work, 60, 15, 1_000_000))
+        signals.append(
+            signal_runs(victim, args.moments, (low, high), rng, private_domain(), key_file, work, 60, 15, 1_000_000)
+        )
         print(json.dumps(signals[-1]), flush=True)
     burst = None
     if args.burst_nodes:
@@ -445,7 +551,12 @@ def main(argv=None) -> None:
                 "delay": args.delay.replace(",", " to "), "signal_nodes": 60, "signal_horizon": 15}  # fmt: skip
     runs = [clean, *runs]
     lines = report_lines(runs, comparisons, signals, burst, settings)
-    write_report(args.out, "fault_attacks", {"settings": settings, "runs": runs, "comparisons": comparisons, "signals": signals, "burst": burst}, lines)
+    write_report(
+        args.out,
+        "fault_attacks",
+        {"settings": settings, "runs": runs, "comparisons": comparisons, "signals": signals, "burst": burst},
+        lines,
+    )
     if args.publish is not None:
         publish_section(args.publish, SECTION, lines)
         print(f"wrote the section '{SECTION}' of {args.publish}")

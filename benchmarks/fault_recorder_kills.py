@@ -68,7 +68,11 @@ def digest(topic: str, data: bytes) -> bytes:
 def recorder_command(baseline: Path | None) -> list[str]:
     if baseline is None:
         return [str(BIN / "aus-record")]
-    return [sys.executable, "-c", f"import sys; sys.path.insert(0, {str(baseline)!r}); from aus_msgs_py_baseline.recorder import main; sys.exit(main())"]
+    return [
+        sys.executable,
+        "-c",
+        f"import sys; sys.path.insert(0, {str(baseline)!r}); from aus_msgs_py_baseline.recorder import main; sys.exit(main())",
+    ]
 
 
 def load_baseline(rev: str, into: Path) -> Path:
@@ -77,9 +81,17 @@ def load_baseline(rev: str, into: Path) -> Path:
     package.mkdir(parents=True)
     for name in ("__init__.py", "bag.py", "codecs.py", "messages.py", "topics.py", "recorder.py", "runtime.py"):
         try:
-            text = subprocess.run(["git", "show", f"{rev}:{bench_recorder.PACKAGE}/{name}"], cwd=REPO, capture_output=True, text=True, check=True).stdout
+            text = subprocess.run(
+                ["git", "show", f"{rev}:{bench_recorder.PACKAGE}/{name}"],
+                cwd=REPO,
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout
         except (OSError, subprocess.CalledProcessError) as error:
-            sys.exit(f"fault_recorder_kills: cannot read {name} at revision {rev} from git: {getattr(error, 'stderr', '') or error}")
+            sys.exit(
+                f"fault_recorder_kills: cannot read {name} at revision {rev} from git: {getattr(error, 'stderr', '') or error}"
+            )
         (package / name).write_text(text)
     return into
 
@@ -89,7 +101,9 @@ def newest_episode(folder: Path) -> int:
     return max((int(p.name.split("_")[1]) for p in folder.glob("episode_*")), default=-1)
 
 
-def run_kills(nodes: int, kills: int, delay: tuple[float, float], rng: random.Random, work: Path, baseline: Path | None) -> list[dict]:
+def run_kills(
+    nodes: int, kills: int, delay: tuple[float, float], rng: random.Random, work: Path, baseline: Path | None
+) -> list[dict]:
     """The live system with a witness recorder; `kills` victims killed at random moments. One dict per kill."""
     domain = rng.randint(100, 200)
     env = live_env(domain, work / "ros_log")
@@ -109,18 +123,32 @@ def run_kills(nodes: int, kills: int, delay: tuple[float, float], rng: random.Ra
         witness = start("witness", [str(BIN / "aus-record"), "--out", str(witness_dir)])
         sim = start("sim", [str(BIN / "aus-sim"), "--mode", "lockstep", "--nodes", str(nodes), "--scenario", "MA", "--damage", "0.5",
                             "--episodes", "0", "--step-timeout", "30", "--start-timeout", "120"])  # fmt: skip
-        wait_until(lambda: any(witness_dir.glob("episode_*")), 180, "the witness recorder's first bag", witness, logs / "witness.err")
+        wait_until(
+            lambda: any(witness_dir.glob("episode_*")),
+            180,
+            "the witness recorder's first bag",
+            witness,
+            logs / "witness.err",
+        )
         for k in range(kills):
             out, last = work / f"victim_{k:02d}", newest_episode(witness_dir)
             victim = start(f"victim_{k:02d}", [*recorder_command(baseline), "--out", str(out)])
             # The clock starts once the victim has caught up: a bag of an episode that began after it started. Before,
             # it works through the history the other nodes deliver to a new subscriber (seconds on busy cores), and
             # what it has not yet taken from DDS no recorder could keep.
-            wait_until(lambda: newest_episode(out) > last, 120, f"victim {k}'s first live bag", victim, logs / f"victim_{k:02d}.err")
+            wait_until(
+                lambda: newest_episode(out) > last,
+                120,
+                f"victim {k}'s first live bag",
+                victim,
+                logs / f"victim_{k:02d}.err",
+            )
             wait = rng.uniform(*delay)
             time.sleep(wait)  # the random moment of the kill is what is measured
             if victim.poll() is not None:
-                raise LiveRunError(f"victim {k} exited with status {victim.returncode} before its kill\n{tails(logs / f'victim_{k:02d}.err')}")
+                raise LiveRunError(
+                    f"victim {k} exited with status {victim.returncode} before its kill\n{tails(logs / f'victim_{k:02d}.err')}"
+                )
             killed_ns = time.time_ns()
             victim.send_signal(signal.SIGKILL)
             victim.wait()
@@ -128,7 +156,9 @@ def run_kills(nodes: int, kills: int, delay: tuple[float, float], rng: random.Ra
             if sim.poll() is not None:
                 raise LiveRunError(f"aus-sim exited with status {sim.returncode}\n{tails(logs / 'sim.err')}")
     finally:
-        for proc in reversed(procs):  # the simulator first (SIGTERM), then the witness (its bags closed), then the policy
+        for proc in reversed(
+            procs
+        ):  # the simulator first (SIGTERM), then the witness (its bags closed), then the policy
             stop_process(proc, 60)
     return runs
 
@@ -180,7 +210,9 @@ def raw_messages(folder: Path) -> list[tuple[bytes, int, int | None, bool, str]]
 
 def analyse(run: dict, witness: list, summaries_at: dict[int, int]) -> dict:
     folder, killed = run["dir"], run["killed_ns"]
-    bags = sorted(p for p in folder.iterdir() if p.is_dir() and (any(p.glob("*.mcap")) or (p / "metadata.yaml").exists()))
+    bags = sorted(
+        p for p in folder.iterdir() if p.is_dir() and (any(p.glob("*.mcap")) or (p / "metadata.yaml").exists())
+    )
     checks = {b.name: readers(b) for b in bags}
     victim = raw_messages(folder)
     kept = {d for d, *_ in victim}
@@ -212,7 +244,9 @@ def analyse(run: dict, witness: list, summaries_at: dict[int, int]) -> dict:
     lost_open = [t for t, e in lost if e not in closed]
     old = [t for t in lost_open if t < killed - WINDOW_S * 1e9]
     # the closed episodes the victim saw from their first message on (graphs, actions, applied actions and metrics matched): complete?
-    everything = max((matched.get(t, killed) for t in ("/aus/graph", "/aus/action", "/aus/applied", "/aus/metrics")), default=killed)
+    everything = max(
+        (matched.get(t, killed) for t in ("/aus/graph", "/aus/action", "/aus/applied", "/aus/metrics")), default=killed
+    )
     first_at: dict[int, int] = {}
     for _, t, e, _, _ in witness:
         first_at[e] = min(first_at.get(e, t), t)
@@ -260,13 +294,45 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="185,1000", help="comma-separated node counts (default: 185,1000)")
     parser.add_argument("--kills", type=int, default=20, help="SIGKILLs of the recorder per size (default: 20)")
-    parser.add_argument("--delay", default="1,8", metavar="LOW,HIGH", help="seconds from the victim's first live bag (of an episode that began after it started) to its kill, uniform (default: 1,8)")
+    parser.add_argument(
+        "--delay",
+        default="1,8",
+        metavar="LOW,HIGH",
+        help="seconds from the victim's first live bag (of an episode that began after it started) to its kill, uniform (default: 1,8)",
+    )
     parser.add_argument("--seed", type=int, default=17, help="seed of the kill moments and the domain id (default: 17)")
-    parser.add_argument("--baseline", metavar="REV", help="also kill the recorder of git revision REV (e.g. 3f8ccdc, before crash safety)")
-    parser.add_argument("--throughput-repeats", type=int, default=15, metavar="N", help="bench_recorder.py's repeats for the throughput table (default: 15; 0: none)")
-    parser.add_argument("--from-json", type=Path, metavar="FILE", help="run nothing: write the report again from an earlier run's faults.json")
-    parser.add_argument("--keep", action="store_true", help="keep the bags (OUT/faults_work); removed by default (the logs stay: OUT/faults_logs)")
-    parser.add_argument("--publish", nargs="?", type=Path, const=DOCS, default=None, metavar="PATH", help=f"also write the report as the section '{SECTION}' of PATH (default {DOCS.relative_to(REPO)})")
+    parser.add_argument(
+        "--baseline",
+        metavar="REV",
+        help="also kill the recorder of git revision REV (e.g. 3f8ccdc, before crash safety)",
+    )
+    parser.add_argument(
+        "--throughput-repeats",
+        type=int,
+        default=15,
+        metavar="N",
+        help="bench_recorder.py's repeats for the throughput table (default: 15; 0: none)",
+    )
+    parser.add_argument(
+        "--from-json",
+        type=Path,
+        metavar="FILE",
+        help="run nothing: write the report again from an earlier run's faults.json",
+    )
+    parser.add_argument(
+        "--keep",
+        action="store_true",
+        help="keep the bags (OUT/faults_work); removed by default (the logs stay: OUT/faults_logs)",
+    )
+    parser.add_argument(
+        "--publish",
+        nargs="?",
+        type=Path,
+        const=DOCS,
+        default=None,
+        metavar="PATH",
+        help=f"also write the report as the section '{SECTION}' of PATH (default {DOCS.relative_to(REPO)})",
+    )
     add_out_argument(parser)
     args = parser.parse_args(argv)
     try:
@@ -288,7 +354,12 @@ def main(argv=None) -> None:
     shutil.rmtree(work, ignore_errors=True)
     variants = [("crash-safe (this build)", None)]
     if args.baseline:
-        variants.append((f"before (git {args.baseline})", load_baseline(args.baseline, Path(tempfile.mkdtemp(prefix="faults_baseline_")))))
+        variants.append(
+            (
+                f"before (git {args.baseline})",
+                load_baseline(args.baseline, Path(tempfile.mkdtemp(prefix="faults_baseline_"))),
+            )
+        )
     rows, per_kill = [], []
     started = time.time()
     try:
@@ -316,7 +387,9 @@ def main(argv=None) -> None:
         throughput = json.loads((args.out / "bench_recorder.json").read_text())
     settings = {"command": command_of(args), "seconds": round(time.time() - started)}
     lines = report_lines(rows, per_kill, throughput, settings)
-    write_report(args.out, "faults", {"settings": settings, "totals": rows, "kills": per_kill, "throughput": throughput}, lines)
+    write_report(
+        args.out, "faults", {"settings": settings, "totals": rows, "kills": per_kill, "throughput": throughput}, lines
+    )
     if args.publish is not None:
         publish_section(args.publish, SECTION, lines)
         print(f"wrote {args.publish}")

@@ -72,7 +72,9 @@ def stop_process(proc: subprocess.Popen, timeout: float = 60.0) -> int:
 def policy_process(policy: str, env: dict, err_path: Path, stop_timeout: float = 60.0, extra: Sequence[str] = ()):
     """`aus-policy --policy POLICY [EXTRA]` running for the duration of the block (stderr to `err_path`)."""
     with open(err_path, "w") as err:
-        proc = subprocess.Popen([str(BIN / "aus-policy"), "--policy", policy, *extra], env=env, stdout=subprocess.DEVNULL, stderr=err)
+        proc = subprocess.Popen(
+            [str(BIN / "aus-policy"), "--policy", policy, *extra], env=env, stdout=subprocess.DEVNULL, stderr=err
+        )
     try:
         yield proc
     finally:
@@ -108,15 +110,26 @@ def run_sim(args: list[str], env: dict, err_path: Path, timeout: float,
     return summaries
 
 
-def wait_until(predicate: Callable[[], bool], timeout: float, what: str, proc: subprocess.Popen | None = None, err_path: Path | None = None) -> None:
+def wait_until(
+    predicate: Callable[[], bool],
+    timeout: float,
+    what: str,
+    proc: subprocess.Popen | None = None,
+    err_path: Path | None = None,
+) -> None:
     """Poll `predicate` every 50 ms until it holds; LiveRunError after `timeout` s, or as soon
     as `proc` (the process it waits for) has exited."""
     end = time.monotonic() + timeout
     while not predicate():
         if proc is not None and proc.poll() is not None:
-            raise LiveRunError(f"{what}: the process exited with status {proc.returncode}" + (f"\n{tails(err_path)}" if err_path else ""))
+            raise LiveRunError(
+                f"{what}: the process exited with status {proc.returncode}"
+                + (f"\n{tails(err_path)}" if err_path else "")
+            )
         if time.monotonic() > end:
-            raise LiveRunError(f"timed out after {timeout:g} s waiting for {what}" + (f"\n{tails(err_path)}" if err_path else ""))
+            raise LiveRunError(
+                f"timed out after {timeout:g} s waiting for {what}" + (f"\n{tails(err_path)}" if err_path else "")
+            )
         time.sleep(0.05)
 
 

@@ -10,7 +10,12 @@ from aus_sim.outputs import output_dir_arg, write_atomically
 
 
 def add_out_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=output_dir_arg, default="runs/bench", help="folder for the report: NAME.md and NAME.json (default: runs/bench)")
+    parser.add_argument(
+        "--out",
+        type=output_dir_arg,
+        default="runs/bench",
+        help="folder for the report: NAME.md and NAME.json (default: runs/bench)",
+    )
 
 
 def write_report(out: Path, name: str, rows: list[dict], lines: list[str]) -> None:
@@ -36,7 +41,9 @@ def publish_section(path: Path, name: str, lines: list[str]) -> None:
     write_atomically(path, text)
 
 
-def checked_sizes_and_policies(parser: argparse.ArgumentParser, sizes: str, policies: str) -> tuple[list[int], list[str]]:
+def checked_sizes_and_policies(
+    parser: argparse.ArgumentParser, sizes: str, policies: str
+) -> tuple[list[int], list[str]]:
     """--sizes as positive integers and --policies as names every one of which loads (an
     unknown policy or a broken checkpoint is a usage error, not a crash halfway)."""
     from aus_policy.registry import make_policy
@@ -64,12 +71,20 @@ def shipped_models() -> list[str]:
     return [f"{p.stem}:{p}" for p in sorted(MODELS.glob("*.ckpt"))]
 
 
-def decision_time_arguments(parser: argparse.ArgumentParser, policies: str, episodes: int, argv) -> tuple[argparse.Namespace, list[int], list[str]]:
+def decision_time_arguments(
+    parser: argparse.ArgumentParser, policies: str, episodes: int, argv
+) -> tuple[argparse.Namespace, list[int], list[str]]:
     """--sizes, --policies, --threads, --episodes and --out, parsed and checked: (args, sizes, policy names)."""
     parser.add_argument("--sizes", default="185,1000", help="comma-separated node counts (default: 185,1000)")
-    parser.add_argument("--policies", default=policies, help="comma-separated policies, learned ones as KIND:PATH (default: %(default)s)")
+    parser.add_argument(
+        "--policies",
+        default=policies,
+        help="comma-separated policies, learned ones as KIND:PATH (default: %(default)s)",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads for learned policies (default: 1)")
-    parser.add_argument("--episodes", type=int, default=episodes, help=f"MA-50 episodes per (size, policy) (default: {episodes})")
+    parser.add_argument(
+        "--episodes", type=int, default=episodes, help=f"MA-50 episodes per (size, policy) (default: {episodes})"
+    )
     add_out_argument(parser)
     args = parser.parse_args(argv)
     sizes, names = checked_sizes_and_policies(parser, args.sizes, args.policies)

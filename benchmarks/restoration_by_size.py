@@ -38,7 +38,9 @@ def main(argv=None) -> None:
     except UsageError as error:
         parser.error(str(error))
     if not all(stats):
-        parser.error(f"no successful {args.policy} episodes in {', '.join(str(r) for r, s in zip(args.runs, stats) if not s)}")
+        parser.error(
+            f"no successful {args.policy} episodes in {', '.join(str(r) for r, s in zip(args.runs, stats) if not s)}"
+        )
     cells = [cell for cell in stats[0] if all(cell in s for s in stats)]
     budgets = [", ".join(str(b) for b in sorted(set().union(*(v[3] for v in s.values())))) for s in stats]
     head = " | ".join(f"{run.name} (B {b}): restored, R" for run, b in zip(args.runs, budgets))
@@ -55,7 +57,12 @@ def main(argv=None) -> None:
 
 def _overall(stats: dict, cells: list) -> tuple[float, float, int, set]:
     n = sum(stats[c][2] for c in cells)
-    return (sum(stats[c][0] * stats[c][2] for c in cells) / n, sum(stats[c][1] * stats[c][2] for c in cells) / n, n, set())
+    return (
+        sum(stats[c][0] * stats[c][2] for c in cells) / n,
+        sum(stats[c][1] * stats[c][2] for c in cells) / n,
+        n,
+        set(),
+    )
 
 
 if __name__ == "__main__":

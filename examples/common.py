@@ -28,10 +28,18 @@ DAMAGES = (0.25, 0.5, 0.75)
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     """--seed, the evaluation episodes and the candidate list size, for every example."""
-    parser.add_argument("--seed", type=int, default=0, help="seed of the training run (torch, the env's draws) (default: 0)")
-    parser.add_argument("--eval-seeds", type=int, default=3, help="evaluation topologies per cell, seeds 1,000,000 on (default: 3)")
-    parser.add_argument("--eval-scenarios", default=",".join(SCENARIOS), help="evaluation attack modes (default: SA,DA,IA,MA)")
-    parser.add_argument("--eval-damages", default=",".join(map(str, DAMAGES)), help="evaluation damage ratios (default: 0.25,0.5,0.75)")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the training run (torch, the env's draws) (default: 0)"
+    )
+    parser.add_argument(
+        "--eval-seeds", type=int, default=3, help="evaluation topologies per cell, seeds 1,000,000 on (default: 3)"
+    )
+    parser.add_argument(
+        "--eval-scenarios", default=",".join(SCENARIOS), help="evaluation attack modes (default: SA,DA,IA,MA)"
+    )
+    parser.add_argument(
+        "--eval-damages", default=",".join(map(str, DAMAGES)), help="evaluation damage ratios (default: 0.25,0.5,0.75)"
+    )
     parser.add_argument("--candidates", type=int, default=64, help="K, the env's candidate actions (default: 64)")
 
 
@@ -46,12 +54,16 @@ def play(env: SwarmRecoveryEnv, choose: Callable, episodes) -> list[dict]:
     """R of `choose(env, obs) -> action` on each evaluation episode, in the env."""
     rows = []
     for scenario, damage, seed in episodes:
-        obs, _ = env.reset(options={"scenario": scenario, "damage": damage, "topology_seed": seed, "episode_seed": seed})
+        obs, _ = env.reset(
+            options={"scenario": scenario, "damage": damage, "topology_seed": seed, "episode_seed": seed}
+        )
         done = False
         while not done:
             obs, _, done, _, info = env.step(choose(env, obs))
         summary = info[EPISODE_INFO_KEY]
-        rows.append({"scenario": scenario, "damage": damage, "seed": seed, "R": summary["R"], "restored": summary["restored"]})
+        rows.append(
+            {"scenario": scenario, "damage": damage, "seed": seed, "R": summary["R"], "restored": summary["restored"]}
+        )
     return rows
 
 
@@ -59,7 +71,10 @@ def baselines(env: SwarmRecoveryEnv, episodes) -> dict[str, list[dict]]:
     """RN's and Greedy's rows on the evaluation episodes (as aus-eval runs them, on the env's swarm size and horizon)."""
     out = {}
     for name in BASELINES:
-        rows = [run_episode(Job(name, scenario, damage, seed, env.horizon, env.n_nodes)) for scenario, damage, seed in episodes]
+        rows = [
+            run_episode(Job(name, scenario, damage, seed, env.horizon, env.n_nodes))
+            for scenario, damage, seed in episodes
+        ]
         failed = [row["error"] for row in rows if row["error"]]
         if failed:
             raise RuntimeError(f"{name}: {failed[0]}")
@@ -80,7 +95,9 @@ def report(results: dict[str, list[dict]]) -> str:
     return "\n".join(lines)
 
 
-def evaluate_and_report(name: str, env: SwarmRecoveryEnv, choose: Callable, args: argparse.Namespace, started: float) -> dict[str, list[dict]]:
+def evaluate_and_report(
+    name: str, env: SwarmRecoveryEnv, choose: Callable, args: argparse.Namespace, started: float
+) -> dict[str, list[dict]]:
     """Evaluate the learned policy and the baselines on the same episodes; print the table."""
     episodes = eval_episodes(args)
     print(f"evaluating on {len(episodes)} episodes (seeds from {episodes[0][2]}) ...", flush=True)

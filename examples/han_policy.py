@@ -31,6 +31,7 @@ import time
 import numpy as np
 import torch
 import torch.nn.functional as F
+from common import add_common_arguments, evaluate_and_report
 from torch import nn
 from torch_geometric.data import Batch
 from torch_geometric.nn import HANConv
@@ -39,8 +40,6 @@ from aus_policy.registry import make_policy
 from aus_sim.env import EPISODE_INFO_KEY, N_CANDIDATE_FEATURES, SwarmRecoveryEnv, state_from_observation
 from aus_sim.graph_data import METAPATH_EDGE_TYPES, NODE_TYPES, metapath_metadata, to_hetero_data
 from aus_sim.observation import N_FEATURES
-
-from common import add_common_arguments, evaluate_and_report
 
 
 class HANPolicy(nn.Module):
@@ -75,7 +74,12 @@ class HANPolicy(nn.Module):
 def sample(env: SwarmRecoveryEnv, obs: dict) -> tuple:
     """The network's input for one state: its graph, candidate pairs, features and mask."""
     graph = to_hetero_data(state_from_observation(env.topology, obs), env.horizon)
-    return graph, torch.from_numpy(obs["candidate_pairs"]), torch.from_numpy(obs["candidate_features"]), torch.from_numpy(env.action_masks())
+    return (
+        graph,
+        torch.from_numpy(obs["candidate_pairs"]),
+        torch.from_numpy(obs["candidate_features"]),
+        torch.from_numpy(env.action_masks()),
+    )
 
 
 def logits_of(policy: HANPolicy, samples: list[tuple]) -> torch.Tensor:
@@ -95,7 +99,9 @@ def greedy_label(env: SwarmRecoveryEnv, greedy) -> int:
     return 1 + int(hit[0])
 
 
-def collect(env: SwarmRecoveryEnv, policy: HANPolicy | None, greedy, episodes: int) -> tuple[list[tuple], list[int], list[float]]:
+def collect(
+    env: SwarmRecoveryEnv, policy: HANPolicy | None, greedy, episodes: int
+) -> tuple[list[tuple], list[int], list[float]]:
     """`episodes` episodes acted by `policy` (None: by Greedy); the states with a decision
     to make, Greedy's labels, and each episode's R."""
     samples, labels, returns = [], [], []
@@ -119,7 +125,9 @@ def collect(env: SwarmRecoveryEnv, policy: HANPolicy | None, greedy, episodes: i
     return samples, labels, returns
 
 
-def train(policy: HANPolicy, optimiser, samples: list[tuple], labels: list[int], epochs: int, batch: int, rng) -> tuple[float, float]:
+def train(
+    policy: HANPolicy, optimiser, samples: list[tuple], labels: list[int], epochs: int, batch: int, rng
+) -> tuple[float, float]:
     """Cross-entropy epochs over the aggregated data; (last epoch's mean loss, its accuracy)."""
     target = torch.tensor(labels)
     for _ in range(epochs):
@@ -138,7 +146,9 @@ def train(policy: HANPolicy, optimiser, samples: list[tuple], labels: list[int],
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     add_common_arguments(parser)
     parser.add_argument("--episodes", type=int, default=60, help="training episodes, over all DAgger rounds")
     parser.add_argument("--rounds", type=int, default=6, help="DAgger rounds (the first follows Greedy)")
@@ -157,14 +167,20 @@ def main(argv=None) -> int:
     optimiser = torch.optim.Adam(policy.parameters(), lr=1e-3)
     greedy = make_policy("greedy")
     samples, labels = [], []
-    print(f"HANConv policy, imitation of Greedy: {args.episodes} episodes in {args.rounds} DAgger rounds, K = {args.candidates}, seed {args.seed}", flush=True)
+    print(
+        f"HANConv policy, imitation of Greedy: {args.episodes} episodes in {args.rounds} DAgger rounds, K = {args.candidates}, seed {args.seed}",
+        flush=True,
+    )
     for k, episodes in enumerate(np.diff(np.linspace(0, args.episodes, args.rounds + 1).round().astype(int))):
         new_samples, new_labels, returns = collect(env, None if k == 0 else policy, greedy, int(episodes))
         samples += new_samples
         labels += new_labels
         loss, accuracy = train(policy, optimiser, samples, labels, args.epochs, args.batch, rng)
         actor = "Greedy" if k == 0 else "the policy"
-        print(f"round {k + 1}/{args.rounds}: {episodes} episodes by {actor} (mean R {np.mean(returns):.3f}), {len(samples)} states, loss {loss:.3f}, agreement with Greedy {accuracy:.1%}", flush=True)
+        print(
+            f"round {k + 1}/{args.rounds}: {episodes} episodes by {actor} (mean R {np.mean(returns):.3f}), {len(samples)} states, loss {loss:.3f}, agreement with Greedy {accuracy:.1%}",
+            flush=True,
+        )
 
     def choose(env, obs):
         if not env.action_masks()[1:].any():
@@ -173,7 +189,9 @@ def main(argv=None) -> int:
             return int(logits_of(policy, [sample(env, obs)]).argmax())
 
     policy.eval()
-    evaluate_and_report("han-dagger", SwarmRecoveryEnv(actions="candidates", max_candidates=args.candidates), choose, args, started)
+    evaluate_and_report(
+        "han-dagger", SwarmRecoveryEnv(actions="candidates", max_candidates=args.candidates), choose, args, started
+    )
     return 0
 
 

@@ -27,6 +27,7 @@ import time
 
 import numpy as np
 import torch
+from common import add_common_arguments, evaluate_and_report
 from gymnasium import spaces
 from sb3_contrib import MaskablePPO
 from stable_baselines3.common.callbacks import BaseCallback
@@ -35,8 +36,6 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from aus_sim.env import EPISODE_INFO_KEY, SwarmRecoveryEnv
-
-from common import add_common_arguments, evaluate_and_report
 
 N_ENVS = 2
 
@@ -52,7 +51,9 @@ class GraphExtractor(BaseFeaturesExtractor):
         self.horizon = float(observation_space["t"].high[0])
         self.embed = nn.Linear(n_features, hidden)
         self.rounds = nn.ModuleList(nn.Linear(2 * hidden, hidden) for _ in range(rounds))
-        self.candidate = nn.Sequential(nn.Linear(n_candidate_features + 2 * hidden, 32), nn.ReLU(), nn.Linear(32, per_candidate), nn.ReLU())
+        self.candidate = nn.Sequential(
+            nn.Linear(n_candidate_features + 2 * hidden, 32), nn.ReLU(), nn.Linear(32, per_candidate), nn.ReLU()
+        )
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         x = obs["node_features"]
@@ -90,12 +91,17 @@ class ProgressR(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         mean = f"{np.mean(self.finished):.3f}" if self.finished else "-"
-        print(f"step {self.num_timesteps:>7,}/{self.total:,}: training episodes {len(self.finished):>3}, mean R {mean}", flush=True)
+        print(
+            f"step {self.num_timesteps:>7,}/{self.total:,}: training episodes {len(self.finished):>3}, mean R {mean}",
+            flush=True,
+        )
         self.finished = []
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     add_common_arguments(parser)
     parser.add_argument("--steps", type=int, default=30_000, help="environment steps of training (all envs together)")
     parser.add_argument("--n-steps", type=int, default=256, help="PPO rollout length per env")

@@ -39,8 +39,14 @@ def hand_topology(nodes, edges, capacity=None, default_capacity=3) -> Topology:
 def loop_topology(**kwargs) -> Topology:
     """One operation loop T0->S0->D0->I0->T0, spares of each type, one extra active D."""
     nodes = [
-        ("T0", "T", "active"), ("S0", "S", "active"), ("D0", "D", "active"), ("I0", "I", "active"),
-        ("D1", "D", "active"), ("Ds", "D", "standby"), ("Ts", "T", "standby"), ("S1", "S", "active"),
+        ("T0", "T", "active"),
+        ("S0", "S", "active"),
+        ("D0", "D", "active"),
+        ("I0", "I", "active"),
+        ("D1", "D", "active"),
+        ("Ds", "D", "standby"),
+        ("Ts", "T", "standby"),
+        ("S1", "S", "active"),
     ]
     edges = [("T0", "S0"), ("S0", "D0"), ("D0", "I0"), ("I0", "T0"), ("S1", "S0")]
     return hand_topology(nodes, edges, **kwargs)

@@ -116,9 +116,13 @@ def replay_to_live_greedy(bag_path: Path, n_answers: int, tmp_path: Path, timeou
     try:
         with ros_node(domain) as (node, executor):
             answers = []
-            sub = node.create_subscription(TOPICS[ACTION].msg_type, ACTION, lambda m: answers.append(codecs.decode_action(m)), TOPICS[ACTION].qos)
+            sub = node.create_subscription(
+                TOPICS[ACTION].msg_type, ACTION, lambda m: answers.append(codecs.decode_action(m)), TOPICS[ACTION].qos
+            )
             wait_until(lambda: sub.get_publisher_count() > 0, 30, "the policy's /aus/action publisher", executor)
-            replay = Proc("aus-replay", ["aus-replay", str(bag_path), "--lockstep"], ros_env(domain, tmp_path), tmp_path)
+            replay = Proc(
+                "aus-replay", ["aus-replay", str(bag_path), "--lockstep"], ros_env(domain, tmp_path), tmp_path
+            )
             wait_until(lambda: not replay.running(), timeout, "aus-replay to finish", executor)
             wait_until(lambda: len(answers) >= n_answers, 10, "the policy's last answer", executor)
         assert replay.wait() == 0, replay.output()

@@ -189,7 +189,12 @@ def test_probabilities_sum_to_one_and_entropy_is_by_hand(states, method):
 
 
 def test_entropy_of_a_one_hot_distribution_is_zero():
-    log_probs = normalise(torch.tensor([0.0]), torch.tensor([-1e4, -1e4]), torch.zeros(2, dtype=torch.long), torch.zeros(1, dtype=torch.long))
+    log_probs = normalise(
+        torch.tensor([0.0]),
+        torch.tensor([-1e4, -1e4]),
+        torch.zeros(2, dtype=torch.long),
+        torch.zeros(1, dtype=torch.long),
+    )
     assert log_probs.entropy()[0].item() == pytest.approx(0.0, abs=1e-6)
 
 
@@ -236,7 +241,11 @@ def test_factored_head_is_node_then_pair(states):
         # stage one by hand: softmax over [no-op] + the node logits of the nodes with a feasible pair
         global_nodes = torch.from_numpy(nodes + int((batch.graph < b).sum()))
         with torch.no_grad():
-            stage_one = torch.cat([noop[b : b + 1], agent.node_logits(z, context, batch.graph, global_nodes, batch.repair)]).double().softmax(0)
+            stage_one = (
+                torch.cat([noop[b : b + 1], agent.node_logits(z, context, batch.graph, global_nodes, batch.repair)])
+                .double()
+                .softmax(0)
+            )
         assert p[0].item() == pytest.approx(stage_one[0].item(), abs=1e-5)
         np.testing.assert_allclose(marginal, stage_one[1:].numpy(), atol=1e-5)
         # stage two: within each v, a softmax over v's pairs' logits
@@ -323,7 +332,9 @@ def test_a_wide_shortlist_acts_as_the_joint_student(noop):
     spec = spec_of(3)
     actions, _ = run_episode(LearnedPolicy(shortlist), spec)
     assert (actions, _) == run_episode(LearnedPolicy(joint), spec)
-    assert any(a is None for a in actions[5:]) and any(a is not None for a in actions)  # both decisions occur after the attack
+    assert any(a is None for a in actions[5:]) and any(
+        a is not None for a in actions
+    )  # both decisions occur after the attack
 
 
 # ----- the no-op gate (AgentConfig.noop = "gate") ----------------------------------------------
@@ -589,7 +600,9 @@ def reference_shortlist_list(agent, state, budget):
                 nodes = virtual.feasible().acting_nodes()
                 if len(nodes) == 0:
                     break
-                scores = agent.node_logits(z, context, one_graph, torch.from_numpy(nodes), torch.from_numpy(repair_features(virtual)))
+                scores = agent.node_logits(
+                    z, context, one_graph, torch.from_numpy(nodes), torch.from_numpy(repair_features(virtual))
+                )
                 nodes = nodes[scores.topk(min(agent.config.shortlist, len(nodes))).indices.numpy()]
             pv, pu = virtual.feasible().pairs(nodes)
             features = torch.from_numpy(features_of(virtual.previews_of(pv, pu)))
@@ -678,7 +691,9 @@ def test_pick_on_raw_logits_chooses_as_the_normalised_distribution(sample):
     rng = np.random.default_rng(0)
     cases = [(torch.tensor([0.5]), torch.tensor([0.5, 0.5, 0.1])), (torch.tensor([0.0]), torch.tensor([0.2, 0.7, 0.7])),
              (torch.tensor([float("-inf")]), torch.tensor([-3.0, -3.0]))]  # fmt: skip
-    cases += [(torch.from_numpy(rng.normal(size=1)).float(), torch.from_numpy(rng.normal(size=40)).float()) for _ in range(50)]
+    cases += [
+        (torch.from_numpy(rng.normal(size=1)).float(), torch.from_numpy(rng.normal(size=40)).float()) for _ in range(50)
+    ]
     picked, expected = [], []
     for noop, logits in cases:
         state = torch.Generator().manual_seed(11)
@@ -737,7 +752,9 @@ def test_load_agent_refuses_a_config_that_is_not_an_agent(tmp_path):
 def test_load_agent_refuses_weights_of_another_shape(tmp_path):
     path = tmp_path / "shape.ckpt"
     agent = make_agent(small("teacher"))
-    save_checkpoint(path, kind="teacher", config=dataclasses.replace(agent.config, dim=8).as_dict(), state_dict=agent.state_dict())
+    save_checkpoint(
+        path, kind="teacher", config=dataclasses.replace(agent.config, dim=8).as_dict(), state_dict=agent.state_dict()
+    )
     with pytest.raises(CheckpointError, match="not an agent"):
         load_agent(path, "teacher")
 
@@ -769,7 +786,9 @@ def test_registry_shortlist_option_decodes_with_that_many_nodes(student_checkpoi
         policy = make_policy(f"student:{path}", shortlist=size)
         assert policy.shortlist == size and policy.agent.config.shortlist == agent.config.shortlist
         assert run_episode(policy, spec) == run_episode(LearnedPolicy(same_weights), spec)
-    assert run_episode(make_policy(f"student:{path}", shortlist=1), spec) != run_episode(make_policy(f"student:{path}", shortlist=3), spec)
+    assert run_episode(make_policy(f"student:{path}", shortlist=1), spec) != run_episode(
+        make_policy(f"student:{path}", shortlist=3), spec
+    )
 
 
 def test_only_a_shortlist_head_takes_a_shortlist_size(student_checkpoint, tmp_path):
@@ -812,4 +831,8 @@ def test_policy_labels_take_a_given_label():
 def test_policy_labels_shorten_learned_names():
     assert policy_labels(["greedy", "student:/a/b.ckpt"]) == {"greedy": "greedy", "student:/a/b.ckpt": "student"}
     two = ["student:/a/b.ckpt", "student:/c/d.ckpt", "teacher:/e.ckpt"]
-    assert policy_labels(two) == {"student:/a/b.ckpt": "student:/a/b.ckpt", "student:/c/d.ckpt": "student:/c/d.ckpt", "teacher:/e.ckpt": "teacher"}
+    assert policy_labels(two) == {
+        "student:/a/b.ckpt": "student:/a/b.ckpt",
+        "student:/c/d.ckpt": "student:/c/d.ckpt",
+        "teacher:/e.ckpt": "teacher",
+    }

@@ -7,11 +7,19 @@ import pytest
 
 from aus_msgs_py import codecs
 from aus_msgs_py.bag import read_episodes, write_episode
-from aus_msgs_py.messages import ActionList, AppliedActions, EpisodeSummary, Failure, FailureBatch, Rejection, StepMetrics
+from aus_msgs_py.messages import (
+    ActionList,
+    AppliedActions,
+    EpisodeSummary,
+    Failure,
+    FailureBatch,
+    Rejection,
+    StepMetrics,
+)
+from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
 from aus_sim.topology import generate
-from aus_policy.registry import make_policy
 
 T0, DT = 1_700_000_000_000_000_000, 100_000_000
 
@@ -27,16 +35,30 @@ def episode_with_two_answers(applied=True, answers=("greedy", "noop"), nodes=60,
     out = [snapshot_of(run.state, 0, T0, horizon)]
     while not run.done:
         t, action = run.t + 1, policy.act(run.state)
-        sent = {"greedy": ActionList.of(0, t, T0 + t * DT, action, "greedy", 1000), "noop": ActionList.of(0, t, T0 + t * DT + 1, None, "rogue")}
+        sent = {
+            "greedy": ActionList.of(0, t, T0 + t * DT, action, "greedy", 1000),
+            "noop": ActionList.of(0, t, T0 + t * DT + 1, None, "rogue"),
+        }
         out += [sent[name] for name in answers]
         report = run.step(action)
         if applied:
             done = list(zip([] if action is None else [action], report.outcomes))
             kept = [pair for pair, o in done if o.applied]
             rejected = tuple(Rejection(v, u, o.reason) for (v, u), o in done if not o.applied)
-            out.append(AppliedActions(0, t, T0 + t * DT + 2, tuple(v for v, _ in kept), tuple(u for _, u in kept), "greedy", rejected))
+            out.append(
+                AppliedActions(
+                    0, t, T0 + t * DT + 2, tuple(v for v, _ in kept), tuple(u for _, u in kept), "greedy", rejected
+                )
+            )
         if len(report.removed):
-            out.append(FailureBatch(0, t, T0 + t * DT + 3, tuple(Failure(int(n), spec.topology.names[n], "attack MA") for n in report.removed)))
+            out.append(
+                FailureBatch(
+                    0,
+                    t,
+                    T0 + t * DT + 3,
+                    tuple(Failure(int(n), spec.topology.names[n], "attack MA") for n in report.removed),
+                )
+            )
         out.append(StepMetrics(0, t, T0 + t * DT + 4, float(report.f), float(run.f0), float(run.resilience_so_far())))
         out.append(snapshot_of(run.state, 0, T0 + t * DT + 5, horizon))
     r, c = run.result(), run.counts
@@ -52,7 +74,15 @@ def read_one(tmp_path, name, messages):
 
 # ----- the codec ------------------------------------------------------------------------------
 def test_applied_actions_round_trip_with_their_rejections():
-    applied = AppliedActions(3, 7, 123, (4, 9), (11, 2), "greedy", (Rejection(5, 6, "u is not a spare"), Rejection(1, 1, "beyond the budget")))
+    applied = AppliedActions(
+        3,
+        7,
+        123,
+        (4, 9),
+        (11, 2),
+        "greedy",
+        (Rejection(5, 6, "u is not a spare"), Rejection(1, 1, "beyond the budget")),
+    )
     back = codecs.decode_applied(codecs.encode_applied(applied))
     assert back == applied and back.actions == [(4, 11), (9, 2)]
     assert back.as_answer() == ActionList(3, 7, 123, (4, 9), (11, 2), "greedy", 0)
@@ -92,13 +122,19 @@ def test_a_bag_reads_back_what_was_applied_and_training_uses_it(tmp_path):
 
     both = read_one(tmp_path, "both", episode_with_two_answers(applied=True))
     assert both.complete and [a.step for a in both.applied] == list(range(1, 13)) and len(both.actions) == 24
-    assert [a.actions for a in both.applied_answers] == [a.actions for a in both.actions[0::2]]  # the simulator applied the first
+    assert [a.actions for a in both.applied_answers] == [
+        a.actions for a in both.actions[0::2]
+    ]  # the simulator applied the first
     assert any(a.actions for a in both.applied_answers)
     first = read_one(tmp_path, "first", episode_with_two_answers(applied=False, answers=("greedy",)))
     last = read_one(tmp_path, "last", episode_with_two_answers(applied=False, answers=("noop",)))
     small = {"dim": 16, "hidden": 16, "gru_hidden": 16}
     teacher, student = (Agent(dataclasses.replace(METHODS[m], **small)) for m in ("teacher", "student"))
-    assert demonstration_of(both, teacher).actions == demonstration_of(first, teacher).actions != demonstration_of(last, teacher).actions
+    assert (
+        demonstration_of(both, teacher).actions
+        == demonstration_of(first, teacher).actions
+        != demonstration_of(last, teacher).actions
+    )
     probs = [np.concatenate(load_episode(r, student, encoder=teacher).teacher_probs) for r in (both, first, last)]
     assert np.array_equal(probs[0], probs[1]) and not np.array_equal(probs[0], probs[2])
 
@@ -120,8 +156,15 @@ def test_an_episode_missing_applied_actions_is_incomplete_and_says_which(tmp_pat
 
 
 def test_gaps_name_missing_graphs_and_applied_actions_together(tmp_path):
-    messages = [m for m in episode_with_two_answers() if not (type(m).__name__ in ("GraphSnapshot", "AppliedActions") and m.step == 5)]
-    assert read_one(tmp_path, "both", messages).gaps == "no graph of step 5 (of 0..12); no applied actions of step 5 (of 1..12)"
+    messages = [
+        m
+        for m in episode_with_two_answers()
+        if not (type(m).__name__ in ("GraphSnapshot", "AppliedActions") and m.step == 5)
+    ]
+    assert (
+        read_one(tmp_path, "both", messages).gaps
+        == "no graph of step 5 (of 0..12); no applied actions of step 5 (of 1..12)"
+    )
 
 
 # ----- live -------------------------------------------------------------------------------------
@@ -143,5 +186,9 @@ def test_the_live_simulator_publishes_what_it_applied_and_the_bag_has_it(tmp_pat
         assert [a.step for a in record.applied] == list(range(1, 11))
         assert sum(len(a.v) for a in record.applied) == row["actions_applied"] > 0
         assert sum(len(a.rejected) for a in record.applied) == row["actions_rejected"]
-        for sent, applied in zip(record.actions, record.applied):  # one policy: the applied actions are the answer's, less the rejected ones
-            assert sent.step == applied.step and set(applied.actions) | {(r.v, r.u) for r in applied.rejected} == set(sent.actions)
+        for sent, applied in zip(
+            record.actions, record.applied
+        ):  # one policy: the applied actions are the answer's, less the rejected ones
+            assert sent.step == applied.step and set(applied.actions) | {(r.v, r.u) for r in applied.rejected} == set(
+                sent.actions
+            )

@@ -10,7 +10,9 @@ import stat
 
 import numpy as np
 import pytest
+from conftest import TEST_KEY
 from rclpy.serialization import deserialize_message, serialize_message
+from ros_helpers import private_domain, ros_node
 
 from aus_msgs_py import auth, bag, runtime
 from aus_msgs_py.auth import Authenticator, AuthError, KeyFileError
@@ -21,8 +23,6 @@ from aus_msgs_py.topics import ACTION, EPISODE, FAILURES, GRAPH, METRICS, TEACHE
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
 from aus_sim.topology import generate
-from conftest import TEST_KEY
-from ros_helpers import private_domain, ros_node
 
 OTHER_KEY = b"another key, also long enough"
 
@@ -77,10 +77,15 @@ def test_an_altered_message_or_another_key_is_forged():
     graph = wire(GRAPH, signed(GRAPH, objs[GRAPH], signer))
     graph.data[100] ^= 1
     assert "wrong signature" in refused(Authenticator(TEST_KEY), GRAPH, graph, "forged")
-    swapped = wire(GRAPH, signed(GRAPH, objs[GRAPH], signer))  # the same bytes, two sections' labels swapped: src read as dst
+    swapped = wire(
+        GRAPH, signed(GRAPH, objs[GRAPH], signer)
+    )  # the same bytes, two sections' labels swapped: src read as dst
     labels = [d.label for d in swapped.layout.dim]
     i, j = labels.index("src:<i4"), labels.index("dst:<i4")
-    swapped.layout.dim[i].stride, swapped.layout.dim[j].stride = swapped.layout.dim[j].stride, swapped.layout.dim[i].stride
+    swapped.layout.dim[i].stride, swapped.layout.dim[j].stride = (
+        swapped.layout.dim[j].stride,
+        swapped.layout.dim[i].stride,
+    )
     refused(Authenticator(TEST_KEY), GRAPH, swapped, "forged")
     action = wire(ACTION, signed(ACTION, objs[ACTION], signer))
     [kv] = [kv for kv in action.status[0].values if kv.key == "u"]
@@ -92,7 +97,9 @@ def test_an_altered_message_or_another_key_is_forged():
     failures = wire(FAILURES, signed(FAILURES, objs[FAILURES], signer))
     failures.header.stamp.sec += 1
     refused(Authenticator(TEST_KEY), FAILURES, failures, "forged")
-    metrics_as_action = wire(METRICS, signed(METRICS, objs[METRICS], signer))  # a DiagnosticArray too: the topic is signed
+    metrics_as_action = wire(
+        METRICS, signed(METRICS, objs[METRICS], signer)
+    )  # a DiagnosticArray too: the topic is signed
     refused(Authenticator(TEST_KEY), ACTION, metrics_as_action, "forged")
     for topic, obj in objs.items():
         refused(Authenticator(OTHER_KEY), topic, wire(topic, signed(topic, obj, signer)), "forged")
@@ -102,9 +109,17 @@ def test_unsigned_insecure_and_malformed_signatures():
     objs, receiver = samples(), Authenticator(TEST_KEY)
     for topic, obj in objs.items():
         assert "unsigned message" in refused(receiver, topic, wire(topic, TOPICS[topic].encode(obj)), "unsigned")
-        assert "--insecure" in refused(receiver, topic, wire(topic, signed(topic, obj, Authenticator(None))), "unsigned")
+        assert "--insecure" in refused(
+            receiver, topic, wire(topic, signed(topic, obj, Authenticator(None))), "unsigned"
+        )
     action = TOPICS[ACTION].encode(objs[ACTION])
-    for token in ("aus1:zz:0:1:", "aus2:ab:0:1:" + "0" * 64, "aus1:ab:-1:1:" + "0" * 64, "aus1:ab:0:1:" + "0" * 63, "aus1:ab:0:1"):
+    for token in (
+        "aus1:zz:0:1:",
+        "aus2:ab:0:1:" + "0" * 64,
+        "aus1:ab:-1:1:" + "0" * 64,
+        "aus1:ab:0:1:" + "0" * 63,
+        "aus1:ab:0:1",
+    ):
         action.header.frame_id = token
         assert "malformed signature" in refused(receiver, ACTION, action, "forged")
     graph = signed(GRAPH, objs[GRAPH], Authenticator(TEST_KEY))
@@ -122,7 +137,9 @@ def test_a_replay_is_refused_and_a_gap_is_counted_as_lost():
     refused(receiver, ACTION, sent[1], "replayed")  # now it is one
     refused(receiver, ACTION, sent[0], "replayed")
     assert receiver.verify(ACTION, sent[4]).lost == 0
-    assert receiver.verify(METRICS, wire(METRICS, signed(METRICS, samples()[METRICS], signer))).seq == 0  # numbered per topic
+    assert (
+        receiver.verify(METRICS, wire(METRICS, signed(METRICS, samples()[METRICS], signer))).seq == 0
+    )  # numbered per topic
     restarted = Authenticator(TEST_KEY)  # a new run starts at 0 again: another publisher
     assert receiver.verify(ACTION, wire(ACTION, signed(ACTION, obj, restarted))).run == restarted.run_id
 
@@ -133,7 +150,9 @@ def test_a_publishers_history_matched_late_is_accepted_after_a_replayed_copy_of_
     signer, receiver, obj = Authenticator(TEST_KEY), Authenticator(TEST_KEY), samples()[ACTION]
     sent = [wire(ACTION, signed(ACTION, obj, signer)) for _ in range(15)]
     assert receiver.verify(ACTION, sent[14]).lost == 0  # the rogue's copy comes first: from there on gaps count
-    assert [receiver.verify(ACTION, m).lost for m in sent[:14]] == [0] * 14  # older than the first seen: no gap was counted
+    assert [receiver.verify(ACTION, m).lost for m in sent[:14]] == [
+        0
+    ] * 14  # older than the first seen: no gap was counted
     refused(receiver, ACTION, sent[14], "replayed")
 
 
@@ -155,8 +174,12 @@ def test_a_signature_far_from_the_receivers_clock_is_expired():
     obj = samples()[ACTION]
     old = wire(ACTION, signed(ACTION, obj, signer))
     now[0] += int((auth.MAX_AGE_S + 1) * 1e9)
-    assert "earlier run" in refused(receiver, ACTION, old, "expired")  # e.g. recorded an hour ago, replayed to a node that never saw that run
-    future = wire(ACTION, signed(ACTION, obj, Authenticator(TEST_KEY, clock=lambda: now[0] + int(2 * auth.MAX_AGE_S * 1e9))))
+    assert "earlier run" in refused(
+        receiver, ACTION, old, "expired"
+    )  # e.g. recorded an hour ago, replayed to a node that never saw that run
+    future = wire(
+        ACTION, signed(ACTION, obj, Authenticator(TEST_KEY, clock=lambda: now[0] + int(2 * auth.MAX_AGE_S * 1e9)))
+    )
     refused(receiver, ACTION, future, "expired")
     assert receiver.verify(ACTION, wire(ACTION, signed(ACTION, obj, signer))).seq == 1
 
@@ -198,10 +221,16 @@ def test_the_default_key_is_made_once_with_mode_0600(tmp_path):
     path, default = auth.resolve_key_file(None, env)
     assert (path, default) == (tmp_path / "config" / "aus" / "key", True)
     key = auth.load_key(path, create=True)
-    assert len(key) == 64 and stat.S_IMODE(path.stat().st_mode) == 0o600 and stat.S_IMODE(path.parent.stat().st_mode) == 0o700
+    assert (
+        len(key) == 64
+        and stat.S_IMODE(path.stat().st_mode) == 0o600
+        and stat.S_IMODE(path.parent.stat().st_mode) == 0o700
+    )
     assert auth.load_key(path, create=True) == key  # the second process uses the first one's
     assert sorted(os.listdir(path.parent)) == ["key"]
-    assert auth.default_key_file({"XDG_CONFIG_HOME": "relative/ignored"}) == auth.default_key_file({})  # XDG: absolute paths only
+    assert auth.default_key_file({"XDG_CONFIG_HOME": "relative/ignored"}) == auth.default_key_file(
+        {}
+    )  # XDG: absolute paths only
 
 
 def test_the_key_file_option_wins_over_the_environment(tmp_path):
@@ -277,12 +306,20 @@ def test_the_recorder_records_only_authentic_messages(tmp_path):
                     recorder._on_message(topic, sent[-1])  # a replay
                     for f in forged:  # unsigned, and signed with another key: no bag is opened for episodes 7 and 9
                         recorder._on_message(bag._topic_of(f), serialize_message(TOPICS[bag._topic_of(f)].encode(f)))
-                        recorder._on_message(bag._topic_of(f), serialize_message(signed(bag._topic_of(f), f, Authenticator(OTHER_KEY))))
+                        recorder._on_message(
+                            bag._topic_of(f), serialize_message(signed(bag._topic_of(f), f, Authenticator(OTHER_KEY)))
+                        )
         finally:
             recorder.close()
             recorder.destroy_node()
-    assert dict(recorder.unauthenticated) == {"unsigned": 2, "forged": 2, "replayed": 1, "expired": 0} and recorder.lost == 1
-    assert "5 unauthenticated, not recorded (2 unsigned, 2 forged, 1 replayed)" in recorder.stats() and "1 lost" in recorder.stats()
+    assert (
+        dict(recorder.unauthenticated) == {"unsigned": 2, "forged": 2, "replayed": 1, "expired": 0}
+        and recorder.lost == 1
+    )
+    assert (
+        "5 unauthenticated, not recorded (2 unsigned, 2 forged, 1 replayed)" in recorder.stats()
+        and "1 lost" in recorder.stats()
+    )
     assert sorted(p.name for p in (tmp_path / "rec").iterdir()) == ["episode_0000"]
     [record] = read_episodes(tmp_path / "rec")
     assert record.messages() == stream[:3] + stream[4:]

@@ -17,6 +17,10 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
+from conftest import TEST_KEY  # noqa: E402
+from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until  # noqa: E402
+from test_ros_nodes import HORIZON, SMALL, core_R, processes  # noqa: E402
+
 from aus_msgs_py import codecs, topics  # noqa: E402
 from aus_msgs_py.auth import Authenticator  # noqa: E402
 from aus_msgs_py.messages import ActionList  # noqa: E402
@@ -24,9 +28,6 @@ from aus_policy.policy_node import PolicyNode  # noqa: E402
 from aus_sim.snapshot import snapshot_of  # noqa: E402
 from aus_sim.swarm import SwarmState  # noqa: E402
 from aus_sim.topology import generate  # noqa: E402
-from conftest import TEST_KEY  # noqa: E402
-from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until  # noqa: E402
-from test_ros_nodes import HORIZON, SMALL, core_R, processes  # noqa: E402
 
 OTHER_KEY = b"a key the system does not have"
 
@@ -61,15 +62,29 @@ def test_a_rogue_answering_first_changes_nothing(signed, tmp_path):
     with processes() as procs, ros_node(domain, "rogue") as (node, executor):
         rogue = Rogue(node, Authenticator(OTHER_KEY) if signed else None)
         procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", *SMALL], env, tmp_path))
-        wait_until(lambda: rogue.pub.get_subscription_count() >= 1, 30, "the simulator's /aus/action subscription", executor)
+        wait_until(
+            lambda: rogue.pub.get_subscription_count() >= 1, 30, "the simulator's /aus/action subscription", executor
+        )
         procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], env, tmp_path))
         wait_until(lambda: not sim.running(), 90, "the episode", executor)
         assert sim.wait() == 0, sim.stderr()
     [row] = sim.summaries()
     reason = "forged" if signed else "unsigned"
-    assert row["R"] == core_R() and row["policy"] == "greedy" and row["actions_rejected"] == 0 and row["actions_missed"] == 0, row
-    assert row["messages_unauthenticated"][reason] >= HORIZON and sum(row["messages_unauthenticated"].values()) == row["messages_unauthenticated"][reason], row
-    assert rogue.sent >= HORIZON + 1 and f"action dropped: {'message on /aus/action with a wrong signature' if signed else 'unsigned message'}" in sim.stderr()
+    assert (
+        row["R"] == core_R()
+        and row["policy"] == "greedy"
+        and row["actions_rejected"] == 0
+        and row["actions_missed"] == 0
+    ), row
+    assert (
+        row["messages_unauthenticated"][reason] >= HORIZON
+        and sum(row["messages_unauthenticated"].values()) == row["messages_unauthenticated"][reason]
+    ), row
+    assert (
+        rogue.sent >= HORIZON + 1
+        and f"action dropped: {'message on /aus/action with a wrong signature' if signed else 'unsigned message'}"
+        in sim.stderr()
+    )
 
 
 def test_the_simulator_waits_for_an_authenticated_policy(tmp_path):
@@ -79,14 +94,24 @@ def test_the_simulator_waits_for_an_authenticated_policy(tmp_path):
     env = ros_env(private_domain(), tmp_path)
     other = key_file(tmp_path, "other.key", OTHER_KEY)
     with processes() as procs:
-        procs.append(wrong_key := Proc("wrong-key", ["aus-policy", "--policy", "greedy", "--key-file", str(other)], env, tmp_path))
+        procs.append(
+            wrong_key := Proc(
+                "wrong-key", ["aus-policy", "--policy", "greedy", "--key-file", str(other)], env, tmp_path
+            )
+        )
         procs.append(insecure := Proc("insecure", ["aus-policy", "--policy", "mdn", "--insecure"], env, tmp_path))
         procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--start-timeout", "12", *SMALL], env, tmp_path))
         assert sim.wait() == 1, sim.stderr()
     err = sim.stderr()
-    assert "no policy within 12 s (no authenticated answer to graph 0 yet; dropped 1 unsigned (another key, or --insecure?))" in err, err
+    assert (
+        "no policy within 12 s (no authenticated answer to graph 0 yet; dropped 1 unsigned (another key, or --insecure?))"
+        in err
+    ), err
     assert sim.summaries() == []
-    assert "1 unauthenticated message(s) dropped (1 forged)" in wrong_key.stderr() and "answered 0 snapshot(s)" in wrong_key.stderr()
+    assert (
+        "1 unauthenticated message(s) dropped (1 forged)" in wrong_key.stderr()
+        and "answered 0 snapshot(s)" in wrong_key.stderr()
+    )
     assert "aus-policy: warning: --insecure: messages are neither signed nor checked" in insecure.stderr()
 
 
@@ -100,14 +125,23 @@ def test_of_two_authenticated_policies_the_first_answer_counts(tmp_path):
         # --policies 2: the simulator waits for both (a policy matched after the episode answers nothing); real time at
         # 5 Hz: both answer every graph (in lockstep the faster one can finish the episode while the other still
         # takes its first graph, and then skips to the last: 1 answer in a CI run)
-        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--policies", "2", "--mode", "realtime", "--rate", "5", *SMALL],
-                                 env, tmp_path))
+        procs.append(
+            sim := Proc(
+                "sim",
+                ["aus-sim", "--episodes", "1", "--policies", "2", "--mode", "realtime", "--rate", "5", *SMALL],
+                env,
+                tmp_path,
+            )
+        )
         assert sim.wait() == 0, sim.stderr()
     [row] = sim.summaries()
     assert row["steps"] == HORIZON and row["actions_missed"] == 0 and row["policy"] in ("greedy", "mdn"), row
     answered = [int(re.search(r"answered (\d+) snapshot", p.stderr()).group(1)) for p in (greedy, mdn)]
     extra = sum(answered) - HORIZON  # (the last step's second answer may come after the summary)
-    assert row["actions_duplicate"] >= 1 and extra - 1 <= row["actions_duplicate"] + row["actions_stale"] <= extra, (answered, row)
+    assert row["actions_duplicate"] >= 1 and extra - 1 <= row["actions_duplicate"] + row["actions_stale"] <= extra, (
+        answered,
+        row,
+    )
     assert row["actions_applied"] + row["actions_rejected"] + row["noops"] == HORIZON, row
     assert sum(row["messages_unauthenticated"].values()) == 0 and row["messages_lost"] == 0, row
 
@@ -129,16 +163,25 @@ def test_a_restarted_simulator_is_answered_from_its_step_0(tmp_path):
     with ros_node(private_domain(), "sim_runs") as (node, executor):
         graph, action = topics.TOPICS[topics.GRAPH], topics.TOPICS[topics.ACTION]
         answers = []
-        node.create_subscription(action.msg_type, action.name, lambda m: answers.append(codecs.decode_action(m)), action.qos)
+        node.create_subscription(
+            action.msg_type, action.name, lambda m: answers.append(codecs.decode_action(m)), action.qos
+        )
         pub = node.create_publisher(graph.msg_type, graph.name, graph.qos)
         policy = PolicyNode("mdn", 0, auth=Authenticator(TEST_KEY), context=node.context)
         executor.add_node(policy)
         try:
-            wait_until(lambda: pub.get_subscription_count() and policy.action_pub.get_subscription_count(), 20, "the policy", executor)
+            wait_until(
+                lambda: pub.get_subscription_count() and policy.action_pub.get_subscription_count(),
+                20,
+                "the policy",
+                executor,
+            )
             first_run = Authenticator(TEST_KEY)
             pub.publish(first_run.seal(graph.name, codecs.encode_graph(snapshot_of(SwarmState(topology), 0, 1))))
             wait_until(lambda: len(answers) == 1, 20, "the answer to the first run's step 0", executor)
-            pub.publish(Authenticator(TEST_KEY).seal(graph.name, codecs.encode_graph(snapshot_of(SwarmState(topology), 0, 1))))
+            pub.publish(
+                Authenticator(TEST_KEY).seal(graph.name, codecs.encode_graph(snapshot_of(SwarmState(topology), 0, 1)))
+            )
             wait_until(lambda: len(answers) == 2, 20, "the answer to the restarted run's step 0", executor)
             assert [(a.episode, a.step) for a in answers] == [(0, 1), (0, 1)] and policy.duplicates == 0
         finally:
@@ -162,15 +205,30 @@ def test_ros_security_enable_on_these_wheels_is_one_error_line(command, tmp_path
     """With a keystore (the state a user following the SROS2 tutorial is in) the first node's creation used to raise RCLError."""
     keystore = tmp_path / "keystore"
     (keystore / "enclaves").mkdir(parents=True)
-    for name in ("identity_ca.cert.pem", "cert.pem", "key.pem", "permissions_ca.cert.pem", "governance.p7s", "permissions.p7s"):
+    for name in (
+        "identity_ca.cert.pem",
+        "cert.pem",
+        "key.pem",
+        "permissions_ca.cert.pem",
+        "governance.p7s",
+        "permissions.p7s",
+    ):
         (keystore / "enclaves" / name).write_text("")
-    env = dict(ros_env(private_domain(), tmp_path), ROS_SECURITY_ENABLE="true", ROS_SECURITY_KEYSTORE=str(keystore), ROS_SECURITY_STRATEGY="Enforce")
+    env = dict(
+        ros_env(private_domain(), tmp_path),
+        ROS_SECURITY_ENABLE="true",
+        ROS_SECURITY_KEYSTORE=str(keystore),
+        ROS_SECURITY_STRATEGY="Enforce",
+    )
     extra = ["--out", str(tmp_path / "out")] if command == "aus-record" else []
     proc = Proc(command, [command, *extra], env, tmp_path)
     assert proc.wait() == 2
     err = proc.stderr()
     [line] = [text for text in err.splitlines() if text.startswith(command)]
-    assert line.startswith(f"{command}: error: ROS_SECURITY_ENABLE=true, but this ROS 2 has no working DDS-Security") and "unset ROS_SECURITY_ENABLE" in line, err
+    assert (
+        line.startswith(f"{command}: error: ROS_SECURITY_ENABLE=true, but this ROS 2 has no working DDS-Security")
+        and "unset ROS_SECURITY_ENABLE" in line
+    ), err
     assert "Traceback" not in err and not (tmp_path / "out").exists(), err
 
 

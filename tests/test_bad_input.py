@@ -19,8 +19,7 @@ from pathlib import Path
 import pytest
 from conftest import hand_topology, loop_topology
 
-from aus_policy import evaluate, runner
-from aus_policy import policy_node
+from aus_policy import evaluate, policy_node, runner
 from aus_sim import outputs
 from aus_sim.cli import topology_main
 from aus_sim.outputs import OutputError, atomic_write, check_output_dir, check_output_file, write_atomically
@@ -29,7 +28,20 @@ from aus_sim.topology_io import TopologyError, check_mission, save
 
 REPO = Path(__file__).resolve().parents[1]
 STUDENT, TEACHER = REPO / "models" / "student.ckpt", REPO / "models" / "teacher.ckpt"
-TINY = ["--policies", "sr,rn", "--scenarios", "MA", "--damage", "0.5", "--seeds", "1", "--nodes", "40", "--workers", "1"]
+TINY = [
+    "--policies",
+    "sr,rn",
+    "--scenarios",
+    "MA",
+    "--damage",
+    "0.5",
+    "--seeds",
+    "1",
+    "--nodes",
+    "40",
+    "--workers",
+    "1",
+]
 
 
 def snapshot(folder: Path) -> dict[str, bytes]:
@@ -96,11 +108,32 @@ def test_a_rerun_into_an_existing_run_is_refused_and_keeps_its_episodes(earlier_
 def test_overwrite_replaces_a_run_and_its_stale_plot(earlier_run, tmp_path):
     out = copy_of(earlier_run, tmp_path)
     assert (out / "robustness.png").exists()
-    assert eval_run(*TINY[:-4], "--seeds", "1", "--nodes", "40", "--workers", "1", "--policies", "sr", "--overwrite", "--out", str(out)) == 0
+    assert (
+        eval_run(
+            *TINY[:-4],
+            "--seeds",
+            "1",
+            "--nodes",
+            "40",
+            "--workers",
+            "1",
+            "--policies",
+            "sr",
+            "--overwrite",
+            "--out",
+            str(out),
+        )
+        == 0
+    )
     rows = (out / "results.csv").read_text().splitlines()
     assert len(rows) == 2 and rows[1].startswith("sr,MA,0.5,")
     assert not (out / "robustness.png").exists()  # one damage ratio: the earlier run's plot would mislead
-    assert sorted(os.listdir(out)) == ["curves.png", "results.csv", "summary.md", "traces.csv"]  # no temporary file left
+    assert sorted(os.listdir(out)) == [
+        "curves.png",
+        "results.csv",
+        "summary.md",
+        "traces.csv",
+    ]  # no temporary file left
 
 
 def test_resume_and_overwrite_contradict(earlier_run, tmp_path, capsys, no_episodes):
@@ -142,7 +175,10 @@ def test_a_read_only_out_is_refused_before_any_episode(read_only_dir, capsys, no
     line = refused(capsys, lambda: evaluate.main([*TINY, "--out", str(read_only_dir)]), "aus-eval")
     assert line == f"aus-eval: error: argument --out: {read_only_dir} is not writable"
     line = refused(capsys, lambda: evaluate.main([*TINY, "--out", str(read_only_dir / "eval")]), "aus-eval")
-    assert line == f"aus-eval: error: argument --out: cannot create {read_only_dir / 'eval'}: {read_only_dir} is not writable"
+    assert (
+        line
+        == f"aus-eval: error: argument --out: cannot create {read_only_dir / 'eval'}: {read_only_dir} is not writable"
+    )
     assert not any(read_only_dir.iterdir())
 
 
@@ -161,7 +197,9 @@ def test_a_write_that_fails_after_the_run_puts_the_episodes_in_a_temporary_folde
     assert eval_run(*TINY, "--out", str(out)) == 1
     err = capsys.readouterr().err
     [line] = [line for line in err.splitlines() if line.startswith("aus-eval: error: ")]
-    assert line.startswith(f"aus-eval: error: cannot write {out / 'results.csv'}: No space left on device; the 2 episodes are in ")
+    assert line.startswith(
+        f"aus-eval: error: cannot write {out / 'results.csv'}: No space left on device; the 2 episodes are in "
+    )
     [rescued] = (tmp_path / "tmp").iterdir()
     assert len((rescued / "results.csv").read_text().splitlines()) == 3 and "Traceback" not in err
 
@@ -193,20 +231,33 @@ def test_empty_list_items_and_too_few_nodes_are_errors(option, value, message, t
         ("student:", "'student:': give a checkpoint path after 'student:'"),
     ],
 )
-def test_a_learned_policy_s_path_and_header_are_checked_before_its_weights_load(policy, message, tmp_path, capsys, no_episodes):
+def test_a_learned_policy_s_path_and_header_are_checked_before_its_weights_load(
+    policy, message, tmp_path, capsys, no_episodes
+):
     out = tmp_path / "eval"
-    line = refused(capsys, lambda: evaluate.main([*TINY, "--policies", f"greedy,{policy}", "--out", str(out)]), "aus-eval")
+    line = refused(
+        capsys, lambda: evaluate.main([*TINY, "--policies", f"greedy,{policy}", "--out", str(out)]), "aus-eval"
+    )
     assert line.startswith(f"aus-eval: error: policy {policy!r}: {message}")
     assert not out.exists()
 
 
-NO_LOOP = [("T0", "T", "active"), ("S0", "S", "active"), ("D0", "D", "active"), ("I0", "I", "active")], [("T0", "S0"), ("S0", "D0")]
+NO_LOOP = (
+    [("T0", "T", "active"), ("S0", "S", "active"), ("D0", "D", "active"), ("I0", "I", "active")],
+    [("T0", "S0"), ("S0", "D0")],
+)
 NO_I = [("T0", "T", "active"), ("S0", "S", "active"), ("D0", "D", "active")], [("T0", "S0"), ("S0", "D0")]
-ONLY_STANDBY_I = [("T0", "T", "active"), ("S0", "S", "active"), ("D0", "D", "active"), ("I0", "I", "standby")], [("T0", "S0"), ("S0", "D0")]
+ONLY_STANDBY_I = (
+    [("T0", "T", "active"), ("S0", "S", "active"), ("D0", "D", "active"), ("I0", "I", "standby")],
+    [("T0", "S0"), ("S0", "D0")],
+)
 SWARMS = {
     "no loop": (NO_LOOP, "no operation loop T->S->D->I->T (f_0 = 0): resilience is undefined"),
     "no I node": (NO_I, "no I node: every operation loop T->S->D->I->T needs one of each type (f_0 = 0)"),
-    "no active I node": (ONLY_STANDBY_I, "no active I node (only standby or failed ones): no operation loop T->S->D->I->T can close (f_0 = 0)"),
+    "no active I node": (
+        ONLY_STANDBY_I,
+        "no active I node (only standby or failed ones): no operation loop T->S->D->I->T can close (f_0 = 0)",
+    ),
 }
 
 
@@ -221,7 +272,10 @@ def bad_swarm(request, tmp_path):
 def stranded_target_swarm(tmp_path: Path, stranded: int = 1) -> Path:
     """A swarm with one loop and `stranded` active targets on none: legal, warned about."""
     topology = loop_topology()
-    nodes = [(name, "SDIT"[t], ("active", "standby", "failed")[s]) for name, t, s in zip(topology.names, topology.node_type, topology.node_state)]
+    nodes = [
+        (name, "SDIT"[t], ("active", "standby", "failed")[s])
+        for name, t, s in zip(topology.names, topology.node_type, topology.node_state)
+    ]
     edges = [(topology.names[s], topology.names[d]) for s, d in zip(topology.src, topology.dst)]
     path = tmp_path / f"stranded-{stranded}.json"
     save(hand_topology([*nodes, *((f"T{k}", "T", "active") for k in range(1, stranded + 1))], edges), path)
@@ -236,9 +290,13 @@ def test_check_mission_refuses_swarms_without_a_mission_and_warns_of_stranded_ta
         check_mission(load(path), str(path))
     assert str(info.value) == message
     stranded = stranded_target_swarm(tmp_path)
-    assert check_mission(load(stranded), "x.json") == ["x.json: 1 active target is on no operation loop (T1): no recovery can make it count toward f"]
+    assert check_mission(load(stranded), "x.json") == [
+        "x.json: 1 active target is on no operation loop (T1): no recovery can make it count toward f"
+    ]
     many = load(stranded_target_swarm(tmp_path, 7))
-    assert check_mission(many, "y.json") == ["y.json: 7 active targets are on no operation loop (T1, T2, T3, T4, T5, ...): no recovery can make them count toward f"]
+    assert check_mission(many, "y.json") == [
+        "y.json: 7 active targets are on no operation loop (T1, T2, T3, T4, T5, ...): no recovery can make them count toward f"
+    ]
 
 
 def test_aus_topology_refuses_a_swarm_without_a_mission_and_saves_nothing(bad_swarm, tmp_path, capsys):
@@ -253,11 +311,18 @@ def test_aus_topology_warns_of_a_target_on_no_loop(tmp_path, capsys):
     path = stranded_target_swarm(tmp_path)
     assert topology_main(["--file", str(path), "--json"]) == 0
     out, err = capsys.readouterr()
-    assert json.loads(out)["warnings"] == [f"{path}: 1 active target is on no operation loop (T1): no recovery can make it count toward f"]
-    assert err == f"aus-topology: warning: {path}: 1 active target is on no operation loop (T1): no recovery can make it count toward f\n"
+    assert json.loads(out)["warnings"] == [
+        f"{path}: 1 active target is on no operation loop (T1): no recovery can make it count toward f"
+    ]
+    assert (
+        err
+        == f"aus-topology: warning: {path}: 1 active target is on no operation loop (T1): no recovery can make it count toward f\n"
+    )
 
 
-def test_aus_eval_refuses_a_swarm_without_a_mission_and_warns_of_stranded_targets(bad_swarm, tmp_path, capsys, monkeypatch):
+def test_aus_eval_refuses_a_swarm_without_a_mission_and_warns_of_stranded_targets(
+    bad_swarm, tmp_path, capsys, monkeypatch
+):
     path, message = bad_swarm
     out = tmp_path / "eval"
     monkeypatch.setattr(evaluate, "run_jobs", lambda *a: pytest.fail("ran episodes on a refused swarm"))
@@ -277,19 +342,25 @@ def test_the_simulator_s_settings_refuse_a_swarm_without_a_mission_and_keep_the_
     assert str(info.value) == f"topology: {message}"
     stranded = stranded_target_swarm(tmp_path)
     assert SimConfig.from_values({"topology": str(stranded)}).warnings == (
-        f"{stranded}: 1 active target is on no operation loop (T1): no recovery can make it count toward f",)  # logged by the node
+        f"{stranded}: 1 active target is on no operation loop (T1): no recovery can make it count toward f",
+    )  # logged by the node
 
 
 def test_the_simulator_s_settings_check_the_latency_log(tmp_path, read_only_dir):
     values = {name: default for name, (default, _, _) in SETTINGS.items()}
     for path, message in [
         (tmp_path, f"latency_log: {tmp_path} is a folder, not a file"),
-        (read_only_dir / "latency.csv", f"latency_log: cannot create {read_only_dir / 'latency.csv'}: {read_only_dir} is not writable"),
+        (
+            read_only_dir / "latency.csv",
+            f"latency_log: cannot create {read_only_dir / 'latency.csv'}: {read_only_dir} is not writable",
+        ),
     ]:
         with pytest.raises(ConfigError) as info:
             SimConfig.from_values({**values, "latency_log": str(path)})
         assert str(info.value) == message
-    assert SimConfig.from_values({**values, "latency_log": str(tmp_path / "new" / "latency.csv")}).latency_log  # created on first write
+    assert SimConfig.from_values(
+        {**values, "latency_log": str(tmp_path / "new" / "latency.csv")}
+    ).latency_log  # created on first write
 
 
 # ----- aus-run and aus-policy: what they check before ROS starts ---------------------------
@@ -313,7 +384,10 @@ def no_ros(monkeypatch):
         (["--out", ""], "argument --out: empty path (it would write into the current folder; give . if that is meant)"),
         (["--record", ""], "argument --record: empty path"),
         (["--latency-log", "."], "--latency-log: . is a folder, not a file"),
-        (["--latency-log", "FILE/latency.csv"], "--latency-log: cannot create FILE/latency.csv: FILE is a file, not a folder"),
+        (
+            ["--latency-log", "FILE/latency.csv"],
+            "--latency-log: cannot create FILE/latency.csv: FILE is a file, not a folder",
+        ),
         (["--policy", "student:/no/such.ckpt"], "checkpoint /no/such.ckpt: no such file"),
         (["--policy", f"teacher:{STUDENT}"], f"checkpoint {STUDENT}: holds a 'student' checkpoint, expected 'teacher'"),
     ],
@@ -329,8 +403,14 @@ def test_aus_run_checks_its_outputs_and_policy_before_ros_starts(argv, message, 
 def test_aus_run_refuses_read_only_outputs_before_ros_starts(read_only_dir, capsys, no_ros):
     for argv, message in [
         (["--out", str(read_only_dir)], f"argument --out: {read_only_dir} is not writable"),
-        (["--record", str(read_only_dir / "bags")], f"argument --record: cannot create {read_only_dir / 'bags'}: {read_only_dir} is not writable"),
-        (["--latency-log", str(read_only_dir / "l.csv")], f"--latency-log: cannot create {read_only_dir / 'l.csv'}: {read_only_dir} is not writable"),
+        (
+            ["--record", str(read_only_dir / "bags")],
+            f"argument --record: cannot create {read_only_dir / 'bags'}: {read_only_dir} is not writable",
+        ),
+        (
+            ["--latency-log", str(read_only_dir / "l.csv")],
+            f"--latency-log: cannot create {read_only_dir / 'l.csv'}: {read_only_dir} is not writable",
+        ),
     ]:
         assert refused(capsys, lambda: runner.main(argv), "aus-run") == f"aus-run: error: {message}"
     assert not any(read_only_dir.iterdir())
@@ -343,7 +423,10 @@ def test_aus_run_s_default_out_is_checked_too(tmp_path, monkeypatch, capsys, no_
     assert line == "aus-run: error: --out (default): cannot create runs/aus-run: runs is a file, not a folder"
 
 
-@pytest.mark.parametrize("policy, message", [("student:/no/such.ckpt", "checkpoint /no/such.ckpt: no such file"), ("ga", "not supported live")])
+@pytest.mark.parametrize(
+    "policy, message",
+    [("student:/no/such.ckpt", "checkpoint /no/such.ckpt: no such file"), ("ga", "not supported live")],
+)
 def test_aus_policy_checks_its_policy_before_ros_starts(policy, message, capsys, no_ros):
     line = refused(capsys, lambda: policy_node.main(["--policy", policy]), "aus-policy")
     assert message in line
@@ -356,20 +439,42 @@ def test_output_checks_name_the_path_and_the_reason(tmp_path, read_only_dir):
         (check_output_dir, "", "empty path (it would write into the current folder; give . if that is meant)"),
         (check_output_dir, "  ", "empty path"),
         (check_output_dir, tmp_path / "file", f"{tmp_path / 'file'} is a file, not a folder"),
-        (check_output_dir, tmp_path / "file" / "a" / "b", f"cannot create {tmp_path / 'file' / 'a' / 'b'}: {tmp_path / 'file'} is a file, not a folder"),
+        (
+            check_output_dir,
+            tmp_path / "file" / "a" / "b",
+            f"cannot create {tmp_path / 'file' / 'a' / 'b'}: {tmp_path / 'file'} is a file, not a folder",
+        ),
         (check_output_dir, read_only_dir, f"{read_only_dir} is not writable"),
-        (check_output_dir, read_only_dir / "a" / "b", f"cannot create {read_only_dir / 'a' / 'b'}: {read_only_dir} is not writable"),
+        (
+            check_output_dir,
+            read_only_dir / "a" / "b",
+            f"cannot create {read_only_dir / 'a' / 'b'}: {read_only_dir} is not writable",
+        ),
         (check_output_file, "", "empty path"),
         (check_output_file, tmp_path, f"{tmp_path} is a folder, not a file"),
-        (check_output_file, tmp_path / "file" / "x.csv", f"cannot create {tmp_path / 'file' / 'x.csv'}: {tmp_path / 'file'} is a file, not a folder"),
-        (check_output_file, read_only_dir / "x.csv", f"cannot create {read_only_dir / 'x.csv'}: {read_only_dir} is not writable"),
-        (check_output_file, read_only_dir / "a" / "x.csv", f"cannot create {read_only_dir / 'a'}: {read_only_dir} is not writable"),
+        (
+            check_output_file,
+            tmp_path / "file" / "x.csv",
+            f"cannot create {tmp_path / 'file' / 'x.csv'}: {tmp_path / 'file'} is a file, not a folder",
+        ),
+        (
+            check_output_file,
+            read_only_dir / "x.csv",
+            f"cannot create {read_only_dir / 'x.csv'}: {read_only_dir} is not writable",
+        ),
+        (
+            check_output_file,
+            read_only_dir / "a" / "x.csv",
+            f"cannot create {read_only_dir / 'a'}: {read_only_dir} is not writable",
+        ),
     ]
     for check, path, message in cases:
         with pytest.raises(OutputError) as info:
             check(path)
         assert str(info.value).startswith(message), (path, str(info.value))
-    assert check_output_dir(tmp_path / "new" / "deeper") == tmp_path / "new" / "deeper" and not (tmp_path / "new").exists()
+    assert (
+        check_output_dir(tmp_path / "new" / "deeper") == tmp_path / "new" / "deeper" and not (tmp_path / "new").exists()
+    )
     assert check_output_dir(".") == Path(".")  # the current folder, when said so
     assert check_output_file(tmp_path / "file") == tmp_path / "file"  # appended to
 

@@ -7,29 +7,38 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from conftest import TEST_KEY
 from rclpy.duration import Duration
 from rclpy.serialization import serialize_message
+from ros_helpers import Proc, private_domain, replay_to_live_greedy, ros_env, ros_node, wait_until
 from rosbags.highlevel import AnyReader
 from rosbags.interfaces import QosDurability
 from rosbags.typesys import Stores, get_typestore
 
+from aus_msgs_py import recorder as recorder_module
 from aus_msgs_py.auth import Authenticator
 from aus_msgs_py.bag import BagError, BagWarning, bag_qos, read_episodes, write_episode
-from aus_msgs_py import recorder as recorder_module
+from aus_msgs_py.messages import (
+    ActionList,
+    EpisodeSummary,
+    Failure,
+    FailureBatch,
+    GraphSnapshot,
+    StepMetrics,
+    TeacherStep,
+)
 from aus_msgs_py.recorder import RecorderNode, record_qos
-from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, StepMetrics, TeacherStep
 from aus_msgs_py.topics import ACTION, EPISODE, FAILURES, GRAPH, GRAPH_DEPTH, METRICS, TEACHER, TOPICS
 from aus_policy.episode_log import from_bags
 from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
 from aus_sim.topology import generate
-from conftest import TEST_KEY
-from ros_helpers import Proc, private_domain, replay_to_live_greedy, ros_env, ros_node, wait_until
 
 
-
-def core_episode(nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_700_000_000_000_000_000, dt=100_000_000, teacher=False):
+def core_episode(
+    nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_700_000_000_000_000_000, dt=100_000_000, teacher=False
+):
     """A Greedy episode from the core, as the step protocol publishes it (graph 0; [teacher step,] action, failures, metrics, graph; summary)."""
     topology = generate(nodes, seed)
     spec = EpisodeSpec(topology, scenario, damage, seed)
@@ -45,10 +54,16 @@ def core_episode(nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_70
         if len(report.removed):
             failures = tuple(Failure(int(n), topology.names[n], f"attack {scenario}") for n in report.removed)
             out.append(FailureBatch(episode, t, t0 + t * dt + 1, failures))
-        out.append(StepMetrics(episode, t, t0 + t * dt + 2, float(report.f), float(run.f0), float(run.resilience_so_far())))
+        out.append(
+            StepMetrics(episode, t, t0 + t * dt + 2, float(report.f), float(run.f0), float(run.resilience_so_far()))
+        )
         out.append(snapshot_of(run.state, episode, t0 + t * dt + 3, spec.horizon))
     r, c = run.result(), run.counts
-    out.append(EpisodeSummary(episode, scenario, damage, seed, r.R, r.R_auc, run.t, c.applied, c.rejected, 0, 0, {"policy": policy.name}))
+    out.append(
+        EpisodeSummary(
+            episode, scenario, damage, seed, r.R, r.R_auc, run.t, c.applied, c.rejected, 0, 0, {"policy": policy.name}
+        )
+    )
     return out
 
 
@@ -59,7 +74,18 @@ def teacher_step(run, episode, t, stamp_ns, action, k=3, d=16):
     probs = np.ones(len(pv) + 1, np.float32)
     probs[chosen] = len(probs)
     embeddings = np.random.default_rng(t).normal(size=(k, d)).astype(np.float32)
-    return TeacherStep(episode, t, stamp_ns, pv, pu, probs / probs.sum(), embeddings, t % k, float(np.float32(run.resilience_so_far())), "teacher")
+    return TeacherStep(
+        episode,
+        t,
+        stamp_ns,
+        pv,
+        pu,
+        probs / probs.sum(),
+        embeddings,
+        t % k,
+        float(np.float32(run.resilience_so_far())),
+        "teacher",
+    )
 
 
 @pytest.fixture(scope="module")
@@ -120,20 +146,35 @@ def test_bag_recorded_before_the_teacher_topic(episode_messages, tmp_path):
     """A bag with no /aus/teacher connection at all (as recorded before the topic existed) reads with teacher == []."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    typestore, kinds = get_typestore(Stores.ROS2_JAZZY), {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS}
+    typestore, kinds = (
+        get_typestore(Stores.ROS2_JAZZY),
+        {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS},
+    )
     with Writer(tmp_path / "old", version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        connections = {t: writer.add_connection(t, TOPICS[t].type_name, typestore=typestore, offered_qos_profiles=[bag_qos(TOPICS[t].qos)]) for t in kinds.values()}
+        connections = {
+            t: writer.add_connection(
+                t, TOPICS[t].type_name, typestore=typestore, offered_qos_profiles=[bag_qos(TOPICS[t].qos)]
+            )
+            for t in kinds.values()
+        }
         for m in of_type(episode_messages, (GraphSnapshot, ActionList, StepMetrics)):
             writer.write(connections[kinds[type(m)]], m.stamp_ns, serialize_message(TOPICS[kinds[type(m)]].encode(m)))
     [record] = read_episodes(tmp_path / "old")
-    assert record.teacher == [] and record.actions == of_type(episode_messages, ActionList) and record.graphs == of_type(episode_messages, GraphSnapshot)
+    assert (
+        record.teacher == []
+        and record.actions == of_type(episode_messages, ActionList)
+        and record.graphs == of_type(episode_messages, GraphSnapshot)
+    )
 
 
 def test_cut_bag_is_recovered_or_refused(episode_bag, episode_messages, tmp_path):
     bag = shutil.copytree(episode_bag, tmp_path / "cut")
     mcap = bag / "episode_0000.mcap"
     os.truncate(mcap, mcap.stat().st_size // 2)
-    with pytest.raises(BagError, match=r"episode_0000\.mcap: MCAP file truncated after (\d+) messages.*recovered \1 messages of 1 episode\(s\) \(last one incomplete\)"):
+    with pytest.raises(
+        BagError,
+        match=r"episode_0000\.mcap: MCAP file truncated after (\d+) messages.*recovered \1 messages of 1 episode\(s\) \(last one incomplete\)",
+    ):
         read_episodes(bag, strict=True)
     with pytest.warns(BagWarning, match="truncated"):
         episodes = read_episodes(bag)
@@ -178,7 +219,9 @@ def test_a_directory_read_leaves_the_stragglers_bag_out_and_says_so(episode_mess
     [late] = read_episodes(tmp_path / "rec" / "stragglers")  # given by itself, it is read
     assert late.messages() == episode_messages[-3:]
     _, skipped = from_bags(tmp_path / "rec", lambda record: record)
-    assert skipped == [f"{tmp_path / 'rec' / 'stragglers'}: messages of no open episode (aus-record's stragglers), not read"]
+    assert skipped == [
+        f"{tmp_path / 'rec' / 'stragglers'}: messages of no open episode (aus-record's stragglers), not read"
+    ]
 
 
 def test_recorder_files_graphs_that_lag_several_episodes_behind(tmp_path):
@@ -194,16 +237,26 @@ def test_recorder_files_graphs_that_lag_several_episodes_behind(tmp_path):
         if k >= 3:
             order += late[k - 3]
     order += [m for lagging in late[-3:] for m in lagging]
-    topic = {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS, FailureBatch: FAILURES, EpisodeSummary: EPISODE}
+    topic = {
+        GraphSnapshot: GRAPH,
+        ActionList: ACTION,
+        StepMetrics: METRICS,
+        FailureBatch: FAILURES,
+        EpisodeSummary: EPISODE,
+    }
     with ros_node(private_domain()) as (node, _):
-        recorder = RecorderNode(tmp_path / "rec", auth=Authenticator(None), context=node.context)  # routing; authentication: test_auth.py
+        recorder = RecorderNode(
+            tmp_path / "rec", auth=Authenticator(None), context=node.context
+        )  # routing; authentication: test_auth.py
         try:
             for m in order:
                 recorder._on_message(topic[type(m)], serialize_message(TOPICS[topic[type(m)]].encode(m)))
         finally:
             recorder.close()
             recorder.destroy_node()
-    assert sorted(p.name for p in (tmp_path / "rec").iterdir()) == [f"episode_{k:04d}" for k in range(5)]  # no stragglers
+    assert sorted(p.name for p in (tmp_path / "rec").iterdir()) == [
+        f"episode_{k:04d}" for k in range(5)
+    ]  # no stragglers
     records = read_episodes(tmp_path / "rec")
     assert [r.episode for r in records] == list(range(5)) and all(r.complete for r in records)
     assert [r.graphs for r in records] == [of_type(e, GraphSnapshot) for e in episodes]
@@ -212,11 +265,22 @@ def test_recorder_files_graphs_that_lag_several_episodes_behind(tmp_path):
 def test_recorder_closes_a_finished_bag_once_its_messages_stop(episode_messages, tmp_path, monkeypatch):
     clock = [100.0]
     monkeypatch.setattr(recorder_module, "time", SimpleNamespace(monotonic=lambda: clock[0]))
-    topic = {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS, FailureBatch: FAILURES, EpisodeSummary: EPISODE}
+    topic = {
+        GraphSnapshot: GRAPH,
+        ActionList: ACTION,
+        StepMetrics: METRICS,
+        FailureBatch: FAILURES,
+        EpisodeSummary: EPISODE,
+    }
     with ros_node(private_domain()) as (node, _):
-        recorder = RecorderNode(tmp_path / "rec", auth=Authenticator(None), context=node.context)  # routing; authentication: test_auth.py
+        recorder = RecorderNode(
+            tmp_path / "rec", auth=Authenticator(None), context=node.context
+        )  # routing; authentication: test_auth.py
         try:
-            deliver = lambda m: recorder._on_message(topic[type(m)], serialize_message(TOPICS[topic[type(m)]].encode(m)))  # noqa: E731
+
+            def deliver(m):
+                recorder._on_message(topic[type(m)], serialize_message(TOPICS[topic[type(m)]].encode(m)))
+
             *body, last_graph, summary = episode_messages
             for m in [*body, summary]:
                 deliver(m)
@@ -244,8 +308,15 @@ def test_recorder_keeps_every_acknowledged_message(sig, episode_messages, tmp_pa
     try:
         with ros_node(domain) as (node, executor):
             # the topics' QoS, with a writer history that keeps every message until it is acknowledged
-            pubs = {t: node.create_publisher(TOPICS[t].msg_type, t, record_qos(TOPICS[t])) for t in (GRAPH, ACTION, METRICS)}
-            wait_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 20, "the recorder's subscriptions", executor)
+            pubs = {
+                t: node.create_publisher(TOPICS[t].msg_type, t, record_qos(TOPICS[t])) for t in (GRAPH, ACTION, METRICS)
+            }
+            wait_until(
+                lambda: all(p.get_subscription_count() for p in pubs.values()),
+                20,
+                "the recorder's subscriptions",
+                executor,
+            )
             stream = [m for m in episode_messages if type(m) in (GraphSnapshot, ActionList, StepMetrics)]
             signer = Authenticator(TEST_KEY)
             topic = {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS}
@@ -261,7 +332,10 @@ def test_recorder_keeps_every_acknowledged_message(sig, episode_messages, tmp_pa
     assert rc == 0, recorder.output()
     assert "episode_NNNN" in recorder.stdout() and "1 bag(s)" in recorder.stdout()
     with AnyReader([out / "episode_0000"], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
-        recorded = [(c.topic, TOPICS[c.topic].decode(reader.deserialize(raw, c.msgtype)).step) for c, _, raw in reader.messages()]
+        recorded = [
+            (c.topic, TOPICS[c.topic].decode(reader.deserialize(raw, c.msgtype)).step)
+            for c, _, raw in reader.messages()
+        ]
     assert set(acked) <= set(recorded), f"lost: {sorted(set(acked) - set(recorded))}"
     assert len(recorded) == len(set(recorded))
 

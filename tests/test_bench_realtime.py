@@ -35,25 +35,47 @@ def answers(policy, scenario, seed, values, part="fixed", nodes=1000, rate=10.0)
 def synthetic():
     """Two policies x 2 scenarios x 2 seeds at 1,000 nodes, a probe episode that must not count,
     and one 10,000-node ladder episode per policy."""
-    R = {("student", "SA"): (0.6, 0.8), ("student", "MA"): (0.4, 0.2), ("greedy", "SA"): (0.5, 0.8), ("greedy", "MA"): (0.1, 0.3)}
+    R = {
+        ("student", "SA"): (0.6, 0.8),
+        ("student", "MA"): (0.4, 0.2),
+        ("greedy", "SA"): (0.5, 0.8),
+        ("greedy", "MA"): (0.1, 0.3),
+    }
     rows, ans = [], []
     for (policy, scenario), values in R.items():
         for k, r in enumerate(values):
             seed = 1_000_000 + k
-            rows.append(row(policy, scenario, seed, r, missed=k if policy == "greedy" else 0, stale=k, latency=(10.0 + k, 40.0 + k)))
+            rows.append(
+                row(
+                    policy,
+                    scenario,
+                    seed,
+                    r,
+                    missed=k if policy == "greedy" else 0,
+                    stale=k,
+                    latency=(10.0 + k, 40.0 + k),
+                )
+            )
             ans += answers(policy, scenario, seed, [1.0, 2.0, 3.0] if policy == "student" else [100.0 * (k + 1)] * 4)
     rows.append(row("student", "MA", 1_000_000, 0.0, missed=20, part="probe", nodes=10000, rate=5.0))
     ans += answers("student", "MA", 1_000_000, [999.0] * 20, part="probe", nodes=10000, rate=5.0)
     for policy, r, missed in (("student", 0.3, 0), ("greedy", 0.05, 45)):
         rows.append(row(policy, "MA", 1_000_000, r, missed=missed, part="ladder", nodes=10000, rate=2.0))
-        ans += answers(policy, "MA", 1_000_000, [50.0] if policy == "student" else [4000.0], part="ladder", nodes=10000, rate=2.0)
+        ans += answers(
+            policy, "MA", 1_000_000, [50.0] if policy == "student" else [4000.0], part="ladder", nodes=10000, rate=2.0
+        )
     return rows, ans
 
 
 def test_aggregate_means_pairs_and_pools(synthetic):
     rows, ans = synthetic
     by = {(s["part"], s["policy"]): s for s in br.aggregate(rows, ans, "student")}
-    assert set(by) == {("fixed", "student"), ("fixed", "greedy"), ("ladder", "student"), ("ladder", "greedy")}  # no probe group
+    assert set(by) == {
+        ("fixed", "student"),
+        ("fixed", "greedy"),
+        ("ladder", "student"),
+        ("ladder", "greedy"),
+    }  # no probe group
     s, g = by[("fixed", "student")], by[("fixed", "greedy")]
     assert s["episodes"] == g["episodes"] == 4 and s["steps"] == 200
     assert s["R_mean"] == pytest.approx(0.5) and g["R_mean"] == pytest.approx(0.425)
@@ -65,18 +87,31 @@ def test_aggregate_means_pairs_and_pools(synthetic):
     assert s["dR_mean"] == 0 and (s["better"], s["tied"], s["worse"]) == (0, 4, 0)
     assert (g["missed_total"], g["missed_mean"], g["stale_total"]) == (2, 0.5, 2)
     # decision percentiles pool every answer of the group: 8 answers of 100 ms and 8 of 200 ms
-    assert g["answers"] == 16 and g["decision_p50_ms"] == pytest.approx(150.0) and g["decision_p99_ms"] == pytest.approx(200.0)
+    assert (
+        g["answers"] == 16
+        and g["decision_p50_ms"] == pytest.approx(150.0)
+        and g["decision_p99_ms"] == pytest.approx(200.0)
+    )
     assert s["decision_p50_ms"] == pytest.approx(2.0) and s["answers"] == 12
-    assert s["latency_p50_ms"] == pytest.approx(10.5) and s["latency_p99_ms"] == pytest.approx(41.0)  # mean p50, worst p99
+    assert s["latency_p50_ms"] == pytest.approx(10.5) and s["latency_p99_ms"] == pytest.approx(
+        41.0
+    )  # mean p50, worst p99
     ladder = by[("ladder", "greedy")]
-    assert ladder["rate_hz"] == 2.0 and ladder["dR_mean"] == pytest.approx(-0.25) and math.isnan(ladder["dR_se"])  # one pair: no s.e.
+    assert (
+        ladder["rate_hz"] == 2.0 and ladder["dR_mean"] == pytest.approx(-0.25) and math.isnan(ladder["dR_se"])
+    )  # one pair: no s.e.
     assert ladder["decision_p50_ms"] == 4000.0 and ladder["missed_mean"] == 45
 
 
 def test_aggregate_per_scenario_and_without_reference_episodes(synthetic):
     rows, ans = synthetic
-    cells = {(s["part"], s["policy"], s["scenario"]): s for s in br.aggregate(rows, ans, "student", ("part", "nodes", "rate_hz", "policy", "scenario"))}
-    assert cells[("fixed", "greedy", "MA")]["R_mean"] == pytest.approx(0.2) and cells[("fixed", "greedy", "MA")]["dR_mean"] == pytest.approx(-0.1)
+    cells = {
+        (s["part"], s["policy"], s["scenario"]): s
+        for s in br.aggregate(rows, ans, "student", ("part", "nodes", "rate_hz", "policy", "scenario"))
+    }
+    assert cells[("fixed", "greedy", "MA")]["R_mean"] == pytest.approx(0.2) and cells[("fixed", "greedy", "MA")][
+        "dR_mean"
+    ] == pytest.approx(-0.1)
     assert cells[("fixed", "student", "SA")]["decision_p99_ms"] == pytest.approx(np.percentile([1, 2, 3, 1, 2, 3], 99))
     alone = br.aggregate([r for r in rows if r["policy"] == "greedy"], ans, "student")
     assert all(a["paired"] == 0 and math.isnan(a["dR_mean"]) for a in alone)  # nothing to pair with
@@ -105,19 +140,26 @@ def test_report_states_the_rule_the_ladder_and_both_parts(synthetic):
                      "## 10,000 nodes at 2 Hz (the ladder's rate, B = 6)", "ΔR vs student"):  # fmt: skip
         assert expected in text, expected
     assert "No rate of the ladder was sustained" not in text and "incomplete" not in text
-    fixed = text[text.index("## 1,000 nodes"):text.index("## 10,000 nodes")]
+    fixed = text[text.index("## 1,000 nodes") : text.index("## 10,000 nodes")]
     assert "| greedy | 4 | 0.425 ± 0.299 | -0.0750 ± 0.0854 | 1 / 1 / 2 | 0.213 |" in fixed
     assert "| student | 4 | 0.500 ± 0.258 | (reference) |" in fixed
-    assert "| SA-50 | student | 2 | **0.700 ± 0.141** |" in fixed and "| MA-50 | student | 2 | **0.300 ± 0.141** |" in fixed
+    assert (
+        "| SA-50 | student | 2 | **0.700 ± 0.141** |" in fixed
+        and "| MA-50 | student | 2 | **0.300 ± 0.141** |" in fixed
+    )
     assert "0.5 (2 of 200)" in fixed  # greedy's missed steps per episode, and of all steps
-    assert fixed.index("| SA-50 | student") < fixed.index("| SA-50 | greedy") < fixed.index("| MA-50 | student")  # by scenario, then policy
+    assert (
+        fixed.index("| SA-50 | student") < fixed.index("| SA-50 | greedy") < fixed.index("| MA-50 | student")
+    )  # by scenario, then policy
     assert len(aggregates) == 4 + 6  # per policy (2 parts x 2), per policy and scenario (4 + 2)
 
 
 def test_report_says_when_no_rate_was_sustained_or_the_run_was_cut(synthetic):
     rows, ans = synthetic
     ladder = [{**r, "missed": 5} for r in meta()["ladder"]]
-    text = "\n".join(br.render(meta(ladder=ladder, ladder_rate=2.0, ladder_sustained=False, incomplete="interrupted"), rows, ans)[0])
+    text = "\n".join(
+        br.render(meta(ladder=ladder, ladder_rate=2.0, ladder_sustained=False, incomplete="interrupted"), rows, ans)[0]
+    )
     assert "**No rate of the ladder was sustained**" in text
     assert "use the slowest, 2 Hz" in text and "**incomplete: interrupted**" in text and "**the rate**" not in text
 
@@ -163,8 +205,9 @@ def test_bad_arguments_stop_before_any_run(argv, message, tmp_path, capsys):
 def test_tiny_live_run_writes_the_report_and_matches_aus_eval(tmp_path, capsys):
     """185 nodes, Greedy, MA, 1 episode of 5 steps: a fixed part at 10 Hz and a ladder 50, 10 Hz
     (two processes over DDS); with no missed step R is aus-eval's (lockstep) R."""
-    from aus_policy.evaluate import Job, run_episode
     from ros_helpers import private_domain
+
+    from aus_policy.evaluate import Job, run_episode
 
     out, published = tmp_path / "out", tmp_path / "docs" / "realtime.md"
     start = time.monotonic()
@@ -181,14 +224,33 @@ def test_tiny_live_run_writes_the_report_and_matches_aus_eval(tmp_path, capsys):
     assert chosen == (50 if int(probes[0]["missed"]) == 0 else 10)
     expected = run_episode(Job("greedy", "MA", 0.5, 1_000_000, 5, 185))
     for r in episodes:
-        assert (r["policy"], r["scenario"], int(r["seed"]), int(r["budget"]), int(r["horizon"])) == ("greedy", "MA", 1_000_000, 1, 5)
-        assert int(r["answers"]) >= 5 - int(r["missed"]) and float(r["decision_p50_ms"]) > 0  # the listener saw the answers
+        assert (r["policy"], r["scenario"], int(r["seed"]), int(r["budget"]), int(r["horizon"])) == (
+            "greedy",
+            "MA",
+            1_000_000,
+            1,
+            5,
+        )
+        assert (
+            int(r["answers"]) >= 5 - int(r["missed"]) and float(r["decision_p50_ms"]) > 0
+        )  # the listener saw the answers
         if int(r["missed"]) == 0:
-            assert float(r["R"]) == pytest.approx(expected["R"], abs=1e-12) and float(r["R_auc"]) == pytest.approx(expected["R_auc"], abs=1e-12)
+            assert float(r["R"]) == pytest.approx(expected["R"], abs=1e-12) and float(r["R_auc"]) == pytest.approx(
+                expected["R_auc"], abs=1e-12
+            )
     report = (out / "realtime.md").read_text()
-    assert published.read_text() == report and f"**{chosen:g} Hz**" in report and "## 185 nodes at 10 Hz (fixed rate, B = 1)" in report
+    assert (
+        published.read_text() == report
+        and f"**{chosen:g} Hz**" in report
+        and "## 185 nodes at 10 Hz (fixed rate, B = 1)" in report
+    )
     answers = list(csv.DictReader((out / "answers.csv").open()))
     assert {a["part"] for a in answers} == set(parts) and all(float(a["decision_ms"]) > 0 for a in answers)
     aggregates = json.loads((out / "realtime.json").read_text())
-    assert {(a["part"], a.get("scenario")) for a in aggregates} == {("fixed", None), ("ladder", None), ("fixed", "MA"), ("ladder", "MA")}
+    assert {(a["part"], a.get("scenario")) for a in aggregates} == {
+        ("fixed", None),
+        ("ladder", None),
+        ("fixed", "MA"),
+        ("ladder", "MA"),
+    }
     assert (out / "logs" / "fixed-185-10hz-greedy-MA.latency.csv").exists()

@@ -20,14 +20,18 @@ STUDENT = f"student:{REPO / 'models' / 'student.ckpt'}"
 
 def test_breakdown_times_the_parts_inside_act_and_restores_them(tmp_path):
     originals = {label: getattr(owner, name) for label, (owner, name) in bench_breakdown.PARTS.items()}
-    bench_breakdown.main(["--sizes", "30", "--episodes", "1", "--policies", f"{STUDENT},greedy", "--out", str(tmp_path)])
+    bench_breakdown.main(
+        ["--sizes", "30", "--episodes", "1", "--policies", f"{STUDENT},greedy", "--out", str(tmp_path)]
+    )
     assert {label: getattr(owner, name) for label, (owner, name) in bench_breakdown.PARTS.items()} == originals
     student, greedy = json.loads((tmp_path / "bench_breakdown.json").read_text())
     assert student["policy"] == "student" and student["decision_ms"] > 0
     for label in bench_breakdown.PARTS:
         assert 0 <= student[label] <= student["decision_ms"], label
     assert student["observation"] >= student["node features"] and student["encoder (MGE + orphan attention)"] > 0
-    assert greedy["encoder (MGE + orphan attention)"] == 0 and greedy["pair previews"] > 0  # Greedy runs no network, previews every pair
+    assert (
+        greedy["encoder (MGE + orphan attention)"] == 0 and greedy["pair previews"] > 0
+    )  # Greedy runs no network, previews every pair
 
 
 def test_policy_benchmark_ratios_are_medians_of_the_same_run(tmp_path):
@@ -49,7 +53,9 @@ def test_policy_benchmark_with_a_budget_times_whole_action_lists(tmp_path):
     assert "| nodes | B |" in (tmp_path / "bench_policies.md").read_text()
     from aus_policy.evaluate import Job, run_episode
 
-    greedy_b = run_episode(Job("greedy", "MA", 0.5, 1_000_000, 50, 400, budget=3))  # the episode it timed, as aus-eval plays it
+    greedy_b = run_episode(
+        Job("greedy", "MA", 0.5, 1_000_000, 50, 400, budget=3)
+    )  # the episode it timed, as aus-eval plays it
     assert rows[2]["mean_R"] == pytest.approx(greedy_b["R"])
 
 
@@ -66,7 +72,10 @@ def test_bad_arguments_stop_before_any_timing(script, tmp_path, capsys):
 @pytest.mark.parametrize("script", [bench_policies, bench_breakdown])
 def test_an_unusable_out_stops_before_any_timing(script, tmp_path, capsys):
     (tmp_path / "file").write_text("keep\n")
-    for out, message in (("", "argument --out: empty path"), (str(tmp_path / "file"), f"argument --out: {tmp_path / 'file'} is a file, not a folder")):
+    for out, message in (
+        ("", "argument --out: empty path"),
+        (str(tmp_path / "file"), f"argument --out: {tmp_path / 'file'} is a file, not a folder"),
+    ):
         with pytest.raises(SystemExit) as exit_info:
             script.main(["--sizes", "30", "--out", out])
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
@@ -89,9 +98,16 @@ def test_latency_benchmark_measures_signed_against_insecure_in_the_same_run(tmp_
     """Two processes over DDS per half: signed, insecure, signed, insecure; one row per mode and their difference."""
     import bench_latency
 
-    bench_latency.main(["--sizes", "40", "--policies", "greedy", "--steps", "20", "--auth", "both", "--out", str(tmp_path)])
+    bench_latency.main(
+        ["--sizes", "40", "--policies", "greedy", "--steps", "20", "--auth", "both", "--out", str(tmp_path)]
+    )
     rows = json.loads((tmp_path / "bench_latency.json").read_text())
-    assert [(r["auth"], r["steps"]) for r in rows] == [("on", 100), ("off", 100)]  # 2 halves x 1 episode x 50 steps each
+    assert [(r["auth"], r["steps"]) for r in rows] == [
+        ("on", 100),
+        ("off", 100),
+    ]  # 2 halves x 1 episode x 50 steps each
     assert all(r["e2e_p50_ms"] >= r["decision_p50_ms"] > 0 for r in rows), rows
-    assert sorted(p.name for p in tmp_path.glob("latency-*.csv")) == [f"latency-40-greedy-{k}-{a}.csv" for k, a in enumerate(("on", "off", "on", "off"))]
+    assert sorted(p.name for p in tmp_path.glob("latency-*.csv")) == [
+        f"latency-40-greedy-{k}-{a}.csv" for k, a in enumerate(("on", "off", "on", "off"))
+    ]
     assert "| 40 | greedy |" in (tmp_path / "bench_latency.md").read_text().split("What authentication costs")[1]

@@ -69,7 +69,11 @@ def test_an_infeasible_action_is_rejected_with_its_reason_and_the_rest_still_app
     first, again, last = report.outcomes
     assert first.applied and last.applied
     assert not again.applied and again.reason.startswith("infeasible") and str(a[0]) in again.reason
-    assert (episode.counts.applied, episode.counts.rejected, episode.counts.noops) == (2, 1, 10)  # 10 no-op steps before
+    assert (episode.counts.applied, episode.counts.rejected, episode.counts.noops) == (
+        2,
+        1,
+        10,
+    )  # 10 no-op steps before
     assert episode.counts.rejections == [again.reason]
 
 
@@ -108,7 +112,7 @@ def test_an_empty_list_is_a_noop_and_outcome_reads_single_steps_only():
     report = episode.step(pairs[:2])
     assert len(report.outcomes) == 2
     with pytest.raises(ValueError, match="sent 2 actions: read StepReport.outcomes"):
-        report.outcome
+        _ = report.outcome
 
 
 @pytest.mark.parametrize("budget", [0, -1, 1.5, True, "2"])
@@ -119,7 +123,11 @@ def test_an_episode_refuses_a_budget_that_is_not_a_positive_integer(budget):
 
 def test_episode_spec_keeps_budget_one_by_default_and_compares_by_it():
     spec = EpisodeSpec(SMALL, "MA", 0.5, 1)
-    assert spec.budget == 1 and spec == EpisodeSpec(SMALL, "MA", 0.5, 1, budget=1) and spec != EpisodeSpec(SMALL, "MA", 0.5, 1, budget=2)
+    assert (
+        spec.budget == 1
+        and spec == EpisodeSpec(SMALL, "MA", 0.5, 1, budget=1)
+        and spec != EpisodeSpec(SMALL, "MA", 0.5, 1, budget=2)
+    )
 
 
 # ----- the budget rule ----------------------------------------------------------------------
@@ -314,7 +322,9 @@ def test_budget_decisions_are_deterministic_for_a_seed(name):
 def test_the_naive_loop_sends_no_repeat_and_sends_an_infeasible_first_choice_as_b_1_does():
     state = attacked().state
     a = feasible(state)[0]
-    assert sequential_actions(lambda s: a, state, 4) == [a]  # a policy that repeats itself (GA replays its plan by step)
+    assert sequential_actions(lambda s: a, state, 4) == [
+        a
+    ]  # a policy that repeats itself (GA replays its plan by step)
     assert sequential_actions(lambda s: (0, 0), state, 4) == [(0, 0)]  # rejected by the simulator, as with B = 1
     looked_at = []
     assert sequential_actions(lambda s: looked_at.append(s) or None, state, 4) == [] and looked_at == [state]
@@ -424,6 +434,9 @@ def test_tracked_actions_carry_loops_and_blocks_over_exactly(scenario):
             np.testing.assert_array_equal(virtual.loops(), fresh.loops())
             for key, block in fresh.blocks().items():
                 mine = virtual.blocks()[key]
-                np.testing.assert_array_equal(mine.toarray() if hasattr(mine, "toarray") else mine, block.toarray() if hasattr(block, "toarray") else block)
+                np.testing.assert_array_equal(
+                    mine.toarray() if hasattr(mine, "toarray") else mine,
+                    block.toarray() if hasattr(block, "toarray") else block,
+                )
             assert virtual.performance() == fresh.performance()
         assert carried > 0

@@ -137,7 +137,10 @@ def test_round_trip_named_state_dicts_dtypes_and_extra(tmp_path):
         "strided": torch.arange(12.0).reshape(3, 4).t(),  # not contiguous
     }
     save_checkpoint(
-        path, kind="teacher", config={"a": 1}, state_dict={"mge": tiny_mge().state_dict(), "misc": tensors},
+        path,
+        kind="teacher",
+        config={"a": 1},
+        state_dict={"mge": tiny_mge().state_dict(), "misc": tensors},
         extra={"epoch": 12, "seed": 3},
     )
     ckpt = load_checkpoint(path, expected_kind="teacher")
@@ -239,10 +242,19 @@ def test_malformed_weights_index(saved):
     key = f"model/{header['weights']['tensors']['model'][0]}"
     rewrite(saved, header, {**index, key: {**index[key], "shape": [10**6]}}, data)  # safetensors' own index
     refused(saved, "malformed weights index", header_only=False)
-    missing = {**header, "weights": {**header["weights"], "tensors": {"model": [*header["weights"]["tensors"]["model"], "extra.weight"]}}}
+    missing = {
+        **header,
+        "weights": {
+            **header["weights"],
+            "tensors": {"model": [*header["weights"]["tensors"]["model"], "extra.weight"]},
+        },
+    }
     rewrite(saved, missing, index, data)
     refused(saved, "malformed weights index", "extra.weight", header_only=False)
-    unlisted = {**header, "weights": {**header["weights"], "tensors": {"model": header["weights"]["tensors"]["model"][1:]}}}
+    unlisted = {
+        **header,
+        "weights": {**header["weights"], "tensors": {"model": header["weights"]["tensors"]["model"][1:]}},
+    }
     rewrite(saved, unlisted, index, data)
     refused(saved, "in no state dict", header_only=False)
 
@@ -263,7 +275,9 @@ def test_never_unpickles(tmp_path):
     refused(path, "not an aus-checkpoint file")
     # A well-formed checkpoint whose tensor bytes are a pickle: read as raw bytes, never run.
     payload = pickle.dumps(Evil())
-    save_checkpoint(path, kind="student", config={}, state_dict={"w": torch.frombuffer(bytearray(payload), dtype=torch.uint8)})
+    save_checkpoint(
+        path, kind="student", config={}, state_dict={"w": torch.frombuffer(bytearray(payload), dtype=torch.uint8)}
+    )
     ckpt = load_checkpoint(path)
     assert bytes(ckpt.state_dict["w"].numpy()) == payload
     assert not Evil.marker.exists()
@@ -286,7 +300,13 @@ def test_the_header_check_reads_no_weights_and_imports_no_torch(tmp_path):
         "        print(error)\n"
         "print('torch' in sys.modules)\n"
     )
-    done = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=60)
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=Path(__file__).resolve().parents[1],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines() == [
         "checkpoint models/teacher.ckpt: holds a 'teacher' checkpoint, expected 'student'",
@@ -310,10 +330,17 @@ def test_a_saved_file_is_plain_safetensors(saved):
 def test_version_1_files_still_load_and_resave_as_version_2(tmp_path):
     old = load_checkpoint(MODELS / "student.ckpt", expected_kind="student")
     assert old.header["version"] == 1 and check_checkpoint(MODELS / "student.ckpt")["version"] == 1
-    path = save_checkpoint(tmp_path / "student.ckpt", kind=old.kind, config=old.config, state_dict=old.state_dicts, extra=old.extra)
+    path = save_checkpoint(
+        tmp_path / "student.ckpt", kind=old.kind, config=old.config, state_dict=old.state_dicts, extra=old.extra
+    )
     new = load_checkpoint(path, expected_kind="student")
     assert new.header["version"] == CHECKPOINT_VERSION == 2
-    assert (new.config, new.extra, new.metapaths, list(new.state_dicts)) == (old.config, old.extra, old.metapaths, list(old.state_dicts))
+    assert (new.config, new.extra, new.metapaths, list(new.state_dicts)) == (
+        old.config,
+        old.extra,
+        old.metapaths,
+        list(old.state_dicts),
+    )
     for name, sd in old.state_dicts.items():
         assert list(new.state_dicts[name]) == list(sd)
         for key, tensor in sd.items():

@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 
 import pytest
-
 from test_readme import parsers
 
 
@@ -15,9 +14,15 @@ def test_every_default_is_shown_as_default_colon(command):
     parser = parsers()[command]()
     unshown = []
     for action in parser._actions:
-        if action.help in (None, argparse.SUPPRESS) or isinstance(action, (argparse._HelpAction, argparse._StoreFalseAction)):
+        if action.help in (None, argparse.SUPPRESS) or isinstance(
+            action, (argparse._HelpAction, argparse._StoreFalseAction)
+        ):
             continue
-        if action.default not in (None, False, argparse.SUPPRESS) and "(default: " not in action.help and "(the default)" not in action.help:
+        if (
+            action.default not in (None, False, argparse.SUPPRESS)
+            and "(default: " not in action.help
+            and "(the default)" not in action.help
+        ):
             unshown.append(f"{'/'.join(action.option_strings)} (default {action.default!r})")
     assert not unshown, f"{command}: {', '.join(unshown)}"
 
@@ -35,10 +40,17 @@ def test_an_old_spelling_gives_the_new_option_its_value_and_a_warning(command, o
     assert getattr(parsers()[command]().parse_args(new), dest) == value
     assert "deprecated" not in capsys.readouterr().err
     assert getattr(parsers()[command]().parse_args(old), dest) == value
-    assert f"{command}: warning: {old[-2]} is deprecated and will be removed in 0.3: use {new[-2]}" in capsys.readouterr().err
+    assert (
+        f"{command}: warning: {old[-2]} is deprecated and will be removed in 0.3: use {new[-2]}"
+        in capsys.readouterr().err
+    )
 
 
 def test_an_old_spelling_is_not_shown_in_help():
-    shown = parsers()["aus-replay"]().format_help() + parsers()["aus-sim"]().format_help() + parsers()["aus-eval"]().format_help()
+    shown = (
+        parsers()["aus-replay"]().format_help()
+        + parsers()["aus-sim"]().format_help()
+        + parsers()["aus-eval"]().format_help()
+    )
     for old in ("--rate", "--wait ", "--wait-policy", "--action-timeout", "--seed-start"):
         assert old not in shown.replace("--rate HZ", ""), old

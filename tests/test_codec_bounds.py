@@ -15,7 +15,19 @@ from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import String
 
 from aus_msgs_py import codecs
-from aus_msgs_py.codecs import MAX_ACTIONS, MAX_DIM, MAX_EDGES, MAX_EPISODE, MAX_INT64, MAX_NODES, MAX_PAIRS, MAX_PATHS, MAX_SLOTS, MAX_STEP, MAX_TEXT
+from aus_msgs_py.codecs import (
+    MAX_ACTIONS,
+    MAX_DIM,
+    MAX_EDGES,
+    MAX_EPISODE,
+    MAX_INT64,
+    MAX_NODES,
+    MAX_PAIRS,
+    MAX_PATHS,
+    MAX_SLOTS,
+    MAX_STEP,
+    MAX_TEXT,
+)
 from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBatch, StepMetrics, TeacherStep
 from aus_sim import model
 from aus_sim.episode import Episode, EpisodeSpec
@@ -43,7 +55,11 @@ def with_values(msg, status: int = 0, **values):
 
 
 def test_the_codec_enumerations_are_the_models():
-    assert (codecs.N_NODE_TYPES, codecs.N_NODE_STATES, codecs.N_EDGE_TYPES) == (len(model.NodeType), len(model.NodeState), model.N_EDGE_TYPES)
+    assert (codecs.N_NODE_TYPES, codecs.N_NODE_STATES, codecs.N_EDGE_TYPES) == (
+        len(model.NodeType),
+        len(model.NodeState),
+        model.N_EDGE_TYPES,
+    )
     assert 1 <= model.N_SLOTS <= MAX_SLOTS
 
 
@@ -55,7 +71,9 @@ def test_an_episode_id_of_300_digits_is_refused_with_a_short_reason(kind):
     sample = {"action": ActionList(0, 1, 2, (3,), (4,), "rn", 5), "failures": FailureBatch(0, 1, 2, (Failure(3, "S3", "x"),)),
               "metrics": StepMetrics(0, 1, 2, 3.0, 4.0, 0.5)}[kind]  # fmt: skip
     msg = encode(dataclasses.replace(sample, episode=10**300))
-    with pytest.raises(codecs.DecodeError, match=r"episode=10+\.\.\. \(301 characters\) is out of range \(0\.\.2147483647\)") as info:
+    with pytest.raises(
+        codecs.DecodeError, match=r"episode=10+\.\.\. \(301 characters\) is out of range \(0\.\.2147483647\)"
+    ) as info:
         decode(through_cdr(msg))
     assert len(str(info.value)) < 120
 
@@ -106,7 +124,9 @@ def test_failure_counts_node_indices_and_texts():
 
 
 def test_action_counts_indices_latency_and_policy():
-    refused(codecs.decode_action, action(count=MAX_ACTIONS), f"v has 2 entries, the list announces {MAX_ACTIONS}")  # inside: next check
+    refused(
+        codecs.decode_action, action(count=MAX_ACTIONS), f"v has 2 entries, the list announces {MAX_ACTIONS}"
+    )  # inside: next check
     refused(codecs.decode_action, action(count=MAX_ACTIONS + 1), f"count={MAX_ACTIONS + 1} is {OUT}")
     refused(codecs.decode_action, action(count=-1), "count=-1 is negative")
     assert codecs.decode_action(through_cdr(action([(0, MAX_NODES - 1), (MAX_NODES - 1, 0)]))).v == (0, MAX_NODES - 1)
@@ -126,7 +146,10 @@ def test_action_counts_indices_latency_and_policy():
 
 def schema1(v, u):
     msg = codecs.encode_action(ActionList(1, 2, 3, (), (), "greedy", 7))
-    msg.status[0].values = [KeyValue(key=k, value=str(x)) for k, x in {"schema": 1, "episode": 1, "step": 2, "v": v, "u": u, "latency_ns": 7}.items()]
+    msg.status[0].values = [
+        KeyValue(key=k, value=str(x))
+        for k, x in {"schema": 1, "episode": 1, "step": 2, "v": v, "u": u, "latency_ns": 7}.items()
+    ]
     return msg
 
 
@@ -145,7 +168,9 @@ def test_metrics_are_non_negative_counts():
         refused(codecs.decode_metrics, metrics(**{key: -1.0}), f"{key}=-1.0 is {OUT}")
 
 
-@pytest.mark.parametrize("sec, nanosec, ok", [(0, 0, True), (2**31 - 1, 999_999_999, True), (-1, 0, False), (0, 1_000_000_000, False)])
+@pytest.mark.parametrize(
+    "sec, nanosec, ok", [(0, 0, True), (2**31 - 1, 999_999_999, True), (-1, 0, False), (0, 1_000_000_000, False)]
+)
 def test_header_stamps(sec, nanosec, ok):
     msg = metrics()
     msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
@@ -182,12 +207,24 @@ def with_header(msg, **fields):
     return rewritten(msg, GRAPH_HEADER, **fields)
 
 
-@pytest.mark.parametrize("key, low, high", [("episode", 0, MAX_EPISODE), ("stamp_ns", 0, MAX_INT64), ("budget", 1, MAX_ACTIONS)])
+@pytest.mark.parametrize(
+    "key, low, high", [("episode", 0, MAX_EPISODE), ("stamp_ns", 0, MAX_INT64), ("budget", 1, MAX_ACTIONS)]
+)
 def test_graph_header_fields(snapshot, key, low, high):
     for inside in (low, high):
-        assert getattr(codecs.decode_graph(through_cdr(codecs.encode_graph(dataclasses.replace(snapshot, **{key: inside})))), key) == inside
+        assert (
+            getattr(
+                codecs.decode_graph(through_cdr(codecs.encode_graph(dataclasses.replace(snapshot, **{key: inside})))),
+                key,
+            )
+            == inside
+        )
     if high < MAX_INT64:  # (an int64 header cannot hold more)
-        refused(codecs.decode_graph, with_header(codecs.encode_graph(snapshot), **{key: high + 1}), rf"{key}={high + 1} is {OUT}")
+        refused(
+            codecs.decode_graph,
+            with_header(codecs.encode_graph(snapshot), **{key: high + 1}),
+            rf"{key}={high + 1} is {OUT}",
+        )
     below = rf"{key}=-1 is {OUT}" if key != "budget" else "a budget of 0 actions per step"
     refused(codecs.decode_graph, with_header(codecs.encode_graph(snapshot), **{key: low - 1}), below)
 
@@ -195,21 +232,52 @@ def test_graph_header_fields(snapshot, key, low, high):
 def test_graph_steps_and_horizons(snapshot):
     at_end = dataclasses.replace(snapshot, step=MAX_STEP, horizon=MAX_STEP)
     assert codecs.decode_graph(through_cdr(codecs.encode_graph(at_end))).step == MAX_STEP
-    assert codecs.decode_graph(through_cdr(codecs.encode_graph(dataclasses.replace(snapshot, step=0, horizon=0)))).horizon == 0
-    refused(codecs.decode_graph, codecs.encode_graph(dataclasses.replace(snapshot, step=MAX_STEP + 1, horizon=0)), f"step={MAX_STEP + 1} is {OUT}")
+    assert (
+        codecs.decode_graph(through_cdr(codecs.encode_graph(dataclasses.replace(snapshot, step=0, horizon=0)))).horizon
+        == 0
+    )
+    refused(
+        codecs.decode_graph,
+        codecs.encode_graph(dataclasses.replace(snapshot, step=MAX_STEP + 1, horizon=0)),
+        f"step={MAX_STEP + 1} is {OUT}",
+    )
     refused(codecs.decode_graph, codecs.encode_graph(dataclasses.replace(snapshot, step=-1)), f"step=-1 is {OUT}")
-    refused(codecs.decode_graph, codecs.encode_graph(dataclasses.replace(snapshot, horizon=MAX_STEP + 1)), f"horizon={MAX_STEP + 1} is {OUT}")
+    refused(
+        codecs.decode_graph,
+        codecs.encode_graph(dataclasses.replace(snapshot, horizon=MAX_STEP + 1)),
+        f"horizon={MAX_STEP + 1} is {OUT}",
+    )
     refused(codecs.decode_graph, codecs.encode_graph(dataclasses.replace(snapshot, horizon=-1)), f"horizon=-1 is {OUT}")
-    refused(codecs.decode_graph, codecs.encode_graph(dataclasses.replace(snapshot, step=51)), "step 51 is beyond the horizon 50")
+    refused(
+        codecs.decode_graph,
+        codecs.encode_graph(dataclasses.replace(snapshot, step=51)),
+        "step 51 is beyond the horizon 50",
+    )
 
 
 def test_graph_sizes(snapshot):
     msg = codecs.encode_graph(snapshot)
-    refused(codecs.decode_graph, with_header(codecs.encode_graph(snapshot), n_nodes=MAX_NODES), "node_type has 40 entries, expected 10000000")  # inside
-    refused(codecs.decode_graph, with_header(codecs.encode_graph(snapshot), n_nodes=MAX_NODES + 1), f"n_nodes={MAX_NODES + 1} is {OUT}")
+    refused(
+        codecs.decode_graph,
+        with_header(codecs.encode_graph(snapshot), n_nodes=MAX_NODES),
+        "node_type has 40 entries, expected 10000000",
+    )  # inside
+    refused(
+        codecs.decode_graph,
+        with_header(codecs.encode_graph(snapshot), n_nodes=MAX_NODES + 1),
+        f"n_nodes={MAX_NODES + 1} is {OUT}",
+    )
     e = len(snapshot.src)
-    refused(codecs.decode_graph, with_header(codecs.encode_graph(snapshot), n_edges=MAX_EDGES), f"src has {e} entries, expected {MAX_EDGES}")  # inside
-    refused(codecs.decode_graph, with_header(codecs.encode_graph(snapshot), n_edges=MAX_EDGES + 1), f"n_edges={MAX_EDGES + 1} is {OUT}")
+    refused(
+        codecs.decode_graph,
+        with_header(codecs.encode_graph(snapshot), n_edges=MAX_EDGES),
+        f"src has {e} entries, expected {MAX_EDGES}",
+    )  # inside
+    refused(
+        codecs.decode_graph,
+        with_header(codecs.encode_graph(snapshot), n_edges=MAX_EDGES + 1),
+        f"n_edges={MAX_EDGES + 1} is {OUT}",
+    )
     assert codecs.decode_graph(through_cdr(msg)) == snapshot
     for slots, ok in ((1, True), (MAX_SLOTS, True), (MAX_SLOTS + 1, False)):
         capacity = np.zeros((len(snapshot.names), slots), np.int32)
@@ -240,7 +308,18 @@ def test_graph_array_contents(snapshot, name, low, high):
 # ----- the teacher step -------------------------------------------------------------------
 def teacher(m=3, k=2, d=4, **changes):
     probs = np.full(m + 1, 1 / (m + 1), np.float32)
-    step = TeacherStep(1, 2, 3, np.arange(m, dtype=np.int32), np.arange(m, dtype=np.int32)[::-1].copy(), probs, np.zeros((k, d), np.float32), 0, 0.5, "teacher")
+    step = TeacherStep(
+        1,
+        2,
+        3,
+        np.arange(m, dtype=np.int32),
+        np.arange(m, dtype=np.int32)[::-1].copy(),
+        probs,
+        np.zeros((k, d), np.float32),
+        0,
+        0.5,
+        "teacher",
+    )
     return dataclasses.replace(step, **changes)
 
 
@@ -255,23 +334,47 @@ def test_teacher_bounds():
             assert getattr(decode(through_cdr(codecs.encode_teacher(teacher(**{key: inside})))), key) == inside
         refused(decode, teacher_header(codecs.encode_teacher(teacher()), **{key: low - 1}), f"{key}=-1 is {OUT}")
         if high < MAX_INT64:
-            refused(decode, teacher_header(codecs.encode_teacher(teacher()), **{key: high + 1}), f"{key}={high + 1} is {OUT}")
-    refused(decode, teacher_header(codecs.encode_teacher(teacher()), n_pairs=MAX_PAIRS), f"pv has 3 entries, expected {MAX_PAIRS}")  # inside
-    refused(decode, teacher_header(codecs.encode_teacher(teacher()), n_pairs=MAX_PAIRS + 1), f"n_pairs={MAX_PAIRS + 1} is {OUT}")
+            refused(
+                decode,
+                teacher_header(codecs.encode_teacher(teacher()), **{key: high + 1}),
+                f"{key}={high + 1} is {OUT}",
+            )
+    refused(
+        decode,
+        teacher_header(codecs.encode_teacher(teacher()), n_pairs=MAX_PAIRS),
+        f"pv has 3 entries, expected {MAX_PAIRS}",
+    )  # inside
+    refused(
+        decode,
+        teacher_header(codecs.encode_teacher(teacher()), n_pairs=MAX_PAIRS + 1),
+        f"n_pairs={MAX_PAIRS + 1} is {OUT}",
+    )
     assert decode(through_cdr(codecs.encode_teacher(teacher(k=MAX_PATHS, d=1)))).path_embeddings.shape == (MAX_PATHS, 1)
     assert decode(through_cdr(codecs.encode_teacher(teacher(k=1, d=MAX_DIM)))).path_embeddings.shape == (1, MAX_DIM)
     refused(decode, codecs.encode_teacher(teacher(k=MAX_PATHS + 1, d=1)), f"n_paths={MAX_PATHS + 1} is {OUT}")
     refused(decode, codecs.encode_teacher(teacher(k=1, d=MAX_DIM + 1)), f"dim={MAX_DIM + 1} is {OUT}")
     for key in ("pv", "pu"):
-        assert getattr(decode(through_cdr(codecs.encode_teacher(teacher(**{key: np.array([0, 1, MAX_NODES - 1], np.int32)})))), key).max() == MAX_NODES - 1
-        refused(decode, codecs.encode_teacher(teacher(**{key: np.array([0, 1, MAX_NODES], np.int32)})), f"{key} has an entry {MAX_NODES} {OUT}")
+        assert (
+            getattr(
+                decode(through_cdr(codecs.encode_teacher(teacher(**{key: np.array([0, 1, MAX_NODES - 1], np.int32)})))),
+                key,
+            ).max()
+            == MAX_NODES - 1
+        )
+        refused(
+            decode,
+            codecs.encode_teacher(teacher(**{key: np.array([0, 1, MAX_NODES], np.int32)})),
+            f"{key} has an entry {MAX_NODES} {OUT}",
+        )
     assert decode(through_cdr(codecs.encode_teacher(teacher(policy="t" * MAX_TEXT)))).policy == "t" * MAX_TEXT
     refused(decode, codecs.encode_teacher(teacher(policy="t" * (MAX_TEXT + 1))), "policy has 4097 characters")
 
 
 # ----- the summary ------------------------------------------------------------------------
 def summary(**fields):
-    base = codecs.summary_dict(EpisodeSummary(2, "MA", 0.5, 1_000_000, 0.41, 0.55, 50, 40, 1, 2, 3, extra={"restored": True}))
+    base = codecs.summary_dict(
+        EpisodeSummary(2, "MA", 0.5, 1_000_000, 0.41, 0.55, 50, 40, 1, 2, 3, extra={"restored": True})
+    )
     return String(data=json.dumps({"schema": 2, **base, **fields}))
 
 

@@ -29,7 +29,18 @@ def teacher_step(m=6, k=3, d=8, seed=0, **changes):
     probs = rng.random(m + 1).astype(np.float32)
     pv, pu = rng.integers(0, 185, (2, m)).astype(np.int32)
     embeddings = rng.normal(size=(k, d)).astype(np.float32)
-    step = TeacherStep(3, 12, 1_700_000_000_000_000_007, pv, pu, probs / probs.sum(), embeddings, k - 1, float(np.float32(rng.normal())), "teacher")
+    step = TeacherStep(
+        3,
+        12,
+        1_700_000_000_000_000_007,
+        pv,
+        pu,
+        probs / probs.sum(),
+        embeddings,
+        k - 1,
+        float(np.float32(rng.normal())),
+        "teacher",
+    )
     return dataclasses.replace(step, **changes)
 
 
@@ -106,7 +117,9 @@ def test_wrong_schema_and_content_are_refused_with_a_reason(attacked_episode):
     with pytest.raises(codecs.DecodeError, match="schema version '3', this build reads 1 and 2"):
         codecs.decode_action(action)
     action = codecs.encode_action(ActionList(0, 1, 2, (3,), (4,), "rn", 5))
-    action.status[0].values = [kv if kv.key != "v" else KeyValue(key="v", value="abc") for kv in action.status[0].values]
+    action.status[0].values = [
+        kv if kv.key != "v" else KeyValue(key="v", value="abc") for kv in action.status[0].values
+    ]
     with pytest.raises(codecs.DecodeError, match="v='abc' is not a list of integers"):
         codecs.decode_action(action)
     failures = codecs.encode_failures(FailureBatch(0, 1, 2, (Failure(3, "S3", "x"),)))
@@ -142,7 +155,11 @@ def schema1_action(v: int, u: int) -> DiagnosticArray:
     """A /aus/action message as schema 1 wrote it (one action; v = u = -1 for a no-op)."""
     msg = DiagnosticArray()
     values = {"schema": 1, "episode": 2, "step": 3, "v": v, "u": u, "latency_ns": 12}
-    msg.status.append(DiagnosticStatus(name="aus/action", message="greedy", values=[KeyValue(key=k, value=str(x)) for k, x in values.items()]))
+    msg.status.append(
+        DiagnosticStatus(
+            name="aus/action", message="greedy", values=[KeyValue(key=k, value=str(x)) for k, x in values.items()]
+        )
+    )
     return msg
 
 
@@ -192,7 +209,18 @@ def test_the_graph_carries_the_budget(attacked_episode):
 
 SECTION_LABELS = {  # real, mislabelled and unknown sections of each section-table message
     "graph": ["header:<i8", "node_type:i1", "src:<i4", "names:utf8", "capacity:<i4", "x:bad", "share:<i8"],
-    "teacher": ["header:<i8", "pv:<i4", "pu:<i4", "probs:<f4", "path_embeddings:<f4", "value:<f4", "policy:utf8", "probs:>f4", "pv:O", "x:bad"],
+    "teacher": [
+        "header:<i8",
+        "pv:<i4",
+        "pu:<i4",
+        "probs:<f4",
+        "path_embeddings:<f4",
+        "value:<f4",
+        "policy:utf8",
+        "probs:>f4",
+        "pv:O",
+        "x:bad",
+    ],
 }
 SECTION_DECODERS = {"graph": codecs.decode_graph, "teacher": codecs.decode_teacher}
 
@@ -204,7 +232,9 @@ def test_fuzzed_section_tables_raise_only_decode_error(message, choices, data):
     labels = st.sampled_from(SECTION_LABELS[message])
     dims = choices.draw(st.lists(st.tuples(labels, st.integers(-5, 80), st.integers(-5, 200)), max_size=10))
     msg = UInt8MultiArray()
-    msg.layout.dim = [MultiArrayDimension(label=label, size=max(size, 0), stride=max(stride, 0)) for label, size, stride in dims]
+    msg.layout.dim = [
+        MultiArrayDimension(label=label, size=max(size, 0), stride=max(stride, 0)) for label, size, stride in dims
+    ]
     msg.data = data
     try:
         SECTION_DECODERS[message](msg)
@@ -218,13 +248,28 @@ text = st.text(max_size=12)
 @settings(max_examples=300, deadline=None)
 @given(
     statuses=st.lists(
-        st.tuples(st.sampled_from(["aus/action", "aus/metrics", "aus/failures", "x"]), text, st.lists(st.tuples(st.sampled_from(["schema", "episode", "step", "v", "u", "latency_ns", "f", "f0", "r_t", "count", "node"]), st.one_of(text, st.integers(-3, 3).map(str), st.sampled_from(["1", "nan", "inf"]))), max_size=12)),
+        st.tuples(
+            st.sampled_from(["aus/action", "aus/metrics", "aus/failures", "x"]),
+            text,
+            st.lists(
+                st.tuples(
+                    st.sampled_from(
+                        ["schema", "episode", "step", "v", "u", "latency_ns", "f", "f0", "r_t", "count", "node"]
+                    ),
+                    st.one_of(text, st.integers(-3, 3).map(str), st.sampled_from(["1", "nan", "inf"])),
+                ),
+                max_size=12,
+            ),
+        ),
         max_size=4,
     )
 )
 def test_fuzzed_diagnostic_messages_raise_only_decode_error(statuses):
     msg = DiagnosticArray()
-    msg.status = [DiagnosticStatus(name=name, message=message, values=[KeyValue(key=k, value=v) for k, v in values]) for name, message, values in statuses]
+    msg.status = [
+        DiagnosticStatus(name=name, message=message, values=[KeyValue(key=k, value=v) for k, v in values])
+        for name, message, values in statuses
+    ]
     for decode in (codecs.decode_action, codecs.decode_metrics, codecs.decode_failures):
         try:
             decode(msg)
@@ -251,10 +296,22 @@ def test_graph_header_with_impossible_sizes_is_refused(attacked_episode):
             codecs.decode_graph(bad)
 
 
-@pytest.mark.parametrize("old, new", [("src:<i4", "src:U1"), ("src:<i4", "src:<f4"), ("share:<i8", "share:O"), ("dst:<i4", "dst:S2,i2"), ("names:utf8", "names:i1")])
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        ("src:<i4", "src:U1"),
+        ("src:<i4", "src:<f4"),
+        ("share:<i8", "share:O"),
+        ("dst:<i4", "dst:S2,i2"),
+        ("names:utf8", "names:i1"),
+    ],
+)
 def test_graph_section_of_another_type_is_refused(attacked_episode, old, new):
     graph = codecs.encode_graph(snapshot_of(attacked_episode.state, 0, 0))
-    graph.layout.dim = [MultiArrayDimension(label=new if d.label == old else d.label, size=d.size, stride=d.stride) for d in graph.layout.dim]
+    graph.layout.dim = [
+        MultiArrayDimension(label=new if d.label == old else d.label, size=d.size, stride=d.stride)
+        for d in graph.layout.dim
+    ]
     with pytest.raises(codecs.DecodeError, match=f"section '{old.split(':')[0]}' is {new.split(':')[1]}, expected"):
         codecs.decode_graph(graph)
 
@@ -265,15 +322,30 @@ TEACHER_HEADER = ("schema", "episode", "step", "stamp_ns", "n_pairs", "n_paths",
 
 def test_teacher_round_trip():
     rounded = teacher_step(probs=np.array([0.5, 0.5005, 0, 0, 0, 0, 0], np.float32))  # within the decoder's 1e-3
-    for step in (teacher_step(), teacher_step(m=0, k=1, d=1, active_path=0), teacher_step(m=500, k=4, d=64, seed=1), rounded):
+    for step in (
+        teacher_step(),
+        teacher_step(m=0, k=1, d=1, active_path=0),
+        teacher_step(m=500, k=4, d=64, seed=1),
+        rounded,
+    ):
         back = codecs.decode_teacher(through_cdr(codecs.encode_teacher(step)))
         assert back == step
-        assert back.path_embeddings.shape == step.path_embeddings.shape and back.probs.dtype == np.float32 and back.pv.dtype == np.int32
+        assert (
+            back.path_embeddings.shape == step.path_embeddings.shape
+            and back.probs.dtype == np.float32
+            and back.pv.dtype == np.int32
+        )
     assert teacher_step() != teacher_step(probs=np.array([1, 0, 0, 0, 0, 0, 0], np.float32))
 
 
 @settings(max_examples=100, deadline=None)
-@given(m=st.integers(0, 40), k=st.integers(1, 6), d=st.integers(1, 32), seed=st.integers(0, 2**32 - 1), policy=st.text(max_size=20))
+@given(
+    m=st.integers(0, 40),
+    k=st.integers(1, 6),
+    d=st.integers(1, 32),
+    seed=st.integers(0, 2**32 - 1),
+    policy=st.text(max_size=20),
+)
 def test_fuzzed_teacher_steps_round_trip(m, k, d, seed, policy):
     step = teacher_step(m, k, d, seed, active_path=seed % k, policy=policy)
     assert codecs.decode_teacher(through_cdr(codecs.encode_teacher(step))) == step
@@ -287,7 +359,11 @@ def with_header(msg, **values):
 
 
 def relabelled(msg, old, new):
-    dims = [MultiArrayDimension(label=new if d.label == old else d.label, size=d.size, stride=d.stride) for d in msg.layout.dim if new or d.label != old]
+    dims = [
+        MultiArrayDimension(label=new if d.label == old else d.label, size=d.size, stride=d.stride)
+        for d in msg.layout.dim
+        if new or d.label != old
+    ]
     return UInt8MultiArray(layout=MultiArrayLayout(dim=dims), data=msg.data)
 
 
@@ -332,8 +408,6 @@ def test_bad_teacher_steps_are_refused_with_a_reason(make, reason):
         codecs.decode_teacher(make())
 
 
-
-
 @settings(max_examples=300, deadline=None)
 @given(
     shape=st.tuples(st.integers(0, 8), st.integers(1, 3), st.integers(1, 4)),
@@ -358,4 +432,8 @@ def test_corrupted_teacher_messages_decode_valid_or_raise_decode_error(shape, pa
         return
     assert len(step.pv) == len(step.pu) == len(step.probs) - 1 and step.pv.dtype == np.int32
     assert np.isfinite(step.probs).all() and step.probs.min() >= 0 and abs(float(step.probs.sum()) - 1) <= 1e-3
-    assert 0 <= step.active_path < len(step.path_embeddings) and np.isfinite(step.path_embeddings).all() and np.isfinite(step.value)
+    assert (
+        0 <= step.active_path < len(step.path_embeddings)
+        and np.isfinite(step.path_embeddings).all()
+        and np.isfinite(step.value)
+    )

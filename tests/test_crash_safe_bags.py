@@ -28,9 +28,11 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from conftest import TEST_KEY
 from mcap.reader import make_reader
 from rclpy.duration import Duration
 from rclpy.serialization import serialize_message
+from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from ruamel.yaml import YAML
@@ -45,10 +47,14 @@ from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
 from aus_sim.topology import generate
-from conftest import TEST_KEY
-from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until
 
-TOPIC_OF = {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS, FailureBatch: FAILURES, EpisodeSummary: EPISODE}
+TOPIC_OF = {
+    GraphSnapshot: GRAPH,
+    ActionList: ACTION,
+    StepMetrics: METRICS,
+    FailureBatch: FAILURES,
+    EpisodeSummary: EPISODE,
+}
 JAZZY = get_typestore(Stores.ROS2_JAZZY)
 SIGNER = Authenticator(TEST_KEY)  # what this test process publishes to live nodes is signed, as a node's is
 
@@ -64,11 +70,22 @@ def episode_stream(episode=0, nodes=30, seed=4, horizon=12, t0=1_700_000_000_000
         out.append(ActionList.of(episode, t, t0 + t * dt, act, "greedy", 1000))
         report = run.step(act)
         if len(report.removed):
-            out.append(FailureBatch(episode, t, t0 + t * dt + 1, tuple(Failure(int(n), spec.topology.names[n], "attack MA") for n in report.removed)))
-        out.append(StepMetrics(episode, t, t0 + t * dt + 2, float(report.f), float(run.f0), float(run.resilience_so_far())))
+            out.append(
+                FailureBatch(
+                    episode,
+                    t,
+                    t0 + t * dt + 1,
+                    tuple(Failure(int(n), spec.topology.names[n], "attack MA") for n in report.removed),
+                )
+            )
+        out.append(
+            StepMetrics(episode, t, t0 + t * dt + 2, float(report.f), float(run.f0), float(run.resilience_so_far()))
+        )
         out.append(snapshot_of(run.state, episode, t0 + t * dt + 3, horizon))
     r, c = run.result(), run.counts
-    out.append(EpisodeSummary(episode, "MA", 0.5, seed, r.R, r.R_auc, run.t, c.applied, c.rejected, 0, 0, {"policy": "greedy"}))
+    out.append(
+        EpisodeSummary(episode, "MA", 0.5, seed, r.R, r.R_auc, run.t, c.applied, c.rejected, 0, 0, {"policy": "greedy"})
+    )
     return out
 
 
@@ -112,7 +129,9 @@ def test_an_open_bag_is_a_valid_bag_from_the_start(tmp_path):
         assert got["anyreader"] == got["mcap"] == 0 and list(got["episodes"]) == []
         assert got["episodes"].unclosed == [tmp_path / "at_open" / "episode_0000.mcap"] and not got["episodes"].warnings
         meta = yaml_of(writer.path / "metadata.yaml")["rosbag2_bagfile_information"]
-        assert meta["relative_file_paths"] == ["episode_0000.mcap"] and len(meta["topics_with_message_count"]) == len(TOPICS)
+        assert meta["relative_file_paths"] == ["episode_0000.mcap"] and len(meta["topics_with_message_count"]) == len(
+            TOPICS
+        )
     finally:
         writer.close()
 
@@ -124,7 +143,9 @@ def test_messages_reach_the_file_at_the_flush_not_before(tmp_path):
         first, rest = stream[:20], stream[20:-1]
         for m in first:
             writer.write(*cdr(m), m.stamp_ns)
-        assert writer.unflushed and readers(snapshot_dir(writer.path, tmp_path / "before"))["mcap"] == 0  # in memory only
+        assert (
+            writer.unflushed and readers(snapshot_dir(writer.path, tmp_path / "before"))["mcap"] == 0
+        )  # in memory only
         clock.now += bag.FLUSH_S * 0.99
         assert not writer.flush_due()
         clock.now += bag.FLUSH_S * 0.02
@@ -132,7 +153,12 @@ def test_messages_reach_the_file_at_the_flush_not_before(tmp_path):
         got = readers(snapshot_dir(writer.path, tmp_path / "flushed"))
         assert got["anyreader"] == got["mcap"] == 20
         [record] = got["episodes"]
-        assert record.unclosed and not record.damaged and not record.complete and record.graphs == [m for m in first if isinstance(m, GraphSnapshot)]
+        assert (
+            record.unclosed
+            and not record.damaged
+            and not record.complete
+            and record.graphs == [m for m in first if isinstance(m, GraphSnapshot)]
+        )
         count = lambda: yaml_of(writer.path / "metadata.yaml")["rosbag2_bagfile_information"]["message_count"]  # noqa: E731
         assert count() == 0  # its counts are updated every METADATA_S only (or when asked)
         for m in rest[:-1]:  # written later than FLUSH_S after the first unflushed one: write flushes by itself
@@ -156,7 +182,9 @@ def test_messages_reach_the_file_at_the_flush_not_before(tmp_path):
     with open(writer.mcap_path, "rb") as file:
         assert make_reader(file).get_summary().statistics.message_count == len(stream)  # closed: a summary section
     meta = yaml_of(writer.path / "metadata.yaml")["rosbag2_bagfile_information"]
-    assert meta["message_count"] == len(stream) and (writer.path / "metadata.yaml").read_text().startswith("rosbag2_bagfile_information:\n  version: 9\n")
+    assert meta["message_count"] == len(stream) and (writer.path / "metadata.yaml").read_text().startswith(
+        "rosbag2_bagfile_information:\n  version: 9\n"
+    )
     with open(writer.mcap_path, "rb") as file:  # the copy rosbag2 keeps in the MCAP file
         [record] = make_reader(file).iter_metadata()
     assert record.name == "rosbag2" and YAML(typ="safe").load(record.metadata["serialized_metadata"]) == meta
@@ -175,7 +203,9 @@ def test_a_flush_is_synced_to_disk_in_the_background(tmp_path, monkeypatch):
     m = episode_stream()[0]
     writer.write(*cdr(m), m.stamp_ns)
     writer.flush()
-    assert not writer.wait_synced(0.2) and readers(snapshot_dir(writer.path, tmp_path / "unsynced"))["mcap"] == 1  # written, not yet synced
+    assert (
+        not writer.wait_synced(0.2) and readers(snapshot_dir(writer.path, tmp_path / "unsynced"))["mcap"] == 1
+    )  # written, not yet synced
     release.set()
     assert writer.wait_synced(10) and set(synced) == {str(writer.mcap_path)}  # (the header's, at open, and the flush's)
     before = len(synced)
@@ -232,7 +262,9 @@ def test_a_failed_write_leaves_the_file_as_the_last_flush_did(tmp_path, monkeypa
 
 
 def test_a_bag_that_cannot_be_created_leaves_nothing_behind(tmp_path, monkeypatch):
-    monkeypatch.setattr(bag, "_FlushedFile", lambda *a: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left on device")))
+    monkeypatch.setattr(
+        bag, "_FlushedFile", lambda *a: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left on device"))
+    )
     with pytest.raises(OSError):
         BagWriter(tmp_path / "b").open()
     assert not (tmp_path / "b").exists()
@@ -281,7 +313,11 @@ def test_every_prefix_of_a_bag_reads_as_whole_episodes_and_at_most_one_cut_one(t
     data = writer.mcap_path.read_bytes()
     boundaries = [at for at, _, _ in records_of(data)]
     rng = np.random.default_rng(0)
-    offsets = sorted({0, 1, 7, len(data)} | {b + d for b in boundaries for d in (-1, 0, 1)} | set(rng.integers(8, len(data), 60).tolist()))
+    offsets = sorted(
+        {0, 1, 7, len(data)}
+        | {b + d for b in boundaries for d in (-1, 0, 1)}
+        | set(rng.integers(8, len(data), 60).tolist())
+    )
     cut, previous = tmp_path / "cut.mcap", -1
     for offset in offsets:
         cut.write_bytes(data[:offset])
@@ -298,7 +334,11 @@ def test_every_prefix_of_a_bag_reads_as_whole_episodes_and_at_most_one_cut_one(t
             assert record.complete and record.messages() == episodes[record.episode], offset
         for record in last:
             original = episodes[record.episode]
-            assert record.messages() == original[: len(record.messages())] if record.summary is None else record.messages() == original, offset
+            assert (
+                record.messages() == original[: len(record.messages())]
+                if record.summary is None
+                else record.messages() == original
+            ), offset
             assert record.damaged == (not record.complete_data) or not records.warnings, offset
         assert [r.episode for r in records] == list(range(len(records))), offset
     assert previous == sum(len(e) for e in episodes)
@@ -310,22 +350,33 @@ def test_a_cut_chunk_is_read_up_to_its_last_whole_message(tmp_path):
     data = (path / "one.mcap").read_bytes()
     [(chunk, length)] = [(at, n) for at, opcode, n in records_of(data) if opcode == 0x06]
     (tmp_path / "cut.mcap").write_bytes(data[: chunk + length // 2])
-    with pytest.warns(BagWarning, match=r"MCAP file truncated after (\d+) messages \(the record at byte \d+ runs past the end\); recovered \1 messages of 1 episode\(s\) \(last one incomplete\)"):
+    with pytest.warns(
+        BagWarning,
+        match=r"MCAP file truncated after (\d+) messages \(the record at byte \d+ runs past the end\); recovered \1 messages of 1 episode\(s\) \(last one incomplete\)",
+    ):
         [record] = read_episodes(tmp_path / "cut.mcap")
-    assert record.damaged and 10 < len(record.messages()) < len(stream) and record.messages() == stream[: len(record.messages())]
+    assert (
+        record.damaged
+        and 10 < len(record.messages()) < len(stream)
+        and record.messages() == stream[: len(record.messages())]
+    )
     (tmp_path / "garbage.mcap").write_bytes(os.urandom(1000))
     with pytest.raises(bag.BagError, match="not an MCAP file"):
         read_episodes(tmp_path / "garbage.mcap")  # garbage is still refused
     (tmp_path / "empty.mcap").write_bytes(b"")
     with pytest.warns(BagWarning, match="truncated after 0 messages"):
-        assert list(read_episodes(tmp_path / "empty.mcap")) == [] and read_messages(tmp_path / "empty.mcap").messages == []
+        assert (
+            list(read_episodes(tmp_path / "empty.mcap")) == [] and read_messages(tmp_path / "empty.mcap").messages == []
+        )
 
 
 # ----- the recorder (in process) ------------------------------------------------------------
 @pytest.fixture
 def recorder(tmp_path):
     with ros_node(private_domain()) as (node, _):
-        rec = RecorderNode(tmp_path / "rec", auth=Authenticator(None), context=node.context)  # routing here; authentication: test_auth.py
+        rec = RecorderNode(
+            tmp_path / "rec", auth=Authenticator(None), context=node.context
+        )  # routing here; authentication: test_auth.py
         try:
             yield rec
         finally:
@@ -343,7 +394,9 @@ def test_the_recorder_flushes_a_bag_when_its_summary_arrives(recorder, tmp_path,
     monkeypatch.setattr(bag, "time", SimpleNamespace(monotonic=clock))  # the bags' clock
     stream = episode_stream()
     deliver(recorder, stream[:-1])
-    assert readers(snapshot_dir(tmp_path / "rec" / "episode_0000", tmp_path / "open"))["mcap"] == 0  # nothing due yet (a frozen clock)
+    assert (
+        readers(snapshot_dir(tmp_path / "rec" / "episode_0000", tmp_path / "open"))["mcap"] == 0
+    )  # nothing due yet (a frozen clock)
     clock.now += bag.FLUSH_S
     recorder._tick()
     [record] = readers(snapshot_dir(tmp_path / "rec" / "episode_0000", tmp_path / "ticked"))["episodes"]
@@ -355,8 +408,13 @@ def test_the_recorder_flushes_a_bag_when_its_summary_arrives(recorder, tmp_path,
 
 def test_300_digit_episode_ids_are_counted_and_kept_in_stragglers(recorder, tmp_path):
     stream = episode_stream()
-    absurd = [FailureBatch(10**300, 3, 5, (Failure(1, "S1", "attack MA"),)), ActionList(10**300, 3, 5, (1,), (2,), "rogue", 0)]
-    deliver(recorder, stream[:5] + absurd + stream[5:])  # today: OSError [Errno 36] File name too long, out of the callback
+    absurd = [
+        FailureBatch(10**300, 3, 5, (Failure(1, "S1", "attack MA"),)),
+        ActionList(10**300, 3, 5, (1,), (2,), "rogue", 0),
+    ]
+    deliver(
+        recorder, stream[:5] + absurd + stream[5:]
+    )  # today: OSError [Errno 36] File name too long, out of the callback
     recorder.close()
     assert recorder.malformed == 2 and recorder.dropped == 0 and "2 malformed (in stragglers)" in recorder.stats()
     assert sorted(p.name for p in (tmp_path / "rec").iterdir()) == ["episode_0000", "stragglers"]
@@ -369,7 +427,11 @@ def test_300_digit_episode_ids_are_counted_and_kept_in_stragglers(recorder, tmp_
 def test_no_file_is_named_after_an_id_the_codecs_would_not_pass(recorder, tmp_path, monkeypatch):
     """Even if an absurd id got past the codecs, it names no bag: its messages go to stragglers."""
     real = recorder._decoded
-    monkeypatch.setattr(recorder, "_decoded", lambda topic, data: FailureBatch(10**300, 1, 2) if topic == FAILURES else real(topic, data))
+    monkeypatch.setattr(
+        recorder,
+        "_decoded",
+        lambda topic, data: FailureBatch(10**300, 1, 2) if topic == FAILURES else real(topic, data),
+    )
     assert [bag_name(x) for x in (0, 3, codecs.MAX_EPISODE, codecs.MAX_EPISODE + 1, -1, 10**300, True, "3")] == \
         ["episode_0000", "episode_0003", "episode_2147483647", None, None, None, None, None]  # fmt: skip
     deliver(recorder, [FailureBatch(0, 1, 2, (Failure(1, "S1", "x"),))])
@@ -379,7 +441,9 @@ def test_no_file_is_named_after_an_id_the_codecs_would_not_pass(recorder, tmp_pa
 def test_log_times_never_decrease_in_a_bag(recorder, tmp_path, monkeypatch):
     """A clock stepped back would leave an unclosed bag (no index) that AnyReader refuses."""
     times = iter([5_000, 4_000, 6_000, 1_000, 7_000] + [8_000] * 100)
-    monkeypatch.setattr(recorder, "get_clock", lambda: SimpleNamespace(now=lambda: SimpleNamespace(nanoseconds=next(times))))
+    monkeypatch.setattr(
+        recorder, "get_clock", lambda: SimpleNamespace(now=lambda: SimpleNamespace(nanoseconds=next(times)))
+    )
     stream = episode_stream()
     deliver(recorder, stream[:5])
     recorder._flush(recorder._open[0].writer, now=True)
@@ -406,7 +470,10 @@ def test_a_bag_that_cannot_be_created_costs_that_bag_only(recorder, tmp_path, mo
 # ----- live: aus-record killed, and absurd messages to every node ------------------------------
 def publishers(node):
     """A publisher per topic with the topic's QoS and a history that keeps every message until acknowledged."""
-    return {t: node.create_publisher(TOPICS[t].msg_type, t, record_qos(TOPICS[t])) for t in (GRAPH, ACTION, METRICS, FAILURES, EPISODE)}
+    return {
+        t: node.create_publisher(TOPICS[t].msg_type, t, record_qos(TOPICS[t]))
+        for t in (GRAPH, ACTION, METRICS, FAILURES, EPISODE)
+    }
 
 
 def publish(pubs, messages):
@@ -435,12 +502,19 @@ def test_a_killed_recorder_keeps_the_ended_episode_whole_and_the_open_one_readab
     try:
         with ros_node(domain) as (node, executor):
             pubs = publishers(node)
-            wait_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 30, "the recorder's subscriptions", executor)
+            wait_until(
+                lambda: all(p.get_subscription_count() for p in pubs.values()),
+                30,
+                "the recorder's subscriptions",
+                executor,
+            )
             publish_episode(pubs, ended, out / "episode_0000", executor)
             publish_episode(pubs, open_, out / "episode_0001", executor, until=half)
             all_acked(pubs)
             acked_at = time.monotonic()
-            time.sleep(max(0.0, acked_at + 1.0 - time.monotonic()))  # the property: what arrived 1 s before the kill is kept
+            time.sleep(
+                max(0.0, acked_at + 1.0 - time.monotonic())
+            )  # the property: what arrived 1 s before the kill is kept
             publish(pubs, open_[half:-1])  # the recorder may or may not get these
             recorder.popen.send_signal(signal.SIGKILL)
             assert recorder.wait(10) == -signal.SIGKILL
@@ -468,18 +542,30 @@ def test_aus_record_counts_300_digit_episode_ids(tmp_path):
     try:
         with ros_node(domain) as (node, executor):
             pubs = publishers(node)
-            wait_until(lambda: all(p.get_subscription_count() for p in pubs.values()), 30, "the recorder's subscriptions", executor)
+            wait_until(
+                lambda: all(p.get_subscription_count() for p in pubs.values()),
+                30,
+                "the recorder's subscriptions",
+                executor,
+            )
             failures, action = absurd_messages()
             pubs[FAILURES].publish(SIGNER.seal(FAILURES, failures))
             pubs[ACTION].publish(SIGNER.seal(ACTION, action))
             publish_episode(pubs, stream, out / "episode_0000", executor)
             all_acked(pubs)
-            wait_until(lambda: "out of range" in recorder.stderr() or not recorder.running(), 20, "the recorder's warning", executor)
+            wait_until(
+                lambda: "out of range" in recorder.stderr() or not recorder.running(),
+                20,
+                "the recorder's warning",
+                executor,
+            )
     finally:
         rc = recorder.stop(signal.SIGINT, 20)
     assert rc == 0, recorder.output()
     assert "2 malformed (in stragglers)" in recorder.stdout() and "out of range" in recorder.stderr(), recorder.output()
-    [record] = [r for r in read_episodes(out) if r.episode == 0]  # (another test run drawing the same domain may add its own)
+    [record] = [
+        r for r in read_episodes(out) if r.episode == 0
+    ]  # (another test run drawing the same domain may add its own)
     assert record.complete and record.messages() == stream
 
 
@@ -500,11 +586,19 @@ def test_aus_run_with_record_counts_300_digit_ids(tmp_path):
         finally:
             run.stop(signal.SIGKILL)
     assert "Traceback" not in run.stderr(), run.stderr()
-    summaries = run.summaries()  # (5 s of episodes: the test node is matched about a second after aus-run's nodes start)
-    assert [s["steps"] for s in summaries] == [50, 50] and sum(s["messages_malformed"] for s in summaries) >= 1, summaries  # the simulator counted
-    assert "malformed failure batch dropped" in run.stderr() and "malformed action dropped" in run.stderr(), run.stderr()  # policy, simulator
+    summaries = (
+        run.summaries()
+    )  # (5 s of episodes: the test node is matched about a second after aus-run's nodes start)
+    assert [s["steps"] for s in summaries] == [50, 50] and sum(s["messages_malformed"] for s in summaries) >= 1, (
+        summaries
+    )  # the simulator counted
+    assert "malformed failure batch dropped" in run.stderr() and "malformed action dropped" in run.stderr(), (
+        run.stderr()
+    )  # policy, simulator
     records = read_episodes(out)
-    assert [r.complete for r in records] == [True, True] and [r.summary.messages_malformed for r in records] == [s["messages_malformed"] for s in summaries]
+    assert [r.complete for r in records] == [True, True] and [r.summary.messages_malformed for r in records] == [
+        s["messages_malformed"] for s in summaries
+    ]
     assert len(read_messages(out / "stragglers").messages) >= 2  # the recorder kept them, apart
 
 
@@ -526,14 +620,31 @@ def test_aus_policy_counts_absurd_graphs_and_failure_batches(tmp_path):
         with ros_node(domain) as (node, executor):
             pubs = publishers(node)
             answers = []
-            node.create_subscription(TOPICS[ACTION].msg_type, ACTION, lambda m: answers.append(codecs.decode_action(m)), TOPICS[ACTION].qos)
-            wait_until(lambda: pubs[GRAPH].get_subscription_count() and pubs[FAILURES].get_subscription_count(), 30, "the policy's subscriptions", executor)
+            node.create_subscription(
+                TOPICS[ACTION].msg_type, ACTION, lambda m: answers.append(codecs.decode_action(m)), TOPICS[ACTION].qos
+            )
+            wait_until(
+                lambda: pubs[GRAPH].get_subscription_count() and pubs[FAILURES].get_subscription_count(),
+                30,
+                "the policy's subscriptions",
+                executor,
+            )
             pubs[FAILURES].publish(SIGNER.seal(FAILURES, absurd_messages()[0]))
-            wait_until(lambda: "malformed failure batch dropped" in policy.stderr(), 30, "the policy to drop the absurd failure batch", executor)
+            wait_until(
+                lambda: "malformed failure batch dropped" in policy.stderr(),
+                30,
+                "the policy to drop the absurd failure batch",
+                executor,
+            )
             time.sleep(1.1)  # the policy logs drops at most once a second: the next one would not show
             pubs[GRAPH].publish(SIGNER.seal(GRAPH, graph_with_header(graph0, episode=codecs.MAX_EPISODE + 1)))
             # (the policy keeps one graph, KEEP_LAST 1: the next one only once this one is taken)
-            wait_until(lambda: "malformed graph snapshot dropped" in policy.stderr(), 30, "the policy to drop the absurd graph", executor)
+            wait_until(
+                lambda: "malformed graph snapshot dropped" in policy.stderr(),
+                30,
+                "the policy to drop the absurd graph",
+                executor,
+            )
             pubs[GRAPH].publish(SIGNER.seal(GRAPH, TOPICS[GRAPH].encode(graph0)))
             all_acked(pubs)
             wait_until(lambda: answers, 30, "the answer to the valid graph", executor)
@@ -556,7 +667,9 @@ def test_the_throughput_benchmark_compares_with_the_code_before(tmp_path, monkey
     bench_recorder.main(["--sizes", "30", "--repeats", "1", "--out", str(tmp_path)])
     rows = json.loads((tmp_path / "bench_recorder.json").read_text())
     assert [r["variant"] for r in rows] == list(bench_recorder.MODES) and rows[0]["x_baseline"] == 1.0
-    assert all(r["messages"] == rows[0]["messages"] > 50 for r in rows) and not (tmp_path / "bench_recorder_bags").exists()
+    assert (
+        all(r["messages"] == rows[0]["messages"] > 50 for r in rows) and not (tmp_path / "bench_recorder_bags").exists()
+    )
 
 
 @pytest.mark.slow
@@ -567,10 +680,19 @@ def test_the_kill_script_finds_no_unreadable_bag_and_no_old_loss(tmp_path, monke
     monkeypatch.syspath_prepend(str(BENCHMARKS))
     import fault_recorder_kills
 
-    fault_recorder_kills.main(["--sizes", "185", "--kills", "2", "--delay", "2,3", "--throughput-repeats", "0", "--out", str(tmp_path)])
+    fault_recorder_kills.main(
+        ["--sizes", "185", "--kills", "2", "--delay", "2,3", "--throughput-repeats", "0", "--out", str(tmp_path)]
+    )
     report = json.loads((tmp_path / "faults.json").read_text())
     [row] = report["totals"]
     assert row["kills"] == 2 and row["bags"] >= 2 and row["expected_open"] > 0, row
     assert row["unreadable_anyreader"] == row["unreadable_mcap"] == row["unreadable_read_episodes"] == 0, row
-    assert row["lost_closed"] == 0 and row["lost_open_older_than_1s"] == 0 and row["closed_complete"] == row["closed_seen_whole"], row
-    assert "| 185 | crash-safe (this build) | 2 |" in (tmp_path / "faults.md").read_text() and not (tmp_path / "faults_work").exists()
+    assert (
+        row["lost_closed"] == 0
+        and row["lost_open_older_than_1s"] == 0
+        and row["closed_complete"] == row["closed_seen_whole"]
+    ), row
+    assert (
+        "| 185 | crash-safe (this build) | 2 |" in (tmp_path / "faults.md").read_text()
+        and not (tmp_path / "faults_work").exists()
+    )

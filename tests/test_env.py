@@ -181,7 +181,7 @@ def test_observation_round_trip_rebuilds_the_state():
     obs, info = env.reset(seed=4, options=MA50)
     assert obs["node_features"].shape == (185, N_FEATURES)
     rng = np.random.default_rng(4)
-    for step in range(20):
+    for _ in range(20):
         restored = state_from_observation(env.topology, obs)
         live = env.episode.state
         assert restored.performance() == live.performance()

@@ -33,7 +33,9 @@ def greedy_index(env) -> int:
     return 1 if len(cand.pv) and cand.features[0, 2] > 0 else 0
 
 
-@pytest.mark.parametrize("kwargs", [{"actions": "candidates"}, {"observation": "box"}, {"observation": "box", "actions": "candidates"}])
+@pytest.mark.parametrize(
+    "kwargs", [{"actions": "candidates"}, {"observation": "box"}, {"observation": "box", "actions": "candidates"}]
+)
 def test_every_option_passes_the_gymnasium_checker(kwargs):
     env = gym.make(ENV_ID, **kwargs)
     with warnings.catch_warnings():
@@ -44,7 +46,17 @@ def test_every_option_passes_the_gymnasium_checker(kwargs):
 def test_default_spaces_are_unchanged():
     env = SwarmRecoveryEnv()
     assert env.action_space == gym.spaces.Discrete(1 + 185 * 185)
-    assert set(env.observation_space.spaces) == {"node_features", "node_type", "node_state", "capacity", "share", "failed_at", "edges", "edge_live", "t"}
+    assert set(env.observation_space.spaces) == {
+        "node_features",
+        "node_type",
+        "node_state",
+        "capacity",
+        "share",
+        "failed_at",
+        "edges",
+        "edge_live",
+        "t",
+    }
 
 
 def test_candidates_are_the_best_feasible_pairs_by_greedys_key():
@@ -68,7 +80,9 @@ def test_candidates_are_the_best_feasible_pairs_by_greedys_key():
         assert (obs["candidate_pairs"][m:] == -1).all() and (obs["candidate_features"][m:] == 0).all()
         x = obs["node_features"]
         rows = state.previews_of(cand.pv, cand.pu)
-        np.testing.assert_array_equal(obs["candidate_features"][:m], np.concatenate([features_of(rows), x[cand.pv], x[cand.pu]], 1))
+        np.testing.assert_array_equal(
+            obs["candidate_features"][:m], np.concatenate([features_of(rows), x[cand.pv], x[cand.pu]], 1)
+        )
         obs, _, _, _, info = env.step(int(rng.choice(np.flatnonzero(mask))))
         assert info["rejected"] is None
     assert truncated_seen

@@ -9,13 +9,13 @@ import pytest
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("sb3_contrib")
 
-from sb3_contrib import MaskablePPO  # noqa: E402
-from sb3_contrib.common.maskable.utils import get_action_masks  # noqa: E402
-from stable_baselines3.common.env_checker import check_env  # noqa: E402
-from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env  # noqa: E402
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize  # noqa: E402
+from sb3_contrib import MaskablePPO
+from sb3_contrib.common.maskable.utils import get_action_masks
+from stable_baselines3.common.env_checker import check_env
+from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
-from aus_sim.env import EPISODE_INFO_KEY, SwarmRecoveryEnv, make_vec_env  # noqa: E402
+from aus_sim.env import EPISODE_INFO_KEY, SwarmRecoveryEnv, make_vec_env
 
 CANDIDATES = {"actions": "candidates", "max_candidates": 16, "horizon": 8}
 
@@ -60,8 +60,12 @@ def test_sb3s_vector_envs_play_the_same_episodes_as_make_vec_env(vec_env_cls):
 
 
 def test_maskable_ppo_learns_through_vecnormalize_on_the_box_observation():
-    venv = VecNormalize(sb3_make_vec_env(SwarmRecoveryEnv, n_envs=2, seed=0, env_kwargs={"observation": "box", **CANDIDATES}))
-    model = MaskablePPO("MlpPolicy", venv, n_steps=8, batch_size=16, n_epochs=1, seed=0, policy_kwargs={"net_arch": [16]})
+    venv = VecNormalize(
+        sb3_make_vec_env(SwarmRecoveryEnv, n_envs=2, seed=0, env_kwargs={"observation": "box", **CANDIDATES})
+    )
+    model = MaskablePPO(
+        "MlpPolicy", venv, n_steps=8, batch_size=16, n_epochs=1, seed=0, policy_kwargs={"net_arch": [16]}
+    )
     model.learn(32)
     assert len(model.ep_info_buffer) >= 2 and all("r" in e for e in model.ep_info_buffer)  # SB3's own summary, intact
     venv.close()
@@ -69,7 +73,9 @@ def test_maskable_ppo_learns_through_vecnormalize_on_the_box_observation():
 
 def test_maskable_ppo_takes_the_dict_observation():
     venv = sb3_make_vec_env(SwarmRecoveryEnv, n_envs=1, seed=1, env_kwargs=CANDIDATES)
-    model = MaskablePPO("MultiInputPolicy", venv, n_steps=8, batch_size=8, n_epochs=1, seed=1, policy_kwargs={"net_arch": [16]})
+    model = MaskablePPO(
+        "MultiInputPolicy", venv, n_steps=8, batch_size=8, n_epochs=1, seed=1, policy_kwargs={"net_arch": [16]}
+    )
     model.learn(16)
     obs = venv.reset()
     action, _ = model.predict(obs, action_masks=get_action_masks(venv), deterministic=True)

@@ -98,7 +98,12 @@ def test_summary_bolds_the_best_mean_and_records_the_run(tiny_run):
 
 
 def test_a_single_seed_shows_means_without_a_spread(tmp_path):
-    assert evaluate.main([*TINY[:-4], "--seeds", "1", "--nodes", "40", "--horizon", "12", "--workers", "1", "--out", str(tmp_path)]) == 0
+    assert (
+        evaluate.main(
+            [*TINY[:-4], "--seeds", "1", "--nodes", "40", "--horizon", "12", "--workers", "1", "--out", str(tmp_path)]
+        )
+        == 0
+    )
     section = (tmp_path / "summary.md").read_text().split("## Resilience R")[1].split("##")[0]
     rows = [line for line in section.splitlines() if line.startswith("| sr |") or line.startswith("| rn |")]
     assert len(rows) == 2 and not any("±" in row for row in rows)
@@ -109,7 +114,11 @@ def test_the_summary_counts_the_actions_each_policy_applied(tmp_path):
     assert evaluate.main([*TINY, "--workers", "1", "--out", str(tmp_path)]) == 0
     rows = read_csv(tmp_path / "results.csv")
     section = (tmp_path / "summary.md").read_text().split("## Recovery actions applied per episode")[1].split("##")[0]
-    lines = {line.split(" | ")[0]: line for line in section.splitlines() if line.startswith("| sr |") or line.startswith("| rn |")}
+    lines = {
+        line.split(" | ")[0]: line
+        for line in section.splitlines()
+        if line.startswith("| sr |") or line.startswith("| rn |")
+    }
     rn_mean = sum(int(r["applied"]) for r in rows if r["policy"] == "rn") / sum(r["policy"] == "rn" for r in rows)
     assert lines["| sr"].endswith("| 0.0 |") and lines["| rn"].endswith(f"| {rn_mean:.1f} |") and rn_mean > 0
     assert "**" not in section
@@ -120,7 +129,10 @@ def test_paired_differences_against_a_chosen_reference(tmp_path):
     so RN's differences are all >= 0); a reference outside --policies is refused."""
     assert evaluate.main([*TINY, "--workers", "1", "--reference", "sr", "--out", str(tmp_path)]) == 0
     rows = read_csv(tmp_path / "results.csv")
-    delta = [float(a["R"]) - float(b["R"]) for a, b in zip([r for r in rows if r["policy"] == "rn"], [r for r in rows if r["policy"] == "sr"])]
+    delta = [
+        float(a["R"]) - float(b["R"])
+        for a, b in zip([r for r in rows if r["policy"] == "rn"], [r for r in rows if r["policy"] == "sr"])
+    ]
     section = (tmp_path / "summary.md").read_text().split("## Paired per-seed differences")[1].split("##")[0]
     assert "Reference: **sr** (--reference)" in section
     rn_row = next(line for line in section.splitlines() if line.startswith("| rn |"))
@@ -184,7 +196,9 @@ class _Scripted:
 
 def test_a_failing_policy_keeps_the_other_episodes(monkeypatch, tmp_path, capsys):
     real = evaluate.make_policy
-    monkeypatch.setattr(evaluate, "make_policy", lambda name, **kw: _Scripted(name, 2) if name == "boom" else real(name, **kw))
+    monkeypatch.setattr(
+        evaluate, "make_policy", lambda name, **kw: _Scripted(name, 2) if name == "boom" else real(name, **kw)
+    )
     code = evaluate.main(["--policies", "sr,boom", *TINY[2:], "--workers", "1", "--out", str(tmp_path)])
     assert code == 1
     rows = read_csv(tmp_path / "results.csv")
@@ -206,7 +220,12 @@ def test_ga_options_reach_make_policy(monkeypatch, tmp_path):
 
     monkeypatch.setattr(evaluate, "make_policy", fake)
     args = ["--policies", "ga,sr", "--scenarios", "SA", "--damage", "0.25", "--seeds", "1", "--nodes", "60"]
-    assert evaluate.main([*args, "--ga-population", "4", "--ga-generations", "3", "--workers", "1", "--out", str(tmp_path)]) == 0
+    assert (
+        evaluate.main(
+            [*args, "--ga-population", "4", "--ga-generations", "3", "--workers", "1", "--out", str(tmp_path)]
+        )
+        == 0
+    )
     assert ("ga", {"population": 4, "generations": 3}) in calls and ("sr", {}) in calls
     assert [r["plan_s"] for r in read_csv(tmp_path / "results.csv")] == ["0.5", "0.5"]
 
@@ -250,7 +269,9 @@ def test_help_runs_as_a_command():
     for option in ("--policies", "--scenarios", "--damage", "--seeds", "--seed", "--nodes", "--topology",
                    "--horizon", "--ga-population", "--ga-generations", "--workers", "--backend", "--address", "--out", "--merge", "--resume"):  # fmt: skip
         assert option in done.stdout
-    assert "seed k of a cell is S + k" in done.stdout and "EVAL_SEED_START" in done.stdout and "0..999999" in done.stdout
+    assert (
+        "seed k of a cell is S + k" in done.stdout and "EVAL_SEED_START" in done.stdout and "0..999999" in done.stdout
+    )
 
 
 def test_topology_without_loops_is_refused_up_front(tmp_path, capsys):
@@ -260,7 +281,13 @@ def test_topology_without_loops_is_refused_up_front(tmp_path, capsys):
     from aus_sim.topology_io import save
 
     path = tmp_path / "no_loops.json"
-    save(hand_topology([("T0", "T", "active"), ("S0", "S", "active"), ("D0", "D", "active"), ("I0", "I", "active")], [("T0", "S0"), ("S0", "D0")]), path)
+    save(
+        hand_topology(
+            [("T0", "T", "active"), ("S0", "S", "active"), ("D0", "D", "active"), ("I0", "I", "active")],
+            [("T0", "S0"), ("S0", "D0")],
+        ),
+        path,
+    )
     with pytest.raises(SystemExit) as exit_info:
         main(["--policies", "sr", "--topology", str(path), "--seeds", "1", "--out", str(tmp_path / "out")])
     assert exit_info.value.code == 2
@@ -373,7 +400,10 @@ def _another_horizon(run: Path, tmp_path: Path) -> str:
         (lambda run, tmp: ["--merge", run, "--reference", "greedy"], "is not one of the policies (sr, rn)"),
         (lambda run, tmp: ["--merge", _truncate_results(Path(run), tmp)], "results.csv line 5: expected 18 fields"),
         (lambda run, tmp: ["--merge", _only_headers(Path(run), tmp)], "hold no episodes"),
-        (lambda run, tmp: ["--merge", _lose_a_trace_point(Path(run), tmp)], "50 points for rn MA-50 seed 1000001, which ran 50 steps"),
+        (
+            lambda run, tmp: ["--merge", _lose_a_trace_point(Path(run), tmp)],
+            "50 points for rn MA-50 seed 1000001, which ran 50 steps",
+        ),
     ],
 )
 def test_merge_refuses_bad_input_with_one_line(tiny_run, make_args, message, tmp_path, capsys):
@@ -411,7 +441,9 @@ def test_resume_runs_only_the_missing_episodes_and_gives_the_same_results(tiny_r
     assert read_csv(resumed / "results.csv")[3] == read_csv(run / "results.csv")[3]  # kept as written, timing too
     assert (resumed / "traces.csv").read_text() == (run / "traces.csv").read_text()
     summary = (resumed / "summary.md").read_text()
-    assert "- episodes: 4, 2 of them kept from the interrupted run (--resume)" in summary and "incomplete" not in summary
+    assert (
+        "- episodes: 4, 2 of them kept from the interrupted run (--resume)" in summary and "incomplete" not in summary
+    )
 
 
 @pytest.mark.parametrize(
@@ -435,7 +467,10 @@ def test_resume_refuses_a_run_of_other_options(tiny_run, tmp_path, capsys, extra
 def test_resume_needs_a_run_to_resume(tmp_path, capsys):
     with pytest.raises(SystemExit):
         evaluate.main([*TINY, "--resume", "--out", str(tmp_path)])
-    assert "--resume: " + str(tmp_path) + " holds no results.csv (nothing to resume; run without --resume)" in capsys.readouterr().err
+    assert (
+        "--resume: " + str(tmp_path) + " holds no results.csv (nothing to resume; run without --resume)"
+        in capsys.readouterr().err
+    )
 
 
 def _row(policy, scenario, damage, seed, R, error=""):
@@ -447,11 +482,17 @@ def test_paired_table_counts_the_cells_a_policy_is_clearly_ahead_or_behind_in():
     noisy = [0.3, -0.3, 0.05]  # DA-50: a positive mean inside the noise
     behind = [-0.2, -0.21, -0.19]  # MA-50
     rows = [_row("b", sc, 0.5, seed, 0.5) for sc in ("SA", "DA", "MA") for seed in range(3)]
-    rows += [_row("a", sc, 0.5, seed, 0.5 + d) for sc, diffs in (("SA", ahead), ("DA", noisy), ("MA", behind)) for seed, d in enumerate(diffs)]
+    rows += [
+        _row("a", sc, 0.5, seed, 0.5 + d)
+        for sc, diffs in (("SA", ahead), ("DA", noisy), ("MA", behind))
+        for seed, d in enumerate(diffs)
+    ]
     table = evaluate._paired_table(evaluate.paired(rows, "b"))
     assert table.splitlines()[-1].endswith("| 2 / 3 | 1 / 1 of 3 |"), table  # won in SA and DA, clearly only in SA
     one_seed = [row for row in rows if row["seed"] == 0]
-    assert evaluate._paired_table(evaluate.paired(one_seed, "b")).splitlines()[-1].endswith("| 2 / 3 | — |")  # no spread to test
+    assert (
+        evaluate._paired_table(evaluate.paired(one_seed, "b")).splitlines()[-1].endswith("| 2 / 3 | — |")
+    )  # no spread to test
 
 
 def test_robustness_series_is_mean_and_std_per_damage_in_order():
@@ -471,7 +512,20 @@ def test_robustness_series_is_mean_and_std_per_damage_in_order():
 
 def test_robustness_png_only_with_several_damage_ratios(tiny_run, tmp_path):
     assert not (tiny_run[0] / "robustness.png").exists()  # one damage ratio
-    args = ["--policies", "sr", "--scenarios", "MA", "--damage", "0.25,0.5", "--seeds", "1", "--nodes", "60", "--workers", "1"]
+    args = [
+        "--policies",
+        "sr",
+        "--scenarios",
+        "MA",
+        "--damage",
+        "0.25,0.5",
+        "--seeds",
+        "1",
+        "--nodes",
+        "60",
+        "--workers",
+        "1",
+    ]
     assert evaluate.main([*args, "--out", str(tmp_path)]) == 0
     assert (tmp_path / "robustness.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -482,7 +536,9 @@ def test_progress_in_a_log_is_a_line_per_tenth_of_the_episodes(monkeypatch, caps
     rows = evaluate.run_jobs([None] * 25, workers=2)
     assert rows == [{"i": i} for i in range(25)]
     lines = capsys.readouterr().err.splitlines()
-    assert [line.split(",")[0] for line in lines] == [f"aus-eval: {done}/25 episodes" for done in (2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 25)]
+    assert [line.split(",")[0] for line in lines] == [
+        f"aus-eval: {done}/25 episodes" for done in (2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 25)
+    ]
     assert "\r" not in "".join(lines)
 
 

@@ -11,12 +11,25 @@ import pytest
 from aus_policy.evaluate import Job, run_episode
 
 ROOT = Path(__file__).resolve().parent.parent
-TINY_EVAL = ["--eval-seeds", "1", "--eval-scenarios", "DA", "--eval-damages", "0.25", "--candidates", "8", "--seed", "3"]
+TINY_EVAL = [
+    "--eval-seeds",
+    "1",
+    "--eval-scenarios",
+    "DA",
+    "--eval-damages",
+    "0.25",
+    "--candidates",
+    "8",
+    "--seed",
+    "3",
+]
 
 
 def run_example(script: str, *args: str) -> dict[str, float]:
     """Run examples/`script`; the mean R of each policy row of its report."""
-    done = subprocess.run([sys.executable, str(ROOT / "examples" / script), *args], capture_output=True, text=True, timeout=600)
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / script), *args], capture_output=True, text=True, timeout=600
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     rows = dict(re.findall(r"^\| ([\w-]+) \| [\d.]+ \| ([\d.]+) \| \d+% \|$", done.stdout, re.M))
     return {name: float(r) for name, r in rows.items()}, done.stdout

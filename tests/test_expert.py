@@ -8,9 +8,8 @@ import torch
 
 from aus_msgs_py.bag import read_episodes
 from aus_policy.agent import Agent, with_rerank
+from aus_policy.baselines import Greedy, lookahead
 from aus_policy.config import METHODS
-from aus_policy.baselines import Greedy
-from aus_policy.baselines import lookahead
 from aus_policy.distill import load_episode
 from aus_policy.episode_log import EpisodeError
 from aus_policy.expert import labelled_episode
@@ -43,12 +42,16 @@ def test_the_planners_own_episode_carries_its_choices(encoder, spec, tmp_path):
     assert record.complete and record.episode == 7 and len(record.teacher) == spec.horizon
     for step, action in zip(record.teacher, record.actions):
         assert abs(float(step.probs.sum()) - 1) < 1e-4 and step.policy == "rollout"
-        chosen = 0 if action.is_noop else 1 + int(np.flatnonzero((step.pv == action.v[0]) & (step.pu == action.u[0]))[0])
+        chosen = (
+            0 if action.is_noop else 1 + int(np.flatnonzero((step.pv == action.v[0]) & (step.pu == action.u[0]))[0])
+        )
         assert step.probs[chosen] == step.probs.max()  # the played action is a most likely one
         assert 1 <= np.count_nonzero(step.probs) <= 3 + 2  # the scored candidates only: K, the base's choice, the no-op
     replanner = RolloutPlanner(candidates=3)
     again = labelled_episode(replanner, replanner, spec, 7, encoder)
-    assert again.run.trace == log.run.trace and [(a.v, a.u) for a in again.messages if hasattr(a, "latency_ns")] == [(a.v, a.u) for a in record.actions]
+    assert again.run.trace == log.run.trace and [(a.v, a.u) for a in again.messages if hasattr(a, "latency_ns")] == [
+        (a.v, a.u) for a in record.actions
+    ]
 
 
 def test_dagger_labels_the_actors_states_and_the_student_reads_them(encoder, spec, tmp_path):
@@ -81,7 +84,11 @@ def test_a_reranking_student_distils_the_planners_options_only(encoder, spec, tm
         full = observe(state, spec.horizon, student.config)
         rows = [int(np.flatnonzero((full.pv == v) & (full.pu == u))[0]) for v, u in zip(obs.pv, obs.pu)]
         assert np.array_equal(obs.features, full.features[rows])  # the same previews, in Greedy's order
-        assert np.allclose(probs, np.concatenate([teacher.probs[:1], teacher.probs[1:][rows]]) / (teacher.probs[0] + teacher.probs[1:][rows].sum()))
+        assert np.allclose(
+            probs,
+            np.concatenate([teacher.probs[:1], teacher.probs[1:][rows]])
+            / (teacher.probs[0] + teacher.probs[1:][rows].sum()),
+        )
     cloned = dataclasses.replace(record, teacher=[])
     with pytest.raises(EpisodeError, match="planner's bags only"):
         load_episode(cloned, student, encoder)
@@ -89,7 +96,11 @@ def test_a_reranking_student_distils_the_planners_options_only(encoder, spec, tm
     with pytest.raises(EpisodeError, match="rerank >= its K"):  # some state where the planner prefers Greedy's second
         for k in range(1, 20):
             spec_k = sample_specs(np.random.default_rng(k), 1, nodes=60)[0]
-            (record_k,) = read_episodes(labelled_episode(RolloutPlanner(candidates=3), RolloutPlanner(candidates=3), spec_k, k, encoder).write_into(tmp_path / str(k)))
+            (record_k,) = read_episodes(
+                labelled_episode(
+                    RolloutPlanner(candidates=3), RolloutPlanner(candidates=3), spec_k, k, encoder
+                ).write_into(tmp_path / str(k))
+            )
             load_episode(record_k, too_few)
 
 

@@ -30,16 +30,24 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from aus_msgs_py import codecs, topics  # noqa: E402
-from aus_msgs_py.bag import read_episodes  # noqa: E402
 from conftest import TEST_KEY  # noqa: E402
 from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until  # noqa: E402
 from test_ros_nodes import HORIZON, NODES, SEED, SMALL, processes  # noqa: E402
 
+from aus_msgs_py import codecs, topics  # noqa: E402
+from aus_msgs_py.bag import read_episodes  # noqa: E402
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import attacker as attack  # noqa: E402
 
-SIM = ["aus-sim", "--episodes", "0", "--step-timeout", "30", *SMALL]  # a step waits for a restarted policy: none is missed
+SIM = [
+    "aus-sim",
+    "--episodes",
+    "0",
+    "--step-timeout",
+    "30",
+    *SMALL,
+]  # a step waits for a restarted policy: none is missed
 POLICY = ["aus-policy", "--policy", "greedy"]
 CLEAN_EXIT = {"sim": 130, "policy": 0, "record": 0}  # after SIGINT or SIGTERM
 CLEAN_LINE = {"sim": "aus-sim: interrupted", "policy": "aus-policy: answered", "record": "aus-record: "}
@@ -50,7 +58,9 @@ def assert_as_in_the_core(summaries: list[dict], applied: dict | None = None) ->
     assert summaries
     for row in summaries:
         R, actions = attack.core_episode(NODES, HORIZON, SEED + row["episode"])  # episode k of SIM
-        assert row["R"] == R and row["steps"] == HORIZON and row["policy"] == "greedy" and row["actions_missed"] == 0, row
+        assert row["R"] == R and row["steps"] == HORIZON and row["policy"] == "greedy" and row["actions_missed"] == 0, (
+            row
+        )
         if applied is not None:
             live = {step: list(zip(a.v, a.u)) for (e, step), a in applied.items() if e == row["episode"]}
             assert live == actions, (row["episode"], live, actions)
@@ -82,20 +92,30 @@ def test_a_signal_or_a_kill_ends_one_node_only_and_it_rejoins(victim, tmp_path):
             procs.append(proc := Proc(name, argv, env, tmp_path))
             return proc
 
-        nodes = {"policy": start("policy_0", POLICY), "record": start("record_0", ["aus-record", "--out", str(bags[0])]), "sim": start("sim_0", SIM)}
+        nodes = {
+            "policy": start("policy_0", POLICY),
+            "record": start("record_0", ["aus-record", "--out", str(bags[0])]),
+            "sim": start("sim_0", SIM),
+        }
         wait_until(lambda: nodes["sim"].summaries() or not nodes["sim"].running(), 60, "the first episode")
-        wait_until(lambda: any(bags[0].glob("episode_*/*.mcap")), 60, "the recorder's first bag")  # it may discover the others late
+        wait_until(
+            lambda: any(bags[0].glob("episode_*/*.mcap")), 60, "the recorder's first bag"
+        )  # it may discover the others late
         for k, sig in enumerate((signal.SIGKILL, signal.SIGINT, signal.SIGTERM), start=1):
             time.sleep(rng.uniform(0.1, 1.5))  # the random moment of the signal is what is tested
             old = nodes[victim]
             rc = old.stop(sig, 30)
-            before = len(nodes["sim"].summaries())  # from here on, an episode needs the restarted node (lockstep waits for a policy)
+            before = len(
+                nodes["sim"].summaries()
+            )  # from here on, an episode needs the restarted node (lockstep waits for a policy)
             if sig == signal.SIGKILL:
                 assert rc == -signal.SIGKILL, old.stderr()
             else:
                 assert rc == CLEAN_EXIT[victim] and CLEAN_LINE[victim] in old.output(), old.output()
             assert "Traceback" not in old.stderr(), old.stderr()
-            assert all(p.running() for name, p in nodes.items() if name != victim), [(p.name, p.stderr()[-2000:]) for p in nodes.values()]
+            assert all(p.running() for name, p in nodes.items() if name != victim), [
+                (p.name, p.stderr()[-2000:]) for p in nodes.values()
+            ]
             if victim == "record":
                 bags.append(tmp_path / f"bags_{k}")
                 nodes["record"] = start(f"record_{k}", ["aus-record", "--out", str(bags[-1])])
@@ -103,7 +123,11 @@ def test_a_signal_or_a_kill_ends_one_node_only_and_it_rejoins(victim, tmp_path):
                 nodes[victim] = start(f"{victim}_{k}", SIM if victim == "sim" else POLICY)
                 before = 0 if victim == "sim" else before
             sim = nodes["sim"]
-            wait_until(lambda: len(sim.summaries()) >= before + 2 or not sim.running(), 90, f"two episodes after the {sig.name}")
+            wait_until(
+                lambda: len(sim.summaries()) >= before + 2 or not sim.running(),
+                90,
+                f"two episodes after the {sig.name}",
+            )
             if victim == "record":
                 wait_until(lambda: any(bags[-1].glob("episode_*")), 30, "the restarted recorder's first bag")
     for proc in procs:
@@ -121,14 +145,28 @@ def test_a_policy_killed_mid_episode_and_restarted_completes_the_episode(tmp_pat
     with processes() as procs, ros_node(domain, "watcher") as (node, executor):
         graphs = []
         graph = topics.TOPICS[topics.GRAPH]
-        node.create_subscription(graph.msg_type, graph.name, lambda m: graphs.append(codecs.decode_graph(m)), graph.live_qos)
+        node.create_subscription(
+            graph.msg_type, graph.name, lambda m: graphs.append(codecs.decode_graph(m)), graph.live_qos
+        )
         procs.append(policy := Proc("policy_0", POLICY, env, tmp_path))
         procs.append(sim := Proc("sim", SIM, env, tmp_path))
-        wait_until(lambda: any(g.episode >= 1 and g.step == HORIZON // 2 for g in graphs) or not sim.running(), 60, "an episode half-way", executor)
+        wait_until(
+            lambda: any(g.episode >= 1 and g.step == HORIZON // 2 for g in graphs) or not sim.running(),
+            60,
+            "an episode half-way",
+            executor,
+        )
         assert policy.stop(signal.SIGKILL) == -signal.SIGKILL
-        ended = len(sim.summaries())  # the watcher lags behind: the episodes ended by the kill, not the one it saw half-way
+        ended = len(
+            sim.summaries()
+        )  # the watcher lags behind: the episodes ended by the kill, not the one it saw half-way
         procs.append(restarted := Proc("policy_1", POLICY, env, tmp_path))
-        wait_until(lambda: len(sim.summaries()) >= ended + 2 or not sim.running(), 90, "that episode and the next to end", executor)
+        wait_until(
+            lambda: len(sim.summaries()) >= ended + 2 or not sim.running(),
+            90,
+            "that episode and the next to end",
+            executor,
+        )
         assert sim.running() and restarted.stop(signal.SIGTERM) == 0, restarted.stderr()
     assert [row["episode"] for row in sim.summaries()] == list(range(len(sim.summaries())))
     assert_as_in_the_core(sim.summaries())  # the step the policy was killed at waited for the restarted one
@@ -142,7 +180,9 @@ def start_system(procs: list, env: dict, tmp_path: Path, attacker: attack.Attack
     its start) the policy."""
     procs.append(recorder := Proc("record", ["aus-record", "--out", str(tmp_path / "bags")], env, tmp_path))
     procs.append(sim := Proc("sim", SIM, env, tmp_path))
-    readers = {topics.ACTION: 2}  # the simulator and the recorder; the recorder alone reads the others (the policy is not up yet)
+    readers = {
+        topics.ACTION: 2
+    }  # the simulator and the recorder; the recorder alone reads the others (the policy is not up yet)
     wait_until(lambda: all(attacker.matched(t) >= readers.get(t, 1) for t in topics.TOPICS) and attacker.publishers(topics.GRAPH) >= 1,
                60, "the simulator and the recorder")  # fmt: skip
     procs.append(policy := Proc("policy", POLICY, env, tmp_path))
@@ -155,7 +195,11 @@ def settle_and_stop(sim: Proc, policy: Proc, recorder: Proc) -> list[dict]:
     wait_until(lambda: len(sim.summaries()) >= before + 2 or not sim.running(), 90, "two episodes after the attack")
     for proc in (sim, policy, recorder):
         assert proc.running(), (proc.name, proc.stderr()[-3000:])
-    assert sim.stop(signal.SIGTERM, 30) == 130 and policy.stop(signal.SIGTERM, 30) == 0 and recorder.stop(signal.SIGTERM, 30) == 0
+    assert (
+        sim.stop(signal.SIGTERM, 30) == 130
+        and policy.stop(signal.SIGTERM, 30) == 0
+        and recorder.stop(signal.SIGTERM, 30) == 0
+    )
     for proc in (sim, policy, recorder):
         assert "Traceback" not in proc.stderr(), (proc.name, proc.stderr()[-3000:])
     return sim.summaries()
@@ -164,19 +208,32 @@ def settle_and_stop(sim: Proc, policy: Proc, recorder: Proc) -> list[dict]:
 @pytest.mark.slow
 def test_a_flood_of_10000_bad_messages_on_every_topic_is_counted_and_changes_nothing(tmp_path):
     domain = private_domain()
-    env, rounds = ros_env(domain, tmp_path), 240  # 240 rounds x 7 topics x 6 kinds (no replay in round 0): 10,073 messages
+    env, rounds = (
+        ros_env(domain, tmp_path),
+        240,
+    )  # 240 rounds x 7 topics x 6 kinds (no replay in round 0): 10,073 messages
     attacker = attack.Attacker(domain, TEST_KEY)
     try:
         with processes() as procs:
             policy, recorder, sim = start_system(procs, env, tmp_path, attacker)
-            wait_until(lambda: attacker.matched(topics.GRAPH) >= 2 and attacker.matched(topics.FAILURES) >= 2 and sim.summaries(), 60, "the policy and an episode")
-            sent = attacker.flood(rounds, rate=100)  # with margin on busy cores: at 400/s the policy's graph history overflowed, at 200/s the recorder's next to a second test suite
+            wait_until(
+                lambda: (
+                    attacker.matched(topics.GRAPH) >= 2 and attacker.matched(topics.FAILURES) >= 2 and sim.summaries()
+                ),
+                60,
+                "the policy and an episode",
+            )
+            sent = attacker.flood(
+                rounds, rate=100
+            )  # with margin on busy cores: at 400/s the policy's graph history overflowed, at 200/s the recorder's next to a second test suite
             assert sent >= 10_000
             summaries = settle_and_stop(sim, policy, recorder)
     finally:
         attacker.close()
     assert attack.sim_rejections(summaries) == attack.expected((topics.ACTION,), rounds)
-    assert attack.reported(closing_line(policy, "aus-policy: answered")) == attack.expected((topics.GRAPH, topics.FAILURES), rounds)
+    assert attack.reported(closing_line(policy, "aus-policy: answered")) == attack.expected(
+        (topics.GRAPH, topics.FAILURES), rounds
+    )
     assert attack.reported(closing_line(recorder, "aus-record: ")) == attack.expected(tuple(topics.TOPICS), rounds)
     assert_as_in_the_core(summaries, attacker.applied)
 
@@ -190,13 +247,18 @@ def test_a_rogue_racing_the_policy_is_refused_and_changes_nothing(tmp_path):
         with processes() as procs:
             attacker.race(True)
             policy, recorder, sim = start_system(procs, env, tmp_path, attacker)
-            wait_until(lambda: (len(sim.summaries()) >= 10 and attacker.raced["replayed"] > HORIZON) or not sim.running(), 90,
-                       "ten raced episodes, the policy's answers replayed")  # (the rogue replays them once it has discovered the policy)
+            wait_until(
+                lambda: (len(sim.summaries()) >= 10 and attacker.raced["replayed"] > HORIZON) or not sim.running(),
+                90,
+                "ten raced episodes, the policy's answers replayed",
+            )  # (the rogue replays them once it has discovered the policy)
             attacker.race(False)
             summaries = settle_and_stop(sim, policy, recorder)
     finally:
         attacker.close()
-    assert attacker.raced["unsigned"] == attacker.raced["forged"] >= 10 * HORIZON and attacker.raced["replayed"] > HORIZON, attacker.raced
+    assert (
+        attacker.raced["unsigned"] == attacker.raced["forged"] >= 10 * HORIZON and attacker.raced["replayed"] > HORIZON
+    ), attacker.raced
     assert attack.sim_rejections(summaries) == attacker.raced
     assert all(row["actions_rejected"] == row["actions_duplicate"] == 0 for row in summaries), summaries
     assert_as_in_the_core(summaries, attacker.applied)
@@ -209,7 +271,9 @@ def full_disk(tmp_path):
     1 MiB, the disk could be full before the first bag had waited its GRACE_S to close."""
     folder = tmp_path / "tiny"
     folder.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(folder)], capture_output=True, text=True)
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(folder)], capture_output=True, text=True
+    )
     if done.returncode != 0:
         pytest.skip(f"cannot mount a 4 MiB tmpfs here (needs root): {done.stderr.strip() or done.returncode}")
     try:
@@ -224,13 +288,27 @@ def test_a_full_disk_is_reported_by_the_recorder_and_earlier_bags_stay_readable(
     with processes() as procs:
         recorder = Proc("record", ["aus-record", "--out", str(full_disk / "bags")], env, tmp_path)
         procs.append(recorder)
-        procs.append(sim := Proc("sim", SIM, env, tmp_path))  # a bag of 60 nodes is about 150 kB: the disk is full after a few
+        procs.append(
+            sim := Proc("sim", SIM, env, tmp_path)
+        )  # a bag of 60 nodes is about 150 kB: the disk is full after a few
         # The policy last, once the simulator has matched the recorder (its only /aus/graph reader): a recorder that
         # discovers the simulator after the policy gets the policy's actions first and closes their bags incomplete.
-        wait_until(lambda: f"0 of 1 publisher(s) matched on {topics.ACTION}" in sim.stderr() or not sim.running(), 60, "the recorder matched")
+        wait_until(
+            lambda: f"0 of 1 publisher(s) matched on {topics.ACTION}" in sim.stderr() or not sim.running(),
+            60,
+            "the recorder matched",
+        )
         procs.append(Proc("policy", POLICY, env, tmp_path))
-        wait_until(lambda: "No space left on device" in recorder.stderr() or not recorder.running(), 120, "the recorder's error")
-        wait_until(lambda: len(re.findall("No space left", recorder.stderr())) >= 2 or not recorder.running(), 60, "more errors")
+        wait_until(
+            lambda: "No space left on device" in recorder.stderr() or not recorder.running(),
+            120,
+            "the recorder's error",
+        )
+        wait_until(
+            lambda: len(re.findall("No space left", recorder.stderr())) >= 2 or not recorder.running(),
+            60,
+            "more errors",
+        )
         assert recorder.running() and sim.running(), recorder.output()
         assert recorder.stop(signal.SIGTERM, 30) == 0, recorder.output()
     err = recorder.stderr()
@@ -251,7 +329,10 @@ def test_a_report_section_is_replaced_in_place_and_the_rest_of_the_file_kept(tmp
     publish_section(doc, "kills", ["# kills", "old"])
     publish_section(doc, "attacks", ["## attacks", "first"])
     publish_section(doc, "kills", ["# kills", "new"])
-    assert doc.read_text() == "<!-- kills -->\n# kills\nnew\n<!-- /kills -->\n\n<!-- attacks -->\n## attacks\nfirst\n<!-- /attacks -->\n"
+    assert (
+        doc.read_text()
+        == "<!-- kills -->\n# kills\nnew\n<!-- /kills -->\n\n<!-- attacks -->\n## attacks\nfirst\n<!-- /attacks -->\n"
+    )
 
 
 @pytest.mark.slow
@@ -264,12 +345,24 @@ def test_the_attack_report_finds_every_rejection_counted_and_nothing_changed(tmp
     report = json.loads((tmp_path / "fault_attacks.json").read_text())
     for run in report["runs"]:
         assert run["deaths"] == [], run["name"]
-        counted, expected = ({node: Counter(counts) for node, counts in run[key].items()} for key in ("counted", "expected"))
+        counted, expected = (
+            {node: Counter(counts) for node, counts in run[key].items()} for key in ("counted", "expected")
+        )
         assert {node: +c for node, c in counted.items()} == {node: +c for node, c in expected.items()}, run["name"]
     for name, c in report["comparisons"].items():
         assert c["episodes"] >= 2 and c["same_R"] == c["episodes"] and c["same_applied"] == c["steps"] > 0, (name, c)
     for s in report["signals"]:
-        assert s["rejoined"] == 1 and s["tracebacks"] == s["others_died"] == s["R_differs"] == s["missed_steps"] == s["unreadable_bag_folders"] == 0, s
+        assert (
+            s["rejoined"] == 1
+            and s["tracebacks"]
+            == s["others_died"]
+            == s["R_differs"]
+            == s["missed_steps"]
+            == s["unreadable_bag_folders"]
+            == 0
+        ), s
     burst = report["burst"]
-    assert burst["deaths"] == [] and burst["R"] == burst["core_R"] and burst["applied_same"] and burst["bag_complete"], burst
+    assert (
+        burst["deaths"] == [] and burst["R"] == burst["core_R"] and burst["applied_same"] and burst["bag_complete"]
+    ), burst
     assert "| flood | policy |" in (tmp_path / "fault_attacks.md").read_text()

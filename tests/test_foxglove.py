@@ -17,8 +17,10 @@ import pytest
 pytest.importorskip("foxglove")
 websockets = pytest.importorskip("websockets")
 pytest.importorskip("google.protobuf")
+from conftest import TEST_KEY  # noqa: E402
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory  # noqa: E402
 from google.protobuf.json_format import MessageToDict  # noqa: E402
+from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until  # noqa: E402
 
 from aus_msgs_py import codecs, topics  # noqa: E402
 from aus_msgs_py.auth import Authenticator  # noqa: E402
@@ -26,8 +28,6 @@ from aus_msgs_py.messages import AppliedActions, GraphSnapshot, Rejection, StepM
 from aus_policy import foxglove_view as fv  # noqa: E402
 from aus_policy.view_node import layout_json  # noqa: E402
 from aus_sim.model import N_SLOTS, NodeState, NodeType  # noqa: E402
-from conftest import TEST_KEY  # noqa: E402
-from ros_helpers import Proc, private_domain, ros_env, ros_node, wait_until  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 S, D, I, T = NodeType.S, NodeType.D, NodeType.I, NodeType.T  # noqa: E741
@@ -57,7 +57,9 @@ SCENE_UPDATE = message_class("foxglove.SceneUpdate", fv.SceneUpdate.get_schema()
 
 def decoded_scene(data: bytes, scene_class=SCENE_UPDATE) -> dict:
     """A SceneUpdate as a dict, zero values included (protobuf leaves them out of the bytes)."""
-    return MessageToDict(scene_class.FromString(data), preserving_proto_field_name=True, always_print_fields_with_no_presence=True)
+    return MessageToDict(
+        scene_class.FromString(data), preserving_proto_field_name=True, always_print_fields_with_no_presence=True
+    )
 
 
 def snapshot(episode, step, types, states, links, failed_at=None) -> GraphSnapshot:
@@ -69,8 +71,17 @@ def snapshot(episode, step, types, states, links, failed_at=None) -> GraphSnapsh
 
 # A small swarm: node 1 (a sensor) fails in step 3, standby sensor 5 takes over its report link to decision node 2.
 TYPES = [S, S, D, I, T, S]
-FIRST = snapshot(0, 0, TYPES, [ACTIVE, ACTIVE, ACTIVE, ACTIVE, ACTIVE, STANDBY], [(4, 0), (0, 2), (1, 2), (2, 3), (3, 4)])
-NOW = snapshot(0, 3, TYPES, [ACTIVE, FAILED, ACTIVE, ACTIVE, ACTIVE, ACTIVE], [(4, 0), (0, 2), (5, 2), (2, 3), (3, 4)], [-1, 3, -1, -1, -1, -1])
+FIRST = snapshot(
+    0, 0, TYPES, [ACTIVE, ACTIVE, ACTIVE, ACTIVE, ACTIVE, STANDBY], [(4, 0), (0, 2), (1, 2), (2, 3), (3, 4)]
+)
+NOW = snapshot(
+    0,
+    3,
+    TYPES,
+    [ACTIVE, FAILED, ACTIVE, ACTIVE, ACTIVE, ACTIVE],
+    [(4, 0), (0, 2), (5, 2), (2, 3), (3, 4)],
+    [-1, 3, -1, -1, -1, -1],
+)
 APPLIED = AppliedActions(0, 3, 0, (1,), (5,), "greedy", (Rejection(1, 0, "not the same type"),))
 
 
@@ -104,7 +115,9 @@ def test_layout_is_deterministic_layered_by_type_and_never_stacks_two_nodes():
     assert np.array_equal(positions, fv.layout(types.copy()))
     assert len({tuple(p) for p in positions}) == len(types)
     heights = [np.unique(positions[types == kind, 2]) for kind in fv.LAYER_ORDER]
-    assert all(len(h) == 1 for h in heights) and np.all(np.diff(np.concatenate(heights)) > 0)  # one layer per type, in order
+    assert all(len(h) == 1 for h in heights) and np.all(
+        np.diff(np.concatenate(heights)) > 0
+    )  # one layer per type, in order
 
 
 def test_link_kinds_against_the_episodes_first_graph():
@@ -116,13 +129,21 @@ def test_link_kinds_against_the_episodes_first_graph():
 def test_scene_colours_nodes_by_type_and_state_links_by_kind_and_highlights_the_steps_actions():
     view = fv.SwarmView()
     view.scene(FIRST)  # the episode's reference
-    entity, = decoded_scene(view.scene(NOW, APPLIED).encode())["entities"]
+    (entity,) = decoded_scene(view.scene(NOW, APPLIED).encode())["entities"]
     assert entity["id"] == fv.ENTITY and entity["frame_id"] == fv.FRAME
     positions = fv.layout(np.array(TYPES))
-    nodes = {position(s): rgba(s["color"]) for s in entity["spheres"] if rgba(s["color"]) != expected_rgba((*fv.ACTION_COLOR[:3], 0.45))}
+    nodes = {
+        position(s): rgba(s["color"])
+        for s in entity["spheres"]
+        if rgba(s["color"]) != expected_rgba((*fv.ACTION_COLOR[:3], 0.45))
+    }
     for k, state in enumerate(NOW.node_state):
         assert nodes[tuple(positions[k])] == expected_rgba(fv.NODE_COLORS[TYPES[k], state]), f"node {k}"
-    assert fv.NODE_COLORS[S, ACTIVE][3] == 1 and fv.NODE_COLORS[S, STANDBY][3] < 1 and not np.allclose(fv.NODE_COLORS[S, FAILED], fv.NODE_COLORS[S, ACTIVE])
+    assert (
+        fv.NODE_COLORS[S, ACTIVE][3] == 1
+        and fv.NODE_COLORS[S, STANDBY][3] < 1
+        and not np.allclose(fv.NODE_COLORS[S, FAILED], fv.NODE_COLORS[S, ACTIVE])
+    )
     assert len({tuple(fv.NODE_COLORS[t, ACTIVE]) for t in NodeType}) == len(NodeType)  # each type its own colour
     assert entity["cubes"] == []  # no standby node left: 5 took over
 
@@ -131,7 +152,9 @@ def test_scene_colours_nodes_by_type_and_state_links_by_kind_and_highlights_the_
     assert segments(by_kind["live"]) == pairs_at(positions, [(4, 0), (0, 2), (2, 3), (3, 4)])
     assert segments(by_kind["restored"]) == pairs_at(positions, [(5, 2)])
     assert segments(by_kind["lost"]) == pairs_at(positions, [(1, 2)])
-    assert segments(lines[expected_rgba(fv.ACTION_COLOR)]) == pairs_at(positions, [(1, 5)])  # the applied action, highlighted
+    assert segments(lines[expected_rgba(fv.ACTION_COLOR)]) == pairs_at(
+        positions, [(1, 5)]
+    )  # the applied action, highlighted
     assert segments(lines[expected_rgba(fv.REJECTED_COLOR)]) == pairs_at(positions, [(1, 0)])
     halos = [position(s) for s in entity["spheres"] if rgba(s["color"]) == expected_rgba((*fv.ACTION_COLOR[:3], 0.45))]
     assert sorted(halos) == sorted([tuple(positions[1]), tuple(positions[5])])
@@ -142,7 +165,7 @@ def test_scene_colours_nodes_by_type_and_state_links_by_kind_and_highlights_the_
 
 def test_standby_nodes_are_cubes_and_a_fresh_view_gives_the_same_bytes():
     scene = fv.SwarmView().scene(FIRST)
-    entity, = decoded_scene(scene.encode())["entities"]
+    (entity,) = decoded_scene(scene.encode())["entities"]
     assert [position(c) for c in entity["cubes"]] == [tuple(fv.layout(np.array(TYPES))[5])]
     assert rgba(entity["cubes"][0]["color"]) == expected_rgba(fv.NODE_COLORS[S, STANDBY])
     assert fv.SwarmView().scene(FIRST).encode() == scene.encode()
@@ -151,20 +174,44 @@ def test_standby_nodes_are_cubes_and_a_fresh_view_gives_the_same_bytes():
 def test_actions_naming_no_node_show_nothing_and_do_not_raise():
     view = fv.SwarmView()
     view.scene(FIRST)
-    entity, = decoded_scene(view.scene(NOW, AppliedActions(0, 3, 0, (99,), (-4,), "rogue")).encode())["entities"]
-    assert segments(next(line for line in entity["lines"] if rgba(line["color"]) == expected_rgba(fv.ACTION_COLOR))) == set()
+    (entity,) = decoded_scene(view.scene(NOW, AppliedActions(0, 3, 0, (99,), (-4,), "rogue")).encode())["entities"]
+    assert (
+        segments(next(line for line in entity["lines"] if rgba(line["color"]) == expected_rgba(fv.ACTION_COLOR)))
+        == set()
+    )
 
 
 def test_plot_samples():
-    assert fv.metrics_sample(StepMetrics(2, 7, 5, 30.0, 60.0, 0.25)) == {"episode": 2, "step": 7, "f": 30.0, "f0": 60.0, "f_ratio": 0.5, "r_t": 0.25}
-    assert fv.action_counts(APPLIED) == {"episode": 0, "step": 3, "applied": 1, "rejected": 1, "noop": 0, "policy": "greedy"}
+    assert fv.metrics_sample(StepMetrics(2, 7, 5, 30.0, 60.0, 0.25)) == {
+        "episode": 2,
+        "step": 7,
+        "f": 30.0,
+        "f0": 60.0,
+        "f_ratio": 0.5,
+        "r_t": 0.25,
+    }
+    assert fv.action_counts(APPLIED) == {
+        "episode": 0,
+        "step": 3,
+        "applied": 1,
+        "rejected": 1,
+        "noop": 0,
+        "policy": "greedy",
+    }
     assert fv.action_counts(AppliedActions(0, 4, 0, (), (), "greedy"))["noop"] == 1
 
 
 def test_the_shipped_layout_is_the_views_and_shows_its_channels():
     text = (ROOT / "docs" / "foxglove-layout.json").read_text()
-    assert text == layout_json(), "docs/foxglove-layout.json is stale: aus-view --print-layout > docs/foxglove-layout.json"
-    for topic in (fv.SCENE_TOPIC, f"{fv.METRICS_TOPIC}.f_ratio", f"{fv.METRICS_TOPIC}.r_t", f"{fv.ACTIONS_TOPIC}.applied"):
+    assert text == layout_json(), (
+        "docs/foxglove-layout.json is stale: aus-view --print-layout > docs/foxglove-layout.json"
+    )
+    for topic in (
+        fv.SCENE_TOPIC,
+        f"{fv.METRICS_TOPIC}.f_ratio",
+        f"{fv.METRICS_TOPIC}.r_t",
+        f"{fv.ACTIONS_TOPIC}.applied",
+    ):
         assert f'"{topic}' in text
 
 
@@ -221,7 +268,9 @@ async def watch(port: int, until, start=None, timeout: float = WAIT_S) -> dict:
     """Connect, subscribe to the view's scene and plot channels, call `start()` (e.g. start a run), and collect
     message data by topic until `until(collected)` holds; the collected payloads, the scene's decoded."""
     deadline = time.monotonic() + timeout
-    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=list(SUBPROTOCOLS), max_size=None, open_timeout=timeout) as socket:
+    async with websockets.connect(
+        f"ws://127.0.0.1:{port}", subprotocols=list(SUBPROTOCOLS), max_size=None, open_timeout=timeout
+    ) as socket:
         assert socket.subprotocol in SUBPROTOCOLS
         client = FoxgloveClient(socket)
         await client.subscribe([fv.SCENE_TOPIC, fv.METRICS_TOPIC, fv.ACTIONS_TOPIC], deadline)
@@ -231,7 +280,7 @@ async def watch(port: int, until, start=None, timeout: float = WAIT_S) -> dict:
         collected = {fv.SCENE_TOPIC: [], fv.METRICS_TOPIC: [], fv.ACTIONS_TOPIC: []}
         while not until(collected):
             if time.monotonic() > deadline:
-                pytest.fail(f"timed out after {timeout:g} s; received {({t: len(v) for t, v in collected.items()})}")
+                pytest.fail(f"timed out after {timeout:g} s; received { ({t: len(v) for t, v in collected.items()}) }")
             try:
                 kind, topic, payload = await client.recv(deadline)
             except TimeoutError:
@@ -243,19 +292,27 @@ async def watch(port: int, until, start=None, timeout: float = WAIT_S) -> dict:
 
 
 def final_step_seen(horizon: int):
-    return lambda got: any(m["step"] == horizon for m in got[fv.METRICS_TOPIC]) and any(
-        {"key": "step", "value": str(horizon)} in s["entities"][0]["metadata"] for s in got[fv.SCENE_TOPIC])
+    return lambda got: (
+        any(m["step"] == horizon for m in got[fv.METRICS_TOPIC])
+        and any({"key": "step", "value": str(horizon)} in s["entities"][0]["metadata"] for s in got[fv.SCENE_TOPIC])
+    )
 
 
 def check_view_contents(got: dict, nodes: int) -> None:
     entity = got[fv.SCENE_TOPIC][-1]["entities"][0]
     assert entity["id"] == fv.ENTITY
     assert len(entity.get("spheres", [])) + len(entity.get("cubes", [])) >= nodes  # every node (and the action halos)
-    assert {rgba(line["color"]) for line in entity["lines"]} >= {expected_rgba(fv.LINK_COLORS[k]) for k in fv.LINK_KINDS}
+    assert {rgba(line["color"]) for line in entity["lines"]} >= {
+        expected_rgba(fv.LINK_COLORS[k]) for k in fv.LINK_KINDS
+    }
     sample = got[fv.METRICS_TOPIC][-1]
-    assert sample["f0"] > 0 and sample["f_ratio"] == pytest.approx(sample["f"] / sample["f0"]) and 0 <= sample["r_t"] <= 1
+    assert (
+        sample["f0"] > 0 and sample["f_ratio"] == pytest.approx(sample["f"] / sample["f0"]) and 0 <= sample["r_t"] <= 1
+    )
     assert sum(a["applied"] for a in got[fv.ACTIONS_TOPIC]) > 0  # greedy recovered something
-    restored = [int(kv["value"]) for s in got[fv.SCENE_TOPIC] for kv in s["entities"][0]["metadata"] if kv["key"] == "restored"]
+    restored = [
+        int(kv["value"]) for s in got[fv.SCENE_TOPIC] for kv in s["entities"][0]["metadata"] if kv["key"] == "restored"
+    ]
     assert max(restored) > 0, "no scene showed a restored link"
 
 
@@ -269,7 +326,12 @@ def send_bad_messages(domain: int, view: Proc) -> None:
         pub.publish(codecs.encode_metrics(sample))
         pub.publish(Authenticator(b"not the system's key").seal(metrics.name, codecs.encode_metrics(sample)))
         pub.publish(Authenticator(TEST_KEY).seal(metrics.name, metrics.msg_type()))
-        wait_until(lambda: "wrong signature" in view.stderr() or "malformed message" in view.stderr(), WAIT_S, "the view to log a bad message", executor)
+        wait_until(
+            lambda: "wrong signature" in view.stderr() or "malformed message" in view.stderr(),
+            WAIT_S,
+            "the view to log a bad message",
+            executor,
+        )
 
 
 def recorded_view(path: Path) -> dict:
@@ -279,7 +341,11 @@ def recorded_view(path: Path) -> dict:
     messages = {}
     with open(path, "rb") as file:
         for schema, channel, message in make_reader(file).iter_messages():
-            decode = (lambda data: decoded_scene(data, message_class(schema.name, schema.data))) if schema.encoding == "protobuf" else json.loads
+            decode = (
+                (lambda data: decoded_scene(data, message_class(schema.name, schema.data)))
+                if schema.encoding == "protobuf"
+                else json.loads
+            )
             messages.setdefault(channel.topic, []).append(decode(message.data))
     return messages
 
@@ -306,7 +372,9 @@ def test_aus_view_drops_bad_messages_and_serves_a_run(tmp_path):
             run.stop()
         code = view.stop()
     assert code == 0, view.output()
-    assert re.search(r"2 unauthenticated message\(s\) dropped \(1 unsigned, 1 forged\), 1 malformed, 0 error\(s\)", view.stderr()), view.stderr()
+    assert re.search(
+        r"2 unauthenticated message\(s\) dropped \(1 unsigned, 1 forged\), 1 malformed, 0 error\(s\)", view.stderr()
+    ), view.stderr()
     recorded = recorded_view(tmp_path / "view" / "live.mcap")  # --mcap: what the clients were sent, in a file
     assert len(recorded[fv.METRICS_TOPIC]) >= 15 and recorded[fv.SCENE_TOPIC][-1]["entities"][0]["id"] == fv.ENTITY
     assert {"key": "step", "value": "15"} in recorded[fv.SCENE_TOPIC][-1]["entities"][0]["metadata"]
@@ -343,7 +411,10 @@ def test_a_port_in_use_is_one_error_line(tmp_path):
         port = served_port(first, "aus-view")
         second = Proc("aus-view-second", ["aus-view", "--port", str(port)], env, tmp_path)
         assert second.wait() == 2, second.output()
-        assert f"aus-view: error: cannot serve the Foxglove view on 127.0.0.1:{port}" in second.stderr() and "Traceback" not in second.stderr()
+        assert (
+            f"aus-view: error: cannot serve the Foxglove view on 127.0.0.1:{port}" in second.stderr()
+            and "Traceback" not in second.stderr()
+        )
     finally:
         first.stop()
 
@@ -353,8 +424,18 @@ def test_without_foxglove_sdk_the_commands_say_how_to_install_it(tmp_path):
     script = ("import sys; sys.modules['foxglove'] = None\n"
               "from aus_policy import runner, view_node\n"
               "sys.exit(10 * view_node.main(['--port', '0']) + runner.main(['--foxglove']))")  # fmt: skip
-    done = subprocess.run([sys.executable, "-c", script], env=ros_env(private_domain(), tmp_path), capture_output=True, text=True, timeout=WAIT_S)
+    done = subprocess.run(
+        [sys.executable, "-c", script],
+        env=ros_env(private_domain(), tmp_path),
+        capture_output=True,
+        text=True,
+        timeout=WAIT_S,
+    )
     assert done.returncode == 22, done.stderr
     lines = done.stderr.splitlines()
-    assert len(lines) == 2 and lines[0].startswith("aus-view: error: the live view needs foxglove-sdk") and lines[1].startswith("aus-run: error: --foxglove:")
+    assert (
+        len(lines) == 2
+        and lines[0].startswith("aus-view: error: the live view needs foxglove-sdk")
+        and lines[1].startswith("aus-run: error: --foxglove:")
+    )
     assert all("make setup-foxglove" in line for line in lines)

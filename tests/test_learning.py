@@ -28,7 +28,16 @@ from aus_policy.distill import (
 from aus_policy.distributions import ActionLogProbs
 from aus_policy.episode_log import play_episode
 from aus_policy.ppo import (
-    PPOConfig, action_index, bag_demonstrations, reconstruction_term, behaviour_cloning, collect, demonstrations, gae, ppo_update, sample_specs,
+    PPOConfig,
+    action_index,
+    bag_demonstrations,
+    behaviour_cloning,
+    collect,
+    demonstrations,
+    gae,
+    ppo_update,
+    reconstruction_term,
+    sample_specs,
 )  # fmt: skip
 from aus_policy.registry import make_policy
 from aus_sim.env import DEFAULT_SHAPING_WEIGHT
@@ -166,7 +175,7 @@ def test_rewards_telescope_to_the_change_in_f_plus_the_shaping(recorded):
 
 
 # ----- PPO ------------------------------------------------------------------------------------
-def updated(teacher, trajectories, seed=0, config=PPOConfig(update_epochs=2, minibatch_states=50)):
+def updated(teacher, trajectories, seed=0, config=PPOConfig(update_epochs=2, minibatch_states=50)):  # noqa: B008 (frozen)
     agent = copy.deepcopy(teacher)
     optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3)
     stats = ppo_update(agent, optimizer, trajectories, config, np.random.default_rng(seed))
@@ -177,7 +186,15 @@ def test_ppo_update_changes_the_parameters_and_reports_finite_statistics(teacher
     trajectories, _, _ = recorded
     before = parameters(teacher)
     agent, stats = updated(teacher, trajectories)
-    assert set(stats) >= {"policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance", "epochs"}
+    assert set(stats) >= {
+        "policy_loss",
+        "value_loss",
+        "entropy",
+        "approx_kl",
+        "clip_fraction",
+        "explained_variance",
+        "epochs",
+    }
     for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction"):
         assert np.isfinite(stats[key]), key
     assert stats["entropy"] > 0 and stats["value_loss"] >= 0 and 0 <= stats["clip_fraction"] <= 1
@@ -187,18 +204,25 @@ def test_ppo_update_changes_the_parameters_and_reports_finite_statistics(teacher
     after = parameters(agent)
     assert any(not torch.equal(before[k], after[k]) for k in before)
     assert all(torch.isfinite(v).all() for v in after.values())
-    assert all(torch.equal(before[k], v) for k, v in parameters(teacher).items())  # the copy was updated, not the original
+    assert all(
+        torch.equal(before[k], v) for k, v in parameters(teacher).items()
+    )  # the copy was updated, not the original
 
 
 def test_reconstruction_term_trains_the_encoder(teacher, recorded):
     """With reconstruction_coef > 0 the update also minimises MGE's contrastive reconstruction
     loss: the encoder moves differently than without it; a GCN encoder has no such term."""
     trajectories = recorded[0]
-    without, with_term = (updated(teacher, trajectories, config=PPOConfig(update_epochs=1, reconstruction_coef=c))[0].state_dict() for c in (0.0, 1.0))
+    without, with_term = (
+        updated(teacher, trajectories, config=PPOConfig(update_epochs=1, reconstruction_coef=c))[0].state_dict()
+        for c in (0.0, 1.0)
+    )
     assert any(not torch.equal(without[k], with_term[k]) for k in without if k.startswith("encoder."))
     agent = make_agent("wo-mge")
     batch = collate([observe(Episode(t.spec).state, t.spec.horizon, agent.config) for t in trajectories])
-    term = reconstruction_term(agent, batch, agent(batch)[2], PPOConfig(reconstruction_coef=1.0), torch.Generator().manual_seed(0))
+    term = reconstruction_term(
+        agent, batch, agent(batch)[2], PPOConfig(reconstruction_coef=1.0), torch.Generator().manual_seed(0)
+    )
     assert term.item() == 0.0
 
 
@@ -254,7 +278,9 @@ def test_load_episode_rebuilds_the_students_view(recorded, student, teacher):
     assert len(episode.observations) == horizon == len(episode.teacher_probs)
     assert episode.R == pytest.approx(trajectories[0].R) and str(paths[0]) in episode.source
     assert episode.teacher_codes.shape == (horizon, K * 16)
-    for t, (obs, probs, teacher_obs) in enumerate(zip(episode.observations, episode.teacher_probs, trajectories[0].observations)):
+    for t, (obs, probs, teacher_obs) in enumerate(
+        zip(episode.observations, episode.teacher_probs, trajectories[0].observations)
+    ):
         assert len(probs) == obs.n_pairs + 1
         assert np.array_equal(obs.pv, teacher_obs.pv) and np.array_equal(obs.pu, teacher_obs.pu)
         assert np.array_equal(obs.x, teacher_obs.x) and obs.time == teacher_obs.time  # the snapshot restores the state
@@ -288,8 +314,13 @@ def test_bag_demonstrations_match_playing_the_policy(specs, tmp_path):
     (record,) = read_episodes(path)
     write_episode(tmp_path / "cut", [m for m in record.messages() if getattr(m, "step", 0) < 10])
     trajectories, skipped = bag_demonstrations(tmp_path / "cut", agent)
-    assert trajectories == [] and f"incomplete (no graph of step 10..{record.summary.steps} (of 0..{record.summary.steps}))" in skipped[0]
-    write_episode(tmp_path / "no-actions", [m for m in record.messages() if not (isinstance(m, ActionList) and m.step >= 10)])
+    assert (
+        trajectories == []
+        and f"incomplete (no graph of step 10..{record.summary.steps} (of 0..{record.summary.steps}))" in skipped[0]
+    )
+    write_episode(
+        tmp_path / "no-actions", [m for m in record.messages() if not (isinstance(m, ActionList) and m.step >= 10)]
+    )
     trajectories, skipped = bag_demonstrations(tmp_path / "no-actions", agent)
     assert trajectories == [] and "no action answers the graph of step 9" in skipped[0]
 
@@ -414,12 +445,15 @@ def test_support_target_is_the_cross_entropy_of_a_one_hot_teacher(student_episod
 def test_support_target_moves_mass_onto_the_teachers_best_actions(student_episodes):
     """A teacher uniform over several actions: the support target raises the student's mass on
     them without asking for it to be spread evenly."""
+
     def uniform_over_best(p, k=3):
         q = np.zeros_like(p)
         q[np.argsort(-p, kind="stable")[:k]] = 1.0
         return q / q.sum()
 
-    tied = [dataclasses.replace(e, teacher_probs=[uniform_over_best(p) for p in e.teacher_probs]) for e in student_episodes]
+    tied = [
+        dataclasses.replace(e, teacher_probs=[uniform_over_best(p) for p in e.teacher_probs]) for e in student_episodes
+    ]
     before, after = stats_before_and_after_distilling(tied, DistillConfig(kd_target="support"))
     assert before["kl"] > 0.1 and after["kl"] < before["kl"] and after["node_ce"] < before["node_ce"], (before, after)
     with pytest.raises(ValueError, match="kd_target must be one of"):
@@ -439,7 +473,9 @@ def test_shortlist_recall_by_hand():
     assert shortlist_recall(node_log_probs, node_of_pair, log_probs, probs, k=3) == 1.0
     # a teacher no-op does not count; node c is the best of state 0
     assert shortlist_recall(node_log_probs, node_of_pair, log_probs, [teacher_on(4, 4), teacher_on(0, 2)], k=1) == 1.0
-    assert np.isnan(shortlist_recall(node_log_probs, node_of_pair, log_probs, [teacher_on(0, 4), teacher_on(0, 2)], k=1))
+    assert np.isnan(
+        shortlist_recall(node_log_probs, node_of_pair, log_probs, [teacher_on(0, 4), teacher_on(0, 2)], k=1)
+    )
 
 
 def test_without_pac_the_teacher_code_gets_no_gradient(student_episodes):

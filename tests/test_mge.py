@@ -13,9 +13,9 @@ from aus_policy.mge import (
     reconstruction_auc,
     segment_softmax,
 )
-from aus_sim.observation import N_FEATURES, node_features
 from aus_sim.metapaths import METAPATHS
 from aus_sim.model import NodeState
+from aus_sim.observation import N_FEATURES, node_features
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import demo, generate
 
@@ -66,7 +66,9 @@ def test_isolated_and_failed_nodes_are_finite(demo_state):
     out = model(x, edges)
     assert_finite(out)
     assert out.fused[failed].abs().sum() > 0  # the self term keeps an input-dependent embedding
-    (contrastive_reconstruction_loss(out.per_path, edges, torch.Generator().manual_seed(0)) + out.state.sum()).backward()
+    (
+        contrastive_reconstruction_loss(out.per_path, edges, torch.Generator().manual_seed(0)) + out.state.sum()
+    ).backward()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters())
 
 

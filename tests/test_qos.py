@@ -7,7 +7,9 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
+from conftest import TEST_KEY  # noqa: E402
 from rclpy.qos import DurabilityPolicy  # noqa: E402
+from ros_helpers import private_domain, ros_node, wait_until  # noqa: E402
 
 from aus_msgs_py import codecs, topics  # noqa: E402
 from aus_msgs_py.auth import Authenticator  # noqa: E402
@@ -15,16 +17,18 @@ from aus_policy.policy_node import PolicyNode  # noqa: E402
 from aus_sim.snapshot import snapshot_of  # noqa: E402
 from aus_sim.swarm import SwarmState  # noqa: E402
 from aus_sim.topology import generate  # noqa: E402
-from conftest import TEST_KEY  # noqa: E402
-from ros_helpers import private_domain, ros_node, wait_until  # noqa: E402
 
 
 def test_every_publisher_keeps_a_history_for_late_readers_and_live_nodes_take_only_what_is_new():
     for topic in topics.TOPICS.values():
-        assert topic.qos.durability == DurabilityPolicy.TRANSIENT_LOCAL and topic.qos.depth >= topic.live_qos.depth, topic.name
+        assert topic.qos.durability == DurabilityPolicy.TRANSIENT_LOCAL and topic.qos.depth >= topic.live_qos.depth, (
+            topic.name
+        )
     assert topics.TOPICS[topics.GRAPH].qos.depth == topics.GRAPH_DEPTH >= 2 * 51  # two episodes of the paper's horizon
     live = {name for name, t in topics.TOPICS.items() if t.live_qos.durability == DurabilityPolicy.TRANSIENT_LOCAL}
-    assert live == {topics.GRAPH, topics.EPISODE} and topics.TOPICS[topics.GRAPH].live_qos.depth == topics.GRAPH_DEPTH  # a shallower reader stalls
+    assert (
+        live == {topics.GRAPH, topics.EPISODE} and topics.TOPICS[topics.GRAPH].live_qos.depth == topics.GRAPH_DEPTH
+    )  # a shallower reader stalls
 
 
 def test_a_late_policy_answers_the_current_graph_and_ignores_older_ones(tmp_path):
@@ -37,7 +41,9 @@ def test_a_late_policy_answers_the_current_graph_and_ignores_older_ones(tmp_path
     with ros_node(private_domain(), "history") as (node, executor):
         graph, action = topics.TOPICS[topics.GRAPH], topics.TOPICS[topics.ACTION]
         answers, run = [], Authenticator(TEST_KEY)
-        node.create_subscription(action.msg_type, action.name, lambda m: answers.append(codecs.decode_action(m)), action.live_qos)
+        node.create_subscription(
+            action.msg_type, action.name, lambda m: answers.append(codecs.decode_action(m)), action.live_qos
+        )
         pub = node.create_publisher(graph.msg_type, graph.name, graph.qos)
         for episode, step in [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2)]:
             state.t = step
@@ -45,16 +51,26 @@ def test_a_late_policy_answers_the_current_graph_and_ignores_older_ones(tmp_path
         policy = PolicyNode("mdn", 0, auth=Authenticator(TEST_KEY), context=node.context)
         executor.add_node(policy)
         try:
-            wait_until(lambda: answers and answers[-1].episode == 1 and answers[-1].step == 3, 20, "the answer to the current graph", executor)
+            wait_until(
+                lambda: answers and answers[-1].episode == 1 and answers[-1].step == 3,
+                20,
+                "the answer to the current graph",
+                executor,
+            )
             for _ in range(20):
                 executor.spin_once(timeout_sec=0.02)
             keys = [(a.episode, a.step) for a in answers]
             assert keys == sorted(set(keys)) and keys[-1] == (1, 3)  # nothing answered twice, nothing older after newer
-            assert policy.answered + policy.skipped + policy.old_graphs + policy.duplicates == 6 and policy.answered == len(answers)
+            assert (
+                policy.answered + policy.skipped + policy.old_graphs + policy.duplicates == 6
+                and policy.answered == len(answers)
+            )
             before, old = len(answers), policy.old_graphs
             state.t = 1
             pub.publish(run.seal(graph.name, codecs.encode_graph(snapshot_of(state, 0, 9))))  # an old graph of this run
-            wait_until(lambda: policy.old_graphs == old + 1, 20, "the old graph of this run to be ignored", executor)  # (the policy reads the newest graph: one at a time)
+            wait_until(
+                lambda: policy.old_graphs == old + 1, 20, "the old graph of this run to be ignored", executor
+            )  # (the policy reads the newest graph: one at a time)
             past = time.time_ns() - 30 * 10**9
             older_run = Authenticator(TEST_KEY, clock=lambda: past)  # a run that signed before this one began
             pub.publish(older_run.seal(graph.name, codecs.encode_graph(snapshot_of(state, 5, 9))))
@@ -73,15 +89,29 @@ def test_a_recorder_started_mid_episode_records_it_from_its_first_step(tmp_path)
     """aus-sim (real time, 1 Hz) and aus-policy run; aus-record starts once the episode is past
     step 4. The publishers' histories give it what it missed: the bag of that episode is
     complete from step 0, graphs, answers and applied actions, as are the next episodes'."""
-    from aus_msgs_py.bag import read_episodes
     from ros_helpers import Proc, ros_env
+
+    from aus_msgs_py.bag import read_episodes
 
     domain = private_domain()
     env = ros_env(domain, tmp_path)
     horizon = 15
     # 1 Hz: a recorder slow to start on busy cores, whose /aus/action matched the policy 2.7 s after the rest (topics
     # match one by one), got episode 0's answers after that bag had closed at 5 Hz (into stragglers, in a CI run)
-    small = ["--nodes", "60", "--horizon", str(horizon), "--seed", "1000000", "--mode", "realtime", "--rate", "1", "--episodes", "3"]
+    small = [
+        "--nodes",
+        "60",
+        "--horizon",
+        str(horizon),
+        "--seed",
+        "1000000",
+        "--mode",
+        "realtime",
+        "--rate",
+        "1",
+        "--episodes",
+        "3",
+    ]
     procs = []
     try:
         procs.append(Proc("policy", ["aus-policy", "--policy", "mdn"], env, tmp_path))
@@ -89,11 +119,17 @@ def test_a_recorder_started_mid_episode_records_it_from_its_first_step(tmp_path)
         with ros_node(domain, "watcher") as (node, executor):
             graph = topics.TOPICS[topics.GRAPH]
             seen = []
-            node.create_subscription(graph.msg_type, graph.name, lambda m: seen.append(codecs.decode_graph(m).step), graph.live_qos)
+            node.create_subscription(
+                graph.msg_type, graph.name, lambda m: seen.append(codecs.decode_graph(m).step), graph.live_qos
+            )
             wait_until(lambda: seen and seen[-1] >= 4, 60, "the episode to pass step 4", executor)
         procs.append(recorder := Proc("record", ["aus-record", "--out", str(tmp_path / "bags")], env, tmp_path))
         assert sim.wait(120) == 0, sim.stderr()
-        wait_until(lambda: "closed" in recorder.stderr() and recorder.stderr().count("closed") >= 3, 20, "the recorder to close every bag")
+        wait_until(
+            lambda: "closed" in recorder.stderr() and recorder.stderr().count("closed") >= 3,
+            20,
+            "the recorder to close every bag",
+        )
         started_at = seen[-1]
     finally:
         for proc in procs:
@@ -103,7 +139,9 @@ def test_a_recorder_started_mid_episode_records_it_from_its_first_step(tmp_path)
     assert [r.episode for r in records] == [0, 1, 2] and started_at >= 4, recorder.stderr()
     for record, row in zip(records, rows):
         assert record.complete, record.gaps
-        assert [g.step for g in record.graphs] == list(range(horizon + 1)) and [a.step for a in record.applied] == list(range(1, horizon + 1))
+        assert [g.step for g in record.graphs] == list(range(horizon + 1)) and [a.step for a in record.applied] == list(
+            range(1, horizon + 1)
+        )
         assert {a.step for a in record.actions} == set(range(1, horizon + 1)) and record.summary.R == row["R"]
 
 
@@ -112,10 +150,10 @@ def test_a_recorder_that_missed_the_start_of_an_episode_marks_it_incomplete(tmp_
     first steps are gone: the bag holds the episode from where its messages arrived, and reads as
     not complete, saying what it lacks."""
     from rclpy.serialization import serialize_message
+    from test_applied import episode_with_two_answers
 
     from aus_msgs_py.bag import _topic_of, read_episodes
     from aus_msgs_py.recorder import RecorderNode
-    from test_applied import episode_with_two_answers
 
     late = [m for m in episode_with_two_answers() if getattr(m, "step", 99) >= 4]
     with ros_node(private_domain()) as (node, _):

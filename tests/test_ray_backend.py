@@ -43,7 +43,9 @@ def local_episodes(grid: list[str], out: Path) -> tuple[list[dict], str]:
 
 
 def aus_eval(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BIN / "aus-eval"), *args], env=RAY_ENV, capture_output=True, text=True, timeout=RUN_TIMEOUT)
+    return subprocess.run(
+        [str(BIN / "aus-eval"), *args], env=RAY_ENV, capture_output=True, text=True, timeout=RUN_TIMEOUT
+    )
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +67,18 @@ def test_a_local_ray_instance_gives_the_episodes_of_the_local_backend(local_run,
 def test_sigterm_keeps_the_finished_episodes_and_resume_runs_the_others(tmp_path):
     """Rows stream back as they finish: an interrupted Ray run writes those, and --resume
     (on Ray too) completes the local backend's episodes."""
-    command = [str(BIN / "aus-eval"), *LONG_GRID, "--seeds", "12", "--backend", "ray", "--workers", "1", "--out", str(tmp_path / "ray")]
+    command = [
+        str(BIN / "aus-eval"),
+        *LONG_GRID,
+        "--seeds",
+        "12",
+        "--backend",
+        "ray",
+        "--workers",
+        "1",
+        "--out",
+        str(tmp_path / "ray"),
+    ]
     run = subprocess.Popen(command, env=RAY_ENV, stderr=subprocess.PIPE, text=True)
     lines = []
     for line in run.stderr:  # a line per finished episode (12 episodes: a line per tenth)
@@ -162,7 +175,9 @@ def cluster() -> tuple[str, list[RayNode]]:
     address = f"127.0.0.1:{_free_port()}"
     nodes: list[RayNode] = []
     try:
-        nodes.append(RayNode("--head", "--port", address.rpartition(":")[2], "--temp-dir", folder, "--include-dashboard=false"))
+        nodes.append(
+            RayNode("--head", "--port", address.rpartition(":")[2], "--temp-dir", folder, "--include-dashboard=false")
+        )
         nodes.append(RayNode("--address", address))
         yield address, nodes
     finally:
@@ -191,7 +206,12 @@ def test_a_worker_killed_mid_episode_costs_only_its_rerun(cluster, tmp_path):
     killed = None
     deadline = time.monotonic() + RUN_TIMEOUT
     while killed is None and run.poll() is None and time.monotonic() < deadline:
-        playing = [pid for node in nodes for pid in _descendants(node.process.pid) if _command(pid).startswith("ray::_ray_episode")]
+        playing = [
+            pid
+            for node in nodes
+            for pid in _descendants(node.process.pid)
+            if _command(pid).startswith("ray::_ray_episode")
+        ]
         if playing:
             os.kill(playing[0], signal.SIGKILL)
             killed = playing[0]
@@ -213,7 +233,9 @@ def test_address_needs_the_ray_backend(tmp_path, capsys):
 
 def test_the_ray_backend_without_ray_says_how_to_install_it(monkeypatch, tmp_path, capsys):
     find_spec = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *rest: None if name == "ray" else find_spec(name, *rest))
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *rest: None if name == "ray" else find_spec(name, *rest)
+    )
     with pytest.raises(SystemExit) as stop:
         evaluate.main([*GRID, "--backend", "ray", "--out", str(tmp_path / "out")])
     assert stop.value.code == 2
@@ -231,7 +253,9 @@ def test_the_ray_backend_without_ray_says_how_to_install_it(monkeypatch, tmp_pat
 def test_an_address_where_no_cluster_answers_is_refused_up_front(address, message, tmp_path, capsys):
     free = _free_port()
     with pytest.raises(SystemExit) as stop:
-        evaluate.main([*GRID, "--backend", "ray", "--address", address.format(free=free), "--out", str(tmp_path / "out")])
+        evaluate.main(
+            [*GRID, "--backend", "ray", "--address", address.format(free=free), "--out", str(tmp_path / "out")]
+        )
     assert stop.value.code == 2
     assert capsys.readouterr().err == f"aus-eval: error: {message.format(free=free)}\n"
     assert not (tmp_path / "out").exists()

@@ -44,7 +44,9 @@ def blocks() -> list[Block]:
         fence = re.match(r"^```(\w+)", lines[k])
         if fence:
             end = next(j for j in range(k + 1, len(lines)) if lines[j].startswith("```"))
-            out.append(Block(k + 1, fence.group(1), "\n".join(lines[k + 1 : end]), k > 0 and lines[k - 1].strip() == RUN_MARK))
+            out.append(
+                Block(k + 1, fence.group(1), "\n".join(lines[k + 1 : end]), k > 0 and lines[k - 1].strip() == RUN_MARK)
+            )
             k = end
         k += 1
     return out
@@ -140,7 +142,9 @@ def check_script_options(script: Path, args: list[str], where: str) -> None:
         fields = {f.name for f in dataclasses.fields(module.Args)}
         missing = [o for o in options if o[2:].replace("-", "_") not in fields]
     else:  # its --help
-        shown = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True, timeout=120).stdout
+        shown = subprocess.run(
+            [sys.executable, str(script), "--help"], capture_output=True, text=True, timeout=120
+        ).stdout
         missing = [o for o in options if not re.search(rf"{re.escape(o)}\b", shown)]
     assert not missing, f"{where}: {script} has no {', '.join(missing)}"
 
@@ -152,7 +156,9 @@ def test_the_marked_readme_blocks_run_as_written_in_order(tmp_path):
     from ros_helpers import private_domain, ros_env
 
     home = checkout_copy(tmp_path / "checkout")
-    env = ros_env(private_domain(), tmp_path) | {"XDG_CONFIG_HOME": str(tmp_path / "config")}  # the default key, made on first use
+    env = ros_env(private_domain(), tmp_path) | {
+        "XDG_CONFIG_HOME": str(tmp_path / "config")
+    }  # the default key, made on first use
     env.pop("AUS_KEY_FILE", None)
     jobs: list[subprocess.Popen] = []
     logs = tmp_path / "logs"
@@ -169,7 +175,9 @@ def test_the_marked_readme_blocks_run_as_written_in_order(tmp_path):
     try:
         for block in (b for b in blocks() if b.run):
             if block.language == "python":
-                done = subprocess.run([sys.executable, "-c", block.text], cwd=home, env=env, capture_output=True, text=True, timeout=120)
+                done = subprocess.run(
+                    [sys.executable, "-c", block.text], cwd=home, env=env, capture_output=True, text=True, timeout=120
+                )
                 assert done.returncode == 0, f"README.md:{block.line}: {done.stderr}"
                 ran += 1
                 continue
@@ -206,6 +214,10 @@ def test_the_marked_readme_blocks_run_as_written_in_order(tmp_path):
                 except subprocess.TimeoutExpired:
                     job.kill()
     assert ran >= 10
-    assert sorted(p.name for p in (home / "runs" / "live").glob("episode_*")) == ["episode_0000", "episode_0001", "episode_0002"]
+    assert sorted(p.name for p in (home / "runs" / "live").glob("episode_*")) == [
+        "episode_0000",
+        "episode_0001",
+        "episode_0002",
+    ]
     assert (home / "runs" / "copy" / "episode_0000" / "metadata.yaml").is_file()
     assert os.path.isdir(home / "runs" / "recorded")

@@ -41,7 +41,9 @@ def test_a_simulation_after_the_attack_is_the_episode_itself(scenario):
     simulated = planner.simulate(state, Greedy().act(state), list(episode.trace), {})
     before = {k: v.copy() for k, v in state.arrays().items()}
     assert simulated[0] == finish(episode, Greedy()) and simulated[1] == episode.result().R_auc
-    assert any(not np.array_equal(before[k], v) for k, v in episode.state.arrays().items())  # the episode moved on; the simulation did not touch it
+    assert any(
+        not np.array_equal(before[k], v) for k, v in episode.state.arrays().items()
+    )  # the episode moved on; the simulation did not touch it
 
 
 def test_rollout_improves_on_greedy_once_the_attack_is_over():
@@ -127,7 +129,9 @@ def test_sampled_futures_follow_the_attack_model_given_what_was_seen():
         assert np.all(initial[nodes] == NodeState.ACTIVE) and np.all(state.state[nodes] != NodeState.FAILED)
         for node_type in SCENARIOS["MA"]:  # per type: the rest of ceil(damage x count)
             seen = np.sum((state.node_type == node_type) & (state.failed_at >= 1))
-            assert seen + np.sum(state.node_type[nodes] == node_type) == np.sum(state.node_type[attack.nodes] == node_type)
+            assert seen + np.sum(state.node_type[nodes] == node_type) == np.sum(
+                state.node_type[attack.nodes] == node_type
+            )
     assert any(not np.array_equal(np.sort(np.concatenate(list(a.values()))), np.sort(np.concatenate(list(b.values()))))
                for a, b in zip(futures, futures[1:]))  # fmt: skip
     unknown = RolloutPlanner(samples=5)

@@ -18,7 +18,9 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
+from conftest import TEST_KEY  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from ros_helpers import TIMEOUT, Proc, private_domain, ros_env, ros_node, wait_until  # noqa: E402
 from std_msgs.msg import UInt8MultiArray  # noqa: E402
 
 from aus_msgs_py import codecs, topics  # noqa: E402
@@ -36,8 +38,6 @@ from aus_sim.model import NodeState  # noqa: E402
 from aus_sim.snapshot import snapshot_of  # noqa: E402
 from aus_sim.swarm import SwarmState  # noqa: E402
 from aus_sim.topology import generate  # noqa: E402
-from conftest import TEST_KEY  # noqa: E402
-from ros_helpers import TIMEOUT, Proc, private_domain, ros_env, ros_node, wait_until  # noqa: E402
 
 NODES, HORIZON, SEED = 60, 15, 1_000_000
 SMALL = ["--nodes", str(NODES), "--horizon", str(HORIZON), "--seed", str(SEED), "--scenario", "MA", "--damage", "0.5"]
@@ -54,7 +54,9 @@ def processes():
             proc.stop()
 
 
-def core_R(policy: str = "greedy", nodes: int = NODES, horizon: int = HORIZON, seed: int = SEED, scenario="MA", damage=0.5):
+def core_R(
+    policy: str = "greedy", nodes: int = NODES, horizon: int = HORIZON, seed: int = SEED, scenario="MA", damage=0.5
+):
     """The pure-core episode: Episode + make_policy, no ROS."""
     spec = EpisodeSpec(generate(nodes, seed), scenario, damage, seed, horizon)
     agent = make_policy(policy, seed=seed)
@@ -65,7 +67,9 @@ def core_R(policy: str = "greedy", nodes: int = NODES, horizon: int = HORIZON, s
     return episode.result().R
 
 
-def action_msg(episode: int, step: int, actions=None, signer: Authenticator | None = None, **changes) -> DiagnosticArray:
+def action_msg(
+    episode: int, step: int, actions=None, signer: Authenticator | None = None, **changes
+) -> DiagnosticArray:
     """The answer `actions` (one (v, u), a list, or None for a no-op), its values then replaced by `changes`, signed by `signer`."""
     msg = codecs.encode_action(ActionList.of(episode, step, 0, actions, "test"))
     for kv in msg.status[0].values:
@@ -81,7 +85,14 @@ def test_two_processes_match_runner_and_core(tmp_path):
     with processes() as procs:
         procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], ros_env(two, tmp_path), tmp_path))
         latency_log = tmp_path / "latency.csv"
-        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--latency-log", str(latency_log), *SMALL], ros_env(two, tmp_path), tmp_path))
+        procs.append(
+            sim := Proc(
+                "sim",
+                ["aus-sim", "--episodes", "1", "--latency-log", str(latency_log), *SMALL],
+                ros_env(two, tmp_path),
+                tmp_path,
+            )
+        )
         argv = ["aus-run", "--quiet", *SMALL, "--record", "--out", str(tmp_path / "bags")]
         procs.append(run := Proc("run", argv, ros_env(one, tmp_path), tmp_path))
         assert sim.wait() == 0, sim.stderr()
@@ -110,8 +121,24 @@ def test_action_lists_live_match_aus_eval(tmp_path):
     two, one = private_domain(), private_domain()
     with processes() as procs:
         procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], ros_env(two, tmp_path), tmp_path))
-        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--budget", "3", *SMALL], ros_env(two, tmp_path), tmp_path))
-        argv = ["aus-run", "--quiet", "--policy", student, "--budget", "auto", *bigger, "--step-timeout", "20", "--out", str(tmp_path)]
+        procs.append(
+            sim := Proc(
+                "sim", ["aus-sim", "--episodes", "1", "--budget", "3", *SMALL], ros_env(two, tmp_path), tmp_path
+            )
+        )
+        argv = [
+            "aus-run",
+            "--quiet",
+            "--policy",
+            student,
+            "--budget",
+            "auto",
+            *bigger,
+            "--step-timeout",
+            "20",
+            "--out",
+            str(tmp_path),
+        ]
         procs.append(run := Proc("run", argv, ros_env(one, tmp_path), tmp_path))
         assert sim.wait() == 0, sim.stderr()
         assert run.wait() == 0, run.stderr()
@@ -121,7 +148,11 @@ def test_action_lists_live_match_aus_eval(tmp_path):
         assert row["budget"] == budget and row["steps"] == HORIZON and row["actions_missed"] == 0, row
         assert row["messages_malformed"] == row["actions_stale"] == 0, row
         assert (row["R"], row["R_auc"]) == (expected["R"], expected["R_auc"]), (row, expected)
-        assert (row["actions_applied"], row["actions_rejected"], row["noops"]) == (expected["applied"], expected["rejected"], expected["noops"])
+        assert (row["actions_applied"], row["actions_rejected"], row["noops"]) == (
+            expected["applied"],
+            expected["rejected"],
+            expected["noops"],
+        )
         assert row["actions_applied"] > HORIZON - row["noops"], row  # some steps applied several actions
     assert two_proc["R"] > core_R()  # three actions per step restore more than one
 
@@ -143,7 +174,9 @@ def test_simulator_waits_for_a_late_policy(tmp_path):
     env = ros_env(private_domain(), tmp_path)
     with processes() as procs:
         procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--start-timeout", "40", *SMALL], env, tmp_path))
-        wait_until(lambda: "waiting for a policy" in sim.stderr(), 20, "the simulator's 'waiting for a policy' log line")
+        wait_until(
+            lambda: "waiting for a policy" in sim.stderr(), 20, "the simulator's 'waiting for a policy' log line"
+        )
         assert sim.popen.poll() is None, "the simulator must wait for a policy, not finish"
         procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], env, tmp_path))
         assert sim.wait() == 0, sim.stderr()
@@ -155,15 +188,31 @@ def test_no_policy_bad_settings_and_offline_policy_exit_with_an_error(tmp_path):
     env = ros_env(private_domain(), tmp_path)
     cases = {
         "nopolicy": (["aus-sim", "--start-timeout", "0.5", *SMALL], 1, "no policy within"),
-        "old_option": (["aus-sim", "--wait-policy", "0.5", *SMALL], 1, "aus-sim: warning: --wait-policy is deprecated and will be removed in 0.3: use --start-timeout"),
-        "old_param": (["aus-sim", *SMALL, "--ros-args", "-p", "wait_policy:=0.5"], 1, "the parameter wait_policy is deprecated and will be removed in 0.3: use start_timeout"),
+        "old_option": (
+            ["aus-sim", "--wait-policy", "0.5", *SMALL],
+            1,
+            "aus-sim: warning: --wait-policy is deprecated and will be removed in 0.3: use --start-timeout",
+        ),
+        "old_param": (
+            ["aus-sim", *SMALL, "--ros-args", "-p", "wait_policy:=0.5"],
+            1,
+            "the parameter wait_policy is deprecated and will be removed in 0.3: use start_timeout",
+        ),
         "damage": (["aus-sim", "--damage", "1.5"], 2, "damage ratio must be in [0, 1]"),
         "param": (["aus-sim", "--ros-args", "-p", "scenario:=XX"], 2, "unknown scenario 'XX'"),
         "ga": (["aus-policy", "--policy", "ga"], 2, "not supported live"),
         "topology": (["aus-run", "--topology", str(tmp_path / "missing.json")], 2, "cannot read"),
-        "budget": (["aus-sim", "--ros-args", "-p", "budget:=0"], 2, "budget: the action budget must be at least 1 action per step, got 0"),
+        "budget": (
+            ["aus-sim", "--ros-args", "-p", "budget:=0"],
+            2,
+            "budget: the action budget must be at least 1 action per step, got 0",
+        ),
         "policies": (["aus-sim", "--policies", "0"], 2, "policies must be at least 1, got 0"),
-        "budget_option": (["aus-run", "--budget", "many"], 2, "argument --budget: the action budget is a positive integer or 'auto', got 'many'"),
+        "budget_option": (
+            ["aus-run", "--budget", "many"],
+            2,
+            "argument --budget: the action budget is a positive integer or 'auto', got 'many'",
+        ),
         "threads": (["aus-policy", "--torch-threads", "0"], 2, "--torch-threads must be at least 1, got 0"),
         "run_threads": (["aus-run", "--torch-threads", "-1"], 2, "--torch-threads must be at least 1, got -1"),
     }
@@ -180,19 +229,41 @@ def test_bad_swarms_unknown_parameters_and_outputs_are_an_error_before_the_first
     simulator's first callback ([FATAL], a traceback); an unknown -p was ignored. Now each is
     one error line and status 2 before anything runs, and a refused aus-run leaves no folder."""
     from conftest import hand_topology
+
     from aus_sim.topology_io import save
 
     no_loop = tmp_path / "no_loop.json"
-    save(hand_topology([("T0", "T", "active"), ("S0", "S", "active"), ("D0", "D", "active"), ("I0", "I", "active")], [("T0", "S0"), ("S0", "D0")]), no_loop)
+    save(
+        hand_topology(
+            [("T0", "T", "active"), ("S0", "S", "active"), ("D0", "D", "active"), ("I0", "I", "active")],
+            [("T0", "S0"), ("S0", "D0")],
+        ),
+        no_loop,
+    )
     env, bags = ros_env(private_domain(), tmp_path), tmp_path / "bags"
     loopless = f"topology: {no_loop}: no operation loop T->S->D->I->T (f_0 = 0): resilience is undefined"
     cases = {
         "sim_no_loop": (["aus-sim", "--topology", str(no_loop)], f"aus-sim: error: {loopless}"),
-        "run_no_loop": (["aus-run", "--topology", str(no_loop), "--out", str(tmp_path / "plots")], f"aus-run: error: {loopless}"),
-        "sim_param": (["aus-sim", "--ros-args", "-p", "bogus:=1"], "aus-sim: error: unknown ROS parameter 'bogus' (this command's are: budget, damage, "),
-        "policy_param": (["aus-policy", "--ros-args", "-p", "bogus:=1", "-p", "seed:=3"], "aus-policy: error: unknown ROS parameter 'bogus' (this command's are: policy, publish_distribution, seed)"),
-        "run_param": (["aus-run", "--record", str(bags), "--ros-args", "-p", "scenario:=SA", "-p", "policy_typo:=mdn"], "aus-run: error: unknown ROS parameter 'policy_typo'"),
-        "latency_log": (["aus-sim", "--ros-args", "-p", f"latency_log:={tmp_path}"], f"aus-sim: error: latency_log: {tmp_path} is a folder, not a file"),
+        "run_no_loop": (
+            ["aus-run", "--topology", str(no_loop), "--out", str(tmp_path / "plots")],
+            f"aus-run: error: {loopless}",
+        ),
+        "sim_param": (
+            ["aus-sim", "--ros-args", "-p", "bogus:=1"],
+            "aus-sim: error: unknown ROS parameter 'bogus' (this command's are: budget, damage, ",
+        ),
+        "policy_param": (
+            ["aus-policy", "--ros-args", "-p", "bogus:=1", "-p", "seed:=3"],
+            "aus-policy: error: unknown ROS parameter 'bogus' (this command's are: policy, publish_distribution, seed)",
+        ),
+        "run_param": (
+            ["aus-run", "--record", str(bags), "--ros-args", "-p", "scenario:=SA", "-p", "policy_typo:=mdn"],
+            "aus-run: error: unknown ROS parameter 'policy_typo'",
+        ),
+        "latency_log": (
+            ["aus-sim", "--ros-args", "-p", f"latency_log:={tmp_path}"],
+            f"aus-sim: error: latency_log: {tmp_path} is a folder, not a file",
+        ),
     }
     with processes() as procs:
         started = {name: Proc(name, argv, env, tmp_path) for name, (argv, _) in cases.items()}
@@ -204,7 +275,10 @@ def test_bad_swarms_unknown_parameters_and_outputs_are_an_error_before_the_first
             assert len(errors) == 1 and errors[0].startswith(line), err
             assert "Traceback" not in err and "[FATAL]" not in err, err
     assert not bags.exists() and not (tmp_path / "plots").exists()
-    assert "aus-run: warning: --record DIR is deprecated and will be removed in 0.3: use --record --out DIR" in started["run_param"].stderr()
+    assert (
+        "aus-run: warning: --record DIR is deprecated and will be removed in 0.3: use --record --out DIR"
+        in started["run_param"].stderr()
+    )
 
 
 def test_a_learned_policy_gets_the_torch_threads_it_is_given():
@@ -238,8 +312,17 @@ def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
         graph, action = topics.TOPICS[topics.GRAPH], topics.TOPICS[topics.ACTION]
         pub = node.create_publisher(action.msg_type, action.name, action.qos)
         snapshots = []
-        node.create_subscription(graph.msg_type, graph.name, lambda m: snapshots.append(codecs.decode_graph(m)), graph.qos)
-        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--step-timeout", "30", *SMALL], ros_env(domain, tmp_path), tmp_path))
+        node.create_subscription(
+            graph.msg_type, graph.name, lambda m: snapshots.append(codecs.decode_graph(m)), graph.qos
+        )
+        procs.append(
+            sim := Proc(
+                "sim",
+                ["aus-sim", "--episodes", "1", "--step-timeout", "30", *SMALL],
+                ros_env(domain, tmp_path),
+                tmp_path,
+            )
+        )
         wait_until(lambda: pub.get_subscription_count() >= 1, 20, "the simulator's /aus/action subscription", executor)
         signer, other_key = Authenticator(TEST_KEY), Authenticator(b"another key of 16 bytes or more")
         answered, last = 0, None
@@ -259,7 +342,9 @@ def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
             if s.step + 1 == infeasible_step:
                 active = int(np.flatnonzero(s.node_state == NodeState.ACTIVE)[0])
                 pub.publish(action_msg(s.episode + 7, s.step + 1, signer=signer))  # stale: another episode
-                pub.publish(last := action_msg(s.episode, s.step + 1, [(active, active), (active, active)], signer))  # infeasible, over budget
+                pub.publish(
+                    last := action_msg(s.episode, s.step + 1, [(active, active), (active, active)], signer)
+                )  # infeasible, over budget
             else:
                 pub.publish(last := action_msg(s.episode, s.step + 1, signer=signer))  # a no-op
             answered += 1
@@ -267,12 +352,17 @@ def test_garbage_actions_are_counted_and_the_episode_completes(tmp_path):
     [row] = sim.summaries()
     assert row["steps"] == HORIZON and row["actions_missed"] == 0, row
     assert row["messages_malformed"] == 4 * HORIZON, row
-    assert row["messages_unauthenticated"] == {"unsigned": HORIZON, "forged": HORIZON, "replayed": HORIZON - 1, "expired": 0}, row
+    assert row["messages_unauthenticated"] == {
+        "unsigned": HORIZON,
+        "forged": HORIZON,
+        "replayed": HORIZON - 1,
+        "expired": 0,
+    }, row
     assert row["messages_lost"] == 0 and row["actions_duplicate"] == 0, row
     assert row["actions_rejected"] == 2 and row["actions_applied"] == 0 and row["actions_stale"] == 1, row
     assert "not failed" in row["first_rejection"] and row["budget"] == 1, row
     assert "malformed action dropped" in sim.stderr() and "2 of 2 actions from 'test' rejected: 1. " in sim.stderr()
-    assert "2. ({0}, {0}): over budget".format(active) in sim.stderr(), sim.stderr()
+    assert f"2. ({active}, {active}): over budget" in sim.stderr(), sim.stderr()
 
 
 # ----- (d) malformed graph messages do not stop the policy --------------------------------------
@@ -284,7 +374,9 @@ def test_policy_keeps_serving_after_a_malformed_graph(tmp_path):
         with ros_node(domain, "garbage_graph") as (node, executor):
             graph = topics.TOPICS[topics.GRAPH]
             pub = node.create_publisher(graph.msg_type, graph.name, graph.qos)
-            pub.publish(Authenticator(TEST_KEY).seal(graph.name, UInt8MultiArray()))  # latched: the policy gets it when it matches
+            pub.publish(
+                Authenticator(TEST_KEY).seal(graph.name, UInt8MultiArray())
+            )  # latched: the policy gets it when it matches
             wait_until(lambda: "malformed graph snapshot dropped" in policy.stderr(), 30,
                        "the policy's 'malformed graph snapshot dropped' warning", executor)  # fmt: skip
         procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", *SMALL], env, tmp_path))
@@ -305,8 +397,12 @@ def test_every_failure_of_a_burst_is_received(tmp_path):
     with processes() as procs, ros_node(domain, "listener") as (node, executor):
         graph, failures, action = (topics.TOPICS[t] for t in (topics.GRAPH, topics.FAILURES, topics.ACTION))
         batches, snapshots = [], []
-        node.create_subscription(failures.msg_type, failures.name, lambda m: batches.append(codecs.decode_failures(m)), failures.qos)
-        node.create_subscription(graph.msg_type, graph.name, lambda m: snapshots.append(codecs.decode_graph(m)), graph.qos)
+        node.create_subscription(
+            failures.msg_type, failures.name, lambda m: batches.append(codecs.decode_failures(m)), failures.qos
+        )
+        node.create_subscription(
+            graph.msg_type, graph.name, lambda m: snapshots.append(codecs.decode_graph(m)), graph.qos
+        )
         pub = node.create_publisher(action.msg_type, action.name, action.qos)
         signer = Authenticator(TEST_KEY)
         argv = ["aus-sim", "--episodes", "1", "--nodes", str(nodes), "--scenario", "MA", "--damage", str(damage),
@@ -340,16 +436,22 @@ def test_policy_node_answers_a_latched_graph_once_and_survives_garbage(tmp_path)
     with ros_node(domain, "fake_sim") as (node, executor):
         graph, action = topics.TOPICS[topics.GRAPH], topics.TOPICS[topics.ACTION]
         answers, signer = [], Authenticator(TEST_KEY)
-        node.create_subscription(action.msg_type, action.name, lambda m: answers.append(codecs.decode_action(m)), action.qos)
+        node.create_subscription(
+            action.msg_type, action.name, lambda m: answers.append(codecs.decode_action(m)), action.qos
+        )
         pub = node.create_publisher(graph.msg_type, graph.name, graph.qos)
         pub.publish(signer.seal(graph.name, codecs.encode_graph(snapshot_of(state, 4, 1))))  # before the policy exists
         policy = PolicyNode("mdn", 0, auth=Authenticator(TEST_KEY), context=node.context)
         executor.add_node(policy)
         wait_until(lambda: len(answers) == 1, 20, "the late policy's answer to the latched graph", executor)
         assert (answers[0].episode, answers[0].step, answers[0].policy) == (4, 1, "mdn") and answers[0].is_noop
-        pub.publish(signer.seal(graph.name, codecs.encode_graph(snapshot_of(state, 4, 2))))  # the same step again: a duplicate
+        pub.publish(
+            signer.seal(graph.name, codecs.encode_graph(snapshot_of(state, 4, 2)))
+        )  # the same step again: a duplicate
         wait_until(lambda: policy.duplicates == 1, 20, "the duplicate to be seen and ignored", executor)
-        pub.publish(signer.seal(graph.name, UInt8MultiArray()))  # signed garbage (the graph topic keeps one sample: one at a time)
+        pub.publish(
+            signer.seal(graph.name, UInt8MultiArray())
+        )  # signed garbage (the graph topic keeps one sample: one at a time)
         wait_until(lambda: policy.malformed == 1, 20, "the garbage to be counted", executor)
         pub.publish(codecs.encode_graph(snapshot_of(state, 4, 5)))  # unsigned
         wait_until(lambda: policy.unauthenticated["unsigned"] == 1, 20, "the unsigned graph to be counted", executor)
@@ -367,7 +469,19 @@ def test_policy_node_answers_a_latched_graph_once_and_survives_garbage(tmp_path)
 def test_realtime_mode_completes(tmp_path):
     env = ros_env(private_domain(), tmp_path)
     with processes() as procs:
-        argv = ["aus-run", "--quiet", "--mode", "realtime", "--rate", "20", "--policy", "mdn", *SMALL, "--out", str(tmp_path)]
+        argv = [
+            "aus-run",
+            "--quiet",
+            "--mode",
+            "realtime",
+            "--rate",
+            "20",
+            "--policy",
+            "mdn",
+            *SMALL,
+            "--out",
+            str(tmp_path),
+        ]
         procs.append(run := Proc("run", argv, env, tmp_path))
         assert run.wait() == 0, run.stderr()
     [row] = run.summaries()
@@ -383,7 +497,18 @@ def test_a_signal_mid_episode_ends_aus_run_cleanly(sig, tmp_path):
     the plot and a readable bag of every finished episode."""
     env = ros_env(private_domain(), tmp_path)
     with processes() as procs:
-        argv = ["aus-run", "--quiet", "--episodes", "0", "--policy", "mdn", *SMALL, "--record", "--out", str(tmp_path / "bags")]
+        argv = [
+            "aus-run",
+            "--quiet",
+            "--episodes",
+            "0",
+            "--policy",
+            "mdn",
+            *SMALL,
+            "--record",
+            "--out",
+            str(tmp_path / "bags"),
+        ]
         procs.append(run := Proc("run", argv, env, tmp_path))
         wait_until(lambda: len(run.summaries()) >= 3 or not run.running(), TIMEOUT, "three episodes")
         rc = run.stop(sig, 20)
@@ -428,16 +553,23 @@ def test_live_teacher_bag_is_a_distillation_set(tmp_path):
 
     torch.manual_seed(0)
     small = {"dim": 16, "hidden": 16, "gru_hidden": 16}
-    checkpoint = save_agent(tmp_path / "teacher.ckpt", Agent(dataclasses.replace(METHODS["teacher"], **small)), "teacher")
+    checkpoint = save_agent(
+        tmp_path / "teacher.ckpt", Agent(dataclasses.replace(METHODS["teacher"], **small)), "teacher"
+    )
     domain = private_domain()
     env = ros_env(domain, tmp_path)
     with processes() as procs:
         procs.append(recorder := Proc("record", ["aus-record", "--out", str(tmp_path / "live")], env, tmp_path))
         procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--start-timeout", "60", *SMALL], env, tmp_path))
-        with ros_node(domain, "watcher") as (node, executor):  # the simulator waits for a policy, not for a recorder: start it last
+        with ros_node(domain, "watcher") as (
+            node,
+            executor,
+        ):  # the simulator waits for a policy, not for a recorder: start it last
             wait_until(lambda: all(node.count_subscribers(t) >= 1 for t in topics.TOPICS) and node.count_publishers(topics.GRAPH) >= 1,
                        30, "the recorder's subscriptions and the simulator's publishers", executor)  # fmt: skip
-        procs.append(Proc("policy", ["aus-policy", "--policy", f"teacher:{checkpoint}", "--publish-distribution"], env, tmp_path))
+        procs.append(
+            Proc("policy", ["aus-policy", "--policy", f"teacher:{checkpoint}", "--publish-distribution"], env, tmp_path)
+        )
         assert sim.wait() == 0, sim.stderr()
         recorder.stop()
     [row] = sim.summaries()

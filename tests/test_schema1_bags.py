@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from ros_helpers import replay_to_live_greedy
 
 from aus_msgs_py import bag, codecs
 from aus_msgs_py.bag import read_episodes, write_episode
@@ -19,7 +20,6 @@ from aus_policy.registry import make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import state_of
 from aus_sim.topology import generate
-from ros_helpers import replay_to_live_greedy
 
 SCHEMA1_BAG = Path(__file__).parent / "fixtures" / "schema1_greedy_60"
 SPEC = EpisodeSpec(generate(60, 3), "MA", 0.5, 3, 20)  # the episode the fixture recorded

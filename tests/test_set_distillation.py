@@ -51,10 +51,19 @@ def test_episodes_of_several_sizes_take_the_budget_of_their_size():
     sizes = [s.topology.n_nodes for s in specs]
     assert set(sizes) == {60, 90, 200}
     assert all(s.budget == auto_budget(s.topology.n_nodes) for s in specs) and {s.budget for s in specs} == {1, 2}
-    one, listed = sample_specs(np.random.default_rng(5), 6, 60), sample_specs(np.random.default_rng(5), 6, [60])  # one size draws no size
-    assert [(s.seed, s.scenario, s.damage, s.budget) for s in one] == [(s.seed, s.scenario, s.damage, s.budget) for s in listed]
+    one, listed = (
+        sample_specs(np.random.default_rng(5), 6, 60),
+        sample_specs(np.random.default_rng(5), 6, [60]),
+    )  # one size draws no size
+    assert [(s.seed, s.scenario, s.damage, s.budget) for s in one] == [
+        (s.seed, s.scenario, s.damage, s.budget) for s in listed
+    ]
     validation = validation_specs([60, 90], 1, budget=2)
-    assert len(validation) == 24 and {s.topology.n_nodes for s in validation} == {60, 90} and {s.budget for s in validation} == {2}
+    assert (
+        len(validation) == 24
+        and {s.topology.n_nodes for s in validation} == {60, 90}
+        and {s.budget for s in validation} == {2}
+    )
 
 
 def test_a_demonstrators_lists_become_one_target_per_choice(greedy_records, encoder):
@@ -78,13 +87,18 @@ def test_a_demonstrators_lists_become_one_target_per_choice(greedy_records, enco
         by_step: dict[int, list] = {}
         for choice in episode.later:
             by_step.setdefault(choice.step, []).append(choice)
-        for step, choices in by_step.items():  # each on the state its step's earlier actions left, rebuilt here independently
+        for (
+            step,
+            choices,
+        ) in by_step.items():  # each on the state its step's earlier actions left, rebuilt here independently
             actions, virtual = lists[step + 1], state_of(graphs[step])
             for k, choice in enumerate(choices, start=1):
                 assert virtual.apply(*actions[k - 1]).applied
                 pv, pu = virtual.feasible_pairs()
                 assert np.array_equal(choice.obs.pv, pv) and np.array_equal(choice.obs.pu, pu)
-                assert choice.obs.x is episode.observations[step].x  # the step's encoder inputs: its embeddings are reused
+                assert (
+                    choice.obs.x is episode.observations[step].x
+                )  # the step's encoder inputs: its embeddings are reused
                 if k < len(actions):
                     hit = np.flatnonzero((pv == actions[k][0]) & (pu == actions[k][1]))[0]
                     assert choice.probs[hit + 1] == choice.probs.max() > 0
@@ -107,5 +121,7 @@ def test_a_student_cloning_its_own_lists_agrees_with_them_on_every_choice(tmp_pa
     episode = load_episode(read_episodes(path)[0], agent, encoder)
     assert len(episode.later) > 5
     with torch.no_grad():
-        _, stats = distillation_loss(agent, TeacherCode(episode.teacher_codes.shape[1], 16), [episode], DistillConfig(lambda_pac=0.0))
+        _, stats = distillation_loss(
+            agent, TeacherCode(episode.teacher_codes.shape[1], 16), [episode], DistillConfig(lambda_pac=0.0)
+        )
     assert stats["agreement"] == 1.0

@@ -9,11 +9,11 @@ import pytest
 import scipy.sparse as sp
 from conftest import hand_topology, loop_topology
 
+from aus_sim import swarm
 from aus_sim.attacks import SCENARIOS, plan_attack
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.metapaths import METAPATHS
 from aus_sim.model import NodeState, NodeType
-from aus_sim import swarm
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import generate
 
@@ -54,7 +54,13 @@ def test_cooperation_respects_capacity_in_documented_order():
 def test_peer_capacity_is_respected():
     # S0 already uses its only S->D slot elsewhere once D0 fails and D1 takes a report link.
     topo = hand_topology(
-        [("T0", "T", "active"), ("S0", "S", "active"), ("D0", "D", "active"), ("I0", "I", "active"), ("D1", "D", "active")],
+        [
+            ("T0", "T", "active"),
+            ("S0", "S", "active"),
+            ("D0", "D", "active"),
+            ("I0", "I", "active"),
+            ("D1", "D", "active"),
+        ],
         [("T0", "S0"), ("S0", "D0"), ("D0", "I0"), ("I0", "T0"), ("S0", "D1")],
         capacity={"S0": {"S->D/out": 1}},
     )
@@ -104,7 +110,14 @@ def test_target_share_moves_with_its_links():
 def test_performance_is_capped_at_each_targets_share():
     # Two parallel loops through T0 are its redundancy 2; a third loop would not count.
     topo = hand_topology(
-        [("T0", "T", "active"), ("S0", "S", "active"), ("S1", "S", "active"), ("D0", "D", "active"), ("I0", "I", "active"), ("Ss", "S", "standby")],
+        [
+            ("T0", "T", "active"),
+            ("S0", "S", "active"),
+            ("S1", "S", "active"),
+            ("D0", "D", "active"),
+            ("I0", "I", "active"),
+            ("Ss", "S", "standby"),
+        ],
         [("T0", "S0"), ("S0", "D0"), ("D0", "I0"), ("I0", "T0"), ("T0", "S1"), ("S1", "D0")],
     )
     s = SwarmState(topo)
@@ -179,7 +192,9 @@ def test_feasible_set_matches_plan_transfer(attacked_states):
     for state in attacked_states[::3]:
         expected = set()
         for v in state.pool().tolist():
-            for u in np.flatnonzero((state.node_type == state.node_type[v]) & (state.state != NodeState.FAILED)).tolist():
+            for u in np.flatnonzero(
+                (state.node_type == state.node_type[v]) & (state.state != NodeState.FAILED)
+            ).tolist():
                 if len(state.plan_transfer(v, u).records):
                     expected.add((v, u))
         pv, pu = state.feasible_pairs()
@@ -304,7 +319,11 @@ def test_episode_step_order_and_horizon():
 def test_previews_do_not_depend_on_sparse_blocks(monkeypatch):
     """Above DENSE_MAX_NODES the typed blocks and the loop path counts are sparse (no
     |A| x |B| arrays): previews there equal the dense computation and the applied change."""
-    episode, rng, checked = Episode(EpisodeSpec(generate(swarm.DENSE_MAX_NODES + 100, 4), "MA", 0.5, 4)), np.random.default_rng(4), 0
+    episode, rng, checked = (
+        Episode(EpisodeSpec(generate(swarm.DENSE_MAX_NODES + 100, 4), "MA", 0.5, 4)),
+        np.random.default_rng(4),
+        0,
+    )
     while not episode.done:
         state = episode.state
         pv, pu = state.feasible_pairs()
@@ -323,7 +342,10 @@ def test_previews_do_not_depend_on_sparse_blocks(monkeypatch):
                 after = state.copy()
                 f_before, raw_before = after.performance(), after.raw_performance()
                 assert after.apply(int(pv[k]), int(pu[k])).links == got.links[k]
-                assert (after.performance() - f_before, after.raw_performance() - raw_before) == (got.gain[k], got.new_loops[k])
+                assert (after.performance() - f_before, after.raw_performance() - raw_before) == (
+                    got.gain[k],
+                    got.new_loops[k],
+                )
             checked += 1
         k = rng.integers(len(pv)) if len(pv) else None
         episode.step(None if k is None else (int(pv[k]), int(pu[k])))
@@ -337,5 +359,10 @@ def test_batched_previews_equal_single_previews(attacked_states):
             assert np.array_equal(batch.u, state.feasible().candidates(v)) and np.all(batch.links > 0)
             for k, u in enumerate(batch.u.tolist()):
                 one = state.preview(v, u)
-                assert (one.links, one.gain, one.new_loops, one.metapath) == (batch.links[k], batch.gain[k], batch.new_loops[k], batch.metapath[k])
+                assert (one.links, one.gain, one.new_loops, one.metapath) == (
+                    batch.links[k],
+                    batch.gain[k],
+                    batch.new_loops[k],
+                    batch.metapath[k],
+                )
                 assert one.links == len(state.plan_transfer(v, u).records)

@@ -63,8 +63,12 @@ def test_missing_capacity_is_derived_like_the_generator(net, tmp_path, suffix):
         for key in SLOT_ATTRS:
             del attrs[key]
     if suffix == ".json":
-        doc = {"format": "aus-topology", "version": 1, "nodes": [{"id": n, **a} for n, a in graph.nodes(data=True)],
-               "edges": [{"src": s, "dst": d} for s, d in graph.edges]}
+        doc = {
+            "format": "aus-topology",
+            "version": 1,
+            "nodes": [{"id": n, **a} for n, a in graph.nodes(data=True)],
+            "edges": [{"src": s, "dst": d} for s, d in graph.edges],
+        }
         (tmp_path / "u.json").write_text(json.dumps(doc))
     else:
         graph.graph["meta"] = "{}"
@@ -145,20 +149,44 @@ def drop(key, i=None, field=None):
 JSON_REFUSALS = {
     "unknown node type": (node(1, type="X"), ['nodes[1] (id "S0")', "unknown type 'X'"]),
     "unknown state": (node(1, state="broken"), ['nodes[1] (id "S0")', "unknown state 'broken'"]),
-    "edge type not in SPEC": (add("edges", {"src": "S0", "dst": "T0"}), ['edges[7] ("S0" -> "T0")', "no S->T edge type"]),
+    "edge type not in SPEC": (
+        add("edges", {"src": "S0", "dst": "T0"}),
+        ['edges[7] ("S0" -> "T0")', "no S->T edge type"],
+    ),
     "declared type contradicts": (edge(0, type="S->D"), ['edges[0] ("T0" -> "S0")', "'S->D' contradicts", "T->S"]),
     "declared type unknown": (edge(0, type="T-S"), ['edges[0] ("T0" -> "S0")', "'T-S' is not an edge type"]),
     "dangling edge": (edge(1, dst="D9"), ['edges[1] ("S0" -> "D9")', "dangling", "'D9'"]),
-    "duplicate node id": (add("nodes", {"id": "S1", "type": "S"}), ['nodes[6] (id "S1")', "duplicate node id", "nodes[2]"]),
-    "duplicate edge": (add("edges", {"src": "S0", "dst": "D0"}), ['edges[7] ("S0" -> "D0")', "duplicate edge", "edges[1]"]),
+    "duplicate node id": (
+        add("nodes", {"id": "S1", "type": "S"}),
+        ['nodes[6] (id "S1")', "duplicate node id", "nodes[2]"],
+    ),
+    "duplicate edge": (
+        add("edges", {"src": "S0", "dst": "D0"}),
+        ['edges[7] ("S0" -> "D0")', "duplicate edge", "edges[1]"],
+    ),
     "self-loop": (add("edges", {"src": "S1", "dst": "S1"}), ['edges[7] ("S1" -> "S1")', "self-loop"]),
     "negative capacity": (node(2, capacity={**FULL, "S->S/in": -1}), ['nodes[2] (id "S1")', "S->S/in", "-1"]),
-    "float capacity": (node(2, capacity={**FULL, "S->S/in": 2.5}), ['nodes[2] (id "S1")', "non-negative integer", "2.5"]),
-    "string capacity": (node(2, capacity={**FULL, "S->S/in": "3"}), ['nodes[2] (id "S1")', "non-negative integer", "'3'"]),
-    "bool capacity": (node(2, capacity={**FULL, "S->S/in": True}), ['nodes[2] (id "S1")', "non-negative integer", "True"]),
+    "float capacity": (
+        node(2, capacity={**FULL, "S->S/in": 2.5}),
+        ['nodes[2] (id "S1")', "non-negative integer", "2.5"],
+    ),
+    "string capacity": (
+        node(2, capacity={**FULL, "S->S/in": "3"}),
+        ['nodes[2] (id "S1")', "non-negative integer", "'3'"],
+    ),
+    "bool capacity": (
+        node(2, capacity={**FULL, "S->S/in": True}),
+        ['nodes[2] (id "S1")', "non-negative integer", "True"],
+    ),
     "partial capacity": (node(2, capacity={"T->S/in": 3}), ['nodes[2] (id "S1")', "lacks slots", "D->S/in"]),
-    "unknown capacity slot": (node(2, capacity={**FULL, "T->X/in": 3}), ['nodes[2] (id "S1")', "unknown capacity slot 'T->X/in'"]),
-    "capacity below degree": (node(2, capacity={**FULL, "T->S/in": 0}), ['nodes[2] (id "S1")', "T->S/in is 0", "has 1"]),
+    "unknown capacity slot": (
+        node(2, capacity={**FULL, "T->X/in": 3}),
+        ['nodes[2] (id "S1")', "unknown capacity slot 'T->X/in'"],
+    ),
+    "capacity below degree": (
+        node(2, capacity={**FULL, "T->S/in": 0}),
+        ['nodes[2] (id "S1")', "T->S/in is 0", "has 1"],
+    ),
     "standby with an edge": (add("edges", {"src": "S0", "dst": "S2"}), ['edges[7] ("S0" -> "S2")', "'S2' is standby"]),
     "missing node type": (drop("nodes", 3, "type"), ['nodes[3] (id "D0")', "missing required field 'type'"]),
     "missing node id": (drop("nodes", 3, "id"), ["nodes[3]: missing required field 'id'"]),
@@ -233,17 +261,44 @@ def test_hand_written_graphml_loads(tmp_path):
 
 
 GRAPHML_REFUSALS = {
-    "unknown node type": (('<node id="D0"><data key="t">D', '<node id="D0"><data key="t">X'), ['node "D0" (line 12)', "unknown type 'X'"]),
-    "unknown state": (('<data key="s">standby', '<data key="s">asleep'), ['node "S1" (line 14)', "unknown state 'asleep'"]),
-    "edge type not in SPEC": (('source="I0" target="T0"', 'source="I0" target="S0"'), ['edge "I0" -> "S0" (line 18)', "no I->S edge type"]),
-    "declared type contradicts": (('"e">S->D', '"e">D->I'), ['edge "S0" -> "D0" (id "e1", line 16)', "'D->I' contradicts"]),
+    "unknown node type": (
+        ('<node id="D0"><data key="t">D', '<node id="D0"><data key="t">X'),
+        ['node "D0" (line 12)', "unknown type 'X'"],
+    ),
+    "unknown state": (
+        ('<data key="s">standby', '<data key="s">asleep'),
+        ['node "S1" (line 14)', "unknown state 'asleep'"],
+    ),
+    "edge type not in SPEC": (
+        ('source="I0" target="T0"', 'source="I0" target="S0"'),
+        ['edge "I0" -> "S0" (line 18)', "no I->S edge type"],
+    ),
+    "declared type contradicts": (
+        ('"e">S->D', '"e">D->I'),
+        ['edge "S0" -> "D0" (id "e1", line 16)', "'D->I' contradicts"],
+    ),
     "dangling edge": (('target="I0"', 'target="Z9"'), ['edge "D0" -> "Z9" (line 17)', "dangling", "'Z9'"]),
-    "duplicate node id": (('<node id="I0">', '<node id="D0">'), ['node "D0" (line 13)', "duplicate node id", "line 12"]),
-    "duplicate edge": (('source="D0" target="I0"', 'source="T0" target="S0"'), ['edge "T0" -> "S0" (line 17)', "duplicate edge", "line 15"]),
+    "duplicate node id": (
+        ('<node id="I0">', '<node id="D0">'),
+        ['node "D0" (line 13)', "duplicate node id", "line 12"],
+    ),
+    "duplicate edge": (
+        ('source="D0" target="I0"', 'source="T0" target="S0"'),
+        ['edge "T0" -> "S0" (line 17)', "duplicate edge", "line 15"],
+    ),
     "self-loop": (('source="D0" target="I0"', 'source="D0" target="D0"'), ['edge "D0" -> "D0" (line 17)', "self-loop"]),
-    "non-integer capacity": (('"t">T</data>', '"t">T</data><data key="c">2.5</data>'), ['node "T0" (line 10)', "cap_T->S_in", "'2.5'"]),
-    "negative capacity": (('"t">T</data>', '"t">T</data><data key="c">-1</data>'), ['node "T0" (line 10)', "cap_T->S_in", "-1"]),
-    "missing node type": (('<node id="I0"><data key="t">I</data>', '<node id="I0">'), ['node "I0" (line 13)', "missing required field 'type'"]),
+    "non-integer capacity": (
+        ('"t">T</data>', '"t">T</data><data key="c">2.5</data>'),
+        ['node "T0" (line 10)', "cap_T->S_in", "'2.5'"],
+    ),
+    "negative capacity": (
+        ('"t">T</data>', '"t">T</data><data key="c">-1</data>'),
+        ['node "T0" (line 10)', "cap_T->S_in", "-1"],
+    ),
+    "missing node type": (
+        ('<node id="I0"><data key="t">I</data>', '<node id="I0">'),
+        ['node "I0" (line 13)', "missing required field 'type'"],
+    ),
     "missing edge target": ((' target="T0"', ""), ['edge "I0" -> null (line 18)', "missing required field 'dst'"]),
     "undeclared data key": (('<data key="v">', '<data key="q">'), ["data (line 9)", "undeclared key 'q'"]),
     "unsupported version": (('"v">1<', '"v">2<'), ["unsupported version 2"]),
@@ -350,9 +405,14 @@ def test_cli_bad_file_is_one_error_line(capsys, tmp_path):
     assert code == 2 and out == ""
     assert err.startswith(f"aus-topology: error: {path}: nodes[1]") and "Traceback" not in err
     code, _, err = run(capsys, "--file", str(tmp_path / "none.json"))
-    assert code == 2 and err == f"aus-topology: error: cannot read {tmp_path / 'none.json'}: No such file or directory\n"
+    assert (
+        code == 2 and err == f"aus-topology: error: cannot read {tmp_path / 'none.json'}: No such file or directory\n"
+    )
     code, _, err = run(capsys, "--save", str(tmp_path / "no" / "dir.json"))
-    assert code == 2 and err == f"aus-topology: error: cannot write {tmp_path / 'no' / 'dir.json'}: No such file or directory\n"
+    assert (
+        code == 2
+        and err == f"aus-topology: error: cannot write {tmp_path / 'no' / 'dir.json'}: No such file or directory\n"
+    )
 
 
 def test_cli_entry_point():

@@ -23,7 +23,9 @@ from aus_policy import evaluate
 from aus_policy.checkpoint import load_checkpoint
 from aus_policy.registry import make_policy
 
-pytestmark = pytest.mark.slow  # about 25 s (a smoke run and a failing one): part of make test, skipped by make test-fast
+pytestmark = (
+    pytest.mark.slow
+)  # about 25 s (a smoke run and a failing one): part of make test, skipped by make test-fast
 
 REPO = Path(__file__).resolve().parents[1]
 KINDS = ("teacher", "student", "cgppo", "egcn", "wo-mge", "wo-mpa", "kd-only", "pac-only")
@@ -73,7 +75,9 @@ def test_the_baselines_train_in_a_second_lane(smoke):
 
 def test_a_failing_lane_stops_the_pipeline_with_its_log(smoke, tmp_path):
     out, _ = smoke
-    shutil.copytree(out / "student" / "bags", tmp_path / "student" / "bags")  # the ablations can run; the baselines have no demonstrations
+    shutil.copytree(
+        out / "student" / "bags", tmp_path / "student" / "bags"
+    )  # the ablations can run; the baselines have no demonstrations
     done = subprocess.run([sys.executable, "training/pipeline.py", "--budget", "smoke", "--only", "ablations,baselines", "--out", str(tmp_path)],
                           cwd=REPO, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert done.returncode != 0
@@ -103,13 +107,17 @@ def test_teacher_bags_carry_the_distribution(smoke):
 def test_expert_iteration_distils_the_planner_from_the_stage_2_student(smoke):
     out, stdout = smoke
     expert = out / "expert"
-    assert f"--init {out / 'student' / 'best.ckpt'}" in stdout and f"--encoder {out / 'teacher' / 'best.ckpt'}" in stdout
+    assert (
+        f"--init {out / 'student' / 'best.ckpt'}" in stdout and f"--encoder {out / 'teacher' / 'best.ckpt'}" in stdout
+    )
     rounds = list(csv.DictReader(open(expert / "rounds.csv")))
     assert [(r["round"], r["actor"]) for r in rounds] == [("0", "rollout"), ("1", "student")]
     for k, actor in ((0, "rollout"), (1, "student+rollout")):
         episodes = read_episodes(expert / "bags" / f"round-{k}")
         assert len(episodes) == 2 and all(e.complete and len(e.teacher) == e.graphs[0].horizon for e in episodes)
-        assert {e.summary.extra["policy"] for e in episodes} == {actor} and {t.policy for e in episodes for t in e.teacher} == {"rollout"}
+        assert {e.summary.extra["policy"] for e in episodes} == {actor} and {
+            t.policy for e in episodes for t in e.teacher
+        } == {"rollout"}
     assert make_policy(f"student:{expert / 'student.ckpt'}").name == "student"
 
 
@@ -117,8 +125,21 @@ def test_evaluation_scores_learned_and_heuristic_policies(smoke):
     out, _ = smoke
     with open(out / "eval" / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    students = {f"student:{out / 'expert' / 'student.ckpt'}", f"student:{out / 'student' / 'best.ckpt'}"}  # two students: full names
-    assert {r["policy"] for r in rows} == {*students, *(set(KINDS) - {"student"}), "sr", "rn", "mdn", "greedy", "kcom", "ga", "rollout"}
+    students = {
+        f"student:{out / 'expert' / 'student.ckpt'}",
+        f"student:{out / 'student' / 'best.ckpt'}",
+    }  # two students: full names
+    assert {r["policy"] for r in rows} == {
+        *students,
+        *(set(KINDS) - {"student"}),
+        "sr",
+        "rn",
+        "mdn",
+        "greedy",
+        "kcom",
+        "ga",
+        "rollout",
+    }
     assert not [r for r in rows if r["error"]]
     summary = (out / "eval" / "summary.md").read_text()
     assert "student" in summary and "greedy" in summary
@@ -144,7 +165,10 @@ def test_shortlist_sweep_scores_every_size_on_validation_topologies(smoke, tmp_p
 
 def assert_mergeable(run: Path, rows: list[dict], swarm: str) -> None:
     """A training script's evaluation folder is an aus-eval run: --merge reads it back whole."""
-    assert f"- {swarm}" in (run / "summary.md").read_text() and "- command: `python training/" in (run / "summary.md").read_text()
+    assert (
+        f"- {swarm}" in (run / "summary.md").read_text()
+        and "- command: `python training/" in (run / "summary.md").read_text()
+    )
     assert evaluate.main(["--merge", str(run), "--out", str(run / "merged")]) == 0
     assert (run / "merged" / "results.csv").read_text() == (run / "results.csv").read_text()
     assert (run / "merged" / "traces.csv").read_text() == (run / "traces.csv").read_text()
@@ -204,7 +228,18 @@ def test_mge_pretraining_on_bags_raises_the_held_out_auc_and_starts_a_teacher(sm
     import pretrain_mge
 
     out, _ = smoke
-    ckpt = pretrain_mge.main(["--bags", str(out / "student" / "bags"), "--epochs", "3", "--batch-graphs", "16", "--out", str(tmp_path / "pre")])
+    ckpt = pretrain_mge.main(
+        [
+            "--bags",
+            str(out / "student" / "bags"),
+            "--epochs",
+            "3",
+            "--batch-graphs",
+            "16",
+            "--out",
+            str(tmp_path / "pre"),
+        ]
+    )
     rows = list(csv.DictReader(open(tmp_path / "pre" / "progress.csv")))
     assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3] and rows[0]["train_loss"] == "nan"
     held_out = [float(r["held_out_loss"]) for r in rows]

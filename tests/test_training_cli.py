@@ -9,26 +9,42 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "training"))
 
-import lambda_grid  # noqa: E402
-import pipeline  # noqa: E402
-import pretrain_mge  # noqa: E402
-import record_demos  # noqa: E402
-import shortlist_sweep  # noqa: E402
-import train_student  # noqa: E402
-import train_teacher  # noqa: E402
+import lambda_grid
+import pipeline
+import pretrain_mge
+import record_demos
+import shortlist_sweep
+import train_student
+import train_teacher
 
 CASES = [
-    (train_teacher, ["--warm-start-bags", "/no/such/bags"], "--warm-start-bags /no/such/bags: no such file or directory"),
-    (train_teacher, ["--warm-start-bags", "docs"], "--warm-start-bags docs: no MCAP bag found (no *.mcap file under it) (record some"),
+    (
+        train_teacher,
+        ["--warm-start-bags", "/no/such/bags"],
+        "--warm-start-bags /no/such/bags: no such file or directory",
+    ),
+    (
+        train_teacher,
+        ["--warm-start-bags", "docs"],
+        "--warm-start-bags docs: no MCAP bag found (no *.mcap file under it) (record some",
+    ),
     (train_teacher, ["--init", "/no/such.ckpt"], "--init /no/such.ckpt: no such file"),
-    (train_teacher, ["--init", "models/student.ckpt"], "--init models/student.ckpt: holds a 'student' checkpoint, expected 'teacher'"),
+    (
+        train_teacher,
+        ["--init", "models/student.ckpt"],
+        "--init models/student.ckpt: holds a 'student' checkpoint, expected 'teacher'",
+    ),
     (train_teacher, ["--method", "student"], "--method must be one of"),
     (train_teacher, ["--damages", "0.5,1.5"], "--damages must be comma-separated fractions in (0, 1)"),
     (train_student, ["--bags", "/no/such/bags"], "--bags /no/such/bags: no such file or directory"),
     (train_student, ["--bags", "docs"], "--bags docs: no MCAP bag found"),
     (train_student, ["--teacher", "/no/such.ckpt"], "--teacher /no/such.ckpt: no such file"),
     (train_student, ["--teacher", "README.md"], "--teacher README.md: not an aus-checkpoint file"),
-    (train_student, ["--init", "models/teacher.ckpt"], "--init models/teacher.ckpt: holds a 'teacher' checkpoint, expected 'student'"),
+    (
+        train_student,
+        ["--init", "models/teacher.ckpt"],
+        "--init models/teacher.ckpt: holds a 'teacher' checkpoint, expected 'student'",
+    ),
     (train_student, ["--agent", "teacher"], "--agent must be one of student, student-joint, student-factored"),
     (train_student, ["--validation-seeds", "-2"], "--validation-seeds must be at least 0, got -2"),
     (train_student, ["--learning-rate", "0"], "--learning-rate must be positive, got 0.0"),
@@ -38,7 +54,11 @@ CASES = [
     (record_demos, ["--policy", "nope"], "unknown policy 'nope'"),
     (shortlist_sweep, ["--sizes", "8,-1"], "--sizes must be 0 (every node) or positive"),
     (shortlist_sweep, ["--student", "/no/such.ckpt"], "--student /no/such.ckpt: no such file"),
-    (shortlist_sweep, ["--student", "models/teacher.ckpt"], "--student models/teacher.ckpt: holds a 'teacher' checkpoint, expected 'student'"),
+    (
+        shortlist_sweep,
+        ["--student", "models/teacher.ckpt"],
+        "--student models/teacher.ckpt: holds a 'teacher' checkpoint, expected 'student'",
+    ),
     (shortlist_sweep, ["--sizes", "8,,16"], "--sizes: empty item in '8,,16'"),
     (lambda_grid, ["--bags", "/no/such/bags"], "--bags /no/such/bags: no such file or directory"),
     (lambda_grid, ["--bags", "docs"], "--bags docs: no MCAP bag found"),
@@ -46,7 +66,11 @@ CASES = [
     (lambda_grid, ["--teacher", "/no/such.ckpt"], "--teacher /no/such.ckpt: no such file"),
     (lambda_grid, ["--teacher", "README.md"], "--teacher README.md: not an aus-checkpoint file"),
     (lambda_grid, ["--bags", "docs", "--grid", "1:0.5,"], "--grid: empty item in '1:0.5,'"),
-    (lambda_grid, ["--teacher", "models/teacher.ckpt", "--teacher-episodes", "1"], "--teacher-episodes must be at least 2"),
+    (
+        lambda_grid,
+        ["--teacher", "models/teacher.ckpt", "--teacher-episodes", "1"],
+        "--teacher-episodes must be at least 2",
+    ),
     (lambda_grid, ["--grid", "1:0,2"], "--grid: each point needs two non-negative weights"),
     (lambda_grid, ["--grid", "1:0,0:0.5"], "--grid must contain the default weights 1:0.5"),
     (pretrain_mge, ["--bags", "/no/such/bags"], "--bags /no/such/bags: no such file or directory"),
@@ -71,7 +95,9 @@ def test_bad_arguments_exit_2_with_a_message_and_write_nothing(script, argv, mes
     assert not out.exists()
 
 
-@pytest.mark.parametrize("script, option", [(pretrain_mge, "--bags"), (train_student, "--bags"), (train_teacher, "--warm-start-bags")])
+@pytest.mark.parametrize(
+    "script, option", [(pretrain_mge, "--bags"), (train_student, "--bags"), (train_teacher, "--warm-start-bags")]
+)
 def test_bags_with_nothing_readable_exit_2_with_the_reason_and_leave_no_output(script, option, tmp_path, capsys):
     junk = tmp_path / "bags" / "episode_00000" / "episode_00000.mcap"
     junk.parent.mkdir(parents=True)
@@ -83,7 +109,9 @@ def test_bags_with_nothing_readable_exit_2_with_the_reason_and_leave_no_output(s
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("script", [train_teacher, train_student, pretrain_mge, pipeline, record_demos], ids=lambda s: s.__name__)
+@pytest.mark.parametrize(
+    "script", [train_teacher, train_student, pretrain_mge, pipeline, record_demos], ids=lambda s: s.__name__
+)
 def test_help_says_what_ctrl_c_does(script, capsys):
     with pytest.raises(SystemExit) as exit_info:
         script.main(["--help"])
@@ -120,6 +148,10 @@ def test_a_read_only_output_folder_is_refused_before_any_work(script, read_only_
         with pytest.raises(SystemExit) as exit_info:
             script.main(["--out", str(out)])
         assert exit_info.value.code == 2
-        what = f"{out} is not writable" if out == read_only_dir else f"cannot create {out}: {read_only_dir} is not writable"
+        what = (
+            f"{out} is not writable"
+            if out == read_only_dir
+            else f"cannot create {out}: {read_only_dir} is not writable"
+        )
         assert f"--out: {what}" in capsys.readouterr().err
     assert not any(read_only_dir.iterdir())

@@ -19,11 +19,24 @@ from aus_policy.checkpoint import load_checkpoint
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "training"))
 
-import pipeline  # noqa: E402
-import train_teacher  # noqa: E402
+import pipeline
+import train_teacher
 
 REPO = Path(__file__).resolve().parents[1]
-TINY_TEACHER = ["--nodes", "40", "--envs", "2", "--dim", "16", "--update-epochs", "1", "--validation-seeds", "0", "--threads", "1"]
+TINY_TEACHER = [
+    "--nodes",
+    "40",
+    "--envs",
+    "2",
+    "--dim",
+    "16",
+    "--update-epochs",
+    "1",
+    "--validation-seeds",
+    "0",
+    "--threads",
+    "1",
+]
 
 
 def start(argv: list[str]) -> subprocess.Popen:
@@ -90,7 +103,11 @@ def test_a_second_ctrl_c_stops_the_teacher_at_once(tmp_path):
     process.wait(timeout=120)
     text = "".join(lines)
     assert process.returncode == 130, text
-    assert "Traceback" not in text and "train_teacher.py: interrupted" in text and "interrupted after iteration" not in text
+    assert (
+        "Traceback" not in text
+        and "train_teacher.py: interrupted" in text
+        and "interrupted after iteration" not in text
+    )
 
 
 @pytest.fixture(scope="module")
@@ -130,10 +147,27 @@ def test_the_student_stops_after_its_epoch_and_writes_its_checkpoints(tmp_path, 
 
 
 @pytest.mark.slow  # a subprocess run: seconds
-@pytest.mark.parametrize("workers, signum", [(1, signal.SIGINT), (2, signal.SIGINT), (2, signal.SIGTERM)], ids=["1 worker", "2 workers", "SIGTERM"])
+@pytest.mark.parametrize(
+    "workers, signum",
+    [(1, signal.SIGINT), (2, signal.SIGINT), (2, signal.SIGTERM)],
+    ids=["1 worker", "2 workers", "SIGTERM"],
+)
 def test_an_interrupted_aus_eval_writes_the_episodes_that_finished_and_resumes(tmp_path, workers, signum):
     out = tmp_path / "eval"
-    argv = ["-m", "aus_policy.evaluate", "--policies", "greedy,mdn", "--seeds", "40", "--nodes", "40", "--workers", str(workers), "--out", str(out)]
+    argv = [
+        "-m",
+        "aus_policy.evaluate",
+        "--policies",
+        "greedy,mdn",
+        "--seeds",
+        "40",
+        "--nodes",
+        "40",
+        "--workers",
+        str(workers),
+        "--out",
+        str(out),
+    ]
     process = start(argv)
     text = "".join(signal_after(process, "aus-eval: 96/960 episodes", signum))
     assert process.returncode == 130, text
@@ -141,7 +175,10 @@ def test_an_interrupted_aus_eval_writes_the_episodes_that_finished_and_resumes(t
     rows = data_rows(out / "results.csv")
     assert 96 <= len(rows) < 960 and all(row["R"] and not row["error"] for row in rows)
     assert f"{out} holds {len(rows)} of the 960 episodes; the same command with --resume runs the others" in text
-    assert f"**incomplete: interrupted (Ctrl-C) with {960 - len(rows)} of 960 episodes not run**" in (out / "summary.md").read_text()
+    assert (
+        f"**incomplete: interrupted (Ctrl-C) with {960 - len(rows)} of 960 episodes not run**"
+        in (out / "summary.md").read_text()
+    )
     resumed = subprocess.run([sys.executable, *argv, "--resume"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     assert f"resuming {out}: {len(rows)} of 960 episodes kept, {960 - len(rows)} to run" in resumed.stderr
@@ -151,7 +188,21 @@ def test_an_interrupted_aus_eval_writes_the_episodes_that_finished_and_resumes(t
 @pytest.mark.slow  # a subprocess run: seconds
 def test_interrupted_demonstrations_keep_their_finished_bags_whole(tmp_path):
     out = tmp_path / "demos"
-    process = start(["training/record_demos.py", "--policy", "greedy", "--episodes", "400", "--nodes", "40", "--workers", "2", "--out", str(out)])
+    process = start(
+        [
+            "training/record_demos.py",
+            "--policy",
+            "greedy",
+            "--episodes",
+            "400",
+            "--nodes",
+            "40",
+            "--workers",
+            "2",
+            "--out",
+            str(out),
+        ]
+    )
     text = "".join(signal_after(process, "8/400 episodes"))
     assert process.returncode == 130, text
     assert "Traceback" not in text
@@ -164,7 +215,9 @@ def test_interrupted_demonstrations_keep_their_finished_bags_whole(tmp_path):
 
 
 @pytest.mark.slow  # two processes cloning at 185 nodes: seconds
-@pytest.mark.parametrize("to_the_group", [True, False], ids=["Ctrl-C to both", "SIGTERM to the first, which stops the second"])
+@pytest.mark.parametrize(
+    "to_the_group", [True, False], ids=["Ctrl-C to both", "SIGTERM to the first, which stops the second"]
+)
 def test_a_signal_stops_both_lanes_of_the_pipeline_after_their_step(tmp_path, teacher_bags, to_the_group):
     shutil.copytree(teacher_bags, tmp_path / "demos")  # the full budget's teacher and baselines clone these first
     process = start(["training/pipeline.py", "--budget", "full", "--only", "teacher,baselines", "--out", str(tmp_path)])
@@ -200,10 +253,26 @@ def test_the_pipeline_stops_at_an_interrupted_stage(tmp_path, monkeypatch, capsy
         pipeline.main(["--budget", "smoke", "--only", "teacher,student", "--lanes", "1", "--out", str(tmp_path)])
     assert exit_.value.code == 130 and ran == ["teacher"]
     text = capsys.readouterr().out
-    assert f"=== teacher interrupted after 0 s: the pipeline stops here; what it wrote is under {tmp_path}. To go on from this stage: " in text
+    assert (
+        f"=== teacher interrupted after 0 s: the pipeline stops here; what it wrote is under {tmp_path}. To go on from this stage: "
+        in text
+    )
     python, script, *options = text.split("To go on from this stage: ")[1].split()
     assert Path(python).samefile(sys.executable) and Path(script).samefile(REPO / "training" / "pipeline.py")
-    assert options == ["--budget", "smoke", "--seed", "1", "--lanes", "1", "--threads", "2", "--only", "teacher,student", "--out", str(tmp_path)]
+    assert options == [
+        "--budget",
+        "smoke",
+        "--seed",
+        "1",
+        "--lanes",
+        "1",
+        "--threads",
+        "2",
+        "--only",
+        "teacher,student",
+        "--out",
+        str(tmp_path),
+    ]
 
 
 def test_going_on_after_an_interrupted_student_removes_its_bags_first(tmp_path, monkeypatch, capsys):
@@ -215,7 +284,11 @@ def test_going_on_after_an_interrupted_student_removes_its_bags_first(tmp_path, 
     with pytest.raises(SystemExit):
         pipeline.main(["--budget", "smoke", "--only", "student,eval", "--out", str(tmp_path)])
     hint = capsys.readouterr().out.split("To go on from this stage: ")[1]
-    assert hint.startswith(f"rm -r {tmp_path / 'student' / 'bags'} && ") and "pipeline.py --budget smoke" in hint and "--only student,eval " in hint
+    assert (
+        hint.startswith(f"rm -r {tmp_path / 'student' / 'bags'} && ")
+        and "pipeline.py --budget smoke" in hint
+        and "--only student,eval " in hint
+    )
 
 
 def test_the_pipeline_stops_when_its_evaluation_is_interrupted(tmp_path, monkeypatch, capsys):

@@ -52,7 +52,9 @@ def parse_args(cls, description: str, argv=None, epilog: str | None = None):
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         text = f.metadata.get("help", "")
-        if f.default not in (None, "") and "default" not in text:  # an empty or None default means "off": the help says what
+        if (
+            f.default not in (None, "") and "default" not in text
+        ):  # an empty or None default means "off": the help says what
             text += " (default: %(default)s)"
         parser.add_argument(
             f"--{f.name.replace('_', '-')}", dest=f.name, type=_parser_type(hints[f.name]), default=f.default,
@@ -116,7 +118,7 @@ class GracefulStop:
         return (f"Ctrl-C or SIGTERM: the {step} in progress finishes, the checkpoints and logs are written, exit status "
                 f"{EXIT_INTERRUPTED}; a second Ctrl-C stops at once.")  # fmt: skip
 
-    def __enter__(self) -> "GracefulStop":
+    def __enter__(self) -> GracefulStop:
         for signum in (signal.SIGINT, signal.SIGTERM):
             self._previous[signum] = signal.signal(signum, self._handle)
         return self
@@ -201,7 +203,9 @@ def swarm_sizes(text: str, option: str) -> list[int]:
         raise ValueError(f"{option}: swarm sizes are whole numbers, got {text!r}")
     sizes = [int(t) for t in texts]
     if min(sizes) < MIN_NODES:
-        raise ValueError(f"{option}: each swarm size must be at least {MIN_NODES} (the generator needs every type), got {text}")
+        raise ValueError(
+            f"{option}: each swarm size must be at least {MIN_NODES} (the generator needs every type), got {text}"
+        )
     return sizes
 
 

@@ -32,8 +32,19 @@ from pathlib import Path
 import numpy as np
 import torch
 import train_student
+from cli import (
+    EXIT_INTERRUPTED,
+    MIN_NODES,
+    CsvLog,
+    check_no_bags,
+    create_output,
+    parse_args,
+    require_at_least,
+    require_checkpoint,
+    require_positive,
+    run_script,
+)
 from record_demos import leave_ctrl_c_to_the_parent
-from cli import EXIT_INTERRUPTED, MIN_NODES, CsvLog, check_no_bags, create_output, parse_args, require_at_least, require_checkpoint, require_positive, run_script
 
 from aus_policy.agent import load_agent
 from aus_policy.checkpoint import CheckpointError, load_checkpoint
@@ -48,24 +59,57 @@ from aus_sim.outputs import write_atomically
 
 @dataclass
 class Args:
-    encoder: str = field(default="models/teacher.ckpt", metadata={"help": "the agent whose meta-path embeddings the bags carry (PaC's teacher codes)"})
-    init: str = field(default="", metadata={"help": "round 0 fine-tunes this student checkpoint (default: a fresh student)"})
+    encoder: str = field(
+        default="models/teacher.ckpt",
+        metadata={"help": "the agent whose meta-path embeddings the bags carry (PaC's teacher codes)"},
+    )
+    init: str = field(
+        default="", metadata={"help": "round 0 fine-tunes this student checkpoint (default: a fresh student)"}
+    )
     episodes: int = field(default=128, metadata={"help": "the planner's own episodes (round 0)"})
     dagger_rounds: int = field(default=2, metadata={"help": "DAgger rounds after round 0"})
-    dagger_episodes: int = field(default=64, metadata={"help": "student episodes labelled by the planner per DAgger round"})
-    candidates: int = field(default=DEFAULT_CANDIDATES, metadata={"help": "the planner's K: Greedy's top actions scored per step"})
+    dagger_episodes: int = field(
+        default=64, metadata={"help": "student episodes labelled by the planner per DAgger round"}
+    )
+    candidates: int = field(
+        default=DEFAULT_CANDIDATES, metadata={"help": "the planner's K: Greedy's top actions scored per step"}
+    )
     samples: int = field(default=0, metadata={"help": "the planner's sampled future failures per decision (0: none)"})
-    label: str = field(default=DEFAULT_LABEL, metadata={"help": "the bags' distribution: tied (uniform over the planner's best candidates, its choice and those tied with it), choice (its choice alone: ties go to Greedy's order) or softmax (over the candidates' R / --temperature, the ties' mass on its choice)"})
+    label: str = field(
+        default=DEFAULT_LABEL,
+        metadata={
+            "help": "the bags' distribution: tied (uniform over the planner's best candidates, its choice and those tied with it), choice (its choice alone: ties go to Greedy's order) or softmax (over the candidates' R / --temperature, the ties' mass on its choice)"
+        },
+    )
     temperature: float = field(default=DEFAULT_TEMPERATURE, metadata={"help": "the softmax label's temperature"})
-    noop: str = field(default="", metadata={"help": "the student's no-op logit (train_student.py --noop): context or gate; default: --init's, else context"})
-    rerank: int = field(default=0, metadata={"help": "the student chooses among Greedy's top K pairs and the no-op only (train_student.py --rerank; at least --candidates): the planner's options; 0: every feasible pair"})
-    kd_target: str = field(default="distribution", metadata={"help": "the distillation's KD term (train_student.py --kd-target): distribution (KL to the bags' distribution) or support (-log of the student's mass on the planner's best candidates)"})
+    noop: str = field(
+        default="",
+        metadata={
+            "help": "the student's no-op logit (train_student.py --noop): context or gate; default: --init's, else context"
+        },
+    )
+    rerank: int = field(
+        default=0,
+        metadata={
+            "help": "the student chooses among Greedy's top K pairs and the no-op only (train_student.py --rerank; at least --candidates): the planner's options; 0: every feasible pair"
+        },
+    )
+    kd_target: str = field(
+        default="distribution",
+        metadata={
+            "help": "the distillation's KD term (train_student.py --kd-target): distribution (KL to the bags' distribution) or support (-log of the student's mass on the planner's best candidates)"
+        },
+    )
     nodes: int = field(default=185, metadata={"help": "swarm size"})
     epochs: int = field(default=16, metadata={"help": "distillation epochs of round 0"})
     dagger_epochs: int = field(default=8, metadata={"help": "distillation epochs of each DAgger round"})
     batch_episodes: int = field(default=8, metadata={"help": "episodes per gradient step"})
-    learning_rate: float = field(default=3e-3, metadata={"help": "AdamW step size of round 0 (DAgger rounds: a third of it)"})
-    validation_seeds: int = field(default=4, metadata={"help": "held-out topologies per scenario x damage cell for model selection"})
+    learning_rate: float = field(
+        default=3e-3, metadata={"help": "AdamW step size of round 0 (DAgger rounds: a third of it)"}
+    )
+    validation_seeds: int = field(
+        default=4, metadata={"help": "held-out topologies per scenario x damage cell for model selection"}
+    )
     seed: int = field(default=1, metadata={"help": "seeds the episode draws, the planner and the training"})
     workers: int = field(default=2, metadata={"help": "processes that play and label episodes"})
     threads: int = field(default=2, metadata={"help": "torch CPU threads for training"})
@@ -74,9 +118,13 @@ class Args:
     def __post_init__(self):
         require_at_least(self, 2, "episodes", "batch_episodes")
         require_at_least(self, 1, "candidates", "epochs", "workers", "threads")
-        require_at_least(self, 0, "dagger_rounds", "dagger_episodes", "dagger_epochs", "samples", "validation_seeds", "rerank")
+        require_at_least(
+            self, 0, "dagger_rounds", "dagger_episodes", "dagger_epochs", "samples", "validation_seeds", "rerank"
+        )
         if 0 < self.rerank < self.candidates:
-            raise ValueError(f"--rerank {self.rerank} < --candidates {self.candidates}: the student must be able to choose every action the planner scores")
+            raise ValueError(
+                f"--rerank {self.rerank} < --candidates {self.candidates}: the student must be able to choose every action the planner scores"
+            )
         require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
         require_positive(self, "learning_rate")
         if self.kd_target not in KD_TARGETS:
@@ -114,7 +162,10 @@ def label(job: tuple) -> float:
 def play_round(args: Args, actor: str | None, specs: list, first_id: int, folder: Path) -> float:
     """Label `specs` (the planner acting, or `actor`: a make_policy name) into bags in `folder`; mean R."""
     options = {"candidates": args.candidates, "samples": args.samples}
-    jobs = [(actor, options, args.encoder, spec, first_id + k, folder, args.label, args.temperature, args.seed) for k, spec in enumerate(specs)]
+    jobs = [
+        (actor, options, args.encoder, spec, first_id + k, folder, args.label, args.temperature, args.seed)
+        for k, spec in enumerate(specs)
+    ]
     folder.mkdir(parents=True)
     started, results = time.monotonic(), []
     with ProcessPoolExecutor(args.workers, initializer=leave_ctrl_c_to_the_parent) as pool:
@@ -122,10 +173,16 @@ def play_round(args: Args, actor: str | None, specs: list, first_id: int, folder
             for R in pool.map(label, jobs):
                 results.append(R)
                 if len(results) % 8 == 0 or len(results) == len(jobs):
-                    print(f"  {len(results)}/{len(jobs)} episodes  mean R {np.mean(results):.4f}  {time.monotonic() - started:.0f} s", flush=True)
+                    print(
+                        f"  {len(results)}/{len(jobs)} episodes  mean R {np.mean(results):.4f}  {time.monotonic() - started:.0f} s",
+                        flush=True,
+                    )
         except KeyboardInterrupt:
             pool.shutdown(cancel_futures=True)
-            print(f"interrupted: {len(results)} of {len(jobs)} episodes of {folder} labelled (each bag complete)", file=sys.stderr)
+            print(
+                f"interrupted: {len(results)} of {len(jobs)} episodes of {folder} labelled (each bag complete)",
+                file=sys.stderr,
+            )
             raise SystemExit(EXIT_INTERRUPTED) from None
     return float(np.mean(results))
 
@@ -135,7 +192,12 @@ def distil(args: Args, bags: Path, out: Path, epochs: int, learning_rate: float,
     argv = ["--bags", str(bags), "--out", str(out), "--epochs", str(epochs), "--batch-episodes", str(args.batch_episodes),
             "--learning-rate", str(learning_rate), "--validation-seeds", str(args.validation_seeds), "--validate-every", "2",
             "--nodes", str(args.nodes), "--seed", str(args.seed), "--threads", str(args.threads), "--kd-target", args.kd_target]  # fmt: skip
-    train_student.main(argv + (["--init", str(init)] if init else []) + (["--noop", args.noop] if args.noop else []) + (["--rerank", str(args.rerank)] if args.rerank else []))
+    train_student.main(
+        argv
+        + (["--init", str(init)] if init else [])
+        + (["--noop", args.noop] if args.noop else [])
+        + (["--rerank", str(args.rerank)] if args.rerank else [])
+    )
     return float(load_checkpoint(out / "best.ckpt").extra.get("validation_R", float("nan")))
 
 
@@ -148,21 +210,46 @@ def main(argv=None) -> None:
     rounds = CsvLog(out / "rounds.csv", ["round", "episodes", "actor", "actor_R", "validation_R", "wall_s"])
     started = time.monotonic()
 
-    print(f"round 0: the planner plays {args.episodes} episodes ({args.nodes} nodes, K={args.candidates}, samples={args.samples})")
+    print(
+        f"round 0: the planner plays {args.episodes} episodes ({args.nodes} nodes, K={args.candidates}, samples={args.samples})"
+    )
     actor_R = play_round(args, None, sample_specs(rng, args.episodes, args.nodes), 0, out / "bags" / "round-0")
-    validation_R = distil(args, out / "bags", out / "round-0", args.epochs, args.learning_rate, Path(args.init) if args.init else None)
-    rounds.write([0, args.episodes, "rollout", f"{actor_R:.4f}", f"{validation_R:.4f}", f"{time.monotonic() - started:.0f}"])
+    validation_R = distil(
+        args, out / "bags", out / "round-0", args.epochs, args.learning_rate, Path(args.init) if args.init else None
+    )
+    rounds.write(
+        [0, args.episodes, "rollout", f"{actor_R:.4f}", f"{validation_R:.4f}", f"{time.monotonic() - started:.0f}"]
+    )
     played, latest = args.episodes, out / "round-0" / "best.ckpt"
     for k in range(1, args.dagger_rounds + 1):
         print(f"round {k}: the student ({latest}) plays {args.dagger_episodes} episodes, the planner labels them")
-        actor_R = play_round(args, f"student:{latest}", sample_specs(rng, args.dagger_episodes, args.nodes), played, out / "bags" / f"round-{k}")
+        actor_R = play_round(
+            args,
+            f"student:{latest}",
+            sample_specs(rng, args.dagger_episodes, args.nodes),
+            played,
+            out / "bags" / f"round-{k}",
+        )
         played += args.dagger_episodes
-        validation_R = distil(args, out / "bags", out / f"round-{k}", args.dagger_epochs, args.learning_rate / 3, latest)
-        rounds.write([k, args.dagger_episodes, "student", f"{actor_R:.4f}", f"{validation_R:.4f}", f"{time.monotonic() - started:.0f}"])
+        validation_R = distil(
+            args, out / "bags", out / f"round-{k}", args.dagger_epochs, args.learning_rate / 3, latest
+        )
+        rounds.write(
+            [
+                k,
+                args.dagger_episodes,
+                "student",
+                f"{actor_R:.4f}",
+                f"{validation_R:.4f}",
+                f"{time.monotonic() - started:.0f}",
+            ]
+        )
         latest = out / f"round-{k}" / "best.ckpt"
     rounds.close()
     write_atomically(out / "student.ckpt", latest.read_bytes())
-    print(f"done in {time.monotonic() - started:.0f} s: {out / 'student.ckpt'} (from {latest}), {out / 'rounds.csv'}, bags in {out / 'bags'}")
+    print(
+        f"done in {time.monotonic() - started:.0f} s: {out / 'student.ckpt'} (from {latest}), {out / 'rounds.csv'}, bags in {out / 'bags'}"
+    )
 
 
 if __name__ == "__main__":

@@ -31,7 +31,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from cli import MIN_NODES, command_line, items, parse_args, require_at_least, require_bags, require_checkpoint, run_script
+from cli import (
+    MIN_NODES,
+    command_line,
+    items,
+    parse_args,
+    require_at_least,
+    require_bags,
+    require_checkpoint,
+    run_script,
+)
 
 from aus_policy.agent import load_agent
 from aus_policy.checkpoint import CheckpointError
@@ -49,16 +58,34 @@ RECORDING = "recording.json"  # in OUT/bags after --teacher's rollouts: what was
 
 @dataclass
 class Args:
-    bags: str = field(default="", metadata={"help": "the teacher's episodes (a student run's bags folder, e.g. runs/train/student/bags)"})
-    teacher: str = field(default="", metadata={"help": "instead of --bags: record --teacher-episodes rollouts of this checkpoint into OUT/bags first"})
-    teacher_episodes: int = field(default=176, metadata={"help": "rollouts to record with --teacher (176: as many as make train's student bags)"})
-    grid: str = field(default="1:0,1:0.25,1:0.5,1:1,1:2,0:0.5", metadata={"help": "comma-separated lambda_KD:lambda_PaC points"})
+    bags: str = field(
+        default="",
+        metadata={"help": "the teacher's episodes (a student run's bags folder, e.g. runs/train/student/bags)"},
+    )
+    teacher: str = field(
+        default="",
+        metadata={
+            "help": "instead of --bags: record --teacher-episodes rollouts of this checkpoint into OUT/bags first"
+        },
+    )
+    teacher_episodes: int = field(
+        default=176, metadata={"help": "rollouts to record with --teacher (176: as many as make train's student bags)"}
+    )
+    grid: str = field(
+        default="1:0,1:0.25,1:0.5,1:1,1:2,0:0.5", metadata={"help": "comma-separated lambda_KD:lambda_PaC points"}
+    )
     epochs: int = field(default=8, metadata={"help": "passes over the bags per point (as make train's ablations)"})
-    validation_seeds: int = field(default=8, metadata={"help": "held-out topologies per cell for each point's model selection"})
+    validation_seeds: int = field(
+        default=8, metadata={"help": "held-out topologies per cell for each point's model selection"}
+    )
     eval_seeds: int = field(default=10, metadata={"help": "evaluation topologies per cell for the test R"})
-    nodes: int = field(default=185, metadata={"help": "swarm size of the bags' episodes, the validation and the evaluation"})
+    nodes: int = field(
+        default=185, metadata={"help": "swarm size of the bags' episodes, the validation and the evaluation"}
+    )
     seed: int = field(default=1, metadata={"help": "training seed of every point"})
-    workers: int = field(default=2, metadata={"help": "points trained (and episodes evaluated) in parallel, one torch thread each"})
+    workers: int = field(
+        default=2, metadata={"help": "points trained (and episodes evaluated) in parallel, one torch thread each"}
+    )
     out: str = field(default="runs/lambda-grid", metadata={"help": "output folder"})
 
     def __post_init__(self):
@@ -70,12 +97,16 @@ class Args:
         if not self.points or any(len(p) != 2 or min(p) < 0 or max(p) == 0 for p in self.points):
             raise ValueError(f"--grid: each point needs two non-negative weights, not both 0, got {self.grid!r}")
         if DEFAULT_POINT not in self.points:
-            raise ValueError(f"--grid must contain the default weights {DEFAULT_POINT[0]:g}:{DEFAULT_POINT[1]:g} (the paired reference)")
+            raise ValueError(
+                f"--grid must contain the default weights {DEFAULT_POINT[0]:g}:{DEFAULT_POINT[1]:g} (the paired reference)"
+            )
         require_at_least(self, 1, "epochs", "validation_seeds", "eval_seeds", "workers")
         require_at_least(self, 2, "teacher_episodes", why=" (InfoNCE needs negatives)")
         require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
         if bool(self.bags) == bool(self.teacher):
-            raise ValueError("give the teacher's episodes either as --bags DIR or as --teacher CKPT (recorded first), not both")
+            raise ValueError(
+                "give the teacher's episodes either as --bags DIR or as --teacher CKPT (recorded first), not both"
+            )
         if self.bags:
             require_bags(self.bags, "--bags", " (make train writes them to runs/train/student/bags; or give --teacher)")
         if self.teacher:
@@ -86,8 +117,14 @@ class Args:
                 raise ValueError(f"--teacher {self.teacher}: {error.reason}") from None
             self.bags = str(Path(self.out) / "bags")
             recorded = Path(self.bags) / RECORDING
-            if Path(self.bags).is_dir() and any(Path(self.bags).iterdir()) and (not recorded.exists() or json.loads(recorded.read_text()) != self.recording()):
-                raise ValueError(f"{self.bags} already holds other bags: remove it, choose another --out, or give them as --bags")
+            if (
+                Path(self.bags).is_dir()
+                and any(Path(self.bags).iterdir())
+                and (not recorded.exists() or json.loads(recorded.read_text()) != self.recording())
+            ):
+                raise ValueError(
+                    f"{self.bags} already holds other bags: remove it, choose another --out, or give them as --bags"
+                )
 
     def recording(self) -> dict:
         """What identifies the rollouts --teacher records (a rerun with the same reuses them)."""
@@ -108,7 +145,9 @@ def record_bags(args: Args) -> None:
     started, R = time.monotonic(), []
     for start in range(0, args.teacher_episodes, ROLLOUT_BATCH):
         specs = sample_specs(rng, min(ROLLOUT_BATCH, args.teacher_episodes - start), args.nodes)
-        for trajectory in collect(teacher, specs, generator, record=True, first_episode_id=start, policy_name=checkpoint.kind):
+        for trajectory in collect(
+            teacher, specs, generator, record=True, first_episode_id=start, policy_name=checkpoint.kind
+        ):
             trajectory.log.write_into(bags)
             R.append(trajectory.R)
         print(f"recorded {len(R)}/{args.teacher_episodes} episodes of {args.teacher} (mean R {np.mean(R):.4f}), "
@@ -162,7 +201,14 @@ def plot(path: Path, table: list[dict]) -> None:
     for ax, keep in zip(axes, (x > 0, x > low)):
         order = np.flatnonzero(keep)[np.argsort(x[keep])]
         ax.plot(x[order], validation[order], "o-", label="validation (model selection)")
-        ax.errorbar(x[order], test[order], yerr=error[order], fmt="o-", capsize=3, label="evaluation seeds (± s.e. of the paired difference)")
+        ax.errorbar(
+            x[order],
+            test[order],
+            yerr=error[order],
+            fmt="o-",
+            capsize=3,
+            label="evaluation seeds (± s.e. of the paired difference)",
+        )
         ax.set_xscale("log")
         ticks = sorted(set(x[order]))
         ax.set_xticks(ticks, ["PaC-only" if t == low else "KD-only" if t == high else f"{t:g}" for t in ticks])
@@ -209,13 +255,20 @@ def main(argv=None) -> list[dict]:
                       "test_R": float(np.mean([r["R"] for r in rows if r["policy"] == label(point)])),
                       "paired": float(diffs.mean()), "paired_se": standard_error(diffs)})  # fmt: skip
     table.sort(key=lambda row: row["ratio"])
-    lines = ["| lambda_KD:lambda_PaC | lambda_KD / lambda_PaC | validation R (best) | test R | test R − default ± s.e. |", "|---|---:|---:|---:|---:|"]
+    lines = [
+        "| lambda_KD:lambda_PaC | lambda_KD / lambda_PaC | validation R (best) | test R | test R − default ± s.e. |",
+        "|---|---:|---:|---:|---:|",
+    ]
     for row in table:
-        lines.append(f"| {row['point']} | {row['ratio']:g} | {row['validation_R']:.4f} | {row['test_R']:.4f} | {row['paired']:+.4f} ± {row['paired_se']:.4f} |")
+        lines.append(
+            f"| {row['point']} | {row['ratio']:g} | {row['validation_R']:.4f} | {row['test_R']:.4f} | {row['paired']:+.4f} ± {row['paired_se']:.4f} |"
+        )
     write_atomically(out / "grid.md", "\n".join(lines) + "\n")
     plot(out / "lambda-grid.png", table)
     print("\n".join(lines))
-    print(f"wrote {out / 'grid.md'}, {out / 'lambda-grid.png'} and aus-eval's outputs ({out / 'summary.md'}, results.csv, traces.csv, curves.png)")
+    print(
+        f"wrote {out / 'grid.md'}, {out / 'lambda-grid.png'} and aus-eval's outputs ({out / 'summary.md'}, results.csv, traces.csv, curves.png)"
+    )
     return table
 
 

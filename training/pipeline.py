@@ -46,30 +46,113 @@ STAGES = ("demos", "teacher", "student", "baselines", "ablations", "expert", "ev
 BASELINES = ("cgppo", "egcn", "wo-mge", "wo-mpa")
 ABLATIONS = ("kd-only", "pac-only")
 HEURISTICS = ("sr", "rn", "mdn", "greedy", "kcom", "ga", "rollout")
-BAGS_OF = {"demos": "demos", "student": "student/bags", "expert": "expert/bags"}  # the stages whose bags a rerun refuses to overwrite
+BAGS_OF = {
+    "demos": "demos",
+    "student": "student/bags",
+    "expert": "expert/bags",
+}  # the stages whose bags a rerun refuses to overwrite
 LANE_STOP_S = 600  # how long a stopping second lane may take to finish its step (a teacher iteration with validation: about 2 min)
 
 # Per budget: record_demos.py, train_teacher.py and train_student.py arguments, and aus-eval's.
 BUDGETS = {
     "full": {
         "demos": ["--policy", "ga", "--episodes", "96"],
-        "teacher": ["--episodes", "240", "--warm-start-epochs", "8", "--learning-rate", "1e-4", "--validate-every", "6",
-                    "--validation-seeds", "8"],
+        "teacher": [
+            "--episodes",
+            "240",
+            "--warm-start-epochs",
+            "8",
+            "--learning-rate",
+            "1e-4",
+            "--validate-every",
+            "6",
+            "--validation-seeds",
+            "8",
+        ],
         "student": ["--buffer-episodes", "64", "--epochs", "24", "--replace-every", "3", "--validation-seeds", "8"],
-        "ablation": ["--epochs", "8", "--validation-seeds", "8"],  # all the student's bags (about 3x its buffer) per epoch
-        "expert": ["--candidates", "8", "--learning-rate", "1e-3", "--dagger-rounds", "1"],  # what `make expert` runs from the shipped models
+        "ablation": [
+            "--epochs",
+            "8",
+            "--validation-seeds",
+            "8",
+        ],  # all the student's bags (about 3x its buffer) per epoch
+        "expert": [
+            "--candidates",
+            "8",
+            "--learning-rate",
+            "1e-3",
+            "--dagger-rounds",
+            "1",
+        ],  # what `make expert` runs from the shipped models
         "eval": ["--seeds", "10"],
     },
     "smoke": {
         "demos": ["--policy", "ga", "--episodes", "2", "--nodes", "40"],
-        "teacher": ["--nodes", "40", "--episodes", "4", "--envs", "2", "--warm-start-epochs", "1",
-                    "--update-epochs", "1", "--validation-seeds", "0", "--dim", "16"],
-        "student": ["--nodes", "40", "--buffer-episodes", "4", "--epochs", "2", "--replace-every", "1", "--batch-episodes", "2",
-                    "--validation-seeds", "0"],
+        "teacher": [
+            "--nodes",
+            "40",
+            "--episodes",
+            "4",
+            "--envs",
+            "2",
+            "--warm-start-epochs",
+            "1",
+            "--update-epochs",
+            "1",
+            "--validation-seeds",
+            "0",
+            "--dim",
+            "16",
+        ],
+        "student": [
+            "--nodes",
+            "40",
+            "--buffer-episodes",
+            "4",
+            "--epochs",
+            "2",
+            "--replace-every",
+            "1",
+            "--batch-episodes",
+            "2",
+            "--validation-seeds",
+            "0",
+        ],
         "ablation": ["--epochs", "1", "--batch-episodes", "2", "--validation-seeds", "0", "--nodes", "40"],
-        "expert": ["--nodes", "40", "--episodes", "2", "--dagger-rounds", "1", "--dagger-episodes", "2", "--epochs", "1", "--dagger-epochs", "1",
-                   "--batch-episodes", "2", "--validation-seeds", "0", "--candidates", "2"],
-        "eval": ["--seeds", "1", "--nodes", "40", "--scenarios", "SA,MA", "--damage", "0.5", "--ga-population", "2", "--ga-generations", "1"],
+        "expert": [
+            "--nodes",
+            "40",
+            "--episodes",
+            "2",
+            "--dagger-rounds",
+            "1",
+            "--dagger-episodes",
+            "2",
+            "--epochs",
+            "1",
+            "--dagger-epochs",
+            "1",
+            "--batch-episodes",
+            "2",
+            "--validation-seeds",
+            "0",
+            "--candidates",
+            "2",
+        ],
+        "eval": [
+            "--seeds",
+            "1",
+            "--nodes",
+            "40",
+            "--scenarios",
+            "SA,MA",
+            "--damage",
+            "0.5",
+            "--ga-population",
+            "2",
+            "--ga-generations",
+            "1",
+        ],
     },
 }
 
@@ -79,8 +162,15 @@ class Args:
     budget: str = field(default="full", metadata={"help": f"training budget: {', '.join(BUDGETS)}"})
     seed: int = field(default=1, metadata={"help": "seed of every stage"})
     only: str = field(default=",".join(STAGES), metadata={"help": f"comma-separated stages: {', '.join(STAGES)}"})
-    lanes: int = field(default=2, metadata={"help": "2: the learned baselines train in a second process next to the other stages, one torch thread per stage; 1: one stage after another"})
-    threads: int = field(default=2, metadata={"help": "torch threads per training stage with --lanes 1, and aus-eval's workers"})
+    lanes: int = field(
+        default=2,
+        metadata={
+            "help": "2: the learned baselines train in a second process next to the other stages, one torch thread per stage; 1: one stage after another"
+        },
+    )
+    threads: int = field(
+        default=2, metadata={"help": "torch threads per training stage with --lanes 1, and aus-eval's workers"}
+    )
     out: str = field(default="runs/train", metadata={"help": "output directory"})
 
     def __post_init__(self):
@@ -105,7 +195,7 @@ def as_typed(path: str) -> Path:
     return path.relative_to(Path.cwd()) if path.is_absolute() and path.is_relative_to(Path.cwd()) else path
 
 
-def how_to_go_on(args: "Args", stage: str) -> str:
+def how_to_go_on(args: Args, stage: str) -> str:
     """The command that runs the pipeline again from `stage` (an --only name) on, after
     removing the bags of those stages that it would otherwise refuse to overwrite."""
     left = [s for s in args.stages if STAGES.index(s) >= STAGES.index(stage)]
@@ -137,7 +227,9 @@ def plot_learning_curves(out: Path, path: Path, window: int = 24) -> Path:
             ax_train.plot(np.arange(window, len(R) + 1), np.convolve(R, np.ones(window) / window, "valid"), label=label)
         rows = [r for r in csv.DictReader(open(progress)) if r["validation_R"]]
         ax_val.plot([int(r["episodes"]) for r in rows], [float(r["validation_R"]) for r in rows], "o-", label=label)
-    ax_train.set(title=f"training episodes (sampled actions), moving mean of {window}", xlabel="PPO episode", ylabel="R")
+    ax_train.set(
+        title=f"training episodes (sampled actions), moving mean of {window}", xlabel="PPO episode", ylabel="R"
+    )
     ax_val.set(title="validation (most likely actions, held-out topologies)", xlabel="PPO episode", ylabel="mean R")
     for ax in (ax_train, ax_val):
         ax.grid(alpha=0.3)
@@ -153,7 +245,7 @@ class Lane:
     """One stage in a second pipeline process (one torch thread), its output lines echoed
     with the stage's name as a prefix and kept in a log file."""
 
-    def __init__(self, args: "Args", stage: str, log: Path):
+    def __init__(self, args: Args, stage: str, log: Path):
         command = [sys.executable, __file__, "--budget", args.budget, "--seed", str(args.seed), "--lanes", "1", "--threads", "1",
                    "--only", stage, "--out", args.out]  # fmt: skip
         self.name, self.log = stage, log
@@ -198,7 +290,9 @@ def main(argv=None) -> Path:
                       "process's) finishes its step and writes its checkpoints, and the pipeline stops there, exit status "
                       f"{EXIT_INTERRUPTED}; --only runs the stages left.")  # fmt: skip
     out, budget = Path(args.out), BUDGETS[args.budget]
-    second_lane = args.lanes == 2 and "baselines" in args.stages and {"teacher", "student", "ablations"} & set(args.stages)
+    second_lane = (
+        args.lanes == 2 and "baselines" in args.stages and {"teacher", "student", "ablations"} & set(args.stages)
+    )
     threads = 1 if args.lanes == 2 else args.threads
     seed = ["--seed", str(args.seed), "--threads", str(threads)]  # every training stage's
     started = time.monotonic()
@@ -225,14 +319,23 @@ def main(argv=None) -> Path:
         if name in args.stages:
             check_no_bags(bags, "--out (or run the other stages with --only)")
     if "demos" in args.stages:
-        stage("demonstrations", record_demos.main, [*budget["demos"], "--seed", str(args.seed), "--workers", str(args.threads), "--out", str(demos)], "demos")
+        stage(
+            "demonstrations",
+            record_demos.main,
+            [*budget["demos"], "--seed", str(args.seed), "--workers", str(args.threads), "--out", str(demos)],
+            "demos",
+        )
     ppo = [*budget["teacher"], *seed, "--warm-start-bags", str(demos)]
     lane = Lane(args, "baselines", out / "baselines.log") if second_lane else None
     try:
         if "teacher" in args.stages:
             stage("teacher", train_teacher.main, [*ppo, "--method", "teacher", "--out", str(out / "teacher")])
         if "student" in args.stages:
-            stage("student", train_student.main, [*budget["student"], *seed, "--teacher", str(teacher_ckpt), "--out", str(student_dir)])
+            stage(
+                "student",
+                train_student.main,
+                [*budget["student"], *seed, "--teacher", str(teacher_ckpt), "--out", str(student_dir)],
+            )
         if "baselines" in args.stages and lane is None:
             for method in BASELINES:
                 stage(method, train_teacher.main, [*ppo, "--method", method, "--out", str(out / method)], "baselines")
@@ -249,15 +352,21 @@ def main(argv=None) -> Path:
         if lane is not None:
             lane.stop()
     if "eval" in args.stages:
-        learned = [f"student:{out / 'expert' / 'student.ckpt'}"] + [f"{kind}:{out / kind / 'best.ckpt'}" for kind in ("student", "teacher", *BASELINES, *ABLATIONS)]
+        learned = [f"student:{out / 'expert' / 'student.ckpt'}"] + [
+            f"{kind}:{out / kind / 'best.ckpt'}" for kind in ("student", "teacher", *BASELINES, *ABLATIONS)
+        ]
         learned = [name for name in learned if Path(name.partition(":")[2]).is_file()]
         policies = ",".join([*learned, *HEURISTICS])
-        reference = ["--reference", learned[0]] if learned and learned[0].startswith("student:") else []  # paired against the deployed policy
+        reference = (
+            ["--reference", learned[0]] if learned and learned[0].startswith("student:") else []
+        )  # paired against the deployed policy
         stage("evaluation", evaluate.main, [*budget["eval"], "--workers", str(args.threads), "--policies", policies, *reference,
                                             "--overwrite", "--out", str(out / "eval")], "eval")  # a rerun (--only eval) replaces it  # fmt: skip
     if {"teacher", "eval"} & set(args.stages) and (out / "teacher" / "episodes.csv").is_file():  # not in a second lane
         print(f"learning curves: {plot_learning_curves(out, out / 'learning-curves.png')}")
-    print(f"\npipeline ({args.budget}, {','.join(args.stages)}) done in {time.monotonic() - started:.0f} s. Outputs under {out} so far:")
+    print(
+        f"\npipeline ({args.budget}, {','.join(args.stages)}) done in {time.monotonic() - started:.0f} s. Outputs under {out} so far:"
+    )
     for path in sorted(out.glob("*/best.ckpt")) + sorted(out.glob("eval/summary.md")):
         print(f"  {path}")
     return out

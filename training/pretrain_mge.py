@@ -26,6 +26,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from cli import (
+    CsvLog,
+    GracefulStop,
+    create_output,
+    die,
+    parse_args,
+    read_bags,
+    require_at_least,
+    require_bags,
+    require_positive,
+    run_script,
+    start_run,
+)
 from torch.utils.tensorboard import SummaryWriter
 
 from aus_policy.agent import Agent, parameter_count, save_agent
@@ -35,7 +48,6 @@ from aus_policy.evaluate import time_left
 from aus_policy.mge import contrastive_reconstruction_loss, reconstruction_auc
 from aus_policy.ppo import bag_observations
 from aus_sim.outputs import write_atomically
-from cli import CsvLog, GracefulStop, create_output, die, parse_args, read_bags, require_at_least, require_bags, require_positive, run_script, start_run
 
 MGE_METHODS = ("teacher", "wo-mpa")  # the PPO agents with meta-path channels (what train_teacher.py --init takes)
 HOLD_OUT_EVERY = 10  # every 10th episode is held out
@@ -45,17 +57,29 @@ STOP_STEP = "epoch"  # what Ctrl-C lets finish
 @dataclass
 class Args:
     bags: str = field(default="", metadata={"help": "the recorded episodes (a bag, an .mcap file or a folder of bags)"})
-    method: str = field(default="teacher", metadata={"help": f"the agent whose encoder is trained: {', '.join(MGE_METHODS)}"})
-    epochs: int = field(default=10, metadata={"help": "passes over the training graphs (on 96 GA episodes the held-out loss is flat from epoch 8)"})
+    method: str = field(
+        default="teacher", metadata={"help": f"the agent whose encoder is trained: {', '.join(MGE_METHODS)}"}
+    )
+    epochs: int = field(
+        default=10,
+        metadata={"help": "passes over the training graphs (on 96 GA episodes the held-out loss is flat from epoch 8)"},
+    )
     batch_graphs: int = field(default=64, metadata={"help": "graphs per gradient step (the paper's batch: 64)"})
     learning_rate: float = field(default=1e-3, metadata={"help": "AdamW step size (the paper's: 1e-3)"})
     seed: int = field(default=1, metadata={"help": "seeds the initialisation, the batches and the negative pairs"})
-    threads: int = field(default=2, metadata={"help": "torch CPU threads (1: a rerun is bit-identical; with 2 the held-out loss differs in the fifth decimal)"})
+    threads: int = field(
+        default=2,
+        metadata={
+            "help": "torch CPU threads (1: a rerun is bit-identical; with 2 the held-out loss differs in the fifth decimal)"
+        },
+    )
     out: str = field(default="runs/pretrain", metadata={"help": "output directory"})
 
     def __post_init__(self):
         if self.method not in MGE_METHODS:
-            raise ValueError(f"--method must be one of {', '.join(MGE_METHODS)} (a PPO agent with the MGE encoder), got {self.method!r}")
+            raise ValueError(
+                f"--method must be one of {', '.join(MGE_METHODS)} (a PPO agent with the MGE encoder), got {self.method!r}"
+            )
         require_at_least(self, 1, "epochs", "batch_graphs", "threads")
         require_positive(self, "learning_rate")
         if not self.bags:
@@ -115,7 +139,20 @@ def main(argv=None) -> Path:
             held_loss, auc = held_out_metrics(agent, held_out, args.batch_graphs, args.seed)
             if held_loss < best_loss:
                 best_loss, best = held_loss, (epoch, auc)
-                save_agent(out / "encoder.ckpt", agent, args.method, {"pretrained": {"epoch": epoch, "held_out_loss": held_loss, "held_out_auc": auc, "bags": args.bags, "seed": args.seed}})
+                save_agent(
+                    out / "encoder.ckpt",
+                    agent,
+                    args.method,
+                    {
+                        "pretrained": {
+                            "epoch": epoch,
+                            "held_out_loss": held_loss,
+                            "held_out_auc": auc,
+                            "bags": args.bags,
+                            "seed": args.seed,
+                        }
+                    },
+                )
             wall = time.monotonic() - started
             progress.write([epoch, f"{wall:.1f}", f"{train_loss:.5f}", f"{held_loss:.5f}", f"{auc:.4f}"])
             for key, value in {"train_loss": train_loss, "held_out_loss": held_loss, "held_out_auc": auc}.items():

@@ -29,14 +29,19 @@ from cli import EXIT_INTERRUPTED, check_no_bags, parse_args, require_at_least, r
 from aus_policy.episode_log import play_episode
 from aus_policy.ppo import sample_specs
 from aus_policy.registry import POLICY_NAMES, make_policy
-from aus_sim.budget import HELP as BUDGET_HELP, parse_budget
+from aus_sim.budget import HELP as BUDGET_HELP
+from aus_sim.budget import parse_budget
 
 
 @dataclass
 class Args:
-    policy: str = field(default="ga", metadata={"help": f"the policy recorded: {', '.join(POLICY_NAMES)} (or kind:PATH)"})
+    policy: str = field(
+        default="ga", metadata={"help": f"the policy recorded: {', '.join(POLICY_NAMES)} (or kind:PATH)"}
+    )
     episodes: int = field(default=96, metadata={"help": "episodes to record"})
-    nodes: str = field(default="185", metadata={"help": "swarm size, or several comma-separated (each episode's drawn uniformly)"})
+    nodes: str = field(
+        default="185", metadata={"help": "swarm size, or several comma-separated (each episode's drawn uniformly)"}
+    )
     budget: str = field(default="1", metadata={"help": BUDGET_HELP})
     seed: int = field(default=1, metadata={"help": "seeds the episode draw and the policy"})
     workers: int = field(default=2, metadata={"help": "parallel processes"})
@@ -63,8 +68,12 @@ def record(job: tuple[str, int, object, int, Path]) -> tuple[int, float]:
 
 
 def main(argv=None) -> Path:
-    args = parse_args(Args, __doc__.split("\n\n")[0], argv,
-                      epilog=f"Ctrl-C: the episodes in progress finish, so every bag written is whole; exit status {EXIT_INTERRUPTED}.")
+    args = parse_args(
+        Args,
+        __doc__.split("\n\n")[0],
+        argv,
+        epilog=f"Ctrl-C: the episodes in progress finish, so every bag written is whole; exit status {EXIT_INTERRUPTED}.",
+    )
     out = Path(args.out)
     check_no_bags(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -77,7 +86,10 @@ def main(argv=None) -> Path:
         for future in as_completed(futures):
             results.append(future.result()[1])
             if len(results) % 8 == 0 or len(results) == len(jobs):
-                print(f"{len(results)}/{len(jobs)} episodes  mean R {np.mean(results):.4f}  {time.monotonic() - started:.0f} s", flush=True)
+                print(
+                    f"{len(results)}/{len(jobs)} episodes  mean R {np.mean(results):.4f}  {time.monotonic() - started:.0f} s",
+                    flush=True,
+                )
     except KeyboardInterrupt:
         print("record_demos.py: interrupted: finishing the episodes in progress", file=sys.stderr, flush=True)
         pool.shutdown(cancel_futures=True)
@@ -85,7 +97,9 @@ def main(argv=None) -> Path:
         print(f"interrupted: {recorded} of {len(jobs)} episodes recorded -> {out} (each bag complete)")
         raise SystemExit(EXIT_INTERRUPTED) from None
     pool.shutdown()
-    print(f"recorded {len(results)} {args.policy} episodes (mean R {np.mean(results):.4f}) in {time.monotonic() - started:.0f} s -> {out}")
+    print(
+        f"recorded {len(results)} {args.policy} episodes (mean R {np.mean(results):.4f}) in {time.monotonic() - started:.0f} s -> {out}"
+    )
     return out
 
 

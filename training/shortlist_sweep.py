@@ -30,10 +30,15 @@ EVERY_NODE = 0
 @dataclass
 class Args:
     student: str = field(default="models/student.ckpt", metadata={"help": "a shortlist student's checkpoint"})
-    sizes: str = field(default="8,16,24,32,48,0", metadata={"help": "comma-separated shortlist sizes; 0 decodes with every node"})
+    sizes: str = field(
+        default="8,16,24,32,48,0", metadata={"help": "comma-separated shortlist sizes; 0 decodes with every node"}
+    )
     validation_seeds: int = field(default=8, metadata={"help": "held-out topologies per scenario x damage cell"})
     nodes: int = field(default=185, metadata={"help": "swarm size"})
-    tolerance: float = field(default=0.001, metadata={"help": "largest loss of mean R against every-node decoding the recommendation accepts"})
+    tolerance: float = field(
+        default=0.001,
+        metadata={"help": "largest loss of mean R against every-node decoding the recommendation accepts"},
+    )
     workers: int = field(default=2, metadata={"help": "parallel processes"})
     out: str = field(default="runs/shortlist-sweep", metadata={"help": "output folder"})
 
@@ -66,7 +71,10 @@ def main(argv=None) -> dict[int, float]:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    policy, specs = f"student:{args.student}", validation_specs(args.nodes, args.validation_seeds)  # training's validation episodes
+    policy, specs = (
+        f"student:{args.student}",
+        validation_specs(args.nodes, args.validation_seeds),
+    )  # training's validation episodes
     jobs = [
         Job(policy, spec.scenario, spec.damage, spec.seed, spec.horizon, args.nodes, options={"shortlist": size or 10**9}, label=label(size))
         for size in args.size_list for spec in specs
@@ -80,12 +88,18 @@ def main(argv=None) -> dict[int, float]:
                f"`{policy}` decoded with each shortlist size", f"validation topologies {seeds.start}..{seeds.stop - 1}",
                swarm_line(args.nodes, specs[0].horizon), f"episodes: {len(rows)}"]  # fmt: skip
     print(write_run(out, rows, context, reference=label(EVERY_NODE))[0])
-    mean_R = {size: float(np.mean([row["R"] for row in rows if row["policy"] == label(size)])) for size in args.size_list}
+    mean_R = {
+        size: float(np.mean([row["R"] for row in rows if row["policy"] == label(size)])) for size in args.size_list
+    }
     for size, R in mean_R.items():
         print(f"{label(size):>13}: mean R {R:.4f} ({R - mean_R[EVERY_NODE]:+.4f} against every node)")
-    close_enough = [size for size in args.size_list if size != EVERY_NODE and mean_R[size] >= mean_R[EVERY_NODE] - args.tolerance]
+    close_enough = [
+        size for size in args.size_list if size != EVERY_NODE and mean_R[size] >= mean_R[EVERY_NODE] - args.tolerance
+    ]
     chosen = min(close_enough, default=EVERY_NODE)
-    print(f"recommended: {label(chosen)} (the smallest within {args.tolerance} of every node). Tables: {out / 'summary.md'}")
+    print(
+        f"recommended: {label(chosen)} (the smallest within {args.tolerance} of every node). Tables: {out / 'summary.md'}"
+    )
     return mean_R
 
 

@@ -31,18 +31,44 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from cli import (
+    CsvLog,
+    GracefulStop,
+    check_no_bags,
+    create_output,
+    die,
+    kept_checkpoint,
+    parse_args,
+    read_bags,
+    require_at_least,
+    require_bags,
+    require_checkpoint,
+    require_positive,
+    run_script,
+    start_run,
+    swarm_sizes,
+    validated,
+)
 from torch.utils.tensorboard import SummaryWriter
 
 from aus_policy.agent import Agent, load_agent, parameter_count, save_agent, with_noop, with_rerank
-from aus_policy.config import METHODS, NOOPS
-from aus_policy.learned_policy import LearnedPolicy
 from aus_policy.checkpoint import CheckpointError
+from aus_policy.config import METHODS, NOOPS
 from aus_policy.distill import KD_TARGETS, DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
 from aus_policy.evaluate import time_left
-from aus_policy.ppo import ROLLOUT_BATCH, PPOConfig, collect, mean_resilience, ppo_update, sample_specs, validation_specs
+from aus_policy.learned_policy import LearnedPolicy
+from aus_policy.ppo import (
+    ROLLOUT_BATCH,
+    PPOConfig,
+    collect,
+    mean_resilience,
+    ppo_update,
+    sample_specs,
+    validation_specs,
+)
+from aus_sim.budget import HELP as BUDGET_HELP
+from aus_sim.budget import parse_budget
 from aus_sim.outputs import write_atomically
-from aus_sim.budget import HELP as BUDGET_HELP, parse_budget
-from cli import CsvLog, GracefulStop, check_no_bags, create_output, die, kept_checkpoint, parse_args, read_bags, require_at_least, require_bags, require_checkpoint, require_positive, run_script, start_run, swarm_sizes, validated
 
 LOSS_WEIGHTS = {"student": (1.0, 0.5), "kd-only": (1.0, 0.0), "pac-only": (0.0, 0.5)}
 STUDENT_AGENTS = ("student", "student-joint", "student-factored")
@@ -52,28 +78,70 @@ STOP_STEP = "epoch (or batch of teacher rollouts)"  # what Ctrl-C lets finish
 @dataclass
 class Args:
     teacher: str = field(default="runs/train/teacher/best.ckpt", metadata={"help": "the teacher's checkpoint"})
-    bags: str = field(default="", metadata={"help": "distil from these bags only (a bag, .mcap or folder); no teacher rollouts"})
+    bags: str = field(
+        default="", metadata={"help": "distil from these bags only (a bag, .mcap or folder); no teacher rollouts"}
+    )
     method: str = field(default="student", metadata={"help": f"loss weights: {', '.join(LOSS_WEIGHTS)}"})
-    agent: str = field(default="student", metadata={"help": "student network: student (a node scorer shortlists failed nodes, the pair head scores only their candidates), student-joint (scores every feasible pair) or student-factored (one failed node, then its candidates)"})
-    init: str = field(default="", metadata={"help": "start from this student checkpoint of the same --method (DAgger rounds; --agent is then the checkpoint's)"})
-    noop: str = field(default="", metadata={"help": "the student's no-op logit: context (an MLP of the context) or gate (p(no-op) = sigmoid(MLP of the context and the previews of the pairs it favours), decided before the pair; from --init: its other weights kept); default: --init's, else context"})
-    rerank: int = field(default=0, metadata={"help": "K >= 1: the student chooses among Greedy's top K pairs and the no-op only, scored by a joint pair head (from --init: its node scorer dropped); distil a rollout planner of the same K (its options); 0: every feasible pair (default: --init's)"})
+    agent: str = field(
+        default="student",
+        metadata={
+            "help": "student network: student (a node scorer shortlists failed nodes, the pair head scores only their candidates), student-joint (scores every feasible pair) or student-factored (one failed node, then its candidates)"
+        },
+    )
+    init: str = field(
+        default="",
+        metadata={
+            "help": "start from this student checkpoint of the same --method (DAgger rounds; --agent is then the checkpoint's)"
+        },
+    )
+    noop: str = field(
+        default="",
+        metadata={
+            "help": "the student's no-op logit: context (an MLP of the context) or gate (p(no-op) = sigmoid(MLP of the context and the previews of the pairs it favours), decided before the pair; from --init: its other weights kept); default: --init's, else context"
+        },
+    )
+    rerank: int = field(
+        default=0,
+        metadata={
+            "help": "K >= 1: the student chooses among Greedy's top K pairs and the no-op only, scored by a joint pair head (from --init: its node scorer dropped); distil a rollout planner of the same K (its options); 0: every feasible pair (default: --init's)"
+        },
+    )
     lambda_kd: float | None = field(default=None, metadata={"help": "KL weight (default: from --method)"})
     lambda_pac: float | None = field(default=None, metadata={"help": "InfoNCE weight (default: from --method)"})
-    kd_target: str = field(default="distribution", metadata={"help": "the KD term: distribution (KL to the teacher's distribution) or support (-log of the student's mass on the actions the teacher gives any probability: for a planner uniform over its tied best actions)"})
+    kd_target: str = field(
+        default="distribution",
+        metadata={
+            "help": "the KD term: distribution (KL to the teacher's distribution) or support (-log of the student's mass on the actions the teacher gives any probability: for a planner uniform over its tied best actions)"
+        },
+    )
     seed: int = field(default=1, metadata={"help": "seeds torch, the episode draws and the batches"})
     nodes: int = field(default=185, metadata={"help": "swarm size of the teacher's episodes"})
-    encoder: str = field(default="models/teacher.ckpt", metadata={"help": "with --bags: the agent whose meta-path embeddings are PaC's teacher codes in bags without /aus/teacher (behaviour cloning)"})
-    validation_nodes: str = field(default="", metadata={"help": "swarm sizes of the validation episodes, comma-separated (default: --nodes)"})
+    encoder: str = field(
+        default="models/teacher.ckpt",
+        metadata={
+            "help": "with --bags: the agent whose meta-path embeddings are PaC's teacher codes in bags without /aus/teacher (behaviour cloning)"
+        },
+    )
+    validation_nodes: str = field(
+        default="", metadata={"help": "swarm sizes of the validation episodes, comma-separated (default: --nodes)"}
+    )
     budget: str = field(default="1", metadata={"help": "validation episodes' action budget: " + BUDGET_HELP})
     buffer_episodes: int = field(default=64, metadata={"help": "episodes in the buffer"})
     epochs: int = field(default=30, metadata={"help": "passes over the buffer"})
-    replace_every: int = field(default=3, metadata={"help": "K: epochs between replacing 25 %% of the buffer (0: never)"})
-    teacher_updates: bool = field(default=True, metadata={"help": "PPO-update the teacher on its fresh rollouts (Algorithm 1)"})
-    batch_episodes: int = field(default=4, metadata={"help": "episodes per gradient step (InfoNCE negatives: this minus 1)"})
+    replace_every: int = field(
+        default=3, metadata={"help": "K: epochs between replacing 25 %% of the buffer (0: never)"}
+    )
+    teacher_updates: bool = field(
+        default=True, metadata={"help": "PPO-update the teacher on its fresh rollouts (Algorithm 1)"}
+    )
+    batch_episodes: int = field(
+        default=4, metadata={"help": "episodes per gradient step (InfoNCE negatives: this minus 1)"}
+    )
     learning_rate: float = field(default=3e-3, metadata={"help": "AdamW step size, cosine-annealed to 0"})
     validate_every: int = field(default=3, metadata={"help": "epochs between validations (0: only at the end)"})
-    validation_seeds: int = field(default=1, metadata={"help": "held-out topologies per scenario x damage cell (0: no validation, best = last)"})
+    validation_seeds: int = field(
+        default=1, metadata={"help": "held-out topologies per scenario x damage cell (0: no validation, best = last)"}
+    )
     threads: int = field(default=2, metadata={"help": "torch CPU threads"})
     out: str = field(default="runs/train/student", metadata={"help": "output directory"})
 
@@ -85,7 +153,9 @@ class Args:
         if self.noop and self.noop not in NOOPS:
             raise ValueError(f"--noop must be one of {', '.join(NOOPS)}, got {self.noop!r}")
         if self.noop == "gate" and self.agent == "student-factored" and not self.init:
-            raise ValueError("--noop gate: a factored head chooses its node before any pair is listed, so it has no gate")
+            raise ValueError(
+                "--noop gate: a factored head chooses its node before any pair is listed, so it has no gate"
+            )
         if self.method not in LOSS_WEIGHTS:
             raise ValueError(f"--method must be one of {', '.join(LOSS_WEIGHTS)}, got {self.method!r}")
         require_at_least(self, 1, "nodes", "buffer_episodes", "epochs", "batch_episodes", "threads")
@@ -93,9 +163,13 @@ class Args:
             raise ValueError("--batch-episodes must be at least 2: InfoNCE needs negatives")
         require_at_least(self, 0, "replace_every", "validate_every", "validation_seeds", "rerank")
         if self.rerank and not self.bags:
-            raise ValueError("--rerank: a reranking student learns from a rollout planner's bags (--bags), not from the PPO teacher's distributions")
+            raise ValueError(
+                "--rerank: a reranking student learns from a rollout planner's bags (--bags), not from the PPO teacher's distributions"
+            )
         require_positive(self, "learning_rate")
-        self.validation_sizes = swarm_sizes(self.validation_nodes, "--validation-nodes") if self.validation_nodes else [self.nodes]
+        self.validation_sizes = (
+            swarm_sizes(self.validation_nodes, "--validation-nodes") if self.validation_nodes else [self.nodes]
+        )
         try:
             parse_budget(self.budget)
         except ValueError as error:
@@ -105,7 +179,9 @@ class Args:
         if self.init:
             require_checkpoint(self.init, "--init", self.method)
         if not self.bags:
-            require_checkpoint(self.teacher, "--teacher", hint=" (train one with training/train_teacher.py, or give --bags)")
+            require_checkpoint(
+                self.teacher, "--teacher", hint=" (train one with training/train_teacher.py, or give --bags)"
+            )
 
 
 def finite_mean(values: list[float]) -> float:
@@ -148,7 +224,9 @@ def main(argv=None) -> None:
             teacher, teacher_checkpoint = load_agent(args.teacher)
         except CheckpointError as error:
             die(str(error))
-        teacher_optimizer = torch.optim.Adam(teacher.parameters(), lr=teacher_checkpoint.extra.get("learning_rate", 1e-4), eps=1e-5)
+        teacher_optimizer = torch.optim.Adam(
+            teacher.parameters(), lr=teacher_checkpoint.extra.get("learning_rate", 1e-4), eps=1e-5
+        )
     buffer = EpisodeBuffer(args.buffer_episodes)
     stop = GracefulStop(STOP_STEP)
 
@@ -175,7 +253,9 @@ def main(argv=None) -> None:
 
     started = time.monotonic()
     if args.bags:
-        episodes = read_bags(lambda path, agent, progress: bag_episodes(path, agent, encoder, progress), args.bags, student)
+        episodes = read_bags(
+            lambda path, agent, progress: bag_episodes(path, agent, encoder, progress), args.bags, student
+        )
         if len(episodes) < 2:
             die(f"{args.bags}: {len(episodes)} distillable episodes (need at least 2)")
         buffer = EpisodeBuffer(len(episodes))
@@ -186,7 +266,9 @@ def main(argv=None) -> None:
             print(f"filling the buffer with {args.buffer_episodes} teacher episodes ({args.teacher}) -> {bags_dir}")
             buffer.add(teacher_episodes(args.buffer_episodes, update=False))
             if stop.requested:
-                print(f"interrupted while filling the buffer: no student trained; the {played} teacher episodes played are bags in {bags_dir}")
+                print(
+                    f"interrupted while filling the buffer: no student trained; the {played} teacher episodes played are bags in {bags_dir}"
+                )
                 stop.exit_if_requested()
         print(f"{args.method}: {parameter_count(student).total:,} parameters; buffer {len(buffer)} episodes "
               f"(teacher mean R {np.mean([e.R for e in buffer.episodes]):.4f}); {time.monotonic() - started:.0f} s")  # fmt: skip
@@ -197,7 +279,12 @@ def main(argv=None) -> None:
         steps_per_epoch = -(-len(buffer) // args.batch_episodes)
         schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.epochs * steps_per_epoch)
         validation = validation_specs(args.validation_sizes, args.validation_seeds, budget=args.budget)
-        write_atomically(out / "config.json", json.dumps({"args": asdict(args), "agent": student.config.as_dict(), "loss": asdict(loss_config)}, indent=2))
+        write_atomically(
+            out / "config.json",
+            json.dumps(
+                {"args": asdict(args), "agent": student.config.as_dict(), "loss": asdict(loss_config)}, indent=2
+            ),
+        )
         writer = SummaryWriter(str(out / "tb"))
         columns = ("loss", "kl", "node_ce", "info_nce", "agreement", "shortlist_recall")
         progress = CsvLog(out / "progress.csv", ["epoch", "wall_s", *columns, "buffer_teacher_R", "validation_R"])
@@ -222,7 +309,12 @@ def main(argv=None) -> None:
                 validation_R = mean_resilience(LearnedPolicy(student, args.method), validation)
                 if validation_R > best_R:
                     best_R = validation_R
-                    save_agent(out / "best.ckpt", student, args.method, {"epoch": epoch, "validation_R": validation_R, "seed": args.seed})
+                    save_agent(
+                        out / "best.ckpt",
+                        student,
+                        args.method,
+                        {"epoch": epoch, "validation_R": validation_R, "seed": args.seed},
+                    )
             teacher_R = float(np.mean([e.R for e in buffer.episodes]))
             for key, value in {**mean, "buffer_teacher_R": teacher_R}.items():
                 writer.add_scalar(f"distill/{key}", value, epoch)
@@ -239,12 +331,19 @@ def main(argv=None) -> None:
         for name in ("last.ckpt",) if validated(best_R) else ("last.ckpt", "best.ckpt"):
             save_agent(out / name, student, args.method, {"epoch": completed, "seed": args.seed})
         if teacher is not None and args.teacher_updates:
-            save_agent(out / "teacher.ckpt", teacher, teacher_checkpoint.kind, {"note": "the teacher after Algorithm 1's PPO steps"})
+            save_agent(
+                out / "teacher.ckpt",
+                teacher,
+                teacher_checkpoint.kind,
+                {"note": "the teacher after Algorithm 1's PPO steps"},
+            )
         writer.close()
         progress.close()
         verdict = f"interrupted after epoch {completed}/{args.epochs}" if stop.requested else "done"
-        print(f"{verdict} in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept_checkpoint(best_R)}), {out / 'last.ckpt'}, "
-              f"{out / 'progress.csv'}, {out / 'tb'}" + ("" if args.bags else f", {bags_dir}"))
+        print(
+            f"{verdict} in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept_checkpoint(best_R)}), {out / 'last.ckpt'}, "
+            f"{out / 'progress.csv'}, {out / 'tb'}" + ("" if args.bags else f", {bags_dir}")
+        )
     stop.exit_if_requested()
 
 

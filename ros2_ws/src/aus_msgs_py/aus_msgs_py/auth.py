@@ -65,7 +65,9 @@ VERSION = "aus1"
 REASONS = ("unsigned", "forged", "replayed", "expired")
 MAX_AGE_S = 60.0  # how far a signature's time may be from the receiver's clock
 MAX_TRACKED = 4096  # publishers (run, topic) a receiver remembers (the oldest forgotten first)
-REPLAY_WINDOW = 4096  # sequence numbers below a publisher's highest that are still told apart (more than any topic's history)
+REPLAY_WINDOW = (
+    4096  # sequence numbers below a publisher's highest that are still told apart (more than any topic's history)
+)
 KEY_ENV = "AUS_KEY_FILE"
 MIN_KEY_BYTES = 16
 ARRAY_SECTION = "auth:utf8"  # the section of a UInt8MultiArray that holds the token
@@ -94,7 +96,9 @@ class Envelope:
     run: str  # the publishing node's run id
     seq: int  # its sequence number on the topic
     time_ns: int  # when it was signed (the publisher's wall clock)
-    lost: int  # messages of that publisher (run, topic) skipped by this one (a gap in seq); -1: a late one filling a gap
+    lost: (
+        int  # messages of that publisher (run, topic) skipped by this one (a gap in seq); -1: a late one filling a gap
+    )
 
 
 # ----- carriers: where the token is and what is signed ------------------------------------------
@@ -113,7 +117,10 @@ class _Diagnostics:
     @staticmethod
     def payload(msg) -> list:
         stamp = msg.header.stamp
-        statuses = [[_level(s.level), s.name, s.message, s.hardware_id, [[kv.key, kv.value] for kv in s.values]] for s in msg.status]
+        statuses = [
+            [_level(s.level), s.name, s.message, s.hardware_id, [[kv.key, kv.value] for kv in s.values]]
+            for s in msg.status
+        ]
         return [json.dumps([int(stamp.sec), int(stamp.nanosec), statuses]).encode()]
 
     @staticmethod
@@ -152,7 +159,9 @@ class _Sections:
     def payload(cls, msg) -> list:
         dims = list(msg.layout.dim)
         end = int(dims.pop().stride) if cls._auth_dim(msg) is not None else None
-        table = json.dumps([int(msg.layout.data_offset), [[d.label, int(d.size), int(d.stride)] for d in dims]]).encode()
+        table = json.dumps(
+            [int(msg.layout.data_offset), [[d.label, int(d.size), int(d.stride)] for d in dims]]
+        ).encode()
         data = memoryview(msg.data).cast("B")
         return [table, data if end is None else data[:end]]
 
@@ -225,7 +234,12 @@ def _parse(token: str) -> tuple[str, int, int, str] | None:
     if len(parts) != 5 or parts[0] != VERSION:
         return None
     _, run, seq, when, mac = parts
-    if not (1 <= len(run) <= 32 and set(run) <= _HEX) or not (seq.isdigit() and when.isdigit()) or len(seq) > 19 or len(when) > 19:
+    if (
+        not (1 <= len(run) <= 32 and set(run) <= _HEX)
+        or not (seq.isdigit() and when.isdigit())
+        or len(seq) > 19
+        or len(when) > 19
+    ):
         return None
     if mac and not (len(mac) == 64 and set(mac) <= _HEX):
         return None
@@ -243,7 +257,9 @@ class Authenticator:
     signed or refused). `clock` (ns) is for tests.
     """
 
-    def __init__(self, key: bytes | None, *, run_id: str | None = None, clock=time.time_ns, max_age_s: float = MAX_AGE_S):
+    def __init__(
+        self, key: bytes | None, *, run_id: str | None = None, clock=time.time_ns, max_age_s: float = MAX_AGE_S
+    ):
         if key is not None and len(key) < MIN_KEY_BYTES:
             raise ValueError(f"a key needs at least {MIN_KEY_BYTES} bytes, got {len(key)}")
         self._key = key
@@ -282,7 +298,9 @@ class Authenticator:
         if not self.secure:
             return None if parsed is None else self._track(topic, *parsed[:3], replay_ok=True)
         if token is None:
-            raise AuthError("unsigned", f"unsigned message on {topic} (from a node without the key, or started with --insecure)")
+            raise AuthError(
+                "unsigned", f"unsigned message on {topic} (from a node without the key, or started with --insecure)"
+            )
         if parsed is None:
             raise AuthError("forged", f"message on {topic} with a malformed signature")
         run, seq, when, mac = parsed
@@ -292,7 +310,10 @@ class Authenticator:
             raise AuthError("forged", f"message on {topic} with a wrong signature (another key, or altered)")
         age_s = (self._clock() - when) / 1e9
         if abs(age_s) * 1e9 > self._max_age_ns:
-            raise AuthError("expired", f"message on {topic} signed {age_s:+.0f} s from now (a replay of an earlier run, or clocks that disagree)")
+            raise AuthError(
+                "expired",
+                f"message on {topic} signed {age_s:+.0f} s from now (a replay of an earlier run, or clocks that disagree)",
+            )
         return self._track(topic, run, seq, when)
 
     def _track(self, topic: str, run: str, seq: int, when: int, replay_ok: bool = False) -> Envelope:
@@ -365,7 +386,9 @@ def _create_key(path: Path) -> None:
     finally:
         os.close(fd)
     try:
-        os.link(tmp, path)  # atomic, and never over a key that exists: a process starting at the same moment keeps its own
+        os.link(
+            tmp, path
+        )  # atomic, and never over a key that exists: a process starting at the same moment keeps its own
     except FileExistsError:
         pass
     finally:

@@ -120,7 +120,9 @@ def deserialize(topic: str, data: bytes, msgtype: str | None = None):
     try:
         return _typestore().deserialize_cdr(bytes(data), spec.type_name)
     except Exception as error:  # rosbags raises assorted errors for bad CDR
-        raise codecs.DecodeError(f"{topic}: CDR does not deserialise as {spec.type_name} ({type(error).__name__}: {error})") from None
+        raise codecs.DecodeError(
+            f"{topic}: CDR does not deserialise as {spec.type_name} ({type(error).__name__}: {error})"
+        ) from None
 
 
 def decode(topic: str, data: bytes, msgtype: str | None = None):
@@ -380,7 +382,15 @@ class BagWriter:
     killed process, not against power loss).
     """
 
-    def __init__(self, path: Path | str, *, flush_s: float | None = FLUSH_S, flush_on_write: bool = True, fsync: bool = True, clock=None):
+    def __init__(
+        self,
+        path: Path | str,
+        *,
+        flush_s: float | None = FLUSH_S,
+        flush_on_write: bool = True,
+        fsync: bool = True,
+        clock=None,
+    ):
         self.path = Path(path)
         if self.path.exists():
             raise FileExistsError(f"{self.path} exists already: a bag is never overwritten")
@@ -431,12 +441,18 @@ class BagWriter:
             meta, msgdef, qos = _connection(topic.name)
             if topic.type_name not in schemas:
                 schemas[topic.type_name] = writer.register_schema(topic.type_name, SchemaEncoding.ROS2, msgdef)
-            self._channels[topic.name] = writer.register_channel(topic.name, MessageEncoding.CDR, schemas[topic.type_name], {"offered_qos_profiles": qos})
+            self._channels[topic.name] = writer.register_channel(
+                topic.name, MessageEncoding.CDR, schemas[topic.type_name], {"offered_qos_profiles": qos}
+            )
         # metadata.yaml, then the MCAP file with its header at once (a bag folder holds both, but for
         # the microseconds between the two), then everything synced: the two files and the folders
         self._write_metadata()
         self._file.create()
-        syncs = (partial(_fsync_file, self.path / "metadata.yaml"), partial(_fsync_dir, self.path), partial(_fsync_dir, self.path.parent))
+        syncs = (
+            partial(_fsync_file, self.path / "metadata.yaml"),
+            partial(_fsync_dir, self.path),
+            partial(_fsync_dir, self.path.parent),
+        )
         self._file.commit(then_sync=syncs)  # the header: from now on the file is a valid (empty) MCAP file
         self._writer = writer
 
@@ -486,7 +502,11 @@ class BagWriter:
 
     def flush_due(self) -> bool:
         """Flush if the oldest unflushed message is flush_s old; whether it flushed."""
-        if self._unflushed_since is None or self.flush_s is None or self._clock() - self._unflushed_since < self.flush_s:
+        if (
+            self._unflushed_since is None
+            or self.flush_s is None
+            or self._clock() - self._unflushed_since < self.flush_s
+        ):
             return False
         self.flush()
         return True
@@ -517,7 +537,9 @@ class BagWriter:
             raise
         writer, self._writer = self._writer, None
         try:
-            writer.add_metadata("rosbag2", {"serialized_metadata": _yaml(self._metadata()["rosbag2_bagfile_information"])})
+            writer.add_metadata(
+                "rosbag2", {"serialized_metadata": _yaml(self._metadata()["rosbag2_bagfile_information"])}
+            )
             writer.finish()
             self._file.commit(final=True)
             self._unflushed_since = None
@@ -575,6 +597,7 @@ def _yaml(data, indent: str = "") -> str:
     """Block YAML of dicts, lists, strings, numbers and booleans, as rosbag2's metadata.yaml lays
     them out (ruamel takes 25 ms for a bag's metadata, this 0.2: a bag writes it three times). Strings are double-quoted
     (JSON's escapes are YAML's), so none is read as another type."""
+
     def scalar(value) -> str:
         if isinstance(value, bool):
             return "true" if value else "false"
@@ -591,12 +614,14 @@ def _yaml(data, indent: str = "") -> str:
                 lines.append(f"{indent}{key}:")
                 lines.append(_yaml(value, indent + "  " if isinstance(value, dict) else indent))
             else:
-                lines.append(f"{indent}{key}: {({} if isinstance(value, dict) else []) if isinstance(value, (dict, list)) else scalar(value)}")
+                lines.append(
+                    f"{indent}{key}: {({} if isinstance(value, dict) else []) if isinstance(value, (dict, list)) else scalar(value)}"
+                )
     elif isinstance(data, list):
         for item in data:
             if isinstance(item, (dict, list)) and item:
                 nested = _yaml(item, indent + "  ")
-                lines.append(f"{indent}- {nested[len(indent) + 2:]}")
+                lines.append(f"{indent}- {nested[len(indent) + 2 :]}")
             else:
                 lines.append(f"{indent}- {scalar(item) if not isinstance(item, (dict, list)) else item}")
     else:
@@ -688,7 +713,10 @@ class McapScan:
             return
         if data[: len(MCAP_MAGIC)] != MCAP_MAGIC:
             if len(data) < len(MCAP_MAGIC) and MCAP_MAGIC.startswith(data):
-                self.problem, self.cut = f"MCAP file truncated after 0 messages (cut at byte {len(data)}, inside its magic)", True
+                self.problem, self.cut = (
+                    f"MCAP file truncated after 0 messages (cut at byte {len(data)}, inside its magic)",
+                    True,
+                )
             else:
                 self.problem = f"not an MCAP file (no MCAP magic at the start of its {len(data)} bytes)"
             return
@@ -764,7 +792,14 @@ def _decompress(body, compression: str, data: bytes) -> bytes:
     from mcap.stream_reader import get_chunk_data_stream
 
     _, _, size, crc = _CHUNK_HEAD.unpack_from(body, 0)
-    chunk = Chunk(compression=compression, data=data, message_end_time=0, message_start_time=0, uncompressed_crc=crc, uncompressed_size=size)
+    chunk = Chunk(
+        compression=compression,
+        data=data,
+        message_end_time=0,
+        message_start_time=0,
+        uncompressed_crc=crc,
+        uncompressed_size=size,
+    )
     try:
         stream, length = get_chunk_data_stream(chunk)
     except Exception as error:
@@ -877,8 +912,12 @@ class EpisodeRecord:
     episode: int
     graphs: list[GraphSnapshot] = field(default_factory=list)
     failures: list[FailureBatch] = field(default_factory=list)
-    actions: list[ActionList] = field(default_factory=list)  # every answer sent (several per step if several policies answered)
-    applied: list[AppliedActions] = field(default_factory=list)  # what the simulator applied per step; empty in bags older than /aus/applied
+    actions: list[ActionList] = field(
+        default_factory=list
+    )  # every answer sent (several per step if several policies answered)
+    applied: list[AppliedActions] = field(
+        default_factory=list
+    )  # what the simulator applied per step; empty in bags older than /aus/applied
     teacher: list[TeacherStep] = field(default_factory=list)  # empty if the bag has no /aus/teacher
     metrics: list[StepMetrics] = field(default_factory=list)
     summary: EpisodeSummary | None = None
@@ -1019,7 +1058,9 @@ def read_episodes(path: Path | str, *, strict: bool = False) -> EpisodeList:
             if strict:
                 raise BagError(text)
             only_cut = scan.cut and not meta
-            for record in records:  # a cut takes the file's tail: it damaged the episodes that lack data, not the whole ones
+            for (
+                record
+            ) in records:  # a cut takes the file's tail: it damaged the episodes that lack data, not the whole ones
                 record.damaged = not (only_cut and record.complete_data)
             result.warnings.append(text)
             fatal |= not only_cut

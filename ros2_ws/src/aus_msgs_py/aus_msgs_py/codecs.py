@@ -41,7 +41,18 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import MultiArrayDimension, String, UInt8MultiArray
 
 from . import auth
-from .messages import NO_NODE, ActionList, AppliedActions, EpisodeSummary, Failure, FailureBatch, GraphSnapshot, Rejection, StepMetrics, TeacherStep
+from .messages import (
+    NO_NODE,
+    ActionList,
+    AppliedActions,
+    EpisodeSummary,
+    Failure,
+    FailureBatch,
+    GraphSnapshot,
+    Rejection,
+    StepMetrics,
+    TeacherStep,
+)
 
 SCHEMA_VERSION = 2  # what this build writes
 READABLE_SCHEMAS = (1, 2)  # what it reads
@@ -115,7 +126,13 @@ def _shown(value) -> str:
 def _bounded(value, key: str, what: str, low, high):
     """value if low <= value <= high (either may be None: unbounded), else DecodeError."""
     if (low is not None and value < low) or (high is not None and value > high):
-        span = f"{low}..{high}" if low is not None and high is not None else f">= {low}" if low is not None else f"<= {high}"
+        span = (
+            f"{low}..{high}"
+            if low is not None and high is not None
+            else f">= {low}"
+            if low is not None
+            else f"<= {high}"
+        )
         raise DecodeError(f"{what}: {key}={_shown(value)} is out of range ({span})")
     return value
 
@@ -125,7 +142,9 @@ def _number(values: dict, key: str, what: str, kind=int, low=0, high=MAX_INT64):
     try:
         value = kind(values[key])
     except ValueError:
-        raise DecodeError(f"{what}: {key}={_shown(values[key])} is not {'an integer' if kind is int else 'a number'}") from None
+        raise DecodeError(
+            f"{what}: {key}={_shown(values[key])} is not {'an integer' if kind is int else 'a number'}"
+        ) from None
     if kind is float and not math.isfinite(value):
         raise DecodeError(f"{what}: {key}={values[key]!r} is not finite")
     return _bounded(value, key, what, low, high)
@@ -155,7 +174,10 @@ def _statuses(msg, what: str, name: str) -> list:
 # ----- section tables (graph and teacher) -----------------------------------------------------
 def _pack(sections) -> UInt8MultiArray:
     """Sections (name, dtype, array, or text for dtype utf8) as raw bytes, `layout.dim` their table."""
-    payloads = [(name, dtype, value.encode() if dtype == "utf8" else np.ascontiguousarray(value, dtype).tobytes()) for name, dtype, value in sections]
+    payloads = [
+        (name, dtype, value.encode() if dtype == "utf8" else np.ascontiguousarray(value, dtype).tobytes())
+        for name, dtype, value in sections
+    ]
     msg = UInt8MultiArray()
     offset = 0
     for name, dtype, payload in payloads:
@@ -181,7 +203,9 @@ def _unpack(msg, what: str) -> dict[str, tuple[str, bytes]]:
         except (TypeError, ValueError, SyntaxError):  # what numpy raises for a string that is no dtype
             raise DecodeError(f"{what}: section {name!r} has unknown dtype {dtype!r}") from None
         if offset < 0 or size < 0 or offset + size * itemsize > len(data):
-            raise DecodeError(f"{what}: section {name!r} ({size} x {itemsize} bytes at {offset}) overruns the {len(data)}-byte payload")
+            raise DecodeError(
+                f"{what}: section {name!r} ({size} x {itemsize} bytes at {offset}) overruns the {len(data)}-byte payload"
+            )
         table[name] = (dtype, bytes(data[offset : offset + size * itemsize]))
     return table
 
@@ -241,8 +265,19 @@ _GRAPH_SECTIONS = (
 
 def encode_graph(snapshot: GraphSnapshot) -> UInt8MultiArray:
     n, e = len(snapshot.names), len(snapshot.src)
-    header = [SCHEMA_VERSION, snapshot.episode, snapshot.step, snapshot.stamp_ns, n, e, snapshot.horizon, snapshot.budget]
-    sections = [("header", "<i8", header)] + [(name, dtype, getattr(snapshot, name)) for name, dtype, _ in _GRAPH_SECTIONS]
+    header = [
+        SCHEMA_VERSION,
+        snapshot.episode,
+        snapshot.step,
+        snapshot.stamp_ns,
+        n,
+        e,
+        snapshot.horizon,
+        snapshot.budget,
+    ]
+    sections = [("header", "<i8", header)] + [
+        (name, dtype, getattr(snapshot, name)) for name, dtype, _ in _GRAPH_SECTIONS
+    ]
     return _pack(sections + [("names", "utf8", "\n".join(snapshot.names))])
 
 
@@ -256,7 +291,9 @@ def _values_within(array, name: str, what: str, low: int, high: int | None = Non
     """Every entry of an integer array within low..high (high None: unbounded)."""
     if len(array) and (array.min() < low or (high is not None and array.max() > high)):
         bad = array.min() if array.min() < low else array.max()
-        raise DecodeError(f"{what}: {name} has an entry {int(bad)} out of range ({low}..{'' if high is None else high})")
+        raise DecodeError(
+            f"{what}: {name} has an entry {int(bad)} out of range ({low}..{'' if high is None else high})"
+        )
 
 
 _GRAPH_BOUNDS = {"episode": (0, MAX_EPISODE), "step": (0, MAX_STEP), "stamp_ns": (0, MAX_INT64), "n_nodes": (1, MAX_NODES),
@@ -277,7 +314,9 @@ def decode_graph(msg) -> GraphSnapshot:
         raise DecodeError(f"{what}: step {fields['step']} is beyond the horizon {fields['horizon']}")
     arrays = {name: _section(table, name, dtype, what, length(n, e)) for name, dtype, length in _GRAPH_SECTIONS}
     if len(arrays["capacity"]) % n or not 1 <= len(arrays["capacity"]) // n <= MAX_SLOTS:
-        raise DecodeError(f"{what}: capacity has {len(arrays['capacity'])} entries, not 1..{MAX_SLOTS} slots for each of {n} nodes")
+        raise DecodeError(
+            f"{what}: capacity has {len(arrays['capacity'])} entries, not 1..{MAX_SLOTS} slots for each of {n} nodes"
+        )
     arrays["capacity"] = arrays["capacity"].reshape(n, -1)
     names = tuple(_section(table, "names", "utf8", what).split("\n"))
     if len(names) != n:
@@ -288,7 +327,9 @@ def decode_graph(msg) -> GraphSnapshot:
                             ("failed_at", -1, MAX_STEP), ("share", 0, None)):  # fmt: skip
         _values_within(arrays[name], name, what, low, high)
     _values_within(arrays["capacity"].ravel(), "capacity", what, 0)
-    return GraphSnapshot(fields["episode"], fields["step"], fields["stamp_ns"], names, **arrays, horizon=fields["horizon"], budget=budget)
+    return GraphSnapshot(
+        fields["episode"], fields["step"], fields["stamp_ns"], names, **arrays, horizon=fields["horizon"], budget=budget
+    )
 
 
 # ----- teacher --------------------------------------------------------------------------------
@@ -300,7 +341,14 @@ def encode_teacher(step: TeacherStep) -> UInt8MultiArray:
     k, d = np.shape(step.path_embeddings)
     header = [SCHEMA_VERSION, step.episode, step.step, step.stamp_ns, len(step.pv), k, d, step.active_path]
     sections = [("header", "<i8", header), ("pv", "<i4", step.pv), ("pu", "<i4", step.pu), ("probs", "<f4", step.probs)]
-    return _pack(sections + [("path_embeddings", "<f4", step.path_embeddings), ("value", "<f4", [step.value]), ("policy", "utf8", step.policy)])
+    return _pack(
+        sections
+        + [
+            ("path_embeddings", "<f4", step.path_embeddings),
+            ("value", "<f4", [step.value]),
+            ("policy", "utf8", step.policy),
+        ]
+    )
 
 
 def decode_teacher(msg) -> TeacherStep:
@@ -334,7 +382,18 @@ def decode_teacher(msg) -> TeacherStep:
     if not math.isfinite(value):
         raise DecodeError(f"{what}: value {value} is not finite")
     policy = _text(_section(table, "policy", "utf8", what), "policy", what)
-    return TeacherStep(fields["episode"], fields["step"], fields["stamp_ns"], pv, pu, probs, embeddings.reshape(k, d), active, value, policy)
+    return TeacherStep(
+        fields["episode"],
+        fields["step"],
+        fields["stamp_ns"],
+        pv,
+        pu,
+        probs,
+        embeddings.reshape(k, d),
+        active,
+        value,
+        policy,
+    )
 
 
 # ----- failures -------------------------------------------------------------------------------
@@ -346,12 +405,20 @@ def encode_failures(batch: FailureBatch) -> DiagnosticArray:
             level=OK,
             name="aus/failures",
             message=f"{len(batch.failures)} node(s) failed",
-            values=_key_values({"schema": SCHEMA_VERSION, "episode": batch.episode, "step": batch.step, "count": len(batch.failures)}),
+            values=_key_values(
+                {"schema": SCHEMA_VERSION, "episode": batch.episode, "step": batch.step, "count": len(batch.failures)}
+            ),
         )
     )
     for f in batch.failures:
         msg.status.append(
-            DiagnosticStatus(level=ERROR, name=f"aus/node/{f.name}", message=f.cause, hardware_id=f.name, values=_key_values({"schema": SCHEMA_VERSION, "node": f.node}))
+            DiagnosticStatus(
+                level=ERROR,
+                name=f"aus/node/{f.name}",
+                message=f.cause,
+                hardware_id=f.name,
+                values=_key_values({"schema": SCHEMA_VERSION, "node": f.node}),
+            )
         )
     return msg
 
@@ -377,7 +444,9 @@ def decode_failures(msg) -> FailureBatch:
 def _single_status(name: str, stamp_ns: int, message: str, values: dict) -> DiagnosticArray:
     msg = DiagnosticArray()
     msg.header.stamp = _stamp(stamp_ns)
-    msg.status.append(DiagnosticStatus(level=OK, name=name, message=message, values=_key_values({"schema": SCHEMA_VERSION, **values})))
+    msg.status.append(
+        DiagnosticStatus(level=OK, name=name, message=message, values=_key_values({"schema": SCHEMA_VERSION, **values}))
+    )
     return msg
 
 
@@ -422,7 +491,9 @@ def decode_action(msg) -> ActionList:
             raise DecodeError(f"{what}: count={count} is negative")
         v, u = (_node_list(values, key, count, what) for key in ("v", "u"))
     policy = _text(status.message, "policy", what)
-    return ActionList(episode=episode, step=step, stamp_ns=_stamp_ns(msg.header), v=v, u=u, policy=policy, latency_ns=latency_ns)
+    return ActionList(
+        episode=episode, step=step, stamp_ns=_stamp_ns(msg.header), v=v, u=u, policy=policy, latency_ns=latency_ns
+    )
 
 
 def encode_applied(applied: AppliedActions) -> DiagnosticArray:
@@ -431,7 +502,14 @@ def encode_applied(applied: AppliedActions) -> DiagnosticArray:
               "u": " ".join(map(str, applied.u)), "rejected": len(applied.rejected)}  # fmt: skip
     msg = _single_status("aus/applied", applied.stamp_ns, applied.policy, values)
     for r in applied.rejected:
-        msg.status.append(DiagnosticStatus(level=WARN, name="aus/rejected", message=r.reason, values=_key_values({"schema": SCHEMA_VERSION, "v": r.v, "u": r.u})))
+        msg.status.append(
+            DiagnosticStatus(
+                level=WARN,
+                name="aus/rejected",
+                message=r.reason,
+                values=_key_values({"schema": SCHEMA_VERSION, "v": r.v, "u": r.u}),
+            )
+        )
     return msg
 
 
@@ -458,7 +536,13 @@ def decode_applied(msg) -> AppliedActions:
 
 
 def encode_metrics(m: StepMetrics) -> DiagnosticArray:
-    values = {"episode": m.episode, "step": m.step, "f": repr(float(m.f)), "f0": repr(float(m.f0)), "r_t": repr(float(m.r_t))}
+    values = {
+        "episode": m.episode,
+        "step": m.step,
+        "f": repr(float(m.f)),
+        "f0": repr(float(m.f0)),
+        "r_t": repr(float(m.r_t)),
+    }
     return _single_status("aus/metrics", m.stamp_ns, f"f/f0 = {m.ratio:.3f}", values)
 
 

@@ -17,7 +17,10 @@ NO_NODE = -1  # v and u of a no-op action in schema 1 (schema 2 sends an empty l
 
 def _same_fields(a, b, arrays: tuple[str, ...]) -> bool:
     """Field-by-field equality of two dataclasses, the numpy fields `arrays` compared by value."""
-    return all(np.array_equal(getattr(a, f), getattr(b, f)) if f in arrays else getattr(a, f) == getattr(b, f) for f in a.__dataclass_fields__)
+    return all(
+        np.array_equal(getattr(a, f), getattr(b, f)) if f in arrays else getattr(a, f) == getattr(b, f)
+        for f in a.__dataclass_fields__
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,7 +94,9 @@ class ActionList:
     def of(cls, episode: int, step: int, stamp_ns: int, actions, policy: str, latency_ns: int = 0) -> ActionList:
         """From a policy's actions: one (v, u), None (a no-op), or a list of them (None entries left out)."""
         pairs = [a for a in (actions if isinstance(actions, list) else [actions]) if a is not None]
-        return cls(episode, step, stamp_ns, tuple(a[0] for a in pairs), tuple(a[1] for a in pairs), policy, int(latency_ns))
+        return cls(
+            episode, step, stamp_ns, tuple(a[0] for a in pairs), tuple(a[1] for a in pairs), policy, int(latency_ns)
+        )
 
     def __len__(self) -> int:
         return len(self.v)
@@ -108,7 +113,9 @@ class ActionList:
     def as_action(self):
         """The one action of an answer of at most one (None: a no-op), as a single-action step takes it."""
         if len(self.v) > 1:
-            raise ValueError(f"the answer for episode {self.episode} step {self.step} has {len(self.v)} actions, not one")
+            raise ValueError(
+                f"the answer for episode {self.episode} step {self.step} has {len(self.v)} actions, not one"
+            )
         return (self.v[0], self.u[0]) if self.v else None
 
 

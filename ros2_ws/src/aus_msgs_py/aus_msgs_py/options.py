@@ -33,4 +33,6 @@ class _Renamed(argparse.Action):
 
 def add_renamed(group, old: str, new: str, dest: str, **kwargs) -> None:
     """Accept `old` as a deprecated spelling of `new` (same `dest`; give the same type and metavar), not shown in --help."""
-    group.add_argument(old, dest=dest, action=_Renamed, new=new, default=argparse.SUPPRESS, help=argparse.SUPPRESS, **kwargs)
+    group.add_argument(
+        old, dest=dest, action=_Renamed, new=new, default=argparse.SUPPRESS, help=argparse.SUPPRESS, **kwargs
+    )

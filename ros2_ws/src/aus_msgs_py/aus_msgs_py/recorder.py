@@ -134,7 +134,9 @@ class RecorderNode(Node):
         self._last_log: dict[Path, int] = {}  # bag -> its latest log time
         self._closed = False
         for topic in TOPICS.values():
-            self.create_subscription(topic.msg_type, topic.name, partial(self._on_message, topic.name), record_qos(topic), raw=True)
+            self.create_subscription(
+                topic.msg_type, topic.name, partial(self._on_message, topic.name), record_qos(topic), raw=True
+            )
         self._timer = self.create_timer(self.TICK_S, self._tick)
 
     def _on_message(self, topic: str, data: bytes) -> None:
@@ -150,7 +152,9 @@ class RecorderNode(Node):
                 return
             except DecodeError as error:
                 self.malformed += 1
-                self.get_logger().warning(f"recording a message that does not decode in stragglers: {error}", throttle_duration_sec=1.0)
+                self.get_logger().warning(
+                    f"recording a message that does not decode in stragglers: {error}", throttle_duration_sec=1.0
+                )
                 obj = None
             writer, summary = self._writer_for(obj)
             if writer is None:  # not even stragglers could be created (logged there)
@@ -159,7 +163,9 @@ class RecorderNode(Node):
             writer.write(topic, data, self._log_time(writer))
         except Exception as error:  # never a node exit: a message is dropped, counted and logged
             self.dropped += 1
-            self.get_logger().error(f"a message on {topic} was not recorded: {type(error).__name__}: {error}", throttle_duration_sec=1.0)
+            self.get_logger().error(
+                f"a message on {topic} was not recorded: {type(error).__name__}: {error}", throttle_duration_sec=1.0
+            )
             return
         self._flush(writer, now=summary)  # the episode ended: on disk now, not at the next flush
 
@@ -226,7 +232,9 @@ class RecorderNode(Node):
             self._close(episode)
         while len(self._open) >= self.MAX_OPEN:
             oldest = next(iter(self._open))
-            self._close(next((e for e, entry in self._open.items() if entry.has_summary), oldest))  # finished ones first
+            self._close(
+                next((e for e, entry in self._open.items() if entry.has_summary), oldest)
+            )  # finished ones first
         writer = self._new_bag(bag_name(episode))
         if writer is None:
             return None
@@ -251,7 +259,9 @@ class RecorderNode(Node):
         self.get_logger().info(f"closed {entry.writer.path} ({entry.writer.count} messages)")
 
     def _writers(self) -> list[bag.BagWriter]:
-        return [entry.writer for entry in self._open.values()] + ([self._stragglers] if self._stragglers is not None else [])
+        return [entry.writer for entry in self._open.values()] + (
+            [self._stragglers] if self._stragglers is not None else []
+        )
 
     def _tick(self) -> None:
         """Flush what is due (bag.FLUSH_S), then close the finished bags."""
@@ -293,7 +303,9 @@ class RecorderNode(Node):
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=PROG, description="Record every AUS topic into one rosbag2 (MCAP) bag per episode: DIR/episode_NNNN.",
                                      epilog="Runs until Ctrl-C/SIGTERM. Exit status: 0 stopped, 2 bad options or an unusable --out.")  # fmt: skip
-    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory for the bags (created if missing)")
+    parser.add_argument(
+        "--out", type=Path, required=True, metavar="DIR", help="directory for the bags (created if missing)"
+    )
     add_auth_arguments(parser)
     add_executor_argument(parser)
     return parser
@@ -314,7 +326,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{PROG}: {recorder.stats()} under {options.out}", flush=True)
 
         ros.on_close(close)
-        print(f"{PROG}: recording {', '.join(TOPICS)} into {options.out.resolve()}/episode_NNNN (Ctrl-C to stop)", flush=True)
+        print(
+            f"{PROG}: recording {', '.join(TOPICS)} into {options.out.resolve()}/episode_NNNN (Ctrl-C to stop)",
+            flush=True,
+        )
         ros.spin()
         recorder.drain(ros.executor)
         return 0

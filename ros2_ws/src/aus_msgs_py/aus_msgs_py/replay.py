@@ -31,9 +31,9 @@ import warnings
 from collections import Counter
 
 from rclpy.duration import Duration
-from rclpy.serialization import deserialize_message
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 
 from . import bag, codecs
 from .auth import Authenticator, AuthError
@@ -73,7 +73,12 @@ def ros_qos(recorded: tuple, fallback: QoSProfile, reliable: bool = False) -> Qo
             avoid_ros_namespace_conventions=bool(q.avoid_ros_namespace_conventions),
         )  # fmt: skip
     if reliable:
-        profile = QoSProfile(history=profile.history, depth=profile.depth, reliability=ReliabilityPolicy.RELIABLE, durability=profile.durability)
+        profile = QoSProfile(
+            history=profile.history,
+            depth=profile.depth,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=profile.durability,
+        )
     return profile
 
 
@@ -91,7 +96,11 @@ class ReplayNode(Node):
         }  # fmt: skip
         self.unacked = dict.fromkeys(self.topic_publishers, 0)
         self.seen: set[tuple[int, int]] = set()  # (episode, step) of the actions seen
-        self.action_sub = self.create_subscription(TOPICS[ACTION].msg_type, ACTION, self._on_action, TOPICS[ACTION].live_qos) if lockstep else None
+        self.action_sub = (
+            self.create_subscription(TOPICS[ACTION].msg_type, ACTION, self._on_action, TOPICS[ACTION].live_qos)
+            if lockstep
+            else None
+        )
 
     def _on_action(self, msg) -> None:
         try:
@@ -181,7 +190,11 @@ class Replay:
 
 def _select(raw: bag.RawBag, topics: str | None, parser) -> list[bag.RawMessage]:
     recorded = raw.topics
-    chosen = [t for t in recorded if t not in POLICY_OUTPUTS] if topics is None else [t.strip() for t in topics.split(",") if t.strip()]
+    chosen = (
+        [t for t in recorded if t not in POLICY_OUTPUTS]
+        if topics is None
+        else [t.strip() for t in topics.split(",") if t.strip()]
+    )
     unknown = [t for t in chosen if t not in recorded]
     if unknown:
         parser.error(f"not in the bag: {', '.join(unknown)} (it has {', '.join(recorded)})")
@@ -194,15 +207,33 @@ def build_parser() -> argparse.ArgumentParser:
                                      epilog="Exit status: 0 done, 1 no subscriber matched (--fast, --lockstep), 2 unreadable or empty bag, or bad options.")  # fmt: skip
     parser.add_argument("bag", metavar="BAG", help="bag directory, MCAP file or directory of bags")
     mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--speed", type=float, default=1.0, metavar="X", help="the recorded timing, X times as fast (default: 1.0)")
+    mode.add_argument(
+        "--speed", type=float, default=1.0, metavar="X", help="the recorded timing, X times as fast (default: 1.0)"
+    )
     add_renamed(mode, "--rate", "--speed", "speed", type=float, metavar="X")
     mode.add_argument("--fast", action="store_true", help="as fast as subscribers acknowledge")
-    mode.add_argument("--lockstep", action="store_true", help="after each graph, wait for the policy's action for the next step")
-    parser.add_argument("--topics", help=f"comma-separated topics to replay (default: all but the policy's outputs {', '.join(POLICY_OUTPUTS)})")
-    parser.add_argument("--start-timeout", type=float, default=10.0, metavar="SECONDS", help="seconds to wait for subscribers to match (default: 10.0)")
+    mode.add_argument(
+        "--lockstep", action="store_true", help="after each graph, wait for the policy's action for the next step"
+    )
+    parser.add_argument(
+        "--topics",
+        help=f"comma-separated topics to replay (default: all but the policy's outputs {', '.join(POLICY_OUTPUTS)})",
+    )
+    parser.add_argument(
+        "--start-timeout",
+        type=float,
+        default=10.0,
+        metavar="SECONDS",
+        help="seconds to wait for subscribers to match (default: 10.0)",
+    )
     add_renamed(parser, "--wait", "--start-timeout", "start_timeout", type=float, metavar="SECONDS")
-    parser.add_argument("--step-timeout", type=float, default=5.0, metavar="SECONDS",
-                        help="--lockstep/--fast: seconds to wait per action or acknowledgement (default: 5.0)")
+    parser.add_argument(
+        "--step-timeout",
+        type=float,
+        default=5.0,
+        metavar="SECONDS",
+        help="--lockstep/--fast: seconds to wait per action or acknowledgement (default: 5.0)",
+    )
     parser.add_argument("--strict", action="store_true", help="refuse a damaged bag instead of replaying what reads")
     add_auth_arguments(parser)
     add_executor_argument(parser, default="single")
@@ -236,7 +267,9 @@ def main(argv: list[str] | None = None) -> int:
     messages = _select(raw, options.topics, parser)
     chosen = {m.topic for m in messages}
     if options.lockstep and (GRAPH not in chosen or ACTION in chosen):
-        parser.error(f"--lockstep replays {GRAPH} and waits for a live policy's {ACTION}: select the first, not the second")
+        parser.error(
+            f"--lockstep replays {GRAPH} and waits for a live policy's {ACTION}: select the first, not the second"
+        )
     kind = "lockstep" if options.lockstep else "fast" if options.fast else "timed"
     return run_command(PROG, options, ros_argv, lambda ros: _replay(ros, messages, kind, options))
 
@@ -246,24 +279,37 @@ def _replay(ros: Session, messages, kind: str, options) -> int:
     for m in messages:
         first.setdefault(m.topic, m)
     try:
-        node = ros.add(ReplayNode(first, reliable=kind != "timed", lockstep=kind == "lockstep", auth=ros.authenticator()))
+        node = ros.add(
+            ReplayNode(first, reliable=kind != "timed", lockstep=kind == "lockstep", auth=ros.authenticator())
+        )
     except (ImportError, AttributeError, ValueError) as error:
-        raise CommandError(f"cannot publish the recorded types ({', '.join(m.msgtype for m in first.values())}): {error}") from None
+        raise CommandError(
+            f"cannot publish the recorded types ({', '.join(m.msgtype for m in first.values())}): {error}"
+        ) from None
     replay = Replay(node, ros.executor, ros.stop, kind, options.speed, options.step_timeout)
     key = GRAPH if GRAPH in first else next(iter(first), None)
     if key is not None and not replay.spin_for(options.start_timeout, lambda: not node.peers_missing(key)):
         missing = node.peers_missing(key)
         if missing and not ros.stop.is_set():
             if kind != "timed":
-                print(f"{PROG}: gave up after {options.start_timeout} s waiting for {' and '.join(missing)}", file=sys.stderr)
+                print(
+                    f"{PROG}: gave up after {options.start_timeout} s waiting for {' and '.join(missing)}",
+                    file=sys.stderr,
+                )
                 return 1
-            print(f"{PROG}: waited {options.start_timeout} s for {' and '.join(missing)}; replaying anyway (a timed replay does not wait)", file=sys.stderr)
+            print(
+                f"{PROG}: waited {options.start_timeout} s for {' and '.join(missing)}; replaying anyway (a timed replay does not wait)",
+                file=sys.stderr,
+            )
     started = time.monotonic()
     replay.run(messages)
     node.wait_acked(None, options.step_timeout)
     counts = ", ".join(f"{t} {n}" for t, n in replay.sent.items())
     lockstep = f"; {replay.timeouts} step timeout(s)" if kind == "lockstep" else ""
-    print(f"{PROG}: {sum(replay.sent.values())} messages ({counts}) in {time.monotonic() - started:.2f} s{lockstep}", flush=True)
+    print(
+        f"{PROG}: {sum(replay.sent.values())} messages ({counts}) in {time.monotonic() - started:.2f} s{lockstep}",
+        flush=True,
+    )
     return 0
 
 

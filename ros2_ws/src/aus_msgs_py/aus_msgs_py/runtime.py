@@ -126,12 +126,17 @@ def init_ros(prog: str, args: list[str]) -> Stop | None:
 
 
 def add_auth_arguments(parser: argparse.ArgumentParser) -> None:
-    group = parser.add_argument_group("authentication (every message is signed with HMAC-SHA256 and checked: aus_msgs_py.auth)")
+    group = parser.add_argument_group(
+        "authentication (every message is signed with HMAC-SHA256 and checked: aus_msgs_py.auth)"
+    )
     group.add_argument("--key-file", metavar="FILE",
                        help=f"the key shared by the system's nodes (mode 0600; default: ${auth.KEY_ENV}, else "
                        f"{auth.default_key_file()}, created on first use; copy it to the other hosts)")  # fmt: skip
-    group.add_argument("--insecure", action="store_true",
-                       help="neither sign nor check messages: anyone on the ROS domain can then drive or forge an episode")
+    group.add_argument(
+        "--insecure",
+        action="store_true",
+        help="neither sign nor check messages: anyone on the ROS domain can then drive or forge an episode",
+    )
 
 
 def load_auth_key(prog: str, args: argparse.Namespace) -> tuple[bool, bytes | None]:
@@ -140,7 +145,10 @@ def load_auth_key(prog: str, args: argparse.Namespace) -> tuple[bool, bytes | No
     if the key cannot be used. Each node makes its own `auth.Authenticator(key)`."""
     if args.insecure:
         if args.key_file is not None:
-            print(f"{prog}: error: --insecure turns authentication off and --key-file is its key: give one of the two", file=sys.stderr)
+            print(
+                f"{prog}: error: --insecure turns authentication off and --key-file is its key: give one of the two",
+                file=sys.stderr,
+            )
             return False, None
         print(f"{prog}: warning: --insecure: messages are neither signed nor checked; anyone on ROS_DOMAIN_ID "
               f"{os.environ.get('ROS_DOMAIN_ID', '0')} can forge graphs and actions", file=sys.stderr)  # fmt: skip

@@ -52,8 +52,8 @@ to its graph 0, and a second authenticated answer for a step is counted as a dup
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -71,7 +71,9 @@ METRICS = f"{NAMESPACE}/metrics"
 EPISODE = f"{NAMESPACE}/episode"
 
 
-GRAPH_DEPTH = 102  # graphs a simulator keeps for late or lagging readers: two episodes of the paper's 50 steps (51 graphs each)
+GRAPH_DEPTH = (
+    102  # graphs a simulator keeps for late or lagging readers: two episodes of the paper's 50 steps (51 graphs each)
+)
 
 
 def _qos(depth: int, latched: bool = True) -> QoSProfile:
@@ -97,12 +99,60 @@ class Topic:
 TOPICS: dict[str, Topic] = {
     t.name: t
     for t in (
-        Topic(GRAPH, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(GRAPH_DEPTH), _qos(GRAPH_DEPTH), codecs.encode_graph, codecs.decode_graph),
-        Topic(FAILURES, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), _qos(1000, latched=False), codecs.encode_failures, codecs.decode_failures),
-        Topic(ACTION, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), _qos(1000, latched=False), codecs.encode_action, codecs.decode_action),
-        Topic(TEACHER, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", _qos(100), _qos(100, latched=False), codecs.encode_teacher, codecs.decode_teacher),
-        Topic(APPLIED, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(1000), _qos(1000, latched=False), codecs.encode_applied, codecs.decode_applied),
-        Topic(METRICS, DiagnosticArray, "diagnostic_msgs/msg/DiagnosticArray", _qos(100), _qos(100, latched=False), codecs.encode_metrics, codecs.decode_metrics),
+        Topic(
+            GRAPH,
+            UInt8MultiArray,
+            "std_msgs/msg/UInt8MultiArray",
+            _qos(GRAPH_DEPTH),
+            _qos(GRAPH_DEPTH),
+            codecs.encode_graph,
+            codecs.decode_graph,
+        ),
+        Topic(
+            FAILURES,
+            DiagnosticArray,
+            "diagnostic_msgs/msg/DiagnosticArray",
+            _qos(1000),
+            _qos(1000, latched=False),
+            codecs.encode_failures,
+            codecs.decode_failures,
+        ),
+        Topic(
+            ACTION,
+            DiagnosticArray,
+            "diagnostic_msgs/msg/DiagnosticArray",
+            _qos(1000),
+            _qos(1000, latched=False),
+            codecs.encode_action,
+            codecs.decode_action,
+        ),
+        Topic(
+            TEACHER,
+            UInt8MultiArray,
+            "std_msgs/msg/UInt8MultiArray",
+            _qos(100),
+            _qos(100, latched=False),
+            codecs.encode_teacher,
+            codecs.decode_teacher,
+        ),
+        Topic(
+            APPLIED,
+            DiagnosticArray,
+            "diagnostic_msgs/msg/DiagnosticArray",
+            _qos(1000),
+            _qos(1000, latched=False),
+            codecs.encode_applied,
+            codecs.decode_applied,
+        ),
+        Topic(
+            METRICS,
+            DiagnosticArray,
+            "diagnostic_msgs/msg/DiagnosticArray",
+            _qos(100),
+            _qos(100, latched=False),
+            codecs.encode_metrics,
+            codecs.decode_metrics,
+        ),
         Topic(EPISODE, String, "std_msgs/msg/String", _qos(10), _qos(10), codecs.encode_summary, codecs.decode_summary),
     )
 }

@@ -75,7 +75,11 @@ class Agent(nn.Module):
         self.context = nn.Linear(c.dim + 1 + (c.gru_hidden if c.recurrent else 0), c.dim)
         self.pairs = PairPolicyHead(c.dim, c.hidden, n_features=N_PAIR_FEATURES, noop_gate=c.gated)
         node_stage = c.head != "joint"
-        self.nodes = nn.Sequential(nn.Linear(2 * c.dim + N_REPAIR_FEATURES, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 1)) if node_stage else None
+        self.nodes = (
+            nn.Sequential(nn.Linear(2 * c.dim + N_REPAIR_FEATURES, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 1))
+            if node_stage
+            else None
+        )
         self.critic = nn.Sequential(nn.Linear(c.dim, c.hidden), nn.Tanh(), nn.Linear(c.hidden, 1))
 
     def embed(self, batch: Batch) -> MGEOutput:
@@ -108,11 +112,17 @@ class Agent(nn.Module):
             return normalise(noop, logits, batch.pair_graph, batch.pair_start)
         noop = self.pairs.noop_logits(context)
         nodes, node_of_pair = torch.unique(batch.pv, return_inverse=True)
-        stage_one = normalise(noop, self.node_logits(z, context, batch.graph, nodes, batch.repair), batch.graph[nodes], batch.pair_start)
+        stage_one = normalise(
+            noop, self.node_logits(z, context, batch.graph, nodes, batch.repair), batch.graph[nodes], batch.pair_start
+        )
         within = logits - segment_logsumexp(logits, node_of_pair, len(nodes))[node_of_pair]
-        return ActionLogProbs(stage_one.noop, stage_one.pairs[node_of_pair] + within, batch.pair_graph, batch.pair_start)
+        return ActionLogProbs(
+            stage_one.noop, stage_one.pairs[node_of_pair] + within, batch.pair_graph, batch.pair_start
+        )
 
-    def shortlist_log_probs(self, batch: Batch, z: torch.Tensor, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def shortlist_log_probs(
+        self, batch: Batch, z: torch.Tensor, context: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The shortlist head's node scorer as a distribution over each graph's nodes with a
         feasible pair: (log p(v) per such node, the node index of every pair)."""
         nodes, node_of_pair = torch.unique(batch.pv, return_inverse=True)
@@ -120,7 +130,9 @@ class Agent(nn.Module):
         node_graph = batch.graph[nodes]
         return logits - segment_logsumexp(logits, node_graph, batch.n_graphs)[node_graph], node_of_pair
 
-    def node_logits(self, z: torch.Tensor, context: torch.Tensor, graph: torch.Tensor, nodes: torch.Tensor, repair: torch.Tensor) -> torch.Tensor:
+    def node_logits(
+        self, z: torch.Tensor, context: torch.Tensor, graph: torch.Tensor, nodes: torch.Tensor, repair: torch.Tensor
+    ) -> torch.Tensor:
         return self.nodes(torch.cat([z[nodes], context[graph[nodes]], repair[nodes]], dim=1)).squeeze(-1)
 
     def forward(self, batch: Batch, code: torch.Tensor | None = None):
@@ -132,8 +144,15 @@ class Agent(nn.Module):
 
 
 def teacher_step(
-    episode: int, step: int, stamp_ns: int, probs: torch.Tensor, obs: Observation, path_states: torch.Tensor, beta: torch.Tensor,
-    value: float, policy: str,
+    episode: int,
+    step: int,
+    stamp_ns: int,
+    probs: torch.Tensor,
+    obs: Observation,
+    path_states: torch.Tensor,
+    beta: torch.Tensor,
+    value: float,
+    policy: str,
 ) -> TeacherStep:
     """The agent's output behind one action as /aus/teacher carries it: its distribution over
     [no-op] + the observation's pairs, e_k per meta-path, the active one, the critic's value."""

@@ -56,7 +56,7 @@ class Lookahead(NamedTuple):
     gain: np.ndarray
     links: np.ndarray
 
-    def feasible(self) -> "Lookahead":
+    def feasible(self) -> Lookahead:
         """The pairs still feasible (links > 0), as a full `lookahead` would list them."""
         keep = self.links > 0
         return Lookahead(*(column[keep] for column in self))

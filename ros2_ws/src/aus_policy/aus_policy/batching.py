@@ -47,11 +47,16 @@ def collate(observations: list[Observation], encoder_inputs: bool = True) -> Bat
     def shifted(get):
         return torch.from_numpy(np.concatenate([get(o) + off for o, off in zip(observations, offsets)], axis=-1))
 
-    features = [o.features if o.features is not None else np.zeros((o.n_pairs, N_PAIR_FEATURES), np.float32) for o in observations]
+    features = [
+        o.features if o.features is not None else np.zeros((o.n_pairs, N_PAIR_FEATURES), np.float32)
+        for o in observations
+    ]
     guide = [o.guide if o.guide is not None else np.ones(o.n_pairs, bool) for o in observations]
     return Batch(
-        x=cat([o.x for o in observations], np.float32) if encoder_inputs else torch.empty(0, observations[0].x.shape[1]),
-        edge_sets=[shifted(lambda o: o.edge_sets[k]) for k in range(channels)],
+        x=cat([o.x for o in observations], np.float32)
+        if encoder_inputs
+        else torch.empty(0, observations[0].x.shape[1]),
+        edge_sets=[shifted(lambda o, k=k: o.edge_sets[k]) for k in range(channels)],
         orphan_edges=shifted(lambda o: o.orphan_edges) if encoder_inputs else torch.empty(2, 0, dtype=torch.long),
         node_mask=cat([o.node_mask for o in observations], bool),
         graph=torch.from_numpy(np.repeat(np.arange(len(observations)), sizes)),
@@ -62,5 +67,12 @@ def collate(observations: list[Observation], encoder_inputs: bool = True) -> Bat
         pair_start=torch.from_numpy(np.concatenate([[0], np.cumsum(pairs)[:-1]])),
         features=torch.from_numpy(np.concatenate(features).reshape(-1, N_PAIR_FEATURES)),
         guide=cat(guide, bool),
-        repair=torch.from_numpy(np.concatenate([o.repair if o.repair is not None else np.zeros((len(o.node_mask), N_REPAIR_FEATURES), np.float32) for o in observations])),
+        repair=torch.from_numpy(
+            np.concatenate(
+                [
+                    o.repair if o.repair is not None else np.zeros((len(o.node_mask), N_REPAIR_FEATURES), np.float32)
+                    for o in observations
+                ]
+            )
+        ),
     )

@@ -133,7 +133,9 @@ def save_checkpoint(path, *, kind: str, config: Mapping, state_dict: Mapping, ex
         for key, tensor in sd.items():
             if tensor.layout != torch.strided:
                 raise TypeError(f"{name}/{key}: only dense tensors can be saved, got {tensor.layout}")
-            tensors[f"{name}/{key}"] = tensor.detach().cpu().contiguous().clone()  # own storage: safetensors refuses shared memory
+            tensors[f"{name}/{key}"] = (
+                tensor.detach().cpu().contiguous().clone()
+            )  # own storage: safetensors refuses shared memory
     header = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
@@ -190,7 +192,7 @@ def check_checkpoint(path, expected_kind: str | None = None) -> dict:
 
 def _check_header(path, header: dict, expected_kind: str | None) -> None:
     """The header's fields against this build (CheckpointError naming `path`)."""
-    fail = lambda reason: CheckpointError(path, reason)
+    fail = lambda reason: CheckpointError(path, reason)  # noqa: E731
     kind = header.get("kind")
     if not isinstance(kind, str) or not isinstance(header.get("config"), dict):
         raise fail("malformed header: 'kind' must be a string and 'config' an object")
@@ -214,7 +216,7 @@ def _read(path, weights: bool = True) -> tuple[dict, Callable[[], dict] | None]:
     checksum, format and version, the size of the weights) and, with `weights`, a function
     that decodes and checks the state dicts (None without: only the header is read).
     Version 1 or 2 by the first bytes."""
-    fail = lambda reason: CheckpointError(path, reason)
+    fail = lambda reason: CheckpointError(path, reason)  # noqa: E731
     try:
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
@@ -241,12 +243,14 @@ def _head(f: BinaryIO) -> bytes:
 
 def _not_a_checkpoint(path, data: bytes) -> CheckpointError:
     hint = " (it looks like a zip / torch.save file)" if data.startswith(b"PK") else ""
-    return CheckpointError(path, f"not an {CHECKPOINT_FORMAT} file: neither a safetensors file nor one starting with {V1_MAGIC!r}{hint}")
+    return CheckpointError(
+        path, f"not an {CHECKPOINT_FORMAT} file: neither a safetensors file nor one starting with {V1_MAGIC!r}{hint}"
+    )
 
 
 def _parse_header(path, text, version: int) -> dict:
     """The header JSON if it is of this format and `version`, else CheckpointError."""
-    fail = lambda reason: CheckpointError(path, reason)
+    fail = lambda reason: CheckpointError(path, reason)  # noqa: E731
     try:
         header = json.loads(text)
     except ValueError as error:
@@ -260,7 +264,9 @@ def _parse_header(path, text, version: int) -> dict:
             f"{CHECKPOINT_VERSION} (safetensors) and the older version 1, each in its own layout"
         )
     index = header.get("weights")
-    if not (isinstance(index, dict) and isinstance(index.get("nbytes"), int) and isinstance(index.get("tensors"), dict)):
+    if not (
+        isinstance(index, dict) and isinstance(index.get("nbytes"), int) and isinstance(index.get("tensors"), dict)
+    ):
         raise fail("malformed header: no valid 'weights' entry")
     return header
 
@@ -274,7 +280,7 @@ def _check_size(path, have: int, need: int) -> None:
 
 def _read_v2(path, data: bytes, size: int, weights: bool):
     """Version 2: a safetensors file whose metadata holds the header."""
-    fail = lambda reason: CheckpointError(path, reason)
+    fail = lambda reason: CheckpointError(path, reason)  # noqa: E731
     if len(data) < _LENGTH.size:
         raise fail(f"truncated: {len(data)} bytes, shorter than the {_LENGTH.size}-byte length of a safetensors header")
     (length,) = _LENGTH.unpack_from(data)
@@ -304,7 +310,9 @@ def _read_v2(path, data: bytes, size: int, weights: bool):
 
         try:
             tensors = load(data)
-            state_dicts = {name: {key: tensors.pop(f"{name}/{key}") for key in keys} for name, keys in index["tensors"].items()}
+            state_dicts = {
+                name: {key: tensors.pop(f"{name}/{key}") for key in keys} for name, keys in index["tensors"].items()
+            }
         except (SafetensorError, KeyError, TypeError, AttributeError) as error:
             raise fail(f"malformed weights index in the header ({type(error).__name__}: {error})") from None
         if tensors:
@@ -318,7 +326,7 @@ def _read_v2(path, data: bytes, size: int, weights: bool):
 
 def _read_v1(path, data: bytes, size: int, weights: bool):
     """Version 1: the 48-byte prefix, the JSON header, the raw 64-byte aligned tensor bytes."""
-    fail = lambda reason: CheckpointError(path, reason)
+    fail = lambda reason: CheckpointError(path, reason)  # noqa: E731
     if len(data) < _V1_PREFIX.size:
         raise fail(f"truncated: {len(data)} bytes, shorter than the {_V1_PREFIX.size}-byte prefix")
     _, header_length, header_sha = _V1_PREFIX.unpack_from(data)
@@ -342,7 +350,10 @@ def _read_v1(path, data: bytes, size: int, weights: bool):
         if hashlib.sha256(payload).hexdigest() != index.get("sha256"):
             raise fail("corrupt: weights checksum mismatch (SHA-256 of the payload differs from the header's)")
         try:
-            return {name: {key: _v1_tensor(payload, entry) for key, entry in entries.items()} for name, entries in index["tensors"].items()}
+            return {
+                name: {key: _v1_tensor(payload, entry) for key, entry in entries.items()}
+                for name, entries in index["tensors"].items()
+            }
         except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as error:
             raise fail(f"malformed weights index in the header ({type(error).__name__}: {error})") from None
 
@@ -408,7 +419,7 @@ def _metapath_difference(saved, build: list[dict]) -> str:
         parts.append(f"missing from the file: {', '.join(missing)}")
     if added:
         parts.append(f"not in this build: {', '.join(added)}")
-    fmt = lambda seqs: " | ".join("-".join(s) for s in seqs)
+    fmt = lambda seqs: " | ".join("-".join(s) for s in seqs)  # noqa: E731
     for n in build_names:
         if n in saved_map and saved_map[n] != build_map[n]:
             parts.append(f"{n} is {fmt(saved_map[n])} in the file, {fmt(build_map[n])} here")

@@ -40,20 +40,31 @@ class AgentConfig:
     hidden: int = 64  # width of the head and critic MLPs
     gru_hidden: int = 128
     eps: float = DEFAULT_EPS  # the relaxed mask's weight on unguided pairs
-    shortlist: int = 24  # failed nodes whose candidates the shortlist head scores at decision time (chosen on validation)
+    shortlist: int = (
+        24  # failed nodes whose candidates the shortlist head scores at decision time (chosen on validation)
+    )
     noop: str = "context"  # "gate": p(no-op) = sigmoid(MLP(context, the listed pairs' previews)), decided first (joint and shortlist heads)
     rerank: int = 0  # K >= 1: a joint head chooses among Greedy's top K pairs and the no-op only (the rollout planner's options); 0: every feasible pair
 
     def __post_init__(self) -> None:
-        for name, value, valid in (("encoder", self.encoder, ENCODERS), ("head", self.head, HEADS), ("guide", self.guide, GUIDES), ("noop", self.noop, NOOPS)):
+        for name, value, valid in (
+            ("encoder", self.encoder, ENCODERS),
+            ("head", self.head, HEADS),
+            ("guide", self.guide, GUIDES),
+            ("noop", self.noop, NOOPS),
+        ):
             if value not in valid:
                 raise ValueError(f"{name} must be one of {', '.join(valid)}, got {value!r}")
         if min(self.dim, self.layers, self.hidden, self.gru_hidden, self.shortlist) < 1:
             raise ValueError("dim, layers, hidden, gru_hidden and shortlist must be positive")
         if self.noop == "gate" and self.head == "factored":
-            raise ValueError("the no-op gate reads the listed pairs: a factored head chooses its node before any pair is listed")
+            raise ValueError(
+                "the no-op gate reads the listed pairs: a factored head chooses its node before any pair is listed"
+            )
         if self.rerank < 0 or (self.rerank and self.head != "joint"):
-            raise ValueError(f"rerank must be 0, or K >= 1 with the joint head (it scores Greedy's top K pairs), got {self.rerank} with the {self.head} head")
+            raise ValueError(
+                f"rerank must be 0, or K >= 1 with the joint head (it scores Greedy's top K pairs), got {self.rerank} with the {self.head} head"
+            )
         if not 0.0 < self.eps <= 1.0:
             raise ValueError(f"eps must be in (0, 1], got {self.eps}")
 

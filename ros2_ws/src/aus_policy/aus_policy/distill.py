@@ -64,7 +64,9 @@ class StudentEpisode:
     teacher_codes: np.ndarray  # (T, K * D) z_t of the teacher: e_k masked by the active meta-path
     R: float
     source: str
-    later: list[LaterChoice] = field(default_factory=list)  # behaviour cloning with B > 1: every choice after a step's first
+    later: list[LaterChoice] = field(
+        default_factory=list
+    )  # behaviour cloning with B > 1: every choice after a step's first
 
 
 def load_episode(record: EpisodeRecord, student: Agent, encoder: Agent | None = None) -> StudentEpisode:
@@ -83,9 +85,13 @@ def load_episode(record: EpisodeRecord, student: Agent, encoder: Agent | None = 
     horizon = record.graphs[0].horizon
     if not record.teacher:
         if encoder is None:
-            raise EpisodeError(f"{where}: no teacher distributions (/aus/teacher); usable for behaviour cloning only (give an encoder)")
+            raise EpisodeError(
+                f"{where}: no teacher distributions (/aus/teacher); usable for behaviour cloning only (give an encoder)"
+            )
         if student.config.rerank:
-            raise EpisodeError(f"{where}: no teacher distributions (/aus/teacher): a reranking student learns from a planner's bags only")
+            raise EpisodeError(
+                f"{where}: no teacher distributions (/aus/teacher): a reranking student learns from a planner's bags only"
+            )
         return _cloned_episode(record, student, encoder, graphs, horizon, where)
     teacher = {step.step: step for step in record.teacher}
     observations, probs, codes = [], [], []
@@ -113,14 +119,20 @@ def _reranked(obs: Observation, probs: np.ndarray, state, k: int, where: str) ->
     rows = greedy_order(lookahead(state), k)  # lists the pairs as `observe` does: sorted by (v, u)
     target = np.concatenate([probs[:1], probs[1:][rows]])
     if target.sum() <= 0:
-        raise EpisodeError(f"{where}: the teacher puts no probability on the no-op or Greedy's top {k} actions: distil a planner's bags with rerank >= its K")
+        raise EpisodeError(
+            f"{where}: the teacher puts no probability on the no-op or Greedy's top {k} actions: distil a planner's bags with rerank >= its K"
+        )
     return obs.with_pairs(rows), target / target.sum()
 
 
-def _cloned_episode(record: EpisodeRecord, student: Agent, encoder: Agent, graphs: dict, horizon: int, where: str) -> StudentEpisode:
+def _cloned_episode(
+    record: EpisodeRecord, student: Agent, encoder: Agent, graphs: dict, horizon: int, where: str
+) -> StudentEpisode:
     """`load_episode` without /aus/teacher: behaviour cloning of the bag's action lists."""
     answers: dict[int, list] = {}
-    for answer in record.applied_answers:  # the graph of step s asks for s + 1; what was applied (old bags: the first answer sent)
+    for answer in (
+        record.applied_answers
+    ):  # the graph of step s asks for s + 1; what was applied (old bags: the first answer sent)
         answers.setdefault(answer.step, answer.actions)
     observations, probs, codes, later = [], [], [], []
     for step in range(horizon):
@@ -138,7 +150,11 @@ def _cloned_episode(record: EpisodeRecord, student: Agent, encoder: Agent, graph
             for k in range(1, min(len(actions) + 1, budget)):
                 virtual.apply(*actions[k - 1])
                 choice = observe_later_choice(virtual, obs, student.config)
-                later.append(LaterChoice(step, choice, _demonstrated(choice, actions[k] if k < len(actions) else None, where, step)))
+                later.append(
+                    LaterChoice(
+                        step, choice, _demonstrated(choice, actions[k] if k < len(actions) else None, where, step)
+                    )
+                )
     return StudentEpisode(observations, probs, np.stack(codes), _summary_R(record), where, later)
 
 
@@ -153,7 +169,9 @@ def _demonstrated(obs: Observation, action, where: str, step: int) -> np.ndarray
         return p
     hit = np.flatnonzero((obs.pv == action[0]) & (obs.pu == action[1]))
     if len(hit) != 1:
-        raise EpisodeError(f"{where}: step {step}: the action {action} is not a feasible pair of its state (rejected?): not a demonstration")
+        raise EpisodeError(
+            f"{where}: step {step}: the action {action} is not a feasible pair of its state (rejected?): not a demonstration"
+        )
     same = np.all(obs.features == obs.features[hit[0]], axis=1)
     p[1:][same] = 1.0 / same.sum()
     return p
@@ -245,24 +263,37 @@ def student_rollout(student: Agent, episodes: list[StudentEpisode]) -> Rollout:
     context = student.contexts(batch, out.state, torch.cat(codes))
     log_probs = student.log_probs(batch, z, context)
     shortlist = student.shortlist_log_probs(batch, z, context) if student.config.head == "shortlist" else None
-    later = [(c.step * len(episodes) + b, c.obs) for b, e in enumerate(episodes) for c in e.later]  # (its step's graph, state)
+    later = [
+        (c.step * len(episodes) + b, c.obs) for b, e in enumerate(episodes) for c in e.later
+    ]  # (its step's graph, state)
     if later:
         graphs = torch.tensor([g for g, _ in later])
         sizes = torch.bincount(batch.graph, minlength=batch.n_graphs)
         starts = torch.cumsum(sizes, 0) - sizes
         nodes = torch.cat([torch.arange(int(starts[g]), int(starts[g] + sizes[g])) for g in graphs])
-        choices, z_later, context_later = collate([obs for _, obs in later], encoder_inputs=False), z[nodes], context[graphs]
+        choices, z_later, context_later = (
+            collate([obs for _, obs in later], encoder_inputs=False),
+            z[nodes],
+            context[graphs],
+        )
         log_probs = log_probs.joined(student.log_probs(choices, z_later, context_later))
         if shortlist is not None:
             node_log_probs, node_of_pair = student.shortlist_log_probs(choices, z_later, context_later)
-            shortlist = (torch.cat([shortlist[0], node_log_probs]), torch.cat([shortlist[1], node_of_pair + len(shortlist[0])]))
+            shortlist = (
+                torch.cat([shortlist[0], node_log_probs]),
+                torch.cat([shortlist[1], node_of_pair + len(shortlist[0])]),
+            )
     return Rollout(log_probs, code, shortlist)
 
 
-def distillation_loss(student: Agent, teacher_code: TeacherCode, episodes: list[StudentEpisode], config: DistillConfig) -> tuple[torch.Tensor, dict]:
+def distillation_loss(
+    student: Agent, teacher_code: TeacherCode, episodes: list[StudentEpisode], config: DistillConfig
+) -> tuple[torch.Tensor, dict]:
     log_probs, c_student, shortlist = student_rollout(student, episodes)
     steps = len(episodes[0].observations)
-    probs = [e.teacher_probs[t] for t in range(steps) for e in episodes] + [c.probs for e in episodes for c in e.later]  # the rollout's order
+    probs = [e.teacher_probs[t] for t in range(steps) for e in episodes] + [
+        c.probs for e in episodes for c in e.later
+    ]  # the rollout's order
     p_noop = torch.tensor([p[0] for p in probs])
     p_pairs = torch.from_numpy(np.concatenate([p[1:] for p in probs]))
     if config.kd_target == "support":
@@ -278,11 +309,15 @@ def distillation_loss(student: Agent, teacher_code: TeacherCode, episodes: list[
         node_log_probs, node_of_pair = shortlist
         p_nodes = torch.zeros(len(node_log_probs)).index_add_(0, node_of_pair, p_pairs)
         if config.kd_target == "support":  # over the states where the teacher may act on a node
-            node_graph = torch.zeros(len(node_log_probs), dtype=torch.long).scatter_(0, node_of_pair, log_probs.pair_graph)
+            node_graph = torch.zeros(len(node_log_probs), dtype=torch.long).scatter_(
+                0, node_of_pair, log_probs.pair_graph
+            )
             node_ce = support_nll(node_log_probs, node_graph, p_nodes > 0, len(probs))
         else:
             node_ce = -(p_nodes * node_log_probs).sum() / len(probs)
-        recall = shortlist_recall(node_log_probs.detach().numpy(), node_of_pair.numpy(), log_probs, probs, student.config.shortlist)
+        recall = shortlist_recall(
+            node_log_probs.detach().numpy(), node_of_pair.numpy(), log_probs, probs, student.config.shortlist
+        )
 
     c_teacher = teacher_code(torch.from_numpy(np.stack([e.teacher_codes for e in episodes])))
     similarity = F.normalize(c_student, dim=1) @ F.normalize(c_teacher, dim=1).T / config.temperature
@@ -290,7 +325,13 @@ def distillation_loss(student: Agent, teacher_code: TeacherCode, episodes: list[
     loss = config.lambda_kd * (kd + node_ce) + config.lambda_pac * info_nce
     mode = log_probs.mode(student.config.gated).numpy()
     agreement = float(np.mean([p[m] >= p.max() for p, m in zip(probs, mode)]))
-    stats = {"loss": loss.item(), "kl": kd.item(), "node_ce": node_ce.item(), "info_nce": info_nce.item(), "agreement": agreement}
+    stats = {
+        "loss": loss.item(),
+        "kl": kd.item(),
+        "node_ce": node_ce.item(),
+        "info_nce": info_nce.item(),
+        "agreement": agreement,
+    }
     return loss, {**stats, "shortlist_recall": recall}
 
 
@@ -302,12 +343,16 @@ def support_nll(log_probs: torch.Tensor, group: torch.Tensor, member: torch.Tens
     top = torch.full((n_groups,), -torch.inf).scatter_reduce(0, group, masked, reduce="amax").detach()
     has_member = torch.isfinite(top)
     top = torch.where(has_member, top, torch.zeros_like(top))
-    mass = torch.zeros(n_groups).index_add(0, group, torch.where(member, (log_probs - top[group]).exp(), torch.zeros_like(log_probs)))
+    mass = torch.zeros(n_groups).index_add(
+        0, group, torch.where(member, (log_probs - top[group]).exp(), torch.zeros_like(log_probs))
+    )
     nll = -(mass.clamp(min=1e-30).log() + top)
     return nll[has_member].sum() / max(int(has_member.sum()), 1)
 
 
-def shortlist_recall(node_log_probs: np.ndarray, node_of_pair: np.ndarray, log_probs: ActionLogProbs, probs: list[np.ndarray], k: int) -> float:
+def shortlist_recall(
+    node_log_probs: np.ndarray, node_of_pair: np.ndarray, log_probs: ActionLogProbs, probs: list[np.ndarray], k: int
+) -> float:
     """Of the states where the teacher's most likely action is a pair, the fraction whose
     node is among the k the node scorer ranks highest in that state (what the shortlist
     head needs to decide as the joint policy would)."""
@@ -323,7 +368,9 @@ def shortlist_recall(node_log_probs: np.ndarray, node_of_pair: np.ndarray, log_p
     return float(np.mean(hits)) if hits else float("nan")
 
 
-def bag_episodes(path: Path | str, student: Agent, encoder: Agent | None = None, progress: Progress | None = None) -> tuple[list[StudentEpisode], list[str]]:
+def bag_episodes(
+    path: Path | str, student: Agent, encoder: Agent | None = None, progress: Progress | None = None
+) -> tuple[list[StudentEpisode], list[str]]:
     """Every distillable episode under `path` (a bag, an .mcap file or a folder of bags) and
     one line per episode or file that was skipped, saying why (`load_episode`: `encoder`
     lets episodes without /aus/teacher be cloned)."""

@@ -59,7 +59,7 @@ class ActionLogProbs(NamedTuple):
         gumbel = -torch.empty(len(self.noop) + len(self.pairs)).exponential_(generator=generator).log()
         return self._best(self.noop + gumbel[: len(self.noop)], self.pairs + gumbel[len(self.noop) :])
 
-    def joined(self, other: "ActionLogProbs") -> "ActionLogProbs":
+    def joined(self, other: ActionLogProbs) -> ActionLogProbs:
         """The distributions of this batch's graphs, then `other`'s."""
         return ActionLogProbs(
             torch.cat([self.noop, other.noop]), torch.cat([self.pairs, other.pairs]),
@@ -73,7 +73,9 @@ class ActionLogProbs(NamedTuple):
         return torch.cat([self.noop[graph : graph + 1], self.pairs[start : start + count]]).exp()
 
 
-def normalise(noop: torch.Tensor, pairs: torch.Tensor, pair_graph: torch.Tensor, pair_start: torch.Tensor) -> ActionLogProbs:
+def normalise(
+    noop: torch.Tensor, pairs: torch.Tensor, pair_graph: torch.Tensor, pair_start: torch.Tensor
+) -> ActionLogProbs:
     b = len(noop)
     groups = torch.cat([torch.arange(b), pair_graph])
     log_z = segment_logsumexp(torch.cat([noop, pairs]), groups, b)

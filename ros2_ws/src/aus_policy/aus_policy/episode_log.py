@@ -34,13 +34,17 @@ def episode_name(record: EpisodeRecord) -> str:
     return f"{record.source or 'bag'} episode {record.episode}"
 
 
-def from_bags(path: Path | str, convert: Callable[[EpisodeRecord], object], progress: Progress | None = None) -> tuple[list, list[str]]:
+def from_bags(
+    path: Path | str, convert: Callable[[EpisodeRecord], object], progress: Progress | None = None
+) -> tuple[list, list[str]]:
     """`convert` applied to every episode under `path` (a bag, an .mcap file or a folder of
     bags), and one line per damaged file or episode `convert` refused (EpisodeError);
     `progress(done, total)` after each episode."""
     records = read_episodes(path)
     converted, skipped = [], list(records.warnings)
-    skipped += [f"{folder}: messages of no open episode (aus-record's stragglers), not read" for folder in records.left_out]
+    skipped += [
+        f"{folder}: messages of no open episode (aus-record's stragglers), not read" for folder in records.left_out
+    ]
     for done, record in enumerate(records, start=1):
         try:
             converted.append(convert(record))
@@ -51,7 +55,7 @@ def from_bags(path: Path | str, convert: Callable[[EpisodeRecord], object], prog
     return converted, skipped
 
 
-def play_episode(policy, spec: EpisodeSpec, episode_id: int) -> "EpisodeLog":
+def play_episode(policy, spec: EpisodeSpec, episode_id: int) -> EpisodeLog:
     """One whole episode of `policy` (any Policy: reset, act) logged for a bag; with a
     budget B > 1 (the spec's) each step is the policy's list of up to B actions."""
     run = Episode(spec)
@@ -85,7 +89,9 @@ class EpisodeLog:
             names, cause = run.spec.topology.names, f"attack {run.spec.scenario}"
             failures = tuple(Failure(int(n), names[n], cause) for n in report.removed)
             self.messages.append(FailureBatch(k, t, self._stamp(t, 1), failures))
-        self.messages.append(StepMetrics(k, t, self._stamp(t, 2), float(report.f), float(run.f0), float(run.resilience_so_far())))
+        self.messages.append(
+            StepMetrics(k, t, self._stamp(t, 2), float(report.f), float(run.f0), float(run.resilience_so_far()))
+        )
         self.messages.append(self._graph(self._stamp(t, 3)))
 
     def summary(self, **extra) -> EpisodeSummary:

@@ -38,28 +38,29 @@ import sys
 import tempfile
 import time
 from collections import Counter
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import partial
 from itertools import islice, product
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 from tqdm import tqdm
 
 from aus_msgs_py.options import add_renamed
 from aus_sim import metrics
-from aus_sim.budget import AUTO, HELP as BUDGET_HELP, resolve_budget
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP, SCENARIOS, validate_scenario
+from aus_sim.budget import AUTO, resolve_budget
+from aus_sim.budget import HELP as BUDGET_HELP
+from aus_sim.cli import EXIT_INTERRUPTED, budget_arg, int_at_least, list_items, node_count
 from aus_sim.episode import DEFAULT_HORIZON, Episode, EpisodeSpec
+from aus_sim.outputs import atomic_write, output_dir_arg, save_figure, write_atomically
 from aus_sim.seeds import EVAL_SEED_START, TRAIN_SEEDS, eval_seeds
 from aus_sim.topology import DEMO_NODES, Topology, generate
 from aus_sim.topology_io import TopologyError, load_swarm
-from aus_sim.cli import EXIT_INTERRUPTED, budget_arg, int_at_least, list_items, node_count
-from aus_sim.outputs import atomic_write, output_dir_arg, save_figure, write_atomically
 
 from .policy import choose_actions
 from .registry import POLICY_NAMES, check_policy_name, make_policy
@@ -106,7 +107,7 @@ def row_key(row: dict) -> tuple:
 
 
 def describe_episode(key: tuple) -> str:
-    """"greedy SA-25 seed 1000000" for a row key."""
+    """ "greedy SA-25 seed 1000000" for a row key."""
     policy, scenario, damage, seed = key
     return f"{policy} {cell_label(scenario, damage)} seed {seed}"
 
@@ -118,7 +119,15 @@ def run_episode(job: Job) -> dict:
     Never raises: an exception from the policy (or anything else) is recorded in the
     row's "error" column, with the counts and trace up to the failing step.
     """
-    row = {"policy": job.label or job.policy, "scenario": job.scenario, "damage": job.damage, "seed": job.seed, "budget": job.budget, "error": "", "trace": []}
+    row = {
+        "policy": job.label or job.policy,
+        "scenario": job.scenario,
+        "damage": job.damage,
+        "seed": job.seed,
+        "budget": job.budget,
+        "error": "",
+        "trace": [],
+    }
     try:
         _play(job, row)
     except Exception as exc:  # one failing episode must not lose the others
@@ -188,7 +197,7 @@ def run_jobs(jobs: Sequence[Job], workers: int, backend: str = "local", address:
 
 
 def time_left(started: float, done: int, total: int) -> str:
-    """"eta 12 min" (or "eta 40 s") for a loop begun at `started` (time.monotonic()) that
+    """ "eta 12 min" (or "eta 40 s") for a loop begun at `started` (time.monotonic()) that
     has done `done` of its `total` steps, at its mean pace so far."""
     left = (time.monotonic() - started) / max(done, 1) * (total - done)
     return f"eta {left / 60:.0f} min" if left >= 90 else f"eta {left:.0f} s"
@@ -208,12 +217,18 @@ def _progress(total: int) -> Iterator:
         nonlocal done
         done += 1
         if done % every == 0 or done == total:
-            print(f"{PROG}: {done}/{total} episodes, {time.monotonic() - started:.0f} s, {time_left(started, done, total)}", file=sys.stderr, flush=True)
+            print(
+                f"{PROG}: {done}/{total} episodes, {time.monotonic() - started:.0f} s, {time_left(started, done, total)}",
+                file=sys.stderr,
+                flush=True,
+            )
 
     yield advance
 
 
-def _completed(jobs: Sequence[Job], workers: int, backend: str = "local", address: str | None = None) -> Iterator[tuple[int, dict]]:
+def _completed(
+    jobs: Sequence[Job], workers: int, backend: str = "local", address: str | None = None
+) -> Iterator[tuple[int, dict]]:
     """(job index, row) as episodes finish: in this process (the local backend with
     workers == 1), in `workers` local processes, or as Ray tasks (`_ray_cluster`). On
     Ctrl-C the episodes in progress finish and are yielded, then KeyboardInterrupt is raised."""
@@ -281,7 +296,9 @@ def _ray_cluster(workers: int, address: str | None) -> Iterator[tuple[Submit, in
     if address:
         ray.init(address=address, logging_level="WARNING")
     else:
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # an instance of ours sends no usage report unless asked to
+        os.environ.setdefault(
+            "RAY_USAGE_STATS_ENABLED", "0"
+        )  # an instance of ours sends no usage report unless asked to
         ray.init(address="local", num_cpus=workers, include_dashboard=False, logging_level="WARNING")
     signal.signal(signal.SIGTERM, sigterm)
     try:
@@ -411,12 +428,16 @@ def read_run(directory: Path) -> list[dict]:
     traces: dict[tuple, list[float]] = {}
     for point in _read_csv(directory / "traces.csv", (*KEY_COLUMNS, "t", "f")):
         f = point["f"]  # written as the episode's trace holds it, an int or a float
-        traces.setdefault(tuple(point[k] for k in KEY_COLUMNS), []).append(int(f) if f.lstrip("-").isdigit() else float(f))
+        traces.setdefault(tuple(point[k] for k in KEY_COLUMNS), []).append(
+            int(f) if f.lstrip("-").isdigit() else float(f)
+        )
     rows = list(_read_csv(directory / "results.csv", COLUMNS))
     for row in rows:
         row["trace"] = traces.get(row_key(row), [])
         if len(row["trace"]) != (row["steps"] + 1 if row["steps"] != "" else 0):
-            raise UsageError(f"{directory / 'traces.csv'}: {len(row['trace'])} points for {describe_episode(row_key(row))}, which ran {row['steps']} steps")
+            raise UsageError(
+                f"{directory / 'traces.csv'}: {len(row['trace'])} points for {describe_episode(row_key(row))}, which ran {row['steps']} steps"
+            )
     return rows
 
 
@@ -442,14 +463,17 @@ def merge_runs(directories: Sequence[Path]) -> tuple[list[dict], list[str]]:
             swarms[directory] = swarm
         command = next((line for line in lines if line.startswith("command: ")), None)
         context.append(
-            f"from {directory}: {len(rows)} episodes" + (f", replacing {replaced} of the runs before" if replaced else "")
+            f"from {directory}: {len(rows)} episodes"
+            + (f", replacing {replaced} of the runs before" if replaced else "")
             + (f"; its {command}" if command else "")
         )
     first, shared = next(iter(swarms.items()), (None, None))
     for directory, swarm in swarms.items():
         if swarm != shared:
             strip = len("swarm: ")
-            raise UsageError(f"--merge: {first} and {directory} ran on different swarms or horizons ({shared[strip:]} / {swarm[strip:]})")
+            raise UsageError(
+                f"--merge: {first} and {directory} ran on different swarms or horizons ({shared[strip:]} / {swarm[strip:]})"
+            )
     return list(merged.values()), ([shared] if shared else []) + context
 
 
@@ -486,7 +510,10 @@ def _table(rows: list[dict], column: str, show, bold_best: bool = True) -> str:
     for c in range(len(columns)):
         means = {stats[q, c][0] for q in policies if (q, c) in stats}
         bold[c] = max(means) if len(means) > 1 and bold_best else None
-    lines = ["| policy | " + " | ".join([cell_label(*cell) for cell in cells] + ["all"]) + " |", "|---" * (len(columns) + 1) + "|"]
+    lines = [
+        "| policy | " + " | ".join([cell_label(*cell) for cell in cells] + ["all"]) + " |",
+        "|---" * (len(columns) + 1) + "|",
+    ]
     for p in policies:
         entries = []
         for c in range(len(columns)):
@@ -561,7 +588,7 @@ def paired(rows: list[dict], reference: str | None) -> Paired | None:
 
 
 def _clear_cells(cell_diffs: list[np.ndarray]) -> str:
-    """"ahead / behind" over the cells with at least two paired episodes: how many have a mean
+    """ "ahead / behind" over the cells with at least two paired episodes: how many have a mean
     ΔR above +2 or below -2 standard errors ("—" if no cell has two episodes)."""
     tested = [d for d in cell_diffs if len(d) > 1]
     if not tested:
@@ -686,7 +713,9 @@ def robustness_series(rows: list[dict]) -> dict[str, dict[str, list[tuple[float,
             for damage in damages:
                 values = [float(r["R"]) for r in _select(rows, p, (scenario, damage))]
                 if values:
-                    points.append((damage, float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else 0.0))
+                    points.append(
+                        (damage, float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else 0.0)
+                    )
             series.setdefault(scenario, {})[p] = points
     return series
 
@@ -704,7 +733,9 @@ def plot_robustness(path: Path, rows: list[dict]) -> bool:
 
     policies, _ = _grid(rows)
     colours = {p: plt.get_cmap("tab10")(i % 10) for i, p in enumerate(policies)}
-    fig, axes = plt.subplots(1, len(series), figsize=(3.2 * len(series) + 2.2, 3.6), dpi=120, sharey=True, squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(series), figsize=(3.2 * len(series) + 2.2, 3.6), dpi=120, sharey=True, squeeze=False
+    )
     for ax, (scenario, per_policy) in zip(axes[0], series.items()):
         for p, points in per_policy.items():
             if not points:
@@ -738,11 +769,17 @@ def write_run(out: Path, rows: list[dict], context: list[str], reference: str | 
     return r_table, written
 
 
-def swarm_line(nodes: int, horizon: int, topology: str | None = None, budget: int = 1, budget_given: int | str = 1) -> str:
+def swarm_line(
+    nodes: int, horizon: int, topology: str | None = None, budget: int = 1, budget_given: int | str = 1
+) -> str:
     """The "swarm:" context line of summary.md, which --merge compares between runs (the
     budget is named only when it is not the paper's one action per step, so B = 1 runs
     merge with runs of earlier versions)."""
-    swarm = f"topology file {topology} (seeds vary the attack only)" if topology else f"generated, {nodes} nodes, one realization per seed"
+    swarm = (
+        f"topology file {topology} (seeds vary the attack only)"
+        if topology
+        else f"generated, {nodes} nodes, one realization per seed"
+    )
     line = f"swarm: {swarm}; horizon {horizon} steps; f_b = {metrics.BASELINE_RATIO:g} f_0"
     if budget != 1:
         line += f"; budget {budget} actions per step" + (f" ({AUTO}: ceil(N / 185))" if budget_given == AUTO else "")
@@ -794,60 +831,147 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     add = parser.add_argument
-    add("--policies", type=_names, default=list(POLICY_NAMES), metavar="LIST",
+    add(
+        "--policies",
+        type=_names,
+        default=list(POLICY_NAMES),
+        metavar="LIST",
         help=f"comma-separated policies, any name make_policy understands: {', '.join(POLICY_NAMES)} "
         "or a learned one such as student:PATH (default: all of those); LABEL=NAME names one in the outputs "
-        "(e.g. expert=student:runs/expert/student.ckpt)")
-    add("--scenarios", type=_scenarios, default=list(SCENARIOS), metavar="LIST",
-        help=f"comma-separated attacks: {', '.join(SCENARIOS)} (sensors, decision, influencers, all types) (default: all)")
-    add("--damage", type=_ratios, default=[0.25, 0.5, 0.75], metavar="LIST",
+        "(e.g. expert=student:runs/expert/student.ckpt)",
+    )
+    add(
+        "--scenarios",
+        type=_scenarios,
+        default=list(SCENARIOS),
+        metavar="LIST",
+        help=f"comma-separated attacks: {', '.join(SCENARIOS)} (sensors, decision, influencers, all types) (default: all)",
+    )
+    add(
+        "--damage",
+        type=_ratios,
+        default=[0.25, 0.5, 0.75],
+        metavar="LIST",
         help="comma-separated damage ratios in [0, 1]: the share of each attacked type's active nodes removed "
-        "(default: 0.25,0.5,0.75)")
-    add("--seeds", type=_positive_int, default=10, metavar="N",
-        help="number of seeds per scenario-damage cell: topology realizations (and attacks) (default: 10)")
-    add("--seed", type=int, default=EVAL_SEED_START, metavar="S",
+        "(default: 0.25,0.5,0.75)",
+    )
+    add(
+        "--seeds",
+        type=_positive_int,
+        default=10,
+        metavar="N",
+        help="number of seeds per scenario-damage cell: topology realizations (and attacks) (default: 10)",
+    )
+    add(
+        "--seed",
+        type=int,
+        default=EVAL_SEED_START,
+        metavar="S",
         help=f"first seed: seed k of a cell is S + k (default: {EVAL_SEED_START}, EVAL_SEED_START); evaluation seeds "
-        f"start there, disjoint from the training seeds {TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1}")
+        f"start there, disjoint from the training seeds {TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1}",
+    )
     add_renamed(parser, "--seed-start", "--seed", "seed", type=int, metavar="S")
-    add("--nodes", type=node_count, default=DEMO_NODES, metavar="N",
+    add(
+        "--nodes",
+        type=node_count,
+        default=DEMO_NODES,
+        metavar="N",
         help=f"swarm size for the topology generator (default: {DEMO_NODES}, the paper's demo network; "
-        "ignored with --topology)")
-    add("--topology", metavar="FILE",
-        help="evaluate on this swarm instead of generated ones; the seeds then only vary the attack")
-    add("--horizon", type=_positive_int, default=DEFAULT_HORIZON, metavar="T",
-        help=f"episode length in steps (default: {DEFAULT_HORIZON})")
-    add("--budget", type=budget_arg, default=1, metavar="N|auto",
-        help=f"{BUDGET_HELP}; each policy answers an ordered list of up to B actions (default: 1, the paper's setting)")
+        "ignored with --topology)",
+    )
+    add(
+        "--topology",
+        metavar="FILE",
+        help="evaluate on this swarm instead of generated ones; the seeds then only vary the attack",
+    )
+    add(
+        "--horizon",
+        type=_positive_int,
+        default=DEFAULT_HORIZON,
+        metavar="T",
+        help=f"episode length in steps (default: {DEFAULT_HORIZON})",
+    )
+    add(
+        "--budget",
+        type=budget_arg,
+        default=1,
+        metavar="N|auto",
+        help=f"{BUDGET_HELP}; each policy answers an ordered list of up to B actions (default: 1, the paper's setting)",
+    )
     add("--ga-population", type=int, metavar="N", help="GA population size (default: the GA's own)")
     add("--ga-generations", type=int, metavar="N", help="GA generations (default: the GA's own)")
-    add("--rollout-candidates", type=int, metavar="K", help="rollout: the base policy's top K actions scored each step (default: the planner's own)")
-    add("--rollout-samples", type=int, metavar="S",
-        help="rollout: sampled future failures per decision, from the attack model given the episode's scenario and damage (default: 0, none)")
-    add("--rollout-depth", type=int, metavar="D", help="rollout: base-policy steps per simulation (default: to the horizon)")
-    add("--reference", metavar="POLICY",
+    add(
+        "--rollout-candidates",
+        type=int,
+        metavar="K",
+        help="rollout: the base policy's top K actions scored each step (default: the planner's own)",
+    )
+    add(
+        "--rollout-samples",
+        type=int,
+        metavar="S",
+        help="rollout: sampled future failures per decision, from the attack model given the episode's scenario and damage (default: 0, none)",
+    )
+    add(
+        "--rollout-depth",
+        type=int,
+        metavar="D",
+        help="rollout: base-policy steps per simulation (default: to the horizon)",
+    )
+    add(
+        "--reference",
+        metavar="POLICY",
         help="the policy the paired per-seed differences are taken against, one of --policies as given there or "
-        "its label (student for student:PATH; default: the best mean R)")
-    add("--workers", type=_positive_int, default=os.cpu_count() or 1, metavar="N",
+        "its label (student for student:PATH; default: the best mean R)",
+    )
+    add(
+        "--workers",
+        type=_positive_int,
+        default=os.cpu_count() or 1,
+        metavar="N",
         help=f"parallel worker processes, 1 running in this process; with --backend ray, the CPUs of its local instance "
-        f"(default: {os.cpu_count() or 1}, the number of CPUs)")
-    add("--backend", choices=BACKENDS, default="local",
+        f"(default: {os.cpu_count() or 1}, the number of CPUs)",
+    )
+    add(
+        "--backend",
+        choices=BACKENDS,
+        default="local",
         help="where the episodes run: local worker processes, or Ray tasks (needs Ray: " + RAY_INSTALL + "), "
-        "on a new local Ray instance of --workers CPUs or, with --address, on a running Ray cluster (default: local)")
-    add("--address", metavar="HOST:PORT",
+        "on a new local Ray instance of --workers CPUs or, with --address, on a running Ray cluster (default: local)",
+    )
+    add(
+        "--address",
+        metavar="HOST:PORT",
         help="--backend ray: the head of a running Ray cluster to join (as `ray start --head` prints it; default: "
-        "RAY_ADDRESS if set, else a new local instance); the cluster's CPUs then set the parallelism, not --workers")
-    add("--out", type=output_dir_arg, default="runs/eval", metavar="DIR",
+        "RAY_ADDRESS if set, else a new local instance); the cluster's CPUs then set the parallelism, not --workers",
+    )
+    add(
+        "--out",
+        type=output_dir_arg,
+        default="runs/eval",
+        metavar="DIR",
         help="output directory, created if needed (default: runs/eval); a folder that already holds a run is refused "
-        "unless --resume, --overwrite or (for an earlier --merge's outputs) --merge is given")
-    add("--overwrite", action="store_true",
-        help="replace the run --out holds (its results.csv, traces.csv, summary.md and plots) by this one")
-    add("--merge", type=_names, metavar="DIRS",
+        "unless --resume, --overwrite or (for an earlier --merge's outputs) --merge is given",
+    )
+    add(
+        "--overwrite",
+        action="store_true",
+        help="replace the run --out holds (its results.csv, traces.csv, summary.md and plots) by this one",
+    )
+    add(
+        "--merge",
+        type=_names,
+        metavar="DIRS",
         help="run nothing: combine the results of earlier runs (comma-separated --out directories) into one set of "
         "outputs in --out; a later run's episode replaces an earlier one with the same policy, cell and seed "
-        "(e.g. one policy rerun after a change). Takes --reference; the other run options are refused")
-    add("--resume", action="store_true",
+        "(e.g. one policy rerun after a change). Takes --reference; the other run options are refused",
+    )
+    add(
+        "--resume",
+        action="store_true",
         help="finish an interrupted run: give its options again; the episodes --out's results.csv holds are kept "
-        "(failed ones are rerun) and only the others run. Refused if --out holds episodes this command does not plan")
+        "(failed ones are rerun) and only the others run. Refused if --out holds episodes this command does not plan",
+    )
     return parser
 
 
@@ -855,7 +979,11 @@ def policy_options(name: str, args: argparse.Namespace) -> dict:
     """make_policy options from the command line: only the GA and the rollout planner take any."""
     given = {
         "ga": {"population": args.ga_population, "generations": args.ga_generations},
-        "rollout": {"candidates": args.rollout_candidates, "samples": args.rollout_samples, "depth": args.rollout_depth},
+        "rollout": {
+            "candidates": args.rollout_candidates,
+            "samples": args.rollout_samples,
+            "depth": args.rollout_depth,
+        },
     }.get(name, {})
     return {key: value for key, value in given.items() if value is not None}
 
@@ -899,7 +1027,18 @@ def plan_jobs(args: argparse.Namespace) -> list[Job]:
     create_out(args.out)
     budget = run_budget(args, topology)
     return [
-        Job(split_label(policy)[1], scenario, damage, seed, args.horizon, args.nodes, topology, policy_options(split_label(policy)[1], args), labels[policy], budget)
+        Job(
+            split_label(policy)[1],
+            scenario,
+            damage,
+            seed,
+            args.horizon,
+            args.nodes,
+            topology,
+            policy_options(split_label(policy)[1], args),
+            labels[policy],
+            budget,
+        )
         for policy, scenario, damage, seed in product(args.policies, args.scenarios, args.damage, seeds)
     ]
 
@@ -918,7 +1057,9 @@ def check_backend(args: argparse.Namespace) -> None:
         return
     host, _, port = address.rpartition(":")
     if not host or not port.isdigit():
-        raise UsageError(f"{option}: expected HOST:PORT, the head's address as `ray start --head` prints it, got {address!r}")
+        raise UsageError(
+            f"{option}: expected HOST:PORT, the head's address as `ray start --head` prints it, got {address!r}"
+        )
     try:
         socket.create_connection((host, int(port)), timeout=5).close()
     except OSError as exc:  # Ray itself would retry for minutes
@@ -950,10 +1091,14 @@ def check_out(args: argparse.Namespace) -> None:
     held = [name for name in RUN_FILES if (args.out / name).exists()]
     if not held or args.resume or args.overwrite:
         return
-    if args.merge and any(line.startswith("command: ") and line.endswith("(no episodes run)") for line in _context_lines(args.out)):
+    if args.merge and any(
+        line.startswith("command: ") and line.endswith("(no episodes run)") for line in _context_lines(args.out)
+    ):
         return
     what = "the outputs of a run" if (args.out / "results.csv").exists() else "aus-eval outputs"
-    hint = "--overwrite replaces them" if args.merge else "--resume finishes an interrupted run, --overwrite replaces it"
+    hint = (
+        "--overwrite replaces them" if args.merge else "--resume finishes an interrupted run, --overwrite replaces it"
+    )
     raise UsageError(f"--out {args.out} already holds {what} ({', '.join(held)}): {hint}; or choose another --out")
 
 
@@ -983,7 +1128,9 @@ def resume_from(out: Path, jobs: list[Job], swarm: str) -> tuple[list[dict], lis
     rows = read_run(out)
     theirs = next((line for line in _context_lines(out) if line.startswith("swarm: ")), swarm)
     if theirs != swarm:
-        raise UsageError(f"--resume: {out} is a run on another swarm ({theirs.removeprefix('swarm: ')}); give its options again")
+        raise UsageError(
+            f"--resume: {out} is a run on another swarm ({theirs.removeprefix('swarm: ')}); give its options again"
+        )
     planned = {job.key for job in jobs}
     foreign = [row_key(row) for row in rows if row_key(row) not in planned]
     if foreign:
@@ -1001,7 +1148,9 @@ def reference_label(reference: str | None, labels: dict[str, str]) -> str | None
         return reference
     if reference in labels:
         return labels[reference]
-    raise UsageError(f"--reference {reference!r} is not one of the policies ({', '.join(dict.fromkeys(labels.values()))})")
+    raise UsageError(
+        f"--reference {reference!r} is not one of the policies ({', '.join(dict.fromkeys(labels.values()))})"
+    )
 
 
 RUN_OPTIONS = ("policies", "scenarios", "damage", "seeds", "seed", "nodes", "topology", "horizon", "budget",
@@ -1026,7 +1175,9 @@ def plan_merge(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tup
     return rows, context, reference
 
 
-def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict], planned_jobs: Sequence[Job], kept: int = 0) -> list[str]:
+def describe_run(
+    args: argparse.Namespace, argv: list[str], rows: list[dict], planned_jobs: Sequence[Job], kept: int = 0
+) -> list[str]:
     """The context lines on top of summary.md: the `planned_jobs` episodes, of which `rows` ran
     (fewer if interrupted), `kept` of them from the run --resume continued."""
     planned = len(planned_jobs)
@@ -1037,9 +1188,14 @@ def describe_run(args: argparse.Namespace, argv: list[str], rows: list[dict], pl
         f"seeds: {first}..{last} ({args.seeds} per cell; disjoint from the training seeds "
         f"{TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1})",
         run_swarm_line(args, planned_jobs),
-        f"episodes: {len(rows)}" + (f", {failed} failed (see the error column of results.csv)" if failed else "")
+        f"episodes: {len(rows)}"
+        + (f", {failed} failed (see the error column of results.csv)" if failed else "")
         + (f", {kept} of them kept from the interrupted run (--resume)" if kept else "")
-        + (f"; **incomplete: interrupted (Ctrl-C) with {planned - len(rows)} of {planned} episodes not run** (--resume runs them)" if len(rows) < planned else ""),
+        + (
+            f"; **incomplete: interrupted (Ctrl-C) with {planned - len(rows)} of {planned} episodes not run** (--resume runs them)"
+            if len(rows) < planned
+            else ""
+        ),
     ]
 
 
@@ -1067,7 +1223,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             kept: list[dict] = []
             if args.resume:
                 kept, jobs = resume_from(args.out, planned, run_swarm_line(args, planned))
-                print(f"{PROG}: resuming {args.out}: {len(kept)} of {len(planned)} episodes kept, {len(jobs)} to run", file=sys.stderr)
+                print(
+                    f"{PROG}: resuming {args.out}: {len(kept)} of {len(planned)} episodes kept, {len(jobs)} to run",
+                    file=sys.stderr,
+                )
     except UsageError as exc:
         parser.error(str(exc))
     interrupted = False
@@ -1086,7 +1245,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         r_table, written = write_run(out, rows, context, reference)
     except OSError as exc:  # checked before the run, so something changed meanwhile (a full disk, a removed folder)
-        print(f"{PROG}: error: cannot write {exc.filename or out}: {exc.strerror or exc}; {rescue(rows, context, reference)}", file=sys.stderr)
+        print(
+            f"{PROG}: error: cannot write {exc.filename or out}: {exc.strerror or exc}; {rescue(rows, context, reference)}",
+            file=sys.stderr,
+        )
         return 1
     print(f"wrote {out}/{written[0]} ({len(rows)} episodes), {', '.join(written[1:])}")
     print(r_table)
@@ -1094,7 +1256,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     for row in failed:
         print(f"{PROG}: {describe_episode(row_key(row))} failed: {row['error']}", file=sys.stderr)
     if interrupted:
-        print(f"{PROG}: {out} holds {len(rows)} of the {len(planned)} episodes; the same command with --resume runs the others", file=sys.stderr)
+        print(
+            f"{PROG}: {out} holds {len(rows)} of the {len(planned)} episodes; the same command with --resume runs the others",
+            file=sys.stderr,
+        )
         return EXIT_INTERRUPTED
     return 1 if failed else 0
 

@@ -27,7 +27,15 @@ from .rollout import DEFAULT_LABEL, DEFAULT_TEMPERATURE, RolloutPlanner
 
 
 @torch.no_grad()
-def planner_step(planner: RolloutPlanner, state: SwarmState, horizon: int, encoder: Agent, episode: int, label: str = DEFAULT_LABEL, temperature: float = DEFAULT_TEMPERATURE):
+def planner_step(
+    planner: RolloutPlanner,
+    state: SwarmState,
+    horizon: int,
+    encoder: Agent,
+    episode: int,
+    label: str = DEFAULT_LABEL,
+    temperature: float = DEFAULT_TEMPERATURE,
+):
     """The planner's last decision (on `state`) as a TeacherStep over the state's feasible pairs."""
     obs = observe(state, horizon, encoder.config, previews=False)
     index = {(int(v), int(u)): k + 1 for k, (v, u) in enumerate(zip(obs.pv, obs.pu))}
@@ -36,10 +44,20 @@ def planner_step(planner: RolloutPlanner, state: SwarmState, horizon: int, encod
     for action, weight in zip(actions, weights):
         probs[0 if action is None else index[action]] += float(weight)
     out = encoder.embed(collate([obs]))
-    return teacher_step(episode, state.t + 1, 0, probs, obs, out.path_states[0], out.beta[0], float(planner.values.max()), planner.name)
+    return teacher_step(
+        episode, state.t + 1, 0, probs, obs, out.path_states[0], out.beta[0], float(planner.values.max()), planner.name
+    )
 
 
-def labelled_episode(actor, planner: RolloutPlanner, spec: EpisodeSpec, episode_id: int, encoder: Agent, label: str = DEFAULT_LABEL, temperature: float = DEFAULT_TEMPERATURE) -> EpisodeLog:
+def labelled_episode(
+    actor,
+    planner: RolloutPlanner,
+    spec: EpisodeSpec,
+    episode_id: int,
+    encoder: Agent,
+    label: str = DEFAULT_LABEL,
+    temperature: float = DEFAULT_TEMPERATURE,
+) -> EpisodeLog:
     """One episode of `actor` (any Policy; the planner itself for its own episodes) with the
     planner's distribution at every state, as an EpisodeLog ready to write as a bag."""
     run = Episode(spec)

@@ -47,14 +47,24 @@ from foxglove.messages import (
 from aus_msgs_py.messages import AppliedActions, GraphSnapshot, StepMetrics
 from aus_sim.model import NodeState, NodeType
 
-SCENE_TOPIC, METRICS_TOPIC, ACTIONS_TOPIC, EPISODE_TOPIC = "/aus/view/scene", "/aus/view/metrics", "/aus/view/actions", "/aus/view/episode"
+SCENE_TOPIC, METRICS_TOPIC, ACTIONS_TOPIC, EPISODE_TOPIC = (
+    "/aus/view/scene",
+    "/aus/view/metrics",
+    "/aus/view/actions",
+    "/aus/view/episode",
+)
 FRAME = "swarm"
 ENTITY = "swarm"
 SPACING = 1.0  # distance between neighbouring nodes of a disc
 LAYER_ORDER = (NodeType.T, NodeType.S, NodeType.D, NodeType.I)  # bottom to top
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 
-TYPE_RGB = {NodeType.S: (0.25, 0.55, 1.0), NodeType.D: (1.0, 0.6, 0.1), NodeType.I: (0.2, 0.8, 0.35), NodeType.T: (0.85, 0.3, 0.85)}
+TYPE_RGB = {
+    NodeType.S: (0.25, 0.55, 1.0),
+    NodeType.D: (1.0, 0.6, 0.1),
+    NodeType.I: (0.2, 0.8, 0.35),
+    NodeType.T: (0.85, 0.3, 0.85),
+}
 
 
 def _node_colors() -> np.ndarray:
@@ -77,11 +87,22 @@ ACTION_THICKNESS, HALO_SIZE = 0.25, 1.4
 
 METRICS_SCHEMA = {
     "type": "object",
-    "properties": {k: {"type": t} for k, t in (("episode", "integer"), ("step", "integer"), ("f", "number"), ("f0", "number"), ("f_ratio", "number"), ("r_t", "number"))},
+    "properties": {
+        k: {"type": t}
+        for k, t in (
+            ("episode", "integer"),
+            ("step", "integer"),
+            ("f", "number"),
+            ("f0", "number"),
+            ("f_ratio", "number"),
+            ("r_t", "number"),
+        )
+    },
 }
 ACTIONS_SCHEMA = {
     "type": "object",
-    "properties": {k: {"type": "integer"} for k in ("episode", "step", "applied", "rejected", "noop")} | {"policy": {"type": "string"}},
+    "properties": {k: {"type": "integer"} for k in ("episode", "step", "applied", "rejected", "noop")}
+    | {"policy": {"type": "string"}},
 }
 
 
@@ -95,7 +116,9 @@ def layout(node_type: np.ndarray) -> np.ndarray:
         members = np.flatnonzero(node_type == kind)
         k = np.arange(len(members))
         radius, angle = SPACING * np.sqrt(k + 0.5), k * GOLDEN_ANGLE
-        positions[members] = np.column_stack((radius * np.cos(angle), radius * np.sin(angle), np.full(len(k), level * layer_gap)))
+        positions[members] = np.column_stack(
+            (radius * np.cos(angle), radius * np.sin(angle), np.full(len(k), level * layer_gap))
+        )
     return positions
 
 
@@ -134,7 +157,9 @@ class _Layout:
         self.node_type = np.array(node_type)
         self.positions = layout(node_type)
         self.points = [Point3(x=x, y=y, z=z) for x, y, z in self.positions.tolist()]
-        self.poses = [Pose(position=Vector3(x=x, y=y, z=z), orientation=self.IDENTITY) for x, y, z in self.positions.tolist()]
+        self.poses = [
+            Pose(position=Vector3(x=x, y=y, z=z), orientation=self.IDENTITY) for x, y, z in self.positions.tolist()
+        ]
         self.top = float(self.positions[:, 2].max(initial=0.0)) + 3.0
 
     def fits(self, node_type: np.ndarray) -> bool:
@@ -177,20 +202,32 @@ class SwarmView:
         place = self._layout_for(snapshot.node_type)
         kinds = link_kinds(snapshot, self.reference(snapshot))
         spheres, cubes = self._nodes(snapshot, place)
-        lines = [self._lines(place, pairs, self._link_colors[kind], LINK_THICKNESS[kind]) for kind, pairs in kinds.items()]
+        lines = [
+            self._lines(place, pairs, self._link_colors[kind], LINK_THICKNESS[kind]) for kind, pairs in kinds.items()
+        ]
         halos: list[SpherePrimitive] = []
         if applied is not None:
             rejected = np.array([(r.v, r.u) for r in applied.rejected], dtype=np.int64).reshape(-1, 2)
             for pairs, ok in ((np.array(applied.actions, dtype=np.int64).reshape(-1, 2), True), (rejected, False)):
-                pairs = pairs[((pairs >= 0) & (pairs < len(place.points))).all(axis=1)]  # a bad index from a message shows nothing
+                pairs = pairs[
+                    ((pairs >= 0) & (pairs < len(place.points))).all(axis=1)
+                ]  # a bad index from a message shows nothing
                 lines.append(self._lines(place, pairs, self._action_colors[ok], ACTION_THICKNESS))
                 if ok:
-                    halos = [SpherePrimitive(pose=place.poses[i], size=self._halo_size, color=self._halo_color) for i in np.unique(pairs).tolist()]
+                    halos = [
+                        SpherePrimitive(pose=place.poses[i], size=self._halo_size, color=self._halo_color)
+                        for i in np.unique(pairs).tolist()
+                    ]
         counts = {kind: len(pairs) for kind, pairs in kinds.items()} | self._state_counts(snapshot)
-        label = f"episode {snapshot.episode} step {snapshot.step}/{snapshot.horizon}: " + ", ".join(f"{n} {what}" for what, n in counts.items())
+        label = f"episode {snapshot.episode} step {snapshot.step}/{snapshot.horizon}: " + ", ".join(
+            f"{n} {what}" for what, n in counts.items()
+        )
         text = TextPrimitive(pose=Pose(position=Vector3(z=place.top), orientation=_Layout.IDENTITY), billboard=True, font_size=14.0,
                              scale_invariant=True, color=_color((1, 1, 1, 1)), text=label)  # fmt: skip
-        metadata = [KeyValuePair(key=k, value=str(v)) for k, v in ({"episode": snapshot.episode, "step": snapshot.step} | counts).items()]
+        metadata = [
+            KeyValuePair(key=k, value=str(v))
+            for k, v in ({"episode": snapshot.episode, "step": snapshot.step} | counts).items()
+        ]
         entity = SceneEntity(timestamp=_stamp(snapshot.stamp_ns), frame_id=FRAME, id=ENTITY, metadata=metadata,
                              spheres=spheres + halos, cubes=cubes, lines=lines, texts=[text])  # fmt: skip
         return SceneUpdate(entities=[entity])
@@ -221,7 +258,14 @@ class SwarmView:
 
 def metrics_sample(metrics: StepMetrics) -> dict:
     """One point of the metrics plots (METRICS_SCHEMA)."""
-    return {"episode": metrics.episode, "step": metrics.step, "f": metrics.f, "f0": metrics.f0, "f_ratio": metrics.ratio, "r_t": metrics.r_t}
+    return {
+        "episode": metrics.episode,
+        "step": metrics.step,
+        "f": metrics.f,
+        "f0": metrics.f0,
+        "f_ratio": metrics.ratio,
+        "r_t": metrics.r_t,
+    }
 
 
 def action_counts(applied: AppliedActions) -> dict:
@@ -238,9 +282,18 @@ def foxglove_layout():
         paths = [fl.PlotSeries(value=path, label=label, timestamp_method="receiveTime") for path, label in series]
         return fl.SplitItem(content=fl.PlotPanel(title=title, config=fl.PlotConfig(paths=paths, show_legend=True)))
 
-    scene = fl.ThreeDeePanel(title="swarm", config=fl.ThreeDeeConfig(follow_tf=FRAME, topics={SCENE_TOPIC: fl.BaseRendererSceneUpdateTopicSettings(visible=True)}))
+    scene = fl.ThreeDeePanel(
+        title="swarm",
+        config=fl.ThreeDeeConfig(
+            follow_tf=FRAME, topics={SCENE_TOPIC: fl.BaseRendererSceneUpdateTopicSettings(visible=True)}
+        ),
+    )
     plots = fl.SplitContainer(direction="column", items=[
         plot("performance", [(f"{METRICS_TOPIC}.f_ratio", "f_t / f_0"), (f"{METRICS_TOPIC}.r_t", "r_t")]),
         plot("actions per step", [(f"{ACTIONS_TOPIC}.applied", "applied"), (f"{ACTIONS_TOPIC}.rejected", "rejected"), (f"{ACTIONS_TOPIC}.noop", "no-op")]),
     ])  # fmt: skip
-    return fl.Layout(content=fl.SplitContainer(direction="row", items=[fl.SplitItem(proportion=2, content=scene), fl.SplitItem(content=plots)]))
+    return fl.Layout(
+        content=fl.SplitContainer(
+            direction="row", items=[fl.SplitItem(proportion=2, content=scene), fl.SplitItem(content=plots)]
+        )
+    )

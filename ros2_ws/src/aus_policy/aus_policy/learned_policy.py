@@ -44,7 +44,9 @@ class LearnedPolicy:
         self, agent: Agent, name: str = "learned", sample: bool = False, seed: int = 0, shortlist: int | None = None, reencode: bool = False,
     ):  # fmt: skip
         if shortlist is not None and (agent.config.head != "shortlist" or shortlist < 1):
-            raise ValueError(f"shortlist={shortlist}: only a shortlist head takes one, and it must be at least 1 (this head: {agent.config.head})")
+            raise ValueError(
+                f"shortlist={shortlist}: only a shortlist head takes one, and it must be at least 1 (this head: {agent.config.head})"
+            )
         self.agent = agent.eval()
         self.name = name
         self.sample = sample
@@ -97,7 +99,7 @@ class LearnedPolicy:
             chosen.append(action)
         return chosen
 
-    def _view(self, state: SwarmState, step_code: bool) -> "_View":
+    def _view(self, state: SwarmState, step_code: bool) -> _View:
         """The agent's reading of a state; `step_code` advances the GRU code (once per step:
         the later choices of a step read the code as it is)."""
         agent, config = self.agent, self.agent.config
@@ -108,7 +110,7 @@ class LearnedPolicy:
             self.code = agent.gru(agent.path_code_input(out), self.code)
         return _View(z, agent.contexts(batch, out.state, self.code), out, obs)
 
-    def _choose(self, state: SwarmState, view: "_View", remember: bool) -> Action:
+    def _choose(self, state: SwarmState, view: _View, remember: bool) -> Action:
         """One choice on `state` with the view's embeddings and context. Without the view's
         observation (a later choice that is not re-encoded) the pairs (joint head) or the
         repair features (node stages) are read from `state`; `remember` keeps the joint
@@ -138,7 +140,9 @@ class LearnedPolicy:
             return None
         obs, log_probs, out, context = self._last
         value = float(self.agent.value(context)[0])
-        return teacher_step(episode, step, stamp_ns, log_probs.probs_of(0), obs, out.path_states[0], out.beta[0], value, self.name)
+        return teacher_step(
+            episode, step, stamp_ns, log_probs.probs_of(0), obs, out.path_states[0], out.beta[0], value, self.name
+        )
 
     def _pick(self, noop: torch.Tensor, logits: torch.Tensor) -> int:
         """The candidate index of one graph's decision: 0 the no-op (`noop`, (1,)), i >= 1 the
@@ -175,7 +179,7 @@ class LearnedPolicy:
         choice = self._pick(self._noop(context, pairs), pairs.logits)
         return None if choice == 0 else (int(pairs.pv[choice - 1]), int(pairs.pu[choice - 1]))
 
-    def _shortlist_list(self, state: SwarmState, view: "_View", budget: int) -> Actions:
+    def _shortlist_list(self, state: SwarmState, view: _View, budget: int) -> Actions:
         """The shortlist head's action list, incrementally: the candidates of the shortlisted
         nodes are previewed and scored once; after each choice (applied to a copy) only the
         pairs it may have changed (`SwarmState.apply_tracked`) are previewed and scored again,
@@ -198,7 +202,7 @@ class LearnedPolicy:
                 pairs = self._shortlisted(virtual, z, context, torch.from_numpy(repair_features(virtual)))
         return chosen
 
-    def _reranked_list(self, state: SwarmState, view: "_View", budget: int) -> Actions:
+    def _reranked_list(self, state: SwarmState, view: _View, budget: int) -> Actions:
         """A reranking head's action list (`AgentConfig.rerank` = K): Greedy's top K pairs and
         the no-op, previewed and scored by the pair head; each later choice among Greedy's top
         K on a copy with the earlier ones applied (its lookahead updated, not redone: as
@@ -216,29 +220,37 @@ class LearnedPolicy:
                 looked = update_lookahead(virtual, chosen[-1], looked)
         return chosen
 
-    def _noop(self, context: torch.Tensor, pairs: "_Scored") -> torch.Tensor:
+    def _noop(self, context: torch.Tensor, pairs: _Scored) -> torch.Tensor:
         """(1,) the no-op logit against the scored candidates `pairs` (a gate reads them)."""
         return self.agent.pairs.noop_logits(context, pairs.logits, pairs.features)
 
-    def _shortlisted(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> "_Scored | None":
+    def _shortlisted(
+        self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor
+    ) -> _Scored | None:
         """The candidates of the `shortlist` nodes the node scorer ranks highest, previewed and
         scored (None if no node has a feasible pair)."""
         nodes = state.feasible().acting_nodes()
         if len(nodes) == 0:
             return None
         if len(nodes) > self.shortlist:
-            scores = self.agent.node_logits(z, context, torch.zeros(len(z), dtype=torch.long), torch.from_numpy(nodes), repair)
+            scores = self.agent.node_logits(
+                z, context, torch.zeros(len(z), dtype=torch.long), torch.from_numpy(nodes), repair
+            )
             nodes = np.sort(nodes[scores.topk(self.shortlist).indices.numpy()])
         pv, pu = state.feasible().pairs(nodes)
         return self._scored(state, z, context, pv, pu)
 
-    def _scored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, pv: np.ndarray, pu: np.ndarray) -> "_Scored":
+    def _scored(
+        self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, pv: np.ndarray, pu: np.ndarray
+    ) -> _Scored:
         p = state.previews_of(pv, pu)
         features = torch.from_numpy(features_of(p))
         logits = self.agent.pairs.pair_logits(z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), features)
         return _Scored(pv, pu, logits, p.links, features)
 
-    def _rescored(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, pairs: "_Scored", change: PreviewChange) -> "_Scored | None":
+    def _rescored(
+        self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, pairs: _Scored, change: PreviewChange
+    ) -> _Scored | None:
         """`pairs` after an action: the stale ones previewed and scored again on `state`, the
         infeasible ones (no link to restore) left out; None if none is left."""
         stale = np.flatnonzero(change.stale(pairs.pv, pairs.pu))
@@ -251,7 +263,9 @@ class LearnedPolicy:
         kept = torch.from_numpy(keep)
         return _Scored(pairs.pv[keep], pairs.pu[keep], logits[kept], links[keep], features[kept])
 
-    def _act_among(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, nodes: np.ndarray, noop: torch.Tensor | None) -> Action:
+    def _act_among(
+        self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, nodes: np.ndarray, noop: torch.Tensor | None
+    ) -> Action:
         """List, preview and score the candidates of `nodes` only; choose one of them, or the
         no-op when its logit `noop` is given."""
         pv, pu = state.feasible().pairs(nodes)

@@ -34,8 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from aus_sim.observation import N_FEATURES, node_features
 from aus_sim.metapaths import METAPATHS
+from aus_sim.observation import N_FEATURES, node_features
 
 
 class MGEOutput(NamedTuple):
@@ -120,7 +120,12 @@ class MGE(nn.Module):
     run it over one channel, the live links)."""
 
     def __init__(
-        self, in_dim: int = N_FEATURES, dim: int = 128, n_metapaths: int = len(METAPATHS), layers: int = 1, layer: str = "attention"
+        self,
+        in_dim: int = N_FEATURES,
+        dim: int = 128,
+        n_metapaths: int = len(METAPATHS),
+        layers: int = 1,
+        layer: str = "attention",
     ):
         super().__init__()
         self.dim = dim
@@ -200,7 +205,9 @@ def contrastive_reconstruction_loss(
     on uniform random non-pairs (`negatives_per_positive` per pair); an empty E_k gives 0."""
     total = per_path.new_zeros(())
     for positive, negative in reconstruction_scores(per_path, edge_sets, generator, negatives_per_positive):
-        total = total + torch.cat([F.softplus(-positive), F.softplus(negative)]).mean()  # -log sigmoid, -log(1 - sigmoid)
+        total = (
+            total + torch.cat([F.softplus(-positive), F.softplus(negative)]).mean()
+        )  # -log sigmoid, -log(1 - sigmoid)
     return total
 
 

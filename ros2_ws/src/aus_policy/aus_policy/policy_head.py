@@ -115,7 +115,14 @@ class PairPolicyHead(nn.Module):
     """logit(v, u) = MLP([z_v, z_u, z_v * z_u, s, f_vu]) on candidate pairs, logit(no-op) = MLP(s)
     (or the stop gate: `noop_gate`, see `noop_logits`)."""
 
-    def __init__(self, dim: int = 128, hidden: int = 128, chunk_size: int = DEFAULT_CHUNK, n_features: int = 0, noop_gate: bool = False):
+    def __init__(
+        self,
+        dim: int = 128,
+        hidden: int = 128,
+        chunk_size: int = DEFAULT_CHUNK,
+        n_features: int = 0,
+        noop_gate: bool = False,
+    ):
         super().__init__()
         if noop_gate and not n_features:
             raise ValueError("the no-op gate reads the pairs' features: it needs n_features > 0")

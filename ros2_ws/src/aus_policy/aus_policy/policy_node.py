@@ -53,9 +53,16 @@ from rclpy.node import Node
 from aus_msgs_py import auth, codecs, topics
 from aus_msgs_py.auth import REASONS
 from aus_msgs_py.messages import ActionList, GraphSnapshot
+from aus_msgs_py.runtime import (
+    CommandError,
+    Session,
+    add_auth_arguments,
+    add_executor_argument,
+    run_command,
+    split_argv,
+)
 from aus_sim.episode import DEFAULT_HORIZON, EpisodeSpec
 from aus_sim.sim_node import refuse_unknown_parameters
-from aus_msgs_py.runtime import CommandError, Session, add_auth_arguments, add_executor_argument, run_command, split_argv
 from aus_sim.snapshot import state_of
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import Topology
@@ -165,9 +172,13 @@ class PolicyNode(Node):
         graph, failures, action = (topics.TOPICS[t] for t in (topics.GRAPH, topics.FAILURES, topics.ACTION))
         self.action_pub = self.create_publisher(action.msg_type, action.name, action.qos)
         teacher = topics.TOPICS[topics.TEACHER]
-        self.teacher_pub = self.create_publisher(teacher.msg_type, teacher.name, teacher.qos) if publish_distribution else None
+        self.teacher_pub = (
+            self.create_publisher(teacher.msg_type, teacher.name, teacher.qos) if publish_distribution else None
+        )
         self.graph_sub = self.create_subscription(graph.msg_type, graph.name, self._on_graph, graph.live_qos)
-        self.failures_sub = self.create_subscription(failures.msg_type, failures.name, self._on_failures, failures.live_qos)
+        self.failures_sub = self.create_subscription(
+            failures.msg_type, failures.name, self._on_failures, failures.live_qos
+        )
         self._retry = self.create_timer(0.01, self._publish_pending, autostart=False)
         self._pending = None  # (message, since): an action waiting for the simulator's subscription
 
@@ -271,7 +282,12 @@ class PolicyNode(Node):
         output = self.policy.output(s.episode, s.step + 1, stamp) if self.teacher_pub is not None else None
         if output is not None:  # before the action, as the step protocol orders them
             self.teacher_pub.publish(self.auth.seal(topics.TEACHER, codecs.encode_teacher(output)))
-        self._publish(self.auth.seal(topics.ACTION, codecs.encode_action(ActionList.of(s.episode, s.step + 1, stamp, actions, self.name, latency))))
+        self._publish(
+            self.auth.seal(
+                topics.ACTION,
+                codecs.encode_action(ActionList.of(s.episode, s.step + 1, stamp, actions, self.name, latency)),
+            )
+        )
 
     def _take_queued_graph(self):
         """The next graph already delivered to the subscription, or None (taken as the executor takes it)."""
@@ -345,14 +361,21 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="--policy and --seed are also read-only ROS parameters (policy, seed). Runs until Ctrl-C/SIGTERM. "
         "Exit status: 0 stopped, 2 bad settings.",
     )
-    parser.add_argument("--policy", default="greedy", metavar="NAME",
-                        help=f"policy name for make_policy: {', '.join(LIVE_POLICIES)}, or a checkpoint as student:PATH, teacher:PATH, "
-                        "cgppo:PATH, ... (ga is offline only) (default: greedy)")
+    parser.add_argument(
+        "--policy",
+        default="greedy",
+        metavar="NAME",
+        help=f"policy name for make_policy: {', '.join(LIVE_POLICIES)}, or a checkpoint as student:PATH, teacher:PATH, "
+        "cgppo:PATH, ... (ga is offline only) (default: greedy)",
+    )
     parser.add_argument("--seed", type=int, default=0, metavar="S",
                         help="the first seed, as aus-sim's --seed: episode e's policy (RN's draws) and spec get seed S + e; give the simulator's to reproduce aus-eval (default: 0)")  # fmt: skip
-    parser.add_argument("--publish-distribution", action="store_true",
-                        help="with a learned policy: also publish its action distribution over the feasible pairs and its "
-                        "meta-path embeddings on /aus/teacher (joint heads: teacher, cgppo, egcn, wo-*; record them with aus-record to distil a student from a live run)")
+    parser.add_argument(
+        "--publish-distribution",
+        action="store_true",
+        help="with a learned policy: also publish its action distribution over the feasible pairs and its "
+        "meta-path embeddings on /aus/teacher (joint heads: teacher, cgppo, egcn, wo-*; record them with aus-record to distil a student from a live run)",
+    )
     add_torch_threads_argument(parser)
     add_auth_arguments(parser)
     add_executor_argument(parser)
@@ -370,7 +393,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     def body(ros: Session) -> int:
-        node = ros.add(PolicyNode(args.policy, args.seed, auth=ros.authenticator(), publish_distribution=args.publish_distribution))
+        node = ros.add(
+            PolicyNode(args.policy, args.seed, auth=ros.authenticator(), publish_distribution=args.publish_distribution)
+        )
         refuse_unknown_parameters(node)  # refused before serving: no statistics to print
         ros.on_close(lambda: print(f"{PROG}: {node.stats()}", file=sys.stderr))
         ros.spin()  # until Ctrl-C or SIGTERM

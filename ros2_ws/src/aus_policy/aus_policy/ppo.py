@@ -47,7 +47,9 @@ class PPOConfig:
     update_epochs: int = 4
     minibatch_states: int = 50  # states per gradient step (one disjoint graph)
     target_kl: float | None = 0.05  # stop an update's epochs early above this approx KL
-    reconstruction_coef: float = 0.0  # weight of MGE's contrastive reconstruction loss (an auxiliary term; MGE encoders only)
+    reconstruction_coef: float = (
+        0.0  # weight of MGE's contrastive reconstruction loss (an auxiliary term; MGE encoders only)
+    )
 
 
 def reconstruction_term(agent: Agent, batch, out, config: PPOConfig, generator: torch.Generator) -> torch.Tensor:
@@ -67,8 +69,18 @@ def sample_specs(
     specs = []
     for _ in range(count):
         seed = int(rng.integers(TRAIN_DRAW_SEEDS.start, TRAIN_DRAW_SEEDS.stop))
-        n = sizes[0] if len(sizes) == 1 else int(rng.choice(sizes))  # one size draws nothing: the episodes of one size stay as they were
-        specs.append(EpisodeSpec(generate(n, seed), str(rng.choice(scenarios)), float(rng.choice(damages)), seed, budget=resolve_budget(budget, n)))
+        n = (
+            sizes[0] if len(sizes) == 1 else int(rng.choice(sizes))
+        )  # one size draws nothing: the episodes of one size stay as they were
+        specs.append(
+            EpisodeSpec(
+                generate(n, seed),
+                str(rng.choice(scenarios)),
+                float(rng.choice(damages)),
+                seed,
+                budget=resolve_budget(budget, n),
+            )
+        )
     return specs
 
 
@@ -79,7 +91,13 @@ def validation_specs(
     topologies, at each size of `nodes` with the action budget `budget` (as in `sample_specs`)."""
     seeds = VALIDATION_SEEDS[:per_cell]
     sizes = [nodes] if isinstance(nodes, int) else list(nodes)
-    return [EpisodeSpec(generate(n, s), sc, d, s, budget=resolve_budget(budget, n)) for n in sizes for sc in scenarios for d in damages for s in seeds]
+    return [
+        EpisodeSpec(generate(n, s), sc, d, s, budget=resolve_budget(budget, n))
+        for n in sizes
+        for sc in scenarios
+        for d in damages
+        for s in seeds
+    ]
 
 
 def mean_resilience(policy, specs: list[EpisodeSpec]) -> float:
@@ -109,7 +127,12 @@ class Trajectory:
 
 @torch.no_grad()
 def collect(
-    agent: Agent, specs: list[EpisodeSpec], generator: torch.Generator, *, record: bool = False, first_episode_id: int = 0,
+    agent: Agent,
+    specs: list[EpisodeSpec],
+    generator: torch.Generator,
+    *,
+    record: bool = False,
+    first_episode_id: int = 0,
     policy_name: str = "teacher",
 ) -> list[Trajectory]:
     """Run one episode per spec with the agent sampling its actions."""
@@ -201,6 +224,7 @@ def bag_observations(path, agent: Agent, progress: Progress | None = None) -> tu
     one list per episode: MGE pre-training data. Any bag serves, without actions or teacher
     distributions, and damaged episodes give what was recorded. Also one line per damaged
     file or episode, as `from_bags`."""
+
     def graphs(record: EpisodeRecord) -> list[Observation]:
         if not record.graphs:
             raise EpisodeError(f"{episode_name(record)}: no graph")
@@ -216,7 +240,9 @@ def demonstration_of(record: EpisodeRecord, agent: Agent) -> Trajectory:
     if not record.complete:
         raise EpisodeError(f"{where}: incomplete ({record.gaps or 'a damaged file'})")
     try:
-        actions = {a.step: a.as_action() for a in record.applied_answers}  # what was applied (old bags: the first answer sent)
+        actions = {
+            a.step: a.as_action() for a in record.applied_answers
+        }  # what was applied (old bags: the first answer sent)
     except ValueError as error:  # an answer of several actions (B > 1)
         raise EpisodeError(f"{where}: {error} (demonstrations have one action per step)") from None
     horizon = record.graphs[0].horizon
@@ -243,7 +269,12 @@ def demonstration_of(record: EpisodeRecord, agent: Agent) -> Trajectory:
 
 
 def behaviour_cloning(
-    agent: Agent, optimizer: torch.optim.Optimizer, trajectories: list[Trajectory], epochs: int, config: PPOConfig, rng: np.random.Generator,
+    agent: Agent,
+    optimizer: torch.optim.Optimizer,
+    trajectories: list[Trajectory],
+    epochs: int,
+    config: PPOConfig,
+    rng: np.random.Generator,
     on_epoch: Callable[[int, dict], bool | None] | None = None,
 ) -> dict:
     """Fit the policy to the demonstrated actions (cross-entropy) and the critic to their
@@ -251,7 +282,9 @@ def behaviour_cloning(
     (progress); a true return ends the cloning there. The last pass's stats are returned."""
     observations = [obs for traj in trajectories for obs in traj.observations]
     actions = torch.tensor([a for traj in trajectories for a in traj.actions])
-    returns = torch.from_numpy(np.concatenate([gae(np.array(t.rewards), np.zeros(len(t.rewards)), config.gamma, 1.0)[1] for t in trajectories]))
+    returns = torch.from_numpy(
+        np.concatenate([gae(np.array(t.rewards), np.zeros(len(t.rewards)), config.gamma, 1.0)[1] for t in trajectories])
+    )
     agent.train()
     generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
     for epoch in range(1, epochs + 1):
@@ -275,13 +308,22 @@ def behaviour_cloning(
     return stats
 
 
-def ppo_update(agent: Agent, optimizer: torch.optim.Optimizer, trajectories: list[Trajectory], config: PPOConfig, rng: np.random.Generator) -> dict:
+def ppo_update(
+    agent: Agent,
+    optimizer: torch.optim.Optimizer,
+    trajectories: list[Trajectory],
+    config: PPOConfig,
+    rng: np.random.Generator,
+) -> dict:
     """One PPO update over the states of `trajectories`; returns the CleanRL statistics."""
     observations = [obs for traj in trajectories for obs in traj.observations]
     actions = torch.tensor([a for traj in trajectories for a in traj.actions])
     old_log_probs = torch.tensor([p for traj in trajectories for p in traj.log_probs])
     values = np.array([v for traj in trajectories for v in traj.values], np.float32)
-    advantages, returns = map(np.concatenate, zip(*(gae(np.array(t.rewards), np.array(t.values), config.gamma, config.gae_lambda) for t in trajectories)))
+    advantages, returns = map(
+        np.concatenate,
+        zip(*(gae(np.array(t.rewards), np.array(t.values), config.gamma, config.gae_lambda) for t in trajectories)),
+    )
     advantages, returns = torch.from_numpy(advantages), torch.from_numpy(returns)
 
     agent.train()
@@ -320,4 +362,8 @@ def ppo_update(agent: Agent, optimizer: torch.optim.Optimizer, trajectories: lis
             break
     variance = np.var(returns.numpy())
     explained = float("nan") if variance == 0 else float(1 - np.var(returns.numpy() - values) / variance)
-    return {**{key: float(np.mean(v)) for key, v in stats.items()}, "explained_variance": explained, "epochs": epochs_run}
+    return {
+        **{key: float(np.mean(v)) for key, v in stats.items()},
+        "explained_variance": explained,
+        "epochs": epochs_run,
+    }

@@ -51,7 +51,9 @@ def _learned_name(text: str) -> tuple[str, str]:
     kind, _, path = text.partition(":")
     kind = kind.strip().lower()
     if kind not in LEARNED_KINDS:
-        raise ValueError(f"unknown learned policy kind {kind!r} in {text!r}: valid kinds are {', '.join(LEARNED_KINDS)}")
+        raise ValueError(
+            f"unknown learned policy kind {kind!r} in {text!r}: valid kinds are {', '.join(LEARNED_KINDS)}"
+        )
     if not path:
         raise ValueError(f"{text!r}: give a checkpoint path after '{kind}:'")
     return kind, path
@@ -69,7 +71,11 @@ def make_policy(name: str, seed: int = 0, **options) -> Policy:
     key = text.lower()
     factory = _FACTORIES.get(key)
     if factory is None:
-        hint = f"; a learned policy is a checkpoint, {key}:PATH" if key in LEARNED_KINDS else ", or a checkpoint as KIND:PATH (student:PATH, teacher:PATH, ...)"
+        hint = (
+            f"; a learned policy is a checkpoint, {key}:PATH"
+            if key in LEARNED_KINDS
+            else ", or a checkpoint as KIND:PATH (student:PATH, teacher:PATH, ...)"
+        )
         raise ValueError(f"unknown policy {name!r}: valid names are {', '.join(POLICY_NAMES)}{hint}")
     try:
         inspect.signature(factory).bind(seed=seed, **options)
@@ -79,15 +85,19 @@ def make_policy(name: str, seed: int = 0, **options) -> Policy:
 
 
 def _learned(text: str, seed: int, **options) -> Policy:
-    """"kind:PATH" -> the checkpoint's agent as a policy (CheckpointError, a ValueError, if unusable).
+    """ "kind:PATH" -> the checkpoint's agent as a policy (CheckpointError, a ValueError, if unusable).
     Options: sample=True samples actions instead of taking the most likely one; shortlist=K
     decodes a shortlist head with K nodes instead of its checkpoint's; reencode=True
     re-encodes the state before each later choice of an action list (`LearnedPolicy`)."""
     unknown = sorted(set(options) - {"sample", "shortlist", "reencode"})
     if unknown:
-        raise ValueError(f"learned policy {text!r} does not take these options {unknown}: only 'sample', 'shortlist' and 'reencode'")
+        raise ValueError(
+            f"learned policy {text!r} does not take these options {unknown}: only 'sample', 'shortlist' and 'reencode'"
+        )
     kind, path = _learned_name(text)
-    check_checkpoint(path, None if kind == "learned" else kind)  # the path and header first: seconds before the weights would say
+    check_checkpoint(
+        path, None if kind == "learned" else kind
+    )  # the path and header first: seconds before the weights would say
 
     from .agent import load_agent  # torch is imported only when a learned policy is asked for
     from .learned_policy import LearnedPolicy

@@ -88,11 +88,20 @@ class RolloutPlanner:
 
     name = "rollout"
 
-    def __init__(self, seed: int = 0, base: str = "greedy", candidates: int = DEFAULT_CANDIDATES, depth: int | None = None, samples: int = 0):
+    def __init__(
+        self,
+        seed: int = 0,
+        base: str = "greedy",
+        candidates: int = DEFAULT_CANDIDATES,
+        depth: int | None = None,
+        samples: int = 0,
+    ):
         if base not in BASE_POLICIES:
             raise ValueError(f"unknown rollout base policy {base!r}: choose one of {', '.join(BASE_POLICIES)}")
         if candidates < 1 or samples < 0 or (depth is not None and depth < 0):
-            raise ValueError(f"need candidates >= 1, samples >= 0 and depth >= 0 (or None); got candidates={candidates}, samples={samples}, depth={depth}")
+            raise ValueError(
+                f"need candidates >= 1, samples >= 0 and depth >= 0 (or None); got candidates={candidates}, samples={samples}, depth={depth}"
+            )
         self.seed, self.candidates, self.depth, self.samples = seed, candidates, depth, samples
         self.base = BASE_POLICIES[base](seed=seed)
         self.spec: EpisodeSpec | None = None
@@ -121,8 +130,12 @@ class RolloutPlanner:
             return options[0]
         history = self.history(state.t)
         futures = self.futures(state)
-        scores = np.array([[self.simulate(state, a, history, f) for f in futures] for a in options]).mean(axis=1)  # (options, 2)
-        best = int(np.lexsort((np.arange(len(options)), -scores[:, 1], -scores[:, 0]))[0])  # R, then R_auc, then the base's first
+        scores = np.array([[self.simulate(state, a, history, f) for f in futures] for a in options]).mean(
+            axis=1
+        )  # (options, 2)
+        best = int(
+            np.lexsort((np.arange(len(options)), -scores[:, 1], -scores[:, 0]))[0]
+        )  # R, then R_auc, then the base's first
         self.candidates_scored, self.values, self.choice = options, scores[:, 0], best
         self.tied = np.all(scores == scores[best], axis=1)
         return options[best]
@@ -147,7 +160,9 @@ class RolloutPlanner:
             return [{}]
         futures = []
         for _ in range(self.samples):
-            nodes = np.concatenate([self.rng.choice(pool, size=count, replace=False) for pool, count in remaining]).astype(np.int64)
+            nodes = np.concatenate(
+                [self.rng.choice(pool, size=count, replace=False) for pool, count in remaining]
+            ).astype(np.int64)
             steps = self.rng.integers(state.t + 1, LAST_ATTACK_STEP + 1, size=len(nodes))
             futures.append({int(s): nodes[steps == s] for s in np.unique(steps)})
         return futures
@@ -169,7 +184,9 @@ class RolloutPlanner:
                 out.append((pool, count))
         return out
 
-    def simulate(self, state: SwarmState, action: Action, history: list[int], future: dict[int, np.ndarray]) -> tuple[float, float]:
+    def simulate(
+        self, state: SwarmState, action: Action, history: list[int], future: dict[int, np.ndarray]
+    ) -> tuple[float, float]:
         """(R, R_auc) of the episode: `history`, then `action`, then the base policy."""
         sim = state.copy()
         trace = list(history)
@@ -197,7 +214,9 @@ class RolloutPlanner:
         return result.R, result.R_auc
 
     # ----- what the bags carry ----------------------------------------------------------
-    def distribution(self, label: str = DEFAULT_LABEL, temperature: float = DEFAULT_TEMPERATURE) -> tuple[list[Action], np.ndarray]:
+    def distribution(
+        self, label: str = DEFAULT_LABEL, temperature: float = DEFAULT_TEMPERATURE
+    ) -> tuple[list[Action], np.ndarray]:
         """The last decision's candidates and a distribution over them.
 
         "tied": uniform over the best candidates (the choice and those tied with it: the

@@ -23,17 +23,32 @@ import rclpy
 from rclpy.logging import LoggingSeverity
 
 from aus_msgs_py import topics
-from aus_msgs_py.options import deprecation
 from aus_msgs_py.messages import EpisodeSummary
+from aus_msgs_py.options import deprecation
+from aus_msgs_py.runtime import Session, add_auth_arguments, add_executor_argument, drain, run_command, split_argv
 from aus_sim import metrics
 from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP
 from aus_sim.cli import EXIT_INTERRUPTED
 from aus_sim.episode import Episode
-from aus_msgs_py.runtime import Session, add_auth_arguments, add_executor_argument, drain, run_command, split_argv
 from aus_sim.outputs import OutputError, check_output_dir, check_output_file, output_dir_arg, save_figure
-from aus_sim.sim_node import ConfigError, SimulatorNode, StepEvent, add_sim_arguments, emit_summary, refuse_unknown_parameters, settings_of
+from aus_sim.sim_node import (
+    ConfigError,
+    SimulatorNode,
+    StepEvent,
+    add_sim_arguments,
+    emit_summary,
+    refuse_unknown_parameters,
+    settings_of,
+)
 
-from .policy_node import LIVE_POLICIES, PolicyError, PolicyNode, add_torch_threads_argument, check_live_policy, limit_torch_threads
+from .policy_node import (
+    LIVE_POLICIES,
+    PolicyError,
+    PolicyNode,
+    add_torch_threads_argument,
+    check_live_policy,
+    limit_torch_threads,
+)
 from .view_node import DEFAULT_HOST, DEFAULT_PORT, FOXGLOVE_MISSING, ViewNode, host_arg, port_arg, start_view
 
 PROG = "aus-run"
@@ -51,21 +66,51 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_sim_arguments(parser)
     group = parser.add_argument_group("policy and outputs")
-    group.add_argument("--policy", default="greedy", metavar="NAME",
-                       help=f"recovery policy: {', '.join(LIVE_POLICIES)}, or a checkpoint as student:PATH, teacher:PATH, cgppo:PATH, ... (default: greedy)")
-    group.add_argument("--record", nargs="?", const=True, type=output_dir_arg, metavar="DIR",
-                       help="record every /aus topic to MCAP bags in --out (aus_msgs_py.recorder), one bag folder per episode "
-                       "(--record DIR, the old spelling: bags in DIR)")
-    group.add_argument("--foxglove", nargs="?", const=DEFAULT_PORT, type=port_arg, metavar="PORT",
-                       help=f"serve the live view (aus-view) on PORT (default: {DEFAULT_PORT}; 0: a free one): Foxglove app -> "
-                       f"Open connection -> ws://localhost:PORT, layout docs/foxglove-layout.json (needs foxglove-sdk: make setup-foxglove)")
-    group.add_argument("--foxglove-host", type=host_arg, default=DEFAULT_HOST, metavar="HOST",
-                       help=f"the address the view listens on (default: {DEFAULT_HOST})")
-    group.add_argument("--out", type=output_dir_arg, metavar="DIR",
-                       help=f"the output folder: the PNG of f_t / f_0, and with --record the bags (default: {DEFAULT_OUT})")
+    group.add_argument(
+        "--policy",
+        default="greedy",
+        metavar="NAME",
+        help=f"recovery policy: {', '.join(LIVE_POLICIES)}, or a checkpoint as student:PATH, teacher:PATH, cgppo:PATH, ... (default: greedy)",
+    )
+    group.add_argument(
+        "--record",
+        nargs="?",
+        const=True,
+        type=output_dir_arg,
+        metavar="DIR",
+        help="record every /aus topic to MCAP bags in --out (aus_msgs_py.recorder), one bag folder per episode "
+        "(--record DIR, the old spelling: bags in DIR)",
+    )
+    group.add_argument(
+        "--foxglove",
+        nargs="?",
+        const=DEFAULT_PORT,
+        type=port_arg,
+        metavar="PORT",
+        help=f"serve the live view (aus-view) on PORT (default: {DEFAULT_PORT}; 0: a free one): Foxglove app -> "
+        f"Open connection -> ws://localhost:PORT, layout docs/foxglove-layout.json (needs foxglove-sdk: make setup-foxglove)",
+    )
+    group.add_argument(
+        "--foxglove-host",
+        type=host_arg,
+        default=DEFAULT_HOST,
+        metavar="HOST",
+        help=f"the address the view listens on (default: {DEFAULT_HOST})",
+    )
+    group.add_argument(
+        "--out",
+        type=output_dir_arg,
+        metavar="DIR",
+        help=f"the output folder: the PNG of f_t / f_0, and with --record the bags (default: {DEFAULT_OUT})",
+    )
     shown = group.add_mutually_exclusive_group()
-    shown.add_argument("--progress", dest="progress", action="store_true", default=True,
-                       help="live progress on stderr: step, f_t / f_0, the action taken (the default)")
+    shown.add_argument(
+        "--progress",
+        dest="progress",
+        action="store_true",
+        default=True,
+        help="live progress on stderr: step, f_t / f_0, the action taken (the default)",
+    )
     shown.add_argument("--quiet", dest="progress", action="store_false", help="no live progress")  # fmt: skip
     add_torch_threads_argument(group)
     add_auth_arguments(parser)
@@ -140,7 +185,13 @@ def plot_performance(path: Path, results: list[tuple[EpisodeSummary, list[int]]]
         horizon = max(horizon, len(f) - 1)
         label = f"episode {summary.episode} (seed {summary.seed}): R {summary.R:.3f}"
         ax.plot(np.arange(len(f)), f / f[0] if f[0] else f, linewidth=2, label=label)
-    ax.axhline(metrics.BASELINE_RATIO, color="0.3", linestyle="--", linewidth=1.2, label=f"$f_b = {metrics.BASELINE_RATIO:g}\\, f_0$")
+    ax.axhline(
+        metrics.BASELINE_RATIO,
+        color="0.3",
+        linestyle="--",
+        linewidth=1.2,
+        label=f"$f_b = {metrics.BASELINE_RATIO:g}\\, f_0$",
+    )
     ax.axvspan(FIRST_ATTACK_STEP, LAST_ATTACK_STEP, color="0.9", zorder=0, label="attack steps")
     first = results[0][0]
     ax.set(xlim=(0, horizon), ylim=(0, 1.05), xlabel="step $t$", ylabel="$f_t / f_0$")
@@ -159,7 +210,9 @@ def _bag_paths(recorder, record_dir: Path) -> str:
     bags = [str(p) for p in getattr(recorder, "bags", []) if Path(p).name != "stragglers"]
     if not bags:
         return str(record_dir)
-    return bags[0] if len(bags) == 1 else f"{record_dir} ({len(bags)} bags: {Path(bags[0]).name} .. {Path(bags[-1]).name})"
+    return (
+        bags[0] if len(bags) == 1 else f"{record_dir} ({len(bags)} bags: {Path(bags[0]).name} .. {Path(bags[-1]).name})"
+    )
 
 
 def _remove_if_empty(folder: Path) -> None:
@@ -176,7 +229,11 @@ def main(argv: list[str] | None = None) -> int:
         print(deprecation(PROG, "--record DIR", "--record --out DIR"), file=sys.stderr)
     # Every output path (--out and --record: their argparse types) and the policy's name (a checkpoint's
     # header) before ROS starts; the weights load in the node. A -p latency_log:=... is the simulator node's to check.
-    checks = [("--out (default)", check_output_dir, DEFAULT_OUT)] if args.out is None and not isinstance(args.record, Path) else []
+    checks = (
+        [("--out (default)", check_output_dir, DEFAULT_OUT)]
+        if args.out is None and not isinstance(args.record, Path)
+        else []
+    )
     args.out = args.out or (args.record if isinstance(args.record, Path) else DEFAULT_OUT)
     args.record = args.out if args.record is True else args.record  # the bag folder, or None
     checks += [("--latency-log", check_output_file, args.latency_log)] if args.latency_log else []
@@ -227,8 +284,21 @@ def main(argv: list[str] | None = None) -> int:
             for name in (SIM_NODE, POLICY_NODE, RECORDER_NODE, VIEW_NODE):
                 rclpy.logging.set_logger_level(name, LoggingSeverity.WARN)
         try:
-            sim = ros.add(SimulatorNode(settings_of(args), auth=ros.authenticator(), node_name=SIM_NODE, ready=ready, on_step=progress.step, on_episode=on_episode))
-            policy = ros.add(PolicyNode(args.policy, seed=None, auth=ros.authenticator(), spec_for=sim.spec_for, node_name=POLICY_NODE))
+            sim = ros.add(
+                SimulatorNode(
+                    settings_of(args),
+                    auth=ros.authenticator(),
+                    node_name=SIM_NODE,
+                    ready=ready,
+                    on_step=progress.step,
+                    on_episode=on_episode,
+                )
+            )
+            policy = ros.add(
+                PolicyNode(
+                    args.policy, seed=None, auth=ros.authenticator(), spec_for=sim.spec_for, node_name=POLICY_NODE
+                )
+            )
             if args.record is not None:
                 from aus_msgs_py.recorder import RecorderNode  # only when asked: it needs the bag writer
 
@@ -237,14 +307,18 @@ def main(argv: list[str] | None = None) -> int:
                 ros.on_close(recorder.close)
             if args.foxglove is not None:
                 view = start_view(ros, PROG, args.foxglove_host, args.foxglove, node_name=VIEW_NODE)
-            refuse_unknown_parameters(sim, policy, *(node for node in (recorder, view) if node is not None))  # every node of the process is known by now
+            refuse_unknown_parameters(
+                sim, policy, *(node for node in (recorder, view) if node is not None)
+            )  # every node of the process is known by now
         except (ConfigError, PolicyError):
             if recorder is not None and not record_existed:
                 recorder.close()
                 _remove_if_empty(args.record)  # a refused run leaves no folder behind
             raise
         completed = ros.spin(sim.done)
-        if recorder is not None or view is not None:  # stop the simulator and the policy, let the others take the last messages
+        if (
+            recorder is not None or view is not None
+        ):  # stop the simulator and the policy, let the others take the last messages
             ros.executor.remove_node(sim)
             ros.executor.remove_node(policy)
             if recorder is not None:

@@ -30,7 +30,14 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from aus_msgs_py import codecs, topics
 from aus_msgs_py.auth import REASONS, Authenticator, AuthError
 from aus_msgs_py.messages import AppliedActions
-from aus_msgs_py.runtime import CommandError, Session, add_auth_arguments, add_executor_argument, run_command, split_argv
+from aus_msgs_py.runtime import (
+    CommandError,
+    Session,
+    add_auth_arguments,
+    add_executor_argument,
+    run_command,
+    split_argv,
+)
 from aus_sim.outputs import output_file_arg
 from aus_sim.sim_node import refuse_unknown_parameters
 
@@ -38,7 +45,18 @@ try:
     import foxglove
     from foxglove.channels import SceneUpdateChannel
 
-    from .foxglove_view import ACTIONS_SCHEMA, ACTIONS_TOPIC, EPISODE_TOPIC, METRICS_SCHEMA, METRICS_TOPIC, SCENE_TOPIC, SwarmView, action_counts, foxglove_layout, metrics_sample
+    from .foxglove_view import (
+        ACTIONS_SCHEMA,
+        ACTIONS_TOPIC,
+        EPISODE_TOPIC,
+        METRICS_SCHEMA,
+        METRICS_TOPIC,
+        SCENE_TOPIC,
+        SwarmView,
+        action_counts,
+        foxglove_layout,
+        metrics_sample,
+    )
 
     FOXGLOVE_MISSING = None
 except ImportError as missing:  # an optional dependency: every command says how to install it
@@ -50,7 +68,12 @@ LAYOUT_FILE = Path("docs/foxglove-layout.json")
 CONNECT = "Foxglove app -> Open connection -> Foxglove WebSocket -> ws://localhost:{port}"
 HOST_NAME = re.compile(r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
 GRAPH_DEPTH = 4  # graphs the view may queue: an episode's last and the next one's first arrive together
-LATEST_GRAPH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=GRAPH_DEPTH, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+LATEST_GRAPH_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=GRAPH_DEPTH,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 
 
 def port_arg(text: str) -> int:
@@ -101,7 +124,12 @@ class ViewNode(Node):
         self.unauthenticated = Counter(dict.fromkeys(REASONS, 0))
         self.malformed = self.errors = 0
         self._applied: dict[tuple[int, int], AppliedActions] = {}
-        handlers = {topics.GRAPH: self._on_graph, topics.APPLIED: self._on_applied, topics.METRICS: self._on_metrics, topics.EPISODE: self._on_episode}
+        handlers = {
+            topics.GRAPH: self._on_graph,
+            topics.APPLIED: self._on_applied,
+            topics.METRICS: self._on_metrics,
+            topics.EPISODE: self._on_episode,
+        }
         for name, handler in handlers.items():
             topic = topics.TOPICS[name]
             qos = LATEST_GRAPH_QOS if name == topics.GRAPH else topic.qos
@@ -124,7 +152,9 @@ class ViewNode(Node):
                 self.get_logger().warning(f"malformed message on {name} dropped: {exc}", throttle_duration_sec=1.0)
             except Exception as exc:  # a bug in the view must not end it: count, log, go on
                 self.errors += 1
-                self.get_logger().error(f"cannot show a message of {name}: {type(exc).__name__}: {exc}", throttle_duration_sec=1.0)
+                self.get_logger().error(
+                    f"cannot show a message of {name}: {type(exc).__name__}: {exc}", throttle_duration_sec=1.0
+                )
 
         return callback
 
@@ -155,7 +185,9 @@ class ViewNode(Node):
                 f"{self.malformed} malformed, {self.errors} error(s)")  # fmt: skip
 
 
-def start_view(ros: Session, prog: str, host: str, port: int, node_name: str = "aus_view", mcap: Path | None = None) -> ViewNode:
+def start_view(
+    ros: Session, prog: str, host: str, port: int, node_name: str = "aus_view", mcap: Path | None = None
+) -> ViewNode:
     """Start the Foxglove server on host:port (0: any free port) and the view node in `ros`, and with `mcap`
     also write every view message into that MCAP file; all of them stop with `ros`. Prints (on stderr) the
     address clients connect to (with the port the server got). CommandError if it cannot listen or write there."""
@@ -173,7 +205,11 @@ def start_view(ros: Session, prog: str, host: str, port: int, node_name: str = "
             raise CommandError(f"cannot write {mcap}: {exc}") from None
     view = ros.add(ViewNode(context, auth=ros.authenticator(), node_name=node_name))
     ros.on_close(lambda: print(f"{prog}: view: {view.stats()}", file=sys.stderr, flush=True))
-    print(f"{prog}: Foxglove view on ws://{host}:{server.port} ({CONNECT.format(port=server.port)}; layout: {LAYOUT_FILE})", file=sys.stderr, flush=True)
+    print(
+        f"{prog}: Foxglove view on ws://{host}:{server.port} ({CONNECT.format(port=server.port)}; layout: {LAYOUT_FILE})",
+        file=sys.stderr,
+        flush=True,
+    )
     return view
 
 
@@ -188,11 +224,24 @@ def build_parser() -> argparse.ArgumentParser:
         f"Channels: {', '.join((SCENE_TOPIC, METRICS_TOPIC, ACTIONS_TOPIC, EPISODE_TOPIC)) if FOXGLOVE_MISSING is None else '/aus/view/*'}. "
         "Runs until Ctrl-C/SIGTERM. Exit status: 0 stopped, 2 bad options, no foxglove-sdk, or a port it cannot listen on.",
     )
-    parser.add_argument("--host", type=host_arg, default=DEFAULT_HOST,
-                        help=f"address to listen on (default: {DEFAULT_HOST}, this machine only; 0.0.0.0: every interface, unauthenticated clients)")
-    parser.add_argument("--port", type=port_arg, default=DEFAULT_PORT, help=f"TCP port; 0 picks a free one, printed at start (default: {DEFAULT_PORT})")
-    parser.add_argument("--mcap", type=new_file_arg, metavar="FILE",
-                        help="also write the view's messages (the scene, the plots) into this new MCAP file, to open in Foxglove later with the same layout")
+    parser.add_argument(
+        "--host",
+        type=host_arg,
+        default=DEFAULT_HOST,
+        help=f"address to listen on (default: {DEFAULT_HOST}, this machine only; 0.0.0.0: every interface, unauthenticated clients)",
+    )
+    parser.add_argument(
+        "--port",
+        type=port_arg,
+        default=DEFAULT_PORT,
+        help=f"TCP port; 0 picks a free one, printed at start (default: {DEFAULT_PORT})",
+    )
+    parser.add_argument(
+        "--mcap",
+        type=new_file_arg,
+        metavar="FILE",
+        help="also write the view's messages (the scene, the plots) into this new MCAP file, to open in Foxglove later with the same layout",
+    )
     parser.add_argument("--print-layout", action="store_true", help="print the Foxglove layout (docs/foxglove-layout.json) and exit")  # fmt: skip
     add_auth_arguments(parser)
     add_executor_argument(parser)

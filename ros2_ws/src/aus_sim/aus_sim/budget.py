@@ -15,8 +15,10 @@ from .topology import DEMO_NODES
 
 AUTO = "auto"
 NODES_PER_ACTION = DEMO_NODES  # [R] the `auto` rule: one action per step per 185 nodes
-HELP = ("recovery actions per step, B (SPEC 2.7): a positive integer, or auto = ceil(N / 185) for the swarm's N nodes "
-        "(1 at the paper's 185, 6 at 1,000, 55 at 10,000)")  # the --budget help of every command
+HELP = (
+    "recovery actions per step, B (SPEC 2.7): a positive integer, or auto = ceil(N / 185) for the swarm's N nodes "
+    "(1 at the paper's 185, 6 at 1,000, 55 at 10,000)"
+)  # the --budget help of every command
 
 
 def check_budget(budget) -> int:

@@ -62,7 +62,9 @@ def list_items(text: str) -> list[str]:
     return items
 
 
-node_count = int_at_least(MIN_NODES, " (one active and one standby node per type)")  # an argparse type: a generated swarm's size
+node_count = int_at_least(
+    MIN_NODES, " (one active and one standby node per type)"
+)  # an argparse type: a generated swarm's size
 _node_count = node_count
 _non_negative = int_at_least(0)
 
@@ -95,17 +97,31 @@ def _topology_parser() -> argparse.ArgumentParser:
     )
     source = parser.add_mutually_exclusive_group()
     source.add_argument("--demo", action="store_true", help="the demo network: 185 nodes, seed 0 (the default)")
-    source.add_argument("--nodes", type=_node_count, metavar="N", help=f"generate N nodes (N >= {MIN_NODES}) with the demo proportions")
-    source.add_argument("--file", type=_topology_path, metavar="PATH", help="load a user swarm from a .json or .graphml file")
-    parser.add_argument("--seed", type=_non_negative, metavar="S", help=f"generator seed (default: 0; with --nodes, or alone for {DEMO_NODES} nodes)")
+    source.add_argument(
+        "--nodes", type=_node_count, metavar="N", help=f"generate N nodes (N >= {MIN_NODES}) with the demo proportions"
+    )
+    source.add_argument(
+        "--file", type=_topology_path, metavar="PATH", help="load a user swarm from a .json or .graphml file"
+    )
+    parser.add_argument(
+        "--seed",
+        type=_non_negative,
+        metavar="S",
+        help=f"generator seed (default: 0; with --nodes, or alone for {DEMO_NODES} nodes)",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    parser.add_argument("--save", type=_topology_path, metavar="PATH", help="write the topology to a .json or .graphml file")
+    parser.add_argument(
+        "--save", type=_topology_path, metavar="PATH", help="write the topology to a .json or .graphml file"
+    )
     return parser
 
 
 def _table(summary: dict) -> str:
     known = [f"{key} {summary[key]}" for key in ("seed", "subswarms") if key in summary]
-    lines = [f"{summary['nodes']} nodes, {summary['edges']} edges, f_0 = {summary['loops']} operation loops" + (f" ({', '.join(known)})" if known else "")]
+    lines = [
+        f"{summary['nodes']} nodes, {summary['edges']} edges, f_0 = {summary['loops']} operation loops"
+        + (f" ({', '.join(known)})" if known else "")
+    ]
     lines.append(f"{'type':<6}{'active':>8}{'standby':>9}{'failed':>8}")
     for node_type, counts in summary["by_type"].items():
         lines.append(f"{node_type:<6}{counts['active']:>8}{counts['standby']:>9}{counts['failed']:>8}")
@@ -135,7 +151,10 @@ def topology_main(argv: list[str] | None = None) -> int:
         print(f"aus-topology: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # e.g. "cannot read my_swarm.graphml: No such file or directory"
-        print(f"aus-topology: error: cannot {'write' if args.save and exc.filename == args.save else 'read'} {exc.filename}: {exc.strerror}", file=sys.stderr)
+        print(
+            f"aus-topology: error: cannot {'write' if args.save and exc.filename == args.save else 'read'} {exc.filename}: {exc.strerror}",
+            file=sys.stderr,
+        )
         return 2
     summary = topology_summary(topology)
     if args.save:

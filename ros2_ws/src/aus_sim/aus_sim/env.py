@@ -224,7 +224,9 @@ def rank_candidates(state: SwarmState, horizon: int, max_candidates: int, x: np.
     return Candidates(pv, pu, features, len(p.v))
 
 
-def reward(f_before: float, f_after: float, f0: float, r_t: float, shaping_weight: float = DEFAULT_SHAPING_WEIGHT) -> float:
+def reward(
+    f_before: float, f_after: float, f0: float, r_t: float, shaping_weight: float = DEFAULT_SHAPING_WEIGHT
+) -> float:
     """(f_t - f_{t-1}) / f_0 + shaping_weight * r_t."""
     return (f_after - f_before) / f0 + shaping_weight * r_t
 
@@ -267,7 +269,9 @@ def state_from_observation(topology: Topology, obs: dict) -> SwarmState:
         raise ValueError("the observation's link records do not match this topology (different edges or edge types)")
     if not np.array_equal(obs["node_type"], topology.node_type):
         raise ValueError("the observation's node types do not match this topology")
-    return SwarmState.restore(topology, obs["node_state"], edges[:, 0], edges[:, 1], obs["share"], obs["failed_at"], int(obs["t"][0]))
+    return SwarmState.restore(
+        topology, obs["node_state"], edges[:, 0], edges[:, 1], obs["share"], obs["failed_at"], int(obs["t"][0])
+    )
 
 
 def check_flat_size(n_nodes: int) -> None:
@@ -333,7 +337,11 @@ class SwarmRecoveryEnv(gym.Env):
         if self.action_mode == "flat":
             check_flat_size(n_nodes)
             self.max_candidates = None
-        elif not (isinstance(max_candidates, numbers.Integral) and not isinstance(max_candidates, bool) and max_candidates >= 1):
+        elif not (
+            isinstance(max_candidates, numbers.Integral)
+            and not isinstance(max_candidates, bool)
+            and max_candidates >= 1
+        ):
             raise ValueError(f"max_candidates must be a positive integer, got {max_candidates!r}")
         else:
             self.max_candidates = int(max_candidates)
@@ -357,7 +365,9 @@ class SwarmRecoveryEnv(gym.Env):
         self.include_metapaths = include_metapaths
 
         n_actions = 1 + (self.n_nodes * self.n_nodes if self.max_candidates is None else self.max_candidates)
-        self.action_space = spaces.Discrete(n_actions) if self.budget == 1 else spaces.MultiDiscrete(np.full(self.budget, n_actions))
+        self.action_space = (
+            spaces.Discrete(n_actions) if self.budget == 1 else spaces.MultiDiscrete(np.full(self.budget, n_actions))
+        )
         if self.observation_mode == "box":
             self.box_layout = box_layout(self.n_nodes, self.max_candidates)
             self.observation_space = box_space(self.box_layout)
@@ -378,7 +388,9 @@ class SwarmRecoveryEnv(gym.Env):
         """The flat action of the pair (v, u) (flat actions only: a candidate's index is its
         position in `candidates()`)."""
         if self.action_mode != "flat":
-            raise ValueError('encode_action is for flat actions; with actions="candidates" an action is 1 + its index in candidates()')
+            raise ValueError(
+                'encode_action is for flat actions; with actions="candidates" an action is 1 + its index in candidates()'
+            )
         n = self.n_nodes
         if not (0 <= v < n and 0 <= u < n):
             raise ValueError(f"(v, u) = ({v}, {u}) is not a pair of node indices 0..{n - 1}")
@@ -430,8 +442,17 @@ class SwarmRecoveryEnv(gym.Env):
         if self.fixed_topology is None:
             self.topology = generate(self.n_nodes, self.setup["topology_seed"])
             if self.topology.n_edges != self.n_links:
-                raise ValueError(f"topology seed {self.setup['topology_seed']} gives {self.topology.n_edges} links, the spaces are for {self.n_links}")
-        spec = EpisodeSpec(self.topology, self.setup["scenario"], self.setup["damage"], self.setup["episode_seed"], self.horizon, self.budget)
+                raise ValueError(
+                    f"topology seed {self.setup['topology_seed']} gives {self.topology.n_edges} links, the spaces are for {self.n_links}"
+                )
+        spec = EpisodeSpec(
+            self.topology,
+            self.setup["scenario"],
+            self.setup["damage"],
+            self.setup["episode_seed"],
+            self.horizon,
+            self.budget,
+        )
         self.episode = Episode(spec)
         obs = self._observe()
         info = {**self._info(self.episode.resilience_so_far()), **self.setup}
@@ -452,7 +473,9 @@ class SwarmRecoveryEnv(gym.Env):
         setup = {
             "scenario": self.scenarios[rng.integers(len(self.scenarios))],
             "damage": self.damages[rng.integers(len(self.damages))],
-            "topology_seed": None if self.topology_seeds is None else int(self.topology_seeds[rng.integers(len(self.topology_seeds))]),
+            "topology_seed": None
+            if self.topology_seeds is None
+            else int(self.topology_seeds[rng.integers(len(self.topology_seeds))]),
             "episode_seed": int(rng.integers(2**31)),
         }
         setup.update(options)

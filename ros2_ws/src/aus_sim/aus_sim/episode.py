@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import metrics
-from .budget import check_budget
 from .attacks import DEFAULT_HORIZON, Attack, plan_attack
+from .budget import check_budget
 from .swarm import Outcome, Rejected, SwarmState
 from .topology import Topology
 
@@ -132,7 +132,12 @@ class Episode:
         budget = self.spec.budget
         outcomes = [self._apply(action) for action in sent[:budget]]
         for k in range(budget, len(sent)):
-            outcomes.append(Outcome(applied=False, reason=f"over budget: action {k + 1} of {len(sent)} in one step, the budget is {budget} per step"))
+            outcomes.append(
+                Outcome(
+                    applied=False,
+                    reason=f"over budget: action {k + 1} of {len(sent)} in one step, the budget is {budget} per step",
+                )
+            )
         return tuple(outcomes)
 
     def _apply(self, action) -> Outcome:

@@ -41,7 +41,9 @@ LINK_RELATION = "link"
 LINK_EDGE_TYPES = tuple((a.name, LINK_RELATION, b.name) for a, b in EDGE_TYPES)
 # (type of u, P_k, type of v) per meta-path and end types, in METAPATHS order
 METAPATH_EDGE_TYPES = tuple(
-    dict.fromkeys((NodeType(seq[-1]).name, path.name, NodeType(seq[0]).name) for path in METAPATHS for seq in path.sequences)
+    dict.fromkeys(
+        (NodeType(seq[-1]).name, path.name, NodeType(seq[0]).name) for path in METAPATHS for seq in path.sequences
+    )
 )
 INSTALL_HINT = "to_hetero_data needs torch-geometric, an optional dependency: pip install -r requirements-examples.txt"
 

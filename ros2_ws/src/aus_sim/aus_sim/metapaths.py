@@ -33,7 +33,9 @@ class MetaPath:
 
 # [R] SPEC 2.2. The list is the single source of truth: encoders build one channel each.
 METAPATHS: tuple[MetaPath, ...] = (
-    MetaPath("P1", "kill chain S-D-I-T-S and rotations", ((S, D, I, T, S), (D, I, T, S, D), (I, T, S, D, I), (T, S, D, I, T))),
+    MetaPath(
+        "P1", "kill chain S-D-I-T-S and rotations", ((S, D, I, T, S), (D, I, T, S, D), (I, T, S, D, I), (T, S, D, I, T))
+    ),
     MetaPath("P2", "sensor consensus S-S", ((S, S),)),
     MetaPath("P3", "hierarchical decision coordination D-D", ((D, D),)),
     MetaPath("P4", "decision feedback S-D-S", ((S, D, S),)),

@@ -49,7 +49,9 @@ class SparseBlock:
         csr.sum_duplicates()  # canonical: sorted column indices, so the keys below are sorted
         csr.eliminate_zeros()
         self.csr, self.shape = csr, csr.shape
-        self._keys = np.repeat(np.arange(csr.shape[0], dtype=np.int64), np.diff(csr.indptr)) * csr.shape[1] + csr.indices
+        self._keys = (
+            np.repeat(np.arange(csr.shape[0], dtype=np.int64), np.diff(csr.indptr)) * csr.shape[1] + csr.indices
+        )
 
     def __getitem__(self, index: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         rows, cols = index
@@ -60,11 +62,11 @@ class SparseBlock:
         return np.where(self._keys[at] == keys, self.csr.data[at], 0.0)
 
     @property
-    def T(self) -> "SparseBlock":
+    def T(self) -> SparseBlock:
         return SparseBlock(self.csr.T)
 
 
-def _lines(matrix: "np.ndarray | SparseBlock") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _lines(matrix: np.ndarray | SparseBlock) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The nonzeros of each row: (indptr, columns, values)."""
     if isinstance(matrix, SparseBlock):
         return matrix.csr.indptr, matrix.csr.indices, matrix.csr.data
@@ -92,7 +94,7 @@ class LoopBlocks:
     ti: np.ndarray | SparseBlock  # |T| x |I| paths T->S->D->I
 
     @classmethod
-    def from_blocks(cls, ts, sd, di, it) -> "LoopBlocks":
+    def from_blocks(cls, ts, sd, di, it) -> LoopBlocks:
         products = (ts, it, di @ it, ts @ sd, sd @ di, sd @ di @ it, ts @ sd @ di)
         block = SparseBlock if sp.issparse(ts) else (lambda m: np.asarray(m, np.float64))
         return cls(*(block(m) for m in products))
@@ -100,7 +102,12 @@ class LoopBlocks:
     @cached_property
     def targets_of(self) -> dict[NodeType, tuple]:
         """Per predecessor/successor type, the targets it reaches on a loop, as row lines."""
-        return {NodeType.S: _lines(self.ts.T), NodeType.I: _lines(self.it), "D->T": _lines(self.dt), "T->D": _lines(self.td.T)}
+        return {
+            NodeType.S: _lines(self.ts.T),
+            NodeType.I: _lines(self.it),
+            "D->T": _lines(self.dt),
+            "T->D": _lines(self.td.T),
+        }
 
 
 def _expand(pairs: np.ndarray, nodes: np.ndarray, lines) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -42,7 +42,6 @@ FEASIBLE_COL = POOL_COL + 1
 N_FEATURES = FEASIBLE_COL + 1
 
 
-
 class ObservationView(Protocol):
     """What an observation holds besides node features, orphans and pairs."""
 
@@ -88,7 +87,7 @@ class Observation:
     def n_pairs(self) -> int:
         return len(self.pv)
 
-    def with_pairs(self, rows: np.ndarray) -> "Observation":
+    def with_pairs(self, rows: np.ndarray) -> Observation:
         """The observation with only the pairs `rows`, in that order (no longer sorted), their
         previews and mask kept."""
         pick = lambda a: None if a is None else a[rows]  # noqa: E731
@@ -112,11 +111,14 @@ def features_of(p: Previews) -> np.ndarray:
     """The (M, 6) float32 pair features of previews."""
     signed = lambda a: np.sign(a) * np.log1p(np.abs(a))  # noqa: E731
     return np.stack(
-        [np.log1p(p.links), np.log1p(p.loop_links), signed(p.gain), signed(p.new_loops), p.metapath, p.replacement], axis=1
+        [np.log1p(p.links), np.log1p(p.loop_links), signed(p.gain), signed(p.new_loops), p.metapath, p.replacement],
+        axis=1,
     ).astype(np.float32)
 
 
-def observe(state: SwarmState, horizon: int, view: ObservationView, previews: bool = True, pairs: bool = True) -> Observation:
+def observe(
+    state: SwarmState, horizon: int, view: ObservationView, previews: bool = True, pairs: bool = True
+) -> Observation:
     """The agent's view of a state. `previews=False` leaves the pair features for later;
     `pairs=False` does not list the feasible pairs at all (the factored and shortlist heads
     at decision time find their candidates node by node)."""
@@ -173,5 +175,3 @@ def add_previews(obs: Observation, state: SwarmState, guide: str) -> None:
     features, metapath, raises_f = preview_features(state, obs.pv, obs.pu)
     obs.features = features
     obs.guide = {"metapath": metapath, "carci": raises_f, "none": np.ones(len(obs.pv), bool)}[guide]
-
-

@@ -19,5 +19,7 @@ def eval_seeds(n: int, start: int = EVAL_SEED_START) -> range:
     if n < 0:
         raise ValueError(f"n must be non-negative, got {n}")
     if start < TRAIN_SEEDS.stop:
-        raise ValueError(f"evaluation seeds must start at {TRAIN_SEEDS.stop} or later (the training range ends there), got {start}")
+        raise ValueError(
+            f"evaluation seeds must start at {TRAIN_SEEDS.stop} or later (the training range ends there), got {start}"
+        )
     return range(start, start + n)

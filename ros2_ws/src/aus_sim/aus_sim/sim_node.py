@@ -55,8 +55,8 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -68,16 +68,32 @@ from rclpy.node import Node
 from rclpy.task import Future
 
 from aus_msgs_py import auth, codecs, topics
-from aus_msgs_py.messages import ActionList, AppliedActions, EpisodeSummary, Failure, FailureBatch, Rejection, StepMetrics
+from aus_msgs_py.messages import (
+    ActionList,
+    AppliedActions,
+    EpisodeSummary,
+    Failure,
+    FailureBatch,
+    Rejection,
+    StepMetrics,
+)
 from aus_msgs_py.options import REMOVED_IN, add_renamed
+from aus_msgs_py.runtime import (
+    CommandError,
+    Session,
+    add_auth_arguments,
+    add_executor_argument,
+    run_command,
+    split_argv,
+)
 
 from . import topology_io
 from .attacks import SCENARIOS, validate_scenario
-from .budget import HELP as BUDGET_HELP, parse_budget, resolve_budget
+from .budget import HELP as BUDGET_HELP
+from .budget import parse_budget, resolve_budget
 from .cli import EXIT_INTERRUPTED, MIN_NODES, budget_arg
-from .outputs import OutputError, check_output_file
 from .episode import DEFAULT_HORIZON, Episode, EpisodeSpec, StepReport
-from aus_msgs_py.runtime import CommandError, Session, add_auth_arguments, add_executor_argument, run_command, split_argv
+from .outputs import OutputError, check_output_file
 from .seeds import EVAL_SEED_START
 from .snapshot import snapshot_of
 from .topology import DEMO_NODES, Topology, generate
@@ -100,8 +116,16 @@ SETTINGS: dict[str, tuple[object, type, str]] = {
     "mode": ("lockstep", str, "lockstep: each step waits for its action; realtime: a fixed-rate timer"),
     "rate": (10.0, float, "steps per second in realtime mode"),
     "step_timeout": (2.0, float, "lockstep: seconds to wait for the action of a step before a no-op (missed)"),
-    "start_timeout": (30.0, float, "seconds to wait for a policy before an episode, then exit with status 1; 0: do not wait"),
-    "policies": (1, int, "policies to wait for before an episode (publishers matched on /aus/action): 2 or more for a standby"),
+    "start_timeout": (
+        30.0,
+        float,
+        "seconds to wait for a policy before an episode, then exit with status 1; 0: do not wait",
+    ),
+    "policies": (
+        1,
+        int,
+        "policies to wait for before an episode (publishers matched on /aus/action): 2 or more for a standby",
+    ),
     "latency_log": ("", str, "append every step's end-to-end latency and decision time (ms) to this CSV file"),
 }
 
@@ -138,7 +162,7 @@ class SimConfig:
     warnings: tuple[str, ...] = ()  # what is legal but likely a mistake (topology_io.check_mission), logged at start
 
     @classmethod
-    def from_values(cls, values: dict) -> "SimConfig":
+    def from_values(cls, values: dict) -> SimConfig:
         """Coerce and check every setting (from options or parameters); ConfigError if one is bad."""
         v = {name: _coerce(name, values.get(name, SETTINGS[name][0])) for name in SETTINGS}
         v["scenario"] = v["scenario"].strip().upper()
@@ -176,7 +200,9 @@ class SimConfig:
         """Episode k: seed + k, and the topology file or generate(nodes, seed + k) (as aus-eval)."""
         seed = self.seed + k
         topology = self.topology_file if self.topology_file is not None else generate(self.nodes, seed)
-        return EpisodeSpec(topology, self.scenario, self.damage, seed, self.horizon, resolve_budget(self.budget, topology.n_nodes))
+        return EpisodeSpec(
+            topology, self.scenario, self.damage, seed, self.horizon, resolve_budget(self.budget, topology.n_nodes)
+        )
 
 
 def _coerce(name: str, value):
@@ -198,7 +224,9 @@ def _coerce(name: str, value):
         try:
             value = float(value) if kind is float else int(value)
         except ValueError:
-            raise ConfigError(f"{name} must be {'a number' if kind is float else 'an integer'}, got {value!r}") from None
+            raise ConfigError(
+                f"{name} must be {'a number' if kind is float else 'an integer'}, got {value!r}"
+            ) from None
     if kind is int:
         if isinstance(value, float) and not value.is_integer():
             raise ConfigError(f"{name} must be an integer, got {value!r}")
@@ -239,7 +267,9 @@ def unknown_parameters(*nodes: Node) -> list[str]:
     that none of them declares: misspelt or meant for another command, so an error rather
     than silently ignored. A process's nodes share global overrides (`-p name:=value`), so a
     name is unknown only if no node of the process takes it."""
-    given = dict.fromkeys(name for node in nodes for name in node._parameter_overrides)  # rclpy keeps them there, declared or not
+    given = dict.fromkeys(
+        name for node in nodes for name in node._parameter_overrides
+    )  # rclpy keeps them there, declared or not
     return [name for name in given if not any(node.has_parameter(name) for node in nodes)]
 
 
@@ -248,9 +278,13 @@ def refuse_unknown_parameters(*nodes: Node) -> None:
     unknown = unknown_parameters(*nodes)
     if unknown:
         declared = {name for node in nodes for name in node.list_parameters([], 0).names}
-        known = sorted(declared - {"use_sim_time", "start_type_description_service"} - set(RENAMED))  # rclpy's own, the deprecated
+        known = sorted(
+            declared - {"use_sim_time", "start_type_description_service"} - set(RENAMED)
+        )  # rclpy's own, the deprecated
         names = ", ".join(map(repr, unknown))
-        raise ConfigError(f"unknown ROS parameter{'s' * (len(unknown) > 1)} {names} (this command's are: {', '.join(known)})")
+        raise ConfigError(
+            f"unknown ROS parameter{'s' * (len(unknown) > 1)} {names} (this command's are: {', '.join(known)})"
+        )
 
 
 def settings_of(args: argparse.Namespace) -> dict:
@@ -303,7 +337,9 @@ class SimulatorNode(Node):
         for old, name in RENAMED.items():  # the old names, for one release: a value given wins, with a warning
             descriptor = ParameterDescriptor(description=f"deprecated: use {name}", read_only=True, dynamic_typing=True)
             if (value := self.declare_parameter(old, None, descriptor).value) is not None:
-                self.get_logger().warning(f"the parameter {old} is deprecated and will be removed in {REMOVED_IN}: use {name}")
+                self.get_logger().warning(
+                    f"the parameter {old} is deprecated and will be removed in {REMOVED_IN}: use {name}"
+                )
                 values[name] = value
         self.config = SimConfig.from_values(values)  # ConfigError: the caller exits with 2
         for warning in self.config.warnings:
@@ -376,7 +412,9 @@ class SimulatorNode(Node):
         waited = time.monotonic() - self._wait_since
         if self._wait_reported is None or waited - self._wait_reported >= 5.0:
             limit = self.config.start_timeout
-            self.get_logger().info(f"waiting for a policy before episode {self.k}: {reason} ({waited:.0f} of {limit:g} s)")
+            self.get_logger().info(
+                f"waiting for a policy before episode {self.k}: {reason} ({waited:.0f} of {limit:g} s)"
+            )
             self._wait_reported = waited
         if waited > self.config.start_timeout:
             self.get_logger().error(
@@ -387,7 +425,9 @@ class SimulatorNode(Node):
 
     def _no_answer_yet(self) -> str:
         refused = ", ".join(f"{n} {reason}" for reason, n in self.unauthenticated.items() if n)
-        return "no authenticated answer to graph 0 yet" + (f"; dropped {refused} (another key, or --insecure?)" if refused else "")
+        return "no authenticated answer to graph 0 yet" + (
+            f"; dropped {refused} (another key, or --insecure?)" if refused else ""
+        )
 
     def _start_episode(self) -> None:
         c = self.config
@@ -426,7 +466,9 @@ class SimulatorNode(Node):
         if report is not None:  # step 0 is the graph alone (protocol item 1); f_0 rides on every metrics message
             metrics = StepMetrics(k, ep.t, stamp, float(ep.trace[-1]), float(ep.f0), float(ep.resilience_so_far()))
             self._publish(topics.METRICS, codecs.encode_metrics(metrics))
-        graph = self.auth.seal(topics.GRAPH, codecs.encode_graph(snapshot_of(ep.state, k, stamp, self.spec.horizon, self.spec.budget)))
+        graph = self.auth.seal(
+            topics.GRAPH, codecs.encode_graph(snapshot_of(ep.state, k, stamp, self.spec.horizon, self.spec.budget))
+        )
         self._graph_sent_ns = time.perf_counter_ns()
         self.pubs[topics.GRAPH].publish(graph)
 
@@ -447,7 +489,10 @@ class SimulatorNode(Node):
             return
         self.lost += envelope.lost if envelope is not None else 0
         pending = self._pending
-        if (action.episode, action.step) in (self._applied, (pending.episode, pending.step) if pending is not None else None):
+        if (action.episode, action.step) in (
+            self._applied,
+            (pending.episode, pending.step) if pending is not None else None,
+        ):
             # a second answer for a step (another policy's): the first one counts
             self.duplicate += 1
             self.get_logger().info(f"second answer for episode {action.episode} step {action.step} dropped (from {action.policy!r})",
@@ -480,7 +525,8 @@ class SimulatorNode(Node):
             self.missed += 1
             why = f"within {self.config.step_timeout:g} s" if self.lockstep else "by the tick"
             self.get_logger().warning(
-                f"episode {self.k}: no action for step {self.episode.t + 1} {why}: no-op (missed)", throttle_duration_sec=1.0
+                f"episode {self.k}: no action for step {self.episode.t + 1} {why}: no-op (missed)",
+                throttle_duration_sec=1.0,
             )
         self._advance(action)
 
@@ -492,9 +538,16 @@ class SimulatorNode(Node):
             self._applied = (action.episode, action.step)
         pairs = [] if action is None else action.actions
         report = ep.step(pairs)  # [] is the no-op; B = 1 steps exactly as one action did
-        rejected = [f"{i + 1}. ({v}, {u}): {o.reason}" for i, ((v, u), o) in enumerate(zip(pairs, report.outcomes)) if not o.applied]
+        rejected = [
+            f"{i + 1}. ({v}, {u}): {o.reason}"
+            for i, ((v, u), o) in enumerate(zip(pairs, report.outcomes))
+            if not o.applied
+        ]
         if rejected:  # one line per step, every rejection in it (the first few of a long list)
-            (v, u), shown = pairs[0], "; ".join(rejected[:REJECTIONS_LOGGED]) + ("; ..." if len(rejected) > REJECTIONS_LOGGED else "")
+            (v, u), shown = (
+                pairs[0],
+                "; ".join(rejected[:REJECTIONS_LOGGED]) + ("; ..." if len(rejected) > REJECTIONS_LOGGED else ""),
+            )
             which = f"action ({v}, {u}) from {action.policy!r} rejected: {report.outcomes[0].reason}" if len(pairs) == 1 else (
                 f"{len(rejected)} of {len(pairs)} actions from {action.policy!r} rejected: {shown}")  # fmt: skip
             self.get_logger().warning(f"episode {self.k} step {report.t}: {which}", throttle_duration_sec=1.0)
@@ -514,7 +567,10 @@ class SimulatorNode(Node):
             if new:
                 out.write("episode,policy,nodes,latency_ms,decision_ms\n")
             n = self.spec.topology.n_nodes
-            out.writelines(f"{self.k},{self.policy_name},{n},{a:.4f},{d:.4f}\n" for a, d in zip(self.latencies_ms, self.decisions_ms))
+            out.writelines(
+                f"{self.k},{self.policy_name},{n},{a:.4f},{d:.4f}\n"
+                for a, d in zip(self.latencies_ms, self.decisions_ms)
+            )
 
     def _finish_episode(self) -> None:
         self._step_timer.cancel()
@@ -612,7 +668,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(own)
 
     def body(ros: Session) -> int:
-        node = ros.add(SimulatorNode(settings_of(args), auth=ros.authenticator(), on_episode=lambda summary, _: emit_summary(summary)))
+        node = ros.add(
+            SimulatorNode(
+                settings_of(args), auth=ros.authenticator(), on_episode=lambda summary, _: emit_summary(summary)
+            )
+        )
         ros.on_close(node.close)
         refuse_unknown_parameters(node)
         if not ros.spin(node.done):

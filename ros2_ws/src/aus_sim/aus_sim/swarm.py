@@ -135,7 +135,7 @@ class SwarmState:
         self.share = np.asarray(share, np.int64).copy()
 
     @classmethod
-    def restore(cls, topology: Topology, state, src, dst, share, failed_at, t: int) -> "SwarmState":
+    def restore(cls, topology: Topology, state, src, dst, share, failed_at, t: int) -> SwarmState:
         """Rebuild a state from its arrays (a graph snapshot): the inverse of `arrays()`."""
         n, e = topology.n_nodes, topology.n_edges
         swarm = cls.__new__(cls)
@@ -166,7 +166,7 @@ class SwarmState:
     def arrays(self) -> dict[str, np.ndarray]:
         return {"state": self.state, "src": self.src, "dst": self.dst, "share": self.share, "failed_at": self.failed_at}
 
-    def copy(self) -> "SwarmState":
+    def copy(self) -> SwarmState:
         """An independent copy of the state (its derived caches start empty; the per-type
         `members` and `position` index arrays, fixed by the topology, are shared)."""
         clone = object.__new__(SwarmState)
@@ -352,7 +352,11 @@ class SwarmState:
             transfer = self.plan_transfer(v, u)
             if len(transfer.records) == 0:
                 name = self.topology.names
-                why = "has no orphaned link left" if not self.in_pool(v) else f"has no link that {name[u]} can take over (capacity, duplicates)"
+                why = (
+                    "has no orphaned link left"
+                    if not self.in_pool(v)
+                    else f"has no link that {name[u]} can take over (capacity, duplicates)"
+                )
                 rejected = Rejected(f"infeasible: v={v} ({name[v]}) {why}")
         if rejected is not None:
             return Outcome(applied=False, reason=rejected.reason), None
@@ -391,7 +395,9 @@ class SwarmState:
         was_standby = self.state[u_star] == STANDBY
         held_links = was_standby and bool(np.any(self.src == u_star) or np.any(self.dst == u_star))
         loops_before, blocks_before = self.loops(), self.blocks()
-        changed_targets, delta = self._loop_change(v_star, u_star) if self.check(v_star, u_star) is None else (None, None)  # before the change
+        changed_targets, delta = (
+            self._loop_change(v_star, u_star) if self.check(v_star, u_star) is None else (None, None)
+        )  # before the change
         outcome, transfer = self._apply(v_star, u_star)
         if not outcome.applied:
             return outcome, None
@@ -454,12 +460,12 @@ class SwarmState:
             replacement=bool(p.replacement[0]),
         )
 
-    def previews(self, v: int, candidates: np.ndarray | None = None) -> "Previews":
+    def previews(self, v: int, candidates: np.ndarray | None = None) -> Previews:
         """`preview` of (v, u) for many u (default: v's feasible candidates)."""
         us = self.feasible().candidates(v) if candidates is None else np.asarray(candidates, np.int64)
         return self.previews_of(np.full(len(us), v, np.int64), us)
 
-    def previews_of(self, pv: np.ndarray, pu: np.ndarray) -> "Previews":
+    def previews_of(self, pv: np.ndarray, pu: np.ndarray) -> Previews:
         """`preview` of many pairs (v, u) at once, vectorised (in chunks of PREVIEW_CHUNK pairs).
 
         The same transfer as `plan_transfer` (links in the documented order, u's capacity
@@ -467,7 +473,10 @@ class SwarmState:
         and the capped change in f.
         """
         pv, pu = np.asarray(pv, np.int64), np.asarray(pu, np.int64)
-        chunks = [self._previews_chunk(pv[k : k + PREVIEW_CHUNK], pu[k : k + PREVIEW_CHUNK]) for k in range(0, len(pv), PREVIEW_CHUNK)]
+        chunks = [
+            self._previews_chunk(pv[k : k + PREVIEW_CHUNK], pu[k : k + PREVIEW_CHUNK])
+            for k in range(0, len(pv), PREVIEW_CHUNK)
+        ]
         if not chunks:
             chunks = [self._previews_chunk(pv, pu)]
         return Previews(*(np.concatenate([getattr(c, f) for c in chunks]) for f in Previews.__dataclass_fields__))
@@ -484,7 +493,7 @@ class SwarmState:
 
         return self._cached("orphan_links", compute)
 
-    def _previews_chunk(self, pv: np.ndarray, pu: np.ndarray, loop_changes: list | None = None) -> "Previews":
+    def _previews_chunk(self, pv: np.ndarray, pu: np.ndarray, loop_changes: list | None = None) -> Previews:
         """Previews of pairs; `loop_changes` (a list) receives (target positions, change in L)
         of every type's pairs (what `_loop_change` needs)."""
         v, p, side, e, peer_ok = self._orphan_links()
@@ -564,7 +573,7 @@ class SwarmState:
         return np.zeros(n_rows, bool)
 
     # ----- all feasible actions ---------------------------------------------------
-    def feasible(self) -> "FeasibleSet":
+    def feasible(self) -> FeasibleSet:
         """Every feasible action, in factored form (cheap at any size)."""
         return self._cached("feasible", self._feasible_set)
 
@@ -572,7 +581,7 @@ class SwarmState:
         """Every feasible action (v, u), as two int64 arrays sorted by (v, u)."""
         return self._cached("feasible_pairs", lambda: self.feasible().pairs())
 
-    def _feasible_set(self) -> "FeasibleSet":
+    def _feasible_set(self) -> FeasibleSet:
         _, v, p, side, e = self.orphans()
         spare = self.spare()
         ok = spare[p, 2 * e + (1 - side)] > 0  # the peer can take the link back
@@ -609,7 +618,10 @@ class SwarmState:
     def _record_keys(self) -> np.ndarray:
         """Every link record (src, dst, type) as one int64 key, sorted."""
         n = self.n_nodes
-        return self._cached("record_keys", lambda: np.sort((self.src.astype(np.int64) * n + self.dst) * len(EDGE_TYPES) + self.edge_type))
+        return self._cached(
+            "record_keys",
+            lambda: np.sort((self.src.astype(np.int64) * n + self.dst) * len(EDGE_TYPES) + self.edge_type),
+        )
 
     def _excluded(self, peers, sides, etypes):
         """For orphaned links (peer, v's side, type): the nodes that may not take them.

@@ -58,7 +58,9 @@ FORMAT = "aus-topology"
 VERSION = 1
 SUFFIXES = (".json", ".graphml")
 
-_SLOT_PARTS = {slot(e, d): (EDGE_TYPE_NAMES[e], name) for e in range(N_EDGE_TYPES) for d, name in ((OUT, "out"), (IN, "in"))}
+_SLOT_PARTS = {
+    slot(e, d): (EDGE_TYPE_NAMES[e], name) for e in range(N_EDGE_TYPES) for d, name in ((OUT, "out"), (IN, "in"))
+}
 SLOT_KEYS = tuple(f"{e}/{d}" for e, d in (_SLOT_PARTS[s] for s in range(N_SLOTS)))  # JSON capacity keys
 SLOT_ATTRS = tuple(f"cap_{e}_{d}" for e, d in (_SLOT_PARTS[s] for s in range(N_SLOTS)))  # GraphML/networkx
 _SLOT_OF = {**{k: s for s, k in enumerate(SLOT_KEYS)}, **{a: s for s, a in enumerate(SLOT_ATTRS)}}
@@ -130,7 +132,11 @@ def _build(source: str, nodes: list[_Record], edges: list[_Record], meta: dict) 
         over = np.flatnonzero(degree[i] > row)
         if over.size:
             key = SLOT_KEYS[over[0]]
-            raise _error(source, nodes[i].where, f"capacity {key} is {row[over[0]]} but the node has {degree[i, over[0]]} {key} links")
+            raise _error(
+                source,
+                nodes[i].where,
+                f"capacity {key} is {row[over[0]]} but the node has {degree[i, over[0]]} {key} links",
+            )
         capacity[i] = row
     return Topology(tuple(names), node_type, node_state, capacity, src, dst, edge_type, meta)
 
@@ -169,7 +175,9 @@ def _capacity_row(source: str, rec: _Record) -> np.ndarray:
     row = np.full(N_SLOTS, -1, np.int64)
     for key, value in capacity.items():
         if key not in _SLOT_OF:
-            raise _error(source, rec.where, f"unknown capacity slot {key!r} (slots look like 'T->S/in' or 'cap_T->S_in')")
+            raise _error(
+                source, rec.where, f"unknown capacity slot {key!r} (slots look like 'T->S/in' or 'cap_T->S_in')"
+            )
         if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < 0:
             raise _error(source, rec.where, f"capacity {key} must be a non-negative integer, got {value!r}")
         row[_SLOT_OF[key]] = value
@@ -240,7 +248,9 @@ def from_networkx(graph: nx.DiGraph, source: str = "networkx graph") -> Topology
     if not graph.is_directed():
         raise TopologyError(f"{source}: the graph must be directed")
     _check_header(source, graph.graph, required=False)
-    nodes = [_Record(f"node {json.dumps(str(n))}", {**_attr_fields(a), "id": str(n)}) for n, a in graph.nodes(data=True)]
+    nodes = [
+        _Record(f"node {json.dumps(str(n))}", {**_attr_fields(a), "id": str(n)}) for n, a in graph.nodes(data=True)
+    ]
     edges = [
         _Record(f"edge {json.dumps(str(s))} -> {json.dumps(str(d))}", {**_attr_fields(a), "src": str(s), "dst": str(d)})
         for s, d, a in graph.edges(data=True)
@@ -345,10 +355,16 @@ class _GraphMLReader:
             self.parser.Parse(data, True)
         except expat.ExpatError as exc:
             message = expat.ErrorString(exc.code)
-            raise TopologyError(f"{self.source}: line {exc.lineno}, column {exc.offset + 1}: malformed XML: {message}") from None
+            raise TopologyError(
+                f"{self.source}: line {exc.lineno}, column {exc.offset + 1}: malformed XML: {message}"
+            ) from None
 
     def records(self, kind: str) -> list[_Record]:
-        defaults = {k["name"]: k["default"] for k in self.keys.values() if k["for"] in (kind, "all") and k["default"] is not None}
+        defaults = {
+            k["name"]: k["default"]
+            for k in self.keys.values()
+            if k["for"] in (kind, "all") and k["default"] is not None
+        }
         return [_Record(where, {**_attr_fields({**defaults, **data}), **ids}) for where, ids, data in self.items[kind]]
 
     def _fail(self, what: str, problem: str) -> TopologyError:
@@ -374,7 +390,9 @@ class _GraphMLReader:
                 raise self._fail("graph", "only one graph per file is supported (no nested graphs)")
             self.graph_seen = True
             if attrs.get("edgedefault") != "directed":
-                raise self._fail("graph", f"edges must be directed (edgedefault=\"directed\"), got {attrs.get('edgedefault')!r}")
+                raise self._fail(
+                    "graph", f'edges must be directed (edgedefault="directed"), got {attrs.get("edgedefault")!r}'
+                )
         elif tag == "node":
             node_id = attrs.get("id")
             where = f"node {json.dumps(node_id)} (line {line})" if node_id else f"node (line {line})"
@@ -431,7 +449,9 @@ def check_mission(topology: Topology, source: str = "topology") -> list[str]:
     for node_type in NodeType:
         of_type = topology.node_type == node_type
         if not of_type.any():
-            raise TopologyError(f"{source}: no {node_type.name} node: every operation loop T->S->D->I->T needs one of each type (f_0 = 0)")
+            raise TopologyError(
+                f"{source}: no {node_type.name} node: every operation loop T->S->D->I->T needs one of each type (f_0 = 0)"
+            )
         if not (of_type & (topology.node_state == NodeState.ACTIVE)).any():
             raise TopologyError(f"{source}: no active {node_type.name} node (only standby or failed ones): "
                                 "no operation loop T->S->D->I->T can close (f_0 = 0)")  # fmt: skip
@@ -442,7 +462,9 @@ def check_mission(topology: Topology, source: str = "topology") -> list[str]:
     stranded = targets[(state.loops() == 0) & (topology.node_state[targets] == NodeState.ACTIVE)]
     if not len(stranded):
         return []
-    names = ", ".join(topology.names[t] for t in stranded[:TARGETS_NAMED]) + (", ..." if len(stranded) > TARGETS_NAMED else "")
+    names = ", ".join(topology.names[t] for t in stranded[:TARGETS_NAMED]) + (
+        ", ..." if len(stranded) > TARGETS_NAMED else ""
+    )
     count, them = (f"{len(stranded)} active targets are", "them") if len(stranded) > 1 else ("1 active target is", "it")
     return [f"{source}: {count} on no operation loop ({names}): no recovery can make {them} count toward f"]
 
