@@ -35,6 +35,14 @@ from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
 from aus_sim.topology import generate
 
+TOPIC_OF = {
+    GraphSnapshot: GRAPH,
+    ActionList: ACTION,
+    StepMetrics: METRICS,
+    FailureBatch: FAILURES,
+    EpisodeSummary: EPISODE,
+}
+
 
 def core_episode(
     nodes=60, seed=3, scenario="MA", damage=0.5, episode=0, t0=1_700_000_000_000_000_000, dt=100_000_000, teacher=False
@@ -237,20 +245,13 @@ def test_recorder_files_graphs_that_lag_several_episodes_behind(tmp_path):
         if k >= 3:
             order += late[k - 3]
     order += [m for lagging in late[-3:] for m in lagging]
-    topic = {
-        GraphSnapshot: GRAPH,
-        ActionList: ACTION,
-        StepMetrics: METRICS,
-        FailureBatch: FAILURES,
-        EpisodeSummary: EPISODE,
-    }
     with ros_node(private_domain()) as (node, _):
         recorder = RecorderNode(
             tmp_path / "rec", auth=Authenticator(None), context=node.context
         )  # routing; authentication: test_auth.py
         try:
             for m in order:
-                recorder._on_message(topic[type(m)], serialize_message(TOPICS[topic[type(m)]].encode(m)))
+                recorder._on_message(TOPIC_OF[type(m)], serialize_message(TOPICS[TOPIC_OF[type(m)]].encode(m)))
         finally:
             recorder.close()
             recorder.destroy_node()
@@ -265,13 +266,6 @@ def test_recorder_files_graphs_that_lag_several_episodes_behind(tmp_path):
 def test_recorder_closes_a_finished_bag_once_its_messages_stop(episode_messages, tmp_path, monkeypatch):
     clock = [100.0]
     monkeypatch.setattr(recorder_module, "time", SimpleNamespace(monotonic=lambda: clock[0]))
-    topic = {
-        GraphSnapshot: GRAPH,
-        ActionList: ACTION,
-        StepMetrics: METRICS,
-        FailureBatch: FAILURES,
-        EpisodeSummary: EPISODE,
-    }
     with ros_node(private_domain()) as (node, _):
         recorder = RecorderNode(
             tmp_path / "rec", auth=Authenticator(None), context=node.context
@@ -279,7 +273,7 @@ def test_recorder_closes_a_finished_bag_once_its_messages_stop(episode_messages,
         try:
 
             def deliver(m):
-                recorder._on_message(topic[type(m)], serialize_message(TOPICS[topic[type(m)]].encode(m)))
+                recorder._on_message(TOPIC_OF[type(m)], serialize_message(TOPICS[TOPIC_OF[type(m)]].encode(m)))
 
             *body, last_graph, summary = episode_messages
             for m in [*body, summary]:
@@ -298,6 +292,44 @@ def test_recorder_closes_a_finished_bag_once_its_messages_stop(episode_messages,
             recorder.destroy_node()
     [record] = read_episodes(tmp_path / "rec")
     assert record.complete and record.graphs == of_type(episode_messages, GraphSnapshot)
+
+
+def recorded(recorder: RecorderNode, message) -> None:
+    """`message` as the recorder takes it from its topic (no DDS)."""
+    topic = TOPIC_OF[type(message)]
+    recorder._on_message(topic, serialize_message(TOPICS[topic].encode(message)))
+
+
+@pytest.mark.parametrize("matches", [True, False])
+def test_a_finished_bag_waits_for_a_publisher_the_recorder_has_not_matched_yet(
+    matches, episode_messages, tmp_path, monkeypatch
+):
+    """A policy discovered late (its teacher topic not matched yet) still gets its history into
+    the bag: a finished bag stays open until it matches, at most MATCH_WAIT_S after the summary."""
+    clock = [100.0]
+    monkeypatch.setattr(recorder_module, "time", SimpleNamespace(monotonic=lambda: clock[0]))
+    with ros_node(private_domain()) as (node, _):
+        recorder = RecorderNode(tmp_path / "rec", auth=Authenticator(None), context=node.context)
+        try:
+            assert recorder.unmatched() == []  # nobody publishes on this private domain
+            unmatched = [TEACHER]
+            monkeypatch.setattr(recorder, "unmatched", lambda: unmatched)
+            for m in episode_messages:
+                recorded(recorder, m)
+            clock[0] += 0.99 * RecorderNode.MATCH_WAIT_S
+            recorder._close_finished()
+            assert recorder._open, "closed while a publisher was still to match"
+            if matches:
+                unmatched.clear()
+            else:
+                clock[0] += 0.02 * RecorderNode.MATCH_WAIT_S
+            recorder._close_finished()
+            assert not recorder._open
+        finally:
+            recorder.close()
+            recorder.destroy_node()
+    [record] = read_episodes(tmp_path / "rec")
+    assert record.complete
 
 
 # ----- live: recorder and replay ------------------------------------------------------------
@@ -319,14 +351,13 @@ def test_recorder_keeps_every_acknowledged_message(sig, episode_messages, tmp_pa
             )
             stream = [m for m in episode_messages if type(m) in (GraphSnapshot, ActionList, StepMetrics)]
             signer = Authenticator(TEST_KEY)
-            topic = {GraphSnapshot: GRAPH, ActionList: ACTION, StepMetrics: METRICS}
             for m in stream[:60]:
-                pubs[topic[type(m)]].publish(signer.seal(topic[type(m)], TOPICS[topic[type(m)]].encode(m)))
+                pubs[TOPIC_OF[type(m)]].publish(signer.seal(TOPIC_OF[type(m)], TOPICS[TOPIC_OF[type(m)]].encode(m)))
             assert all(p.wait_for_all_acked(Duration(seconds=20)) for p in pubs.values())
-            acked = [(topic[type(m)], m.step) for m in stream[:60]]
+            acked = [(TOPIC_OF[type(m)], m.step) for m in stream[:60]]
             recorder.popen.send_signal(sig)
             for m in stream[60:]:  # mid-stream: the recorder may or may not get these
-                pubs[topic[type(m)]].publish(signer.seal(topic[type(m)], TOPICS[topic[type(m)]].encode(m)))
+                pubs[TOPIC_OF[type(m)]].publish(signer.seal(TOPIC_OF[type(m)], TOPICS[TOPIC_OF[type(m)]].encode(m)))
     finally:
         rc = recorder.stop(sig, 20)  # (the recorder takes a repeated signal like the first)
     assert rc == 0, recorder.output()

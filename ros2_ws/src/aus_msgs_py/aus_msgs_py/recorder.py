@@ -16,7 +16,10 @@ episode can arrive after its summary and after the first messages of the next ep
 - a message goes to the open bag of its episode;
 - a graph of step 0 for an episode whose bag already holds a graph starts a new bag (a
   restarted simulator reuses episode ids);
-- a bag is closed once it has its summary and GRACE_S has passed since its last message;
+- a bag is closed once it has its summary and GRACE_S has passed since its last message,
+  and no publisher on the graph is still unmatched by the recorder (a policy discovered
+  late: its transient-local history of this episode arrives once matched), waiting at most
+  MATCH_WAIT_S after the summary for that;
   at most MAX_OPEN bags stay open (a new episode beyond that closes the oldest, finished
   ones first);
 - a message of no open episode (a summary of an unseen episode, as the latched
@@ -92,6 +95,7 @@ class _OpenBag:
     has_graph: bool = False
     has_summary: bool = False
     last_at: float = 0.0  # monotonic time of its last message
+    summary_at: float = 0.0  # ... and of its summary
 
 
 def bag_name(episode) -> str | None:
@@ -113,6 +117,7 @@ class RecorderNode(Node):
     """
 
     GRACE_S = 1.0
+    MATCH_WAIT_S = 5.0  # how long a finished bag waits for a publisher discovered but not yet matched
     MAX_OPEN = 8
     TICK_S = 0.1  # the timer that flushes and closes bags
 
@@ -133,10 +138,12 @@ class RecorderNode(Node):
         self._stragglers: bag.BagWriter | None = None
         self._last_log: dict[Path, int] = {}  # bag -> its latest log time
         self._closed = False
-        for topic in TOPICS.values():
-            self.create_subscription(
+        self._readers = {
+            topic.name: self.create_subscription(
                 topic.msg_type, topic.name, partial(self._on_message, topic.name), record_qos(topic), raw=True
             )
+            for topic in TOPICS.values()
+        }
         self._timer = self.create_timer(self.TICK_S, self._tick)
 
     def _on_message(self, topic: str, data: bytes) -> None:
@@ -209,6 +216,8 @@ class RecorderNode(Node):
         entry.has_graph |= graph
         entry.has_summary |= summary
         entry.last_at = time.monotonic()
+        if summary:
+            entry.summary_at = entry.last_at
         return entry.writer, summary
 
     def _new_bag(self, name: str) -> bag.BagWriter | None:
@@ -270,14 +279,28 @@ class RecorderNode(Node):
         self._close_finished()
 
     def _close_finished(self) -> None:
-        now = time.monotonic()
+        now, unmatched = time.monotonic(), None
         for episode, entry in list(self._open.items()):
-            if entry.has_summary and now - entry.last_at >= self.GRACE_S:
-                self._close(episode)
+            if not entry.has_summary or now - entry.last_at < self.GRACE_S:
+                continue
+            if now - entry.summary_at < self.MATCH_WAIT_S:
+                unmatched = self.unmatched() if unmatched is None else unmatched
+                if unmatched:
+                    continue
+            self._close(episode)
+
+    def unmatched(self) -> list[str]:
+        """The topics with a publisher on the graph that this recorder has not matched yet."""
+        return [name for name, sub in self._readers.items() if self.count_publishers(name) > sub.get_publisher_count()]
 
     def drain(self, executor) -> None:
-        """Take the messages already delivered (`runtime.drain`), with no more timed flushes meanwhile."""
+        """Take the messages already delivered (`runtime.drain`), and the history of a publisher
+        discovered but not matched yet (waiting at most MATCH_WAIT_S for it to match), with no
+        more timed flushes meanwhile."""
         self._timer.cancel()
+        deadline = time.monotonic() + self.MATCH_WAIT_S
+        while self.unmatched() and time.monotonic() < deadline and executor.context.ok():
+            executor.spin_once(timeout_sec=self.TICK_S)
         drain(executor, lambda: self.received)
 
     def close(self) -> None:
