@@ -17,7 +17,7 @@ from aus_policy.learned_policy import LearnedPolicy
 from aus_policy.ppo import sample_specs
 from aus_policy.rollout import RolloutPlanner, greedy_order
 from aus_sim.episode import Episode
-from aus_sim.observation import observe
+from aus_sim.observation import GAIN_FEATURE, observe
 from aus_sim.snapshot import state_of
 
 torch.set_num_threads(1)
@@ -110,7 +110,11 @@ def test_a_reranking_student_acts_among_greedys_top_k_at_every_state_and_budget(
     shortlist = Agent(dataclasses.replace(METHODS["student"], **SMALL))
     student = with_rerank(shortlist, 2)
     assert student.config.head == "joint" and student.nodes is None
-    assert all(torch.equal(value, shortlist.state_dict()[key]) for key, value in student.state_dict().items())
+    assert all(
+        torch.equal(value, shortlist.state_dict()[key])
+        for key, value in student.state_dict().items()
+        if key != "greedy_bias"
+    )
     policy = LearnedPolicy(student)
     for budget in (1, 3):
         run = Episode(dataclasses.replace(spec, budget=budget))
@@ -127,3 +131,30 @@ def test_a_reranking_student_acts_among_greedys_top_k_at_every_state_and_budget(
         assert acted > 0
     with pytest.raises(ValueError, match="joint head"):
         dataclasses.replace(METHODS["student"], rerank=2)
+
+
+def test_the_greedy_bias_goes_to_greedys_own_action_and_a_large_one_is_greedy(spec):
+    student = with_rerank(Agent(dataclasses.replace(METHODS["student"], **SMALL)), 3)
+    gains = torch.tensor(
+        [1.0, 0.0, 2.0, 0.0, -1.0, 1.0]
+    )  # graph 0: its first pair gains; graph 1: no pair; graph 2: its first does not
+    features = torch.zeros(6, 6)
+    features[:, GAIN_FEATURE] = gains
+    noop, logits = student.with_greedy_bias(
+        torch.zeros(3), torch.zeros(6), features, torch.tensor([0, 0, 0, 2, 2, 2]), torch.tensor([0, 3, 3])
+    )
+    bias = float(student.greedy_bias)
+    assert noop.tolist() == [0.0, bias, bias] and logits.tolist() == [bias, 0, 0, 0, 0, 0]
+    with torch.no_grad():
+        student.greedy_bias.fill_(1e4)
+    assert played(LearnedPolicy(student), spec) == played(Greedy(), spec)
+
+
+def played(policy, spec) -> list:
+    run = Episode(spec)
+    policy.reset(spec)
+    actions = []
+    while not run.done:
+        actions.append(policy.act(run.state))
+        run.step(actions[-1])
+    return actions

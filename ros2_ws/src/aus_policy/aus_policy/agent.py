@@ -46,7 +46,7 @@ import torch
 from torch import nn
 
 from aus_msgs_py.messages import TeacherStep
-from aus_sim.observation import N_PAIR_FEATURES, N_REPAIR_FEATURES, Observation
+from aus_sim.observation import GAIN_FEATURE, N_PAIR_FEATURES, N_REPAIR_FEATURES, Observation
 
 from .batching import Batch
 from .checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
@@ -54,6 +54,8 @@ from .config import AgentConfig
 from .distributions import ActionLogProbs, normalise, segment_logsumexp
 from .mge import MGE, MetaPathAttention, MGEOutput
 from .policy_head import PairPolicyHead
+
+GREEDY_BIAS = 3.0  # the reranking head's initial bias towards Greedy's own action (learned)
 
 
 # ----- the network -----------------------------------------------------------------------------
@@ -81,6 +83,7 @@ class Agent(nn.Module):
             else None
         )
         self.critic = nn.Sequential(nn.Linear(c.dim, c.hidden), nn.Tanh(), nn.Linear(c.hidden, 1))
+        self.greedy_bias = nn.Parameter(torch.tensor(GREEDY_BIAS)) if c.rerank else None
 
     def embed(self, batch: Batch) -> MGEOutput:
         """The encoder's output alone (what MGE pre-training trains), without the orphan layer."""
@@ -109,6 +112,8 @@ class Agent(nn.Module):
             if self.config.guide != "none":
                 logits = logits + torch.where(batch.guide, 0.0, float(np.log(self.config.eps)))
             noop = self.pairs.noop_logits(context, logits, batch.features, batch.pair_graph)
+            if self.greedy_bias is not None:
+                noop, logits = self.with_greedy_bias(noop, logits, batch.features, batch.pair_graph, batch.pair_start)
             return normalise(noop, logits, batch.pair_graph, batch.pair_start)
         noop = self.pairs.noop_logits(context)
         nodes, node_of_pair = torch.unique(batch.pv, return_inverse=True)
@@ -119,6 +124,24 @@ class Agent(nn.Module):
         return ActionLogProbs(
             stage_one.noop, stage_one.pairs[node_of_pair] + within, batch.pair_graph, batch.pair_start
         )
+
+    def with_greedy_bias(
+        self,
+        noop: torch.Tensor,
+        logits: torch.Tensor,
+        features: torch.Tensor,
+        pair_graph: torch.Tensor,
+        pair_start: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reranking head's (no-op, pair) logits with `greedy_bias` added to Greedy's own
+        action in each graph: its first listed pair (Greedy's top) if that gains, else the no-op."""
+        n_graphs = len(noop)
+        listed = torch.bincount(pair_graph, minlength=n_graphs) > 0
+        first = pair_start.clamp(max=max(len(logits) - 1, 0))
+        acts = listed & (features[first, GAIN_FEATURE] > 0) if len(logits) else listed
+        bonus = torch.zeros_like(logits)
+        bonus[first[acts]] = 1.0
+        return noop + self.greedy_bias * (~acts).to(noop), logits + self.greedy_bias * bonus
 
     def shortlist_log_probs(
         self, batch: Batch, z: torch.Tensor, context: torch.Tensor
@@ -191,7 +214,7 @@ def reconfigured(agent: Agent, **changes) -> Agent:
         return agent
     changed = Agent(config)
     missing, unexpected = changed.load_state_dict(agent.state_dict(), strict=False)
-    assert all(name.startswith("pairs.gate_from_pairs") for name in missing), missing
+    assert all(name.startswith("pairs.gate_from_pairs") or name == "greedy_bias" for name in missing), missing
     assert all(name.startswith("nodes.") for name in unexpected), unexpected
     if changed.pairs.gate_from_pairs is not None and agent.pairs.gate_from_pairs is None:
         nn.init.zeros_(changed.pairs.gate_from_pairs.weight)

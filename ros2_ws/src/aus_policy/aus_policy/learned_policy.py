@@ -211,7 +211,14 @@ class LearnedPolicy:
         while len(chosen) < budget and len((top := looked.feasible()).pv):
             rows = greedy_order(top, self.agent.config.rerank)
             pairs = self._scored(virtual, view.z, view.context, top.pv[rows], top.pu[rows])
-            choice = self._pick(self._noop(view.context, pairs), pairs.logits)
+            noop, logits = self.agent.with_greedy_bias(
+                self._noop(view.context, pairs),
+                pairs.logits,
+                pairs.features,
+                torch.zeros(len(rows), dtype=torch.long),
+                torch.zeros(1, dtype=torch.long),
+            )
+            choice = self._pick(noop, logits)
             if choice == 0:
                 break
             chosen.append((int(pairs.pv[choice - 1]), int(pairs.pu[choice - 1])))

@@ -30,6 +30,7 @@ from .swarm import Previews, SwarmState
 LOOP_EDGE_TYPES = np.array([TS, SD, DI, IT])
 GUIDES = ("metapath", "carci", "none")  # the exploration mask m: completes a meta-path instance, raises f, none
 N_PAIR_FEATURES = 6
+GAIN_FEATURE = 2  # the pair feature column of the change in f (`features_of`)
 N_REPAIR_FEATURES = 3  # per failed node, for the node stages (factored, shortlist)
 
 # node_features columns (see the module docstring)
