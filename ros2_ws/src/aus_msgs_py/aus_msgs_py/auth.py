@@ -65,9 +65,8 @@ VERSION = "aus1"
 REASONS = ("unsigned", "forged", "replayed", "expired")
 MAX_AGE_S = 60.0  # how far a signature's time may be from the receiver's clock
 MAX_TRACKED = 4096  # publishers (run, topic) a receiver remembers (the oldest forgotten first)
-REPLAY_WINDOW = (
-    4096  # sequence numbers below a publisher's highest that are still told apart (more than any topic's history)
-)
+# sequence numbers below a publisher's highest that are still told apart (more than any topic's history)
+REPLAY_WINDOW = 4096
 KEY_ENV = "AUS_KEY_FILE"
 MIN_KEY_BYTES = 16
 ARRAY_SECTION = "auth:utf8"  # the section of a UInt8MultiArray that holds the token

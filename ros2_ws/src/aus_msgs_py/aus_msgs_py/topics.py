@@ -71,9 +71,8 @@ METRICS = f"{NAMESPACE}/metrics"
 EPISODE = f"{NAMESPACE}/episode"
 
 
-GRAPH_DEPTH = (
-    102  # graphs a simulator keeps for late or lagging readers: two episodes of the paper's 50 steps (51 graphs each)
-)
+# graphs a simulator keeps for late or lagging readers: two episodes of the paper's 50 steps (51 graphs each)
+GRAPH_DEPTH = 102
 
 
 def _qos(depth: int, latched: bool = True) -> QoSProfile:
