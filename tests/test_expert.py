@@ -8,16 +8,16 @@ import torch
 
 from aus_msgs_py.bag import read_episodes
 from aus_policy.agent import Agent, with_rerank
-from aus_policy.baselines import Greedy, lookahead
+from aus_policy.baselines import Greedy, greedy_order, lookahead, next_step_features
 from aus_policy.config import METHODS
 from aus_policy.distill import load_episode
 from aus_policy.episode_log import EpisodeError
 from aus_policy.expert import labelled_episode
 from aus_policy.learned_policy import LearnedPolicy
 from aus_policy.ppo import sample_specs
-from aus_policy.rollout import RolloutPlanner, greedy_order
+from aus_policy.rollout import RolloutPlanner
 from aus_sim.episode import Episode
-from aus_sim.observation import GAIN_FEATURE, observe
+from aus_sim.observation import GAIN_FEATURE, N_PAIR_FEATURES, observe
 from aus_sim.snapshot import state_of
 
 torch.set_num_threads(1)
@@ -83,7 +83,13 @@ def test_a_reranking_student_distils_the_planners_options_only(encoder, spec, tm
         assert set(zip(obs.pv.tolist(), obs.pu.tolist())) == greedy_top(state, 3) and len(probs) == obs.n_pairs + 1
         full = observe(state, spec.horizon, student.config)
         rows = [int(np.flatnonzero((full.pv == v) & (full.pu == u))[0]) for v, u in zip(obs.pv, obs.pu)]
-        assert np.array_equal(obs.features, full.features[rows])  # the same previews, in Greedy's order
+        assert np.array_equal(
+            obs.features[:, :N_PAIR_FEATURES], full.features[rows]
+        )  # the same previews, in Greedy's order
+        looked = lookahead(state)
+        assert np.array_equal(
+            obs.features[:, N_PAIR_FEATURES:], next_step_features(state, looked, greedy_order(looked, 3))
+        )
         assert np.allclose(
             probs,
             np.concatenate([teacher.probs[:1], teacher.probs[1:][rows]])
@@ -110,11 +116,11 @@ def test_a_reranking_student_acts_among_greedys_top_k_at_every_state_and_budget(
     shortlist = Agent(dataclasses.replace(METHODS["student"], **SMALL))
     student = with_rerank(shortlist, 2)
     assert student.config.head == "joint" and student.nodes is None
-    assert all(
-        torch.equal(value, shortlist.state_dict()[key])
-        for key, value in student.state_dict().items()
-        if key != "greedy_bias"
-    )
+    for key, value in student.state_dict().items():  # kept; the next-step feature columns start at 0
+        old = shortlist.state_dict().get(key)
+        assert key == "greedy_bias" or (
+            torch.equal(value[..., : old.shape[-1]], old) and not value[..., old.shape[-1] :].any()
+        )
     policy = LearnedPolicy(student)
     for budget in (1, 3):
         run = Episode(dataclasses.replace(spec, budget=budget))
@@ -135,9 +141,8 @@ def test_a_reranking_student_acts_among_greedys_top_k_at_every_state_and_budget(
 
 def test_the_greedy_bias_goes_to_greedys_own_action_and_a_large_one_is_greedy(spec):
     student = with_rerank(Agent(dataclasses.replace(METHODS["student"], **SMALL)), 3)
-    gains = torch.tensor(
-        [1.0, 0.0, 2.0, 0.0, -1.0, 1.0]
-    )  # graph 0: its first pair gains; graph 1: no pair; graph 2: its first does not
+    # graph 0: its first pair gains; graph 1: no pair; graph 2: its first does not
+    gains = torch.tensor([1.0, 0.0, 2.0, 0.0, -1.0, 1.0])
     features = torch.zeros(6, 6)
     features[:, GAIN_FEATURE] = gains
     noop, logits = student.with_greedy_bias(
@@ -158,3 +163,21 @@ def played(policy, spec) -> list:
         actions.append(policy.act(run.state))
         run.step(actions[-1])
     return actions
+
+
+def test_next_step_features_are_greedys_lookahead_on_the_state_each_action_leaves(spec):
+    run = Episode(spec)
+    while run.t < 4:
+        run.step(Greedy().act(run.state))
+    state, looked = run.state, lookahead(run.state)
+    rows = greedy_order(looked, 5)
+    features = next_step_features(state, looked, rows)
+    for row, (best, gaining) in zip(rows, features):
+        after = state.copy()
+        after.apply(int(looked.pv[row]), int(looked.pu[row]))
+        gain = lookahead(after).gain
+        top = gain.max() if len(gain) else 0.0
+        assert best == pytest.approx(np.sign(top) * np.log1p(abs(top))) and gaining == pytest.approx(
+            np.log1p(np.sum(gain > 0))
+        )
+    assert all(np.array_equal(a, b) for a, b in zip(looked, lookahead(state)))  # left as it was

@@ -3,7 +3,18 @@
 import numpy as np
 import pytest
 
-from aus_policy.baselines import KILL_CHAIN, Greedy, KillChainOptimisation, MaxDegreeNode, best_pair, loops_per_node
+from aus_policy.baselines import (
+    KILL_CHAIN,
+    Greedy,
+    KillChainOptimisation,
+    MaxDegreeNode,
+    TwoStepGreedy,
+    best_pair,
+    greedy_order,
+    lookahead,
+    loops_per_node,
+    next_step_features,
+)
 from aus_policy.ga import GeneticPlanner, rank_actions
 from aus_policy.policy import Policy
 from aus_policy.registry import POLICY_NAMES, make_policy
@@ -99,6 +110,31 @@ def test_greedy_takes_the_max_gain_then_most_links_then_lowest_ids():
             best = max((p.gain, p.links) for p in previews)
             first = next(k for k, p in enumerate(previews) if (p.gain, p.links) == best)
             assert action == (int(pv[first]), int(pu[first]))
+
+
+def test_two_step_greedy_breaks_greedys_ties_by_what_they_leave_for_the_next_step():
+    """It plays Greedy's action wherever Greedy's best gain is unique (or Greedy waits); among
+    the top actions of equal gain, the one whose next step gains most, then most often."""
+    ties = 0
+    for scenario in ("IA", "MA"):
+        spec = EpisodeSpec(generate(185, 1_000_003), scenario, 0.75, 1_000_003)
+        run, two_step = Episode(spec), TwoStepGreedy()
+        while not run.done:
+            state, looked = run.state, lookahead(run.state)
+            action, greedy = two_step.act(state), Greedy().act(state)
+            rows = greedy_order(looked, TwoStepGreedy.TOP_K)
+            tied = rows[looked.gain[rows] == looked.gain[rows[0]]] if greedy is not None else rows[:0]
+            if len(tied) <= 1:
+                assert action == greedy
+            else:
+                ties += 1
+                after = {
+                    (int(looked.pv[r]), int(looked.pu[r])): tuple(f)
+                    for r, f in zip(tied, next_step_features(state, looked, tied))
+                }
+                assert action in after and after[action] == max(after.values())
+            run.step(action)
+    assert ties > 0
 
 
 @pytest.mark.parametrize("scenario,damage", [("SA", 0.5), ("DA", 0.75), ("IA", 0.25), ("MA", 0.5)])
@@ -206,8 +242,8 @@ def test_ga_falls_back_to_noop_off_plan():
 
 
 def test_make_policy_errors():
-    assert POLICY_NAMES == ("sr", "rn", "mdn", "greedy", "kcom", "ga", "rollout")
-    with pytest.raises(ValueError, match="sr, rn, mdn, greedy, kcom, ga, rollout"):
+    assert POLICY_NAMES == ("sr", "rn", "mdn", "greedy", "greedy2", "kcom", "ga", "rollout")
+    with pytest.raises(ValueError, match="sr, rn, mdn, greedy, greedy2, kcom, ga, rollout"):
         make_policy("nope")
     with pytest.raises(ValueError, match="population"):
         make_policy("greedy", population=3)

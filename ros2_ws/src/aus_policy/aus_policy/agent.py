@@ -48,6 +48,7 @@ from torch import nn
 from aus_msgs_py.messages import TeacherStep
 from aus_sim.observation import GAIN_FEATURE, N_PAIR_FEATURES, N_REPAIR_FEATURES, Observation
 
+from .baselines import N_NEXT_FEATURES
 from .batching import Batch
 from .checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
 from .config import AgentConfig
@@ -75,7 +76,10 @@ class Agent(nn.Module):
         self.orphans = MetaPathAttention(c.dim, c.dim)
         self.gru = nn.GRUCell(c.channels * c.dim, c.gru_hidden) if c.recurrent else None
         self.context = nn.Linear(c.dim + 1 + (c.gru_hidden if c.recurrent else 0), c.dim)
-        self.pairs = PairPolicyHead(c.dim, c.hidden, n_features=N_PAIR_FEATURES, noop_gate=c.gated)
+        n_features = N_PAIR_FEATURES + (
+            N_NEXT_FEATURES if c.rerank else 0
+        )  # a reranking head also reads `next_step_features`
+        self.pairs = PairPolicyHead(c.dim, c.hidden, n_features=n_features, noop_gate=c.gated)
         node_stage = c.head != "joint"
         self.nodes = (
             nn.Sequential(nn.Linear(2 * c.dim + N_REPAIR_FEATURES, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 1))
@@ -213,7 +217,16 @@ def reconfigured(agent: Agent, **changes) -> Agent:
     if config == agent.config:
         return agent
     changed = Agent(config)
-    missing, unexpected = changed.load_state_dict(agent.state_dict(), strict=False)
+    weights, padded = changed.state_dict(), {}
+    for (
+        name,
+        value,
+    ) in agent.state_dict().items():  # wider pair features (a reranking head's): the new columns start at 0
+        if name in weights and weights[name].shape != value.shape:
+            assert value.shape[:-1] == weights[name].shape[:-1], (name, value.shape, weights[name].shape)
+            padded[name] = torch.zeros_like(weights[name])
+            padded[name][..., : value.shape[-1]] = value
+    missing, unexpected = changed.load_state_dict({**agent.state_dict(), **padded}, strict=False)
     assert all(name.startswith("pairs.gate_from_pairs") or name == "greedy_bias" for name in missing), missing
     assert all(name.startswith("nodes.") for name in unexpected), unexpected
     if changed.pairs.gate_from_pairs is not None and agent.pairs.gate_from_pairs is None:

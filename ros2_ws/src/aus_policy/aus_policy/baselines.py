@@ -89,6 +89,34 @@ def _preview_into(state: SwarmState, looked: Lookahead, rows: np.ndarray) -> Non
     looked.gain[rows] = np.where(p.links > 0, p.gain, 0)
 
 
+N_NEXT_FEATURES = 2
+
+
+def next_step_features(state: SwarmState, looked: Lookahead, rows: np.ndarray) -> np.ndarray:
+    """(len(rows), N_NEXT_FEATURES) float32: what each action `rows` of `looked` (a full
+    lookahead of `state`) leaves for the next step, one step of Greedy's lookahead further:
+    the largest gain in f then available, and how many actions then gain (signed log1p and
+    log1p). Each is `update_lookahead` on a copy: only the pairs the action touches are previewed."""
+    out = np.zeros((len(rows), N_NEXT_FEATURES), np.float32)
+    for k, row in enumerate(rows):
+        after = update_lookahead(
+            state.copy(),
+            (int(looked.pv[row]), int(looked.pu[row])),
+            looked._replace(gain=looked.gain.copy(), links=looked.links.copy()),
+        )
+        gain = after.gain[after.links > 0]
+        best = float(gain.max()) if len(gain) else 0.0
+        out[k] = np.sign(best) * np.log1p(abs(best)), np.log1p(np.sum(gain > 0))
+    return out
+
+
+def greedy_order(looked: Lookahead, k: int) -> np.ndarray:
+    """The rows of Greedy's top k actions in `looked`, best first by its key (gain in f,
+    then links restored, then lowest (v, u)): the pairs the planner scores, and those a
+    reranking student chooses among (`AgentConfig.rerank`)."""
+    return np.lexsort((looked.pu, looked.pv, -looked.links, -looked.gain))[:k]
+
+
 def episode_rng(seed: int, spec: EpisodeSpec, stream: str) -> np.random.Generator:
     """A generator that depends only on (policy seed, episode seed, scenario, damage, stream).
 
@@ -208,6 +236,31 @@ class Greedy(OnlinePolicy):
             virtual = state.copy() if virtual is None else virtual
             looked = update_lookahead(virtual, choice, looked)
         return chosen
+
+
+class TwoStepGreedy(Greedy):
+    """Greedy with a second step of lookahead for its ties: among Greedy's top TOP_K actions of
+    the largest gain, the one that leaves the largest gain for the next step, then the most
+    actions that gain (`next_step_features`), then Greedy's own order. The same actions as
+    Greedy wherever its best gain is unique; up to TOP_K more incremental lookaheads a step.
+    Not a method of the paper: a yardstick of how much a tie-break can hold (issue 21)."""
+
+    name = "greedy2"
+    TOP_K = 4
+
+    def act(self, state: SwarmState) -> Action:
+        looked = lookahead(state)
+        if self.choose(looked) is None:
+            return None
+        rows = greedy_order(looked, self.TOP_K)
+        rows = rows[looked.gain[rows] == looked.gain[rows[0]]]
+        if len(rows) == 1:
+            return int(looked.pv[rows[0]]), int(looked.pu[rows[0]])
+        after = next_step_features(state, looked, rows)
+        best = rows[np.lexsort((np.arange(len(rows)), -after[:, 1], -after[:, 0]))[0]]
+        return int(looked.pv[best]), int(looked.pu[best])
+
+    act_list = OnlinePolicy.act_list  # its own choice on the state the earlier ones leave, not Greedy-B's
 
 
 class KillChainOptimisation(OnlinePolicy):

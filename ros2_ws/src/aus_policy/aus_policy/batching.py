@@ -47,9 +47,9 @@ def collate(observations: list[Observation], encoder_inputs: bool = True) -> Bat
     def shifted(get):
         return torch.from_numpy(np.concatenate([get(o) + off for o, off in zip(observations, offsets)], axis=-1))
 
+    width = next((o.features.shape[1] for o in observations if o.features is not None), N_PAIR_FEATURES)
     features = [
-        o.features if o.features is not None else np.zeros((o.n_pairs, N_PAIR_FEATURES), np.float32)
-        for o in observations
+        o.features if o.features is not None else np.zeros((o.n_pairs, width), np.float32) for o in observations
     ]
     guide = [o.guide if o.guide is not None else np.ones(o.n_pairs, bool) for o in observations]
     return Batch(
@@ -65,7 +65,7 @@ def collate(observations: list[Observation], encoder_inputs: bool = True) -> Bat
         pu=shifted(lambda o: o.pu),
         pair_graph=torch.from_numpy(np.repeat(np.arange(len(observations)), pairs)),
         pair_start=torch.from_numpy(np.concatenate([[0], np.cumsum(pairs)[:-1]])),
-        features=torch.from_numpy(np.concatenate(features).reshape(-1, N_PAIR_FEATURES)),
+        features=torch.from_numpy(np.concatenate(features).reshape(-1, width)),
         guide=cat(guide, bool),
         repair=torch.from_numpy(
             np.concatenate(

@@ -39,11 +39,10 @@ from aus_sim.observation import Observation, observe, observe_later_choice
 from aus_sim.snapshot import state_of
 
 from .agent import Agent
-from .baselines import lookahead
+from .baselines import greedy_order, lookahead, next_step_features
 from .batching import collate
 from .distributions import ActionLogProbs
 from .episode_log import EpisodeError, Progress, episode_name, from_bags
-from .rollout import greedy_order
 
 
 class LaterChoice(NamedTuple):
@@ -116,13 +115,16 @@ def _reranked(obs: Observation, probs: np.ndarray, state, k: int, where: str) ->
     """A reranking student's view of one teacher state (`AgentConfig.rerank`): the observation
     with Greedy's top k pairs only (best first), the teacher's distribution over [no-op] + them,
     renormalised; EpisodeError if the teacher puts no mass there."""
-    rows = greedy_order(lookahead(state), k)  # lists the pairs as `observe` does: sorted by (v, u)
+    looked = lookahead(state)  # lists the pairs as `observe` does: sorted by (v, u)
+    rows = greedy_order(looked, k)
     target = np.concatenate([probs[:1], probs[1:][rows]])
     if target.sum() <= 0:
         raise EpisodeError(
             f"{where}: the teacher puts no probability on the no-op or Greedy's top {k} actions: distil a planner's bags with rerank >= its K"
         )
-    return obs.with_pairs(rows), target / target.sum()
+    obs = obs.with_pairs(rows)
+    obs.features = np.concatenate([obs.features, next_step_features(state, looked, rows)], axis=1)
+    return obs, target / target.sum()
 
 
 def _cloned_episode(

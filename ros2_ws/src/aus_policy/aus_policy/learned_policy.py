@@ -15,10 +15,9 @@ from aus_sim.observation import Observation, features_of, observe, repair_featur
 from aus_sim.swarm import PreviewChange, SwarmState
 
 from .agent import Agent, teacher_step
-from .baselines import episode_rng, lookahead, update_lookahead
+from .baselines import episode_rng, greedy_order, lookahead, next_step_features, update_lookahead
 from .batching import collate
 from .mge import MGEOutput
-from .rollout import greedy_order
 
 
 class _View(NamedTuple):
@@ -210,7 +209,8 @@ class LearnedPolicy:
         looked, virtual, chosen = lookahead(state), state, []
         while len(chosen) < budget and len((top := looked.feasible()).pv):
             rows = greedy_order(top, self.agent.config.rerank)
-            pairs = self._scored(virtual, view.z, view.context, top.pv[rows], top.pu[rows])
+            extra = next_step_features(virtual, top, rows)
+            pairs = self._scored(virtual, view.z, view.context, top.pv[rows], top.pu[rows], extra)
             noop, logits = self.agent.with_greedy_bias(
                 self._noop(view.context, pairs),
                 pairs.logits,
@@ -248,10 +248,19 @@ class LearnedPolicy:
         return self._scored(state, z, context, pv, pu)
 
     def _scored(
-        self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, pv: np.ndarray, pu: np.ndarray
+        self,
+        state: SwarmState,
+        z: torch.Tensor,
+        context: torch.Tensor,
+        pv: np.ndarray,
+        pu: np.ndarray,
+        extra: np.ndarray | None = None,
     ) -> _Scored:
+        """The pairs previewed and scored; `extra`: more feature columns (a reranking head's)."""
         p = state.previews_of(pv, pu)
-        features = torch.from_numpy(features_of(p))
+        features = torch.from_numpy(
+            features_of(p) if extra is None else np.concatenate([features_of(p), extra], axis=1)
+        )
         logits = self.agent.pairs.pair_logits(z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), features)
         return _Scored(pv, pu, logits, p.links, features)
 

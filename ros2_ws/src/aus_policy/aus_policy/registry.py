@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import inspect
 
-from .baselines import Greedy, KillChainOptimisation, MaxDegreeNode, RandomReconnection, SelfResistance
+from .baselines import Greedy, KillChainOptimisation, MaxDegreeNode, RandomReconnection, SelfResistance, TwoStepGreedy
 from .checkpoint import check_checkpoint
 from .ga import GeneticPlanner
 from .policy import Policy
@@ -20,11 +20,12 @@ _FACTORIES = {
     "rn": RandomReconnection,
     "mdn": MaxDegreeNode,
     "greedy": Greedy,
+    "greedy2": TwoStepGreedy,
     "kcom": KillChainOptimisation,
     "ga": GeneticPlanner,
     "rollout": RolloutPlanner,
 }
-POLICY_NAMES = tuple(_FACTORIES)  # ("sr", "rn", "mdn", "greedy", "kcom", "ga", "rollout")
+POLICY_NAMES = tuple(_FACTORIES)  # ("sr", "rn", "mdn", "greedy", "greedy2", "kcom", "ga", "rollout")
 LEARNED_KINDS = ("student", "teacher", "cgppo", "egcn", "wo-mge", "wo-mpa", "kd-only", "pac-only", "learned")
 
 

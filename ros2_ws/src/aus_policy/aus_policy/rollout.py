@@ -47,7 +47,7 @@ from aus_sim.episode import Action, EpisodeSpec
 from aus_sim.model import NodeState
 from aus_sim.swarm import FAILED, SwarmState
 
-from .baselines import Greedy, Lookahead, episode_rng, lookahead
+from .baselines import Greedy, episode_rng, greedy_order, lookahead
 
 DEFAULT_CANDIDATES = 4
 LABELS = ("tied", "choice", "softmax")  # what `distribution` puts its mass on; see there
@@ -65,13 +65,6 @@ class RankedGreedy(Greedy):
         order = greedy_order(looked, k)
         top = [(int(looked.pv[i]), int(looked.pu[i])) for i in order]
         return (top[0] if len(top) and looked.gain[order[0]] > 0 else None), top
-
-
-def greedy_order(looked: Lookahead, k: int) -> np.ndarray:
-    """The rows of Greedy's top k actions in `looked`, best first by its key (gain in f,
-    then links restored, then lowest (v, u)): the pairs the planner scores, and those a
-    reranking student chooses among (`AgentConfig.rerank`)."""
-    return np.lexsort((looked.pu, looked.pv, -looked.links, -looked.gain))[:k]
 
 
 BASE_POLICIES = {"greedy": RankedGreedy}
