@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from aus_policy.baselines import Greedy
+from aus_policy.baselines import Greedy, TwoStepGreedy
 from aus_policy.registry import make_policy
 from aus_policy.rollout import RolloutPlanner, first_failure
 from aus_sim.attacks import LAST_ATTACK_STEP, SCENARIOS
@@ -61,6 +61,20 @@ def test_rollout_improves_on_greedy_once_the_attack_is_over():
         assert rollout_R >= greedy_R - 1e-12
         gains.append(rollout_R - greedy_R)
     assert max(gains) > 0  # and strictly better somewhere (IA-75: Greedy spends its spares early)
+
+
+def test_over_greedy2_the_planner_improves_on_greedy2_once_the_attack_is_over():
+    """The same policy improvement over the base greedy2 (`--rollout-base greedy2`): its
+    options start with greedy2's own action, and its continuation is never worse than greedy2's."""
+    for scenario, seed in [("IA", 1_000_000), ("SA", 1_000_002)]:
+        spec = EpisodeSpec(DEMO, scenario, 0.75, seed)
+        base_R = finish(played_until(spec, LAST_ATTACK_STEP, TwoStepGreedy()), TwoStepGreedy())
+        episode = played_until(spec, LAST_ATTACK_STEP, TwoStepGreedy())
+        planner = make_policy("rollout", base="greedy2")
+        planner.reset(spec)
+        planner.trace.update(enumerate(episode.trace))
+        assert planner.options(episode.state)[0] == TwoStepGreedy().act(episode.state)
+        assert finish(episode, planner) >= base_R - 1e-12
 
 
 def test_ties_go_to_the_base_policy_and_the_noop_is_scored():

@@ -64,6 +64,7 @@ from aus_sim.topology_io import TopologyError, load_swarm
 
 from .policy import choose_actions
 from .registry import POLICY_NAMES, check_policy_name, make_policy
+from .rollout import BASE_POLICIES
 
 PROG = "aus-eval"
 BACKENDS = ("local", "ray")  # where the episodes run: --backend
@@ -907,6 +908,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="rollout: the base policy's top K actions scored each step (default: the planner's own)",
     )
     add(
+        "--rollout-base",
+        choices=BASE_POLICIES,
+        help="rollout: the base policy it improves on, and whose actions it ranks (default: greedy)",
+    )
+    add(
         "--rollout-samples",
         type=int,
         metavar="S",
@@ -980,6 +986,7 @@ def policy_options(name: str, args: argparse.Namespace) -> dict:
     given = {
         "ga": {"population": args.ga_population, "generations": args.ga_generations},
         "rollout": {
+            "base": args.rollout_base,
             "candidates": args.rollout_candidates,
             "samples": args.rollout_samples,
             "depth": args.rollout_depth,
@@ -1154,7 +1161,7 @@ def reference_label(reference: str | None, labels: dict[str, str]) -> str | None
 
 
 RUN_OPTIONS = ("policies", "scenarios", "damage", "seeds", "seed", "nodes", "topology", "horizon", "budget",
-               "ga_population", "ga_generations", "rollout_candidates", "rollout_samples", "rollout_depth", "workers", "backend",
+               "ga_population", "ga_generations", "rollout_base", "rollout_candidates", "rollout_samples", "rollout_depth", "workers", "backend",
                "address", "resume")  # fmt: skip
 
 

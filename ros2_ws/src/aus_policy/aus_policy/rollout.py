@@ -47,7 +47,7 @@ from aus_sim.episode import Action, EpisodeSpec
 from aus_sim.model import NodeState
 from aus_sim.swarm import FAILED, SwarmState
 
-from .baselines import Greedy, episode_rng, greedy_order, lookahead
+from .baselines import Greedy, TwoStepGreedy, episode_rng, greedy_order, lookahead
 
 DEFAULT_CANDIDATES = 4
 LABELS = ("tied", "choice", "softmax")  # what `distribution` puts its mass on; see there
@@ -67,7 +67,17 @@ class RankedGreedy(Greedy):
         return (top[0] if len(top) and looked.gain[order[0]] > 0 else None), top
 
 
-BASE_POLICIES = {"greedy": RankedGreedy}
+class RankedTwoStepGreedy(TwoStepGreedy):
+    """greedy2 with its ranking exposed: its own action (Greedy's, or a better-placed one of
+    Greedy's ties), then Greedy's top k by Greedy's key."""
+
+    def ranked(self, state: SwarmState, k: int) -> tuple[Action, list[Action]]:
+        looked = lookahead(state)
+        top = [(int(looked.pv[i]), int(looked.pu[i])) for i in greedy_order(looked, k)]
+        return self.act(state), top
+
+
+BASE_POLICIES = {"greedy": RankedGreedy, "greedy2": RankedTwoStepGreedy}
 
 
 class RolloutPlanner:
