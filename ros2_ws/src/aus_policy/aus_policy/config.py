@@ -40,11 +40,12 @@ class AgentConfig:
     hidden: int = 64  # width of the head and critic MLPs
     gru_hidden: int = 128
     eps: float = DEFAULT_EPS  # the relaxed mask's weight on unguided pairs
-    shortlist: int = (
-        24  # failed nodes whose candidates the shortlist head scores at decision time (chosen on validation)
-    )
+    # failed nodes whose candidates the shortlist head scores at decision time (chosen on validation)
+    shortlist: int = 24
     noop: str = "context"  # "gate": p(no-op) = sigmoid(MLP(context, the listed pairs' previews)), decided first (joint and shortlist heads)
-    rerank: int = 0  # K >= 1: a joint head chooses among Greedy's top K pairs and the no-op only (the rollout planner's options); 0: every feasible pair
+    # K >= 1: a joint head chooses among Greedy's top K pairs and the no-op only (the rollout planner's options),
+    # reading their next-step features too, with a learned bias towards Greedy's own action; 0: every feasible pair
+    rerank: int = 0
 
     def __post_init__(self) -> None:
         for name, value, valid in (

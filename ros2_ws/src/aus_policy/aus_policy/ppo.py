@@ -47,9 +47,8 @@ class PPOConfig:
     update_epochs: int = 4
     minibatch_states: int = 50  # states per gradient step (one disjoint graph)
     target_kl: float | None = 0.05  # stop an update's epochs early above this approx KL
-    reconstruction_coef: float = (
-        0.0  # weight of MGE's contrastive reconstruction loss (an auxiliary term; MGE encoders only)
-    )
+    # weight of MGE's contrastive reconstruction loss (an auxiliary term; MGE encoders only)
+    reconstruction_coef: float = 0.0
 
 
 def reconstruction_term(agent: Agent, batch, out, config: PPOConfig, generator: torch.Generator) -> torch.Tensor:
