@@ -560,16 +560,15 @@ def test_live_teacher_bag_is_a_distillation_set(tmp_path):
     env = ros_env(domain, tmp_path)
     with processes() as procs:
         procs.append(recorder := Proc("record", ["aus-record", "--out", str(tmp_path / "live")], env, tmp_path))
-        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--start-timeout", "60", *SMALL], env, tmp_path))
-        with ros_node(domain, "watcher") as (
-            node,
-            executor,
-        ):  # the simulator waits for a policy, not for a recorder: start it last
-            wait_until(lambda: all(node.count_subscribers(t) >= 1 for t in topics.TOPICS) and node.count_publishers(topics.GRAPH) >= 1,
-                       30, "the recorder's subscriptions and the simulator's publishers", executor)  # fmt: skip
         procs.append(
             Proc("policy", ["aus-policy", "--policy", f"teacher:{checkpoint}", "--publish-distribution"], env, tmp_path)
         )
+        # The simulator last, once the recorder and the policy's /aus/teacher are on the graph: a lockstep episode
+        # of 15 steps can end before a recorder matches a publisher discovered late (a CI run: 0 teacher steps).
+        with ros_node(domain, "watcher") as (node, executor):
+            wait_until(lambda: all(node.count_subscribers(t) >= 1 for t in topics.TOPICS) and node.count_publishers(topics.TEACHER) >= 1,
+                       30, "the recorder's subscriptions and the policy's publishers", executor)  # fmt: skip
+        procs.append(sim := Proc("sim", ["aus-sim", "--episodes", "1", "--start-timeout", "60", *SMALL], env, tmp_path))
         assert sim.wait() == 0, sim.stderr()
         recorder.stop()
     [row] = sim.summaries()

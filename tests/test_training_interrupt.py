@@ -236,8 +236,9 @@ def test_a_signal_stops_both_lanes_of_the_pipeline_after_their_step(tmp_path, te
     assert "Traceback" not in text
     assert "=== teacher interrupted after" in text and "[baselines] === cgppo interrupted after" in text
     assert "egcn" not in text.split("[baselines] === cgppo interrupted")[1]  # the lane stopped too
-    for stage in ("teacher", "cgppo"):
-        assert load_checkpoint(tmp_path / stage / "last.ckpt").extra["episodes"] == 0  # stopped in the warm start
+    # the lane signalled in its warm start stopped there; the teacher's lane may have got past its own by then (a CI run: 8 episodes)
+    assert load_checkpoint(tmp_path / "cgppo" / "last.ckpt").extra["episodes"] == 0
+    assert (tmp_path / "teacher" / "last.ckpt").exists()
 
 
 def test_the_pipeline_stops_at_an_interrupted_stage(tmp_path, monkeypatch, capsys):
