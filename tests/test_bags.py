@@ -263,71 +263,69 @@ def test_recorder_files_graphs_that_lag_several_episodes_behind(tmp_path):
     assert [r.graphs for r in records] == [of_type(e, GraphSnapshot) for e in episodes]
 
 
-def test_recorder_closes_a_finished_bag_once_its_messages_stop(episode_messages, tmp_path, monkeypatch):
-    clock = [100.0]
-    monkeypatch.setattr(recorder_module, "time", SimpleNamespace(monotonic=lambda: clock[0]))
-    with ros_node(private_domain()) as (node, _):
-        recorder = RecorderNode(
-            tmp_path / "rec", auth=Authenticator(None), context=node.context
-        )  # routing; authentication: test_auth.py
-        try:
-
-            def deliver(m):
-                recorder._on_message(TOPIC_OF[type(m)], serialize_message(TOPICS[TOPIC_OF[type(m)]].encode(m)))
-
-            *body, last_graph, summary = episode_messages
-            for m in [*body, summary]:
-                deliver(m)
-            clock[0] += 0.9 * RecorderNode.GRACE_S
-            recorder._close_finished()
-            deliver(last_graph)  # after the summary: still its episode's
-            clock[0] += 0.9 * RecorderNode.GRACE_S
-            recorder._close_finished()
-            assert recorder._open, "closed while its messages were still coming"
-            clock[0] += 0.2 * RecorderNode.GRACE_S
-            recorder._close_finished()
-            assert not recorder._open
-        finally:
-            recorder.close()
-            recorder.destroy_node()
-    [record] = read_episodes(tmp_path / "rec")
-    assert record.complete and record.graphs == of_type(episode_messages, GraphSnapshot)
-
-
 def recorded(recorder: RecorderNode, message) -> None:
     """`message` as the recorder takes it from its topic (no DDS)."""
     topic = TOPIC_OF[type(message)]
     recorder._on_message(topic, serialize_message(TOPICS[topic].encode(message)))
 
 
-@pytest.mark.parametrize("matches", [True, False])
-def test_a_finished_bag_waits_for_a_publisher_the_recorder_has_not_matched_yet(
-    matches, episode_messages, tmp_path, monkeypatch
-):
-    """A policy discovered late (its teacher topic not matched yet) still gets its history into
-    the bag: a finished bag stays open until it matches, at most MATCH_WAIT_S after the summary."""
+@pytest.fixture
+def offline_recorder(tmp_path, monkeypatch):
+    """(a RecorderNode writing into tmp_path / "rec" and fed by `recorded`, its clock [seconds])."""
     clock = [100.0]
     monkeypatch.setattr(recorder_module, "time", SimpleNamespace(monotonic=lambda: clock[0]))
     with ros_node(private_domain()) as (node, _):
-        recorder = RecorderNode(tmp_path / "rec", auth=Authenticator(None), context=node.context)
+        recorder = RecorderNode(
+            tmp_path / "rec", auth=Authenticator(None), context=node.context
+        )  # authentication: test_auth.py
         try:
-            assert recorder.unmatched() == []  # nobody publishes on this private domain
-            unmatched = [TEACHER]
-            monkeypatch.setattr(recorder, "unmatched", lambda: unmatched)
-            for m in episode_messages:
-                recorded(recorder, m)
-            clock[0] += 0.99 * RecorderNode.MATCH_WAIT_S
-            recorder._close_finished()
-            assert recorder._open, "closed while a publisher was still to match"
-            if matches:
-                unmatched.clear()
-            else:
-                clock[0] += 0.02 * RecorderNode.MATCH_WAIT_S
-            recorder._close_finished()
-            assert not recorder._open
+            yield recorder, clock
         finally:
             recorder.close()
             recorder.destroy_node()
+
+
+def test_recorder_closes_a_finished_bag_once_its_messages_stop(episode_messages, offline_recorder, tmp_path):
+    recorder, clock = offline_recorder
+    *body, last_graph, summary = episode_messages
+    for m in [*body, summary]:
+        recorded(recorder, m)
+    clock[0] += 0.9 * RecorderNode.GRACE_S
+    recorder._close_finished()
+    recorded(recorder, last_graph)  # after the summary: still its episode's
+    clock[0] += 0.9 * RecorderNode.GRACE_S
+    recorder._close_finished()
+    assert recorder._open, "closed while its messages were still coming"
+    clock[0] += 0.2 * RecorderNode.GRACE_S
+    recorder._close_finished()
+    assert not recorder._open
+    recorder.close()
+    [record] = read_episodes(tmp_path / "rec")
+    assert record.complete and record.graphs == of_type(episode_messages, GraphSnapshot)
+
+
+@pytest.mark.parametrize("matches", [True, False])
+def test_a_finished_bag_waits_for_a_publisher_the_recorder_has_not_matched_yet(
+    matches, episode_messages, offline_recorder, tmp_path, monkeypatch
+):
+    """A policy discovered late (its teacher topic not matched yet) still gets its history into
+    the bag: a finished bag stays open until it matches, at most MATCH_WAIT_S after the summary."""
+    recorder, clock = offline_recorder
+    assert recorder.unmatched() == []  # nobody publishes on this private domain
+    unmatched = [TEACHER]
+    monkeypatch.setattr(recorder, "unmatched", lambda: unmatched)
+    for m in episode_messages:
+        recorded(recorder, m)
+    clock[0] += 0.99 * RecorderNode.MATCH_WAIT_S
+    recorder._close_finished()
+    assert recorder._open, "closed while a publisher was still to match"
+    if matches:
+        unmatched.clear()
+    else:
+        clock[0] += 0.02 * RecorderNode.MATCH_WAIT_S
+    recorder._close_finished()
+    assert not recorder._open
+    recorder.close()
     [record] = read_episodes(tmp_path / "rec")
     assert record.complete
 
