@@ -15,7 +15,7 @@ help:
 	@echo "make test    set up if needed (with the optional libraries of examples/, the live view and Ray), then run the whole test suite (the CI gate)"
 	@echo "make lint    ruff: lint and formatting (ruff.toml, 120 columns); make test and test-fast run it first"
 	@echo "make test-fast  the test suite without the tests marked slow"
-	@echo "make bench   env step, policy decisions (and where the learned ones spend them), Greedy-B against the naive loop and one lookahead, message codecs, two-process step latency (median, p99; under 10 min) -> $(OUT)/bench"
+	@echo "make bench   env step, policy decisions (and where the learned ones spend them), Greedy-B against the naive loop and one lookahead, message codecs, two-process step latency on one host and across a veth link between two network namespaces (median, p99; under 15 min) -> $(OUT)/bench"
 	@echo "make bench-realtime  the live system in two processes (aus-policy, aus-sim --mode realtime) at fixed rates: the student, Greedy-B, KCOM and MDN with B = auto, SA/DA/IA/MA at 50 % x 3 seeds, 1,000 nodes at 10 Hz and 10,000 nodes at the fastest rate of 10..0.5 Hz the student sustains with no missed step; R, R_auc, missed and stale steps, decision p50/p99 (not in make bench: ~30 min to 1 h, longer the slower that rate; PUBLISH=1 also writes docs/results/realtime.md) -> $(OUT)/bench-realtime"
 	@echo "make faults  issue 17's recorder figures: aus-record SIGKILLed 20 times at random moments at 185 and 1,000 nodes (and the recorder before crash safety, git 3f8ccdc), unreadable bags and messages lost in closed and open episodes against a witness recorder; the throughput cost of crash safety at 185 and 10,000 nodes; then the live system under a flood of 10,073 bad messages, a rogue racing the policy, 20 signals per node and the largest failure burst at 10,000 nodes (~45 min; PUBLISH=1 also writes docs/results/faults.md) -> $(OUT)/faults"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds (~2 min) -> $(OUT)/eval"
@@ -76,7 +76,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_budget.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_breakdown.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_codecs.py --out $(OUT)/bench
-	$(BIN)/python benchmarks/bench_latency.py --out $(OUT)/bench
+	$(BIN)/python benchmarks/bench_latency.py --link both --out $(OUT)/bench
 
 # Issue 16, part 6: real time at scale. Long, so not part of `make bench`; the rules (the rate ladder,
 # missed and stale steps) are in benchmarks/bench_realtime.py --help and in the report's header.

@@ -69,11 +69,22 @@ def stop_process(proc: subprocess.Popen, timeout: float = 60.0) -> int:
 
 
 @contextmanager
-def policy_process(policy: str, env: dict, err_path: Path, stop_timeout: float = 60.0, extra: Sequence[str] = ()):
-    """`aus-policy --policy POLICY [EXTRA]` running for the duration of the block (stderr to `err_path`)."""
+def policy_process(
+    policy: str,
+    env: dict,
+    err_path: Path,
+    stop_timeout: float = 60.0,
+    extra: Sequence[str] = (),
+    prefix: Sequence[str] = (),
+):
+    """`aus-policy --policy POLICY [EXTRA]` running for the duration of the block (stderr to `err_path`);
+    `prefix`: a command that runs it, such as `netns.VethLink.prefix`."""
     with open(err_path, "w") as err:
         proc = subprocess.Popen(
-            [str(BIN / "aus-policy"), "--policy", policy, *extra], env=env, stdout=subprocess.DEVNULL, stderr=err
+            [*prefix, str(BIN / "aus-policy"), "--policy", policy, *extra],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
         )
     try:
         yield proc
@@ -82,12 +93,15 @@ def policy_process(policy: str, env: dict, err_path: Path, stop_timeout: float =
 
 
 def run_sim(args: list[str], env: dict, err_path: Path, timeout: float,
-            on_summary: Callable[[dict], None] | None = None, policy_err: Path | None = None) -> list[dict]:  # fmt: skip
+            on_summary: Callable[[dict], None] | None = None, policy_err: Path | None = None,
+            prefix: Sequence[str] = ()) -> list[dict]:  # fmt: skip
     """`aus-sim ARGS` to its end: the episode summaries it printed, in order (`on_summary` is
-    called with each as it arrives). LiveRunError if it exits non-zero or runs past `timeout` s."""
+    called with each as it arrives; `prefix` as `policy_process`'s). LiveRunError if it exits
+    non-zero or runs past `timeout` s."""
     summaries: list[dict] = []
     with open(err_path, "w") as err:
-        proc = subprocess.Popen([str(BIN / "aus-sim"), *args], env=env, stdout=subprocess.PIPE, stderr=err, text=True)
+        command = [*prefix, str(BIN / "aus-sim"), *args]
+        proc = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=err, text=True)
     watchdog = threading.Timer(timeout, proc.kill)
     watchdog.start()
     try:

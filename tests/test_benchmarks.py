@@ -111,3 +111,28 @@ def test_latency_benchmark_measures_signed_against_insecure_in_the_same_run(tmp_
         f"latency-40-greedy-{k}-{a}.csv" for k, a in enumerate(("on", "off", "on", "off"))
     ]
     assert "| 40 | greedy |" in (tmp_path / "bench_latency.md").read_text().split("What authentication costs")[1]
+
+
+@pytest.mark.slow
+def test_latency_benchmark_measures_a_veth_link_against_the_same_host_in_the_same_run(tmp_path):
+    """--link both: halves on this host and across two network namespaces, alternating, and what the link adds;
+    where namespaces cannot be made, this host only, and the report says why."""
+    import bench_latency
+    from netns import namespaces, netns_unavailable
+
+    before = set(namespaces()) if netns_unavailable() is None else set()
+    bench_latency.main(
+        ["--sizes", "40", "--policies", "greedy", "--steps", "20", "--link", "both", "--out", str(tmp_path)]
+    )
+    rows = json.loads((tmp_path / "bench_latency.json").read_text())
+    report = (tmp_path / "bench_latency.md").read_text()
+    if why := netns_unavailable():
+        assert [(r["link"], r["steps"]) for r in rows] == [("host", 50)] and why in report
+        return
+    assert [(r["link"], r["steps"]) for r in rows] == [("host", 100), ("veth", 100)]
+    assert all(r["e2e_p50_ms"] >= r["decision_p50_ms"] > 0 for r in rows), rows
+    assert sorted(p.name for p in tmp_path.glob("latency-*.csv")) == [
+        f"latency-40-greedy-{k}-{link}.csv" for k, link in enumerate(("host", "veth", "host", "veth"))
+    ]
+    assert "| 40 | greedy | on |" in report.split("What the link adds")[1]
+    assert set(namespaces()) == before  # the benchmark's two namespaces are gone
