@@ -19,7 +19,7 @@ help:
 	@echo "make bench-realtime  the live system in two processes (aus-policy, aus-sim --mode realtime) at fixed rates: the student, Greedy-B, KCOM and MDN with B = auto, SA/DA/IA/MA at 50 % x 3 seeds, 1,000 nodes at 10 Hz and 10,000 nodes at the fastest rate of 10..0.5 Hz the student sustains with no missed step; R, R_auc, missed and stale steps, decision p50/p99 (not in make bench: ~30 min to 1 h, longer the slower that rate; PUBLISH=1 also writes docs/results/realtime.md) -> $(OUT)/bench-realtime"
 	@echo "make faults  issue 17's recorder figures: aus-record SIGKILLed 20 times at random moments at 185 and 1,000 nodes (and the recorder before crash safety, git 3f8ccdc), unreadable bags and messages lost in closed and open episodes against a witness recorder; the throughput cost of crash safety at 185 and 10,000 nodes; then the live system under a flood of 10,073 bad messages, a rogue racing the policy, 20 signals per node and the largest failure burst at 10,000 nodes (~45 min; PUBLISH=1 also writes docs/results/faults.md) -> $(OUT)/faults"
 	@echo "make eval    every baseline over 12 scenarios x 10 seeds (~2 min) -> $(OUT)/eval"
-	@echo "             (every eval target and robustness: a rerun replaces its earlier outputs, aus-eval --overwrite; RESUME=1 finishes an interrupted one instead, --resume)"
+	@echo "             (every eval target and robustness: a rerun replaces its earlier outputs, aus-eval --overwrite; RESUME=1 finishes an interrupted one instead, --resume; BACKEND=ray [ADDRESS=HOST:PORT] runs their episodes on Ray)"
 	@echo "make eval-budget  the auto action budget (SPEC 2.7): the baselines at 185 nodes (B = 1) and 1,000 nodes (B = 6), 12 scenarios x 10 seeds, restoration per cell side by side (~13 min; a rerun replaces it) -> $(OUT)/eval-budget-*"
 	@echo "make eval-learned  the shipped learned policies (models/: student, teacher, CGPPO, EGCN) and every baseline, the same grid, paired against the student (~4 min; a rerun replaces it) -> $(OUT)/eval-learned"
 	@echo "make run     the main job: one live episode (aus-run, the shipped student, MA at 50 %), recorded -> $(OUT)/demo-*"
@@ -87,6 +87,9 @@ bench-realtime: $(STAMP)
 # to be rerun (after a change, say), so a rerun replaces the earlier outputs; RESUME=1 finishes an
 # interrupted run instead (Ctrl-C keeps the finished episodes).
 EVAL_RERUN = $(if $(RESUME),--resume,--overwrite)
+# BACKEND=ray [ADDRESS=HOST:PORT] runs the episodes of every eval target, robustness and the demonstrations
+# as Ray tasks (make setup-ray), on a new local instance or the cluster at ADDRESS (README, "Evaluating on a Ray cluster").
+RAY_OPTIONS = $(if $(BACKEND),--backend $(BACKEND)) $(if $(ADDRESS),--address $(ADDRESS))
 
 # Issue 17, part 1: crash-safe recording, measured (the rules are in benchmarks/fault_recorder_kills.py --help).
 faults: $(STAMP)
@@ -94,27 +97,27 @@ faults: $(STAMP)
 	$(BIN)/python benchmarks/fault_attacks.py --out $(OUT)/faults $(if $(PUBLISH),--publish)
 
 eval: $(STAMP)
-	$(BIN)/aus-eval --policies sr,rn,mdn,greedy,kcom,ga --scenarios SA,DA,IA,MA --damage 0.25,0.5,0.75 --seeds 10 $(EVAL_RERUN) --out $(OUT)/eval
+	$(BIN)/aus-eval --policies sr,rn,mdn,greedy,kcom,ga --scenarios SA,DA,IA,MA --damage 0.25,0.5,0.75 --seeds 10 $(EVAL_RERUN) $(RAY_OPTIONS) --out $(OUT)/eval
 
 # SPEC 2.7: is a 1,000-node swarm with B = auto = ceil(N / 185) about as hard as the 185-node one?
 BUDGET_POLICIES := greedy,kcom,mdn,rn,sr
 eval-budget: $(STAMP)
-	$(BIN)/aus-eval --policies $(BUDGET_POLICIES) --nodes 185 --budget auto --seeds 10 $(EVAL_RERUN) --out $(OUT)/eval-budget-185
-	$(BIN)/aus-eval --policies $(BUDGET_POLICIES) --nodes 1000 --budget auto --seeds 10 $(EVAL_RERUN) --out $(OUT)/eval-budget-1000
+	$(BIN)/aus-eval --policies $(BUDGET_POLICIES) --nodes 185 --budget auto --seeds 10 $(EVAL_RERUN) $(RAY_OPTIONS) --out $(OUT)/eval-budget-185
+	$(BIN)/aus-eval --policies $(BUDGET_POLICIES) --nodes 1000 --budget auto --seeds 10 $(EVAL_RERUN) $(RAY_OPTIONS) --out $(OUT)/eval-budget-1000
 	$(BIN)/python benchmarks/restoration_by_size.py $(OUT)/eval-budget-185 $(OUT)/eval-budget-1000 --policy greedy
 
 # The issue-4 comparison from the shipped checkpoints, without training (they are one `make
 # train`'s: models/*.ckpt are its student, teacher, cgppo and egcn best.ckpt).
 LEARNED := student:models/student.ckpt,teacher:models/teacher.ckpt,cgppo:models/cgppo.ckpt,egcn:models/egcn.ckpt
 eval-learned: $(STAMP)
-	$(BIN)/aus-eval --policies $(LEARNED),sr,rn,mdn,greedy,kcom,ga --seeds 10 --reference student $(EVAL_RERUN) --out $(OUT)/eval-learned
+	$(BIN)/aus-eval --policies $(LEARNED),sr,rn,mdn,greedy,kcom,ga --seeds 10 --reference student $(EVAL_RERUN) $(RAY_OPTIONS) --out $(OUT)/eval-learned
 
 # Issue 21: rollout policy improvement over Greedy, online (it never sees the attack), paired against Greedy.
 eval-rollout: $(STAMP)
-	$(BIN)/aus-eval --policies rollout,greedy --seeds 30 --reference greedy $(EVAL_RERUN) --out $(OUT)/eval-rollout
+	$(BIN)/aus-eval --policies rollout,greedy --seeds 30 --reference greedy $(EVAL_RERUN) $(RAY_OPTIONS) --out $(OUT)/eval-rollout
 
 eval-rollout-sampled: $(STAMP)
-	$(BIN)/aus-eval --policies rollout,greedy --seeds 30 --reference greedy --rollout-samples 4 $(EVAL_RERUN) --out $(OUT)/eval-rollout-sampled
+	$(BIN)/aus-eval --policies rollout,greedy --seeds 30 --reference greedy --rollout-samples 4 $(EVAL_RERUN) $(RAY_OPTIONS) --out $(OUT)/eval-rollout-sampled
 
 # The planner distilled into the shipped student from its bags, then DAgger on the student's own states
 # (the shipped teacher's MGE gives the PaC codes); `make train` runs the same as its stage `expert`.
@@ -128,14 +131,14 @@ expert: $(STAMP)
 # wider MGE make reading the bags take most of an hour), validated at 185 and 1,000 nodes.
 SCALE_SIZES := 185,500,1000
 student-at-scale: $(STAMP)
-	$(BIN)/python training/record_demos.py --policy greedy --nodes $(SCALE_SIZES) --budget auto --episodes 72 --seed 1 --out $(OUT)/student-at-scale/demos
+	$(BIN)/python training/record_demos.py --policy greedy --nodes $(SCALE_SIZES) --budget auto --episodes 72 --seed 1 $(RAY_OPTIONS) --out $(OUT)/student-at-scale/demos
 	$(BIN)/python training/train_student.py --bags $(OUT)/student-at-scale/demos --init models/student.ckpt --encoder models/student.ckpt \
 		--epochs 4 --batch-episodes 8 --learning-rate 1e-3 --validation-nodes 185,1000 --budget auto --validation-seeds 1 --validate-every 2 \
 		--seed 1 --out $(OUT)/student-at-scale/student
 
 # The paper's Fig. 4: mean R +- std over 50 topologies at 40, 50 and 60 % damage per attack mode.
 robustness: $(STAMP)
-	$(BIN)/aus-eval --policies $(LEARNED),sr,rn,mdn,greedy,kcom,ga --damage 0.4,0.5,0.6 --seeds 50 --reference student $(EVAL_RERUN) --out $(OUT)/robustness
+	$(BIN)/aus-eval --policies $(LEARNED),sr,rn,mdn,greedy,kcom,ga --damage 0.4,0.5,0.6 --seeds 50 --reference student $(EVAL_RERUN) $(RAY_OPTIONS) --out $(OUT)/robustness
 
 # The paper's Fig. 5: the student's R over its loss weights, offline from one set of teacher
 # bags: rollouts of the shipped teacher, recorded into $(OUT)/lambda-grid/bags on the first run

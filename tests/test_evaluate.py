@@ -532,7 +532,7 @@ def test_robustness_png_only_with_several_damage_ratios(tiny_run, tmp_path):
 
 def test_progress_in_a_log_is_a_line_per_tenth_of_the_episodes(monkeypatch, capsys):
     """stderr not a terminal (a log file, CI): plain lines, not a progress bar's carriage returns."""
-    monkeypatch.setattr(evaluate, "_completed", lambda jobs, *engine: ((i, {"i": i}) for i in range(len(jobs))))
+    monkeypatch.setattr(evaluate, "completed", lambda jobs, *engine: ((i, {"i": i}) for i in range(len(jobs))))
     rows = evaluate.run_jobs([None] * 25, workers=2)
     assert rows == [{"i": i} for i in range(25)]
     lines = capsys.readouterr().err.splitlines()
@@ -548,7 +548,7 @@ def test_ctrl_c_in_run_jobs_keeps_the_finished_rows_in_job_order(monkeypatch):
         yield 1, {"i": 1}
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(evaluate, "_completed", completed)
+    monkeypatch.setattr(evaluate, "completed", completed)
     with pytest.raises(evaluate.Interrupted) as stop:
         evaluate.run_jobs([None] * 5, workers=2)
     assert stop.value.rows == [{"i": 1}, {"i": 3}] and stop.value.total == 5

@@ -24,6 +24,7 @@ from aus_policy import evaluate
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed (make setup-ray)")
 BIN = Path(sys.executable).parent
+REPO = Path(__file__).resolve().parents[1]
 GRID = ["--nodes", "40", "--seeds", "2", "--policies", "greedy,rn", "--scenarios", "MA", "--damage", "0.5"]
 LONG_GRID = ["--nodes", "185", "--policies", "greedy", "--scenarios", "MA", "--damage", "0.5"]  # ~0.5 s episodes
 RAY_ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}  # Ray sends no usage report from a test
@@ -210,7 +211,7 @@ def test_a_worker_killed_mid_episode_costs_only_its_rerun(cluster, tmp_path):
             pid
             for node in nodes
             for pid in _descendants(node.process.pid)
-            if _command(pid).startswith("ray::_ray_episode")
+            if _command(pid).startswith("ray::_in_ray_worker")
         ]
         if playing:
             os.kill(playing[0], signal.SIGKILL)
@@ -220,6 +221,27 @@ def test_a_worker_killed_mid_episode_costs_only_its_rerun(cluster, tmp_path):
     assert killed is not None, "no worker was caught playing an episode"
     assert run.returncode == 0, stderr
     assert episodes(tmp_path / "ray") == local_episodes([*LONG_GRID, "--seeds", "4"], tmp_path / "local")
+
+
+@needs_ray
+@pytest.mark.slow
+def test_demonstrations_recorded_as_ray_tasks_are_the_local_backends_bags(tmp_path):
+    """record_demos.py --backend ray: the workers write the bags into --out, episode by episode those of the local backend."""
+    from aus_msgs_py.bag import read_episodes
+
+    def record(out: Path, *backend: str) -> dict:
+        argv = ["training/record_demos.py", "--policy", "greedy", "--episodes", "4", "--nodes", "40", "--seed", "3"]
+        run = subprocess.run([sys.executable, *argv, *backend, "--out", str(out)], cwd=REPO, env=RAY_ENV,
+                             capture_output=True, text=True, timeout=RUN_TIMEOUT)  # fmt: skip
+        assert run.returncode == 0, run.stderr
+        assert "recorded 4 greedy episodes" in run.stdout, run.stdout
+        episodes = read_episodes(out)
+        assert not episodes.warnings and all(e.complete for e in episodes)
+        return {e.episode: (e.summary.R, [(a.v, a.u) for a in e.applied], len(e.graphs)) for e in episodes}
+
+    local = record(tmp_path / "local", "--workers", "1")
+    assert len(local) == 4
+    assert record(tmp_path / "ray", "--backend", "ray", "--workers", "2") == local
 
 
 # ----- argument errors ------------------------------------------------------------------

@@ -52,6 +52,8 @@ CASES = [
     (train_teacher, ["--warm-start-lr", "-1"], "--warm-start-lr must be positive, got -1.0"),
     (train_teacher, ["--validate-every", "-1"], "--validate-every must be at least 0, got -1"),
     (record_demos, ["--policy", "nope"], "unknown policy 'nope'"),
+    (record_demos, ["--backend", "spark"], "--backend must be one of local, ray, got 'spark'"),
+    (record_demos, ["--address", "127.0.0.1:6379"], "--address joins a Ray cluster: it needs --backend ray"),
     (shortlist_sweep, ["--sizes", "8,-1"], "--sizes must be 0 (every node) or positive"),
     (shortlist_sweep, ["--student", "/no/such.ckpt"], "--student /no/such.ckpt: no such file"),
     (

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,12 +43,12 @@ from cli import (
     require_positive,
     run_script,
 )
-from record_demos import leave_ctrl_c_to_the_parent
 
 from aus_policy.agent import load_agent
 from aus_policy.checkpoint import CheckpointError, load_checkpoint
 from aus_policy.config import NOOPS
 from aus_policy.distill import KD_TARGETS
+from aus_policy.evaluate import completed
 from aus_policy.expert import labelled_episode
 from aus_policy.ppo import sample_specs
 from aus_policy.registry import make_policy
@@ -168,22 +167,22 @@ def play_round(args: Args, actor: str | None, specs: list, first_id: int, folder
     ]
     folder.mkdir(parents=True)
     started, results = time.monotonic(), []
-    with ProcessPoolExecutor(args.workers, initializer=leave_ctrl_c_to_the_parent) as pool:
-        try:
-            for R in pool.map(label, jobs):
-                results.append(R)
-                if len(results) % 8 == 0 or len(results) == len(jobs):
-                    print(
-                        f"  {len(results)}/{len(jobs)} episodes  mean R {np.mean(results):.4f}  {time.monotonic() - started:.0f} s",
-                        flush=True,
-                    )
-        except KeyboardInterrupt:
-            pool.shutdown(cancel_futures=True)
-            print(
-                f"interrupted: {len(results)} of {len(jobs)} episodes of {folder} labelled (each bag complete)",
-                file=sys.stderr,
-            )
-            raise SystemExit(EXIT_INTERRUPTED) from None
+    try:
+        for _, R in completed(
+            jobs, label, args.workers
+        ):  # aus-eval's engine: Ctrl-C lets the episodes in progress finish
+            results.append(R)
+            if len(results) % 8 == 0 or len(results) == len(jobs):
+                print(
+                    f"  {len(results)}/{len(jobs)} episodes  mean R {np.mean(results):.4f}  {time.monotonic() - started:.0f} s",
+                    flush=True,
+                )
+    except KeyboardInterrupt:
+        print(
+            f"interrupted: {len(results)} of {len(jobs)} episodes of {folder} labelled (each bag complete)",
+            file=sys.stderr,
+        )
+        raise SystemExit(EXIT_INTERRUPTED) from None
     return float(np.mean(results))
 
 

@@ -12,21 +12,26 @@ their action lists (Greedy-B at several sizes: `--policy greedy --nodes 185,500,
 --budget auto`). GA plans every episode given its attack, so its bags
 are a planner's choices for an online policy to imitate; planning once here lets every
 PPO method of the pipeline start from the same demonstrations.
+
+With `--backend ray` the episodes are Ray tasks, on a new local instance of --workers CPUs
+or on the running cluster at --address (aus-eval's engine, `aus_policy.evaluate.completed`:
+a worker lost mid-episode costs only its rerun). Every worker writes its bags into --out
+itself, so on a cluster --out must be a folder every node sees (a shared file system). The
+bags are the local backend's, episode by episode.
 """
 
 from __future__ import annotations
 
-import signal
-import sys
+import argparse
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from cli import EXIT_INTERRUPTED, check_no_bags, parse_args, require_at_least, run_script, swarm_sizes
 
-from aus_policy.episode_log import play_episode
+from aus_policy.episode_log import RecordJob, record_episode
+from aus_policy.evaluate import BACKENDS, RAY_INSTALL, UsageError, check_backend, completed
 from aus_policy.ppo import sample_specs
 from aus_policy.registry import POLICY_NAMES, make_policy
 from aus_sim.budget import HELP as BUDGET_HELP
@@ -44,11 +49,33 @@ class Args:
     )
     budget: str = field(default="1", metadata={"help": BUDGET_HELP})
     seed: int = field(default=1, metadata={"help": "seeds the episode draw and the policy"})
-    workers: int = field(default=2, metadata={"help": "parallel processes"})
-    out: str = field(default="runs/train/demos", metadata={"help": "output folder: one bag per episode"})
+    workers: int = field(
+        default=2,
+        metadata={"help": "parallel processes (1: in this one); with --backend ray, the CPUs of its local instance"},
+    )
+    backend: str = field(
+        default="local",
+        metadata={"help": f"where the episodes run: {' or '.join(BACKENDS)} (Ray tasks; needs Ray: {RAY_INSTALL})"},
+    )
+    address: str = field(
+        default="",
+        metadata={
+            "help": "--backend ray: the head of a running Ray cluster to join (HOST:PORT; default: RAY_ADDRESS if set, else a new local instance)"
+        },
+    )
+    out: str = field(
+        default="runs/train/demos",
+        metadata={"help": "output folder: one bag per episode (with a Ray cluster, a folder every node sees)"},
+    )
 
     def __post_init__(self):
         require_at_least(self, 1, "episodes", "workers")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        try:
+            check_backend(argparse.Namespace(backend=self.backend, address=self.address or None))
+        except UsageError as error:
+            raise ValueError(str(error)) from None
         self.sizes = swarm_sizes(self.nodes, "--nodes")
         try:
             parse_budget(self.budget)
@@ -60,52 +87,35 @@ class Args:
             raise ValueError(f"--policy {self.policy}: {error}") from None
 
 
-def record(job: tuple[str, int, object, int, Path]) -> tuple[int, float]:
-    policy_name, seed, spec, k, out = job
-    log = play_episode(make_policy(policy_name, seed=seed), spec, k)
-    log.write_into(out)
-    return k, log.run.result().R
-
-
 def main(argv=None) -> Path:
     args = parse_args(
         Args,
         __doc__.split("\n\n")[0],
         argv,
-        epilog=f"Ctrl-C: the episodes in progress finish, so every bag written is whole; exit status {EXIT_INTERRUPTED}.",
+        epilog=f"Ctrl-C: the episodes in progress in worker processes finish (with --workers 1, the one in progress is "
+        f"dropped), so every bag written is whole; exit status {EXIT_INTERRUPTED}.",
     )
     out = Path(args.out)
     check_no_bags(out)
     out.mkdir(parents=True, exist_ok=True)
     specs = sample_specs(np.random.default_rng(args.seed), args.episodes, args.sizes, budget=args.budget)
-    jobs = [(args.policy, args.seed, spec, k, out) for k, spec in enumerate(specs)]
+    jobs = [RecordJob(args.policy, args.seed, spec, k, out) for k, spec in enumerate(specs)]
     started, results = time.monotonic(), []
-    pool = ProcessPoolExecutor(args.workers, initializer=leave_ctrl_c_to_the_parent)
-    futures = [pool.submit(record, job) for job in jobs]
     try:
-        for future in as_completed(futures):
-            results.append(future.result()[1])
+        for _, R in completed(jobs, record_episode, args.workers, args.backend, args.address or None):
+            results.append(R)
             if len(results) % 8 == 0 or len(results) == len(jobs):
                 print(
                     f"{len(results)}/{len(jobs)} episodes  mean R {np.mean(results):.4f}  {time.monotonic() - started:.0f} s",
                     flush=True,
                 )
     except KeyboardInterrupt:
-        print("record_demos.py: interrupted: finishing the episodes in progress", file=sys.stderr, flush=True)
-        pool.shutdown(cancel_futures=True)
-        recorded = sum(1 for f in futures if not f.cancelled() and f.exception() is None)
-        print(f"interrupted: {recorded} of {len(jobs)} episodes recorded -> {out} (each bag complete)")
+        print(f"interrupted: {len(results)} of {len(jobs)} episodes recorded -> {out} (each bag complete)")
         raise SystemExit(EXIT_INTERRUPTED) from None
-    pool.shutdown()
     print(
         f"recorded {len(results)} {args.policy} episodes (mean R {np.mean(results):.4f}) in {time.monotonic() - started:.0f} s -> {out}"
     )
     return out
-
-
-def leave_ctrl_c_to_the_parent() -> None:
-    """In a worker: ignore SIGINT, so that Ctrl-C lets the episode in progress finish its bag."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ demonstrations for behaviour cloning, `training/record_demos.py`).
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from aus_msgs_py.bag import EpisodeRecord, read_episodes, write_episode
@@ -21,6 +22,7 @@ from aus_sim.episode import Action, Actions, Episode, EpisodeSpec, StepReport
 from aus_sim.snapshot import snapshot_of
 
 from .policy import choose_actions
+from .registry import make_policy
 
 Progress = Callable[[int, int], None]  # (episodes converted, episodes in all)
 STEP_NS = 100_000_000  # offline episodes are stamped as if stepped at 10 Hz
@@ -65,6 +67,26 @@ def play_episode(policy, spec: EpisodeSpec, episode_id: int) -> EpisodeLog:
         action = policy.act(run.state) if spec.budget == 1 else choose_actions(policy, run.state, spec.budget)
         log.step(action, run.step(action))
     return log
+
+
+@dataclass(frozen=True)
+class RecordJob:
+    """One episode to record as a bag (`record_episode`): the policy by its registry name, the
+    seed of its RNG, the episode, its id, and the folder of bags (on a cluster, one every worker sees)."""
+
+    policy: str
+    seed: int
+    spec: EpisodeSpec
+    episode_id: int
+    out: Path
+
+
+def record_episode(job: RecordJob) -> float:
+    """`job`'s episode played (`play_episode`) and written into `job.out` as a bag; its R.
+    A task of `aus_policy.evaluate.completed`: in this process, a worker process or a Ray task."""
+    log = play_episode(make_policy(job.policy, seed=job.seed), job.spec, job.episode_id)
+    log.write_into(job.out)
+    return log.run.result().R
 
 
 class EpisodeLog:

@@ -189,7 +189,7 @@ def run_jobs(jobs: Sequence[Job], workers: int, backend: str = "local", address:
     rows: list[dict | None] = [None] * len(jobs)
     try:
         with _sigterm_as_ctrl_c(), _progress(len(jobs)) as advance:
-            for index, row in _completed(jobs, workers, backend, address):
+            for index, row in completed(jobs, run_episode, workers, backend, address):
                 rows[index] = row
                 advance()
     except KeyboardInterrupt:
@@ -227,25 +227,26 @@ def _progress(total: int) -> Iterator:
     yield advance
 
 
-def _completed(
-    jobs: Sequence[Job], workers: int, backend: str = "local", address: str | None = None
-) -> Iterator[tuple[int, dict]]:
-    """(job index, row) as episodes finish: in this process (the local backend with
-    workers == 1), in `workers` local processes, or as Ray tasks (`_ray_cluster`). On
+def completed(
+    jobs: Sequence, task: Callable, workers: int, backend: str = "local", address: str | None = None
+) -> Iterator[tuple[int, object]]:
+    """(job index, `task(job)`) as the episodes finish: in this process (the local backend
+    with workers == 1), in `workers` local processes, or as Ray tasks (`_ray_cluster`); `task`
+    is a module-level function of one episode (`run_episode`, or record_demos.py's). On
     Ctrl-C the episodes in progress finish and are yielded, then KeyboardInterrupt is raised."""
     if not jobs or (backend == "local" and workers == 1):  # no jobs: a --resume of a finished run
         with _one_torch_thread_here():
-            yield from enumerate(map(run_episode, jobs))
+            yield from enumerate(map(task, jobs))
         return
-    engine = _ray_cluster(workers, address) if backend == "ray" else _process_pool(min(workers, len(jobs)))
+    engine = _ray_cluster(workers, address, task) if backend == "ray" else _process_pool(min(workers, len(jobs)), task)
     with engine as (submit, capacity):
         yield from _as_finished(jobs, submit, capacity)
 
 
-Submit = Callable[[Job], Future]  # starts one episode; the Future's result is its row
+Submit = Callable[[object], Future]  # starts one episode's task; the Future's result is what it returns
 
 
-def _as_finished(jobs: Sequence[Job], submit: Submit, capacity: int) -> Iterator[tuple[int, dict]]:
+def _as_finished(jobs: Sequence, submit: Submit, capacity: int) -> Iterator[tuple[int, object]]:
     """(job index, row) as episodes finish, with `capacity` episodes in flight: no more,
     so that none waits in a queue when Ctrl-C comes and every one in flight is in progress."""
     queued = iter(enumerate(jobs))
@@ -263,7 +264,8 @@ def _as_finished(jobs: Sequence[Job], submit: Submit, capacity: int) -> Iterator
                 yield in_flight.pop(future), future.result()
             refill()
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted: finishing the episodes in progress", file=sys.stderr, flush=True)
+        program = Path(sys.argv[0]).name  # aus-eval, or a script using this engine (record_demos.py)
+        print(f"{program}: interrupted: finishing the episodes in progress", file=sys.stderr, flush=True)
         for future in wait(in_flight).done:
             if future.exception() is None:  # a worker lost meanwhile: its episode is lost
                 yield in_flight[future], future.result()
@@ -271,10 +273,10 @@ def _as_finished(jobs: Sequence[Job], submit: Submit, capacity: int) -> Iterator
 
 
 @contextmanager
-def _process_pool(workers: int) -> Iterator[tuple[Submit, int]]:
+def _process_pool(workers: int, task: Callable) -> Iterator[tuple[Submit, int]]:
     pool = ProcessPoolExecutor(max_workers=workers, initializer=_worker_setup)
     try:
-        yield partial(pool.submit, run_episode), workers
+        yield partial(pool.submit, task), workers
     finally:
         pool.shutdown(cancel_futures=True)
 
@@ -283,7 +285,7 @@ RAY_TASK_RETRIES = 3  # reruns of an episode whose Ray worker process died (a no
 
 
 @contextmanager
-def _ray_cluster(workers: int, address: str | None) -> Iterator[tuple[Submit, int]]:
+def _ray_cluster(workers: int, address: str | None, task: Callable) -> Iterator[tuple[Submit, int]]:
     """Episodes as Ray tasks of one CPU each, as many in flight as the cluster has CPUs:
     on a new local Ray instance of `workers` CPUs (no dashboard, no usage report), or on
     the running cluster at `address` (--address, else RAY_ADDRESS). A task whose worker
@@ -303,17 +305,17 @@ def _ray_cluster(workers: int, address: str | None) -> Iterator[tuple[Submit, in
         ray.init(address="local", num_cpus=workers, include_dashboard=False, logging_level="WARNING")
     signal.signal(signal.SIGTERM, sigterm)
     try:
-        task = ray.remote(num_cpus=1, max_retries=RAY_TASK_RETRIES)(_ray_episode)
-        yield (lambda job: task.remote(job).future()), max(1, int(ray.cluster_resources().get("CPU", 1)))
+        remote = ray.remote(num_cpus=1, max_retries=RAY_TASK_RETRIES)(_in_ray_worker)
+        yield (lambda job: remote.remote(task, job).future()), max(1, int(ray.cluster_resources().get("CPU", 1)))
     finally:
         ray.shutdown()
 
 
-def _ray_episode(job: Job) -> dict:
-    """`run_episode` in a Ray worker process, set up as a local worker (Ray itself sets
+def _in_ray_worker(task: Callable, job):
+    """`task(job)` in a Ray worker process, set up as a local worker (Ray itself sets
     OMP_NUM_THREADS=1 for a one-CPU task, which holds for torch imported by the episode)."""
     _worker_setup()
-    return run_episode(job)
+    return task(job)
 
 
 def _worker_setup() -> None:
