@@ -3,6 +3,8 @@
 import os
 import shutil
 import signal
+import subprocess
+import sys
 from types import SimpleNamespace
 
 import numpy as np
@@ -230,6 +232,23 @@ def test_a_directory_read_leaves_the_stragglers_bag_out_and_says_so(episode_mess
     assert skipped == [
         f"{tmp_path / 'rec' / 'stragglers'}: messages of no open episode (aus-record's stragglers), not read"
     ]
+
+
+def test_reading_a_bag_needs_no_rclpy(episode_bag, episode_messages):
+    """aus_msgs_py.topics and .bag import, and a bag reads, in a process where importing rclpy fails."""
+    code = (
+        "import sys\n"
+        "sys.modules['rclpy'] = None  # every import of rclpy (or rclpy.qos, ...) raises ImportError\n"
+        "from aus_msgs_py.bag import read_episodes, read_messages\n"
+        "from aus_msgs_py.topics import GRAPH, TOPICS\n"
+        f"[record] = read_episodes({str(episode_bag)!r}, strict=True)\n"
+        f"raw = read_messages({str(episode_bag)!r}, strict=True)\n"
+        "print(len(record.messages()), record.complete, len(raw.messages), TOPICS[GRAPH].type_name)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    n = str(len(episode_messages))
+    assert done.stdout.split() == [n, "True", n, "std_msgs/msg/UInt8MultiArray"]
 
 
 def test_recorder_files_graphs_that_lag_several_episodes_behind(tmp_path):

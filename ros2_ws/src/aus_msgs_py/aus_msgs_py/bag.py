@@ -12,8 +12,10 @@ optional, and a bag without it reads with `teacher == []`. /aus/applied (what th
 applied in each step) is what training uses (`EpisodeRecord.applied_answers`); bags written
 before it existed read with `applied == []`, their first answer of each step standing in. Payloads are the CDR
 of the standard carrier types (`codecs`), so any rosbag2 tool, or rosbags' `AnyReader` with
-the Jazzy typestore, reads them too. Reading needs no ROS context: CDR is deserialised with
-rosbags' Jazzy typestore and decoded with the project's codecs (which accept those objects).
+the Jazzy typestore, reads them too. Reading needs neither rclpy nor a ROS context: CDR is
+deserialised with rosbags' Jazzy typestore and decoded with the project's codecs (which accept
+those objects). Writing needs rclpy: it serialises the codecs' messages and records the topics'
+rclpy QoS profiles.
 
 **Crash-safe writing.** `BagWriter` flushes an open bag at least every FLUSH_S seconds
 (and whenever asked, e.g. by the recorder when an episode's summary arrives): the chunk in
@@ -27,8 +29,9 @@ moment is a valid rosbag2 bag of every message up to its last flush, which rosba
 messages were all flushed is `complete`). Closing adds the summary section (indexes,
 statistics), as any rosbag2 bag has.
 
-**Damaged bags.** The reader scans the MCAP file record by record (it needs no footer,
-summary or index) and salvages the readable part of a cut chunk. Anything wrong (a cut
+**Damaged bags.** The reader scans the MCAP file record by record with the `mcap` library's
+stream reader (it needs no footer, summary or index) up to the first broken record, and
+salvages the whole messages of a cut uncompressed chunk. Anything wrong (a cut
 file, garbage bytes, a missing metadata.yaml) is described by one message naming the file
 and what was recovered, e.g. "runs/x/episode_0003/episode_0003.mcap: MCAP file truncated
 after 412 messages; recovered 412 messages of 3 episode(s) (last one incomplete)". By
@@ -49,9 +52,9 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import io
 import json
 import os
-import struct
 import threading
 import time
 import warnings
@@ -60,13 +63,11 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
-from . import codecs
+from . import codecs, topics
 from .messages import ActionList, AppliedActions, EpisodeSummary, FailureBatch, GraphSnapshot, StepMetrics, TeacherStep
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x02, 0x03, 0x04, 0x05, 0x06, 0x0F
-_FRAME = struct.Struct("<BQ")  # opcode, record length
-_CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, crc
+_RECORD_HEAD = 9  # what starts an MCAP record: its opcode (1 byte) and length (8)
 STRAGGLERS = "stragglers"  # aus-record's bag of messages of no open episode (stragglers_1, ... if taken)
 
 
@@ -90,15 +91,7 @@ def _typestore():
 _TYPESTORE = None
 
 
-def _topics():
-    from .topics import TOPICS  # imported late: the table builds rclpy QoS profiles
-
-    return TOPICS
-
-
 def _topic_of(obj) -> str:
-    from . import topics
-
     kinds = {
         GraphSnapshot: topics.GRAPH, FailureBatch: topics.FAILURES, ActionList: topics.ACTION,
         AppliedActions: topics.APPLIED, TeacherStep: topics.TEACHER, StepMetrics: topics.METRICS, EpisodeSummary: topics.EPISODE,
@@ -112,7 +105,7 @@ def _topic_of(obj) -> str:
 def deserialize(topic: str, data: bytes, msgtype: str | None = None):
     """One serialised message of an AUS topic as its carrier (rosbags' object, which the codecs and
     `auth` read); `codecs.DecodeError` if it is not that carrier's CDR."""
-    spec = _topics().get(topic)
+    spec = topics.TOPICS.get(topic)
     if spec is None:
         raise codecs.DecodeError(f"{topic} is not an AUS topic")
     if msgtype is not None and msgtype != spec.type_name:
@@ -127,7 +120,7 @@ def deserialize(topic: str, data: bytes, msgtype: str | None = None):
 
 def decode(topic: str, data: bytes, msgtype: str | None = None):
     """The dataclass of one serialised message of an AUS topic; `codecs.DecodeError` if it does not decode."""
-    return _topics()[topic].decode(deserialize(topic, data, msgtype))
+    return topics.TOPICS[topic].decode(deserialize(topic, data, msgtype))
 
 
 # ----- QoS ------------------------------------------------------------------------------------
@@ -431,13 +424,13 @@ class BagWriter:
         from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
         from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-        for topic in _topics().values():
+        for topic in topics.TOPICS.values():
             self._connections.append({"topic_metadata": dict(_connection(topic.name)[0]), "message_count": 0})
             self._counts[topic.name] = 0
         writer = Writer(self._file_stream(), chunk_size=CHUNK_SIZE, compression=CompressionType.NONE)
         writer.start(profile=Profile.ROS2, library=f"aus_msgs_py; {LIBRARY_IDENTIFIER}")
         schemas = {}
-        for topic in _topics().values():
+        for topic in topics.TOPICS.values():
             meta, msgdef, qos = _connection(topic.name)
             if topic.type_name not in schemas:
                 schemas[topic.type_name] = writer.register_schema(topic.type_name, SchemaEncoding.ROS2, msgdef)
@@ -489,7 +482,7 @@ class BagWriter:
         stamp = getattr(obj, "stamp_ns", None) if stamp_ns is None else stamp_ns
         if stamp is None:
             raise ValueError(f"a {type(obj).__name__} has no stamp: give stamp_ns")
-        self.write(topic, _topics()[topic].encode(obj), stamp)
+        self.write(topic, topics.TOPICS[topic].encode(obj), stamp)
 
     def wait_synced(self, timeout: float = 10.0) -> bool:
         """Whether every flush so far has reached the disk (fdatasync) within `timeout` s."""
@@ -585,7 +578,7 @@ def _connection(topic: str) -> tuple[dict, bytes, str]:
     channel's metadata), as rosbag2 records them (computed once per process)."""
     from rosbags.rosbag2.metadata import dump_qos_v9
 
-    spec, typestore = _topics()[topic], _typestore()
+    spec, typestore = topics.TOPICS[topic], _typestore()
     qos = dump_qos_v9([bag_qos(spec.qos)])
     meta = {"name": topic, "type": spec.type_name, "serialization_format": "cdr", "offered_qos_profiles": qos,
             "type_description_hash": typestore.hash_rihs01(spec.type_name)}  # fmt: skip
@@ -656,44 +649,45 @@ class RawMessage:
     qos: tuple = ()  # rosbags Qos profiles offered on the topic, as recorded
 
 
-_BAD_RECORD = (struct.error, ValueError, UnicodeDecodeError, KeyError)  # what garbage inside a record raises
+_BAD_RECORD = (ValueError, KeyError)  # what `McapScan` itself raises at a broken record
 
 
-class _Cut(Exception):
-    def __init__(self, at: int, opcode: int | None = None, body=None):
-        self.at, self.opcode, self.body = at, opcode, body
+class _Records:
+    """The records that the `mcap` library's StreamReader reads from `data` from byte `end` on
+    (a file's records after its magic, or a chunk's), up to the first one it cannot read: then
+    `error` is what it raised, `end` the end of the records it yielded, and `cut` whether the data
+    ends inside the record it failed at: it ran out of data, or that record's length runs past the
+    end. StreamReader reads a record that the end of the data cuts as far as it goes and raises
+    then (EndOfFile, struct.error, ...), so what it yields is whole."""
 
+    def __init__(self, data: bytes, end: int = 0):
+        self.data, self.end, self.error, self.cut = data, end, None, False
 
-def _frames(buf, pos: int = 0) -> Iterator[tuple[int, memoryview]]:
-    """(opcode, body) of the records in buf from pos; raises _Cut(opcode, partial body) at a cut record."""
-    end = len(buf)
-    while pos < end:
-        if end - pos < _FRAME.size:
-            raise _Cut(pos)
-        opcode, length = _FRAME.unpack_from(buf, pos)
-        pos += _FRAME.size
-        if length > end - pos:
-            raise _Cut(pos - _FRAME.size, opcode, buf[pos:])
-        yield opcode, buf[pos : pos + length]
-        pos += length
+    def __iter__(self) -> Iterator:
+        from mcap.stream_reader import StreamReader
 
-
-def _string(body, pos: int) -> tuple[str, int]:
-    (n,) = struct.unpack_from("<I", body, pos)
-    if pos + 4 + n > len(body):
-        raise ValueError("string overruns its record")
-    return bytes(body[pos + 4 : pos + 4 + n]).decode(), pos + 4 + n
+        stream = io.BytesIO(self.data)
+        stream.seek(self.end)
+        try:
+            for record in StreamReader(stream, skip_magic=True, emit_chunks=True).records:
+                yield record
+                self.end = stream.tell()
+        except Exception as error:  # whatever a broken record makes it raise
+            length = int.from_bytes(self.data[self.end + 1 : self.end + _RECORD_HEAD], "little")
+            self.error = error
+            self.cut = stream.tell() == len(self.data) or self.end + _RECORD_HEAD + length > len(self.data)
 
 
 class McapScan:
-    """One MCAP file read front to back.
+    """One MCAP file read front to back by the `mcap` library's StreamReader (`_Records`), up to
+    its first broken record.
 
     `problem` says what was wrong (None for a whole file); `cut` whether that problem is
     only that the file ends early (a prefix of a valid file: its records up to the cut
-    are read, the part of a cut uncompressed chunk too), as opposed to garbage. `unclosed`:
-    the data section is whole but the file has no summary section, as a `BagWriter` leaves
-    it between flushes (its writer was killed before closing it), or it was cut after its
-    data section; nothing is lost then, and it is not a problem."""
+    are read, the whole messages of a cut uncompressed chunk too), as opposed to garbage.
+    `unclosed`: the data section is whole but the file has no summary section, as a
+    `BagWriter` leaves it between flushes (its writer was killed before closing it), or it
+    was cut or broken after its data section; nothing is lost then, and it is not a problem."""
 
     def __init__(self, path: Path):
         self.path = Path(path)
@@ -703,9 +697,10 @@ class McapScan:
         self.unclosed = False
         self._schemas: dict[int, str] = {}
         self._channels: dict[int, tuple[str, str, tuple]] = {}
-        self._data_end = False
 
     def messages(self) -> Iterator[RawMessage]:
+        from mcap.records import DataEnd, Footer
+
         try:
             data = self.path.read_bytes()
         except OSError as error:
@@ -720,91 +715,74 @@ class McapScan:
             else:
                 self.problem = f"not an MCAP file (no MCAP magic at the start of its {len(data)} bytes)"
             return
-        cut = None
+        records, data_end = _Records(data, len(MCAP_MAGIC)), False
         try:
-            for opcode, body in _frames(memoryview(data), len(MCAP_MAGIC)):
-                if opcode == _OP_FOOTER:
-                    (summary_start,) = struct.unpack_from("<Q", body, 0)
-                    self.unclosed = summary_start == 0
+            for record in records:
+                if isinstance(record, Footer):
+                    self.unclosed = record.summary_start == 0
                     return
-                if opcode == _OP_DATA_END:
-                    self._data_end = True
-                elif not self._data_end:
-                    yield from self._record(opcode, body)
-        except _Cut as error:
-            cut = error
-        except _BAD_RECORD as error:
-            self.problem = f"corrupt MCAP record after {self.count} messages ({type(error).__name__}: {error})"
-            return
-        if self._data_end:  # cut in the summary section: every message is there
+                if isinstance(record, DataEnd):
+                    data_end = True
+                elif not data_end:
+                    yield from self._record(record)
+        except _BAD_RECORD as error:  # a chunk that does not read, a message on no channel
+            records.error, records.cut = error, False
+        if data_end:  # cut or broken in the summary section: every message is there
             self.unclosed = True
             return
-        if cut is not None and cut.opcode == _OP_CHUNK:
-            try:
-                yield from self._chunk(cut.body, partial=True)
-            except _BAD_RECORD:
-                pass
-        where = f" (the record at byte {cut.at} runs past the end)" if cut else " (no footer)"
+        if not records.cut:
+            error = records.error
+            self.problem = f"corrupt MCAP record after {self.count} messages ({type(error).__name__}: {error})"
+            return
+        if records.end < len(data):
+            yield from self._cut_chunk(data[records.end :])
+        where = f" (the record at byte {records.end} runs past the end)" if records.end < len(data) else " (no footer)"
         self.problem, self.cut = f"MCAP file truncated after {self.count} messages{where}", True
 
-    def _record(self, opcode: int, body) -> Iterator[RawMessage]:
-        if opcode == _OP_SCHEMA:
-            (sid,) = struct.unpack_from("<H", body, 0)
-            self._schemas[sid] = _string(body, 2)[0]
-        elif opcode == _OP_CHANNEL:
-            cid, sid = struct.unpack_from("<HH", body, 0)
-            topic, pos = _string(body, 4)
-            _, pos = _string(body, pos)  # message encoding (cdr)
-            (meta_len,) = struct.unpack_from("<I", body, pos)
-            meta, pos, end = {}, pos + 4, pos + 4 + meta_len
-            while pos < end:
-                key, pos = _string(body, pos)
-                meta[key], pos = _string(body, pos)
-            self._channels[cid] = (topic, self._schemas.get(sid, ""), _qos_of(meta.get("offered_qos_profiles", "")))
-        elif opcode == _OP_MESSAGE:
-            cid, _, log_time, _ = struct.unpack_from("<HIQQ", body, 0)
-            topic, msgtype, qos = self._channels[cid]
+    def _record(self, record) -> Iterator[RawMessage]:
+        from mcap.records import Channel, Chunk, Message, Schema
+
+        if isinstance(record, Schema):
+            self._schemas[record.id] = record.name
+        elif isinstance(record, Channel):
+            qos = _qos_of(record.metadata.get("offered_qos_profiles", ""))
+            self._channels[record.id] = (record.topic, self._schemas.get(record.schema_id, ""), qos)
+        elif isinstance(record, Message):
+            topic, msgtype, qos = self._channels[record.channel_id]
             self.count += 1
-            yield RawMessage(topic, msgtype, log_time, bytes(body[22:]), qos)
-        elif opcode == _OP_CHUNK:
-            yield from self._chunk(body)
+            yield RawMessage(topic, msgtype, record.log_time, record.data, qos)
+        elif isinstance(record, Chunk):
+            yield from self._chunk(record)
 
-    def _chunk(self, body, partial: bool = False) -> Iterator[RawMessage]:
-        if len(body) < _CHUNK_HEAD.size + 4:
-            return
-        compression, pos = _string(body, _CHUNK_HEAD.size)
-        (length,) = struct.unpack_from("<Q", body, pos)
-        records = body[pos + 8 : pos + 8 + length]
-        if compression:
-            if partial:
-                return  # a cut compressed chunk cannot be salvaged
-            records = _decompress(body, compression, bytes(records))
+    def _chunk(self, chunk, cut: bool = False) -> Iterator[RawMessage]:
+        """The messages of a chunk: every one of a whole chunk (ValueError at a broken record); of one
+        the end of the file cuts (`cut`), the whole ones before the cut, if it is uncompressed."""
+        from mcap.stream_reader import get_chunk_data_stream
+
+        if cut and chunk.compression:
+            return  # a cut compressed chunk cannot be salvaged
         try:
-            for opcode, inner in _frames(records):
-                yield from self._record(opcode, inner)
-        except _Cut:
-            if not partial:
-                raise ValueError("a chunk's records overrun the chunk") from None
+            stream, size = get_chunk_data_stream(chunk)
+        except Exception as error:  # zstd and lz4 raise their own errors
+            raise ValueError(f"cannot decompress a {chunk.compression} chunk: {error}") from None
+        records = _Records(stream.read(size))
+        for record in records:
+            yield from self._record(record)
+        if records.end < len(records.data) and not cut:
+            raise ValueError(f"a chunk's records are broken ({type(records.error).__name__}: {records.error})")
 
+    def _cut_chunk(self, record: bytes) -> Iterator[RawMessage]:
+        """The whole messages of a chunk record that the end of the file cuts (`record`: from its
+        opcode on), as a kill during a `BagWriter` commit leaves one. mcap's StreamReader gives
+        none: it raises at a cut record without yielding it; mcap's Chunk.read reads its data as
+        far as it goes."""
+        from mcap.data_stream import ReadDataStream
+        from mcap.opcode import Opcode
+        from mcap.records import Chunk
 
-def _decompress(body, compression: str, data: bytes) -> bytes:
-    from mcap.records import Chunk
-    from mcap.stream_reader import get_chunk_data_stream
-
-    _, _, size, crc = _CHUNK_HEAD.unpack_from(body, 0)
-    chunk = Chunk(
-        compression=compression,
-        data=data,
-        message_end_time=0,
-        message_start_time=0,
-        uncompressed_crc=crc,
-        uncompressed_size=size,
-    )
-    try:
-        stream, length = get_chunk_data_stream(chunk)
-    except Exception as error:
-        raise ValueError(f"cannot decompress a {compression} chunk: {error}") from None
-    return stream.read(length)
+        if record[0] == Opcode.CHUNK:
+            with contextlib.suppress(Exception):  # a header cut short, a message on no channel
+                yield from self._chunk(Chunk.read(ReadDataStream(io.BytesIO(record[_RECORD_HEAD:]))), cut=True)
 
 
 def _qos_of(text: str) -> tuple:
@@ -1021,7 +999,7 @@ class EpisodeList(list):
 def _file_episodes(file: Path, scan: McapScan) -> tuple[list[EpisodeRecord], int]:
     episodes, malformed = {}, 0
     for raw in scan.messages():
-        if raw.topic not in _topics():
+        if raw.topic not in topics.TOPICS:
             continue  # a foreign topic recorded alongside: not ours to decode
         try:
             obj = decode(raw.topic, raw.data, raw.msgtype)

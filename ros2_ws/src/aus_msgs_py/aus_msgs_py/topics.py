@@ -54,9 +54,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String, UInt8MultiArray
 
 from . import codecs
@@ -75,7 +75,9 @@ EPISODE = f"{NAMESPACE}/episode"
 GRAPH_DEPTH = 102
 
 
-def _qos(depth: int, latched: bool = True) -> QoSProfile:
+def _qos(depth: int, latched: bool = True):
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
         depth=depth,
@@ -86,13 +88,26 @@ def _qos(depth: int, latched: bool = True) -> QoSProfile:
 
 @dataclass(frozen=True)
 class Topic:
+    """One topic of the table. Its QoS profiles are rclpy's, made when first asked for: the names,
+    types and codecs import without rclpy (reading a bag needs none)."""
+
     name: str
     msg_type: type
     type_name: str  # the ROS type name, as bags record it
-    qos: QoSProfile  # what every publisher offers (and the recorder requests)
-    live_qos: QoSProfile  # what a live node subscribes with (module docstring)
+    depth: int  # the history every publisher offers
     encode: Callable
     decode: Callable
+    live_latched: bool = False  # whether a live node subscribes transient local (module docstring)
+
+    @cached_property
+    def qos(self):
+        """What every publisher offers (and the recorder requests): an rclpy QoSProfile."""
+        return _qos(self.depth)
+
+    @cached_property
+    def live_qos(self):
+        """What a live node subscribes with (module docstring): an rclpy QoSProfile."""
+        return _qos(self.depth, self.live_latched)
 
 
 TOPICS: dict[str, Topic] = {
@@ -102,17 +117,16 @@ TOPICS: dict[str, Topic] = {
             GRAPH,
             UInt8MultiArray,
             "std_msgs/msg/UInt8MultiArray",
-            _qos(GRAPH_DEPTH),
-            _qos(GRAPH_DEPTH),
+            GRAPH_DEPTH,
             codecs.encode_graph,
             codecs.decode_graph,
+            live_latched=True,
         ),
         Topic(
             FAILURES,
             DiagnosticArray,
             "diagnostic_msgs/msg/DiagnosticArray",
-            _qos(1000),
-            _qos(1000, latched=False),
+            1000,
             codecs.encode_failures,
             codecs.decode_failures,
         ),
@@ -120,26 +134,18 @@ TOPICS: dict[str, Topic] = {
             ACTION,
             DiagnosticArray,
             "diagnostic_msgs/msg/DiagnosticArray",
-            _qos(1000),
-            _qos(1000, latched=False),
+            1000,
             codecs.encode_action,
             codecs.decode_action,
         ),
         Topic(
-            TEACHER,
-            UInt8MultiArray,
-            "std_msgs/msg/UInt8MultiArray",
-            _qos(100),
-            _qos(100, latched=False),
-            codecs.encode_teacher,
-            codecs.decode_teacher,
+            TEACHER, UInt8MultiArray, "std_msgs/msg/UInt8MultiArray", 100, codecs.encode_teacher, codecs.decode_teacher
         ),
         Topic(
             APPLIED,
             DiagnosticArray,
             "diagnostic_msgs/msg/DiagnosticArray",
-            _qos(1000),
-            _qos(1000, latched=False),
+            1000,
             codecs.encode_applied,
             codecs.decode_applied,
         ),
@@ -147,11 +153,12 @@ TOPICS: dict[str, Topic] = {
             METRICS,
             DiagnosticArray,
             "diagnostic_msgs/msg/DiagnosticArray",
-            _qos(100),
-            _qos(100, latched=False),
+            100,
             codecs.encode_metrics,
             codecs.decode_metrics,
         ),
-        Topic(EPISODE, String, "std_msgs/msg/String", _qos(10), _qos(10), codecs.encode_summary, codecs.decode_summary),
+        Topic(
+            EPISODE, String, "std_msgs/msg/String", 10, codecs.encode_summary, codecs.decode_summary, live_latched=True
+        ),
     )
 }
