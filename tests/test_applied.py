@@ -118,7 +118,7 @@ def test_a_bag_reads_back_what_was_applied_and_training_uses_it(tmp_path):
     from aus_policy.agent import Agent
     from aus_policy.config import METHODS
     from aus_policy.distill import load_episode
-    from aus_policy.ppo import demonstration_of
+    from aus_policy.training_data import demonstration_of
 
     both = read_one(tmp_path, "both", episode_with_two_answers(applied=True))
     assert both.complete and [a.step for a in both.applied] == list(range(1, 13)) and len(both.actions) == 24

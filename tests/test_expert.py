@@ -14,8 +14,8 @@ from aus_policy.distill import load_episode
 from aus_policy.episode_log import EpisodeError
 from aus_policy.expert import labelled_episode
 from aus_policy.learned_policy import LearnedPolicy
-from aus_policy.ppo import sample_specs
 from aus_policy.rollout import RolloutPlanner
+from aus_policy.training_data import sample_specs
 from aus_sim.episode import Episode
 from aus_sim.observation import GAIN_FEATURE, N_PAIR_FEATURES, observe
 from aus_sim.snapshot import state_of

@@ -27,19 +27,9 @@ from aus_policy.distill import (
 )
 from aus_policy.distributions import ActionLogProbs
 from aus_policy.episode_log import play_episode
-from aus_policy.ppo import (
-    PPOConfig,
-    action_index,
-    bag_demonstrations,
-    behaviour_cloning,
-    collect,
-    demonstrations,
-    gae,
-    ppo_update,
-    reconstruction_term,
-    sample_specs,
-)  # fmt: skip
+from aus_policy.ppo import PPOConfig, behaviour_cloning, collect, gae, ppo_update, reconstruction_term
 from aus_policy.registry import make_policy
+from aus_policy.training_data import action_index, bag_demonstrations, demonstrations, sample_specs
 from aus_sim.env import DEFAULT_SHAPING_WEIGHT
 from aus_sim.episode import Episode
 from aus_sim.metapaths import METAPATHS

@@ -15,8 +15,9 @@ from aus_msgs_py.bag import read_episodes, write_episode
 from aus_msgs_py.topics import ACTION, GRAPH
 from aus_policy.agent import Agent
 from aus_policy.config import METHODS
-from aus_policy.ppo import PPOConfig, bag_demonstrations, bag_observations, behaviour_cloning, demonstrations
+from aus_policy.ppo import PPOConfig, behaviour_cloning
 from aus_policy.registry import make_policy
+from aus_policy.training_data import bag_demonstrations, bag_observations, demonstrations
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import state_of
 from aus_sim.topology import generate

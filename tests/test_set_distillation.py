@@ -15,7 +15,7 @@ from aus_policy.config import METHODS
 from aus_policy.distill import DistillConfig, EpisodeError, TeacherCode, distillation_loss, load_episode
 from aus_policy.episode_log import play_episode
 from aus_policy.learned_policy import LearnedPolicy
-from aus_policy.ppo import sample_specs, validation_specs
+from aus_policy.training_data import sample_specs, validation_specs
 from aus_sim.budget import auto_budget
 from aus_sim.episode import EpisodeSpec
 from aus_sim.snapshot import state_of

@@ -83,21 +83,76 @@ def die(message: str) -> typing.NoReturn:
     raise SystemExit(2)
 
 
-class CsvLog:
-    """A CSV log written a row at a time and flushed after each, so that a running or an
-    interrupted run's log is complete up to its last step."""
+class RunLog:
+    """One run's log, a dict of scalars per step (CleanRL's `writer.add_scalar` calls and
+    print, in one place): `log(row)` writes the row to the CSV file `path` (its `columns`
+    fixed here, a missing value empty, flushed at once so that a running or an interrupted
+    run's log is whole up to its last step) and, with `tensorboard` (a folder), every number
+    of the row but the `counters` as the scalar `group/key` (validation_R as validation/R) at
+    step `row[step]`; `line` is printed as it is."""
 
-    def __init__(self, path: Path, header: typing.Sequence[str]):
+    def __init__(self, path: Path, columns: typing.Sequence[str], tensorboard: Path | None = None, group: str = "",
+                 step: str = "", counters: typing.Sequence[str] = ()):  # fmt: skip
+        self.columns, self.group, self.step, self.counters = list(columns), group, step, {step, *counters}
         self._file = open(path, "w", newline="")
-        self._writer = csv.writer(self._file)
-        self.write(header)
-
-    def write(self, row: typing.Sequence) -> None:
-        self._writer.writerow(row)
+        self._csv = csv.writer(self._file)
+        self._csv.writerow(self.columns)
         self._file.flush()
+        self._writer = None
+        if tensorboard is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(str(tensorboard))
+
+    def log(self, row: dict, line: str | None = None) -> None:
+        unknown = set(row) - set(self.columns)
+        if unknown:
+            raise KeyError(f"not a column of this log: {sorted(unknown)}")
+        self._csv.writerow([_cell(row.get(column, "")) for column in self.columns])
+        self._file.flush()
+        if self._writer is not None:
+            for key, value in row.items():
+                if key not in self.counters and isinstance(value, (int, float)):
+                    tag = "validation/R" if key == "validation_R" else f"{self.group}/{key}"
+                    self._writer.add_scalar(tag, value, row[self.step])
+        if line is not None:
+            print(line, flush=True)
 
     def close(self) -> None:
         self._file.close()
+        if self._writer is not None:
+            self._writer.close()
+
+
+def _cell(value) -> str:
+    """A CSV cell: a float with 6 significant digits (enough for R and the losses), anything else as it is."""
+    return f"{value:.6g}" if isinstance(value, float) else str(value)
+
+
+class KeepBest:
+    """The checkpoint at `path` is the model at its best score so far: `offer(score, save)`
+    calls `save(path)` when `score` beats every earlier one (higher is better; lower with
+    `minimise`), and keeps `info` of it. `kept` is false until something was offered."""
+
+    def __init__(self, path: Path, what: str = "validation R", minimise: bool = False):
+        self.path, self.what, self.minimise = path, what, minimise
+        self.score: float | None = None
+        self.info: dict = {}
+
+    @property
+    def kept(self) -> bool:
+        return self.score is not None
+
+    def offer(self, score: float, save: typing.Callable[[Path], None], **info) -> bool:
+        better = self.score is None or (score < self.score if self.minimise else score > self.score)
+        if better:
+            self.score, self.info = score, info
+            save(self.path)
+        return better
+
+    def describe(self) -> str:
+        """How the checkpoint was chosen, for a script's last line."""
+        return f"{self.what} {self.score:.4f}" if self.kept else f"no {self.what} was measured: the last one"
 
 
 class GracefulStop:
@@ -254,13 +309,3 @@ def require_positive(args, *names: str) -> None:
         value = getattr(args, name)
         if value <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {value}")
-
-
-def validated(best_R: float) -> bool:
-    """Whether a validation ran: the scripts start best_R at -1, and R is in [0, 1]."""
-    return best_R >= 0
-
-
-def kept_checkpoint(best_R: float) -> str:
-    """How a training script's best.ckpt was chosen, for its last line."""
-    return f"validation R {best_R:.4f}" if validated(best_R) else "no validation ran: the last one"

@@ -34,7 +34,7 @@ import train_student
 from cli import (
     EXIT_INTERRUPTED,
     MIN_NODES,
-    CsvLog,
+    RunLog,
     check_no_bags,
     create_output,
     parse_args,
@@ -50,9 +50,9 @@ from aus_policy.config import NOOPS
 from aus_policy.distill import KD_TARGETS
 from aus_policy.evaluate import completed
 from aus_policy.expert import labelled_episode
-from aus_policy.ppo import sample_specs
 from aus_policy.registry import make_policy
 from aus_policy.rollout import DEFAULT_CANDIDATES, DEFAULT_LABEL, DEFAULT_TEMPERATURE, LABELS
+from aus_policy.training_data import sample_specs
 from aus_sim.outputs import write_atomically
 
 
@@ -206,7 +206,7 @@ def main(argv=None) -> None:
     check_no_bags(Path(args.out) / "bags")
     out = create_output(args.out)
     rng = np.random.default_rng(args.seed)
-    rounds = CsvLog(out / "rounds.csv", ["round", "episodes", "actor", "actor_R", "validation_R", "wall_s"])
+    rounds = RunLog(out / "rounds.csv", ["round", "episodes", "actor", "actor_R", "validation_R", "wall_s"])
     started = time.monotonic()
 
     print(
@@ -216,9 +216,8 @@ def main(argv=None) -> None:
     validation_R = distil(
         args, out / "bags", out / "round-0", args.epochs, args.learning_rate, Path(args.init) if args.init else None
     )
-    rounds.write(
-        [0, args.episodes, "rollout", f"{actor_R:.4f}", f"{validation_R:.4f}", f"{time.monotonic() - started:.0f}"]
-    )
+    rounds.log(dict(round=0, episodes=args.episodes, actor="rollout", actor_R=actor_R, validation_R=validation_R,
+                    wall_s=time.monotonic() - started))  # fmt: skip
     played, latest = args.episodes, out / "round-0" / "best.ckpt"
     for k in range(1, args.dagger_rounds + 1):
         print(f"round {k}: the student ({latest}) plays {args.dagger_episodes} episodes, the planner labels them")
@@ -233,16 +232,8 @@ def main(argv=None) -> None:
         validation_R = distil(
             args, out / "bags", out / f"round-{k}", args.dagger_epochs, args.learning_rate / 3, latest
         )
-        rounds.write(
-            [
-                k,
-                args.dagger_episodes,
-                "student",
-                f"{actor_R:.4f}",
-                f"{validation_R:.4f}",
-                f"{time.monotonic() - started:.0f}",
-            ]
-        )
+        rounds.log(dict(round=k, episodes=args.dagger_episodes, actor="student", actor_R=actor_R,
+                        validation_R=validation_R, wall_s=time.monotonic() - started))  # fmt: skip
         latest = out / f"round-{k}" / "best.ckpt"
     rounds.close()
     write_atomically(out / "student.ckpt", latest.read_bytes())

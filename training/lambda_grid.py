@@ -45,7 +45,8 @@ from cli import (
 from aus_policy.agent import load_agent
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.evaluate import Job, paired, run_jobs, standard_error, swarm_line, write_run
-from aus_policy.ppo import ROLLOUT_BATCH, collect, sample_specs
+from aus_policy.ppo import ROLLOUT_BATCH, collect
+from aus_policy.training_data import sample_specs
 from aus_sim.episode import DEFAULT_HORIZON
 from aus_sim.outputs import save_figure, write_atomically
 from aus_sim.seeds import eval_seeds

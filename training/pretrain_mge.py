@@ -22,13 +22,15 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 from cli import (
-    CsvLog,
     GracefulStop,
+    KeepBest,
+    RunLog,
     create_output,
     die,
     parse_args,
@@ -39,14 +41,13 @@ from cli import (
     run_script,
     start_run,
 )
-from torch.utils.tensorboard import SummaryWriter
 
 from aus_policy.agent import Agent, parameter_count, save_agent
 from aus_policy.batching import collate
 from aus_policy.config import METHODS
 from aus_policy.evaluate import time_left
 from aus_policy.mge import contrastive_reconstruction_loss, reconstruction_auc
-from aus_policy.ppo import bag_observations
+from aus_policy.training_data import bag_observations
 from aus_sim.outputs import write_atomically
 
 MGE_METHODS = ("teacher", "wo-mpa")  # the PPO agents with meta-path channels (what train_teacher.py --init takes)
@@ -116,10 +117,10 @@ def main(argv=None) -> Path:
 
     optimizer = torch.optim.AdamW(agent.encoder.parameters(), lr=args.learning_rate)
     write_atomically(out / "config.json", json.dumps({"args": asdict(args), "agent": agent.config.as_dict()}, indent=2))
-    writer = SummaryWriter(str(out / "tb"))
-    progress = CsvLog(out / "progress.csv", ["epoch", "wall_s", "train_loss", "held_out_loss", "held_out_auc"])
-
-    best_loss, train_loss = float("inf"), float("nan")
+    progress = RunLog(out / "progress.csv", ["epoch", "wall_s", "train_loss", "held_out_loss", "held_out_auc"], out / "tb",
+                      "pretrain", step="epoch", counters=("wall_s",))  # fmt: skip
+    best = KeepBest(out / "encoder.ckpt", what="held-out loss", minimise=True)
+    train_loss = float("nan")
     with GracefulStop(STOP_STEP) as stop:
         loop_started = time.monotonic()
         for epoch in range(args.epochs + 1):  # epoch 0: the untrained encoder
@@ -137,36 +138,26 @@ def main(argv=None) -> Path:
                     losses.append(loss.item())
                 train_loss = float(np.mean(losses))
             held_loss, auc = held_out_metrics(agent, held_out, args.batch_graphs, args.seed)
-            if held_loss < best_loss:
-                best_loss, best = held_loss, (epoch, auc)
-                save_agent(
-                    out / "encoder.ckpt",
-                    agent,
-                    args.method,
-                    {
-                        "pretrained": {
-                            "epoch": epoch,
-                            "held_out_loss": held_loss,
-                            "held_out_auc": auc,
-                            "bags": args.bags,
-                            "seed": args.seed,
-                        }
-                    },
-                )
+            pretrained = {
+                "epoch": epoch,
+                "held_out_loss": held_loss,
+                "held_out_auc": auc,
+                "bags": args.bags,
+                "seed": args.seed,
+            }
+            save = partial(save_agent, agent=agent, kind=args.method, extra={"pretrained": pretrained})
+            best.offer(held_loss, save, epoch=epoch, auc=auc)
             wall = time.monotonic() - started
-            progress.write([epoch, f"{wall:.1f}", f"{train_loss:.5f}", f"{held_loss:.5f}", f"{auc:.4f}"])
-            for key, value in {"train_loss": train_loss, "held_out_loss": held_loss, "held_out_auc": auc}.items():
-                writer.add_scalar(f"pretrain/{key}", value, epoch)
             trained = f"train loss {train_loss:.4f}" if epoch else "untrained"
-            print(f"epoch {epoch}/{args.epochs}  {trained}  held-out loss {held_loss:.4f}  AUC {auc:.4f}  {wall:.0f} s  "
-                  f"{time_left(loop_started, epoch + 1, args.epochs + 1)}", flush=True)  # fmt: skip
+            progress.log(dict(epoch=epoch, wall_s=wall, train_loss=train_loss, held_out_loss=held_loss, held_out_auc=auc),
+                         f"epoch {epoch}/{args.epochs}  {trained}  held-out loss {held_loss:.4f}  AUC {auc:.4f}  {wall:.0f} s  "
+                         f"{time_left(loop_started, epoch + 1, args.epochs + 1)}")  # fmt: skip
             completed = epoch
             if stop.requested:
                 break
-        writer.close()
         progress.close()
         verdict = f"interrupted after epoch {completed}/{args.epochs}" if stop.requested else "done"
-        print(f"{verdict} in {time.monotonic() - started:.0f} s: {out / 'encoder.ckpt'} (epoch {best[0]}: held-out loss {best_loss:.4f}, AUC {best[1]:.4f}), "
+        print(f"{verdict} in {time.monotonic() - started:.0f} s: {out / 'encoder.ckpt'} (epoch {best.info['epoch']}: {best.describe()}, AUC {best.info['auc']:.4f}), "
               f"{out / 'progress.csv'}, {out / 'tb'}")  # fmt: skip
     stop.exit_if_requested()
     return out / "encoder.ckpt"

@@ -32,8 +32,8 @@ from cli import EXIT_INTERRUPTED, check_no_bags, parse_args, require_at_least, r
 
 from aus_policy.episode_log import RecordJob, record_episode
 from aus_policy.evaluate import BACKENDS, RAY_INSTALL, UsageError, check_backend, completed
-from aus_policy.ppo import sample_specs
 from aus_policy.registry import POLICY_NAMES, make_policy
+from aus_policy.training_data import sample_specs
 from aus_sim.budget import HELP as BUDGET_HELP
 from aus_sim.budget import parse_budget
 
@@ -110,7 +110,9 @@ def main(argv=None) -> Path:
                     flush=True,
                 )
     except KeyboardInterrupt:
-        print(f"interrupted: {len(results)} of {len(jobs)} episodes recorded -> {out} (each bag complete)")
+        # the episodes in progress have finished by now, some perhaps unreported: count their bags
+        recorded = sum(1 for _ in out.glob("*/*.mcap"))
+        print(f"interrupted: {recorded} of {len(jobs)} episodes recorded -> {out} (each bag complete)")
         raise SystemExit(EXIT_INTERRUPTED) from None
     print(
         f"recorded {len(results)} {args.policy} episodes (mean R {np.mean(results):.4f}) in {time.monotonic() - started:.0f} s -> {out}"

@@ -20,8 +20,8 @@ import numpy as np
 from cli import MIN_NODES, command_line, items, parse_args, require_at_least, require_checkpoint, run_script
 
 from aus_policy.evaluate import Job, run_jobs, swarm_line, write_run
-from aus_policy.ppo import validation_specs
 from aus_policy.registry import make_policy
+from aus_policy.training_data import validation_specs
 from aus_sim.seeds import VALIDATION_SEEDS
 
 EVERY_NODE = 0

@@ -27,17 +27,18 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 from cli import (
-    CsvLog,
     GracefulStop,
+    KeepBest,
+    RunLog,
     check_no_bags,
     create_output,
     die,
-    kept_checkpoint,
     parse_args,
     read_bags,
     require_at_least,
@@ -47,9 +48,7 @@ from cli import (
     run_script,
     start_run,
     swarm_sizes,
-    validated,
 )
-from torch.utils.tensorboard import SummaryWriter
 
 from aus_policy.agent import Agent, load_agent, parameter_count, save_agent, with_noop, with_rerank
 from aus_policy.checkpoint import CheckpointError
@@ -57,15 +56,8 @@ from aus_policy.config import METHODS, NOOPS
 from aus_policy.distill import KD_TARGETS, DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
 from aus_policy.evaluate import time_left
 from aus_policy.learned_policy import LearnedPolicy
-from aus_policy.ppo import (
-    ROLLOUT_BATCH,
-    PPOConfig,
-    collect,
-    mean_resilience,
-    ppo_update,
-    sample_specs,
-    validation_specs,
-)
+from aus_policy.ppo import ROLLOUT_BATCH, PPOConfig, collect, ppo_update
+from aus_policy.training_data import mean_resilience, sample_specs, validation_specs
 from aus_sim.budget import HELP as BUDGET_HELP
 from aus_sim.budget import parse_budget
 from aus_sim.outputs import write_atomically
@@ -285,11 +277,18 @@ def main(argv=None) -> None:
                 {"args": asdict(args), "agent": student.config.as_dict(), "loss": asdict(loss_config)}, indent=2
             ),
         )
-        writer = SummaryWriter(str(out / "tb"))
         columns = ("loss", "kl", "node_ce", "info_nce", "agreement", "shortlist_recall")
-        progress = CsvLog(out / "progress.csv", ["epoch", "wall_s", *columns, "buffer_teacher_R", "validation_R"])
+        progress = RunLog(out / "progress.csv", ["epoch", "wall_s", *columns, "buffer_teacher_R", "validation_R"], out / "tb",
+                          "distill", step="epoch", counters=("wall_s",))  # fmt: skip
+        best = KeepBest(out / "best.ckpt")
+        completed, epochs_started = 0, time.monotonic()
 
-        best_R, completed, epochs_started = -1.0, 0, time.monotonic()
+        def save(path: Path, epoch: int, validation_R: float | None = None) -> None:
+            meta = {"epoch": epoch, "seed": args.seed} | (
+                {} if validation_R is None else {"validation_R": validation_R}
+            )
+            save_agent(path, student, args.method, meta)
+
         for epoch in range(1, args.epochs + 1):
             if stop.requested:
                 break
@@ -307,29 +306,24 @@ def main(argv=None) -> None:
             validation_R = ""
             if validation and (epoch == args.epochs or (args.validate_every and epoch % args.validate_every == 0)):
                 validation_R = mean_resilience(LearnedPolicy(student, args.method), validation)
-                if validation_R > best_R:
-                    best_R = validation_R
-                    save_agent(
-                        out / "best.ckpt",
-                        student,
-                        args.method,
-                        {"epoch": epoch, "validation_R": validation_R, "seed": args.seed},
-                    )
+                best.offer(validation_R, partial(save, epoch=epoch, validation_R=validation_R))
             teacher_R = float(np.mean([e.R for e in buffer.episodes]))
-            for key, value in {**mean, "buffer_teacher_R": teacher_R}.items():
-                writer.add_scalar(f"distill/{key}", value, epoch)
-            if validation_R != "":
-                writer.add_scalar("validation/R", validation_R, epoch)
             wall = time.monotonic() - started
-            progress.write([epoch, f"{wall:.1f}"] + [f"{mean[k]:.5f}" for k in columns]
-                           + [f"{teacher_R:.4f}", validation_R if validation_R == "" else f"{validation_R:.4f}"])  # fmt: skip
-            print(f"epoch {epoch}/{args.epochs}  loss {mean['loss']:.4f}  kl {mean['kl']:.4f}  infonce {mean['info_nce']:.4f}  "
-                  f"agree {mean['agreement']:.2f}" + (f"  node ce {mean['node_ce']:.3f}  recall@{student.config.shortlist} {mean['shortlist_recall']:.2f}" if np.isfinite(mean["shortlist_recall"]) else "") + f"  {wall:.0f} s  {time_left(epochs_started, epoch, args.epochs)}" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
+            row = dict(
+                epoch=epoch,
+                wall_s=wall,
+                **{k: mean[k] for k in columns},
+                buffer_teacher_R=teacher_R,
+                validation_R=validation_R,
+            )
+            progress.log(row, f"epoch {epoch}/{args.epochs}  loss {mean['loss']:.4f}  kl {mean['kl']:.4f}  infonce {mean['info_nce']:.4f}  "
+                              f"agree {mean['agreement']:.2f}" + (f"  node ce {mean['node_ce']:.3f}  recall@{student.config.shortlist} {mean['shortlist_recall']:.2f}" if np.isfinite(mean["shortlist_recall"]) else "")
+                              + f"  {wall:.0f} s  {time_left(epochs_started, epoch, args.epochs)}" + (f"  validation R {validation_R:.4f} (best {best.score:.4f})" if validation_R != "" else ""))  # fmt: skip
             if teacher is not None and args.replace_every and epoch % args.replace_every == 0 and epoch < args.epochs:
                 buffer.add(teacher_episodes(buffer.replacement_count(0.25), update=args.teacher_updates))
             completed = epoch
-        for name in ("last.ckpt",) if validated(best_R) else ("last.ckpt", "best.ckpt"):
-            save_agent(out / name, student, args.method, {"epoch": completed, "seed": args.seed})
+        for name in ("last.ckpt",) if best.kept else ("last.ckpt", "best.ckpt"):
+            save(out / name, completed)
         if teacher is not None and args.teacher_updates:
             save_agent(
                 out / "teacher.ckpt",
@@ -337,11 +331,10 @@ def main(argv=None) -> None:
                 teacher_checkpoint.kind,
                 {"note": "the teacher after Algorithm 1's PPO steps"},
             )
-        writer.close()
         progress.close()
         verdict = f"interrupted after epoch {completed}/{args.epochs}" if stop.requested else "done"
         print(
-            f"{verdict} in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept_checkpoint(best_R)}), {out / 'last.ckpt'}, "
+            f"{verdict} in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({best.describe()}), {out / 'last.ckpt'}, "
             f"{out / 'progress.csv'}, {out / 'tb'}" + ("" if args.bags else f", {bags_dir}")
         )
     stop.exit_if_requested()

@@ -23,19 +23,20 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 from cli import (
     MIN_NODES,
-    CsvLog,
     GracefulStop,
+    KeepBest,
+    RunLog,
     check_no_bags,
     create_output,
     die,
     items,
-    kept_checkpoint,
     parse_args,
     read_bags,
     require_at_least,
@@ -44,31 +45,28 @@ from cli import (
     require_positive,
     run_script,
     start_run,
-    validated,
 )
-from torch.utils.tensorboard import SummaryWriter
 
 from aus_policy.agent import Agent, load_agent, parameter_count, save_agent
 from aus_policy.checkpoint import CheckpointError
 from aus_policy.config import METHODS
 from aus_policy.evaluate import time_left
 from aus_policy.learned_policy import LearnedPolicy
-from aus_policy.ppo import (
-    PPOConfig,
-    bag_demonstrations,
-    behaviour_cloning,
-    collect,
-    demonstrations,
-    mean_resilience,
-    ppo_update,
-    sample_specs,
-    validation_specs,
-)  # fmt: skip
+from aus_policy.ppo import PPOConfig, behaviour_cloning, collect, ppo_update
 from aus_policy.registry import POLICY_NAMES, make_policy
+from aus_policy.training_data import bag_demonstrations, demonstrations, mean_resilience, sample_specs, validation_specs
 from aus_sim.outputs import write_atomically
 
 PPO_METHODS = ("teacher", "wo-mpa", "wo-mge", "cgppo", "egcn")
 STOP_STEP = "step (a PPO iteration, or a warm-start epoch)"  # what Ctrl-C lets finish
+PPO_STATS = (
+    "policy_loss",
+    "value_loss",
+    "entropy",
+    "approx_kl",
+    "clip_fraction",
+    "explained_variance",
+)  # logged per iteration
 
 
 @dataclass
@@ -181,15 +179,22 @@ def main(argv=None) -> None:
     write_atomically(
         out / "config.json", json.dumps({"args": asdict(args), "agent": config.as_dict(), "ppo": asdict(ppo)}, indent=2)
     )
-    writer = SummaryWriter(str(out / "tb"))
-    progress = CsvLog(out / "progress.csv", ["iteration", "episodes", "env_steps", "wall_s", "steps_per_s", "mean_R", "mean_R_auc", "policy_loss",
-                                             "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance", "validation_R"])  # fmt: skip
-    episodes_csv = CsvLog(out / "episodes.csv", ["episode", "scenario", "damage", "seed", "R", "R_auc"])
+    progress = RunLog(out / "progress.csv", ["iteration", "episodes", "env_steps", "wall_s", "steps_per_s", "mean_R", "mean_R_auc", *PPO_STATS,
+                                             "validation_R"], out / "tb", "train", step="episodes", counters=("iteration", "env_steps", "wall_s"))  # fmt: skip
+    episodes_log = RunLog(out / "episodes.csv", ["episode", "scenario", "damage", "seed", "R", "R_auc"])
+    best = KeepBest(out / "best.ckpt")
     print(
         f"{args.method}: {parameter_count(agent).total:,} parameters, {iterations} iterations x {args.envs} episodes -> {out}"
     )
 
-    best_R, episodes, env_steps, started, completed, cloned = -1.0, 0, 0, time.monotonic(), 0, 0
+    episodes, env_steps, started, completed, cloned = 0, 0, time.monotonic(), 0, 0
+
+    def save(path: Path, validation_R: float | None = None) -> None:
+        meta = {"episodes": episodes, "seed": args.seed} | (
+            {} if validation_R is None else {"validation_R": validation_R}
+        )
+        save_agent(path, agent, args.method, meta)
+
     with GracefulStop(STOP_STEP) as stop:
         if args.warm_start_episodes and not args.warm_start_bags:
             demos = demonstrations(
@@ -214,11 +219,9 @@ def main(argv=None) -> None:
         if (
             validation and (args.init or args.warm_start_bags or args.warm_start_episodes) and not stop.requested
         ):  # PPO must beat where it starts
-            best_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
-            save_agent(
-                out / "best.ckpt", agent, args.method, {"episodes": 0, "validation_R": best_R, "seed": args.seed}
-            )
-            print(f"start: validation R {best_R:.4f}", flush=True)
+            start_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
+            best.offer(start_R, partial(save, validation_R=start_R))
+            print(f"start: validation R {start_R:.4f}", flush=True)
         ppo_started = time.monotonic()
         for iteration in range(1, iterations + 1):
             if stop.requested:
@@ -235,16 +238,9 @@ def main(argv=None) -> None:
             collect_s = time.monotonic() - collect_start
             stats = ppo_update(agent, optimizer, trajectories, ppo, rng)
             for k, traj in enumerate(trajectories):
-                episodes_csv.write(
-                    [
-                        episodes + k,
-                        traj.spec.scenario,
-                        traj.spec.damage,
-                        traj.spec.seed,
-                        f"{traj.R:.5f}",
-                        f"{traj.R_auc:.5f}",
-                    ]
-                )
+                spec = traj.spec
+                episodes_log.log(dict(episode=episodes + k, scenario=spec.scenario, damage=spec.damage, seed=spec.seed,
+                                      R=traj.R, R_auc=traj.R_auc))  # fmt: skip
                 if traj.log is not None:
                     traj.log.write_into(out / "bags")
             episodes += len(trajectories)
@@ -255,38 +251,19 @@ def main(argv=None) -> None:
                 iteration == iterations or (args.validate_every and iteration % args.validate_every == 0)
             ):
                 validation_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
-                if validation_R > best_R:
-                    best_R = validation_R
-                    save_agent(
-                        out / "best.ckpt",
-                        agent,
-                        args.method,
-                        {"episodes": episodes, "validation_R": validation_R, "seed": args.seed},
-                    )
-            mean_R = float(np.mean([t.R for t in trajectories]))
-            row = {
-                "mean_R": mean_R,
-                "mean_R_auc": float(np.mean([t.R_auc for t in trajectories])),
-                **stats,
-                "steps_per_s": steps / collect_s,
-            }
-            for key, value in row.items():
-                writer.add_scalar(f"train/{key}", value, episodes)
-            if validation_R != "":
-                writer.add_scalar("validation/R", validation_R, episodes)
+                best.offer(validation_R, partial(save, validation_R=validation_R))
             wall = time.monotonic() - started
-            progress.write([iteration, episodes, env_steps, f"{wall:.1f}", f"{row['steps_per_s']:.1f}", f"{mean_R:.4f}", f"{row['mean_R_auc']:.4f}"]
-                           + [f"{stats[k]:.5f}" for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance")]
-                           + [validation_R if validation_R == "" else f"{validation_R:.4f}"])  # fmt: skip
-            print(f"iter {iteration}/{iterations}  episodes {episodes}  R {mean_R:.3f}  kl {stats['approx_kl']:.4f}  "
-                  f"clip {stats['clip_fraction']:.2f}  ev {stats['explained_variance']:.2f}  {row['steps_per_s']:.0f} steps/s  "
-                  f"{wall:.0f} s  {time_left(ppo_started, iteration, iterations)}" + (f"  validation R {validation_R:.4f} (best {best_R:.4f})" if validation_R != "" else ""), flush=True)  # fmt: skip
+            row = dict(iteration=iteration, episodes=episodes, env_steps=env_steps, wall_s=wall, steps_per_s=steps / collect_s,
+                       mean_R=float(np.mean([t.R for t in trajectories])), mean_R_auc=float(np.mean([t.R_auc for t in trajectories])),
+                       **{k: stats[k] for k in PPO_STATS}, validation_R=validation_R)  # fmt: skip
+            progress.log(row, f"iter {iteration}/{iterations}  episodes {episodes}  R {row['mean_R']:.3f}  kl {stats['approx_kl']:.4f}  "
+                              f"clip {stats['clip_fraction']:.2f}  ev {stats['explained_variance']:.2f}  {row['steps_per_s']:.0f} steps/s  "
+                              f"{wall:.0f} s  {time_left(ppo_started, iteration, iterations)}" + (f"  validation R {validation_R:.4f} (best {best.score:.4f})" if validation_R != "" else ""))  # fmt: skip
             completed = iteration
-        for name in ("last.ckpt",) if validated(best_R) else ("last.ckpt", "best.ckpt"):
-            save_agent(out / name, agent, args.method, {"episodes": episodes, "seed": args.seed})
-        writer.close()
+        for name in ("last.ckpt",) if best.kept else ("last.ckpt", "best.ckpt"):
+            save(out / name)
         progress.close()
-        episodes_csv.close()
+        episodes_log.close()
         verdict = "done"
         if stop.requested:
             verdict = (
@@ -295,7 +272,7 @@ def main(argv=None) -> None:
                 else f"interrupted after warm-start epoch {cloned}/{args.warm_start_epochs}"
             )
         print(
-            f"{verdict} in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({kept_checkpoint(best_R)}), {out / 'last.ckpt'}, "
+            f"{verdict} in {time.monotonic() - started:.0f} s: {out / 'best.ckpt'} ({best.describe()}), {out / 'last.ckpt'}, "
             f"{out / 'progress.csv'}, {out / 'episodes.csv'}, {out / 'tb'}" + (f", {out / 'bags'}" if args.bags else "")
         )
     stop.exit_if_requested()
