@@ -32,6 +32,7 @@ from gymnasium import spaces
 from sb3_contrib import MaskablePPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
@@ -120,6 +121,7 @@ def main(argv=None) -> int:
         seed=args.seed,
         policy_kwargs={"features_extractor_class": GraphExtractor, "net_arch": {"pi": [64], "vf": [64]}},
     )
+    model.set_logger(Logger(None, []))  # progress is ProgressR's: no SB3 log folder left in /tmp
     print(f"MaskablePPO, {args.steps:,} steps, K = {args.candidates}, seed {args.seed}", flush=True)
     model.learn(args.steps, callback=ProgressR(args.steps))
     venv.close()

@@ -13,11 +13,13 @@ from sb3_contrib import MaskablePPO
 from sb3_contrib.common.maskable.utils import get_action_masks
 from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
 from aus_sim.env import EPISODE_INFO_KEY, SwarmRecoveryEnv, make_vec_env
 
 CANDIDATES = {"actions": "candidates", "max_candidates": 16, "horizon": 8}
+QUIET = Logger(None, [])  # SB3 writes nothing, and leaves no SB3-<time> folder in /tmp
 
 
 @pytest.mark.parametrize("kwargs", [{"observation": "box"}, {"observation": "box", **CANDIDATES}])
@@ -66,6 +68,7 @@ def test_maskable_ppo_learns_through_vecnormalize_on_the_box_observation():
     model = MaskablePPO(
         "MlpPolicy", venv, n_steps=8, batch_size=16, n_epochs=1, seed=0, policy_kwargs={"net_arch": [16]}
     )
+    model.set_logger(QUIET)
     model.learn(32)
     assert len(model.ep_info_buffer) >= 2 and all("r" in e for e in model.ep_info_buffer)  # SB3's own summary, intact
     venv.close()
@@ -76,6 +79,7 @@ def test_maskable_ppo_takes_the_dict_observation():
     model = MaskablePPO(
         "MultiInputPolicy", venv, n_steps=8, batch_size=8, n_epochs=1, seed=1, policy_kwargs={"net_arch": [16]}
     )
+    model.set_logger(QUIET)
     model.learn(16)
     obs = venv.reset()
     action, _ = model.predict(obs, action_masks=get_action_masks(venv), deterministic=True)
