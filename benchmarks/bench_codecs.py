@@ -22,7 +22,7 @@ from report import add_out_argument, write_report
 
 from aus_msgs_py import topics
 from aus_msgs_py.auth import Authenticator
-from aus_msgs_py.messages import ActionList, Failure, FailureBatch, StepMetrics
+from aus_msgs_py.messages import ActionList, AppliedActions, Failure, FailureBatch, StepMetrics
 from aus_sim.budget import auto_budget
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.snapshot import snapshot_of
@@ -55,6 +55,11 @@ def round_trip_ms(topic: topics.Topic, sample, repeats: int) -> tuple[dict[str, 
     return times, size
 
 
+def applied(actions: list[tuple[int, int]]) -> AppliedActions:
+    """What the simulator reports for step 7 when it applied `actions` (/aus/applied)."""
+    return AppliedActions(0, 7, 0, tuple(v for v, _ in actions), tuple(u for _, u in actions), "greedy")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="185,10000", help="comma-separated node counts (default: 185,10000)")
@@ -81,14 +86,15 @@ def main(argv=None) -> None:
                 ),
             ),
             (topics.ACTION, 1, ActionList.of(0, 7, 0, actions[:1], "greedy", 12345)),
+            *([(topics.ACTION, len(actions), ActionList.of(0, 7, 0, actions, "greedy", 12345))] if budget > 1 else []),
+            (topics.APPLIED, 1, applied(actions[:1])),
+            *([(topics.APPLIED, len(actions), applied(actions))] if budget > 1 else []),
             (topics.METRICS, None, StepMetrics(0, 6, 0, 40.0, 90.0, 0.5)),
         ]
-        if budget > 1:
-            samples.insert(3, (topics.ACTION, len(actions), ActionList.of(0, 7, 0, actions, "greedy", 12345)))
         repeats = max(20, args.repeats * 185 // n) if n > 185 else args.repeats
         for name, count, sample in samples:
             reps = (
-                args.repeats if name == topics.ACTION else repeats
+                args.repeats if name in (topics.ACTION, topics.APPLIED) else repeats
             )  # a list does not grow with the swarm beyond its B
             times, size = round_trip_ms(topics.TOPICS[name], sample, reps)
             medians = {key: float(np.median(values)) for key, values in times.items()}

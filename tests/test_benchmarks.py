@@ -13,6 +13,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 import bench_breakdown  # noqa: E402
+import bench_codecs  # noqa: E402
 import bench_policies  # noqa: E402
 
 STUDENT = f"student:{REPO / 'models' / 'student.ckpt'}"
@@ -136,3 +137,20 @@ def test_latency_benchmark_measures_a_veth_link_against_the_same_host_in_the_sam
     ]
     assert "| 40 | greedy | on |" in report.split("What the link adds")[1]
     assert set(namespaces()) == before  # the benchmark's two namespaces are gone
+
+
+def test_codec_benchmark_times_every_topic_and_the_action_lists_of_a_budget(tmp_path):
+    """/aus/action and /aus/applied with one action and with B = auto's (3 at 400 nodes), every other topic once."""
+    bench_codecs.main(["--sizes", "40,400", "--repeats", "3", "--out", str(tmp_path)])
+    rows = json.loads((tmp_path / "bench_codecs.json").read_text())
+    listed = [(r["nodes"], r["topic"], r["actions"]) for r in rows]
+    for nodes, budget in ((40, 1), (400, 3)):
+        lists = [
+            (nodes, topic, count) for topic in ("/aus/action", "/aus/applied") for count in dict.fromkeys((1, budget))
+        ]
+        assert set(lists) <= set(listed), listed
+        assert {(nodes, topic) for topic in ("/aus/graph", "/aus/failures", "/aus/metrics")} <= {
+            (n, t) for n, t, _ in listed
+        }
+    assert all(r["bytes"] > 0 and r["median_ms"] > 0 for r in rows), rows
+    assert "| 400 | /aus/applied (3 actions) |" in (tmp_path / "bench_codecs.md").read_text()
