@@ -141,18 +141,18 @@ def core_episode(
 ) -> tuple[float, dict[int, list[tuple[int, int]]]]:
     """What the live system must reproduce: the episode of `seed` in the pure core, with Greedy (the policy the
     fault suite runs): its R and the actions applied in each step."""
+    from aus_policy.policy import play
     from aus_policy.registry import make_policy
     from aus_sim.episode import Episode, EpisodeSpec
     from aus_sim.topology import generate
 
     spec = EpisodeSpec(generate(nodes, seed), scenario, damage, seed, horizon)
-    agent, episode, applied = make_policy("greedy", seed=seed), Episode(spec), {}
-    agent.reset(spec)
-    while not episode.done:
-        action = agent.act(episode.state)
-        report = episode.step(action)
+    applied = {}
+
+    def record(action, report, decision_s) -> None:
         applied[report.t] = [action] if action is not None and report.outcomes[0].applied else []
-    return episode.result().R, applied
+
+    return play(make_policy("greedy", seed=seed), Episode(spec), record).result().R, applied
 
 
 class Attacker:

@@ -17,14 +17,13 @@ aus-eval's worker processes).
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 import torch
 from report import decision_time_arguments, shipped_models, write_report
 
 from aus_policy.evaluate import policy_labels
-from aus_policy.policy import choose_actions
+from aus_policy.policy import play
 from aus_policy.registry import make_policy
 from aus_sim.budget import resolve_budget
 from aus_sim.cli import budget_arg
@@ -33,15 +32,12 @@ from aus_sim.seeds import eval_seeds
 from aus_sim.topology import generate
 
 
-def play(policy_name: str, spec: EpisodeSpec) -> tuple[list[float], float]:
+def timed_episode(policy_name: str, spec: EpisodeSpec) -> tuple[list[float], float]:
     """(decision times in ms, R) of one episode: `act` with B = 1, else the list of B actions."""
-    policy, episode, times = make_policy(policy_name, seed=spec.seed), Episode(spec), []
-    policy.reset(spec)
-    while not episode.done:
-        t0 = time.perf_counter()
-        actions = policy.act(episode.state) if spec.budget == 1 else choose_actions(policy, episode.state, spec.budget)
-        times.append((time.perf_counter() - t0) * 1e3)
-        episode.step(actions)
+    times = []
+    episode = play(
+        make_policy(policy_name, seed=spec.seed), Episode(spec), lambda a, r, seconds: times.append(seconds * 1e3)
+    )
     return times, episode.result().R
 
 
@@ -66,7 +62,7 @@ def main(argv=None) -> None:
         for seed in eval_seeds(args.episodes):
             spec = EpisodeSpec(generate(nodes, seed), "MA", 0.5, seed, budget=resolve_budget(args.budget, nodes))
             for name in names:  # in turns: one episode each
-                episode_times, R = play(name, spec)
+                episode_times, R = timed_episode(name, spec)
                 times[name] += episode_times
                 total_R[name] += R / args.episodes
         medians = {labels[name]: float(np.median(times[name])) for name in names}

@@ -20,6 +20,7 @@ from live import live_env, policy_process, run_sim  # noqa: E402
 from netns import namespaces, netns_unavailable, veth_link  # noqa: E402
 from ros_helpers import private_domain  # noqa: E402
 
+from aus_policy.policy import play  # noqa: E402
 from aus_policy.registry import make_policy  # noqa: E402
 from aus_sim.episode import Episode, EpisodeSpec  # noqa: E402
 from aus_sim.topology import generate  # noqa: E402
@@ -37,12 +38,7 @@ def can_make_namespaces():
 def core_R(nodes: int, horizon: int, seed: int) -> float:
     """Greedy's R on the episode of `seed` (MA at 50 %) in the pure core, one process, no ROS."""
     spec = EpisodeSpec(generate(nodes, seed), "MA", 0.5, seed, horizon)
-    policy = make_policy("greedy", seed=seed)
-    policy.reset(spec)
-    episode = Episode(spec)
-    while not episode.done:
-        episode.step(policy.act(episode.state))
-    return episode.result().R
+    return play(make_policy("greedy", seed=seed), Episode(spec)).result().R
 
 
 @pytest.mark.parametrize(

@@ -17,6 +17,7 @@ from aus_policy.baselines import (
 )
 from aus_policy.ga import GeneticPlanner, rank_actions
 from aus_policy.policy import Policy
+from aus_policy.policy import play as play_episode
 from aus_policy.registry import POLICY_NAMES, make_policy
 from aus_sim.attacks import SCENARIOS
 from aus_sim.episode import Episode, EpisodeSpec
@@ -52,6 +53,22 @@ def play(pol, spec, check=True):
         episode.step(action)
     assert episode.counts.rejected == 0
     return episode.result(), actions
+
+
+def test_play_runs_the_whole_episode_and_reports_every_step():
+    """policy.play, the one episode loop: the answers of a hand-written loop, step by step, and lists with a budget."""
+    spec, steps = EpisodeSpec(SMALL, "MA", 0.5, seed=11), []
+    episode = play_episode(
+        policy("greedy"), Episode(spec), lambda answer, report, s: steps.append((answer, report.t, s))
+    )
+    expected, actions = play(policy("greedy"), spec)
+    assert episode.done and episode.result() == expected
+    assert [a for a, _, _ in steps] == actions and [t for _, t, _ in steps] == list(range(1, spec.horizon + 1))
+    assert all(s >= 0 for *_, s in steps)
+    lists = []
+    budgeted = EpisodeSpec(SMALL, "MA", 0.5, seed=11, budget=3)
+    play_episode(policy("greedy"), Episode(budgeted), lambda answer, report, s: lists.append(answer))
+    assert all(isinstance(a, list) and len(a) <= 3 for a in lists) and any(len(a) > 1 for a in lists)
 
 
 @pytest.mark.parametrize("name", POLICY_NAMES)

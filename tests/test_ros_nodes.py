@@ -30,6 +30,7 @@ from aus_msgs_py.messages import ActionList  # noqa: E402
 from aus_policy.agent import Agent, save_agent  # noqa: E402
 from aus_policy.config import METHODS  # noqa: E402
 from aus_policy.evaluate import Job, run_episode  # noqa: E402
+from aus_policy.policy import play  # noqa: E402
 from aus_policy.policy_node import PolicyNode  # noqa: E402
 from aus_policy.registry import make_policy  # noqa: E402
 from aus_sim.attacks import plan_attack  # noqa: E402
@@ -59,12 +60,7 @@ def core_R(
 ):
     """The pure-core episode: Episode + make_policy, no ROS."""
     spec = EpisodeSpec(generate(nodes, seed), scenario, damage, seed, horizon)
-    agent = make_policy(policy, seed=seed)
-    agent.reset(spec)
-    episode = Episode(spec)
-    while not episode.done:
-        episode.step(agent.act(episode.state))
-    return episode.result().R
+    return play(make_policy(policy, seed=seed), Episode(spec)).result().R
 
 
 def action_msg(

@@ -21,7 +21,7 @@ from aus_msgs_py.messages import ActionList, EpisodeSummary, Failure, FailureBat
 from aus_sim.episode import Action, Actions, Episode, EpisodeSpec, StepReport
 from aus_sim.snapshot import snapshot_of
 
-from .policy import choose_actions
+from .policy import play
 from .registry import make_policy
 
 Progress = Callable[[int, int], None]  # (episodes converted, episodes in all)
@@ -60,12 +60,8 @@ def from_bags(
 def play_episode(policy, spec: EpisodeSpec, episode_id: int) -> EpisodeLog:
     """One whole episode of `policy` (any Policy: reset, act) logged for a bag; with a
     budget B > 1 (the spec's) each step is the policy's list of up to B actions."""
-    run = Episode(spec)
-    policy.reset(spec)
-    log = EpisodeLog(episode_id, run, policy.name)
-    while not run.done:
-        action = policy.act(run.state) if spec.budget == 1 else choose_actions(policy, run.state, spec.budget)
-        log.step(action, run.step(action))
+    log = EpisodeLog(episode_id, Episode(spec), policy.name)
+    play(policy, log.run, lambda answer, report, decision_s: log.step(answer, report))
     return log
 
 

@@ -62,7 +62,7 @@ from aus_sim.seeds import EVAL_SEED_START, TRAIN_SEEDS, eval_seeds
 from aus_sim.topology import DEMO_NODES, Topology, generate
 from aus_sim.topology_io import TopologyError, load_swarm
 
-from .policy import choose_actions
+from .policy import play
 from .registry import POLICY_NAMES, check_policy_name, make_policy
 from .rollout import BASE_POLICIES
 
@@ -140,17 +140,11 @@ def _play(job: Job, row: dict) -> None:
     policy = make_policy(job.policy, seed=job.seed, **job.options)
     topology = job.topology if job.topology is not None else generate(job.nodes, job.seed)
     spec = EpisodeSpec(topology, job.scenario, job.damage, job.seed, job.horizon, job.budget)
-    episode = Episode(spec)
-    policy.reset(spec)
-    row["plan_s"] = round(float(getattr(policy, "planning_seconds", 0.0)), 4)
-    decision_ms = []
+    episode, decision_ms = Episode(spec), []
     try:
-        while not episode.done:
-            start = time.perf_counter()
-            actions = choose_actions(policy, episode.state, job.budget)
-            decision_ms.append(1000.0 * (time.perf_counter() - start))
-            episode.step(actions)
+        play(policy, episode, lambda answer, report, decision_s: decision_ms.append(1000.0 * decision_s))
     finally:
+        row["plan_s"] = round(float(getattr(policy, "planning_seconds", 0.0)), 4)
         counts = episode.counts
         row.update(steps=episode.t, applied=counts.applied, rejected=counts.rejected, noops=counts.noops)
         row["act_ms"] = round(float(np.median(decision_ms)), 4) if decision_ms else ""

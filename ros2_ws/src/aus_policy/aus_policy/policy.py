@@ -9,15 +9,17 @@ only offline planners (GA) may use the spec's attack, online policies ignore it.
 With an action budget B (SPEC 2.7) a policy answers an ordered list of up to B actions:
 `choose_actions(policy, state, budget)` calls the policy's own `act_list(state, budget)`
 if it has one, and otherwise re-observes after each choice (`sequential_actions`).
+`play` is the one loop that runs a policy through a whole episode.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 from aus_sim.budget import check_budget
-from aus_sim.episode import Action, Actions, EpisodeSpec
+from aus_sim.episode import Action, Actions, Episode, EpisodeSpec, StepReport
 from aus_sim.swarm import SwarmState
 
 
@@ -73,3 +75,22 @@ class OnlinePolicy:
     def act_list(self, state: SwarmState, budget: int) -> Actions:
         """Up to `budget` actions; by default `sequential_actions` (re-observing after each)."""
         return sequential_actions(self.act, state, budget)
+
+
+def play(
+    policy: Policy, episode: Episode, on_step: Callable[[Action | Actions, StepReport, float], None] | None = None
+) -> Episode:
+    """`policy` through the whole of `episode` (fresh, from its step 0): `reset` with its spec,
+    then at every step its answer (`act` with B = 1, else `choose_actions`) applied, and
+    `on_step(answer, report, decision_s)` called after it; returns the finished episode. The
+    caller makes the episode, so it still has it (its counts, its trace) if the policy raises."""
+    spec = episode.spec
+    policy.reset(spec)
+    while not episode.done:
+        started = time.perf_counter()
+        answer = policy.act(episode.state) if spec.budget == 1 else choose_actions(policy, episode.state, spec.budget)
+        decision_s = time.perf_counter() - started
+        report = episode.step(answer)
+        if on_step is not None:
+            on_step(answer, report, decision_s)
+    return episode

@@ -24,7 +24,7 @@ from aus_sim.topology import generate
 
 from .agent import Agent
 from .episode_log import EpisodeError, EpisodeLog, Progress, episode_name, from_bags
-from .policy import choose_actions
+from .policy import play
 
 SCENARIO_NAMES = tuple(SCENARIOS)
 
@@ -72,14 +72,7 @@ def validation_specs(
 
 def mean_resilience(policy, specs: list[EpisodeSpec]) -> float:
     """Mean R of a `Policy` over episodes (each step up to the spec's budget of actions)."""
-    results = []
-    for spec in specs:
-        run = Episode(spec)
-        policy.reset(spec)
-        while not run.done:
-            run.step(policy.act(run.state) if spec.budget == 1 else choose_actions(policy, run.state, spec.budget))
-        results.append(run.result().R)
-    return float(np.mean(results))
+    return float(np.mean([play(policy, Episode(spec)).result().R for spec in specs]))
 
 
 @dataclass
