@@ -149,6 +149,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="steps of the lockstep warm-up episode each policy process answers before "
         "its measured episodes, discarded (default: %(default)s; 0: none, the first step then pays the process's cold start)",
     )
+    add(
+        "--time-budget",
+        type=float,
+        default=0.0,
+        metavar="FRACTION",
+        help="anytime lists: every policy process answers within FRACTION of the step period (aus-policy "
+        "--time-budget FRACTION / HZ), its list cut short when another choice would not fit (default: 0, off: "
+        "whole lists, late or not)",
+    )
     add("--domain", type=int, default=None, help="ROS_DOMAIN_ID of every process (default: a random one in 150..200)")
     add(
         "--out",
@@ -196,6 +205,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     for option in ("episodes", "horizon", "probe_horizon"):
         if getattr(args, option) < 1:
             parser.error(f"--{option.replace('_', '-')} must be at least 1")
+    if not 0 <= args.time_budget < 1:
+        parser.error(f"--time-budget must be a fraction of the step period in [0, 1), got {args.time_budget}")
     if args.warmup_steps < 0:
         parser.error("--warmup-steps must be 0 (none) or more")
     try:
@@ -337,7 +348,8 @@ class Bench:
             progress(f"  episode {s['episode']} (seed {s['seed']}): R {s['R']:.4f}, R_auc {s['R_auc']:.4f}, missed "
                      f"{s['actions_missed']}, stale {s.get('actions_stale', 0)} of {s['steps']} steps ({s.get('wall_s', 0):.1f} s)")  # fmt: skip
 
-        with policy_process(run.policy, self.env, err_policy) as proc:
+        anytime = ["--time-budget", f"{self.args.time_budget / run.rate:.6g}"] if self.args.time_budget else []
+        with policy_process(run.policy, self.env, err_policy, extra=anytime) as proc:
             wait_until(
                 lambda: self.listener.publishers() >= 1,
                 START_TIMEOUT_S,
@@ -546,6 +558,12 @@ def render(meta: dict, rows: list[dict], answers: list[dict]) -> tuple[list[str]
             if meta.get("warmup_steps")
             else ""
         )
+        + (
+            f"; anytime lists: each policy answers within {meta['time_budget']:g} of the step period (`aus-policy "
+            "--time-budget`), a list cut short when another choice would not fit"
+            if meta.get("time_budget")
+            else ""
+        )
         + "; a third participant (this script) listens to /aus/action",
         f"- episodes: {', '.join(scenarios)} at {100 * meta['damage']:g} % damage x {meta['episodes']} seeds {seeds} per policy "
         f"(aus-eval's evaluation topologies and attacks, the same for every policy: ΔR pairs them), horizon {meta['horizon']}, "
@@ -654,7 +672,7 @@ def main(argv=None) -> int:
         "episodes": args.episodes, "seed_start": args.seed_start, "horizon": args.horizon, "budget": args.budget,
         "domain": args.domain, "ladder_nodes": args.ladder_nodes, "ladder_rates": args.ladder_rates, "ladder_rate": None,
         "ladder_sustained": False, "ladder": [], "probe_label": args.probe_label, "probe_scenario": args.probe_scenario,
-        "probe_horizon": args.probe_horizon, "warmup_steps": args.warmup_steps, "out": str(args.out), "code": code_facts(),
+        "probe_horizon": args.probe_horizon, "warmup_steps": args.warmup_steps, "time_budget": args.time_budget, "out": str(args.out), "code": code_facts(),
     }  # fmt: skip
     parts = [(p, n) for p, n in (("fixed", args.fixed_nodes), ("ladder", args.ladder_nodes)) if n]
     total = len(parts) * len(args.policies) * len(args.scenarios)

@@ -193,6 +193,7 @@ def test_ladder_takes_the_fastest_rate_without_a_missed_step_and_stops_there():
     (["--budget", "0"], "--budget"),
     (["--policies", "greedy", "--reference", "kcom"], "--reference 'kcom' is not one of"),
     (["--domain", "300"], "--domain must be a ROS_DOMAIN_ID"),
+    (["--time-budget", "1"], "--time-budget must be a fraction of the step period in [0, 1)"),
 ])  # fmt: skip
 def test_bad_arguments_stop_before_any_run(argv, message, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:

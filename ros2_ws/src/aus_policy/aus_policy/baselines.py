@@ -27,7 +27,7 @@ from aus_sim.episode import Action, Actions, EpisodeSpec
 from aus_sim.model import DI, EDGE_TYPES, IT, SD, TS, NodeType
 from aus_sim.swarm import SwarmState
 
-from .policy import OnlinePolicy
+from .policy import Deadline, OnlinePolicy, in_time
 
 # The kill chain's phases, in the order KCOM works through them (SPEC 3), and each type's phase.
 KILL_CHAIN = (NodeType.S, NodeType.D, NodeType.I, NodeType.T)
@@ -225,13 +225,13 @@ class Greedy(OnlinePolicy):
         best = np.flatnonzero(looked.gain == top)
         return best_pair(looked.pv[best], looked.pu[best], looked.links[best])
 
-    def act_list(self, state: SwarmState, budget: int) -> Actions:
+    def act_list(self, state: SwarmState, budget: int, deadline: Deadline | None = None) -> Actions:
         budget = check_budget(budget)
         looked = lookahead(state)
         virtual, chosen = None, []
         while (choice := self.choose(looked)) is not None:
             chosen.append(choice)
-            if len(chosen) == budget:
+            if len(chosen) == budget or not in_time(deadline):
                 break
             virtual = state.copy() if virtual is None else virtual
             looked = update_lookahead(virtual, choice, looked)

@@ -57,6 +57,7 @@ from aus_sim.model import DI, IT, N_SLOTS, SD, TS
 from aus_sim.swarm import SwarmState
 
 from .baselines import Lookahead, episode_rng, lookahead, update_lookahead
+from .policy import Deadline
 
 DEFAULT_POPULATION = 8
 DEFAULT_GENERATIONS = 4
@@ -229,9 +230,10 @@ class GeneticPlanner:
         planned = self.act_list(state, 1)
         return planned[0] if planned else None
 
-    def act_list(self, state: SwarmState, budget: int) -> Actions:
+    def act_list(self, state: SwarmState, budget: int, deadline: Deadline | None = None) -> Actions:
         """This step's planned actions (at most `budget`) while each is feasible after the
-        earlier ones (on a copy); off plan (e.g. a step missed live) the rest is dropped."""
+        earlier ones (on a copy); off plan (e.g. a step missed live) the rest is dropped.
+        Replaying a plan takes no time worth a `deadline`: it is not consulted."""
         if not 0 <= state.t < len(self.plan):
             return []
         kept, virtual = [], state

@@ -18,6 +18,7 @@ from .agent import Agent, teacher_step
 from .baselines import episode_rng, greedy_order, lookahead, next_step_features, update_lookahead
 from .batching import collate
 from .mge import MGEOutput
+from .policy import Deadline, in_time
 
 
 class _View(NamedTuple):
@@ -69,25 +70,26 @@ class LearnedPolicy:
         return chosen[0] if chosen else None
 
     @torch.no_grad()
-    def act_list(self, state: SwarmState, budget: int) -> Actions:
+    def act_list(self, state: SwarmState, budget: int, deadline: Deadline | None = None) -> Actions:
         """Up to `budget` actions (SPEC 2.7), an ordered choice without replacement.
 
         The state is encoded, and the GRU stepped, once per step. Each later choice is
         made on a copy with the earlier ones applied: its feasible candidates, their
         previews and the repair features are listed again there, so the head never
         chooses a pair an earlier choice made infeasible or pointless; the embeddings are
-        re-encoded on the copy only with `reencode=True`. It stops at the first no-op.
+        re-encoded on the copy only with `reencode=True`. It stops at the first no-op, or
+        when another choice would miss `deadline`.
         The log-probability of the set is the sum over its choices. With a joint head,
         `output` gives the distribution of the first choice."""
         budget = check_budget(budget)
         view = self._view(state, step_code=True)
         self._last = None
         if self.agent.config.rerank:
-            return self._reranked_list(state, view, budget)
+            return self._reranked_list(state, view, budget, deadline)
         if self.agent.config.head == "shortlist" and not self.reencode:
-            return self._shortlist_list(state, view, budget)
+            return self._shortlist_list(state, view, budget, deadline)
         chosen, virtual = [], state
-        while len(chosen) < budget:
+        while len(chosen) < budget and (not chosen or in_time(deadline)):
             if chosen:
                 virtual = state.copy() if virtual is state else virtual
                 virtual.apply(*chosen[-1])  # feasible there: chosen among the copy's feasible pairs
@@ -178,7 +180,7 @@ class LearnedPolicy:
         choice = self._pick(self._noop(context, pairs), pairs.logits)
         return None if choice == 0 else (int(pairs.pv[choice - 1]), int(pairs.pu[choice - 1]))
 
-    def _shortlist_list(self, state: SwarmState, view: _View, budget: int) -> Actions:
+    def _shortlist_list(self, state: SwarmState, view: _View, budget: int, deadline: Deadline | None) -> Actions:
         """The shortlist head's action list, incrementally: the candidates of the shortlisted
         nodes are previewed and scored once; after each choice (applied to a copy) only the
         pairs it may have changed (`SwarmState.apply_tracked`) are previewed and scored again,
@@ -192,7 +194,7 @@ class LearnedPolicy:
             if choice == 0:
                 break
             chosen.append((int(pairs.pv[choice - 1]), int(pairs.pu[choice - 1])))
-            if len(chosen) == budget:
+            if len(chosen) == budget or not in_time(deadline):
                 break
             virtual = state.copy() if virtual is state else virtual
             _, change = virtual.apply_tracked(*chosen[-1])  # feasible: one of the copy's feasible pairs
@@ -201,13 +203,13 @@ class LearnedPolicy:
                 pairs = self._shortlisted(virtual, z, context, torch.from_numpy(repair_features(virtual)))
         return chosen
 
-    def _reranked_list(self, state: SwarmState, view: _View, budget: int) -> Actions:
+    def _reranked_list(self, state: SwarmState, view: _View, budget: int, deadline: Deadline | None) -> Actions:
         """A reranking head's action list (`AgentConfig.rerank` = K): Greedy's top K pairs and
         the no-op, previewed and scored by the pair head; each later choice among Greedy's top
         K on a copy with the earlier ones applied (its lookahead updated, not redone: as
         Greedy-B). It stops at the first no-op."""
         looked, virtual, chosen = lookahead(state), state, []
-        while len(chosen) < budget and len((top := looked.feasible()).pv):
+        while len(chosen) < budget and (not chosen or in_time(deadline)) and len((top := looked.feasible()).pv):
             rows = greedy_order(top, self.agent.config.rerank)
             extra = next_step_features(virtual, top, rows)
             pairs = self._scored(virtual, view.z, view.context, top.pv[rows], top.pu[rows], extra)

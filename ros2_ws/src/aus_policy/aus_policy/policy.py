@@ -10,6 +10,10 @@ With an action budget B (SPEC 2.7) a policy answers an ordered list of up to B a
 `choose_actions(policy, state, budget)` calls the policy's own `act_list(state, budget)`
 if it has one, and otherwise re-observes after each choice (`sequential_actions`).
 `play` is the one loop that runs a policy through a whole episode.
+
+In real time a list may have to be sent by a deadline (`Deadline`, aus-policy
+--time-budget): every `act_list` here is then anytime, it stops adding choices once
+another would not end in time, and sends the ones it has (always its first).
 """
 
 from __future__ import annotations
@@ -32,17 +36,42 @@ class Policy(Protocol):
     def act(self, state: SwarmState) -> Action: ...
 
 
-def sequential_actions(act: Callable[[SwarmState], Action], state: SwarmState, budget: int) -> Actions:
+class Deadline:
+    """When a step's list must be sent, for an anytime `act_list`: `fits()`, asked after
+    each choice, says whether one more, as slow as the slowest choice of the list so far
+    (the first counts from when the deadline was set: the graph's arrival), still ends
+    before it. `stopped`: a list was cut short by it."""
+
+    def __init__(self, seconds: float):
+        self._since = time.monotonic()
+        self.at, self._slowest, self.stopped = self._since + seconds, 0.0, False
+
+    def fits(self) -> bool:
+        now = time.monotonic()
+        self._slowest, self._since = max(self._slowest, now - self._since), now
+        self.stopped = now + self._slowest >= self.at
+        return not self.stopped
+
+
+def in_time(deadline: Deadline | None) -> bool:
+    """Whether an `act_list` may add another choice: always without a deadline."""
+    return deadline is None or deadline.fits()
+
+
+def sequential_actions(
+    act: Callable[[SwarmState], Action], state: SwarmState, budget: int, deadline: Deadline | None = None
+) -> Actions:
     """Up to `budget` actions by re-observing ("naive sequential"): `act` on the state, the
-    choice applied to a copy, `act` again on the copy, and so on; stops at the first no-op or
-    at a later choice the copy rejects (not sent). `state` itself is never changed; B = 1
-    calls `act(state)` once and sends its answer, exactly as a single-action step does."""
+    choice applied to a copy, `act` again on the copy, and so on; stops at the first no-op,
+    at a later choice the copy rejects (not sent), or when another would miss `deadline`.
+    `state` itself is never changed; B = 1 calls `act(state)` once and sends its answer,
+    exactly as a single-action step does."""
     budget = check_budget(budget)
     first = act(state)
     if first is None:
         return []
     chosen, virtual = [first], None
-    while len(chosen) < budget:
+    while len(chosen) < budget and in_time(deadline):
         if virtual is None:
             virtual = state.copy()
             if not virtual.apply(*first).applied:
@@ -54,11 +83,14 @@ def sequential_actions(act: Callable[[SwarmState], Action], state: SwarmState, b
     return chosen
 
 
-def choose_actions(policy: Policy, state: SwarmState, budget: int) -> Actions:
+def choose_actions(policy: Policy, state: SwarmState, budget: int, deadline: Deadline | None = None) -> Actions:
     """The ordered actions `policy` sends in one step with budget B: its own `act_list` if
-    it has one, else `sequential_actions` over its `act`."""
+    it has one, else `sequential_actions` over its `act`; with a `deadline`, the ones that
+    fit before it (an `act_list` of its own must then take `deadline`)."""
     own = getattr(policy, "act_list", None)
-    return own(state, budget) if own is not None else sequential_actions(policy.act, state, budget)
+    if own is None:
+        return sequential_actions(policy.act, state, budget, deadline)
+    return own(state, budget) if deadline is None else own(state, budget, deadline)
 
 
 class OnlinePolicy:
@@ -72,9 +104,9 @@ class OnlinePolicy:
     def act(self, state: SwarmState) -> Action:
         raise NotImplementedError
 
-    def act_list(self, state: SwarmState, budget: int) -> Actions:
+    def act_list(self, state: SwarmState, budget: int, deadline: Deadline | None = None) -> Actions:
         """Up to `budget` actions; by default `sequential_actions` (re-observing after each)."""
-        return sequential_actions(self.act, state, budget)
+        return sequential_actions(self.act, state, budget, deadline)
 
 
 def play(

@@ -67,7 +67,7 @@ from aus_sim.snapshot import state_of
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import Topology
 
-from .policy import choose_actions
+from .policy import Deadline, choose_actions
 from .registry import POLICY_NAMES, check_policy_name, is_learned, make_policy
 
 PROG = "aus-policy"
@@ -143,6 +143,7 @@ class PolicyNode(Node):
         spec_for: Callable[[int], EpisodeSpec | None] | None = None,
         node_name: str = "aus_policy",
         publish_distribution: bool = False,
+        time_budget: float = 0.0,
         **kwargs,
     ):
         super().__init__(node_name, **kwargs)
@@ -165,6 +166,10 @@ class PolicyNode(Node):
             raise PolicyError(str(exc)) from None
         self.name = self.policy.name
         publish_distribution = self.declare_parameter("publish_distribution", publish_distribution, descriptor).value
+        time_budget = self.declare_parameter("time_budget", float(time_budget), descriptor).value
+        if isinstance(time_budget, bool) or not isinstance(time_budget, (int, float)) or not 0 <= time_budget < 1e6:
+            raise PolicyError(f"time_budget must be a number of seconds >= 0 (0: none), got {time_budget!r}")
+        self.time_budget = float(time_budget)
         if publish_distribution and not getattr(self.policy, "has_distribution", False):
             raise PolicyError(f"--publish-distribution needs a learned policy with a joint head (teacher:PATH, cgppo:PATH, ...); "
                               f"{self.name!r} has no distribution over every feasible pair")  # fmt: skip
@@ -187,6 +192,7 @@ class PolicyNode(Node):
         self.last_step: int | None = None
         self.topology: Topology | None = None
         self.answered = self.duplicates = self.old_graphs = self.skipped = self.malformed = self.errors = self.lost = 0
+        self.cut_short = 0  # answers the time budget cut short
         self._run_since_ns = 0  # when the current simulator run's first graph seen was signed
         self.unauthenticated = Counter(dict.fromkeys(REASONS, 0))
         self.failure_batches = self.failures_seen = 0
@@ -237,6 +243,7 @@ class PolicyNode(Node):
         return obj, envelope
 
     def _on_graph(self, msg) -> None:
+        deadline = Deadline(self.time_budget) if self.time_budget else None  # from the graph's arrival
         received = self._verified(topics.GRAPH, msg, codecs.decode_graph, "graph snapshot")
         while (queued := self._take_queued_graph()) is not None:  # answer the newest graph there is (module docstring)
             newer = self._verified(topics.GRAPH, queued, codecs.decode_graph, "graph snapshot")
@@ -269,13 +276,14 @@ class PolicyNode(Node):
             return
         start = time.perf_counter_ns()
         try:
-            actions = choose_actions(self.policy, state, s.budget)
+            actions = choose_actions(self.policy, state, s.budget, deadline)
         except Exception as exc:
             actions = []
             self.errors += 1
             self.get_logger().error(f"{self.name} failed to choose at step {s.step}: {type(exc).__name__}: {exc}; no-op",
                                     throttle_duration_sec=1.0)  # fmt: skip
         latency = time.perf_counter_ns() - start
+        self.cut_short += deadline is not None and deadline.stopped
         stamp = self.get_clock().now().nanoseconds
         self.last_step = s.step
         self.answered += 1
@@ -349,6 +357,7 @@ class PolicyNode(Node):
             f"message(s) dropped, {sum(self.unauthenticated.values())} unauthenticated message(s) dropped ({refused}), "
             f"{self.lost} message(s) lost, {self.failures_seen} failure(s) in {self.failure_batches} batch(es), "
             f"{self.errors} policy error(s)"
+            + (f", {self.cut_short} list(s) cut short by the time budget" if self.time_budget else "")
         )
 
 
@@ -358,7 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="A recovery policy as a ROS 2 node: answers every /aus/graph snapshot with one /aus/action, an ordered "
         "list of up to B actions (B, the action budget, is the simulator's: aus-sim --budget, carried by every snapshot).",
-        epilog="--policy and --seed are also read-only ROS parameters (policy, seed). Runs until Ctrl-C/SIGTERM. "
+        epilog="--policy, --seed and --time-budget are also read-only ROS parameters (policy, seed, time_budget). Runs until Ctrl-C/SIGTERM. "
         "Exit status: 0 stopped, 2 bad settings.",
     )
     parser.add_argument(
@@ -376,6 +385,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="with a learned policy: also publish its action distribution over the feasible pairs and its "
         "meta-path embeddings on /aus/teacher (joint heads: teacher, cgppo, egcn, wo-*; record them with aus-record to distil a student from a live run)",
     )
+    parser.add_argument(
+        "--time-budget",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="answer within this long of a graph's arrival: a list of several actions (B > 1) stops growing once "
+        "another choice would not fit, and is sent with the choices made (always the first); for aus-sim --mode "
+        "realtime, a little under 1 / --rate minus the transport (default: 0, no limit)",
+    )
     add_torch_threads_argument(parser)
     add_auth_arguments(parser)
     add_executor_argument(parser)
@@ -388,13 +406,21 @@ def main(argv: list[str] | None = None) -> int:
     try:  # before ROS starts: the name and a checkpoint's header (a -p policy:=... is checked by the node)
         check_live_policy(args.policy, load=False)
         limit_torch_threads(args.policy, args.torch_threads)
+        if not 0 <= args.time_budget < 1e6:
+            raise PolicyError(f"--time-budget must be a number of seconds >= 0 (0: none), got {args.time_budget}")
     except PolicyError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
 
     def body(ros: Session) -> int:
         node = ros.add(
-            PolicyNode(args.policy, args.seed, auth=ros.authenticator(), publish_distribution=args.publish_distribution)
+            PolicyNode(
+                args.policy,
+                args.seed,
+                auth=ros.authenticator(),
+                publish_distribution=args.publish_distribution,
+                time_budget=args.time_budget,
+            )  # fmt: skip
         )
         refuse_unknown_parameters(node)  # refused before serving: no statistics to print
         ros.on_close(lambda: print(f"{PROG}: {node.stats()}", file=sys.stderr))
