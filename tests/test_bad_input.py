@@ -75,7 +75,7 @@ def no_episodes(monkeypatch):
     def never(*args, **kwargs):
         raise AssertionError("ran episodes or loaded weights although the arguments were refused")
 
-    monkeypatch.setattr(evaluate, "run_jobs", never)
+    monkeypatch.setattr(evaluate.cli, "run_jobs", never)
     monkeypatch.setattr("aus_policy.agent.load_agent", never)
 
 
@@ -184,15 +184,15 @@ def test_a_read_only_out_is_refused_before_any_episode(read_only_dir, capsys, no
 
 def test_a_write_that_fails_after_the_run_puts_the_episodes_in_a_temporary_folder(tmp_path, monkeypatch, capsys):
     out = tmp_path / "eval"
-    real = evaluate.write_results
+    real = evaluate.report.write_results
 
     def disk_full_in_out(path, rows):
         if path.parent == out:
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
         real(path, rows)
 
-    monkeypatch.setattr(evaluate, "write_results", disk_full_in_out)
-    monkeypatch.setattr(evaluate.tempfile, "tempdir", str(tmp_path / "tmp"))
+    monkeypatch.setattr(evaluate.report, "write_results", disk_full_in_out)
+    monkeypatch.setattr(evaluate.cli.tempfile, "tempdir", str(tmp_path / "tmp"))
     (tmp_path / "tmp").mkdir()
     assert eval_run(*TINY, "--out", str(out)) == 1
     err = capsys.readouterr().err
@@ -325,7 +325,7 @@ def test_aus_eval_refuses_a_swarm_without_a_mission_and_warns_of_stranded_target
 ):
     path, message = bad_swarm
     out = tmp_path / "eval"
-    monkeypatch.setattr(evaluate, "run_jobs", lambda *a: pytest.fail("ran episodes on a refused swarm"))
+    monkeypatch.setattr(evaluate.cli, "run_jobs", lambda *a: pytest.fail("ran episodes on a refused swarm"))
     line = refused(capsys, lambda: evaluate.main([*TINY, "--topology", str(path), "--out", str(out)]), "aus-eval")
     assert line == f"aus-eval: error: --topology: {message}"
     assert not out.exists()

@@ -194,11 +194,15 @@ class _Scripted:
         return None
 
 
+def patch_make_policy(monkeypatch, fake) -> None:
+    """make_policy where aus-eval looks it up: plan_jobs (cli) checks every policy, each episode (running) makes its own."""
+    for module in (evaluate.cli, evaluate.running):
+        monkeypatch.setattr(module, "make_policy", fake)
+
+
 def test_a_failing_policy_keeps_the_other_episodes(monkeypatch, tmp_path, capsys):
-    real = evaluate.make_policy
-    monkeypatch.setattr(
-        evaluate, "make_policy", lambda name, **kw: _Scripted(name, 2) if name == "boom" else real(name, **kw)
-    )
+    real = evaluate.running.make_policy
+    patch_make_policy(monkeypatch, lambda name, **kw: _Scripted(name, 2) if name == "boom" else real(name, **kw))
     code = evaluate.main(["--policies", "sr,boom", *TINY[2:], "--workers", "1", "--out", str(tmp_path)])
     assert code == 1
     rows = read_csv(tmp_path / "results.csv")
@@ -218,7 +222,7 @@ def test_ga_options_reach_make_policy(monkeypatch, tmp_path):
         calls.append((name, options))
         return _Scripted(name)
 
-    monkeypatch.setattr(evaluate, "make_policy", fake)
+    patch_make_policy(monkeypatch, fake)
     args = ["--policies", "ga,sr", "--scenarios", "SA", "--damage", "0.25", "--seeds", "1", "--nodes", "60"]
     assert (
         evaluate.main(
@@ -306,7 +310,7 @@ def test_in_process_episodes_use_one_torch_thread_and_restore_it(monkeypatch, tm
             seen.append(torch.get_num_threads())
             return None
 
-    monkeypatch.setattr(evaluate, "make_policy", lambda name, **kw: CountsThreads(name))
+    patch_make_policy(monkeypatch, lambda name, **kw: CountsThreads(name))
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
@@ -353,7 +357,7 @@ def test_merge_replaces_the_episodes_of_a_rerun(tiny_run, tmp_path):
 
 
 def test_merge_keeps_failed_episodes(monkeypatch, tmp_path):
-    monkeypatch.setattr(evaluate, "make_policy", lambda name, **kw: _Scripted(name, 2))
+    patch_make_policy(monkeypatch, lambda name, **kw: _Scripted(name, 2))
     assert evaluate.main(["--policies", "boom", *TINY[2:], "--workers", "1", "--out", str(tmp_path / "run")]) == 1
     assert evaluate.main(["--merge", str(tmp_path / "run"), "--out", str(tmp_path / "merged")]) == 1
     assert (tmp_path / "merged" / "results.csv").read_text() == (tmp_path / "run" / "results.csv").read_text()
@@ -487,11 +491,11 @@ def test_paired_table_counts_the_cells_a_policy_is_clearly_ahead_or_behind_in():
         for sc, diffs in (("SA", ahead), ("DA", noisy), ("MA", behind))
         for seed, d in enumerate(diffs)
     ]
-    table = evaluate._paired_table(evaluate.paired(rows, "b"))
+    table = evaluate.report._paired_table(evaluate.paired(rows, "b"))
     assert table.splitlines()[-1].endswith("| 2 / 3 | 1 / 1 of 3 |"), table  # won in SA and DA, clearly only in SA
     one_seed = [row for row in rows if row["seed"] == 0]
     assert (
-        evaluate._paired_table(evaluate.paired(one_seed, "b")).splitlines()[-1].endswith("| 2 / 3 | — |")
+        evaluate.report._paired_table(evaluate.paired(one_seed, "b")).splitlines()[-1].endswith("| 2 / 3 | — |")
     )  # no spread to test
 
 
@@ -532,7 +536,7 @@ def test_robustness_png_only_with_several_damage_ratios(tiny_run, tmp_path):
 
 def test_progress_in_a_log_is_a_line_per_tenth_of_the_episodes(monkeypatch, capsys):
     """stderr not a terminal (a log file, CI): plain lines, not a progress bar's carriage returns."""
-    monkeypatch.setattr(evaluate, "completed", lambda jobs, *engine: ((i, {"i": i}) for i in range(len(jobs))))
+    monkeypatch.setattr(evaluate.running, "completed", lambda jobs, *engine: ((i, {"i": i}) for i in range(len(jobs))))
     rows = evaluate.run_jobs([None] * 25, workers=2)
     assert rows == [{"i": i} for i in range(25)]
     lines = capsys.readouterr().err.splitlines()
@@ -548,7 +552,7 @@ def test_ctrl_c_in_run_jobs_keeps_the_finished_rows_in_job_order(monkeypatch):
         yield 1, {"i": 1}
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(evaluate, "completed", completed)
+    monkeypatch.setattr(evaluate.running, "completed", completed)
     with pytest.raises(evaluate.Interrupted) as stop:
         evaluate.run_jobs([None] * 5, workers=2)
     assert stop.value.rows == [{"i": 1}, {"i": 3}] and stop.value.total == 5
@@ -568,7 +572,7 @@ def test_as_finished_keeps_at_most_capacity_episodes_in_flight():
         future.set_result({"job": job})
         return future
 
-    for row in evaluate._as_finished(list("abcde"), submit, capacity=2):
+    for row in evaluate.running._as_finished(list("abcde"), submit, capacity=2):
         rows.append(row)
     assert sorted(rows) == [(k, {"job": job}) for k, job in enumerate("abcde")] and most == 2
 
