@@ -50,21 +50,24 @@ def fresh(name: str, spec: EpisodeSpec):
     return policy
 
 
-def test_a_deadline_admits_one_more_choice_only_if_the_slowest_so_far_still_fits(monkeypatch):
-    monkeypatch.setattr(policy_module.time, "monotonic", FakeClock(0.01))  # 10 ms between two reads
-    deadline = Deadline(0.035)  # set at 0; due at 0.035
-    assert deadline.fits() and not deadline.stopped  # at 0.01, the choice took 0.01: 0.02 < 0.035
-    assert deadline.fits()  # at 0.02: 0.03 < 0.035
-    assert not deadline.fits() and deadline.stopped  # at 0.03: 0.04 >= 0.035
+def test_a_deadline_admits_one_more_choice_only_if_one_as_long_as_the_last_still_fits(monkeypatch):
+    clock = iter([0.0, 0.010, 0.020, 0.023, 0.026, 0.029, 0.032])
+    monkeypatch.setattr(policy_module.time, "monotonic", lambda: next(clock))
+    deadline = Deadline(0.034)  # set at 0 (the graph's arrival), due at 0.034
+    deadline.begin()  # the list starts at 0.010: decoding the graph took 10 ms
+    assert deadline.fits() and not deadline.stopped  # the first choice took 10 ms: 0.020 + 0.010 < 0.034
+    assert deadline.fits()  # the second took 3 ms: 0.023 + 0.003 < 0.034
+    assert deadline.fits() and deadline.fits()  # 0.029 + 0.003 < 0.034
+    assert not deadline.fits() and deadline.stopped  # 0.032 + 0.003 >= 0.034
 
 
 def test_the_naive_loop_stops_at_the_deadline_with_the_choices_it_made(monkeypatch, attacked):
     spec, state = attacked
-    monkeypatch.setattr(policy_module.time, "monotonic", FakeClock(0.01))
+    monkeypatch.setattr(policy_module.time, "monotonic", FakeClock(0.01))  # each choice takes 10 ms
     full = sequential_actions(fresh("mdn", spec).act, state, BUDGET)
     assert len(full) == BUDGET
-    cut = sequential_actions(fresh("mdn", spec).act, state, BUDGET, Deadline(0.035))
-    assert cut == full[:3]  # as above: the first choice, two more that fit, the fourth would not have
+    cut = sequential_actions(fresh("mdn", spec).act, state, BUDGET, Deadline(0.035))  # set at 0, due at 0.035
+    assert cut == full[:3]  # choices end at 0.01, 0.02, 0.03; a fourth would end at 0.04
 
 
 @pytest.mark.parametrize("name", [n for n in POLICY_NAMES if n not in ("ga", "sr")] + LEARNED + ["rerank"])

@@ -13,7 +13,8 @@ if it has one, and otherwise re-observes after each choice (`sequential_actions`
 
 In real time a list may have to be sent by a deadline (`Deadline`, aus-policy
 --time-budget): every `act_list` here is then anytime, it stops adding choices once
-another would not end in time, and sends the ones it has (always its first).
+another, as long as the last, would not end in time, and sends the ones it has (always
+its first).
 """
 
 from __future__ import annotations
@@ -37,19 +38,23 @@ class Policy(Protocol):
 
 
 class Deadline:
-    """When a step's list must be sent, for an anytime `act_list`: `fits()`, asked after
-    each choice, says whether one more, as slow as the slowest choice of the list so far
-    (the first counts from when the deadline was set: the graph's arrival), still ends
-    before it. `stopped`: a list was cut short by it."""
+    """When a step's list must be sent, `seconds` from now (a graph's arrival), for an anytime
+    `act_list`: `fits()`, asked after each choice, says whether one more, as long as the last
+    one took, still ends before it. `choose_actions` calls `begin()` as the list starts, so the
+    first choice is timed alone (what came before it, decoding the graph, is not a choice's
+    cost). `stopped`: a list was cut short by it."""
 
     def __init__(self, seconds: float):
         self._since = time.monotonic()
-        self.at, self._slowest, self.stopped = self._since + seconds, 0.0, False
+        self.at, self.stopped = self._since + seconds, False
+
+    def begin(self) -> None:
+        self._since = time.monotonic()
 
     def fits(self) -> bool:
         now = time.monotonic()
-        self._slowest, self._since = max(self._slowest, now - self._since), now
-        self.stopped = now + self._slowest >= self.at
+        last, self._since = now - self._since, now
+        self.stopped = now + last >= self.at
         return not self.stopped
 
 
@@ -88,6 +93,8 @@ def choose_actions(policy: Policy, state: SwarmState, budget: int, deadline: Dea
     it has one, else `sequential_actions` over its `act`; with a `deadline`, the ones that
     fit before it (an `act_list` of its own must then take `deadline`)."""
     own = getattr(policy, "act_list", None)
+    if deadline is not None:
+        deadline.begin()
     if own is None:
         return sequential_actions(policy.act, state, budget, deadline)
     return own(state, budget) if deadline is None else own(state, budget, deadline)
