@@ -155,6 +155,28 @@ class KeepBest:
         return f"{self.what} {self.score:.4f}" if self.kept else f"no {self.what} was measured: the last one"
 
 
+def play_episodes(jobs: typing.Sequence, task: typing.Callable, workers: int, backend: str = "local",
+                  address: str | None = None, indent: str = "") -> list[float]:  # fmt: skip
+    """`task(job)` (an episode, returning its R) for every job with aus-eval's engine
+    (`aus_policy.evaluate.completed`: in this process, worker processes or Ray), with a progress
+    line every 8 episodes; the R values in the order the episodes finished. Ctrl-C: the episodes
+    in progress finish, then KeyboardInterrupt."""
+    from aus_policy.evaluate import completed
+
+    started, results = time.monotonic(), []
+    for _, R in completed(jobs, task, workers, backend, address):
+        results.append(R)
+        if len(results) % 8 == 0 or len(results) == len(jobs):
+            print(f"{indent}{len(results)}/{len(jobs)} episodes  mean R {np.mean(results):.4f}  "
+                  f"{time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
+    return results
+
+
+def bags_in(folder: Path) -> int:
+    """The episode bags written into `folder` (one MCAP file per episode folder)."""
+    return sum(1 for _ in Path(folder).glob("*/*.mcap"))
+
+
 class GracefulStop:
     """Ctrl-C or SIGTERM during a training loop, turned into a request: `requested` becomes
     true, the loop finishes the `step` in progress (an iteration, an epoch) and stops, and

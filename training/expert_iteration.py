@@ -35,9 +35,11 @@ from cli import (
     EXIT_INTERRUPTED,
     MIN_NODES,
     RunLog,
+    bags_in,
     check_no_bags,
     create_output,
     parse_args,
+    play_episodes,
     require_at_least,
     require_checkpoint,
     require_positive,
@@ -48,7 +50,6 @@ from aus_policy.agent import load_agent
 from aus_policy.checkpoint import CheckpointError, load_checkpoint
 from aus_policy.config import NOOPS
 from aus_policy.distill import KD_TARGETS
-from aus_policy.evaluate import completed
 from aus_policy.expert import labelled_episode
 from aus_policy.registry import make_policy
 from aus_policy.rollout import DEFAULT_CANDIDATES, DEFAULT_LABEL, DEFAULT_TEMPERATURE, LABELS
@@ -166,22 +167,11 @@ def play_round(args: Args, actor: str | None, specs: list, first_id: int, folder
         for k, spec in enumerate(specs)
     ]
     folder.mkdir(parents=True)
-    started, results = time.monotonic(), []
     try:
-        for _, R in completed(
-            jobs, label, args.workers
-        ):  # aus-eval's engine: Ctrl-C lets the episodes in progress finish
-            results.append(R)
-            if len(results) % 8 == 0 or len(results) == len(jobs):
-                print(
-                    f"  {len(results)}/{len(jobs)} episodes  mean R {np.mean(results):.4f}  {time.monotonic() - started:.0f} s",
-                    flush=True,
-                )
-    except KeyboardInterrupt:
-        print(
-            f"interrupted: {len(results)} of {len(jobs)} episodes of {folder} labelled (each bag complete)",
-            file=sys.stderr,
-        )
+        results = play_episodes(jobs, label, args.workers, indent="  ")
+    except KeyboardInterrupt:  # the episodes in progress have finished, some perhaps unreported: count the bags
+        print(f"interrupted: {bags_in(folder)} of {len(jobs)} episodes of {folder} labelled (each bag complete)",
+              file=sys.stderr)  # fmt: skip
         raise SystemExit(EXIT_INTERRUPTED) from None
     return float(np.mean(results))
 

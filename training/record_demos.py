@@ -28,10 +28,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from cli import EXIT_INTERRUPTED, check_no_bags, parse_args, require_at_least, run_script, swarm_sizes
+from cli import (
+    EXIT_INTERRUPTED,
+    bags_in,
+    check_no_bags,
+    parse_args,
+    play_episodes,
+    require_at_least,
+    run_script,
+    swarm_sizes,
+)
 
 from aus_policy.episode_log import RecordJob, record_episode
-from aus_policy.evaluate import BACKENDS, RAY_INSTALL, UsageError, check_backend, completed
+from aus_policy.evaluate import BACKENDS, RAY_INSTALL, UsageError, check_backend
 from aus_policy.registry import POLICY_NAMES, make_policy
 from aus_policy.training_data import sample_specs
 from aus_sim.budget import HELP as BUDGET_HELP
@@ -100,19 +109,11 @@ def main(argv=None) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     specs = sample_specs(np.random.default_rng(args.seed), args.episodes, args.sizes, budget=args.budget)
     jobs = [RecordJob(args.policy, args.seed, spec, k, out) for k, spec in enumerate(specs)]
-    started, results = time.monotonic(), []
+    started = time.monotonic()
     try:
-        for _, R in completed(jobs, record_episode, args.workers, args.backend, args.address or None):
-            results.append(R)
-            if len(results) % 8 == 0 or len(results) == len(jobs):
-                print(
-                    f"{len(results)}/{len(jobs)} episodes  mean R {np.mean(results):.4f}  {time.monotonic() - started:.0f} s",
-                    flush=True,
-                )
-    except KeyboardInterrupt:
-        # the episodes in progress have finished by now, some perhaps unreported: count their bags
-        recorded = sum(1 for _ in out.glob("*/*.mcap"))
-        print(f"interrupted: {recorded} of {len(jobs)} episodes recorded -> {out} (each bag complete)")
+        results = play_episodes(jobs, record_episode, args.workers, args.backend, args.address or None)
+    except KeyboardInterrupt:  # the episodes in progress have finished, some perhaps unreported: count the bags
+        print(f"interrupted: {bags_in(out)} of {len(jobs)} episodes recorded -> {out} (each bag complete)")
         raise SystemExit(EXIT_INTERRUPTED) from None
     print(
         f"recorded {len(results)} {args.policy} episodes (mean R {np.mean(results):.4f}) in {time.monotonic() - started:.0f} s -> {out}"
