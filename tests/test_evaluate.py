@@ -591,3 +591,32 @@ def test_scenarios_are_taken_in_any_case(tmp_path):
                               "--horizon", "12", "--workers", "1", "--out", str(tmp_path / name)]) == 0  # fmt: skip
     lower, upper = (read_csv(tmp_path / name / "results.csv") for name in ("lower", "upper"))
     assert [r["scenario"] for r in lower] == ["MA"] and [r["R"] for r in lower] == [r["R"] for r in upper]
+
+
+@pytest.mark.slow  # a subprocess run: seconds
+def test_workers_do_not_outlive_a_parent_killed_outright(tmp_path):
+    """The workers ignore SIGINT and SIGTERM (their parent stops the run), so after a SIGKILL of aus-eval
+    they would wait for work forever: the kernel kills them with it (PR_SET_PDEATHSIG)."""
+    import os
+    import signal
+
+    run = subprocess.Popen([sys.executable, "-m", "aus_policy.evaluate", "--nodes", "185", "--policies", "greedy", "--seeds", "20",
+                            "--scenarios", "MA", "--damage", "0.5", "--workers", "2", "--out", str(tmp_path / "out")],
+                           stderr=subprocess.PIPE, text=True)  # fmt: skip
+
+    def children() -> list[int]:
+        path = Path(f"/proc/{run.pid}/task/{run.pid}/children")
+        return [int(p) for p in path.read_text().split()] if path.exists() else []
+
+    deadline = time.monotonic() + 60
+    while len(workers := children()) < 2 and time.monotonic() < deadline and run.poll() is None:
+        time.sleep(0.05)
+    assert len(workers) >= 2, f"no worker pool seen: {run.poll()}"
+    os.kill(run.pid, signal.SIGKILL)
+    run.wait(10)
+    deadline = time.monotonic() + 10
+    while any(
+        Path(f"/proc/{pid}").exists() and "Z" not in Path(f"/proc/{pid}/stat").read_text().split()[2] for pid in workers
+    ):
+        assert time.monotonic() < deadline, f"workers {workers} outlived their parent"
+        time.sleep(0.05)

@@ -5,6 +5,7 @@ keeping the episodes that finished.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import sys
@@ -253,11 +254,24 @@ def _in_ray_worker(task: Callable, job):
 def _worker_setup() -> None:
     """Worker processes already run in parallel: one torch thread each (when torch is in
     use). They ignore Ctrl-C and SIGTERM: the parent stops the run, and their episodes in
-    progress finish."""
+    progress finish. So that a parent killed outright leaves none behind (they would wait
+    for work forever), the kernel kills them when it exits (Linux)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _die_with_the_parent()
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
+
+
+PR_SET_PDEATHSIG = 1  # prctl(2): the signal this process gets when its parent exits
+
+
+def _die_with_the_parent() -> None:
+    """Linux: SIGKILL this process when its parent exits (elsewhere: nothing)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):
+        pass
 
 
 @contextmanager
