@@ -250,7 +250,7 @@ def test_bad_swarms_unknown_parameters_and_outputs_are_an_error_before_the_first
         ),
         "policy_param": (
             ["aus-policy", "--ros-args", "-p", "bogus:=1", "-p", "seed:=3"],
-            "aus-policy: error: unknown ROS parameter 'bogus' (this command's are: policy, publish_distribution, seed)",
+            "aus-policy: error: unknown ROS parameter 'bogus' (this command's are: policy, publish_distribution, seed, time_budget)",
         ),
         "run_param": (
             ["aus-run", "--record", str(bags), "--ros-args", "-p", "scenario:=SA", "-p", "policy_typo:=mdn"],

@@ -40,9 +40,10 @@ TINY_TEACHER = [
 
 
 def start(argv: list[str]) -> subprocess.Popen:
-    """A script in its own process group, as a shell runs a command."""
+    """A script in its own process group, as a shell runs a command in the foreground: with Ctrl-C's
+    default action even where the tests themselves were started with SIGINT ignored (`nohup cmd &`)."""
     return subprocess.Popen([sys.executable, *argv], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
-                            start_new_session=True)  # fmt: skip
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
 
 
 def press(process: subprocess.Popen, signum: int = signal.SIGINT) -> None:
