@@ -51,13 +51,15 @@ import bench_recorder
 from live import BIN, LiveRunError, live_env, stop_process, tails, wait_until
 from report import add_out_argument, publish_section, write_report
 
-from aus_msgs_py import bag
+from aus_msgs_py import bag, topics
 from aus_msgs_py.codecs import DecodeError
 from aus_msgs_py.messages import EpisodeSummary
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = REPO / "docs" / "results" / "faults.md"
 WINDOW_S = 1.0  # the open episode may lose its last second
+# what a closed episode's record needs to read complete: it is 'seen whole' by a victim that matched them all
+WHOLE_EPISODE_TOPICS = (topics.GRAPH, topics.ACTION, topics.APPLIED, topics.METRICS, topics.EPISODE)
 SECTION = "recorder-kills"  # this report's section of docs/results/faults.md (fault_attacks.py writes another)
 
 
@@ -243,10 +245,10 @@ def analyse(run: dict, witness: list, summaries_at: dict[int, int]) -> dict:
     lost_closed = [t for t, e in lost if e in closed]
     lost_open = [t for t, e in lost if e not in closed]
     old = [t for t in lost_open if t < killed - WINDOW_S * 1e9]
-    # the closed episodes the victim saw from their first message on (graphs, actions, applied actions and metrics matched): complete?
-    everything = max(
-        (matched.get(t, killed) for t in ("/aus/graph", "/aus/action", "/aus/applied", "/aus/metrics")), default=killed
-    )
+    # the closed episodes the victim saw from their first message on, with every topic a complete record needs matched
+    # (graphs, actions, applied actions, metrics and the summary: a summary topic matched after an episode's end leaves
+    # that episode without its summary, not lost, but not complete either): complete?
+    everything = max((matched.get(t, killed) for t in WHOLE_EPISODE_TOPICS), default=killed)
     first_at: dict[int, int] = {}
     for _, t, e, _, _ in witness:
         first_at[e] = min(first_at.get(e, t), t)
