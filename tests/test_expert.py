@@ -8,7 +8,7 @@ import torch
 
 from aus_msgs_py.bag import read_episodes
 from aus_policy.agent import Agent, with_rerank
-from aus_policy.baselines import Greedy, greedy_order, lookahead, next_step_features
+from aus_policy.baselines import Greedy, TwoStepGreedy, greedy_order, lookahead, next_step_features
 from aus_policy.config import METHODS
 from aus_policy.distill import load_episode
 from aus_policy.episode_log import EpisodeError
@@ -95,9 +95,6 @@ def test_a_reranking_student_distils_the_planners_options_only(encoder, spec, tm
             np.concatenate([teacher.probs[:1], teacher.probs[1:][rows]])
             / (teacher.probs[0] + teacher.probs[1:][rows].sum()),
         )
-    cloned = dataclasses.replace(record, teacher=[])
-    with pytest.raises(EpisodeError, match="planner's bags only"):
-        load_episode(cloned, student, encoder)
     too_few = with_rerank(Agent(dataclasses.replace(METHODS["student"], **SMALL)), 1)
     with pytest.raises(EpisodeError, match="rerank >= its K"):  # some state where the planner prefers Greedy's second
         for k in range(1, 20):
@@ -108,6 +105,31 @@ def test_a_reranking_student_distils_the_planners_options_only(encoder, spec, tm
                 ).write_into(tmp_path / str(k))
             )
             load_episode(record_k, too_few)
+
+
+def test_a_reranking_student_clones_greedy2s_own_action_among_greedys_top_k(encoder, tmp_path):
+    """Without /aus/teacher a reranking student clones each step's action itself, not every pair of the same preview:
+    greedy2 breaks Greedy's ties by the next step, which the student's next-step features can tell apart."""
+    spec = sample_specs(np.random.default_rng(4), 1, nodes=60)[
+        0
+    ]  # an MA-75 episode in which greedy2 departs from Greedy
+    log = labelled_episode(TwoStepGreedy(), RolloutPlanner(candidates=1), spec, 0, encoder)
+    (record,) = read_episodes(log.write_into(tmp_path))
+    demonstrations = dataclasses.replace(record, teacher=[])  # greedy2's own bag, as record_demos.py writes it
+    student = with_rerank(Agent(dataclasses.replace(METHODS["student"], **SMALL)), 4)
+    episode = load_episode(demonstrations, student, encoder)
+    departures = 0
+    for step, (obs, probs, action) in enumerate(zip(episode.observations, episode.teacher_probs, record.actions)):
+        state = state_of(next(g for g in record.graphs if g.step == step))
+        assert set(zip(obs.pv.tolist(), obs.pu.tolist())) == greedy_top(state, 4) and np.count_nonzero(probs) == 1
+        played = 0 if action.is_noop else 1 + int(np.flatnonzero((obs.pv == action.v[0]) & (obs.pu == action.u[0]))[0])
+        assert probs[played] == 1.0
+        departures += played not in (0, 1)  # not Greedy's top pair (listed first)
+    assert departures > 0
+    with pytest.raises(EpisodeError, match="rerank >= its K"):  # greedy2 chose Greedy's second (or later) somewhere
+        load_episode(demonstrations, with_rerank(Agent(dataclasses.replace(METHODS["student"], **SMALL)), 1), encoder)
+    with pytest.raises(EpisodeError, match="give an encoder"):
+        load_episode(demonstrations, student)
 
 
 def test_a_reranking_student_acts_among_greedys_top_k_at_every_state_and_budget(spec):
@@ -148,7 +170,7 @@ def test_the_greedy_bias_goes_to_greedys_own_action_and_a_large_one_is_greedy(sp
     noop, logits = student.with_greedy_bias(
         torch.zeros(3), torch.zeros(6), features, torch.tensor([0, 0, 0, 2, 2, 2]), torch.tensor([0, 3, 3])
     )
-    bias = float(student.greedy_bias)
+    bias = float(student.greedy_bias.detach())
     assert noop.tolist() == [0.0, bias, bias] and logits.tolist() == [bias, 0, 0, 0, 0, 0]
     with torch.no_grad():
         student.greedy_bias.fill_(1e4)

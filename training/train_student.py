@@ -95,7 +95,7 @@ class Args:
     rerank: int = field(
         default=0,
         metadata={
-            "help": "K >= 1: the student chooses among Greedy's top K pairs and the no-op only, scored by a joint pair head (from --init: its node scorer dropped); distil a rollout planner of the same K (its options); 0: every feasible pair (default: --init's)"
+            "help": "K >= 1: the student chooses among Greedy's top K pairs and the no-op only, scored by a joint pair head (from --init: its node scorer dropped); distil a rollout planner of the same K (its options), or clone a policy that acts among them (greedy2's demonstrations); 0: every feasible pair (default: --init's)"
         },
     )
     lambda_kd: float | None = field(default=None, metadata={"help": "KL weight (default: from --method)"})
@@ -156,7 +156,7 @@ class Args:
         require_at_least(self, 0, "replace_every", "validate_every", "validation_seeds", "rerank")
         if self.rerank and not self.bags:
             raise ValueError(
-                "--rerank: a reranking student learns from a rollout planner's bags (--bags), not from the PPO teacher's distributions"
+                "--rerank: a reranking student learns from bags (--bags: a rollout planner's, or a policy's demonstrations), not from the PPO teacher's distributions"
             )
         require_positive(self, "learning_rate")
         self.validation_sizes = (

@@ -87,10 +87,6 @@ def load_episode(record: EpisodeRecord, student: Agent, encoder: Agent | None = 
             raise EpisodeError(
                 f"{where}: no teacher distributions (/aus/teacher); usable for behaviour cloning only (give an encoder)"
             )
-        if student.config.rerank:
-            raise EpisodeError(
-                f"{where}: no teacher distributions (/aus/teacher): a reranking student learns from a planner's bags only"
-            )
         return _cloned_episode(record, student, encoder, graphs, horizon, where)
     teacher = {step.step: step for step in record.teacher}
     observations, probs, codes = [], [], []
@@ -130,7 +126,11 @@ def _reranked(obs: Observation, probs: np.ndarray, state, k: int, where: str) ->
 def _cloned_episode(
     record: EpisodeRecord, student: Agent, encoder: Agent, graphs: dict, horizon: int, where: str
 ) -> StudentEpisode:
-    """`load_episode` without /aus/teacher: behaviour cloning of the bag's action lists."""
+    """`load_episode` without /aus/teacher: behaviour cloning of the bag's action lists. A
+    reranking student clones each step's action exactly (its pairs carry the next-step
+    features that may tell pairs of one preview apart: greedy2's tie-break), among Greedy's
+    top K (`_reranked`), one action per step."""
+    rerank = student.config.rerank
     answers: dict[int, list] = {}
     for answer in (
         record.applied_answers
@@ -144,8 +144,13 @@ def _cloned_episode(
         obs = observe(state, horizon, student.config)
         with torch.no_grad():
             out = encoder.embed(collate([observe(state, horizon, encoder.config, previews=False, pairs=False)]))
+        target = _demonstrated(obs, actions[0] if actions else None, where, step, exact=bool(rerank))
+        if rerank:
+            if budget > 1:
+                raise EpisodeError(f"{where}: budget {budget}: a reranking student clones one action per step only")
+            obs, target = _reranked(obs, target, state, rerank, f"{where}: step {step}")
         observations.append(obs)
-        probs.append(_demonstrated(obs, actions[0] if actions else None, where, step))
+        probs.append(target)
         codes.append(masked_path_code(out.path_states[0].numpy(), int(out.beta[0].argmax())))
         if actions and budget > 1:
             virtual = state.copy()
@@ -160,11 +165,12 @@ def _cloned_episode(
     return StudentEpisode(observations, probs, np.stack(codes), _summary_R(record), where, later)
 
 
-def _demonstrated(obs: Observation, action, where: str, step: int) -> np.ndarray:
+def _demonstrated(obs: Observation, action, where: str, step: int, exact: bool = False) -> np.ndarray:
     """The target of one demonstrated choice over [no-op] + obs's pairs: the no-op, or
     uniform over the pairs whose one-step previews equal the action's (the action among
-    them). A demonstrator's choice among pairs with the same preview is its tie-break (the
-    lowest (v, u) for Greedy), not something a policy of the state should learn."""
+    them), or with `exact` the action alone. A demonstrator's choice among pairs with the
+    same preview is its tie-break (the lowest (v, u) for Greedy), not something a policy of
+    the state should learn, unless the policy reads more than the preview."""
     p = np.zeros(obs.n_pairs + 1, np.float32)
     if action is None:
         p[0] = 1.0
@@ -174,7 +180,7 @@ def _demonstrated(obs: Observation, action, where: str, step: int) -> np.ndarray
         raise EpisodeError(
             f"{where}: step {step}: the action {action} is not a feasible pair of its state (rejected?): not a demonstration"
         )
-    same = np.all(obs.features == obs.features[hit[0]], axis=1)
+    same = np.all(obs.features == obs.features[hit[0]], axis=1) if not exact else np.arange(obs.n_pairs) == hit[0]
     p[1:][same] = 1.0 / same.sum()
     return p
 
