@@ -194,12 +194,14 @@ def test_next_step_features_are_greedys_lookahead_on_the_state_each_action_leave
     state, looked = run.state, lookahead(run.state)
     rows = greedy_order(looked, 5)
     features = next_step_features(state, looked, rows)
-    for row, (best, gaining) in zip(rows, features):
+    gaining_now = np.sum(looked.gain > 0)
+    for row, (best, lost) in zip(rows, features):
         after = state.copy()
         after.apply(int(looked.pv[row]), int(looked.pu[row]))
         gain = lookahead(after).gain
         top = gain.max() if len(gain) else 0.0
-        assert best == pytest.approx(np.sign(top) * np.log1p(abs(top))) and gaining == pytest.approx(
-            np.log1p(np.sum(gain > 0))
+        gone = gaining_now - (looked.gain[row] > 0) - np.sum(gain > 0)  # gaining actions lost besides this one
+        assert best == pytest.approx(np.sign(top) * np.log1p(abs(top))) and lost == pytest.approx(
+            np.sign(gone) * np.log1p(abs(gone))
         )
     assert all(np.array_equal(a, b) for a, b in zip(looked, lookahead(state)))  # left as it was

@@ -145,8 +145,8 @@ def test_two_step_greedy_breaks_greedys_ties_by_what_they_leave_for_the_next_ste
                 assert action == greedy
             else:
                 ties += 1
-                after = {
-                    (int(looked.pv[r]), int(looked.pu[r])): tuple(f)
+                after = {  # the largest gain next, then the fewest gaining actions lost
+                    (int(looked.pv[r]), int(looked.pu[r])): (f[0], -f[1])
                     for r, f in zip(tied, next_step_features(state, looked, tied))
                 }
                 assert action in after and after[action] == max(after.values())

@@ -95,9 +95,12 @@ N_NEXT_FEATURES = 2
 def next_step_features(state: SwarmState, looked: Lookahead, rows: np.ndarray) -> np.ndarray:
     """(len(rows), N_NEXT_FEATURES) float32: what each action `rows` of `looked` (a full
     lookahead of `state`) leaves for the next step, one step of Greedy's lookahead further:
-    the largest gain in f then available, and how many actions then gain (signed log1p and
-    log1p). Each is `update_lookahead` on a copy: only the pairs the action touches are previewed."""
+    the largest gain in f then available, and how many of the actions that gain now no
+    longer gain then, besides the action itself (both signed log1p: the second is a small
+    count, often 0 or 1, where the number left runs to hundreds). Each is `update_lookahead`
+    on a copy: only the pairs the action touches are previewed."""
     out = np.zeros((len(rows), N_NEXT_FEATURES), np.float32)
+    gaining_now = int(np.sum(looked.gain[looked.links > 0] > 0))
     for k, row in enumerate(rows):
         after = update_lookahead(
             state.copy(),
@@ -106,8 +109,13 @@ def next_step_features(state: SwarmState, looked: Lookahead, rows: np.ndarray) -
         )
         gain = after.gain[after.links > 0]
         best = float(gain.max()) if len(gain) else 0.0
-        out[k] = np.sign(best) * np.log1p(abs(best)), np.log1p(np.sum(gain > 0))
+        lost = gaining_now - int(looked.gain[row] > 0) - int(np.sum(gain > 0))
+        out[k] = signed_log1p(best), signed_log1p(lost)
     return out
+
+
+def signed_log1p(x: float) -> float:
+    return float(np.sign(x) * np.log1p(abs(x)))
 
 
 def greedy_order(looked: Lookahead, k: int) -> np.ndarray:
@@ -241,7 +249,7 @@ class Greedy(OnlinePolicy):
 class TwoStepGreedy(Greedy):
     """Greedy with a second step of lookahead for its ties: among Greedy's top TOP_K actions of
     the largest gain, the one that leaves the largest gain for the next step, then the most
-    actions that gain (`next_step_features`), then Greedy's own order. The same actions as
+    actions that gain (the fewest gaining actions lost: `next_step_features`), then Greedy's own order. The same actions as
     Greedy wherever its best gain is unique; up to TOP_K more incremental lookaheads a step.
     Not a method of the paper: a yardstick of how much a tie-break can hold (issue 21)."""
 
@@ -257,7 +265,7 @@ class TwoStepGreedy(Greedy):
         if len(rows) == 1:
             return int(looked.pv[rows[0]]), int(looked.pu[rows[0]])
         after = next_step_features(state, looked, rows)
-        best = rows[np.lexsort((np.arange(len(rows)), -after[:, 1], -after[:, 0]))[0]]
+        best = rows[np.lexsort((np.arange(len(rows)), after[:, 1], -after[:, 0]))[0]]
         return int(looked.pv[best]), int(looked.pu[best])
 
     act_list = OnlinePolicy.act_list  # its own choice on the state the earlier ones leave, not Greedy-B's
