@@ -1,7 +1,7 @@
 """Issue 17, part 2, live: the nodes sign and check every message (`aus_msgs_py.auth`), each on a private domain.
 
 - A rogue publisher answering every graph first (unsigned, or signed with another key) changes
-  nothing: the same R as the core, every rogue answer counted by reason.
+  nothing: the same R as the core, every rogue answer received in the episode counted by reason.
 - The simulator waits for an authenticated policy, not for any matched publisher.
 - Of two authenticated policies the first answer of each step is applied, the other counted.
 - A restarted simulator (a new run) is answered from its step 0.
@@ -30,6 +30,7 @@ from aus_sim.swarm import SwarmState  # noqa: E402
 from aus_sim.topology import generate  # noqa: E402
 
 OTHER_KEY = b"a key the system does not have"
+LATE_ROGUE_ANSWERS = 3
 
 
 def key_file(tmp_path, name: str, key: bytes, mode: int = 0o600):
@@ -76,8 +77,10 @@ def test_a_rogue_answering_first_changes_nothing(signed, tmp_path):
         and row["actions_rejected"] == 0
         and row["actions_missed"] == 0
     ), row
+    # The rogue answers from this process, and under load after the policy: its answers to the episode's last
+    # graphs can reach the simulator once the episode has ended (then they count for no summary).
     assert (
-        row["messages_unauthenticated"][reason] >= HORIZON
+        HORIZON - LATE_ROGUE_ANSWERS <= row["messages_unauthenticated"][reason] <= rogue.sent
         and sum(row["messages_unauthenticated"].values()) == row["messages_unauthenticated"][reason]
     ), row
     assert (

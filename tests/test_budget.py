@@ -3,6 +3,7 @@ actions (Greedy-B against the naive loop), B = 1 identical to single actions, au
 
 import contextlib
 import csv
+import dataclasses
 import io
 import warnings
 
@@ -16,9 +17,11 @@ from aus_policy.baselines import Greedy, lookahead, update_lookahead
 from aus_policy.ga import RANKINGS, GeneticPlanner
 from aus_policy.policy import choose_actions, sequential_actions
 from aus_policy.registry import make_policy
+from aus_sim import metrics
 from aus_sim.budget import auto_budget, parse_budget, resolve_budget
 from aus_sim.env import ENV_ID, SwarmRecoveryEnv
 from aus_sim.episode import Episode, EpisodeSpec
+from aus_sim.swarm import DENSE_MAX_NODES, SwarmState
 from aus_sim.topology import generate
 
 SMALL = generate(60, seed=3)
@@ -413,30 +416,72 @@ def test_env_with_a_budget_passes_the_gymnasium_checker():
         check_env(env.unwrapped)
 
 
+# What `apply_tracked` carries over, by cache key, and how a state with empty caches computes it.
+CARRIED = {
+    "loops": SwarmState.loops,
+    "blocks": SwarmState.blocks,
+    "live": SwarmState.live,
+    "degree": SwarmState.degree,
+    "spare": SwarmState.spare,
+    "orphans": SwarmState.orphans,
+    "orphan_links": SwarmState._orphan_links,
+    "feedback_ends": SwarmState.feedback_ends,
+    "loop_blocks": SwarmState.loop_blocks,
+}
+
+
+def assert_same(mine, fresh, where: str) -> None:
+    """Equal values, the same sparse structure (canonical CSR) and the same types."""
+    assert type(mine) is type(fresh), where
+    if isinstance(mine, metrics.SparseBlock):
+        for name in ("indptr", "indices", "data"):
+            np.testing.assert_array_equal(getattr(mine.csr, name), getattr(fresh.csr, name), err_msg=where)
+        np.testing.assert_array_equal(mine._keys, fresh._keys, err_msg=where)
+    elif isinstance(mine, metrics.LoopBlocks):
+        for field in dataclasses.fields(mine):
+            assert_same(getattr(mine, field.name), getattr(fresh, field.name), f"{where}.{field.name}")
+        for key, lines in fresh.targets_of.items():
+            assert_same(mine.targets_of[key], lines, f"{where}.targets_of[{key}]")
+    elif isinstance(mine, dict):
+        assert mine.keys() == fresh.keys(), where
+        for key in mine:
+            assert_same(mine[key], fresh[key], f"{where}[{key}]")
+    elif isinstance(mine, tuple):
+        assert len(mine) == len(fresh), where
+        for k, (a, b) in enumerate(zip(mine, fresh)):
+            assert_same(a, b, f"{where}[{k}]")
+    elif hasattr(mine, "toarray"):
+        np.testing.assert_array_equal(mine.toarray(), fresh.toarray(), err_msg=where)
+    else:
+        np.testing.assert_array_equal(mine, fresh, err_msg=where)
+        assert mine.dtype == fresh.dtype, where
+
+
 @pytest.mark.parametrize("scenario", ["MA", "SA", "DA", "IA"])
-def test_tracked_actions_carry_loops_and_blocks_over_exactly(scenario):
-    """`apply_tracked` keeps the loop counts and typed blocks it derives from the old state
-    instead of recomputing them: equal to a recomputation after every virtual choice of
-    Greedy-B (dense blocks at 185 nodes, sparse at 1,000)."""
+def test_tracked_actions_carry_their_caches_over_exactly(scenario):
+    """`apply_tracked` updates the caches it derives from the old state (loop counts, typed
+    blocks, live links, degrees, spare capacity, orphaned links, feedback ends and, with sparse
+    blocks, the loop path counts) instead of recomputing them: each equal to a recomputation
+    after every virtual choice of Greedy-B (dense blocks at 185 nodes, sparse at 1,000)."""
     for n_nodes in (185, 1000):
         episode = Episode(EpisodeSpec(generate(n_nodes, 1_000_002), scenario, 0.5, 1_000_002))
         for _ in range(6):
             episode.step(None)
-        virtual, greedy, carried = episode.state.copy(), Greedy(), 0
+        virtual, greedy, carried = episode.state.copy(), Greedy(), set()
         looked = lookahead(virtual)
         for _ in range(8):
             choice = greedy.choose(looked)
             if choice is None:
                 break
+            probe = virtual.copy()
+            probe._cache = dict(virtual._cache)  # the caches as Greedy-B left them
+            outcome, _ = probe.apply_tracked(*choice)
+            assert outcome.applied
+            carried |= set(probe._cache)
+            fresh = probe.copy()  # empty caches: everything recomputed
+            for key, value in probe._cache.items():
+                assert_same(value, CARRIED[key](fresh), f"{n_nodes} nodes, {choice}: {key}")
             looked = update_lookahead(virtual, choice, looked)
-            carried += "loops" in virtual._cache
-            fresh = virtual.copy()  # empty caches: everything recomputed
-            np.testing.assert_array_equal(virtual.loops(), fresh.loops())
-            for key, block in fresh.blocks().items():
-                mine = virtual.blocks()[key]
-                np.testing.assert_array_equal(
-                    mine.toarray() if hasattr(mine, "toarray") else mine,
-                    block.toarray() if hasattr(block, "toarray") else block,
-                )
-            assert virtual.performance() == fresh.performance()
-        assert carried > 0
+            assert probe.performance() == fresh.performance() == virtual.performance()
+        expected = set(CARRIED) - ({"loop_blocks"} if n_nodes <= DENSE_MAX_NODES else set())
+        assert carried == expected, (n_nodes, carried ^ expected)

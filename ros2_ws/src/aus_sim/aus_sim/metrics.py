@@ -10,7 +10,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from functools import cached_property
 
 import numpy as np
@@ -65,6 +65,28 @@ class SparseBlock:
     def T(self) -> SparseBlock:
         return SparseBlock(self.csr.T)
 
+    def plus(self, delta) -> SparseBlock:
+        """This block with the scipy sparse matrix `delta` (same shape, entries >= 0) added:
+        the stored entries updated and the new ones merged in key order, without a sort."""
+        d = sp.coo_array(delta)
+        d.sum_duplicates()  # sorted by (row, column): its keys ascend
+        n_rows, n_cols = self.shape
+        keys = d.row.astype(np.int64) * n_cols + d.col
+        at = np.searchsorted(self._keys, keys)
+        found = np.zeros(len(keys), bool)
+        inside = at < len(self._keys)
+        found[inside] = self._keys[at[inside]] == keys[inside]
+        data = self.csr.data.copy()
+        data[at[found]] += d.data[found]
+        new = ~found
+        merged_keys = np.insert(self._keys, at[new], keys[new])
+        merged_data = np.insert(data, at[new], d.data[new].astype(np.float64))
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(merged_keys // n_cols, minlength=n_rows))])
+        out = object.__new__(SparseBlock)
+        out.csr = sp.csr_array((merged_data, merged_keys % n_cols, indptr), shape=self.shape)
+        out.shape, out._keys = self.shape, merged_keys
+        return out
+
 
 def _lines(matrix: np.ndarray | SparseBlock) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The nonzeros of each row: (indptr, columns, values)."""
@@ -98,6 +120,24 @@ class LoopBlocks:
         products = (ts, it, di @ it, ts @ sd, sd @ di, sd @ di @ it, ts @ sd @ di)
         block = SparseBlock if sp.issparse(ts) else (lambda m: np.asarray(m, np.float64))
         return cls(*(block(m) for m in products))
+
+    def with_added(self, blocks: tuple, added: tuple) -> LoopBlocks:
+        """These path counts once the links `added` (scipy sparse blocks ts, sd, di, it) join
+        the sparse `blocks` (ts, sd, di, it) they were counted from: each product P = A B
+        changes by dA B' + A dB (B' = B + dB), a few of its rows and columns, so nothing is
+        multiplied out again (the same counts as `from_blocks` on the new blocks; tested)."""
+        ts, sd, di, it = blocks
+        d_ts, d_sd, d_di, d_it = added
+        sd_new, di_new = sd + d_sd, di + d_di
+        d_dt = d_di @ (it + d_it) + di @ d_it
+        d_td = d_ts @ sd_new + ts @ d_sd
+        d_si = d_sd @ di_new + sd @ d_di
+        d_st = d_sd @ self.dt.csr + sd_new @ d_dt  # sd' dt' - sd dt
+        d_ti = d_td @ di_new + self.td.csr @ d_di  # td' di' - td di
+        changes = (d_ts, d_it, d_dt, d_td, d_si, d_st, d_ti)
+        return LoopBlocks(
+            *(old.plus(d) if d.nnz else old for old, d in zip((getattr(self, f.name) for f in fields(self)), changes))
+        )
 
     @cached_property
     def targets_of(self) -> dict[NodeType, tuple]:

@@ -62,6 +62,18 @@ class Transfer(NamedTuple):
     edge_types: np.ndarray
 
 
+class OrphanLinks(NamedTuple):
+    """The orphaned links sorted by (v, edge type, v's side, peer): v, its peer p, v's side, the
+    edge type, whether p can take the link back (spare capacity) and the link record."""
+
+    v: np.ndarray
+    p: np.ndarray
+    side: np.ndarray
+    e: np.ndarray
+    peer_ok: np.ndarray
+    record: np.ndarray
+
+
 @dataclass(frozen=True)
 class Preview:
     """What an action would do, without doing it."""
@@ -394,15 +406,16 @@ class SwarmState:
         v_star, u_star = int(v), int(u)
         was_standby = self.state[u_star] == STANDBY
         held_links = was_standby and bool(np.any(self.src == u_star) or np.any(self.dst == u_star))
-        loops_before, blocks_before = self.loops(), self.blocks()
+        loops_before = self.loops()
         changed_targets, delta = (
             self._loop_change(v_star, u_star) if self.check(v_star, u_star) is None else (None, None)
         )  # before the change
+        before = dict(self._cache)
         outcome, transfer = self._apply(v_star, u_star)
         if not outcome.applied:
             return outcome, None
         if not held_links:  # else u*'s own links turn live too: the caches are recomputed
-            self._carry_over(loops_before, changed_targets, delta, blocks_before, transfer)
+            self._carry_over(before, changed_targets, delta, transfer)
         _, orphan_v, orphan_peer, _, _ = self.orphans()
         n = self.n_nodes
         if was_standby and np.any(orphan_peer == u_star):
@@ -428,25 +441,73 @@ class SwarmState:
         delta = np.concatenate([d for _, d in changes]) if changes else np.empty(0)
         return targets, delta
 
-    def _carry_over(self, loops_before, targets, delta, blocks_before, transfer: Transfer) -> None:
-        """After an action whose moved links all turned live (u* held none before): the loop
-        counts and typed blocks of the new state from the old ones, without recomputing them
-        (the same values; tested against a recomputation)."""
-        loops = loops_before.copy()
+    def _carry_over(self, before: dict, targets, delta, transfer: Transfer) -> None:
+        """After an action whose moved links all turned live (u* held none before): the derived
+        caches of the new state from the old state's `before`, without recomputing them (the
+        same values; tested against a recomputation). The moved records keep their peer and
+        trade their failed end v* for u*: each is now live and no longer orphaned."""
+        records, cache = transfer.records, self._cache
+        loops = before["loops"].copy()
         np.add.at(loops, targets, delta.astype(loops.dtype))
-        blocks = dict(blocks_before)
-        records = transfer.records
-        for e in np.unique(self.edge_type[records]).tolist():
-            moved = records[self.edge_type[records] == e]
+        cache["loops"] = loops
+        if "live" in before:
+            cache["live"] = live = before["live"].copy()
+            live[records] = True
+        src, dst, etype = self.src[records], self.dst[records], self.edge_type[records].astype(np.int64)
+        if "degree" in before:
+            cache["degree"] = degree = before["degree"].copy()
+            np.add.at(degree, (src, 2 * etype + OUT), 1)
+            np.add.at(degree, (dst, 2 * etype + IN), 1)
+            if "spare" in before:
+                cache["spare"] = spare = before["spare"].copy()
+                ends = np.unique(np.concatenate([src, dst]))
+                spare[ends] = np.maximum(self.capacity[ends] - degree[ends], 0)
+        if "orphans" in before:
+            kept = ~np.isin(before["orphans"][0], records)
+            cache["orphans"] = tuple(column[kept] for column in before["orphans"])
+            if "orphan_links" in before and "spare" in cache:
+                links = before["orphan_links"]
+                kept = ~np.isin(links.record, records)
+                v, p, side, e, record = (
+                    links.v[kept],
+                    links.p[kept],
+                    links.side[kept],
+                    links.e[kept],
+                    links.record[kept],
+                )
+                cache["orphan_links"] = OrphanLinks(v, p, side, e, cache["spare"][p, 2 * e + (1 - side)] > 0, record)
+        if "blocks" in before:
+            self._carry_blocks(before, records, etype)
+
+    def _carry_blocks(self, before: dict, records: np.ndarray, etype: np.ndarray) -> None:
+        """The typed blocks with the moved (now live) links added, and what is derived from
+        them: the feedback ends and, for sparse blocks, the loop path counts."""
+        blocks, added = dict(before["blocks"]), {}
+        for e in np.unique(etype).tolist():
+            moved = records[etype == e]
             key = tuple(int(t) for t in EDGE_TYPES[e])
             rows, cols = self.position[self.src[moved]], self.position[self.dst[moved]]
             block = blocks[key]
             if sp.issparse(block):
-                blocks[key] = block + sp.csr_array((np.ones(len(rows), block.dtype), (rows, cols)), shape=block.shape)
+                added[key] = sp.csr_array((np.ones(len(rows), block.dtype), (rows, cols)), shape=block.shape)
+                blocks[key] = block + added[key]
             else:
                 blocks[key] = block.copy()
                 blocks[key][rows, cols] = 1
-        self._cache["loops"], self._cache["blocks"] = loops, blocks
+        self._cache["blocks"] = blocks
+        S, D, I, T = (int(t) for t in NodeType)  # noqa: E741
+        if "feedback_ends" in before:
+            report_in, feedback_out = (ends.copy() for ends in before["feedback_ends"])
+            report_in[self.position[self.dst[records[etype == SD]]]] = True
+            feedback_out[self.position[self.src[records[etype == DS]]]] = True
+            self._cache["feedback_ends"] = report_in, feedback_out
+        if "loop_blocks" in before and sp.issparse(blocks[(T, S)]):
+            loop = ((T, S), (S, D), (D, I), (I, T))
+            old = before["blocks"]
+            self._cache["loop_blocks"] = before["loop_blocks"].with_added(
+                tuple(old[key] for key in loop),
+                tuple(added.get(key, sp.csr_array(old[key].shape, dtype=old[key].dtype)) for key in loop),
+            )
 
     def preview(self, v: int, u: int) -> Preview:
         """Links restored, change in f and meta-path completion of (v, u), without applying it."""
@@ -481,22 +542,19 @@ class SwarmState:
             chunks = [self._previews_chunk(pv, pu)]
         return Previews(*(np.concatenate([getattr(c, f) for c in chunks]) for f in Previews.__dataclass_fields__))
 
-    def _orphan_links(self):
-        """Orphaned links sorted by (v, edge type, v's side, peer), with per-link facts."""
-
+    def _orphan_links(self) -> OrphanLinks:
         def compute():
-            _, v, p, side, e = self.orphans()
+            records, v, p, side, e = self.orphans()
             order = np.lexsort((p, side, e, v))
             v, p, side, e = v[order], p[order], side[order], e[order]
-            peer_ok = self.spare()[p, 2 * e + (1 - side)] > 0
-            return v, p, side, e, peer_ok
+            return OrphanLinks(v, p, side, e, self.spare()[p, 2 * e + (1 - side)] > 0, records[order])
 
         return self._cached("orphan_links", compute)
 
     def _previews_chunk(self, pv: np.ndarray, pu: np.ndarray, loop_changes: list | None = None) -> Previews:
         """Previews of pairs; `loop_changes` (a list) receives (target positions, change in L)
         of every type's pairs (what `_loop_change` needs)."""
-        v, p, side, e, peer_ok = self._orphan_links()
+        v, p, side, e, peer_ok, _ = self._orphan_links()
         # One entry per (pair, orphaned link of the pair's v), grouped by pair in link order.
         lo, hi = np.searchsorted(v, pv, "left"), np.searchsorted(v, pv, "right")
         counts = hi - lo
@@ -554,7 +612,7 @@ class SwarmState:
 
     def _closes_feedback_chain(self, node_type, u_pos, pair, link, taken, row_of, n_rows) -> np.ndarray:
         """Per pair of one type: a restored S->D or D->S link closes an S->D->S chain (P4)."""
-        _, p, _, e, _ = self._orphan_links()
+        _, p, _, e, _, _ = self._orphan_links()
         report_in, feedback_out = self.feedback_ends()
         mine = taken & (row_of[pair] >= 0)
         report, feedback = mine & (e[link] == SD), mine & (e[link] == DS)
