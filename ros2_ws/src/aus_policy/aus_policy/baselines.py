@@ -25,6 +25,7 @@ from aus_sim import metrics
 from aus_sim.budget import check_budget
 from aus_sim.episode import Action, Actions, EpisodeSpec
 from aus_sim.model import DI, EDGE_TYPES, IT, SD, TS, NodeType
+from aus_sim.observation import signed_log1p
 from aus_sim.swarm import SwarmState
 
 from .policy import Deadline, OnlinePolicy, in_time
@@ -112,10 +113,6 @@ def next_step_features(state: SwarmState, looked: Lookahead, rows: np.ndarray) -
         lost = gaining_now - int(looked.gain[row] > 0) - int(np.sum(gain > 0))
         out[k] = signed_log1p(best), signed_log1p(lost)
     return out
-
-
-def signed_log1p(x: float) -> float:
-    return float(np.sign(x) * np.log1p(abs(x)))
 
 
 def greedy_order(looked: Lookahead, k: int) -> np.ndarray:

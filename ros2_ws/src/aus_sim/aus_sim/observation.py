@@ -110,11 +110,22 @@ def preview_features(state: SwarmState, pv: np.ndarray, pu: np.ndarray) -> tuple
 
 def features_of(p: Previews) -> np.ndarray:
     """The (M, 6) float32 pair features of previews."""
-    signed = lambda a: np.sign(a) * np.log1p(np.abs(a))  # noqa: E731
     return np.stack(
-        [np.log1p(p.links), np.log1p(p.loop_links), signed(p.gain), signed(p.new_loops), p.metapath, p.replacement],
+        [
+            np.log1p(p.links),
+            np.log1p(p.loop_links),
+            signed_log1p(p.gain),
+            signed_log1p(p.new_loops),
+            p.metapath,
+            p.replacement,
+        ],
         axis=1,
     ).astype(np.float32)
+
+
+def signed_log1p(x):
+    """sign(x) log(1 + |x|): counts that may be negative, on a log scale."""
+    return np.sign(x) * np.log1p(np.abs(x))
 
 
 def observe(
