@@ -168,3 +168,60 @@ def test_a_recorder_that_missed_the_start_of_an_episode_marks_it_incomplete(tmp_
     [record] = read_episodes(tmp_path / "rec")
     assert not record.complete and record.summary is not None and min(g.step for g in record.graphs) == 4
     assert record.gaps == "no graph of step 0..3 (of 0..12); no applied actions of step 1..3 (of 1..12)"
+
+
+@pytest.mark.parametrize("transport", ["default", "UDPv4"])
+def test_a_stopped_recorder_slows_the_lockstep_simulator_down_and_misses_no_graph(transport, tmp_path):
+    """aus-record is matched, then stopped (SIGSTOP) before the policy starts an episode of 600
+    lockstep steps, far more than the simulator's graph history: the simulator publishes
+    GRAPH_ACK_EVERY graphs, then waits for the recorder's acknowledgements; once the recorder
+    continues, so does the episode, and its bag holds every graph, answer and applied action.
+    Over UDP alone (no shared memory) what the stopped recorder missed comes from the history."""
+    import os
+    import signal
+
+    from ros_helpers import Proc, ros_env
+
+    from aus_msgs_py.bag import read_episodes
+    from aus_sim.sim_node import GRAPH_ACK_EVERY
+
+    domain, horizon = private_domain(), 600
+    env = ros_env(domain, tmp_path)
+    if transport != "default":
+        env["FASTDDS_BUILTIN_TRANSPORTS"] = transport
+    procs = []
+    try:
+        procs.append(recorder := Proc("record", ["aus-record", "--out", str(tmp_path / "bags")], env, tmp_path))
+        procs.append(sim := Proc("sim", ["aus-sim", "--nodes", "60", "--horizon", str(horizon), "--episodes", "1",
+                                         "--graph-ack-timeout", "60"], env, tmp_path))  # fmt: skip
+        with ros_node(domain, "watcher") as (node, executor):
+            graph = topics.TOPICS[topics.GRAPH]
+            seen = [-1]
+            node.create_subscription(
+                graph.msg_type, graph.name, lambda m: seen.append(codecs.decode_graph(m).step), graph.live_qos
+            )
+            action = topics.TOPICS[topics.ACTION]
+            node.create_publisher(action.msg_type, action.name, action.qos)  # matched: the simulator publishes graph 0
+            wait_until(lambda: "recording into" in recorder.stderr(), 60, "the recorder's bag of graph 0", executor)
+            os.kill(recorder.popen.pid, signal.SIGSTOP)
+            try:
+                procs.append(Proc("policy", ["aus-policy", "--policy", "greedy"], env, tmp_path))
+                wait_until(lambda: max(seen) >= GRAPH_ACK_EVERY - 1, 60, "the episode's first graphs", executor)
+                time.sleep(1.0)  # the stimulus: the recorder takes nothing while the simulator could run on
+                for _ in range(20):
+                    executor.spin_once(timeout_sec=0.05)
+                reached = max(seen)
+            finally:
+                os.kill(recorder.popen.pid, signal.SIGCONT)
+        assert sim.wait(120) == 0, sim.stderr()
+        wait_until(lambda: "closed" in recorder.stderr(), 30, "the recorder to close the bag")
+    finally:
+        for proc in procs:
+            proc.stop()
+    assert reached == GRAPH_ACK_EVERY - 1, reached  # graphs 0..50 published, the next one waits
+    assert "for the readers of /aus/graph to catch up" in sim.stderr(), sim.stderr()
+    [row] = sim.summaries()
+    [record] = read_episodes(tmp_path / "bags")
+    assert record.complete, record.gaps
+    assert [g.step for g in record.graphs] == list(range(horizon + 1))
+    assert [a.step for a in record.applied] == list(range(1, horizon + 1)) and record.summary.R == row["R"]

@@ -32,9 +32,13 @@ reliability and durability (transient local, as every publisher offers: `topics`
 the publishers still hold arrives at start, or when a publisher is discovered late: a
 recorder started mid-episode records it from its first step (the graphs of up to
 `topics.GRAPH_DEPTH` steps back; earlier ones are gone, and the bag reads as not complete,
-`bag.EpisodeRecord.gaps`); with a history of at least MIN_DEPTH on every topic but /aus/graph
-(whose messages are large: its own GRAPH_DEPTH), so a busy recorder does not lose messages to
-keep-last (with 100, it missed about 3 % of a 400 messages/s flood on two busy cores: tests/test_faults.py).
+`bag.EpisodeRecord.gaps`); with a history of at least MIN_DEPTH on every topic but /aus/graph,
+so a busy recorder does not lose messages to keep-last (with 100, it missed about 3 % of a 400
+messages/s flood on two busy cores: tests/test_faults.py). The graphs are kept all until taken
+(keep-all): a recorder whose writes lag keeps acknowledging none beyond what it holds, and in
+lockstep the simulator waits for every graph reader's acknowledgements every
+`aus_sim.sim_node.GRAPH_ACK_EVERY` graphs (its graph_ack_timeout), so a recorder that falls
+behind, even stopped for seconds, slows the simulator down instead of missing a graph.
 
 Crash safety. Every open bag is flushed (written to its file, which is a valid MCAP file
 with its metadata.yaml at every moment, then synced to disk in the background:
@@ -69,7 +73,7 @@ from functools import partial
 from pathlib import Path
 
 from rclpy.node import Node
-from rclpy.qos import QoSProfile
+from rclpy.qos import HistoryPolicy, QoSProfile
 
 from . import bag
 from .auth import REASONS, Authenticator, AuthError
@@ -83,9 +87,15 @@ MIN_DEPTH = 1000
 
 
 def record_qos(topic: Topic) -> QoSProfile:
-    """The topic's QoS with a history deep enough for a recorder (module docstring)."""
+    """The topic's QoS with a history deep enough for a recorder (module docstring); every
+    graph received is kept until taken (keep-all), so only the publisher's history bounds
+    how far the recorder may fall behind, and the simulator paces that in lockstep."""
     qos = topic.qos
-    depth = qos.depth if topic.name == GRAPH else max(qos.depth, MIN_DEPTH)
+    if topic.name == GRAPH:
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_ALL, depth=qos.depth, reliability=qos.reliability, durability=qos.durability
+        )
+    depth = max(qos.depth, MIN_DEPTH)
     return QoSProfile(history=qos.history, depth=depth, reliability=qos.reliability, durability=qos.durability)
 
 

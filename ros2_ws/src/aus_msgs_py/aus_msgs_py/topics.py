@@ -12,7 +12,11 @@ policy's graph subscription and the summaries, which stay transient local.
 - /aus/graph: history of GRAPH_DEPTH graphs (two episodes of the paper's 50 steps; at
   10,000 nodes about 100 MB of the simulator's memory once it has published as many), so a
   recorder that lags behind a fast simulator, whatever the swarm size, loses no graph
-  (KEEP_LAST 1 lost one mid-run). A policy reads it with the same depth, transient local
+  (KEEP_LAST 1 lost one mid-run): the recorder keeps every graph it receives until it takes
+  it, and in lockstep the simulator waits for every reliable graph reader to acknowledge the
+  graphs so far every half history (`aus_sim.sim_node`, graph_ack_timeout), so none falls
+  further behind than the history; in real time one that does loses the oldest (counted as
+  gaps). A policy reads it with the same depth, transient local
   (with a shallower history, Fast DDS delivered no graph for a while after a late join):
   joining late it gets the current graph at once, after the older ones of that history,
   which it ignores or skips (`aus_policy.policy_node`).

@@ -30,6 +30,13 @@ The node follows the step protocol of `aus_msgs_py.topics` exactly:
    published to the action for s + 1 received, p50/p99 ms) and the policy's own decision
    time (the actions' latency_ns, p50/p99 ms).
 
+Lockstep runs at the pace of the slowest reliable reader of /aus/graph: every GRAPH_ACK_EVERY
+graphs (half the history, `topics.GRAPH_DEPTH`) the node waits until every reader has
+acknowledged the graphs so far, so a recorder that lags, even one stopped for seconds, misses
+no graph; ``--graph-ack-timeout`` s at most, after which it no longer waits while the same
+readers are matched (a reader that is gone but not yet unmatched costs one wait). Real time
+never waits: a reader more than the history behind loses the oldest graphs.
+
 Every message it publishes is signed and every answer checked (`aus_msgs_py.auth`; the
 `auth` given, from --key-file / $AUS_KEY_FILE / the default key, or --insecure): an unsigned,
 forged, replayed or expired answer is logged (rate-limited), counted by reason
@@ -100,6 +107,8 @@ from .topology import DEMO_NODES, Topology, generate
 
 PROG = "aus-sim"
 MODES = ("lockstep", "realtime")
+GRAPH_ACK_EVERY = topics.GRAPH_DEPTH // 2  # lockstep: graphs published between two waits for their readers' acks
+SLOW_READER_S = 0.5  # a wait for the graph readers this long is logged
 REJECTIONS_LOGGED = 5  # rejections of one step named in its log line (all are counted)
 
 # The simulator's settings: name -> (default, type, help). One table for the command-line
@@ -127,12 +136,19 @@ SETTINGS: dict[str, tuple[object, type, str]] = {
         "policies to wait for before an episode (publishers matched on /aus/action): 2 or more for a standby",
     ),
     "latency_log": ("", str, "append every step's end-to-end latency and decision time (ms) to this CSV file"),
+    "graph_ack_timeout": (
+        5.0,
+        float,
+        f"lockstep: seconds to wait, every {GRAPH_ACK_EVERY} graphs, for every reliable reader of /aus/graph to have"
+        " acknowledged the graphs before, so none falls further behind than the graph history (a recorder misses"
+        " nothing); after a timeout no more waiting while the same readers are matched; 0: never wait",
+    ),
 }
 
 
 METAVARS = {"scenario": "NAME", "damage": "RATIO", "seed": "S", "horizon": "T", "budget": "N|auto", "nodes": "N", "topology": "FILE",
             "episodes": "N", "rate": "HZ", "step_timeout": "SECONDS", "start_timeout": "SECONDS",
-            "policies": "N", "latency_log": "FILE"}  # fmt: skip
+            "policies": "N", "latency_log": "FILE", "graph_ack_timeout": "SECONDS"}  # fmt: skip
 
 
 RENAMED = {"action_timeout": "step_timeout", "wait_policy": "start_timeout"}  # old setting -> new (aus_msgs_py.options)
@@ -158,6 +174,7 @@ class SimConfig:
     start_timeout: float
     policies: int
     latency_log: str
+    graph_ack_timeout: float
     topology_file: Topology | None = None  # loaded from `topology`
     warnings: tuple[str, ...] = ()  # what is legal but likely a mistake (topology_io.check_mission), logged at start
 
@@ -179,8 +196,9 @@ class SimConfig:
         for name in ("rate", "step_timeout"):
             if not v[name] > 0:
                 raise ConfigError(f"{name} must be positive, got {v[name]}")
-        if v["start_timeout"] < 0:
-            raise ConfigError(f"start_timeout must be 0 (do not wait) or positive, got {v['start_timeout']}")
+        for name in ("start_timeout", "graph_ack_timeout"):
+            if v[name] < 0:
+                raise ConfigError(f"{name} must be 0 (do not wait) or positive, got {v[name]}")
         if v["latency_log"]:
             try:
                 check_output_file(v["latency_log"])
@@ -366,6 +384,8 @@ class SimulatorNode(Node):
         self._pending: ActionList | None = None  # realtime: the answer for the next tick
         self._applied: tuple[int, int] | None = None  # (episode, step) of the last answer applied
         self._graph_sent_ns = 0
+        self._graphs_unacked = 0  # graphs published since the last wait for their acks (lockstep)
+        self._stalled_readers: int | None = None  # the graph readers matched when a wait timed out
         self._reset_counters()
         self._wait_timer = self.create_timer(0.1, self._check_ready, autostart=False)
         period = c.step_timeout if self.lockstep else 1.0 / c.rate
@@ -469,8 +489,37 @@ class SimulatorNode(Node):
         graph = self.auth.seal(
             topics.GRAPH, codecs.encode_graph(snapshot_of(ep.state, k, stamp, self.spec.horizon, self.spec.budget))
         )
+        self._pace_graph_readers()
         self._graph_sent_ns = time.perf_counter_ns()
         self.pubs[topics.GRAPH].publish(graph)
+        self._graphs_unacked += 1
+
+    def _pace_graph_readers(self) -> None:
+        """Lockstep: every GRAPH_ACK_EVERY graphs, wait (up to graph_ack_timeout) until every
+        reliable reader of /aus/graph has acknowledged the graphs so far, so no reader falls
+        further behind than the publisher's history (topics.GRAPH_DEPTH) and loses one: the
+        simulator runs at the pace of its slowest reader. A reader that acknowledges nothing
+        within the timeout (stopped, or dead and not yet unmatched by DDS) costs one wait: then
+        no more waiting while the same number of readers is matched. Real time never waits."""
+        timeout = self.config.graph_ack_timeout
+        if not self.lockstep or timeout == 0 or self._graphs_unacked < GRAPH_ACK_EVERY:
+            return
+        graph = self.pubs[topics.GRAPH]
+        readers = graph.get_subscription_count()
+        if readers == self._stalled_readers:
+            return
+        started = time.monotonic()
+        if graph.wait_for_all_acked(Duration(nanoseconds=int(timeout * 1e9))):
+            self._graphs_unacked, self._stalled_readers = 0, None
+            if (waited := time.monotonic() - started) >= SLOW_READER_S:
+                self.get_logger().info(f"waited {waited:.1f} s for the readers of {topics.GRAPH} to catch up")
+            return
+        self._stalled_readers = readers
+        self.get_logger().warning(
+            f"a reader of {topics.GRAPH} acknowledged none of the last {self._graphs_unacked} graphs within"
+            f" {timeout:g} s (stopped, or gone): not waiting again while {readers} reader(s) are matched; it may"
+            " miss graphs"
+        )
 
     def _publish(self, topic: str, msg) -> None:
         self.pubs[topic].publish(self.auth.seal(topic, msg))
