@@ -465,17 +465,12 @@ class SwarmState:
         if "orphans" in before:
             kept = ~np.isin(before["orphans"][0], records)
             cache["orphans"] = tuple(column[kept] for column in before["orphans"])
-            if "orphan_links" in before and "spare" in cache:
-                links = before["orphan_links"]
-                kept = ~np.isin(links.record, records)
-                v, p, side, e, record = (
-                    links.v[kept],
-                    links.p[kept],
-                    links.side[kept],
-                    links.e[kept],
-                    links.record[kept],
+            if "orphan_links" in before and "spare" in cache:  # the same order; the peers' capacity read again
+                kept = ~np.isin(before["orphan_links"].record, records)
+                links = OrphanLinks(*(column[kept] for column in before["orphan_links"]))
+                cache["orphan_links"] = links._replace(
+                    peer_ok=cache["spare"][links.p, 2 * links.e + (1 - links.side)] > 0
                 )
-                cache["orphan_links"] = OrphanLinks(v, p, side, e, cache["spare"][p, 2 * e + (1 - side)] > 0, record)
         if "blocks" in before:
             self._carry_blocks(before, records, etype)
 
