@@ -33,9 +33,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import random
 import re
+import secrets
 import shutil
 import signal
 import subprocess
@@ -497,7 +497,10 @@ def main(argv=None) -> None:
     rng, work = random.Random(args.seed), args.out / "fault_attacks_work"
     shutil.rmtree(work, ignore_errors=True)  # an earlier run's bags and logs would mix with this one's
     work.mkdir(parents=True)
-    key = os.urandom(32)  # this run's key: another system on a colliding domain cannot talk to this one
+    # This run's key: another system on a colliding domain cannot talk to this one. Text, as a key file
+    # holds it: `auth.load_key` strips surrounding whitespace, so random bytes that begin or end with a
+    # whitespace byte (1 run in 22) gave the nodes another key than the attacker's (a CI flake: all forged).
+    key = secrets.token_hex(32).encode()
     key_file = work / "key"
     key_file.write_bytes(key)
     key_file.chmod(0o600)
