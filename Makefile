@@ -78,6 +78,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_breakdown.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_codecs.py --out $(OUT)/bench
 	$(BIN)/python benchmarks/bench_latency.py --link both --out $(OUT)/bench
+	$(BIN)/python benchmarks/bench_collect.py --out $(OUT)/bench
 
 # Issue 16, part 6: real time at scale. Long, so not part of `make bench`; the rules (the rate ladder,
 # missed and stale steps) are in benchmarks/bench_realtime.py --help and in the report's header.

@@ -154,3 +154,24 @@ def test_codec_benchmark_times_every_topic_and_the_action_lists_of_a_budget(tmp_
         }
     assert all(r["bytes"] > 0 and r["median_ms"] > 0 for r in rows), rows
     assert "| 400 | /aus/applied (3 actions) |" in (tmp_path / "bench_codecs.md").read_text()
+
+
+def test_collection_benchmark_rates_every_collector_against_the_baseline_of_the_same_run(tmp_path):
+    import bench_collect
+
+    bench_collect.main(["--nodes", "30", "--workers", "1,2", "--envs", "2", "--compile", "off", "--repeats", "2",
+                        "--out", str(tmp_path)])  # fmt: skip
+    rows = json.loads((tmp_path / "bench-collect.json").read_text())
+    assert [(r["workers"], r["envs_per_worker"], r["compiled"]) for r in rows] == [
+        (1, 8, False),
+        (1, 2, False),
+        (2, 2, False),
+    ]
+    baseline = rows[0]["steps_per_s"]
+    assert rows[0]["vs_baseline"] is None and all(r["calls"] == 2 for r in rows)
+    for row in rows[1:]:
+        assert row["slowest"] <= row["steps_per_s"] <= row["fastest"]
+        assert row["vs_baseline"] == pytest.approx(row["steps_per_s"] / baseline)
+    with pytest.raises(SystemExit):
+        bench_collect.main(["--compile", "maybe", "--out", str(tmp_path / "bad")])
+    assert not (tmp_path / "bad").exists()

@@ -1,6 +1,7 @@
 """`aus-eval --backend ray`: the same episodes as the local backend on a new local Ray instance
 and on a running two-node cluster of this machine, a worker process killed mid-episode costs
-only its rerun, and the argument errors. The Ray runs are aus-eval subprocesses: ray.init
+only its rerun, and the argument errors; record_demos.py's and train_teacher.py's rollouts as
+Ray tasks. The Ray runs are aus-eval subprocesses: ray.init
 would move this process into a new process group and take over its SIGTERM handler."""
 
 from __future__ import annotations
@@ -242,6 +243,29 @@ def test_demonstrations_recorded_as_ray_tasks_are_the_local_backends_bags(tmp_pa
     local = record(tmp_path / "local", "--workers", "1")
     assert len(local) == 4
     assert record(tmp_path / "ray", "--backend", "ray", "--workers", "2") == local
+
+
+@needs_ray
+@pytest.mark.slow
+def test_teacher_rollouts_as_ray_tasks_are_the_local_workers(tmp_path):
+    """train_teacher.py --workers 2 --backend ray: the PPO iterations' episodes and their bags
+    (written by the workers) are those of two local worker processes."""
+    from aus_msgs_py.bag import read_episodes
+
+    def train(out: Path, *backend: str) -> tuple[str, dict]:
+        argv = ["training/train_teacher.py", "--nodes", "40", "--episodes", "8", "--envs", "4", "--validation-seeds", "0",
+                "--workers", "2", "--threads", "1", "--bags", "true", *backend, "--out", str(out)]  # fmt: skip
+        run = subprocess.run([sys.executable, *argv], cwd=REPO, env=RAY_ENV, capture_output=True, text=True,
+                             timeout=RUN_TIMEOUT)  # fmt: skip
+        assert run.returncode == 0, run.stderr
+        episodes = read_episodes(out / "bags")
+        assert not episodes.warnings and all(e.complete for e in episodes)
+        bags = {e.episode: (e.summary.R, [(a.v, a.u) for a in e.applied_answers]) for e in episodes}
+        return (out / "episodes.csv").read_text(), bags
+
+    local = train(tmp_path / "local")
+    assert len(local[1]) == 8
+    assert train(tmp_path / "ray", "--backend", "ray") == local
 
 
 # ----- argument errors ------------------------------------------------------------------

@@ -155,6 +155,41 @@ class KeepBest:
         return f"{self.what} {self.score:.4f}" if self.kept else f"no {self.what} was measured: the last one"
 
 
+WORKERS_HELP = "parallel processes (1: in this one); with --backend ray, the CPUs of its local instance"
+
+
+def backend_field():
+    """--backend of a script whose episodes run on aus-eval's engine (with `address_field`, `check_engine`)."""
+    from aus_policy.evaluate import BACKENDS, RAY_INSTALL
+
+    return dataclasses.field(
+        default="local",
+        metadata={"help": f"where the episodes run: {' or '.join(BACKENDS)} (Ray tasks; needs Ray: {RAY_INSTALL})"},
+    )
+
+
+def address_field():
+    return dataclasses.field(
+        default="",
+        metadata={
+            "help": "--backend ray: the head of a running Ray cluster to join (HOST:PORT; default: RAY_ADDRESS if set, else a new local instance)"
+        },
+    )
+
+
+def check_engine(args) -> None:
+    """--workers, --backend and --address of `args` (ValueError): aus-eval's rules."""
+    from aus_policy.evaluate import BACKENDS, UsageError, check_backend
+
+    require_at_least(args, 1, "workers")
+    if args.backend not in BACKENDS:
+        raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {args.backend!r}")
+    try:
+        check_backend(argparse.Namespace(backend=args.backend, address=args.address or None))
+    except UsageError as error:
+        raise ValueError(str(error)) from None
+
+
 def play_episodes(jobs: typing.Sequence, task: typing.Callable, workers: int, backend: str = "local",
                   address: str | None = None, indent: str = "") -> list[float]:  # fmt: skip
     """`task(job)` (an episode, returning its R) for every job with aus-eval's engine

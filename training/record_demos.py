@@ -22,7 +22,6 @@ bags are the local backend's, episode by episode.
 
 from __future__ import annotations
 
-import argparse
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +29,11 @@ from pathlib import Path
 import numpy as np
 from cli import (
     EXIT_INTERRUPTED,
+    WORKERS_HELP,
+    address_field,
+    backend_field,
     bags_in,
+    check_engine,
     check_no_bags,
     parse_args,
     play_episodes,
@@ -40,7 +43,6 @@ from cli import (
 )
 
 from aus_policy.episode_log import RecordJob, record_episode
-from aus_policy.evaluate import BACKENDS, RAY_INSTALL, UsageError, check_backend
 from aus_policy.registry import POLICY_NAMES, make_policy
 from aus_policy.training_data import sample_specs
 from aus_sim.budget import HELP as BUDGET_HELP
@@ -58,33 +60,17 @@ class Args:
     )
     budget: str = field(default="1", metadata={"help": BUDGET_HELP})
     seed: int = field(default=1, metadata={"help": "seeds the episode draw and the policy"})
-    workers: int = field(
-        default=2,
-        metadata={"help": "parallel processes (1: in this one); with --backend ray, the CPUs of its local instance"},
-    )
-    backend: str = field(
-        default="local",
-        metadata={"help": f"where the episodes run: {' or '.join(BACKENDS)} (Ray tasks; needs Ray: {RAY_INSTALL})"},
-    )
-    address: str = field(
-        default="",
-        metadata={
-            "help": "--backend ray: the head of a running Ray cluster to join (HOST:PORT; default: RAY_ADDRESS if set, else a new local instance)"
-        },
-    )
+    workers: int = field(default=2, metadata={"help": WORKERS_HELP})
+    backend: str = backend_field()
+    address: str = address_field()
     out: str = field(
         default="runs/train/demos",
         metadata={"help": "output folder: one bag per episode (with a Ray cluster, a folder every node sees)"},
     )
 
     def __post_init__(self):
-        require_at_least(self, 1, "episodes", "workers")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
-        try:
-            check_backend(argparse.Namespace(backend=self.backend, address=self.address or None))
-        except UsageError as error:
-            raise ValueError(str(error)) from None
+        require_at_least(self, 1, "episodes")
+        check_engine(self)
         self.sizes = swarm_sizes(self.nodes, "--nodes")
         try:
             parse_budget(self.budget)

@@ -10,6 +10,10 @@ With --warm-start-episodes N the agent first imitates --warm-start-policy (Greed
 default) on N training episodes (behaviour cloning of the actions, the critic fitted to
 their returns), then PPO takes over. Every --validate-every iterations the agent's most likely actions are scored on fixed
 held-out training-range topologies (one per scenario x damage cell): the best is kept.
+With --workers N each iteration's episodes are played by N worker processes, or Ray tasks
+with --backend ray (aus_policy.collection: the same episodes on either backend; with one
+worker, in this process as before); --compile compiles their encoder (about 1.5 x the
+steps/s, `make bench`'s bench-collect).
 
 Writes to --out: best.ckpt and last.ckpt (aus-eval --policies learned:PATH), progress.csv
 (one row per iteration: losses, approx KL, clip fraction, explained variance, mean R,
@@ -33,6 +37,9 @@ from cli import (
     GracefulStop,
     KeepBest,
     RunLog,
+    address_field,
+    backend_field,
+    check_engine,
     check_no_bags,
     create_output,
     die,
@@ -49,10 +56,11 @@ from cli import (
 
 from aus_policy.agent import Agent, load_agent, parameter_count, save_agent
 from aus_policy.checkpoint import CheckpointError
+from aus_policy.collection import Collector
 from aus_policy.config import METHODS
 from aus_policy.evaluate import time_left
 from aus_policy.learned_policy import LearnedPolicy
-from aus_policy.ppo import PPOConfig, behaviour_cloning, collect, ppo_update
+from aus_policy.ppo import PPOConfig, behaviour_cloning, ppo_update
 from aus_policy.registry import POLICY_NAMES, make_policy
 from aus_policy.training_data import bag_demonstrations, demonstrations, mean_resilience, sample_specs, validation_specs
 from aus_sim.outputs import write_atomically
@@ -118,14 +126,32 @@ class Args:
     bags: bool = field(
         default=False, metadata={"help": "write every rollout as an MCAP bag with the teacher's distribution"}
     )
-    threads: int = field(default=2, metadata={"help": "torch CPU threads"})
-    out: str = field(default="runs/train/teacher", metadata={"help": "output directory"})
+    threads: int = field(
+        default=2, metadata={"help": "torch CPU threads of the learner (and of the rollouts with --workers 1)"}
+    )
+    workers: int = field(
+        default=1,
+        metadata={"help": "rollout workers, each playing its share of an iteration's --envs episodes in lockstep "
+                          "with one torch thread (1: in this process); with --backend ray, the CPUs of its local instance"},
+    )  # fmt: skip
+    backend: str = backend_field()
+    address: str = address_field()
+    compile: bool = field(
+        default=False,
+        metadata={"help": "compile the rollout workers' encoder (torch.compile; needs a C++ compiler): a faster forward "
+                          "pass, logits within ~1e-5 of eager ones, so a sampled action may rarely differ"},
+    )  # fmt: skip
+    out: str = field(
+        default="runs/train/teacher",
+        metadata={"help": "output directory (with --bags and a Ray cluster, one every node sees)"},
+    )
 
     def __post_init__(self):
         if self.method not in PPO_METHODS:
             raise ValueError(f"--method must be one of {', '.join(PPO_METHODS)}, got {self.method!r}")
         require_at_least(self, 1, "nodes", "episodes", "envs", "dim", "update_epochs", "minibatch_states", "threads")
         require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
+        check_engine(self)
         if self.reconstruction_coef < 0:
             raise ValueError(f"--reconstruction-coef must be non-negative, got {self.reconstruction_coef}")
         require_at_least(self, 0, "validate_every", "validation_seeds", "warm_start_episodes", "warm_start_epochs")
@@ -195,7 +221,10 @@ def main(argv=None) -> None:
         )
         save_agent(path, agent, args.method, meta)
 
-    with GracefulStop(STOP_STEP) as stop:
+    with (
+        GracefulStop(STOP_STEP) as stop,
+        Collector(args.workers, args.backend, args.address or None, args.compile) as rollouts,
+    ):
         if args.warm_start_episodes and not args.warm_start_bags:
             demos = demonstrations(
                 make_policy(args.warm_start_policy, seed=args.seed),
@@ -232,17 +261,16 @@ def main(argv=None) -> None:
                 rng, min(args.envs, args.episodes - episodes), args.nodes, damages=args.damage_fractions
             )
             collect_start = time.monotonic()
-            trajectories = collect(
-                agent, specs, generator, record=args.bags, first_episode_id=episodes, policy_name=args.method
-            )
+            trajectories = rollouts.collect(
+                agent, specs, generator, bags=out / "bags" if args.bags else None, first_episode_id=episodes,
+                policy_name=args.method,
+            )  # fmt: skip
             collect_s = time.monotonic() - collect_start
             stats = ppo_update(agent, optimizer, trajectories, ppo, rng)
             for k, traj in enumerate(trajectories):
                 spec = traj.spec
                 episodes_log.log(dict(episode=episodes + k, scenario=spec.scenario, damage=spec.damage, seed=spec.seed,
                                       R=traj.R, R_auc=traj.R_auc))  # fmt: skip
-                if traj.log is not None:
-                    traj.log.write_into(out / "bags")
             episodes += len(trajectories)
             steps = sum(len(t.actions) for t in trajectories)
             env_steps += steps

@@ -36,7 +36,7 @@ from .cli import build_parser, check_backend, main, policy_labels, reference_lab
 from .plots import robustness_series
 from .report import paired, standard_error, swarm_line, write_run
 from .results import TIMING_COLUMNS, UsageError, cell_label, read_run, write_results
-from .running import BACKENDS, RAY_INSTALL, Interrupted, Job, completed, run_episode, run_jobs, time_left
+from .running import BACKENDS, RAY_INSTALL, Interrupted, Job, completed, engine, run_episode, run_jobs, time_left
 
 __all__ = [
     "BACKENDS",
@@ -50,6 +50,7 @@ __all__ = [
     "cell_label",
     "check_backend",
     "completed",
+    "engine",
     "main",
     "paired",
     "policy_labels",

@@ -6,6 +6,7 @@ keeping the episodes that finished.
 from __future__ import annotations
 
 import ctypes
+import multiprocessing
 import os
 import signal
 import sys
@@ -171,12 +172,23 @@ def completed(
         with _one_torch_thread_here():
             yield from enumerate(map(task, jobs))
         return
-    engine = _ray_cluster(workers, address, task) if backend == "ray" else _process_pool(min(workers, len(jobs)), task)
-    with engine as (submit, capacity):
+    with engine(task, min(workers, len(jobs)), backend, address) as (submit, capacity):
         yield from _as_finished(jobs, submit, capacity)
 
 
 Submit = Callable[[object], Future]  # starts one episode's task; the Future's result is what it returns
+
+
+def engine(task: Callable, workers: int, backend: str = "local", address: str | None = None, start: str | None = None):
+    """A context manager of (submit, capacity): `submit(job)` starts `task(job)` in one of
+    `workers` local processes or as a Ray task (`_ray_cluster`) and returns its Future;
+    capacity is how many run at once. Its workers last until it exits (their imports and
+    caches too), so a caller may submit batch after batch. `start`: how local workers
+    start (a multiprocessing start method; default fork, "spawn" for a parent that has
+    already run torch's thread pools, which a forked child may inherit locked)."""
+    if backend == "ray":
+        return _ray_cluster(workers, address, task)
+    return _process_pool(workers, task, None if start is None else multiprocessing.get_context(start))
 
 
 def _as_finished(jobs: Sequence, submit: Submit, capacity: int) -> Iterator[tuple[int, object]]:
@@ -206,8 +218,8 @@ def _as_finished(jobs: Sequence, submit: Submit, capacity: int) -> Iterator[tupl
 
 
 @contextmanager
-def _process_pool(workers: int, task: Callable) -> Iterator[tuple[Submit, int]]:
-    pool = ProcessPoolExecutor(max_workers=workers, initializer=_worker_setup)
+def _process_pool(workers: int, task: Callable, context=None) -> Iterator[tuple[Submit, int]]:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_setup)
     try:
         yield partial(pool.submit, task), workers
     finally:

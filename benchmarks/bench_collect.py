@@ -1,0 +1,123 @@
+"""PPO rollout collection benchmark (issue 20, part 2): the teacher's environment steps per second.
+
+Baseline: `ppo.collect` in this process with one torch thread, 8 episodes in lockstep with
+one forward pass per step for all of them: one lane of `make train`, which collected at 122
+steps/s when issue 20 was filed (two lanes sharing the 2 cores). Against it, in the same run,
+`collection.Collector` with 1 and 2 worker processes, each playing --envs episodes in
+lockstep with one torch thread, eager and with the compiled encoder (`--compile` of
+train_teacher.py). One call = one PPO iteration's collection (workers x envs episodes,
+horizon 50 at 185 nodes), timed whole: the workers' forward passes, environments and
+features, and the trip of the weights out and the trajectories back. Every configuration
+plays the same episodes in a repeat (the first ones of the repeat's draw); the first call of
+each configuration (process start, compilation) is not timed. Reported: steps/s of the
+median call over --repeats, its slowest and fastest call, and the ratio of the medians to
+the baseline's.
+
+    python benchmarks/bench_collect.py --workers 1,2 --envs 8,16 --repeats 5 --out runs/bench
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+from report import MODELS, add_out_argument, write_report
+
+from aus_policy.agent import load_agent
+from aus_policy.collection import Collector
+from aus_policy.ppo import collect
+from aus_policy.training_data import sample_specs
+
+BASELINE_ENVS = 8  # today's train_teacher.py --envs
+FILED_STEPS_PER_S = 122  # issue 20's figure for one lane of make train
+
+
+def positive_list(text: str) -> list[int]:
+    values = [int(v) for v in text.split(",")]
+    if min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values
+
+
+def steps(trajectories) -> int:
+    return sum(len(t.actions) for t in trajectories)
+
+
+def time_calls(play, draws: list[list]) -> list[float]:
+    """steps/s of `play(specs)` on each draw, after one untimed call."""
+    play(draws[0])
+    rates = []
+    for specs in draws:
+        started = time.perf_counter()
+        n = steps(play(specs))
+        rates.append(n / (time.perf_counter() - started))
+    return rates
+
+
+def row(name: str, workers: int, envs: int, compiled: bool, rates: list[float], baseline: float | None) -> dict:
+    median = float(np.median(rates))
+    return dict(collector=name, workers=workers, envs_per_worker=envs, compiled=compiled, calls=len(rates),
+                steps_per_s=median, slowest=float(min(rates)), fastest=float(max(rates)),
+                vs_baseline=None if baseline is None else median / baseline,
+                vs_filed=median / FILED_STEPS_PER_S)  # fmt: skip
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--teacher", default=str(MODELS / "teacher.ckpt"), help="the agent whose rollouts are timed")
+    parser.add_argument("--nodes", type=int, default=185, help="swarm size (default: 185)")
+    parser.add_argument("--workers", type=positive_list, default=[1, 2], help="worker counts (default: 1,2)")
+    parser.add_argument("--envs", type=positive_list, default=[8, 16], help="episodes per worker (default: 8,16)")
+    parser.add_argument("--compile", default="off,on", help="off, on or off,on (default: off,on)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed calls per configuration (default: 5)")
+    parser.add_argument("--seed", type=int, default=0, help="seeds the episode draws and the samples (default: 0)")
+    add_out_argument(parser)
+    args = parser.parse_args(argv)
+    modes = args.compile.split(",")
+    if args.repeats < 1 or args.nodes < 1 or not set(modes) <= {"off", "on"}:
+        parser.error("--repeats and --nodes must be positive, --compile off, on or off,on")
+    agent, _ = load_agent(args.teacher)
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(args.seed)
+    largest = max(args.workers) * max(args.envs)
+    draws = [sample_specs(rng, max(largest, BASELINE_ENVS), args.nodes) for _ in range(args.repeats)]
+
+    def generator() -> torch.Generator:
+        return torch.Generator().manual_seed(args.seed)
+
+    rates = time_calls(lambda specs: collect(agent, specs[:BASELINE_ENVS], generator()), draws)
+    rows = [row("ppo.collect (baseline)", 1, BASELINE_ENVS, False, rates, None)]
+    baseline = rows[0]["steps_per_s"]
+    print(f"baseline: {baseline:.0f} steps/s", flush=True)
+    for compiled in (mode == "on" for mode in modes):
+        for workers in args.workers:
+            with Collector(workers, compile=compiled) as rollouts:
+                for envs in args.envs:
+                    n = workers * envs
+                    rates = time_calls(lambda specs: rollouts.collect(agent, specs[:n], generator()), draws)
+                    rows.append(row("Collector", workers, envs, compiled, rates, baseline))
+                    print(f"{workers} worker(s) x {envs} episodes, compiled {compiled}: {rows[-1]['steps_per_s']:.0f} steps/s",
+                          flush=True)  # fmt: skip
+
+    lines = [
+        f"# PPO rollout collection, the teacher at {args.nodes} nodes (steps/s)",
+        "",
+        f"`python benchmarks/bench_collect.py --workers {','.join(map(str, args.workers))} --envs "
+        f"{','.join(map(str, args.envs))} --compile {args.compile} --repeats {args.repeats} --nodes {args.nodes}`; "
+        f"{torch.get_num_threads()} torch thread per process. The rules are in the script's docstring.",
+        "",
+        "| collector | workers | episodes per worker | compiled encoder | steps/s (median call) | slowest / fastest call "
+        f"| vs baseline (same run) | vs the filed {FILED_STEPS_PER_S} steps/s |",
+        "|---|---:|---:|---|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        ratio = "1.00x" if r["vs_baseline"] is None else f"{r['vs_baseline']:.2f}x"
+        lines.append(f"| {r['collector']} | {r['workers']} | {r['envs_per_worker']} | {'yes' if r['compiled'] else 'no'} "
+                     f"| {r['steps_per_s']:.0f} | {r['slowest']:.0f} / {r['fastest']:.0f} | {ratio} | {r['vs_filed']:.2f}x |")  # fmt: skip
+    write_report(args.out, "bench-collect", rows, lines)
+
+
+if __name__ == "__main__":
+    main()
