@@ -247,9 +247,9 @@ def test_demonstrations_recorded_as_ray_tasks_are_the_local_backends_bags(tmp_pa
 
 @needs_ray
 @pytest.mark.slow
-def test_teacher_rollouts_as_ray_tasks_are_the_local_workers(tmp_path):
-    """train_teacher.py --workers 2 --backend ray: the PPO iterations' episodes and their bags
-    (written by the workers) are those of two local worker processes."""
+def test_teacher_rollouts_on_a_ray_cluster_are_the_local_workers(cluster, tmp_path):
+    """train_teacher.py --workers 2 --backend ray on the two-node cluster: the PPO iterations'
+    episodes and their bags (written by the workers) are those of two local worker processes."""
     from aus_msgs_py.bag import read_episodes
 
     def train(out: Path, *backend: str) -> tuple[str, dict]:
@@ -265,7 +265,7 @@ def test_teacher_rollouts_as_ray_tasks_are_the_local_workers(tmp_path):
 
     local = train(tmp_path / "local")
     assert len(local[1]) == 8
-    assert train(tmp_path / "ray", "--backend", "ray") == local
+    assert train(tmp_path / "ray", "--backend", "ray", "--address", cluster[0]) == local
 
 
 # ----- argument errors ------------------------------------------------------------------

@@ -5,10 +5,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "training"))
 
+import curve_report
 import lambda_grid
 import pipeline
 import pretrain_mge
@@ -157,3 +159,23 @@ def test_a_read_only_output_folder_is_refused_before_any_work(script, read_only_
         )
         assert f"--out: {what}" in capsys.readouterr().err
     assert not any(read_only_dir.iterdir())
+
+
+def test_the_curve_report_fits_the_validation_slope_and_scores_the_references(tmp_path):
+    import json
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"args": {"method": "teacher", "nodes": 30, "envs": 4, "seed": 1, "init": "",
+                                                          "validation_seeds": 1, "validate_every": 1}}))  # fmt: skip
+    rows = [(500 * k, 0.60 + 0.01 * k) for k in range(1, 6)]  # +0.02 per 1,000 episodes, exactly
+    (run / "progress.csv").write_text("episodes,validation_R\n" + "".join(f"{e},{v}\n" for e, v in rows) + "2600,\n")
+    (run / "episodes.csv").write_text("episode,R\n" + "".join(f"{k},0.5\n" for k in range(2600)))
+    slope, se = curve_report.slope_per_1000(*map(np.array, zip(*rows)))
+    assert slope == pytest.approx(0.02) and se == pytest.approx(0.0, abs=1e-9)
+    curve_report.main(["--run", str(run), "--reference", "greedy", "--out", str(tmp_path / "report" / "curve")])
+    text = (tmp_path / "report" / "curve.md").read_text()
+    assert "**+0.0200 +- 0.0000 per 1,000 episodes** (5 points)" in text and "greedy on the same episodes:" in text
+    assert "| 1..1,000 | 2 | 0.6150 | 0.5000 |" in text and (tmp_path / "report" / "curve.png").stat().st_size > 0
+    with pytest.raises(SystemExit):
+        curve_report.main(["--run", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")])
