@@ -397,6 +397,10 @@ def main(argv=None) -> None:
         print(f"wrote {args.publish}")
 
 
+def _messages(n: int) -> str:
+    return f"{n} message" + ("" if n == 1 else "s")
+
+
 def command_of(args) -> str:
     command = f"python benchmarks/fault_recorder_kills.py --sizes {args.sizes} --kills {args.kills} --delay {args.delay} --seed {args.seed}"
     command += f" --baseline {args.baseline}" if args.baseline else ""
@@ -461,11 +465,14 @@ def report_lines(rows, per_kill, throughput, settings: dict) -> list[str]:
         "",
         "Not lost to the kill, counted apart: the *gaps* are messages a victim never received while a later one of the same",
         "topic reached it: a recorder that falls more than a topic's history behind (/aus/graph keeps 102 graphs, the other topics",
-        "1,000 messages) loses the oldest it has not taken. In lockstep the simulator and Greedy run as fast as they can, and at",
-        "185 nodes two recorders (witness and victim) sharing 2 cores with them fall up to a second behind, about that history",
-        f"({sum(r['gaps'] for r in rows)} messages in the runs above; the lag column). *Not yet matched* are the",
-        "messages of a topic before the victim's first on it (DDS matches a subscription topic by topic). Both belong to issue 17,",
-        "part 3 (QoS, recording from the first step).",
+        "1,000 messages) loses the oldest it has not taken. In lockstep the simulator waits, every 51 graphs, until every",
+        "reliable reader of /aus/graph has acknowledged them (`--graph-ack-timeout`, issue 17 part 3), and this build's recorder",
+        "reads /aus/graph keep-all: a recorder that falls behind slows the run down instead of losing graphs, and the lag column",
+        "says how far (up to about 51 steps of the slowed run; after a kill, one wait of up to 5 s for the dead reader). Gaps:",
+        f"{_messages(sum(r['gaps'] for r in rows if 'before' not in r['variant']))} in this build's rows, "
+        f"{sum(r['gaps'] for r in rows if 'before' in r['variant'])} with the recorder before (keep-last). *Not yet matched* are the",
+        "messages of a topic before the victim's first on it (DDS matches a subscription topic by topic): a recorder that",
+        "starts mid-episode marks that episode incomplete (issue 17, part 3).",
     ]  # fmt: skip
     if throughput:
         lines += ["", "## What crash safety costs in recording throughput", "",
