@@ -159,11 +159,11 @@ lambda-grid: $(STAMP)
 	$(BIN)/python training/lambda_grid.py --teacher models/teacher.ckpt --out $(OUT)/lambda-grid
 
 train: $(STAMP)
-	$(BIN)/python training/pipeline.py --budget full --seed 1 --out $(OUT)/train
+	$(BIN)/python training/pipeline.py --budget full --seed 1 $(RAY_OPTIONS) --out $(OUT)/train
 
 train-smoke: $(STAMP)
 	rm -rf $(OUT)/train-smoke
-	$(BIN)/python training/pipeline.py --budget smoke --seed 1 --out $(OUT)/train-smoke
+	$(BIN)/python training/pipeline.py --budget smoke --seed 1 $(RAY_OPTIONS) --out $(OUT)/train-smoke
 
 # The live system in one process (aus-run): simulator, the shipped MPGPD-RC student
 # (models/student.ckpt, from `make train`) and recorder nodes on one executor, lockstep, on

@@ -268,6 +268,42 @@ def test_teacher_rollouts_on_a_ray_cluster_are_the_local_workers(cluster, tmp_pa
     assert train(tmp_path / "ray", "--backend", "ray", "--address", cluster[0]) == local
 
 
+@needs_ray
+def test_the_pipeline_passes_the_ray_backend_to_every_stage_that_plays_episodes(tmp_path, monkeypatch, capsys):
+    """pipeline.py --backend ray --address A: the demonstrations, the PPO stages, expert iteration
+    and the evaluation get both; distillation (no episodes on the engine) gets neither; the hint
+    to go on after an interruption keeps them."""
+    sys.path.insert(0, str(REPO / "training"))
+    import pipeline
+
+    given: dict[str, list[str]] = {}
+
+    def record(name: str, status: int = 0):
+        def main(argv):
+            given[name] = argv
+            return status
+
+        return main
+
+    for module, name in ((pipeline.record_demos, "demos"), (pipeline.train_teacher, "ppo"), (pipeline.train_student, "student"),
+                         (pipeline.expert_iteration, "expert"), (pipeline.evaluate, "eval")):  # fmt: skip
+        monkeypatch.setattr(module, "main", record(name, 130 if name == "eval" else 0))
+    address = f"127.0.0.1:{_free_port()}"
+    with socket.socket() as listening:  # check_backend only needs something to answer there
+        listening.bind(("127.0.0.1", int(address.rpartition(":")[2])))
+        listening.listen()
+        with pytest.raises(SystemExit):
+            pipeline.main(
+                ["--budget", "smoke", "--lanes", "1", "--backend", "ray", "--address", address, "--out", str(tmp_path)]
+            )
+    for name in ("demos", "ppo", "expert", "eval"):
+        assert " ".join(given[name]).count(f"--backend ray --address {address}") == 1, name
+    assert (
+        "--backend" not in given["student"] and "--workers" not in given["ppo"]
+    )  # one rollout worker: the local run's episodes
+    assert f"--backend ray --address {address} --only eval" in capsys.readouterr().out
+
+
 # ----- argument errors ------------------------------------------------------------------
 def test_address_needs_the_ray_backend(tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:

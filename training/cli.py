@@ -178,16 +178,22 @@ def address_field():
 
 
 def check_engine(args) -> None:
-    """--workers, --backend and --address of `args` (ValueError): aus-eval's rules."""
+    """--backend and --address of `args` (ValueError): aus-eval's rules."""
     from aus_policy.evaluate import BACKENDS, UsageError, check_backend
 
-    require_at_least(args, 1, "workers")
     if args.backend not in BACKENDS:
         raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {args.backend!r}")
     try:
         check_backend(argparse.Namespace(backend=args.backend, address=args.address or None))
     except UsageError as error:
         raise ValueError(str(error)) from None
+
+
+def engine_options(args) -> list[str]:
+    """--backend and --address of `args` as a command line passes them on (none for the local backend)."""
+    if args.backend == "local":
+        return []
+    return ["--backend", args.backend, *(["--address", args.address] if args.address else [])]
 
 
 def play_episodes(jobs: typing.Sequence, task: typing.Callable, workers: int, backend: str = "local",

@@ -34,8 +34,12 @@ import train_student
 from cli import (
     EXIT_INTERRUPTED,
     MIN_NODES,
+    WORKERS_HELP,
     RunLog,
+    address_field,
+    backend_field,
     bags_in,
+    check_engine,
     check_no_bags,
     create_output,
     parse_args,
@@ -111,13 +115,16 @@ class Args:
         default=4, metadata={"help": "held-out topologies per scenario x damage cell for model selection"}
     )
     seed: int = field(default=1, metadata={"help": "seeds the episode draws, the planner and the training"})
-    workers: int = field(default=2, metadata={"help": "processes that play and label episodes"})
+    workers: int = field(default=2, metadata={"help": "processes that play and label episodes (" + WORKERS_HELP + ")"})
+    backend: str = backend_field()
+    address: str = address_field()
     threads: int = field(default=2, metadata={"help": "torch CPU threads for training"})
     out: str = field(default="runs/expert", metadata={"help": "output directory"})
 
     def __post_init__(self):
         require_at_least(self, 2, "episodes", "batch_episodes")
         require_at_least(self, 1, "candidates", "epochs", "workers", "threads")
+        check_engine(self)
         require_at_least(
             self, 0, "dagger_rounds", "dagger_episodes", "dagger_epochs", "samples", "validation_seeds", "rerank"
         )
@@ -168,7 +175,7 @@ def play_round(args: Args, actor: str | None, specs: list, first_id: int, folder
     ]
     folder.mkdir(parents=True)
     try:
-        results = play_episodes(jobs, label, args.workers, indent="  ")
+        results = play_episodes(jobs, label, args.workers, args.backend, args.address or None, indent="  ")
     except KeyboardInterrupt:  # the episodes in progress have finished, some perhaps unreported: count the bags
         print(f"interrupted: {bags_in(folder)} of {len(jobs)} episodes of {folder} labelled (each bag complete)",
               file=sys.stderr)  # fmt: skip

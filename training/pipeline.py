@@ -37,7 +37,17 @@ import expert_iteration
 import record_demos
 import train_student
 import train_teacher
-from cli import EXIT_INTERRUPTED, check_no_bags, items, parse_args, require_at_least, run_script
+from cli import (
+    EXIT_INTERRUPTED,
+    address_field,
+    check_engine,
+    check_no_bags,
+    engine_options,
+    items,
+    parse_args,
+    require_at_least,
+    run_script,
+)
 
 from aus_policy import evaluate
 from aus_sim.outputs import save_figure
@@ -171,12 +181,20 @@ class Args:
     threads: int = field(
         default=2, metadata={"help": "torch threads per training stage with --lanes 1, and aus-eval's workers"}
     )
+    backend: str = field(
+        default="local",
+        metadata={"help": "ray: the demonstrations, the labelled episodes of expert iteration, the evaluation and the PPO "
+                          "stages' rollouts run as Ray tasks (the same episodes as local), on a new local instance or the "
+                          "cluster at --address (then --out must be a folder every machine sees)"},
+    )  # fmt: skip
+    address: str = address_field()
     out: str = field(default="runs/train", metadata={"help": "output directory"})
 
     def __post_init__(self):
         if self.budget not in BUDGETS:
             raise ValueError(f"--budget must be one of {', '.join(BUDGETS)}, got {self.budget!r}")
         require_at_least(self, 1, "threads")
+        check_engine(self)
         if self.lanes not in (1, 2):
             raise ValueError(f"--lanes must be 1 or 2, got {self.lanes}")
         unknown = set(self.stages) - set(STAGES)
@@ -200,7 +218,7 @@ def how_to_go_on(args: Args, stage: str) -> str:
     removing the bags of those stages that it would otherwise refuse to overwrite."""
     left = [s for s in args.stages if STAGES.index(s) >= STAGES.index(stage)]
     command = (f"{as_typed(sys.executable)} {as_typed(__file__)} --budget {args.budget} --seed {args.seed} --lanes {args.lanes} "
-               f"--threads {args.threads} --only {','.join(left)} --out {args.out}")  # fmt: skip
+               f"--threads {args.threads}{''.join(' ' + o for o in engine_options(args))} --only {','.join(left)} --out {args.out}")  # fmt: skip
     stale = [str(Path(args.out) / BAGS_OF[s]) for s in left if s in BAGS_OF and (Path(args.out) / BAGS_OF[s]).exists()]
     return (f"rm -r {' '.join(stale)} && " if stale else "") + command
 
@@ -247,7 +265,7 @@ class Lane:
 
     def __init__(self, args: Args, stage: str, log: Path):
         command = [sys.executable, __file__, "--budget", args.budget, "--seed", str(args.seed), "--lanes", "1", "--threads", "1",
-                   "--only", stage, "--out", args.out]  # fmt: skip
+                   *engine_options(args), "--only", stage, "--out", args.out]  # fmt: skip
         self.name, self.log = stage, log
         log.parent.mkdir(parents=True, exist_ok=True)
         self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
@@ -295,6 +313,7 @@ def main(argv=None) -> Path:
     )
     threads = 1 if args.lanes == 2 else args.threads
     seed = ["--seed", str(args.seed), "--threads", str(threads)]  # every training stage's
+    engine = engine_options(args)  # the stages that play episodes on aus-eval's engine
     started = time.monotonic()
 
     def stage(name: str, run, argv: list[str], only: str | None = None) -> None:
@@ -322,10 +341,16 @@ def main(argv=None) -> Path:
         stage(
             "demonstrations",
             record_demos.main,
-            [*budget["demos"], "--seed", str(args.seed), "--workers", str(args.threads), "--out", str(demos)],
+            [*budget["demos"], "--seed", str(args.seed), "--workers", str(args.threads), *engine, "--out", str(demos)],
             "demos",
         )
-    ppo = [*budget["teacher"], *seed, "--warm-start-bags", str(demos)]
+    ppo = [
+        *budget["teacher"],
+        *seed,
+        *engine,
+        "--warm-start-bags",
+        str(demos),
+    ]  # one rollout worker: the local run's episodes
     lane = Lane(args, "baselines", out / "baselines.log") if second_lane else None
     try:
         if "teacher" in args.stages:
@@ -344,7 +369,7 @@ def main(argv=None) -> Path:
                 stage(method, train_student.main, [*budget["ablation"], *seed, "--method", method, "--bags", str(student_dir / "bags"),
                                                    "--out", str(out / method)], "ablations")  # fmt: skip
         if "expert" in args.stages:
-            stage("expert iteration", expert_iteration.main, [*budget["expert"], *seed, "--workers", str(args.threads), "--encoder", str(teacher_ckpt),
+            stage("expert iteration", expert_iteration.main, [*budget["expert"], *seed, "--workers", str(args.threads), *engine, "--encoder", str(teacher_ckpt),
                                                               "--init", str(student_dir / "best.ckpt"), "--out", str(out / "expert")], "expert")  # fmt: skip
         if lane is not None:
             lane.wait()
@@ -360,7 +385,7 @@ def main(argv=None) -> Path:
         reference = (
             ["--reference", learned[0]] if learned and learned[0].startswith("student:") else []
         )  # paired against the deployed policy
-        stage("evaluation", evaluate.main, [*budget["eval"], "--workers", str(args.threads), "--policies", policies, *reference,
+        stage("evaluation", evaluate.main, [*budget["eval"], "--workers", str(args.threads), *engine, "--policies", policies, *reference,
                                             "--overwrite", "--out", str(out / "eval")], "eval")  # a rerun (--only eval) replaces it  # fmt: skip
     if {"teacher", "eval"} & set(args.stages) and (out / "teacher" / "episodes.csv").is_file():  # not in a second lane
         print(f"learning curves: {plot_learning_curves(out, out / 'learning-curves.png')}")

@@ -69,7 +69,7 @@ class Args:
     )
 
     def __post_init__(self):
-        require_at_least(self, 1, "episodes")
+        require_at_least(self, 1, "episodes", "workers")
         check_engine(self)
         self.sizes = swarm_sizes(self.nodes, "--nodes")
         try:

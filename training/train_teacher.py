@@ -149,7 +149,9 @@ class Args:
     def __post_init__(self):
         if self.method not in PPO_METHODS:
             raise ValueError(f"--method must be one of {', '.join(PPO_METHODS)}, got {self.method!r}")
-        require_at_least(self, 1, "nodes", "episodes", "envs", "dim", "update_epochs", "minibatch_states", "threads")
+        require_at_least(
+            self, 1, "nodes", "episodes", "envs", "dim", "update_epochs", "minibatch_states", "threads", "workers"
+        )
         require_at_least(self, MIN_NODES, "nodes", why=" (the generator needs every type)")
         check_engine(self)
         if self.reconstruction_coef < 0:
