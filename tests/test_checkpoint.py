@@ -237,6 +237,19 @@ def test_wrong_kind(saved):
     refused(saved, "'student'", "expected 'teacher'", expected_kind="teacher")
 
 
+def test_a_renamed_kind_reads_as_its_new_name_and_its_old_policy_name_says_so(tmp_path):
+    from aus_policy.registry import check_policy_name
+
+    path = save_checkpoint(tmp_path / "old.ckpt", kind="wo-mpa", config={}, state_dict=tiny_mge().state_dict())
+    assert load_checkpoint(path, expected_kind="wo-mask").kind == "wo-mask"
+    assert check_checkpoint(path)["kind"] == "wo-mask"
+    check_policy_name(f"wo-mask:{path}")
+    with pytest.raises(
+        ValueError, match="the kind 'wo-mpa' is now 'wo-mask'.*the paper's w/o MPA is the teacher alone"
+    ):
+        check_policy_name(f"wo-mpa:{path}")
+
+
 def test_malformed_weights_index(saved):
     header, index, data = split(saved)
     key = f"model/{header['weights']['tensors']['model'][0]}"

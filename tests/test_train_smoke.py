@@ -28,7 +28,7 @@ pytestmark = (
 )  # about 25 s (a smoke run and a failing one): part of make test, skipped by make test-fast
 
 REPO = Path(__file__).resolve().parents[1]
-KINDS = ("teacher", "student", "cgppo", "egcn", "wo-mge", "wo-mpa", "kd-only", "pac-only")
+KINDS = ("teacher", "student", "cgppo", "egcn", "wo-mge", "wo-mask", "kd-only", "pac-only")
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,7 @@ def test_the_baselines_train_in_a_second_lane(smoke):
     out, stdout = smoke
     assert f"=== baselines: in a second process, log {out / 'baselines.log'}" in stdout
     log = (out / "baselines.log").read_text()
-    for method in ("cgppo", "egcn", "wo-mge", "wo-mpa"):
+    for method in ("cgppo", "egcn", "wo-mge", "wo-mask"):
         assert f"=== {method} done in" in log and f"[baselines] === {method} done in" in stdout
     assert "=== teacher done in" not in log  # the other stages stay in the first lane
 

@@ -80,7 +80,7 @@ CASES = [
     (pretrain_mge, ["--bags", "/no/such/bags"], "--bags /no/such/bags: no such file or directory"),
     (pretrain_mge, ["--bags", "docs"], "--bags docs: no MCAP bag found"),
     (pretrain_mge, [], "--bags is required"),
-    (pretrain_mge, ["--bags", "docs", "--method", "cgppo"], "--method must be one of teacher, wo-mpa"),
+    (pretrain_mge, ["--bags", "docs", "--method", "cgppo"], "--method must be one of teacher, wo-mask"),
     (pretrain_mge, ["--bags", "docs", "--epochs", "0"], "--epochs must be at least 1"),
     (pipeline, ["--lanes", "3"], "--lanes must be 1 or 2, got 3"),
     (pipeline, ["--only", "teacher,nope"], "--only: unknown stages nope"),

@@ -6,7 +6,7 @@
 0. demonstrations: GA's episodes on training topologies as MCAP bags (record_demos.py)
 1. the teacher: behaviour cloning of those bags, then PPO (train_teacher.py)
 2. the student: Algorithm 1, distilled offline from the teacher's MCAP episodes (train_student.py)
-3. the learned baselines and ablations with the same code: CGPPO, EGCN, w/o MGE, w/o MPA
+3. the learned baselines and ablations with the same code: CGPPO, EGCN, w/o MGE, w/o mask
    (train_teacher.py --method ..., cloning the same bags first), KD-only and PaC-only (train_student.py --bags: the
    student's own teacher bags, so the three students see the same episodes)
 4. expert iteration: the rollout planner (Greedy's top-K scored by simulating the rest of
@@ -53,7 +53,7 @@ from aus_policy import evaluate
 from aus_sim.outputs import save_figure
 
 STAGES = ("demos", "teacher", "student", "baselines", "ablations", "expert", "eval")
-BASELINES = ("cgppo", "egcn", "wo-mge", "wo-mpa")
+BASELINES = ("cgppo", "egcn", "wo-mge", "wo-mask")
 ABLATIONS = ("kd-only", "pac-only")
 HEURISTICS = ("sr", "rn", "mdn", "greedy", "kcom", "ga", "rollout")
 BAGS_OF = {

@@ -50,7 +50,7 @@ from aus_policy.mge import contrastive_reconstruction_loss, reconstruction_auc
 from aus_policy.training_data import bag_observations
 from aus_sim.outputs import write_atomically
 
-MGE_METHODS = ("teacher", "wo-mpa")  # the PPO agents with meta-path channels (what train_teacher.py --init takes)
+MGE_METHODS = ("teacher", "wo-mask")  # the PPO agents with meta-path channels (what train_teacher.py --init takes)
 HOLD_OUT_EVERY = 10  # every 10th episode is held out
 STOP_STEP = "epoch"  # what Ctrl-C lets finish
 

@@ -3,7 +3,7 @@
     python training/train_teacher.py --method teacher --episodes 400 --out runs/train/teacher
 
 --method picks the agent (aus_policy.config.METHODS): teacher (MGE + relaxed meta-path
-mask), wo-mpa (no meta-path mask), wo-mge (GCN encoder), cgppo (GCN + CARCI-guided mask),
+mask), wo-mask (no meta-path mask), wo-mge (GCN encoder), cgppo (GCN + CARCI-guided mask),
 egcn (attention GCN, no mask). Every iteration plays --envs training episodes in lockstep
 (topologies from the training seeds, scenario and damage uniform), then one PPO update.
 With --warm-start-episodes N the agent first imitates --warm-start-policy (Greedy by
@@ -65,7 +65,7 @@ from aus_policy.registry import POLICY_NAMES, make_policy
 from aus_policy.training_data import bag_demonstrations, demonstrations, mean_resilience, sample_specs, validation_specs
 from aus_sim.outputs import write_atomically
 
-PPO_METHODS = ("teacher", "wo-mpa", "wo-mge", "cgppo", "egcn")
+PPO_METHODS = ("teacher", "wo-mask", "wo-mge", "cgppo", "egcn")
 STOP_STEP = "step (a PPO iteration, or a warm-start epoch)"  # what Ctrl-C lets finish
 PPO_STATS = (
     "policy_loss",

@@ -190,10 +190,14 @@ def check_checkpoint(path, expected_kind: str | None = None) -> dict:
     return header
 
 
+RENAMED_KINDS = {"wo-mpa": "wo-mask"}  # kinds saved under an older name: read as the new one
+
+
 def _check_header(path, header: dict, expected_kind: str | None) -> None:
-    """The header's fields against this build (CheckpointError naming `path`)."""
+    """The header's fields against this build (CheckpointError naming `path`); a kind saved
+    under an older name (RENAMED_KINDS) is read as its new one."""
     fail = lambda reason: CheckpointError(path, reason)  # noqa: E731
-    kind = header.get("kind")
+    kind = header["kind"] = RENAMED_KINDS.get(header.get("kind"), header.get("kind"))
     if not isinstance(kind, str) or not isinstance(header.get("config"), dict):
         raise fail("malformed header: 'kind' must be a string and 'config' an object")
     if expected_kind is not None and kind != expected_kind:

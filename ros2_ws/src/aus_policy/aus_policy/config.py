@@ -9,10 +9,14 @@ policy carries a GRU trajectory code; every learned method of the comparison is 
 | MPGPD-RC student  | mge     | shortlist| none     | yes       |
 | student-joint     | mge     | joint    | none     | yes       |
 | student-factored  | mge     | factored | none     | yes       |
-| w/o MPA           | mge     | joint    | none     | no        |
+| w/o mask          | mge     | joint    | none     | no        |
 | w/o MGE (teacher) | gcn     | joint    | metapath | no        |
 | CGPPO             | gcn     | joint    | carci    | no        |
 | EGCN              | egcn    | joint    | none     | no        |
+
+The paper's w/o MPA ablation is the teacher alone, trained by PPO with no distillation: the
+teacher row. "w/o mask" (kind wo-mask; wo-mpa before 2026-12-24, still read) is an extra
+ablation of ours: the teacher trained without its meta-path mask.
 """
 
 from __future__ import annotations
@@ -98,7 +102,7 @@ METHODS: dict[str, AgentConfig] = {
     "student": AgentConfig(head="shortlist", guide="none", recurrent=True, dim=32, hidden=32),
     "student-joint": AgentConfig(guide="none", recurrent=True, dim=32, hidden=32),
     "student-factored": AgentConfig(head="factored", guide="none", recurrent=True, dim=32, hidden=32),
-    "wo-mpa": AgentConfig(guide="none"),
+    "wo-mask": AgentConfig(guide="none"),  # an extra ablation; the paper's w/o MPA is the teacher alone
     "wo-mge": AgentConfig(encoder="gcn"),
     "cgppo": AgentConfig(encoder="gcn", guide="carci"),
     "egcn": AgentConfig(encoder="egcn", guide="none", layers=2),

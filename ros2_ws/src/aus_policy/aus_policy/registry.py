@@ -9,7 +9,7 @@ from __future__ import annotations
 import inspect
 
 from .baselines import Greedy, KillChainOptimisation, MaxDegreeNode, RandomReconnection, SelfResistance, TwoStepGreedy
-from .checkpoint import check_checkpoint
+from .checkpoint import RENAMED_KINDS, check_checkpoint
 from .ga import GeneticPlanner
 from .policy import Policy
 from .rollout import RolloutPlanner
@@ -26,7 +26,7 @@ _FACTORIES = {
     "rollout": RolloutPlanner,
 }
 POLICY_NAMES = tuple(_FACTORIES)  # ("sr", "rn", "mdn", "greedy", "greedy2", "kcom", "ga", "rollout")
-LEARNED_KINDS = ("student", "teacher", "cgppo", "egcn", "wo-mge", "wo-mpa", "kd-only", "pac-only", "learned")
+LEARNED_KINDS = ("student", "teacher", "cgppo", "egcn", "wo-mge", "wo-mask", "kd-only", "pac-only", "learned")
 
 
 def is_learned(name: str) -> bool:
@@ -51,6 +51,11 @@ def _learned_name(text: str) -> tuple[str, str]:
     """(kind, path) of "kind:PATH"; ValueError for an unknown kind or no path."""
     kind, _, path = text.partition(":")
     kind = kind.strip().lower()
+    if kind in RENAMED_KINDS:
+        raise ValueError(
+            f"{text!r}: the kind {kind!r} is now {RENAMED_KINDS[kind]!r} (the teacher without its meta-path mask; the "
+            f"paper's w/o MPA is the teacher alone, teacher:PATH)"
+        )
     if kind not in LEARNED_KINDS:
         raise ValueError(
             f"unknown learned policy kind {kind!r} in {text!r}: valid kinds are {', '.join(LEARNED_KINDS)}"
