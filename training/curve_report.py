@@ -67,6 +67,9 @@ def main(argv=None) -> None:
     start = None
     if config.get("init"):
         start = mean_resilience(make_policy(f"{config['method']}:{config['init']}"), specs)
+    if start is not None:  # the starting point is the curve's episode 0
+        episodes, values = np.r_[0, episodes], np.r_[start, values]
+        points = [(0, start), *points]
     slope, se = slope_per_1000(episodes, values)
     training_R = np.array([float(r["R"]) for r in csv.DictReader(open(run / "episodes.csv"))])
 
@@ -80,13 +83,15 @@ def main(argv=None) -> None:
         f"{config['envs']} per iteration, seed {config['seed']}"
         + (f", from `{config['init']}`" if config.get("init") else "")
         + ". "
-        f"Validation: the most likely actions on {len(specs)} fixed held-out episodes (one per scenario x damage cell x "
-        f"{config['validation_seeds']} topology), every {config['validate_every']} iterations.",
+        f"Validation: the most likely actions on {len(specs)} fixed held-out episodes (12 scenario x damage cells x "
+        f"{config['validation_seeds']} topologies), every {config['validate_every']} iterations"
+        + (", and of the starting checkpoint (episode 0)." if start is not None else "."),
         "",
         *([f"- start (`{config['init']}`): validation R {start:.4f}"] if start is not None else []),
         *[f"- {name} on the same episodes: {value:.4f}" for name, value in references.items()],
         f"- best: {values[best]:.4f} at episode {episodes[best]}; last: {values[-1]:.4f} at episode {episodes[-1]}",
-        f"- least-squares slope of validation R: **{slope:+.4f} +- {se:.4f} per 1,000 episodes** ({len(values)} points)",
+        f"- least-squares slope of validation R: **{slope:+.4f} +- {se:.4f} per 1,000 episodes** ({len(values)} points"
+        + (", the start included)" if start is not None else ")"),
         "",
         "| PPO episodes | validation points | mean validation R | mean training R (sampled actions) |",
         "|---|---:|---:|---:|",
