@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 PACKAGES := ros2_ws/src/aus_sim ros2_ws/src/aus_policy ros2_ws/src/aus_msgs_py
 OUT ?= runs
 
-.PHONY: setup setup-foxglove setup-ray lint test test-fast bench bench-realtime faults run eval eval-budget eval-learned eval-rollout eval-rollout-sampled expert student-greedy2 student-at-scale robustness lambda-grid train train-smoke clean help
+.PHONY: setup setup-foxglove setup-ray lint test test-fast bench bench-realtime faults run eval eval-budget eval-learned eval-rollout eval-rollout-sampled expert student-greedy2 student-at-scale robustness lambda-grid ablations reproduce reproduce-quick readme train train-smoke clean help
 
 help:
 	@echo "make setup   create .venv with everything installed (entry points in .venv/bin)"
@@ -30,6 +30,10 @@ help:
 	@echo "make student-at-scale  issue 16: Greedy-B's episodes at 185-1,000 nodes (B = auto) as bags, the shipped student distilled from every choice of their action lists, validated at 185 and 1,000 nodes (~1 h) -> $(OUT)/student-at-scale (remove an earlier one first)"
 	@echo "make robustness  the paper's Fig. 4 grid: the same policies at 40/50/60 % damage x 4 attack modes x 50 topologies (~18 min; a rerun replaces it) -> $(OUT)/robustness (robustness.png)"
 	@echo "make lambda-grid  the paper's Fig. 5: students over lambda_KD:lambda_PaC, trained offline from 176 recorded episodes of the shipped teacher, validation and test R (~21 min) -> $(OUT)/lambda-grid"
+	@echo "make ablations  Table 3's checkpoints for models/: w/o MGE and w/o mask (the teacher's recipe, the same GA demonstrations), KD-only and PaC-only (offline on the bags of a student distilled from models/teacher.ckpt), as make train trains them (~1 h) -> $(OUT)/ablations, copied to models/ (remove an earlier run first)"
+	@echo "make reproduce  the paper's experiments from the shipped models (Table 2 with Table 3's ablations at >= 30 seeds, Fig 4, the 2-D Fig 5 grid, Fig 6's learning curves to 2,000 episodes, Table 4's timings), one report with the paper's numbers and a verdict per result (~3 h; a rerun skips the finished experiments) -> $(OUT)/reproduce, docs/reproduction.md"
+	@echo "make reproduce-quick  the same code on a tiny budget (~3 min) -> $(OUT)/reproduce-quick/reproduction.md"
+	@echo "make readme  rewrite README's quoted blocks from the reports they quote (docs/results, docs/reproduction.md); make test fails while one is stale"
 	@echo "make train   the whole MPGPD-RC pipeline from scratch (GA demonstrations, teacher, student, learned baselines, ablations, evaluation; about an hour, the learned baselines in a second process) -> $(OUT)/train (remove an earlier one first)"
 	@echo "make train-smoke  the same pipeline on a tiny budget (about 30 s) -> $(OUT)/train-smoke"
 	@echo "make clean   remove .venv, $(OUT)/ (every run, bag and report in it) and the pytest cache"
@@ -157,6 +161,26 @@ robustness: $(STAMP)
 # (a make train run's student bags work too: lambda_grid.py --bags $(OUT)/train/student/bags).
 lambda-grid: $(STAMP)
 	$(BIN)/python training/lambda_grid.py --teacher models/teacher.ckpt --out $(OUT)/lambda-grid
+
+# Issue 18, part 5: the ablation checkpoints, shipped next to the others. The pipeline's own stages on
+# the shipped teacher (copied in as the run's teacher): its demonstrations, the student whose bags
+# KD-only and PaC-only learn from, and the two PPO variants.
+ABLATION_CKPTS := wo-mge wo-mask kd-only pac-only
+ablations: $(STAMP)
+	mkdir -p $(OUT)/ablations/teacher && cp models/teacher.ckpt $(OUT)/ablations/teacher/best.ckpt
+	$(BIN)/python training/pipeline.py --budget full --seed 1 --only demos,student,baselines,ablations --baselines wo-mge,wo-mask --out $(OUT)/ablations
+	$(foreach m,$(ABLATION_CKPTS),cp $(OUT)/ablations/$(m)/best.ckpt models/$(m).ckpt &&) true
+
+# README's blocks quoted from generated reports (<!-- include PATH --> ... <!-- /include -->), rewritten
+# from them; make test fails while one differs (tests/test_readme.py).
+readme: $(STAMP)
+	$(BIN)/python tools/sync_readme.py
+
+reproduce: $(STAMP)
+	$(BIN)/python training/reproduce.py --budget full --out $(OUT)/reproduce --report docs/reproduction.md
+
+reproduce-quick: $(STAMP)
+	$(BIN)/python training/reproduce.py --budget quick --out $(OUT)/reproduce-quick --report $(OUT)/reproduce-quick/reproduction.md
 
 train: $(STAMP)
 	$(BIN)/python training/pipeline.py --budget full --seed 1 $(RAY_OPTIONS) --out $(OUT)/train

@@ -221,3 +221,23 @@ def test_the_marked_readme_blocks_run_as_written_in_order(tmp_path):
     ]
     assert (home / "runs" / "copy" / "episode_0000" / "metadata.yaml").is_file()
     assert os.path.isdir(home / "runs" / "recorded")
+
+
+def test_the_readme_quotes_its_reports_as_they_are(tmp_path):
+    sys.path.insert(0, str(ROOT / "tools"))
+    import sync_readme
+
+    readme = (ROOT / "README.md").read_text()
+    assert readme.count("<!-- include ") >= 2
+    text, stale = sync_readme.synced(readme)
+    assert not stale, f"README quotes these reports as they were: {stale} (make readme)"
+    report = tmp_path / "docs" / "r.md"  # and a stale block is found and rewritten
+    report.parent.mkdir()
+    report.write_text("# Title\n\n## Table\n\n| a |\n|---|\n| 2 |\n\n## Next\n\nmore\n")
+    quoting = "x\n<!-- include docs/r.md#Table -->\n| a |\n|---|\n| 1 |\n<!-- /include -->\ny\n"
+    text, stale = sync_readme.synced(quoting, tmp_path)
+    assert (
+        stale == ["docs/r.md#Table"]
+        and text == "x\n<!-- include docs/r.md#Table -->\n\n| a |\n|---|\n| 2 |\n\n<!-- /include -->\ny\n"
+    )
+    assert sync_readme.synced(text, tmp_path) == (text, [])

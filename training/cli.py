@@ -88,7 +88,7 @@ class RunLog:
     print, in one place): `log(row)` writes the row to the CSV file `path` (its `columns`
     fixed here, a missing value empty, flushed at once so that a running or an interrupted
     run's log is whole up to its last step) and, with `tensorboard` (a folder), every number
-    of the row but the `counters` as the scalar `group/key` (validation_R as validation/R) at
+    of the row but the `counters` as the scalar `group/key` (validation_R_SA-50 as validation/R_SA-50) at
     step `row[step]`; `line` is printed as it is."""
 
     def __init__(self, path: Path, columns: typing.Sequence[str], tensorboard: Path | None = None, group: str = "",
@@ -113,7 +113,11 @@ class RunLog:
         if self._writer is not None:
             for key, value in row.items():
                 if key not in self.counters and isinstance(value, (int, float)):
-                    tag = "validation/R" if key == "validation_R" else f"{self.group}/{key}"
+                    tag = (
+                        f"validation/{key.removeprefix('validation_')}"
+                        if key.startswith("validation_R")
+                        else f"{self.group}/{key}"
+                    )
                     self._writer.add_scalar(tag, value, row[self.step])
         if line is not None:
             print(line, flush=True)

@@ -65,9 +65,10 @@ def main(argv=None) -> None:
     specs = validation_specs(config["nodes"], config["validation_seeds"])
     references = {name: mean_resilience(make_policy(name), specs) for name in args.reference.split(",") if name}
     start = None
-    if config.get("init"):
+    if episodes[0] == 0:  # the run logged its starting point
+        start = float(values[0])
+    elif config.get("init"):  # a run of before then: the starting point scored here is the curve's episode 0
         start = mean_resilience(make_policy(f"{config['method']}:{config['init']}"), specs)
-    if start is not None:  # the starting point is the curve's episode 0
         episodes, values = np.r_[0, episodes], np.r_[start, values]
         points = [(0, start), *points]
     slope, se = slope_per_1000(episodes, values)

@@ -172,6 +172,10 @@ class Args:
     budget: str = field(default="full", metadata={"help": f"training budget: {', '.join(BUDGETS)}"})
     seed: int = field(default=1, metadata={"help": "seed of every stage"})
     only: str = field(default=",".join(STAGES), metadata={"help": f"comma-separated stages: {', '.join(STAGES)}"})
+    baselines: str = field(
+        default=",".join(BASELINES),
+        metadata={"help": f"the PPO-trained methods of the baselines stage, comma-separated: {', '.join(BASELINES)}"},
+    )
     lanes: int = field(
         default=2,
         metadata={
@@ -200,10 +204,20 @@ class Args:
         unknown = set(self.stages) - set(STAGES)
         if unknown:
             raise ValueError(f"--only: unknown stages {', '.join(sorted(unknown))} (valid: {', '.join(STAGES)})")
+        unknown = set(self.methods) - set(BASELINES)
+        if unknown:
+            raise ValueError(
+                f"--baselines: unknown methods {', '.join(sorted(unknown))} (valid: {', '.join(BASELINES)})"
+            )
 
     @property
     def stages(self) -> list[str]:
         return items(self.only, "--only")
+
+    @property
+    def methods(self) -> list[str]:
+        """The baselines stage's methods."""
+        return items(self.baselines, "--baselines")
 
 
 def as_typed(path: str) -> Path:
@@ -217,8 +231,9 @@ def how_to_go_on(args: Args, stage: str) -> str:
     """The command that runs the pipeline again from `stage` (an --only name) on, after
     removing the bags of those stages that it would otherwise refuse to overwrite."""
     left = [s for s in args.stages if STAGES.index(s) >= STAGES.index(stage)]
+    baselines = "" if args.methods == list(BASELINES) else f" --baselines {args.baselines}"
     command = (f"{as_typed(sys.executable)} {as_typed(__file__)} --budget {args.budget} --seed {args.seed} --lanes {args.lanes} "
-               f"--threads {args.threads}{''.join(' ' + o for o in engine_options(args))} --only {','.join(left)} --out {args.out}")  # fmt: skip
+               f"--threads {args.threads}{baselines}{''.join(' ' + o for o in engine_options(args))} --only {','.join(left)} --out {args.out}")  # fmt: skip
     stale = [str(Path(args.out) / BAGS_OF[s]) for s in left if s in BAGS_OF and (Path(args.out) / BAGS_OF[s]).exists()]
     return (f"rm -r {' '.join(stale)} && " if stale else "") + command
 
@@ -265,7 +280,7 @@ class Lane:
 
     def __init__(self, args: Args, stage: str, log: Path):
         command = [sys.executable, __file__, "--budget", args.budget, "--seed", str(args.seed), "--lanes", "1", "--threads", "1",
-                   *engine_options(args), "--only", stage, "--out", args.out]  # fmt: skip
+                   "--baselines", args.baselines, *engine_options(args), "--only", stage, "--out", args.out]  # fmt: skip
         self.name, self.log = stage, log
         log.parent.mkdir(parents=True, exist_ok=True)
         self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
@@ -362,7 +377,7 @@ def main(argv=None) -> Path:
                 [*budget["student"], *seed, "--teacher", str(teacher_ckpt), "--out", str(student_dir)],
             )
         if "baselines" in args.stages and lane is None:
-            for method in BASELINES:
+            for method in args.methods:
                 stage(method, train_teacher.main, [*ppo, "--method", method, "--out", str(out / method)], "baselines")
         if "ablations" in args.stages:
             for method in ABLATIONS:

@@ -57,7 +57,7 @@ from aus_policy.distill import KD_TARGETS, DistillConfig, EpisodeBuffer, Teacher
 from aus_policy.evaluate import time_left
 from aus_policy.learned_policy import LearnedPolicy
 from aus_policy.ppo import ROLLOUT_BATCH, PPOConfig, collect, ppo_update
-from aus_policy.training_data import mean_resilience, sample_specs, validation_specs
+from aus_policy.training_data import VALIDATION_COLUMNS, sample_specs, validation_row, validation_specs
 from aus_sim.budget import HELP as BUDGET_HELP
 from aus_sim.budget import parse_budget
 from aus_sim.outputs import write_atomically
@@ -278,8 +278,8 @@ def main(argv=None) -> None:
             ),
         )
         columns = ("loss", "kl", "node_ce", "info_nce", "agreement", "shortlist_recall")
-        progress = RunLog(out / "progress.csv", ["epoch", "wall_s", *columns, "buffer_teacher_R", "validation_R"], out / "tb",
-                          "distill", step="epoch", counters=("wall_s",))  # fmt: skip
+        progress = RunLog(out / "progress.csv", ["epoch", "episodes", "wall_s", *columns, "buffer_teacher_R", *VALIDATION_COLUMNS],
+                          out / "tb", "distill", step="epoch", counters=("episodes", "wall_s"))  # fmt: skip
         best = KeepBest(out / "best.ckpt")
         completed, epochs_started = 0, time.monotonic()
 
@@ -303,22 +303,25 @@ def main(argv=None) -> None:
                 schedule.step()
                 stats.append(info)
             mean = {key: finite_mean([s[key] for s in stats]) for key in stats[0]}
-            validation_R = ""
+            validated = {}
             if validation and (epoch == args.epochs or (args.validate_every and epoch % args.validate_every == 0)):
-                validation_R = mean_resilience(LearnedPolicy(student, args.method), validation)
-                best.offer(validation_R, partial(save, epoch=epoch, validation_R=validation_R))
+                validated = validation_row(LearnedPolicy(student, args.method), validation)
+                best.offer(
+                    validated["validation_R"], partial(save, epoch=epoch, validation_R=validated["validation_R"])
+                )
             teacher_R = float(np.mean([e.R for e in buffer.episodes]))
             wall = time.monotonic() - started
             row = dict(
                 epoch=epoch,
+                episodes=played if teacher is not None else len(buffer),
                 wall_s=wall,
                 **{k: mean[k] for k in columns},
                 buffer_teacher_R=teacher_R,
-                validation_R=validation_R,
+                **validated,
             )
             progress.log(row, f"epoch {epoch}/{args.epochs}  loss {mean['loss']:.4f}  kl {mean['kl']:.4f}  infonce {mean['info_nce']:.4f}  "
                               f"agree {mean['agreement']:.2f}" + (f"  node ce {mean['node_ce']:.3f}  recall@{student.config.shortlist} {mean['shortlist_recall']:.2f}" if np.isfinite(mean["shortlist_recall"]) else "")
-                              + f"  {wall:.0f} s  {time_left(epochs_started, epoch, args.epochs)}" + (f"  validation R {validation_R:.4f} (best {best.score:.4f})" if validation_R != "" else ""))  # fmt: skip
+                              + f"  {wall:.0f} s  {time_left(epochs_started, epoch, args.epochs)}" + (f"  validation R {validated['validation_R']:.4f} (best {best.score:.4f})" if validated else ""))  # fmt: skip
             if teacher is not None and args.replace_every and epoch % args.replace_every == 0 and epoch < args.epochs:
                 buffer.add(teacher_episodes(buffer.replacement_count(0.25), update=args.teacher_updates))
             completed = epoch

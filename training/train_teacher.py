@@ -62,7 +62,14 @@ from aus_policy.evaluate import time_left
 from aus_policy.learned_policy import LearnedPolicy
 from aus_policy.ppo import PPOConfig, behaviour_cloning, ppo_update
 from aus_policy.registry import POLICY_NAMES, make_policy
-from aus_policy.training_data import bag_demonstrations, demonstrations, mean_resilience, sample_specs, validation_specs
+from aus_policy.training_data import (
+    VALIDATION_COLUMNS,
+    bag_demonstrations,
+    demonstrations,
+    sample_specs,
+    validation_row,
+    validation_specs,
+)
 from aus_sim.outputs import write_atomically
 
 PPO_METHODS = ("teacher", "wo-mask", "wo-mge", "cgppo", "egcn")
@@ -126,6 +133,11 @@ class Args:
     bags: bool = field(
         default=False, metadata={"help": "write every rollout as an MCAP bag with the teacher's distribution"}
     )
+    snapshot_at: int = field(
+        default=0,
+        metadata={"help": "also keep the model after this many PPO episodes as snapshot.ckpt (0: none), e.g. a "
+                          "student's teacher part-way through the run"},
+    )  # fmt: skip
     threads: int = field(
         default=2, metadata={"help": "torch CPU threads of the learner (and of the rollouts with --workers 1)"}
     )
@@ -156,7 +168,9 @@ class Args:
         check_engine(self)
         if self.reconstruction_coef < 0:
             raise ValueError(f"--reconstruction-coef must be non-negative, got {self.reconstruction_coef}")
-        require_at_least(self, 0, "validate_every", "validation_seeds", "warm_start_episodes", "warm_start_epochs")
+        require_at_least(
+            self, 0, "validate_every", "validation_seeds", "warm_start_episodes", "warm_start_epochs", "snapshot_at"
+        )
         require_positive(self, "learning_rate", "warm_start_lr")
         if not self.damage_fractions or not all(0 < d < 1 for d in self.damage_fractions):
             raise ValueError(f"--damages must be comma-separated fractions in (0, 1), got {self.damages!r}")
@@ -208,7 +222,7 @@ def main(argv=None) -> None:
         out / "config.json", json.dumps({"args": asdict(args), "agent": config.as_dict(), "ppo": asdict(ppo)}, indent=2)
     )
     progress = RunLog(out / "progress.csv", ["iteration", "episodes", "env_steps", "wall_s", "steps_per_s", "mean_R", "mean_R_auc", *PPO_STATS,
-                                             "validation_R"], out / "tb", "train", step="episodes", counters=("iteration", "env_steps", "wall_s"))  # fmt: skip
+                                             *VALIDATION_COLUMNS], out / "tb", "train", step="episodes", counters=("iteration", "env_steps", "wall_s"))  # fmt: skip
     episodes_log = RunLog(out / "episodes.csv", ["episode", "scenario", "damage", "seed", "R", "R_auc"])
     best = KeepBest(out / "best.ckpt")
     print(
@@ -250,9 +264,10 @@ def main(argv=None) -> None:
         if (
             validation and (args.init or args.warm_start_bags or args.warm_start_episodes) and not stop.requested
         ):  # PPO must beat where it starts
-            start_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
-            best.offer(start_R, partial(save, validation_R=start_R))
-            print(f"start: validation R {start_R:.4f}", flush=True)
+            start = validation_row(LearnedPolicy(agent, args.method), validation)
+            best.offer(start["validation_R"], partial(save, validation_R=start["validation_R"]))
+            progress.log(dict(iteration=0, episodes=0, env_steps=0, wall_s=time.monotonic() - started, **start),
+                         f"start: validation R {start['validation_R']:.4f}")  # fmt: skip
         ppo_started = time.monotonic()
         for iteration in range(1, iterations + 1):
             if stop.requested:
@@ -274,21 +289,23 @@ def main(argv=None) -> None:
                 episodes_log.log(dict(episode=episodes + k, scenario=spec.scenario, damage=spec.damage, seed=spec.seed,
                                       R=traj.R, R_auc=traj.R_auc))  # fmt: skip
             episodes += len(trajectories)
+            if episodes - len(trajectories) < args.snapshot_at <= episodes:
+                save(out / "snapshot.ckpt")
             steps = sum(len(t.actions) for t in trajectories)
             env_steps += steps
-            validation_R = ""
+            validated = {}
             if validation and (
                 iteration == iterations or (args.validate_every and iteration % args.validate_every == 0)
             ):
-                validation_R = mean_resilience(LearnedPolicy(agent, args.method), validation)
-                best.offer(validation_R, partial(save, validation_R=validation_R))
+                validated = validation_row(LearnedPolicy(agent, args.method), validation)
+                best.offer(validated["validation_R"], partial(save, validation_R=validated["validation_R"]))
             wall = time.monotonic() - started
             row = dict(iteration=iteration, episodes=episodes, env_steps=env_steps, wall_s=wall, steps_per_s=steps / collect_s,
                        mean_R=float(np.mean([t.R for t in trajectories])), mean_R_auc=float(np.mean([t.R_auc for t in trajectories])),
-                       **{k: stats[k] for k in PPO_STATS}, validation_R=validation_R)  # fmt: skip
+                       **{k: stats[k] for k in PPO_STATS}, **validated)  # fmt: skip
             progress.log(row, f"iter {iteration}/{iterations}  episodes {episodes}  R {row['mean_R']:.3f}  kl {stats['approx_kl']:.4f}  "
                               f"clip {stats['clip_fraction']:.2f}  ev {stats['explained_variance']:.2f}  {row['steps_per_s']:.0f} steps/s  "
-                              f"{wall:.0f} s  {time_left(ppo_started, iteration, iterations)}" + (f"  validation R {validation_R:.4f} (best {best.score:.4f})" if validation_R != "" else ""))  # fmt: skip
+                              f"{wall:.0f} s  {time_left(ppo_started, iteration, iterations)}" + (f"  validation R {validated['validation_R']:.4f} (best {best.score:.4f})" if validated else ""))  # fmt: skip
             completed = iteration
         for name in ("last.ckpt",) if best.kept else ("last.ckpt", "best.ckpt"):
             save(out / name)

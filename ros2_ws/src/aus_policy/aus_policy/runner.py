@@ -26,8 +26,6 @@ from aus_msgs_py import topics
 from aus_msgs_py.messages import EpisodeSummary
 from aus_msgs_py.options import deprecation
 from aus_msgs_py.runtime import Session, add_auth_arguments, add_executor_argument, drain, run_command, split_argv
-from aus_sim import metrics
-from aus_sim.attacks import FIRST_ATTACK_STEP, LAST_ATTACK_STEP
 from aus_sim.cli import EXIT_INTERRUPTED
 from aus_sim.episode import Episode
 from aus_sim.outputs import OutputError, check_output_dir, check_output_file, output_dir_arg, save_figure
@@ -41,6 +39,7 @@ from aus_sim.sim_node import (
     settings_of,
 )
 
+from .evaluate.plots import performance_axes
 from .policy_node import (
     LIVE_POLICIES,
     PolicyError,
@@ -185,19 +184,10 @@ def plot_performance(path: Path, results: list[tuple[EpisodeSummary, list[int]]]
         horizon = max(horizon, len(f) - 1)
         label = f"episode {summary.episode} (seed {summary.seed}): R {summary.R:.3f}"
         ax.plot(np.arange(len(f)), f / f[0] if f[0] else f, linewidth=2, label=label)
-    ax.axhline(
-        metrics.BASELINE_RATIO,
-        color="0.3",
-        linestyle="--",
-        linewidth=1.2,
-        label=f"$f_b = {metrics.BASELINE_RATIO:g}\\, f_0$",
-    )
-    ax.axvspan(FIRST_ATTACK_STEP, LAST_ATTACK_STEP, color="0.9", zorder=0, label="attack steps")
     first = results[0][0]
-    ax.set(xlim=(0, horizon), ylim=(0, 1.05), xlabel="step $t$", ylabel="$f_t / f_0$")
+    performance_axes(ax, horizon, f"{first.scenario} at {100 * first.damage:g} % damage, {policy}")
+    ax.set_ylabel("$f_t / f_0$")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_title(f"{first.scenario} at {100 * first.damage:g} % damage, {policy}")
-    ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

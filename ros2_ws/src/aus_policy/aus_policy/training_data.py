@@ -1,6 +1,6 @@
 """Where the learners' episodes come from: training episodes drawn from the training seeds
 (`sample_specs`), the fixed validation episodes (`validation_specs`) and a policy's mean R on
-them (`mean_resilience`), and demonstrations as `Trajectory`s, played by another policy
+them (`mean_resilience`, and per cell `validation_row`), and demonstrations as `Trajectory`s, played by another policy
 (`demonstrations`) or read from bags (`bag_demonstrations`, `bag_observations` for MGE
 pre-training). PPO's own rollouts are `ppo.collect`.
 """
@@ -27,10 +27,12 @@ from .episode_log import EpisodeError, EpisodeLog, Progress, episode_name, from_
 from .policy import play
 
 SCENARIO_NAMES = tuple(SCENARIOS)
+DAMAGES = (0.25, 0.5, 0.75)
+VALIDATION_COLUMNS = ("validation_R", *(f"validation_R_{s}-{100 * d:g}" for s in SCENARIO_NAMES for d in DAMAGES))
 
 
 def sample_specs(
-    rng: np.random.Generator, count: int, nodes: int | Sequence[int], scenarios=SCENARIO_NAMES, damages=(0.25, 0.5, 0.75), budget: int | str = 1,
+    rng: np.random.Generator, count: int, nodes: int | Sequence[int], scenarios=SCENARIO_NAMES, damages=DAMAGES, budget: int | str = 1,
 ) -> list[EpisodeSpec]:  # fmt: skip
     """Training episodes: a topology seed from TRAIN_DRAW_SEEDS, a swarm size of `nodes`
     (one, or uniformly among several), a scenario and a damage, uniformly; the action budget
@@ -55,7 +57,7 @@ def sample_specs(
 
 
 def validation_specs(
-    nodes: int | Sequence[int], per_cell: int = 1, scenarios=SCENARIO_NAMES, damages=(0.25, 0.5, 0.75), budget: int | str = 1,
+    nodes: int | Sequence[int], per_cell: int = 1, scenarios=SCENARIO_NAMES, damages=DAMAGES, budget: int | str = 1,
 ) -> list[EpisodeSpec]:  # fmt: skip
     """Fixed model-selection episodes: every (scenario, damage) cell on `per_cell` held-out
     topologies, at each size of `nodes` with the action budget `budget` (as in `sample_specs`)."""
@@ -73,6 +75,16 @@ def validation_specs(
 def mean_resilience(policy, specs: list[EpisodeSpec]) -> float:
     """Mean R of a `Policy` over episodes (each step up to the spec's budget of actions)."""
     return float(np.mean([play(policy, Episode(spec)).result().R for spec in specs]))
+
+
+def validation_row(policy, specs: list[EpisodeSpec]) -> dict[str, float]:
+    """A `Policy`'s mean R over validation episodes, for a training log: `validation_R` over all
+    of them and `validation_R_SA-50` etc. per scenario-damage cell (VALIDATION_COLUMNS)."""
+    every_R, per_cell = [], {}
+    for spec in specs:
+        every_R.append(play(policy, Episode(spec)).result().R)
+        per_cell.setdefault(f"validation_R_{spec.scenario}-{100 * spec.damage:g}", []).append(every_R[-1])
+    return {"validation_R": float(np.mean(every_R))} | {column: float(np.mean(R)) for column, R in per_cell.items()}
 
 
 @dataclass
