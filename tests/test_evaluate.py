@@ -6,6 +6,7 @@ import contextlib
 import csv
 import io
 import json
+import os
 import subprocess
 import sys
 import time
@@ -620,3 +621,19 @@ def test_workers_do_not_outlive_a_parent_killed_outright(tmp_path):
     ):
         assert time.monotonic() < deadline, f"workers {workers} outlived their parent"
         time.sleep(0.05)
+
+
+def _dies_on_its_first_try(job: tuple[str, int]) -> int:
+    """A worker's task: job 2 kills its worker process the first time (as the OOM killer would)."""
+    folder, k = job
+    marker = Path(folder) / f"{k}.tried"
+    if k == 2 and not marker.exists():
+        marker.touch()
+        os._exit(1)
+    return 10 * k
+
+
+def test_a_lost_local_worker_costs_only_the_episodes_in_flight(tmp_path, capsys):
+    jobs = [(str(tmp_path), k) for k in range(6)]
+    assert sorted(evaluate.completed(jobs, _dies_on_its_first_try, 2)) == [(k, 10 * k) for k in range(6)]
+    assert "a worker process died: rerunning episode 3 of 6" in capsys.readouterr().err

@@ -85,7 +85,7 @@ def test_reproduce_quick_runs_every_experiment_and_writes_the_report(tmp_path):
     for policy in reproduce.TABLE2:
         assert f"| {reproduction_report.name(policy)} |" in text
     assert "(paper 0.813)" in text and "1.78 s, 2354, 4190 s, 0.798" in text
-    for figure in ("fig4.png", "fig5.png", "fig6.png"):
+    for figure in ("table2.png", "fig4.png", "fig5.png", "fig6.png"):
         assert (report.with_suffix("") / figure).stat().st_size > 10_000
     budget = reproduce.BUDGETS["quick"]
     snapshot = load_checkpoint(out / "fig6" / "teacher" / "snapshot.ckpt")

@@ -27,7 +27,7 @@ from aus_sim.outputs import save_figure, write_atomically
 
 MODES = ("SA", "DA", "IA", "MA")
 NAMES = {"student": "MPGPD-RC", "teacher": "w/o MPA (teacher)", "wo-mge": "w/o MGE", "kd-only": "KD-only",
-         "pac-only": "PaC-only", "wo-mask": "w/o mask (extra)"}  # fmt: skip
+         "pac-only": "PaC-only", "wo-mask": "w/o mask (extra)", "greedy": "Greedy (not in the paper)"}  # fmt: skip
 # The paper's numbers (its own simulator: shapes to reproduce, not values to match).
 PAPER_TABLE2 = {
     ("student", "MA", 0.5): 0.813,
@@ -92,7 +92,14 @@ def table2(rows: list[dict], policies: list[str]) -> tuple[list[str], dict]:
     against = paired(rows, "student")
     lines = ["| method | " + " | ".join(cell_key(*c) for c in cells) + " | all | R_auc | restored | ΔR vs MPGPD-RC ± s.e. | cells ahead / behind |",
              "|---" * (len(cells) + 6) + "|"]  # fmt: skip
-    facts = {"cells": cells, "best": {}, "diff": {}}
+    facts = {
+        "cells": cells,
+        "best": {},
+        "diff": {},
+    }  # diff: every policy's (mean ΔR, s.e., cells ahead, behind) vs MPGPD-RC
+    for p, pairs in against.pairs.items():
+        d = against.differences(p)
+        facts["diff"][p] = (float(d.mean()), standard_error(d), *clear_cells(pairs, cells))
     for cell in cells:
         means = {p: np.mean([r["R"] for r in select(rows, p, *cell)]) for p in policies if select(rows, p, *cell)}
         facts["best"][cell] = max(means, key=means.get)
@@ -112,15 +119,48 @@ def table2(rows: list[dict], policies: list[str]) -> tuple[list[str], dict]:
         if p == "student":
             diff, clear = "reference", "—"
         else:
-            d = against.differences(p)
-            facts["diff"][p] = (float(d.mean()), standard_error(d), *clear_cells(against.pairs[p], cells))
-            diff, clear = f"{d.mean():+.4f} ± {standard_error(d):.4f}", "{2} / {3}".format(*facts["diff"][p])
+            diff, clear = "{:+.4f} ± {:.4f}".format(*facts["diff"][p]), "{2} / {3}".format(*facts["diff"][p])
         lines.append(f"| {name(p)} | " + " | ".join(entries) + f" | {mean_se([r['R'] for r in mine])} | "
                      f"{np.mean([r['R_auc'] for r in mine]):.3f} | {100 * restored:.0f} % | {diff} | {clear} |")  # fmt: skip
     seeds = {cell: len(select(rows, "student", *cell)) for cell in cells}
     facts["seeds"] = (min(seeds.values()), max(seeds.values()))
     facts["mean"] = {p: float(np.mean([r["R"] for r in select(rows, p)])) for p in policies if select(rows, p)}
     return lines, facts
+
+
+def plot_table2(rows: list[dict], policies: list[str], cells: list, path: Path) -> None:
+    """Mean R ± s.e. per cell and method (Table 2 as a figure), the paper's value a hollow star
+    in the method's colour where its text gives one."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(14, 4.5))
+    offsets = np.linspace(-0.35, 0.35, len(policies))
+    for offset, p in zip(offsets, policies):
+        style = policy_style(p, policies)
+        values = [np.array([r["R"] for r in select(rows, p, *cell)]) for cell in cells]
+        ax.errorbar(np.arange(len(cells)) + offset, [v.mean() for v in values], yerr=[standard_error(v) for v in values],
+                    fmt=style["marker"], color=style["color"], markersize=4, capsize=1.5, linewidth=0.8, label=name(p))  # fmt: skip
+        for k, cell in enumerate(cells):
+            if (p, *cell) in PAPER_TABLE2:
+                ax.plot(
+                    k + offset,
+                    PAPER_TABLE2[(p, *cell)],
+                    "*",
+                    markersize=12,
+                    markerfacecolor="none",
+                    color=style["color"],
+                )
+    ax.plot([], [], "*", markersize=12, markerfacecolor="none", color="0.3", label="the paper's value")
+    ax.set_xticks(range(len(cells)), [cell_key(*c) for c in cells])
+    ax.set(ylabel="resilience R (mean ± s.e. over seeds)", ylim=(0, 1.02), xlabel="attack mode and damage ratio")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False, fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+    plt.close(fig)
 
 
 def table3(rows: list[dict], facts: dict) -> list[str]:
@@ -161,9 +201,11 @@ def plot_fig4(rows: list[dict], policies: list[str], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     damages = sorted({r["damage"] for r in rows})
-    fig, axes = plt.subplots(1, len(MODES), figsize=(16, 4), sharey=True)
+    modes = [m for m in MODES if any(r["scenario"] == m for r in rows)]
+    fig, axes = plt.subplots(1, len(modes), figsize=(4 * len(modes) + 2, 4), sharey=True, squeeze=False)
+    axes = axes[0]
     width = 0.8 / len(policies)
-    for ax, mode in zip(axes, MODES):
+    for ax, mode in zip(axes, modes):
         for k, p in enumerate(policies):
             R = [[r["R"] for r in select(rows, p, mode, d)] for d in damages]
             means = [np.mean(v) if v else np.nan for v in R]
@@ -174,7 +216,7 @@ def plot_fig4(rows: list[dict], policies: list[str], path: Path) -> None:
         ax.set_xticks(range(len(damages)), [f"{100 * d:g} %" for d in damages])
         ax.set(title=mode, xlabel="damage ratio", ylim=(0, 1.05))
         ax.grid(axis="y", alpha=0.3)
-    axes[0].set_ylabel("resilience R (bars: mean; whiskers: ± 1 std over topologies)")
+    axes[0].set_ylabel("resilience R (mean, ± 1 std)")
     axes[-1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False, fontsize=8)
     fig.tight_layout()
     save_figure(fig, path, dpi=110)
@@ -392,7 +434,8 @@ def write(run: Path, report: Path, command: str) -> Path:
                          + ", ".join(f"{name(p)} {v}" for p, v in behind.items()) + " cells; Greedy (not in the paper) "
                          f"{facts['diff'].get('greedy', (np.nan,) * 4)[0]:+.4f} ± {facts['diff'].get('greedy', (0, np.nan))[1]:.4f}; "
                          f"the headroom: GA, given the attack, is {headroom:+.4f} above Greedy on the mean"))  # fmt: skip
-        sections += ["## Table 2: resilience R per attack mode and damage", "",
+        plot_table2(rows, policies, facts["cells"], figures / "table2.png")
+        sections += ["## Table 2: resilience R per attack mode and damage", "", f"![Table 2]({figures.name}/table2.png)", "",
                      f"{facts['seeds'][0]} to {facts['seeds'][1]} seeds per cell (30, more where some method's standard error "
                      "exceeded 0.02); mean ± s.e.; the best mean per cell in bold; the paper's value beside ours where its text "
                      "gives one. R_auc and the restoration rate are over all cells. The teacher is the paper's w/o MPA.",
@@ -432,7 +475,7 @@ def write(run: Path, report: Path, command: str) -> Path:
         sections += ["## Fig 4: robustness over topologies", "", f"![Fig 4]({figures.name}/fig4.png)", "",
                      f"Mean R (bars) ± 1 std (whiskers) over {topologies} topologies per group. **Deviation:** the paper "
                      "retrains every method on each topology; here the shipped models, trained once on the training "
-                     "topologies, are evaluated on 50 held-out ones, so the spread is over topologies, not over training "
+                     f"topologies, are evaluated on {topologies} held-out ones, so the spread is over topologies, not over training "
                      "runs. Retraining, even on a subset of the topologies, does not fit the 3-hour budget: each topology "
                      "would need its own `make train` (about an hour on 2 cores).", ""]  # fmt: skip
     else:

@@ -13,9 +13,9 @@ import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from functools import partial
 from itertools import islice
 from pathlib import Path
 
@@ -191,11 +191,18 @@ def engine(task: Callable, workers: int, backend: str = "local", address: str | 
     return _process_pool(workers, task, None if start is None else multiprocessing.get_context(start))
 
 
+LOST_WORKER_RETRIES = 3  # reruns of a local episode whose worker process died (the OOM killer, a kill -9)
+
+
 def _as_finished(jobs: Sequence, submit: Submit, capacity: int) -> Iterator[tuple[int, object]]:
     """(job index, row) as episodes finish, with `capacity` episodes in flight: no more,
-    so that none waits in a queue when Ctrl-C comes and every one in flight is in progress."""
+    so that none waits in a queue when Ctrl-C comes and every one in flight is in progress.
+    A local worker that dies breaks its pool: the episodes then in flight are rerun on a new
+    one (`_RestartingPool`), each up to LOST_WORKER_RETRIES times, so a lost worker costs
+    only their time."""
     queued = iter(enumerate(jobs))
     in_flight: dict[Future, int] = {}
+    reruns = dict.fromkeys(range(len(jobs)), 0)
 
     def refill() -> None:
         for index, job in islice(queued, capacity - len(in_flight)):
@@ -206,7 +213,14 @@ def _as_finished(jobs: Sequence, submit: Submit, capacity: int) -> Iterator[tupl
         while in_flight:
             done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
             for future in done:
-                yield in_flight.pop(future), future.result()
+                index = in_flight.pop(future)
+                if isinstance(future.exception(), BrokenProcessPool) and reruns[index] < LOST_WORKER_RETRIES:
+                    reruns[index] += 1
+                    print(f"{Path(sys.argv[0]).name}: a worker process died: rerunning episode {index + 1} of {len(jobs)}",
+                          file=sys.stderr, flush=True)  # fmt: skip
+                    in_flight[submit(jobs[index])] = index
+                    continue
+                yield index, future.result()
             refill()
     except KeyboardInterrupt:
         program = Path(sys.argv[0]).name  # aus-eval, or a script using this engine (record_demos.py)
@@ -217,13 +231,34 @@ def _as_finished(jobs: Sequence, submit: Submit, capacity: int) -> Iterator[tupl
         raise
 
 
+class _RestartingPool:
+    """A pool of `workers` processes running `task`, started anew when a submit finds it
+    broken (a ProcessPoolExecutor whose worker died fails every pending future and takes no
+    more work)."""
+
+    def __init__(self, workers: int, task: Callable, context=None):
+        self.workers, self.task, self.context = workers, task, context
+        self.pool = self._start()
+
+    def _start(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(max_workers=self.workers, mp_context=self.context, initializer=_worker_setup)
+
+    def submit(self, job) -> Future:
+        try:
+            return self.pool.submit(self.task, job)
+        except BrokenProcessPool:
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool = self._start()
+            return self.pool.submit(self.task, job)
+
+
 @contextmanager
 def _process_pool(workers: int, task: Callable, context=None) -> Iterator[tuple[Submit, int]]:
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_setup)
+    pool = _RestartingPool(workers, task, context)
     try:
-        yield partial(pool.submit, task), workers
+        yield pool.submit, workers
     finally:
-        pool.shutdown(cancel_futures=True)
+        pool.pool.shutdown(cancel_futures=True)
 
 
 RAY_TASK_RETRIES = 3  # reruns of an episode whose Ray worker process died (a node lost, the OOM killer)
