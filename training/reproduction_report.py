@@ -90,7 +90,7 @@ def clear_cells(pairs: dict, cells) -> tuple[int, int]:
 def table2(rows: list[dict], policies: list[str]) -> tuple[list[str], dict]:
     cells = sorted({(r["scenario"], r["damage"]) for r in rows}, key=lambda c: (MODES.index(c[0]), c[1]))
     against = paired(rows, "student")
-    lines = ["| method | " + " | ".join(cell_key(*c) for c in cells) + " | all | R_auc | restored | ΔR vs MPGPD-RC ± s.e. | cells ahead / behind |",
+    lines = ["| method | " + " | ".join(cell_key(*c) for c in cells) + " | all | R_auc | restored | ΔR vs MPGPD-RC ± s.e. | cells clearly ahead of / behind it |",
              "|---" * (len(cells) + 6) + "|"]  # fmt: skip
     facts = {
         "cells": cells,
@@ -166,7 +166,7 @@ def plot_table2(rows: list[dict], policies: list[str], cells: list, path: Path) 
 def table3(rows: list[dict], facts: dict) -> list[str]:
     rows_by = {p: select(rows, p) for p in ("student", "teacher", "wo-mge", "kd-only", "pac-only", "wo-mask")}
     lines = [
-        "| variant | " + " | ".join(MODES) + " | all | ΔR vs MPGPD-RC ± s.e. | cells ahead / behind |",
+        "| variant | " + " | ".join(MODES) + " | all | ΔR vs MPGPD-RC ± s.e. | cells clearly ahead of / behind it |",
         "|---" * 8 + "|",
     ]
     for p, mine in rows_by.items():
@@ -415,7 +415,7 @@ def write(run: Path, report: Path, command: str) -> Path:
     verdicts: list[tuple[str, str, str]] = []
     sections: list[str] = []
 
-    rows = load_rows(run / "table2" / "all")
+    rows = load_rows(run / "table2" / "all") if "table2" in stages else None
     if rows:
         policies = [
             p
@@ -438,9 +438,11 @@ def write(run: Path, report: Path, command: str) -> Path:
         sections += ["## Table 2: resilience R per attack mode and damage", "", f"![Table 2]({figures.name}/table2.png)", "",
                      f"{facts['seeds'][0]} to {facts['seeds'][1]} seeds per cell (30, more where some method's standard error "
                      "exceeded 0.02); mean ± s.e.; the best mean per cell in bold; the paper's value beside ours where its text "
-                     "gives one. R_auc and the restoration rate are over all cells. The teacher is the paper's w/o MPA.",
+                     "gives one. \"all\", R_auc, the restoration rate and ΔR are over every episode (a cell with more seeds "
+                     "weighs more); cells clearly ahead of / behind MPGPD-RC count the cells where the method's paired "
+                     "ΔR is beyond +2 / −2 standard errors. The teacher is the paper's w/o MPA.",
                      "", *lines, ""]  # fmt: skip
-        sections += ["## Table 3: ablations", "", "Per attack mode (the three damages pooled); ΔR against MPGPD-RC on the "
+        sections += ["## Table 3: ablations", "", "Per attack mode (the three damages' episodes pooled); ΔR against MPGPD-RC on the "
                      "same episodes. w/o MPA is the paper's (the PPO teacher alone, no distillation); w/o mask, the teacher "
                      "without its meta-path mask, is an extra row. The paper: w/o MPA drops under IA (to a value its text "
                      "lost, against 0.621) and MA (against 0.791).", "", *table3(rows, facts), ""]  # fmt: skip
@@ -453,9 +455,9 @@ def write(run: Path, report: Path, command: str) -> Path:
                          "; ".join(f"{name(p)} {facts['diff'][p][0]:+.4f} ± {facts['diff'][p][1]:.4f}, its largest loss under {worst.get(p, '?')}"
                                    for p in ablations)))  # fmt: skip
     else:
-        verdicts.append(("Table 2 and Table 3", "missing", f"no {run / 'table2' / 'all'}"))
+        verdicts.append(("Table 2 and Table 3", "missing", "table2 has not finished"))
 
-    rows = load_rows(run / "fig4")
+    rows = load_rows(run / "fig4") if "fig4" in stages else None
     if rows:
         policies = [
             p
@@ -479,9 +481,9 @@ def write(run: Path, report: Path, command: str) -> Path:
                      "runs. Retraining, even on a subset of the topologies, does not fit the 3-hour budget: each topology "
                      "would need its own `make train` (about an hour on 2 cores).", ""]  # fmt: skip
     else:
-        verdicts.append(("Fig 4", "missing", f"no {run / 'fig4'}"))
+        verdicts.append(("Fig 4", "missing", "fig4 has not finished"))
 
-    points = grid_points(run / "fig5")
+    points = grid_points(run / "fig5") if "fig5" in stages else []
     if points:
         plot_fig5(points, figures / "fig5.png")
         by_label = {p["label"]: p for p in points}
@@ -515,9 +517,9 @@ def write(run: Path, report: Path, command: str) -> Path:
                      "invariant to the loss's scale, so points of one ratio (the diagonals) should agree up to noise.",
                      "", *table, ""]  # fmt: skip
     else:
-        verdicts.append(("Fig 5", "missing", f"no trained points in {run / 'fig5'}"))
+        verdicts.append(("Fig 5", "missing", "fig5 has not finished"))
 
-    series = curves(run / "fig6")
+    series = curves(run / "fig6") if "fig6" in stages else {}
     if any(series.values()):
         plot_fig6(series, figures / "fig6.png")
         converged = {m: convergence(points) for m, points in series.items()}
@@ -567,7 +569,7 @@ def write(run: Path, report: Path, command: str) -> Path:
                                  partly="full" in sooner and all(sooner["full"] <= v for v in sooner.values())),
                          ", ".join(f"{CURVES[m]} {v} episodes" for m, v in sooner.items())))  # fmt: skip
     else:
-        verdicts.append(("Fig 6 and Table 4", "missing", f"no curves in {run / 'fig6'}"))
+        verdicts.append(("Fig 6 and Table 4", "missing", "fig6 has not finished"))
 
     out += ["## Verdicts", "", "| result (the paper's shape) | verdict | ours |", "|---|---|---|"]
     out += [f"| {what} | **{v}** | {why} |" for what, v, why in verdicts]
