@@ -102,3 +102,16 @@ def test_a_missing_checkpoint_is_refused_before_any_work(tmp_path):
     done = subprocess.run([sys.executable, "training/reproduce.py", "--budget", "quick", "--models", str(tmp_path), "--out", str(tmp_path / "run")],
                           cwd=REPO, capture_output=True, text=True, timeout=60)  # fmt: skip
     assert done.returncode == 2 and "no student.ckpt" in done.stderr and not (tmp_path / "run").exists()
+
+
+def test_an_unwritable_report_and_a_missing_run_are_refused_before_any_work(tmp_path):
+    done = subprocess.run([sys.executable, "training/reproduce.py", "--budget", "quick", "--report", "README.md/r.md", "--out", str(tmp_path / "run")],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 2 and "--report: cannot create" in done.stderr and not (tmp_path / "run").exists()
+    done = subprocess.run([sys.executable, "training/reproduction_report.py", "--run", str(tmp_path), "--report", str(tmp_path / "r.md")],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert (
+        done.returncode == 2
+        and "no training/reproduce.py run there" in done.stderr
+        and not (tmp_path / "r.md").exists()
+    )

@@ -37,11 +37,12 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import reproduction_report
 from cli import command_line, items, parse_args, require_at_least, run_script
 
 from aus_policy import evaluate
-from aus_policy.evaluate import read_run
+from aus_policy.evaluate import read_run, standard_error
 from aus_sim.outputs import write_atomically
 
 TRAINING = Path(__file__).parent
@@ -134,6 +135,8 @@ class Args:
         if self.budget not in BUDGETS:
             raise ValueError(f"--budget must be one of {', '.join(BUDGETS)}, got {self.budget!r}")
         require_at_least(self, 1, "workers")
+        if self.report:
+            reproduction_report.check_report(self.report)
         for option in ("only", "redo"):
             unknown = set(items(getattr(self, option), f"--{option}") if getattr(self, option) else []) - set(STAGES)
             if unknown:
@@ -177,18 +180,14 @@ def aus_eval(argv: list[str]) -> None:
 
 def noisy_cells(rows: list[dict], threshold: float = NOISY_SE) -> dict[tuple[str, float], float]:
     """{cell: the largest standard error of R among its policies} where it exceeds `threshold`."""
-    import numpy as np
-
+    R: dict[tuple, list[float]] = {}  # (cell, policy) -> R of its episodes
+    for r in rows:
+        if not r["error"]:
+            R.setdefault(((r["scenario"], r["damage"]), r["policy"]), []).append(r["R"])
     worst: dict[tuple[str, float], float] = {}
-    for cell in {(r["scenario"], r["damage"]) for r in rows}:
-        for policy in {r["policy"] for r in rows}:
-            R = [
-                r["R"]
-                for r in rows
-                if r["policy"] == policy and (r["scenario"], r["damage"]) == cell and not r["error"]
-            ]
-            if len(R) > 1:
-                worst[cell] = max(worst.get(cell, 0.0), float(np.std(R, ddof=1) / math.sqrt(len(R))))
+    for (cell, _), values in R.items():
+        if len(values) > 1:
+            worst[cell] = max(worst.get(cell, 0.0), standard_error(np.array(values)))
     return {cell: se for cell, se in sorted(worst.items()) if se > threshold}
 
 

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 from cli import command_line, parse_args, run_script
 
-from aus_policy.evaluate import paired, read_run, standard_error
+from aus_policy.evaluate import clear_cells, paired, read_run, standard_error
 from aus_policy.evaluate.plots import policy_style
-from aus_sim.outputs import save_figure, write_atomically
+from aus_sim.outputs import OutputError, check_output_dir, check_output_file, save_figure, write_atomically
 
 MODES = ("SA", "DA", "IA", "MA")
 NAMES = {"student": "MPGPD-RC", "teacher": "w/o MPA (teacher)", "wo-mge": "w/o MGE", "kd-only": "KD-only",
@@ -51,6 +51,11 @@ class Args:
     run: str = field(default="runs/reproduce", metadata={"help": "training/reproduce.py's --out"})
     report: str = field(default="docs/reproduction.md", metadata={"help": "the report to write"})
 
+    def __post_init__(self):
+        if not (Path(self.run) / "stages.json").is_file():
+            raise ValueError(f"--run {self.run}: no training/reproduce.py run there (its stages.json)")
+        check_report(self.report)
+
 
 def name(policy: str) -> str:
     return NAMES.get(policy, policy.upper() if len(policy) <= 5 else policy)
@@ -75,15 +80,18 @@ def select(rows, policy, scenario=None, damage=None) -> list[dict]:
     ]
 
 
-def clear_cells(pairs: dict, cells) -> tuple[int, int]:
-    """Cells whose mean paired ΔR is beyond +2 / -2 standard errors: (ahead, behind)."""
-    ahead = behind = 0
-    for cell in cells:
-        d = np.array([r - ref for k, (r, ref) in pairs.items() if k[:2] == cell])
-        if len(d) > 1:
-            ahead += d.mean() > 2 * standard_error(d) + 1e-12
-            behind += d.mean() < -2 * standard_error(d) - 1e-12
-    return int(ahead), int(behind)
+def cell_differences(pairs: dict, cells) -> list[np.ndarray]:
+    """A policy's paired ΔR per cell, from `paired(...).pairs[policy]`."""
+    return [np.array([r - ref for k, (r, ref) in pairs.items() if k[:2] == cell]) for cell in cells]
+
+
+def check_report(path: str) -> None:
+    """ValueError unless the report and its figures' folder (the report's name without .md) can be written."""
+    try:
+        check_output_dir(str(Path(path).with_suffix("")))
+        check_output_file(path)
+    except OutputError as error:
+        raise ValueError(f"--report: {error}") from None
 
 
 # ----------------------------------------------------------------------------------- Table 2 / 3
@@ -99,7 +107,7 @@ def table2(rows: list[dict], policies: list[str]) -> tuple[list[str], dict]:
     }  # diff: every policy's (mean ΔR, s.e., cells ahead, behind) vs MPGPD-RC
     for p, pairs in against.pairs.items():
         d = against.differences(p)
-        facts["diff"][p] = (float(d.mean()), standard_error(d), *clear_cells(pairs, cells))
+        facts["diff"][p] = (float(d.mean()), standard_error(d), *clear_cells(cell_differences(pairs, cells))[:2])
     for cell in cells:
         means = {p: np.mean([r["R"] for r in select(rows, p, *cell)]) for p in policies if select(rows, p, *cell)}
         facts["best"][cell] = max(means, key=means.get)

@@ -34,7 +34,7 @@ from aus_sim.cli import EXIT_INTERRUPTED
 
 from .cli import build_parser, check_backend, main, policy_labels, reference_label
 from .plots import robustness_series
-from .report import paired, standard_error, swarm_line, write_run
+from .report import clear_cells, paired, standard_error, swarm_line, write_run
 from .results import TIMING_COLUMNS, UsageError, cell_label, read_run, write_results
 from .running import BACKENDS, RAY_INSTALL, Interrupted, Job, completed, engine, run_episode, run_jobs, time_left
 
@@ -48,6 +48,7 @@ __all__ = [
     "UsageError",
     "build_parser",
     "cell_label",
+    "clear_cells",
     "check_backend",
     "completed",
     "engine",

@@ -114,15 +114,19 @@ def paired(rows: list[dict], reference: str | None) -> Paired | None:
     return Paired(best, "--reference" if best == reference else "best mean R", pairs, cells)
 
 
-def _clear_cells(cell_diffs: list[np.ndarray]) -> str:
-    """ "ahead / behind" over the cells with at least two paired episodes: how many have a mean
-    ΔR above +2 or below -2 standard errors ("—" if no cell has two episodes)."""
+def clear_cells(cell_diffs: list[np.ndarray]) -> tuple[int, int, int]:
+    """(ahead, behind, tested) over the cells with at least two paired episodes (`tested`):
+    how many have a mean ΔR above +2 or below -2 standard errors."""
     tested = [d for d in cell_diffs if len(d) > 1]
-    if not tested:
-        return "—"
     ahead = sum(1 for d in tested if d.mean() > max(2 * standard_error(d), _TIE))
     behind = sum(1 for d in tested if d.mean() < -max(2 * standard_error(d), _TIE))
-    return f"{ahead} / {behind} of {len(tested)}"
+    return ahead, behind, len(tested)
+
+
+def _clear_cells(cell_diffs: list[np.ndarray]) -> str:
+    """ "ahead / behind of tested" ("—" if no cell has two episodes)."""
+    ahead, behind, tested = clear_cells(cell_diffs)
+    return f"{ahead} / {behind} of {tested}" if tested else "—"
 
 
 def _paired_table(paired: Paired) -> str:
