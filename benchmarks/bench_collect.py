@@ -13,12 +13,19 @@ each configuration (process start, compilation) is not timed. Reported: steps/s 
 median call over --repeats, its slowest and fastest call, and the ratio of the medians to
 the baseline's.
 
+The learner, in a second table: one PPO update (`ppo.ppo_update`, 4 epochs of 50-state
+minibatches, no early stop) on the baseline's 8 episodes of the first draw, one torch thread,
+eager and with the compiled encoder (train_teacher.py --compile compiles the learner too);
+--repeats updates of a copy of the teacher each, after one untimed update, the seconds of the
+median one and its ratio to the eager median of the same run.
+
     python benchmarks/bench_collect.py --workers 1,2 --envs 8,16 --repeats 5 --out runs/bench
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import time
 
 import numpy as np
@@ -26,8 +33,8 @@ import torch
 from report import MODELS, add_out_argument, write_report
 
 from aus_policy.agent import load_agent
-from aus_policy.collection import Collector
-from aus_policy.ppo import collect
+from aus_policy.collection import Collector, compile_encoder
+from aus_policy.ppo import PPOConfig, collect, ppo_update
 from aus_policy.training_data import sample_specs
 
 BASELINE_ENVS = 8  # today's train_teacher.py --envs
@@ -62,6 +69,18 @@ def row(name: str, workers: int, envs: int, compiled: bool, rates: list[float], 
                 steps_per_s=median, slowest=float(min(rates)), fastest=float(max(rates)),
                 vs_baseline=None if baseline is None else median / baseline,
                 vs_filed=median / FILED_STEPS_PER_S)  # fmt: skip
+
+
+def time_updates(agent, trajectories, repeats: int) -> list[float]:
+    """Seconds of `repeats` PPO updates of a copy of `agent` on `trajectories`, after one untimed."""
+    agent, config = copy.deepcopy(agent), PPOConfig(target_kl=None)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=1e-4, eps=1e-5)
+    seconds = []
+    for _ in range(repeats + 1):
+        started = time.perf_counter()
+        ppo_update(agent, optimizer, trajectories, config, np.random.default_rng(0))
+        seconds.append(time.perf_counter() - started)
+    return seconds[1:]
 
 
 def main(argv=None) -> None:
@@ -100,6 +119,17 @@ def main(argv=None) -> None:
                     rows.append(row("Collector", workers, envs, compiled, rates, baseline))
                     print(f"{workers} worker(s) x {envs} episodes, compiled {compiled}: {rows[-1]['steps_per_s']:.0f} steps/s",
                           flush=True)  # fmt: skip
+    trajectories = collect(agent, draws[0][:BASELINE_ENVS], generator())
+    states = steps(trajectories)
+    updates = []
+    for compiled in (mode == "on" for mode in modes):
+        seconds = time_updates(compile_encoder(copy.deepcopy(agent)) if compiled else agent, trajectories, args.repeats)
+        median = float(np.median(seconds))
+        eager = next((u["median_s"] for u in updates if not u["compiled"]), None if compiled else median)
+        updates.append(dict(update="ppo_update (learner)", compiled=compiled, episodes=len(trajectories), states=states,
+                            calls=len(seconds), median_s=median, fastest_s=min(seconds), slowest_s=max(seconds),
+                            s_per_episode=median / len(trajectories), vs_eager=None if eager is None else eager / median))  # fmt: skip
+        print(f"PPO update, compiled {compiled}: {median:.2f} s", flush=True)
 
     lines = [
         f"# PPO rollout collection, the teacher at {args.nodes} nodes (steps/s)",
@@ -116,7 +146,19 @@ def main(argv=None) -> None:
         ratio = "1.00x" if r["vs_baseline"] is None else f"{r['vs_baseline']:.2f}x"
         lines.append(f"| {r['collector']} | {r['workers']} | {r['envs_per_worker']} | {'yes' if r['compiled'] else 'no'} "
                      f"| {r['steps_per_s']:.0f} | {r['slowest']:.0f} / {r['fastest']:.0f} | {ratio} | {r['vs_filed']:.2f}x |")  # fmt: skip
-    write_report(args.out, "bench-collect", rows, lines)
+    lines += [
+        "",
+        f"The learner: one PPO update on the baseline's {BASELINE_ENVS} episodes ({states} states), 4 epochs of 50-state "
+        "minibatches, one torch thread.",
+        "",
+        "| update | compiled encoder | s (median update) | fastest / slowest | s per episode | speed-up vs eager (same run) |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for u in updates:
+        speedup = "-" if u["vs_eager"] is None else f"{u['vs_eager']:.2f}x"
+        lines.append(f"| {u['update']} | {'yes' if u['compiled'] else 'no'} | {u['median_s']:.2f} "
+                     f"| {u['fastest_s']:.2f} / {u['slowest_s']:.2f} | {u['s_per_episode']:.2f} | {speedup} |")  # fmt: skip
+    write_report(args.out, "bench-collect", rows + updates, lines)
 
 
 if __name__ == "__main__":

@@ -162,6 +162,8 @@ def test_collection_benchmark_rates_every_collector_against_the_baseline_of_the_
     bench_collect.main(["--nodes", "30", "--workers", "1,2", "--envs", "2", "--compile", "off", "--repeats", "2",
                         "--out", str(tmp_path)])  # fmt: skip
     rows = json.loads((tmp_path / "bench-collect.json").read_text())
+    updates = [r for r in rows if "update" in r]
+    rows = [r for r in rows if "collector" in r]
     assert [(r["workers"], r["envs_per_worker"], r["compiled"]) for r in rows] == [
         (1, 8, False),
         (1, 2, False),
@@ -172,6 +174,10 @@ def test_collection_benchmark_rates_every_collector_against_the_baseline_of_the_
     for row in rows[1:]:
         assert row["slowest"] <= row["steps_per_s"] <= row["fastest"]
         assert row["vs_baseline"] == pytest.approx(row["steps_per_s"] / baseline)
+    (update,) = updates  # the learner's PPO update, eager only here
+    assert (update["compiled"], update["episodes"], update["calls"], update["vs_eager"]) == (False, 8, 2, 1.0)
+    assert update["fastest_s"] <= update["median_s"] <= update["slowest_s"]
+    assert update["s_per_episode"] == pytest.approx(update["median_s"] / 8)
     with pytest.raises(SystemExit):
         bench_collect.main(["--compile", "maybe", "--out", str(tmp_path / "bad")])
     assert not (tmp_path / "bad").exists()

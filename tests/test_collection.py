@@ -1,9 +1,12 @@
 """PPO rollouts on worker processes (`aus_policy.collection`, issue 20): one worker plays what
 `ppo.collect` plays in this process, worker processes add nothing to what their chunks give
-when played here, their bags are the trajectories, and the compiled encoder is the eager one
-(`tests/test_ray_backend.py` has the Ray backend)."""
+when played here, their bags are the trajectories, a lost worker costs only its chunk, and the
+compiled encoder is the eager one (`tests/test_ray_backend.py` has the Ray backend)."""
 
 from __future__ import annotations
+
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -88,3 +91,49 @@ def test_the_compiled_encoder_gives_the_eager_encoders_distribution(teacher, spe
             assert torch.allclose(compiled(other)[0].pairs, teacher(other)[0].pairs, atol=1e-4)
     assert torch.allclose(fast.pairs, eager.pairs, atol=1e-4) and torch.allclose(fast.noop, eager.noop, atol=1e-4)
     assert torch.allclose(fast_values, eager_values, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_the_compiled_encoder_gives_the_eager_encoders_gradients(teacher, specs):
+    """train_teacher.py --compile compiles the learner too: PPO's backward runs through it."""
+    runs = [Episode(spec) for spec in specs[:3]]
+    for run in runs:
+        run.step(None)
+    batch = collate([observe(run.state, run.spec.horizon, teacher.config) for run in runs])
+    actions = torch.tensor([1, 2, 0])
+    gradients = []
+    for agent in (Agent(teacher.config), compile_encoder(Agent(teacher.config))):
+        agent.load_state_dict(teacher.state_dict())
+        dist, values, _ = agent(batch)
+        (dist.log_prob(actions).sum() + values.pow(2).sum() - dist.entropy().sum()).backward()
+        gradients.append({name: p.grad for name, p in agent.named_parameters() if p.grad is not None})
+    eager, compiled = gradients
+    assert eager.keys() == compiled.keys() and any(name.startswith("encoder.") for name in eager)
+    for name, grad in eager.items():
+        assert torch.allclose(compiled[name], grad, rtol=1e-3, atol=1e-5), name
+
+
+def _dies_on_its_first_chunk(chunk):
+    """A worker's task: the chunk of episode 0 kills its worker process the first time (as the
+    OOM killer would), then plays."""
+    marker = Path(chunk.bags) / "died-once"
+    if chunk.first_episode_id == 0 and not marker.exists():
+        marker.touch()
+        os._exit(1)
+    return play_chunk(chunk)
+
+
+class _DyingCollector(Collector):
+    task = staticmethod(_dies_on_its_first_chunk)
+
+
+def test_a_lost_worker_costs_only_its_chunk_which_plays_the_same_episodes_again(teacher, specs, tmp_path, capsys):
+    expected = played(Collector(2).collect(teacher, specs, torch.Generator().manual_seed(7)))
+    with _DyingCollector(2) as rollouts:
+        got = rollouts.collect(teacher, specs, torch.Generator().manual_seed(7), bags=tmp_path)
+    assert (tmp_path / "died-once").exists() and played(got) == expected
+    episodes = read_episodes(tmp_path)  # a rerun chunk replaces what its first try wrote
+    assert (
+        not episodes.warnings and [e.episode for e in episodes] == list(range(5)) and all(e.complete for e in episodes)
+    )
+    assert "a worker process died: rerunning chunk 1 of 2" in capsys.readouterr().err

@@ -573,7 +573,7 @@ def test_as_finished_keeps_at_most_capacity_episodes_in_flight():
         future.set_result({"job": job})
         return future
 
-    for row in evaluate.running._as_finished(list("abcde"), submit, capacity=2):
+    for row in evaluate.running.as_finished(list("abcde"), submit, capacity=2):
         rows.append(row)
     assert sorted(rows) == [(k, {"job": job}) for k, job in enumerate("abcde")] and most == 2
 

@@ -177,18 +177,19 @@ def assert_mergeable(run: Path, rows: list[dict], swarm: str) -> None:
 
 
 def test_lambda_grid_trains_one_student_per_point_and_pairs_them_against_the_default(smoke, tmp_path):
-    """training/lambda_grid.py (the paper's Fig. 5) on the smoke run's student bags."""
+    """training/lambda_grid.py (the paper's Fig. 5) on the smoke run's student bags, compiled."""
     out, _ = smoke
     grid = tmp_path / "grid"
     done = subprocess.run(
         [sys.executable, "training/lambda_grid.py", "--bags", str(out / "student" / "bags"), "--grid", "1:0,1:0.5",
-         "--epochs", "1", "--validation-seeds", "1", "--eval-seeds", "1", "--nodes", "40", "--out", str(grid)],
+         "--epochs", "1", "--validation-seeds", "1", "--eval-seeds", "1", "--nodes", "40", "--compile", "true", "--out", str(grid)],
         cwd=REPO, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     for run, weights in (("kd1-pac0", (1.0, 0.0)), ("kd1-pac0.5", (1.0, 0.5))):
         config = json.loads((grid / run / "config.json").read_text())["args"]
         assert (config["lambda_kd"], config["lambda_pac"], config["bags"]) == (*weights, str(out / "student" / "bags"))
+        assert config["compile"] is True  # the students' encoders compiled (train_student.py --compile)
         assert make_policy(f"student:{grid / run / 'best.ckpt'}").name == "student"
     rows = list(csv.DictReader(open(grid / "results.csv")))
     assert sorted({r["policy"] for r in rows}) == ["1:0", "1:0.5"] and len(rows) == 2 * 12

@@ -1,7 +1,9 @@
-"""The training scripts refuse bad arguments with a clear message before any work starts."""
+"""The training scripts refuse bad arguments with a clear message before any work starts, and
+lambda_grid.py's rerun keeps only the points trained with the same options."""
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -179,3 +181,19 @@ def test_the_curve_report_fits_the_validation_slope_and_scores_the_references(tm
     assert "| 1..1,000 | 2 | 0.6150 | 0.5000 |" in text and (tmp_path / "report" / "curve.png").stat().st_size > 0
     with pytest.raises(SystemExit):
         curve_report.main(["--run", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")])
+
+
+def test_a_lambda_grid_point_counts_as_trained_only_with_the_same_options_and_its_last_epoch(tmp_path):
+    """A rerun keeps a point whose config.json has the options asked for (a boolean such as
+    --compile true matches its recorded True) and whose progress.csv reached the last epoch."""
+    run = tmp_path / "kd1-pac0.5"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"args": {"epochs": 2, "lambda_kd": 1.0, "compile": True}}))
+    (run / "progress.csv").write_text("epoch,loss\n1,0.5\n2,0.4\n")
+    (run / "best.ckpt").write_bytes(b"")
+    argv = ["python", "train_student.py", "--lambda-kd", "1", "--epochs", "2"]
+    assert lambda_grid.trained(run, [*argv, "--compile", "true"])
+    assert not lambda_grid.trained(run, [*argv, "--compile", "false"])
+    assert not lambda_grid.trained(run, [*argv[:-1], "3", "--compile", "true"])
+    (run / "progress.csv").write_text("epoch,loss\n1,0.5\n")
+    assert not lambda_grid.trained(run, [*argv, "--compile", "true"])

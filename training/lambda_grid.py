@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from cli import (
     MIN_NODES,
+    boolean,
     command_line,
     items,
     parse_args,
@@ -86,6 +87,9 @@ class Args:
     seed: int = field(default=1, metadata={"help": "training seed of every point"})
     workers: int = field(
         default=2, metadata={"help": "points trained (and episodes evaluated) in parallel, one torch thread each"}
+    )
+    compile: bool = field(
+        default=False, metadata={"help": "compile each student's encoder (train_student.py --compile): faster points"}
     )
     out: str = field(default="runs/lambda-grid", metadata={"help": "output folder"})
 
@@ -175,9 +179,9 @@ def trained(run: Path, argv: list[str]) -> bool:
         return False
 
     def same(kept, given: str) -> bool:
-        return str(kept) == given or (
-            isinstance(kept, (int, float)) and not isinstance(kept, bool) and kept == float(given)
-        )
+        if isinstance(kept, bool):
+            return kept == boolean(given)
+        return str(kept) == given or (isinstance(kept, (int, float)) and kept == float(given))
 
     wanted = dict(zip(argv[2::2], argv[3::2]))  # --option value pairs
     if not all(same(config.get(option[2:].replace("-", "_")), value) for option, value in wanted.items()):
@@ -190,7 +194,7 @@ def train(point: tuple[float, float], args: Args, out: Path) -> Path:
     run = out / f"kd{point[0]:g}-pac{point[1]:g}"
     argv = [sys.executable, str(TRAIN_STUDENT), "--bags", args.bags, "--lambda-kd", f"{point[0]:g}", "--lambda-pac", f"{point[1]:g}",
             "--epochs", str(args.epochs), "--validation-seeds", str(args.validation_seeds), "--seed", str(args.seed), "--nodes", str(args.nodes),
-            "--threads", "1", "--out", str(run)]  # fmt: skip
+            "--threads", "1", "--compile", str(args.compile).lower(), "--out", str(run)]  # fmt: skip
     if trained(run, argv):
         print(f"trained {label(point)} earlier: {run / 'best.ckpt'}", flush=True)
         return run

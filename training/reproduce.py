@@ -79,6 +79,7 @@ class Budget:
     student_buffer: int = 64
     timing_episodes: int = 40  # PPO episodes timed (the first iteration's left out)
     extra: tuple[str, ...] = ()  # options of every training script (a smaller network for quick)
+    compile: bool = True  # the training scripts' --compile: about 1.5 x faster updates after ~40 s of compiling
 
 
 BUDGETS = {
@@ -108,6 +109,7 @@ BUDGETS = {
         student_buffer=2,
         timing_episodes=4,
         extra=("--dim", "16"),
+        compile=False,
     ),
 }
 
@@ -222,7 +224,7 @@ def fig5(args: Args, budget: Budget, out: Path) -> None:
     lambda_grid.main(["--teacher", str(Path(args.models) / "teacher.ckpt"), "--teacher-episodes", str(budget.grid_teacher_episodes),
                       "--grid", ",".join(points), "--epochs", str(budget.grid_epochs), "--validation-seeds", str(budget.grid_validation_seeds),
                       "--eval-seeds", str(budget.grid_eval_seeds), "--nodes", str(budget.nodes), "--seed", str(args.seed),
-                      "--workers", str(args.workers), "--out", str(out)])  # fmt: skip
+                      "--workers", str(args.workers), "--compile", str(budget.compile).lower(), "--out", str(out)])  # fmt: skip
 
 
 def ppo_curve(args: Args, budget: Budget, out: Path, method: str) -> list[str]:
@@ -230,7 +232,7 @@ def ppo_curve(args: Args, budget: Budget, out: Path, method: str) -> list[str]:
     return ["--method", method, "--nodes", str(budget.nodes), "--episodes", str(budget.curve_episodes), "--envs", str(budget.envs),
             "--warm-start-bags", str(out / "demos"), "--warm-start-epochs", str(budget.warm_start_epochs), "--learning-rate", "1e-4",
             "--validate-every", str(budget.validate_every), "--validation-seeds", str(budget.curve_validation_seeds),
-            "--threads", "1", "--seed", str(args.seed), *budget.extra, "--out", str(out / method)]  # fmt: skip
+            "--threads", "1", "--compile", str(budget.compile).lower(), "--seed", str(args.seed), *budget.extra, "--out", str(out / method)]  # fmt: skip
 
 
 def student_epochs(budget: Budget) -> int:
@@ -245,7 +247,8 @@ def student_curve(args: Args, budget: Budget, out: Path) -> list[str]:
     every = max(1, round(budget.validate_every * budget.envs / max(1, budget.student_buffer // 4)))
     return ["--teacher", str(out / "teacher" / "snapshot.ckpt"), "--nodes", str(budget.nodes), "--buffer-episodes", str(budget.student_buffer),
             "--epochs", str(student_epochs(budget)), "--replace-every", "1", "--validate-every", str(every),
-            "--validation-seeds", str(budget.curve_validation_seeds), "--threads", "1", "--seed", str(args.seed), "--out", str(out / "student")]  # fmt: skip
+            "--validation-seeds", str(budget.curve_validation_seeds), "--threads", "1", "--compile", str(budget.compile).lower(), "--seed", str(args.seed),
+            "--out", str(out / "student")]  # fmt: skip
 
 
 def fig6(args: Args, budget: Budget, out: Path) -> None:
@@ -273,13 +276,14 @@ def table4(args: Args, budget: Budget, out: Path) -> None:
     each with a teacher PPO update) per teacher episode played."""
     curves = out.parent / "fig6"
     ppo = ["--nodes", str(budget.nodes), "--episodes", str(budget.timing_episodes), "--envs", str(budget.envs),
-           "--validation-seeds", "0", "--threads", "1", "--seed", str(args.seed)]  # fmt: skip
+           "--validation-seeds", "0", "--threads", "1", "--compile", str(budget.compile).lower(), "--seed", str(args.seed)]  # fmt: skip
     runs = {
         "teacher": ("train_teacher.py", ["--init", str(curves / "teacher" / "last.ckpt"), "--method", "teacher", *ppo]),
         "cgppo": ("train_teacher.py", ["--init", str(curves / "cgppo" / "last.ckpt"), "--method", "cgppo", *ppo]),
         "student": ("train_student.py", ["--teacher", str(curves / "teacher" / "snapshot.ckpt"), "--nodes", str(budget.nodes),
                                          "--buffer-episodes", str(budget.student_buffer), "--epochs", "4", "--replace-every", "1",
-                                         "--validation-seeds", "0", "--threads", "1", "--seed", str(args.seed)]),
+                                         "--validation-seeds", "0", "--threads", "1", "--compile", str(budget.compile).lower(),
+                                         "--seed", str(args.seed)]),
     }  # fmt: skip
     timing = {}
     for name, (script, argv) in runs.items():
@@ -301,7 +305,11 @@ def main(argv=None) -> Path:
     budget, out = BUDGETS[args.budget], Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stages_file = out / "stages.json"
-    stages = json.loads(stages_file.read_text()) if stages_file.is_file() else {}
+
+    def finished() -> dict:  # read again before each write: another --only run may share OUT
+        return json.loads(stages_file.read_text()) if stages_file.is_file() else {}
+
+    stages = finished()
     redo = set(items(args.redo, "--redo")) if args.redo else set()
     for name in items(args.only, "--only"):
         if name in stages and name not in redo:
@@ -312,7 +320,9 @@ def main(argv=None) -> Path:
         print(f"=== {name}", flush=True)
         started = time.monotonic()
         EXPERIMENTS[name](args, budget, out / name)
-        stages[name] = {"wall_s": time.monotonic() - started, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
+        stages = finished() | {
+            name: {"wall_s": time.monotonic() - started, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
+        }
         write_atomically(stages_file, json.dumps(stages, indent=2))
         print(f"=== {name} done in {stages[name]['wall_s']:.0f} s", flush=True)
     write_atomically(

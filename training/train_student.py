@@ -52,6 +52,7 @@ from cli import (
 
 from aus_policy.agent import Agent, load_agent, parameter_count, save_agent, with_noop, with_rerank
 from aus_policy.checkpoint import CheckpointError
+from aus_policy.collection import compile_encoder
 from aus_policy.config import METHODS, NOOPS
 from aus_policy.distill import KD_TARGETS, DistillConfig, EpisodeBuffer, TeacherCode, bag_episodes, distillation_loss
 from aus_policy.evaluate import time_left
@@ -135,6 +136,11 @@ class Args:
         default=1, metadata={"help": "held-out topologies per scenario x damage cell (0: no validation, best = last)"}
     )
     threads: int = field(default=2, metadata={"help": "torch CPU threads"})
+    compile: bool = field(
+        default=False,
+        metadata={"help": "compile the encoders of the student and of the teacher (torch.compile; needs a C++ compiler): "
+                          "about 1.5 x faster batches after a start-up of about 40 s, logits within ~1e-5 of eager ones"},
+    )  # fmt: skip
     out: str = field(default="runs/train/student", metadata={"help": "output directory"})
 
     def __post_init__(self):
@@ -205,6 +211,8 @@ def main(argv=None) -> None:
             die(f"--noop {args.noop}: {error} ({args.init})")
     if args.rerank:
         student = with_rerank(student, args.rerank)
+    if args.compile:
+        compile_encoder(student)
     teacher = encoder = None
     if args.bags and args.encoder:
         try:
@@ -216,6 +224,8 @@ def main(argv=None) -> None:
             teacher, teacher_checkpoint = load_agent(args.teacher)
         except CheckpointError as error:
             die(str(error))
+        if args.compile:
+            compile_encoder(teacher)
         teacher_optimizer = torch.optim.Adam(
             teacher.parameters(), lr=teacher_checkpoint.extra.get("learning_rate", 1e-4), eps=1e-5
         )

@@ -12,8 +12,9 @@ their returns), then PPO takes over. Every --validate-every iterations the agent
 held-out training-range topologies (one per scenario x damage cell): the best is kept.
 With --workers N each iteration's episodes are played by N worker processes, or Ray tasks
 with --backend ray (aus_policy.collection: the same episodes on either backend; with one
-worker, in this process as before); --compile compiles their encoder (about 1.5 x the
-steps/s, `make bench`'s bench-collect).
+worker, in this process as before); --compile compiles the encoder of the workers and of the
+learner (torch.compile: about 1.5 x the rollouts' steps/s, `make bench`'s bench-collect, and
+1.5 x faster PPO updates).
 
 Writes to --out: best.ckpt and last.ckpt (aus-eval --policies learned:PATH), progress.csv
 (one row per iteration: losses, approx KL, clip fraction, explained variance, mean R,
@@ -56,7 +57,7 @@ from cli import (
 
 from aus_policy.agent import Agent, load_agent, parameter_count, save_agent
 from aus_policy.checkpoint import CheckpointError
-from aus_policy.collection import Collector
+from aus_policy.collection import Collector, compile_encoder
 from aus_policy.config import METHODS
 from aus_policy.evaluate import time_left
 from aus_policy.learned_policy import LearnedPolicy
@@ -150,8 +151,9 @@ class Args:
     address: str = address_field()
     compile: bool = field(
         default=False,
-        metadata={"help": "compile the rollout workers' encoder (torch.compile; needs a C++ compiler): a faster forward "
-                          "pass, logits within ~1e-5 of eager ones, so a sampled action may rarely differ"},
+        metadata={"help": "compile the encoder of the rollout workers and of the learner (torch.compile; needs a C++ "
+                          "compiler): faster rollouts and PPO updates, logits within ~1e-5 of eager ones, so a sampled "
+                          "action may rarely differ"},
     )  # fmt: skip
     out: str = field(
         default="runs/train/teacher",
@@ -208,6 +210,8 @@ def main(argv=None) -> None:
     else:
         config = replace(METHODS[args.method], dim=args.dim)
         agent = Agent(config)
+    if args.compile:
+        compile_encoder(agent)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
     ppo = PPOConfig(update_epochs=args.update_epochs, minibatch_states=args.minibatch_states, entropy_coef=args.entropy_coef,
                     reconstruction_coef=args.reconstruction_coef)  # fmt: skip

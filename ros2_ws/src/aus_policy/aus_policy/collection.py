@@ -11,7 +11,9 @@ its episodes' bags into the folder it is given (on a cluster, a path every node 
 Determinism: a chunk samples its actions from its own generator. With one chunk that is the
 learner's (its state goes out and comes back), so one worker gives exactly what `ppo.collect`
 gives in this process; with several, generators seeded by draws from the learner's. The same
-seed and number of workers give the same episodes on either backend.
+seed and number of workers give the same episodes on either backend. A chunk whose worker dies
+(the OOM killer, a lost node) is played again from the same generator state, on a new local
+pool (`evaluate.running.as_finished`) or by Ray's task retries: the same episodes, only later.
 
 `compile=True` runs the workers' encoders through `torch.compile` with dynamic shapes (one
 compiled graph serves every batch; it needs a C++ compiler, and the first batch of a worker
@@ -32,6 +34,7 @@ from aus_sim.episode import EpisodeSpec
 from .agent import Agent
 from .config import AgentConfig
 from .evaluate import engine
+from .evaluate.running import as_finished
 from .ppo import collect
 from .training_data import Trajectory
 
@@ -65,8 +68,8 @@ def play_chunk(chunk: Chunk) -> tuple[list[Trajectory], torch.Tensor]:
         policy_name=chunk.policy_name,
     )
     for traj in trajectories:
-        if traj.log is not None:
-            traj.log.write_into(chunk.bags)
+        if traj.log is not None:  # replacing what an earlier try of this chunk may have written before its worker died
+            traj.log.write_into(chunk.bags, replace=True)
             traj.log = None
     return trajectories, generator.get_state()
 
@@ -108,12 +111,15 @@ class Collector:
             raise ValueError(f"workers must be at least 1, got {workers}")
         self.workers, self.backend, self.address, self.compile = workers, backend, address, compile
         self._engine = self._submit = None
+        self._capacity = 1
+
+    task = staticmethod(play_chunk)  # what a worker runs on a chunk
 
     def __enter__(self) -> Collector:
         if self.workers > 1 or self.backend == "ray":
             # spawned, not forked: the learner has run torch's thread pools before its first iteration
-            self._engine = engine(play_chunk, self.workers, self.backend, self.address, start="spawn")
-            self._submit, _ = self._engine.__enter__()
+            self._engine = engine(self.task, self.workers, self.backend, self.address, start="spawn")
+            self._submit, self._capacity = self._engine.__enter__()
         return self
 
     def __exit__(self, *exc) -> None:
@@ -154,10 +160,10 @@ class Collector:
         (`chunking`: the keyword arguments of `chunks`)."""
         chunks = self.chunks(agent, specs, generator, **chunking)
         if self._submit is None:
-            results = [play_chunk(chunk) for chunk in chunks]
-        else:
-            futures = [self._submit(chunk) for chunk in chunks]
-            results = [future.result() for future in futures]
+            results = [self.task(chunk) for chunk in chunks]
+        else:  # a chunk whose local worker died is played again, the same episodes (its generator state)
+            finished = dict(as_finished(chunks, self._submit, self._capacity, what="chunk"))
+            results = [finished[k] for k in range(len(chunks))]
         if len(chunks) == 1:
             generator.set_state(results[0][1])
         return [traj for trajectories, _ in results for traj in trajectories]

@@ -12,6 +12,7 @@ demonstrations for behaviour cloning, `training/record_demos.py`).
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -125,6 +126,10 @@ class EpisodeLog:
         """The finished episode as one MCAP bag at `path` (a bag directory)."""
         return write_episode(path, [*self.messages, self.summary(**extra)])
 
-    def write_into(self, folder: Path | str) -> Path:
-        """The finished episode as the bag folder/episode_NNNNN (its episode id), as every training script names them."""
-        return self.write(Path(folder) / f"episode_{self.episode_id:05d}")
+    def write_into(self, folder: Path | str, replace: bool = False) -> Path:
+        """The finished episode as the bag folder/episode_NNNNN (its episode id), as every training script names them;
+        `replace`: an earlier bag of that id goes first (a rerun of the same episodes after a lost worker)."""
+        path = Path(folder) / f"episode_{self.episode_id:05d}"
+        if replace:
+            shutil.rmtree(path, ignore_errors=True)
+        return self.write(path)

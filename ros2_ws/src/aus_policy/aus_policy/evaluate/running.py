@@ -173,7 +173,7 @@ def completed(
             yield from enumerate(map(task, jobs))
         return
     with engine(task, min(workers, len(jobs)), backend, address) as (submit, capacity):
-        yield from _as_finished(jobs, submit, capacity)
+        yield from as_finished(jobs, submit, capacity)
 
 
 Submit = Callable[[object], Future]  # starts one episode's task; the Future's result is what it returns
@@ -194,12 +194,12 @@ def engine(task: Callable, workers: int, backend: str = "local", address: str | 
 LOST_WORKER_RETRIES = 3  # reruns of a local episode whose worker process died (the OOM killer, a kill -9)
 
 
-def _as_finished(jobs: Sequence, submit: Submit, capacity: int) -> Iterator[tuple[int, object]]:
+def as_finished(jobs: Sequence, submit: Submit, capacity: int, what: str = "episode") -> Iterator[tuple[int, object]]:
     """(job index, row) as episodes finish, with `capacity` episodes in flight: no more,
     so that none waits in a queue when Ctrl-C comes and every one in flight is in progress.
     A local worker that dies breaks its pool: the episodes then in flight are rerun on a new
     one (`_RestartingPool`), each up to LOST_WORKER_RETRIES times, so a lost worker costs
-    only their time."""
+    only their time. `what` a job is, in that message (PPO's rollouts: a chunk)."""
     queued = iter(enumerate(jobs))
     in_flight: dict[Future, int] = {}
     reruns = dict.fromkeys(range(len(jobs)), 0)
@@ -216,7 +216,7 @@ def _as_finished(jobs: Sequence, submit: Submit, capacity: int) -> Iterator[tupl
                 index = in_flight.pop(future)
                 if isinstance(future.exception(), BrokenProcessPool) and reruns[index] < LOST_WORKER_RETRIES:
                     reruns[index] += 1
-                    print(f"{Path(sys.argv[0]).name}: a worker process died: rerunning episode {index + 1} of {len(jobs)}",
+                    print(f"{Path(sys.argv[0]).name}: a worker process died: rerunning {what} {index + 1} of {len(jobs)}",
                           file=sys.stderr, flush=True)  # fmt: skip
                     in_flight[submit(jobs[index])] = index
                     continue
@@ -247,6 +247,11 @@ class _RestartingPool:
         try:
             return self.pool.submit(self.task, job)
         except BrokenProcessPool:
+            # The broken pool's manager thread joins its surviving workers, which ignore SIGTERM
+            # (_worker_setup), so it would wait for them forever (and this process at its exit):
+            # they are killed; their jobs failed with the pool and are rerun anyway.
+            for process in list((self.pool._processes or {}).values()):
+                process.kill()
             self.pool.shutdown(wait=False, cancel_futures=True)
             self.pool = self._start()
             return self.pool.submit(self.task, job)
