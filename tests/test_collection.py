@@ -75,19 +75,24 @@ def test_a_collector_needs_a_worker():
         Collector(0)
 
 
-@pytest.mark.slow
-def test_the_compiled_encoder_gives_the_eager_encoders_distribution(teacher, specs):
-    runs = [Episode(spec) for spec in specs[:3]]
+def first_states(teacher: Agent, specs, k: int):
+    """A batch of the states after the first step of the first k episodes."""
+    runs = [Episode(spec) for spec in specs[:k]]
     for run in runs:
         run.step(None)
-    batch = collate([observe(run.state, run.spec.horizon, teacher.config) for run in runs])
+    return collate([observe(run.state, run.spec.horizon, teacher.config) for run in runs])
+
+
+@pytest.mark.slow
+def test_the_compiled_encoder_gives_the_eager_encoders_distribution(teacher, specs):
+    batch = first_states(teacher, specs, 3)
     compiled = compile_encoder(Agent(teacher.config).eval())
     compiled.load_state_dict(teacher.state_dict())
     assert compiled.state_dict().keys() == teacher.state_dict().keys()
     with torch.no_grad():
         (eager, eager_values, _), (fast, fast_values, _) = teacher(batch), compiled(batch)
         for k in (1, 2):  # other sizes reuse the compiled graph, one graph runs eagerly
-            other = collate([observe(run.state, run.spec.horizon, teacher.config) for run in runs[:k]])
+            other = first_states(teacher, specs, k)
             assert torch.allclose(compiled(other)[0].pairs, teacher(other)[0].pairs, atol=1e-4)
     assert torch.allclose(fast.pairs, eager.pairs, atol=1e-4) and torch.allclose(fast.noop, eager.noop, atol=1e-4)
     assert torch.allclose(fast_values, eager_values, atol=1e-4)
@@ -96,10 +101,7 @@ def test_the_compiled_encoder_gives_the_eager_encoders_distribution(teacher, spe
 @pytest.mark.slow
 def test_the_compiled_encoder_gives_the_eager_encoders_gradients(teacher, specs):
     """train_teacher.py --compile compiles the learner too: PPO's backward runs through it."""
-    runs = [Episode(spec) for spec in specs[:3]]
-    for run in runs:
-        run.step(None)
-    batch = collate([observe(run.state, run.spec.horizon, teacher.config) for run in runs])
+    batch = first_states(teacher, specs, 3)
     actions = torch.tensor([1, 2, 0])
     gradients = []
     for agent in (Agent(teacher.config), compile_encoder(Agent(teacher.config))):

@@ -567,7 +567,8 @@ def write(run: Path, report: Path, command: str) -> Path:
         sections += ["## Table 4: time to convergence at 50 % damage", "",
                      f"Convergence rule: the first episode after which the moving average of {WINDOW} validation R stays "
                      f"within {100 * TOLERANCE:g} % of its final value. Seconds per episode: each method's training alone, "
-                     "on one thread, nothing else running (training/reproduce.py's table4: PPO collection and update; the "
+                     f"on one thread{', its encoders compiled (--compile)' if budget.get('compile') else ''}, nothing else "
+                     "running (training/reproduce.py's table4: PPO collection and update; the "
                      "student's Algorithm 1 per teacher episode played, its share after the snapshot). R at 50 %: the mean "
                      f"over modes of the last {WINDOW} validations at 50 % damage. Episodes count the GA demonstrations.",
                      "", *rows4, ""]  # fmt: skip
