@@ -68,6 +68,35 @@ def test_the_seconds_per_episode_of_the_full_method_weigh_its_two_parts():
     assert reproduction_report.seconds_per_episode("cgppo", timing, 800, 1000) is None
 
 
+def test_a_fig6_rerun_keeps_the_lanes_that_finished_and_trains_the_rest(tmp_path, monkeypatch):
+    """The teacher's and CGPPO's finished runs (their options, last episode and checkpoints) are
+    kept; the student, interrupted, is moved aside and trained again from the teacher's snapshot."""
+    args, budget, out = reproduce.Args(), reproduce.BUDGETS["quick"], tmp_path / "fig6"
+    (out / "demos").mkdir(parents=True)
+    for method, extra in (("teacher", {"snapshot_at": budget.snapshot_at}), ("cgppo", {})):
+        run = out / method
+        run.mkdir()
+        options = reproduce.ppo_curve(args, budget, out, method)
+        recorded = {option[2:].replace("-", "_"): value for option, value in zip(options[::2], options[1::2])}
+        (run / "config.json").write_text(json.dumps({"args": {**recorded, **extra}}))
+        (run / "progress.csv").write_text(f"iteration,episodes\n0,0\n9,{budget.curve_episodes}\n")
+        for name in ("best.ckpt", "last.ckpt", "snapshot.ckpt"):
+            (run / name).write_bytes(b"")
+    (out / "student" / "bags" / "episode-0").mkdir(parents=True)  # the interrupted student's
+    started = []
+
+    class Finished:
+        returncode = 0
+
+        def wait(self):
+            return 0
+
+    monkeypatch.setattr(reproduce, "run_script_logged", lambda script, argv, log: started.append(argv) or Finished())
+    reproduce.fig6(args, budget, out)
+    assert started == [reproduce.student_curve(args, budget, out)]
+    assert (out / "student.unfinished" / "bags" / "episode-0").is_dir() and not (out / "student").exists()
+
+
 @pytest.mark.slow  # make reproduce-quick: about 3 minutes on 2 cores
 def test_reproduce_quick_runs_every_experiment_and_writes_the_report(tmp_path):
     out, report = tmp_path / "run", tmp_path / "docs" / "reproduction.md"

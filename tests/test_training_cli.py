@@ -1,5 +1,5 @@
 """The training scripts refuse bad arguments with a clear message before any work starts, and
-lambda_grid.py's rerun keeps only the points trained with the same options."""
+a rerun keeps only the trainings finished with the same options."""
 
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ import record_demos
 import shortlist_sweep
 import train_student
 import train_teacher
+from cli import finished_training
 
 CASES = [
     (
@@ -183,17 +184,29 @@ def test_the_curve_report_fits_the_validation_slope_and_scores_the_references(tm
         curve_report.main(["--run", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")])
 
 
-def test_a_lambda_grid_point_counts_as_trained_only_with_the_same_options_and_its_last_epoch(tmp_path):
-    """A rerun keeps a point whose config.json has the options asked for (a boolean such as
-    --compile true matches its recorded True) and whose progress.csv reached the last epoch."""
+def test_a_training_counts_as_finished_only_with_the_same_options_and_its_last_epoch_or_episode(tmp_path):
+    """A rerun (lambda_grid.py's points, make reproduce's Fig 6 lanes) keeps a run whose
+    config.json has the options asked for (a boolean such as --compile true matches its recorded
+    True), whose progress.csv reached the last epoch (PPO: episode) and whose checkpoints exist."""
     run = tmp_path / "kd1-pac0.5"
     run.mkdir()
     (run / "config.json").write_text(json.dumps({"args": {"epochs": 2, "lambda_kd": 1.0, "compile": True}}))
-    (run / "progress.csv").write_text("epoch,loss\n1,0.5\n2,0.4\n")
-    (run / "best.ckpt").write_bytes(b"")
-    argv = ["python", "train_student.py", "--lambda-kd", "1", "--epochs", "2"]
-    assert lambda_grid.trained(run, [*argv, "--compile", "true"])
-    assert not lambda_grid.trained(run, [*argv, "--compile", "false"])
-    assert not lambda_grid.trained(run, [*argv[:-1], "3", "--compile", "true"])
-    (run / "progress.csv").write_text("epoch,loss\n1,0.5\n")
-    assert not lambda_grid.trained(run, [*argv, "--compile", "true"])
+    (run / "progress.csv").write_text("epoch,episodes,loss\n1,64,0.5\n2,80,0.4\n")
+    for name in ("best.ckpt", "last.ckpt"):
+        (run / name).write_bytes(b"")
+    options = ["--lambda-kd", "1", "--epochs", "2"]
+    assert finished_training(run, [*options, "--compile", "true"])
+    assert not finished_training(run, [*options, "--compile", "false"])
+    assert not finished_training(run, [*options[:-1], "3", "--compile", "true"])
+    (run / "progress.csv").write_text("epoch,episodes,loss\n1,64,0.5\n")
+    assert not finished_training(run, [*options, "--compile", "true"])
+
+    ppo = tmp_path / "teacher"
+    ppo.mkdir()
+    (ppo / "config.json").write_text(json.dumps({"args": {"episodes": 16, "learning_rate": 0.0001}}))
+    (ppo / "progress.csv").write_text("iteration,episodes\n0,0\n2,16\n")
+    (ppo / "best.ckpt").write_bytes(b"")
+    assert not finished_training(ppo, ["--learning-rate", "1e-4"])  # no last.ckpt
+    (ppo / "last.ckpt").write_bytes(b"")
+    assert finished_training(ppo, ["--learning-rate", "1e-4"])
+    assert not finished_training(ppo, ["--episodes", "24"])

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import json
 import shlex
 import signal
 import sys
@@ -263,6 +264,31 @@ class GracefulStop:
         """Exit 130 (EXIT_INTERRUPTED) if a stop was requested (call it once everything is written)."""
         if self.requested:
             raise SystemExit(EXIT_INTERRUPTED)
+
+
+def finished_training(run: Path, options: list[str]) -> bool:
+    """Whether `run` holds a finished training with these `--option value` pairs (a rerun after
+    an interruption keeps it): its config.json's arguments are theirs, its progress.csv reached
+    the last epoch (or episode, for PPO) and its checkpoints are written."""
+    try:
+        config = json.loads((run / "config.json").read_text())["args"]
+        rows = list(csv.DictReader(open(run / "progress.csv")))
+    except (OSError, KeyError, ValueError):
+        return False
+
+    def same(kept, given: str) -> bool:
+        if isinstance(kept, bool):
+            return kept == boolean(given)
+        return str(kept) == given or (isinstance(kept, (int, float)) and kept == float(given))
+
+    if not all(
+        same(config.get(option[2:].replace("-", "_")), value) for option, value in zip(options[::2], options[1::2])
+    ):
+        return False
+    if not rows or not all((run / name).is_file() for name in ("best.ckpt", "last.ckpt")):
+        return False
+    column, target = ("epoch", "epochs") if "epoch" in rows[-1] else ("episodes", "episodes")
+    return int(rows[-1][column]) >= int(config[target])
 
 
 def run_script(main: typing.Callable[[], object]) -> None:

@@ -33,8 +33,8 @@ import numpy as np
 import torch
 from cli import (
     MIN_NODES,
-    boolean,
     command_line,
+    finished_training,
     items,
     parse_args,
     require_at_least,
@@ -169,33 +169,13 @@ def ratio(point: tuple[float, float]) -> float:
     return np.inf if point[1] == 0 else point[0] / point[1]
 
 
-def trained(run: Path, argv: list[str]) -> bool:
-    """Whether `run` holds a finished training of these options (a rerun after an interruption
-    keeps it): its config.json's arguments are theirs and its progress.csv reached the last epoch."""
-    try:
-        config = json.loads((run / "config.json").read_text())["args"]
-        rows = list(csv.DictReader(open(run / "progress.csv")))
-    except (OSError, KeyError, ValueError):
-        return False
-
-    def same(kept, given: str) -> bool:
-        if isinstance(kept, bool):
-            return kept == boolean(given)
-        return str(kept) == given or (isinstance(kept, (int, float)) and kept == float(given))
-
-    wanted = dict(zip(argv[2::2], argv[3::2]))  # --option value pairs
-    if not all(same(config.get(option[2:].replace("-", "_")), value) for option, value in wanted.items()):
-        return False
-    return bool(rows) and int(rows[-1]["epoch"]) == config["epochs"] and (run / "best.ckpt").is_file()
-
-
 def train(point: tuple[float, float], args: Args, out: Path) -> Path:
     """One offline student (a train_student.py process, its output in train.log); its best.ckpt."""
     run = out / f"kd{point[0]:g}-pac{point[1]:g}"
     argv = [sys.executable, str(TRAIN_STUDENT), "--bags", args.bags, "--lambda-kd", f"{point[0]:g}", "--lambda-pac", f"{point[1]:g}",
             "--epochs", str(args.epochs), "--validation-seeds", str(args.validation_seeds), "--seed", str(args.seed), "--nodes", str(args.nodes),
             "--threads", "1", "--compile", str(args.compile).lower(), "--out", str(run)]  # fmt: skip
-    if trained(run, argv):
+    if finished_training(run, argv[2:]):
         print(f"trained {label(point)} earlier: {run / 'best.ckpt'}", flush=True)
         return run
     run.mkdir(parents=True, exist_ok=True)

@@ -31,6 +31,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
 import subprocess
 import sys
 import time
@@ -39,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 import reproduction_report
-from cli import command_line, items, parse_args, require_at_least, run_script
+from cli import command_line, finished_training, items, parse_args, require_at_least, run_script
 
 from aus_policy import evaluate
 from aus_policy.evaluate import read_run, standard_error
@@ -168,8 +169,25 @@ def run_script_logged(script: str, argv: list[str], log: Path) -> subprocess.Pop
     )
 
 
-def wait(processes: list[subprocess.Popen]) -> None:
-    for process in processes:
+def train_unless_finished(script: str, argv: list[str], log: Path) -> subprocess.Popen | None:
+    """run_script_logged, unless its --out holds a finished training of these options (a rerun
+    after an interruption keeps it): then None. Any other run there (interrupted, or of other
+    options) is moved aside to NAME.unfinished, since the scripts never write over bags."""
+    run = Path(argv[argv.index("--out") + 1])
+    if finished_training(run, argv):
+        print(f"  {script}: finished earlier with these options, kept ({run})", flush=True)
+        return None
+    if run.exists():
+        aside = run.with_name(f"{run.name}.unfinished")
+        shutil.rmtree(aside, ignore_errors=True)
+        run.rename(aside)
+        print(f"  {run}: unfinished or of other options, moved to {aside}", flush=True)
+    return run_script_logged(script, argv, log)
+
+
+def wait(processes: list[subprocess.Popen | None]) -> None:
+    """Wait for each process (None: one not started), exit if one failed."""
+    for process in filter(None, processes):
         if process.wait() != 0:
             raise SystemExit(f"error: {' '.join(process.args[1:3])} failed (exit {process.returncode}); see its log")
 
@@ -224,7 +242,11 @@ def fig5(args: Args, budget: Budget, out: Path) -> None:
     lambda_grid.main(["--teacher", str(Path(args.models) / "teacher.ckpt"), "--teacher-episodes", str(budget.grid_teacher_episodes),
                       "--grid", ",".join(points), "--epochs", str(budget.grid_epochs), "--validation-seeds", str(budget.grid_validation_seeds),
                       "--eval-seeds", str(budget.grid_eval_seeds), "--nodes", str(budget.nodes), "--seed", str(args.seed),
-                      "--workers", str(args.workers), "--compile", str(budget.compile).lower(), "--out", str(out)])  # fmt: skip
+                      "--workers", str(args.workers), *compiled(budget), "--out", str(out)])  # fmt: skip
+
+
+def compiled(budget: Budget) -> list[str]:
+    return ["--compile", str(budget.compile).lower()]
 
 
 def ppo_curve(args: Args, budget: Budget, out: Path, method: str) -> list[str]:
@@ -232,7 +254,7 @@ def ppo_curve(args: Args, budget: Budget, out: Path, method: str) -> list[str]:
     return ["--method", method, "--nodes", str(budget.nodes), "--episodes", str(budget.curve_episodes), "--envs", str(budget.envs),
             "--warm-start-bags", str(out / "demos"), "--warm-start-epochs", str(budget.warm_start_epochs), "--learning-rate", "1e-4",
             "--validate-every", str(budget.validate_every), "--validation-seeds", str(budget.curve_validation_seeds),
-            "--threads", "1", "--compile", str(budget.compile).lower(), "--seed", str(args.seed), *budget.extra, "--out", str(out / method)]  # fmt: skip
+            "--threads", "1", *compiled(budget), "--seed", str(args.seed), *budget.extra, "--out", str(out / method)]  # fmt: skip
 
 
 def student_epochs(budget: Budget) -> int:
@@ -247,7 +269,7 @@ def student_curve(args: Args, budget: Budget, out: Path) -> list[str]:
     every = max(1, round(budget.validate_every * budget.envs / max(1, budget.student_buffer // 4)))
     return ["--teacher", str(out / "teacher" / "snapshot.ckpt"), "--nodes", str(budget.nodes), "--buffer-episodes", str(budget.student_buffer),
             "--epochs", str(student_epochs(budget)), "--replace-every", "1", "--validate-every", str(every),
-            "--validation-seeds", str(budget.curve_validation_seeds), "--threads", "1", "--compile", str(budget.compile).lower(), "--seed", str(args.seed),
+            "--validation-seeds", str(budget.curve_validation_seeds), "--threads", "1", *compiled(budget), "--seed", str(args.seed),
             "--out", str(out / "student")]  # fmt: skip
 
 
@@ -259,13 +281,12 @@ def fig6(args: Args, budget: Budget, out: Path) -> None:
     if not (out / "demos").is_dir():
         record_demos.main(["--policy", "ga", "--episodes", str(budget.demos), "--nodes", str(budget.nodes), "--seed", str(args.seed),
                            "--workers", str(args.workers), "--out", str(out / "demos")])  # fmt: skip
-    teacher = run_script_logged("train_teacher.py", [*ppo_curve(args, budget, out, "teacher"), "--snapshot-at", str(budget.snapshot_at)],
-                                out / "teacher.log")  # fmt: skip
-    cgppo = run_script_logged("train_teacher.py", ppo_curve(args, budget, out, "cgppo"), out / "cgppo.log")
-    wait([cgppo])
-    while teacher.poll() is None and not (out / "teacher" / "snapshot.ckpt").is_file():
+    teacher = train_unless_finished("train_teacher.py", [*ppo_curve(args, budget, out, "teacher"), "--snapshot-at", str(budget.snapshot_at)],
+                                    out / "teacher.log")  # fmt: skip
+    wait([train_unless_finished("train_teacher.py", ppo_curve(args, budget, out, "cgppo"), out / "cgppo.log")])
+    while teacher and teacher.poll() is None and not (out / "teacher" / "snapshot.ckpt").is_file():
         time.sleep(5)
-    wait([run_script_logged("train_student.py", student_curve(args, budget, out), out / "student.log"), teacher])
+    wait([train_unless_finished("train_student.py", student_curve(args, budget, out), out / "student.log"), teacher])
 
 
 def table4(args: Args, budget: Budget, out: Path) -> None:
@@ -276,13 +297,13 @@ def table4(args: Args, budget: Budget, out: Path) -> None:
     each with a teacher PPO update) per teacher episode played."""
     curves = out.parent / "fig6"
     ppo = ["--nodes", str(budget.nodes), "--episodes", str(budget.timing_episodes), "--envs", str(budget.envs),
-           "--validation-seeds", "0", "--threads", "1", "--compile", str(budget.compile).lower(), "--seed", str(args.seed)]  # fmt: skip
+           "--validation-seeds", "0", "--threads", "1", *compiled(budget), "--seed", str(args.seed)]  # fmt: skip
     runs = {
         "teacher": ("train_teacher.py", ["--init", str(curves / "teacher" / "last.ckpt"), "--method", "teacher", *ppo]),
         "cgppo": ("train_teacher.py", ["--init", str(curves / "cgppo" / "last.ckpt"), "--method", "cgppo", *ppo]),
         "student": ("train_student.py", ["--teacher", str(curves / "teacher" / "snapshot.ckpt"), "--nodes", str(budget.nodes),
                                          "--buffer-episodes", str(budget.student_buffer), "--epochs", "4", "--replace-every", "1",
-                                         "--validation-seeds", "0", "--threads", "1", "--compile", str(budget.compile).lower(),
+                                         "--validation-seeds", "0", "--threads", "1", *compiled(budget),
                                          "--seed", str(args.seed)]),
     }  # fmt: skip
     timing = {}
