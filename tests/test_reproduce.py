@@ -68,6 +68,13 @@ def test_the_seconds_per_episode_of_the_full_method_weigh_its_two_parts():
     assert reproduction_report.seconds_per_episode("cgppo", timing, 800, 1000) is None
 
 
+def test_the_wall_time_says_which_experiments_resumed_earlier_work():
+    stages = {"table2": {"wall_s": 600.0}, "fig5": {"wall_s": 120.0, "resumed": True}}
+    text = reproduction_report.wall_time(stages)
+    assert text.startswith("Wall time: 12 min (table2 10.0, fig5 2.0 resumed min).") and "counts only the part" in text
+    assert reproduction_report.wall_time({"table2": {"wall_s": 600.0}}) == "Wall time: 10 min (table2 10.0 min)."
+
+
 def test_a_fig6_rerun_keeps_the_lanes_that_finished_and_trains_the_rest(tmp_path, monkeypatch):
     """The teacher's and CGPPO's finished runs (their options, last episode and checkpoints) are
     kept; the student, interrupted, is moved aside and trained again from the teacher's snapshot."""

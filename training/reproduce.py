@@ -339,10 +339,14 @@ def main(argv=None) -> Path:
         if name == "table4" and not (out / "fig6" / "teacher" / "snapshot.ckpt").is_file():
             raise SystemExit("error: table4 times the fig6 models: run fig6 first")
         print(f"=== {name}", flush=True)
-        started = time.monotonic()
+        started, resumed = time.monotonic(), (out / name).is_dir() and any((out / name).iterdir())
         EXPERIMENTS[name](args, budget, out / name)
         stages = finished() | {
-            name: {"wall_s": time.monotonic() - started, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
+            name: {
+                "wall_s": time.monotonic() - started,
+                "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+                "resumed": resumed,
+            }
         }
         write_atomically(stages_file, json.dumps(stages, indent=2))
         print(f"=== {name} done in {stages[name]['wall_s']:.0f} s", flush=True)
