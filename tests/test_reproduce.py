@@ -103,6 +103,22 @@ def test_a_fig6_rerun_keeps_the_lanes_that_finished_and_trains_the_rest(tmp_path
     assert started == [reproduce.student_curve(args, budget, out)]
     assert (out / "student.unfinished" / "bags" / "episode-0").is_dir() and not (out / "student").exists()
 
+    class Failed(Finished):  # a teacher that dies before its snapshot: the student never starts
+        returncode, args = 1, ["python", "train_teacher.py"]
+
+        def poll(self):
+            return 1
+
+        wait = poll
+
+    started.clear()
+    (out / "teacher" / "snapshot.ckpt").unlink()
+    (out / "teacher" / "last.ckpt").unlink()
+    monkeypatch.setattr(reproduce, "run_script_logged", lambda script, argv, log: started.append(script) or Failed())
+    with pytest.raises(SystemExit, match="train_teacher.py failed"):
+        reproduce.fig6(args, budget, out)
+    assert started == ["train_teacher.py"]  # CGPPO was kept: finished earlier
+
 
 @pytest.mark.slow  # make reproduce-quick: about 3 minutes on 2 cores
 def test_reproduce_quick_runs_every_experiment_and_writes_the_report(tmp_path):

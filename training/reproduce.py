@@ -6,7 +6,8 @@
 Every experiment runs from the shipped checkpoints (models/) on evaluation seeds, except the
 learning curves, which train what they plot. Each writes a folder of --out and, once it has
 finished, its wall time to OUT/stages.json: a rerun skips the finished ones, so an
-interrupted run goes on where it stopped (--redo reruns some).
+interrupted run goes on where it stopped (--redo reruns some); within fig5 and fig6 it keeps
+the trainings that finished with the same options.
 
   table2  aus-eval: the paper's 8 methods, Greedy, the teacher (w/o MPA) and the ablations of
           Table 3, 12 scenario x damage cells x --seeds; then, in every cell where some
@@ -19,7 +20,7 @@ interrupted run goes on where it stopped (--redo reruns some).
           behaviour cloning and PPO (w/o MPA), and CGPPO the same way, side by side on one
           thread each; the full method is the teacher's run up to its snapshot, then the
           student distilled from it (Algorithm 1, the teacher still learning on the student's
-          fresh rollouts) up to the same number of episodes
+          fresh rollouts) up to the same number of episodes, started once the snapshot exists
   table4  seconds per episode of the three, each measured alone on one thread
 
 Then training/reproduction_report.py writes --report (docs/reproduction.md) and its figures
@@ -274,8 +275,8 @@ def student_curve(args: Args, budget: Budget, out: Path) -> list[str]:
 
 
 def fig6(args: Args, budget: Budget, out: Path) -> None:
-    """Two lanes of one thread each: the teacher (w/o MPA, with the snapshot the student starts
-    from); CGPPO, then the student (the snapshot exists by then: CGPPO plays as many episodes)."""
+    """Three runs of one thread each: the teacher (w/o MPA, with the snapshot the student starts
+    from) and CGPPO at once, and the student as soon as the teacher's snapshot exists."""
     import record_demos
 
     if not (out / "demos").is_dir():
@@ -283,10 +284,18 @@ def fig6(args: Args, budget: Budget, out: Path) -> None:
                            "--workers", str(args.workers), "--out", str(out / "demos")])  # fmt: skip
     teacher = train_unless_finished("train_teacher.py", [*ppo_curve(args, budget, out, "teacher"), "--snapshot-at", str(budget.snapshot_at)],
                                     out / "teacher.log")  # fmt: skip
-    wait([train_unless_finished("train_teacher.py", ppo_curve(args, budget, out, "cgppo"), out / "cgppo.log")])
+    cgppo = train_unless_finished("train_teacher.py", ppo_curve(args, budget, out, "cgppo"), out / "cgppo.log")
     while teacher and teacher.poll() is None and not (out / "teacher" / "snapshot.ckpt").is_file():
         time.sleep(5)
-    wait([train_unless_finished("train_student.py", student_curve(args, budget, out), out / "student.log"), teacher])
+    if teacher and teacher.poll():  # failed before its snapshot
+        wait([teacher])
+    wait(
+        [
+            train_unless_finished("train_student.py", student_curve(args, budget, out), out / "student.log"),
+            cgppo,
+            teacher,
+        ]
+    )
 
 
 def table4(args: Args, budget: Budget, out: Path) -> None:
