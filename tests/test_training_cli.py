@@ -164,6 +164,14 @@ def test_a_read_only_output_folder_is_refused_before_any_work(script, read_only_
     assert not any(read_only_dir.iterdir())
 
 
+def test_the_curve_report_names_what_a_run_started_from():
+    assert curve_report.starting_point({"init": "models/teacher.ckpt"}) == "`models/teacher.ckpt`"
+    assert "`runs/demos`" in curve_report.starting_point({"init": "", "warm_start_bags": "runs/demos"})
+    clone = {"init": "", "warm_start_bags": "", "warm_start_episodes": 64, "warm_start_policy": "ga"}
+    assert curve_report.starting_point(clone) == "the behaviour clone of 64 ga episodes"
+    assert curve_report.starting_point({"init": "", "warm_start_episodes": 0}) == "an untrained agent"
+
+
 def test_the_curve_report_fits_the_validation_slope_and_scores_the_references(tmp_path):
     import json
 

@@ -48,6 +48,17 @@ def slope_per_1000(episodes: np.ndarray, values: np.ndarray) -> tuple[float, flo
     return float(coef[1]), float(np.sqrt(covariance[1, 1]))
 
 
+def starting_point(config: dict) -> str:
+    """What a train_teacher.py run (its config.json's args) started from, in words."""
+    if config.get("init"):
+        return f"`{config['init']}`"
+    if config.get("warm_start_bags"):
+        return f"the behaviour clone of the demonstrations in `{config['warm_start_bags']}`"
+    if config.get("warm_start_episodes"):
+        return f"the behaviour clone of {config['warm_start_episodes']} {config['warm_start_policy']} episodes"
+    return "an untrained agent"
+
+
 def main(argv=None) -> None:
     args = parse_args(Args, __doc__.split("\n\n")[0], argv)
     run = Path(args.run)
@@ -81,14 +92,12 @@ def main(argv=None) -> None:
         f"# Validation curve of {run}",
         "",
         f"`{command_line(__file__, argv)}`. The run: `{config['method']}`, {len(training_R)} PPO episodes at {config['nodes']} nodes, "
-        f"{config['envs']} per iteration, seed {config['seed']}"
-        + (f", from `{config['init']}`" if config.get("init") else "")
-        + ". "
+        f"{config['envs']} per iteration, seed {config['seed']}" + f", from {starting_point(config)}. "
         f"Validation: the most likely actions on {len(specs)} fixed held-out episodes (12 scenario x damage cells x "
         f"{config['validation_seeds']} topologies), every {config['validate_every']} iterations"
         + (", and of the starting checkpoint (episode 0)." if start is not None else "."),
         "",
-        *([f"- start (`{config['init']}`): validation R {start:.4f}"] if start is not None else []),
+        *([f"- start ({starting_point(config)}): validation R {start:.4f}"] if start is not None else []),
         *[f"- {name} on the same episodes: {value:.4f}" for name, value in references.items()],
         f"- best: {values[best]:.4f} at episode {episodes[best]}; last: {values[-1]:.4f} at episode {episodes[-1]}",
         f"- least-squares slope of validation R: **{slope:+.4f} +- {se:.4f} per 1,000 episodes** ({len(values)} points"
@@ -119,7 +128,7 @@ def main(argv=None) -> None:
                 color="0.7", label=f"training episodes, moving mean of {WINDOW} (sampled actions)")  # fmt: skip
     ax.plot(episodes, values, "o-", color="tab:blue", label="validation (most likely actions)")
     if start is not None:
-        ax.axhline(start, color="tab:blue", ls=":", label=f"start ({Path(config['init']).name}) {start:.3f}")
+        ax.axhline(start, color="tab:blue", ls=":", label=f"start {start:.3f}")
     for (name, value), colour in zip(references.items(), ("tab:red", "tab:green", "tab:purple")):
         ax.axhline(value, color=colour, ls="--", label=f"{name} {value:.3f}")
     ax.set(
