@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import os
 import time
 
 import numpy as np
@@ -97,6 +98,7 @@ def main(argv=None) -> None:
     modes = args.compile.split(",")
     if args.repeats < 1 or args.nodes < 1 or not set(modes) <= {"off", "on"}:
         parser.error("--repeats and --nodes must be positive, --compile off, on or off,on")
+    started, load_before = time.monotonic(), os.getloadavg()[0]
     agent, _ = load_agent(args.teacher)
     torch.set_num_threads(1)
     rng = np.random.default_rng(args.seed)
@@ -158,6 +160,8 @@ def main(argv=None) -> None:
         speedup = "-" if u["vs_eager"] is None else f"{u['vs_eager']:.2f}x"
         lines.append(f"| {u['update']} | {'yes' if u['compiled'] else 'no'} | {u['median_s']:.2f} "
                      f"| {u['fastest_s']:.2f} / {u['slowest_s']:.2f} | {u['s_per_episode']:.2f} | {speedup} |")  # fmt: skip
+    lines += ["", f"Run on {time.strftime('%Y-%m-%d')}, load average {load_before:.2f} before it (the 1-minute figure; "
+              f"{os.cpu_count()} CPUs), {(time.monotonic() - started) / 60:.0f} min."]  # fmt: skip
     write_report(args.out, "bench-collect", rows + updates, lines)
 
 

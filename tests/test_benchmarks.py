@@ -178,6 +178,7 @@ def test_collection_benchmark_rates_every_collector_against_the_baseline_of_the_
     assert (update["compiled"], update["episodes"], update["calls"], update["vs_eager"]) == (False, 8, 2, 1.0)
     assert update["fastest_s"] <= update["median_s"] <= update["slowest_s"]
     assert update["s_per_episode"] == pytest.approx(update["median_s"] / 8)
+    assert "load average" in (tmp_path / "bench-collect.md").read_text().splitlines()[-1]  # the conditions it ran in
     with pytest.raises(SystemExit):
         bench_collect.main(["--compile", "maybe", "--out", str(tmp_path / "bad")])
     assert not (tmp_path / "bad").exists()
