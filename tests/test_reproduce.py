@@ -75,6 +75,38 @@ def test_the_wall_time_says_which_experiments_resumed_earlier_work():
     assert reproduction_report.wall_time({"table2": {"wall_s": 600.0}}) == "Wall time: 10 min (table2 10.0 min)."
 
 
+def test_fig6s_axis_starts_after_the_demonstrations_and_the_full_method_after_the_snapshot(tmp_path):
+    for k in range(3):  # the demonstrations, one bag folder each as record_demos.py writes them
+        (tmp_path / "demos" / f"episode_{k:05d}").mkdir(parents=True)
+        (tmp_path / "demos" / f"episode_{k:05d}" / f"episode_{k:05d}.mcap").write_bytes(b"")
+    for run, rows in (("teacher", "0,0.5\n8,0.6\n16,0.7\n"), ("cgppo", "0,0.4\n"), ("student", "4,0.8\n")):
+        (tmp_path / run).mkdir()
+        (tmp_path / run / "progress.csv").write_text("episodes,validation_R\n" + rows)
+    (tmp_path / "teacher" / "config.json").write_text(json.dumps({"args": {"snapshot_at": 8}}))
+    series = reproduction_report.curves(tmp_path)
+    assert [p["episodes"] for p in series["teacher"]] == [3, 11, 19] and series["cgppo"][0]["episodes"] == 3
+    assert [(p["episodes"], p["R"]) for p in series["full"]] == [(3, 0.5), (11, 0.6), (15, 0.8)]
+
+
+def test_fig6s_last_models_are_paired_against_the_full_methods():
+    """ΔR of each other curve's last model against the full method's, with its standard error
+    and the cells where it is clearly ahead or behind."""
+    rows = []
+    for mode, full, teacher in (("SA", 0.70, 0.60), ("DA", 0.80, 0.80), ("IA", 0.50, 0.52), ("MA", 0.40, 0.30)):
+        for seed, noise in enumerate((0.0, 0.01, -0.01, 0.02)):
+            for policy, R in (("full", full + noise), ("teacher", teacher + noise), ("cgppo", full + noise - 0.05)):
+                rows.append(
+                    {"policy": policy, "scenario": mode, "damage": 0.5, "seed": seed, "R": R, "R_auc": R, "error": ""}
+                )
+    lines, behind = reproduction_report.final_models(rows)
+    assert behind["teacher"] == pytest.approx(
+        (-0.045, np.std([-0.1] * 4 + [0.0] * 4 + [0.02] * 4 + [-0.1] * 4, ddof=1) / 4)
+    )
+    assert behind["cgppo"] == pytest.approx((-0.05, 0.0))
+    teacher_row = next(line for line in lines if line.startswith("| w/o MPA"))
+    assert teacher_row.endswith("| -0.0450 ± 0.0143 | 1 / 2 |")  # ahead under IA, behind under SA and MA
+
+
 def test_a_fig6_rerun_keeps_the_lanes_that_finished_and_trains_the_rest(tmp_path, monkeypatch):
     """The teacher's and CGPPO's finished runs (their options, last episode and checkpoints) are
     kept; the student, interrupted, is moved aside and trained again from the teacher's snapshot."""
@@ -99,8 +131,15 @@ def test_a_fig6_rerun_keeps_the_lanes_that_finished_and_trains_the_rest(tmp_path
             return 0
 
     monkeypatch.setattr(reproduce, "run_script_logged", lambda script, argv, log: started.append(argv) or Finished())
+    monkeypatch.setattr(reproduce, "aus_eval", lambda argv: started.append(argv[:2]))
     reproduce.fig6(args, budget, out)
-    assert started == [reproduce.student_curve(args, budget, out)]
+    final = [
+        f"full=student:{out}/student/last.ckpt,teacher=teacher:{out}/teacher/last.ckpt,cgppo=cgppo:{out}/cgppo/last.ckpt"
+    ]
+    assert started == [
+        reproduce.student_curve(args, budget, out),
+        ["--policies", *final],
+    ]  # then the last models, paired
     assert (out / "student.unfinished" / "bags" / "episode-0").is_dir() and not (out / "student").exists()
 
     class Failed(Finished):  # a teacher that dies before its snapshot: the student never starts

@@ -20,7 +20,8 @@ the trainings that finished with the same options.
           behaviour cloning and PPO (w/o MPA), and CGPPO the same way, side by side on one
           thread each; the full method is the teacher's run up to its snapshot, then the
           student distilled from it (Algorithm 1, the teacher still learning on the student's
-          fresh rollouts) up to the same number of episodes, started once the snapshot exists
+          fresh rollouts) up to the same number of episodes, started once the snapshot exists;
+          then each curve's last model on the evaluation seeds at 50 % damage, paired
   table4  seconds per episode of the three, each measured alone on one thread
 
 Then training/reproduction_report.py writes --report (docs/reproduction.md) and its figures
@@ -274,9 +275,17 @@ def student_curve(args: Args, budget: Budget, out: Path) -> list[str]:
             "--out", str(out / "student")]  # fmt: skip
 
 
+FIG6_FINAL = (
+    ("full", "student", "student"),
+    ("teacher", "teacher", "teacher"),
+    ("cgppo", "cgppo", "cgppo"),
+)  # label, kind, run
+
+
 def fig6(args: Args, budget: Budget, out: Path) -> None:
     """Three runs of one thread each: the teacher (w/o MPA, with the snapshot the student starts
-    from) and CGPPO at once, and the student as soon as the teacher's snapshot exists."""
+    from) and CGPPO at once, and the student as soon as the teacher's snapshot exists; then the
+    three curves' last models on the evaluation seeds at 50 % damage (OUT/final), paired."""
     import record_demos
 
     if not (out / "demos").is_dir():
@@ -289,13 +298,11 @@ def fig6(args: Args, budget: Budget, out: Path) -> None:
         time.sleep(5)
     if teacher and teacher.poll():  # failed before its snapshot
         wait([teacher])
-    wait(
-        [
-            train_unless_finished("train_student.py", student_curve(args, budget, out), out / "student.log"),
-            cgppo,
-            teacher,
-        ]
-    )
+    student = train_unless_finished("train_student.py", student_curve(args, budget, out), out / "student.log")
+    wait([student, cgppo, teacher])
+    final = ",".join(f"{label}={kind}:{out / run / 'last.ckpt'}" for label, kind, run in FIG6_FINAL)
+    aus_eval(["--policies", final, "--scenarios", budget.scenarios, "--damage", "0.5", "--seeds", str(budget.seeds), "--nodes", str(budget.nodes),
+              "--workers", str(args.workers), "--reference", "full", "--overwrite", "--out", str(out / "final")])  # fmt: skip
 
 
 def table4(args: Args, budget: Budget, out: Path) -> None:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from cli import command_line, parse_args, run_script
+from cli import bags_in, command_line, parse_args, run_script
 
 from aus_policy.evaluate import clear_cells, paired, read_run, standard_error
 from aus_policy.evaluate.plots import policy_style
@@ -317,7 +317,7 @@ def curve(run: Path, offset: int = 0) -> list[dict]:
 def curves(fig6: Path) -> dict[str, list[dict]]:
     """Episodes on one axis: the GA demonstrations first, then PPO's; the full method is the
     teacher's curve up to its snapshot, then the student's (its teacher's episodes played)."""
-    demos = len(list((fig6 / "demos").glob("*.mcap")))
+    demos = bags_in(fig6 / "demos")
     teacher, cgppo = curve(fig6 / "teacher", demos), curve(fig6 / "cgppo", demos)
     snapshot = (
         json.loads((fig6 / "teacher" / "config.json").read_text())["args"]["snapshot_at"]
@@ -340,6 +340,33 @@ def convergence(points: list[dict]) -> tuple[int, float] | None:
     outside = np.flatnonzero(np.abs(average - final) > TOLERANCE * abs(final))
     first = 0 if not len(outside) else outside[-1] + 1
     return points[first + WINDOW - 1]["episodes"], float(final)
+
+
+def final_models(rows: list[dict]) -> tuple[list[str], dict[str, tuple[float, float]]]:
+    """The table of Fig 6's last models on the evaluation seeds (OUT/fig6/final), and each
+    other curve's paired ΔR against the full method's: {curve: (mean, s.e.)}."""
+    cells = sorted({(r["scenario"], r["damage"]) for r in rows}, key=lambda c: (MODES.index(c[0]), c[1]))
+    against = paired(rows, "full")
+    lines = ["| last model of | " + " | ".join(cell_key(*c) for c in cells) + " | all | ΔR vs MPGPD-RC ± s.e. | cells clearly ahead of / behind it |",
+             "|---" * (len(cells) + 4) + "|"]  # fmt: skip
+    differences = {}
+    for m in CURVES:
+        entries = [mean_se([r["R"] for r in select(rows, m, *cell)]) for cell in cells]
+        if m == "full":
+            diff, clear = "reference", "—"
+        else:
+            d = against.differences(m)
+            differences[m] = (float(d.mean()), standard_error(d))
+            diff, clear = (
+                f"{d.mean():+.4f} ± {standard_error(d):.4f}",
+                "{} / {}".format(*clear_cells(cell_differences(against.pairs[m], cells))[:2]),
+            )
+        lines.append(
+            f"| {CURVES[m]} | "
+            + " | ".join(entries)
+            + f" | {mean_se([r['R'] for r in select(rows, m)])} | {diff} | {clear} |"
+        )
+    return lines, differences
 
 
 def plot_fig6(series: dict[str, list[dict]], path: Path) -> None:
@@ -545,19 +572,26 @@ def write(run: Path, report: Path, command: str) -> Path:
     if any(series.values()):
         plot_fig6(series, figures / "fig6.png")
         converged = {m: convergence(points) for m, points in series.items()}
-        early = {m: next((p["R"] for p in reversed(points) if p["episodes"] <= (points[0]["episodes"] + 200)), np.nan)
-                 for m, points in series.items() if points}  # fmt: skip
         final = {m: c[1] for m, c in converged.items() if c}
-        overtakes = "full" in final and all(final["full"] > final[m] for m in final if m != "full")
+        rows6 = load_rows(run / "fig6" / "final")
+        table6, behind = final_models(rows6) if rows6 else ([], {})
+        clearly = [m for m, (mean, se) in behind.items() if mean < -2 * se]  # the curves the full method clearly beats
+        overtakes = bool(behind) and len(clearly) == len(behind)
         verdicts.append(("Fig 6: w/o MPA rises faster early, the full method overtakes after ~500 episodes and is steady by 2,000",
-                         verdict(overtakes and early.get("teacher", 0) >= early.get("full", 0), partly=overtakes),
-                         "final (moving average of 5 validations): " + ", ".join(f"{CURVES[m]} {v:.4f}" for m, v in final.items())
-                         + ". By construction the full method's curve is the teacher's until its snapshot"))  # fmt: skip
+                         verdict(False if behind else None, partly=bool(clearly)),  # the early rise is the teacher's in both
+                         "the last models on the evaluation seeds at 50 % damage, against MPGPD-RC: "
+                         + ", ".join(f"{CURVES[m]} {mean:+.4f} ± {se:.4f}" for m, (mean, se) in behind.items())
+                         + "; final validation R (moving average of 5): " + ", ".join(f"{CURVES[m]} {v:.4f}" for m, v in final.items())
+                         + ". The early rise cannot differ here: the full method's curve is the teacher's until its snapshot"))  # fmt: skip
         sections += ["## Fig 6: learning curves", "", f"![Fig 6]({figures.name}/fig6.png)", "",
                      "One x-axis: episodes of environment interaction, the GA demonstrations first (behaviour cloning "
                      "starts every method), then PPO's episodes; the full method is the teacher's curve up to its "
                      "snapshot, then the student distilled from it (Algorithm 1: its x is the teacher episodes played, "
                      "the teacher learning on them). Validation R per attack mode at 50 % damage and over all 12 cells.", ""]  # fmt: skip
+        if table6:
+            sections += ["Each curve's last model (`last.ckpt`) on the evaluation seeds at 50 % damage "
+                         f"({len(select(rows6, 'full', 'SA', 0.5))} per mode), mean R ± s.e., paired against the full method's:",
+                         "", *table6, ""]  # fmt: skip
         timing = (
             json.loads((run / "table4" / "timing.json").read_text())
             if (run / "table4" / "timing.json").is_file()
