@@ -92,7 +92,7 @@ def main(argv=None) -> None:
         f"# Validation curve of {run}",
         "",
         f"`{command_line(__file__, argv)}`. The run: `{config['method']}`, {len(training_R)} PPO episodes at {config['nodes']} nodes, "
-        f"{config['envs']} per iteration, seed {config['seed']}" + f", from {starting_point(config)}. "
+        f"{config['envs']} per iteration, seed {config['seed']}, from {starting_point(config)}. "
         f"Validation: the most likely actions on {len(specs)} fixed held-out episodes (12 scenario x damage cells x "
         f"{config['validation_seeds']} topologies), every {config['validate_every']} iterations"
         + (", and of the starting checkpoint (episode 0)." if start is not None else "."),

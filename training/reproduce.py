@@ -174,7 +174,8 @@ def run_script_logged(script: str, argv: list[str], log: Path) -> subprocess.Pop
 def train_unless_finished(script: str, argv: list[str], log: Path) -> subprocess.Popen | None:
     """run_script_logged, unless its --out holds a finished training of these options (a rerun
     after an interruption keeps it): then None. Any other run there (interrupted, or of other
-    options) is moved aside to NAME.unfinished, since the scripts never write over bags."""
+    options) is moved aside to NAME.unfinished (replacing an older one), since the scripts
+    never write over bags."""
     run = Path(argv[argv.index("--out") + 1])
     if finished_training(run, argv):
         print(f"  {script}: finished earlier with these options, kept ({run})", flush=True)

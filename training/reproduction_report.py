@@ -85,6 +85,21 @@ def cell_differences(pairs: dict, cells) -> list[np.ndarray]:
     return [np.array([r - ref for k, (r, ref) in pairs.items() if k[:2] == cell]) for cell in cells]
 
 
+def differences_to(reference: str, rows: list[dict], cells) -> dict[str, tuple[float, float, int, int]]:
+    """Every other policy's paired ΔR against `reference`: (mean, s.e., cells clearly ahead, behind)."""
+    against = paired(rows, reference)
+    out = {}
+    for p, pairs in against.pairs.items():
+        d = against.differences(p)
+        out[p] = (float(d.mean()), standard_error(d), *clear_cells(cell_differences(pairs, cells))[:2])
+    return out
+
+
+def difference_columns(diff: tuple[float, float, int, int] | None) -> str:
+    """The "ΔR ± s.e. | cells clearly ahead / behind" cells of a row (None: the reference's)."""
+    return "reference | —" if diff is None else "{:+.4f} ± {:.4f} | {} / {}".format(*diff)
+
+
 def check_report(path: str) -> None:
     """ValueError unless the report and its figures' folder (the report's name without .md) can be written."""
     try:
@@ -97,17 +112,13 @@ def check_report(path: str) -> None:
 # ----------------------------------------------------------------------------------- Table 2 / 3
 def table2(rows: list[dict], policies: list[str]) -> tuple[list[str], dict]:
     cells = sorted({(r["scenario"], r["damage"]) for r in rows}, key=lambda c: (MODES.index(c[0]), c[1]))
-    against = paired(rows, "student")
     lines = ["| method | " + " | ".join(cell_key(*c) for c in cells) + " | all | R_auc | restored | ΔR vs MPGPD-RC ± s.e. | cells clearly ahead of / behind it |",
              "|---" * (len(cells) + 6) + "|"]  # fmt: skip
     facts = {
         "cells": cells,
         "best": {},
-        "diff": {},
+        "diff": differences_to("student", rows, cells),
     }  # diff: every policy's (mean ΔR, s.e., cells ahead, behind) vs MPGPD-RC
-    for p, pairs in against.pairs.items():
-        d = against.differences(p)
-        facts["diff"][p] = (float(d.mean()), standard_error(d), *clear_cells(cell_differences(pairs, cells))[:2])
     for cell in cells:
         means = {p: np.mean([r["R"] for r in select(rows, p, *cell)]) for p in policies if select(rows, p, *cell)}
         facts["best"][cell] = max(means, key=means.get)
@@ -124,12 +135,8 @@ def table2(rows: list[dict], policies: list[str]) -> tuple[list[str], dict]:
                 text += f" (paper {PAPER_TABLE2[(p, *cell)]:.3f})"
             entries.append(text)
         restored = np.mean([bool(r["restored"]) for r in mine])
-        if p == "student":
-            diff, clear = "reference", "—"
-        else:
-            diff, clear = "{:+.4f} ± {:.4f}".format(*facts["diff"][p]), "{2} / {3}".format(*facts["diff"][p])
         lines.append(f"| {name(p)} | " + " | ".join(entries) + f" | {mean_se([r['R'] for r in mine])} | "
-                     f"{np.mean([r['R_auc'] for r in mine]):.3f} | {100 * restored:.0f} % | {diff} | {clear} |")  # fmt: skip
+                     f"{np.mean([r['R_auc'] for r in mine]):.3f} | {100 * restored:.0f} % | {difference_columns(facts['diff'].get(p))} |")  # fmt: skip
     seeds = {cell: len(select(rows, "student", *cell)) for cell in cells}
     facts["seeds"] = (min(seeds.values()), max(seeds.values()))
     facts["mean"] = {p: float(np.mean([r["R"] for r in select(rows, p)])) for p in policies if select(rows, p)}
@@ -182,10 +189,10 @@ def table3(rows: list[dict], facts: dict) -> list[str]:
             lines.append(f"| {name(p)} | missing |")
             continue
         per_mode = [mean_se([r["R"] for r in mine if r["scenario"] == m]) for m in MODES]
-        diff = "reference" if p == "student" else "{:+.4f} ± {:.4f}".format(*facts["diff"][p])
-        clear = "—" if p == "student" else "{2} / {3}".format(*facts["diff"][p])
         lines.append(
-            f"| {name(p)} | " + " | ".join(per_mode) + f" | {mean_se([r['R'] for r in mine])} | {diff} | {clear} |"
+            f"| {name(p)} | "
+            + " | ".join(per_mode)
+            + f" | {mean_se([r['R'] for r in mine])} | {difference_columns(facts['diff'].get(p))} |"
         )
     return lines
 
@@ -346,27 +353,14 @@ def final_models(rows: list[dict]) -> tuple[list[str], dict[str, tuple[float, fl
     """The table of Fig 6's last models on the evaluation seeds (OUT/fig6/final), and each
     other curve's paired ΔR against the full method's: {curve: (mean, s.e.)}."""
     cells = sorted({(r["scenario"], r["damage"]) for r in rows}, key=lambda c: (MODES.index(c[0]), c[1]))
-    against = paired(rows, "full")
+    differences = differences_to("full", rows, cells)
     lines = ["| last model of | " + " | ".join(cell_key(*c) for c in cells) + " | all | ΔR vs MPGPD-RC ± s.e. | cells clearly ahead of / behind it |",
              "|---" * (len(cells) + 4) + "|"]  # fmt: skip
-    differences = {}
     for m in CURVES:
         entries = [mean_se([r["R"] for r in select(rows, m, *cell)]) for cell in cells]
-        if m == "full":
-            diff, clear = "reference", "—"
-        else:
-            d = against.differences(m)
-            differences[m] = (float(d.mean()), standard_error(d))
-            diff, clear = (
-                f"{d.mean():+.4f} ± {standard_error(d):.4f}",
-                "{} / {}".format(*clear_cells(cell_differences(against.pairs[m], cells))[:2]),
-            )
-        lines.append(
-            f"| {CURVES[m]} | "
-            + " | ".join(entries)
-            + f" | {mean_se([r['R'] for r in select(rows, m)])} | {diff} | {clear} |"
-        )
-    return lines, differences
+        lines.append(f"| {CURVES[m]} | " + " | ".join(entries) + f" | {mean_se([r['R'] for r in select(rows, m)])} | "
+                     f"{difference_columns(differences.get(m))} |")  # fmt: skip
+    return lines, {m: diff[:2] for m, diff in differences.items()}
 
 
 def plot_fig6(series: dict[str, list[dict]], path: Path) -> None:
