@@ -271,12 +271,14 @@ def signal_runs(victim: str, moments: int, delay: tuple[float, float], rng: rand
 
 
 def peak_rss_mb(proc: subprocess.Popen) -> float:
-    """The process's peak resident memory so far (VmHWM), in MB; 0 if it has exited."""
+    """The process's peak resident memory so far (VmHWM), in MB; 0 once it has exited (a zombie's status has
+    no memory lines)."""
     try:
         status = Path(f"/proc/{proc.pid}/status").read_text()
     except OSError:
         return 0.0
-    return int(re.search(r"VmHWM:\s+(\d+) kB", status).group(1)) / 1024
+    peak = re.search(r"VmHWM:\s+(\d+) kB", status)
+    return int(peak.group(1)) / 1024 if peak else 0.0
 
 
 def burst_run(

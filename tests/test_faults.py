@@ -335,6 +335,21 @@ def test_a_report_section_is_replaced_in_place_and_the_rest_of_the_file_kept(tmp
     )
 
 
+def test_peak_memory_is_zero_for_a_process_that_exited_but_was_not_reaped():
+    """A zombie's /proc status has no VmHWM line: sampling it while the simulator ends must not fail."""
+    from fault_attacks import peak_rss_mb
+
+    running = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        assert peak_rss_mb(running) > 0
+    finally:
+        running.kill()
+    wait_until(lambda: "State:\tZ" in Path(f"/proc/{running.pid}/status").read_text(), 10, "the zombie")
+    assert peak_rss_mb(running) == 0.0
+    running.wait()
+    assert peak_rss_mb(running) == 0.0
+
+
 @pytest.mark.slow
 def test_the_attack_report_finds_every_rejection_counted_and_nothing_changed(tmp_path):
     """`make faults`' second script on a tiny budget: flood, race, both, a signal per node and a burst episode."""
