@@ -191,8 +191,10 @@ def assert_incremental_lookahead_matches(state, budget):
 @pytest.mark.parametrize("scenario", ["MA", "SA", "DA", "IA"])
 def test_an_action_changes_no_preview_outside_its_tracked_pairs(scenario):
     """`apply_tracked`: every field of every pair's preview that it does not mark stale is the
-    same after the action (a full preview of the pairs before and after), over a whole
-    Greedy-B step at 1,000 nodes and its RN-chosen actions at 185."""
+    same after the action (a full preview of the pairs before and after), and every pair it
+    marks emptied restores nothing, over a whole Greedy-B step at 1,000 nodes and its
+    RN-chosen actions at 185."""
+    emptied_pairs = 0
     for n_nodes, chooser in ((1000, "greedy"), (185, "rn")):
         episode = Episode(EpisodeSpec(generate(n_nodes, 1_000_003), scenario, 0.5, 1_000_003))
         for _ in range(6):
@@ -212,8 +214,11 @@ def test_an_action_changes_no_preview_outside_its_tracked_pairs(scenario):
                 np.testing.assert_array_equal(getattr(after, field)[kept], getattr(before, field)[kept], err_msg=field)
             still = set(zip(*state.feasible_pairs()))
             assert still == {(v, u) for v, u, k in zip(pv.tolist(), pu.tolist(), after.links.tolist()) if k > 0}
-            checked += int(kept.sum())
+            emptied = change.emptied(pv)
+            assert not after.links[emptied].any() and not kept[emptied].any()
+            checked, emptied_pairs = checked + int(kept.sum()), emptied_pairs + int(emptied.sum())
         assert checked > 0, f"{n_nodes} nodes: no pair kept its preview, nothing was checked"
+    assert emptied_pairs > 0, "no action emptied its failed node: the emptied pairs were not checked"
 
 
 def test_a_rejected_action_tracks_nothing():

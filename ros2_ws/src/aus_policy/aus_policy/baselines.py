@@ -79,7 +79,9 @@ def update_lookahead(state: SwarmState, action: tuple[int, int], looked: Lookahe
         raise ValueError(f"update_lookahead: {action} is not feasible in this state")
     if change.everything:
         return lookahead(state)
-    _preview_into(state, looked, np.flatnonzero(change.stale(looked.pv, looked.pu) & (looked.links > 0)))
+    emptied = change.emptied(looked.pv)
+    looked.links[emptied] = looked.gain[emptied] = 0
+    _preview_into(state, looked, np.flatnonzero(change.stale(looked.pv, looked.pu) & ~emptied & (looked.links > 0)))
     return looked
 
 

@@ -57,6 +57,7 @@ class LearnedPolicy:
         self.code: torch.Tensor | None = None
         self.generator = torch.Generator().manual_seed(seed)
         self._last = None  # (observation, log-probabilities, encoder output, context) of the last joint decision
+        self._node_parts = None  # (z, context, PairHead.node_parts) of the embeddings last scored
 
     def reset(self, spec: EpisodeSpec) -> None:
         self.horizon = spec.horizon
@@ -263,23 +264,31 @@ class LearnedPolicy:
         features = torch.from_numpy(
             features_of(p) if extra is None else np.concatenate([features_of(p), extra], axis=1)
         )
-        logits = self.agent.pairs.pair_logits(z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), features)
+        if self._node_parts is None or self._node_parts[0] is not z or self._node_parts[1] is not context:
+            self._node_parts = (z, context, self.agent.pairs.node_parts(z, context[0]))  # once per step's list
+        logits = self.agent.pairs.pair_logits(
+            z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), features, self._node_parts[2]
+        )
         return _Scored(pv, pu, logits, p.links, features)
 
     def _rescored(
         self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, pairs: _Scored, change: PreviewChange
     ) -> _Scored | None:
-        """`pairs` after an action: the stale ones previewed and scored again on `state`, the
-        infeasible ones (no link to restore) left out; None if none is left."""
-        stale = np.flatnonzero(change.stale(pairs.pv, pairs.pu))
-        fresh = self._scored(state, z, context, pairs.pv[stale], pairs.pu[stale])
-        logits, links, features = pairs.logits.clone(), pairs.links.copy(), pairs.features.clone()
-        logits[stale], links[stale], features[stale] = fresh.logits, fresh.links, fresh.features
-        keep = links > 0
+        """`pairs` after an action, updated in place: the stale ones previewed and scored again
+        on `state`, the infeasible ones (no link to restore) left out; None if none is left."""
+        emptied = change.emptied(pairs.pv)
+        pairs.links[emptied] = 0
+        stale = np.flatnonzero(change.stale(pairs.pv, pairs.pu) & ~emptied)
+        if len(stale):
+            fresh = self._scored(state, z, context, pairs.pv[stale], pairs.pu[stale])
+            pairs.logits[stale], pairs.links[stale], pairs.features[stale] = fresh.logits, fresh.links, fresh.features
+        keep = pairs.links > 0
+        if keep.all():
+            return pairs
         if not keep.any():
             return None
         kept = torch.from_numpy(keep)
-        return _Scored(pairs.pv[keep], pairs.pu[keep], logits[kept], links[keep], features[kept])
+        return _Scored(pairs.pv[keep], pairs.pu[keep], pairs.logits[kept], pairs.links[keep], pairs.features[kept])
 
     def _act_among(
         self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, nodes: np.ndarray, noop: torch.Tensor | None

@@ -152,14 +152,20 @@ class PairPolicyHead(nn.Module):
         gate = self.noop[2](torch.relu(self.noop[0](s) + self.gate_from_pairs(pooled))).squeeze(-1)
         return gate + torch.where(torch.isfinite(log_z), log_z, torch.zeros_like(log_z))
 
+    def node_parts(self, z: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The per-node terms of the pair layer, (N, hidden) each: as v, with the context, and
+        as u. A policy choosing several pairs of one state's embeddings computes them once."""
+        return self.from_v(z) + self.from_state(s), self.from_u(z)
+
     def pair_logits(
-        self, z: torch.Tensor, s: torch.Tensor, pv: torch.Tensor, pu: torch.Tensor, features: torch.Tensor | None = None
-    ) -> torch.Tensor:
+        self, z: torch.Tensor, s: torch.Tensor, pv: torch.Tensor, pu: torch.Tensor, features: torch.Tensor | None = None,
+        node_parts: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:  # fmt: skip
         """(M,) logits of the pairs (pv, pu), computed chunk by chunk. `s` is (dim,) or one
-        row per node (N, dim) (a batch of graphs); `features` (M, n_features) per-pair inputs."""
+        row per node (N, dim) (a batch of graphs); `features` (M, n_features) per-pair inputs;
+        `node_parts`: `node_parts(z, s)` if the caller has them already."""
         pv, pu = pv.to(z.device), pu.to(z.device)
-        node_v = self.from_v(z) + self.from_state(s)  # (N, hidden)
-        node_u = self.from_u(z)
+        node_v, node_u = self.node_parts(z, s) if node_parts is None else node_parts
         pair_part = skip = None
         if self.from_features is not None:
             features = features.to(z)

@@ -40,18 +40,40 @@ def capped_performance(loops: np.ndarray, share: np.ndarray) -> int:
 
 
 class SparseBlock:
-    """A scipy CSR matrix whose single entries are read vectorised, `block[rows, cols]`
-    (zeros where nothing is stored). `LoopBlocks` holds these above `DENSE_MAX_NODES`:
-    dense, its path counts would be |A| x |B| arrays, hundreds of MB on 10,000 nodes."""
+    """A sparse matrix as its sorted entry keys (row * columns + column) and values, whose
+    single entries are read vectorised, `block[rows, cols]` (zeros where nothing is stored).
+    `LoopBlocks` holds these above `DENSE_MAX_NODES`: dense, its path counts would be |A| x |B|
+    arrays, hundreds of MB on 10,000 nodes. The CSR form, its row lines and the transpose are
+    built on first use: a block changed by one action is often read only by entry."""
 
     def __init__(self, matrix):
         csr = sp.csr_array(matrix, dtype=np.float64)
         csr.sum_duplicates()  # canonical: sorted column indices, so the keys below are sorted
         csr.eliminate_zeros()
-        self.csr, self.shape = csr, csr.shape
-        self._keys = (
-            np.repeat(np.arange(csr.shape[0], dtype=np.int64), np.diff(csr.indptr)) * csr.shape[1] + csr.indices
-        )
+        keys = np.repeat(np.arange(csr.shape[0], dtype=np.int64), np.diff(csr.indptr)) * csr.shape[1] + csr.indices
+        self._init(csr.shape, keys, csr.data)
+        self.__dict__["csr"] = csr  # the cached `csr` below, known already
+
+    def _init(self, shape: tuple[int, int], keys: np.ndarray, data: np.ndarray) -> None:
+        self.shape, self._keys, self._data = shape, keys, data
+
+    @classmethod
+    def _of(cls, shape: tuple[int, int], keys: np.ndarray, data: np.ndarray) -> SparseBlock:
+        out = object.__new__(cls)
+        out._init(shape, keys, data)
+        return out
+
+    @cached_property
+    def csr(self) -> sp.csr_array:
+        n_rows, n_cols = self.shape
+        indptr = np.zeros(n_rows + 1, np.int64)
+        np.cumsum(np.bincount(self._keys // n_cols, minlength=n_rows), out=indptr[1:])
+        return sp.csr_array((self._data, self._keys % n_cols, indptr), shape=self.shape)
+
+    @cached_property
+    def lines(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The nonzeros of each row: (indptr, columns, values)."""
+        return self.csr.indptr, self.csr.indices, self.csr.data
 
     def __getitem__(self, index: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         rows, cols = index
@@ -59,41 +81,49 @@ class SparseBlock:
         if len(self._keys) == 0:
             return np.zeros(keys.shape)
         at = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)
-        return np.where(self._keys[at] == keys, self.csr.data[at], 0.0)
+        return np.where(self._keys[at] == keys, self._data[at], 0.0)
 
-    @property
+    @cached_property
     def T(self) -> SparseBlock:
         return SparseBlock(self.csr.T)
 
     def plus(self, delta) -> SparseBlock:
         """This block with the scipy sparse matrix `delta` (same shape, entries >= 0) added:
-        the stored entries updated and the new ones merged in key order, without a sort."""
-        d = sp.coo_array(delta)
-        d.sum_duplicates()  # sorted by (row, column): its keys ascend
-        n_rows, n_cols = self.shape
-        keys = d.row.astype(np.int64) * n_cols + d.col
+        the stored entries updated and the new ones merged in key order, without a sort of
+        the whole block."""
+        d = delta.tocoo()
+        keys, inverse = np.unique(d.row.astype(np.int64) * self.shape[1] + d.col, return_inverse=True)
+        values = np.bincount(inverse.ravel(), d.data.astype(np.float64), minlength=len(keys))
         at = np.searchsorted(self._keys, keys)
         found = np.zeros(len(keys), bool)
         inside = at < len(self._keys)
         found[inside] = self._keys[at[inside]] == keys[inside]
-        data = self.csr.data.copy()
-        data[at[found]] += d.data[found]
+        data = self._data.copy()
+        data[at[found]] += values[found]
         new = ~found
-        merged_keys = np.insert(self._keys, at[new], keys[new])
-        merged_data = np.insert(data, at[new], d.data[new].astype(np.float64))
-        indptr = np.concatenate([[0], np.cumsum(np.bincount(merged_keys // n_cols, minlength=n_rows))])
-        out = object.__new__(SparseBlock)
-        out.csr = sp.csr_array((merged_data, merged_keys % n_cols, indptr), shape=self.shape)
-        out.shape, out._keys = self.shape, merged_keys
-        return out
+        return SparseBlock._of(
+            self.shape, np.insert(self._keys, at[new], keys[new]), np.insert(data, at[new], values[new])
+        )
 
 
 def _lines(matrix: np.ndarray | SparseBlock) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The nonzeros of each row: (indptr, columns, values)."""
     if isinstance(matrix, SparseBlock):
-        return matrix.csr.indptr, matrix.csr.indices, matrix.csr.data
+        return matrix.lines
     rows, cols = np.nonzero(matrix)
     return np.searchsorted(rows, np.arange(matrix.shape[0] + 1)), cols, matrix[rows, cols]
+
+
+def _product_change(d_a, b, a, d_b):
+    """The change dA B + A dB of a product A B (B taken after the change and A before it, or
+    the other way round), skipping the term of an empty change (None or no entries); None if
+    both are empty."""
+    terms = []
+    if d_a is not None and d_a.nnz:
+        terms.append(d_a @ b)
+    if d_b is not None and d_b.nnz:
+        terms.append(a @ d_b)
+    return None if not terms else terms[0] if len(terms) == 1 else terms[0] + terms[1]
 
 
 @dataclass(frozen=True)
@@ -121,22 +151,27 @@ class LoopBlocks:
         block = SparseBlock if sp.issparse(ts) else (lambda m: np.asarray(m, np.float64))
         return cls(*(block(m) for m in products))
 
-    def with_added(self, blocks: tuple, added: tuple) -> LoopBlocks:
-        """These path counts once the links `added` (scipy sparse blocks ts, sd, di, it) join
-        the sparse `blocks` (ts, sd, di, it) they were counted from: each product P = A B
-        changes by dA B' + A dB (B' = B + dB), a few of its rows and columns, so nothing is
-        multiplied out again (the same counts as `from_blocks` on the new blocks; tested)."""
-        ts, sd, di, it = blocks
+    def with_added(self, old: tuple, new: tuple, added: tuple) -> LoopBlocks:
+        """These path counts once the links `added` (scipy sparse blocks ts, sd, di, it; None
+        where none is added) join the sparse blocks `old` (ts, sd, di, it) they were counted
+        from, giving `new`: each product P = A B changes by dA B' + A dB (B' = B + dB), a few of
+        its rows and columns, so nothing is multiplied out again (the same counts as
+        `from_blocks` on the new blocks; tested). One action adds links at one node, so at
+        most two of the four blocks change: the terms of the others are skipped."""
+        ts, sd, di, _ = old
+        _, sd_new, di_new, it_new = new
         d_ts, d_sd, d_di, d_it = added
-        sd_new, di_new = sd + d_sd, di + d_di
-        d_dt = d_di @ (it + d_it) + di @ d_it
-        d_td = d_ts @ sd_new + ts @ d_sd
-        d_si = d_sd @ di_new + sd @ d_di
-        d_st = d_sd @ self.dt.csr + sd_new @ d_dt  # sd' dt' - sd dt
-        d_ti = d_td @ di_new + self.td.csr @ d_di  # td' di' - td di
+        d_dt = _product_change(d_di, it_new, di, d_it)
+        d_td = _product_change(d_ts, sd_new, ts, d_sd)
+        d_si = _product_change(d_sd, di_new, sd, d_di)
+        d_st = _product_change(d_sd, self.dt.csr, sd_new, d_dt)  # sd' dt' - sd dt
+        d_ti = _product_change(d_td, di_new, self.td.csr, d_di)  # td' di' - td di
         changes = (d_ts, d_it, d_dt, d_td, d_si, d_st, d_ti)
         return LoopBlocks(
-            *(old.plus(d) if d.nnz else old for old, d in zip((getattr(self, f.name) for f in fields(self)), changes))
+            *(
+                block if d is None or not d.nnz else block.plus(d)
+                for block, d in zip((getattr(self, f.name) for f in fields(self)), changes)
+            )
         )
 
     @cached_property

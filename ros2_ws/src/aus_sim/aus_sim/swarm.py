@@ -103,15 +103,22 @@ class Previews:
 @dataclass(frozen=True)
 class PreviewChange:
     """Which pairs' previews an applied action may have changed (`SwarmState.apply_tracked`):
-    (v, u) with `v_touched[v]` or `zone[u]`; every pair when `everything`."""
+    (v, u) with `v_touched[v]` or `zone[u]`; every pair when `everything`. Of those, the pairs
+    of a failed node the action left with no orphaned link (`v_emptied[v]`: v* when it gave
+    all its links) restore nothing: infeasible, known without a preview."""
 
     v_touched: np.ndarray  # bool (N,)
     zone: np.ndarray  # bool (N,)
+    v_emptied: np.ndarray  # bool (N,), within v_touched
     everything: bool = False
 
     def stale(self, pv: np.ndarray, pu: np.ndarray) -> np.ndarray:
-        """Mask of the pairs (v, u) to preview again."""
+        """Mask of the pairs (v, u) whose preview may have changed."""
         return np.ones(len(pv), bool) if self.everything else self.v_touched[pv] | self.zone[pu]
+
+    def emptied(self, pv: np.ndarray) -> np.ndarray:
+        """Mask of the pairs now infeasible because their v has no orphaned link left (all stale)."""
+        return self.v_emptied[pv]
 
 
 @dataclass(frozen=True)
@@ -418,8 +425,10 @@ class SwarmState:
             self._carry_over(before, changed_targets, delta, transfer)
         _, orphan_v, orphan_peer, _, _ = self.orphans()
         n = self.n_nodes
+        emptied = np.zeros(n, bool)
+        emptied[v_star] = not np.any(orphan_v == v_star)
         if was_standby and np.any(orphan_peer == u_star):
-            return outcome, PreviewChange(np.ones(n, bool), np.ones(n, bool), everything=True)
+            return outcome, PreviewChange(np.ones(n, bool), np.ones(n, bool), emptied, everything=True)
         seeds = np.zeros(n, bool)
         seeds[u_star] = True
         seeds[self.members[NodeType.T][self.loops() != loops_before]] = True
@@ -430,7 +439,7 @@ class SwarmState:
         touched_v = np.zeros(n, bool)
         touched_v[orphan_v[zone[orphan_peer]]] = True
         touched_v[v_star] = True
-        return outcome, PreviewChange(touched_v, zone)
+        return outcome, PreviewChange(touched_v, zone, emptied)
 
     def _loop_change(self, v: int, u: int) -> tuple[np.ndarray, np.ndarray]:
         """(target positions, change in their loop counts L) that applying (v, u) would make:
@@ -498,10 +507,10 @@ class SwarmState:
             self._cache["feedback_ends"] = report_in, feedback_out
         if "loop_blocks" in before and sp.issparse(blocks[(T, S)]):
             loop = ((T, S), (S, D), (D, I), (I, T))
-            old = before["blocks"]
             self._cache["loop_blocks"] = before["loop_blocks"].with_added(
-                tuple(old[key] for key in loop),
-                tuple(added.get(key, sp.csr_array(old[key].shape, dtype=old[key].dtype)) for key in loop),
+                tuple(before["blocks"][key] for key in loop),
+                tuple(blocks[key] for key in loop),
+                tuple(added.get(key) for key in loop),
             )
 
     def preview(self, v: int, u: int) -> Preview:
