@@ -154,8 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         metavar="FRACTION",
-        help="anytime lists: every policy process answers within FRACTION of the step period (aus-policy "
-        "--time-budget FRACTION / HZ), its list cut short when another choice would not fit (default: 0, off: "
+        help="anytime lists: every policy process answers within FRACTION of the step period after the step's tick "
+        "(aus-policy --time-budget FRACTION / HZ), its list cut short when another choice would not fit (default: 0, off: "
         "whole lists, late or not)",
     )
     add("--domain", type=int, default=None, help="ROS_DOMAIN_ID of every process (default: a random one in 150..200)")
@@ -559,7 +559,7 @@ def render(meta: dict, rows: list[dict], answers: list[dict]) -> tuple[list[str]
             else ""
         )
         + (
-            f"; anytime lists: each policy answers within {meta['time_budget']:g} of the step period (`aus-policy "
+            f"; anytime lists: each policy answers within {meta['time_budget']:g} of the step period after its tick (`aus-policy "
             "--time-budget`), a list cut short when another choice would not fit"
             if meta.get("time_budget")
             else ""

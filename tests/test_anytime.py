@@ -13,7 +13,7 @@ import pytest
 from aus_policy import policy as policy_module
 from aus_policy.agent import with_rerank
 from aus_policy.learned_policy import LearnedPolicy
-from aus_policy.policy import Deadline, choose_actions, sequential_actions
+from aus_policy.policy import Deadline, choose_actions, sequential_actions, step_deadline
 from aus_policy.registry import POLICY_NAMES, make_policy
 from aus_sim.episode import Episode, EpisodeSpec
 from aus_sim.topology import generate
@@ -109,6 +109,16 @@ def test_without_an_act_list_the_deadline_applies_to_re_observing(attacked):
             return mdn.act(state)
 
     assert choose_actions(OnlyAct(), state, BUDGET, Deadline(0.0)) == choose_actions(mdn, state, BUDGET)[:1]
+
+
+def test_a_live_step_s_deadline_counts_from_its_stamp_or_from_the_arrival_if_that_leaves_less(monkeypatch):
+    """aus-policy's deadline: the simulator took the step 0.3 s before the graph was read here (the tick, its
+    own work, transport), so a 0.45 s budget leaves 0.15 s; a stamp from a clock ahead of ours (a negative
+    age) counts from the arrival; a stamp older than the budget leaves no time: the first choice only."""
+    monkeypatch.setattr(policy_module.time, "monotonic", lambda: 10.0)
+    assert step_deadline(0.45, stamp_age_s=0.3, arrival_age_s=0.01).at == pytest.approx(10.15)
+    assert step_deadline(0.45, stamp_age_s=-2.0, arrival_age_s=0.01).at == pytest.approx(10.44)
+    assert step_deadline(0.45, stamp_age_s=5.0, arrival_age_s=0.01).at < 10.0
 
 
 def test_the_stopped_flag_is_set_only_by_a_cut(monkeypatch):

@@ -38,7 +38,7 @@ class Policy(Protocol):
 
 
 class Deadline:
-    """When a step's list must be sent, `seconds` from now (a graph's arrival), for an anytime
+    """When a step's list must be sent, `seconds` from now (see `step_deadline`), for an anytime
     `act_list`: `fits()`, asked after each choice, says whether one more, as long as the last
     one took, still ends before it. `choose_actions` calls `begin()` as the list starts, so the
     first choice is timed alone (what came before it, decoding the graph, is not a choice's
@@ -56,6 +56,15 @@ class Deadline:
         last, self._since = now - self._since, now
         self.stopped = now + last >= self.at
         return not self.stopped
+
+
+def step_deadline(seconds: float, stamp_age_s: float, arrival_age_s: float) -> Deadline:
+    """The deadline of a live step's list: `seconds` after the step's stamp (when the simulator
+    took the step, its tick in real time; `stamp_age_s` ago on this clock), so that the time
+    the simulator spent on the step, on publishing and on transport counts; or after the
+    graph's arrival (`arrival_age_s` ago) if that leaves less (a stamp from a clock ahead of
+    this one)."""
+    return Deadline(seconds - max(stamp_age_s, arrival_age_s, 0.0))
 
 
 def in_time(deadline: Deadline | None) -> bool:

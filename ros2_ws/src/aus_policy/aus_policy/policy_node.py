@@ -67,7 +67,7 @@ from aus_sim.snapshot import state_of
 from aus_sim.swarm import SwarmState
 from aus_sim.topology import Topology
 
-from .policy import Deadline, choose_actions
+from .policy import Deadline, choose_actions, step_deadline
 from .registry import POLICY_NAMES, check_policy_name, is_learned, make_policy
 
 PROG = "aus-policy"
@@ -243,7 +243,7 @@ class PolicyNode(Node):
         return obj, envelope
 
     def _on_graph(self, msg) -> None:
-        deadline = Deadline(self.time_budget) if self.time_budget else None  # from the graph's arrival
+        arrived = time.monotonic()
         received = self._verified(topics.GRAPH, msg, codecs.decode_graph, "graph snapshot")
         while (queued := self._take_queued_graph()) is not None:  # answer the newest graph there is (module docstring)
             newer = self._verified(topics.GRAPH, queued, codecs.decode_graph, "graph snapshot")
@@ -269,6 +269,7 @@ class PolicyNode(Node):
         if s.horizon and s.step >= s.horizon:  # the final state: no action is asked for
             self.last_step = s.step
             return
+        deadline = self._deadline(s, arrived)
         try:
             state = self._state(s)
         except (ValueError, IndexError) as exc:
@@ -296,6 +297,19 @@ class PolicyNode(Node):
                 codecs.encode_action(ActionList.of(s.episode, s.step + 1, stamp, actions, self.name, latency)),
             )
         )
+
+    def _deadline(self, s: GraphSnapshot, arrived: float) -> Deadline | None:
+        """The time budget counted from the graph's stamp (the step's tick), or None without one."""
+        if not self.time_budget:
+            return None
+        stamp_age = (self.get_clock().now().nanoseconds - s.stamp_ns) / 1e9
+        if stamp_age > max(self.time_budget, 1.0):
+            self.get_logger().warning(
+                f"graph of step {s.step} stamped {stamp_age:.1f} s ago on this clock: lists are cut to their first "
+                "choice (is the simulator's clock another host's? sync the clocks, or run without --time-budget)",
+                throttle_duration_sec=10.0,
+            )
+        return step_deadline(self.time_budget, stamp_age, time.monotonic() - arrived)
 
     def _take_queued_graph(self):
         """The next graph already delivered to the subscription, or None (taken as the executor takes it)."""
@@ -390,9 +404,10 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         metavar="SECONDS",
-        help="answer within this long of a graph's arrival: a list of several actions (B > 1) stops growing once "
+        help="answer within this long of the step's stamp (when the simulator took it: its tick in real time; "
+        "from the graph's arrival if that is later): a list of several actions (B > 1) stops growing once "
         "another choice would not fit, and is sent with the choices made (always the first); for aus-sim --mode "
-        "realtime, a little under 1 / --rate minus the transport (default: 0, no limit)",
+        "realtime, a little under 1 / --rate (default: 0, no limit)",
     )
     add_torch_threads_argument(parser)
     add_auth_arguments(parser)

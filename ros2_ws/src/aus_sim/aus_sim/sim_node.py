@@ -466,11 +466,14 @@ class SimulatorNode(Node):
         if not self.awaiting_policy:
             self._step_timer.reset()
 
-    def _publish_step(self, report: StepReport | None, action: ActionList | None = None) -> None:
+    def _publish_step(
+        self, report: StepReport | None, action: ActionList | None = None, stamp: int | None = None
+    ) -> None:
         """What was applied, failures (if any), metrics and graph of the current step, in the
-        protocol's order (step 0: the graph alone); `action` is the answer the step applied."""
+        protocol's order (step 0: the graph alone); `action` is the answer the step applied,
+        `stamp` when the step was taken (default: now), which a policy's time budget counts from."""
         ep, k = self.episode, self.k
-        stamp = self.get_clock().now().nanoseconds
+        stamp = self.get_clock().now().nanoseconds if stamp is None else stamp
         if report is not None:
             pairs = [] if action is None else action.actions
             done = list(zip(pairs, report.outcomes))
@@ -580,6 +583,7 @@ class SimulatorNode(Node):
         self._advance(action)
 
     def _advance(self, action: ActionList | None) -> None:
+        stamp = self.get_clock().now().nanoseconds  # the step's messages carry when it was taken (the tick)
         ep = self.episode
         self.awaiting_policy = False
         if action is not None:
@@ -600,7 +604,7 @@ class SimulatorNode(Node):
             which = f"action ({v}, {u}) from {action.policy!r} rejected: {report.outcomes[0].reason}" if len(pairs) == 1 else (
                 f"{len(rejected)} of {len(pairs)} actions from {action.policy!r} rejected: {shown}")  # fmt: skip
             self.get_logger().warning(f"episode {self.k} step {report.t}: {which}", throttle_duration_sec=1.0)
-        self._publish_step(report, action)
+        self._publish_step(report, action, stamp)
         if self._on_step is not None:
             self._on_step(StepEvent(self.k, report, action, ep.f0, self.spec.horizon, self.spec.topology.names))
         if report.done:
