@@ -191,6 +191,23 @@ def test_the_curve_report_fits_the_validation_slope_and_scores_the_references(tm
     with pytest.raises(SystemExit):
         curve_report.main(["--run", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")])
 
+    later = tmp_path / "later"  # 1,000 more episodes from the run's last.ckpt, on at the same slope
+    later.mkdir()
+    (later / "config.json").write_text(json.dumps({"args": {"method": "teacher", "nodes": 30, "envs": 4, "seed": 2, "init": str(run / "last.ckpt"),
+                                                            "validation_seeds": 1, "validate_every": 1, "learning_rate": 4e-5}}))  # fmt: skip
+    (later / "progress.csv").write_text(
+        "episodes,validation_R\n" + "".join(f"{e},{0.652 + 0.02 * e / 1000}\n" for e in (0, 500, 1000))
+    )
+    (later / "episodes.csv").write_text("episode,R\n" + "".join(f"{k},0.7\n" for k in range(1000)))
+    curve_report.main(["--run", str(run), "--continued-by", str(later), "--out", str(tmp_path / "report" / "both")])
+    text = (tmp_path / "report" / "both.md").read_text()
+    assert "continued by" in text and "1000 more PPO episodes, seed 2" in text and "(8 points)" in text, text
+    assert "**+0.0200 +- 0.0000 per 1,000 episodes**" in text and "| 3,001..3,600 | 2 |" in text and "| 3600 |" in text
+    assert "| 2,001..3,000 | 2 | 0.6510 | 0.5800 |" in text and "| 3,001..3,600 | 2 | 0.6670 | 0.7000 |" in text
+    (later / "config.json").write_text(json.dumps({"args": {"init": "models/teacher.ckpt"}}))
+    with pytest.raises(SystemExit):
+        curve_report.main(["--run", str(run), "--continued-by", str(later), "--out", str(tmp_path / "x")])
+
 
 def test_a_training_counts_as_finished_only_with_the_same_options_and_its_last_epoch_or_episode(tmp_path):
     """A rerun (lambda_grid.py's points, make reproduce's Fig 6 lanes) keeps a run whose

@@ -1,6 +1,7 @@
 """Report a train_teacher.py run's validation curve: does more PPO improve validation R, and how fast?
 
     python training/curve_report.py --run runs/train/teacher-long --out docs/results/teacher-long
+    python training/curve_report.py --run runs/teacher-long --continued-by runs/teacher-long-2 --out docs/results/teacher-long
 
 Reads the run's config.json, progress.csv and episodes.csv. Scores, on the run's own
 validation episodes (the same fixed held-out topologies every validation used), the
@@ -34,6 +35,11 @@ class Args:
     reference: str = field(
         default="greedy", metadata={"help": "comma-separated aus-eval policies scored on the same validation episodes"}
     )
+    continued_by: str = field(
+        default="",
+        metadata={"help": "a later run that went on from this one's last.ckpt (train_teacher.py --init RUN/last.ckpt): "
+                          "its points and episodes follow this run's on one curve"},
+    )  # fmt: skip
     out: str = field(default="runs/curve/teacher", metadata={"help": "report path without suffix: OUT.md and OUT.png"})
 
 
@@ -59,17 +65,44 @@ def starting_point(config: dict) -> str:
     return "an untrained agent"
 
 
-def main(argv=None) -> None:
-    args = parse_args(Args, __doc__.split("\n\n")[0], argv)
-    run = Path(args.run)
+def read_run(run: Path, option: str) -> tuple[dict, list[tuple[int, float]], np.ndarray]:
+    """A train_teacher.py run's config args, its validation points (episodes, R) and its
+    training episodes' R."""
     if not (run / "progress.csv").is_file() or not (run / "config.json").is_file():
-        die(f"--run {run}: no train_teacher.py run there (progress.csv and config.json)")
+        die(f"{option} {run}: no train_teacher.py run there (progress.csv and config.json)")
     config = json.loads((run / "config.json").read_text())["args"]
     points = [
         (int(r["episodes"]), float(r["validation_R"]))
         for r in csv.DictReader(open(run / "progress.csv"))
         if r["validation_R"]
     ]
+    return config, points, np.array([float(r["R"]) for r in csv.DictReader(open(run / "episodes.csv"))])
+
+
+def continuation(run: Path, config: dict, training_R: np.ndarray, later: Path):
+    """The points and training R of `later`, a run from `run`'s last.ckpt, on `run`'s episode axis, and its
+    description."""
+    more, points, more_R = read_run(later, "--continued-by")
+    if Path(more.get("init", "")) != run / "last.ckpt":
+        die(
+            f"--continued-by {later}: it did not start from {run / 'last.ckpt'} (its --init: {more.get('init') or 'none'})"
+        )
+    if (more["validation_seeds"], more["nodes"]) != (config["validation_seeds"], config["nodes"]):
+        die(f"--continued-by {later}: validated on other episodes than {run} (--validation-seeds, --nodes)")
+    offset = len(training_R)
+    said = (f"; continued by `{later}` from its last.ckpt at episode {offset:,}: {len(more_R)} more PPO episodes, "
+            f"seed {more['seed']}, learning rate {more['learning_rate']:g} annealed to 0")  # fmt: skip
+    return [(offset + e, v) for e, v in points], more_R, said
+
+
+def main(argv=None) -> None:
+    args = parse_args(Args, __doc__.split("\n\n")[0], argv)
+    run = Path(args.run)
+    config, points, training_R = read_run(run, "--run")
+    continued, run_episodes = "", len(training_R)
+    if args.continued_by:
+        later_points, later_R, continued = continuation(run, config, training_R, Path(args.continued_by))
+        points, training_R = points + later_points, np.r_[training_R, later_R]
     if len(points) < 2:
         die(f"--run {run}: fewer than two validation points")
     episodes, values = map(np.array, zip(*points))
@@ -83,7 +116,6 @@ def main(argv=None) -> None:
         episodes, values = np.r_[0, episodes], np.r_[start, values]
         points = [(0, start), *points]
     slope, se = slope_per_1000(episodes, values)
-    training_R = np.array([float(r["R"]) for r in csv.DictReader(open(run / "episodes.csv"))])
 
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -91,8 +123,8 @@ def main(argv=None) -> None:
     lines = [
         f"# Validation curve of {run}",
         "",
-        f"`{command_line(__file__, argv)}`. The run: `{config['method']}`, {len(training_R)} PPO episodes at {config['nodes']} nodes, "
-        f"{config['envs']} per iteration, seed {config['seed']}, from {starting_point(config)}. "
+        f"`{command_line(__file__, argv)}`. The run: `{config['method']}`, {run_episodes} PPO episodes at {config['nodes']} nodes, "
+        f"{config['envs']} per iteration, seed {config['seed']}, from {starting_point(config)}{continued}. "
         f"Validation: the most likely actions on {len(specs)} fixed held-out episodes (12 scenario x damage cells x "
         f"{config['validation_seeds']} topologies), every {config['validate_every']} iterations"
         + (", and of the starting checkpoint (episode 0)." if start is not None else "."),
