@@ -89,6 +89,31 @@ def test_every_list_policy_sends_its_first_choice_when_out_of_time_and_its_whole
     assert choose_actions(policy(), state, BUDGET, Deadline(3600.0)) == full
 
 
+def test_a_list_policy_s_one_off_work_is_not_taken_for_the_cost_of_one_more_choice(monkeypatch, attacked):
+    """Greedy-B's full lookahead takes 0.2 s here and each later choice 0.01 s: with 0.305 s for the list it
+    makes the 11 choices that fit after the lookahead (`choices_start`), not one only (as 0.2 s a choice)."""
+    from aus_policy import baselines
+
+    spec, state = attacked
+    now = [0.0]
+    lookahead, update_lookahead = baselines.lookahead, baselines.update_lookahead
+
+    def slow_lookahead(*args):
+        now[0] += 0.2
+        return lookahead(*args)
+
+    def quick_update(*args):
+        now[0] += 0.01
+        return update_lookahead(*args)
+
+    monkeypatch.setattr(policy_module.time, "monotonic", lambda: now[0])
+    monkeypatch.setattr(baselines, "lookahead", slow_lookahead)
+    monkeypatch.setattr(baselines, "update_lookahead", quick_update)
+    full = choose_actions(fresh("greedy", spec), state, 50)
+    assert len(full) > 11
+    assert choose_actions(fresh("greedy", spec), state, 50, Deadline(0.305)) == full[:11]
+
+
 def test_ga_replays_its_plan_whatever_the_deadline(attacked):
     spec, state = attacked
     planner = fresh("ga", spec)

@@ -28,7 +28,7 @@ from aus_sim.model import DI, EDGE_TYPES, IT, SD, TS, NodeType
 from aus_sim.observation import signed_log1p
 from aus_sim.swarm import SwarmState
 
-from .policy import Deadline, OnlinePolicy, in_time
+from .policy import Deadline, OnlinePolicy, choices_start, in_time
 
 # The kill chain's phases, in the order KCOM works through them (SPEC 3), and each type's phase.
 KILL_CHAIN = (NodeType.S, NodeType.D, NodeType.I, NodeType.T)
@@ -235,6 +235,7 @@ class Greedy(OnlinePolicy):
     def act_list(self, state: SwarmState, budget: int, deadline: Deadline | None = None) -> Actions:
         budget = check_budget(budget)
         looked = lookahead(state)
+        choices_start(deadline)
         virtual, chosen = None, []
         while (choice := self.choose(looked)) is not None:
             chosen.append(choice)

@@ -18,7 +18,7 @@ from .agent import Agent, teacher_step
 from .baselines import episode_rng, greedy_order, lookahead, next_step_features, update_lookahead
 from .batching import collate
 from .mge import MGEOutput
-from .policy import Deadline, in_time
+from .policy import Deadline, choices_start, in_time
 
 
 class _View(NamedTuple):
@@ -84,6 +84,7 @@ class LearnedPolicy:
         `output` gives the distribution of the first choice."""
         budget = check_budget(budget)
         view = self._view(state, step_code=True)
+        choices_start(deadline)
         self._last = None
         if self.agent.config.rerank:
             return self._reranked_list(state, view, budget, deadline)
@@ -190,6 +191,7 @@ class LearnedPolicy:
         z, context = view.z, view.context
         chosen, virtual = [], state
         pairs = self._shortlisted(state, z, context, torch.from_numpy(view.obs.repair))
+        choices_start(deadline)
         while pairs is not None and len(chosen) < budget:
             choice = self._pick(self._noop(context, pairs), pairs.logits)
             if choice == 0:
@@ -210,6 +212,7 @@ class LearnedPolicy:
         K on a copy with the earlier ones applied (its lookahead updated, not redone: as
         Greedy-B). It stops at the first no-op."""
         looked, virtual, chosen = lookahead(state), state, []
+        choices_start(deadline)
         while len(chosen) < budget and (not chosen or in_time(deadline)) and len((top := looked.feasible()).pv):
             rows = greedy_order(top, self.agent.config.rerank)
             extra = next_step_features(virtual, top, rows)

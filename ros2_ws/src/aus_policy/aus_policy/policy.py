@@ -40,9 +40,10 @@ class Policy(Protocol):
 class Deadline:
     """When a step's list must be sent, `seconds` from now (see `step_deadline`), for an anytime
     `act_list`: `fits()`, asked after each choice, says whether one more, as long as the last
-    one took, still ends before it. `choose_actions` calls `begin()` as the list starts, so the
-    first choice is timed alone (what came before it, decoding the graph, is not a choice's
-    cost). `stopped`: a list was cut short by it."""
+    one took, still ends before it. `choose_actions` calls `begin()` as the list starts, and a
+    list policy again once its one-off work for the step is done (`choices_start`), so the
+    first choice is timed alone (what came before it, decoding the graph, encoding the state,
+    is not a choice's cost). `stopped`: a list was cut short by it."""
 
     def __init__(self, seconds: float):
         self._since = time.monotonic()
@@ -65,6 +66,14 @@ def step_deadline(seconds: float, stamp_age_s: float, arrival_age_s: float) -> D
     graph's arrival (`arrival_age_s` ago) if that leaves less (a stamp from a clock ahead of
     this one)."""
     return Deadline(seconds - max(stamp_age_s, arrival_age_s, 0.0))
+
+
+def choices_start(deadline: Deadline | None) -> None:
+    """A list policy's one-off work for the step (encoding the state, a shortlist, a full
+    lookahead) is done: its first choice is timed from here, so that the time a choice is
+    measured to take, by which `Deadline.fits` judges one more, is what one more costs."""
+    if deadline is not None:
+        deadline.begin()
 
 
 def in_time(deadline: Deadline | None) -> bool:
