@@ -36,6 +36,13 @@ def hand_topology(nodes, edges, capacity=None, default_capacity=3) -> Topology:
     return Topology(tuple(names), node_type, node_state, cap, src, dst, etype)
 
 
+def uncached_copy(state):
+    """A copy of a `SwarmState` that recomputes every derived cache (`copy` shares them)."""
+    fresh = state.copy()
+    fresh._changed()
+    return fresh
+
+
 def loop_topology(**kwargs) -> Topology:
     """One operation loop T0->S0->D0->I0->T0, spares of each type, one extra active D."""
     nodes = [

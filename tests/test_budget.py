@@ -10,6 +10,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import uncached_copy
 from gymnasium.utils.env_checker import check_env
 
 from aus_policy import evaluate
@@ -183,7 +184,7 @@ def assert_incremental_lookahead_matches(state, budget):
         if choice is None:
             break
         looked = update_lookahead(virtual, choice, looked)
-        full = lookahead(virtual.copy())
+        full = lookahead(uncached_copy(virtual))
         for name, mine, theirs in zip(full._fields, looked.feasible(), full):
             np.testing.assert_array_equal(mine, theirs, err_msg=name)
 
@@ -430,6 +431,7 @@ CARRIED = {
     "spare": SwarmState.spare,
     "orphans": SwarmState.orphans,
     "orphan_links": SwarmState._orphan_links,
+    "record_keys": SwarmState._record_keys,
     "feedback_ends": SwarmState.feedback_ends,
     "loop_blocks": SwarmState.loop_blocks,
 }
@@ -439,9 +441,9 @@ def assert_same(mine, fresh, where: str) -> None:
     """Equal values, the same sparse structure (canonical CSR) and the same types."""
     assert type(mine) is type(fresh), where
     if isinstance(mine, metrics.SparseBlock):
-        for name in ("indptr", "indices", "data"):
-            np.testing.assert_array_equal(getattr(mine.csr, name), getattr(fresh.csr, name), err_msg=where)
         np.testing.assert_array_equal(mine._keys, fresh._keys, err_msg=where)
+        np.testing.assert_array_equal(mine._data, fresh._data, err_msg=where)
+        assert_same(mine.lines, fresh.lines, f"{where}.lines")
     elif isinstance(mine, metrics.LoopBlocks):
         for field in dataclasses.fields(mine):
             assert_same(getattr(mine, field.name), getattr(fresh, field.name), f"{where}.{field.name}")
@@ -464,10 +466,11 @@ def assert_same(mine, fresh, where: str) -> None:
 
 @pytest.mark.parametrize("scenario", ["MA", "SA", "DA", "IA"])
 def test_tracked_actions_carry_their_caches_over_exactly(scenario):
-    """`apply_tracked` updates the caches it derives from the old state (loop counts, typed
-    blocks, live links, degrees, spare capacity, orphaned links, feedback ends and, with sparse
-    blocks, the loop path counts) instead of recomputing them: each equal to a recomputation
-    after every virtual choice of Greedy-B (dense blocks at 185 nodes, sparse at 1,000)."""
+    """`apply` (and so `apply_tracked`) updates the caches it derives from the old state (loop
+    counts, typed blocks, live links, degrees, spare capacity, orphaned links, sorted record
+    keys, feedback ends and, with sparse blocks, the loop path counts) instead of recomputing
+    them: each equal to a recomputation after every virtual choice of Greedy-B (dense blocks at
+    185 nodes, sparse at 1,000)."""
     for n_nodes in (185, 1000):
         episode = Episode(EpisodeSpec(generate(n_nodes, 1_000_002), scenario, 0.5, 1_000_002))
         for _ in range(6):
@@ -478,15 +481,34 @@ def test_tracked_actions_carry_their_caches_over_exactly(scenario):
             choice = greedy.choose(looked)
             if choice is None:
                 break
-            probe = virtual.copy()
-            probe._cache = dict(virtual._cache)  # the caches as Greedy-B left them
+            probe = virtual.copy()  # with the caches as Greedy-B left them
             outcome, _ = probe.apply_tracked(*choice)
             assert outcome.applied
+            if "pending_links" in probe._cache:
+                probe.blocks()  # sparse blocks take a tracked action's links when next read
             carried |= set(probe._cache)
-            fresh = probe.copy()  # empty caches: everything recomputed
+            fresh = uncached_copy(probe)  # everything recomputed
             for key, value in probe._cache.items():
                 assert_same(value, CARRIED[key](fresh), f"{n_nodes} nodes, {choice}: {key}")
             looked = update_lookahead(virtual, choice, looked)
             assert probe.performance() == fresh.performance() == virtual.performance()
         expected = set(CARRIED) - ({"loop_blocks"} if n_nodes <= DENSE_MAX_NODES else set())
         assert carried == expected, (n_nodes, carried ^ expected)
+
+
+def test_a_simulator_step_carries_the_caches_its_actions_read():
+    """The simulator's own `apply` of a list (only what checking an action reads is cached: no
+    previews, no loop path counts) carries those caches over exactly, L is recomputed where
+    nothing carries it, and each outcome is that of a state that never carries a cache."""
+    episode = Episode(EpisodeSpec(generate(1000, 1_000_004), "MA", 0.5, 1_000_004, budget=6))
+    for _ in range(5):
+        episode.step(None)
+    actions = Greedy().act_list(episode.state.copy(), 6)
+    state, plain = uncached_copy(episode.state), uncached_copy(episode.state)
+    for action in actions:
+        assert state.apply(*action) == plain.apply(*action)
+        plain._changed()  # nothing to carry from
+        for key, value in state._cache.items():
+            assert_same(value, CARRIED[key](uncached_copy(state)), f"{action}: {key}")
+    assert len(actions) > 1 and {"spare", "orphans", "record_keys"} <= set(state._cache)
+    assert "loops" not in state._cache and state.performance() == plain.performance()

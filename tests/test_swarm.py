@@ -7,7 +7,7 @@ import networkx as nx
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from conftest import hand_topology, loop_topology
+from conftest import hand_topology, loop_topology, uncached_copy
 
 from aus_sim import swarm
 from aus_sim.attacks import SCENARIOS, plan_attack
@@ -328,11 +328,11 @@ def test_previews_do_not_depend_on_sparse_blocks(monkeypatch):
         state = episode.state
         pv, pu = state.feasible_pairs()
         if len(pv) and episode.t % 4 == 0:
-            sparse = state.copy()
+            sparse = uncached_copy(state)
             assert sp.issparse(sparse.blocks()[(int(NodeType.S), int(NodeType.D))])
             with monkeypatch.context() as patch:
                 patch.setattr(swarm, "DENSE_MAX_NODES", 10**9)
-                dense = state.copy()
+                dense = uncached_copy(state)
                 expected = dense.previews_of(pv, pu)
                 assert not sp.issparse(dense.blocks()[(int(NodeType.S), int(NodeType.D))])
             got = sparse.previews_of(pv, pu)

@@ -10,7 +10,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from functools import cached_property
 
 import numpy as np
@@ -39,20 +39,22 @@ def capped_performance(loops: np.ndarray, share: np.ndarray) -> int:
     return int(np.minimum(loops, share).sum())
 
 
+Entries = tuple  # (rows, cols, values) of a sparse change; a (row, col) may repeat (summed)
+
+
 class SparseBlock:
     """A sparse matrix as its sorted entry keys (row * columns + column) and values, whose
     single entries are read vectorised, `block[rows, cols]` (zeros where nothing is stored).
     `LoopBlocks` holds these above `DENSE_MAX_NODES`: dense, its path counts would be |A| x |B|
-    arrays, hundreds of MB on 10,000 nodes. The CSR form, its row lines and the transpose are
-    built on first use: a block changed by one action is often read only by entry."""
+    arrays, hundreds of MB on 10,000 nodes. Its row lines are built on first use: a block
+    changed by one action is often read only by entry."""
 
     def __init__(self, matrix):
-        csr = sp.csr_array(matrix, dtype=np.float64)
+        csr = sp.csr_array(matrix, dtype=np.float64, copy=True)  # a copy: made canonical in place below
         csr.sum_duplicates()  # canonical: sorted column indices, so the keys below are sorted
         csr.eliminate_zeros()
         keys = np.repeat(np.arange(csr.shape[0], dtype=np.int64), np.diff(csr.indptr)) * csr.shape[1] + csr.indices
         self._init(csr.shape, keys, csr.data)
-        self.__dict__["csr"] = csr  # the cached `csr` below, known already
 
     def _init(self, shape: tuple[int, int], keys: np.ndarray, data: np.ndarray) -> None:
         self.shape, self._keys, self._data = shape, keys, data
@@ -64,16 +66,10 @@ class SparseBlock:
         return out
 
     @cached_property
-    def csr(self) -> sp.csr_array:
-        n_rows, n_cols = self.shape
-        indptr = np.zeros(n_rows + 1, np.int64)
-        np.cumsum(np.bincount(self._keys // n_cols, minlength=n_rows), out=indptr[1:])
-        return sp.csr_array((self._data, self._keys % n_cols, indptr), shape=self.shape)
-
-    @cached_property
     def lines(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The nonzeros of each row: (indptr, columns, values)."""
-        return self.csr.indptr, self.csr.indices, self.csr.data
+        """The nonzeros of each row: (indptr, columns, values), as a CSR matrix's."""
+        n_rows, n_cols = self.shape
+        return np.searchsorted(self._keys, np.arange(n_rows + 1) * n_cols), self._keys % n_cols, self._data
 
     def __getitem__(self, index: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         rows, cols = index
@@ -83,17 +79,12 @@ class SparseBlock:
         at = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)
         return np.where(self._keys[at] == keys, self._data[at], 0.0)
 
-    @cached_property
-    def T(self) -> SparseBlock:
-        return SparseBlock(self.csr.T)
-
-    def plus(self, delta) -> SparseBlock:
-        """This block with the scipy sparse matrix `delta` (same shape, entries >= 0) added:
-        the stored entries updated and the new ones merged in key order, without a sort of
-        the whole block."""
-        d = delta.tocoo()
-        keys, inverse = np.unique(d.row.astype(np.int64) * self.shape[1] + d.col, return_inverse=True)
-        values = np.bincount(inverse.ravel(), d.data.astype(np.float64), minlength=len(keys))
+    def plus(self, delta: Entries) -> SparseBlock:
+        """This block with the entries `delta` (values > 0) added: the stored entries updated
+        and the new ones merged in key order, without a sort of the whole block."""
+        rows, cols, values = delta
+        keys, inverse = np.unique(rows.astype(np.int64) * self.shape[1] + cols, return_inverse=True)
+        values = np.bincount(inverse.ravel(), values.astype(np.float64), minlength=len(keys))
         at = np.searchsorted(self._keys, keys)
         found = np.zeros(len(keys), bool)
         inside = at < len(self._keys)
@@ -114,16 +105,44 @@ def _lines(matrix: np.ndarray | SparseBlock) -> tuple[np.ndarray, np.ndarray, np
     return np.searchsorted(rows, np.arange(matrix.shape[0] + 1)), cols, matrix[rows, cols]
 
 
-def _product_change(d_a, b, a, d_b):
+def _in_rows(matrix: SparseBlock, rows: np.ndarray) -> Entries:
+    """The entries of a `SparseBlock` in the (distinct) `rows`."""
+    return _expand(rows, rows, _lines(matrix))
+
+
+def _in_columns(matrix: SparseBlock, cols: np.ndarray) -> Entries:
+    """The entries of a `SparseBlock` in the columns `cols`."""
+    indptr, all_cols, values = _lines(matrix)
+    at = np.flatnonzero(np.isin(all_cols, cols))
+    return np.searchsorted(indptr, at, "right") - 1, all_cols[at], values[at]
+
+
+def _times(d: Entries, b: SparseBlock) -> Entries:
+    """The product d @ b of the entries `d` and a block b, as entries."""
+    rows, mid, x = d
+    b_rows, b_cols, y = _in_rows(b, np.unique(mid))
+    i, j = _same_pair(mid, b_rows, b.shape[0])
+    return rows[i], b_cols[j], x[i] * y[j]
+
+
+def _times_entries(a: SparseBlock, d: Entries) -> Entries:
+    """The product a @ d of a block a and the entries `d`, as entries."""
+    mid, cols, y = d
+    a_rows, a_cols, x = _in_columns(a, np.unique(mid))
+    i, j = _same_pair(a_cols, mid, a.shape[1])
+    return a_rows[i], cols[j], x[i] * y[j]
+
+
+def _product_change(d_a: Entries | None, b: SparseBlock, a: SparseBlock, d_b: Entries | None) -> Entries | None:
     """The change dA B + A dB of a product A B (B taken after the change and A before it, or
     the other way round), skipping the term of an empty change (None or no entries); None if
     both are empty."""
     terms = []
-    if d_a is not None and d_a.nnz:
-        terms.append(d_a @ b)
-    if d_b is not None and d_b.nnz:
-        terms.append(a @ d_b)
-    return None if not terms else terms[0] if len(terms) == 1 else terms[0] + terms[1]
+    if d_a is not None and len(d_a[0]):
+        terms.append(_times(d_a, b))
+    if d_b is not None and len(d_b[0]):
+        terms.append(_times_entries(a, d_b))
+    return None if not terms else tuple(np.concatenate(column) for column in zip(*terms))
 
 
 @dataclass(frozen=True)
@@ -144,44 +163,55 @@ class LoopBlocks:
     si: np.ndarray | SparseBlock  # |S| x |I| paths S->D->I
     st: np.ndarray | SparseBlock  # |S| x |T| paths S->D->I->T
     ti: np.ndarray | SparseBlock  # |T| x |I| paths T->S->D->I
+    ts_t: np.ndarray | SparseBlock  # ts transposed: |S| x |T|
+    td_t: np.ndarray | SparseBlock  # td transposed: |D| x |T|
+    sd: np.ndarray | SparseBlock  # |S| x |D| links S->D
+    di: np.ndarray | SparseBlock  # |D| x |I| links D->I
 
     @classmethod
     def from_blocks(cls, ts, sd, di, it) -> LoopBlocks:
-        products = (ts, it, di @ it, ts @ sd, sd @ di, sd @ di @ it, ts @ sd @ di)
+        td = ts @ sd
+        products = (ts, it, di @ it, td, sd @ di, sd @ di @ it, td @ di, ts.T, td.T, sd, di)
         block = SparseBlock if sp.issparse(ts) else (lambda m: np.asarray(m, np.float64))
         return cls(*(block(m) for m in products))
 
-    def with_added(self, old: tuple, new: tuple, added: tuple) -> LoopBlocks:
-        """These path counts once the links `added` (scipy sparse blocks ts, sd, di, it; None
-        where none is added) join the sparse blocks `old` (ts, sd, di, it) they were counted
-        from, giving `new`: each product P = A B changes by dA B' + A dB (B' = B + dB), a few of
-        its rows and columns, so nothing is multiplied out again (the same counts as
-        `from_blocks` on the new blocks; tested). One action adds links at one node, so at
-        most two of the four blocks change: the terms of the others are skipped."""
-        ts, sd, di, _ = old
-        _, sd_new, di_new, it_new = new
+    def with_added(self, added: tuple) -> tuple[LoopBlocks, tuple[np.ndarray, np.ndarray]]:
+        """These path counts once the links `added` (entries of ts, sd, di, it; None where none
+        is added) join the sparse blocks, and the change in the loop counts L they make
+        (targets, possibly repeated, and their changes). Each product P = A B changes by
+        dA B' + A dB (B' = B + dB), a few of its rows and columns, so nothing is multiplied out
+        again (the same counts as `from_blocks` on the new blocks; tested), and L(j) =
+        sum_s ts[j, s] st[s, j] by dts st' + ts dst on the diagonal. One action adds links at
+        one node, so at most two of the four blocks change: the terms of the others are
+        skipped. The products of a few entries are numpy's: scipy's per-call overhead was
+        most of this."""
         d_ts, d_sd, d_di, d_it = added
-        d_dt = _product_change(d_di, it_new, di, d_it)
-        d_td = _product_change(d_ts, sd_new, ts, d_sd)
-        d_si = _product_change(d_sd, di_new, sd, d_di)
-        d_st = _product_change(d_sd, self.dt.csr, sd_new, d_dt)  # sd' dt' - sd dt
-        d_ti = _product_change(d_td, di_new, self.td.csr, d_di)  # td' di' - td di
-        changes = (d_ts, d_it, d_dt, d_td, d_si, d_st, d_ti)
-        return LoopBlocks(
-            *(
-                block if d is None or not d.nnz else block.plus(d)
-                for block, d in zip((getattr(self, f.name) for f in fields(self)), changes)
-            )
-        )
+        ts, sd, di, it = (b if d is None else b.plus(d) for b, d in zip((self.ts, self.sd, self.di, self.it), added))
+        d_dt = _product_change(d_di, it, self.di, d_it)
+        d_td = _product_change(d_ts, sd, self.ts, d_sd)
+        d_si = _product_change(d_sd, di, self.sd, d_di)
+        d_st = _product_change(d_sd, self.dt, sd, d_dt)  # sd' dt' - sd dt
+        d_ti = _product_change(d_td, di, self.td, d_di)  # td' di' - td di
+        transposed = lambda d: None if d is None else (d[1], d[0], d[2])  # noqa: E731
+        changes = (d_dt, d_td, d_si, d_st, d_ti, transposed(d_ts), transposed(d_td))
+        paths = (self.dt, self.td, self.si, self.st, self.ti, self.ts_t, self.td_t)
+        new = LoopBlocks(ts, it, *(b if d is None else b.plus(d) for b, d in zip(paths, changes)), sd, di)
+        terms = [(np.empty(0, np.int64), np.empty(0))]
+        if d_ts is not None:  # dts[j, s] st'[s, j]
+            terms.append((d_ts[0], d_ts[2] * new.st[d_ts[1], d_ts[0]]))
+        if d_st is not None:  # ts[j, s] dst[s, j]
+            terms.append((d_st[1], self.ts[d_st[1], d_st[0]] * d_st[2]))
+        targets, delta = (np.concatenate(column) for column in zip(*terms))
+        return new, (targets.astype(np.int64), delta)
 
     @cached_property
     def targets_of(self) -> dict[NodeType, tuple]:
         """Per predecessor/successor type, the targets it reaches on a loop, as row lines."""
         return {
-            NodeType.S: _lines(self.ts.T),
+            NodeType.S: _lines(self.ts_t),
             NodeType.I: _lines(self.it),
             "D->T": _lines(self.dt),
-            "T->D": _lines(self.td.T),
+            "T->D": _lines(self.td_t),
         }
 
 

@@ -131,6 +131,12 @@ class Outcome:
     replacement: bool = False
 
 
+def _sparse(entries: tuple, like: sp.csr_array) -> sp.csr_array:
+    """Entries (rows, cols, values) as a CSR array of `like`'s shape and type."""
+    rows, cols, values = entries
+    return sp.csr_array((values.astype(like.dtype), (rows, cols)), shape=like.shape)
+
+
 class SwarmState:
     """Mutable state of one swarm: node states, link records, target shares, time.
 
@@ -186,13 +192,16 @@ class SwarmState:
         return {"state": self.state, "src": self.src, "dst": self.dst, "share": self.share, "failed_at": self.failed_at}
 
     def copy(self) -> SwarmState:
-        """An independent copy of the state (its derived caches start empty; the per-type
-        `members` and `position` index arrays, fixed by the topology, are shared)."""
+        """An independent copy of the state. It starts with this state's derived caches,
+        shared (a cache is replaced when the state changes, never changed in place), and the
+        per-type `members` and `position` index arrays, fixed by the topology: a policy's
+        virtual copy carries them over from its first choice on instead of recomputing
+        them (at 10,000 nodes the sparse loop path counts alone take tens of ms)."""
         clone = object.__new__(SwarmState)
         clone.__dict__.update(self.__dict__)
         for name in ("state", "src", "dst", "share", "failed_at"):
             setattr(clone, name, getattr(self, name).copy())
-        clone._cache = {}
+        clone._cache = dict(self._cache)
         return clone
 
     @property
@@ -232,6 +241,11 @@ class SwarmState:
         """
 
         def compute():
+            if "pending_links" in self._cache:  # the links of tracked actions, added now
+                base, pending = self._cache.pop("pending_links")
+                return {
+                    key: base[key] + _sparse(pending[key], base[key]) if key in pending else base[key] for key in base
+                }
             live = self.live()
             out = {}
             for e, (a, b) in enumerate(EDGE_TYPES):
@@ -360,11 +374,25 @@ class SwarmState:
         return Transfer(records[taken], sides[taken], peers[taken], etypes[taken])
 
     def apply(self, v, u) -> Outcome:
-        """Apply (v, u) if it is feasible; otherwise reject it with a reason. Never raises."""
-        return self._apply(v, u)[0]
+        """Apply (v, u) if it is feasible; otherwise reject it with a reason. Never raises.
+        What checking and planning the next action reads (live links, degrees, spare
+        capacity, orphaned links, record keys) carries over (`_carry_over`) instead of being
+        recomputed: at 10,000 nodes a step's list of 55 actions took 60-80 ms without."""
+        return self._apply_carrying(v, u, blocks=False)
 
-    def _apply(self, v, u) -> tuple[Outcome, Transfer | None]:
-        """`apply`, and the links that moved (None if rejected)."""
+    def _apply_carrying(self, v, u, blocks: bool) -> Outcome:
+        """`apply`; with `blocks`, the typed blocks and what derives from them carry over too."""
+        outcome, transfer, before = self._apply(v, u)
+        if outcome.applied:
+            u = int(u)
+            held = np.count_nonzero(self.src == u) + np.count_nonzero(self.dst == u) > len(transfer.records)
+            if not (outcome.replacement and held):  # else u*'s own links turned live too
+                self._carry_over(before, transfer, int(v), blocks)
+        return outcome
+
+    def _apply(self, v, u) -> tuple[Outcome, Transfer | None, dict]:
+        """`apply` without the carry-over, the links that moved (None if rejected) and the
+        caches as they were just before the change (with what planning it computed)."""
         rejected = self.check(v, u)
         if rejected is None:
             v, u = int(v), int(u)
@@ -378,7 +406,8 @@ class SwarmState:
                 )
                 rejected = Rejected(f"infeasible: v={v} ({name[v]}) {why}")
         if rejected is not None:
-            return Outcome(applied=False, reason=rejected.reason), None
+            return Outcome(applied=False, reason=rejected.reason), None, self._cache
+        before = dict(self._cache)
         replacement = self.state[u] == STANDBY
         for r, side in zip(transfer.records.tolist(), transfer.sides.tolist()):
             if side == OUT:
@@ -390,7 +419,7 @@ class SwarmState:
             self.share[u] += self.share[v]
             self.share[v] = 0
         self._changed()
-        return Outcome(applied=True, links=len(transfer.records), replacement=bool(replacement)), transfer
+        return Outcome(applied=True, links=len(transfer.records), replacement=bool(replacement)), transfer, before
 
     def apply_tracked(self, v: int, u: int) -> tuple[Outcome, PreviewChange | None]:
         """`apply`, and which pairs' previews it may have changed (None if it was rejected):
@@ -411,23 +440,15 @@ class SwarmState:
         swarms) could add orphaned links, and then every pair may change.
         """
         v_star, u_star = int(v), int(u)
-        was_standby = self.state[u_star] == STANDBY
-        held_links = was_standby and bool(np.any(self.src == u_star) or np.any(self.dst == u_star))
         loops_before = self.loops()
-        changed_targets, delta = (
-            self._loop_change(v_star, u_star) if self.check(v_star, u_star) is None else (None, None)
-        )  # before the change
-        before = dict(self._cache)
-        outcome, transfer = self._apply(v_star, u_star)
+        outcome = self._apply_carrying(v_star, u_star, blocks=True)
         if not outcome.applied:
             return outcome, None
-        if not held_links:  # else u*'s own links turn live too: the caches are recomputed
-            self._carry_over(before, changed_targets, delta, transfer)
         _, orphan_v, orphan_peer, _, _ = self.orphans()
         n = self.n_nodes
         emptied = np.zeros(n, bool)
         emptied[v_star] = not np.any(orphan_v == v_star)
-        if was_standby and np.any(orphan_peer == u_star):
+        if outcome.replacement and np.any(orphan_peer == u_star):
             return outcome, PreviewChange(np.ones(n, bool), np.ones(n, bool), emptied, everything=True)
         seeds = np.zeros(n, bool)
         seeds[u_star] = True
@@ -441,24 +462,17 @@ class SwarmState:
         touched_v[v_star] = True
         return outcome, PreviewChange(touched_v, zone, emptied)
 
-    def _loop_change(self, v: int, u: int) -> tuple[np.ndarray, np.ndarray]:
-        """(target positions, change in their loop counts L) that applying (v, u) would make:
-        the loop part of its preview, on the current state."""
-        changes: list = []
-        self._previews_chunk(np.array([v], np.int64), np.array([u], np.int64), changes)
-        targets = np.concatenate([j for j, _ in changes]).astype(np.int64) if changes else np.empty(0, np.int64)
-        delta = np.concatenate([d for _, d in changes]) if changes else np.empty(0)
-        return targets, delta
-
-    def _carry_over(self, before: dict, targets, delta, transfer: Transfer) -> None:
+    def _carry_over(self, before: dict, transfer: Transfer, v_star: int, blocks: bool) -> None:
         """After an action whose moved links all turned live (u* held none before): the derived
         caches of the new state from the old state's `before`, without recomputing them (the
         same values; tested against a recomputation). The moved records keep their peer and
-        trade their failed end v* for u*: each is now live and no longer orphaned."""
+        trade their failed end v* for u*: each is now live and no longer orphaned. The loop
+        counts L carry over with sparse loop path counts (their change gives L's); dense
+        blocks recompute them in microseconds. Without `blocks`, the typed blocks and what
+        derives from them are left to be recomputed when read."""
         records, cache = transfer.records, self._cache
-        loops = before["loops"].copy()
-        np.add.at(loops, targets, delta.astype(loops.dtype))
-        cache["loops"] = loops
+        if "record_keys" in before:
+            cache["record_keys"] = self._moved_record_keys(before["record_keys"], transfer, v_star)
         if "live" in before:
             cache["live"] = live = before["live"].copy()
             live[records] = True
@@ -480,38 +494,61 @@ class SwarmState:
                 cache["orphan_links"] = links._replace(
                     peer_ok=cache["spare"][links.p, 2 * links.e + (1 - links.side)] > 0
                 )
-        if "blocks" in before:
-            self._carry_blocks(before, records, etype)
+        loop_change = None
+        if blocks and ("blocks" in before or "pending_links" in before):
+            loop_change = self._carry_blocks(before, records, etype)
+        if loop_change is not None and "loops" in before:
+            targets, delta = loop_change
+            cache["loops"] = loops = before["loops"].copy()
+            np.add.at(loops, targets, delta.astype(loops.dtype))
 
-    def _carry_blocks(self, before: dict, records: np.ndarray, etype: np.ndarray) -> None:
+    def _moved_record_keys(self, keys: np.ndarray, transfer: Transfer, v_star: int) -> np.ndarray:
+        """The sorted record keys `keys` with the moved records' keys (v* at u*'s side) traded
+        for their new ones, in place of a sort of every record."""
+        new = self._keys_of(transfer.records)
+        u_star = np.where(transfer.sides == OUT, self.src[transfer.records], self.dst[transfer.records])
+        old = np.sort(new - (u_star - v_star) * np.where(transfer.sides == OUT, self.n_nodes, 1) * len(EDGE_TYPES))
+        repeat = np.arange(len(old)) - np.searchsorted(old, old)  # equal keys: one record each
+        kept = np.delete(keys, np.searchsorted(keys, old) + repeat)
+        new = np.sort(new)
+        return np.insert(kept, np.searchsorted(kept, new), new)
+
+    def _carry_blocks(self, before: dict, records: np.ndarray, etype: np.ndarray):
         """The typed blocks with the moved (now live) links added, and what is derived from
-        them: the feedback ends and, for sparse blocks, the loop path counts."""
-        blocks, added = dict(before["blocks"]), {}
+        them: the feedback ends and, for sparse blocks, the loop path counts, whose change
+        gives the action's change in L (returned: targets, change; else None). Sparse blocks
+        take the links only when next read (`pending_links`): a list's later choices read
+        only what is derived from them, and a scipy sum per choice cost more than the rest."""
+        base, pending = (before["blocks"], {}) if "blocks" in before else before["pending_links"]
+        added = {}
         for e in np.unique(etype).tolist():
             moved = records[etype == e]
-            key = tuple(int(t) for t in EDGE_TYPES[e])
             rows, cols = self.position[self.src[moved]], self.position[self.dst[moved]]
-            block = blocks[key]
-            if sp.issparse(block):
-                added[key] = sp.csr_array((np.ones(len(rows), block.dtype), (rows, cols)), shape=block.shape)
-                blocks[key] = block + added[key]
-            else:
-                blocks[key] = block.copy()
-                blocks[key][rows, cols] = 1
-        self._cache["blocks"] = blocks
+            added[tuple(int(t) for t in EDGE_TYPES[e])] = rows, cols, np.ones(len(rows))
         S, D, I, T = (int(t) for t in NodeType)  # noqa: E741
+        sparse = sp.issparse(base[(T, S)])
+        if sparse:
+            merged = dict(pending)
+            for key, entries in added.items():
+                merged[key] = tuple(map(np.concatenate, zip(pending[key], entries))) if key in pending else entries
+            self._cache["pending_links"] = base, merged
+        else:
+            self._cache["blocks"] = blocks = dict(base)
+            for key, (rows, cols, _) in added.items():
+                blocks[key] = base[key].copy()
+                blocks[key][rows, cols] = 1
         if "feedback_ends" in before:
             report_in, feedback_out = (ends.copy() for ends in before["feedback_ends"])
             report_in[self.position[self.dst[records[etype == SD]]]] = True
             feedback_out[self.position[self.src[records[etype == DS]]]] = True
             self._cache["feedback_ends"] = report_in, feedback_out
-        if "loop_blocks" in before and sp.issparse(blocks[(T, S)]):
+        if "loop_blocks" in before and sparse:
             loop = ((T, S), (S, D), (D, I), (I, T))
-            self._cache["loop_blocks"] = before["loop_blocks"].with_added(
-                tuple(before["blocks"][key] for key in loop),
-                tuple(blocks[key] for key in loop),
-                tuple(added.get(key) for key in loop),
+            self._cache["loop_blocks"], loop_change = before["loop_blocks"].with_added(
+                tuple(added.get(key) for key in loop)
             )
+            return loop_change
+        return None
 
     def preview(self, v: int, u: int) -> Preview:
         """Links restored, change in f and meta-path completion of (v, u), without applying it."""
@@ -555,9 +592,7 @@ class SwarmState:
 
         return self._cached("orphan_links", compute)
 
-    def _previews_chunk(self, pv: np.ndarray, pu: np.ndarray, loop_changes: list | None = None) -> Previews:
-        """Previews of pairs; `loop_changes` (a list) receives (target positions, change in L)
-        of every type's pairs (what `_loop_change` needs)."""
+    def _previews_chunk(self, pv: np.ndarray, pu: np.ndarray) -> Previews:
         v, p, side, e, peer_ok, _ = self._orphan_links()
         # One entry per (pair, orphaned link of the pair's v), grouped by pair in link order.
         lo, hi = np.searchsorted(v, pv, "left"), np.searchsorted(v, pv, "right")
@@ -598,8 +633,6 @@ class SwarmState:
                 gained[1].append(self.position[p[link[mask]]])
                 gained[2].append(np.full(int(mask.sum()), kind))
             k, j, delta = metrics.loop_changes(node_type, u_pos, tuple(np.concatenate(g) for g in gained), blocks)
-            if loop_changes is not None:
-                loop_changes.append((j, delta))
             if node_type == NodeType.T:  # the mission load moves with the links: share[u] += share[v]
                 full = np.zeros(len(rows))
                 full[k] = delta
@@ -679,11 +712,12 @@ class SwarmState:
 
     def _record_keys(self) -> np.ndarray:
         """Every link record (src, dst, type) as one int64 key, sorted."""
-        n = self.n_nodes
-        return self._cached(
-            "record_keys",
-            lambda: np.sort((self.src.astype(np.int64) * n + self.dst) * len(EDGE_TYPES) + self.edge_type),
-        )
+        return self._cached("record_keys", lambda: np.sort(self._keys_of(slice(None))))
+
+    def _keys_of(self, records) -> np.ndarray:
+        return (self.src[records].astype(np.int64) * self.n_nodes + self.dst[records]) * len(
+            EDGE_TYPES
+        ) + self.edge_type[records]
 
     def _excluded(self, peers, sides, etypes):
         """For orphaned links (peer, v's side, type): the nodes that may not take them.
