@@ -585,8 +585,8 @@ def test_later_choices_reuse_the_first_embeddings_on_the_updated_pairs():
 
 def reference_shortlist_list(agent, state, budget):
     """The shortlist head's list the slow way: after each choice the shortlisted nodes'
-    candidates are listed and previewed again on the copy (a new shortlist when they have
-    none left), all scored with the step's embeddings."""
+    candidates are listed and previewed again on the copy (a new shortlist, of `shortlist` +
+    choices left - 1 nodes, when they have none left), all scored with the step's embeddings."""
     with torch.no_grad():
         obs = observe(state, HORIZON, agent.config, pairs=False)
         batch = collate([obs])
@@ -603,7 +603,8 @@ def reference_shortlist_list(agent, state, budget):
                 scores = agent.node_logits(
                     z, context, one_graph, torch.from_numpy(nodes), torch.from_numpy(repair_features(virtual))
                 )
-                nodes = nodes[scores.topk(min(agent.config.shortlist, len(nodes))).indices.numpy()]
+                size = agent.config.shortlist + budget - len(chosen) - 1
+                nodes = nodes[scores.topk(min(size, len(nodes))).indices.numpy()]
             pv, pu = virtual.feasible().pairs(nodes)
             features = torch.from_numpy(features_of(virtual.previews_of(pv, pu)))
             logits = agent.pairs.pair_logits(z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), features)

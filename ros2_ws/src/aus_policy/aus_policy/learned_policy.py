@@ -176,7 +176,7 @@ class LearnedPolicy:
     def _act_shortlist(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> Action:
         """Keep the `shortlist` nodes the node scorer ranks highest, then choose among their
         candidates and the no-op with the joint pair head."""
-        pairs = self._shortlisted(state, z, context, repair)
+        pairs = self._shortlisted(state, z, context, repair, self.shortlist)
         if pairs is None:
             return None
         choice = self._pick(self._noop(context, pairs), pairs.logits)
@@ -187,10 +187,14 @@ class LearnedPolicy:
         nodes are previewed and scored once; after each choice (applied to a copy) only the
         pairs it may have changed (`SwarmState.apply_tracked`) are previewed and scored again,
         and those it made infeasible drop out. When none is left the node scorer shortlists
-        again on the copy. Its first choice is `_act_shortlist`'s."""
+        again on the copy. The shortlist is `shortlist` + (choices left) - 1 nodes wide: a
+        choice mostly empties its failed node, so each choice of the list still has the single
+        decision's breadth (at 10,000 nodes, B = 55, 24 nodes had the pair head choose among
+        ever fewer, and the node scorer's order decided the rest). With B = 1 its first choice
+        is `_act_shortlist`'s."""
         z, context = view.z, view.context
         chosen, virtual = [], state
-        pairs = self._shortlisted(state, z, context, torch.from_numpy(view.obs.repair))
+        pairs = self._shortlisted(state, z, context, torch.from_numpy(view.obs.repair), self.shortlist + budget - 1)
         choices_start(deadline)
         while pairs is not None and len(chosen) < budget:
             choice = self._pick(self._noop(context, pairs), pairs.logits)
@@ -203,7 +207,8 @@ class LearnedPolicy:
             _, change = virtual.apply_tracked(*chosen[-1])  # feasible: one of the copy's feasible pairs
             pairs = self._rescored(virtual, z, context, pairs, change)
             if pairs is None:
-                pairs = self._shortlisted(virtual, z, context, torch.from_numpy(repair_features(virtual)))
+                size = self.shortlist + budget - len(chosen) - 1
+                pairs = self._shortlisted(virtual, z, context, torch.from_numpy(repair_features(virtual)), size)
         return chosen
 
     def _reranked_list(self, state: SwarmState, view: _View, budget: int, deadline: Deadline | None) -> Actions:
@@ -238,18 +243,18 @@ class LearnedPolicy:
         return self.agent.pairs.noop_logits(context, pairs.logits, pairs.features)
 
     def _shortlisted(
-        self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor
+        self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor, size: int
     ) -> _Scored | None:
-        """The candidates of the `shortlist` nodes the node scorer ranks highest, previewed and
+        """The candidates of the `size` nodes the node scorer ranks highest, previewed and
         scored (None if no node has a feasible pair)."""
         nodes = state.feasible().acting_nodes()
         if len(nodes) == 0:
             return None
-        if len(nodes) > self.shortlist:
+        if len(nodes) > size:
             scores = self.agent.node_logits(
                 z, context, torch.zeros(len(z), dtype=torch.long), torch.from_numpy(nodes), repair
             )
-            nodes = np.sort(nodes[scores.topk(self.shortlist).indices.numpy()])
+            nodes = np.sort(nodes[scores.topk(size).indices.numpy()])
         pv, pu = state.feasible().pairs(nodes)
         return self._scored(state, z, context, pv, pu)
 
