@@ -584,9 +584,11 @@ def test_later_choices_reuse_the_first_embeddings_on_the_updated_pairs():
 
 
 def reference_shortlist_list(agent, state, budget):
-    """The shortlist head's list the slow way: after each choice the shortlisted nodes'
-    candidates are listed and previewed again on the copy (a new shortlist, of `shortlist` +
-    choices left - 1 nodes, when they have none left), all scored with the step's embeddings."""
+    """The shortlist head's list the slow way: before each choice the candidates of the
+    shortlist (the node scorer's top `shortlist` nodes, then one more of its order per choice
+    made since it ranked) are listed and previewed again on the copy, a new ranking when they
+    have none left, all scored with the step's embeddings."""
+    shortlist = agent.config.shortlist
     with torch.no_grad():
         obs = observe(state, HORIZON, agent.config, pairs=False)
         batch = collate([obs])
@@ -594,18 +596,26 @@ def reference_shortlist_list(agent, state, budget):
         code = agent.gru(agent.path_code_input(out), torch.zeros(1, agent.config.gru_hidden))
         context = agent.contexts(batch, out.state, code)
         one_graph = torch.zeros(len(z), dtype=torch.long)
-        chosen, virtual, nodes = [], state.copy(), None
+        chosen, virtual, ranked, width = [], state.copy(), np.empty(0, np.int64), 0
+
+        def candidates():
+            groups = [np.sort(ranked[:shortlist])] + [ranked[k : k + 1] for k in range(shortlist, width)]
+            pairs = [virtual.feasible().pairs(group) for group in groups]
+            return np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
+
         while len(chosen) < budget:
-            if nodes is None or len(virtual.feasible().pairs(nodes)[0]) == 0:
+            pv, pu = candidates()
+            if len(pv) == 0:
                 nodes = virtual.feasible().acting_nodes()
                 if len(nodes) == 0:
                     break
                 scores = agent.node_logits(
                     z, context, one_graph, torch.from_numpy(nodes), torch.from_numpy(repair_features(virtual))
                 )
-                size = agent.config.shortlist + budget - len(chosen) - 1
-                nodes = nodes[scores.topk(min(size, len(nodes))).indices.numpy()]
-            pv, pu = virtual.feasible().pairs(nodes)
+                top = scores.topk(min(shortlist, len(nodes))).indices.numpy()
+                rest = [k for k in np.argsort(-scores.numpy(), kind="stable") if k not in set(top)]
+                ranked, width = np.concatenate([nodes[top], nodes[rest]]).astype(np.int64), shortlist
+                pv, pu = candidates()
             features = torch.from_numpy(features_of(virtual.previews_of(pv, pu)))
             logits = agent.pairs.pair_logits(z, context[0], torch.from_numpy(pv), torch.from_numpy(pu), features)
             noop = agent.pairs.noop_logits(context, logits, features)
@@ -617,7 +627,20 @@ def reference_shortlist_list(agent, state, budget):
                 break
             chosen.append((int(pv[k - 1]), int(pu[k - 1])))
             assert virtual.apply(*chosen[-1]).applied
+            width = min(width + 1, len(ranked))
     return chosen
+
+
+def choices_as_previewed(state, actions):
+    """Each choice of a list as its failed node and its preview where it was made: two lists
+    equal up to interchangeable nodes (standby nodes of one type have the same features and
+    embeddings, and which of two equal logits is the larger depends on the batch they are
+    computed in)."""
+    virtual, out = state.copy(), []
+    for v, u in actions:
+        out.append((v, *features_of(virtual.previews_of(np.array([v]), np.array([u])))[0].tolist()))
+        assert virtual.apply(v, u).applied
+    return out
 
 
 @pytest.mark.parametrize("shortlist", [2, 24])
@@ -632,7 +655,8 @@ def test_the_incremental_shortlist_list_equals_listing_and_previewing_again(shor
         expected = reference_shortlist_list(agent, run.state, 6)
         code = policy.code
         policy.code = torch.zeros_like(code)  # the reference starts from a zero code: compare one step at a time
-        assert policy.act_list(run.state, 6) == expected, f"step {run.t}"
+        got = policy.act_list(run.state, 6)
+        assert choices_as_previewed(run.state, got) == choices_as_previewed(run.state, expected), f"step {run.t}"
         checked += len(expected) > 2
         run.step(expected)
     assert checked > 3

@@ -176,7 +176,7 @@ class LearnedPolicy:
     def _act_shortlist(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> Action:
         """Keep the `shortlist` nodes the node scorer ranks highest, then choose among their
         candidates and the no-op with the joint pair head."""
-        pairs = self._shortlisted(state, z, context, repair, self.shortlist)
+        pairs = self._candidates(state, z, context, self._ranked(state, z, context, repair)[: self.shortlist])
         if pairs is None:
             return None
         choice = self._pick(self._noop(context, pairs), pairs.logits)
@@ -186,15 +186,18 @@ class LearnedPolicy:
         """The shortlist head's action list, incrementally: the candidates of the shortlisted
         nodes are previewed and scored once; after each choice (applied to a copy) only the
         pairs it may have changed (`SwarmState.apply_tracked`) are previewed and scored again,
-        and those it made infeasible drop out. When none is left the node scorer shortlists
-        again on the copy. The shortlist is `shortlist` + (choices left) - 1 nodes wide: a
-        choice mostly empties its failed node, so each choice of the list still has the single
-        decision's breadth (at 10,000 nodes, B = 55, 24 nodes had the pair head choose among
-        ever fewer, and the node scorer's order decided the rest). With B = 1 its first choice
-        is `_act_shortlist`'s."""
+        and those it made infeasible drop out. After each choice the shortlist also grows by
+        the next node in the node scorer's order: a choice mostly empties its failed node, so
+        every choice keeps about the single decision's breadth, at the first shortlist's
+        one-off cost (at 10,000 nodes, B = 55, a fixed 24 nodes had the pair head choose among
+        ever fewer and the node scorer's order decide the rest; a shortlist as wide as the
+        whole list from the start took too long for real time). When none of its nodes has a
+        feasible pair left the node scorer ranks again on the copy. Its first choice is
+        `_act_shortlist`'s."""
         z, context = view.z, view.context
         chosen, virtual = [], state
-        pairs = self._shortlisted(state, z, context, torch.from_numpy(view.obs.repair), self.shortlist + budget - 1)
+        ranked = self._ranked(state, z, context, torch.from_numpy(view.obs.repair))
+        pairs, width = self._candidates(state, z, context, ranked[: self.shortlist]), self.shortlist
         choices_start(deadline)
         while pairs is not None and len(chosen) < budget:
             choice = self._pick(self._noop(context, pairs), pairs.logits)
@@ -206,9 +209,12 @@ class LearnedPolicy:
             virtual = state.copy() if virtual is state else virtual
             _, change = virtual.apply_tracked(*chosen[-1])  # feasible: one of the copy's feasible pairs
             pairs = self._rescored(virtual, z, context, pairs, change)
+            if width < len(ranked):
+                pairs = _joined(pairs, self._candidates(virtual, z, context, ranked[width : width + 1]))
+                width += 1
             if pairs is None:
-                size = self.shortlist + budget - len(chosen) - 1
-                pairs = self._shortlisted(virtual, z, context, torch.from_numpy(repair_features(virtual)), size)
+                ranked = self._ranked(virtual, z, context, torch.from_numpy(repair_features(virtual)))
+                pairs, width = self._candidates(virtual, z, context, ranked[: self.shortlist]), self.shortlist
         return chosen
 
     def _reranked_list(self, state: SwarmState, view: _View, budget: int, deadline: Deadline | None) -> Actions:
@@ -242,21 +248,27 @@ class LearnedPolicy:
         """(1,) the no-op logit against the scored candidates `pairs` (a gate reads them)."""
         return self.agent.pairs.noop_logits(context, pairs.logits, pairs.features)
 
-    def _shortlisted(
-        self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor, size: int
-    ) -> _Scored | None:
-        """The candidates of the `size` nodes the node scorer ranks highest, previewed and
-        scored (None if no node has a feasible pair)."""
+    def _ranked(self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, repair: torch.Tensor) -> np.ndarray:
+        """The nodes with a feasible pair: the `shortlist` the node scorer ranks highest (in
+        node order), then the others, its best first."""
         nodes = state.feasible().acting_nodes()
-        if len(nodes) == 0:
-            return None
-        if len(nodes) > size:
-            scores = self.agent.node_logits(
-                z, context, torch.zeros(len(z), dtype=torch.long), torch.from_numpy(nodes), repair
-            )
-            nodes = np.sort(nodes[scores.topk(size).indices.numpy()])
+        if len(nodes) <= self.shortlist:
+            return nodes
+        scores = self.agent.node_logits(
+            z, context, torch.zeros(len(z), dtype=torch.long), torch.from_numpy(nodes), repair
+        )
+        top = scores.topk(self.shortlist).indices.numpy()
+        rest = np.ones(len(nodes), bool)
+        rest[top] = False
+        rest = np.flatnonzero(rest)
+        return np.concatenate([np.sort(nodes[top]), nodes[rest[np.argsort(-scores[rest].numpy(), kind="stable")]]])
+
+    def _candidates(
+        self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, nodes: np.ndarray
+    ) -> _Scored | None:
+        """The feasible pairs of `nodes`, previewed and scored (None if they have none)."""
         pv, pu = state.feasible().pairs(nodes)
-        return self._scored(state, z, context, pv, pu)
+        return self._scored(state, z, context, pv, pu) if len(pv) else None
 
     def _scored(
         self,
@@ -314,6 +326,19 @@ class LearnedPolicy:
         scored = self._scored(state, z, context, pv, pu)
         choice = self._pick(scored.logits.new_full((1,), float("-inf")) if noop is None else noop, scored.logits)
         return None if choice == 0 else (int(pv[choice - 1]), int(pu[choice - 1]))
+
+
+def _joined(pairs: _Scored | None, more: _Scored | None) -> _Scored | None:
+    """Scored pairs followed by more (None: none)."""
+    if pairs is None or more is None:
+        return more if pairs is None else pairs
+    return _Scored(
+        np.concatenate([pairs.pv, more.pv]),
+        np.concatenate([pairs.pu, more.pu]),
+        torch.cat([pairs.logits, more.logits]),
+        np.concatenate([pairs.links, more.links]),
+        torch.cat([pairs.features, more.features]),
+    )
 
 
 class _Scored(NamedTuple):
