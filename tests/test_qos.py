@@ -13,7 +13,7 @@ from ros_helpers import private_domain, ros_node, wait_until  # noqa: E402
 
 from aus_msgs_py import codecs, topics  # noqa: E402
 from aus_msgs_py.auth import Authenticator  # noqa: E402
-from aus_policy.policy_node import PolicyNode  # noqa: E402
+from aus_policy.policy_node import RESEND_AFTER_S, PolicyNode  # noqa: E402
 from aus_sim.snapshot import snapshot_of  # noqa: E402
 from aus_sim.swarm import SwarmState  # noqa: E402
 from aus_sim.topology import generate  # noqa: E402
@@ -80,6 +80,53 @@ def test_a_late_policy_answers_the_current_graph_and_ignores_older_ones(tmp_path
             pub.publish(run.seal(graph.name, codecs.encode_graph(snapshot_of(state, 1, 9))))
             wait_until(lambda: len(answers) == before + 1, 20, "the answer to the current run's next graph", executor)
             assert (answers[-1].episode, answers[-1].step) == (1, 4)
+        finally:
+            executor.remove_node(policy)
+            policy.destroy_node()
+
+
+def test_the_first_answer_to_a_run_is_sent_again_to_a_reader_that_matched_after_it():
+    """Discovery is not symmetric: the simulator's reader can be matched on its side while the
+    policy's publisher knows only a recorder's, and the volatile answer to graph 0 never reaches
+    it. A reader matched after that answer, with no newer graph since, gets it once more, signed
+    anew; a reader that matches after a later answer does not (a newer graph showed the
+    simulator reads the policy)."""
+    state = SwarmState(generate(40, 5))
+    with ros_node(private_domain(), "resend") as (node, executor):
+        graph, action = topics.TOPICS[topics.GRAPH], topics.TOPICS[topics.ACTION]
+        sim_auth = Authenticator(TEST_KEY)
+
+        def reader():
+            got, checker = [], Authenticator(TEST_KEY)  # one per reader: each sees every sequence number once
+            node.create_subscription(
+                action.msg_type, action.name, lambda m: got.append((checker.verify(action.name, m), m)), action.live_qos
+            )
+            return got
+
+        recorder = reader()
+        pub = node.create_publisher(graph.msg_type, graph.name, graph.qos)
+        policy = PolicyNode("mdn", 0, auth=Authenticator(TEST_KEY), context=node.context)
+        executor.add_node(policy)
+        try:
+            pub.publish(sim_auth.seal(graph.name, codecs.encode_graph(snapshot_of(state, 0, 1))))
+            wait_until(lambda: recorder, 20, "the answer to graph 0", executor)
+            sim = reader()  # discovered after the answer was sent
+            wait_until(lambda: sim, 20, "the answer sent again", executor)
+            first, again = (codecs.decode_action(m) for _, m in (recorder[0], sim[0]))
+            assert (
+                (again.episode, again.step, again.actions)
+                == (first.episode, first.step, first.actions)
+                == ((0, 1, first.actions))
+            )
+            assert policy.resent == 1 and sim[0][0].seq > recorder[0][0].seq  # signed anew: no replay
+            state.t = 1
+            pub.publish(sim_auth.seal(graph.name, codecs.encode_graph(snapshot_of(state, 0, 2))))
+            wait_until(lambda: len(sim) == 2, 20, "the answer to graph 1", executor)
+            late = reader()
+            end = time.monotonic() + 3 * RESEND_AFTER_S
+            while time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.05)
+            assert not late and policy.resent == 1 and len(sim) == 2, policy.stats()
         finally:
             executor.remove_node(policy)
             policy.destroy_node()

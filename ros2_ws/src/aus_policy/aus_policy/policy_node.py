@@ -35,7 +35,12 @@ policy's name. In real time an answer that arrives after the tick is a missed st
 - Malformed messages are logged (rate-limited), counted and dropped; an exception from
   the policy is logged and answered with a no-op. The node keeps serving.
 - An action is published once the simulator's subscription is matched (the action topic
-  is volatile: a message published before discovery completes would be lost).
+  is volatile: a message published before discovery completes would be lost). Discovery is
+  not symmetric, so the first answer to a simulator run can still miss its reader (matched
+  on the simulator's side, not yet on this one's, while another reader such as a recorder
+  is): if no newer graph follows within RESEND_AFTER_S and a reader matched since it was
+  sent, that answer is sent once more, signed anew (counted as resent). Later answers need
+  no such care: a newer graph shows the simulator reads this node.
 """
 
 from __future__ import annotations
@@ -75,6 +80,7 @@ OFFLINE_POLICIES = {"ga": "GA plans the whole episode offline from the attack pl
                           "evaluate it with `aus-eval --policies ga`"}  # fmt: skip
 LIVE_POLICIES = tuple(name for name in POLICY_NAMES if name not in OFFLINE_POLICIES)
 PUBLISH_WAIT_S = 5.0  # how long an action waits for the simulator's subscription before it is sent anyway
+RESEND_AFTER_S = 1.0  # the first answer to a run is sent again after this, if no newer graph came (docstring)
 
 
 def add_torch_threads_argument(parser) -> None:
@@ -186,6 +192,10 @@ class PolicyNode(Node):
         )
         self._retry = self.create_timer(0.01, self._publish_pending, autostart=False)
         self._pending = None  # (message, since): an action waiting for the simulator's subscription
+        self._resend_timer = self.create_timer(RESEND_AFTER_S / 4, self._resend_unconfirmed)
+        self._unconfirmed: _SentAnswer | None = None  # the first answer to the current run until a newer graph came
+        self._answers_in_run = 0
+        self.resent = 0
 
         self.episode: int | None = None
         self.run: str | None = None  # the simulator run of the current episode (its signature's run id)
@@ -213,6 +223,7 @@ class PolicyNode(Node):
         self.topology = spec.topology
         if run != self.run:
             self._run_since_ns = envelope.time_ns if envelope is not None else 0
+            self._answers_in_run = 0
         self.episode, self.run, self.last_step = s.episode, run, None
         try:
             self.policy.reset(spec)
@@ -266,6 +277,7 @@ class PolicyNode(Node):
         elif s.step == self.last_step:
             self.duplicates += 1
             return
+        self._unconfirmed = None  # a newer graph: the simulator read the answer before it (or moved on without it)
         if s.horizon and s.step >= s.horizon:  # the final state: no action is asked for
             self.last_step = s.step
             return
@@ -291,12 +303,11 @@ class PolicyNode(Node):
         output = self.policy.output(s.episode, s.step + 1, stamp) if self.teacher_pub is not None else None
         if output is not None:  # before the action, as the step protocol orders them
             self.teacher_pub.publish(self.auth.seal(topics.TEACHER, codecs.encode_teacher(output)))
-        self._publish(
-            self.auth.seal(
-                topics.ACTION,
-                codecs.encode_action(ActionList.of(s.episode, s.step + 1, stamp, actions, self.name, latency)),
-            )
-        )
+        answer = codecs.encode_action(ActionList.of(s.episode, s.step + 1, stamp, actions, self.name, latency))
+        self._answers_in_run += 1
+        if self._answers_in_run == 1:
+            self._unconfirmed = _SentAnswer(answer, s.episode, s.step + 1)
+        self._publish(self.auth.seal(topics.ACTION, answer))
 
     def _deadline(self, s: GraphSnapshot, arrived: float) -> Deadline | None:
         """The time budget counted from the graph's stamp (the step's tick), or None without one."""
@@ -348,7 +359,7 @@ class PolicyNode(Node):
     # ----- publishing -------------------------------------------------------------------
     def _publish(self, msg) -> None:
         if self.action_pub.get_subscription_count() > 0:
-            self.action_pub.publish(msg)
+            self._send(msg)
             return
         self._pending = (msg, time.monotonic())  # a newer action replaces an older one
         self._retry.reset()
@@ -359,9 +370,30 @@ class PolicyNode(Node):
             return
         msg, since = self._pending
         if self.action_pub.get_subscription_count() > 0 or time.monotonic() - since > PUBLISH_WAIT_S:
-            self.action_pub.publish(msg)
+            self._send(msg)
             self._pending = None
             self._retry.cancel()
+
+    def _send(self, msg) -> None:
+        self.action_pub.publish(msg)
+        if self._unconfirmed is not None and self._unconfirmed.readers is None:
+            self._unconfirmed.sent(self.action_pub.get_subscription_count())
+
+    def _resend_unconfirmed(self) -> None:
+        """The first answer to a run once more, newly signed, if no newer graph followed it within
+        RESEND_AFTER_S and a reader matched since it was sent (module docstring)."""
+        answer = self._unconfirmed
+        if answer is None or answer.readers is None or time.monotonic() - answer.at < RESEND_AFTER_S:
+            return
+        if (readers := self.action_pub.get_subscription_count()) <= answer.readers:
+            return
+        answer.sent(readers)
+        self.resent += 1
+        self.get_logger().info(
+            f"no graph after the answer for episode {answer.episode} step {answer.step} and {readers} reader(s) now "
+            "matched on the action topic: sent again (a reader discovered late misses a volatile message)"
+        )
+        self.action_pub.publish(self.auth.seal(topics.ACTION, answer.encoded))
 
     def stats(self) -> str:
         refused = ", ".join(f"{n} {reason}" for reason, n in self.unauthenticated.items() if n) or "none"
@@ -370,12 +402,24 @@ class PolicyNode(Node):
             f"{self.skipped} skipped for a newer one, {self.malformed} malformed "
             f"message(s) dropped, {sum(self.unauthenticated.values())} unauthenticated message(s) dropped ({refused}), "
             f"{self.lost} message(s) lost, {self.failures_seen} failure(s) in {self.failure_batches} batch(es), "
-            f"{self.errors} policy error(s)"
+            f"{self.errors} policy error(s), {self.resent} answer(s) resent"
             + (f", {self.cut_short} list(s) cut short by the time budget" if self.time_budget else "")
         )
 
 
 # ----- command line -----------------------------------------------------------------------
+class _SentAnswer:
+    """An encoded answer (unsigned), and when and to how many matched readers it was last sent."""
+
+    def __init__(self, encoded, episode: int, step: int):
+        self.encoded, self.episode, self.step = encoded, episode, step
+        self.readers: int | None = None  # not sent yet (waiting for a reader)
+        self.at = 0.0
+
+    def sent(self, readers: int) -> None:
+        self.readers, self.at = readers, time.monotonic()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG,

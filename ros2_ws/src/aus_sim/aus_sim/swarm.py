@@ -383,12 +383,13 @@ class SwarmState:
     def _apply_carrying(self, v, u, blocks: bool) -> Outcome:
         """`apply`; with `blocks`, the typed blocks and what derives from them carry over too."""
         outcome, transfer, before = self._apply(v, u)
-        if outcome.applied:
-            u = int(u)
-            held = np.count_nonzero(self.src == u) + np.count_nonzero(self.dst == u) > len(transfer.records)
-            if not (outcome.replacement and held):  # else u*'s own links turned live too
-                self._carry_over(before, transfer, int(v), blocks)
+        if outcome.applied and not (outcome.replacement and self._held_links(int(u), transfer)):
+            self._carry_over(before, transfer, int(v), blocks)  # else u*'s own links turned live too
         return outcome
+
+    def _held_links(self, u: int, transfer: Transfer) -> bool:
+        """Whether u holds links besides the ones `transfer` just moved to it."""
+        return np.count_nonzero(self.src == u) + np.count_nonzero(self.dst == u) > len(transfer.records)
 
     def _apply(self, v, u) -> tuple[Outcome, Transfer | None, dict]:
         """`apply` without the carry-over, the links that moved (None if rejected) and the
@@ -406,7 +407,7 @@ class SwarmState:
                 )
                 rejected = Rejected(f"infeasible: v={v} ({name[v]}) {why}")
         if rejected is not None:
-            return Outcome(applied=False, reason=rejected.reason), None, self._cache
+            return Outcome(applied=False, reason=rejected.reason), None, {}
         before = dict(self._cache)
         replacement = self.state[u] == STANDBY
         for r, side in zip(transfer.records.tolist(), transfer.sides.tolist()):
