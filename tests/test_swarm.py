@@ -211,6 +211,26 @@ def test_feasible_set_matches_plan_transfer(attacked_states):
     assert seen_blocked > 0  # the exclusion path (u is the peer / holds the link) was exercised
 
 
+def test_the_feasible_actions_of_a_few_nodes_are_the_full_sets(attacked_states, monkeypatch):
+    """`feasible_of(nodes)` on a state with no cached set builds it from those nodes' links
+    only, its pairs those of `feasible()`; and the exclusions found by sorting only the
+    records a few links match (FEW_LINKS: forced here for every call) are the full sort's."""
+    seen_blocked = 0
+    for state in attacked_states[::3]:
+        full = state.feasible()
+        pv, pu = full.pairs()
+        for few in (10**9, swarm.FEW_LINKS):  # the path for a few links everywhere, then as shipped
+            monkeypatch.setattr(swarm, "FEW_LINKS", few)
+            rebuilt = uncached_copy(state).feasible()
+            assert np.array_equal(rebuilt.blocked, full.blocked) and np.array_equal(rebuilt.need, full.need)
+            for some in (full.nodes[:1], full.nodes[1::3], full.nodes):
+                sub_v, sub_u = uncached_copy(state).feasible_of(some).pairs(some)
+                mine = np.isin(pv, some)
+                assert np.array_equal(sub_v, pv[mine]) and np.array_equal(sub_u, pu[mine])
+        seen_blocked += len(full.blocked)
+    assert seen_blocked > 0
+
+
 def test_pair_at_and_best_pair_match_the_listed_pairs(attacked_states):
     """The k-th pair and the best pair by a node key, from the factored set, are those of the
     listed pairs (best: the largest key[u], ties the lowest (v, u)); blocked pairs included."""

@@ -267,7 +267,7 @@ class LearnedPolicy:
         self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, nodes: np.ndarray
     ) -> _Scored | None:
         """The feasible pairs of `nodes`, previewed and scored (None if they have none)."""
-        pv, pu = state.feasible().pairs(nodes)
+        pv, pu = state.feasible_of(nodes).pairs(nodes)
         return self._scored(state, z, context, pv, pu) if len(pv) else None
 
     def _scored(

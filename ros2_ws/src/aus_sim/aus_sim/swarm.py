@@ -36,6 +36,7 @@ from .topology import Topology, slot_degrees
 ACTIVE, FAILED, STANDBY = NodeState.ACTIVE, NodeState.FAILED, NodeState.STANDBY
 DENSE_MAX_NODES = 500  # typed adjacency blocks are dense below this size: faster than scipy there
 PREVIEW_CHUNK = 4096  # pairs previewed per vectorised batch (bounds memory at large sizes)
+FEW_LINKS = 64  # `_excluded` with fewer than 1/FEW_LINKS of the records as links sorts only the records they match
 
 # For each node type, the loop edge types of its predecessors and successors on the
 # operation loop T->S->D->I->T, with the node's side of each: (edge type, side).
@@ -677,8 +678,18 @@ class SwarmState:
         """Every feasible action (v, u), as two int64 arrays sorted by (v, u)."""
         return self._cached("feasible_pairs", lambda: self.feasible().pairs())
 
-    def _feasible_set(self) -> FeasibleSet:
+    def feasible_of(self, nodes: np.ndarray) -> FeasibleSet:
+        """The feasible actions whose v is one of `nodes` (its `pairs(nodes)` are `feasible()`'s):
+        `feasible()` if it is cached, else built from those nodes' orphaned links only (a
+        policy's copy after each virtual choice needs one node's candidates, not all of them)."""
+        cached = self._cache.get("feasible")
+        return cached if cached is not None else self._feasible_set(np.asarray(nodes, np.int64))
+
+    def _feasible_set(self, only: np.ndarray | None = None) -> FeasibleSet:
         _, v, p, side, e = self.orphans()
+        if only is not None:
+            mine = np.isin(v, only)
+            v, p, side, e = v[mine], p[mine], side[mine], e[mine]
         spare = self.spare()
         ok = spare[p, 2 * e + (1 - side)] > 0  # the peer can take the link back
         v, p, side, e = v[ok], p[ok], side[ok], e[ok]
@@ -732,9 +743,13 @@ class SwarmState:
         rows, nodes = [np.arange(n)], [peers]
         for side, keys, holders in ((OUT, key_by_dst, self.src), (IN, key_by_src, self.dst)):
             links = np.flatnonzero(sides == side)
-            order = np.argsort(keys, kind="stable")
-            sorted_keys = keys[order]
             query = peers[links] * len(EDGE_TYPES) + etypes[links]
+            if len(query) * FEW_LINKS < len(keys):  # a few links: sort only the records they match
+                held = np.flatnonzero(np.isin(keys, query))
+                order = held[np.argsort(keys[held], kind="stable")]
+            else:
+                order = np.argsort(keys, kind="stable")
+            sorted_keys = keys[order]
             lo = np.searchsorted(sorted_keys, query, "left")
             hi = np.searchsorted(sorted_keys, query, "right")
             counts = hi - lo
