@@ -12,7 +12,7 @@ from aus_msgs_py.messages import TeacherStep
 from aus_sim.budget import check_budget
 from aus_sim.episode import Action, Actions, EpisodeSpec
 from aus_sim.observation import Observation, features_of, observe, repair_features
-from aus_sim.swarm import PreviewChange, SwarmState
+from aus_sim.swarm import PreviewChange, Previews, SwarmState
 
 from .agent import Agent, teacher_step
 from .baselines import episode_rng, greedy_order, lookahead, next_step_features, update_lookahead
@@ -208,10 +208,8 @@ class LearnedPolicy:
                 break
             virtual = state.copy() if virtual is state else virtual
             _, change = virtual.apply_tracked(*chosen[-1])  # feasible: one of the copy's feasible pairs
-            pairs = self._rescored(virtual, z, context, pairs, change)
-            if width < len(ranked):
-                pairs = _joined(pairs, self._candidates(virtual, z, context, ranked[width : width + 1]))
-                width += 1
+            pairs = self._rescored(virtual, z, context, pairs, change, ranked[width : width + 1])
+            width = min(width + 1, len(ranked))
             if pairs is None:
                 ranked = self._ranked(virtual, z, context, torch.from_numpy(repair_features(virtual)))
                 pairs, width = self._candidates(virtual, z, context, ranked[: self.shortlist]), self.shortlist
@@ -278,9 +276,11 @@ class LearnedPolicy:
         pv: np.ndarray,
         pu: np.ndarray,
         extra: np.ndarray | None = None,
+        previews: Previews | None = None,
     ) -> _Scored:
-        """The pairs previewed and scored; `extra`: more feature columns (a reranking head's)."""
-        p = state.previews_of(pv, pu)
+        """The pairs previewed (unless their `previews` are given) and scored; `extra`: more
+        feature columns (a reranking head's)."""
+        p = state.previews_of(pv, pu) if previews is None else previews
         features = torch.from_numpy(
             features_of(p) if extra is None else np.concatenate([features_of(p), extra], axis=1)
         )
@@ -292,30 +292,51 @@ class LearnedPolicy:
         return _Scored(pv, pu, logits, p.links, features)
 
     def _rescored(
-        self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, pairs: _Scored, change: PreviewChange
+        self,
+        state: SwarmState,
+        z: torch.Tensor,
+        context: torch.Tensor,
+        pairs: _Scored,
+        change: PreviewChange,
+        grow: np.ndarray,
     ) -> _Scored | None:
         """`pairs` after an action, updated in place: the stale ones previewed and scored again
-        on `state`, the infeasible ones (no link to restore) left out; None if none is left."""
+        on `state`, the infeasible ones (no link to restore) left out, then the feasible pairs
+        of the nodes `grow` (the stale and the new pairs in one preview); None if none is left."""
         emptied = change.emptied(pairs.pv)
         pairs.links[emptied] = 0
         stale = np.flatnonzero(change.stale(pairs.pv, pairs.pu) & ~emptied)
-        if len(stale):
-            fresh = self._scored(state, z, context, pairs.pv[stale], pairs.pu[stale])
-            pairs.logits[stale], pairs.links[stale], pairs.features[stale] = fresh.logits, fresh.links, fresh.features
+        new_v, new_u = state.feasible_of(grow).pairs(grow) if len(grow) else (stale[:0], stale[:0])
+        k, added = len(stale), None
+        if k + len(new_v):  # one preview of both; each scored as its own batch, as before (the same float rounding)
+            previews = state.previews_of(
+                np.concatenate([pairs.pv[stale], new_v]), np.concatenate([pairs.pu[stale], new_u])
+            )
+            if k:
+                fresh = self._scored(state, z, context, pairs.pv[stale], pairs.pu[stale], previews=previews.rows(0, k))
+                pairs.logits[stale], pairs.links[stale], pairs.features[stale] = (
+                    fresh.logits,
+                    fresh.links,
+                    fresh.features,
+                )
+            if len(new_v):
+                added = self._scored(state, z, context, new_v, new_u, previews=previews.rows(k, None))
         keep = pairs.links > 0
-        if keep.all():
-            return pairs
-        if not keep.any():
-            return None
-        kept = np.flatnonzero(keep)  # an index: 3x faster than a boolean mask on the tensors
-        rows = torch.from_numpy(kept)
-        return _Scored(
-            pairs.pv[kept],
-            pairs.pu[kept],
-            pairs.logits.index_select(0, rows),
-            pairs.links[kept],
-            pairs.features.index_select(0, rows),
-        )
+        if not keep.all():
+            kept = np.flatnonzero(keep)  # an index: 3x faster than a boolean mask on the tensors
+            rows = torch.from_numpy(kept)
+            pairs = (
+                _Scored(
+                    pairs.pv[kept],
+                    pairs.pu[kept],
+                    pairs.logits.index_select(0, rows),
+                    pairs.links[kept],
+                    pairs.features.index_select(0, rows),
+                )
+                if len(kept)
+                else None
+            )
+        return _joined(pairs, added)
 
     def _act_among(
         self, state: SwarmState, z: torch.Tensor, context: torch.Tensor, nodes: np.ndarray, noop: torch.Tensor | None

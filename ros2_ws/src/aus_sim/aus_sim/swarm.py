@@ -100,6 +100,11 @@ class Previews:
     metapath: np.ndarray
     replacement: np.ndarray
 
+    def rows(self, start: int, stop: int | None) -> Previews:
+        """The previews of pairs start..stop - 1 (views)."""
+        part = slice(start, stop)
+        return Previews(**{name: getattr(self, name)[part] for name in self.__dataclass_fields__})
+
 
 @dataclass(frozen=True)
 class PreviewChange:
