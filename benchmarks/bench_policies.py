@@ -17,6 +17,8 @@ aus-eval's worker processes).
 from __future__ import annotations
 
 import argparse
+import sys
+import time
 
 import numpy as np
 import torch
@@ -59,12 +61,16 @@ def main(argv=None) -> None:
     rows = []
     for nodes in sizes:
         times, total_R = {name: [] for name in names}, dict.fromkeys(names, 0.0)
-        for seed in eval_seeds(args.episodes):
+        for k, seed in enumerate(eval_seeds(args.episodes), start=1):
             spec = EpisodeSpec(generate(nodes, seed), "MA", 0.5, seed, budget=resolve_budget(args.budget, nodes))
             for name in names:  # in turns: one episode each
+                started = time.perf_counter()
                 episode_times, R = timed_episode(name, spec)
                 times[name] += episode_times
                 total_R[name] += R / args.episodes
+                print(f"bench_policies: {nodes} nodes, B = {spec.budget}, episode {k}/{args.episodes} (seed {seed}): "
+                      f"{labels[name]} median {np.median(episode_times):.2f} ms over {len(episode_times)} decisions, "
+                      f"R {R:.3f} ({time.perf_counter() - started:.0f} s)", file=sys.stderr, flush=True)  # fmt: skip
         medians = {labels[name]: float(np.median(times[name])) for name in names}
         for name in names:
             rows.append({"nodes": nodes, "budget": resolve_budget(args.budget, nodes), "policy": labels[name], "decisions": len(times[name]), "median_ms": medians[labels[name]],

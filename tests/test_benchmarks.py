@@ -35,10 +35,14 @@ def test_breakdown_times_the_parts_inside_act_and_restores_them(tmp_path):
     )  # Greedy runs no network, previews every pair
 
 
-def test_policy_benchmark_ratios_are_medians_of_the_same_run(tmp_path):
+def test_policy_benchmark_ratios_are_medians_of_the_same_run(tmp_path, capsys):
     bench_policies.main(["--sizes", "30", "--episodes", "1", "--policies", f"greedy,mdn,{STUDENT}", "--baselines", "greedy,teacher",
                          "--out", str(tmp_path)])  # fmt: skip
     rows = {r["policy"]: r for r in json.loads((tmp_path / "bench_policies.json").read_text())}
+    progress = capsys.readouterr().err.splitlines()  # one line per episode played, as it ends
+    assert [line.split(": ")[2].split()[0] for line in progress if line.startswith("bench_policies: 30 nodes")] == [
+        "greedy", "mdn", "student"
+    ]  # fmt: skip
     assert set(rows) == {"greedy", "mdn", "student"} and all(r["decisions"] == 50 for r in rows.values())
     for row in rows.values():
         assert row["x_greedy"] == pytest.approx(row["median_ms"] / rows["greedy"]["median_ms"])
