@@ -16,8 +16,13 @@ by default, the same for every policy, so episodes pair):
   sustains with no missed step. The rule: the rates of --ladder-rates are tried fastest
   first, each with one short episode of --probe-policy (--probe-scenario MA at --damage,
   seed --seed, --probe-horizon steps; a fresh pair of processes per rate); the
-  first rate with 0 missed steps is the rate of every policy there (if none has 0, the
-  slowest is used and the report says so).
+  first rate whose probe has 0 missed steps and a step latency p99 within --probe-headroom
+  of the period is the rate of every policy there (if none passes, the slowest is used and
+  the report says so). The headroom: a probe that only just keeps up does not make a rate
+  sustained, since in real time one late answer leaves a step unrepaired, the next list
+  longer and slower, and the policy can fall a step behind for the rest of the episode
+  (seen: a 20-step probe at 2 Hz with a p99 of 0.89 of the period, then 49 of 50 steps
+  missed in MA-50 episodes).
 
 Each part runs, for every policy and scenario, one aus-sim process of --episodes episodes
 against a fresh aus-policy process, which first answers a lockstep warm-up episode of
@@ -143,6 +148,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="steps of each probe episode (default: %(default)s: the attack's steps 1..10 and as many after)",
     )
     add(
+        "--probe-headroom",
+        type=float,
+        default=0.8,
+        help="fraction of the step period within which the probe's step latency p99 must stay (default: %(default)s)",
+    )
+    add(
         "--warmup-steps",
         type=int,
         default=2,
@@ -205,6 +216,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     for option in ("episodes", "horizon", "probe_horizon"):
         if getattr(args, option) < 1:
             parser.error(f"--{option.replace('_', '-')} must be at least 1")
+    if not 0 < args.probe_headroom <= 1:
+        parser.error(f"--probe-headroom must be a fraction of the step period in (0, 1], got {args.probe_headroom}")
     if not 0 <= args.time_budget < 1:
         parser.error(f"--time-budget must be a fraction of the step period in [0, 1), got {args.time_budget}")
     if args.warmup_steps < 0:
@@ -388,14 +401,19 @@ class Bench:
         return rows, answers
 
 
-def climb_ladder(rates: list[float], probe) -> tuple[float, bool]:
+def climb_ladder(rates: list[float], probe, headroom: float) -> tuple[float, bool]:
     """The ladder rule: `probe(rate)` (an episode row) for each rate, fastest first, until one
-    has no missed step; (that rate, True), or (the slowest rate, False) if every one missed."""
+    passes (`probe_passes`); (that rate, True), or (the slowest rate, False) if none did."""
     rates = sorted(rates, reverse=True)
     for rate in rates:
-        if probe(rate)["missed"] == 0:
+        if probe_passes(probe(rate), headroom):
             return rate, True
     return rates[-1], False
+
+
+def probe_passes(row: dict, headroom: float) -> bool:
+    """No missed step, and the step latency p99 within `headroom` of the period."""
+    return row["missed"] == 0 and float(row["latency_p99_ms"]) <= 1e3 * headroom / row["rate_hz"]
 
 
 # ----- aggregation --------------------------------------------------------------------------
@@ -515,11 +533,18 @@ def ladder_section(meta: dict) -> list[str]:
              f"{first['horizon']} steps, B = {first['budget']}.", "",
              "| rate Hz | missed steps | stale | decision p50 / p99 ms | step latency p50 / p99 ms | R (probe) | |",
              "|---:|---:|---:|---:|---:|---:|---|"]  # fmt: skip
+    headroom = meta.get("probe_headroom", 1.0)
     for r in ladder:
         verdict = (
             "**the rate**"
-            if r["rate_hz"] == meta["ladder_rate"] and r["missed"] == 0
-            else ("missed steps" if r["missed"] else "")
+            if r["rate_hz"] == meta["ladder_rate"] and probe_passes(r, headroom)
+            else (
+                "missed steps"
+                if r["missed"]
+                else f"p99 above {headroom:g} of the period"
+                if not probe_passes(r, headroom)
+                else ""
+            )
         )
         lines.append(f"| {r['rate_hz']:g} | {r['missed']} of {r['horizon']} | {r['stale']} | {_pair(r['decision_p50_ms'], r['decision_p99_ms'])} | "
                      f"{_pair(r['latency_p50_ms'], r['latency_p99_ms'])} | {_f(r['R'])} | {verdict} |")  # fmt: skip
@@ -527,7 +552,7 @@ def ladder_section(meta: dict) -> list[str]:
     if untried:
         lines += ["", f"Slower rates not tried: {', '.join(untried)} Hz."]
     if not meta["ladder_sustained"]:
-        lines += ["", f"**No rate of the ladder was sustained** (every probe missed steps): the {first['nodes']:,}-node runs below use the "
+        lines += ["", f"**No rate of the ladder was sustained** (no probe kept up with headroom): the {first['nodes']:,}-node runs below use the "
                       f"slowest, {meta['ladder_rate']:g} Hz, and its missed steps count as the student's too."]  # fmt: skip
     return lines + [""]
 
@@ -541,8 +566,8 @@ def render(meta: dict, rows: list[dict], answers: list[dict]) -> tuple[list[str]
     seeds = f"{meta['seed_start']}..{meta['seed_start'] + meta['episodes'] - 1}"
     ladder_rule = (f"the fastest of {', '.join(f'{x:g}' for x in meta['ladder_rates'])} Hz at which one probe episode of "
                    f"{meta['probe_label']} ({meta['probe_scenario']} at {100 * meta['damage']:g} % damage, seed {meta['seed_start']}, "
-                   f"{meta['probe_horizon']} steps) has no missed step, the rates tried fastest first and the first without a missed "
-                   "step taken")  # fmt: skip
+                   f"{meta['probe_horizon']} steps) has no missed step and a step latency p99 within {meta.get('probe_headroom', 1.0):g} "
+                   "of the period, the rates tried fastest first and the first that passes taken")  # fmt: skip
     lines = [
         "# Real time: the live system in two processes at fixed rates",
         "",
@@ -672,7 +697,7 @@ def main(argv=None) -> int:
         "episodes": args.episodes, "seed_start": args.seed_start, "horizon": args.horizon, "budget": args.budget,
         "domain": args.domain, "ladder_nodes": args.ladder_nodes, "ladder_rates": args.ladder_rates, "ladder_rate": None,
         "ladder_sustained": False, "ladder": [], "probe_label": args.probe_label, "probe_scenario": args.probe_scenario,
-        "probe_horizon": args.probe_horizon, "warmup_steps": args.warmup_steps, "time_budget": args.time_budget, "out": str(args.out), "code": code_facts(),
+        "probe_horizon": args.probe_horizon, "probe_headroom": args.probe_headroom, "warmup_steps": args.warmup_steps, "time_budget": args.time_budget, "out": str(args.out), "code": code_facts(),
     }  # fmt: skip
     parts = [(p, n) for p, n in (("fixed", args.fixed_nodes), ("ladder", args.ladder_nodes)) if n]
     total = len(parts) * len(args.policies) * len(args.scenarios)
@@ -714,16 +739,19 @@ def main(argv=None) -> int:
                     rows.extend(new_rows)
                     answers.extend(new_answers)
                     meta["ladder"].append(new_rows[0])
-                    progress(f"probe at {rate:g} Hz: {new_rows[0]['missed']} missed step(s) of {args.probe_horizon}")
+                    progress(f"probe at {rate:g} Hz: {new_rows[0]['missed']} missed step(s) of {args.probe_horizon}, step latency p99 "
+                             f"{float(new_rows[0]['latency_p99_ms']):.0f} ms of a {1e3 / rate:.0f} ms period")  # fmt: skip
                     return new_rows[0]
 
-                rate, meta["ladder_sustained"] = climb_ladder(args.ladder_rates, probe)
+                rate, meta["ladder_sustained"] = climb_ladder(args.ladder_rates, probe, args.probe_headroom)
                 meta["ladder_rate"] = rate
                 if meta["ladder_sustained"]:
-                    progress(f"the rate at {nodes} nodes: {rate:g} Hz (the fastest probe without a missed step)")
+                    progress(
+                        f"the rate at {nodes} nodes: {rate:g} Hz (the fastest probe without a missed step, within the headroom)"
+                    )
                 else:
                     progress(
-                        f"warning: no rate of the ladder without missed steps; {nodes} nodes run at the slowest, {rate:g} Hz"
+                        f"warning: no probe of the ladder kept up with headroom; {nodes} nodes run at the slowest, {rate:g} Hz"
                     )
             for policy, label in zip(args.policies, args.labels):
                 for scenario in args.scenarios:

@@ -122,7 +122,7 @@ def meta(**overrides):
          "machine": "2 CPU cores (AMD EPYC); load average 0.1 / 0.2 / 0.3", "code": "commit abc1234", "domain": 171,
          "reference": "student", "labels": ["student", "greedy"], "scenarios": ["SA", "MA"], "damage": 0.5, "episodes": 2,
          "seed_start": 1_000_000, "horizon": 50, "budget": "auto", "ladder_nodes": 10000, "ladder_rates": [10.0, 5.0, 2.0, 1.0],
-         "ladder_rate": 2.0, "ladder_sustained": True, "probe_label": "student", "probe_scenario": "MA", "probe_horizon": 20,
+         "ladder_rate": 2.0, "ladder_sustained": True, "probe_label": "student", "probe_scenario": "MA", "probe_horizon": 20, "probe_headroom": 0.8,
          "out": "runs/bench-realtime"}  # fmt: skip
     m["ladder"] = [{**row("student", "MA", 1_000_000, 0.1, missed=m_, part="probe", nodes=10000, rate=r), "horizon": 20}
                    for r, m_ in ((10.0, 18), (5.0, 3), (2.0, 0))]  # fmt: skip
@@ -135,7 +135,7 @@ def test_report_states_the_rule_the_ladder_and_both_parts(synthetic):
     text = "\n".join(lines)
     for expected in ("- command: `python benchmarks/bench_realtime.py`", "2026-12-18 21:00 UTC", "2 CPU cores", "commit abc1234",
                      "the fastest of 10, 5, 2, 1 Hz at which one probe episode of student (MA at 50 % damage, seed 1000000, 20 steps) "
-                     "has no missed step", "**2 Hz**", "## The rate ladder at 10,000 nodes", "| 2 | 0 of 20 |", "**the rate**",
+                     "has no missed step and a step latency p99 within 0.8 of the period", "**2 Hz**", "## The rate ladder at 10,000 nodes", "| 2 | 0 of 20 |", "**the rate**",
                      "Slower rates not tried: 1 Hz.", "## 1,000 nodes at 10 Hz (fixed rate, B = 6)",
                      "## 10,000 nodes at 2 Hz (the ladder's rate, B = 6)", "ΔR vs student"):  # fmt: skip
         assert expected in text, expected
@@ -164,20 +164,24 @@ def test_report_says_when_no_rate_was_sustained_or_the_run_was_cut(synthetic):
     assert "use the slowest, 2 Hz" in text and "**incomplete: interrupted**" in text and "**the rate**" not in text
 
 
-def test_ladder_takes_the_fastest_rate_without_a_missed_step_and_stops_there():
+def test_ladder_takes_the_fastest_rate_that_keeps_up_with_headroom_and_stops_there():
     tried = []
 
-    def probe(missed_at):
+    def probe(missed_at, p99_ms=None):
         def run(rate):
             tried.append(rate)
-            return {"missed": missed_at.get(rate, 0)}
+            return {"missed": missed_at.get(rate, 0), "rate_hz": rate, "latency_p99_ms": (p99_ms or {}).get(rate, 10.0)}
 
         return run
 
-    assert br.climb_ladder([3.0, 10.0, 5.0, 4.0], probe({10.0: 7, 5.0: 1})) == (4.0, True)
+    assert br.climb_ladder([3.0, 10.0, 5.0, 4.0], probe({10.0: 7, 5.0: 1}), 0.8) == (4.0, True)
     assert tried == [10.0, 5.0, 4.0]  # fastest first; 3 Hz is not tried
     tried.clear()
-    assert br.climb_ladder([2.0, 1.0], probe({2.0: 3, 1.0: 1})) == (1.0, False) and tried == [2.0, 1.0]
+    assert br.climb_ladder([2.0, 1.0], probe({2.0: 3, 1.0: 1}), 0.8) == (1.0, False) and tried == [2.0, 1.0]
+    tried.clear()  # no missed step, but a p99 of 0.89 of the period at 2 Hz: not sustained
+    assert br.climb_ladder([2.0, 1.0], probe({}, {2.0: 443.0, 1.0: 443.0}), 0.8) == (1.0, True) and tried == [2.0, 1.0]
+    assert br.probe_passes({"missed": 0, "rate_hz": 2.0, "latency_p99_ms": 400.0}, 0.8)
+    assert not br.probe_passes({"missed": 0, "rate_hz": 2.0, "latency_p99_ms": float("nan")}, 0.8)
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -194,6 +198,7 @@ def test_ladder_takes_the_fastest_rate_without_a_missed_step_and_stops_there():
     (["--policies", "greedy", "--reference", "kcom"], "--reference 'kcom' is not one of"),
     (["--domain", "300"], "--domain must be a ROS_DOMAIN_ID"),
     (["--time-budget", "1"], "--time-budget must be a fraction of the step period in [0, 1)"),
+    (["--probe-headroom", "0"], "--probe-headroom must be a fraction of the step period in (0, 1]"),
 ])  # fmt: skip
 def test_bad_arguments_stop_before_any_run(argv, message, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
