@@ -535,17 +535,12 @@ def ladder_section(meta: dict) -> list[str]:
              "|---:|---:|---:|---:|---:|---:|---|"]  # fmt: skip
     headroom = meta.get("probe_headroom", 1.0)
     for r in ladder:
-        verdict = (
-            "**the rate**"
-            if r["rate_hz"] == meta["ladder_rate"] and probe_passes(r, headroom)
-            else (
-                "missed steps"
-                if r["missed"]
-                else f"p99 above {headroom:g} of the period"
-                if not probe_passes(r, headroom)
-                else ""
-            )
-        )
+        if r["missed"]:
+            verdict = "missed steps"
+        elif not probe_passes(r, headroom):
+            verdict = f"p99 above {headroom:g} of the period"
+        else:
+            verdict = "**the rate**" if r["rate_hz"] == meta["ladder_rate"] else ""
         lines.append(f"| {r['rate_hz']:g} | {r['missed']} of {r['horizon']} | {r['stale']} | {_pair(r['decision_p50_ms'], r['decision_p99_ms'])} | "
                      f"{_pair(r['latency_p50_ms'], r['latency_p99_ms'])} | {_f(r['R'])} | {verdict} |")  # fmt: skip
     untried = [f"{x:g}" for x in meta["ladder_rates"] if x not in {r["rate_hz"] for r in ladder}]

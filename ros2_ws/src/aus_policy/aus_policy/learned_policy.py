@@ -321,21 +321,16 @@ class LearnedPolicy:
                 )
             if len(new_v):
                 added = self._scored(state, z, context, new_v, new_u, previews=previews.rows(k, None))
-        keep = pairs.links > 0
-        if not keep.all():
-            kept = np.flatnonzero(keep)  # an index: 3x faster than a boolean mask on the tensors
+        kept = np.flatnonzero(pairs.links > 0)  # an index: 3x faster than a boolean mask on the tensors
+        if len(kept) < len(pairs.pv):
             rows = torch.from_numpy(kept)
-            pairs = (
-                _Scored(
-                    pairs.pv[kept],
-                    pairs.pu[kept],
-                    pairs.logits.index_select(0, rows),
-                    pairs.links[kept],
-                    pairs.features.index_select(0, rows),
-                )
-                if len(kept)
-                else None
-            )
+            pairs = _Scored(
+                pairs.pv[kept],
+                pairs.pu[kept],
+                pairs.logits.index_select(0, rows),
+                pairs.links[kept],
+                pairs.features.index_select(0, rows),
+            ) if len(kept) else None  # fmt: skip
         return _joined(pairs, added)
 
     def _act_among(
