@@ -477,6 +477,7 @@ def test_tracked_actions_carry_their_caches_over_exactly(scenario):
             episode.step(None)
         virtual, greedy, carried = episode.state.copy(), Greedy(), set()
         looked = lookahead(virtual)
+        virtual.feedback_ends()  # previews read it only for S and D nodes' pairs (not in an IA attack's)
         for _ in range(8):
             choice = greedy.choose(looked)
             if choice is None:

@@ -248,11 +248,12 @@ def loop_changes(node_type: int, u: np.ndarray, gained: tuple[np.ndarray, np.nda
     before, after = kind == 0, kind == 1
     n_targets = blocks.ts.shape[0]
     if node_type == NodeType.T:  # node -> s -> d -> i -> node, target: the node itself
+        # Path counts are whole numbers, so the three sums are exact in any order.
         delta = np.zeros(len(u))
-        np.add.at(delta, pair[after], blocks.st[node[after], u[pair[after]]])
-        np.add.at(delta, pair[before], blocks.ti[u[pair[before]], node[before]])
+        delta += np.bincount(pair[after], blocks.st[node[after], u[pair[after]]], minlength=len(u))
+        delta += np.bincount(pair[before], blocks.ti[u[pair[before]], node[before]], minlength=len(u))
         k_s, k_i = _same_pair(pair[after], pair[before], len(u))  # a new S and a new I together
-        np.add.at(delta, pair[after][k_s], blocks.si[node[after][k_s], node[before][k_i]])
+        delta += np.bincount(pair[after][k_s], blocks.si[node[after][k_s], node[before][k_i]], minlength=len(u))
         keep = np.flatnonzero(delta)
         return keep, u[keep], delta[keep]
     identity = lambda p, n: (p, n, np.ones(len(p)))  # noqa: E731 - a neighbour that is the target

@@ -46,6 +46,8 @@ _LOOP_NEIGHBOURS = {
     NodeType.I: ((DI, IN), (IT, OUT)),
     NodeType.T: ((IT, IN), (TS, OUT)),
 }
+_LOOP_LINK = np.isin(np.arange(len(EDGE_TYPES)), (TS, SD, DI, IT))  # by edge type: a link of the operation loop
+_PEER_LINK = np.isin(np.arange(len(EDGE_TYPES)), (SS, DD))  # by edge type: a peer link (P1, P2)
 
 
 class Rejected(NamedTuple):
@@ -606,38 +608,43 @@ class SwarmState:
         counts = hi - lo
         pair = np.repeat(np.arange(len(pv)), counts)
         link = np.repeat(lo, counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
-        u = pu[pair]
-        eligible = peer_ok[link] & (p[link] != u) & ~self._holds(u, p[link], side[link], e[link])
+        u, peer, link_side, link_type = pu[pair], p[link], side[link], e[link]
+        eligible = peer_ok[link] & (peer != u) & ~self._holds(u, peer, link_side, link_type)
         # u takes the eligible links of each slot in order, up to its spare capacity there.
-        slot = 2 * e[link] + side[link]
+        slot = 2 * link_type + link_side
         rank = np.cumsum(eligible)
         new_group = np.r_[True, (pair[1:] != pair[:-1]) | (slot[1:] != slot[:-1])]
         group = np.cumsum(new_group) - 1
         rank -= np.r_[0, rank][np.flatnonzero(new_group)][group]
-        taken = eligible & (rank <= self.spare()[u, slot])
+        taken = np.flatnonzero(eligible & (rank <= self.spare()[u, slot]))  # the entries whose link u takes
+        pair, peer, link_side, link_type = pair[taken], peer[taken], link_side[taken], link_type[taken]
 
         def per_pair(mask):
             return np.bincount(pair[mask], minlength=len(pv))
 
-        links = per_pair(taken)
-        loop_links = per_pair(taken & np.isin(e[link], (TS, SD, DI, IT)))
+        links = np.bincount(pair, minlength=len(pv))
+        loop_links = per_pair(_LOOP_LINK[link_type])
         gain = np.zeros(len(pv), np.int64)
         new_loops = np.zeros(len(pv), np.int64)
-        metapath = per_pair(taken & np.isin(e[link], (SS, DD))) > 0
+        metapath = per_pair(_PEER_LINK[link_type]) > 0
         loops, share = self.loops(), self.share[self.members[NodeType.T]]
         blocks = self.loop_blocks()
+        pair_type = self.node_type[pv]
+        entry_type = pair_type[pair]
         for node_type in NodeType:
-            rows = np.flatnonzero(self.node_type[pv] == node_type)
+            rows = np.flatnonzero(pair_type == node_type)
             if len(rows) == 0:
                 continue
             row_of = np.full(len(pv), -1)
             row_of[rows] = np.arange(len(rows))
             u_pos = self.position[pu[rows]]
+            mine = np.flatnonzero(entry_type == node_type)
+            row, neighbour, mine_side, mine_type = row_of[pair[mine]], peer[mine], link_side[mine], link_type[mine]
             gained = [], [], []
             for kind, (et, et_side) in enumerate(_LOOP_NEIGHBOURS[node_type]):
-                mask = taken & (e[link] == et) & (side[link] == et_side)
-                gained[0].append(row_of[pair[mask]])
-                gained[1].append(self.position[p[link[mask]]])
+                mask = (mine_type == et) & (mine_side == et_side)
+                gained[0].append(row[mask])
+                gained[1].append(self.position[neighbour[mask]])
                 gained[2].append(np.full(int(mask.sum()), kind))
             k, j, delta = metrics.loop_changes(node_type, u_pos, tuple(np.concatenate(g) for g in gained), blocks)
             if node_type == NodeType.T:  # the mission load moves with the links: share[u] += share[v]
@@ -651,28 +658,27 @@ class SwarmState:
             added = np.bincount(k, delta, minlength=len(rows))
             new_loops[rows] = added
             metapath[rows] |= added > 0
-            metapath[rows] |= self._closes_feedback_chain(node_type, u_pos, pair, link, taken, row_of, len(rows))
+            if node_type in (NodeType.S, NodeType.D):
+                metapath[rows] |= self._closes_feedback_chain(node_type, u_pos, row, neighbour, mine_type, len(rows))
         return Previews(pv, pu, links, loop_links, gain, new_loops, metapath, self.state[pu] == STANDBY)
 
-    def _closes_feedback_chain(self, node_type, u_pos, pair, link, taken, row_of, n_rows) -> np.ndarray:
-        """Per pair of one type: a restored S->D or D->S link closes an S->D->S chain (P4)."""
-        _, p, _, e, _, _ = self._orphan_links()
+    def _closes_feedback_chain(self, node_type, u_pos, row, peer, link_type, n_rows) -> np.ndarray:
+        """Per pair of one type (S or D): a restored S->D or D->S link closes an S->D->S chain
+        (P4). `row`, `peer`, `link_type`: the pair (its row within the type), the peer and the
+        type of every link the pairs' acting nodes take."""
         report_in, feedback_out = self.feedback_ends()
-        mine = taken & (row_of[pair] >= 0)
-        report, feedback = mine & (e[link] == SD), mine & (e[link] == DS)
-        gets_report = np.bincount(row_of[pair[report]], minlength=n_rows) > 0
-        gets_feedback = np.bincount(row_of[pair[feedback]], minlength=n_rows) > 0
+        report, feedback = link_type == SD, link_type == DS
         if node_type == NodeType.D:  # s -> u -> s' with a restored end
+            gets_report = np.bincount(row[report], minlength=n_rows) > 0
+            gets_feedback = np.bincount(row[feedback], minlength=n_rows) > 0
             has_in = gets_report | report_in[u_pos]
             has_out = gets_feedback | feedback_out[u_pos]
             return (gets_report & has_out) | (gets_feedback & has_in)
-        if node_type == NodeType.S:  # u -> d -> s' or s' -> d -> u through a restored link
-            closes_report = report.copy()
-            closes_report[report] = feedback_out[self.position[p[link[report]]]]
-            closes_feedback = feedback.copy()
-            closes_feedback[feedback] = report_in[self.position[p[link[feedback]]]]
-            return np.bincount(row_of[pair[closes_report | closes_feedback]], minlength=n_rows) > 0
-        return np.zeros(n_rows, bool)
+        # S: u -> d -> s' or s' -> d -> u through a restored link
+        closes = np.zeros(len(row), bool)
+        closes[report] = feedback_out[self.position[peer[report]]]  # the peer is a D node
+        closes[feedback] = report_in[self.position[peer[feedback]]]
+        return np.bincount(row[closes], minlength=n_rows) > 0
 
     # ----- all feasible actions ---------------------------------------------------
     def feasible(self) -> FeasibleSet:
