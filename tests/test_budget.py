@@ -434,6 +434,7 @@ CARRIED = {
     "record_keys": SwarmState._record_keys,
     "feedback_ends": SwarmState.feedback_ends,
     "loop_blocks": SwarmState.loop_blocks,
+    "offers": SwarmState._offers,
 }
 
 
@@ -468,9 +469,9 @@ def assert_same(mine, fresh, where: str) -> None:
 def test_tracked_actions_carry_their_caches_over_exactly(scenario):
     """`apply` (and so `apply_tracked`) updates the caches it derives from the old state (loop
     counts, typed blocks, live links, degrees, spare capacity, orphaned links, sorted record
-    keys, feedback ends and, with sparse blocks, the loop path counts) instead of recomputing
-    them: each equal to a recomputation after every virtual choice of Greedy-B (dense blocks at
-    185 nodes, sparse at 1,000)."""
+    keys, feedback ends, the slots each node offers and, with sparse blocks, the loop path
+    counts) instead of recomputing them: each equal to a recomputation after every virtual
+    choice of Greedy-B (dense blocks at 185 nodes, sparse at 1,000)."""
     for n_nodes in (185, 1000):
         episode = Episode(EpisodeSpec(generate(n_nodes, 1_000_002), scenario, 0.5, 1_000_002))
         for _ in range(6):

@@ -139,6 +139,12 @@ class Outcome:
     replacement: bool = False
 
 
+def _offers_of(alive: np.ndarray, spare: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`SwarmState._offers` of nodes that are `alive` (not failed) with `spare` capacity (n, N_SLOTS)."""
+    offer = alive[:, None] & (spare > 0)
+    return offer, (offer.astype(np.uint16) << np.arange(N_SLOTS, dtype=np.uint16)).sum(axis=1).astype(np.uint16)
+
+
 def _sparse(entries: tuple, like: sp.csr_array) -> sp.csr_array:
     """Entries (rows, cols, values) as a CSR array of `like`'s shape and type."""
     rows, cols, values = entries
@@ -494,6 +500,10 @@ class SwarmState:
                 cache["spare"] = spare = before["spare"].copy()
                 ends = np.unique(np.concatenate([src, dst]))
                 spare[ends] = np.maximum(self.capacity[ends] - degree[ends], 0)
+                if "offers" in before:  # only the ends' capacity changed; no node failed or recovered
+                    offer, bits = (column.copy() for column in before["offers"])
+                    offer[ends], bits[ends] = _offers_of(self.state[ends] != FAILED, spare[ends])
+                    cache["offers"] = offer, bits
         if "orphans" in before:
             kept = ~np.isin(before["orphans"][0], records)
             cache["orphans"] = tuple(column[kept] for column in before["orphans"])
@@ -701,12 +711,10 @@ class SwarmState:
         if only is not None:
             mine = np.isin(v, only)
             v, p, side, e = v[mine], p[mine], side[mine], e[mine]
-        spare = self.spare()
-        ok = spare[p, 2 * e + (1 - side)] > 0  # the peer can take the link back
+        ok = self.spare()[p, 2 * e + (1 - side)] > 0  # the peer can take the link back
         v, p, side, e = v[ok], p[ok], side[ok], e[ok]
         v_slot = 2 * e + side
-        offer = np.where(self.state[:, None] != FAILED, spare > 0, False)
-        offer_bits = (offer.astype(np.uint16) << np.arange(N_SLOTS, dtype=np.uint16)).sum(axis=1).astype(np.uint16)
+        offer, offer_bits = self._offers()
         nodes, link_node = np.unique(v, return_inverse=True)
         need = np.zeros(len(nodes), np.uint16)
         np.bitwise_or.at(need, link_node, (1 << v_slot).astype(np.uint16))
@@ -720,6 +728,15 @@ class SwarmState:
         np.add.at(slot_counts, (link_node, v_slot), 1)
         matching = (slot_counts[np.searchsorted(nodes, keys // n)] * offer[keys % n]).sum(axis=1)
         return FeasibleSet(self.node_type, self.members, nodes, need, offer_bits, keys[matching == excluded])
+
+    def _offers(self) -> tuple[np.ndarray, np.ndarray]:
+        """Which slots each node offers to take a link in (N, N_SLOTS): a node that has not
+        failed, with spare capacity there; and the same as one bit mask per node."""
+
+        def compute():
+            return _offers_of(self.state != FAILED, self.spare())
+
+        return self._cached("offers", compute)
 
     def _holds(self, u: np.ndarray, peers: np.ndarray, sides: np.ndarray, etypes: np.ndarray) -> np.ndarray:
         """Whether each node u already holds the link (its peer, v's side, type) it would take
