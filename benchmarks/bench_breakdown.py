@@ -17,7 +17,7 @@ import time
 from contextlib import contextmanager
 
 import torch
-from report import decision_time_arguments, shipped_models, write_report
+from report import decision_time_arguments, provenance, shipped_models, write_report
 
 from aus_policy import learned_policy
 from aus_policy.agent import Agent
@@ -99,6 +99,7 @@ def main(argv=None) -> None:
         f"| {r['nodes']} | {r['policy']} | {r['decision_ms']:.2f} | " + " | ".join(f"{r[p]:.2f}" for p in PARTS) + " |"
         for r in rows
     ]
+    lines += ["", provenance("bench_breakdown.py", argv)]
     write_report(args.out, "bench_breakdown", rows, lines)
 
 

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 import torch
-from report import decision_time_arguments, shipped_models, write_report
+from report import decision_time_arguments, provenance, shipped_models, write_report
 
 from aus_policy.evaluate import policy_labels
 from aus_policy.policy import play
@@ -80,6 +80,7 @@ def main(argv=None) -> None:
              "|---:|---:|---|---:|---:|---:|" + "---:|" * len(baselines) + "---:|"]  # fmt: skip
     lines += [f"| {r['nodes']} | {r['budget']} | {r['policy']} | {r['decisions']} | {r['median_ms']:.2f} | {r['p99_ms']:.2f} | "
               + "".join(f"{r[f'x_{b}']:.2f} | " for b in baselines) + f"{r['mean_R']:.3f} |" for r in rows]  # fmt: skip
+    lines += ["", provenance("bench_policies.py", argv)]
     write_report(args.out, "bench_policies", rows, lines)
 
 

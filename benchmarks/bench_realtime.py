@@ -50,7 +50,6 @@ import argparse
 import csv
 import math
 import os
-import platform
 import random
 import shlex
 import signal
@@ -64,7 +63,7 @@ from pathlib import Path
 
 import numpy as np
 from live import ActionListener, LiveRunError, live_env, policy_process, run_sim, wait_until
-from report import write_report
+from report import machine_facts, write_report
 
 from aus_msgs_py.options import add_renamed
 
@@ -632,17 +631,6 @@ def render(meta: dict, rows: list[dict], answers: list[dict]) -> tuple[list[str]
 
 
 # ----- machine facts ------------------------------------------------------------------------
-def machine_facts() -> str:
-    model = ""
-    try:
-        model = next(
-            (line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), ""
-        )
-    except OSError:
-        pass
-    return f"{os.cpu_count()} CPU cores{f' ({model})' if model else ''}, {platform.system()} {platform.release()}, Python {platform.python_version()}"
-
-
 def code_facts() -> str:
     def git(*a) -> str:
         try:

@@ -4,6 +4,11 @@ common ones before any timing."""
 
 import argparse
 import json
+import os
+import platform
+import shlex
+import sys
+import time
 from pathlib import Path
 
 from aus_sim.outputs import output_dir_arg, write_atomically
@@ -16,6 +21,24 @@ def add_out_argument(parser: argparse.ArgumentParser) -> None:
         default="runs/bench",
         help="folder for the report: NAME.md and NAME.json (default: runs/bench)",
     )
+
+
+def machine_facts() -> str:
+    """The machine a report was measured on: CPU count and model, OS and Python."""
+    model = ""
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            model = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")), "")
+    except OSError:
+        pass
+    cores = f"{os.cpu_count()} CPU cores{f' ({model})' if model else ''}"
+    return f"{cores}, {platform.system()} {platform.release()}, Python {platform.python_version()}"
+
+
+def provenance(script: str, argv: list[str] | None) -> str:
+    """The line a report ends with: the command that made it (`argv` None: this process's), when, and on what."""
+    command = shlex.join(["python", f"benchmarks/{script}", *(sys.argv[1:] if argv is None else argv)])
+    return f"Made by `{command}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {machine_facts()}."
 
 
 def write_report(out: Path, name: str, rows: list[dict], lines: list[str]) -> None:

@@ -47,7 +47,13 @@ def test_policy_benchmark_ratios_are_medians_of_the_same_run(tmp_path, capsys):
     for row in rows.values():
         assert row["x_greedy"] == pytest.approx(row["median_ms"] / rows["greedy"]["median_ms"])
         assert "x_teacher" not in row  # a baseline that was not measured gives no column
-    assert "| x greedy |" in (tmp_path / "bench_policies.md").read_text()
+    report = (tmp_path / "bench_policies.md").read_text()
+    assert "| x greedy |" in report
+    assert (
+        f"Made by `python benchmarks/bench_policies.py --sizes 30 --episodes 1 --policies greedy,mdn,{STUDENT}"
+        in report
+    )
+    assert "CPU cores" in report.splitlines()[-1]  # and on what machine
 
 
 def test_policy_benchmark_with_a_budget_times_whole_action_lists(tmp_path):
