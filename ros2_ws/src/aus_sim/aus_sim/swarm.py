@@ -648,11 +648,12 @@ class SwarmState:
             row_of = np.full(len(pv), -1)
             row_of[rows] = np.arange(len(rows))
             u_pos = self.position[pu[rows]]
-            mine = np.flatnonzero(entry_type == node_type)
-            row, neighbour, mine_side, mine_type = row_of[pair[mine]], peer[mine], link_side[mine], link_type[mine]
+            entries = np.flatnonzero(entry_type == node_type)  # the links this type's acting nodes take
+            row, neighbour = row_of[pair[entries]], peer[entries]
+            entry_side, entry_etype = link_side[entries], link_type[entries]
             gained = [], [], []
             for kind, (et, et_side) in enumerate(_LOOP_NEIGHBOURS[node_type]):
-                mask = (mine_type == et) & (mine_side == et_side)
+                mask = (entry_etype == et) & (entry_side == et_side)
                 gained[0].append(row[mask])
                 gained[1].append(self.position[neighbour[mask]])
                 gained[2].append(np.full(int(mask.sum()), kind))
@@ -669,7 +670,7 @@ class SwarmState:
             new_loops[rows] = added
             metapath[rows] |= added > 0
             if node_type in (NodeType.S, NodeType.D):
-                metapath[rows] |= self._closes_feedback_chain(node_type, u_pos, row, neighbour, mine_type, len(rows))
+                metapath[rows] |= self._closes_feedback_chain(node_type, u_pos, row, neighbour, entry_etype, len(rows))
         return Previews(pv, pu, links, loop_links, gain, new_loops, metapath, self.state[pu] == STANDBY)
 
     def _closes_feedback_chain(self, node_type, u_pos, row, peer, link_type, n_rows) -> np.ndarray:
@@ -733,10 +734,7 @@ class SwarmState:
         """Which slots each node offers to take a link in (N, N_SLOTS): a node that has not
         failed, with spare capacity there; and the same as one bit mask per node."""
 
-        def compute():
-            return _offers_of(self.state != FAILED, self.spare())
-
-        return self._cached("offers", compute)
+        return self._cached("offers", lambda: _offers_of(self.state != FAILED, self.spare()))
 
     def _holds(self, u: np.ndarray, peers: np.ndarray, sides: np.ndarray, etypes: np.ndarray) -> np.ndarray:
         """Whether each node u already holds the link (its peer, v's side, type) it would take
