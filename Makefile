@@ -26,7 +26,7 @@ help:
 	@echo "make eval-rollout  the rollout planner (Greedy's top 4 and the no-op, each scored by simulating the rest of the episode with Greedy) against Greedy, 12 scenarios x 30 seeds (~12 min; a rerun replaces it) -> $(OUT)/eval-rollout"
 	@echo "make eval-rollout-sampled  the same with each candidate averaged over 4 sampled futures of the attack (~40 min; a rerun replaces it, RESUME=1 finishes an interrupted one) -> $(OUT)/eval-rollout-sampled"
 	@echo "make expert  expert iteration: the rollout planner (K = 8) distilled into the shipped student, one DAgger round (~35 min) -> $(OUT)/expert (remove an earlier one first)"
-	@echo "make student-greedy2  issue 21: greedy2's episodes as bags, the shipped student as a reranking head (Greedy's top 4, next-step features) cloned from them (~12 min) -> $(OUT)/student-greedy2 (remove an earlier one first)"
+	@echo "make student-greedy2  issue 21: greedy2's episodes as bags, the shipped student as a reranking head (Greedy's top 16, next-step features) cloned from them (~12 min) -> $(OUT)/student-greedy2 (remove an earlier one first)"
 	@echo "make student-at-scale  issue 16: Greedy-B's episodes at 185-1,000 nodes (B = auto) as bags, the shipped student distilled from every choice of their action lists, validated at 185 and 1,000 nodes (~1 h) -> $(OUT)/student-at-scale (remove an earlier one first)"
 	@echo "make robustness  the paper's Fig. 4 grid: the same policies at 40/50/60 % damage x 4 attack modes x 50 topologies (~18 min; a rerun replaces it) -> $(OUT)/robustness (robustness.png)"
 	@echo "make lambda-grid  the paper's Fig. 5: students over lambda_KD:lambda_PaC, trained offline from 176 recorded episodes of the shipped teacher, validation and test R (~21 min) -> $(OUT)/lambda-grid"
@@ -132,14 +132,14 @@ expert: $(STAMP)
 		--learning-rate 1e-3 --dagger-rounds 1 --out $(OUT)/expert
 
 # Issue 21: a student that departs from Greedy where greedy2 does. greedy2's episodes as bags, and the
-# shipped student turned into a reranking head (Greedy's top 4 and the no-op, with next-step features)
-# cloned from them; its greedy bias and feature weights need the larger step size to move
+# shipped student turned into a reranking head (Greedy's top 16 and the no-op, greedy2's own K, with
+# next-step features) cloned from them; its greedy bias and feature weights need the larger step size to move
 # (docs/results/rollout-185-nodes.md, "A reranking student cloned from greedy2").
 student-greedy2: $(STAMP)
 	$(BIN)/python training/record_demos.py --policy greedy2 --episodes 256 --seed 1 $(RAY_OPTIONS) --out $(OUT)/student-greedy2/demos
 	$(BIN)/python training/train_student.py --bags $(OUT)/student-greedy2/demos --init models/student.ckpt --encoder models/teacher.ckpt \
-		--rerank 4 --epochs 16 --batch-episodes 8 --learning-rate 1e-2 --validation-seeds 2 --validate-every 4 --seed 1 \
-		--out $(OUT)/student-greedy2/student
+		--rerank 16 --epochs 16 --batch-episodes 8 --learning-rate 1e-2 --validation-seeds 2 --validate-every 4 --seed 1 \
+		--threads 1 --out $(OUT)/student-greedy2/student
 
 # Issue 16, part 4: one student for every size. Greedy-B's episodes at 185 to 1,000 nodes (B = auto)
 # as bags, and the shipped student distilled from every choice of their action lists (behaviour

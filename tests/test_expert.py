@@ -116,12 +116,15 @@ def test_a_reranking_student_clones_greedy2s_own_action_among_greedys_top_k(enco
     log = labelled_episode(TwoStepGreedy(), RolloutPlanner(candidates=1), spec, 0, encoder)
     (record,) = read_episodes(log.write_into(tmp_path))
     demonstrations = dataclasses.replace(record, teacher=[])  # greedy2's own bag, as record_demos.py writes it
-    student = with_rerank(Agent(dataclasses.replace(METHODS["student"], **SMALL)), 4)
+    student = with_rerank(Agent(dataclasses.replace(METHODS["student"], **SMALL)), TwoStepGreedy.TOP_K)
     episode = load_episode(demonstrations, student, encoder)
     departures = 0
     for step, (obs, probs, action) in enumerate(zip(episode.observations, episode.teacher_probs, record.actions)):
         state = state_of(next(g for g in record.graphs if g.step == step))
-        assert set(zip(obs.pv.tolist(), obs.pu.tolist())) == greedy_top(state, 4) and np.count_nonzero(probs) == 1
+        assert (
+            set(zip(obs.pv.tolist(), obs.pu.tolist())) == greedy_top(state, TwoStepGreedy.TOP_K)
+            and np.count_nonzero(probs) == 1
+        )
         played = 0 if action.is_noop else 1 + int(np.flatnonzero((obs.pv == action.v[0]) & (obs.pu == action.u[0]))[0])
         assert probs[played] == 1.0
         departures += played not in (0, 1)  # not Greedy's top pair (listed first)

@@ -131,10 +131,11 @@ def test_greedy_takes_the_max_gain_then_most_links_then_lowest_ids():
 
 def test_two_step_greedy_breaks_greedys_ties_by_what_they_leave_for_the_next_step():
     """It plays Greedy's action wherever Greedy's best gain is unique (or Greedy waits); among
-    the top actions of equal gain, the one whose next step gains most, then most often."""
-    ties = 0
+    the top actions of equal gain, the one whose next step gains most, then most often, then
+    one that keeps the standby spare."""
+    ties = spare_decided = 0
     for scenario in ("IA", "MA"):
-        spec = EpisodeSpec(generate(185, 1_000_003), scenario, 0.75, 1_000_003)
+        spec = EpisodeSpec(generate(185, 1_000_001), scenario, 0.75, 1_000_001)
         run, two_step = Episode(spec), TwoStepGreedy()
         while not run.done:
             state, looked = run.state, lookahead(run.state)
@@ -145,13 +146,15 @@ def test_two_step_greedy_breaks_greedys_ties_by_what_they_leave_for_the_next_ste
                 assert action == greedy
             else:
                 ties += 1
-                after = {  # the largest gain next, then the fewest gaining actions lost
-                    (int(looked.pv[r]), int(looked.pu[r])): (f[0], -f[1])
-                    for r, f in zip(tied, next_step_features(state, looked, tied))
+                replacement = state.previews_of(looked.pv[tied], looked.pu[tied]).replacement
+                after = {  # the largest gain next, then the fewest gaining actions lost, then no spare used
+                    (int(looked.pv[r]), int(looked.pu[r])): (f[0], -f[1], not spare)
+                    for r, f, spare in zip(tied, next_step_features(state, looked, tied), replacement)
                 }
                 assert action in after and after[action] == max(after.values())
+                spare_decided += len({key for key in after.values() if key[:2] == after[action][:2]}) > 1
             run.step(action)
-    assert ties > 0
+    assert ties > 0 and spare_decided > 0
 
 
 @pytest.mark.parametrize("scenario,damage", [("SA", 0.5), ("DA", 0.75), ("IA", 0.25), ("MA", 0.5)])

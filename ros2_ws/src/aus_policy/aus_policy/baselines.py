@@ -248,13 +248,15 @@ class Greedy(OnlinePolicy):
 
 class TwoStepGreedy(Greedy):
     """Greedy with a second step of lookahead for its ties: among Greedy's top TOP_K actions of
-    the largest gain, the one that leaves the largest gain for the next step, then the most
-    actions that gain (the fewest gaining actions lost: `next_step_features`), then Greedy's own order. The same actions as
-    Greedy wherever its best gain is unique; up to TOP_K more incremental lookaheads a step.
+    the largest gain, the one that leaves the largest gain for the next step, then the fewest
+    gaining actions lost (`next_step_features`), then a cooperation before a replacement (the
+    standby spare kept), then Greedy's own order. The same actions as Greedy wherever its best
+    gain is unique; up to TOP_K more incremental lookaheads a step. TOP_K = 16 and the spare
+    key were chosen on held-out topologies (docs/results/rollout-185-nodes.md).
     Not a method of the paper: a yardstick of how much a tie-break can hold (issue 21)."""
 
     name = "greedy2"
-    TOP_K = 4
+    TOP_K = 16
 
     def act(self, state: SwarmState) -> Action:
         looked = lookahead(state)
@@ -265,7 +267,8 @@ class TwoStepGreedy(Greedy):
         if len(rows) == 1:
             return int(looked.pv[rows[0]]), int(looked.pu[rows[0]])
         after = next_step_features(state, looked, rows)
-        best = rows[np.lexsort((np.arange(len(rows)), after[:, 1], -after[:, 0]))[0]]
+        replacement = state.previews_of(looked.pv[rows], looked.pu[rows]).replacement
+        best = rows[np.lexsort((np.arange(len(rows)), replacement, after[:, 1], -after[:, 0]))[0]]
         return int(looked.pv[best]), int(looked.pu[best])
 
     act_list = OnlinePolicy.act_list  # its own choice on the state the earlier ones leave, not Greedy-B's
