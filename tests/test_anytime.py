@@ -61,6 +61,33 @@ def test_a_deadline_admits_one_more_choice_only_if_one_as_long_as_the_last_still
     assert not deadline.fits() and deadline.stopped  # 0.032 + 0.003 >= 0.034
 
 
+def test_one_more_after_a_first_choice_is_judged_by_a_later_choice_s_cost_from_an_earlier_list(monkeypatch):
+    """A student's first choice is a cheap pick; each later one also applies and rescores. So the
+    judgment after the first uses the prior (an earlier list's later choice) when it is longer."""
+    clock = iter([0.0, 0.0, 0.001, 0.0, 0.0, 0.001])
+    monkeypatch.setattr(policy_module.time, "monotonic", lambda: next(clock))
+    without, cautious = Deadline(0.010), Deadline(0.010, prior=0.010)  # set at 0, due at 0.010
+    for deadline in (without, cautious):
+        deadline.begin()
+        deadline.fits()
+    assert not without.stopped  # 0.001 + 0.001 < 0.010: a second pick would end in time
+    assert cautious.stopped  # 0.001 + 0.010 >= 0.010: a second choice, as long as the earlier list's, would not
+    assert cautious.next_prior() == pytest.approx(0.005)  # cut after its first: the prior halves, it may be stale
+
+
+def test_the_next_prior_is_the_longest_later_choice_or_the_same_when_none_was_made(monkeypatch):
+    clock = iter([0.0, 0.0, 0.001, 0.011, 0.014, 0.0, 0.0, 0.001])
+    monkeypatch.setattr(policy_module.time, "monotonic", lambda: next(clock))
+    roomy = Deadline(1.0, prior=0.5)
+    roomy.begin()
+    assert roomy.fits() and roomy.fits() and roomy.fits()  # choices of 1, 10 and 3 ms
+    assert roomy.next_prior() == pytest.approx(0.010)  # the longest after the first (not the prior, not the first)
+    single = Deadline(1.0, prior=0.5)
+    single.begin()
+    single.fits()  # a one-choice list that ended of itself (its budget, or a no-op next)
+    assert not single.stopped and single.next_prior() == 0.5
+
+
 def test_the_naive_loop_stops_at_the_deadline_with_the_choices_it_made(monkeypatch, attacked):
     spec, state = attacked
     monkeypatch.setattr(policy_module.time, "monotonic", FakeClock(0.01))  # each choice takes 10 ms

@@ -43,11 +43,17 @@ class Deadline:
     one took, still ends before it. `choose_actions` calls `begin()` as the list starts, and a
     list policy again once its one-off work for the step is done (`choices_start`), so the
     first choice is timed alone (what came before it, decoding the graph, encoding the state,
-    is not a choice's cost). `stopped`: a list was cut short by it."""
+    is not a choice's cost). `stopped`: a list was cut short by it.
 
-    def __init__(self, seconds: float):
+    A first choice can be cheaper than the later ones (a student's first is a pick from its
+    shortlist; each later one also applies the earlier and rescores), so one more after the
+    first is judged by the longer of it and `prior`, a later choice's cost from an earlier
+    list, which the caller carries from list to list (`next_prior`)."""
+
+    def __init__(self, seconds: float, prior: float = 0.0):
         self._since = time.monotonic()
         self.at, self.stopped = self._since + seconds, False
+        self.prior, self.longest_later, self._timed = prior, 0.0, 0
 
     def begin(self) -> None:
         self._since = time.monotonic()
@@ -55,17 +61,28 @@ class Deadline:
     def fits(self) -> bool:
         now = time.monotonic()
         last, self._since = now - self._since, now
-        self.stopped = now + last >= self.at
+        self._timed += 1
+        if self._timed > 1:
+            self.longest_later = max(self.longest_later, last)
+        self.stopped = now + (max(last, self.prior) if self._timed == 1 else last) >= self.at
         return not self.stopped
 
+    def next_prior(self) -> float:
+        """The `prior` of the next list: this list's longest choice after its first; if it made
+        none, the same prior, or half of it when this list was cut after its first choice (so
+        that a prior from a slower moment cannot keep every list at one choice)."""
+        if self.longest_later:
+            return self.longest_later
+        return self.prior / 2 if self.stopped else self.prior
 
-def step_deadline(seconds: float, stamp_age_s: float, arrival_age_s: float) -> Deadline:
+
+def step_deadline(seconds: float, stamp_age_s: float, arrival_age_s: float, prior: float = 0.0) -> Deadline:
     """The deadline of a live step's list: `seconds` after the step's stamp (when the simulator
     took the step, its tick in real time; `stamp_age_s` ago on this clock), so that the time
     the simulator spent on the step, on publishing and on transport counts; or after the
     graph's arrival (`arrival_age_s` ago) if that leaves less (a stamp from a clock ahead of
-    this one)."""
-    return Deadline(seconds - max(stamp_age_s, arrival_age_s, 0.0))
+    this one). `prior`: a later choice's cost from an earlier list (`Deadline`)."""
+    return Deadline(seconds - max(stamp_age_s, arrival_age_s, 0.0), prior)
 
 
 def choices_start(deadline: Deadline | None) -> None:

@@ -203,6 +203,7 @@ class PolicyNode(Node):
         self.topology: Topology | None = None
         self.answered = self.duplicates = self.old_graphs = self.skipped = self.malformed = self.errors = self.lost = 0
         self.cut_short = 0  # answers the time budget cut short
+        self._choice_prior = 0.0  # seconds: a later choice's cost, by which a deadline judges one more after a first
         self._run_since_ns = 0  # when the current simulator run's first graph seen was signed
         self.unauthenticated = Counter(dict.fromkeys(REASONS, 0))
         self.failure_batches = self.failures_seen = 0
@@ -296,7 +297,9 @@ class PolicyNode(Node):
             self.get_logger().error(f"{self.name} failed to choose at step {s.step}: {type(exc).__name__}: {exc}; no-op",
                                     throttle_duration_sec=1.0)  # fmt: skip
         latency = time.perf_counter_ns() - start
-        self.cut_short += deadline is not None and deadline.stopped
+        if deadline is not None:
+            self.cut_short += deadline.stopped
+            self._choice_prior = deadline.next_prior()
         stamp = self.get_clock().now().nanoseconds
         self.last_step = s.step
         self.answered += 1
@@ -320,7 +323,7 @@ class PolicyNode(Node):
                 "choice (is the simulator's clock another host's? sync the clocks, or run without --time-budget)",
                 throttle_duration_sec=10.0,
             )
-        return step_deadline(self.time_budget, stamp_age, time.monotonic() - arrived)
+        return step_deadline(self.time_budget, stamp_age, time.monotonic() - arrived, self._choice_prior)
 
     def _take_queued_graph(self):
         """The next graph already delivered to the subscription, or None (taken as the executor takes it)."""
