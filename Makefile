@@ -26,7 +26,7 @@ help:
 	@echo "make eval-rollout  the rollout planner (Greedy's top 4 and the no-op, each scored by simulating the rest of the episode with Greedy) against Greedy, 12 scenarios x 30 seeds (~12 min; a rerun replaces it) -> $(OUT)/eval-rollout"
 	@echo "make eval-rollout-sampled  the same with each candidate averaged over 4 sampled futures of the attack (~40 min; a rerun replaces it, RESUME=1 finishes an interrupted one) -> $(OUT)/eval-rollout-sampled"
 	@echo "make expert  expert iteration: the rollout planner (K = 8) distilled into the shipped student, one DAgger round (~35 min) -> $(OUT)/expert (remove an earlier one first)"
-	@echo "make student-greedy2  issue 21: greedy2's episodes as bags, the shipped student as a reranking head (Greedy's top 16, next-step features) cloned from them (~12 min) -> $(OUT)/student-greedy2 (remove an earlier one first)"
+	@echo "make student-greedy2  issue 21: greedy2's episodes as bags, the shipped student as a reranking head (Greedy's top 16, next-step features) cloned from them (~20 min) -> $(OUT)/student-greedy2 (remove an earlier one first)"
 	@echo "make student-at-scale  issue 16: Greedy-B's episodes at 185-1,000 nodes (B = auto) as bags, the shipped student distilled from every choice of their action lists, validated at 185 and 1,000 nodes (~1 h) -> $(OUT)/student-at-scale (remove an earlier one first)"
 	@echo "make robustness  the paper's Fig. 4 grid: the same policies at 40/50/60 % damage x 4 attack modes x 50 topologies (~18 min; a rerun replaces it) -> $(OUT)/robustness (robustness.png)"
 	@echo "make lambda-grid  the paper's Fig. 5: students over lambda_KD:lambda_PaC, trained offline from 176 recorded episodes of the shipped teacher, validation and test R (~21 min) -> $(OUT)/lambda-grid"
