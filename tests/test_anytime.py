@@ -64,7 +64,7 @@ def test_a_deadline_admits_one_more_choice_only_if_one_as_long_as_the_last_still
 def test_one_more_after_a_first_choice_is_judged_by_a_later_choice_s_cost_from_an_earlier_list(monkeypatch):
     """A student's first choice is a cheap pick; each later one also applies and rescores. So the
     judgment after the first uses the prior (an earlier list's later choice) when it is longer."""
-    clock = iter([0.0, 0.0, 0.001, 0.0, 0.0, 0.001])
+    clock = iter([0.0, 0.0, 0.0, 0.001, 0.0, 0.001])  # the two set, then each begun and its first choice timed
     monkeypatch.setattr(policy_module.time, "monotonic", lambda: next(clock))
     without, cautious = Deadline(0.010), Deadline(0.010, prior=0.010)  # set at 0, due at 0.010
     for deadline in (without, cautious):
