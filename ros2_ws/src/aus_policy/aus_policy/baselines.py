@@ -24,7 +24,7 @@ import numpy as np
 from aus_sim import metrics
 from aus_sim.budget import check_budget
 from aus_sim.episode import Action, Actions, EpisodeSpec
-from aus_sim.model import DI, EDGE_TYPES, IT, SD, TS, NodeType
+from aus_sim.model import DI, EDGE_TYPES, IT, SD, TS, NodeState, NodeType
 from aus_sim.observation import signed_log1p
 from aus_sim.swarm import SwarmState
 
@@ -267,7 +267,7 @@ class TwoStepGreedy(Greedy):
         if len(rows) == 1:
             return int(looked.pv[rows[0]]), int(looked.pu[rows[0]])
         after = next_step_features(state, looked, rows)
-        replacement = state.previews_of(looked.pv[rows], looked.pu[rows]).replacement
+        replacement = state.state[looked.pu[rows]] == NodeState.STANDBY  # what a preview's `replacement` says
         best = rows[np.lexsort((np.arange(len(rows)), replacement, after[:, 1], -after[:, 0]))[0]]
         return int(looked.pv[best]), int(looked.pu[best])
 
